@@ -1,0 +1,59 @@
+"""Reading frozen-dataclass configurations from plain mappings (YAML, JSON, the database)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, TypeVar
+
+from prefeval.errors import ConfigError
+
+T = TypeVar("T")
+
+
+def config_from_dict(cls: type[T], data: dict[str, Any] | None, *, section: str) -> T:
+    """Build ``cls`` from ``data``, refusing unknown keys and values of the wrong type."""
+    data = dict(data or {})
+    if not isinstance(data, dict):
+        raise ConfigError(f"{section}: must be a mapping")
+    known = {f.name: f for f in dataclasses.fields(cls) if not f.name.startswith("_")}
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ConfigError(f"{section}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(known))}")
+    values = {}
+    for name, value in data.items():
+        default = known[name].default
+        if isinstance(default, tuple):
+            if not isinstance(value, (list, tuple)):
+                raise ConfigError(f"{section}: {name!r} must be a list, got {value!r}")
+            value = tuple(value)
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ConfigError(f"{section}: {name!r} must be true or false, got {value!r}")
+        elif isinstance(default, int) and not isinstance(default, bool):
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise ConfigError(f"{section}: {name!r} must be an integer, got {value!r}")
+        elif isinstance(default, float):
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise ConfigError(f"{section}: {name!r} must be a number, got {value!r}")
+            value = float(value)
+        values[name] = value
+    config = cls(**values)
+    check = getattr(config, "check", None)
+    if check is not None:
+        check()
+    return config
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """The inverse of ``config_from_dict`` (tuples become lists, nested configs mappings)."""
+    out = {}
+    for f in dataclasses.fields(config):
+        if f.name.startswith("_"):
+            continue
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            value = config_to_dict(value)
+        elif isinstance(value, tuple):
+            value = list(value)
+        out[f.name] = value
+    return out

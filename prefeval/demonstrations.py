@@ -1,0 +1,370 @@
+"""Demonstration sets: parsing, validation against an MDP, and the visitation they show.
+
+A demonstration set is one participant's demonstrations (D in the thesis); each trajectory
+(ζ) is given as action names from the start state, as the grid cells visited (thesis 4.1),
+or as state indices (and optionally actions) of a tabular MDP:
+
+    {"participant": "P01", "metadata": {"condition": "A"},
+     "trajectories": [{"actions": ["Down", "Up", "Right", "Left"]}]}
+
+A file holds one set, a JSON list of sets, or JSON Lines. Every problem is reported with the
+participant, the trajectory and the step (both counted from 1) and the reason; a batch with
+any problem is refused whole.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from prefeval.mdp import TabularMDP
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One thing wrong with the input, and where."""
+
+    reason: str
+    participant: str | None = None
+    trajectory: int | None = None
+    """1-based index of the trajectory in its set."""
+    step: int | None = None
+    """1-based index of the step (action) in its trajectory."""
+    source: str | None = None
+    """File (and line, for JSON Lines) the set came from."""
+
+    def __str__(self) -> str:
+        where = []
+        if self.source:
+            where.append(self.source)
+        if self.participant is not None:
+            where.append(f"participant {self.participant}")
+        if self.trajectory is not None:
+            where.append(f"trajectory {self.trajectory}")
+        if self.step is not None:
+            where.append(f"step {self.step}")
+        return f"{', '.join(where)}: {self.reason}" if where else self.reason
+
+
+class DemonstrationError(ValueError):
+    """Demonstrations that cannot be used; ``problems`` lists every one found."""
+
+    def __init__(self, problems: Iterable[Problem]):
+        self.problems = list(problems)
+        lines = [str(p) for p in self.problems]
+        head = f"{len(lines)} problem(s) in the demonstrations" if len(lines) > 1 else "bad demonstration"
+        super().__init__(head + ":\n  " + "\n  ".join(lines) if len(lines) > 1 else f"{head}: {lines[0]}")
+
+
+@dataclass(frozen=True)
+class RawDemonstrationSet:
+    """A demonstration set as submitted, before it is checked against an environment."""
+
+    participant: str
+    trajectories: tuple[dict[str, Any], ...]
+    metadata: dict[str, Any] = field(default_factory=dict)
+    source: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"participant": self.participant, "metadata": self.metadata, "trajectories": list(self.trajectories)}
+
+    def content_hash(self) -> str:
+        """Hash of the set's content: the same set sent again is the same job."""
+        canonical = json.dumps(self.to_json(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """One demonstration ζ as indices into an MDP."""
+
+    states: np.ndarray
+    """[L + 1] int64: s_0 … s_L."""
+    actions: np.ndarray
+    """[L] int64: a_0 … a_{L-1}."""
+
+    def __len__(self) -> int:
+        return int(len(self.actions))
+
+
+@dataclass(frozen=True)
+class DemonstrationSet:
+    """One participant's demonstrations D, resolved against an MDP."""
+
+    participant: str
+    trajectories: tuple[Trajectory, ...]
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def arrival_visitation(self, n_states: int) -> np.ndarray:
+        """μ_D [S]: visits to each state after a step, averaged over the trajectories."""
+        arrivals = np.concatenate([t.states[1:] for t in self.trajectories])
+        return np.bincount(arrivals, minlength=n_states) / len(self.trajectories)
+
+    def true_returns(self, mdp: TabularMDP) -> np.ndarray:
+        """[N] each trajectory's return under the true reward R(s, a, s')."""
+        returns = []
+        for t in self.trajectories:
+            s, a, s2 = t.states[:-1], t.actions, t.states[1:]
+            slot = np.argmax((mdp.successors[s] == s2[:, None]) & (mdp.probabilities[s, a] > 0), axis=1)
+            returns.append(float((mdp.rewards[s, a, slot] * mdp.discount ** np.arange(len(a))).sum()))
+        return np.array(returns)
+
+
+# -- reading files ----------------------------------------------------------------------------
+
+def parse_demonstration_sets(data: Any, *, source: str | None = None) -> list[RawDemonstrationSet]:
+    """One set (a mapping) or a list of sets, already decoded from JSON."""
+    items = data if isinstance(data, list) else [data]
+    sets, problems = [], []
+    for i, item in enumerate(items, start=1):
+        where = source if not isinstance(data, list) else f"{source or 'input'} item {i}"
+        try:
+            sets.append(_raw_set(item, where))
+        except DemonstrationError as exc:
+            problems.extend(exc.problems)
+    if problems:
+        raise DemonstrationError(problems)
+    return sets
+
+
+def read_demonstration_file(path: str | Path) -> list[RawDemonstrationSet]:
+    """A JSON file (one set or a list) or a JSON Lines file (one set per line)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise DemonstrationError([Problem(f"cannot read the file ({exc.strerror})", source=str(path))]) from None
+    try:
+        return parse_demonstration_sets(json.loads(text), source=str(path))
+    except json.JSONDecodeError:
+        pass
+    sets, problems = [], []
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        where = f"{path} line {number}"
+        try:
+            sets.extend(parse_demonstration_sets(json.loads(line), source=where))
+        except json.JSONDecodeError as exc:
+            problems.append(Problem(f"not valid JSON ({exc.msg}, column {exc.colno})", source=where))
+        except DemonstrationError as exc:
+            problems.extend(exc.problems)
+    if problems:
+        raise DemonstrationError(problems)
+    if not sets:
+        raise DemonstrationError([Problem("no demonstration sets in the file", source=str(path))])
+    return sets
+
+
+def _raw_set(item: Any, source: str | None) -> RawDemonstrationSet:
+    if not isinstance(item, dict):
+        raise DemonstrationError([Problem("a demonstration set must be an object", source=source)])
+    participant = item.get("participant")
+    if not isinstance(participant, (str, int)) or str(participant).strip() == "":
+        raise DemonstrationError([Problem("'participant' (a non-empty id) is missing", source=source)])
+    participant = str(participant)
+    unknown = sorted(set(item) - {"participant", "metadata", "trajectories"})
+    problems = []
+    if unknown:
+        problems.append(Problem(f"unknown key(s) {', '.join(unknown)}", participant, source=source))
+    metadata = item.get("metadata") or {}
+    if not isinstance(metadata, dict):
+        problems.append(Problem("'metadata' must be an object", participant, source=source))
+    trajectories = item.get("trajectories")
+    if not isinstance(trajectories, list) or not trajectories:
+        problems.append(Problem("'trajectories' must be a non-empty list", participant, source=source))
+        trajectories = []
+    for i, trajectory in enumerate(trajectories, start=1):
+        if not isinstance(trajectory, dict) or not ({"actions", "cells", "states"} & set(trajectory)):
+            problems.append(Problem("a trajectory needs 'actions', 'cells' or 'states'", participant, i, source=source))
+    if problems:
+        raise DemonstrationError(problems)
+    return RawDemonstrationSet(participant, tuple(trajectories), dict(metadata), source)
+
+
+# -- resolving against an MDP -----------------------------------------------------------------
+
+def resolve_demonstrations(
+    *, mdp: TabularMDP, raw: RawDemonstrationSet, pad_with_stay: bool = False
+) -> DemonstrationSet:
+    """Turn a submitted set into state and action indices, or raise with every problem."""
+    problems: list[Problem] = []
+    trajectories = []
+    for i, trajectory in enumerate(raw.trajectories, start=1):
+        resolved = _resolve_trajectory(mdp, trajectory, pad_with_stay, problems, raw.participant, i, raw.source)
+        if resolved is not None:
+            trajectories.append(resolved)
+    if problems:
+        raise DemonstrationError(problems)
+    return DemonstrationSet(raw.participant, tuple(trajectories), raw.metadata)
+
+
+def resolve_batch(
+    *, mdp: TabularMDP, raw_sets: list[RawDemonstrationSet], pad_with_stay: bool = False
+) -> list[DemonstrationSet]:
+    """Resolve a whole batch; refuse it whole, listing the problems of every set."""
+    problems, resolved = [], []
+    seen: dict[str, int] = {}
+    for index, raw in enumerate(raw_sets, start=1):
+        if raw.participant in seen:
+            problems.append(Problem(
+                f"appears twice in the batch (sets {seen[raw.participant]} and {index})", raw.participant, source=raw.source
+            ))
+            continue
+        seen[raw.participant] = index
+        try:
+            resolved.append(resolve_demonstrations(mdp=mdp, raw=raw, pad_with_stay=pad_with_stay))
+        except DemonstrationError as exc:
+            problems.extend(exc.problems)
+    if problems:
+        raise DemonstrationError(problems)
+    return resolved
+
+
+def _resolve_trajectory(mdp, trajectory, pad_with_stay, problems, participant, index, source):
+    def fail(reason, step=None):
+        problems.append(Problem(reason, participant, index, step, source))
+        return None
+
+    unknown = sorted(set(trajectory) - {"actions", "cells", "states", "start"})
+    if unknown:
+        return fail(f"unknown key(s) {', '.join(unknown)}")
+    state = _start_state(mdp, trajectory, fail)
+    if state is None:
+        return None
+    states, actions = [state], []
+
+    if "states" in trajectory:
+        steps = trajectory["states"]
+        if not isinstance(steps, list) or len(steps) < 1:
+            return fail("'states' must be a list of state indices, the start first")
+        if not all(_is_index(s, mdp.n_states) for s in steps):
+            bad = next(s for s in steps if not _is_index(s, mdp.n_states))
+            return fail(f"state index {bad!r} is out of range (the MDP has {mdp.n_states} states)")
+        states = [int(s) for s in steps]
+        given = trajectory.get("actions")
+        if given is not None and len(given) != len(states) - 1:
+            return fail(f"{len(states)} states need {len(states) - 1} actions, got {len(given)}")
+        for step, (s, s2) in enumerate(zip(states[:-1], states[1:]), start=1):
+            if mdp.terminal[s]:
+                return fail(f"the episode already ended at step {step - 1}", step)
+            if given is not None:
+                a = _action(mdp, given[step - 1])
+                if a is None:
+                    return fail(_unknown_action(mdp, given[step - 1]), step)
+                if _probability(mdp, s, a, s2) <= 0:
+                    return fail(f"state {s2} cannot follow state {s} under action {mdp.action_names[a]}", step)
+            else:
+                probs = _probability(mdp, s, None, s2)
+                if probs.max() <= 0:
+                    return fail(f"state {s2} cannot follow state {s} under any action", step)
+                a = int(np.argmax(probs))
+            actions.append(a)
+    elif "cells" in trajectory:
+        if mdp.cells is None:
+            return fail("'cells' needs a grid world; give 'states' for this environment")
+        cells = trajectory["cells"]
+        if not isinstance(cells, list) or not all(_is_cell(c) for c in cells):
+            return fail("'cells' must be a list of [row, col] pairs")
+        if cells and tuple(cells[0]) == tuple(mdp.cells[state]):
+            cells = cells[1:]  # the start cell may be listed first
+        for step, cell in enumerate(cells, start=1):
+            if mdp.terminal[state]:
+                return fail(f"the episode already ended at step {step - 1}", step)
+            succ = mdp.successors[state]
+            reach = mdp.probabilities[state].max(axis=0) > 0
+            match = np.flatnonzero(reach & np.all(mdp.cells[succ] == np.asarray(cell), axis=1))
+            if match.size == 0:
+                here = tuple(int(v) for v in mdp.cells[state])
+                return fail(f"cell {tuple(cell)} is not one move away from {here}", step)
+            slot = match[0]
+            actions.append(int(np.argmax(mdp.probabilities[state, :, slot])))
+            state = int(succ[slot])
+            states.append(state)
+    else:
+        names = trajectory["actions"]
+        if not isinstance(names, list):
+            return fail("'actions' must be a list of action names")
+        if names and not mdp.deterministic:
+            return fail("action names alone do not say where a stochastic world went; give 'cells' or 'states'")
+        for step, name in enumerate(names, start=1):
+            if mdp.terminal[state]:
+                return fail(f"the episode already ended at step {step - 1}", step)
+            a = _action(mdp, name)
+            if a is None:
+                return fail(_unknown_action(mdp, name), step)
+            actions.append(a)
+            state = int(mdp.successors[state, np.argmax(mdp.probabilities[state, a])])
+            states.append(state)
+
+    if not actions:
+        return fail("the trajectory has no steps")
+    if mdp.finite_horizon:
+        if len(actions) > mdp.horizon:
+            return fail(f"{len(actions)} steps is longer than the horizon ({mdp.horizon})", mdp.horizon + 1)
+        if len(actions) < mdp.horizon and not mdp.terminal[states[-1]]:
+            if not pad_with_stay:
+                return fail(
+                    f"stops after {len(actions)} steps, before the horizon ({mdp.horizon}), without finishing "
+                    "the task (ask for padding with Stay to accept it)"
+                )
+            stay = _action(mdp, "Stay")
+            if stay is None:
+                return fail("padding with Stay was asked for, but this environment has no Stay action")
+            while len(actions) < mdp.horizon:
+                actions.append(stay)
+                state = int(mdp.successors[states[-1], np.argmax(mdp.probabilities[states[-1], stay])])
+                states.append(state)
+    return Trajectory(np.array(states, dtype=np.int64), np.array(actions, dtype=np.int64))
+
+
+def _start_state(mdp, trajectory, fail):
+    start = trajectory.get("start")
+    if "states" in trajectory:
+        steps = trajectory["states"]
+        if isinstance(steps, list) and steps and _is_index(steps[0], mdp.n_states):
+            return int(steps[0])
+    if start is not None:
+        if _is_index(start, mdp.n_states):
+            return int(start)
+        if _is_cell(start) and mdp.cells is not None:
+            match = np.flatnonzero(np.all(mdp.cells == np.asarray(start), axis=1) & (mdp.start > 0))
+            if match.size:
+                return int(match[0])
+        return fail(f"start {start!r} is not a start state of this environment")
+    candidates = np.flatnonzero(mdp.start > 0)
+    if len(candidates) == 1:
+        return int(candidates[0])
+    if "states" in trajectory:
+        return fail("'states' must start with a state index in range")
+    return fail("this environment has several start states: give 'start' (a state index or [row, col])")
+
+
+def _is_index(value, n):
+    return isinstance(value, int) and not isinstance(value, bool) and 0 <= value < n
+
+
+def _is_cell(value):
+    return isinstance(value, (list, tuple)) and len(value) == 2 and all(isinstance(v, int) for v in value)
+
+
+def _action(mdp, name):
+    if isinstance(name, int) and not isinstance(name, bool):
+        return name if 0 <= name < mdp.n_actions else None
+    return mdp.action_names.index(name) if name in mdp.action_names else None
+
+
+def _unknown_action(mdp, name):
+    return f"unknown action {name!r} (actions are {', '.join(mdp.action_names)})"
+
+
+def _probability(mdp, s, a, s2):
+    """T(s, a, s2), or over all actions [A] when a is None."""
+    hit = mdp.successors[s] == s2
+    probs = (mdp.probabilities[s][:, hit]).sum(axis=-1)
+    return probs if a is None else float(probs[a])

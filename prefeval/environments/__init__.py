@@ -1,0 +1,99 @@
+"""Environment specifications -> TabularMDP.
+
+An environment file is YAML (JSON is YAML too) with a ``kind``: ``coinworld``, ``objectworld``,
+``binaryworld``, ``gridworld`` or ``tabular``. ``build_environment`` takes the parsed mapping;
+``load_environment`` reads a file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Callable
+
+import yaml
+
+from prefeval.environments.coinworld import CoinWorldSpec, build_coinworld
+from prefeval.errors import SpecError
+from prefeval.mdp import TabularMDP
+
+__all__ = ["SpecError", "build_environment", "load_environment", "load_spec", "spec_hash", "KINDS"]
+
+
+def _coinworld(spec: dict[str, Any]) -> TabularMDP:
+    return build_coinworld(CoinWorldSpec.from_dict(spec))
+
+
+def _objectworld(spec: dict[str, Any]) -> TabularMDP:
+    from prefeval.environments.objectworld import build_objectworld
+
+    return build_objectworld(spec)
+
+
+def _binaryworld(spec: dict[str, Any]) -> TabularMDP:
+    from prefeval.environments.binaryworld import build_binaryworld
+
+    return build_binaryworld(spec)
+
+
+def _gridworld(spec: dict[str, Any]) -> TabularMDP:
+    from prefeval.environments.gridworld import build_gridworld
+
+    return build_gridworld(spec)
+
+
+def _tabular(spec: dict[str, Any]) -> TabularMDP:
+    from prefeval.environments.tabular import build_tabular
+
+    return build_tabular(spec)
+
+
+KINDS: dict[str, Callable[[dict[str, Any]], TabularMDP]] = {
+    "coinworld": _coinworld,
+    "objectworld": _objectworld,
+    "binaryworld": _binaryworld,
+    "gridworld": _gridworld,
+    "tabular": _tabular,
+}
+
+
+def build_environment(spec: dict[str, Any]) -> TabularMDP:
+    """Build the MDP of a parsed environment specification."""
+    if not isinstance(spec, dict):
+        raise SpecError("an environment specification must be a mapping with a 'kind'")
+    kind = spec.get("kind")
+    if kind not in KINDS:
+        raise SpecError(f"unknown environment kind {kind!r}; known kinds: {', '.join(KINDS)}")
+    return KINDS[kind](spec)
+
+
+def load_spec(path: str | Path) -> dict[str, Any]:
+    """Read an environment file (YAML or JSON) into a mapping."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SpecError(f"{path}: cannot read the environment file ({exc.strerror})") from None
+    try:
+        spec = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise SpecError(f"{path}: not valid YAML or JSON ({exc})") from None
+    if not isinstance(spec, dict):
+        raise SpecError(f"{path}: an environment file must hold a mapping with a 'kind'")
+    return spec
+
+
+def load_environment(path: str | Path) -> TabularMDP:
+    """Read and build an environment file."""
+    spec = load_spec(path)
+    try:
+        return build_environment(spec)
+    except SpecError as exc:
+        raise SpecError(f"{path}: {exc}") from None
+
+
+def spec_hash(spec: dict[str, Any]) -> str:
+    """Content hash of a specification: the same environment written twice hashes the same."""
+    canonical = json.dumps(spec, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(canonical.encode()).hexdigest()

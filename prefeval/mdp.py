@@ -1,0 +1,233 @@
+"""Finite tabular MDPs with sparse successors.
+
+Every open IRL toolkit we know stores a dense S×A×S transition array, which caps it at a few
+thousand states. Here each state lists only the few states that any of its actions can reach
+(its *successors*, U of them), so memory is O(S·A·U) and every backup is a gather plus a tiny
+contraction. The coin world's successors are found by search from the start state (thesis 4.1:
+"only populate our state space as we proceed").
+
+Conventions used throughout prefeval:
+- Terminal states are absorbing: they have no outgoing probability, so mass that reaches them
+  leaves the propagation (thesis Algorithm 3, line 3) and earns no further reward.
+- A finite ``horizon`` makes every policy and value time-indexed; ``horizon=None`` means the
+  discounted infinite-horizon problem with ``discount`` < 1.
+- Torch tensors put the state axis first and any batch axis (participants) last: ``[S, ..., B]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+
+class MDPError(ValueError):
+    """An MDP definition that is inconsistent (bad probabilities, indices out of range, ...)."""
+
+
+@dataclass(frozen=True)
+class TabularMDP:
+    """A finite MDP M = {S, A, T, R} with per-state successor lists."""
+
+    successors: np.ndarray
+    """[S, U] int64: the states that some action of each state can reach."""
+    probabilities: np.ndarray
+    """[S, A, U] float64: T(s, a, successors[s, u]); rows of terminal states are all zero."""
+    rewards: np.ndarray
+    """[S, A, U] float64: the true reward R(s, a, successors[s, u])."""
+    features: np.ndarray
+    """[S, F] float32: state features, the input of the reward network."""
+    start: np.ndarray
+    """[S] float64: the start distribution."""
+    terminal: np.ndarray
+    """[S] bool: absorbing states (the episode is over once one is reached)."""
+    goal: np.ndarray
+    """[S] bool: terminal states that complete the task (DESIGN.md: least ideal policy)."""
+    horizon: int | None
+    """Steps allowed (finite-horizon, time-indexed), or None for discounted infinite horizon."""
+    discount: float
+    """Discount γ: 1.0 for the finite-horizon coin world, < 1 for infinite horizon."""
+    action_names: tuple[str, ...]
+    """[A] the action names, in index order."""
+    feature_names: tuple[str, ...] = ()
+    """[F] a name for each feature column."""
+    cells: np.ndarray | None = None
+    """[S, 2] int64 (row, col) of each state in a grid world, else None."""
+    grid_shape: tuple[int, int] | None = None
+    """(rows, cols) of the grid for grid worlds, else None."""
+    name: str = "mdp"
+    _tensor_cache: dict = field(default_factory=dict, compare=False, repr=False)
+
+    # -- shape --------------------------------------------------------------------------------
+    @property
+    def n_states(self) -> int:
+        return int(self.successors.shape[0])
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.probabilities.shape[1])
+
+    @property
+    def n_features(self) -> int:
+        return int(self.features.shape[1])
+
+    @property
+    def finite_horizon(self) -> bool:
+        return self.horizon is not None
+
+    @property
+    def deterministic(self) -> bool:
+        """Every (live state, action) has exactly one successor."""
+        live = ~self.terminal
+        return bool(np.all((self.probabilities[live] > 0).sum(axis=-1) == 1))
+
+    def action_index(self, name: str) -> int:
+        try:
+            return self.action_names.index(name)
+        except ValueError:
+            raise MDPError(f"unknown action {name!r}; actions are {', '.join(self.action_names)}") from None
+
+    # -- construction -------------------------------------------------------------------------
+    @classmethod
+    def from_outcomes(
+        cls,
+        *,
+        next_states: np.ndarray,
+        probabilities: np.ndarray,
+        rewards: np.ndarray,
+        **fields,
+    ) -> "TabularMDP":
+        """Build from per-(state, action) outcome lists, each [S, A, K].
+
+        Outcomes of different actions that reach the same state share one successor slot; the
+        reward of a slot is the probability-weighted mean of the rewards that reach it.
+        """
+        next_states = np.asarray(next_states, dtype=np.int64)
+        probabilities = np.asarray(probabilities, dtype=np.float64)
+        rewards = np.asarray(rewards, dtype=np.float64)
+        n_states, n_actions, n_outcomes = next_states.shape
+        flat = next_states.reshape(n_states, n_actions * n_outcomes)
+        order = np.argsort(flat, axis=1, kind="stable")
+        ordered = np.take_along_axis(flat, order, axis=1)
+        new_slot = np.concatenate(
+            [np.zeros((n_states, 1), dtype=np.int64), (ordered[:, 1:] != ordered[:, :-1]).astype(np.int64)],
+            axis=1,
+        )
+        slot_of_ordered = np.cumsum(new_slot, axis=1)
+        n_slots = int(slot_of_ordered.max()) + 1
+        slot = np.empty_like(slot_of_ordered)
+        np.put_along_axis(slot, order, slot_of_ordered, axis=1)
+
+        # Pad unused slots with the state itself; they carry probability zero.
+        successors = np.repeat(np.arange(n_states, dtype=np.int64)[:, None], n_slots, axis=1)
+        rows = np.repeat(np.arange(n_states), n_actions * n_outcomes)
+        successors[rows, slot.reshape(-1)] = flat.reshape(-1)
+
+        state_idx = np.repeat(np.arange(n_states), n_actions * n_outcomes)
+        action_idx = np.tile(np.repeat(np.arange(n_actions), n_outcomes), n_states)
+        linear = (state_idx * n_actions + action_idx) * n_slots + slot.reshape(-1)
+        size = n_states * n_actions * n_slots
+        p_flat = probabilities.reshape(-1)
+        slot_prob = np.bincount(linear, weights=p_flat, minlength=size)
+        slot_reward_mass = np.bincount(linear, weights=p_flat * rewards.reshape(-1), minlength=size)
+        slot_reward = np.divide(slot_reward_mass, slot_prob, out=np.zeros(size), where=slot_prob > 0)
+        return cls(
+            successors=successors,
+            probabilities=slot_prob.reshape(n_states, n_actions, n_slots),
+            rewards=slot_reward.reshape(n_states, n_actions, n_slots),
+            **fields,
+        )
+
+    def validate(self) -> "TabularMDP":
+        """Check shapes and probabilities; return self so calls can chain."""
+        S, U = self.successors.shape
+        if S == 0:
+            raise MDPError("the MDP has no states")
+        if self.probabilities.shape[0] != S or self.probabilities.shape[2] != U:
+            raise MDPError(f"probabilities have shape {self.probabilities.shape}, expected [{S}, A, {U}]")
+        if self.rewards.shape != self.probabilities.shape:
+            raise MDPError(f"rewards have shape {self.rewards.shape}, expected {self.probabilities.shape}")
+        if self.features.ndim != 2 or self.features.shape[0] != S:
+            raise MDPError(f"features have shape {self.features.shape}, expected [{S}, F]")
+        if len(self.action_names) != self.n_actions:
+            raise MDPError(f"{len(self.action_names)} action names for {self.n_actions} actions")
+        if self.successors.min() < 0 or self.successors.max() >= S:
+            raise MDPError("a successor index is out of range")
+        if (self.probabilities < 0).any():
+            raise MDPError("a transition probability is negative")
+        if not np.all(np.isfinite(self.rewards)):
+            raise MDPError("a reward is not finite")
+        totals = self.probabilities.sum(axis=-1)
+        live = ~self.terminal
+        bad = np.argwhere(np.abs(totals[live] - 1.0) > 1e-6)
+        if len(bad):
+            s = int(np.flatnonzero(live)[bad[0, 0]])
+            raise MDPError(
+                f"state {s}, action {self.action_names[bad[0, 1]]}: probabilities sum to "
+                f"{totals[s, bad[0, 1]]:.6g}, not 1"
+            )
+        if np.any(totals[self.terminal] != 0):
+            raise MDPError("a terminal state has outgoing transitions")
+        if abs(self.start.sum() - 1.0) > 1e-6 or (self.start < 0).any():
+            raise MDPError("the start distribution does not sum to 1")
+        if np.any(self.goal & ~self.terminal):
+            raise MDPError("a goal state is not terminal")
+        if self.horizon is None and not 0.0 <= self.discount < 1.0:
+            raise MDPError(f"an infinite-horizon MDP needs a discount in [0, 1), got {self.discount}")
+        if self.horizon is not None and self.horizon < 1:
+            raise MDPError(f"the horizon must be at least 1, got {self.horizon}")
+        return self
+
+    # -- torch views --------------------------------------------------------------------------
+    def tensors(self, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> "MDPTensors":
+        """The arrays as torch tensors, cached per dtype and device."""
+        key = (dtype, str(device))
+        if key not in self._tensor_cache:
+            probabilities = torch.as_tensor(self.probabilities, dtype=dtype, device=device)
+            rewards = torch.as_tensor(self.rewards, dtype=dtype, device=device)
+            self._tensor_cache[key] = MDPTensors(
+                successors=torch.as_tensor(self.successors, device=device),
+                probabilities=probabilities,
+                probabilities_to=probabilities.transpose(1, 2).contiguous(),
+                expected_reward=(probabilities * rewards).sum(-1),
+                start=torch.as_tensor(self.start, dtype=dtype, device=device),
+                live=torch.as_tensor(~self.terminal, device=device),
+                goal=torch.as_tensor(self.goal, dtype=dtype, device=device),
+            )
+        return self._tensor_cache[key]
+
+
+@dataclass(frozen=True)
+class MDPTensors:
+    """Torch views of a TabularMDP, with the two sparse operators every algorithm uses."""
+
+    successors: torch.Tensor
+    """[S, U] int64."""
+    probabilities: torch.Tensor
+    """[S, A, U]."""
+    probabilities_to: torch.Tensor
+    """[S, U, A]: the same, laid out for propagation."""
+    expected_reward: torch.Tensor
+    """[S, A]: Σ_s' T(s, a, s') R(s, a, s')."""
+    start: torch.Tensor
+    """[S]."""
+    live: torch.Tensor
+    """[S] bool: not terminal."""
+    goal: torch.Tensor
+    """[S] 0/1: arriving there completes the task."""
+
+    def expected_next(self, values: torch.Tensor) -> torch.Tensor:
+        """E_{s' ~ T(s, a)}[values(s')]: [S, B] -> [S, A, B]."""
+        return torch.bmm(self.probabilities, values[self.successors])
+
+    def propagate(self, flow: torch.Tensor) -> torch.Tensor:
+        """Next-step state mass from state-action mass: [S, A, B] -> [S, B].
+
+        Σ_{s, a} flow(s, a) T(s, a, s'); mass in terminal states has no successors and is gone.
+        """
+        n_states, _, n_batch = flow.shape
+        inflow = torch.bmm(self.probabilities_to, flow)  # [S, U, B]
+        out = torch.zeros(n_states, n_batch, dtype=flow.dtype, device=flow.device)
+        out.index_add_(0, self.successors.reshape(-1), inflow.reshape(-1, n_batch))
+        return out

@@ -1,0 +1,357 @@
+"""Exact planning on a TabularMDP: value iteration, the least ideal policy, soft value
+iteration, and exact policy evaluation by forward propagation.
+
+Every function works on a batch of B reward functions at once (the last tensor axis), so the
+same code plans under the true reward (B = 1) and under every participant's learned reward.
+Finite-horizon problems are solved by backward induction and give time-indexed policies
+[H, S, B]; infinite-horizon problems iterate to a tolerance and give stationary ones [1, S, B].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from prefeval.mdp import MDPTensors, TabularMDP
+
+TIE_TOLERANCE = 1e-9
+"""Relative tolerance (times the largest possible |return|) for two values to be equal."""
+
+
+@dataclass(frozen=True)
+class PlanningResult:
+    """The solution of value iteration (max or min) for B reward functions."""
+
+    values: torch.Tensor
+    """[S, B] value at step 0 (or the stationary value)."""
+    actions: torch.Tensor
+    """[T, S, B] int8: greedy action, ties broken by the lowest action index."""
+    best: torch.Tensor | None
+    """[T, S, A, B] bool: every action whose value equals the best, when asked for."""
+
+    def start_values(self, mdp: MDPTensors) -> torch.Tensor:
+        """[B] expected value from the start distribution."""
+        return mdp.start @ self.values
+
+
+@dataclass(frozen=True)
+class Ties:
+    """States where two or more distinct actions are optimal, reachable under optimal play."""
+
+    steps: np.ndarray
+    """[N] time step of each tie (0 for stationary policies)."""
+    states: np.ndarray
+    """[N] state index."""
+    actions: np.ndarray
+    """[N, A] bool: the tied optimal actions."""
+
+    def __len__(self) -> int:
+        return int(len(self.states))
+
+
+def _value_scale(mdp: TabularMDP, expected_reward: torch.Tensor) -> float:
+    steps = mdp.horizon if mdp.finite_horizon else 1.0 / (1.0 - mdp.discount)
+    return max(1.0, float(expected_reward.abs().max()) * steps)
+
+
+def value_iteration(
+    *,
+    mdp: TabularMDP,
+    expected_reward: torch.Tensor,
+    maximize: bool = True,
+    allowed: torch.Tensor | None = None,
+    keep_best: bool = False,
+    discount: float | None = None,
+    tolerance: float = 1e-10,
+    max_iterations: int = 100_000,
+) -> PlanningResult:
+    """Bellman optimality backups; ``expected_reward`` is [S, A, B] (or [S, A]).
+
+    ``allowed`` ([T, S, A] bool) restricts the actions; the least ideal policy uses it to keep
+    to the actions that complete the task with the highest achievable probability.
+    """
+    tensors = mdp.tensors(expected_reward.dtype)
+    if expected_reward.dim() == 2:
+        expected_reward = expected_reward[:, :, None]
+    sign = 1.0 if maximize else -1.0
+    tie_tol = TIE_TOLERANCE * _value_scale(mdp, expected_reward)
+    gamma = mdp.discount if discount is None else discount
+    n_states, n_actions, n_batch = expected_reward.shape
+    blocked = None if allowed is None else ~allowed[:, :, :, None]
+
+    def backup(values_next: torch.Tensor, t: int):
+        q = sign * (expected_reward + gamma * tensors.expected_next(values_next))
+        if blocked is not None:
+            q = q.masked_fill(blocked[min(t, blocked.shape[0] - 1)], -math.inf)
+        best_q, _ = q.max(dim=1)
+        is_best = q >= best_q[:, None, :] - tie_tol
+        # argmax over a bool picks the first True: the lowest optimal action index.
+        return sign * best_q, is_best.to(torch.int8).argmax(dim=1).to(torch.int8), is_best
+
+    if mdp.finite_horizon:
+        values = torch.zeros(n_states, n_batch, dtype=expected_reward.dtype)
+        actions = torch.empty(mdp.horizon, n_states, n_batch, dtype=torch.int8)
+        best = torch.empty(mdp.horizon, n_states, n_actions, n_batch, dtype=torch.bool) if keep_best else None
+        for t in reversed(range(mdp.horizon)):  # backward induction over the horizon
+            values, actions[t], is_best = backup(values, t)
+            if keep_best:
+                best[t] = is_best
+        return PlanningResult(values=values, actions=actions, best=best)
+
+    values = torch.zeros(n_states, n_batch, dtype=expected_reward.dtype)
+    threshold = tolerance * (1.0 - gamma) / gamma if 0.0 < gamma < 1.0 else tolerance
+    for _ in range(max_iterations):
+        new_values, greedy, is_best = backup(values, 0)
+        delta = float((new_values - values).abs().max())
+        values = new_values
+        if delta <= threshold:
+            break
+    new_values, greedy, is_best = backup(values, 0)
+    return PlanningResult(
+        values=new_values, actions=greedy[None], best=is_best[None] if keep_best else None
+    )
+
+
+def arrival_reward(mdp: TabularMDP, state_reward: torch.Tensor) -> torch.Tensor:
+    """Expected reward [S, A, B] of a state reward r(s') [S, B] paid on arrival in s'."""
+    return mdp.tensors(state_reward.dtype).expected_next(state_reward)
+
+
+def evaluate_policy(
+    *,
+    mdp: TabularMDP,
+    actions: torch.Tensor,
+    expected_reward: torch.Tensor | None = None,
+    tolerance: float = 1e-12,
+) -> torch.Tensor:
+    """Exact expected return [B] of deterministic policies ``actions`` ([T, S, B] or [T, S]).
+
+    The state distribution is propagated forward from the start and the expected reward of
+    each step is summed; nothing is sampled. With an infinite horizon the sum stops once
+    γ^t times the largest possible value is below ``tolerance``.
+    """
+    if actions.dim() == 2:
+        actions = actions[:, :, None]
+    dtype = torch.float64 if expected_reward is None else expected_reward.dtype
+    tensors = mdp.tensors(dtype)
+    reward = tensors.expected_reward if expected_reward is None else expected_reward
+    if reward.dim() == 2:
+        reward = reward[:, :, None]
+    n_batch = actions.shape[2]
+    distribution = tensors.start[:, None].expand(-1, n_batch).clone()
+    total = torch.zeros(n_batch, dtype=dtype)
+    if mdp.finite_horizon:
+        n_steps, gamma = mdp.horizon, 1.0
+    else:
+        gamma = mdp.discount
+        bound = max(float(reward.abs().max()) / (1.0 - gamma), 1e-300)
+        n_steps = 1 if gamma == 0 else int(math.ceil(math.log(tolerance / bound) / math.log(gamma))) + 1
+        n_steps = max(n_steps, 1)
+    weight = 1.0
+    for t in range(n_steps):
+        flow = distribution[:, None, :] * _one_hot(actions[min(t, actions.shape[0] - 1)], mdp.n_actions, dtype)
+        total += weight * (flow * reward).sum(dim=(0, 1))
+        distribution = tensors.propagate(flow)
+        weight *= gamma
+    return total
+
+
+def _one_hot(actions: torch.Tensor, n_actions: int, dtype: torch.dtype) -> torch.Tensor:
+    """[S, B] action indices -> [S, A, B]."""
+    return torch.nn.functional.one_hot(actions.long(), n_actions).to(dtype).permute(0, 2, 1)
+
+
+@dataclass(frozen=True)
+class EnvironmentSolution:
+    """Everything about M that does not depend on a participant (computed once per MDP)."""
+
+    optimal: PlanningResult
+    optimal_return: float
+    least_ideal: PlanningResult
+    least_ideal_return: float
+    worst_return: float
+    """The lowest expected return of any policy (the floor of ``score: normalized``)."""
+    completion_probability: float
+    """The highest achievable probability of completing the task (1.0 without goal states)."""
+    ties: Ties
+
+    @property
+    def has_ties(self) -> bool:
+        return len(self.ties) > 0
+
+
+def solve_environment(*, mdp: TabularMDP, optimal_actions: torch.Tensor | None = None) -> EnvironmentSolution:
+    """π*, π̃ and their exact returns (DESIGN.md evaluation rules).
+
+    ``optimal_actions`` replaces π* by another solver's policy (Q-learning); the ties and the
+    least ideal policy always come from exact dynamic programming.
+    """
+    tensors = mdp.tensors(torch.float64)
+    optimal = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, keep_best=True)
+    if optimal_actions is not None:
+        optimal = PlanningResult(values=optimal.values, actions=optimal_actions, best=optimal.best)
+    optimal_return = float(evaluate_policy(mdp=mdp, actions=optimal.actions)[0])
+
+    allowed = None
+    completion = 1.0
+    if mdp.goal.any():
+        # The probability of completing the task is the value of a reward of 1 on reaching a goal.
+        goal_reward = tensors.expected_next(tensors.goal[:, None])
+        success = value_iteration(mdp=mdp, expected_reward=goal_reward, keep_best=True, discount=1.0)
+        allowed = success.best[..., 0]
+        completion = float(success.start_values(tensors)[0])
+    least_ideal = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False, allowed=allowed)
+    least_ideal_return = float(evaluate_policy(mdp=mdp, actions=least_ideal.actions)[0])
+    worst = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False)
+    worst_return = float(evaluate_policy(mdp=mdp, actions=worst.actions)[0])
+    return EnvironmentSolution(
+        optimal=optimal,
+        optimal_return=optimal_return,
+        least_ideal=least_ideal,
+        least_ideal_return=least_ideal_return,
+        worst_return=worst_return,
+        completion_probability=completion,
+        ties=find_ties(mdp=mdp, best=optimal.best[..., 0]),
+    )
+
+
+def distinct_actions(mdp: TabularMDP) -> np.ndarray:
+    """[S, A] bool: True for the first action of each group with identical outcomes.
+
+    A move into a wall and Stay lead to the same place for the same reward: they are one
+    choice, not a tie.
+    """
+    n_actions = mdp.n_actions
+    first = np.ones((mdp.n_states, n_actions), dtype=bool)
+    for a in range(1, n_actions):
+        for b in range(a):
+            same = np.all(mdp.probabilities[:, a] == mdp.probabilities[:, b], axis=1) & np.all(
+                mdp.rewards[:, a] == mdp.rewards[:, b], axis=1
+            )
+            first[:, a] &= ~same
+    return first
+
+
+def find_ties(*, mdp: TabularMDP, best: torch.Tensor) -> Ties:
+    """Ties of the optimal values ``best`` ([T, S, A] bool) in states optimal play can reach."""
+    tensors = mdp.tensors(torch.float64)
+    choices = best & torch.as_tensor(distinct_actions(mdp))[None]
+    live = tensors.live[:, None]
+    n_steps = best.shape[0] if mdp.finite_horizon else 1
+    distribution = tensors.start.clone()
+    reach = []
+    if mdp.finite_horizon:
+        for t in range(n_steps):
+            reach.append((distribution > 0) & tensors.live)
+            uniform = choices[t].to(torch.float64)
+            uniform = uniform / uniform.sum(dim=1, keepdim=True).clamp(min=1)
+            distribution = tensors.propagate((distribution[:, None] * uniform)[:, :, None])[:, 0]
+    else:
+        # Stationary: a state counts if optimal play reaches it at any time.
+        uniform = choices[0].to(torch.float64)
+        uniform = uniform / uniform.sum(dim=1, keepdim=True).clamp(min=1)
+        reached = (tensors.start > 0) & tensors.live
+        frontier = reached.clone()
+        while frontier.any():
+            mass = tensors.propagate((frontier.to(torch.float64)[:, None] * uniform)[:, :, None])[:, 0]
+            new = (mass > 0) & ~reached & live[:, 0]
+            reached |= new
+            frontier = new
+        reach.append(reached)
+    reach = torch.stack(reach)  # [T, S]
+    tied = reach & (choices.sum(dim=2) >= 2)
+    steps, states = torch.nonzero(tied, as_tuple=True)
+    return Ties(steps=steps.numpy(), states=states.numpy(), actions=choices[steps, states].numpy())
+
+
+def action_sequence(*, mdp: TabularMDP, actions: torch.Tensor) -> list[str] | None:
+    """The action names a deterministic policy takes from the start, in a deterministic world.
+
+    Stops at a terminal state or the horizon; None for stochastic worlds or start distributions.
+    """
+    if not mdp.deterministic or np.count_nonzero(mdp.start) != 1:
+        return None
+    state = int(np.argmax(mdp.start))
+    n_steps = mdp.horizon if mdp.finite_horizon else 1
+    names = []
+    for t in range(n_steps):
+        if mdp.terminal[state]:
+            break
+        a = int(actions[min(t, actions.shape[0] - 1), state].reshape(-1)[0])
+        names.append(mdp.action_names[a])
+        state = int(mdp.successors[state, np.argmax(mdp.probabilities[state, a])])
+    return names
+
+
+@dataclass(frozen=True)
+class SoftSolution:
+    """Soft (maximum entropy) value iteration under B state rewards paid on arrival."""
+
+    log_policies: list[torch.Tensor]
+    """T tensors [S, A, B]: log π_t(a | s); one stationary tensor for infinite horizon."""
+    values: torch.Tensor
+    """[S, B] soft value at step 0."""
+
+
+def soft_value_iteration(
+    *,
+    mdp: TabularMDP,
+    state_reward: torch.Tensor,
+    tolerance: float = 1e-6,
+    max_iterations: int = 10_000,
+) -> SoftSolution:
+    """V_t(s) = log Σ_a exp Q_t(s, a), Q_t(s, a) = E_{s'}[r(s') + γ V_{t+1}(s')] (Ziebart 2010).
+
+    ``state_reward`` is [S, B]. Terminal states have value 0: nothing follows them. Written in
+    plain differentiable torch ops, so the SVF losses can backpropagate through it.
+    """
+    tensors = mdp.tensors(state_reward.dtype)
+    live = tensors.live[:, None]
+
+    def backup(values_next: torch.Tensor):
+        q = tensors.expected_next(state_reward + mdp.discount * values_next)
+        values = torch.where(live, torch.logsumexp(q, dim=1), 0.0)
+        return values, q - values[:, None, :]
+
+    values = torch.zeros_like(state_reward)
+    if mdp.finite_horizon:
+        log_policies = [None] * mdp.horizon
+        for t in reversed(range(mdp.horizon)):
+            values, log_policies[t] = backup(values)
+        return SoftSolution(log_policies=log_policies, values=values)
+    for _ in range(max_iterations):
+        new_values, log_policy = backup(values)
+        delta = float((new_values - values).detach().abs().max())
+        values = new_values
+        if delta <= tolerance:
+            break
+    return SoftSolution(log_policies=[log_policy], values=values)
+
+
+def expected_visitation(
+    *,
+    mdp: TabularMDP,
+    log_policies: list[torch.Tensor],
+    start: torch.Tensor,
+    n_steps: int,
+    active_steps: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Expected arrival-state visitation E[μ] [S, B] by policy propagation (thesis Algorithm 3).
+
+    ``start`` is [S, B]. Mass that reaches a terminal state is counted on arrival and then
+    leaves (line 3 of Algorithm 3). ``active_steps`` ([B] int) stops a column after that many
+    steps, for demonstration sets whose trajectories are shorter than ``n_steps``.
+    """
+    tensors = mdp.tensors(start.dtype)
+    distribution = start
+    visitation = torch.zeros_like(start)
+    for t in range(n_steps):
+        policy = log_policies[min(t, len(log_policies) - 1)].exp()
+        distribution = tensors.propagate(distribution[:, None, :] * policy)
+        if active_steps is not None:
+            distribution = distribution * (active_steps > t).to(start.dtype)
+        visitation = visitation + distribution
+    return visitation
