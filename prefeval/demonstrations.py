@@ -1,8 +1,9 @@
 """Demonstration sets: parsing, validation against an MDP, and the visitation they show.
 
 A demonstration set is one participant's demonstrations (D in the thesis); each trajectory
-(ζ) is given as action names from the start state, as the grid cells visited (thesis 4.1),
-or as state indices (and optionally actions) of a tabular MDP:
+(ζ) is given as action names from the start state, as the grid cells visited (thesis 4.1; the
+start cell may be listed first, and must be when the first step is Stay), or as state indices
+(and optionally actions) of a tabular MDP:
 
     {"participant": "P01", "metadata": {"condition": "A"},
      "trajectories": [{"actions": ["Down", "Up", "Right", "Left"]}]}
@@ -141,8 +142,12 @@ def read_demonstration_file(path: str | Path) -> list[RawDemonstrationSet]:
         raise DemonstrationError([Problem(f"cannot read the file ({exc.strerror})", source=str(path))]) from None
     try:
         return parse_demonstration_sets(json.loads(text), source=str(path))
-    except json.JSONDecodeError:
-        pass
+    except json.JSONDecodeError as whole:
+        first = next((line for line in text.splitlines() if line.strip()), "")
+        if not _is_json(first) or len(text.strip().splitlines()) == 1:
+            # Not JSON Lines either: report the one real syntax error, with its place.
+            problem = f"not valid JSON ({whole.msg}, line {whole.lineno}, column {whole.colno})"
+            raise DemonstrationError([Problem(problem, source=str(path))]) from None
     sets, problems = [], []
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -159,6 +164,14 @@ def read_demonstration_file(path: str | Path) -> list[RawDemonstrationSet]:
     if not sets:
         raise DemonstrationError([Problem("no demonstration sets in the file", source=str(path))])
     return sets
+
+
+def _is_json(text: str) -> bool:
+    try:
+        json.loads(text)
+    except json.JSONDecodeError:
+        return False
+    return True
 
 
 def _raw_set(item: Any, source: str | None) -> RawDemonstrationSet:
@@ -243,9 +256,12 @@ def _resolve_trajectory(mdp, trajectory, pad_with_stay, problems, participant, i
         steps = trajectory["states"]
         if not isinstance(steps, list) or len(steps) < 1:
             return fail("'states' must be a list of state indices, the start first")
-        if not all(_is_index(s, mdp.n_states) for s in steps):
-            bad = next(s for s in steps if not _is_index(s, mdp.n_states))
-            return fail(f"state index {bad!r} is out of range (the MDP has {mdp.n_states} states)")
+        for position, s in enumerate(steps):
+            if not _is_index(s, mdp.n_states):
+                what = "start state" if position == 0 else "state"
+                return fail(
+                    f"{what} index {s!r} is out of range (the MDP has {mdp.n_states} states)", position or None
+                )
         states = [int(s) for s in steps]
         given = trajectory.get("actions")
         if given is not None and len(given) != len(states) - 1:
@@ -311,7 +327,8 @@ def _resolve_trajectory(mdp, trajectory, pad_with_stay, problems, participant, i
             if not pad_with_stay:
                 return fail(
                     f"stops after {len(actions)} steps, before the horizon ({mdp.horizon}), without finishing "
-                    "the task (ask for padding with Stay to accept it)"
+                    "the task (ask for padding with Stay to accept it)",
+                    len(actions) + 1,
                 )
             stay = _action(mdp, "Stay")
             if stay is None:

@@ -98,46 +98,46 @@ class TabularMDP:
         rewards: np.ndarray,
         **fields,
     ) -> "TabularMDP":
-        """Build from per-(state, action) outcome lists, each [S, A, K].
+        """Build from outcome lists: ``probabilities`` [S, A, K] over ``next_states``.
 
-        Outcomes of different actions that reach the same state share one successor slot; the
-        reward of a slot is the probability-weighted mean of the rewards that reach it.
+        ``next_states`` is [S, K] when every action of a state draws from the same K outcomes
+        (grid worlds: one outcome per executed move), or [S, A, K] for per-action lists.
+        ``rewards`` is [S, A, K] (or broadcastable to it). Outcomes that reach the same state
+        share one successor slot; the slot's reward is the probability-weighted mean.
         """
         next_states = np.asarray(next_states, dtype=np.int64)
         probabilities = np.asarray(probabilities, dtype=np.float64)
-        rewards = np.asarray(rewards, dtype=np.float64)
-        n_states, n_actions, n_outcomes = next_states.shape
-        flat = next_states.reshape(n_states, n_actions * n_outcomes)
-        order = np.argsort(flat, axis=1, kind="stable")
-        ordered = np.take_along_axis(flat, order, axis=1)
-        new_slot = np.concatenate(
-            [np.zeros((n_states, 1), dtype=np.int64), (ordered[:, 1:] != ordered[:, :-1]).astype(np.int64)],
-            axis=1,
+        rewards = np.broadcast_to(np.asarray(rewards, dtype=np.float64), probabilities.shape)
+        n_states, n_actions, n_outcomes = probabilities.shape
+        if next_states.ndim == 3:  # per-action lists side by side, each action's block its own
+            block = np.eye(n_actions, dtype=np.float64)[None, :, :, None]
+            next_states = next_states.reshape(n_states, n_actions * n_outcomes)
+            probabilities = (probabilities[:, None, :, :] * block).reshape(n_states, n_actions, -1)
+            rewards = np.broadcast_to(rewards[:, None, :, :], (n_states, n_actions, n_actions, n_outcomes))
+            rewards = rewards.reshape(n_states, n_actions, -1)
+            n_outcomes = next_states.shape[1]
+
+        order = np.argsort(next_states, axis=1, kind="stable")
+        ordered = np.take_along_axis(next_states, order, axis=1)
+        new_slot = ordered[:, 1:] != ordered[:, :-1]
+        slot_of_ordered = np.concatenate(
+            [np.zeros((n_states, 1), dtype=np.int64), np.cumsum(new_slot, axis=1)], axis=1
         )
-        slot_of_ordered = np.cumsum(new_slot, axis=1)
-        n_slots = int(slot_of_ordered.max()) + 1
         slot = np.empty_like(slot_of_ordered)
         np.put_along_axis(slot, order, slot_of_ordered, axis=1)
+        n_slots = int(slot_of_ordered[:, -1].max()) + 1
 
-        # Pad unused slots with the state itself; they carry probability zero.
-        successors = np.repeat(np.arange(n_states, dtype=np.int64)[:, None], n_slots, axis=1)
-        rows = np.repeat(np.arange(n_states), n_actions * n_outcomes)
-        successors[rows, slot.reshape(-1)] = flat.reshape(-1)
-
-        state_idx = np.repeat(np.arange(n_states), n_actions * n_outcomes)
-        action_idx = np.tile(np.repeat(np.arange(n_actions), n_outcomes), n_states)
-        linear = (state_idx * n_actions + action_idx) * n_slots + slot.reshape(-1)
-        size = n_states * n_actions * n_slots
-        p_flat = probabilities.reshape(-1)
-        slot_prob = np.bincount(linear, weights=p_flat, minlength=size)
-        slot_reward_mass = np.bincount(linear, weights=p_flat * rewards.reshape(-1), minlength=size)
-        slot_reward = np.divide(slot_reward_mass, slot_prob, out=np.zeros(size), where=slot_prob > 0)
-        return cls(
-            successors=successors,
-            probabilities=slot_prob.reshape(n_states, n_actions, n_slots),
-            rewards=slot_reward.reshape(n_states, n_actions, n_slots),
-            **fields,
-        )
+        rows = np.arange(n_states)
+        # Unused slots name the state itself, with probability zero.
+        successors = np.repeat(rows[:, None], n_slots, axis=1)
+        successors[rows[:, None], slot] = next_states
+        slot_prob = np.zeros((n_states, n_actions, n_slots))
+        slot_mass = np.zeros((n_states, n_actions, n_slots))
+        for k in range(n_outcomes):  # K outcomes, each over all states at once
+            slot_prob[rows, :, slot[:, k]] += probabilities[:, :, k]
+            slot_mass[rows, :, slot[:, k]] += probabilities[:, :, k] * rewards[:, :, k]
+        slot_reward = np.divide(slot_mass, slot_prob, out=np.zeros_like(slot_mass), where=slot_prob > 0)
+        return cls(successors=successors, probabilities=slot_prob, rewards=slot_reward, **fields)
 
     def validate(self) -> "TabularMDP":
         """Check shapes and probabilities; return self so calls can chain."""

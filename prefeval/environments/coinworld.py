@@ -249,7 +249,7 @@ def build_coinworld(spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES
         if fresh.size == 0:
             break
         levels.append(fresh)
-        seen = np.union1d(seen, fresh)
+        seen = np.sort(np.concatenate([seen, fresh]), kind="stable")  # a merge of two sorted runs
         if seen.size > max_states:
             raise SpecError(
                 f"coinworld {spec.name!r}: more than {max_states:,} reachable states by step {depth}; "
@@ -281,9 +281,9 @@ def build_coinworld(spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES
     start_dist = np.zeros(len(states))
     start_dist[0] = 1.0
     return TabularMDP.from_outcomes(
-        next_states=np.broadcast_to(next_index[:, None, :], probabilities.shape),
+        next_states=next_index,
         probabilities=probabilities,
-        rewards=np.broadcast_to(rewards[:, None, :], probabilities.shape),
+        rewards=rewards[:, None, :],
         features=features,
         start=start_dist,
         terminal=terminal,

@@ -1,0 +1,1 @@
+"""The prefeval command line (click); the entry point is ``prefeval``."""

@@ -1,0 +1,210 @@
+"""``prefeval``: solve environments and evaluate participants' demonstrations.
+
+Commands stay thin: they parse options, call the science core (and, for study commands, the
+service layer) and print. Errors are one clear message and a non-zero exit; ``--debug``
+shows the traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from prefeval.demonstrations import DemonstrationError, read_demonstration_file, resolve_batch
+from prefeval.errors import ConfigError, EvaluationError, SpecError
+from prefeval.mdp import MDPError
+
+USER_ERRORS = (SpecError, ConfigError, EvaluationError, DemonstrationError, MDPError, FloatingPointError)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--debug", is_flag=True, help="Show tracebacks instead of one-line errors.")
+@click.pass_context
+def cli(ctx: click.Context, debug: bool) -> None:
+    """prefeval: is each participant's preference compatible with the task?
+
+    Learns every participant's reward with Deep Maximum Entropy IRL, scores the policy it
+    implies under the true reward (α) against the least ideal policy (β), and gives a verdict.
+
+    \b
+    Example:
+      prefeval solve --env examples/thesis/environment.yaml
+      prefeval evaluate --env examples/thesis/environment.yaml --demos examples/thesis/participants.jsonl
+    """
+    ctx.ensure_object(dict)
+    ctx.obj["debug"] = debug
+
+
+def _load(env: str, config_path: str | None):
+    from prefeval.environments import load_environment
+    from prefeval.evaluation import EvaluationConfig
+
+    config = EvaluationConfig.load(config_path) if config_path else EvaluationConfig()
+    return load_environment(env), config
+
+
+def _number(value: float | None, digits: int = 4) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.{digits}g}" if abs(value) < 1e6 else f"{value:.4e}"
+
+
+def _print_table(rows: list[dict], columns: list[str]) -> None:
+    widths = {c: max(len(c), *(len(str(r[c])) for r in rows)) for c in columns}
+    click.echo("  ".join(c.ljust(widths[c]) for c in columns).rstrip())
+    for r in rows:
+        click.echo("  ".join(str(r[c]).ljust(widths[c]) for c in columns).rstrip())
+
+
+@cli.command()
+@click.option("--env", "env", required=True, type=click.Path(exists=True, dir_okay=False), help="Environment YAML/JSON.")
+@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), help="Evaluation YAML (solver, score).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def solve(env: str, config_path: str | None, as_json: bool) -> None:
+    """Solve an environment: π*, π̃, their exact returns, β and the ties.
+
+    \b
+    Example:
+      prefeval solve --env examples/thesis/environment.yaml --json
+    """
+    from prefeval.evaluation import solve as solve_env
+    from prefeval.evaluation import thresholds
+    from prefeval.planning import action_sequence
+
+    mdp, config = _load(env, config_path)
+    solution = solve_env(mdp=mdp, config=config)
+    try:
+        _, beta = thresholds(solution=solution, options=config.study)
+        beta_note = None
+    except EvaluationError as exc:
+        beta, beta_note = None, str(exc)
+    ties = [
+        {"step": int(t), "state": int(s), "actions": [mdp.action_names[a] for a, on in enumerate(acts) if on]}
+        for t, s, acts in zip(solution.ties.steps, solution.ties.states, solution.ties.actions)
+    ]
+    result = {
+        "environment": mdp.name,
+        "n_states": mdp.n_states,
+        "horizon": mdp.horizon,
+        "discount": mdp.discount,
+        "optimal_return": solution.optimal_return,
+        "least_ideal_return": solution.least_ideal_return,
+        "worst_return": solution.worst_return,
+        "completion_probability": solution.completion_probability,
+        "beta": beta,
+        "has_ties": solution.has_ties,
+        "ties": ties,
+        "optimal_actions": action_sequence(mdp=mdp, actions=solution.optimal.actions),
+        "least_ideal_actions": action_sequence(mdp=mdp, actions=solution.least_ideal.actions),
+    }
+    if as_json:
+        click.echo(json.dumps(result))
+        return
+    horizon = f"{mdp.horizon} steps" if mdp.finite_horizon else f"infinite, discount {mdp.discount:g}"
+    lines = [
+        ("environment", f"{mdp.name} ({mdp.n_states:,} states, {horizon})"),
+        ("optimal_return", _number(solution.optimal_return, 6)),
+        ("least_ideal_return", _number(solution.least_ideal_return, 6)),
+        ("beta", _number(beta) if beta is not None else f"- ({beta_note})"),
+        ("has_ties", f"yes, {len(ties)} tie(s)" if ties else "no"),
+    ]
+    for tie in ties[:5]:
+        lines.append(("", f"step {tie['step']}, state {tie['state']}: {' = '.join(tie['actions'])}"))
+    if len(ties) > 5:
+        lines.append(("", f"... and {len(ties) - 5} more (--json lists them all)"))
+    if result["optimal_actions"] is not None:
+        lines.append(("optimal_actions", " ".join(result["optimal_actions"])))
+        lines.append(("least_ideal_actions", " ".join(result["least_ideal_actions"])))
+    width = max(len(k) for k, _ in lines)
+    for key, value in lines:
+        click.echo(f"{key.ljust(width)}  {value}")
+
+
+@cli.command()
+@click.option("--env", "env", required=True, type=click.Path(exists=True, dir_okay=False), help="Environment YAML/JSON.")
+@click.option(
+    "--demos", "demos", required=True, multiple=True, type=click.Path(exists=True, dir_okay=False),
+    help="Demonstration sets: JSON (one set or a list) or JSON Lines. May be repeated.",
+)
+@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), help="Evaluation YAML (irl, solver, study options).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object per set, one per line.")
+def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json: bool) -> None:
+    """Evaluate demonstration sets in-process (no database): α, β and a verdict for each.
+
+    Every set is checked first; if any trajectory is bad, nothing is learned and every
+    problem is listed with its participant, trajectory and step.
+
+    \b
+    Example:
+      prefeval evaluate --env examples/thesis/environment.yaml \\
+          --demos examples/thesis/participants.jsonl --json
+    """
+    from prefeval.evaluation import evaluate as evaluate_sets
+
+    mdp, config = _load(env, config_path)
+    raw_sets = [s for path in demos for s in read_demonstration_file(path)]
+    sets = resolve_batch(mdp=mdp, raw_sets=raw_sets, pad_with_stay=config.study.pad_with_stay)
+
+    if as_json:
+        evaluations = evaluate_sets(mdp=mdp, demonstrations=sets, config=config)
+    else:
+        with click.progressbar(
+            length=config.irl.iterations, label=f"IRL, {len(sets)} participant(s)", file=sys.stderr
+        ) as bar:
+            done = [0]
+
+            def progress(iteration: int, active: int) -> None:
+                bar.update(iteration - done[0])
+                done[0] = iteration
+
+            evaluations = evaluate_sets(mdp=mdp, demonstrations=sets, config=config, progress=progress)
+            bar.update(config.irl.iterations - done[0])
+
+    if as_json:
+        for e in evaluations:
+            click.echo(json.dumps(e.summary()))
+        return
+    rows = [
+        {
+            "participant": e.participant,
+            "alpha": _number(e.alpha),
+            "beta": _number(e.beta),
+            "learned_return": _number(e.learned_return, 6),
+            "optimal_return": _number(e.optimal_return, 6),
+            "verdict": e.verdict,
+            "preference_case": e.preference_case,
+            "learned_actions": " ".join(e.learned_actions) if e.learned_actions is not None else "-",
+        }
+        for e in evaluations
+    ]
+    _print_table(rows, list(rows[0]) if rows else [])
+
+
+def main() -> None:
+    """Entry point: user errors become one message and exit code 1."""
+    debug = "--debug" in sys.argv[1:]
+    try:
+        cli.main(standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("aborted", err=True)
+        sys.exit(130)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except USER_ERRORS as exc:
+        if debug:
+            raise
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(1)
+    except Exception as exc:  # anything else is a bug: say so, in one line unless --debug
+        if debug:
+            raise
+        click.echo(f"error: {type(exc).__name__}: {exc} (run with --debug for the traceback)", err=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

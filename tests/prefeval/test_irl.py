@@ -1,0 +1,206 @@
+"""Deep MaxEnt IRL: the gradient, the visitation, batching, stopping, the losses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from prefeval.demonstrations import DemonstrationSet, Trajectory, parse_demonstration_sets, resolve_batch
+from prefeval.environments import build_environment
+from prefeval.errors import ConfigError
+from prefeval.irl import IRLConfig, learn_rewards
+from prefeval.planning import expected_visitation, soft_value_iteration
+
+from .test_coinworld import THESIS
+
+THESIS_DEMOS = [
+    {"participant": "adaptable", "trajectories": [{"actions": ["Down", "Up", "Right", "Left"]}]},
+    {"participant": "unadaptable", "trajectories": [{"actions": ["Down", "Up", "Stay", "Stay"]}]},
+    {"participant": "optimal", "trajectories": [{"actions": ["Up", "Down", "Right", "Left"]},
+                                                {"actions": ["Right", "Left", "Up", "Down"]}]},
+]
+
+
+@pytest.fixture(scope="module")
+def thesis():
+    mdp = build_environment(THESIS)
+    return mdp, resolve_batch(mdp=mdp, raw_sets=parse_demonstration_sets(THESIS_DEMOS))
+
+
+def log_likelihood(mdp, reward, demo):
+    """Σ_ζ Σ_t log π_t(a_t | s_t) under the soft-optimal policy of a state reward [S]."""
+    soft = soft_value_iteration(mdp=mdp, state_reward=reward[:, None])
+    total = 0.0
+    for traj in demo.trajectories:
+        for t, (s, a) in enumerate(zip(traj.states[:-1], traj.actions)):
+            total = total + soft.log_policies[min(t, len(soft.log_policies) - 1)][s, a, 0]
+    return total / len(demo.trajectories)
+
+
+def closed_form_gradient(mdp, reward, demo):
+    """μ_D − E[μ] (thesis Algorithm 2, line 7)."""
+    soft = soft_value_iteration(mdp=mdp, state_reward=reward[:, None])
+    start = torch.zeros(mdp.n_states, 1, dtype=torch.float64)
+    for traj in demo.trajectories:
+        start[traj.states[0], 0] += 1.0 / len(demo.trajectories)
+    n_steps = mdp.horizon if mdp.finite_horizon else len(demo.trajectories[0])
+    visitation = expected_visitation(mdp=mdp, log_policies=soft.log_policies, start=start, n_steps=n_steps)
+    return torch.as_tensor(demo.arrival_visitation(mdp.n_states)) - visitation[:, 0]
+
+
+@pytest.mark.parametrize("which", [0, 1, 2])
+def test_maxent_gradient_matches_finite_differences_of_the_log_likelihood(thesis, which):
+    mdp, sets = thesis
+    demo = sets[which]
+    reward = torch.as_tensor(np.random.default_rng(which).normal(size=mdp.n_states))
+    gradient = closed_form_gradient(mdp, reward, demo)
+    eps = 1e-6
+    numeric = torch.zeros(mdp.n_states, dtype=torch.float64)
+    for s in range(mdp.n_states):  # central differences, state by state
+        bump = torch.zeros_like(reward)
+        bump[s] = eps
+        numeric[s] = (log_likelihood(mdp, reward + bump, demo) - log_likelihood(mdp, reward - bump, demo)) / (2 * eps)
+    assert torch.allclose(gradient, numeric, atol=1e-6), (gradient - numeric).abs().max()
+    assert gradient.abs().max() > 1e-3  # the check is not vacuous
+
+
+def test_maxent_gradient_on_a_gridworld_with_two_trajectories():
+    mdp = build_environment({"kind": "gridworld", "size": 4, "slip": 0.0, "seed": 3, "horizon": 4})
+    demo = DemonstrationSet("p", (
+        Trajectory(np.array([0, 1, 5, 6, 10]), np.array([3, 1, 3, 1])),
+        Trajectory(np.array([0, 4, 4, 5, 9]), np.array([1, 4, 3, 1])),
+    ))
+    reward = torch.as_tensor(np.random.default_rng(1).normal(size=mdp.n_states))
+    gradient = closed_form_gradient(mdp, reward, demo)
+    eps = 1e-6
+    numeric = torch.zeros(mdp.n_states, dtype=torch.float64)
+    for s in range(mdp.n_states):
+        bump = torch.zeros_like(reward)
+        bump[s] = eps
+        numeric[s] = (log_likelihood(mdp, reward + bump, demo) - log_likelihood(mdp, reward - bump, demo)) / (2 * eps)
+    assert torch.allclose(gradient, numeric, atol=1e-6)
+    assert gradient.sum().abs() < 1e-9  # both visitations hold one unit of mass per step
+
+
+def test_visitation_sums_to_the_steps_taken():
+    # No terminal states: every step's mass is 1, so E[μ] sums to the number of steps.
+    mdp = build_environment({"kind": "gridworld", "size": 6, "horizon": 7, "seed": 0})
+    reward = torch.randn(mdp.n_states, 2, dtype=torch.float64)
+    soft = soft_value_iteration(mdp=mdp, state_reward=reward)
+    start = torch.as_tensor(mdp.start)[:, None].repeat(1, 2)
+    visitation = expected_visitation(mdp=mdp, log_policies=soft.log_policies, start=start, n_steps=7)
+    assert torch.allclose(visitation.sum(0), torch.full((2,), 7.0, dtype=torch.float64))
+    # Stopping a column early removes exactly its later steps.
+    short = expected_visitation(
+        mdp=mdp, log_policies=soft.log_policies, start=start, n_steps=7, active_steps=torch.tensor([3, 7])
+    )
+    assert torch.allclose(short.sum(0), torch.tensor([3.0, 7.0], dtype=torch.float64))
+
+
+def test_visitation_matches_sampling_the_soft_policy(thesis):
+    mdp, _ = thesis
+    reward = torch.as_tensor(np.random.default_rng(5).normal(size=mdp.n_states))[:, None]
+    soft = soft_value_iteration(mdp=mdp, state_reward=reward)
+    start = torch.as_tensor(mdp.start)[:, None]
+    visitation = expected_visitation(mdp=mdp, log_policies=soft.log_policies, start=start, n_steps=mdp.horizon)
+    rng = np.random.default_rng(0)
+    n = 40000
+    counts = np.zeros(mdp.n_states)
+    state = np.zeros(n, dtype=np.int64)
+    alive = np.ones(n, dtype=bool)
+    for t in range(mdp.horizon):  # all episodes at once
+        alive &= ~mdp.terminal[state]  # thesis Algorithm 3, line 3: the goal's mass leaves
+        policy = soft.log_policies[t][state, :, 0].exp().numpy()
+        action = (rng.random(n)[:, None] > np.cumsum(policy, axis=1)).sum(axis=1).clip(max=mdp.n_actions - 1)
+        nxt = mdp.successors[state, np.argmax(mdp.probabilities[state, action], axis=1)]
+        state = np.where(alive, nxt, state)
+        np.add.at(counts, state[alive], 1)
+    assert np.allclose(visitation[:, 0].numpy(), counts / n, atol=0.02)
+    # Terminal states are counted on arrival, at most once per episode.
+    assert visitation[torch.as_tensor(mdp.terminal), 0].sum() <= 1.0 + 1e-9
+
+
+def test_batched_participants_learn_what_each_learns_alone(thesis):
+    mdp, sets = thesis
+    config = IRLConfig(iterations=25, tolerance=0.0, dtype="float64")  # float64: exact, not just close
+    batched = learn_rewards(mdp=mdp, demonstrations=sets, config=config)
+    for demo, together in zip(sets, batched):
+        (alone,) = learn_rewards(mdp=mdp, demonstrations=[demo], config=config)
+        assert together.participant == alone.participant == demo.participant
+        assert np.allclose(together.learned_reward, alone.learned_reward, rtol=1e-9, atol=1e-9)
+        assert together.curve.loss == pytest.approx(alone.curve.loss, rel=1e-9, abs=1e-9)
+    assert not np.allclose(batched[0].learned_reward, batched[1].learned_reward)
+
+
+def test_participants_stop_on_the_tolerance_and_keep_their_reward(thesis):
+    mdp, sets = thesis
+    config = IRLConfig(iterations=200, tolerance=1e-2, dtype="float64")
+    results = learn_rewards(mdp=mdp, demonstrations=sets, config=config)
+    for r in results:
+        assert r.converged and r.iterations < 200
+        assert len(r.curve.loss) == len(r.curve.visitation_gap) == r.iterations
+        assert r.curve.visitation_gap[-1] < 1e-2 <= r.curve.visitation_gap[0]
+        assert r.curve.loss[-1] < r.curve.loss[0]
+    # A participant that stopped early is not moved by the others' later iterations.
+    first = min(results, key=lambda r: r.iterations)
+    (alone,) = learn_rewards(mdp=mdp, demonstrations=[sets[results.index(first)]], config=config)
+    assert alone.iterations == first.iterations
+    assert np.allclose(alone.learned_reward, first.learned_reward, rtol=1e-9, atol=1e-9)
+
+
+def test_linear_maxent_is_an_affine_function_of_the_features(thesis):
+    mdp, sets = thesis
+    (result,) = learn_rewards(mdp=mdp, demonstrations=sets[:1], config=IRLConfig(hidden_sizes=(), iterations=30))
+    design = np.column_stack([mdp.features, np.ones(mdp.n_states)])
+    _, residual, *_ = np.linalg.lstsq(design, result.learned_reward, rcond=None)
+    assert residual.sum() < 1e-6
+    (deep,) = learn_rewards(mdp=mdp, demonstrations=sets[:1], config=IRLConfig(iterations=30))
+    _, deep_residual, *_ = np.linalg.lstsq(design, deep.learned_reward, rcond=None)
+    assert deep_residual.sum() > 1e-3  # the ReLU network is not
+
+
+@pytest.mark.parametrize("loss", ["svf_mse", "svf_mae"])
+def test_svf_losses_reduce_the_visitation_error(thesis, loss):
+    mdp, sets = thesis
+    (result,) = learn_rewards(
+        mdp=mdp, demonstrations=sets[:1], config=IRLConfig(loss=loss, iterations=60, tolerance=0.0, learning_rate=0.05)
+    )
+    assert result.curve.loss[-1] < 0.5 * result.curve.loss[0]
+    assert result.curve.visitation_gap[-1] < result.curve.visitation_gap[0]
+
+
+def test_training_is_seeded(thesis):
+    mdp, sets = thesis
+    a = learn_rewards(mdp=mdp, demonstrations=sets[:1], config=IRLConfig(iterations=5, seed=1))[0]
+    b = learn_rewards(mdp=mdp, demonstrations=sets[:1], config=IRLConfig(iterations=5, seed=1))[0]
+    c = learn_rewards(mdp=mdp, demonstrations=sets[:1], config=IRLConfig(iterations=5, seed=2))[0]
+    assert np.array_equal(a.learned_reward, b.learned_reward)
+    assert not np.allclose(a.learned_reward, c.learned_reward)
+
+
+def test_infinite_horizon_demonstrations_of_different_lengths():
+    mdp = build_environment({"kind": "gridworld", "size": 5, "seed": 0})
+    demo = DemonstrationSet("p", (
+        Trajectory(np.array([0, 1, 2]), np.array([3, 3])),
+        Trajectory(np.array([12, 13, 14, 19, 24]), np.array([3, 3, 1, 1])),
+    ))
+    (result,) = learn_rewards(mdp=mdp, demonstrations=[demo], config=IRLConfig(iterations=40, tolerance=0.0))
+    assert result.curve.loss[-1] < result.curve.loss[0]
+    assert np.isfinite(result.learned_reward).all()
+
+
+def test_divergence_is_reported_with_the_participant(thesis):
+    mdp, sets = thesis
+    with pytest.raises(FloatingPointError, match="participant adaptable"):
+        learn_rewards(mdp=mdp, demonstrations=sets[:1], config=IRLConfig(learning_rate=1e30, iterations=5, tolerance=0))
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [({"loss": "hinge"}, "'loss'"), ({"hidden_sizes": [0]}, "hidden_sizes"), ({"epochs": 3}, "unknown key"),
+     ({"iterations": "many"}, "'iterations'")],
+)
+def test_bad_irl_configuration_is_refused(data, message):
+    with pytest.raises(ConfigError, match=message):
+        IRLConfig.from_dict(data)
