@@ -33,6 +33,7 @@ from prefeval.planning import (
     value_iteration,
 )
 from prefeval.qlearning import QLearningConfig, q_learning
+from prefeval.threads import threads_for
 
 OBSERVABILITY = ("full", "partial", "unknown")
 SCORES = ("ratio", "normalized")
@@ -233,6 +234,11 @@ def evaluate(
     progress: Callable[[int, int], None] | None = None,
 ) -> list[Evaluation]:
     """Evaluate every demonstration set on ``mdp``; their IRL runs as one batch."""
+    with threads_for(mdp.n_states * mdp.n_actions * max(1, len(demonstrations))):
+        return _evaluate(mdp, demonstrations, config, solution, progress)
+
+
+def _evaluate(mdp, demonstrations, config, solution, progress) -> list[Evaluation]:
     solution = solution if solution is not None else solve(mdp=mdp, config=config)
     score, beta = thresholds(solution=solution, options=config.study)
     results = learn_rewards(mdp=mdp, demonstrations=demonstrations, config=config.irl, progress=progress)

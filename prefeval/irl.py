@@ -31,7 +31,8 @@ from prefeval.configuration import config_from_dict
 from prefeval.demonstrations import DemonstrationSet
 from prefeval.errors import ConfigError
 from prefeval.mdp import TabularMDP
-from prefeval.planning import expected_visitation, soft_value_iteration
+from prefeval.planning import expected_visitation, log_likelihood_terms, soft_value_iteration
+from prefeval.threads import threads_for
 
 LOSSES = ("likelihood", "svf_mse", "svf_mae")
 
@@ -211,15 +212,14 @@ def _visitation(mdp: TabularMDP, log_policies, demos: _Demos, n_participants: in
     return out.index_add_(1, demos.row_participant, rows)
 
 
-def _negative_log_likelihood(log_policies, demos: _Demos, n_participants: int) -> torch.Tensor:
+def _negative_log_likelihood(mdp, soft, reward, demos: _Demos, n_participants: int) -> torch.Tensor:
     """[P] −Σ_t log π_t(a_t | s_t), averaged over each participant's trajectories."""
-    total = torch.zeros(n_participants, dtype=demos.step_w.dtype)
-    t_index = demos.step_t.clamp(max=len(log_policies) - 1)
-    for t in torch.unique(t_index).tolist():
-        m = t_index == t
-        lp = log_policies[t][demos.step_s[m], demos.step_a[m], demos.step_p[m]]
-        total.index_add_(0, demos.step_p[m], -lp.detach() * demos.step_w[m])
-    return total
+    log_p = log_likelihood_terms(
+        mdp=mdp, solution=soft, state_reward=reward, steps=demos.step_t,
+        states=demos.step_s, actions=demos.step_a, columns=demos.step_p,
+    )
+    total = torch.zeros(n_participants, dtype=log_p.dtype)
+    return total.index_add_(0, demos.step_p, -log_p * demos.step_w)
 
 
 def learn_rewards(
@@ -236,6 +236,11 @@ def learn_rewards(
     config.check()
     if not demonstrations:
         return []
+    with threads_for(mdp.n_states * mdp.n_actions * len(demonstrations)):
+        return _learn_rewards(mdp, demonstrations, config, progress)
+
+
+def _learn_rewards(mdp, demonstrations, config, progress) -> list[IRLResult]:
     dtype = config.torch_dtype
     n_participants = len(demonstrations)
     features = _standardize(mdp.features, dtype) if config.standardize_features else torch.as_tensor(
@@ -276,7 +281,7 @@ def learn_rewards(
             loss = per_participant.detach()
         else:  # line 7: ∂L/∂r = μ_D − E[μ]; we descend on −L, hence E[μ] − μ_D
             reward.backward(difference * mask)
-            loss = _negative_log_likelihood(soft.log_policies, demos, n_participants)
+            loss = _negative_log_likelihood(mdp, soft, reward, demos, n_participants)
         gap = difference.detach().abs().sum(0) / demos.steps_per_trajectory
 
         for p in torch.nonzero(active).flatten().tolist():

@@ -27,6 +27,21 @@ class MDPError(ValueError):
 
 
 @dataclass(frozen=True)
+class ExecutedActions:
+    """A factored form of T that grid and coin worlds have, used for fast backups.
+
+    Action a executes action e with probability ``mix[a, e]``, the same in every state (slip),
+    and an executed action leads to one state. Then E[v(s') | s, a] = Σ_e mix[a, e] v(succ_e(s)):
+    a gather and one small dense matrix product, instead of a per-state contraction.
+    """
+
+    successors: np.ndarray
+    """[S, E] int64: where executed action e leads from s (s itself when blocked)."""
+    mix: np.ndarray
+    """[A, E] float64: probability that intending a executes e; rows sum to 1."""
+
+
+@dataclass(frozen=True)
 class TabularMDP:
     """A finite MDP M = {S, A, T, R} with per-state successor lists."""
 
@@ -57,6 +72,8 @@ class TabularMDP:
     grid_shape: tuple[int, int] | None = None
     """(rows, cols) of the grid for grid worlds, else None."""
     name: str = "mdp"
+    executed: ExecutedActions | None = None
+    """The factored form of the same transitions, when the world has one."""
     _tensor_cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     # -- shape --------------------------------------------------------------------------------
@@ -139,6 +156,27 @@ class TabularMDP:
         slot_reward = np.divide(slot_mass, slot_prob, out=np.zeros_like(slot_mass), where=slot_prob > 0)
         return cls(successors=successors, probabilities=slot_prob, rewards=slot_reward, **fields)
 
+    @classmethod
+    def from_executed_actions(
+        cls, *, successors: np.ndarray, rewards: np.ndarray, mix: np.ndarray, terminal: np.ndarray, **fields
+    ) -> "TabularMDP":
+        """Build from the factored form: executed action e of s leads to ``successors[s, e]``
+        for reward ``rewards[s, e]``; ``mix`` [A, E] is the same in every state. Terminal
+        states get no outgoing probability. The MDP keeps both forms.
+        """
+        mix = np.asarray(mix, dtype=np.float64)
+        probabilities = np.broadcast_to(mix[None], (len(successors), *mix.shape)).copy()
+        probabilities[terminal] = 0.0
+        mdp = cls.from_outcomes(
+            next_states=successors,
+            probabilities=probabilities,
+            rewards=np.asarray(rewards, dtype=np.float64)[:, None, :],
+            terminal=terminal,
+            executed=ExecutedActions(successors=np.asarray(successors, dtype=np.int64), mix=mix),
+            **fields,
+        )
+        return mdp
+
     def validate(self) -> "TabularMDP":
         """Check shapes and probabilities; return self so calls can chain."""
         S, U = self.successors.shape
@@ -173,6 +211,12 @@ class TabularMDP:
             raise MDPError("the start distribution does not sum to 1")
         if np.any(self.goal & ~self.terminal):
             raise MDPError("a goal state is not terminal")
+        if self.executed is not None:
+            ex = self.executed
+            if ex.successors.shape[0] != S or ex.mix.shape != (self.n_actions, ex.successors.shape[1]):
+                raise MDPError("the executed-action form does not match the MDP's shape")
+            if not np.allclose(ex.mix.sum(axis=1), 1.0):
+                raise MDPError("the executed-action mix does not sum to 1 for every action")
         if self.horizon is None and not 0.0 <= self.discount < 1.0:
             raise MDPError(f"an infinite-horizon MDP needs a discount in [0, 1), got {self.discount}")
         if self.horizon is not None and self.horizon < 1:
@@ -186,6 +230,11 @@ class TabularMDP:
         if key not in self._tensor_cache:
             probabilities = torch.as_tensor(self.probabilities, dtype=dtype, device=device)
             rewards = torch.as_tensor(self.rewards, dtype=dtype, device=device)
+            executed_index = mix = None
+            if self.executed is not None:
+                # E-major order, so that a gather of [S, B] values is [E, S·B] for one matmul.
+                executed_index = torch.as_tensor(self.executed.successors.T.reshape(-1), device=device)
+                mix = torch.as_tensor(self.executed.mix, dtype=dtype, device=device)
             self._tensor_cache[key] = MDPTensors(
                 successors=torch.as_tensor(self.successors, device=device),
                 probabilities=probabilities,
@@ -194,6 +243,9 @@ class TabularMDP:
                 start=torch.as_tensor(self.start, dtype=dtype, device=device),
                 live=torch.as_tensor(~self.terminal, device=device),
                 goal=torch.as_tensor(self.goal, dtype=dtype, device=device),
+                executed_index=executed_index,
+                mix=mix,
+                any_terminal=bool(self.terminal.any()),
             )
         return self._tensor_cache[key]
 
@@ -217,17 +269,35 @@ class MDPTensors:
     goal: torch.Tensor
     """[S] 0/1: arriving there completes the task."""
 
+    executed_index: torch.Tensor | None = None
+    """[E·S] int64: executed-action successors, E-major (when the MDP has that form)."""
+    mix: torch.Tensor | None = None
+    """[A, E]."""
+    any_terminal: bool = True
+
     def expected_next(self, values: torch.Tensor) -> torch.Tensor:
-        """E_{s' ~ T(s, a)}[values(s')]: [S, B] -> [S, A, B]."""
-        return torch.bmm(self.probabilities, values[self.successors])
+        """E_{s' ~ T(s, a)}[values(s')]: [S, B] -> [S, A, B]; zero in terminal states."""
+        if self.mix is None:
+            return torch.bmm(self.probabilities, values[self.successors])
+        n_states, n_batch = values.shape
+        gathered = values.index_select(0, self.executed_index).view(-1, n_states * n_batch)
+        q = (self.mix @ gathered).view(-1, n_states, n_batch)  # [A, S, B]
+        if self.any_terminal:
+            q = q * self.live[None, :, None]
+        return q.permute(1, 0, 2)
 
     def propagate(self, flow: torch.Tensor) -> torch.Tensor:
         """Next-step state mass from state-action mass: [S, A, B] -> [S, B].
 
         Σ_{s, a} flow(s, a) T(s, a, s'); mass in terminal states has no successors and is gone.
         """
-        n_states, _, n_batch = flow.shape
-        inflow = torch.bmm(self.probabilities_to, flow)  # [S, U, B]
+        n_states, n_actions, n_batch = flow.shape
         out = torch.zeros(n_states, n_batch, dtype=flow.dtype, device=flow.device)
-        out.index_add_(0, self.successors.reshape(-1), inflow.reshape(-1, n_batch))
-        return out
+        if self.mix is None:
+            inflow = torch.bmm(self.probabilities_to, flow)  # [S, U, B]
+            return out.index_add_(0, self.successors.reshape(-1), inflow.reshape(-1, n_batch))
+        by_action = flow.permute(1, 0, 2).reshape(n_actions, n_states * n_batch)
+        executed = (self.mix.T @ by_action).view(-1, n_states, n_batch)  # [E, S, B]
+        if self.any_terminal:
+            executed = executed * self.live[None, :, None]
+        return out.index_add_(0, self.executed_index, executed.reshape(-1, n_batch))

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from prefeval.mdp import MDPTensors, TabularMDP
+from prefeval.threads import threads_for
 
 TIE_TOLERANCE = 1e-9
 """Relative tolerance (times the largest possible |return|) for two values to be equal."""
@@ -189,6 +190,11 @@ def solve_environment(*, mdp: TabularMDP, optimal_actions: torch.Tensor | None =
     ``optimal_actions`` replaces π* by another solver's policy (Q-learning); the ties and the
     least ideal policy always come from exact dynamic programming.
     """
+    with threads_for(mdp.n_states * mdp.n_actions):
+        return _solve_environment(mdp, optimal_actions)
+
+
+def _solve_environment(mdp: TabularMDP, optimal_actions: torch.Tensor | None) -> EnvironmentSolution:
     tensors = mdp.tensors(torch.float64)
     optimal = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, keep_best=True)
     if optimal_actions is not None:
@@ -292,8 +298,14 @@ class SoftSolution:
 
     log_policies: list[torch.Tensor]
     """T tensors [S, A, B]: log π_t(a | s); one stationary tensor for infinite horizon."""
-    values: torch.Tensor
-    """[S, B] soft value at step 0."""
+    step_values: torch.Tensor
+    """[T + 1, S, B] soft values V_t, detached (V_T = 0). For infinite horizon [2, S, B]: the
+    converged V and the V its last backup started from."""
+
+    @property
+    def values(self) -> torch.Tensor:
+        """[S, B] soft value at step 0."""
+        return self.step_values[0]
 
 
 def soft_value_iteration(
@@ -319,16 +331,44 @@ def soft_value_iteration(
     values = torch.zeros_like(state_reward)
     if mdp.finite_horizon:
         log_policies = [None] * mdp.horizon
+        step_values = torch.zeros((mdp.horizon + 1, *state_reward.shape), dtype=state_reward.dtype)
         for t in reversed(range(mdp.horizon)):
             values, log_policies[t] = backup(values)
-        return SoftSolution(log_policies=log_policies, values=values)
+            step_values[t] = values.detach()
+        return SoftSolution(log_policies=log_policies, step_values=step_values)
     for _ in range(max_iterations):
-        new_values, log_policy = backup(values)
-        delta = float((new_values - values).detach().abs().max())
-        values = new_values
-        if delta <= tolerance:
+        previous = values
+        values, log_policy = backup(previous)
+        if float((values - previous).detach().abs().max()) <= tolerance:
             break
-    return SoftSolution(log_policies=[log_policy], values=values)
+    # The policy is the backup of ``previous``: keep both, so log π = Q − V holds exactly.
+    return SoftSolution(log_policies=[log_policy], step_values=torch.stack([values.detach(), previous.detach()]))
+
+
+def log_likelihood_terms(
+    *,
+    mdp: TabularMDP,
+    solution: SoftSolution,
+    state_reward: torch.Tensor,
+    steps: torch.Tensor,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    columns: torch.Tensor,
+) -> torch.Tensor:
+    """log π_t(a | s) = Q_t(s, a) − V_t(s) at N demonstrated steps (time, state, action, column).
+
+    Computed from the stored values, so no [T, S, A] policy array is ever gathered.
+    """
+    tensors = mdp.tensors(state_reward.dtype)
+    finite = mdp.finite_horizon
+    now = steps if finite else torch.zeros_like(steps)
+    later = now + 1
+    successors = tensors.successors[states]  # [N, U]
+    probabilities = tensors.probabilities[states, actions]  # [N, U]
+    column = columns[:, None]
+    future = state_reward.detach()[successors, column] + mdp.discount * solution.step_values[later[:, None], successors, column]
+    q = (probabilities * future).sum(dim=1)
+    return q - solution.step_values[now, states, columns]
 
 
 def expected_visitation(

@@ -275,18 +275,16 @@ def build_coinworld(spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES
     slip_matrix[STAY] = np.eye(n_actions)[STAY]  # Stay never slips
     pos, mask, hand, done = codes_.decode(states)
     terminal = done == 1
-    probabilities = np.broadcast_to(slip_matrix, (len(states), n_actions, n_actions)).copy()
-    probabilities[terminal] = 0.0
     features, feature_names = _features(layout, spec, pos, mask)
     start_dist = np.zeros(len(states))
     start_dist[0] = 1.0
-    return TabularMDP.from_outcomes(
-        next_states=next_index,
-        probabilities=probabilities,
-        rewards=rewards[:, None, :],
+    return TabularMDP.from_executed_actions(
+        successors=next_index,
+        rewards=rewards,
+        mix=slip_matrix,
+        terminal=terminal,
         features=features,
         start=start_dist,
-        terminal=terminal,
         goal=terminal.copy(),
         horizon=int(horizon),
         discount=1.0,

@@ -23,7 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from prefeval.errors import SpecError
-from prefeval.mdp import TabularMDP
+from prefeval.mdp import ExecutedActions, TabularMDP
 
 ACTIONS = ("Up", "Down", "Left", "Right", "Stay")
 STAY = 4
@@ -169,6 +169,7 @@ def build_grid_mdp(
     """
     n_states = size * size
     successors, probabilities = grid_transitions(size, slip)
+    targets, _ = grid_targets(size)
     state_reward = np.asarray(state_reward, dtype=np.float64)
     rewards = np.empty_like(probabilities)
     rewards[...] = state_reward[successors][:, None, :]
@@ -190,6 +191,7 @@ def build_grid_mdp(
         cells=grid_cells(size),
         grid_shape=(size, size),
         name=name,
+        executed=ExecutedActions(successors=targets, mix=slip_matrix(slip)),
     ).validate()
 
 
