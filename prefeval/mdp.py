@@ -280,7 +280,9 @@ class MDPTensors:
         if self.mix is None:
             return torch.bmm(self.probabilities, values[self.successors])
         n_states, n_batch = values.shape
-        gathered = values.index_select(0, self.executed_index).view(-1, n_states * n_batch)
+        # A 1-D gather is several times faster than a row gather when there is one column.
+        source = values.reshape(-1) if n_batch == 1 else values
+        gathered = source.index_select(0, self.executed_index).view(-1, n_states * n_batch)
         q = (self.mix @ gathered).view(-1, n_states, n_batch)  # [A, S, B]
         if self.any_terminal:
             q = q * self.live[None, :, None]
@@ -300,4 +302,6 @@ class MDPTensors:
         executed = (self.mix.T @ by_action).view(-1, n_states, n_batch)  # [E, S, B]
         if self.any_terminal:
             executed = executed * self.live[None, :, None]
+        if n_batch == 1:
+            return out.view(-1).index_add_(0, self.executed_index, executed.reshape(-1)).view(n_states, 1)
         return out.index_add_(0, self.executed_index, executed.reshape(-1, n_batch))

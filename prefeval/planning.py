@@ -325,7 +325,9 @@ def soft_value_iteration(
 
     def backup(values_next: torch.Tensor):
         q = tensors.expected_next(state_reward + mdp.discount * values_next)
-        values = torch.where(live, torch.logsumexp(q, dim=1), 0.0)
+        values = torch.logsumexp(q, dim=1)
+        if tensors.any_terminal:
+            values = torch.where(live, values, 0.0)
         return values, q - values[:, None, :]
 
     values = torch.zeros_like(state_reward)
