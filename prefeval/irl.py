@@ -192,19 +192,18 @@ def _standardize(features: np.ndarray, dtype) -> torch.Tensor:
     return (x - x.mean(dim=0)) / torch.where(std > 0, std, torch.ones_like(std))
 
 
-def _visitation(mdp: TabularMDP, log_policies, demos: _Demos, n_participants: int) -> torch.Tensor:
+def _visitation(mdp: TabularMDP, policies, demos: _Demos, n_participants: int) -> torch.Tensor:
     """E[μ] [S, P]: propagate each (participant, length) row, then sum rows per participant."""
     identity = len(demos.row_participant) == n_participants and bool(
         (demos.row_participant == torch.arange(n_participants)).all()
     )
     if identity:
-        policies = log_policies
         active = None if mdp.finite_horizon else demos.row_steps
     else:
-        policies = [lp.index_select(2, demos.row_participant) for lp in log_policies]
+        policies = [p.index_select(2, demos.row_participant) for p in policies]
         active = demos.row_steps
     rows = expected_visitation(
-        mdp=mdp, log_policies=policies, start=demos.starts, n_steps=demos.n_steps, active_steps=active
+        mdp=mdp, policies=policies, start=demos.starts, n_steps=demos.n_steps, active_steps=active
     )
     if identity:
         return rows
@@ -261,6 +260,7 @@ def _learn_rewards(mdp, demonstrations, config, progress) -> list[IRLResult]:
     iterations = [config.iterations] * n_participants
     converged = [False] * n_participants
     svf = config.loss != "likelihood"
+    warm_values = None  # infinite horizon: start soft value iteration where the last one ended
 
     for iteration in range(1, config.iterations + 1):
         with torch.no_grad():
@@ -269,9 +269,14 @@ def _learn_rewards(mdp, demonstrations, config, progress) -> list[IRLResult]:
         reward = network(features)  # line 3: r^n = nn_forward(f, θ^n)
         with torch.set_grad_enabled(svf):
             soft = soft_value_iteration(  # line 4: the MaxEnt policy under r^n
-                mdp=mdp, state_reward=reward if svf else reward.detach(), tolerance=config.soft_tolerance
+                mdp=mdp,
+                state_reward=reward if svf else reward.detach(),
+                tolerance=config.soft_tolerance,
+                initial_values=warm_values,
             )
-            visitation = _visitation(mdp, soft.log_policies, demos, n_participants)  # line 5, Algorithm 3
+            if not (svf or mdp.finite_horizon):
+                warm_values = soft.values
+            visitation = _visitation(mdp, soft.policies, demos, n_participants)  # line 5, Algorithm 3
         difference = visitation - demos.visitation
         optimizer.zero_grad(set_to_none=False)
         mask = active.to(dtype)

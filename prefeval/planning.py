@@ -296,8 +296,8 @@ def action_sequence(*, mdp: TabularMDP, actions: torch.Tensor) -> list[str] | No
 class SoftSolution:
     """Soft (maximum entropy) value iteration under B state rewards paid on arrival."""
 
-    log_policies: list[torch.Tensor]
-    """T tensors [S, A, B]: log π_t(a | s); one stationary tensor for infinite horizon."""
+    policies: list[torch.Tensor]
+    """T tensors [S, A, B]: π_t(a | s); one stationary tensor for infinite horizon."""
     step_values: torch.Tensor
     """[T + 1, S, B] soft values V_t, detached (V_T = 0). For infinite horizon [2, S, B]: the
     converged V and the V its last backup started from."""
@@ -307,6 +307,10 @@ class SoftSolution:
         """[S, B] soft value at step 0."""
         return self.step_values[0]
 
+    @property
+    def log_policies(self) -> list[torch.Tensor]:
+        return [p.log() for p in self.policies]
+
 
 def soft_value_iteration(
     *,
@@ -314,37 +318,48 @@ def soft_value_iteration(
     state_reward: torch.Tensor,
     tolerance: float = 1e-6,
     max_iterations: int = 10_000,
+    initial_values: torch.Tensor | None = None,
 ) -> SoftSolution:
     """V_t(s) = log Σ_a exp Q_t(s, a), Q_t(s, a) = E_{s'}[r(s') + γ V_{t+1}(s')] (Ziebart 2010).
 
     ``state_reward`` is [S, B]. Terminal states have value 0: nothing follows them. Written in
-    plain differentiable torch ops, so the SVF losses can backpropagate through it.
+    plain differentiable torch ops, so the SVF losses can backpropagate through it; without a
+    gradient it works in place. ``initial_values`` warm-starts the infinite-horizon iteration
+    (IRL passes the previous iteration's values: the reward has moved only a little).
     """
     tensors = mdp.tensors(state_reward.dtype)
     live = tensors.live[:, None]
+    in_place = not (torch.is_grad_enabled() and state_reward.requires_grad)
 
     def backup(values_next: torch.Tensor):
         q = tensors.expected_next(state_reward + mdp.discount * values_next)
-        values = torch.logsumexp(q, dim=1)
+        # log-sum-exp and the policy from one exponential: π = e / Σe, V = m + log Σe.
+        m = q.amax(dim=1, keepdim=True)
+        e = (q - m).exp_() if in_place else (q - m).exp()
+        z = e.sum(dim=1, keepdim=True)
+        policy = e.div_(z) if in_place else e / z
+        values = (m + z.log()).squeeze(1)
         if tensors.any_terminal:
             values = torch.where(live, values, 0.0)
-        return values, q - values[:, None, :]
+        return values, policy
 
     values = torch.zeros_like(state_reward)
     if mdp.finite_horizon:
-        log_policies = [None] * mdp.horizon
+        policies = [None] * mdp.horizon
         step_values = torch.zeros((mdp.horizon + 1, *state_reward.shape), dtype=state_reward.dtype)
         for t in reversed(range(mdp.horizon)):
-            values, log_policies[t] = backup(values)
+            values, policies[t] = backup(values)
             step_values[t] = values.detach()
-        return SoftSolution(log_policies=log_policies, step_values=step_values)
+        return SoftSolution(policies=policies, step_values=step_values)
+    if initial_values is not None:
+        values = initial_values.to(state_reward.dtype)
     for _ in range(max_iterations):
         previous = values
-        values, log_policy = backup(previous)
+        values, policy = backup(previous)
         if float((values - previous).detach().abs().max()) <= tolerance:
             break
     # The policy is the backup of ``previous``: keep both, so log π = Q − V holds exactly.
-    return SoftSolution(log_policies=[log_policy], step_values=torch.stack([values.detach(), previous.detach()]))
+    return SoftSolution(policies=[policy], step_values=torch.stack([values.detach(), previous.detach()]))
 
 
 def log_likelihood_terms(
@@ -376,7 +391,7 @@ def log_likelihood_terms(
 def expected_visitation(
     *,
     mdp: TabularMDP,
-    log_policies: list[torch.Tensor],
+    policies: list[torch.Tensor],
     start: torch.Tensor,
     n_steps: int,
     active_steps: torch.Tensor | None = None,
@@ -391,7 +406,7 @@ def expected_visitation(
     distribution = start
     visitation = torch.zeros_like(start)
     for t in range(n_steps):
-        policy = log_policies[min(t, len(log_policies) - 1)].exp()
+        policy = policies[min(t, len(policies) - 1)]
         distribution = tensors.propagate(distribution[:, None, :] * policy)
         if active_steps is not None:
             distribution = distribution * (active_steps > t).to(start.dtype)

@@ -45,7 +45,7 @@ def closed_form_gradient(mdp, reward, demo):
     for traj in demo.trajectories:
         start[traj.states[0], 0] += 1.0 / len(demo.trajectories)
     n_steps = mdp.horizon if mdp.finite_horizon else len(demo.trajectories[0])
-    visitation = expected_visitation(mdp=mdp, log_policies=soft.log_policies, start=start, n_steps=n_steps)
+    visitation = expected_visitation(mdp=mdp, policies=soft.policies, start=start, n_steps=n_steps)
     return torch.as_tensor(demo.arrival_visitation(mdp.n_states)) - visitation[:, 0]
 
 
@@ -89,11 +89,11 @@ def test_visitation_sums_to_the_steps_taken():
     reward = torch.randn(mdp.n_states, 2, dtype=torch.float64)
     soft = soft_value_iteration(mdp=mdp, state_reward=reward)
     start = torch.as_tensor(mdp.start)[:, None].repeat(1, 2)
-    visitation = expected_visitation(mdp=mdp, log_policies=soft.log_policies, start=start, n_steps=7)
+    visitation = expected_visitation(mdp=mdp, policies=soft.policies, start=start, n_steps=7)
     assert torch.allclose(visitation.sum(0), torch.full((2,), 7.0, dtype=torch.float64))
     # Stopping a column early removes exactly its later steps.
     short = expected_visitation(
-        mdp=mdp, log_policies=soft.log_policies, start=start, n_steps=7, active_steps=torch.tensor([3, 7])
+        mdp=mdp, policies=soft.policies, start=start, n_steps=7, active_steps=torch.tensor([3, 7])
     )
     assert torch.allclose(short.sum(0), torch.tensor([3.0, 7.0], dtype=torch.float64))
 
@@ -103,7 +103,7 @@ def test_visitation_matches_sampling_the_soft_policy(thesis):
     reward = torch.as_tensor(np.random.default_rng(5).normal(size=mdp.n_states))[:, None]
     soft = soft_value_iteration(mdp=mdp, state_reward=reward)
     start = torch.as_tensor(mdp.start)[:, None]
-    visitation = expected_visitation(mdp=mdp, log_policies=soft.log_policies, start=start, n_steps=mdp.horizon)
+    visitation = expected_visitation(mdp=mdp, policies=soft.policies, start=start, n_steps=mdp.horizon)
     rng = np.random.default_rng(0)
     n = 40000
     counts = np.zeros(mdp.n_states)
@@ -111,7 +111,7 @@ def test_visitation_matches_sampling_the_soft_policy(thesis):
     alive = np.ones(n, dtype=bool)
     for t in range(mdp.horizon):  # all episodes at once
         alive &= ~mdp.terminal[state]  # thesis Algorithm 3, line 3: the goal's mass leaves
-        policy = soft.log_policies[t][state, :, 0].exp().numpy()
+        policy = soft.policies[t][state, :, 0].numpy()
         action = (rng.random(n)[:, None] > np.cumsum(policy, axis=1)).sum(axis=1).clip(max=mdp.n_actions - 1)
         nxt = mdp.successors[state, np.argmax(mdp.probabilities[state, action], axis=1)]
         state = np.where(alive, nxt, state)
