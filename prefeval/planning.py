@@ -322,7 +322,9 @@ def soft_value_iteration(
 ) -> SoftSolution:
     """V_t(s) = log Σ_a exp Q_t(s, a), Q_t(s, a) = E_{s'}[r(s') + γ V_{t+1}(s')] (Ziebart 2010).
 
-    ``state_reward`` is [S, B]. Terminal states have value 0: nothing follows them. Written in
+    ``state_reward`` is [S, B]. Terminal states have value 0: nothing follows them. The
+    infinite-horizon iteration stops when no value moves by more than ``tolerance`` times the
+    largest |V| (at least 1). Written in
     plain differentiable torch ops, so the SVF losses can backpropagate through it; without a
     gradient it works in place. ``initial_values`` warm-starts the infinite-horizon iteration
     (IRL passes the previous iteration's values: the reward has moved only a little).
@@ -353,10 +355,14 @@ def soft_value_iteration(
         return SoftSolution(policies=policies, step_values=step_values)
     if initial_values is not None:
         values = initial_values.to(state_reward.dtype)
+    # Relative, and no finer than the dtype resolves: in float32 an absolute 1e-6 is below the
+    # spacing of floats once |V| passes about 10, and the loop would never stop.
+    relative = max(tolerance, 8 * torch.finfo(state_reward.dtype).eps)
     for _ in range(max_iterations):
         previous = values
         values, policy = backup(previous)
-        if float((values - previous).detach().abs().max()) <= tolerance:
+        change = (values - previous).detach().abs().max()
+        if float(change) <= relative * max(1.0, float(values.detach().abs().max())):
             break
     # The policy is the backup of ``previous``: keep both, so log π = Q − V holds exactly.
     return SoftSolution(policies=[policy], step_values=torch.stack([values.detach(), previous.detach()]))
