@@ -43,7 +43,7 @@ class IRLConfig:
 
     hidden_sizes: tuple[int, ...] = (32, 32)
     """Hidden layer widths; () is linear MaxEnt."""
-    learning_rate: float = 0.05
+    learning_rate: float = 0.01
     weight_decay: float = 1e-4
     iterations: int = 300
     """Iteration cap."""
