@@ -244,3 +244,17 @@ def test_entry_point_user_error_is_one_line_and_debug_shows_traceback(bad_action
     assert debug.stdout == ""
     assert "Traceback (most recent call last)" in debug.stderr
     assert "DemonstrationError" in debug.stderr
+
+
+def test_the_tabular_example_from_the_readme():
+    solved = json.loads(invoke("solve", "--env", str(ROOT / "examples" / "tabular" / "chain.json"), "--json").output)
+    assert solved["optimal_return"] == pytest.approx(10.0)
+    assert solved["least_ideal_return"] == pytest.approx(9.0)  # one wasted step to the left
+    assert solved["optimal_actions"] == ["right", "right"]
+    lines = invoke(
+        "evaluate", "--env", str(ROOT / "examples" / "tabular" / "chain.json"), "--demos", str(ROOT / "examples" / "tabular" / "participants.json"), "--json"
+    ).output.splitlines()
+    by_participant = {r["participant"]: r for r in map(json.loads, lines)}
+    assert by_participant["C01"]["alpha"] == pytest.approx(1.0)
+    assert by_participant["C02"]["alpha"] == pytest.approx(0.9)
+    assert by_participant["C02"]["verdict"] == "adaptable"  # α = β
