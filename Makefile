@@ -24,14 +24,27 @@ test: install
 demo: install
 	$(BIN)/prefeval evaluate --env examples/thesis/environment.yaml --demos examples/thesis/participants.jsonl
 
-$(VENV)/.bench-installed: $(VENV)/.installed
-	$(BIN)/pip install -e '.[test,bench]'
+# make bench: the benchmarks in their own venv, so that imitation (the 'bench' extra) and its
+# dependencies never enter .venv. torch first, pinned, as above. Results: bench/results/.
+# BENCH_ARGS=--quick for a fast run.
+BENCH_VENV := .venv-bench
+BENCH_BIN := $(BENCH_VENV)/bin
+BENCH_ARGS ?=
+
+$(BENCH_BIN)/python:
+	$(PYTHON) -m venv $(BENCH_VENV)
+	echo '*' > $(BENCH_VENV)/.gitignore
+	$(BENCH_BIN)/pip install --upgrade pip
+
+$(BENCH_VENV)/.installed: $(BENCH_BIN)/python pyproject.toml
+	$(BENCH_BIN)/pip install $(TORCH)
+	$(BENCH_BIN)/pip install -e '.[bench]'
 	touch $@
 
-bench: $(VENV)/.bench-installed
-	$(BIN)/python bench/irl_iteration.py
-	$(BIN)/python bench/batched_participants.py
-	$(BIN)/python bench/objectworld_evd.py
+bench: $(BENCH_VENV)/.installed
+	$(BENCH_BIN)/python bench/irl_iteration.py $(BENCH_ARGS)
+	$(BENCH_BIN)/python bench/batched_participants.py $(BENCH_ARGS)
+	$(BENCH_BIN)/python bench/objectworld_evd.py $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info
