@@ -17,6 +17,7 @@ Conventions used throughout prefeval:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -93,9 +94,9 @@ class TabularMDP:
     def finite_horizon(self) -> bool:
         return self.horizon is not None
 
-    @property
+    @cached_property
     def deterministic(self) -> bool:
-        """Every (live state, action) has exactly one successor."""
+        """Every (live state, action) has exactly one successor (computed once: it reads every row)."""
         live = ~self.terminal
         return bool(np.all((self.probabilities[live] > 0).sum(axis=-1) == 1))
 
