@@ -45,8 +45,10 @@ class IRLConfig:
     """Hidden layer widths; () is linear MaxEnt."""
     learning_rate: float = 0.01
     weight_decay: float = 1e-4
-    iterations: int = 300
-    """Iteration cap."""
+    iterations: int = 100
+    """Iteration cap. Demonstrations that can never be matched exactly (sampled, stochastic)
+    run to it; past about 100 iterations the reward network's output grows and π̂ gets worse
+    (bench/objectworld_evd.py), so the cap doubles as early stopping."""
     tolerance: float = 1e-3
     """Stop a participant once its visitation gap (L1 of μ_D − E[μ], per step) is below this."""
     loss: str = "likelihood"
@@ -129,7 +131,7 @@ class BatchedRewardNetwork(torch.nn.Module):
             h = torch.baddbmm(b, h, w)
             if i < last:
                 h = torch.relu(h)
-        return h[:, :, 0].T
+        return h[:, :, 0].T.contiguous()  # [S, P] row-major: every later gather reads rows
 
 
 @dataclass(frozen=True)
