@@ -10,6 +10,7 @@ batch together and scores each one. All expectations are exact.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,13 +90,10 @@ class EvaluationConfig:
         solver = data.get("solver", "value_iteration")
         if solver not in SOLVERS:
             raise ConfigError(f"'solver' must be one of {', '.join(SOLVERS)}, got {solver!r}")
-        study = {k: data[k] for k in cls.STUDY_KEYS if k in data}
-        if study.get("beta") is not None:
-            if not isinstance(study["beta"], (int, float)) or isinstance(study["beta"], bool):
-                raise ConfigError(f"'beta' must be a number or null, got {study['beta']!r}")
-            study["beta"] = float(study["beta"])
-        options = StudyOptions(**study)
+        options = StudyOptions(**{k: data[k] for k in cls.STUDY_KEYS if k in data})
         options.check()
+        if options.beta is not None:
+            options = dataclasses.replace(options, beta=float(options.beta))
         return cls(
             irl=IRLConfig.from_dict(data.get("irl")),
             solver=solver,

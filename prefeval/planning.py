@@ -245,25 +245,25 @@ def find_ties(*, mdp: TabularMDP, best: torch.Tensor) -> Ties:
     """Ties of the optimal values ``best`` ([T, S, A] bool) in states optimal play can reach."""
     tensors = mdp.tensors(torch.float64)
     choices = best & torch.as_tensor(distinct_actions(mdp))[None]
-    live = tensors.live[:, None]
-    n_steps = best.shape[0] if mdp.finite_horizon else 1
-    distribution = tensors.start.clone()
+
+    def step(mass: torch.Tensor, t: int) -> torch.Tensor:
+        """Propagate ``mass`` [S] one step under play uniform over step t's optimal choices."""
+        uniform = choices[t].to(torch.float64)
+        uniform = uniform / uniform.sum(dim=1, keepdim=True).clamp(min=1)
+        return tensors.propagate((mass[:, None] * uniform)[:, :, None])[:, 0]
+
     reach = []
     if mdp.finite_horizon:
-        for t in range(n_steps):
+        distribution = tensors.start.clone()
+        for t in range(best.shape[0]):
             reach.append((distribution > 0) & tensors.live)
-            uniform = choices[t].to(torch.float64)
-            uniform = uniform / uniform.sum(dim=1, keepdim=True).clamp(min=1)
-            distribution = tensors.propagate((distribution[:, None] * uniform)[:, :, None])[:, 0]
+            distribution = step(distribution, t)
     else:
         # Stationary: a state counts if optimal play reaches it at any time.
-        uniform = choices[0].to(torch.float64)
-        uniform = uniform / uniform.sum(dim=1, keepdim=True).clamp(min=1)
         reached = (tensors.start > 0) & tensors.live
         frontier = reached.clone()
         while frontier.any():
-            mass = tensors.propagate((frontier.to(torch.float64)[:, None] * uniform)[:, :, None])[:, 0]
-            new = (mass > 0) & ~reached & live[:, 0]
+            new = (step(frontier.to(torch.float64), 0) > 0) & ~reached & tensors.live
             reached |= new
             frontier = new
         reach.append(reached)
@@ -324,9 +324,8 @@ def soft_value_iteration(
 
     ``state_reward`` is [S, B]. Terminal states have value 0: nothing follows them. The
     infinite-horizon iteration stops when no value moves by more than ``tolerance`` times the
-    largest |V| (at least 1). Written in
-    plain differentiable torch ops, so the SVF losses can backpropagate through it; without a
-    gradient it works in place. ``initial_values`` warm-starts the infinite-horizon iteration
+    largest |V| (at least 1). Written in plain differentiable torch ops, so the SVF losses can
+    backpropagate through it; without a gradient it works in place. ``initial_values`` warm-starts the infinite-horizon iteration
     (IRL passes the previous iteration's values: the reward has moved only a little).
     """
     tensors = mdp.tensors(state_reward.dtype)
