@@ -74,10 +74,12 @@ def parse_args(argv=None):
     return args
 
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _threads import pin_threads  # noqa: E402
+
 ARGS = parse_args() if __name__ == "__main__" else None
 if ARGS is not None:  # before numpy and torch load, so BLAS and OpenMP see it
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = str(ARGS.threads)
+    pin_threads(ARGS.threads)
 
 import cProfile  # noqa: E402
 import gc  # noqa: E402
@@ -89,7 +91,6 @@ import traceback  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import (  # noqa: E402
     RESULTS_DIR,
     IterationClock,
