@@ -16,8 +16,10 @@ import click
 from prefeval.demonstrations import DemonstrationError, read_demonstration_file, resolve_batch
 from prefeval.errors import ConfigError, EvaluationError, SpecError
 from prefeval.mdp import MDPError
+from cli.output import number, print_table
+from service.errors import ServiceError
 
-USER_ERRORS = (SpecError, ConfigError, EvaluationError, DemonstrationError, MDPError, FloatingPointError)
+USER_ERRORS = (SpecError, ConfigError, EvaluationError, DemonstrationError, MDPError, FloatingPointError, ServiceError)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -33,6 +35,7 @@ def cli(ctx: click.Context, debug: bool) -> None:
     Example:
       prefeval solve --env examples/thesis/environment.yaml
       prefeval evaluate --env examples/thesis/environment.yaml --demos examples/thesis/participants.jsonl
+      prefeval demo          (a whole study, embedded: SQLite, MLflow, no server)
     """
     ctx.ensure_object(dict)
     ctx.obj["debug"] = debug
@@ -44,19 +47,6 @@ def _load(env: str, config_path: str | None):
 
     config = EvaluationConfig.load(config_path) if config_path else EvaluationConfig()
     return load_environment(env), config
-
-
-def _number(value: float | None, digits: int = 4) -> str:
-    if value is None:
-        return "-"
-    return f"{value:.{digits}g}" if abs(value) < 1e6 else f"{value:.4e}"
-
-
-def _print_table(rows: list[dict], columns: list[str]) -> None:
-    widths = {c: max(len(c), *(len(str(r[c])) for r in rows)) for c in columns}
-    click.echo("  ".join(c.ljust(widths[c]) for c in columns).rstrip())
-    for r in rows:
-        click.echo("  ".join(str(r[c]).ljust(widths[c]) for c in columns).rstrip())
 
 
 @cli.command()
@@ -106,9 +96,9 @@ def solve(env: str, config_path: str | None, as_json: bool) -> None:
     horizon = f"{mdp.horizon} steps" if mdp.finite_horizon else f"infinite, discount {mdp.discount:g}"
     lines = [
         ("environment", f"{mdp.name} ({mdp.n_states:,} states, {horizon})"),
-        ("optimal_return", _number(solution.optimal_return, 6)),
-        ("least_ideal_return", _number(solution.least_ideal_return, 6)),
-        ("beta", _number(beta) if beta is not None else f"- ({beta_note})"),
+        ("optimal_return", number(solution.optimal_return, 6)),
+        ("least_ideal_return", number(solution.least_ideal_return, 6)),
+        ("beta", number(beta) if beta is not None else f"- ({beta_note})"),
         ("has_ties", f"yes, {len(ties)} tie(s)" if ties else "no"),
     ]
     for tie in ties[:5]:
@@ -170,17 +160,23 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
     rows = [
         {
             "participant": e.participant,
-            "alpha": _number(e.alpha),
-            "beta": _number(e.beta),
-            "learned_return": _number(e.learned_return, 6),
-            "optimal_return": _number(e.optimal_return, 6),
+            "alpha": number(e.alpha),
+            "beta": number(e.beta),
+            "learned_return": number(e.learned_return, 6),
+            "optimal_return": number(e.optimal_return, 6),
             "verdict": e.verdict,
             "preference_case": e.preference_case,
             "learned_actions": " ".join(e.learned_actions) if e.learned_actions is not None else "-",
         }
         for e in evaluations
     ]
-    _print_table(rows, list(rows[0]) if rows else [])
+    print_table(rows, list(rows[0]) if rows else [])
+
+
+from cli.pipeline import COMMANDS  # noqa: E402  the study pipeline's commands
+
+for _command in COMMANDS:
+    cli.add_command(_command)
 
 
 def main() -> None:

@@ -417,3 +417,41 @@ def expected_visitation(
             distribution = distribution * (active_steps > t).to(start.dtype)
         visitation = visitation + distribution
     return visitation
+
+
+def solution_arrays(solution: EnvironmentSolution) -> dict[str, np.ndarray]:
+    """Every array and figure of a solution, for storing it (``solution_from_arrays`` reads it back)."""
+    return {
+        "optimal_values": solution.optimal.values.numpy(),
+        "optimal_actions": solution.optimal.actions.numpy(),
+        "optimal_best": solution.optimal.best.numpy(),
+        "least_ideal_values": solution.least_ideal.values.numpy(),
+        "least_ideal_actions": solution.least_ideal.actions.numpy(),
+        "returns": np.array(
+            [solution.optimal_return, solution.least_ideal_return, solution.worst_return, solution.completion_probability]
+        ),
+        "tie_steps": solution.ties.steps,
+        "tie_states": solution.ties.states,
+        "tie_actions": solution.ties.actions,
+    }
+
+
+def solution_from_arrays(arrays: dict[str, np.ndarray]) -> EnvironmentSolution:
+    optimal_return, least_ideal_return, worst_return, completion = (float(v) for v in arrays["returns"])
+    return EnvironmentSolution(
+        optimal=PlanningResult(
+            values=torch.as_tensor(arrays["optimal_values"]),
+            actions=torch.as_tensor(arrays["optimal_actions"]),
+            best=torch.as_tensor(arrays["optimal_best"]),
+        ),
+        optimal_return=optimal_return,
+        least_ideal=PlanningResult(
+            values=torch.as_tensor(arrays["least_ideal_values"]),
+            actions=torch.as_tensor(arrays["least_ideal_actions"]),
+            best=None,
+        ),
+        least_ideal_return=least_ideal_return,
+        worst_return=worst_return,
+        completion_probability=completion,
+        ties=Ties(steps=arrays["tie_steps"], states=arrays["tie_states"], actions=arrays["tie_actions"]),
+    )

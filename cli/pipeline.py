@@ -1,0 +1,463 @@
+"""The study pipeline's commands: database, studies, submit, workers, status, results, demo.
+
+Each command reads the one Settings object and calls the service layer; nothing here knows
+SQL or Celery beyond which function to call.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from cli.output import number, print_table
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+VERDICTS = ("adaptable", "unadaptable", "undefined")
+TABLE_COLUMNS = (
+    "participant", "alpha", "beta", "learned_return", "optimal_return", "least_ideal_return",
+    "verdict", "preference_case", "mlflow_run_id",
+)
+
+
+def _settings():
+    from service.settings import Settings
+
+    return Settings.from_env()
+
+
+def _database(settings, *, check: bool = True):
+    from service.db import database
+
+    db = database(settings)
+    if check:
+        db.check_schema()
+    return db
+
+
+# --- db, config ----------------------------------------------------------------------------
+
+
+@click.group()
+def db() -> None:
+    """The SQL store's schema.
+
+    \b
+    Example:
+      PREFEVAL_DATABASE_URL=postgresql://prefeval@localhost/prefeval prefeval db upgrade
+    """
+
+
+@db.command("upgrade")
+@click.option("--revision", default="head", show_default=True, help="Alembic revision to bring the database to.")
+def db_upgrade(revision: str) -> None:
+    """Bring the database to the newest schema (creates it when empty).
+
+    \b
+    Example:
+      prefeval db upgrade
+    """
+    from service.db import upgrade
+
+    settings = _settings()
+    before, after = upgrade(settings, revision)
+    where = settings.describe_database()
+    if before == after:
+        click.echo(f"{where}: already at revision {after}")
+    else:
+        click.echo(f"{where}: upgraded from {before or 'an empty database'} to revision {after}")
+
+
+@click.command("config")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def config(as_json: bool) -> None:
+    """Print the settings in use, each with its environment variable and where it came from.
+
+    \b
+    Example:
+      PREFEVAL_BROKER_URL=redis://localhost:6379/0 prefeval config
+    """
+    settings = _settings()
+    rows = settings.describe()
+    if as_json:
+        click.echo(json.dumps({variable: value for variable, value, _ in rows}))
+        return
+    click.echo(f"mode: {'embedded (jobs run in-process)' if settings.embedded else 'queue (Celery workers)'}")
+    print_table([{"variable": v, "value": value, "from": src} for v, value, src in rows], ["variable", "value", "from"])
+
+
+# --- studies --------------------------------------------------------------------------------
+
+
+@click.group()
+def study() -> None:
+    """Create and inspect studies.
+
+    \b
+    Example:
+      prefeval study create examples/thesis/study.yaml
+      prefeval study list
+      prefeval study show thesis-sample
+    """
+
+
+@study.command("create")
+@click.argument("study_file", type=click.Path(exists=True, dir_okay=False))
+def study_create(study_file: str) -> None:
+    """Create a study from STUDY_FILE (YAML): name, environment, reward_observability.
+
+    The environment's solution (π*, π̃, β) is computed once, here. Creating the same study
+    again changes nothing.
+
+    \b
+    Example:
+      prefeval study create examples/thesis/study.yaml
+    """
+    from service.studies import create_study, load_study_file
+
+    definition = load_study_file(study_file)
+    settings = _settings()
+    created_study, created = create_study(_database(settings), definition)
+    _echo_study_created(created_study.name, created)
+
+
+def _echo_study_created(name: str, created: bool) -> None:
+    from service.studies import describe_study, get_study
+
+    settings = _settings()
+    with _database(settings, check=False).reading() as session:
+        info = describe_study(session, get_study(session, name))
+    verb = "created" if created else "already exists, unchanged:"
+    click.echo(
+        f"study {name} {verb} {info['environment']['name']} ({info['environment']['n_states']:,} states), "
+        f"optimal_return {number(info['optimal_return'], 6)}, least_ideal_return {number(info['least_ideal_return'], 6)}, "
+        f"beta {number(info['beta'])}{' (fixed)' if info['beta_fixed'] else ''}"
+    )
+
+
+@study.command("list")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object per study, one per line.")
+def study_list(as_json: bool) -> None:
+    """List the studies with their job counts.
+
+    \b
+    Example:
+      prefeval study list
+    """
+    from service.studies import list_studies
+
+    with _database(_settings()).reading() as session:
+        rows = list_studies(session)
+    if as_json:
+        for row in rows:
+            click.echo(json.dumps(row))
+        return
+    if not rows:
+        click.echo("no studies yet; create one with 'prefeval study create STUDY.yaml'")
+        return
+    for row in rows:
+        row["beta"] = number(row["beta"])
+    print_table(rows, ["name", "environment", "reward_observability", "beta", "jobs", "succeeded", "created_at"])
+
+
+@study.command("show")
+@click.argument("name")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def study_show(name: str, as_json: bool) -> None:
+    """Show a study: environment, solution, configuration, job and verdict counts.
+
+    \b
+    Example:
+      prefeval study show thesis-sample
+    """
+    from service.studies import describe_study, get_study
+
+    with _database(_settings()).reading() as session:
+        info = describe_study(session, get_study(session, name))
+    if as_json:
+        click.echo(json.dumps(info))
+        return
+    env = info["environment"]
+    lines = [
+        ("study", info["name"] + (f" ({info['description']})" if info["description"] else "")),
+        ("environment", f"{env['name']} ({env['kind']}, {env['n_states']:,} states, horizon {env['horizon']}, {env['spec_hash'][:12]})"),
+        ("reward_observability", info["reward_observability"]),
+        ("score", info["score"]),
+        ("optimal_return", number(info["optimal_return"], 6)),
+        ("least_ideal_return", number(info["least_ideal_return"], 6)),
+        ("beta", number(info["beta"]) + (" (fixed)" if info["beta_fixed"] else "")),
+        ("has_ties", f"yes, {len(info['ties'])} tie(s)" if info["has_ties"] else "no"),
+        ("irl", json.dumps(info["config"]["irl"])),
+        ("solver", info["config"]["solver"]),
+        ("jobs", ", ".join(f"{k} {v}" for k, v in info["jobs"].items())),
+        ("verdicts", ", ".join(f"{k} {v}" for k, v in sorted(info["verdicts"].items())) or "-"),
+        ("mlflow_experiment_id", info["mlflow_experiment_id"] or "- (nothing logged yet)"),
+    ]
+    width = max(len(k) for k, _ in lines)
+    for key, value in lines:
+        click.echo(f"{key.ljust(width)}  {value}")
+
+
+# --- submit, status, results ---------------------------------------------------------------
+
+
+@click.command()
+@click.argument("name")
+@click.argument("files", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--wait", is_flag=True, help="Show a progress bar until the batch is done, then its results.")
+def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
+    """Submit a batch of demonstration sets to study NAME.
+
+    FILES hold JSON (one set or a list) or JSON Lines. The whole batch is checked first and
+    refused whole, with every problem listed, if any set is bad. A set sent again is the same
+    job. Without a broker (the embedded mode) the jobs run here, before this returns.
+
+    \b
+    Example:
+      prefeval submit thesis-sample examples/thesis/participants.jsonl --wait
+    """
+    from prefeval.demonstrations import read_demonstration_file
+    from service.queue import publish
+
+    import workers.tasks  # noqa: F401  registers the task for the embedded mode
+
+    settings = _settings()
+    db = _database(settings)
+    raw_sets = [s for path in files for s in read_demonstration_file(path)]
+    submitted = _submit(db, name, raw_sets, ", ".join(files))
+    new = submitted.new_job_ids
+    click.echo(
+        f"batch {submitted.batch_id}: {len(submitted.job_ids)} job(s), {len(new)} new"
+        + (f", {len(submitted.job_ids) - len(new)} already submitted" if len(new) < len(submitted.job_ids) else "")
+    )
+    if settings.embedded and new:
+        with click.progressbar(length=len(new), label="evaluating (embedded)", file=sys.stderr) as bar:
+            publish(db, settings=settings, job_ids=new, on_chunk_done=lambda part: bar.update(len(part)))
+    elif new:
+        publish(db, settings=settings, job_ids=new)
+        click.echo(f"published to {settings.queue}; follow it with 'prefeval status {name}'")
+    if wait or settings.embedded:
+        if not settings.embedded:
+            _wait(db, submitted.job_ids)
+        _print_results(_results(db, name, job_ids=submitted.job_ids), "table")
+
+
+def _submit(db, name, raw_sets, source):
+    from service.jobs import submit_batch
+
+    return submit_batch(db, study=name, raw_sets=raw_sets, source=source)
+
+
+def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
+    from service.jobs import batch_progress
+
+    state = batch_progress(db, job_ids=job_ids)
+    with click.progressbar(length=len(job_ids), label="evaluating", file=sys.stderr) as bar:
+        shown = 0.0
+        while True:
+            step = state["done"] - shown
+            if step > 0:
+                bar.update(step)  # whole and partial jobs (IRL progress of running ones)
+                shown = state["done"]
+            if state["finished"]:
+                break
+            time.sleep(poll_seconds)
+            state = batch_progress(db, job_ids=job_ids)
+    jobs = state["jobs"]
+    if jobs["failed"]:
+        click.echo(f"{jobs['failed']} job(s) failed; 'prefeval status' gives the reasons", err=True)
+
+
+def _results(db, name, **filters):
+    from service.jobs import study_results
+
+    return study_results(db, study=name, **filters)
+
+
+def _print_results(rows: list[dict], fmt: str) -> None:
+    if fmt == "json":
+        for row in rows:
+            click.echo(json.dumps(row))
+        return
+    if fmt == "csv":
+        buffer = io.StringIO()
+        columns = [c for c in rows[0] if c != "learned_actions"] if rows else list(TABLE_COLUMNS)
+        writer = csv.DictWriter(buffer, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({**row, "metadata": json.dumps(row["metadata"], sort_keys=True)})
+        click.echo(buffer.getvalue(), nl=False)
+        return
+    if not rows:
+        click.echo("no results yet")
+        return
+    table = [
+        {
+            **{c: row[c] for c in TABLE_COLUMNS},
+            **{c: number(row[c], 6) for c in ("alpha", "beta", "learned_return", "optimal_return", "least_ideal_return")},
+            "mlflow_run_id": row["mlflow_run_id"] or "- (run 'prefeval sync')",
+        }
+        for row in rows
+    ]
+    print_table(table, list(TABLE_COLUMNS))
+
+
+@click.command()
+@click.argument("name")
+@click.option("--format", "fmt", type=click.Choice(["table", "json", "csv"]), default="table", show_default=True)
+@click.option("--verdict", type=click.Choice(VERDICTS), help="Only participants with this verdict.")
+@click.option("--batch", "batch", help="Only this batch (its id, or the start of it).")
+def results(name: str, fmt: str, verdict: str | None, batch: str | None) -> None:
+    """One row per participant of study NAME: α, β, returns, verdict, preference case, MLflow run.
+
+    \b
+    Example:
+      prefeval results thesis-sample --format csv --verdict adaptable > adaptable.csv
+    """
+    rows = _results(_database(_settings()), name, verdict=verdict, batch=batch)
+    _print_results(rows, fmt)
+
+
+@click.command()
+@click.argument("name")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def status(name: str, as_json: bool) -> None:
+    """Job counts by state, running jobs with their progress, failures with their reasons.
+
+    \b
+    Example:
+      prefeval status thesis-sample
+    """
+    from service.jobs import study_status
+
+    info = study_status(_database(_settings()), study=name)
+    if as_json:
+        click.echo(json.dumps(info))
+        return
+    click.echo(f"study {info['study']}: " + ", ".join(f"{k} {v}" for k, v in info["jobs"].items()))
+    for job in info["running"]:
+        click.echo(
+            f"  running  job {job['job']} {job['participant']}: {job['progress']:.0%} "
+            f"(attempt {job['attempts']}, {job['worker']}, lease until {job['lease_expires_at']})"
+        )
+    for job in info["failed"]:
+        click.echo(f"  failed   job {job['job']} {job['participant']} after {job['attempts']} attempt(s): {job['error']}")
+    if info["not_in_mlflow"]:
+        click.echo(f"  {info['not_in_mlflow']} evaluation(s) not yet in MLflow; 'prefeval sync' logs them")
+
+
+# --- workers, requeue, sync ----------------------------------------------------------------
+
+
+@click.command()
+@click.option("--concurrency", "-c", type=click.IntRange(min=1), default=1, show_default=True, help="Pool processes.")
+@click.option("--loglevel", default="INFO", show_default=True, help="Celery log level.")
+def worker(concurrency: int, loglevel: str) -> None:
+    """Run a Celery worker on the configured broker (needs PREFEVAL_BROKER_URL).
+
+    \b
+    Example:
+      PREFEVAL_BROKER_URL=redis://localhost:6379/0 prefeval worker --concurrency 2
+    """
+    from service.errors import BrokerUnavailable
+    from workers.worker import run_worker
+
+    settings = _settings()
+    if settings.embedded:
+        raise BrokerUnavailable("no broker is configured (PREFEVAL_BROKER_URL); in the embedded mode 'submit' runs the jobs itself")
+    run_worker(settings, concurrency=concurrency, loglevel=loglevel)
+
+
+@click.command()
+def requeue() -> None:
+    """Publish again the jobs whose lease ran out or whose message was lost.
+
+    Workers do this every PREFEVAL_SWEEP_SECONDS; in the embedded mode this runs them here.
+
+    \b
+    Example:
+      prefeval requeue
+    """
+    from service.queue import requeue_lost
+
+    import workers.tasks  # noqa: F401  the embedded mode runs the task here
+
+    settings = _settings()
+    count = requeue_lost(_database(settings), settings=settings)
+    click.echo(f"{count} job(s) published again" if count else "nothing to publish again")
+
+
+@click.command()
+def sync() -> None:
+    """Log to MLflow the evaluations that are in SQL but not yet in MLflow.
+
+    \b
+    Example:
+      MLFLOW_TRACKING_URI=http://localhost:5000 prefeval sync
+    """
+    from service.errors import ServiceError
+    from service.sync import sync_evaluations
+
+    settings = _settings()
+    report = sync_evaluations(_database(settings), settings=settings)
+    click.echo(f"{report.logged} evaluation(s) logged to MLflow, {report.pending} still pending")
+    if report.error:
+        raise ServiceError(f"MLflow: {report.error}")
+
+
+# --- demo ------------------------------------------------------------------------------------
+
+
+@click.command()
+def demo() -> None:
+    """Run the thesis sample study here: create it, submit its participants, print the results.
+
+    Uses the settings in force; with none set, everything stays in this directory
+    (prefeval.db, mlflow.db, mlruns/) and the jobs run in-process.
+
+    \b
+    Example:
+      mkdir try && cd try && prefeval demo
+    """
+    from service.db import upgrade
+    from service.queue import publish
+    from service.studies import create_study, load_study_file
+
+    import workers.tasks  # noqa: F401
+
+    settings = _settings()
+    upgrade(settings)
+    db = _database(settings)
+    definition = load_study_file(EXAMPLES / "thesis" / "study.yaml")
+    created_study, created = create_study(db, definition)
+    _echo_study_created(created_study.name, created)
+    participants = EXAMPLES / "thesis" / "participants.jsonl"
+    from prefeval.demonstrations import read_demonstration_file
+
+    submitted = _submit(db, created_study.name, read_demonstration_file(participants), str(participants))
+    click.echo(f"batch {submitted.batch_id}: {len(submitted.job_ids)} participant(s), {len(submitted.new_job_ids)} new")
+    publish(db, settings=settings, job_ids=submitted.new_job_ids)
+    if not settings.embedded:
+        _wait(db, submitted.job_ids)
+    click.echo("")
+    _print_results(_results(db, created_study.name, job_ids=submitted.job_ids), "table")
+    click.echo("")
+    click.echo("Open what was logged in the MLflow UI with:")
+    click.echo(f"  {_mlflow_ui_command(settings)}")
+
+
+def _mlflow_ui_command(settings) -> str:
+    uri = settings.tracking_uri
+    if uri.startswith(("http://", "https://")):
+        return f"open {uri}"
+    mlflow = shutil.which("mlflow") or str(Path(sys.executable).with_name("mlflow"))
+    return f"cd {Path.cwd()} && {mlflow} ui --backend-store-uri {uri} --port 5000"
+
+
+COMMANDS = (db, config, study, submit, status, results, worker, requeue, sync, demo)

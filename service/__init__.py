@@ -1,0 +1,1 @@
+"""Settings, the SQL store, the queue client and MLflow tracking: everything around the science core."""

@@ -1,0 +1,155 @@
+"""Engines, sessions and migrations.
+
+``Database.transaction()`` is the one way to write: everything in it commits together or
+not at all, so a failed submit leaves nothing half-written. A database that cannot be
+reached becomes ``StoreUnavailable``, one clear line, not a driver traceback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from functools import lru_cache
+from pathlib import Path
+from typing import Iterator
+
+from sqlalchemy import create_engine, event, inspect
+from sqlalchemy.engine import Engine
+from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.errors import StoreUnavailable
+from service.models import Base
+from service.settings import Settings
+
+MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
+
+
+def _sqlite_pragmas(dbapi_connection, _record) -> None:
+    cursor = dbapi_connection.cursor()
+    cursor.execute("PRAGMA foreign_keys=ON")  # SQLite ignores foreign keys unless asked
+    cursor.execute("PRAGMA busy_timeout=30000")  # wait for a writer instead of failing at once
+    cursor.close()
+
+
+def make_engine(url: str) -> Engine:
+    if url.startswith("sqlite"):
+        engine = create_engine(url, connect_args={"timeout": 30})
+        event.listen(engine, "connect", _sqlite_pragmas)
+        return engine
+    return create_engine(url, pool_pre_ping=True, pool_size=5, max_overflow=5, connect_args={"connect_timeout": 10})
+
+
+class Database:
+    """One engine and its session factory."""
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.engine = make_engine(settings.sqlalchemy_url)
+        self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+
+    @property
+    def dialect(self) -> str:
+        return self.engine.dialect.name
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[Session]:
+        """A session whose work commits on leaving the block, or is rolled back whole."""
+        with _unavailable_as_error(self.settings):
+            with self.sessions.begin() as session:
+                yield session
+
+    @contextlib.contextmanager
+    def reading(self) -> Iterator[Session]:
+        with _unavailable_as_error(self.settings):
+            with self.sessions() as session:
+                yield session
+
+    def check_schema(self) -> None:
+        """Refuse to work on a database that ``prefeval db upgrade`` has not brought to head."""
+        with _unavailable_as_error(self.settings):
+            head = migration_head()
+            with self.engine.connect() as connection:
+                tables = inspect(connection).get_table_names()
+                current = None
+                if "alembic_version" in tables:
+                    current = connection.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
+        if current != head:
+            state = "is empty" if current is None else f"is at revision {current}, not {head}"
+            raise StoreUnavailable(
+                f"the database {self.settings.describe_database()} {state}; run 'prefeval db upgrade'"
+            )
+
+    def dispose(self) -> None:
+        self.engine.dispose()
+
+
+@lru_cache(maxsize=8)
+def database(settings: Settings) -> Database:
+    """The process's Database for these settings (engines are pooled; make one per URL)."""
+    return Database(settings)
+
+
+@contextlib.contextmanager
+def _unavailable_as_error(settings: Settings) -> Iterator[None]:
+    try:
+        yield
+    except OperationalError as exc:
+        if not _is_connection_error(exc):
+            raise
+        reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
+        raise StoreUnavailable(f"cannot reach the database {settings.describe_database()}: {reason}") from None
+
+
+def _is_connection_error(exc: DBAPIError) -> bool:
+    return exc.connection_invalidated or "connect" in str(exc.orig).lower() or "unable to open" in str(exc.orig).lower()
+
+
+def alembic_config(settings: Settings):
+    from alembic.config import Config
+
+    config = Config()
+    config.set_main_option("script_location", str(MIGRATIONS))
+    # ConfigParser interpolation would read a % in a password as a reference.
+    config.set_main_option("sqlalchemy.url", settings.sqlalchemy_url.replace("%", "%%"))
+    return config
+
+
+def upgrade(settings: Settings, revision: str = "head") -> tuple[str | None, str]:
+    """Bring the database to ``revision``; returns (revision before, revision after)."""
+    from alembic import command
+    from alembic.runtime.migration import MigrationContext
+
+    db = Database(settings)
+    try:
+        with _unavailable_as_error(settings):
+            with db.engine.connect() as connection:
+                before = MigrationContext.configure(connection).get_current_revision()
+            command.upgrade(alembic_config(settings), revision)
+            with db.engine.connect() as connection:
+                after = MigrationContext.configure(connection).get_current_revision()
+    finally:
+        db.dispose()
+    return before, after
+
+
+def migration_head() -> str:
+    from alembic.script import ScriptDirectory
+    from alembic.config import Config
+
+    config = Config()
+    config.set_main_option("script_location", str(MIGRATIONS))
+    return ScriptDirectory.from_config(config).get_current_head()
+
+
+def schema_differences(settings: Settings) -> list:
+    """What Alembic's autogenerate would change to make the database match the models ([] when none)."""
+    from alembic.autogenerate import compare_metadata
+    from alembic.runtime.migration import MigrationContext
+
+    engine = make_engine(settings.sqlalchemy_url)
+    try:
+        with engine.connect() as connection:
+            context = MigrationContext.configure(connection, opts={"compare_type": True})
+            return compare_metadata(context, Base.metadata)
+    finally:
+        engine.dispose()

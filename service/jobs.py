@@ -1,0 +1,462 @@
+"""Batches and jobs in SQL: submit, claim with a lease, renew, finish once, fail, sweep.
+
+The job row is the truth. A worker may only work on a job it has claimed: the claim counts an
+attempt, sets a fresh lease token and an expiry, and only the holder of the current token can
+finish the job. A message delivered twice, or a worker that comes back after its lease was
+taken over, therefore finds nothing to do, and a set gets exactly one evaluation.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import socket
+import uuid
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any, Sequence
+
+from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from prefeval.demonstrations import RawDemonstrationSet, resolve_batch
+from prefeval.evaluation import Evaluation
+from service.db import Database
+from service.models import (
+    Batch,
+    DemonstrationSetRow,
+    EvaluationRow,
+    Job,
+    Participant,
+    Study,
+    utcnow,
+)
+from service.settings import Settings
+from service.studies import config_of, get_study, mdp_of
+
+WORKER_LOST = "the worker was lost while it held the job (its lease ran out)"
+
+
+@dataclass(frozen=True)
+class SubmittedBatch:
+    batch_id: str
+    study: str
+    job_ids: list[int]
+    """Every job of the submitted sets, in the order of the sets."""
+    new_job_ids: list[int]
+    """Jobs this submit created; the others were already there."""
+
+
+def worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def validate_batch(db: Database, *, study: str, raw_sets: Sequence[RawDemonstrationSet]) -> None:
+    """Check every set against the study's environment; raises DemonstrationError listing every problem."""
+    with db.reading() as session:
+        row = get_study(session, study)
+        mdp = mdp_of(row.environment)
+        pad = config_of(row).study.pad_with_stay
+    resolve_batch(mdp=mdp, raw_sets=list(raw_sets), pad_with_stay=pad)
+
+
+def submit_batch(db: Database, *, study: str, raw_sets: Sequence[RawDemonstrationSet], source: str | None = None) -> SubmittedBatch:
+    """Validate the whole batch, then write its jobs in one transaction.
+
+    A set already in the study (same content) keeps its job; the same batch sent again is
+    the same batch. Nothing is published here: the caller publishes ``new_job_ids`` after
+    this returns, that is after the commit.
+    """
+    if not raw_sets:
+        raise ValueError("the batch has no demonstration sets")
+    validate_batch(db, study=study, raw_sets=raw_sets)
+    duplicates = _duplicate_participants(raw_sets)
+    if duplicates:
+        from prefeval.demonstrations import DemonstrationError, Problem
+
+        raise DemonstrationError(
+            Problem(reason="the same participant appears twice in one batch", participant=p, source=src)
+            for p, src in duplicates
+        )
+    hashes = [s.content_hash() for s in raw_sets]
+    batch_hash = hashlib.sha256("".join(sorted(hashes)).encode()).hexdigest()
+    for attempt in range(3):  # a concurrent submit of the same sets wins a unique key: read its rows
+        try:
+            with db.transaction() as session:
+                return _write_batch(session, study, raw_sets, hashes, batch_hash, source)
+        except IntegrityError:
+            if attempt == 2:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _duplicate_participants(raw_sets):
+    seen, duplicates = set(), []
+    for s in raw_sets:
+        if s.participant in seen:
+            duplicates.append((s.participant, s.source))
+        seen.add(s.participant)
+    return duplicates
+
+
+def _write_batch(session: Session, study_name, raw_sets, hashes, batch_hash, source) -> SubmittedBatch:
+    study = get_study(session, study_name)
+    batch = session.scalar(select(Batch).where(Batch.study_id == study.id, Batch.content_hash == batch_hash))
+    existing_sets = {
+        row.content_hash: row
+        for row in session.scalars(
+            select(DemonstrationSetRow).where(
+                DemonstrationSetRow.study_id == study.id, DemonstrationSetRow.content_hash.in_(hashes)
+            )
+        )
+    }
+    if batch is None:
+        batch = Batch(id=str(uuid.uuid4()), study_id=study.id, content_hash=batch_hash, n_sets=len(raw_sets), source=source)
+        session.add(batch)
+        session.flush()
+    participants = {
+        p.external_id: p
+        for p in session.scalars(
+            select(Participant).where(
+                Participant.study_id == study.id, Participant.external_id.in_([s.participant for s in raw_sets])
+            )
+        )
+    }
+    job_ids, new_job_ids = [], []
+    for raw, content_hash in zip(raw_sets, hashes):
+        participant = participants.get(raw.participant)
+        if participant is None:
+            participant = Participant(study_id=study.id, external_id=raw.participant, metadata_=dict(raw.metadata))
+            session.add(participant)
+            participants[raw.participant] = participant
+        elif raw.metadata and participant.metadata_ != raw.metadata:
+            participant.metadata_ = {**participant.metadata_, **raw.metadata}
+        row = existing_sets.get(content_hash)
+        if row is None:
+            session.flush()
+            row = DemonstrationSetRow(
+                study_id=study.id, participant_id=participant.id, content_hash=content_hash,
+                content=raw.to_json(), n_trajectories=len(raw.trajectories),
+            )
+            session.add(row)
+            session.flush()
+        job = session.scalar(
+            select(Job).where(Job.demonstration_set_id == row.id, Job.config_hash == study.config_hash)
+        )
+        if job is None:
+            job = Job(study_id=study.id, batch_id=batch.id, demonstration_set_id=row.id, config_hash=study.config_hash)
+            session.add(job)
+            session.flush()
+            new_job_ids.append(job.id)
+        job_ids.append(job.id)
+    return SubmittedBatch(batch_id=batch.id, study=study.name, job_ids=job_ids, new_job_ids=new_job_ids)
+
+
+def mark_published(db: Database, job_ids: Sequence[int]) -> None:
+    with db.transaction() as session:
+        session.execute(update(Job).where(Job.id.in_(list(job_ids))).values(published_at=utcnow()))
+
+
+# --- claiming and finishing -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ClaimedJob:
+    job_id: int
+    demonstration_set_id: int
+    participant_id: int
+    batch_id: str
+    raw: RawDemonstrationSet
+
+
+@dataclass(frozen=True)
+class Claim:
+    """Jobs of one study held by one worker under one lease token."""
+
+    token: str
+    study_id: int
+    jobs: list[ClaimedJob]
+    failed: list[int]
+    """Jobs found past their attempt cap, failed by this claim."""
+
+
+def _holder_is_dead(worker: str | None) -> bool:
+    """A holder on this host whose process is gone (a pool child killed with SIGKILL)."""
+    if not worker or ":" not in worker:
+        return False
+    host, _, pid = worker.rpartition(":")
+    if host != socket.gethostname() or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def claim_jobs(db: Database, *, job_ids: Sequence[int], settings: Settings, worker: str | None = None) -> Claim:
+    """Take the jobs that are free: queued, or running under a lease that ran out or whose holder died."""
+    worker = worker or worker_name()
+    token = str(uuid.uuid4())
+    now = utcnow()
+    with db.transaction() as session:
+        query = select(Job).where(Job.id.in_(list(job_ids)), Job.state.in_(("queued", "running"))).order_by(Job.id)
+        if db.dialect == "postgresql":
+            query = query.with_for_update(skip_locked=True)
+        candidates = session.scalars(query).all()
+        claimed, failed, study_id = [], [], None
+        for job in candidates:
+            if job.state == "running" and job.lease_expires_at and job.lease_expires_at > now and not _holder_is_dead(job.worker):
+                continue  # another worker is on it
+            if study_id is not None and job.study_id != study_id:
+                continue  # a chunk is one study; the publisher never mixes them
+            if job.attempts >= settings.max_attempts:
+                job.state = "failed"
+                last = job.error or WORKER_LOST
+                job.error = f"gave up after {job.attempts} attempt(s); last: {last}"
+                job.finished_at, job.lease_token, job.lease_expires_at = now, None, None
+                failed.append(job.id)
+                continue
+            if job.state == "running":
+                job.error = WORKER_LOST
+            study_id = job.study_id
+            job.state = "running"
+            job.attempts += 1
+            job.lease_token = token
+            job.lease_expires_at = now + timedelta(seconds=settings.lease_seconds)
+            job.worker = worker
+            job.progress = 0.0
+            job.started_at = now
+            claimed.append(job)
+        jobs = []
+        for job in claimed:
+            row = job.demonstration_set
+            jobs.append(
+                ClaimedJob(
+                    job_id=job.id, demonstration_set_id=row.id, participant_id=row.participant_id,
+                    batch_id=job.batch_id, raw=_raw_set(row.content),
+                )
+            )
+    return Claim(token=token, study_id=study_id or 0, jobs=jobs, failed=failed)
+
+
+def _raw_set(content: dict[str, Any]) -> RawDemonstrationSet:
+    return RawDemonstrationSet(
+        participant=content["participant"], trajectories=tuple(content["trajectories"]),
+        metadata=dict(content.get("metadata") or {}),
+    )
+
+
+def renew_lease(db: Database, *, claim: Claim, settings: Settings, progress: float) -> int:
+    """Extend the lease of the jobs still held under the claim's token; returns how many."""
+    with db.transaction() as session:
+        result = session.execute(
+            update(Job)
+            .where(Job.id.in_([j.job_id for j in claim.jobs]), Job.lease_token == claim.token, Job.state == "running")
+            .values(lease_expires_at=utcnow() + timedelta(seconds=settings.lease_seconds), progress=progress)
+        )
+        return result.rowcount
+
+
+def finish_jobs(db: Database, *, claim: Claim, evaluations: Sequence[Evaluation]) -> list[int]:
+    """Store each evaluation and mark its job succeeded, in one transaction; returns the evaluation ids.
+
+    A job no longer held under this claim's token (its lease ran out and another worker took
+    it) is skipped: that worker stores the evaluation.
+    """
+    study_id = claim.study_id
+    ids = []
+    with db.transaction() as session:
+        study = session.get(Study, study_id)
+        for job_ref, evaluation in zip(claim.jobs, evaluations):
+            query = select(Job).where(Job.id == job_ref.job_id)
+            if db.dialect == "postgresql":
+                query = query.with_for_update()
+            job = session.scalar(query)
+            if job.state != "running" or job.lease_token != claim.token:
+                continue
+            row = evaluation_row(evaluation, job=job, job_ref=job_ref, study=study)
+            session.add(row)
+            job.state, job.progress, job.error = "succeeded", 1.0, None
+            job.finished_at, job.lease_token, job.lease_expires_at = utcnow(), None, None
+            session.flush()
+            ids.append(row.id)
+    return ids
+
+
+def evaluation_row(evaluation: Evaluation, *, job: Job, job_ref: ClaimedJob, study: Study) -> EvaluationRow:
+    return EvaluationRow(
+        job_id=job.id, study_id=study.id, batch_id=job.batch_id, participant_id=job_ref.participant_id,
+        demonstration_set_id=job.demonstration_set_id, config_hash=job.config_hash,
+        optimal_return=evaluation.optimal_return, least_ideal_return=evaluation.least_ideal_return,
+        beta=evaluation.beta, learned_return=evaluation.learned_return, alpha=evaluation.alpha,
+        verdict=evaluation.verdict, preference_case=evaluation.preference_case, score=evaluation.score,
+        has_ties=evaluation.has_ties, ties=evaluation.ties, demonstrations_optimal=evaluation.demonstrations_optimal,
+        demonstration_returns=evaluation.demonstration_returns, evd=evaluation.evd,
+        learned_reward=evaluation.learned_reward, learned_policy=evaluation.learned_policy,
+        training_curve={"loss": evaluation.training_curve.loss, "visitation_gap": evaluation.training_curve.visitation_gap},
+        iterations=evaluation.iterations, converged=evaluation.converged,
+        optimal_actions=evaluation.optimal_actions, learned_actions=evaluation.learned_actions,
+    )
+
+
+def release_jobs(db: Database, *, claim: Claim, job_ids: Sequence[int], error: str, settings: Settings, refund: bool = False) -> tuple[list[int], list[int]]:
+    """Give held jobs back after an error: queued again under the cap, else failed.
+
+    ``refund`` gives the attempt back: a chunk that failed as a whole is split and each job
+    tried alone, and the split is not the job's fault. Returns (requeued, failed).
+    """
+    requeued, failed = [], []
+    now = utcnow()
+    with db.transaction() as session:
+        for job in session.scalars(select(Job).where(Job.id.in_(list(job_ids)), Job.lease_token == claim.token)):
+            if refund:
+                job.attempts -= 1
+            job.error = error
+            job.lease_token, job.lease_expires_at, job.progress = None, None, 0.0
+            if job.attempts >= settings.max_attempts:
+                job.state, job.finished_at = "failed", now
+                job.error = f"failed after {job.attempts} attempt(s): {error}"
+                failed.append(job.id)
+            else:
+                job.state = "queued"
+                requeued.append(job.id)
+    return requeued, failed
+
+
+# --- the sweep ----------------------------------------------------------------------------
+
+
+def jobs_to_republish(db: Database, *, settings: Settings, queued: str) -> list[tuple[int, list[int]]]:
+    """Jobs whose message may be lost, grouped by study, marked as published now.
+
+    A running job whose lease ran out is published again once per expiry. Queued jobs, by
+    ``queued``: ``stale`` (the broker's queue is empty, so a job waiting past
+    ``requeue_after_seconds`` lost its message to a broker restart), ``unpublished`` (only jobs
+    never published: the submitter died between commit and publish) or ``all`` (the embedded
+    mode, where nothing else will run them).
+    """
+    now = utcnow()
+    stale = now - timedelta(seconds=settings.requeue_after_seconds)
+    running_lost = and_(
+        Job.state == "running",
+        Job.lease_expires_at < now,
+        or_(Job.published_at.is_(None), Job.published_at < Job.lease_expires_at),
+    )
+    queued_lost = {
+        "all": Job.state == "queued",
+        "stale": and_(Job.state == "queued", or_(Job.published_at.is_(None), Job.published_at < stale)),
+        "unpublished": and_(Job.state == "queued", Job.published_at.is_(None), Job.created_at < stale),
+    }[queued]
+    with db.transaction() as session:
+        query = select(Job).where(or_(running_lost, queued_lost)).order_by(Job.study_id, Job.id)
+        if db.dialect == "postgresql":
+            query = query.with_for_update(skip_locked=True)
+        jobs = session.scalars(query).all()
+        by_study: dict[int, list[int]] = {}
+        for job in jobs:
+            job.published_at = now
+            by_study.setdefault(job.study_id, []).append(job.id)
+    return list(by_study.items())
+
+
+# --- reading ------------------------------------------------------------------------------
+
+
+def study_status(db: Database, *, study: str) -> dict[str, Any]:
+    with db.reading() as session:
+        row = get_study(session, study)
+        counts = dict(session.execute(select(Job.state, func.count()).where(Job.study_id == row.id).group_by(Job.state)).all())
+        running = session.execute(
+            select(Job.id, Participant.external_id, Job.progress, Job.attempts, Job.worker, Job.lease_expires_at)
+            .join(DemonstrationSetRow, DemonstrationSetRow.id == Job.demonstration_set_id)
+            .join(Participant, Participant.id == DemonstrationSetRow.participant_id)
+            .where(Job.study_id == row.id, Job.state == "running")
+            .order_by(Job.id)
+        ).all()
+        failed = session.execute(
+            select(Job.id, Participant.external_id, Job.attempts, Job.error)
+            .join(DemonstrationSetRow, DemonstrationSetRow.id == Job.demonstration_set_id)
+            .join(Participant, Participant.id == DemonstrationSetRow.participant_id)
+            .where(Job.study_id == row.id, Job.state == "failed")
+            .order_by(Job.id)
+        ).all()
+        pending_mlflow = session.scalar(
+            select(func.count()).select_from(EvaluationRow).where(EvaluationRow.study_id == row.id, EvaluationRow.in_mlflow.is_(False))
+        )
+    return {
+        "study": row.name,
+        "jobs": {state: counts.get(state, 0) for state in ("queued", "running", "succeeded", "failed")},
+        "running": [
+            {"job": j, "participant": p, "progress": progress, "attempts": a, "worker": w,
+             "lease_expires_at": lease.isoformat() if lease else None}
+            for j, p, progress, a, w, lease in running
+        ],
+        "failed": [{"job": j, "participant": p, "attempts": a, "error": e} for j, p, a, e in failed],
+        "not_in_mlflow": pending_mlflow,
+    }
+
+
+def batch_progress(db: Database, *, job_ids: Sequence[int]) -> dict[str, Any]:
+    """States and mean progress of a set of jobs (``submit --wait``)."""
+    with db.reading() as session:
+        rows = session.execute(select(Job.state, Job.progress).where(Job.id.in_(list(job_ids)))).all()
+    counts = {state: 0 for state in ("queued", "running", "succeeded", "failed")}
+    done = 0.0
+    for state, progress in rows:
+        counts[state] += 1
+        done += 1.0 if state in ("succeeded", "failed") else float(progress or 0.0)
+    return {"jobs": counts, "done": done, "total": len(rows), "finished": counts["succeeded"] + counts["failed"] == len(rows)}
+
+
+RESULT_COLUMNS = (
+    "participant", "alpha", "beta", "optimal_return", "least_ideal_return", "learned_return",
+    "verdict", "preference_case", "batch", "mlflow_run_id",
+)
+
+
+def study_results(
+    db: Database, *, study: str, verdict: str | None = None, batch: str | None = None,
+    job_ids: Sequence[int] | None = None,
+) -> list[dict[str, Any]]:
+    """One row per evaluation of the study, in the order the jobs were submitted."""
+    with db.reading() as session:
+        row = get_study(session, study)
+        query = (
+            select(EvaluationRow, Participant)
+            .join(Participant, Participant.id == EvaluationRow.participant_id)
+            .where(EvaluationRow.study_id == row.id)
+            .order_by(EvaluationRow.job_id)
+        )
+        if verdict:
+            query = query.where(EvaluationRow.verdict == verdict)
+        if batch:
+            query = query.where(EvaluationRow.batch_id.startswith(batch))
+        if job_ids is not None:
+            query = query.where(EvaluationRow.job_id.in_(list(job_ids)))
+        rows = session.execute(query).all()
+    return [
+        {
+            "participant": p.external_id,
+            "metadata": p.metadata_,
+            "alpha": e.alpha,
+            "beta": e.beta,
+            "optimal_return": e.optimal_return,
+            "least_ideal_return": e.least_ideal_return,
+            "learned_return": e.learned_return,
+            "evd": e.evd,
+            "verdict": e.verdict,
+            "preference_case": e.preference_case,
+            "learned_actions": e.learned_actions,
+            "iterations": e.iterations,
+            "converged": e.converged,
+            "batch": e.batch_id,
+            "job": e.job_id,
+            "mlflow_run_id": e.mlflow_run_id,
+            "in_mlflow": e.in_mlflow,
+        }
+        for e, p in rows
+    ]

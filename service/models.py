@@ -1,0 +1,289 @@
+"""The SQL schema (SQLAlchemy 2 typed ORM); SQLite and PostgreSQL are both first-class.
+
+The database is the source of truth for a study: the broker only carries job ids, and
+MLflow is a view of what is here. Arrays (learned rewards and policies, the environment's
+policies) are stored as ``.npy`` bytes.
+"""
+
+from __future__ import annotations
+
+import io
+from datetime import datetime, timezone
+from typing import Any
+
+import numpy as np
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    TypeDecorator,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+JOB_STATES = ("queued", "running", "succeeded", "failed")
+HASH_LENGTH = 64
+"""SHA-256 hex digests identify environments, demonstration sets, batches and configurations."""
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class NumpyArray(TypeDecorator):
+    """A numpy array kept as ``.npy`` bytes (dtype and shape included)."""
+
+    impl = LargeBinary
+    cache_ok = True
+
+    def process_bind_param(self, value: np.ndarray | None, dialect) -> bytes | None:
+        if value is None:
+            return None
+        buffer = io.BytesIO()
+        np.save(buffer, np.asarray(value), allow_pickle=False)
+        return buffer.getvalue()
+
+    def process_result_value(self, value: bytes | None, dialect) -> np.ndarray | None:
+        if value is None:
+            return None
+        return np.load(io.BytesIO(value), allow_pickle=False)
+
+
+class UTCDateTime(TypeDecorator):
+    """Timezone-aware UTC timestamps on both databases (SQLite drops the zone)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect) -> datetime | None:
+        if value is not None and value.tzinfo is None:
+            raise ValueError("naive datetime given to a UTC column")
+        return value
+
+    def process_result_value(self, value: datetime | None, dialect) -> datetime | None:
+        if value is not None and value.tzinfo is None:
+            value = value.replace(tzinfo=timezone.utc)
+        return value
+
+
+class Base(DeclarativeBase):
+    # Named constraints, so that Alembic migrations can refer to them on both databases.
+    metadata = MetaData(
+        naming_convention={
+            "ix": "ix_%(table_name)s_%(column_0_N_name)s",
+            "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+            "ck": "ck_%(table_name)s_%(constraint_name)s",
+            "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+            "pk": "pk_%(table_name)s",
+        }
+    )
+    type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON, datetime: UTCDateTime}
+
+
+class Environment(Base):
+    """An environment specification, stored once by the hash of its content."""
+
+    __tablename__ = "environments"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    spec_hash: Mapped[str] = mapped_column(String(HASH_LENGTH), unique=True)
+    name: Mapped[str] = mapped_column(String(200))
+    kind: Mapped[str] = mapped_column(String(40))
+    spec: Mapped[dict[str, Any]]
+    n_states: Mapped[int]
+    n_actions: Mapped[int]
+    horizon: Mapped[int | None]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    solutions: Mapped[list["Solution"]] = relationship(back_populates="environment")
+
+
+class Solution(Base):
+    """The environment's own side of the pipeline (π*, π̃, their returns, ties), per solver.
+
+    Computed once, when the first study on the environment is created; workers load it
+    instead of planning again. ``arrays`` holds every array of the solution (npz bytes).
+    """
+
+    __tablename__ = "solutions"
+    __table_args__ = (UniqueConstraint("environment_id", "solver_hash"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    environment_id: Mapped[int] = mapped_column(ForeignKey("environments.id", ondelete="CASCADE"))
+    solver_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+    """Hash of the solver settings (value iteration, or Q-learning and its configuration)."""
+    solver: Mapped[dict[str, Any]]
+    optimal_return: Mapped[float] = mapped_column(Float)
+    least_ideal_return: Mapped[float] = mapped_column(Float)
+    worst_return: Mapped[float] = mapped_column(Float)
+    completion_probability: Mapped[float] = mapped_column(Float)
+    has_ties: Mapped[bool] = mapped_column(Boolean)
+    ties: Mapped[list[Any]]
+    optimal_policy: Mapped[np.ndarray] = mapped_column(NumpyArray)
+    """[T, S] int8 π*."""
+    least_ideal_policy: Mapped[np.ndarray] = mapped_column(NumpyArray)
+    """[T, S] int8 π̃."""
+    arrays: Mapped[bytes] = mapped_column(LargeBinary)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    environment: Mapped[Environment] = relationship(back_populates="solutions")
+
+
+class Study(Base):
+    """A user study: one environment, what participants knew of R, and the configuration."""
+
+    __tablename__ = "studies"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    description: Mapped[str | None] = mapped_column(Text)
+    environment_id: Mapped[int] = mapped_column(ForeignKey("environments.id"))
+    solution_id: Mapped[int] = mapped_column(ForeignKey("solutions.id"))
+    reward_observability: Mapped[str] = mapped_column(String(20))
+    beta: Mapped[float | None] = mapped_column(Float)
+    """A fixed β (thesis 6.3), or None for eq. 3.1."""
+    score: Mapped[str] = mapped_column(String(20))
+    config: Mapped[dict[str, Any]]
+    """EvaluationConfig.to_dict(): IRL settings, solver and the study options."""
+    config_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+    mlflow_experiment_id: Mapped[str | None] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    environment: Mapped[Environment] = relationship()
+    solution: Mapped[Solution] = relationship()
+
+
+class Participant(Base):
+    """A participant, by the study's own pseudonymous id."""
+
+    __tablename__ = "participants"
+    __table_args__ = (UniqueConstraint("study_id", "external_id"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))
+    external_id: Mapped[str] = mapped_column(String(200))
+    metadata_: Mapped[dict[str, Any]] = mapped_column("metadata", default=dict)
+    """What the study records about the participant, such as the condition."""
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Batch(Base):
+    """Demonstration sets submitted together; the same content sent again is the same batch."""
+
+    __tablename__ = "batches"
+    __table_args__ = (UniqueConstraint("study_id", "content_hash"),)
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    content_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+    """Hash of the sorted set hashes."""
+    n_sets: Mapped[int]
+    source: Mapped[str | None] = mapped_column(String(500))
+    mlflow_run_id: Mapped[str | None] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class DemonstrationSetRow(Base):
+    """One participant's demonstrations as submitted; unique by content within a study."""
+
+    __tablename__ = "demonstration_sets"
+    __table_args__ = (UniqueConstraint("study_id", "content_hash"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
+    content_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+    content: Mapped[dict[str, Any]]
+    """The set as submitted: participant, metadata, trajectories."""
+    n_trajectories: Mapped[int]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    participant: Mapped[Participant] = relationship()
+
+
+class Job(Base):
+    """Learning and scoring one demonstration set under the study's configuration."""
+
+    __tablename__ = "jobs"
+    __table_args__ = (
+        UniqueConstraint("demonstration_set_id", "config_hash"),
+        Index("ix_jobs_study_state", "study_id", "state"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))
+    batch_id: Mapped[str] = mapped_column(ForeignKey("batches.id", ondelete="CASCADE"), index=True)
+    demonstration_set_id: Mapped[int] = mapped_column(ForeignKey("demonstration_sets.id", ondelete="CASCADE"))
+    config_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+    state: Mapped[str] = mapped_column(String(20), default="queued")
+    """queued | running | succeeded | failed."""
+    attempts: Mapped[int] = mapped_column(default=0)
+    """Claims by a worker so far; a claim past Settings.max_attempts fails the job."""
+    lease_token: Mapped[str | None] = mapped_column(String(36))
+    """Set at each claim: only the holder of the current token may finish the job."""
+    lease_expires_at: Mapped[datetime | None]
+    worker: Mapped[str | None] = mapped_column(String(200))
+    """host:pid of the worker holding the lease."""
+    progress: Mapped[float] = mapped_column(Float, default=0.0)
+    """0..1: IRL iterations done over the cap."""
+    error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    published_at: Mapped[datetime | None]
+    started_at: Mapped[datetime | None]
+    finished_at: Mapped[datetime | None]
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+    demonstration_set: Mapped[DemonstrationSetRow] = relationship()
+
+
+class EvaluationRow(Base):
+    """Every figure of one participant's evaluation, with R̂ and π̂; one per set and configuration."""
+
+    __tablename__ = "evaluations"
+    __table_args__ = (UniqueConstraint("demonstration_set_id", "config_hash"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), unique=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    batch_id: Mapped[str] = mapped_column(ForeignKey("batches.id", ondelete="CASCADE"), index=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"))
+    demonstration_set_id: Mapped[int] = mapped_column(ForeignKey("demonstration_sets.id", ondelete="CASCADE"))
+    config_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+    optimal_return: Mapped[float] = mapped_column(Float)
+    least_ideal_return: Mapped[float] = mapped_column(Float)
+    beta: Mapped[float] = mapped_column(Float)
+    learned_return: Mapped[float] = mapped_column(Float)
+    alpha: Mapped[float] = mapped_column(Float)
+    verdict: Mapped[str] = mapped_column(String(20))
+    preference_case: Mapped[str] = mapped_column(String(20))
+    score: Mapped[str] = mapped_column(String(20))
+    has_ties: Mapped[bool] = mapped_column(Boolean)
+    ties: Mapped[list[Any]]
+    demonstrations_optimal: Mapped[bool] = mapped_column(Boolean)
+    demonstration_returns: Mapped[list[Any]]
+    evd: Mapped[float] = mapped_column(Float)
+    learned_reward: Mapped[np.ndarray] = mapped_column(NumpyArray)
+    """[S] R̂ per state."""
+    learned_policy: Mapped[np.ndarray] = mapped_column(NumpyArray)
+    """[T, S] int8 π̂."""
+    training_curve: Mapped[dict[str, Any]]
+    """{"loss": [...], "visitation_gap": [...]} per iteration."""
+    iterations: Mapped[int]
+    converged: Mapped[bool] = mapped_column(Boolean)
+    optimal_actions: Mapped[list[Any] | None]
+    learned_actions: Mapped[list[Any] | None]
+    mlflow_run_id: Mapped[str | None] = mapped_column(String(64))
+    in_mlflow: Mapped[bool] = mapped_column(Boolean, default=False, index=True)
+    """The run is fully logged; False means ``prefeval sync`` still has it to do."""
+    logged_at: Mapped[datetime | None]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    participant: Mapped[Participant] = relationship()

@@ -1,0 +1,134 @@
+"""The Celery app and the queue client.
+
+The service publishes by task name; ``workers.tasks`` registers the task on this app. With no
+broker configured (the embedded mode) ``publish`` runs the same task in this process with
+``Task.apply``: one code path, no server.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+from celery import Celery
+from kombu.exceptions import ChannelError
+
+from service.db import Database
+from service.errors import BrokerUnavailable
+from service.jobs import jobs_to_republish, mark_published
+from service.settings import Settings
+
+EVALUATE_TASK = "prefeval.evaluate_jobs"
+"""Learn and score a chunk of jobs of one study: args [job_ids]."""
+
+app = Celery("prefeval")
+
+
+def configure(settings: Settings) -> Celery:
+    """Point the app at the settings' broker, with the reliability options of DESIGN.md."""
+    app.conf.update(
+        broker_url=settings.broker_url or "memory://",
+        result_backend=None,  # results live in SQL
+        task_ignore_result=True,
+        task_serializer="json",
+        accept_content=["json"],
+        task_acks_late=True,  # a message is acked only once its task has returned
+        task_reject_on_worker_lost=True,  # a killed pool process puts its message back
+        worker_prefetch_multiplier=1,
+        task_default_queue=settings.queue,
+        broker_connection_retry_on_startup=True,
+        broker_connection_timeout=5,
+        # Unacked messages come back after this long (a worker killed outright); the lease
+        # sweep usually gets there first.
+        broker_transport_options={"visibility_timeout": max(60, int(2 * settings.lease_seconds))},
+        worker_hijack_root_logger=False,
+        prefeval_settings=settings,
+    )
+    return app
+
+
+def current_settings() -> Settings:
+    settings = app.conf.get("prefeval_settings")
+    if settings is None:
+        settings = Settings.from_env()
+        configure(settings)
+    return settings
+
+
+def chunks(job_ids: Sequence[int], size: int) -> list[list[int]]:
+    ids = list(job_ids)
+    return [ids[i:i + size] for i in range(0, len(ids), size)]
+
+
+def publish(
+    db: Database,
+    *,
+    settings: Settings,
+    job_ids: Sequence[int],
+    on_chunk_done: Callable[[list[int]], None] | None = None,
+) -> int:
+    """Send the jobs of one study in chunks of ``chunk_size``; returns the number of messages.
+
+    Call it after the jobs' transaction committed, so a worker never gets an id it cannot read.
+    """
+    if not job_ids:
+        return 0
+    configure(settings)
+    parts = chunks(job_ids, settings.chunk_size)
+    if settings.embedded:
+        task = app.tasks.get(EVALUATE_TASK)
+        if task is None:
+            raise RuntimeError("the embedded mode needs workers.tasks imported (it registers the task)")
+        for part in parts:
+            mark_published(db, part)
+            task.apply(args=[part], throw=True)
+            if on_chunk_done:
+                on_chunk_done(part)
+        return len(parts)
+    try:
+        with app.connection_for_write() as connection:
+            for part in parts:
+                app.send_task(EVALUATE_TASK, args=[part], queue=settings.queue, connection=connection, retry=False)
+    except Exception as exc:  # kombu raises the transport's own errors
+        raise BrokerUnavailable(f"cannot publish to the broker {settings.broker_url}: {exc}") from None
+    mark_published(db, job_ids)
+    return len(parts)
+
+
+def broker_queue_length(settings: Settings) -> int | None:
+    """Messages waiting in the broker's queue (None when it cannot be told)."""
+    if settings.embedded:
+        return 0
+    configure(settings)
+    try:
+        with app.connection_for_read() as connection:
+            with connection.channel() as channel:
+                try:
+                    return channel.queue_declare(queue=settings.queue, passive=True).message_count
+                except ChannelError:
+                    return 0  # Redis keeps no empty list: an undeclared queue holds nothing
+    except Exception:
+        return None
+
+
+def check_broker(settings: Settings) -> None:
+    if settings.embedded:
+        return
+    configure(settings)
+    try:
+        with app.connection_for_read() as connection:
+            connection.ensure_connection(max_retries=1, timeout=5)
+    except Exception as exc:
+        raise BrokerUnavailable(f"cannot reach the broker {settings.broker_url}: {exc}") from None
+
+
+def requeue_lost(db: Database, *, settings: Settings) -> int:
+    """Publish again the jobs whose message may be lost (see ``jobs_to_republish``); returns how many."""
+    if settings.embedded:
+        queued = "all"
+    else:
+        waiting = broker_queue_length(settings)
+        queued = "stale" if waiting == 0 else "unpublished"
+    groups = jobs_to_republish(db, settings=settings, queued=queued)
+    for _study, job_ids in groups:
+        publish(db, settings=settings, job_ids=job_ids)
+    return sum(len(ids) for _, ids in groups)

@@ -1,0 +1,136 @@
+"""One settings object, read from the environment, with defaults that work on a laptop.
+
+With nothing set, prefeval keeps its results in ``prefeval.db`` and MLflow's in
+``mlflow.db`` (MLflow 3's own default, artifacts in ``./mlruns``), both in the working
+directory, and runs jobs in-process (the embedded mode). Production sets the database, the
+broker and the tracking server (see ``docker-compose.yml``).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Mapping
+
+from prefeval.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Settings:
+    database_url: str
+    """SQLAlchemy URL; a plain ``postgresql://user@host/db`` is given the psycopg 3 driver."""
+    broker_url: str | None
+    """Celery broker (``redis://host:6379/0``); unset means the embedded mode."""
+    tracking_uri: str
+    """MLflow tracking URI: a server (``http://host:5000``) or a local store."""
+    queue: str = "prefeval"
+    """Celery queue the jobs go on."""
+    chunk_size: int = 16
+    """Jobs of one study learned together by one task (batched IRL)."""
+    max_attempts: int = 3
+    """Attempts a job gets (each claim by a worker counts) before it is ``failed``."""
+    lease_seconds: float = 300.0
+    """A running job's lease; its worker renews it every third of this while it works."""
+    requeue_after_seconds: float = 600.0
+    """A queued job older than this, while the broker's queue is empty, is published again."""
+    sweep_seconds: float = 60.0
+    """How often each worker looks for jobs whose lease ran out (0 turns the sweep off)."""
+    torch_threads: int = 1
+    """Torch threads per worker process: one per process is fastest on shared cores."""
+    tracking_timeout_seconds: float = 10.0
+    """How long one MLflow request may take before the tracking server counts as down."""
+
+    ENVIRONMENT = {
+        "database_url": "PREFEVAL_DATABASE_URL",
+        "broker_url": "PREFEVAL_BROKER_URL",
+        "tracking_uri": "MLFLOW_TRACKING_URI",
+        "queue": "PREFEVAL_QUEUE",
+        "chunk_size": "PREFEVAL_CHUNK_SIZE",
+        "max_attempts": "PREFEVAL_MAX_ATTEMPTS",
+        "lease_seconds": "PREFEVAL_LEASE_SECONDS",
+        "requeue_after_seconds": "PREFEVAL_REQUEUE_AFTER_SECONDS",
+        "sweep_seconds": "PREFEVAL_SWEEP_SECONDS",
+        "torch_threads": "PREFEVAL_TORCH_THREADS",
+        "tracking_timeout_seconds": "PREFEVAL_TRACKING_TIMEOUT_SECONDS",
+    }
+    """The environment variable that sets each field."""
+
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] | None = None, *, cwd: str | Path | None = None) -> "Settings":
+        environ = os.environ if environ is None else environ
+        cwd = Path(cwd or os.getcwd()).resolve()
+        values: dict[str, object] = {
+            "database_url": f"sqlite:///{cwd / 'prefeval.db'}",
+            "broker_url": None,
+            "tracking_uri": f"sqlite:///{cwd / 'mlflow.db'}",
+        }
+        types = {f.name: f.type for f in fields(cls)}
+        for name, variable in cls.ENVIRONMENT.items():
+            raw = environ.get(variable)
+            if raw is None or raw.strip() == "":
+                continue
+            raw = raw.strip()
+            kind = types[name]
+            try:
+                values[name] = int(raw) if kind == "int" else float(raw) if kind == "float" else raw
+            except ValueError:
+                raise ConfigError(f"{variable} must be a number, got {raw!r}") from None
+        settings = cls(**values)
+        settings.check()
+        return settings
+
+    def check(self) -> None:
+        for name in ("chunk_size", "max_attempts", "torch_threads"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{self.ENVIRONMENT[name]} must be at least 1, got {getattr(self, name)}")
+        for name in ("lease_seconds", "requeue_after_seconds", "tracking_timeout_seconds"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{self.ENVIRONMENT[name]} must be positive, got {getattr(self, name)}")
+        if self.sweep_seconds < 0:
+            raise ConfigError(f"{self.ENVIRONMENT['sweep_seconds']} must be >= 0, got {self.sweep_seconds}")
+        if "://" not in self.database_url:
+            raise ConfigError(
+                f"{self.ENVIRONMENT['database_url']} must be a URL such as sqlite:///prefeval.db or "
+                f"postgresql://user@host/db, got {self.database_url!r}"
+            )
+
+    @property
+    def embedded(self) -> bool:
+        """No broker: ``submit`` runs the jobs in-process through the same task code."""
+        return self.broker_url is None
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        """The database URL with a driver SQLAlchemy has here (psycopg 3 for PostgreSQL)."""
+        url = self.database_url
+        for prefix in ("postgres://", "postgresql://"):
+            if url.startswith(prefix):
+                return "postgresql+psycopg://" + url[len(prefix):]
+        return url
+
+    def describe_database(self) -> str:
+        return _hide_password(self.database_url)
+
+    def describe(self, environ: Mapping[str, str] | None = None) -> list[tuple[str, str, str]]:
+        """(environment variable, value in use, where it came from) with passwords hidden."""
+        environ = os.environ if environ is None else environ
+        rows = []
+        for name, variable in self.ENVIRONMENT.items():
+            value = getattr(self, name)
+            shown = "(unset: embedded mode, jobs run in-process)" if value is None else _hide_password(str(value))
+            source = "environment" if environ.get(variable, "").strip() else "default"
+            rows.append((variable, shown, source))
+        return rows
+
+
+def _hide_password(url: str) -> str:
+    """``scheme://user:secret@host`` becomes ``scheme://user:***@host``."""
+    scheme, sep, rest = url.partition("://")
+    if not sep or "@" not in rest:
+        return url
+    credentials, at, host = rest.rpartition("@")
+    if ":" in credentials:
+        user = credentials.split(":", 1)[0]
+        return f"{scheme}://{user}:***@{host}"
+    return url
