@@ -301,7 +301,7 @@ def _print_results(rows: list[dict], fmt: str) -> None:
         {
             **{c: row[c] for c in TABLE_COLUMNS},
             **{c: number(row[c], 6) for c in ("alpha", "beta", "learned_return", "optimal_return", "least_ideal_return")},
-            "mlflow_run_id": row["mlflow_run_id"] or "- (run 'prefeval sync')",
+            "mlflow_run_id": row["mlflow_run_id"] or "- (not in MLflow yet)",
         }
         for row in rows
     ]
@@ -347,7 +347,7 @@ def status(name: str, as_json: bool) -> None:
             f"(attempt {job['attempts']}, {job['worker']}, lease until {job['lease_expires_at']})"
         )
     for job in info["failed"]:
-        click.echo(f"  failed   job {job['job']} {job['participant']} after {job['attempts']} attempt(s): {job['error']}")
+        click.echo(f"  failed   job {job['job']} {job['participant']}: {job['error']}")
     if info["not_in_mlflow"]:
         click.echo(f"  {info['not_in_mlflow']} evaluation(s) not yet in MLflow; 'prefeval sync' logs them")
 

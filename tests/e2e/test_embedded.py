@@ -1,0 +1,183 @@
+"""The whole pipeline in the embedded mode: SQLite, a local MLflow store, no server at all."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+
+import mlflow
+import pytest
+from click.testing import CliRunner
+from sqlalchemy import func, select
+
+from cli.main import cli
+from prefeval.demonstrations import read_demonstration_file
+from service.db import Database
+from service.models import EvaluationRow, Job
+from tests.conftest import ROOT, THESIS
+
+EXPECTED = {  # thesis 3.3: (α, verdict, preference case), by running the pipeline, not stored
+    "P01-adaptable": ("0.9", "adaptable", "new_ties"),
+    "P02-unadaptable": ("0.0533333", "unadaptable", "new_ties"),
+    "P03-optimal": ("1", "adaptable", "tie_breaking"),
+}
+METRICS = {"alpha", "beta", "optimal_return", "least_ideal_return", "learned_return", "evd"}
+
+
+def clean_environment(tmp_path):
+    environ = {k: v for k, v in os.environ.items() if not k.startswith(("PREFEVAL_", "MLFLOW_"))}
+    environ["HOME"] = str(tmp_path)
+    return environ
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """`prefeval demo` run once, as a user would, in a fresh working directory."""
+    workdir = tmp_path_factory.mktemp("demo")
+    result = subprocess.run(
+        [sys.executable, "-m", "cli.main", "demo"], cwd=workdir, env={**clean_environment(workdir), "PYTHONPATH": str(ROOT)},
+        capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    return workdir, result.stdout
+
+
+def test_demo_prints_the_thesis_verdicts(demo):
+    _, out = demo
+    assert "beta 0.7667" in out
+    for participant, (alpha, verdict, case) in EXPECTED.items():
+        row = next(line for line in out.splitlines() if line.startswith(participant))
+        assert row.split()[1:2] == [alpha]
+        assert f" {verdict} " in row and f" {case} " in row
+        assert re.search(r"\b[0-9a-f]{32}\b", row), "each row names its MLflow run"
+    assert re.search(r"mlflow ui --backend-store-uri sqlite:///\S+/mlflow\.db", out)
+
+
+def test_demo_stores_one_evaluation_per_participant(demo):
+    workdir, _ = demo
+    from service.settings import Settings
+
+    db = Database(Settings.from_env({}, cwd=workdir))
+    with db.reading() as session:
+        rows = session.scalars(select(EvaluationRow)).all()
+        jobs = session.scalars(select(Job)).all()
+    db.dispose()
+    assert len(rows) == 3 and len({r.demonstration_set_id for r in rows}) == 3
+    assert {j.state for j in jobs} == {"succeeded"} and all(j.attempts == 1 for j in jobs)
+    assert all(r.in_mlflow and r.mlflow_run_id for r in rows)
+    assert all(r.learned_reward.shape == (31,) and r.learned_policy.shape == (4, 31) for r in rows)
+
+
+def test_demo_logs_one_nested_run_per_participant(demo):
+    workdir, out = demo
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+    experiment = client.get_experiment_by_name("thesis-sample")
+    runs = client.search_runs([experiment.experiment_id])
+    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert len(parents) == 1 and len(children) == 3
+    by_participant = {r.data.tags["participant"]: r for r in children}
+    assert set(by_participant) == set(EXPECTED)
+    for participant, (alpha, verdict, case) in EXPECTED.items():
+        run = by_participant[participant]
+        assert run.data.tags["mlflow.parentRunId"] == parents[0].info.run_id
+        assert METRICS <= set(run.data.metrics)
+        assert f"{run.data.metrics['alpha']:.6g}" == alpha
+        assert run.data.tags["verdict"] == verdict and run.data.tags["preference_case"] == case
+        assert run.info.run_id in out
+        curve = client.get_metric_history(run.info.run_id, "loss")
+        assert len(curve) == int(run.data.metrics["iterations"]) and len(curve) > 1
+        assert "irl.learning_rate" in run.data.params
+
+
+def test_demo_again_changes_nothing(demo):
+    workdir, first = demo
+    result = subprocess.run(
+        [sys.executable, "-m", "cli.main", "demo"], cwd=workdir, env={**clean_environment(workdir), "PYTHONPATH": str(ROOT)},
+        capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "already exists, unchanged" in result.stdout and "0 new" in result.stdout
+    table = lambda out: [line for line in out.splitlines() if line.startswith("P0")]
+    assert table(result.stdout) == table(first)
+
+
+def _invoke(environ, *args):
+    return CliRunner().invoke(cli, list(args), env=environ, catch_exceptions=False)
+
+
+def test_a_failing_evaluation_fails_alone_with_its_reason(tmp_path, monkeypatch):
+    """A job whose evaluation raises is retried up to the cap, then failed; the rest succeed."""
+    import workers.tasks
+
+    environ = {"PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}", "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
+               "PREFEVAL_MAX_ATTEMPTS": "2", "PREFEVAL_BROKER_URL": ""}
+    for key in list(os.environ):
+        if key.startswith("PREFEVAL_"):
+            monkeypatch.delenv(key)
+    assert _invoke(environ, "db", "upgrade").exit_code == 0
+    assert _invoke(environ, "study", "create", str(THESIS / "study.yaml")).exit_code == 0
+    real = workers.tasks.evaluate
+    calls = []
+
+    def evaluate(*, demonstrations, **kwargs):
+        calls.append([d.participant for d in demonstrations])
+        if any(d.participant == "P02-unadaptable" for d in demonstrations):
+            raise FloatingPointError("the reward diverged")
+        return real(demonstrations=demonstrations, **kwargs)
+
+    monkeypatch.setattr(workers.tasks, "evaluate", evaluate)
+    result = _invoke(environ, "submit", "thesis-sample", str(THESIS / "participants.jsonl"))
+    assert result.exit_code == 0, result.output
+    # The chunk failed whole, so each job was tried alone; P02 twice (the cap), then failed.
+    assert calls[0] == list(EXPECTED) and calls.count(["P02-unadaptable"]) == 2
+    status = _invoke(environ, "status", "thesis-sample")
+    assert "succeeded 2, failed 1" in status.output
+    assert "P02-unadaptable: failed after 2 attempt(s): FloatingPointError: the reward diverged" in status.output
+    results = _invoke(environ, "results", "thesis-sample", "--format", "json")
+    assert sorted(line.split('"participant": "')[1].split('"')[0] for line in results.output.splitlines()) == [
+        "P01-adaptable", "P03-optimal"
+    ]
+
+
+def test_tracking_down_keeps_results_in_sql_until_sync(tmp_path, monkeypatch):
+    for key in list(os.environ):
+        if key.startswith("PREFEVAL_"):
+            monkeypatch.delenv(key)
+    environ = {"PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}", "MLFLOW_TRACKING_URI": "http://127.0.0.1:9",
+               "PREFEVAL_TRACKING_TIMEOUT_SECONDS": "1"}
+    assert _invoke(environ, "db", "upgrade").exit_code == 0
+    assert _invoke(environ, "study", "create", str(THESIS / "study.yaml")).exit_code == 0
+    result = _invoke(environ, "submit", "thesis-sample", str(THESIS / "participants.jsonl"))
+    assert result.exit_code == 0, result.output
+    assert "not in MLflow yet" in result.output
+    assert "3 evaluation(s) not yet in MLflow" in _invoke(environ, "status", "thesis-sample").output
+    down = CliRunner().invoke(cli, ["sync"], env=environ)
+    assert down.exit_code != 0 and "0 evaluation(s) logged" in down.output
+    environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tmp_path / 'm.db'}"  # the server is back
+    up = _invoke(environ, "sync")
+    assert up.exit_code == 0 and "3 evaluation(s) logged to MLflow, 0 still pending" in up.output
+    assert "0 evaluation(s) logged" in _invoke(environ, "sync").output  # each once
+    client = mlflow.MlflowClient(tracking_uri=environ["MLFLOW_TRACKING_URI"])
+    runs = client.search_runs([client.get_experiment_by_name("thesis-sample").experiment_id])
+    assert len([r for r in runs if "mlflow.parentRunId" in r.data.tags]) == 3
+
+
+def test_submit_refuses_a_bad_batch_whole(tmp_path, monkeypatch):
+    for key in list(os.environ):
+        if key.startswith("PREFEVAL_"):
+            monkeypatch.delenv(key)
+    environ = {"PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}", "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}"}
+    _invoke(environ, "db", "upgrade")
+    _invoke(environ, "study", "create", str(THESIS / "study.yaml"))
+    bad = tmp_path / "bad.jsonl"
+    sets = (THESIS / "participants.jsonl").read_text().splitlines()
+    bad.write_text("\n".join(sets + ['{"participant": "X9", "trajectories": [{"actions": ["Down", "Up", "Fly", "Left"]}]}']))
+    result = CliRunner().invoke(cli, ["submit", "thesis-sample", str(bad)], env=environ)
+    assert result.exit_code != 0
+    assert "participant X9, trajectory 1, step 3" in str(result.exception)
+    assert "no results yet" in _invoke(environ, "results", "thesis-sample").output
+    assert "queued 0, running 0, succeeded 0, failed 0" in _invoke(environ, "status", "thesis-sample").output
+    assert len(read_demonstration_file(bad)) == 4

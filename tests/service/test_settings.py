@@ -1,0 +1,62 @@
+"""Settings from the environment, and the migrations that bring a database to the models."""
+
+from __future__ import annotations
+
+import pytest
+from sqlalchemy import create_engine, inspect
+
+from prefeval.errors import ConfigError
+from service.db import migration_head, schema_differences, upgrade
+from service.models import Base
+from service.settings import Settings
+from tests.conftest import make_settings
+
+
+def test_defaults_work_with_nothing_set(tmp_path):
+    settings = Settings.from_env({}, cwd=tmp_path)
+    assert settings.database_url == f"sqlite:///{tmp_path / 'prefeval.db'}"
+    assert settings.tracking_uri == f"sqlite:///{tmp_path / 'mlflow.db'}"  # MLflow 3's own default
+    assert settings.broker_url is None and settings.embedded
+    assert settings.chunk_size == 16
+
+
+def test_plain_postgresql_url_gets_the_installed_driver():
+    settings = Settings.from_env({"PREFEVAL_DATABASE_URL": "postgresql://lab@db.example/prefeval"})
+    assert settings.sqlalchemy_url == "postgresql+psycopg://lab@db.example/prefeval"
+    assert Settings.from_env({"PREFEVAL_DATABASE_URL": "postgres://lab@h/p"}).sqlalchemy_url.startswith("postgresql+psycopg://")
+
+
+def test_numbers_are_parsed_and_checked():
+    settings = Settings.from_env({"PREFEVAL_CHUNK_SIZE": "4", "PREFEVAL_LEASE_SECONDS": "2.5", "PREFEVAL_BROKER_URL": "redis://r:6379/0"})
+    assert (settings.chunk_size, settings.lease_seconds, settings.embedded) == (4, 2.5, False)
+    with pytest.raises(ConfigError, match="PREFEVAL_CHUNK_SIZE must be a number"):
+        Settings.from_env({"PREFEVAL_CHUNK_SIZE": "many"})
+    with pytest.raises(ConfigError, match="PREFEVAL_MAX_ATTEMPTS must be at least 1"):
+        Settings.from_env({"PREFEVAL_MAX_ATTEMPTS": "0"})
+    with pytest.raises(ConfigError, match="PREFEVAL_DATABASE_URL must be a URL"):
+        Settings.from_env({"PREFEVAL_DATABASE_URL": "prefeval.db"})
+
+
+def test_describe_hides_passwords_and_names_the_source():
+    environ = {"PREFEVAL_DATABASE_URL": "postgresql://lab:s3cret@db/prefeval"}
+    rows = {variable: (value, source) for variable, value, source in Settings.from_env(environ).describe(environ)}
+    assert rows["PREFEVAL_DATABASE_URL"] == ("postgresql://lab:***@db/prefeval", "environment")
+    assert rows["PREFEVAL_QUEUE"] == ("prefeval", "default")
+    assert all("s3cret" not in value for value, _ in rows.values())
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_upgrade_an_empty_database_to_head_matches_the_models(backend, tmp_path, request):
+    overrides = {}
+    if backend == "postgresql":
+        overrides["PREFEVAL_DATABASE_URL"] = request.getfixturevalue("postgres_url")
+    settings, _ = make_settings(tmp_path, **overrides)
+    before, after = upgrade(settings)
+    assert (before, after) == (None, migration_head())
+    engine = create_engine(settings.sqlalchemy_url)
+    tables = set(inspect(engine).get_table_names())
+    engine.dispose()
+    assert set(Base.metadata.tables) <= tables
+    # The same comparison as `alembic check`: nothing autogenerate would change.
+    assert schema_differences(settings) == []
+    assert upgrade(settings) == (migration_head(), migration_head())  # idempotent
