@@ -21,8 +21,12 @@ install: $(VENV)/.installed
 test: install
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
+# The thesis study, embedded (SQLite, a local MLflow store, jobs in-process), in demo/.
+# DEMO_DIR=... runs it elsewhere; running it again changes nothing.
+DEMO_DIR ?= demo
 demo: install
-	$(BIN)/prefeval evaluate --env examples/thesis/environment.yaml --demos examples/thesis/participants.jsonl
+	mkdir -p $(DEMO_DIR)
+	cd $(DEMO_DIR) && env -u PREFEVAL_DATABASE_URL -u PREFEVAL_BROKER_URL -u MLFLOW_TRACKING_URI $(CURDIR)/$(BIN)/prefeval demo
 
 # make bench: the benchmarks in their own venv, so that imitation (the 'bench' extra) and its
 # dependencies never enter .venv. torch first, pinned, as above. Results: bench/results/.
@@ -47,4 +51,4 @@ bench: $(BENCH_VENV)/.installed
 	$(BENCH_BIN)/python bench/objectworld_evd.py $(BENCH_ARGS)
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info $(DEMO_DIR)
