@@ -6,8 +6,6 @@ SQL or Celery beyond which function to call.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import shutil
 import sys
@@ -286,13 +284,9 @@ def _print_results(rows: list[dict], fmt: str) -> None:
             click.echo(json.dumps(row))
         return
     if fmt == "csv":
-        buffer = io.StringIO()
-        columns = [c for c in rows[0] if c != "learned_actions"] if rows else list(TABLE_COLUMNS)
-        writer = csv.DictWriter(buffer, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({**row, "metadata": json.dumps(row["metadata"], sort_keys=True)})
-        click.echo(buffer.getvalue(), nl=False)
+        from service.reports import results_csv
+
+        click.echo(results_csv(rows), nl=False)
         return
     if not rows:
         click.echo("no results yet")
@@ -460,4 +454,105 @@ def _mlflow_ui_command(settings) -> str:
     return f"cd {Path.cwd()} && {mlflow} ui --backend-store-uri {uri} --port 5000"
 
 
-COMMANDS = (db, config, study, submit, status, results, worker, requeue, sync, demo)
+# --- the HTTP API and its tokens --------------------------------------------------------------
+
+
+@click.command()
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to listen on.")
+@click.option("--port", default=8000, show_default=True, type=click.IntRange(1, 65535), help="Port to listen on.")
+@click.option("--workers", "processes", default=1, show_default=True, type=click.IntRange(min=1), help="API processes.")
+def serve(host: str, port: int, processes: int) -> None:
+    """Serve the HTTP API (OpenAPI document at /openapi.json, docs at /docs).
+
+    \b
+    Example:
+      PREFEVAL_ADMIN_TOKEN=$(openssl rand -hex 32) prefeval serve --host 0.0.0.0 --port 8000
+    """
+    import uvicorn
+
+    settings = _settings()
+    _database(settings)  # refuse to start on a database that is not at head
+    if not settings.admin_token:
+        click.echo("note: PREFEVAL_ADMIN_TOKEN is unset, so no one can create studies or tokens over HTTP", err=True)
+    uvicorn.run("service.api:create_app", factory=True, host=host, port=port, workers=processes, log_level="info")
+
+
+@click.command()
+def openapi() -> None:
+    """Print the API's OpenAPI document (the one kept in docs/openapi.json).
+
+    \b
+    Example:
+      prefeval openapi > openapi.json
+    """
+    from service.api import create_app
+
+    click.echo(json.dumps(create_app(_settings()).openapi(), indent=2, sort_keys=True))
+
+
+@click.group()
+def token() -> None:
+    """API tokens of a study: submit (the study's app) and read (analysis).
+
+    \b
+    Example:
+      prefeval token create thesis-sample --scope submit --label "web app"
+      prefeval token list thesis-sample
+      prefeval token revoke 3
+    """
+
+
+@token.command("create")
+@click.argument("name")
+@click.option("--scope", type=click.Choice(["submit", "read"]), required=True, help="What the token may do.")
+@click.option("--label", help="What the token is for.")
+def token_create(name: str, scope: str, label: str | None) -> None:
+    """Create a token for study NAME; it is printed once and stored only as a hash.
+
+    \b
+    Example:
+      prefeval token create thesis-sample --scope read
+    """
+    from service.tokens import create_token
+
+    secret, info = create_token(_database(_settings()), study=name, scope=scope, label=label)
+    click.echo(secret)
+    click.echo(f"token {info['id']} ({scope}) for study {name}; it is not shown again", err=True)
+
+
+@token.command("list")
+@click.argument("name")
+def token_list(name: str) -> None:
+    """List study NAME's tokens (their prefixes; the tokens themselves are not kept).
+
+    \b
+    Example:
+      prefeval token list thesis-sample
+    """
+    from service.tokens import list_tokens
+
+    rows = list_tokens(_database(_settings()), study=name)
+    if not rows:
+        click.echo(f"study {name} has no tokens")
+        return
+    for row in rows:
+        row["label"], row["revoked_at"] = row["label"] or "-", row["revoked_at"] or "-"
+    print_table(rows, ["id", "scope", "prefix", "label", "created_at", "revoked_at"])
+
+
+@token.command("revoke")
+@click.argument("token_id", type=int)
+def token_revoke(token_id: int) -> None:
+    """Revoke token TOKEN_ID: requests with it are refused from now on.
+
+    \b
+    Example:
+      prefeval token revoke 3
+    """
+    from service.tokens import revoke_token
+
+    info = revoke_token(_database(_settings()), token_id=token_id)
+    click.echo(f"token {token_id} ({info['scope']}) of study {info['study']} revoked at {info['revoked_at']}")
+
+
+COMMANDS = (db, config, study, submit, status, results, worker, requeue, sync, demo, serve, openapi, token)

@@ -25,3 +25,7 @@ class Conflict(ServiceError):
 
 class StudyFileError(ServiceError):
     """A study file that cannot be used."""
+
+
+class LimitExceeded(ServiceError):
+    """A request over one of the settings' input limits (named in the message)."""

@@ -20,10 +20,12 @@ from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from prefeval.demonstrations import RawDemonstrationSet, resolve_batch
+from prefeval.demonstrations import DemonstrationError, Problem, RawDemonstrationSet, resolve_batch
 from prefeval.evaluation import Evaluation
 from service.db import Database
+from service.errors import LimitExceeded, NotFound
 from service.models import (
+    JOB_STATES,
     Batch,
     DemonstrationSetRow,
     EvaluationRow,
@@ -61,6 +63,31 @@ def validate_batch(db: Database, *, study: str, raw_sets: Sequence[RawDemonstrat
     resolve_batch(mdp=mdp, raw_sets=list(raw_sets), pad_with_stay=pad)
 
 
+def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings) -> None:
+    """The API's input limits on a parsed batch (the horizon bounds finite worlds' trajectories)."""
+    if len(raw_sets) > settings.max_sets_per_batch:
+        raise LimitExceeded(
+            f"the batch has {len(raw_sets)} demonstration sets; the limit is {settings.max_sets_per_batch} "
+            f"({settings.ENVIRONMENT['max_sets_per_batch']})"
+        )
+    problems = []
+    for raw in raw_sets:
+        if len(raw.trajectories) > settings.max_trajectories_per_set:
+            problems.append(Problem(
+                f"{len(raw.trajectories)} trajectories; the limit is {settings.max_trajectories_per_set} "
+                f"({settings.ENVIRONMENT['max_trajectories_per_set']})", raw.participant, source=raw.source,
+            ))
+        for index, trajectory in enumerate(raw.trajectories, start=1):
+            steps = max((len(v) for v in trajectory.values() if isinstance(v, list)), default=0)
+            if steps > settings.max_trajectory_length:
+                problems.append(Problem(
+                    f"{steps} entries; the limit is {settings.max_trajectory_length} "
+                    f"({settings.ENVIRONMENT['max_trajectory_length']})", raw.participant, index, source=raw.source,
+                ))
+    if problems:
+        raise DemonstrationError(problems)
+
+
 def submit_batch(db: Database, *, study: str, raw_sets: Sequence[RawDemonstrationSet], source: str | None = None) -> SubmittedBatch:
     """Validate the whole batch, then write its jobs in one transaction.
 
@@ -70,15 +97,7 @@ def submit_batch(db: Database, *, study: str, raw_sets: Sequence[RawDemonstratio
     """
     if not raw_sets:
         raise ValueError("the batch has no demonstration sets")
-    validate_batch(db, study=study, raw_sets=raw_sets)
-    duplicates = _duplicate_participants(raw_sets)
-    if duplicates:
-        from prefeval.demonstrations import DemonstrationError, Problem
-
-        raise DemonstrationError(
-            Problem(reason="the same participant appears twice in one batch", participant=p, source=src)
-            for p, src in duplicates
-        )
+    validate_batch(db, study=study, raw_sets=raw_sets)  # duplicates within the batch included
     hashes = [s.content_hash() for s in raw_sets]
     batch_hash = hashlib.sha256("".join(sorted(hashes)).encode()).hexdigest()
     for attempt in range(3):  # a concurrent submit of the same sets wins a unique key: read its rows
@@ -89,15 +108,6 @@ def submit_batch(db: Database, *, study: str, raw_sets: Sequence[RawDemonstratio
             if attempt == 2:
                 raise
     raise AssertionError("unreachable")
-
-
-def _duplicate_participants(raw_sets):
-    seen, duplicates = set(), []
-    for s in raw_sets:
-        if s.participant in seen:
-            duplicates.append((s.participant, s.source))
-        seen.add(s.participant)
-    return duplicates
 
 
 def _write_batch(session: Session, study_name, raw_sets, hashes, batch_hash, source) -> SubmittedBatch:
@@ -460,3 +470,52 @@ def study_results(
         }
         for e, p in rows
     ]
+
+
+def job_detail(db: Database, *, job_id: int) -> dict[str, Any]:
+    """A job's state, progress and error, with its evaluation's figures once it succeeded."""
+    with db.reading() as session:
+        job = session.get(Job, job_id)
+        if job is None:
+            raise NotFound(f"no job with id {job_id}")
+        participant = session.get(Participant, job.demonstration_set.participant_id)
+        evaluation = session.scalar(select(EvaluationRow).where(EvaluationRow.job_id == job.id))
+        study = session.get(Study, job.study_id)
+        out = {
+            "job": job.id, "study": study.name, "study_id": job.study_id, "batch": job.batch_id,
+            "participant": participant.external_id, "state": job.state, "progress": job.progress,
+            "attempts": job.attempts, "error": job.error,
+            "created_at": job.created_at.isoformat(), "started_at": _iso(job.started_at),
+            "finished_at": _iso(job.finished_at), "evaluation": None,
+        }
+        if evaluation is not None:
+            out["evaluation"] = {
+                "alpha": evaluation.alpha, "beta": evaluation.beta, "optimal_return": evaluation.optimal_return,
+                "least_ideal_return": evaluation.least_ideal_return, "learned_return": evaluation.learned_return,
+                "evd": evaluation.evd, "verdict": evaluation.verdict, "preference_case": evaluation.preference_case,
+                "learned_actions": evaluation.learned_actions, "iterations": evaluation.iterations,
+                "converged": evaluation.converged, "mlflow_run_id": evaluation.mlflow_run_id,
+                "in_mlflow": evaluation.in_mlflow,
+            }
+    return out
+
+
+def batch_detail(db: Database, *, batch_id: str) -> dict[str, Any]:
+    with db.reading() as session:
+        batch = session.get(Batch, batch_id)
+        if batch is None:
+            raise NotFound(f"no batch with id {batch_id!r}")
+        study = session.get(Study, batch.study_id)
+        jobs = session.execute(select(Job.id, Job.state).where(Job.batch_id == batch.id).order_by(Job.id)).all()
+    counts = {state: 0 for state in JOB_STATES}
+    for _, state in jobs:
+        counts[state] += 1
+    return {
+        "batch": batch.id, "study": study.name, "study_id": study.id, "n_sets": batch.n_sets,
+        "created_at": batch.created_at.isoformat(), "job_ids": [j for j, _ in jobs], "jobs": counts,
+        "done": counts["succeeded"] + counts["failed"] == len(jobs),
+    }
+
+
+def _iso(value: datetime | None) -> str | None:
+    return value.isoformat() if value else None

@@ -9,7 +9,7 @@ broker and the tracking server (see ``docker-compose.yml``).
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Mapping
 
@@ -40,6 +40,16 @@ class Settings:
     """Torch threads per worker process: one per process is fastest on shared cores."""
     tracking_timeout_seconds: float = 10.0
     """How long one MLflow request may take before the tracking server counts as down."""
+    admin_token: str | None = field(default=None, repr=False)
+    """Bearer token of the API's administrator (creates studies and tokens); unset: no admin."""
+    max_body_bytes: int = 10_000_000
+    """Largest API request body."""
+    max_sets_per_batch: int = 1000
+    """Demonstration sets in one submitted batch."""
+    max_trajectories_per_set: int = 100
+    """Trajectories in one participant's set."""
+    max_trajectory_length: int = 10_000
+    """Steps in one trajectory of an infinite-horizon world (a finite one allows its horizon)."""
 
     ENVIRONMENT = {
         "database_url": "PREFEVAL_DATABASE_URL",
@@ -53,6 +63,11 @@ class Settings:
         "sweep_seconds": "PREFEVAL_SWEEP_SECONDS",
         "torch_threads": "PREFEVAL_TORCH_THREADS",
         "tracking_timeout_seconds": "PREFEVAL_TRACKING_TIMEOUT_SECONDS",
+        "admin_token": "PREFEVAL_ADMIN_TOKEN",
+        "max_body_bytes": "PREFEVAL_MAX_BODY_BYTES",
+        "max_sets_per_batch": "PREFEVAL_MAX_SETS_PER_BATCH",
+        "max_trajectories_per_set": "PREFEVAL_MAX_TRAJECTORIES_PER_SET",
+        "max_trajectory_length": "PREFEVAL_MAX_TRAJECTORY_LENGTH",
     }
     """The environment variable that sets each field."""
 
@@ -81,7 +96,10 @@ class Settings:
         return settings
 
     def check(self) -> None:
-        for name in ("chunk_size", "max_attempts", "torch_threads"):
+        for name in (
+            "chunk_size", "max_attempts", "torch_threads", "max_body_bytes", "max_sets_per_batch",
+            "max_trajectories_per_set", "max_trajectory_length",
+        ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{self.ENVIRONMENT[name]} must be at least 1, got {getattr(self, name)}")
         for name in ("lease_seconds", "requeue_after_seconds", "tracking_timeout_seconds"):
@@ -118,7 +136,12 @@ class Settings:
         rows = []
         for name, variable in self.ENVIRONMENT.items():
             value = getattr(self, name)
-            shown = "(unset: embedded mode, jobs run in-process)" if value is None else _hide_password(str(value))
+            if name == "admin_token":
+                shown = "(set, not shown)" if value else "(unset: no administrator)"
+            elif value is None:
+                shown = "(unset: embedded mode, jobs run in-process)"
+            else:
+                shown = _hide_password(str(value))
             source = "environment" if environ.get(variable, "").strip() else "default"
             rows.append((variable, shown, source))
         return rows

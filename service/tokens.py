@@ -1,0 +1,94 @@
+"""API tokens: the admin token from the settings, and per-study submit and read tokens.
+
+A study token is shown once, when it is created; the database keeps only its SHA-256 (the
+tokens are 256 random bits, so a plain hash cannot be searched backwards) and a short prefix
+to tell tokens apart in listings.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import select
+
+from service.db import Database
+from service.errors import NotFound
+from service.models import Study, Token, utcnow
+from service.settings import Settings
+from service.studies import get_study
+
+SCOPES = ("submit", "read")
+PREFIX = "pfv_"
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who a request comes from."""
+
+    admin: bool
+    study_id: int | None = None
+    study: str | None = None
+    scope: str | None = None
+    token_id: int | None = None
+
+
+def _hash(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def create_token(db: Database, *, study: str, scope: str, label: str | None = None) -> tuple[str, dict[str, Any]]:
+    """A new token for ``study``; returns (the token, its description). The token is not stored."""
+    if scope not in SCOPES:
+        raise ValueError(f"scope must be one of {', '.join(SCOPES)}, got {scope!r}")
+    token = PREFIX + secrets.token_urlsafe(32)
+    with db.transaction() as session:
+        row = get_study(session, study)
+        record = Token(study_id=row.id, scope=scope, token_hash=_hash(token), prefix=token[:12], label=label)
+        session.add(record)
+        session.flush()
+        return token, _describe(record, row.name)
+
+
+def _describe(token: Token, study: str) -> dict[str, Any]:
+    return {
+        "id": token.id, "study": study, "scope": token.scope, "prefix": token.prefix, "label": token.label,
+        "created_at": token.created_at.isoformat(timespec="seconds"),
+        "revoked_at": token.revoked_at.isoformat(timespec="seconds") if token.revoked_at else None,
+    }
+
+
+def list_tokens(db: Database, *, study: str) -> list[dict[str, Any]]:
+    with db.reading() as session:
+        row = get_study(session, study)
+        tokens = session.scalars(select(Token).where(Token.study_id == row.id).order_by(Token.id)).all()
+        return [_describe(t, row.name) for t in tokens]
+
+
+def revoke_token(db: Database, *, token_id: int) -> dict[str, Any]:
+    with db.transaction() as session:
+        token = session.get(Token, token_id)
+        if token is None:
+            raise NotFound(f"no token with id {token_id}")
+        if token.revoked_at is None:
+            token.revoked_at = utcnow()
+        return _describe(token, session.get(Study, token.study_id).name)
+
+
+def authenticate(db: Database, *, settings: Settings, token: str) -> Principal | None:
+    """The principal a bearer token stands for, or None for a wrong or revoked token."""
+    if settings.admin_token and hmac.compare_digest(token.encode(), settings.admin_token.encode()):
+        return Principal(admin=True)
+    if not token.startswith(PREFIX):
+        return None
+    with db.reading() as session:
+        row = session.execute(
+            select(Token, Study.name).join(Study, Study.id == Token.study_id).where(Token.token_hash == _hash(token))
+        ).first()
+    if row is None or row[0].revoked_at is not None:
+        return None
+    record, study = row
+    return Principal(admin=False, study_id=record.study_id, study=study, scope=record.scope, token_id=record.id)

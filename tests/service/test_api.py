@@ -1,0 +1,199 @@
+"""The HTTP API: access control, limits, validation and the documents it returns."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import mlflow
+import pytest
+import yaml
+from fastapi.testclient import TestClient
+
+from service.api import create_app
+from service.db import Database, upgrade
+from tests.conftest import ROOT, THESIS, make_settings
+from tests.service.test_jobs import row_counts
+
+ADMIN = "admin-secret-for-tests"
+THESIS_SETS = [json.loads(line) for line in (THESIS / "participants.jsonl").read_text().splitlines()]
+
+
+def study_document(name: str = "thesis-sample", **extra) -> dict:
+    return {
+        "name": name,
+        "environment": yaml.safe_load((THESIS / "environment.yaml").read_text()),
+        "reward_observability": "full",
+        **extra,
+    }
+
+
+def bearer(token: str) -> dict:
+    return {"Authorization": f"Bearer {token}"}
+
+
+@pytest.fixture
+def api(tmp_path):
+    """An embedded API on SQLite: a submit runs its jobs after the response (TestClient waits for them)."""
+    settings, _ = make_settings(
+        tmp_path, PREFEVAL_ADMIN_TOKEN=ADMIN, PREFEVAL_MAX_BODY_BYTES=20_000, PREFEVAL_MAX_SETS_PER_BATCH=5,
+        PREFEVAL_MAX_TRAJECTORIES_PER_SET=3, PREFEVAL_MAX_TRAJECTORY_LENGTH=50,
+    )
+    upgrade(settings)
+    import workers.tasks  # noqa: F401  the embedded mode runs the task in-process
+
+    with TestClient(create_app(settings)) as client:
+        client.settings = settings
+        client.db = Database(settings)
+        yield client
+        client.db.dispose()
+
+
+@pytest.fixture
+def study(api):
+    response = api.post("/studies", json=study_document(), headers=bearer(ADMIN))
+    assert response.status_code == 201, response.text
+    tokens = {}
+    for scope in ("submit", "read"):
+        made = api.post("/studies/thesis-sample/tokens", json={"scope": scope}, headers=bearer(ADMIN))
+        assert made.status_code == 201
+        tokens[scope] = made.json()["token"]
+    return tokens
+
+
+def test_health_reports_each_dependency(api):
+    response = api.get("/health")
+    assert response.status_code == 200
+    assert response.json() == {"status": "ok", "database": "ok", "broker": "embedded", "tracking": "ok"}
+
+
+def test_health_is_503_when_the_database_is_not_reachable(tmp_path):
+    settings, _ = make_settings(tmp_path, PREFEVAL_DATABASE_URL="postgresql://postgres@127.0.0.1:1/none")
+    with TestClient(create_app(settings)) as client:
+        response = client.get("/health")
+    assert response.status_code == 503
+    assert response.json()["database"].startswith("error: cannot reach the database")
+
+
+def test_tokens_let_in_only_who_belongs(api, study):
+    assert api.get("/studies").status_code == 401
+    assert api.get("/studies", headers=bearer("pfv_not-a-token")).status_code == 401
+    assert api.get("/studies", headers={"Authorization": "Basic abc"}).status_code == 401
+    assert api.post("/studies", json=study_document("x"), headers=bearer(study["submit"])).status_code == 403
+    assert api.post("/studies/thesis-sample/tokens", json={"scope": "read"}, headers=bearer(study["read"])).status_code == 403
+    # A read token cannot submit; a submit token cannot read results.
+    assert api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(study["read"])).status_code == 403
+    assert api.get("/studies/thesis-sample/results", headers=bearer(study["submit"])).status_code == 403
+    # A token of another study.
+    api.post("/studies", json=study_document("other"), headers=bearer(ADMIN))
+    other = api.post("/studies/other/tokens", json={"scope": "submit"}, headers=bearer(ADMIN)).json()
+    refused = api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(other["token"]))
+    assert refused.status_code == 403 and "another study" in refused.json()["detail"]
+    assert [s["name"] for s in api.get("/studies", headers=bearer(other["token"])).json()] == ["other"]
+    assert {s["name"] for s in api.get("/studies", headers=bearer(ADMIN)).json()} == {"thesis-sample", "other"}
+    # Revoked: refused from then on.
+    assert api.delete(f"/tokens/{other['id']}", headers=bearer(ADMIN)).status_code == 200
+    assert api.get("/studies", headers=bearer(other["token"])).status_code == 401
+
+
+def test_tokens_are_stored_only_as_hashes_and_never_logged(api, study, caplog):
+    caplog.set_level(logging.DEBUG)
+    api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(study["submit"]))
+    dump = "\n".join(
+        "\n".join(str(v) for v in row) for row in api.db.engine.connect().exec_driver_sql("SELECT * FROM tokens")
+    )
+    for token in study.values():
+        assert token not in dump and token not in caplog.text
+    client = mlflow.MlflowClient(tracking_uri=api.settings.tracking_uri)
+    runs = client.search_runs([client.get_experiment_by_name("thesis-sample").experiment_id])
+    logged = json.dumps([(r.data.params, r.data.tags) for r in runs])
+    assert len(runs) == 4 and all(token not in logged for token in study.values())
+
+
+def test_submit_gives_202_and_the_same_set_twice_is_the_same_job(api, study):
+    first = api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(study["submit"]))
+    assert first.status_code == 202, first.text
+    body = first.json()
+    assert len(body["job_ids"]) == 3 and body["new_job_ids"] == body["job_ids"] and body["published"]
+    again = api.post("/studies/thesis-sample/batches", json=THESIS_SETS[1], headers=bearer(study["submit"])).json()
+    assert again["job_ids"] == [body["job_ids"][1]] and again["new_job_ids"] == []
+    batch = api.get(f"/batches/{body['batch_id']}", headers=bearer(study["submit"])).json()
+    assert batch["jobs"]["succeeded"] == 3 and batch["done"]
+    job = api.get(f"/jobs/{body['job_ids'][0]}", headers=bearer(study["submit"])).json()
+    assert job["state"] == "succeeded" and job["participant"] == "P01-adaptable"
+    assert job["evaluation"]["alpha"] == pytest.approx(0.9) and job["evaluation"]["verdict"] == "adaptable"
+
+
+def test_bad_input_is_422_naming_where_and_writes_nothing(api, study):
+    before = row_counts(api.db)
+    bad = THESIS_SETS[:2] + [{"participant": "P9", "trajectories": [{"actions": ["Down", "Up", "Hop", "Left"]}]}]
+    response = api.post("/studies/thesis-sample/batches", json=bad, headers=bearer(study["submit"]))
+    assert response.status_code == 422
+    problems = response.json()["problems"]
+    assert problems == [{"reason": "unknown action 'Hop' (actions are Up, Down, Left, Right, Stay)",
+                         "participant": "P9", "trajectory": 1, "step": 3, "source": "request item 3"}]
+    for body, reason in (
+        (b"{not json", "not valid JSON"),
+        (b"", "needs a JSON body"),
+        (b'{"participant": "P1"}', "'trajectories' must be a non-empty list"),
+        (b"[1, 2]", "a demonstration set must be an object"),
+    ):
+        refused = api.post("/studies/thesis-sample/batches", content=body, headers=bearer(study["submit"]))
+        assert refused.status_code == 422 and reason in refused.text
+    assert row_counts(api.db) == before
+
+
+def test_limits_name_the_limit(api, study):
+    headers = bearer(study["submit"])
+    huge = api.post("/studies/thesis-sample/batches", content=b"[" + b" " * 30_000 + b"]", headers=headers)
+    assert huge.status_code == 413 and "PREFEVAL_MAX_BODY_BYTES" in huge.json()["detail"]
+    many = [dict(THESIS_SETS[0], participant=f"M{i}") for i in range(6)]
+    assert "PREFEVAL_MAX_SETS_PER_BATCH" in api.post("/studies/thesis-sample/batches", json=many, headers=headers).json()["detail"]
+    long_set = dict(THESIS_SETS[0], trajectories=THESIS_SETS[0]["trajectories"] * 4)
+    refused = api.post("/studies/thesis-sample/batches", json=long_set, headers=headers)
+    assert refused.status_code == 422 and "PREFEVAL_MAX_TRAJECTORIES_PER_SET" in refused.text
+    steps = dict(THESIS_SETS[0], trajectories=[{"actions": ["Stay"] * 51}])
+    refused = api.post("/studies/thesis-sample/batches", json=steps, headers=headers)
+    assert refused.status_code == 422 and "PREFEVAL_MAX_TRAJECTORY_LENGTH" in refused.text
+    at_horizon = dict(THESIS_SETS[0], trajectories=[{"actions": ["Stay"] * 5}])  # within the limit, past the horizon
+    refused = api.post("/studies/thesis-sample/batches", json=at_horizon, headers=headers)
+    assert refused.status_code == 422 and refused.json()["problems"][0]["reason"] == "5 steps is longer than the horizon (4)"
+
+
+def test_studies_are_created_once_and_a_taken_name_conflicts(api):
+    assert api.post("/studies", json=study_document(), headers=bearer(ADMIN)).status_code == 201
+    again = api.post("/studies", json=study_document(), headers=bearer(ADMIN))
+    assert again.status_code == 200 and again.json()["beta"] == pytest.approx(115 / 150)
+    conflict = api.post("/studies", json=study_document(reward_observability="unknown"), headers=bearer(ADMIN))
+    assert conflict.status_code == 409
+    by_path = api.post("/studies", json={**study_document("p"), "environment": "environment.yaml"}, headers=bearer(ADMIN))
+    assert by_path.status_code == 422 and "inline" in by_path.json()["detail"]
+    bad = api.post("/studies", json=study_document("q", irl={"loss": "hinge"}), headers=bearer(ADMIN))
+    assert bad.status_code == 422 and "'loss' must be one of" in bad.json()["detail"]
+
+
+def test_results_filter_paginate_and_summarise(api, study):
+    sets = [dict(s, participant=f"{c}-{s['participant']}", metadata={"condition": c}) for c in ("A", "B") for s in THESIS_SETS]
+    assert api.post("/studies/thesis-sample/batches", json=sets[:5], headers=bearer(study["submit"])).status_code == 202
+    assert api.post("/studies/thesis-sample/batches", json=sets[5:], headers=bearer(study["submit"])).status_code == 202
+    read = bearer(study["read"])
+    page = api.get("/studies/thesis-sample/results", params={"limit": 4, "offset": 0}, headers=read).json()
+    rest = api.get("/studies/thesis-sample/results", params={"limit": 4, "offset": 4}, headers=read).json()
+    assert page["total"] == 6 and len(page["results"]) == 4 and len(rest["results"]) == 2
+    names = [r["participant"] for r in page["results"] + rest["results"]]
+    assert sorted(names) == sorted(s["participant"] for s in sets)
+    b = api.get("/studies/thesis-sample/results", params={"metadata.condition": "B", "verdict": "adaptable"}, headers=read).json()
+    assert sorted(r["participant"] for r in b["results"]) == ["B-P01-adaptable", "B-P03-optimal"]
+    csv_text = api.get("/studies/thesis-sample/results", params={"format": "csv"}, headers=read)
+    assert csv_text.headers["content-type"].startswith("text/csv") and len(csv_text.text.splitlines()) == 7
+    summary = api.get("/studies/thesis-sample/summary", headers=read).json()
+    assert summary["verdicts"] == {"adaptable": 4, "unadaptable": 2} and summary["evaluations"] == 6
+    assert summary["alpha"]["max"] == pytest.approx(1.0) and summary["alpha"]["min"] == pytest.approx(8 / 150)
+    assert summary["beta"] == pytest.approx(115 / 150)
+    assert api.get("/studies/nope/summary", headers=bearer(ADMIN)).status_code == 404
+
+
+def test_the_openapi_document_in_the_repository_is_current(api):
+    kept = json.loads((ROOT / "docs" / "openapi.json").read_text())
+    assert kept == json.loads(json.dumps(api.app.openapi())), "run: prefeval openapi > docs/openapi.json"
+    assert {"/studies", "/studies/{name}/batches", "/jobs/{job_id}", "/health"} <= set(kept["paths"])
