@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from typing import Any, Callable
 
-from fastapi import BackgroundTasks, Depends, FastAPI, Query, Request
+from fastapi import BackgroundTasks, Depends, FastAPI, Path, Query, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
@@ -32,6 +32,8 @@ from service.studies import create_study, describe_study, get_study, list_studie
 from service.tokens import SCOPES, Principal, authenticate, create_token, revoke_token
 
 API_VERSION = "1"
+MAX_ID = 2**63 - 1
+"""Ids are 64-bit in both databases; a larger one is refused (422), not passed to the driver."""
 bearer = HTTPBearer(auto_error=False, description="An admin token, or a study's submit or read token.")
 
 # -- request and response documents ----------------------------------------------------------
@@ -218,7 +220,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return {**info, "token": token}
 
     @app.delete("/tokens/{token_id}", tags=["tokens"], responses=ERRORS)
-    def delete_token(token_id: int, who: Principal = Depends(admin)) -> dict[str, Any]:
+    def delete_token(token_id: int = Path(ge=1, le=MAX_ID), who: Principal = Depends(admin)) -> dict[str, Any]:
         """Revoke a token (admin); it is refused from then on."""
         return revoke_token(db(), token_id=token_id)
 
@@ -249,14 +251,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
 
     @app.get("/batches/{batch_id}", tags=["batches"], responses=ERRORS)
-    def get_batch(batch_id: str, who: Principal = Depends(principal)) -> dict[str, Any]:
+    def get_batch(batch_id: str = Path(max_length=36), who: Principal = Depends(principal)) -> dict[str, Any]:
         """A batch's jobs and their states."""
         info = batch_detail(db(), batch_id=batch_id)
         allow(who, info["study"], SCOPES)
         return info
 
     @app.get("/jobs/{job_id}", tags=["batches"], responses=ERRORS)
-    def get_job(job_id: int, who: Principal = Depends(principal)) -> dict[str, Any]:
+    def get_job(job_id: int = Path(ge=1, le=MAX_ID), who: Principal = Depends(principal)) -> dict[str, Any]:
         """A job: state, progress, attempts, error, and its evaluation once done."""
         info = job_detail(db(), job_id=job_id)
         allow(who, info["study"], SCOPES)
@@ -269,7 +271,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         verdict: str | None = Query(default=None, description="adaptable | unadaptable | undefined"),
         batch: str | None = Query(default=None, description="A batch id, or the start of one."),
         limit: int = Query(default=100, ge=1, le=1000),
-        offset: int = Query(default=0, ge=0),
+        offset: int = Query(default=0, ge=0, le=MAX_ID),
         format: str = Query(default="json", pattern="^(json|csv)$"),
         who: Principal = Depends(principal),
     ):

@@ -96,7 +96,7 @@ def submit_batch(db: Database, *, study: str, raw_sets: Sequence[RawDemonstratio
     this returns, that is after the commit.
     """
     if not raw_sets:
-        raise ValueError("the batch has no demonstration sets")
+        raise DemonstrationError([Problem("the batch has no demonstration sets")])
     validate_batch(db, study=study, raw_sets=raw_sets)  # duplicates within the batch included
     hashes = [s.content_hash() for s in raw_sets]
     batch_hash = hashlib.sha256("".join(sorted(hashes)).encode()).hexdigest()
