@@ -474,7 +474,17 @@ def serve(host: str, port: int, processes: int) -> None:
     _database(settings)  # refuse to start on a database that is not at head
     if not settings.admin_token:
         click.echo("note: PREFEVAL_ADMIN_TOKEN is unset, so no one can create studies or tokens over HTTP", err=True)
-    uvicorn.run("service.api:create_app", factory=True, host=host, port=port, workers=processes, log_level="info")
+    uvicorn.run("cli.pipeline:api_app", factory=True, host=host, port=port, workers=processes, log_level="info")
+
+
+def api_app():
+    """The API app of ``prefeval serve``, in each of its processes, with the task registered
+    (the embedded mode runs submitted jobs in the API process)."""
+    from service.api import create_app
+
+    import workers.tasks  # noqa: F401
+
+    return create_app(_settings())
 
 
 @click.command()
