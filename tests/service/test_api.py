@@ -197,3 +197,25 @@ def test_the_openapi_document_in_the_repository_is_current(api):
     kept = json.loads((ROOT / "docs" / "openapi.json").read_text())
     assert kept == json.loads(json.dumps(api.app.openapi())), "run: prefeval openapi > docs/openapi.json"
     assert {"/studies", "/studies/{name}/batches", "/jobs/{job_id}", "/health"} <= set(kept["paths"])
+
+
+def test_the_served_app_runs_embedded_jobs(tmp_path):
+    """`prefeval serve`'s app registers the task, so an embedded submit over HTTP really runs."""
+    import subprocess
+    import sys
+
+    script = (
+        "from fastapi.testclient import TestClient\n"
+        "from cli.pipeline import api_app\n"
+        "from service.db import upgrade\n"
+        "from service.settings import Settings\n"
+        "upgrade(Settings.from_env())\n"
+        "with TestClient(api_app()) as client:\n"
+        "    print(client.get('/health').json()['broker'])\n"
+        "from service.queue import app, EVALUATE_TASK\n"
+        "print(EVALUATE_TASK in app.tasks)\n"
+    )
+    environ = {"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT), "HOME": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=environ, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["embedded", "True"]
