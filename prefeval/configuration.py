@@ -3,11 +3,25 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any, TypeVar
+
+import yaml
 
 from prefeval.errors import ConfigError
 
 T = TypeVar("T")
+
+
+def read_yaml(path: str | Path, *, what: str, error: type[Exception] = ConfigError) -> Any:
+    """A YAML file's content; an unreadable or malformed file is ``error`` naming the file."""
+    path = Path(path)
+    try:
+        return yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise error(f"{path}: cannot read the {what} ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        raise error(f"{path}: not valid YAML ({exc})") from None
 
 
 def config_from_dict(cls: type[T], data: dict[str, Any] | None, *, section: str) -> T:

@@ -18,9 +18,8 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-import yaml
 
-from prefeval.configuration import config_from_dict, config_to_dict
+from prefeval.configuration import config_from_dict, config_to_dict, read_yaml
 from prefeval.demonstrations import DemonstrationSet
 from prefeval.errors import ConfigError, EvaluationError
 from prefeval.irl import IRLConfig, TrainingCurve, learn_rewards
@@ -103,13 +102,7 @@ class EvaluationConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> "EvaluationConfig":
-        path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text())
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read the configuration ({exc.strerror})") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+        data = read_yaml(path, what="configuration")
         try:
             return cls.from_dict(data)
         except ConfigError as exc:

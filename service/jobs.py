@@ -35,7 +35,7 @@ from service.models import (
     utcnow,
 )
 from service.settings import Settings
-from service.studies import config_of, get_study, mdp_of
+from service.studies import config_of, get_study, job_counts, mdp_of
 
 WORKER_LOST = "the worker was lost while it held the job (its lease ran out)"
 
@@ -379,27 +379,15 @@ def jobs_to_republish(db: Database, *, settings: Settings, queued: str) -> list[
 def study_status(db: Database, *, study: str) -> dict[str, Any]:
     with db.reading() as session:
         row = get_study(session, study)
-        counts = dict(session.execute(select(Job.state, func.count()).where(Job.study_id == row.id).group_by(Job.state)).all())
-        running = session.execute(
-            select(Job.id, Participant.external_id, Job.progress, Job.attempts, Job.worker, Job.lease_expires_at)
-            .join(DemonstrationSetRow, DemonstrationSetRow.id == Job.demonstration_set_id)
-            .join(Participant, Participant.id == DemonstrationSetRow.participant_id)
-            .where(Job.study_id == row.id, Job.state == "running")
-            .order_by(Job.id)
-        ).all()
-        failed = session.execute(
-            select(Job.id, Participant.external_id, Job.attempts, Job.error)
-            .join(DemonstrationSetRow, DemonstrationSetRow.id == Job.demonstration_set_id)
-            .join(Participant, Participant.id == DemonstrationSetRow.participant_id)
-            .where(Job.study_id == row.id, Job.state == "failed")
-            .order_by(Job.id)
-        ).all()
+        counts = job_counts(session, Job.study_id == row.id)
+        running = _jobs_of(session, row.id, "running", Job.progress, Job.attempts, Job.worker, Job.lease_expires_at)
+        failed = _jobs_of(session, row.id, "failed", Job.attempts, Job.error)
         pending_mlflow = session.scalar(
             select(func.count()).select_from(EvaluationRow).where(EvaluationRow.study_id == row.id, EvaluationRow.in_mlflow.is_(False))
         )
     return {
         "study": row.name,
-        "jobs": {state: counts.get(state, 0) for state in ("queued", "running", "succeeded", "failed")},
+        "jobs": counts,
         "running": [
             {"job": j, "participant": p, "progress": progress, "attempts": a, "worker": w,
              "lease_expires_at": lease.isoformat() if lease else None}
@@ -410,11 +398,22 @@ def study_status(db: Database, *, study: str) -> dict[str, Any]:
     }
 
 
+def _jobs_of(session: Session, study_id: int, state: str, *columns):
+    """(job id, participant id, *columns) of a study's jobs in ``state``."""
+    return session.execute(
+        select(Job.id, Participant.external_id, *columns)
+        .join(DemonstrationSetRow, DemonstrationSetRow.id == Job.demonstration_set_id)
+        .join(Participant, Participant.id == DemonstrationSetRow.participant_id)
+        .where(Job.study_id == study_id, Job.state == state)
+        .order_by(Job.id)
+    ).all()
+
+
 def batch_progress(db: Database, *, job_ids: Sequence[int]) -> dict[str, Any]:
     """States and mean progress of a set of jobs (``submit --wait``)."""
     with db.reading() as session:
         rows = session.execute(select(Job.state, Job.progress).where(Job.id.in_(list(job_ids)))).all()
-    counts = {state: 0 for state in ("queued", "running", "succeeded", "failed")}
+    counts = {state: 0 for state in JOB_STATES}
     done = 0.0
     for state, progress in rows:
         counts[state] += 1

@@ -22,11 +22,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from prefeval.configuration import read_yaml
 from prefeval.environments import build_environment, load_spec, spec_hash
 from prefeval.errors import ConfigError, SpecError
 from prefeval.evaluation import EvaluationConfig, solve, thresholds
@@ -34,7 +34,7 @@ from prefeval.mdp import TabularMDP
 from prefeval.planning import EnvironmentSolution, solution_arrays, solution_from_arrays
 from service.db import Database
 from service.errors import Conflict, NotFound, StudyFileError
-from service.models import Environment, EvaluationRow, Job, Solution, Study
+from service.models import JOB_STATES, Environment, EvaluationRow, Job, Solution, Study
 
 STUDY_KEYS = {"name", "description", "environment"}
 NAME_LENGTH = 200
@@ -92,12 +92,7 @@ def parse_study(data: Any, *, base_dir: Path | None = None, source: str = "study
 
 def load_study_file(path: str | Path) -> StudyDefinition:
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise StudyFileError(f"{path}: cannot read the study file ({exc.strerror})") from None
-    except yaml.YAMLError as exc:
-        raise StudyFileError(f"{path}: not valid YAML ({exc})") from None
+    data = read_yaml(path, what="study file", error=StudyFileError)
     return parse_study(data, base_dir=path.parent, source=str(path))
 
 
@@ -239,9 +234,14 @@ def study_beta(study: Study) -> float:
     return beta
 
 
+def job_counts(session: Session, *conditions) -> dict[str, int]:
+    """Jobs by state (every state, zeros included) among those matching ``conditions``."""
+    found = dict(session.execute(select(Job.state, func.count()).where(*conditions).group_by(Job.state)).all())
+    return {state: found.get(state, 0) for state in JOB_STATES}
+
+
 def describe_study(session: Session, study: Study) -> dict[str, Any]:
     """The study, its environment's solution and its job and verdict counts, as plain values."""
-    jobs = dict(session.execute(select(Job.state, func.count()).where(Job.study_id == study.id).group_by(Job.state)).all())
     verdicts = dict(
         session.execute(
             select(EvaluationRow.verdict, func.count()).where(EvaluationRow.study_id == study.id).group_by(EvaluationRow.verdict)
@@ -266,7 +266,7 @@ def describe_study(session: Session, study: Study) -> dict[str, Any]:
         "ties": solution.ties,
         "config": study.config,
         "mlflow_experiment_id": study.mlflow_experiment_id,
-        "jobs": {state: jobs.get(state, 0) for state in ("queued", "running", "succeeded", "failed")},
+        "jobs": job_counts(session, Job.study_id == study.id),
         "verdicts": verdicts,
         "created_at": study.created_at.isoformat(),
     }
