@@ -163,9 +163,9 @@ def _write_batch(session: Session, study_name, raw_sets, hashes, batch_hash, sou
     return SubmittedBatch(batch_id=batch.id, study=study.name, job_ids=job_ids, new_job_ids=new_job_ids)
 
 
-def mark_published(db: Database, job_ids: Sequence[int]) -> None:
+def mark_published(db: Database, job_ids: Sequence[int], *, published: bool = True) -> None:
     with db.transaction() as session:
-        session.execute(update(Job).where(Job.id.in_(list(job_ids))).values(published_at=utcnow()))
+        session.execute(update(Job).where(Job.id.in_(list(job_ids))).values(published_at=utcnow() if published else None))
 
 
 # --- claiming and finishing -------------------------------------------------------------
@@ -207,40 +207,36 @@ def _holder_is_dead(worker: str | None) -> bool:
     return False
 
 
-def claim_jobs(db: Database, *, job_ids: Sequence[int], settings: Settings, worker: str | None = None) -> Claim:
-    """Take the jobs that are free: queued, or running under a lease that ran out or whose holder died."""
+def claim_jobs(
+    db: Database, *, job_ids: Sequence[int], settings: Settings, worker: str | None = None, fill: bool = False
+) -> Claim:
+    """Take the jobs that are free: queued, or running under a lease that ran out or whose holder died.
+
+    With ``fill``, other queued jobs of the same study are taken too, up to ``chunk_size``:
+    participants posted one at a time are then still learned together. Their own messages
+    find them taken and do nothing.
+    """
     worker = worker or worker_name()
     token = str(uuid.uuid4())
     now = utcnow()
     with db.transaction() as session:
         query = select(Job).where(Job.id.in_(list(job_ids)), Job.state.in_(("queued", "running"))).order_by(Job.id)
         if db.dialect == "postgresql":
-            query = query.with_for_update(skip_locked=True)
-        candidates = session.scalars(query).all()
-        claimed, failed, study_id = [], [], None
-        for job in candidates:
-            if job.state == "running" and job.lease_expires_at and job.lease_expires_at > now and not _holder_is_dead(job.worker):
-                continue  # another worker is on it
-            if study_id is not None and job.study_id != study_id:
-                continue  # a chunk is one study; the publisher never mixes them
-            if job.attempts >= settings.max_attempts:
-                job.state = "failed"
-                last = job.error or WORKER_LOST
-                job.error = f"gave up after {job.attempts} attempt(s); last: {last}"
-                job.finished_at, job.lease_token, job.lease_expires_at = now, None, None
-                failed.append(job.id)
-                continue
-            if job.state == "running":
-                job.error = WORKER_LOST
-            study_id = job.study_id
-            job.state = "running"
-            job.attempts += 1
-            job.lease_token = token
-            job.lease_expires_at = now + timedelta(seconds=settings.lease_seconds)
-            job.worker = worker
-            job.progress = 0.0
-            job.started_at = now
-            claimed.append(job)
+            # Wait for a row another transaction holds (a publisher marking it, a rival claim):
+            # skipping it would consume this message with the job still queued.
+            query = query.with_for_update()
+        claimed, failed = [], []
+        study_id = _take(session.scalars(query).all(), claimed, failed, None, token, worker, now, settings)
+        if fill and claimed and len(claimed) < settings.chunk_size:
+            extra = (
+                select(Job)
+                .where(Job.study_id == study_id, Job.state == "queued", Job.id.not_in(list(job_ids)))
+                .order_by(Job.id)
+                .limit(settings.chunk_size - len(claimed))
+            )
+            if db.dialect == "postgresql":
+                extra = extra.with_for_update(skip_locked=True)  # extras only: others may take them
+            _take(session.scalars(extra).all(), claimed, failed, study_id, token, worker, now, settings)
         jobs = []
         for job in claimed:
             row = job.demonstration_set
@@ -251,6 +247,29 @@ def claim_jobs(db: Database, *, job_ids: Sequence[int], settings: Settings, work
                 )
             )
     return Claim(token=token, study_id=study_id or 0, jobs=jobs, failed=failed)
+
+
+def _take(candidates, claimed: list, failed: list, study_id, token: str, worker: str, now, settings: Settings):
+    """Claim the free jobs among ``candidates`` (one study); fail those past the attempt cap."""
+    for job in candidates:
+        if job.state == "running" and job.lease_expires_at and job.lease_expires_at > now and not _holder_is_dead(job.worker):
+            continue  # another worker is on it
+        if study_id is not None and job.study_id != study_id:
+            continue  # a chunk is one study; the publisher never mixes them
+        if job.attempts >= settings.max_attempts:
+            job.state = "failed"
+            job.error = f"gave up after {job.attempts} attempt(s); last: {job.error or WORKER_LOST}"
+            job.finished_at, job.lease_token, job.lease_expires_at = now, None, None
+            failed.append(job.id)
+            continue
+        if job.state == "running":
+            job.error = WORKER_LOST
+        study_id = job.study_id
+        job.state, job.attempts, job.worker = "running", job.attempts + 1, worker
+        job.lease_token, job.lease_expires_at = token, now + timedelta(seconds=settings.lease_seconds)
+        job.progress, job.started_at = 0.0, now
+        claimed.append(job)
+    return study_id
 
 
 def _raw_set(content: dict[str, Any]) -> RawDemonstrationSet:
@@ -358,7 +377,7 @@ def jobs_to_republish(db: Database, *, settings: Settings, queued: str) -> list[
     )
     queued_lost = {
         "all": Job.state == "queued",
-        "stale": and_(Job.state == "queued", or_(Job.published_at.is_(None), Job.published_at < stale)),
+        "stale": and_(Job.state == "queued", or_(Job.published_at < stale, and_(Job.published_at.is_(None), Job.created_at < stale))),
         "unpublished": and_(Job.state == "queued", Job.published_at.is_(None), Job.created_at < stale),
     }[queued]
     with db.transaction() as session:

@@ -18,7 +18,8 @@ from service.jobs import jobs_to_republish, mark_published
 from service.settings import Settings
 
 EVALUATE_TASK = "prefeval.evaluate_jobs"
-"""Learn and score a chunk of jobs of one study: args [job_ids]."""
+"""Learn and score a chunk of jobs of one study: args [job_ids, fill] (fill: take other queued
+jobs of the study too, up to the chunk size)."""
 
 app = Celery("prefeval")
 
@@ -64,33 +65,36 @@ def publish(
     *,
     settings: Settings,
     job_ids: Sequence[int],
+    fill: bool = True,
     on_chunk_done: Callable[[list[int]], None] | None = None,
 ) -> int:
     """Send the jobs of one study in chunks of ``chunk_size``; returns the number of messages.
 
     Call it after the jobs' transaction committed, so a worker never gets an id it cannot read.
+    ``fill=False`` keeps a job alone (a retry after its chunk failed).
     """
     if not job_ids:
         return 0
     configure(settings)
     parts = chunks(job_ids, settings.chunk_size)
+    # Marked before sending: a worker must never find the rows locked by this update.
+    mark_published(db, job_ids)
     if settings.embedded:
         task = app.tasks.get(EVALUATE_TASK)
         if task is None:
             raise RuntimeError("the embedded mode needs workers.tasks imported (it registers the task)")
         for part in parts:
-            mark_published(db, part)
-            task.apply(args=[part], throw=True)
+            task.apply(args=[part, fill], throw=True)
             if on_chunk_done:
                 on_chunk_done(part)
         return len(parts)
     try:
         with app.connection_for_write() as connection:
             for part in parts:
-                app.send_task(EVALUATE_TASK, args=[part], queue=settings.queue, connection=connection, retry=False)
+                app.send_task(EVALUATE_TASK, args=[part, fill], queue=settings.queue, connection=connection, retry=False)
     except Exception as exc:  # kombu raises the transport's own errors
+        mark_published(db, job_ids, published=False)  # the sweep publishes never-published jobs
         raise BrokerUnavailable(f"cannot publish to the broker {settings.broker_url}: {exc}") from None
-    mark_published(db, job_ids)
     return len(parts)
 
 

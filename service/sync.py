@@ -91,7 +91,8 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
                 study = session.get(Study, study_id)
                 if study.mlflow_experiment_id is None:
                     study.mlflow_experiment_id = tracker.experiment_id(study=study.name)
-                batch = session.get(Batch, batch_id)
+                # Locked, so that two workers finishing chunks of one batch make one batch run.
+                batch = session.get(Batch, batch_id, with_for_update=db.dialect == "postgresql")
                 if batch.mlflow_run_id is None:
                     batch.mlflow_run_id = tracker.batch_run(
                         experiment_id=study.mlflow_experiment_id, batch_id=batch.id, study=study.name, n_sets=batch.n_sets

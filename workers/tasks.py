@@ -53,11 +53,11 @@ class Heartbeat:
         self._thread.join()
 
 
-def evaluate_jobs(job_ids: list[int]) -> dict:
+def evaluate_jobs(job_ids: list[int], fill: bool = True) -> dict:
     """Claim, learn, store and log a chunk of jobs; what it did, for the log."""
     settings = current_settings()
     db = database(settings)
-    claim = claim_jobs(db, job_ids=job_ids, settings=settings)
+    claim = claim_jobs(db, job_ids=job_ids, settings=settings, fill=fill)
     if not claim.jobs:
         return {"claimed": 0, "failed_over_cap": claim.failed}
     held = [j.job_id for j in claim.jobs]
@@ -74,12 +74,12 @@ def evaluate_jobs(job_ids: list[int]) -> dict:
             # One participant's failure must not fail the others: try each job alone.
             requeued, failed = release_jobs(db, claim=claim, job_ids=held, error=reason, settings=settings, refund=True)
             for job_id in requeued:
-                publish(db, settings=settings, job_ids=[job_id])
+                publish(db, settings=settings, job_ids=[job_id], fill=False)
             return {"claimed": len(held), "split": requeued, "failed": failed}
         requeued, failed = release_jobs(db, claim=claim, job_ids=held, error=reason, settings=settings)
         log.warning("job %s failed (%s); %s", held, reason, "will be retried" if requeued else "giving up")
         if requeued:
-            publish(db, settings=settings, job_ids=requeued)
+            publish(db, settings=settings, job_ids=requeued, fill=False)
         return {"claimed": len(held), "requeued": requeued, "failed": failed}
     evaluation_ids = finish_jobs(db, claim=claim, evaluations=evaluations)
     sync = sync_evaluations(db, settings=settings, evaluation_ids=evaluation_ids)
@@ -87,5 +87,5 @@ def evaluate_jobs(job_ids: list[int]) -> dict:
 
 
 @app.task(name=EVALUATE_TASK, acks_late=True, reject_on_worker_lost=True, ignore_result=True)
-def evaluate_jobs_task(job_ids: list[int]) -> dict:
-    return evaluate_jobs([int(i) for i in job_ids])
+def evaluate_jobs_task(job_ids: list[int], fill: bool = True) -> dict:
+    return evaluate_jobs([int(i) for i in job_ids], fill=bool(fill))

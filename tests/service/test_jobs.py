@@ -208,3 +208,17 @@ def test_sweep_republishes_an_expired_lease_once_and_stale_queued_jobs(study):
     assert jobs_to_republish(db, settings=settings, queued="unpublished") == [(1, running)]
     assert jobs_to_republish(db, settings=settings, queued="unpublished") == []  # once per expiry
     assert jobs_to_republish(db, settings=settings, queued="stale") == [(1, queued)]
+
+
+def test_a_claim_fills_its_chunk_with_other_queued_jobs_of_the_study(study):
+    settings, db, name = study
+    settings = dataclasses.replace(settings, chunk_size=4)
+    ids = submit_batch(db, study=name, raw_sets=thesis_sets(copies=2)).job_ids  # 6 jobs
+    alone = claim_jobs(db, job_ids=ids[5:], settings=settings, fill=False)
+    assert [j.job_id for j in alone.jobs] == ids[5:]
+    filled = claim_jobs(db, job_ids=ids[2:3], settings=settings, fill=True)
+    # The message's own job first, then the oldest queued ones, up to the chunk size.
+    assert sorted(j.job_id for j in filled.jobs) == sorted([ids[2], ids[0], ids[1], ids[3]])
+    assert claim_jobs(db, job_ids=ids[:1], settings=settings, fill=True).jobs == []  # taken: nothing to do
+    rest = claim_jobs(db, job_ids=ids[4:5], settings=settings, fill=True)
+    assert [j.job_id for j in rest.jobs] == [ids[4]]
