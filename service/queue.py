@@ -26,6 +26,8 @@ app = Celery("prefeval")
 
 def configure(settings: Settings) -> Celery:
     """Point the app at the settings' broker, with the reliability options of DESIGN.md."""
+    if app.conf.get("prefeval_settings") == settings:
+        return app  # once per process: every publish asks
     app.conf.update(
         broker_url=settings.broker_url or "memory://",
         result_backend=None,  # results live in SQL
@@ -89,9 +91,9 @@ def publish(
                 on_chunk_done(part)
         return len(parts)
     try:
-        with app.connection_for_write() as connection:
+        with app.producer_or_acquire() as producer:  # a pooled connection, not a new one per publish
             for part in parts:
-                app.send_task(EVALUATE_TASK, args=[part, fill], queue=settings.queue, connection=connection, retry=False)
+                app.send_task(EVALUATE_TASK, args=[part, fill], queue=settings.queue, producer=producer, retry=False)
     except Exception as exc:  # kombu raises the transport's own errors
         mark_published(db, job_ids, published=False)  # the sweep publishes never-published jobs
         raise BrokerUnavailable(f"cannot publish to the broker {settings.broker_url}: {exc}") from None

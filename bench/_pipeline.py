@@ -1,0 +1,408 @@
+"""Helpers of the pipeline benchmarks: a scratch PostgreSQL database, real ``prefeval worker``
+processes, waiting for a study's jobs, checking that each set was evaluated exactly once, and
+removing a benchmark queue's keys from Redis.
+
+Everything made here is the benchmark's own and is removed by it: databases are named
+``bench_*`` and dropped, workers are stopped by their process id, and only the Redis keys of
+the benchmark's queue (and its workers' entries in Celery's shared binding sets) are deleted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Iterable
+
+SAFE_DATABASE = re.compile(r"^bench_[a-z0-9_]{1,50}$")
+
+
+# -- PostgreSQL ----------------------------------------------------------------------------------
+def _admin_connect(server_url: str):
+    import psycopg
+
+    return psycopg.connect(server_url.rstrip("/") + "/postgres", autocommit=True, connect_timeout=10)
+
+
+def create_database(server_url: str, name: str) -> str:
+    """Create the empty database ``name`` (must be ``bench_*``); returns its URL."""
+    if not SAFE_DATABASE.match(name):
+        raise ValueError(f"refusing to create {name!r}: benchmark databases are named bench_[a-z0-9_]+")
+    with _admin_connect(server_url) as connection:
+        connection.execute(f'CREATE DATABASE "{name}"')
+    return server_url.rstrip("/") + "/" + name
+
+
+def drop_database(server_url: str, name: str) -> None:
+    if not SAFE_DATABASE.match(name):
+        raise ValueError(f"refusing to drop {name!r}: only bench_* databases")
+    with _admin_connect(server_url) as connection:
+        connection.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+# -- workers -------------------------------------------------------------------------------------
+def prefeval_command() -> str:
+    here = Path(sys.executable).with_name("prefeval")
+    if here.exists():
+        return str(here)
+    import shutil
+
+    found = shutil.which("prefeval")
+    if not found:
+        raise SystemExit("cannot find the prefeval command next to this python or on PATH")
+    return found
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def process_cpu_seconds(pid: int) -> float:
+    """utime + stime of a live process, from /proc (0 when it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def run_queue_wait_seconds(pid: int) -> float:
+    """Seconds the threads of a live process waited for a CPU while runnable (/proc schedstat)."""
+    total = 0
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return 0.0
+    for task in tasks:
+        try:
+            total += int((task / "schedstat").read_text().split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+    return total / 1e9
+
+
+class Worker:
+    """One ``prefeval worker --concurrency N`` process, its output in ``log``."""
+
+    def __init__(self, *, env: dict[str, str], cwd: Path, log: Path, concurrency: int = 1) -> None:
+        self.env, self.cwd, self.log, self.concurrency = env, cwd, log, concurrency
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> "Worker":
+        with open(self.log, "wb") as out:
+            self.process = subprocess.Popen(
+                [prefeval_command(), "worker", "--concurrency", str(self.concurrency), "--loglevel", "INFO"],
+                env=self.env, cwd=self.cwd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            )
+        return self
+
+    @property
+    def pid(self) -> int:
+        assert self.process is not None
+        return self.process.pid
+
+    @property
+    def hostname(self) -> str:
+        """The Celery node name ``run_worker`` gives it."""
+        return f"prefeval-{self.pid}@{socket.gethostname()}"
+
+    def text(self) -> str:
+        try:
+            return self.log.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def wait_ready(self, timeout: float) -> float:
+        """Seconds until the worker logged 'ready.'; raises if it exited or took too long."""
+        begin = time.perf_counter()
+        while time.perf_counter() - begin < timeout:
+            if " ready." in self.text():
+                return time.perf_counter() - begin
+            if self.process.poll() is not None:
+                raise RuntimeError(f"worker {self.pid} exited with {self.process.returncode}:\n{self.tail()}")
+            time.sleep(0.1)
+        raise RuntimeError(f"worker {self.pid} not ready after {timeout:.0f} s:\n{self.tail()}")
+
+    def stop(self, timeout: float = 60.0) -> int | None:
+        """SIGTERM (Celery's warm shutdown), then SIGKILL of it and its pool children by pid."""
+        if self.process is None or self.process.poll() is not None:
+            return None if self.process is None else self.process.returncode
+        children = _children(self.pid)
+        self.process.send_signal(signal.SIGTERM)
+        try:
+            return self.process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            for pid in [self.pid] + children:
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            return self.process.wait(10)
+
+    def cpu_seconds(self) -> float:
+        """User + system CPU of the worker and its pool processes so far (live processes only)."""
+        if self.process is None or self.process.poll() is not None:
+            return 0.0
+        return sum(process_cpu_seconds(pid) for pid in [self.pid] + _children(self.pid))
+
+    def run_queue_wait_seconds(self) -> float:
+        if self.process is None or self.process.poll() is not None:
+            return 0.0
+        return sum(run_queue_wait_seconds(pid) for pid in [self.pid] + _children(self.pid))
+
+    def tail(self, lines: int = 30) -> str:
+        return "\n".join(self.text().splitlines()[-lines:])
+
+    def problems(self) -> list[str]:
+        """Log lines at WARNING or above, and tracebacks (Celery's warnings about root excluded)."""
+        keep = []
+        for line in self.text().splitlines():
+            if re.search(r"(WARNING|ERROR|CRITICAL)/", line) or line.startswith("Traceback"):
+                keep.append(line.strip())
+        return keep
+
+
+def worker_environment(settings_env: dict[str, str]) -> dict[str, str]:
+    """This process's environment without any PREFEVAL_* / MLFLOW_* of the caller, plus ours."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFEVAL_", "MLFLOW_"))}
+    env.update(settings_env)
+    return env
+
+
+# -- jobs ----------------------------------------------------------------------------------------
+def study_id(db, name: str) -> int:
+    from sqlalchemy import text
+
+    with db.engine.connect() as c:
+        return c.execute(text("SELECT id FROM studies WHERE name = :n"), {"n": name}).scalar_one()
+
+
+def broker_in_flight(redis_url: str, queue: str) -> int:
+    """Messages of ``queue`` waiting in Redis or delivered and not yet acknowledged."""
+    import redis
+
+    client = redis.Redis.from_url(redis_url)
+    waiting = sum(client.llen(key) for key in queue_keys(client.scan_iter(match=queue + "*", count=1000), queue) if client.type(key) == b"list")
+    unacked = 0
+    for _tag, payload in client.hscan_iter("unacked"):
+        try:
+            unacked += json.loads(payload)[2] == queue
+        except (ValueError, TypeError, IndexError):
+            continue
+    return waiting + unacked
+
+
+def wait_for_study(
+    db, sid: int, n_jobs: int, *, timeout: float, redis_url: str | None = None, queue: str | None = None,
+    poll: float = 0.1, stall: float = 15.0, lost_after: float = 3.0,
+) -> dict:
+    """Poll until the study's ``n_jobs`` jobs are succeeded or failed and every evaluation is in
+    MLflow. Gives up at ``timeout``; ``stall`` seconds after the last job ended when MLflow
+    logging makes no progress (the workers leave such evaluations for ``prefeval sync``); and,
+    with ``redis_url`` and ``queue``, ``lost_after`` seconds after jobs are left queued with no
+    job running and no message of the queue in Redis (waiting or unacknowledged): their
+    messages were consumed without the jobs being claimed, so nothing will run them before
+    the lease sweep republishes stale jobs (PREFEVAL_REQUEUE_AFTER_SECONDS)."""
+    from sqlalchemy import text
+
+    query = text(
+        "SELECT count(*) FILTER (WHERE state IN ('succeeded', 'failed')), count(*) FILTER (WHERE state = 'succeeded'),"
+        " count(*) FILTER (WHERE state = 'running'), count(*) FILTER (WHERE state = 'queued'),"
+        " (SELECT count(*) FROM evaluations WHERE study_id = :s AND in_mlflow) FROM jobs WHERE study_id = :s"
+    )
+    begin = time.perf_counter()
+    last_change, last, idle_since = begin, None, None
+    while True:
+        with db.engine.connect() as c:
+            ended, succeeded, running, queued, logged = c.execute(query, {"s": sid}).one()
+        now = time.perf_counter()
+        if (ended, logged) != last:
+            last, last_change = (ended, logged), now
+        if ended >= n_jobs and logged >= succeeded:
+            return {"finished": True, "timed_out": False, "lost": 0}
+        if now - begin > timeout:
+            return {"finished": False, "timed_out": True, "lost": 0}
+        if ended >= n_jobs and now - last_change > stall:
+            return {"finished": False, "timed_out": False, "lost": 0}
+        if redis_url and queue and queued and not running and broker_in_flight(redis_url, queue) == 0:
+            idle_since = idle_since or now
+            if now - idle_since > lost_after:
+                return {"finished": False, "timed_out": False, "lost": queued}
+        else:
+            idle_since = None
+        time.sleep(poll)
+
+
+def study_figures(db, sid: int, t0: datetime) -> dict:
+    """Times (from ``t0``, the submit) and counts of a study's jobs, read from their rows.
+
+    A chunk is the jobs one claim took (same worker and ``started_at``): ``learn`` is the sum
+    over chunks of claim -> commit (reading, IRL, storing), ``mlflow`` the sum of commit ->
+    the chunk's last evaluation in MLflow.
+    """
+    from sqlalchemy import text
+
+    with db.engine.connect() as c:
+        jobs = c.execute(
+            text(
+                "SELECT count(*), count(*) FILTER (WHERE state = 'succeeded'), count(*) FILTER (WHERE state = 'failed'),"
+                " coalesce(sum(attempts), 0), coalesce(max(attempts), 0), min(published_at), min(started_at),"
+                " max(finished_at), count(DISTINCT worker) FROM jobs WHERE study_id = :s"
+            ),
+            {"s": sid},
+        ).one()
+        evaluations = c.execute(
+            text(
+                "SELECT count(*), count(DISTINCT job_id), count(DISTINCT demonstration_set_id),"
+                " count(*) FILTER (WHERE in_mlflow), max(logged_at), count(DISTINCT mlflow_run_id)"
+                " FROM evaluations WHERE study_id = :s"
+            ),
+            {"s": sid},
+        ).one()
+        chunks = c.execute(
+            text(
+                "SELECT j.worker, j.started_at, count(*), max(j.finished_at), max(e.logged_at)"
+                " FROM jobs j LEFT JOIN evaluations e ON e.job_id = j.id"
+                " WHERE j.study_id = :s AND j.state = 'succeeded' GROUP BY j.worker, j.started_at"
+            ),
+            {"s": sid},
+        ).all()
+        errors = [r[0] for r in c.execute(text("SELECT DISTINCT error FROM jobs WHERE study_id = :s AND error IS NOT NULL"), {"s": sid})]
+        experiment = c.execute(text("SELECT mlflow_experiment_id FROM studies WHERE id = :s"), {"s": sid}).scalar()
+
+    def since(t):
+        return None if t is None else (t - t0).total_seconds()
+
+    learn = sum((finished - started).total_seconds() for _, started, _, finished, _ in chunks if finished and started)
+    mlflow = sum((logged - finished).total_seconds() for _, _, _, finished, logged in chunks if finished and logged)
+    return {
+        "jobs": jobs[0], "succeeded": jobs[1], "failed": jobs[2], "attempts": jobs[3], "max_attempts": jobs[4],
+        "first_published_s": since(jobs[5]), "first_started_s": since(jobs[6]), "all_succeeded_s": since(jobs[7]),
+        "worker_processes": jobs[8],
+        "evaluations": evaluations[0], "evaluated_jobs": evaluations[1], "evaluated_sets": evaluations[2],
+        "in_mlflow": evaluations[3], "all_in_mlflow_s": since(evaluations[4]), "mlflow_run_ids": evaluations[5],
+        "chunks": len(chunks), "learn_s": learn, "mlflow_s": mlflow,
+        "errors": errors, "mlflow_experiment_id": experiment,
+    }
+
+
+def mlflow_runs(tracking_uri: str, experiment_id: str | None, batch_run_ids: Iterable[str]) -> dict:
+    """What a local sqlite MLflow store holds for one study's experiment (None for other stores):
+    ``runs`` the runs tagged prefeval.evaluation_id and ``distinct_evaluations`` their distinct
+    ids; ``parents`` the batch (parent) runs; ``orphans`` the evaluation runs whose parent is
+    not a batch run that SQL names (a parent made twice by two workers, the first one lost)."""
+    none = {"runs": None, "distinct_evaluations": None, "parents": None, "orphans": None}
+    if experiment_id is None or not tracking_uri.startswith("sqlite:///"):
+        return none
+    path = tracking_uri[len("sqlite:///"):]
+    named = set(batch_run_ids)
+    with sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30) as c:
+        children = c.execute(
+            "SELECT t.value, p.value FROM runs r JOIN tags t ON t.run_uuid = r.run_uuid"
+            " LEFT JOIN tags p ON p.run_uuid = r.run_uuid AND p.key = 'mlflow.parentRunId'"
+            " WHERE r.experiment_id = ? AND r.lifecycle_stage = 'active' AND t.key = 'prefeval.evaluation_id'",
+            (int(experiment_id),),
+        ).fetchall()
+        (parents,) = c.execute(
+            "SELECT count(*) FROM runs r JOIN tags t ON t.run_uuid = r.run_uuid"
+            " WHERE r.experiment_id = ? AND r.lifecycle_stage = 'active' AND t.key = 'prefeval.n_sets'",
+            (int(experiment_id),),
+        ).fetchone()
+    return {
+        "runs": len(children), "distinct_evaluations": len({e for e, _ in children}),
+        "parents": parents, "orphans": sum(1 for _, parent in children if parent not in named),
+    }
+
+
+def batch_run_ids(db, sid: int) -> list[str]:
+    from sqlalchemy import text
+
+    with db.engine.connect() as c:
+        return [r[0] for r in c.execute(text("SELECT mlflow_run_id FROM batches WHERE study_id = :s AND mlflow_run_id IS NOT NULL"), {"s": sid})]
+
+
+def exactly_once(figures: dict, n_sets: int, mlflow: dict) -> tuple[bool, str]:
+    """Every set: one job, succeeded at its first attempt, one evaluation, one MLflow run."""
+    checks = [
+        ("jobs", figures["jobs"]), ("succeeded", figures["succeeded"]), ("evaluations", figures["evaluations"]),
+        ("distinct evaluated jobs", figures["evaluated_jobs"]), ("distinct evaluated sets", figures["evaluated_sets"]),
+        ("attempts", figures["attempts"]), ("in MLflow", figures["in_mlflow"]),
+    ]
+    if mlflow["runs"] is not None:
+        checks += [("MLflow runs", mlflow["runs"]), ("distinct MLflow evaluation ids", mlflow["distinct_evaluations"])]
+    wrong = [f"{name} {value}" for name, value in checks if value != n_sets]
+    if wrong:
+        return False, f"NOT exactly once ({n_sets} sets): " + ", ".join(wrong)
+    return True, f"exactly once: {n_sets} sets, {n_sets} jobs succeeded at attempt 1, {n_sets} evaluations" + (
+        f", {n_sets} MLflow runs" if mlflow["runs"] is not None else ""
+    )
+
+
+# -- Redis ---------------------------------------------------------------------------------------
+SHARED_BINDINGS = ("_kombu.binding.celery.pidbox", "_kombu.binding.celeryev", "_kombu.binding.reply.celery.pidbox")
+PRIORITY_SEP = "\x06\x16"
+
+
+def redis_keys(url: str) -> set[bytes]:
+    import redis
+
+    client = redis.Redis.from_url(url)
+    return set(client.scan_iter(count=1000))
+
+
+def queue_keys(keys: Iterable[bytes], queue: str) -> list[bytes]:
+    """The keys kombu's Redis transport makes for ``queue``: the list (and its priority
+    lists ``queue\\x06\\x16N``) and its binding sets."""
+    q = queue.encode()
+    mine = []
+    for key in keys:
+        if key == q or key.startswith(q + PRIORITY_SEP.encode()):
+            mine.append(key)
+        elif key in (b"_kombu.binding." + q, b"_kombu.binding_permanent." + q):
+            mine.append(key)
+    return mine
+
+
+def cleanup_redis(url: str, queue: str, hostnames: Iterable[str], existed_before: set[bytes]) -> dict:
+    """Delete the queue's keys, our workers' members of the shared binding sets and our
+    unacked messages; a shared key that this run created and that is now unused goes too."""
+    import redis
+
+    client = redis.Redis.from_url(url)
+    hostnames = [h.encode() for h in hostnames]
+    deleted = queue_keys(client.scan_iter(count=1000), queue)
+    if deleted:
+        client.delete(*deleted)
+    removed_members = 0
+    for key in SHARED_BINDINGS:
+        for member in client.smembers(key):
+            if any(h in member for h in hostnames):
+                removed_members += client.srem(key, member)
+    for tag, payload in list(client.hscan_iter("unacked")):
+        try:
+            _message, _exchange, routing_key = json.loads(payload)
+        except (ValueError, TypeError):
+            continue
+        if routing_key == queue:
+            client.hdel("unacked", tag)
+            client.zrem("unacked_index", tag)
+            removed_members += 1
+    # Kombu's shared deadline index, when this run created it and no worker is bound any more
+    # (Redis drops a set once it is empty, so the binding sets need nothing more).
+    deadlines = b"_kombu.binding_deadlines"
+    if deadlines not in existed_before and client.exists(deadlines) and not any(client.exists(k) for k in SHARED_BINDINGS):
+        client.delete(deadlines)
+        deleted.append(deadlines)
+    left = queue_keys(client.scan_iter(count=1000), queue)
+    return {"deleted_keys": len(deleted), "removed_members": removed_members, "left": [k.decode(errors="replace") for k in left]}
