@@ -1,0 +1,126 @@
+"""Fault 3: the MLflow tracking server down while evaluations are made.
+
+SQL is the source of truth and MLflow a copy written after the commit: with the server hung
+(SIGSTOP: requests time out) or gone (connections refused) every job still succeeds, its
+evaluation is in SQL marked not yet in MLflow, and ``prefeval sync`` logs it once the server
+is back, exactly once: a second sync logs nothing.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections import Counter
+
+import pytest
+
+from tests.pipeline import write_sets
+from tests.reliability.helpers import assert_one_run_each, study_file
+from tests.reliability.servers import MlflowServer, TcpProxy
+from tests.service.test_jobs import thesis_sets
+
+pytestmark = pytest.mark.slow
+
+
+def test_evaluations_made_while_mlflow_is_down_are_logged_once_by_sync(pipeline, tmp_path):
+    folder = tmp_path / "mlflow"
+    folder.mkdir()
+    server = MlflowServer(folder).start(wait=False)  # it comes up while the study is made
+    try:
+        _run(pipeline, tmp_path, server)
+    finally:
+        server.kill()
+
+
+def _run(pipeline, tmp_path, server: MlflowServer) -> None:
+    p = pipeline(MLFLOW_TRACKING_URI=server.url, PREFEVAL_TRACKING_TIMEOUT_SECONDS=2, PREFEVAL_CHUNK_SIZE=3)
+    study = "mlflow-down"
+    p.cli("study", "create", str(study_file(tmp_path, study)))
+    worker = p.start_worker()
+    server.wait_healthy()
+    p.wait_ready()
+
+    def submit(prefix: str) -> list[str]:
+        sets = thesis_sets(prefix)
+        p.cli("submit", study, str(write_sets(tmp_path / f"{prefix}.jsonl", sets)), "--wait")
+        return [s.participant for s in sets]
+
+    # Up: the worker logs each evaluation right after its commit.
+    logged_live = submit("up")
+    p.wait_in_mlflow(3)
+
+    # Hung: every request times out after PREFEVAL_TRACKING_TIMEOUT_SECONDS.
+    server.signal(signal.SIGSTOP)
+    started = time.monotonic()
+    pending = submit("hung")
+    p.wait_for(lambda: "'in_mlflow': 0" in p.log_of(worker), 30, "the worker to give up on MLflow")
+    assert time.monotonic() - started < 40, "a hung tracking server must not hold the jobs up"
+    assert "Read timed out. (read timeout=2)" in p.log_of(worker)
+    # Gone: connections refused.
+    server.kill()
+    pending += submit("gone")
+    p.wait_for(lambda: p.log_of(worker).count("'in_mlflow': 0") == 2, 30, "the worker to give up on MLflow")
+    assert "Connection refused" in p.log_of(worker)
+
+    jobs = p.jobs()
+    assert [j.state for j in jobs] == ["succeeded"] * 9, p.job_states()
+    rows = {r["participant"]: r for r in p.results(study)}
+    assert len(rows) == 9
+    for participant in logged_live:
+        assert rows[participant]["in_mlflow"] is True and rows[participant]["mlflow_run_id"]
+    for participant in pending:
+        assert rows[participant]["in_mlflow"] is False and rows[participant]["mlflow_run_id"] is None
+    status = p.cli("status", study).stdout
+    assert "succeeded 9, failed 0" in status
+    assert "6 evaluation(s) not yet in MLflow; 'prefeval sync' logs them" in status
+
+    # A sync while it is still down logs nothing and says why, in one line.
+    refused = p.cli("sync", check=False)
+    assert refused.returncode == 1
+    assert "0 evaluation(s) logged to MLflow, 6 still pending" in refused.stdout
+    error = refused.stderr.strip()
+    assert error.startswith(f"error: MLflow: MLflow tracking at {server.url} could not") and "\n" not in error
+
+    # Back (the same store): one sync logs the six, a second logs nothing.
+    server.start()
+    assert "6 evaluation(s) logged to MLflow, 0 still pending" in p.cli("sync").stdout
+    assert "0 evaluation(s) logged to MLflow, 0 still pending" in p.cli("sync").stdout
+
+    results = p.stored_results(study)
+    assert_one_run_each(server, study, results)
+    # One parent run per batch, each holding its own three participants.
+    runs = server.nested_runs(study)
+    parents = Counter(r.data.tags["mlflow.parentRunId"] for r in runs)
+    assert sorted(parents.values()) == [3, 3, 3]
+    client = server.client()
+    experiment = client.get_experiment_by_name(study).experiment_id
+    top = [r for r in client.search_runs([experiment]) if "mlflow.parentRunId" not in r.data.tags]
+    assert sorted(r.info.run_id for r in top) == sorted(parents), "no batch run made twice"
+    assert {r.data.tags["prefeval.batch_id"] for r in top} == {r["batch"] for r in results}
+
+
+@pytest.mark.xfail(
+    strict=True, raises=AssertionError,
+    reason="service/sync.py creates a batch's MLflow runs inside one SQL transaction and stores their ids "
+    "only when it commits: a tracking failure after some runs were created rolls their ids back, and the "
+    "retry makes a second batch run and a second nested run for those participants",
+)
+def test_mlflow_going_down_in_the_middle_of_logging_makes_no_second_run(pipeline, mlflow_server, tmp_path):
+    # The tracking server through a proxy that cuts the third run creation: the batch's run
+    # and the first participant's run exist, then the server is gone.
+    proxy = TcpProxy(("127.0.0.1", mlflow_server.port)).start(cut_before=(b"/api/2.0/mlflow/runs/create", 3))
+    try:
+        p = pipeline(MLFLOW_TRACKING_URI=f"http://127.0.0.1:{proxy.port}", PREFEVAL_TRACKING_TIMEOUT_SECONDS=2)
+        study = "mlflow-cut-mid-logging"
+        p.cli("study", "create", str(study_file(tmp_path, study)))
+        worker = p.start_worker()
+        p.wait_ready()
+        p.cli("submit", study, str(write_sets(tmp_path / "batch.jsonl", thesis_sets())), "--wait")
+        p.wait_for(lambda: "'in_mlflow': 0" in p.log_of(worker), 30, "the worker to give up on MLflow")
+        assert proxy.tripped.is_set()
+        proxy.start()
+        assert "3 evaluation(s) logged to MLflow, 0 still pending" in p.cli("sync").stdout
+        runs = mlflow_server.nested_runs(study)
+        assert Counter(r.data.tags["participant"] for r in runs) == Counter(s.participant for s in thesis_sets())
+    finally:
+        proxy.stop()
