@@ -234,11 +234,12 @@ def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
         f"batch {submitted.batch_id}: {len(submitted.job_ids)} job(s), {len(new)} new"
         + (f", {len(submitted.job_ids) - len(new)} already submitted" if len(new) < len(submitted.job_ids) else "")
     )
-    if settings.embedded and new:
-        with click.progressbar(length=len(new), label="evaluating (embedded)", file=sys.stderr) as bar:
-            publish(db, settings=settings, job_ids=new, on_chunk_done=lambda part: bar.update(len(part)))
-    elif new:
-        publish(db, settings=settings, job_ids=new)
+    todo = submitted.to_publish
+    if settings.embedded and todo:
+        with click.progressbar(length=len(todo), label="evaluating (embedded)", file=sys.stderr) as bar:
+            publish(db, settings=settings, job_ids=todo, on_chunk_done=lambda part: bar.update(len(part)))
+    elif todo:
+        publish(db, settings=settings, job_ids=todo)
         click.echo(f"published to {settings.queue}; follow it with 'prefeval status {name}'")
     if wait or settings.embedded:
         if not settings.embedded:
@@ -436,7 +437,7 @@ def demo() -> None:
 
     submitted = _submit(db, created_study.name, read_demonstration_file(participants), str(participants))
     click.echo(f"batch {submitted.batch_id}: {len(submitted.job_ids)} participant(s), {len(submitted.new_job_ids)} new")
-    publish(db, settings=settings, job_ids=submitted.new_job_ids)
+    publish(db, settings=settings, job_ids=submitted.to_publish)
     if not settings.embedded:
         _wait(db, submitted.job_ids)
     click.echo("")

@@ -237,12 +237,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         check_limits(raw_sets, settings=settings)
         submitted = await run_in_threadpool(submit_batch, db(), study=name, raw_sets=raw_sets, source="api")
         published = True
-        if submitted.new_job_ids:
+        if submitted.to_publish:
             if settings.embedded:  # no broker: run them here, after the response is sent
-                background.add_task(publish, db(), settings=settings, job_ids=submitted.new_job_ids)
+                background.add_task(publish, db(), settings=settings, job_ids=submitted.to_publish)
             else:
                 try:
-                    await run_in_threadpool(publish, db(), settings=settings, job_ids=submitted.new_job_ids)
+                    await run_in_threadpool(publish, db(), settings=settings, job_ids=submitted.to_publish)
                 except BrokerUnavailable:
                     published = False  # stored; the workers' sweep publishes unpublished jobs
         return SubmittedDocument(

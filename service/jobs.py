@@ -48,6 +48,8 @@ class SubmittedBatch:
     """Every job of the submitted sets, in the order of the sets."""
     new_job_ids: list[int]
     """Jobs this submit created; the others were already there."""
+    to_publish: list[int]
+    """The new jobs, and stored ones never published (an earlier submit died after its commit)."""
 
 
 def worker_name() -> str:
@@ -133,7 +135,7 @@ def _write_batch(session: Session, study_name, raw_sets, hashes, batch_hash, sou
             )
         )
     }
-    job_ids, new_job_ids = [], []
+    job_ids, new_job_ids, unpublished = [], [], []
     for raw, content_hash in zip(raw_sets, hashes):
         participant = participants.get(raw.participant)
         if participant is None:
@@ -159,8 +161,13 @@ def _write_batch(session: Session, study_name, raw_sets, hashes, batch_hash, sou
             session.add(job)
             session.flush()
             new_job_ids.append(job.id)
+        elif job.state == "queued" and job.published_at is None:
+            unpublished.append(job.id)
         job_ids.append(job.id)
-    return SubmittedBatch(batch_id=batch.id, study=study.name, job_ids=job_ids, new_job_ids=new_job_ids)
+    return SubmittedBatch(
+        batch_id=batch.id, study=study.name, job_ids=job_ids, new_job_ids=new_job_ids,
+        to_publish=new_job_ids + unpublished,
+    )
 
 
 def mark_published(db: Database, job_ids: Sequence[int], *, published: bool = True) -> None:
@@ -230,7 +237,8 @@ def claim_jobs(
         if fill and claimed and len(claimed) < settings.chunk_size:
             extra = (
                 select(Job)
-                .where(Job.study_id == study_id, Job.state == "queued", Job.id.not_in(list(job_ids)))
+                # Never tried yet: a job given back after its chunk failed waits to run alone.
+                .where(Job.study_id == study_id, Job.state == "queued", Job.attempts == 0, Job.id.not_in(list(job_ids)))
                 .order_by(Job.id)
                 .limit(settings.chunk_size - len(claimed))
             )

@@ -135,6 +135,13 @@ def requeue_lost(db: Database, *, settings: Settings) -> int:
         waiting = broker_queue_length(settings)
         queued = "stale" if waiting == 0 else "unpublished"
     groups = jobs_to_republish(db, settings=settings, queued=queued)
+    published, failure = 0, None
     for _study, job_ids in groups:
-        publish(db, settings=settings, job_ids=job_ids)
-    return sum(len(ids) for _, ids in groups)
+        try:  # every group gets its try: publish marks a failed one unpublished for the next sweep
+            publish(db, settings=settings, job_ids=job_ids)
+            published += len(job_ids)
+        except BrokerUnavailable as exc:
+            failure = exc
+    if failure is not None:
+        raise failure
+    return published

@@ -85,23 +85,35 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
     logged = 0
     try:
         tracker = Tracker(tracking_uri=settings.tracking_uri, timeout_seconds=settings.tracking_timeout_seconds)
-        # Phase 1: one run id per evaluation, committed before anything is logged into it.
-        with db.transaction() as session:
-            for (study_id, batch_id), group in _groups(_pending(session, db, evaluation_ids, locked=True)).items():
-                study = session.get(Study, study_id)
+        # Phase 1: one run id per evaluation, each committed as soon as MLflow has made it:
+        # the experiment, the batch's run, then the batch's evaluation runs (a retry finds any
+        # made before a failure under the committed batch run, by their evaluation id tag).
+        with db.reading() as session:
+            groups = {
+                key: [row.id for row, _ in group]
+                for key, group in _groups(_pending(session, db, evaluation_ids, locked=False)).items()
+            }
+        for (study_id, batch_id), ids in groups.items():
+            lock = db.dialect == "postgresql"
+            with db.transaction() as session:
+                study = session.get(Study, study_id, with_for_update=lock)
                 if study.mlflow_experiment_id is None:
                     study.mlflow_experiment_id = tracker.experiment_id(study=study.name)
+                experiment_id = study.mlflow_experiment_id
+            with db.transaction() as session:
                 # Locked, so that two workers finishing chunks of one batch make one batch run.
-                batch = session.get(Batch, batch_id, with_for_update=db.dialect == "postgresql")
+                batch = session.get(Batch, batch_id, with_for_update=lock)
                 if batch.mlflow_run_id is None:
                     batch.mlflow_run_id = tracker.batch_run(
-                        experiment_id=study.mlflow_experiment_id, batch_id=batch.id, study=study.name, n_sets=batch.n_sets
+                        experiment_id=experiment_id, batch_id=batch.id, study=study.name, n_sets=batch.n_sets
                     )
-                new = [(row, p) for row, p in group if row.mlflow_run_id is None]
+                parent_run_id = batch.mlflow_run_id
+            with db.transaction() as session:
+                new = [(row, p) for row, p in _pending(session, db, ids, locked=True) if row.mlflow_run_id is None]
                 if new:
+                    study = session.get(Study, study_id)
                     run_ids = tracker.create_evaluation_runs(
-                        experiment_id=study.mlflow_experiment_id, parent_run_id=batch.mlflow_run_id,
-                        items=_inputs(study, new),
+                        experiment_id=experiment_id, parent_run_id=parent_run_id, items=_inputs(study, new)
                     )
                     for (row, _), run_id in zip(new, run_ids):
                         row.mlflow_run_id = run_id

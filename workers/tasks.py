@@ -14,6 +14,7 @@ import threading
 from prefeval.demonstrations import DemonstrationError, resolve_batch
 from prefeval.evaluation import evaluate
 from service.db import Database, database
+from service.errors import StoreUnavailable
 from service.jobs import Claim, claim_jobs, finish_jobs, release_jobs, renew_lease
 from service.models import Study
 from service.queue import EVALUATE_TASK, app, current_settings, publish
@@ -86,6 +87,18 @@ def evaluate_jobs(job_ids: list[int], fill: bool = True) -> dict:
     return {"claimed": len(held), "succeeded": len(evaluation_ids), "in_mlflow": sync.logged, "mlflow_error": sync.error}
 
 
-@app.task(name=EVALUATE_TASK, acks_late=True, reject_on_worker_lost=True, ignore_result=True)
-def evaluate_jobs_task(job_ids: list[int], fill: bool = True) -> dict:
-    return evaluate_jobs([int(i) for i in job_ids], fill=bool(fill))
+RETRY_BACKOFF_MAX_SECONDS = 60
+
+
+@app.task(bind=True, name=EVALUATE_TASK, acks_late=True, reject_on_worker_lost=True, ignore_result=True, max_retries=None)
+def evaluate_jobs_task(self, job_ids: list[int], fill: bool = True) -> dict:
+    try:
+        return evaluate_jobs([int(i) for i in job_ids], fill=bool(fill))
+    except StoreUnavailable as exc:
+        if self.request.is_eager:  # the embedded mode: the caller sees the error
+            raise
+        # Acked as failed, the message would be gone with its jobs still queued: send it
+        # again later instead, backing off while the database is away.
+        delay = min(RETRY_BACKOFF_MAX_SECONDS, 2 ** min(self.request.retries, 6))
+        log.warning("database unavailable (%s); jobs %s again in %d s", exc, job_ids, delay)
+        raise self.retry(countdown=delay)

@@ -99,12 +99,6 @@ def _run(pipeline, tmp_path, server: MlflowServer) -> None:
     assert {r.data.tags["prefeval.batch_id"] for r in top} == {r["batch"] for r in results}
 
 
-@pytest.mark.xfail(
-    strict=True, raises=AssertionError,
-    reason="service/sync.py creates a batch's MLflow runs inside one SQL transaction and stores their ids "
-    "only when it commits: a tracking failure after some runs were created rolls their ids back, and the "
-    "retry makes a second batch run and a second nested run for those participants",
-)
 def test_mlflow_going_down_in_the_middle_of_logging_makes_no_second_run(pipeline, mlflow_server, tmp_path):
     # The tracking server through a proxy that cuts the third run creation: the batch's run
     # and the first participant's run exist, then the server is gone.

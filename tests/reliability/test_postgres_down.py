@@ -110,12 +110,6 @@ def test_a_submit_while_postgres_refuses_fails_cleanly_and_writes_nothing(
     assert_one_run_each(mlflow_server, study, p.stored_results(study))
 
 
-@pytest.mark.xfail(
-    strict=True, raises=AssertionError,
-    reason="workers/tasks.py: claim_jobs raises StoreUnavailable before anything is claimed, the task fails "
-    "and Celery acks it, so the message is gone with the job still queued; only the stale sweep publishes it "
-    "again, PREFEVAL_REQUEUE_AFTER_SECONDS (600 s by default) later and only while the broker queue is empty",
-)
 def test_a_message_delivered_while_postgres_is_down_is_not_dropped(postgres_proxy, pipeline, postgres_url, tmp_path):
     p = pipeline(PREFEVAL_DATABASE_URL=through(postgres_proxy, postgres_url), PREFEVAL_REQUEUE_AFTER_SECONDS=600)
     study = "postgres-down-at-delivery"
@@ -126,6 +120,9 @@ def test_a_message_delivered_while_postgres_is_down_is_not_dropped(postgres_prox
     p.cli("submit", study, str(write_sets(tmp_path / "batch.jsonl", thesis_sets())))
     postgres_proxy.stop()
     os.killpg(worker.pid, signal.SIGCONT)  # the worker takes the message while PostgreSQL is down
-    p.wait_for(lambda: "raised unexpected: StoreUnavailable" in p.log_of(worker), 30, "the delivery to fail")
+    # The task cannot claim: it sends its message again with a back-off instead of dropping it.
+    p.wait_for(lambda: "database unavailable" in p.log_of(worker), 30, "the delivery to fail")
     postgres_proxy.start()
-    p.wait_all_finished(3, timeout=10)
+    jobs = p.wait_all_finished(3, timeout=30)
+    assert_once_each(p, jobs, 3)
+    assert [j.attempts for j in jobs] == [1] * 3  # the failed delivery claimed nothing
