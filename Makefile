@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH := torch==2.13.0
 
-.PHONY: install test demo bench clean
+.PHONY: install test demo bench bench-pipeline clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -49,6 +49,13 @@ bench: $(BENCH_VENV)/.installed
 	$(BENCH_BIN)/python bench/irl_iteration.py $(BENCH_ARGS)
 	$(BENCH_BIN)/python bench/batched_participants.py $(BENCH_ARGS)
 	$(BENCH_BIN)/python bench/objectworld_evd.py $(BENCH_ARGS)
+
+# The pipeline's own figures: queue overhead, end to end with two workers, the API under
+# load, MLflow logging. They need the PostgreSQL and Redis that .ci/run starts.
+bench-pipeline: install
+	$(BIN)/python bench/queue_throughput.py $(BENCH_ARGS)
+	$(BIN)/python bench/api_load.py $(BENCH_ARGS)
+	$(BIN)/python bench/mlflow_logging.py --server $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info $(DEMO_DIR)
