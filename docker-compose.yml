@@ -126,6 +126,27 @@ services:
     stop_grace_period: 60s
     restart: unless-stopped
 
+  api:
+    <<: *prefeval-image
+    # The HTTP API for study apps; the admin token comes from the shell or an .env file.
+    command: ["prefeval", "serve", "--host", "0.0.0.0", "--port", "8000"]
+    environment:
+      <<: *prefeval-env
+      PREFEVAL_ADMIN_TOKEN: ${PREFEVAL_ADMIN_TOKEN:?set PREFEVAL_ADMIN_TOKEN to a long random string}
+    ports:
+      - "8000:8000"
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=5)"]
+      interval: 10s
+      timeout: 10s
+      retries: 6
+    restart: unless-stopped
+
 volumes:
   postgres-data:
   redis-data:

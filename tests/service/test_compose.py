@@ -278,13 +278,13 @@ def test_worker_can_be_scaled(services):
 # --------------------------------------------------------------------------- the commands are real
 
 
-@pytest.mark.parametrize("args", [["db", "upgrade", "--help"], ["worker", "--help"]])
+@pytest.mark.parametrize("args", [["db", "upgrade", "--help"], ["worker", "--help"], ["serve", "--help"]])
 def test_prefeval_subcommands_exist(args):
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 0, f"prefeval {' '.join(args)} exited {result.exit_code}:\n{result.output}"
 
 
-@pytest.mark.parametrize("service", ["migrate", "worker"])
+@pytest.mark.parametrize("service", ["migrate", "worker", "api"])
 def test_compose_commands_parse(services, service):
     args = argv(services[service].get("command"))
     try:
@@ -317,10 +317,25 @@ def test_app_variables_are_settings(services):
 
 
 def test_app_services_share_one_environment(services):
-    envs = {name: environment(s) for name, s in app_services(services).items()}
-    first = next(iter(envs.values()))
-    for name, env in envs.items():
-        assert env == first, f"{name}'s environment differs from the others'"
+    """The same settings everywhere; only the API adds its admin token (from the shell, required)."""
+    shared = environment(services["worker"])
+    for name, service in app_services(services).items():
+        env = environment(service)
+        extra = {k: v for k, v in env.items() if k not in shared}
+        assert {k: env[k] for k in shared if k in env} == shared, f"{name}'s shared settings differ from the worker's"
+        assert set(shared) <= set(env), f"{name} lacks {sorted(set(shared) - set(env))}"
+        allowed = {"PREFEVAL_ADMIN_TOKEN"} if name == "api" else set()
+        assert set(extra) <= allowed, f"{name} adds {sorted(set(extra) - allowed)}"
+    assert environment(services["api"])["PREFEVAL_ADMIN_TOKEN"].startswith("${PREFEVAL_ADMIN_TOKEN:?"), (
+        "the admin token must come from the shell, never be written in the compose file"
+    )
+
+
+def test_api_serves_on_its_published_port(services):
+    command, ctx = resolve_prefeval(argv(services["api"].get("command")))
+    assert command.name == "serve" and ctx.params["host"] == "0.0.0.0"
+    assert f"{ctx.params['port']}:{ctx.params['port']}" in [str(p) for p in services["api"].get("ports", [])]
+    assert "container_name" not in services["api"]
 
 
 def test_settings_accept_each_app_environment(services):
