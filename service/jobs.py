@@ -448,12 +448,6 @@ def batch_progress(db: Database, *, job_ids: Sequence[int]) -> dict[str, Any]:
     return {"jobs": counts, "done": done, "total": len(rows), "finished": counts["succeeded"] + counts["failed"] == len(rows)}
 
 
-RESULT_COLUMNS = (
-    "participant", "alpha", "beta", "optimal_return", "least_ideal_return", "learned_return",
-    "verdict", "preference_case", "batch", "mlflow_run_id",
-)
-
-
 def study_results(
     db: Database, *, study: str, verdict: str | None = None, batch: str | None = None,
     job_ids: Sequence[int] | None = None,
