@@ -9,6 +9,7 @@ broker and the tracking server (see ``docker-compose.yml``).
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Mapping
@@ -128,7 +129,7 @@ class Settings:
         return url
 
     def describe_database(self) -> str:
-        return _hide_password(self.database_url)
+        return hide_passwords(self.database_url)
 
     def describe(self, environ: Mapping[str, str] | None = None) -> list[tuple[str, str, str]]:
         """(environment variable, value in use, where it came from) with passwords hidden."""
@@ -141,19 +142,15 @@ class Settings:
             elif value is None:
                 shown = "(unset: embedded mode, jobs run in-process)"
             else:
-                shown = _hide_password(str(value))
+                shown = hide_passwords(str(value))
             source = "environment" if environ.get(variable, "").strip() else "default"
             rows.append((variable, shown, source))
         return rows
 
 
-def _hide_password(url: str) -> str:
-    """``scheme://user:secret@host`` becomes ``scheme://user:***@host``."""
-    scheme, sep, rest = url.partition("://")
-    if not sep or "@" not in rest:
-        return url
-    credentials, at, host = rest.rpartition("@")
-    if ":" in credentials:
-        user = credentials.split(":", 1)[0]
-        return f"{scheme}://{user}:***@{host}"
-    return url
+_CREDENTIALS = re.compile(r"(://[^/\s:@]*):[^/\s@]*@")
+
+
+def hide_passwords(text: str) -> str:
+    """``scheme://user:secret@host`` becomes ``scheme://user:***@host``, wherever a URL is in the text."""
+    return _CREDENTIALS.sub(r"\1:***@", text)

@@ -32,6 +32,8 @@ from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
+from service.settings import hide_passwords
+
 if TYPE_CHECKING:
     from prefeval.evaluation import Evaluation
     from prefeval.mdp import TabularMDP
@@ -561,16 +563,7 @@ def _tracking_errors() -> tuple[type[BaseException], ...]:
 def _one_line(text: str, limit: int = 400) -> str:
     """A message on one line, passwords hidden; a long one keeps its head and its tail (where
     MLflow puts the cause)."""
-    text = _hide_passwords(" ".join(text.split()))
+    text = hide_passwords(" ".join(text.split()))
     if len(text) > limit:
         text = text[: limit - 100] + " … " + text[-97:]
     return text
-
-
-_CREDENTIALS = re.compile(r"(://[^/\s:@]*):[^/\s@]*@")
-
-
-def _hide_passwords(text: str) -> str:
-    """``scheme://user:secret@host`` → ``scheme://user:***@host``, wherever a URL is in the text
-    (MLflow's own messages repeat the request URL)."""
-    return _CREDENTIALS.sub(r"\1:***@", text)
