@@ -126,11 +126,9 @@ def study_create(study_file: str) -> None:
 
 
 def _echo_study_created(name: str, created: bool) -> None:
-    from service.studies import describe_study, get_study
+    from service.studies import describe_study
 
-    settings = _settings()
-    with _database(settings, check=False).reading() as session:
-        info = describe_study(session, get_study(session, name))
+    info = describe_study(_database(_settings(), check=False), name)
     verb = "created" if created else "already exists, unchanged:"
     click.echo(
         f"study {name} {verb} {info['environment']['name']} ({info['environment']['n_states']:,} states), "
@@ -174,10 +172,9 @@ def study_show(name: str, as_json: bool) -> None:
     Example:
       prefeval study show thesis-sample
     """
-    from service.studies import describe_study, get_study
+    from service.studies import describe_study
 
-    with _database(_settings()).reading() as session:
-        info = describe_study(session, get_study(session, name))
+    info = describe_study(_database(_settings()), name)
     if as_json:
         click.echo(json.dumps(info))
         return

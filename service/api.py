@@ -9,6 +9,7 @@ database or broker that cannot be reached 503. Nothing of a refused request is w
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from typing import Any, Callable
 
@@ -28,7 +29,7 @@ from service.jobs import batch_detail, check_limits, job_detail, submit_batch
 from service.queue import check_broker, publish
 from service.reports import results_csv, results_page, study_summary
 from service.settings import Settings
-from service.studies import create_study, describe_study, get_study, list_studies, parse_study
+from service.studies import create_study, describe_study, list_studies, parse_study
 from service.tokens import SCOPES, Principal, authenticate, create_token, revoke_token
 
 API_VERSION = "1"
@@ -195,7 +196,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise HTTPFailure(422, "'environment' must be an inline specification (a mapping with a 'kind')")
         definition = parse_study(data, source="request")
         study, created = await run_in_threadpool(create_study, db(), definition)
-        info = await run_in_threadpool(_describe, db(), study.name)
+        info = await run_in_threadpool(describe_study, db(), study.name)
         return JSONResponse(jsonable_encoder(info), status_code=201 if created else 200)
 
     @app.get("/studies", tags=["studies"], responses=ERRORS)
@@ -209,7 +210,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def get_study_document(name: str, who: Principal = Depends(principal)) -> dict[str, Any]:
         """A study: environment, solution, configuration, job and verdict counts."""
         allow(who, name, SCOPES)
-        return _describe(db(), name)
+        return describe_study(db(), name)
 
     @app.post("/studies/{name}/tokens", status_code=201, tags=["tokens"], responses=ERRORS)
     def post_token(name: str, body: TokenRequest, who: Principal = Depends(admin)) -> dict[str, Any]:
@@ -294,11 +295,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return app
 
 
-def _describe(db: Database, name: str) -> dict[str, Any]:
-    with db.reading() as session:
-        return describe_study(session, get_study(session, name))
-
-
 def _tracker(settings: Settings):
     from service.tracking import Tracker
 
@@ -324,10 +320,7 @@ async def _json_body(request: Request) -> Any:
 
 
 def _problems(exc: DemonstrationError) -> list[dict]:
-    return [
-        {"reason": p.reason, "participant": p.participant, "trajectory": p.trajectory, "step": p.step, "source": p.source}
-        for p in exc.problems
-    ]
+    return [dataclasses.asdict(p) for p in exc.problems]
 
 
 def _errors(app: FastAPI) -> None:

@@ -526,14 +526,12 @@ def batch_detail(db: Database, *, batch_id: str) -> dict[str, Any]:
         if batch is None:
             raise NotFound(f"no batch with id {batch_id!r}")
         study = session.get(Study, batch.study_id)
-        jobs = session.execute(select(Job.id, Job.state).where(Job.batch_id == batch.id).order_by(Job.id)).all()
-    counts = {state: 0 for state in JOB_STATES}
-    for _, state in jobs:
-        counts[state] += 1
+        job_ids = session.scalars(select(Job.id).where(Job.batch_id == batch.id).order_by(Job.id)).all()
+        counts = job_counts(session, Job.batch_id == batch.id)
     return {
         "batch": batch.id, "study": study.name, "study_id": study.id, "n_sets": batch.n_sets,
-        "created_at": batch.created_at.isoformat(), "job_ids": [j for j, _ in jobs], "jobs": counts,
-        "done": counts["succeeded"] + counts["failed"] == len(jobs),
+        "created_at": batch.created_at.isoformat(), "job_ids": list(job_ids), "jobs": counts,
+        "done": counts["succeeded"] + counts["failed"] == len(job_ids),
     }
 
 

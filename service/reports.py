@@ -10,7 +10,7 @@ from typing import Any, Sequence
 
 from service.db import Database
 from service.jobs import study_results, study_status
-from service.studies import describe_study, get_study
+from service.studies import describe_study
 
 CSV_SKIP = ("learned_actions",)
 
@@ -54,8 +54,7 @@ def results_csv(rows: Sequence[dict[str, Any]]) -> str:
 
 def study_summary(db: Database, *, study: str) -> dict[str, Any]:
     """Counts by verdict and preference case, α statistics and β, for a whole study."""
-    with db.reading() as session:
-        info = describe_study(session, get_study(session, study))
+    info = describe_study(db, study)
     rows = study_results(db, study=study)
     alphas = [r["alpha"] for r in rows]
     cases: dict[str, int] = {}

@@ -240,8 +240,13 @@ def job_counts(session: Session, *conditions) -> dict[str, int]:
     return {state: found.get(state, 0) for state in JOB_STATES}
 
 
-def describe_study(session: Session, study: Study) -> dict[str, Any]:
+def describe_study(db: Database, name: str) -> dict[str, Any]:
     """The study, its environment's solution and its job and verdict counts, as plain values."""
+    with db.reading() as session:
+        return _describe(session, get_study(session, name))
+
+
+def _describe(session: Session, study: Study) -> dict[str, Any]:
     verdicts = dict(
         session.execute(
             select(EvaluationRow.verdict, func.count()).where(EvaluationRow.study_id == study.id).group_by(EvaluationRow.verdict)
