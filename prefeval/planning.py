@@ -32,6 +32,8 @@ class PlanningResult:
     """[T, S, B] int8: greedy action, ties broken by the lowest action index."""
     best: torch.Tensor | None
     """[T, S, A, B] bool: every action whose value equals the best, when asked for."""
+    queried: torch.Tensor | None = None
+    """[N, A] Q_t(s, a) at the N (step, state, column) points asked for with ``query``."""
 
     def start_values(self, mdp: MDPTensors) -> torch.Tensor:
         """[B] expected value from the start distribution."""
@@ -68,11 +70,14 @@ def value_iteration(
     discount: float | None = None,
     tolerance: float = 1e-10,
     max_iterations: int = 100_000,
+    query: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> PlanningResult:
     """Bellman optimality backups; ``expected_reward`` is [S, A, B] (or [S, A]).
 
     ``allowed`` ([T, S, A] bool) restricts the actions; the least ideal policy uses it to keep
     to the actions that complete the task with the highest achievable probability.
+    ``query`` = (steps, states, columns), each [N] int: the Q-values at those points are kept
+    as they pass (``queried``), so no [T, S, A] array is ever stored (stationary: step ignored).
     """
     tensors = mdp.tensors(expected_reward.dtype)
     if expected_reward.dim() == 2:
@@ -83,10 +88,18 @@ def value_iteration(
     n_states, n_actions, n_batch = expected_reward.shape
     blocked = None if allowed is None else ~allowed[:, :, :, None]
 
-    def backup(values_next: torch.Tensor, t: int):
+    queried = None
+    if query is not None:
+        q_steps, q_states, q_columns = (torch.as_tensor(x, dtype=torch.long) for x in query)
+        queried = torch.full((len(q_states), n_actions), math.nan, dtype=expected_reward.dtype)
+
+    def backup(values_next: torch.Tensor, t: int, record: bool = False):
         q = sign * (expected_reward + gamma * tensors.expected_next(values_next))
         if blocked is not None:
             q = q.masked_fill(blocked[min(t, blocked.shape[0] - 1)], -math.inf)
+        if record:
+            at = (q_steps == t) if mdp.finite_horizon else torch.ones_like(q_steps, dtype=torch.bool)
+            queried[at] = sign * q[q_states[at], :, q_columns[at]]
         best_q, _ = q.max(dim=1)
         is_best = q >= best_q[:, None, :] - tie_tol
         # argmax over a bool picks the first True: the lowest optimal action index.
@@ -97,10 +110,10 @@ def value_iteration(
         actions = torch.empty(mdp.horizon, n_states, n_batch, dtype=torch.int8)
         best = torch.empty(mdp.horizon, n_states, n_actions, n_batch, dtype=torch.bool) if keep_best else None
         for t in reversed(range(mdp.horizon)):  # backward induction over the horizon
-            values, actions[t], is_best = backup(values, t)
+            values, actions[t], is_best = backup(values, t, record=queried is not None)
             if keep_best:
                 best[t] = is_best
-        return PlanningResult(values=values, actions=actions, best=best)
+        return PlanningResult(values=values, actions=actions, best=best, queried=queried)
 
     values = torch.zeros(n_states, n_batch, dtype=expected_reward.dtype)
     threshold = tolerance * (1.0 - gamma) / gamma if 0.0 < gamma < 1.0 else tolerance
@@ -110,9 +123,9 @@ def value_iteration(
         values = new_values
         if delta <= threshold:
             break
-    new_values, greedy, is_best = backup(values, 0)
+    new_values, greedy, is_best = backup(values, 0, record=queried is not None)
     return PlanningResult(
-        values=new_values, actions=greedy[None], best=is_best[None] if keep_best else None
+        values=new_values, actions=greedy[None], best=is_best[None] if keep_best else None, queried=queried
     )
 
 
@@ -124,36 +137,48 @@ def arrival_reward(mdp: TabularMDP, state_reward: torch.Tensor) -> torch.Tensor:
 def evaluate_policy(
     *,
     mdp: TabularMDP,
-    actions: torch.Tensor,
+    actions: torch.Tensor | None = None,
+    policy: torch.Tensor | None = None,
     expected_reward: torch.Tensor | None = None,
     tolerance: float = 1e-12,
 ) -> torch.Tensor:
-    """Exact expected return [B] of deterministic policies ``actions`` ([T, S, B] or [T, S]).
+    """Exact expected return [B] of B policies: deterministic ``actions`` ([T, S, B] or [T, S])
+    or stochastic ``policy`` (π_t(a | s) as [T, S, A, B] or [T, S, A]); give one of the two.
 
     The state distribution is propagated forward from the start and the expected reward of
     each step is summed; nothing is sampled. With an infinite horizon the sum stops once
     γ^t times the largest possible value is below ``tolerance``.
     """
-    if actions.dim() == 2:
-        actions = actions[:, :, None]
+    if (actions is None) == (policy is None):
+        raise ValueError("evaluate_policy takes either actions or policy")
     dtype = torch.float64 if expected_reward is None else expected_reward.dtype
+    if actions is not None:
+        if actions.dim() == 2:
+            actions = actions[:, :, None]
+        n_batch, n_rules = actions.shape[2], actions.shape[0]
+        rule = lambda t: _one_hot(actions[min(t, n_rules - 1)], mdp.n_actions, dtype)  # noqa: E731
+    else:
+        if policy.dim() == 3:
+            policy = policy[..., None]
+        policy = policy.to(dtype)
+        n_batch, n_rules = policy.shape[3], policy.shape[0]
+        rule = lambda t: policy[min(t, n_rules - 1)]  # noqa: E731
     tensors = mdp.tensors(dtype)
     reward = tensors.expected_reward if expected_reward is None else expected_reward
     if reward.dim() == 2:
         reward = reward[:, :, None]
-    n_batch = actions.shape[2]
     distribution = tensors.start[:, None].expand(-1, n_batch).clone()
     total = torch.zeros(n_batch, dtype=dtype)
+    gamma = mdp.discount  # a finite horizon may be discounted too: score what value iteration optimises
     if mdp.finite_horizon:
-        n_steps, gamma = mdp.horizon, 1.0
+        n_steps = mdp.horizon
     else:
-        gamma = mdp.discount
         bound = max(float(reward.abs().max()) / (1.0 - gamma), 1e-300)
         n_steps = 1 if gamma == 0 else int(math.ceil(math.log(tolerance / bound) / math.log(gamma))) + 1
         n_steps = max(n_steps, 1)
     weight = 1.0
     for t in range(n_steps):
-        flow = distribution[:, None, :] * _one_hot(actions[min(t, actions.shape[0] - 1)], mdp.n_actions, dtype)
+        flow = distribution[:, None, :] * rule(t)
         total += weight * (flow * reward).sum(dim=(0, 1))
         distribution = tensors.propagate(flow)
         weight *= gamma
@@ -178,6 +203,14 @@ class EnvironmentSolution:
     completion_probability: float
     """The highest achievable probability of completing the task (1.0 without goal states)."""
     ties: Ties
+    exact_optimal_return: float | None = None
+    """E[R] of the exact optimum; differs from ``optimal_return`` only for a non-exact π*."""
+
+    @property
+    def optimality_gap(self) -> float:
+        """Exact E[R(π*)] minus the solver's (0 for value iteration)."""
+        exact = self.optimal_return if self.exact_optimal_return is None else self.exact_optimal_return
+        return exact - self.optimal_return
 
     @property
     def has_ties(self) -> bool:
@@ -185,7 +218,7 @@ class EnvironmentSolution:
 
 
 def solve_environment(*, mdp: TabularMDP, optimal_actions: torch.Tensor | None = None) -> EnvironmentSolution:
-    """π*, π̃ and their exact returns (DESIGN.md evaluation rules).
+    """π*, π̃ and their exact returns (docs/design.md, evaluation rules).
 
     ``optimal_actions`` replaces π* by another solver's policy (Q-learning); the ties and the
     least ideal policy always come from exact dynamic programming.
@@ -197,9 +230,11 @@ def solve_environment(*, mdp: TabularMDP, optimal_actions: torch.Tensor | None =
 def _solve_environment(mdp: TabularMDP, optimal_actions: torch.Tensor | None) -> EnvironmentSolution:
     tensors = mdp.tensors(torch.float64)
     optimal = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, keep_best=True)
+    exact_optimal_return = float(evaluate_policy(mdp=mdp, actions=optimal.actions)[0])
+    optimal_return = exact_optimal_return
     if optimal_actions is not None:
         optimal = PlanningResult(values=optimal.values, actions=optimal_actions, best=optimal.best)
-    optimal_return = float(evaluate_policy(mdp=mdp, actions=optimal.actions)[0])
+        optimal_return = float(evaluate_policy(mdp=mdp, actions=optimal.actions)[0])
 
     allowed = None
     completion = 1.0
@@ -209,7 +244,13 @@ def _solve_environment(mdp: TabularMDP, optimal_actions: torch.Tensor | None) ->
         success = value_iteration(mdp=mdp, expected_reward=goal_reward, keep_best=True, discount=1.0)
         allowed = success.best[..., 0]
         completion = float(success.start_values(tensors)[0])
-    least_ideal = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False, allowed=allowed)
+    if allowed is not None and not mdp.finite_horizon:
+        # A loop can keep the completion value without ever reaching a goal (docs/design.md).
+        from prefeval.least_ideal import least_ideal_policy  # it imports this module
+
+        least_ideal = least_ideal_policy(mdp=mdp, allowed=allowed)
+    else:
+        least_ideal = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False, allowed=allowed)
     least_ideal_return = float(evaluate_policy(mdp=mdp, actions=least_ideal.actions)[0])
     worst = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False)
     worst_return = float(evaluate_policy(mdp=mdp, actions=worst.actions)[0])
@@ -221,6 +262,7 @@ def _solve_environment(mdp: TabularMDP, optimal_actions: torch.Tensor | None) ->
         worst_return=worst_return,
         completion_probability=completion,
         ties=find_ties(mdp=mdp, best=optimal.best[..., 0]),
+        exact_optimal_return=exact_optimal_return,
     )
 
 
@@ -276,16 +318,20 @@ def find_ties(*, mdp: TabularMDP, best: torch.Tensor) -> Ties:
 def action_sequence(*, mdp: TabularMDP, actions: torch.Tensor) -> list[str] | None:
     """The action names a deterministic policy takes from the start, in a deterministic world.
 
-    Stops at a terminal state or the horizon; None for stochastic worlds or start distributions.
+    Stops at a terminal state or the horizon (without one: where a stationary policy comes back
+    to a state it left, since from there it loops for ever); None for stochastic worlds or
+    start distributions.
     """
     if not mdp.deterministic or np.count_nonzero(mdp.start) != 1:
         return None
     state = int(np.argmax(mdp.start))
-    n_steps = mdp.horizon if mdp.finite_horizon else 1
+    n_steps = mdp.horizon if mdp.finite_horizon else mdp.n_states
     names = []
+    visited = set()
     for t in range(n_steps):
-        if mdp.terminal[state]:
+        if mdp.terminal[state] or (not mdp.finite_horizon and state in visited):
             break
+        visited.add(state)
         a = int(actions[min(t, actions.shape[0] - 1), state].reshape(-1)[0])
         names.append(mdp.action_names[a])
         state = int(mdp.successors[state, np.argmax(mdp.probabilities[state, a])])
@@ -428,7 +474,10 @@ def solution_arrays(solution: EnvironmentSolution) -> dict[str, np.ndarray]:
         "least_ideal_values": solution.least_ideal.values.numpy(),
         "least_ideal_actions": solution.least_ideal.actions.numpy(),
         "returns": np.array(
-            [solution.optimal_return, solution.least_ideal_return, solution.worst_return, solution.completion_probability]
+            [
+                solution.optimal_return, solution.least_ideal_return, solution.worst_return,
+                solution.completion_probability, solution.optimal_return + solution.optimality_gap,
+            ]
         ),
         "tie_steps": solution.ties.steps,
         "tie_states": solution.ties.states,
@@ -437,7 +486,9 @@ def solution_arrays(solution: EnvironmentSolution) -> dict[str, np.ndarray]:
 
 
 def solution_from_arrays(arrays: dict[str, np.ndarray]) -> EnvironmentSolution:
-    optimal_return, least_ideal_return, worst_return, completion = (float(v) for v in arrays["returns"])
+    returns = [float(v) for v in arrays["returns"]]
+    optimal_return, least_ideal_return, worst_return, completion = returns[:4]
+    exact_optimal_return = returns[4] if len(returns) > 4 else optimal_return  # stored before the gap was kept
     return EnvironmentSolution(
         optimal=PlanningResult(
             values=torch.as_tensor(arrays["optimal_values"]),
@@ -454,4 +505,5 @@ def solution_from_arrays(arrays: dict[str, np.ndarray]) -> EnvironmentSolution:
         worst_return=worst_return,
         completion_probability=completion,
         ties=Ties(steps=arrays["tie_steps"], states=arrays["tie_states"], actions=arrays["tie_actions"]),
+        exact_optimal_return=exact_optimal_return,
     )
