@@ -6,8 +6,32 @@ arrival in s. Each iteration, for every participant at once:
     r^n      = nn_forward(f, θ^n)                          Algorithm 2, line 3
     π^n      = soft value iteration under r^n               line 4 (MaxEnt policy)
     E[μ^n]   = propagate_policy(π^n)                        line 5, Algorithm 3
-    ∂L/∂r^n  = μ_D − E[μ^n]                                 line 7
+    ∂L/∂r^n  = μ_D − E[μ^n]      (finite horizon)           line 7
+             = Σ_t w_t T(·|s_t, a_t) + D^n(ρ)   (discounted infinite horizon, see below)
     θ^{n+1}  = Adam step on nn_backprop(∂L/∂r^n)            lines 8-9
+
+L = Σ_t w_t log π(a_t | s_t) is the log-likelihood of the demonstrated steps (w_t = 1 / the
+participant's number of trajectories); what is logged is −L, and the step descends on it.
+
+With a finite horizon the step is the thesis' μ_D − E[μ], E[μ] propagated over the horizon.
+That is the exact ∂L/∂r when γ = 1 and the world is deterministic (the coin world; the tests
+check it by finite differences); with slip it equals ∂L/∂r only in expectation over the
+demonstrated transitions, and a discount below 1 it ignores (kept as the thesis has it).
+
+With no horizon and γ < 1, μ_D − E[μ] (E[μ] undiscounted over the demonstration length) is not
+the gradient of L: its cosine with it is 0.5 to 0.96 on the small worlds of the tests. There,
+from Q(s, a) = E_{s'}[r(s') + γ V(s')] and V = logsumexp_a Q, ∂V(s)/∂r is the discounted
+arrival visitation d_s = Σ_{k≥1} γ^{k−1} P_π(s_k = · | s_0 = s), and the step is exact:
+
+    ∂L/∂r = Σ_t w_t T(·|s_t, a_t) + D(ρ),    ρ = Σ_t w_t (γ T(·|s_t, a_t) − e_{s_t}),
+
+with D(ρ) = Σ_{k≥1} γ^{k−1} ρ P_π^k one discounted propagation of the signed start mass ρ
+(the "E[μ]" of line 5 in that case; terminal states absorb). The first term is μ_D in a
+deterministic world and its expectation under T in a stochastic one. ρ and the first term
+depend only on the demonstrations and T and are built once; the propagation runs each
+iteration, truncated once the terms it leaves out are below the soft value tolerance. The
+visitation gap (logged, and the stopping rule) is the L1 norm of the step per demonstrated
+step in both cases: |μ_D − E[μ]| with a finite horizon, its discounted analogue without.
 
 Linear MaxEnt (Ziebart et al. 2008) is the same code with no hidden layer. The SVF losses of
 thesis 4.3.2 (mean squared or absolute error between E[μ] and μ_D) backpropagate through the
@@ -50,9 +74,12 @@ class IRLConfig:
     run to it; past about 100 iterations the reward network's output grows and π̂ gets worse
     (bench/objectworld_evd.py), so the cap doubles as early stopping."""
     tolerance: float = 1e-3
-    """Stop a participant once its visitation gap (L1 of μ_D − E[μ], per step) is below this."""
+    """Stop a participant once its visitation gap (the L1 norm of the log-likelihood gradient
+    ∂L/∂r per step: |μ_D − E[μ]| with a finite horizon, its discounted analogue without one;
+    |μ_D − E[μ]| for the SVF losses) is below this."""
     loss: str = "likelihood"
-    """likelihood (the MaxEnt gradient μ_D − E[μ]) | svf_mse | svf_mae (thesis 4.3.2)."""
+    """likelihood (the exact gradient of the log-likelihood: μ_D − E[μ] with a finite horizon,
+    the discounted form of the module docstring without) | svf_mse | svf_mae (thesis 4.3.2)."""
     seed: int = 0
     standardize_features: bool = True
     """Scale each feature to zero mean and unit variance over the states first."""
@@ -90,7 +117,10 @@ class TrainingCurve:
     loss: list[float] = field(default_factory=list)
     """Per iteration: the negative log-likelihood per trajectory (or the SVF loss)."""
     visitation_gap: list[float] = field(default_factory=list)
-    """Per iteration: Σ_s |μ_D(s) − E[μ](s)| divided by the steps per trajectory."""
+    """Per iteration: Σ_s |∂L/∂r(s)| divided by the steps per trajectory, L the log-likelihood.
+    With a finite horizon that is Σ_s |μ_D(s) − E[μ](s)|; with a discounted infinite horizon it
+    is the L1 norm of Σ_t w_t T(·|s_t, a_t) + D(ρ) (module docstring), the discounted analogue.
+    The SVF losses log Σ_s |μ_D(s) − E[μ](s)|, E[μ] undiscounted over the demonstration length."""
 
 
 @dataclass(frozen=True)
@@ -150,9 +180,27 @@ class _Demos:
     step_a: torch.Tensor
     step_p: torch.Tensor
     step_w: torch.Tensor
+    # Discounted infinite horizon only (None with a finite horizon): the two parts of the exact
+    # log-likelihood gradient that depend only on the demonstrations and T (module docstring).
+    arrival: torch.Tensor | None = None  # [S, P] Σ_t w_t T(·|s_t, a_t)
+    signed_start: torch.Tensor | None = None  # [S, P] ρ = Σ_t w_t (γ T(·|s_t, a_t) − e_{s_t})
+    propagation_steps: int = 0  # terms of D(ρ) kept
 
 
-def _demos_as_tensors(mdp: TabularMDP, sets: list[DemonstrationSet], dtype) -> _Demos:
+def _propagation_steps(discount: float, mass: float, tolerance: float) -> int:
+    """The fewest terms K ≥ 1 of D(ρ) = Σ_{k≥1} γ^{k−1} ρ P_π^k such that the terms left out,
+    each of L1 norm at most γ^{k−1} ``mass`` (mass = |ρ|_1), add up to at most ``tolerance``:
+    γ^K mass / (1 − γ) ≤ tolerance."""
+    if discount <= 0.0 or mass <= 0.0:
+        return 1
+    return max(1, math.ceil(math.log(tolerance * (1.0 - discount) / mass) / math.log(discount)))
+
+
+def _demos_as_tensors(
+    mdp: TabularMDP, sets: list[DemonstrationSet], dtype, propagation_tolerance: float = 1e-6
+) -> _Demos:
+    """``propagation_tolerance``: infinite horizon, the most that truncating D(ρ) may leave out
+    of the gradient's L1 norm per step (the unit of the visitation gap)."""
     n_states = mdp.n_states
     visitation = np.stack([d.arrival_visitation(n_states) for d in sets], axis=1)
     rows = {}  # (participant, length) -> start mass [S]
@@ -170,6 +218,24 @@ def _demos_as_tensors(mdp: TabularMDP, sets: list[DemonstrationSet], dtype) -> _
             p_.append(np.full(len(traj), p))
             w_.append(np.full(len(traj), weight))
     keys = sorted(rows)
+    steps_per_trajectory = np.array([np.mean([len(t) for t in d.trajectories]) for d in sets])
+    arrival = signed_start = None
+    propagation_steps = 0
+    if not mdp.finite_horizon:
+        n_participants = len(sets)
+        s, a, p, w = (np.concatenate(x) for x in (s_, a_, p_, w_))
+        successors = mdp.successors[s]  # [N, U]
+        flat = lambda states, columns: (states * n_participants + columns).reshape(-1)
+        arrival = np.bincount(
+            flat(successors, p[:, None]), weights=(w[:, None] * mdp.probabilities[s, a]).reshape(-1),
+            minlength=n_states * n_participants,
+        ).reshape(n_states, n_participants)
+        departure = np.bincount(flat(s, p), weights=w, minlength=n_states * n_participants)
+        signed_start = mdp.discount * arrival - departure.reshape(n_states, n_participants)
+        mass = float((np.abs(signed_start).sum(axis=0) / np.maximum(steps_per_trajectory, 1)).max())
+        propagation_steps = _propagation_steps(mdp.discount, mass, propagation_tolerance)
+        arrival = torch.as_tensor(arrival, dtype=dtype)
+        signed_start = torch.as_tensor(signed_start, dtype=dtype)
     as_long = lambda parts: torch.as_tensor(np.concatenate(parts), dtype=torch.long)
     return _Demos(
         visitation=torch.as_tensor(visitation, dtype=dtype),
@@ -177,14 +243,15 @@ def _demos_as_tensors(mdp: TabularMDP, sets: list[DemonstrationSet], dtype) -> _
         row_participant=torch.as_tensor([k[0] for k in keys], dtype=torch.long),
         row_steps=torch.as_tensor([k[1] for k in keys], dtype=torch.long),
         n_steps=max(k[1] for k in keys),
-        steps_per_trajectory=torch.as_tensor(
-            [np.mean([len(t) for t in d.trajectories]) for d in sets], dtype=dtype
-        ),
+        steps_per_trajectory=torch.as_tensor(steps_per_trajectory, dtype=dtype),
         step_t=as_long(t_),
         step_s=as_long(s_),
         step_a=as_long(a_),
         step_p=as_long(p_),
         step_w=torch.as_tensor(np.concatenate(w_), dtype=dtype),
+        arrival=arrival,
+        signed_start=signed_start,
+        propagation_steps=propagation_steps,
     )
 
 
@@ -211,6 +278,57 @@ def _visitation(mdp: TabularMDP, policies, demos: _Demos, n_participants: int) -
         return rows
     out = torch.zeros(rows.shape[0], n_participants, dtype=rows.dtype)
     return out.index_add_(1, demos.row_participant, rows)
+
+
+def _discounted_propagation(mdp: TabularMDP, policy: torch.Tensor, start: torch.Tensor, n_steps: int) -> torch.Tensor:
+    """D(ρ) = Σ_{k=1}^{n_steps} γ^{k−1} ρ P_π^k [S, B] for a signed start mass ρ = ``start``
+    [S, B] under a stationary policy [S, A, B]: the discounted arrival visitation. Linear in ρ,
+    so a signed start is fine; terminal states have no successors, so their mass leaves.
+
+    The same sums as ``MDPTensors.propagate``, with the policy folded into the transition
+    weights once (P_π from s to each of its successors, [S·U, B]), so that each of the many
+    steps is one product and one scatter.
+    """
+    tensors = mdp.tensors(start.dtype)
+    n_states, n_batch = start.shape
+    if tensors.mix is None:
+        weights = torch.bmm(tensors.probabilities_to, policy)  # [S, U, B]; terminal rows are 0
+        index = tensors.successors.reshape(-1)
+        spread = lambda mass: mass[:, None, :]  # noqa: E731
+    else:  # executed actions: [E, S, B] = Σ_a π(a | s) mix[a, e], E-major like executed_index
+        n_actions = policy.shape[1]
+        weights = (tensors.mix.T @ policy.permute(1, 0, 2).reshape(n_actions, -1)).view(-1, n_states, n_batch)
+        if tensors.any_terminal:
+            weights = weights * tensors.live[None, :, None]
+        index = tensors.executed_index
+        spread = lambda mass: mass[None]  # noqa: E731
+
+    def step(mass: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        edges = weights * spread(mass)
+        out = torch.zeros_like(mass)
+        if n_batch == 1:  # a 1-D scatter is much faster than a row scatter
+            return out.view(-1).index_add_(0, index, edges.reshape(-1)).view(n_states, 1)
+        return out.index_add_(0, index, edges.reshape(-1, n_batch))
+
+    mass = step(start, weights)  # k = 1, weight γ^0
+    total = mass.clone()
+    if n_steps > 1:
+        scaled = weights * mdp.discount  # each later step carries one more factor γ
+        for _ in range(n_steps - 1):
+            mass = step(mass, scaled)
+            total += mass
+    return total
+
+
+def _likelihood_gradient(mdp: TabularMDP, soft, demos: _Demos, n_participants: int) -> torch.Tensor:
+    """[S, P] ∂/∂r of Σ_t w_t log π(a_t | s_t), minus the gradient of the logged loss.
+
+    Finite horizon: μ_D − E[μ] (thesis Algorithm 2, line 7). Discounted infinite horizon:
+    Σ_t w_t T(·|s_t, a_t) + D(ρ) (module docstring).
+    """
+    if mdp.finite_horizon:
+        return demos.visitation - _visitation(mdp, soft.policies, demos, n_participants)
+    return demos.arrival + _discounted_propagation(mdp, soft.policies[0], demos.signed_start, demos.propagation_steps)
 
 
 def _negative_log_likelihood(mdp, soft, reward, demos: _Demos, n_participants: int) -> torch.Tensor:
@@ -247,7 +365,10 @@ def _learn_rewards(mdp, demonstrations, config, progress) -> list[IRLResult]:
     features = _standardize(mdp.features, dtype) if config.standardize_features else torch.as_tensor(
         mdp.features, dtype=dtype
     )
-    demos = _demos_as_tensors(mdp, demonstrations, dtype)
+    # Truncate D(ρ) no finer than the soft values it differentiates are converged.
+    demos = _demos_as_tensors(
+        mdp, demonstrations, dtype, propagation_tolerance=max(config.soft_tolerance, torch.finfo(dtype).eps)
+    )
     network = BatchedRewardNetwork(
         n_participants=n_participants,
         n_features=mdp.n_features,
@@ -278,18 +399,21 @@ def _learn_rewards(mdp, demonstrations, config, progress) -> list[IRLResult]:
             )
             if not (svf or mdp.finite_horizon):
                 warm_values = soft.values
-            visitation = _visitation(mdp, soft.policies, demos, n_participants)  # line 5, Algorithm 3
-        difference = visitation - demos.visitation
+            if svf:
+                visitation = _visitation(mdp, soft.policies, demos, n_participants)  # line 5, Algorithm 3
         optimizer.zero_grad(set_to_none=False)
         mask = active.to(dtype)
         if svf:  # thesis 4.3.2: SVF error as the loss, differentiated through the planner
+            difference = visitation - demos.visitation
             per_participant = (difference**2).mean(0) if config.loss == "svf_mse" else difference.abs().mean(0)
             (per_participant * mask).sum().backward()
             loss = per_participant.detach()
-        else:  # line 7: ∂L/∂r = μ_D − E[μ]; we descend on −L, hence E[μ] − μ_D
-            reward.backward(difference * mask)
+            gap = difference.detach().abs().sum(0) / demos.steps_per_trajectory
+        else:  # lines 5 and 7: ∂L/∂r of the log-likelihood L; we descend on the logged −L
+            gradient = _likelihood_gradient(mdp, soft, demos, n_participants)
+            reward.backward(-gradient * mask)
             loss = _negative_log_likelihood(mdp, soft, reward, demos, n_participants)
-        gap = difference.detach().abs().sum(0) / demos.steps_per_trajectory
+            gap = gradient.abs().sum(0) / demos.steps_per_trajectory
 
         for p in torch.nonzero(active).flatten().tolist():
             curves[p].loss.append(float(loss[p]))

@@ -9,6 +9,7 @@ import torch
 from prefeval.demonstrations import DemonstrationSet, Trajectory, parse_demonstration_sets, resolve_batch
 from prefeval.environments import build_environment
 from prefeval.errors import ConfigError
+from prefeval import irl
 from prefeval.irl import IRLConfig, learn_rewards
 from prefeval.planning import expected_visitation, soft_value_iteration
 
@@ -81,6 +82,107 @@ def test_maxent_gradient_on_a_gridworld_with_two_trajectories():
         numeric[s] = (log_likelihood(mdp, reward + bump, demo) - log_likelihood(mdp, reward - bump, demo)) / (2 * eps)
     assert torch.allclose(gradient, numeric, atol=1e-6)
     assert gradient.sum().abs() < 1e-9  # both visitations hold one unit of mass per step
+
+
+# A stochastic chain 0-1-2-3 with a terminal goal 4, no horizon: "right" moves on with 0.8 and
+# stays with 0.2, "left" moves back with 0.9 and on with 0.1; from 3 "right" may end the episode.
+CHAIN = {
+    "kind": "tabular", "name": "chain", "n_states": 5, "actions": ["left", "right"],
+    "transitions": [
+        [0, "left", 0, 1.0, 0.0], [0, "right", 1, 0.8, 0.0], [0, "right", 0, 0.2, 0.0],
+        [1, "left", 0, 0.9, 0.0], [1, "left", 2, 0.1, 0.0], [1, "right", 2, 0.8, 0.0], [1, "right", 1, 0.2, 0.0],
+        [2, "left", 1, 0.9, 0.0], [2, "left", 3, 0.1, 0.0], [2, "right", 3, 0.8, 0.0], [2, "right", 2, 0.2, 0.0],
+        [3, "left", 2, 0.9, 0.0], [3, "left", 4, 0.1, 0.0], [3, "right", 4, 0.8, 1.0], [3, "right", 3, 0.2, 0.0],
+    ],
+    "terminal": [4], "start": 0, "horizon": None, "discount": 0.8,
+}
+
+DISCOUNTED_CASES = {
+    "gridworld": (
+        {"kind": "gridworld", "size": 4, "slip": 0.0, "seed": 3},
+        [[([0, 1, 5, 6, 10], [3, 1, 3, 1]), ([0, 4, 4, 5, 9], [1, 4, 3, 1])], [([15, 14, 10, 6], [2, 0, 0])]],
+    ),
+    "gridworld with slip": (
+        {"kind": "gridworld", "size": 4, "slip": 0.3, "seed": 3},
+        [[([0, 1, 5, 6, 10], [3, 1, 3, 1]), ([0, 4, 4, 5, 9], [1, 4, 3, 1])], [([15, 14, 10, 6], [2, 0, 0])]],
+    ),
+    "chain with a terminal state": (
+        CHAIN,
+        [[([0, 1, 2, 3, 4], [1, 1, 1, 1]), ([0, 0, 1, 1, 2, 3], [1, 1, 0, 1, 1])], [([2, 1, 1, 0], [0, 1, 0])]],
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DISCOUNTED_CASES))
+def test_discounted_gradient_matches_finite_differences_of_the_logged_loss(case):
+    """No horizon, γ < 1: the step IRL takes is minus the gradient of the NLL it logs."""
+    spec, raw = DISCOUNTED_CASES[case]
+    mdp = build_environment(spec)
+    assert not mdp.finite_horizon and 0 < mdp.discount < 1
+    sets = [
+        DemonstrationSet(f"p{i}", tuple(Trajectory(np.array(s), np.array(a)) for s, a in trajectories))
+        for i, trajectories in enumerate(raw)
+    ]
+    n_participants = len(sets)
+    tolerance = 1e-13
+    demos = irl._demos_as_tensors(mdp, sets, torch.float64, propagation_tolerance=tolerance)
+    solve = lambda r: soft_value_iteration(mdp=mdp, state_reward=r, tolerance=tolerance)  # noqa: E731
+    loss = lambda r: irl._negative_log_likelihood(mdp, solve(r), r, demos, n_participants)  # noqa: E731
+    reward = torch.as_tensor(np.random.default_rng(1).normal(size=(mdp.n_states, n_participants)))
+    soft = solve(reward)
+    gradient = -irl._likelihood_gradient(mdp, soft, demos, n_participants)  # of the NLL
+    eps = 1e-5
+    numeric = torch.zeros_like(reward)
+    for s in range(mdp.n_states):  # central differences, state by state, all participants at once
+        bump = torch.zeros_like(reward)
+        bump[s] = eps
+        numeric[s] = (loss(reward + bump) - loss(reward - bump)) / (2 * eps)
+    assert torch.allclose(gradient, numeric, rtol=1e-6, atol=1e-6), (gradient - numeric).abs().max()
+    assert numeric.abs().max() > 1e-2  # the check is not vacuous
+
+    # The thesis' μ_D − E[μ] (E[μ] undiscounted over the demonstration length) is not it here.
+    old = irl._visitation(mdp, soft.policies, demos, n_participants) - demos.visitation
+    assert (old - numeric).abs().max() > 1e-2
+    cosine = (old * numeric).sum() / (old.norm() * numeric.norm())
+    assert cosine < 0.99, cosine
+
+
+def test_discounted_training_logs_the_exact_gradient_as_the_gap():
+    mdp = build_environment({"kind": "gridworld", "size": 4, "slip": 0.3, "seed": 3})
+    demo = DemonstrationSet("p", (Trajectory(np.array([0, 1, 5, 6, 10]), np.array([3, 1, 3, 1])),))
+    config = IRLConfig(iterations=30, tolerance=0.0, dtype="float64", soft_tolerance=1e-12)
+    (result,) = learn_rewards(mdp=mdp, demonstrations=[demo], config=config)
+    # Iteration 1 is at the seeded initial network: recompute its gradient from scratch.
+    features = irl._standardize(mdp.features, torch.float64)
+    network = irl.BatchedRewardNetwork(
+        n_participants=1, n_features=mdp.n_features, hidden_sizes=config.hidden_sizes, seed=config.seed,
+        dtype=torch.float64,
+    )
+    with torch.no_grad():
+        reward = network(features)
+    demos = irl._demos_as_tensors(mdp, [demo], torch.float64, propagation_tolerance=1e-12)
+    soft = soft_value_iteration(mdp=mdp, state_reward=reward, tolerance=1e-12)
+    gradient = irl._likelihood_gradient(mdp, soft, demos, 1)
+    assert result.curve.visitation_gap[0] == pytest.approx(float(gradient.abs().sum()) / 4, rel=1e-9)
+    assert result.curve.loss[0] == pytest.approx(float(irl._negative_log_likelihood(mdp, soft, reward, demos, 1)[0]))
+    assert result.curve.loss[-1] < result.curve.loss[0]
+
+
+def test_discounted_propagation_is_truncated_by_the_tolerance():
+    mdp = build_environment({"kind": "gridworld", "size": 4, "slip": 0.0, "seed": 0})
+    demo = DemonstrationSet("p", (Trajectory(np.array([0, 1, 2]), np.array([3, 3])),))
+    coarse = irl._demos_as_tensors(mdp, [demo], torch.float64, propagation_tolerance=1e-3)
+    fine = irl._demos_as_tensors(mdp, [demo], torch.float64, propagation_tolerance=1e-12)
+    assert 1 < coarse.propagation_steps < fine.propagation_steps
+    policy = torch.rand(mdp.n_states, mdp.n_actions, 1, dtype=torch.float64)
+    policy /= policy.sum(1, keepdim=True)
+    exact = irl._discounted_propagation(mdp, policy, fine.signed_start, 2000)
+    for demos, tolerance in ((coarse, 1e-3), (fine, 1e-12)):
+        truncated = irl._discounted_propagation(mdp, policy, demos.signed_start, demos.propagation_steps)
+        assert float((truncated - exact).abs().sum()) / 2 <= tolerance  # per step, 2 steps
+    assert torch.allclose(fine.arrival, torch.as_tensor(demo.arrival_visitation(mdp.n_states))[:, None])
+    # ρ = γ μ_D − (departures): each step carries γ − 1 of mass.
+    assert float(fine.signed_start.sum()) == pytest.approx(2 * (mdp.discount - 1))
 
 
 def test_visitation_sums_to_the_steps_taken():
