@@ -17,7 +17,7 @@ import click
 from prefeval.demonstrations import DemonstrationError, read_demonstration_file, resolve_batch
 from prefeval.errors import ConfigError, EvaluationError, SpecError
 from prefeval.mdp import MDPError
-from cli.output import number, print_table
+from cli.output import horizon_text, number, print_agreement, print_table
 from service.errors import ServiceError
 
 USER_ERRORS = (SpecError, ConfigError, EvaluationError, DemonstrationError, MDPError, FloatingPointError, ServiceError)
@@ -45,11 +45,21 @@ def cli(ctx: click.Context, debug: bool) -> None:
 
 
 def _load(env: str, config_path: str | None):
-    from prefeval.environments import load_environment
+    """(spec, mdp, config) of an environment file and an optional configuration file."""
+    from prefeval.environments import build_environment, load_spec
     from prefeval.evaluation import EvaluationConfig
 
     config = EvaluationConfig.load(config_path) if config_path else EvaluationConfig()
-    return load_environment(env), config
+    spec = load_spec(env)
+    try:
+        mdp = build_environment(spec)
+    except SpecError as exc:
+        raise SpecError(f"{env}: {exc}") from None
+    try:
+        config.check_environment(spec)
+    except ConfigError as exc:
+        raise ConfigError(f"{config_path}: {exc}") from None
+    return spec, mdp, config
 
 
 @cli.command()
@@ -67,10 +77,10 @@ def solve(env: str, config_path: str | None, as_json: bool) -> None:
     from prefeval.evaluation import thresholds
     from prefeval.planning import action_sequence
 
-    mdp, config = _load(env, config_path)
+    _, mdp, config = _load(env, config_path)
     solution = solve_env(mdp=mdp, config=config)
     try:
-        _, beta = thresholds(solution=solution, options=config.study)
+        beta = thresholds(solution=solution, options=config.study).beta
         beta_note = None
     except EvaluationError as exc:
         beta, beta_note = None, str(exc)
@@ -88,6 +98,7 @@ def solve(env: str, config_path: str | None, as_json: bool) -> None:
         "worst_return": solution.worst_return,
         "completion_probability": solution.completion_probability,
         "beta": beta,
+        "optimality_gap": solution.optimality_gap,
         "has_ties": solution.has_ties,
         "ties": ties,
         "optimal_actions": action_sequence(mdp=mdp, actions=solution.optimal.actions),
@@ -96,14 +107,16 @@ def solve(env: str, config_path: str | None, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(result))
         return
-    horizon = f"{mdp.horizon} steps" if mdp.finite_horizon else f"infinite, discount {mdp.discount:g}"
+    horizon = horizon_text(mdp.horizon, mdp.discount)
     lines = [
         ("environment", f"{mdp.name} ({mdp.n_states:,} states, {horizon})"),
         ("optimal_return", number(solution.optimal_return, 6)),
         ("least_ideal_return", number(solution.least_ideal_return, 6)),
-        ("beta", number(beta) if beta is not None else f"- ({beta_note})"),
+        ("beta", f"{number(beta)} (horizon {horizon})" if beta is not None else f"- ({beta_note})"),
         ("has_ties", f"yes, {len(ties)} tie(s)" if ties else "no"),
     ]
+    if config.solver != "value_iteration":
+        lines.insert(2, ("optimality_gap", f"{number(solution.optimality_gap, 6)} ({config.solver} against the exact optimum)"))
     for tie in ties[:5]:
         lines.append(("", f"step {tie['step']}, state {tie['state']}: {' = '.join(tie['actions'])}"))
     if len(ties) > 5:
@@ -137,12 +150,12 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
     """
     from prefeval.evaluation import evaluate as evaluate_sets
 
-    mdp, config = _load(env, config_path)
+    spec, mdp, config = _load(env, config_path)
     raw_sets = [s for path in demos for s in read_demonstration_file(path)]
     sets = resolve_batch(mdp=mdp, raw_sets=raw_sets, pad_with_stay=config.study.pad_with_stay)
 
     if as_json:
-        evaluations = evaluate_sets(mdp=mdp, demonstrations=sets, config=config)
+        evaluations = evaluate_sets(mdp=mdp, demonstrations=sets, config=config, spec=spec)
     else:
         with click.progressbar(
             length=config.irl.iterations, label=f"IRL, {len(sets)} participant(s)", file=sys.stderr
@@ -153,7 +166,7 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
                 bar.update(iteration - done[0])
                 done[0] = iteration
 
-            evaluations = evaluate_sets(mdp=mdp, demonstrations=sets, config=config, progress=progress)
+            evaluations = evaluate_sets(mdp=mdp, demonstrations=sets, config=config, progress=progress, spec=spec)
             bar.update(config.irl.iterations - done[0])
 
     if as_json:
@@ -174,12 +187,29 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
         for e in evaluations
     ]
     print_table(rows, list(rows[0]) if rows else [])
+    if evaluations:
+        first = evaluations[0]
+        click.echo(f"beta {number(first.beta)} at horizon {horizon_text(first.horizon, mdp.discount)}")
+    print_agreement(evaluations)
+    for e in evaluations:
+        if e.verdict_reason:
+            click.echo(f"{e.participant}: undefined because {e.verdict_reason}")
+        if e.robust_verdict:
+            click.echo(
+                f"{e.participant}: over the rewards participants could believe, alpha in "
+                f"[{number(e.alpha_range[0])}, {number(e.alpha_range[1])}], beta in "
+                f"[{number(e.beta_range[0])}, {number(e.beta_range[1])}]: {e.robust_verdict}"
+            )
 
 
 from cli.pipeline import COMMANDS  # noqa: E402  the study pipeline's commands
 
 for _command in COMMANDS:
     cli.add_command(_command)
+
+from cli.simulate import simulate  # noqa: E402  simulated participants (prefeval.simulation)
+
+cli.add_command(simulate)
 
 
 def main() -> None:

@@ -16,3 +16,17 @@ def print_table(rows: list[dict], columns: list[str]) -> None:
     click.echo("  ".join(c.ljust(widths[c]) for c in columns).rstrip())
     for r in rows:
         click.echo("  ".join(str(r[c]).ljust(widths[c]) for c in columns).rstrip())
+
+
+def horizon_text(horizon: int | None, discount: float) -> str:
+    """β depends on the horizon: spare steps spent on penalties lower π̃'s return."""
+    return f"{horizon} steps" if horizon is not None else f"infinite, discount {discount:g}"
+
+
+def print_agreement(evaluations) -> None:
+    """Simulated participants carry ``expected_verdict``: say how many verdicts match it."""
+    from prefeval.verdict import verdict_agreement
+
+    matched, total = verdict_agreement(evaluations)
+    if total:
+        click.echo(f"verdicts as expected: {matched} of {total} simulated participants ({matched / total:.0%})")

@@ -19,7 +19,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from prefeval.configuration import config_from_dict, config_to_dict, read_yaml
+from prefeval.configuration import config_to_dict, read_yaml
 from prefeval.demonstrations import DemonstrationSet
 from prefeval.errors import ConfigError, EvaluationError
 from prefeval.irl import IRLConfig, TrainingCurve, learn_rewards
@@ -28,42 +28,16 @@ from prefeval.planning import (
     EnvironmentSolution,
     action_sequence,
     arrival_reward,
+    distinct_actions,
     evaluate_policy,
     solve_environment,
     value_iteration,
 )
 from prefeval.qlearning import QLearningConfig, q_learning
 from prefeval.threads import threads_for
+from prefeval.verdict import StudyOptions, Scoring, preference_case_of, scoring, verdict_of
 
-OBSERVABILITY = ("full", "partial", "unknown")
-SCORES = ("ratio", "normalized")
 SOLVERS = ("value_iteration", "q_learning")
-COMPARISON_TOLERANCE = 1e-9
-"""α and β are compared with this slack, so that α = β counts as adaptable."""
-
-
-@dataclass(frozen=True)
-class StudyOptions:
-    """What the study says about its participants and its threshold (thesis 3.1, 6.3)."""
-
-    reward_observability: str = "full"
-    """full | partial | unknown: what participants were told of R."""
-    beta: float | None = None
-    """A fixed β instead of eq. 3.1."""
-    score: str = "ratio"
-    """ratio (eq. 3.1 / 3.2) | normalized: (x − worst) / (best − worst)."""
-    pad_with_stay: bool = False
-    """Accept trajectories that stop early by padding them with Stay."""
-
-    def check(self) -> None:
-        if self.reward_observability not in OBSERVABILITY:
-            raise ConfigError(
-                f"'reward_observability' must be one of {', '.join(OBSERVABILITY)}, got {self.reward_observability!r}"
-            )
-        if self.score not in SCORES:
-            raise ConfigError(f"'score' must be one of {', '.join(SCORES)}, got {self.score!r}")
-        if self.beta is not None and (not isinstance(self.beta, (int, float)) or isinstance(self.beta, bool)):
-            raise ConfigError(f"'beta' must be a number or null, got {self.beta!r}")
 
 
 @dataclass(frozen=True)
@@ -76,7 +50,7 @@ class EvaluationConfig:
     q_learning: QLearningConfig = field(default_factory=QLearningConfig)
     study: StudyOptions = field(default_factory=StudyOptions)
 
-    STUDY_KEYS = ("reward_observability", "beta", "score", "pad_with_stay")
+    STUDY_KEYS = StudyOptions.KEYS
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> "EvaluationConfig":
@@ -91,14 +65,26 @@ class EvaluationConfig:
             raise ConfigError(f"'solver' must be one of {', '.join(SOLVERS)}, got {solver!r}")
         options = StudyOptions(**{k: data[k] for k in cls.STUDY_KEYS if k in data})
         options.check()
-        if options.beta is not None:
-            options = dataclasses.replace(options, beta=float(options.beta))
+        options = dataclasses.replace(
+            options,
+            beta=None if options.beta is None else float(options.beta),
+            verdict_tolerance=float(options.verdict_tolerance),
+            max_optimality_gap=float(options.max_optimality_gap),
+        )
         return cls(
             irl=IRLConfig.from_dict(data.get("irl")),
             solver=solver,
             q_learning=QLearningConfig.from_dict(data.get("q_learning")),
             study=options,
         )
+
+    def check_environment(self, spec: dict[str, Any]) -> None:
+        """Refuse, before anything runs, study options that do not fit the world (a ``known``
+        that names terms the world does not have, or misses some)."""
+        if self.study.reward_observability == "partial":
+            from prefeval.observability import parse_knowledge
+
+            parse_knowledge(known=self.study.known or {}, spec=spec)
 
     @classmethod
     def load(cls, path: str | Path) -> "EvaluationConfig":
@@ -116,7 +102,7 @@ class EvaluationConfig:
 
 @dataclass(frozen=True)
 class Evaluation:
-    """Every figure of the DESIGN.md evaluation rules for one participant."""
+    """Every figure of the evaluation rules (docs/design.md) for one participant."""
 
     participant: str
     metadata: dict[str, Any]
@@ -128,8 +114,9 @@ class Evaluation:
     verdict: str
     """adaptable | unadaptable | undefined."""
     preference_case: str
-    """no_preference | tie_breaking | new_ties | undefined (thesis 3.1)."""
+    """no_preference | tie_breaking | new_ties | undefined (thesis 3.1), from the ties reached."""
     has_ties: bool
+    """R has ties in states optimal play reaches (the world's, not the participant's)."""
     ties: list[dict[str, Any]]
     """[{step, state, actions}] optimal-value ties of R in states optimal play reaches."""
     demonstration_returns: list[float]
@@ -148,6 +135,25 @@ class Evaluation:
     optimal_actions: list[str] | None
     learned_actions: list[str] | None
     score: str = "ratio"
+    verdict_reason: str | None = None
+    """Why the verdict is ``undefined``; None when there is a verdict."""
+    horizon: int | None = None
+    """Steps of the world (None: discounted infinite horizon); β depends on it."""
+    optimality_gap: float = 0.0
+    """Exact E[R(π*)] minus the solver's (non-zero only for a Q-learning π*)."""
+    tie_preferences: list[dict[str, Any]] = field(default_factory=list)
+    """At each tie of R the participant reached: {step, state, tied, taken, learned_values,
+    learned_first}: the tied actions, the one taken, R̂'s Q-values of the tied actions and the
+    one R̂ ranks first (thesis 3.1: the preference shows as the tie-breaker)."""
+    new_ties: list[dict[str, Any]] = field(default_factory=list)
+    """Where the participant's action is not optimal under R: {step, state, taken, optimal,
+    return_lost}: the participant's reward made a tie (or a preference) that R does not have
+    (thesis 3.1, case 2b); ``return_lost`` = V*_t(s) − Q*_t(s, taken)."""
+    alpha_range: list[float] | None = None
+    """With partial observability: [min, max] of α over the rewards participants could believe."""
+    beta_range: list[float] | None = None
+    robust_verdict: str | None = None
+    """adaptable | unadaptable (for every such reward) | depends; None unless partial."""
 
     def summary(self) -> dict[str, Any]:
         """The figures as plain JSON values (no per-state arrays)."""
@@ -157,12 +163,20 @@ class Evaluation:
             "optimal_return": self.optimal_return,
             "least_ideal_return": self.least_ideal_return,
             "beta": self.beta,
+            "horizon": self.horizon,
             "learned_return": self.learned_return,
             "alpha": self.alpha,
             "verdict": self.verdict,
+            "verdict_reason": self.verdict_reason,
             "preference_case": self.preference_case,
+            "optimality_gap": self.optimality_gap,
+            "alpha_range": self.alpha_range,
+            "beta_range": self.beta_range,
+            "robust_verdict": self.robust_verdict,
             "has_ties": self.has_ties,
             "ties": self.ties,
+            "tie_preferences": self.tie_preferences,
+            "new_ties": self.new_ties,
             "demonstration_returns": self.demonstration_returns,
             "demonstrations_optimal": self.demonstrations_optimal,
             "evd": self.evd,
@@ -177,43 +191,37 @@ class Evaluation:
 
 
 def solve(*, mdp: TabularMDP, config: EvaluationConfig = EvaluationConfig()) -> EnvironmentSolution:
-    """The environment's side of the pipeline: π*, π̃, their returns and the ties."""
+    """The environment's side of the pipeline: π*, π̃, their returns and the ties.
+
+    A Q-learning π* is always compared with the exact optimum; one further from it than the
+    study's ``max_optimality_gap`` (relative) is refused, saying what to change.
+    """
     optimal_actions = None
     if config.solver == "q_learning":
         optimal_actions = q_learning(mdp=mdp, config=config.q_learning).actions[:, :, None]
-    return solve_environment(mdp=mdp, optimal_actions=optimal_actions)
+    solution = solve_environment(mdp=mdp, optimal_actions=optimal_actions)
+    exact = solution.optimal_return + solution.optimality_gap
+    allowed = config.study.max_optimality_gap * max(abs(exact), 1e-12)
+    if solution.optimality_gap > allowed:
+        q = config.q_learning
+        raise EvaluationError(
+            f"Q-learning's π* returns {solution.optimal_return:.6g} where the optimum is {exact:.6g} "
+            f"(optimality_gap {solution.optimality_gap:.6g}, {solution.optimality_gap / max(abs(exact), 1e-12):.2%} "
+            f"> max_optimality_gap {config.study.max_optimality_gap:.2%}): raise q_learning.episodes (now {q.episodes}), "
+            f"tune q_learning.learning_rate (now {q.learning_rate:g}) or epsilon (now {q.epsilon:g}), "
+            "or use solver: value_iteration"
+        )
+    return solution
 
 
-def thresholds(*, solution: EnvironmentSolution, options: StudyOptions) -> tuple[Callable[[float], float], float]:
-    """The score of a return (α's formula) and β, by the study's score mode."""
-    best, floor = solution.optimal_return, solution.worst_return
-    if options.score == "ratio":
-        if best <= 0:
-            raise EvaluationError(
-                f"optimal_return is {best:g} (≤ 0), so α = E[R(π̂)] / E[R(π*)] means nothing; "
-                "use 'score: normalized' for this environment"
-            )
-        score = lambda value: value / best  # eq. 3.1, 3.2
-    else:
-        if best - floor <= COMPARISON_TOLERANCE * max(1.0, abs(best)):
-            raise EvaluationError(f"every policy has the same expected return ({best:g}); nothing can be scored")
-        score = lambda value: (value - floor) / (best - floor)
-    beta = options.beta if options.beta is not None else score(solution.least_ideal_return)
-    return score, float(beta)
-
-
-def verdict_of(*, alpha: float, beta: float, options: StudyOptions) -> str:
-    if options.reward_observability == "unknown":
-        return "undefined"  # thesis 3.1.3: no preference can be read without R
-    return "adaptable" if alpha >= beta - COMPARISON_TOLERANCE else "unadaptable"
-
-
-def preference_case_of(*, demonstrations_optimal: bool, has_ties: bool, options: StudyOptions) -> str:
-    if options.reward_observability == "unknown":
-        return "undefined"
-    if not demonstrations_optimal:
-        return "new_ties"  # case 2b: the participant's R̄ made ties R does not have
-    return "tie_breaking" if has_ties else "no_preference"  # case 2a / definition 1
+def thresholds(*, solution: EnvironmentSolution, options: StudyOptions) -> Scoring:
+    """α's scoring and β for the study's score mode (eq. 3.1, 3.2)."""
+    return scoring(
+        optimal_return=solution.optimal_return,
+        least_ideal_return=solution.least_ideal_return,
+        worst_return=solution.worst_return,
+        options=options,
+    )
 
 
 def evaluate(
@@ -223,15 +231,110 @@ def evaluate(
     config: EvaluationConfig = EvaluationConfig(),
     solution: EnvironmentSolution | None = None,
     progress: Callable[[int, int], None] | None = None,
+    spec: dict[str, Any] | None = None,
 ) -> list[Evaluation]:
-    """Evaluate every demonstration set on ``mdp``; their IRL runs as one batch."""
+    """Evaluate every demonstration set on ``mdp``; their IRL runs as one batch.
+
+    ``spec`` (the environment's specification) is needed for ``reward_observability: partial``,
+    whose ranges are taken over variants of the world.
+    """
     with threads_for(mdp.n_states * mdp.n_actions * max(1, len(demonstrations))):
-        return _evaluate(mdp, demonstrations, config, solution, progress)
+        return _evaluate(mdp, demonstrations, config, solution, progress, spec)
 
 
-def _evaluate(mdp, demonstrations, config, solution, progress) -> list[Evaluation]:
+def _demonstrated_steps(mdp: TabularMDP, demonstrations: list[DemonstrationSet]) -> tuple[np.ndarray, ...]:
+    """Every demonstrated (participant, step, state, action), one row each, as [N] arrays."""
+    stationary = not mdp.finite_horizon
+    parts = [
+        (np.full(len(t), p), np.zeros(len(t), dtype=np.int64) if stationary else np.arange(len(t)), t.states[:-1], t.actions)
+        for p, demo in enumerate(demonstrations)
+        for t in demo.trajectories
+    ]
+    if not parts:
+        return tuple(np.zeros(0, dtype=np.int64) for _ in range(4))
+    return tuple(np.concatenate([part[i] for part in parts]).astype(np.int64) for i in range(4))
+
+
+def _where(mdp: TabularMDP, step: int, state: int) -> dict[str, Any]:
+    out: dict[str, Any] = {"step": step, "state": state}
+    if mdp.cells is not None:
+        out["cell"] = [int(v) for v in mdp.cells[state]]
+    return out
+
+
+def _tie_analysis(
+    mdp: TabularMDP, solution: EnvironmentSolution, demonstrations: list[DemonstrationSet], learned_reward: torch.Tensor
+) -> tuple[list[list[dict[str, Any]]], list[list[dict[str, Any]]]]:
+    """Per participant: the ties of R it reached with R̂'s ranking there, and the new ties.
+
+    One value iteration under R̂ (all participants) and one under R give the Q-values at
+    exactly the demonstrated points, through ``query``; nothing [T, S, A] is stored.
+    """
+    names = mdp.action_names
+    participant, step, state, action = _demonstrated_steps(mdp, demonstrations)
+    best = solution.optimal.best[..., 0].numpy()  # [T, S, A]
+    rule = np.minimum(step, best.shape[0] - 1)
+    # A tie is two or more distinct optimal actions where the participant was, on or off π*'s path.
+    choices = best[rule, state] & distinct_actions(mdp)[state]  # [N, A]
+    optimal_here = best[rule, state, action]
+    at_tie = choices.sum(axis=1) >= 2
+
+    learned_q = true_q = None
+    if at_tie.any():
+        learned_q = value_iteration(
+            mdp=mdp, expected_reward=arrival_reward(mdp, learned_reward),
+            query=(step[at_tie], state[at_tie], participant[at_tie]),
+        ).queried.numpy()
+    if (~optimal_here).any():
+        lost = ~optimal_here
+        true_q = value_iteration(
+            mdp=mdp, expected_reward=mdp.tensors(torch.float64).expected_reward,
+            query=(step[lost], state[lost], np.zeros(int(lost.sum()), dtype=np.int64)),
+        ).queried.numpy()
+
+    preferences: list[dict[tuple[int, int], dict[str, Any]]] = [{} for _ in demonstrations]
+    new_ties: list[dict[tuple[int, int, int], dict[str, Any]]] = [{} for _ in demonstrations]
+    for row, i in enumerate(np.flatnonzero(at_tie)):  # one entry per demonstrated point, not per state
+        p, t, s, a = (int(x[i]) for x in (participant, step, state, action))
+        entry = preferences[p].get((t, s))
+        if entry is None:
+            tied = np.flatnonzero(choices[i])
+            values = learned_q[row, tied]
+            entry = preferences[p][(t, s)] = {
+                **_where(mdp, t, s),
+                "tied": [names[c] for c in tied],
+                "taken": [],
+                "learned_values": {names[c]: float(v) for c, v in zip(tied, values)},
+                "learned_first": names[int(tied[int(np.argmax(values))])],
+            }
+        if names[a] not in entry["taken"]:
+            entry["taken"].append(names[a])
+    for row, i in enumerate(np.flatnonzero(~optimal_here)):
+        p, t, s, a = (int(x[i]) for x in (participant, step, state, action))
+        if (t, s, a) not in new_ties[p]:
+            q = true_q[row]
+            new_ties[p][(t, s, a)] = {
+                **_where(mdp, t, s),
+                "taken": names[a],
+                "optimal": [names[c] for c in np.flatnonzero(best[min(t, best.shape[0] - 1), s])],
+                "return_lost": float(np.max(q) - q[a]),
+            }
+    return [list(d.values()) for d in preferences], [list(d.values()) for d in new_ties]
+
+
+def _evaluate(mdp, demonstrations, config, solution, progress, spec) -> list[Evaluation]:
+    options = config.study
+    knowledge = None
+    if options.reward_observability == "partial":
+        from prefeval.observability import parse_knowledge
+
+        if spec is None:
+            raise EvaluationError("reward_observability: partial needs the environment's specification")
+        knowledge = parse_knowledge(known=options.known, spec=spec)
+    unknown = options.reward_observability == "unknown" or (knowledge is not None and knowledge.unknown)
     solution = solution if solution is not None else solve(mdp=mdp, config=config)
-    score, beta = thresholds(solution=solution, options=config.study)
+    scored = thresholds(solution=solution, options=options)
+    beta = scored.beta
     results = learn_rewards(mdp=mdp, demonstrations=demonstrations, config=config.irl, progress=progress)
     if not results:
         return []
@@ -244,8 +347,13 @@ def _evaluate(mdp, demonstrations, config, solution, progress) -> list[Evaluatio
     else:  # greedy and time-indexed under R̂, ties to the lowest action index
         learned_actions = value_iteration(mdp=mdp, expected_reward=arrival_reward(mdp, learned_reward)).actions
     learned_returns = evaluate_policy(mdp=mdp, actions=learned_actions)
+    ranges = None
+    if knowledge is not None and not unknown:
+        from prefeval.observability import reward_ranges
 
-    best = solution.optimal.best[..., 0].numpy()  # [T, S, A]
+        ranges = reward_ranges(spec=spec, knowledge=knowledge, learned_actions=learned_actions, options=options)
+    tie_preferences, new_ties = _tie_analysis(mdp, solution, demonstrations, learned_reward)
+
     ties = [
         {"step": int(t), "state": int(s), "actions": [mdp.action_names[a] for a in np.flatnonzero(acts)]}
         for t, s, acts in zip(solution.ties.steps, solution.ties.states, solution.ties.actions)
@@ -254,13 +362,11 @@ def _evaluate(mdp, demonstrations, config, solution, progress) -> list[Evaluatio
     evaluations = []
     for p, (demo, result) in enumerate(zip(demonstrations, results)):
         learned_return = float(learned_returns[p])
-        alpha = float(score(learned_return))
+        alpha = float(scored.score(learned_return))
         if not math.isfinite(alpha):
             raise EvaluationError(f"participant {demo.participant}: α is not finite")
-        optimal = all(
-            bool(best[np.minimum(np.arange(len(t)), best.shape[0] - 1), t.states[:-1], t.actions].all())
-            for t in demo.trajectories
-        )
+        optimal = not new_ties[p]
+        verdict, reason = verdict_of(alpha=alpha, beta=beta, options=options, unknown=unknown)
         policy = learned_actions[:, :, p]
         evaluations.append(
             Evaluation(
@@ -271,9 +377,10 @@ def _evaluate(mdp, demonstrations, config, solution, progress) -> list[Evaluatio
                 beta=beta,
                 learned_return=learned_return,
                 alpha=alpha,
-                verdict=verdict_of(alpha=alpha, beta=beta, options=config.study),
+                verdict=verdict,
+                verdict_reason=reason,
                 preference_case=preference_case_of(
-                    demonstrations_optimal=optimal, has_ties=solution.has_ties, options=config.study
+                    demonstrations_optimal=optimal, reached_ties=bool(tie_preferences[p]), unknown=unknown
                 ),
                 has_ties=solution.has_ties,
                 ties=ties,
@@ -287,7 +394,14 @@ def _evaluate(mdp, demonstrations, config, solution, progress) -> list[Evaluatio
                 converged=result.converged,
                 optimal_actions=optimal_actions,
                 learned_actions=action_sequence(mdp=mdp, actions=policy),
-                score=config.study.score,
+                score=options.score,
+                horizon=mdp.horizon,
+                optimality_gap=solution.optimality_gap,
+                tie_preferences=tie_preferences[p],
+                new_ties=new_ties[p],
+                alpha_range=None if ranges is None else list(ranges[p].alpha_range),
+                beta_range=None if ranges is None else list(ranges[p].beta_range),
+                robust_verdict=None if ranges is None else ranges[p].robust_verdict,
             )
         )
     return evaluations

@@ -101,7 +101,9 @@ def test_solve_human_readable():
     )
     assert fields["optimal_return"] == "150"
     assert fields["least_ideal_return"] == "115"
-    assert float(fields["beta"]) == pytest.approx(115 / 150, abs=1e-4)
+    beta, horizon = fields["beta"].split(" ", 1)
+    assert float(beta) == pytest.approx(115 / 150, abs=1e-4)
+    assert horizon == "(horizon 4 steps)"  # β depends on the horizon, so it is printed with it
     assert fields["has_ties"].startswith("yes")
     assert fields["optimal_actions"].split() in OPTIMAL_SEQUENCES
     assert "thesis-sample" in fields["environment"]
@@ -154,7 +156,8 @@ def test_evaluate_thesis_optimal(evaluated):
 def test_evaluate_table():
     result = invoke("evaluate", "--env", THESIS_ENV, "--demos", THESIS_DEMOS)
     assert result.exit_code == 0, result.output
-    header, *rows = result.stdout.splitlines()
+    header, *rows, beta_line = result.stdout.splitlines()
+    assert beta_line == "beta 0.7667 at horizon 4 steps"
     columns = re.split(r"\s{2,}", header.strip())
     assert columns[0] == "participant" and "verdict" in columns and "alpha" in columns
     table = {cells[0]: dict(zip(columns, cells)) for cells in (re.split(r"\s{2,}", r.strip()) for r in rows)}
