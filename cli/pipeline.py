@@ -14,7 +14,7 @@ from pathlib import Path
 
 import click
 
-from cli.output import number, print_table
+from cli.output import number, print_agreement, print_table
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 VERDICTS = ("adaptable", "unadaptable", "undefined")
@@ -298,6 +298,7 @@ def _print_results(rows: list[dict], fmt: str) -> None:
         for row in rows
     ]
     print_table(table, list(TABLE_COLUMNS))
+    print_agreement(rows)
 
 
 @click.command()

@@ -1,6 +1,6 @@
 """The coin world: the thesis sample environment (figure 3.6, table 3.1), generalised to any map.
 
-The rules are DESIGN.md's, which are normative:
+The rules are those of docs/design.md, which are normative:
 - ``B`` base (the start), ``#`` wall, ``.`` floor, one letter per declared coin type.
 - Actions Up, Down, Left, Right, Stay. Stay, or a move into a wall: stay, ``stay_penalty``.
 - Onto the base: the hand empties; with ``n_coins`` collected the episode ends with
@@ -219,8 +219,27 @@ def _successor_codes(layout, spec, n_coins, codes_: _Codes, codes: np.ndarray):
     return next_codes, rewards
 
 
-def build_coinworld(spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES) -> TabularMDP:
-    """Enumerate the reachable states of a coin world and build its MDP."""
+@dataclass(frozen=True)
+class CoinWorldStates:
+    """What each state of ``build_coinworld(spec)`` is, in the MDP's state order."""
+
+    collected: np.ndarray
+    """[S] int64: coins collected so far (the number of coins gone from the map)."""
+    in_hand: np.ndarray
+    """[S] bool: a coin is in hand (collected, not yet brought back to base)."""
+    done: np.ndarray
+    """[S] bool: the episode is over (the task was completed)."""
+
+
+def coinworld_states(spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES) -> CoinWorldStates:
+    """The collected count, coin in hand and done flag of each state of ``build_coinworld(spec)``."""
+    _, codes_, _, states, _ = _enumerate(spec, max_states)
+    _, mask, hand, done = codes_.decode(states)
+    return CoinWorldStates(collected=np.bitwise_count(mask).astype(np.int64), in_hand=hand == 1, done=done == 1)
+
+
+def _enumerate(spec: CoinWorldSpec, max_states: int):
+    """(layout, codes, n_coins, state codes in breadth-first order, horizon) of a coin world."""
     layout = spec.layout()
     n_coins_on_map = len(layout.coin_value)
     n_coins = n_coins_on_map if spec.n_coins is None else spec.n_coins
@@ -261,6 +280,12 @@ def build_coinworld(spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES
         raise SpecError(f"coinworld {spec.name!r}: the task (collect {n_coins} coins, return to base) cannot be completed")
 
     states = np.concatenate(levels)  # breadth-first order: the start state is index 0
+    return layout, codes_, n_coins, states, int(horizon)
+
+
+def build_coinworld(spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES) -> TabularMDP:
+    """Enumerate the reachable states of a coin world and build its MDP."""
+    layout, codes_, n_coins, states, horizon = _enumerate(spec, max_states)
     order = np.argsort(states)
     sorted_states = states[order]
     next_codes, rewards = _successor_codes(layout, spec, n_coins, codes_, states)

@@ -1,0 +1,148 @@
+"""``prefeval simulate``: simulated participants, then ``prefeval evaluate`` on them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from .test_cli import invoke, run_main
+
+ROOT = Path(__file__).resolve().parents[2]
+THESIS_ENV = str(ROOT / "examples" / "thesis" / "environment.yaml")
+THESIS_STUDY = str(ROOT / "examples" / "thesis" / "study.yaml")
+EXAMPLE_TEACHERS = str(ROOT / "examples" / "thesis" / "teachers.yaml")
+TEACHERS = """\
+- {kind: thesis, name: P-thesis, participants: 2, demonstrations: 1, threshold: 15, prefer: [dime, quarter, nickel]}
+- {kind: optimal, participants: 2, demonstrations: 2}
+- {kind: quits, participants: 1, demonstrations: 1, coins: 1}
+- {kind: boltzmann, participants: 1, demonstrations: 3, rationality: 0.5}
+- {kind: noisy, participants: 1, demonstrations: 3, mistake_rate: 0.2, skip_rate: 0.2}
+"""
+
+
+@pytest.fixture
+def teachers(tmp_path) -> str:
+    path = tmp_path / "teachers.yaml"
+    path.write_text(TEACHERS)
+    return str(path)
+
+
+@pytest.fixture
+def fast_config(tmp_path) -> str:
+    path = tmp_path / "fast.yaml"
+    path.write_text("irl: {iterations: 15}\n")
+    return str(path)
+
+
+def simulate(tmp_path, teachers, *extra, seed="3", name="simulated.jsonl") -> Path:
+    out = tmp_path / name
+    result = invoke("simulate", "--env", THESIS_ENV, "--teachers", teachers, "--seed", seed, "--out", str(out), *extra)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_simulate_then_evaluate(tmp_path, teachers, fast_config):
+    out = simulate(tmp_path, teachers)
+    lines = out.read_text().splitlines()
+    assert len(lines) == 7
+    sets = [json.loads(line) for line in lines]
+    assert [s["metadata"]["teacher"] for s in sets] == ["thesis"] * 2 + ["optimal"] * 2 + ["quits", "boltzmann", "noisy"]
+    assert sets[0]["participant"] == "P-thesis-01"
+
+    result = invoke("evaluate", "--env", THESIS_ENV, "--demos", str(out), "--config", fast_config, "--json")
+    assert result.exit_code == 0, result.output
+    summaries = [json.loads(line) for line in result.stdout.splitlines()]
+    assert [s["participant"] for s in summaries] == [s["participant"] for s in sets]
+    for summary, submitted in zip(summaries, sets):
+        assert summary["metadata"] == submitted["metadata"]
+        assert summary["metadata"]["expected_verdict"] in ("adaptable", "unadaptable")
+    quits = summaries[4]
+    assert quits["metadata"]["expected_verdict"] == "unadaptable"
+    assert quits["metadata"]["expected_alpha"] == pytest.approx(23 / 150)
+
+
+def test_simulate_prints_a_summary(tmp_path, teachers):
+    out = tmp_path / "s.jsonl"
+    result = invoke("simulate", "--env", THESIS_ENV, "--teachers", teachers, "--out", str(out))
+    assert result.exit_code == 0, result.output
+    assert f"7 demonstration set(s) on thesis-sample written to {out}" in result.stdout
+    rows = [line.split() for line in result.stdout.splitlines()[2:]]
+    assert [row[1] for row in rows] == ["thesis", "optimal", "quits", "boltzmann", "noisy"]
+    assert "0.9" in rows[0] and "unadaptable" in rows[2]
+
+
+def test_same_seed_same_bytes(tmp_path, teachers):
+    first = simulate(tmp_path, teachers, seed="11", name="a.jsonl").read_bytes()
+    again = simulate(tmp_path, teachers, seed="11", name="b.jsonl").read_bytes()
+    other = simulate(tmp_path, teachers, seed="12", name="c.jsonl").read_bytes()
+    assert first == again
+    assert first != other
+
+
+def test_out_dash_writes_the_sets_to_stdout(monkeypatch, capsys, teachers):
+    code, out, err = run_main(monkeypatch, capsys, "simulate", "--env", THESIS_ENV, "--teachers", teachers, "--out", "-")
+    assert code == 0, err
+    assert len([json.loads(line) for line in out.splitlines()]) == 7
+    assert "written to stdout" in err
+
+
+def test_config_sets_the_score_and_beta(tmp_path, teachers):
+    fixed = tmp_path / "strict.yaml"
+    fixed.write_text("beta: 0.95\n")
+    sets = [json.loads(line) for line in simulate(tmp_path, teachers, "--config", str(fixed)).read_text().splitlines()]
+    assert sets[0]["metadata"]["expected_alpha"] == pytest.approx(0.9)
+    assert sets[0]["metadata"]["expected_verdict"] == "unadaptable"  # 0.9 < the fixed β 0.95
+
+    normalized = tmp_path / "normalized.yaml"
+    normalized.write_text("score: normalized\n")
+    sets = [json.loads(line) for line in simulate(tmp_path, teachers, "--config", str(normalized), name="n.jsonl").read_text().splitlines()]
+    solved = json.loads(invoke("solve", "--env", THESIS_ENV, "--json").stdout)
+    worst = solved["worst_return"]
+    assert sets[0]["metadata"]["expected_alpha"] == pytest.approx((135 - worst) / (150 - worst))
+
+
+def test_a_study_file_is_a_config(tmp_path, teachers):
+    sets = [json.loads(line) for line in simulate(tmp_path, teachers, "--config", THESIS_STUDY).read_text().splitlines()]
+    assert sets[0]["metadata"]["expected_alpha"] == pytest.approx(0.9)
+    assert sets[0]["metadata"]["expected_verdict"] == "adaptable"
+
+
+def test_the_example_teachers_file(tmp_path):
+    sets = [json.loads(line) for line in simulate(tmp_path, EXAMPLE_TEACHERS).read_text().splitlines()]
+    assert len(sets) == 30
+    assert {s["metadata"]["teacher"] for s in sets} == {"optimal", "thesis", "quits", "boltzmann", "noisy"}
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ("- {kind: noisy, participants: 1, demonstrations: 1, mistake_rate: 2}\n", "teachers entry 1 (noisy): 'mistake_rate' must be a number in [0, 1]"),
+        ("- {kind: optimal, participants: 1, demonstrations: 1}\n- {kind: optimal, participants: 1, demonstrations: 1, colour: red}\n",
+         "teachers entry 2 (optimal): unknown key(s) 'colour'"),
+        ("- {kind: thesis, participants: 1, demonstrations: 1, prefer: [penny]}\n", "teachers entry 1 (thesis): 'prefer' names unknown coin(s) 'penny'"),
+        ("kind: optimal\n", "non-empty list of entries"),
+        ("- [unclosed\n", "not valid YAML"),
+    ],
+)
+def test_bad_teachers_file_is_one_clear_error(monkeypatch, capsys, tmp_path, content, message):
+    path = tmp_path / "teachers.yaml"
+    path.write_text(content)
+    code, out, err = run_main(
+        monkeypatch, capsys, "simulate", "--env", THESIS_ENV, "--teachers", str(path), "--out", str(tmp_path / "x.jsonl")
+    )
+    assert code == 1
+    assert err.startswith(f"error: {path}") and message in err, err
+    assert "Traceback" not in err
+    assert not (tmp_path / "x.jsonl").exists()
+
+
+def test_coin_world_teacher_on_another_world(monkeypatch, capsys, tmp_path):
+    env = tmp_path / "grid.yaml"
+    env.write_text("kind: gridworld\nsize: 3\n")
+    path = tmp_path / "teachers.yaml"
+    path.write_text("- {kind: optimal, participants: 1, demonstrations: 1}\n- {kind: quits, participants: 1, demonstrations: 1, coins: 1}\n")
+    code, _, err = run_main(monkeypatch, capsys, "simulate", "--env", str(env), "--teachers", str(path), "--out", str(tmp_path / "x.jsonl"))
+    assert code == 1
+    assert "teachers entry 2 (quits): this teacher needs a coin world" in err
