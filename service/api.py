@@ -78,7 +78,13 @@ STUDY_BODY = {
                 "description": {"type": "string"},
                 "environment": {"type": "object", "description": "An environment specification with a 'kind'."},
                 "reward_observability": {"type": "string", "enum": ["full", "partial", "unknown"]},
+                "known": {
+                    "type": "object",
+                    "description": "With partial: per coin type or reward term, true, false or {range: [low, high]}.",
+                },
                 "beta": {"type": ["number", "null"]},
+                "verdict_tolerance": {"type": "number", "minimum": 0},
+                "max_optimality_gap": {"type": "number", "minimum": 0},
                 "score": {"type": "string", "enum": ["ratio", "normalized"]},
                 "pad_with_stay": {"type": "boolean"},
                 "solver": {"type": "string", "enum": ["value_iteration", "q_learning"]},

@@ -32,6 +32,7 @@ from service.models import (
     Job,
     Participant,
     Study,
+    evaluation_columns,
     utcnow,
 )
 from service.settings import Settings
@@ -328,15 +329,8 @@ def evaluation_row(evaluation: Evaluation, *, job: Job, job_ref: ClaimedJob, stu
     return EvaluationRow(
         job_id=job.id, study_id=study.id, batch_id=job.batch_id, participant_id=job_ref.participant_id,
         demonstration_set_id=job.demonstration_set_id, config_hash=job.config_hash,
-        optimal_return=evaluation.optimal_return, least_ideal_return=evaluation.least_ideal_return,
-        beta=evaluation.beta, learned_return=evaluation.learned_return, alpha=evaluation.alpha,
-        verdict=evaluation.verdict, preference_case=evaluation.preference_case, score=evaluation.score,
-        has_ties=evaluation.has_ties, ties=evaluation.ties, demonstrations_optimal=evaluation.demonstrations_optimal,
-        demonstration_returns=evaluation.demonstration_returns, evd=evaluation.evd,
-        learned_reward=evaluation.learned_reward, learned_policy=evaluation.learned_policy,
         training_curve={"loss": evaluation.training_curve.loss, "visitation_gap": evaluation.training_curve.visitation_gap},
-        iterations=evaluation.iterations, converged=evaluation.converged,
-        optimal_actions=evaluation.optimal_actions, learned_actions=evaluation.learned_actions,
+        **{name: getattr(evaluation, name) for name in evaluation_columns()},
     )
 
 
@@ -472,24 +466,28 @@ def study_results(
         {
             "participant": p.external_id,
             "metadata": p.metadata_,
-            "alpha": e.alpha,
-            "beta": e.beta,
-            "optimal_return": e.optimal_return,
-            "least_ideal_return": e.least_ideal_return,
-            "learned_return": e.learned_return,
-            "evd": e.evd,
-            "verdict": e.verdict,
-            "preference_case": e.preference_case,
-            "learned_actions": e.learned_actions,
-            "iterations": e.iterations,
-            "converged": e.converged,
+            **evaluation_figures(e),
             "batch": e.batch_id,
             "job": e.job_id,
-            "mlflow_run_id": e.mlflow_run_id,
-            "in_mlflow": e.in_mlflow,
         }
         for e, p in rows
     ]
+
+
+def evaluation_figures(e: EvaluationRow, *, analysis: bool = False) -> dict[str, Any]:
+    """An evaluation's figures as a study reads them; ``analysis`` adds the tie analysis."""
+    out = {
+        "alpha": e.alpha, "beta": e.beta, "horizon": e.horizon, "optimal_return": e.optimal_return,
+        "least_ideal_return": e.least_ideal_return, "learned_return": e.learned_return, "evd": e.evd,
+        "verdict": e.verdict, "verdict_reason": e.verdict_reason, "preference_case": e.preference_case,
+        "optimality_gap": e.optimality_gap, "alpha_range": e.alpha_range, "beta_range": e.beta_range,
+        "robust_verdict": e.robust_verdict, "learned_actions": e.learned_actions, "iterations": e.iterations,
+        "converged": e.converged, "mlflow_run_id": e.mlflow_run_id, "in_mlflow": e.in_mlflow,
+    }
+    if analysis:
+        out["tie_preferences"] = e.tie_preferences or []
+        out["new_ties"] = e.new_ties or []
+    return out
 
 
 def job_detail(db: Database, *, job_id: int) -> dict[str, Any]:
@@ -509,14 +507,7 @@ def job_detail(db: Database, *, job_id: int) -> dict[str, Any]:
             "finished_at": _iso(job.finished_at), "evaluation": None,
         }
         if evaluation is not None:
-            out["evaluation"] = {
-                "alpha": evaluation.alpha, "beta": evaluation.beta, "optimal_return": evaluation.optimal_return,
-                "least_ideal_return": evaluation.least_ideal_return, "learned_return": evaluation.learned_return,
-                "evd": evaluation.evd, "verdict": evaluation.verdict, "preference_case": evaluation.preference_case,
-                "learned_actions": evaluation.learned_actions, "iterations": evaluation.iterations,
-                "converged": evaluation.converged, "mlflow_run_id": evaluation.mlflow_run_id,
-                "in_mlflow": evaluation.in_mlflow,
-            }
+            out["evaluation"] = evaluation_figures(evaluation, analysis=True)
     return out
 
 

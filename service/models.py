@@ -7,6 +7,7 @@ policies) are stored as ``.npy`` bytes.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 from datetime import datetime, timezone
 from typing import Any
@@ -125,6 +126,8 @@ class Solution(Base):
     least_ideal_return: Mapped[float] = mapped_column(Float)
     worst_return: Mapped[float] = mapped_column(Float)
     completion_probability: Mapped[float] = mapped_column(Float)
+    optimality_gap: Mapped[float | None] = mapped_column(Float)
+    """Exact E[R(π*)] minus the solver's: non-zero only for Q-learning."""
     has_ties: Mapped[bool] = mapped_column(Boolean)
     ties: Mapped[list[Any]]
     optimal_policy: Mapped[np.ndarray] = mapped_column(NumpyArray)
@@ -280,6 +283,19 @@ class EvaluationRow(Base):
     converged: Mapped[bool] = mapped_column(Boolean)
     optimal_actions: Mapped[list[Any] | None]
     learned_actions: Mapped[list[Any] | None]
+    verdict_reason: Mapped[str | None] = mapped_column(Text)
+    """Why the verdict is undefined; null when there is one."""
+    horizon: Mapped[int | None]
+    optimality_gap: Mapped[float | None] = mapped_column(Float)
+    """Exact E[R(π*)] minus the solver's (0 for value iteration)."""
+    tie_preferences: Mapped[list[Any] | None]
+    """The ties of R the participant reached, with R̂'s ranking of the tied actions."""
+    new_ties: Mapped[list[Any] | None]
+    """Where the participant's action is not optimal under R, with the return lost."""
+    alpha_range: Mapped[list[Any] | None]
+    beta_range: Mapped[list[Any] | None]
+    robust_verdict: Mapped[str | None] = mapped_column(String(20))
+    """Partial observability: adaptable | unadaptable for every reward participants could believe, or depends."""
     mlflow_run_id: Mapped[str | None] = mapped_column(String(64))
     in_mlflow: Mapped[bool] = mapped_column(Boolean, default=False, index=True)
     """The run is fully logged; False means ``prefeval sync`` still has it to do."""
@@ -304,3 +320,12 @@ class Token(Base):
     label: Mapped[str | None] = mapped_column(String(200))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     revoked_at: Mapped[datetime | None]
+
+
+def evaluation_columns() -> tuple[str, ...]:
+    """The Evaluation fields an evaluation row keeps under the same name (all but the
+    participant's identity, which is its own table, and the curve, kept as a mapping)."""
+    from prefeval.evaluation import Evaluation
+
+    skip = {"participant", "metadata", "training_curve"}
+    return tuple(f.name for f in dataclasses.fields(Evaluation) if f.name not in skip)

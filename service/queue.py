@@ -25,7 +25,7 @@ app = Celery("prefeval")
 
 
 def configure(settings: Settings) -> Celery:
-    """Point the app at the settings' broker, with the reliability options of DESIGN.md."""
+    """Point the app at the settings' broker, with the reliability options of docs/design.md."""
     if app.conf.get("prefeval_settings") == settings:
         return app  # once per process: every publish asks
     app.conf.update(

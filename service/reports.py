@@ -47,8 +47,8 @@ def results_csv(rows: Sequence[dict[str, Any]]) -> str:
     columns = [c for c in rows[0] if c not in CSV_SKIP]
     writer = csv.DictWriter(buffer, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
-    for row in rows:
-        writer.writerow({**row, "metadata": json.dumps(row["metadata"], sort_keys=True)})
+    for row in rows:  # nested values (metadata, ranges) as JSON in one cell
+        writer.writerow({k: json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else v for k, v in row.items()})
     return buffer.getvalue()
 
 

@@ -85,6 +85,7 @@ def parse_study(data: Any, *, base_dir: Path | None = None, source: str = "study
             raise StudyFileError(f"{source}: 'environment' must be a path or an inline specification")
         build_environment(spec)  # refuse a bad environment before anything is stored
         config = EvaluationConfig.from_dict({k: v for k, v in data.items() if k not in STUDY_KEYS})
+        config.check_environment(spec)
     except (SpecError, ConfigError) as exc:
         raise StudyFileError(f"{source}: {exc}") from None
     return StudyDefinition(name=name, environment_spec=spec, config=config, description=description)
@@ -121,8 +122,13 @@ def config_of(study: Study) -> EvaluationConfig:
     return EvaluationConfig.from_dict(study.config)
 
 
+SOLUTION_RULES = 2
+"""Raised when the rules of a solution change (2: stationary π̃ completes the task; time-indexed
+Q-learning), so a stored solution of older rules is never reused."""
+
+
 def _solver_settings(config: EvaluationConfig) -> dict[str, Any]:
-    settings = {"solver": config.solver}
+    settings: dict[str, Any] = {"solver": config.solver, "rules": SOLUTION_RULES}
     if config.solver == "q_learning":
         settings["q_learning"] = config.to_dict()["q_learning"]
     return settings
@@ -212,6 +218,7 @@ def _solution_row(environment, mdp, solved: EnvironmentSolution, solver, solver_
         environment_id=environment.id, solver_hash=solver_hash, solver=solver,
         optimal_return=solved.optimal_return, least_ideal_return=solved.least_ideal_return,
         worst_return=solved.worst_return, completion_probability=solved.completion_probability,
+        optimality_gap=solved.optimality_gap,
         has_ties=solved.has_ties, ties=ties,
         optimal_policy=solved.optimal.actions[..., 0].numpy(),
         least_ideal_policy=solved.least_ideal.actions[..., 0].numpy(),
@@ -230,8 +237,7 @@ def get_study(session: Session, name: str) -> Study:
 
 def study_beta(study: Study) -> float:
     """β as the study applies it: fixed, or eq. 3.1 (or its normalized form) from the solution."""
-    _, beta = thresholds(solution=solution_of(study.solution), options=config_of(study).study)
-    return beta
+    return thresholds(solution=solution_of(study.solution), options=config_of(study).study).beta
 
 
 def job_counts(session: Session, *conditions) -> dict[str, int]:

@@ -8,7 +8,7 @@ PostgreSQL the rows are locked with SKIP LOCKED, so two syncs never log the same
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass, fields
 from typing import Sequence
 
 from sqlalchemy import select
@@ -16,7 +16,7 @@ from sqlalchemy import select
 from prefeval.evaluation import Evaluation
 from prefeval.irl import TrainingCurve
 from service.db import Database
-from service.models import Batch, EvaluationRow, Participant, Study, utcnow
+from service.models import Batch, EvaluationRow, Participant, Study, evaluation_columns, utcnow
 from service.settings import Settings
 from service.studies import mdp_of
 from service.tracking import RunInput, Tracker, TrackingUnavailable
@@ -33,17 +33,14 @@ class SyncReport:
 
 
 def stored_evaluation(row: EvaluationRow, participant: Participant) -> Evaluation:
-    """The science core's Evaluation, read back from its row."""
+    """The science core's Evaluation, read back from its row (rows from before a column was
+    added read as that field's default)."""
+    defaults = {f.name: f.default_factory() if f.default_factory is not MISSING else f.default for f in fields(Evaluation)}
+    values = {name: getattr(row, name) for name in evaluation_columns()}
+    values = {name: defaults[name] if value is None and defaults[name] is not MISSING else value for name, value in values.items()}
     return Evaluation(
         participant=participant.external_id, metadata=dict(participant.metadata_),
-        optimal_return=row.optimal_return, least_ideal_return=row.least_ideal_return, beta=row.beta,
-        learned_return=row.learned_return, alpha=row.alpha, verdict=row.verdict,
-        preference_case=row.preference_case, has_ties=row.has_ties, ties=row.ties,
-        demonstration_returns=row.demonstration_returns, demonstrations_optimal=row.demonstrations_optimal,
-        evd=row.evd, learned_reward=row.learned_reward, learned_policy=row.learned_policy,
-        training_curve=TrainingCurve(**row.training_curve), iterations=row.iterations,
-        converged=row.converged, optimal_actions=row.optimal_actions, learned_actions=row.learned_actions,
-        score=row.score,
+        training_curve=TrainingCurve(**row.training_curve), **values,
     )
 
 

@@ -1,5 +1,5 @@
 """MLflow tracking: one experiment per study, a parent run per batch, one nested run per
-participant evaluation (DESIGN.md, Runtime).
+participant evaluation (docs/design.md, Runtime).
 
 The SQL database is the source of truth; MLflow is a copy for study-level analysis, written
 after the SQL commit and retried later when the tracking server is down. So every call here
@@ -45,7 +45,9 @@ N_SETS_TAG = "prefeval.n_sets"
 FIGURE_ERROR_TAG = "prefeval.figure_error"
 PARENT_TAG = "mlflow.parentRunId"  # MLflow's own key: the UI nests the run under its parent
 
-SCALAR_METRICS = ("beta", "optimal_return", "least_ideal_return", "learned_return", "evd", "iterations", "alpha")
+SCALAR_METRICS = (
+    "beta", "optimal_return", "least_ideal_return", "learned_return", "evd", "iterations", "optimality_gap", "alpha",
+)
 """Logged after the training curve, ``alpha`` last: a run that has ``alpha`` has every metric."""
 CURVE_METRICS = ("loss", "visitation_gap")
 """Step metrics, one value per IRL iteration (step = iteration, from 1)."""
@@ -194,7 +196,7 @@ class Tracker:
                 ]
             # One value each: one already there came from the same evaluation (MLflow may have
             # split the batch between them).
-            metrics += [Metric(key, float(getattr(evaluation, key)), now, 0) for key in SCALAR_METRICS if key not in logged]
+            metrics += [Metric(k, v, now, 0) for k, v in run_metrics(evaluation).items() if k not in logged]
         with tempfile.TemporaryDirectory(prefix="prefeval-run-") as folder:
             problem = write_artifacts(Path(folder), evaluation=evaluation, figure=figure)
             if problem:
@@ -256,13 +258,32 @@ def run_params(item: RunInput) -> dict[str, str]:
     return params
 
 
+def run_metrics(evaluation: Evaluation) -> dict[str, float]:
+    """The scalar figures, the tie analysis as counts (all of it is in evaluation.json) and a
+    range as its two ends; ``alpha`` last."""
+    out = {key: float(getattr(evaluation, key)) for key in SCALAR_METRICS if key != DONE_METRIC}
+    out["tie_preferences_count"] = float(len(evaluation.tie_preferences))
+    out["new_ties_count"] = float(len(evaluation.new_ties))
+    for key in ("alpha_range", "beta_range"):
+        value = getattr(evaluation, key)
+        if value is not None:
+            out[f"{key}_min"], out[f"{key}_max"] = float(value[0]), float(value[1])
+    out[DONE_METRIC] = float(getattr(evaluation, DONE_METRIC))
+    return out
+
+
 def run_tags(evaluation: Evaluation) -> dict[str, str]:
-    return {
+    tags = {
         "participant": evaluation.participant,
         "verdict": evaluation.verdict,
         "preference_case": evaluation.preference_case,
         "converged": str(evaluation.converged).lower(),
     }
+    if evaluation.verdict_reason:
+        tags["verdict_reason"] = evaluation.verdict_reason
+    if evaluation.robust_verdict:
+        tags["robust_verdict"] = evaluation.robust_verdict
+    return tags
 
 
 def flatten(data: dict[str, Any], *, prefix: str = "") -> dict[str, Any]:

@@ -65,10 +65,13 @@ def evaluate_jobs(job_ids: list[int], fill: bool = True) -> dict:
     with db.reading() as session:
         study = session.get(Study, claim.study_id)
         mdp, solution, config = mdp_of(study.environment), solution_of(study.solution), config_of(study)
+        spec = study.environment.spec
     try:
         sets = resolve_batch(mdp=mdp, raw_sets=[j.raw for j in claim.jobs], pad_with_stay=config.study.pad_with_stay)
         with Heartbeat(db, claim, settings, config.irl.iterations) as heartbeat:
-            evaluations = evaluate(mdp=mdp, demonstrations=sets, config=config, solution=solution, progress=heartbeat.update)
+            evaluations = evaluate(
+                mdp=mdp, demonstrations=sets, config=config, solution=solution, progress=heartbeat.update, spec=spec
+            )
     except Exception as exc:
         reason = str(exc) if isinstance(exc, DemonstrationError) else f"{type(exc).__name__}: {exc}"
         if len(held) > 1:
