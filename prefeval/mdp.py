@@ -59,7 +59,7 @@ class TabularMDP:
     terminal: np.ndarray
     """[S] bool: absorbing states (the episode is over once one is reached)."""
     goal: np.ndarray
-    """[S] bool: terminal states that complete the task (DESIGN.md: least ideal policy)."""
+    """[S] bool: terminal states that complete the task (docs/design.md: least ideal policy)."""
     horizon: int | None
     """Steps allowed (finite-horizon, time-indexed), or None for discounted infinite horizon."""
     discount: float

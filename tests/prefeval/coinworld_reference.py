@@ -1,4 +1,4 @@
-"""A slow, literal implementation of the DESIGN.md coin-world rules, for brute-force tests.
+"""A slow, literal implementation of the docs/design.md coin-world rules, for brute-force tests.
 
 It shares no code with prefeval's vectorised builder: states are tuples, rules are if/else.
 """

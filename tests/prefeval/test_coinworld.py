@@ -1,4 +1,4 @@
-"""The coin world against DESIGN.md's rules, and exact planning against brute force."""
+"""The coin world against the rules of docs/design.md, and exact planning against brute force."""
 
 from __future__ import annotations
 
