@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -181,3 +182,33 @@ def test_submit_refuses_a_bad_batch_whole(tmp_path, monkeypatch):
     assert "no results yet" in _invoke(environ, "results", "thesis-sample").output
     assert "queued 0, running 0, succeeded 0, failed 0" in _invoke(environ, "status", "thesis-sample").output
     assert len(read_demonstration_file(bad)) == 4
+
+
+def test_simulated_participants_round_trip_through_submit(tmp_path, monkeypatch):
+    """prefeval simulate → submit → results: every set is accepted, stored with its metadata,
+    and results count how many verdicts are the simulated ones."""
+    for key in list(os.environ):
+        if key.startswith("PREFEVAL_"):
+            monkeypatch.delenv(key)
+    environ = {"PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}", "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}"}
+    assert _invoke(environ, "db", "upgrade").exit_code == 0
+    assert _invoke(environ, "study", "create", str(THESIS / "study.yaml")).exit_code == 0
+    simulated = tmp_path / "simulated.jsonl"
+    made = _invoke(
+        environ, "simulate", "--env", str(THESIS / "environment.yaml"), "--teachers", str(THESIS / "teachers.yaml"),
+        "--seed", "3", "--out", str(simulated),
+    )
+    assert made.exit_code == 0, made.output
+    sets = read_demonstration_file(simulated)
+    result = _invoke(environ, "submit", "thesis-sample", str(simulated))
+    assert result.exit_code == 0, result.output
+    assert f"{len(sets)} new" in result.output
+    rows = [json.loads(line) for line in _invoke(environ, "results", "thesis-sample", "--format", "json").output.splitlines()]
+    assert {r["participant"] for r in rows} == {s.participant for s in sets}
+    assert all(r["metadata"]["expected_verdict"] in ("adaptable", "unadaptable") for r in rows)
+    matched = sum(r["verdict"] == r["metadata"]["expected_verdict"] for r in rows)
+    table = _invoke(environ, "results", "thesis-sample").output
+    assert f"verdicts as expected: {matched} of {len(rows)} simulated participants" in table
+    # The thesis-model participants chose a dime and a quarter: α 0.9, adaptable, as simulated.
+    thesis_model = [r for r in rows if r["metadata"]["teacher"] == "thesis"]
+    assert thesis_model and all(r["alpha"] == pytest.approx(0.9) and r["verdict"] == "adaptable" for r in thesis_model)
