@@ -10,17 +10,12 @@ from __future__ import annotations
 import json
 import os
 import sys
-from pathlib import Path
 
 import click
 
-from prefeval.demonstrations import DemonstrationError, read_demonstration_file, resolve_batch
-from prefeval.errors import ConfigError, EvaluationError, SpecError
-from prefeval.mdp import MDPError
+from prefeval.demonstrations import read_demonstration_file, resolve_batch
+from prefeval.errors import ConfigError, EvaluationError, PrefevalError, SpecError
 from cli.output import horizon_text, number, print_agreement, print_table
-from service.errors import ServiceError
-
-USER_ERRORS = (SpecError, ConfigError, EvaluationError, DemonstrationError, MDPError, FloatingPointError, ServiceError)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -223,11 +218,11 @@ def main() -> None:
     except click.ClickException as exc:
         exc.show()
         sys.exit(exc.exit_code)
-    except USER_ERRORS as exc:
+    except PrefevalError as exc:  # every user error carries its exit code
         if debug:
             raise
         click.echo(f"error: {exc}", err=True)
-        sys.exit(1)
+        sys.exit(exc.exit_code)
     except Exception as exc:  # anything else is a bug: say so, in one line unless --debug
         if debug:
             raise

@@ -23,6 +23,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from prefeval.errors import PrefevalError
 from prefeval.mdp import TabularMDP
 
 
@@ -52,7 +53,7 @@ class Problem:
         return f"{', '.join(where)}: {self.reason}" if where else self.reason
 
 
-class DemonstrationError(ValueError):
+class DemonstrationError(PrefevalError, ValueError):
     """Demonstrations that cannot be used; ``problems`` lists every one found."""
 
     def __init__(self, problems: Iterable[Problem]):

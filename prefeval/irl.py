@@ -53,7 +53,7 @@ import torch
 
 from prefeval.configuration import config_from_dict
 from prefeval.demonstrations import DemonstrationSet
-from prefeval.errors import ConfigError
+from prefeval.errors import ConfigError, DivergenceError
 from prefeval.mdp import TabularMDP
 from prefeval.planning import expected_visitation, log_likelihood_terms, soft_value_iteration
 from prefeval.threads import threads_for
@@ -419,7 +419,7 @@ def _learn_rewards(mdp, demonstrations, config, progress) -> list[IRLResult]:
             curves[p].loss.append(float(loss[p]))
             curves[p].visitation_gap.append(float(gap[p]))
             if not math.isfinite(curves[p].loss[-1]):
-                raise FloatingPointError(
+                raise DivergenceError(
                     f"participant {demonstrations[p].participant}: the IRL diverged at iteration {iteration} "
                     "(non-finite loss); lower irl.learning_rate"
                 )

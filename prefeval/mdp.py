@@ -22,8 +22,10 @@ from functools import cached_property
 import numpy as np
 import torch
 
+from prefeval.errors import PrefevalError
 
-class MDPError(ValueError):
+
+class MDPError(PrefevalError, ValueError):
     """An MDP definition that is inconsistent (bad probabilities, indices out of range, ...)."""
 
 

@@ -22,9 +22,9 @@ from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
 from prefeval.demonstrations import DemonstrationError, parse_demonstration_sets
-from prefeval.errors import ConfigError, EvaluationError, SpecError
+from prefeval.errors import PrefevalError
 from service.db import Database, database
-from service.errors import BrokerUnavailable, Conflict, LimitExceeded, NotFound, StoreUnavailable, StudyFileError
+from service.errors import BrokerUnavailable
 from service.jobs import batch_detail, check_limits, job_detail, submit_batch
 from service.queue import check_broker, publish
 from service.reports import results_csv, results_page, study_summary
@@ -341,11 +341,9 @@ def _errors(app: FastAPI) -> None:
     async def demonstrations(_request, exc: DemonstrationError):
         return document(422, str(exc), _problems(exc))
 
-    for error_type, status in (
-        (LimitExceeded, 422), (StudyFileError, 422), (ConfigError, 422), (SpecError, 422), (EvaluationError, 422),
-        (NotFound, 404), (Conflict, 409), (StoreUnavailable, 503), (BrokerUnavailable, 503),
-    ):
-        app.add_exception_handler(error_type, _handler(document, status))
+    @app.exception_handler(PrefevalError)
+    async def user_error(_request, exc: PrefevalError):  # every user error carries its status
+        return document(exc.http_status, str(exc))
 
     @app.exception_handler(RequestValidationError)
     async def invalid(_request, exc: RequestValidationError):
@@ -353,11 +351,6 @@ def _errors(app: FastAPI) -> None:
         return document(422, "; ".join(p["reason"] for p in problems) or "invalid request", problems)
 
 
-def _handler(document, status: int):
-    async def handle(_request, exc: Exception):
-        return document(status, str(exc))
-
-    return handle
 
 
 class BodyLimit:

@@ -51,6 +51,29 @@ class Settings:
     """Trajectories in one participant's set."""
     max_trajectory_length: int = 10_000
     """Steps in one trajectory of an infinite-horizon world (a finite one allows its horizon)."""
+    max_metadata_keys: int = 50
+    """Keys of one set's metadata, nested keys counted."""
+    max_metadata_bytes: int = 8192
+    """Size of one set's metadata as compact JSON."""
+    max_states: int = 2_000_000
+    """States of an environment (checked before anything that size is allocated)."""
+    max_transitions: int = 50_000_000
+    """Stored (state, action, successor) entries of an environment: S · A · U."""
+    max_horizon: int = 1000
+    """Steps of a finite-horizon environment."""
+    max_features: int = 1000
+    """State features (the reward network's input)."""
+    max_network_parameters: int = 1_000_000
+    """Weights and biases of one participant's reward network."""
+    max_irl_iterations: int = 5000
+    """The largest ``irl.iterations`` a study may set."""
+    max_q_learning_episodes: int = 1_000_000
+    """The largest ``q_learning.episodes`` a study may set."""
+    job_time_limit_seconds: float = 3600.0
+    """Wall time one chunk of jobs may take; past it the job fails with that reason."""
+    inline_solve_states: int = 20_000
+    """Environments up to this many states are solved inside ``POST /studies``; larger ones as a
+    job of their own while the study is ``preparing``."""
 
     ENVIRONMENT = {
         "database_url": "PREFEVAL_DATABASE_URL",
@@ -69,6 +92,17 @@ class Settings:
         "max_sets_per_batch": "PREFEVAL_MAX_SETS_PER_BATCH",
         "max_trajectories_per_set": "PREFEVAL_MAX_TRAJECTORIES_PER_SET",
         "max_trajectory_length": "PREFEVAL_MAX_TRAJECTORY_LENGTH",
+        "max_metadata_keys": "PREFEVAL_MAX_METADATA_KEYS",
+        "max_metadata_bytes": "PREFEVAL_MAX_METADATA_BYTES",
+        "max_states": "PREFEVAL_MAX_STATES",
+        "max_transitions": "PREFEVAL_MAX_TRANSITIONS",
+        "max_horizon": "PREFEVAL_MAX_HORIZON",
+        "max_features": "PREFEVAL_MAX_FEATURES",
+        "max_network_parameters": "PREFEVAL_MAX_NETWORK_PARAMETERS",
+        "max_irl_iterations": "PREFEVAL_MAX_IRL_ITERATIONS",
+        "max_q_learning_episodes": "PREFEVAL_MAX_Q_LEARNING_EPISODES",
+        "job_time_limit_seconds": "PREFEVAL_JOB_TIME_LIMIT_SECONDS",
+        "inline_solve_states": "PREFEVAL_INLINE_SOLVE_STATES",
     }
     """The environment variable that sets each field."""
 
@@ -99,11 +133,13 @@ class Settings:
     def check(self) -> None:
         for name in (
             "chunk_size", "max_attempts", "torch_threads", "max_body_bytes", "max_sets_per_batch",
-            "max_trajectories_per_set", "max_trajectory_length",
+            "max_trajectories_per_set", "max_trajectory_length", "max_metadata_keys", "max_metadata_bytes",
+            "max_states", "max_transitions", "max_horizon", "max_features", "max_network_parameters",
+            "max_irl_iterations", "max_q_learning_episodes", "inline_solve_states",
         ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{self.ENVIRONMENT[name]} must be at least 1, got {getattr(self, name)}")
-        for name in ("lease_seconds", "requeue_after_seconds", "tracking_timeout_seconds"):
+        for name in ("lease_seconds", "requeue_after_seconds", "tracking_timeout_seconds", "job_time_limit_seconds"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{self.ENVIRONMENT[name]} must be positive, got {getattr(self, name)}")
         if self.sweep_seconds < 0:

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
+from service.errors import TrackingUnavailable
 from service.settings import hide_passwords
 
 if TYPE_CHECKING:
@@ -58,10 +59,6 @@ _BAD_KEY_CHARACTERS = re.compile(r"[^/\w.\- :]")  # MLflow accepts only these in
 _SEARCH_PAGE = 1000
 
 logger = logging.getLogger(__name__)
-
-
-class TrackingUnavailable(RuntimeError):
-    """The tracking server cannot be reached or refused the request."""
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ import torch
 
 from prefeval.demonstrations import DemonstrationSet, Trajectory, parse_demonstration_sets, resolve_batch
 from prefeval.environments import build_environment
-from prefeval.errors import ConfigError
+from prefeval.errors import ConfigError, DivergenceError
 from prefeval import irl
 from prefeval.irl import IRLConfig, learn_rewards
 from prefeval.planning import expected_visitation, soft_value_iteration
@@ -294,7 +294,7 @@ def test_infinite_horizon_demonstrations_of_different_lengths():
 
 def test_divergence_is_reported_with_the_participant(thesis):
     mdp, sets = thesis
-    with pytest.raises(FloatingPointError, match="participant adaptable"):
+    with pytest.raises(DivergenceError, match="participant adaptable"):
         learn_rewards(mdp=mdp, demonstrations=sets[:1], config=IRLConfig(learning_rate=1e30, iterations=5, tolerance=0))
 
 
