@@ -151,7 +151,7 @@ def _breakdown(mdp, demo, args, repeats):
     from prefeval import irl as irl_module  # private helpers: the bench follows learn_rewards
 
     dtype = getattr(torch, args.dtype)
-    features = irl_module._standardize(mdp.features, dtype)
+    features = irl_module.standardize(mdp.features, dtype)
     demos = irl_module._demos_as_tensors(mdp, [demo], dtype)
     net = irl_module.BatchedRewardNetwork(n_participants=1, n_features=mdp.n_features, hidden_sizes=(32, 32), seed=0, dtype=dtype)
     defaults = IRLConfig()

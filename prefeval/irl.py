@@ -139,21 +139,28 @@ class IRLResult:
 class BatchedRewardNetwork(torch.nn.Module):
     """P independent MLPs f -> R̂(f), evaluated together with batched matrix products."""
 
-    def __init__(self, *, n_participants: int, n_features: int, hidden_sizes: tuple[int, ...], seed: int, dtype):
+    def __init__(
+        self, *, n_participants: int, n_features: int, hidden_sizes: tuple[int, ...], seed: int, dtype,
+        members: int = 1,
+    ):
+        """``members`` > 1 makes an ensemble per participant: column p·members + k is member k of
+        participant p, initialised from ``seed + k`` (every participant's member k alike)."""
         super().__init__()
-        generator = torch.Generator().manual_seed(seed)
+        generators = [torch.Generator().manual_seed(seed + k) for k in range(members)]
         sizes = [n_features, *hidden_sizes, 1]
         self.weights = torch.nn.ParameterList()
         self.biases = torch.nn.ParameterList()
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
             bound = 1.0 / math.sqrt(fan_in)  # torch.nn.Linear's default initialisation
-            w = (torch.rand(1, fan_in, fan_out, generator=generator, dtype=dtype) * 2 - 1) * bound
-            b = (torch.rand(1, 1, fan_out, generator=generator, dtype=dtype) * 2 - 1) * bound
-            self.weights.append(torch.nn.Parameter(w.repeat(n_participants, 1, 1)))
-            self.biases.append(torch.nn.Parameter(b.repeat(n_participants, 1, 1)))
+            w, b = [], []
+            for generator in generators:
+                w.append((torch.rand(1, fan_in, fan_out, generator=generator, dtype=dtype) * 2 - 1) * bound)
+                b.append((torch.rand(1, 1, fan_out, generator=generator, dtype=dtype) * 2 - 1) * bound)
+            self.weights.append(torch.nn.Parameter(torch.cat(w).repeat(n_participants, 1, 1)))
+            self.biases.append(torch.nn.Parameter(torch.cat(b).repeat(n_participants, 1, 1)))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        """features [S, F] -> rewards [S, P]."""
+        """features [S, F] -> rewards [S, P · members]."""
         n_participants = self.weights[0].shape[0]
         h = features[None].expand(n_participants, -1, -1)
         last = len(self.weights) - 1
@@ -255,7 +262,8 @@ def _demos_as_tensors(
     )
 
 
-def _standardize(features: np.ndarray, dtype) -> torch.Tensor:
+def standardize(features: np.ndarray, dtype) -> torch.Tensor:
+    """Each feature to zero mean and unit variance over the states (a constant one stays)."""
     x = torch.as_tensor(features, dtype=dtype)
     std = x.std(dim=0, unbiased=False)
     return (x - x.mean(dim=0)) / torch.where(std > 0, std, torch.ones_like(std))
@@ -362,7 +370,7 @@ def learn_rewards(
 def _learn_rewards(mdp, demonstrations, config, progress) -> list[IRLResult]:
     dtype = config.torch_dtype
     n_participants = len(demonstrations)
-    features = _standardize(mdp.features, dtype) if config.standardize_features else torch.as_tensor(
+    features = standardize(mdp.features, dtype) if config.standardize_features else torch.as_tensor(
         mdp.features, dtype=dtype
     )
     # Truncate D(ρ) no finer than the soft values it differentiates are converged.

@@ -153,7 +153,7 @@ def test_discounted_training_logs_the_exact_gradient_as_the_gap():
     config = IRLConfig(iterations=30, tolerance=0.0, dtype="float64", soft_tolerance=1e-12)
     (result,) = learn_rewards(mdp=mdp, demonstrations=[demo], config=config)
     # Iteration 1 is at the seeded initial network: recompute its gradient from scratch.
-    features = irl._standardize(mdp.features, torch.float64)
+    features = irl.standardize(mdp.features, torch.float64)
     network = irl.BatchedRewardNetwork(
         n_participants=1, n_features=mdp.n_features, hidden_sizes=config.hidden_sizes, seed=config.seed,
         dtype=torch.float64,

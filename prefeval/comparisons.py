@@ -1,0 +1,284 @@
+"""Rewards learned from pairwise comparisons (Christiano et al. 2017), batched over participants.
+
+A participant compares two trajectories σ¹ and σ² and says which one is better, or that they
+are equal. The Bradley–Terry model reads that answer as
+
+    P̂[σ¹ ≻ σ²] = exp Σ R̂(σ¹) / (exp Σ R̂(σ¹) + exp Σ R̂(σ²)) = σ(Σ R̂(σ¹) − Σ R̂(σ²)),
+
+with Σ R̂(σ) the trajectory's return under R̂ (a state reward paid on arrival, discounted by γ^t
+as everywhere in prefeval). As Christiano et al., a fixed share of answers is assumed to be
+uniformly random (``random_answer_rate``, default 0.1), so P = (1 − ε) σ(Δ) + ε / 2 and a
+single wrong answer cannot push R̂ to infinity. The loss is the cross-entropy against the
+label: 1 for ``a``, 0 for ``b`` and 0.5 for ``equal`` (thesis 3.1: a tie is an answer too).
+
+R̂ is the mean of an ensemble (default 5 members), each trained on a bootstrap resample of the
+participant's answers and initialised from its own seed, each normalised (zero mean, unit
+standard deviation over the states: Bradley–Terry fixes neither) before the mean. The spread
+of the members' P̂ on a pair is the ensemble's disagreement, which ranks the pairs worth asking
+next. The reward network is the one Deep MaxEnt IRL uses (``BatchedRewardNetwork``): every
+participant's members are columns of one batched computation.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from prefeval.configuration import config_from_dict
+from prefeval.demonstrations import Trajectory
+from prefeval.errors import ConfigError, DivergenceError
+from prefeval.irl import BatchedRewardNetwork, standardize
+from prefeval.mdp import TabularMDP
+from prefeval.threads import threads_for
+
+LABELS = {"a": 1.0, "b": 0.0, "equal": 0.5}
+"""P[a ≻ b] that each answer means; ``equal`` is a tie."""
+
+
+@dataclass(frozen=True)
+class ComparisonConfig:
+    """How R̂ is learned from comparisons; the defaults follow Christiano et al. 2017."""
+
+    ensemble: int = 5
+    """Reward models per participant, each on a bootstrap resample of its answers."""
+    random_answer_rate: float = 0.1
+    """Share of answers assumed uniformly random: P = (1 − ε) σ(Δ) + ε / 2."""
+    learning_rate: float = 0.01
+    """Adam's step size."""
+    weight_decay: float = 1e-4
+    iterations: int = 300
+    """Full-batch Adam steps."""
+    bootstrap: bool = True
+    """Train each member on a resample (with replacement) of the answers; False: all of them."""
+    seed: int = 0
+    """Member k starts from seed + k; the resamples come from the same seed."""
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> "ComparisonConfig":
+        return config_from_dict(cls, data, section="comparisons")
+
+    def check(self) -> None:
+        if self.ensemble < 1:
+            raise ConfigError(f"comparisons: 'ensemble' must be at least 1, got {self.ensemble}")
+        if not 0.0 <= self.random_answer_rate < 1.0:
+            raise ConfigError(f"comparisons: 'random_answer_rate' must lie in [0, 1), got {self.random_answer_rate}")
+        if not (math.isfinite(self.learning_rate) and 0.0 < self.learning_rate <= 1.0):
+            raise ConfigError(f"comparisons: 'learning_rate' must lie in (0, 1], got {self.learning_rate}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0.0):
+            raise ConfigError(f"comparisons: 'weight_decay' must be a finite number >= 0, got {self.weight_decay}")
+        if self.iterations < 1:
+            raise ConfigError(f"comparisons: 'iterations' must be at least 1, got {self.iterations}")
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One answer: trajectories ``a`` and ``b`` and which the participant preferred."""
+
+    a: Trajectory
+    b: Trajectory
+    preferred: str
+    """a | b | equal."""
+
+    @property
+    def label(self) -> float:
+        return LABELS[self.preferred]
+
+
+@dataclass(frozen=True)
+class ComparisonSet:
+    """One participant's comparisons."""
+
+    participant: str
+    comparisons: tuple[Comparison, ...]
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ComparisonResult:
+    """What the ensemble learned from one participant's answers."""
+
+    participant: str
+    learned_reward: np.ndarray
+    """[S] float64: the mean of the normalised members."""
+    member_rewards: np.ndarray
+    """[K, S] float64: each member, normalised."""
+    loss: list[float]
+    """Per iteration: the cross-entropy per answer, averaged over the members."""
+    accuracy: float | None
+    """Share of the participant's strict answers (not ``equal``) that R̂ orders the same way."""
+    disagreement: float
+    """Mean over the participant's pairs of the variance of P̂[a ≻ b] across the members."""
+
+
+def arrival_weights(mdp: TabularMDP, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    """(states [L], weights [L]): the return under a state reward r is Σ weights · r[states]."""
+    return trajectory.states[1:], mdp.discount ** np.arange(len(trajectory), dtype=np.float64)
+
+
+def preference_probability(difference: torch.Tensor, *, random_answer_rate: float) -> torch.Tensor:
+    """P̂[a ≻ b] from Σ R̂(a) − Σ R̂(b), with a share of uniformly random answers."""
+    return (1.0 - random_answer_rate) * torch.sigmoid(difference) + random_answer_rate / 2.0
+
+
+@dataclass(frozen=True)
+class _Answers:
+    """A batch's answers as tensors: Δ[n] = Σ_e coefficient_e · r[state_e, column of n]."""
+
+    entry_answer: torch.Tensor  # [E] which answer an entry of a or b belongs to
+    entry_state: torch.Tensor  # [E] arrival state
+    entry_coefficient: torch.Tensor  # [E] +γ^t for a, −γ^t for b
+    participant: torch.Tensor  # [N] participant of each answer
+    label: torch.Tensor  # [N]
+    weight: torch.Tensor  # [N, K] bootstrap counts / answers of the participant
+    strict: torch.Tensor  # [N] bool: not ``equal``
+
+
+def _answers(mdp: TabularMDP, sets: Sequence[ComparisonSet], config: ComparisonConfig, dtype) -> _Answers:
+    answer, state, coefficient, participant, label = [], [], [], [], []
+    weight = []
+    n = 0
+    for p, comparison_set in enumerate(sets):
+        count = len(comparison_set.comparisons)
+        for comparison in comparison_set.comparisons:
+            for trajectory, sign in ((comparison.a, 1.0), (comparison.b, -1.0)):
+                states, weights = arrival_weights(mdp, trajectory)
+                answer.append(np.full(len(states), n))
+                state.append(states)
+                coefficient.append(sign * weights)
+            participant.append(p)
+            label.append(comparison.label)
+            n += 1
+        if config.bootstrap:  # each member a resample of this participant's answers
+            # Seeded by the participant, so a result never depends on who else is in the batch.
+            key = int.from_bytes(hashlib.sha256(comparison_set.participant.encode()).digest()[:8], "little")
+            rng = np.random.default_rng([config.seed, key])
+            counts = rng.multinomial(count, np.full(count, 1.0 / count), size=config.ensemble).T
+        else:
+            counts = np.ones((count, config.ensemble))
+        weight.append(counts / count)
+    cat = lambda parts, kind: torch.as_tensor(np.concatenate(parts), dtype=kind)  # noqa: E731
+    labels = torch.as_tensor(label, dtype=dtype)
+    return _Answers(
+        entry_answer=cat(answer, torch.long),
+        entry_state=cat(state, torch.long),
+        entry_coefficient=cat(coefficient, dtype),
+        participant=torch.as_tensor(participant, dtype=torch.long),
+        label=labels,
+        weight=torch.as_tensor(np.concatenate(weight), dtype=dtype),
+        strict=labels != 0.5,
+    )
+
+
+def return_differences(reward: torch.Tensor, answers: _Answers, n_members: int) -> torch.Tensor:
+    """Σ r(a) − Σ r(b) for every answer and member: reward [S, P · K] -> [N, K]."""
+    n_states = reward.shape[0]
+    by_member = reward.view(n_states, -1, n_members)  # [S, P, K]
+    entry_participant = answers.participant[answers.entry_answer]
+    terms = by_member[answers.entry_state, entry_participant] * answers.entry_coefficient[:, None]
+    out = torch.zeros(len(answers.label), n_members, dtype=reward.dtype, device=reward.device)
+    return out.index_add_(0, answers.entry_answer, terms)
+
+
+def cross_entropy(probability: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+    """−[y log P + (1 − y) log(1 − P)] elementwise; ``label`` broadcasts over members."""
+    label = label.reshape(-1, *([1] * (probability.dim() - 1)))
+    return -(label * probability.log() + (1.0 - label) * (1.0 - probability).log())
+
+
+def learn_from_comparisons(
+    *,
+    mdp: TabularMDP,
+    comparison_sets: Sequence[ComparisonSet],
+    config: ComparisonConfig = ComparisonConfig(),
+    hidden_sizes: tuple[int, ...] = (32, 32),
+    standardize_features: bool = True,
+    dtype: torch.dtype = torch.float32,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[ComparisonResult]:
+    """Learn R̂ for every participant's comparisons at once; one result per set, in order.
+
+    ``hidden_sizes`` and the feature handling are those of the study's IRL settings, so a reward
+    learned from comparisons is the same kind of function as one learned from demonstrations.
+    """
+    config.check()
+    if not comparison_sets:
+        return []
+    empty = [s.participant for s in comparison_sets if not s.comparisons]
+    if empty:
+        raise ConfigError(f"participant {empty[0]}: no comparisons to learn from")
+    n_sets, n_members = len(comparison_sets), config.ensemble
+    with threads_for(mdp.n_states * n_sets * n_members):
+        features = standardize(mdp.features, dtype) if standardize_features else torch.as_tensor(mdp.features, dtype=dtype)
+        answers = _answers(mdp, comparison_sets, config, dtype)
+        network = BatchedRewardNetwork(
+            n_participants=n_sets, n_features=mdp.n_features, hidden_sizes=hidden_sizes, seed=config.seed,
+            dtype=dtype, members=n_members,
+        )
+        optimizer = torch.optim.Adam(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+        losses: list[list[float]] = [[] for _ in comparison_sets]
+        for iteration in range(1, config.iterations + 1):
+            optimizer.zero_grad(set_to_none=False)
+            difference = return_differences(network(features), answers, n_members)
+            probability = preference_probability(difference, random_answer_rate=config.random_answer_rate)
+            loss = cross_entropy(probability, answers.label) * answers.weight  # [N, K]
+            per_set = torch.zeros(n_sets, n_members, dtype=dtype).index_add_(0, answers.participant, loss)
+            total = per_set.sum()
+            if not torch.isfinite(total):
+                raise DivergenceError(
+                    f"the comparison loss is not finite at iteration {iteration}; lower comparisons.learning_rate"
+                )
+            total.backward()
+            optimizer.step()
+            for p, value in enumerate(per_set.detach().mean(dim=1).tolist()):
+                losses[p].append(value)
+            if progress is not None:
+                progress(iteration, n_sets)
+        with torch.no_grad():
+            raw = network(features).to(torch.float64)  # [S, P · K]
+            difference = return_differences(raw, _as_float64(answers), n_members)
+            probability = preference_probability(difference, random_answer_rate=config.random_answer_rate)
+            members = raw.view(mdp.n_states, n_sets, n_members)
+            std = members.std(dim=0, unbiased=False, keepdim=True)
+            normalised = (members - members.mean(dim=0, keepdim=True)) / torch.where(std > 0, std, torch.ones_like(std))
+            learned = normalised.mean(dim=2)  # [S, P]
+            agree = _mean_agreement(learned, answers)
+    out = []
+    for p, comparison_set in enumerate(comparison_sets):
+        mine = answers.participant == p
+        variance = probability[mine].var(dim=1, unbiased=False) if n_members > 1 else torch.zeros(int(mine.sum()))
+        out.append(
+            ComparisonResult(
+                participant=comparison_set.participant,
+                learned_reward=learned[:, p].numpy().copy(),
+                member_rewards=normalised[:, p, :].T.numpy().copy(),
+                loss=losses[p],
+                accuracy=agree[p],
+                disagreement=float(variance.mean()),
+            )
+        )
+    return out
+
+
+def _as_float64(answers: _Answers) -> _Answers:
+    return _Answers(
+        entry_answer=answers.entry_answer, entry_state=answers.entry_state,
+        entry_coefficient=answers.entry_coefficient.to(torch.float64), participant=answers.participant,
+        label=answers.label.to(torch.float64), weight=answers.weight.to(torch.float64), strict=answers.strict,
+    )
+
+
+def _mean_agreement(learned: torch.Tensor, answers: _Answers) -> list[float | None]:
+    """Per participant: the share of its strict answers that the mean reward orders alike."""
+    difference = return_differences(learned.contiguous(), _as_float64(answers), 1)[:, 0]
+    right = ((difference > 0) == (answers.label > 0.5)) & answers.strict
+    out: list[float | None] = []
+    for p in range(learned.shape[1]):
+        strict = answers.strict & (answers.participant == p)
+        n = int(strict.sum())
+        out.append(float(right[answers.participant == p].sum()) / n if n else None)
+    return out
