@@ -1,0 +1,82 @@
+"""Study statistics against closed forms, a published example and scipy, on fixed data."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from scipy import stats
+
+from service.analysis import analyse, bootstrap_mean_interval, newcombe_interval, wilson_interval
+
+Z = stats.norm.ppf(0.975)
+
+
+def row(verdict: str, alpha: float, *, condition: str, batch: str = "b1", case: str = "new_ties") -> dict:
+    return {
+        "participant": f"{condition}-{alpha}-{verdict}", "metadata": {"condition": condition}, "batch": batch,
+        "verdict": verdict, "preference_case": case, "alpha": alpha, "beta": 115 / 150,
+        "optimal_return": 150.0, "least_ideal_return": 115.0, "learned_return": 150 * alpha, "evd": 150 * (1 - alpha),
+    }
+
+
+# The thesis study of the issue: A has 5 participants like P01 (α 0.9, adaptable); B has 3 like
+# P02 (α 8/150, unadaptable) and 2 optimal ones (α 1, adaptable).
+STUDY = [row("adaptable", 0.9, condition="A") for _ in range(5)] + [
+    row("unadaptable", 8 / 150, condition="B") for _ in range(3)
+] + [row("adaptable", 1.0, condition="B", batch="b2", case="tie_breaking") for _ in range(2)]
+
+
+@pytest.mark.parametrize("k, n", [(0, 5), (3, 10), (7, 7), (56, 70)])
+def test_wilson_interval_is_the_closed_form(k, n):
+    p = k / n
+    centre = (p + Z**2 / (2 * n)) / (1 + Z**2 / n)
+    half = Z * math.sqrt(p * (1 - p) / n + Z**2 / (4 * n**2)) / (1 + Z**2 / n)
+    assert wilson_interval(k, n) == pytest.approx((centre - half, centre + half), abs=1e-12)
+
+
+def test_newcombe_interval_matches_the_published_example():
+    # Newcombe (1998), Statistics in Medicine 17:873, example (a): 56/70 − 48/80, method 10.
+    low, high = newcombe_interval(56, 70, 48, 80)
+    assert (round(low, 4), round(high, 4)) == (0.0524, 0.3339)
+
+
+def test_bootstrap_interval_is_seeded_and_brackets_the_mean():
+    values = [0.1, 0.5, 0.9, 1.0, 0.3, 0.7]
+    interval = bootstrap_mean_interval(values, seed=4)
+    assert interval == bootstrap_mean_interval(values, seed=4)
+    assert interval[0] < sum(values) / len(values) < interval[1]
+    assert bootstrap_mean_interval([0.5], seed=0) is None
+    assert bootstrap_mean_interval([0.5, 0.5], seed=0) == (0.5, 0.5)
+
+
+def test_conditions_of_the_thesis_study():
+    report = analyse(rows=STUDY, by=["condition"], seed=0)
+    groups = {(g["by"], g["value"]): g for g in report["groups"]}
+    a, b = groups[("condition", "A")], groups[("condition", "B")]
+    assert (a["participants"], a["adaptable"], a["unadaptable"]) == (5, 5, 0)
+    assert (b["participants"], b["adaptable"], b["unadaptable"]) == (5, 2, 3)
+    assert b["preference_cases"] == {"new_ties": 3, "tie_breaking": 2}
+    assert a["share_adaptable"] == 1.0 and b["share_adaptable"] == 0.4
+    assert a["share_adaptable_ci"] == pytest.approx(list(wilson_interval(5, 5)))
+    assert groups[("study", "all")]["participants"] == 10 and groups[("study", "all")]["adaptable"] == 7
+    assert {g["value"] for g in report["groups"] if g["by"] == "batch"} == {"b1", "b2"}
+    (comparison,) = report["comparisons"]
+    assert (comparison["a"], comparison["b"]) == ("A", "B")
+    assert comparison["share_difference"] == pytest.approx(0.6)
+    assert comparison["share_difference_ci"] == pytest.approx(list(newcombe_interval(5, 5, 2, 5)))
+    fisher = stats.fisher_exact([[5, 0], [2, 3]])
+    assert comparison["fisher_p"] == pytest.approx(fisher.pvalue)
+    assert comparison["fisher_p"] == pytest.approx(1 / 6)  # two tables as extreme, 10/120 each
+    alphas_b = [8 / 150] * 3 + [1.0] * 2
+    assert comparison["alpha_difference"] == pytest.approx(0.9 - sum(alphas_b) / 5)
+    assert comparison["mannwhitney_p"] == pytest.approx(
+        stats.mannwhitneyu([0.9] * 5, alphas_b, alternative="two-sided").pvalue
+    )
+
+
+def test_a_group_without_verdicts_has_no_share():
+    rows = [row("undefined", 0.5, condition="C")]
+    (study, batch) = analyse(rows=rows)["groups"]
+    assert study["undefined"] == 1 and study["share_adaptable"] is None and study["share_adaptable_ci"] is None
+    assert study["alpha_ci"] is None  # one participant: no interval
