@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import io
-from datetime import datetime, timezone
-from typing import Any
+from datetime import UTC, datetime
+from typing import Any, ClassVar
 
 import numpy as np
 from sqlalchemy import (
@@ -20,7 +20,6 @@ from sqlalchemy import (
     Float,
     ForeignKey,
     Index,
-    Integer,
     LargeBinary,
     MetaData,
     String,
@@ -31,12 +30,14 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 JOB_STATES = ("queued", "running", "succeeded", "failed")
+STUDY_STATES = ("preparing", "ready", "failed")
+"""preparing: its environment is being solved by a job of its own; jobs submitted meanwhile wait."""
 HASH_LENGTH = 64
 """SHA-256 hex digests identify environments, demonstration sets, batches and configurations."""
 
 
 def utcnow() -> datetime:
-    return datetime.now(timezone.utc)
+    return datetime.now(UTC)
 
 
 class NumpyArray(TypeDecorator):
@@ -71,7 +72,7 @@ class UTCDateTime(TypeDecorator):
 
     def process_result_value(self, value: datetime | None, dialect) -> datetime | None:
         if value is not None and value.tzinfo is None:
-            value = value.replace(tzinfo=timezone.utc)
+            value = value.replace(tzinfo=UTC)
         return value
 
 
@@ -86,7 +87,7 @@ class Base(DeclarativeBase):
             "pk": "pk_%(table_name)s",
         }
     )
-    type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON, datetime: UTCDateTime}
+    type_annotation_map: ClassVar[dict[Any, Any]] = {dict[str, Any]: JSON, list[Any]: JSON, datetime: UTCDateTime}
 
 
 class Environment(Base):
@@ -104,7 +105,7 @@ class Environment(Base):
     horizon: Mapped[int | None]
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
-    solutions: Mapped[list["Solution"]] = relationship(back_populates="environment")
+    solutions: Mapped[list[Solution]] = relationship(back_populates="environment")
 
 
 class Solution(Base):
@@ -149,7 +150,12 @@ class Study(Base):
     name: Mapped[str] = mapped_column(String(200), unique=True)
     description: Mapped[str | None] = mapped_column(Text)
     environment_id: Mapped[int] = mapped_column(ForeignKey("environments.id"))
-    solution_id: Mapped[int] = mapped_column(ForeignKey("solutions.id"))
+    solution_id: Mapped[int | None] = mapped_column(ForeignKey("solutions.id"))
+    """None while the study is ``preparing`` (or ``failed`` to prepare)."""
+    state: Mapped[str] = mapped_column(String(20), default="ready", server_default="ready")
+    """preparing | ready | failed (STUDY_STATES)."""
+    state_reason: Mapped[str | None] = mapped_column(Text)
+    """Why preparing failed; None otherwise."""
     reward_observability: Mapped[str] = mapped_column(String(20))
     beta: Mapped[float | None] = mapped_column(Float)
     """A fixed β (thesis 6.3), or None for eq. 3.1."""
@@ -161,7 +167,7 @@ class Study(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     environment: Mapped[Environment] = relationship()
-    solution: Mapped[Solution] = relationship()
+    solution: Mapped[Solution | None] = relationship()
 
 
 class Participant(Base):

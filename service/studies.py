@@ -9,6 +9,12 @@ spec inline) and what participants knew of the reward:
 
 and may add ``description``, a fixed ``beta``, ``score``, ``pad_with_stay``, ``solver``,
 ``q_learning`` and ``irl`` settings (the keys of ``prefeval evaluate --config``).
+
+Every study is checked against the settings' resource limits before its environment is
+built. One of up to ``inline_solve_states`` states is solved while it is created; a larger one
+is stored ``preparing`` and solved by a job of its own (``prepare_study``, the
+``prefeval.prepare_study`` task), while jobs submitted to it wait unpublished until it is
+``ready``.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -28,13 +35,20 @@ from sqlalchemy.orm import Session
 
 from prefeval.configuration import read_yaml
 from prefeval.environments import build_environment, load_spec, spec_hash
-from prefeval.errors import ConfigError, SpecError
+from prefeval.errors import ConfigError, LimitExceeded, PrefevalError, SpecError
 from prefeval.evaluation import EvaluationConfig, solve, thresholds
+from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.mdp import TabularMDP
 from prefeval.planning import EnvironmentSolution, solution_arrays, solution_from_arrays
 from service.db import Database
 from service.errors import Conflict, NotFound, StudyFileError
-from service.models import JOB_STATES, Environment, EvaluationRow, Job, Solution, Study
+from service.models import JOB_STATES, Environment, EvaluationRow, Job, Solution, Study, utcnow
+from service.settings import Settings
+
+log = logging.getLogger("prefeval.studies")
+
+PREPARE_TASK = "prefeval.prepare_study"
+"""Solve a ``preparing`` study's environment and publish its waiting jobs: args [study_id]."""
 
 STUDY_KEYS = {"name", "description", "environment"}
 NAME_LENGTH = 200
@@ -58,16 +72,41 @@ def _hash(value: Any) -> str:
     return hashlib.sha256(json.dumps(value, sort_keys=True, separators=(",", ":"), default=str).encode()).hexdigest()
 
 
-def parse_study(data: Any, *, base_dir: Path | None = None, source: str = "study") -> StudyDefinition:
-    """Check a study mapping; ``environment`` may be a path relative to ``base_dir``."""
+def resource_limits(settings: Settings) -> ResourceLimits:
+    """The science core's limits from the settings; refusals name the PREFEVAL_ variable."""
+    return ResourceLimits(
+        max_states=settings.max_states,
+        max_transitions=settings.max_transitions,
+        max_horizon=settings.max_horizon,
+        max_features=settings.max_features,
+        max_network_parameters=settings.max_network_parameters,
+        max_irl_iterations=settings.max_irl_iterations,
+        max_q_learning_episodes=settings.max_q_learning_episodes,
+        setting_prefix="PREFEVAL_",
+    )
+
+
+def parse_study(
+    data: Any, *, base_dir: Path | None = None, source: str = "study", limits: ResourceLimits | None = None
+) -> StudyDefinition:
+    """Check a study mapping; ``environment`` may be a path relative to ``base_dir``.
+
+    ``limits`` default to those of the settings in the environment (what the server runs under).
+    Refusals are ``StudyFileError`` (422), or ``LimitExceeded`` naming the limit's setting.
+    """
+    limits = resource_limits(Settings.from_env()) if limits is None else limits
     if not isinstance(data, dict):
-        raise StudyFileError(f"{source}: a study must be a mapping with 'name', 'environment' and 'reward_observability'")
+        raise StudyFileError(
+            f"{source}: a study must be a mapping with 'name', 'environment' and 'reward_observability'"
+        )
     missing = [k for k in ("name", "environment", "reward_observability") if k not in data]
     if missing:
         raise StudyFileError(f"{source}: missing {', '.join(repr(k) for k in missing)}")
     name = data["name"]
     if not isinstance(name, str) or not name.strip() or len(name) > NAME_LENGTH or name != name.strip():
-        raise StudyFileError(f"{source}: 'name' must be a non-empty string of at most {NAME_LENGTH} characters, got {name!r}")
+        raise StudyFileError(
+            f"{source}: 'name' must be a non-empty string of at most {NAME_LENGTH} characters, got {name!r}"
+        )
     description = data.get("description")
     if description is not None and not isinstance(description, str):
         raise StudyFileError(f"{source}: 'description' must be a string")
@@ -83,28 +122,37 @@ def parse_study(data: Any, *, base_dir: Path | None = None, source: str = "study
             spec = environment
         else:
             raise StudyFileError(f"{source}: 'environment' must be a path or an inline specification")
-        build_environment(spec)  # refuse a bad environment before anything is stored
         config = EvaluationConfig.from_dict({k: v for k, v in data.items() if k not in STUDY_KEYS})
+        limits.check_config(config)  # iterations, episodes, a network too big on any input
+        mdp = build_mdp(spec, limits=limits)  # refuse a bad environment before anything is stored
+        limits.check_network(config.irl.hidden_sizes, n_features=mdp.n_features)
         config.check_environment(spec)
+    except LimitExceeded as exc:
+        raise LimitExceeded(f"{source}: {exc}") from None
     except (SpecError, ConfigError) as exc:
         raise StudyFileError(f"{source}: {exc}") from None
     return StudyDefinition(name=name, environment_spec=spec, config=config, description=description)
 
 
-def load_study_file(path: str | Path) -> StudyDefinition:
+def load_study_file(path: str | Path, *, limits: ResourceLimits | None = None) -> StudyDefinition:
     path = Path(path)
     data = read_yaml(path, what="study file", error=StudyFileError)
-    return parse_study(data, base_dir=path.parent, source=str(path))
+    return parse_study(data, base_dir=path.parent, source=str(path), limits=limits)
 
 
 @lru_cache(maxsize=16)
-def _mdp(spec_json: str) -> TabularMDP:
-    return build_environment(json.loads(spec_json))
+def _mdp(spec_json: str, limits: ResourceLimits) -> TabularMDP:
+    return build_environment(json.loads(spec_json), limits=limits)
+
+
+def build_mdp(spec: dict[str, Any], *, limits: ResourceLimits = NO_LIMITS) -> TabularMDP:
+    """The MDP of a specification, built once per process and limits (parse, then create)."""
+    return _mdp(json.dumps(spec, sort_keys=True), limits)
 
 
 def mdp_of(environment: Environment) -> TabularMDP:
-    """The environment's MDP, built once per process."""
-    return _mdp(json.dumps(environment.spec, sort_keys=True))
+    """The environment's MDP, built once per process (it passed the limits when stored)."""
+    return build_mdp(environment.spec)
 
 
 @lru_cache(maxsize=16)
@@ -138,14 +186,25 @@ def create_study(db: Database, definition: StudyDefinition) -> tuple[Study, bool
     """Store a study (and its environment and solution, once); returns (study, created).
 
     Creating the same definition again returns the stored study; a different definition
-    under a taken name is a conflict.
+    under a taken name is a conflict. Under the settings' limits (``db.settings``). An
+    environment of up to ``inline_solve_states`` states is solved here; a larger one is stored
+    ``preparing`` and solved by ``prepare_study`` (a job of its own; in the embedded mode run
+    right after the commit, in this process). Blocking: the API calls it in a thread.
     """
+    settings = db.settings
     with db.reading() as session:
         existing = session.scalar(select(Study).where(Study.name == definition.name))
         if existing is not None:
-            return _same_or_conflict(session, existing, definition), False
+            study = _same_or_conflict(session, existing, definition)
+    if existing is not None:
+        if study.state == "preparing":  # its prepare job may have been lost: ask again (idempotent)
+            return _start_preparing(db, study), False
+        return study, False
 
-    mdp = build_environment(definition.environment_spec)
+    limits = resource_limits(settings)
+    limits.check_config(definition.config)  # the definition may come from elsewhere than parse_study
+    mdp = build_mdp(definition.environment_spec, limits=limits)
+    limits.check_network(definition.config.irl.hidden_sizes, n_features=mdp.n_features)
     env_hash = spec_hash(definition.environment_spec)
     solver = _solver_settings(definition.config)
     solver_hash = _hash(solver)
@@ -156,34 +215,26 @@ def create_study(db: Database, definition: StudyDefinition) -> tuple[Study, bool
             solution = session.scalar(
                 select(Solution).where(Solution.environment_id == environment.id, Solution.solver_hash == solver_hash)
             )
-    if solution is None:
-        solved = solve(mdp=mdp, config=definition.config)  # outside any transaction: it can take a while
-    else:
+    solved = None
+    if solution is not None:
         solved = solution_of(solution)
-    thresholds(solution=solved, options=definition.config.study)  # refuse ratio scoring when E[R(π*)] ≤ 0
+    elif mdp.n_states <= settings.inline_solve_states:
+        solved = solve(mdp=mdp, config=definition.config)  # outside any transaction: it can take a while
+    if solved is not None:
+        thresholds(solution=solved, options=definition.config.study)  # refuse ratio scoring when E[R(π*)] ≤ 0
 
     try:
         with db.transaction() as session:
-            environment = session.scalar(select(Environment).where(Environment.spec_hash == env_hash))
-            if environment is None:
-                environment = Environment(
-                    spec_hash=env_hash, name=mdp.name, kind=definition.environment_spec["kind"],
-                    spec=definition.environment_spec, n_states=mdp.n_states, n_actions=mdp.n_actions,
-                    horizon=mdp.horizon,
-                )
-                session.add(environment)
-                session.flush()
-            solution = session.scalar(
-                select(Solution).where(Solution.environment_id == environment.id, Solution.solver_hash == solver_hash)
-            )
-            if solution is None:
-                solution = _solution_row(environment, mdp, solved, solver, solver_hash)
-                session.add(solution)
-                session.flush()
+            environment = _environment_row(session, definition.environment_spec, env_hash, mdp)
+            solution = None
+            if solved is not None:
+                solution = _stored_solution(session, environment, mdp, solved, solver, solver_hash)
             config = definition.config
             study = Study(
                 name=definition.name, description=definition.description, environment_id=environment.id,
-                solution_id=solution.id, reward_observability=config.study.reward_observability,
+                solution_id=None if solution is None else solution.id,
+                state="ready" if solution is not None else "preparing",
+                reward_observability=config.study.reward_observability,
                 beta=config.study.beta, score=config.study.score, config=config.to_dict(),
                 config_hash=definition.config_hash,
             )
@@ -194,11 +245,144 @@ def create_study(db: Database, definition: StudyDefinition) -> tuple[Study, bool
             if existing is None:
                 raise
             return _same_or_conflict(session, existing, definition), False
+    if study.state == "preparing":
+        study = _start_preparing(db, study)
     return study, True
+
+
+def _environment_row(session: Session, spec: dict[str, Any], env_hash: str, mdp: TabularMDP) -> Environment:
+    environment = session.scalar(select(Environment).where(Environment.spec_hash == env_hash))
+    if environment is None:
+        environment = Environment(
+            spec_hash=env_hash, name=mdp.name, kind=spec["kind"], spec=spec, n_states=mdp.n_states,
+            n_actions=mdp.n_actions, horizon=mdp.horizon,
+        )
+        session.add(environment)
+        session.flush()
+    return environment
+
+
+def _stored_solution(session: Session, environment: Environment, mdp, solved, solver, solver_hash) -> Solution:
+    solution = session.scalar(
+        select(Solution).where(Solution.environment_id == environment.id, Solution.solver_hash == solver_hash)
+    )
+    if solution is None:
+        solution = _solution_row(environment, mdp, solved, solver, solver_hash)
+        session.add(solution)
+        session.flush()
+    return solution
+
+
+def _start_preparing(db: Database, study: Study) -> Study:
+    """Hand a ``preparing`` study to its job: in this process in the embedded mode, else the queue."""
+    if db.settings.embedded:
+        prepare_study(db, study_id=study.id)  # no jobs can be waiting on a study created just now
+        with db.reading() as session:
+            prepared = session.get(Study, study.id)
+            assert prepared is not None  # created just now, and nothing deletes studies
+            return prepared
+    publish_prepare(db.settings, study_id=study.id)
+    return study
+
+
+def publish_prepare(settings: Settings, *, study_id: int) -> bool:
+    """Send the study's prepare job; False (and a warning) when the broker cannot take it.
+
+    The study stays ``preparing`` then; creating it again sends the job again.
+    """
+    # Imported here: service.queue imports service.jobs, which imports this module.
+    from service.queue import app, configure
+
+    configure(settings)
+    try:
+        with app.producer_or_acquire() as producer:
+            app.send_task(PREPARE_TASK, args=[study_id], queue=settings.queue, producer=producer, retry=False)
+    except Exception as exc:  # kombu raises the transport's own errors
+        log.warning(
+            "cannot publish the prepare job of study %s (%s); it stays preparing until it is created again",
+            study_id, type(exc).__name__,
+        )
+        return False
+    return True
+
+
+def prepare_study(db: Database, *, study_id: int) -> list[int]:
+    """Solve a ``preparing`` study's environment, store the solution and make the study ready.
+
+    Returns the ids of its queued jobs, for the caller to publish (they were held back while it
+    prepared). A solve that fails (a Q-learning π* too far from the optimum, ratio scoring with
+    E[R(π*)] ≤ 0, memory) fails the study with the reason, and its waiting jobs with it.
+    Running it twice is harmless: a study no longer ``preparing`` is left as it is.
+    """
+    with db.reading() as session:
+        study = session.get(Study, study_id)
+        if study is None or study.state != "preparing":
+            return []
+        spec, env_hash = study.environment.spec, study.environment.spec_hash
+        config = config_of(study)
+    solver = _solver_settings(config)
+    solver_hash = _hash(solver)
+    try:
+        mdp = build_mdp(spec)  # checked against the limits when the study was created
+        with db.reading() as session:
+            environment = session.scalar(select(Environment).where(Environment.spec_hash == env_hash))
+            assert environment is not None  # the study's environment (a foreign key; nothing deletes them)
+            stored = session.scalar(
+                select(Solution).where(Solution.environment_id == environment.id, Solution.solver_hash == solver_hash)
+            )
+        solved = solution_of(stored) if stored is not None else solve(mdp=mdp, config=config)
+        thresholds(solution=solved, options=config.study)
+    except Exception as exc:  # the science failed, not the store: the study cannot be used
+        reason = str(exc) if isinstance(exc, PrefevalError) else f"{type(exc).__name__}: {exc}"
+        fail_study(db, study_id=study_id, reason=f"preparing the study failed: {reason}")
+        log.warning("study %s failed to prepare: %s", study_id, reason)
+        return []
+    try:
+        with db.transaction() as session:
+            environment = session.scalar(select(Environment).where(Environment.spec_hash == env_hash))
+            assert environment is not None  # the study's environment (a foreign key; nothing deletes them)
+            solution = _stored_solution(session, environment, mdp, solved, solver, solver_hash)
+            study = session.get(Study, study_id)
+            if study is None or study.state != "preparing":
+                return []
+            study.solution_id, study.state, study.state_reason = solution.id, "ready", None
+    except IntegrityError:  # a rival prepare stored the same solution first: use it
+        return prepare_study(db, study_id=study_id)
+    with db.reading() as session:
+        return list(
+            session.scalars(select(Job.id).where(Job.study_id == study_id, Job.state == "queued").order_by(Job.id))
+        )
+
+
+def fail_study(db: Database, *, study_id: int, reason: str) -> list[int]:
+    """Mark a study ``failed`` and fail its queued jobs with the reason; returns their ids."""
+    with db.transaction() as session:
+        study = session.get(Study, study_id)
+        if study is None:
+            return []
+        study.state, study.state_reason = "failed", reason
+        jobs = session.scalars(select(Job).where(Job.study_id == study_id, Job.state == "queued")).all()
+        now = utcnow()
+        for job in jobs:
+            job.state, job.error, job.finished_at = "failed", reason, now
+        return [job.id for job in jobs]
+
+
+def study_state_of_jobs(db: Database, *, job_ids: list[int]) -> tuple[int, str, str | None] | None:
+    """(study id, state, reason) of the study the jobs belong to; None when none exists."""
+    with db.reading() as session:
+        row = session.execute(
+            select(Study.id, Study.state, Study.state_reason)
+            .join(Job, Job.study_id == Study.id)
+            .where(Job.id.in_(job_ids))
+            .limit(1)
+        ).first()
+    return None if row is None else (row[0], row[1], row[2])
 
 
 def _same_or_conflict(session: Session, study: Study, definition: StudyDefinition) -> Study:
     environment = session.get(Environment, study.environment_id)
+    assert environment is not None  # the study's environment (a foreign key; nothing deletes them)
     if environment.spec_hash != spec_hash(definition.environment_spec) or study.config_hash != definition.config_hash:
         raise Conflict(
             f"a study named {definition.name!r} already exists with another environment or configuration; "
@@ -209,7 +393,8 @@ def _same_or_conflict(session: Session, study: Study, definition: StudyDefinitio
 
 def _solution_row(environment, mdp, solved: EnvironmentSolution, solver, solver_hash) -> Solution:
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, **solution_arrays(solved))
+    arrays: dict[str, Any] = solution_arrays(solved)  # as Any: numpy's stub would match allow_pickle too
+    np.savez_compressed(buffer, **arrays)
     ties = [
         {"step": int(t), "state": int(s), "actions": [mdp.action_names[a] for a in np.flatnonzero(acts)]}
         for t, s, acts in zip(solved.ties.steps, solved.ties.states, solved.ties.actions)
@@ -235,8 +420,13 @@ def get_study(session: Session, name: str) -> Study:
     return study
 
 
-def study_beta(study: Study) -> float:
-    """β as the study applies it: fixed, or eq. 3.1 (or its normalized form) from the solution."""
+def study_beta(study: Study) -> float | None:
+    """β as the study applies it: fixed, or eq. 3.1 (or its normalized form) from the solution.
+
+    None while a study has no solution (``preparing`` or ``failed``) and no fixed β.
+    """
+    if study.solution is None:
+        return study.beta
     return thresholds(solution=solution_of(study.solution), options=config_of(study).study).beta
 
 
@@ -255,7 +445,9 @@ def describe_study(db: Database, name: str) -> dict[str, Any]:
 def _describe(session: Session, study: Study) -> dict[str, Any]:
     verdicts = dict(
         session.execute(
-            select(EvaluationRow.verdict, func.count()).where(EvaluationRow.study_id == study.id).group_by(EvaluationRow.verdict)
+            select(EvaluationRow.verdict, func.count())
+            .where(EvaluationRow.study_id == study.id)
+            .group_by(EvaluationRow.verdict)
         ).all()
     )
     solution = study.solution
@@ -263,6 +455,8 @@ def _describe(session: Session, study: Study) -> dict[str, Any]:
     return {
         "name": study.name,
         "description": study.description,
+        "state": study.state,
+        "state_reason": study.state_reason,
         "environment": {
             "name": environment.name, "kind": environment.kind, "spec_hash": environment.spec_hash,
             "n_states": environment.n_states, "horizon": environment.horizon,
@@ -271,10 +465,11 @@ def _describe(session: Session, study: Study) -> dict[str, Any]:
         "score": study.score,
         "beta": study_beta(study),
         "beta_fixed": study.beta is not None,
-        "optimal_return": solution.optimal_return,
-        "least_ideal_return": solution.least_ideal_return,
-        "has_ties": solution.has_ties,
-        "ties": solution.ties,
+        # None until the study is ready: its solution is still being computed.
+        "optimal_return": None if solution is None else solution.optimal_return,
+        "least_ideal_return": None if solution is None else solution.least_ideal_return,
+        "has_ties": None if solution is None else solution.has_ties,
+        "ties": None if solution is None else solution.ties,
         "config": study.config,
         "mlflow_experiment_id": study.mlflow_experiment_id,
         "jobs": job_counts(session, Job.study_id == study.id),
@@ -293,6 +488,7 @@ def list_studies(session: Session) -> list[dict[str, Any]]:
         rows.append({
             "name": study.name,
             "environment": study.environment.name,
+            "state": study.state,
             "reward_observability": study.reward_observability,
             "beta": study_beta(study),
             "jobs": counts.get(study.id, 0),

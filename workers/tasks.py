@@ -4,38 +4,64 @@ One task learns a chunk of jobs of one study together (batched Deep MaxEnt IRL).
 thread renews the chunk's lease while it works, so a worker that dies is noticed one lease
 later, and writes the progress. The evaluations are committed first and logged to MLflow
 after; when the tracking server is down they wait in SQL for ``prefeval sync``.
+
+Each chunk gets ``job_time_limit_seconds``: the heartbeat checks the deadline at every IRL
+iteration (in a worker and in the embedded mode alike) and Celery's soft and hard time limits
+back it up. A chunk over it is split like any failed chunk, each job alone gets the limit
+again, and the one still over it fails with the reason. Jobs of a study still ``preparing``
+wait: they are published again by ``prepare_study_task`` once its solution is stored.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
+
+from celery import signals
+from celery.exceptions import SoftTimeLimitExceeded
 
 from prefeval.demonstrations import DemonstrationError, resolve_batch
+from prefeval.errors import PrefevalError
 from prefeval.evaluation import evaluate
 from service.db import Database, database
 from service.errors import StoreUnavailable
-from service.jobs import Claim, claim_jobs, finish_jobs, release_jobs, renew_lease
+from service.jobs import Claim, claim_jobs, finish_jobs, mark_published, release_jobs, renew_lease
 from service.models import Study
 from service.queue import EVALUATE_TASK, app, current_settings, publish
 from service.settings import Settings
-from service.studies import config_of, mdp_of, solution_of
+from service.studies import PREPARE_TASK, config_of, fail_study, mdp_of, prepare_study, solution_of, study_state_of_jobs
 from service.sync import sync_evaluations
 
 log = logging.getLogger("prefeval.worker")
 
 
-class Heartbeat:
-    """Renews a claim's lease every third of it and records the IRL progress, from a thread."""
+class JobTimeLimit(PrefevalError):
+    """A chunk of jobs ran past ``job_time_limit_seconds``."""
 
-    def __init__(self, db: Database, claim: Claim, settings: Settings, iterations: int):
+
+def time_limit_reason(settings: Settings) -> str:
+    return f"over the time limit of {settings.job_time_limit_seconds:g} s (PREFEVAL_JOB_TIME_LIMIT_SECONDS)"
+
+
+class Heartbeat:
+    """Renews a claim's lease every third of it and records the IRL progress, from a thread.
+
+    ``update`` (the IRL's progress callback, once per iteration) raises ``JobTimeLimit`` once
+    the chunk's deadline has passed: the lease would otherwise be renewed for ever.
+    """
+
+    def __init__(self, db: Database, claim: Claim, settings: Settings, iterations: int, started: float | None = None):
         self.db, self.claim, self.settings, self.iterations = db, claim, settings, iterations
         self.progress = 0.0
+        self.deadline = (time.monotonic() if started is None else started) + settings.job_time_limit_seconds
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="prefeval-heartbeat", daemon=True)
 
     def update(self, iteration: int, _active: int) -> None:
         self.progress = min(1.0, iteration / self.iterations)
+        if time.monotonic() > self.deadline:
+            raise JobTimeLimit(time_limit_reason(self.settings))
 
     def _run(self) -> None:
         interval = max(0.2, min(self.settings.lease_seconds / 3.0, 2.0))
@@ -45,7 +71,7 @@ class Heartbeat:
             except Exception as exc:  # a missed beat is retried; the lease has slack for two
                 log.warning("could not renew the lease of jobs %s: %s", [j.job_id for j in self.claim.jobs], exc)
 
-    def __enter__(self) -> "Heartbeat":
+    def __enter__(self) -> Heartbeat:
         self._thread.start()
         return self
 
@@ -58,22 +84,38 @@ def evaluate_jobs(job_ids: list[int], fill: bool = True) -> dict:
     """Claim, learn, store and log a chunk of jobs; what it did, for the log."""
     settings = current_settings()
     db = database(settings)
+    started = time.monotonic()
+    held_back = _held_back(db, job_ids)
+    if held_back is not None:
+        return held_back
     claim = claim_jobs(db, job_ids=job_ids, settings=settings, fill=fill)
     if not claim.jobs:
         return {"claimed": 0, "failed_over_cap": claim.failed}
     held = [j.job_id for j in claim.jobs]
     with db.reading() as session:
         study = session.get(Study, claim.study_id)
+        assert study is not None  # the claimed jobs' study (a foreign key; nothing deletes studies)
+        # _held_back let only a ready study's jobs through, and a ready study has its solution.
+        assert study.solution is not None
         mdp, solution, config = mdp_of(study.environment), solution_of(study.solution), config_of(study)
         spec = study.environment.spec
     try:
         sets = resolve_batch(mdp=mdp, raw_sets=[j.raw for j in claim.jobs], pad_with_stay=config.study.pad_with_stay)
-        with Heartbeat(db, claim, settings, config.irl.iterations) as heartbeat:
+        with Heartbeat(db, claim, settings, config.irl.iterations, started=started) as heartbeat:
             evaluations = evaluate(
                 mdp=mdp, demonstrations=sets, config=config, solution=solution, progress=heartbeat.update, spec=spec
             )
     except Exception as exc:
-        reason = str(exc) if isinstance(exc, DemonstrationError) else f"{type(exc).__name__}: {exc}"
+        if isinstance(exc, SoftTimeLimitExceeded):  # Celery's backstop: past the deadline outside the IRL
+            exc = JobTimeLimit(time_limit_reason(settings))
+        reason = str(exc) if isinstance(exc, (DemonstrationError, JobTimeLimit)) else f"{type(exc).__name__}: {exc}"
+        if isinstance(exc, JobTimeLimit) and len(held) == 1:
+            # Alone and still over the limit: another attempt would only take as long again.
+            requeued, failed = release_jobs(
+                db, claim=claim, job_ids=held, error=reason, settings=_last_attempt(settings)
+            )
+            log.warning("job %s failed: %s", held, reason)
+            return {"claimed": 1, "requeued": requeued, "failed": failed}
         if len(held) > 1:
             # One participant's failure must not fail the others: try each job alone.
             requeued, failed = release_jobs(db, claim=claim, job_ids=held, error=reason, settings=settings, refund=True)
@@ -87,13 +129,83 @@ def evaluate_jobs(job_ids: list[int], fill: bool = True) -> dict:
         return {"claimed": len(held), "requeued": requeued, "failed": failed}
     evaluation_ids = finish_jobs(db, claim=claim, evaluations=evaluations)
     sync = sync_evaluations(db, settings=settings, evaluation_ids=evaluation_ids)
-    return {"claimed": len(held), "succeeded": len(evaluation_ids), "in_mlflow": sync.logged, "mlflow_error": sync.error}
+    return {
+        "claimed": len(held),
+        "succeeded": len(evaluation_ids),
+        "in_mlflow": sync.logged,
+        "mlflow_error": sync.error,
+    }
+
+
+def _last_attempt(settings: Settings) -> Settings:
+    """Settings under which ``release_jobs`` fails a job instead of queueing it again."""
+    return settings.replace(max_attempts=1)
+
+
+def _held_back(db: Database, job_ids: list[int]) -> dict | None:
+    """Leave jobs of a study that is not ready: what was done, or None to go on.
+
+    Jobs of a ``preparing`` study are marked unpublished (its prepare job publishes them once
+    the solution is stored); jobs of a study that ``failed`` to prepare fail with its reason.
+    """
+    found = study_state_of_jobs(db, job_ids=job_ids)
+    if found is None or found[1] == "ready":
+        return None
+    study_id, state, reason = found
+    if state == "preparing":
+        mark_published(db, job_ids, published=False)
+        return {"claimed": 0, "waiting": list(job_ids)}
+    return {"claimed": 0, "failed": fail_study(db, study_id=study_id, reason=reason or "the study failed to prepare")}
+
+
+def prepare_study_job(study_id: int) -> dict:
+    """Solve a preparing study, then publish the jobs that waited for it."""
+    settings = current_settings()
+    db = database(settings)
+    waiting = prepare_study(db, study_id=study_id)
+    if waiting:
+        publish(db, settings=settings, job_ids=waiting)
+    return {"study": study_id, "published": len(waiting)}
 
 
 RETRY_BACKOFF_MAX_SECONDS = 60
+HARD_LIMIT_MARGIN_SECONDS = 30
+"""Celery's hard time limit is this far above the soft one: room to store the failure."""
+SOFT_LIMIT_MARGIN_SECONDS = 60
+"""Celery's soft limit is this far above the job time limit, which the heartbeat enforces
+itself: room for claiming, storing and logging to MLflow around the evaluation."""
 
 
-@app.task(bind=True, name=EVALUATE_TASK, acks_late=True, reject_on_worker_lost=True, ignore_result=True, max_retries=None)
+def celery_time_limits(settings: Settings) -> tuple[float, float]:
+    """(soft, hard) Celery time limits of the evaluation task."""
+    soft = settings.job_time_limit_seconds + SOFT_LIMIT_MARGIN_SECONDS
+    return soft, soft + HARD_LIMIT_MARGIN_SECONDS
+
+
+@signals.worker_init.connect
+def _set_time_limits(**_kwargs) -> None:
+    """Task time limits from the settings, before the worker takes a message (they are read per
+    request from the task, and the settings are only known at run time)."""
+    evaluate_jobs_task.soft_time_limit, evaluate_jobs_task.time_limit = celery_time_limits(current_settings())
+
+
+@app.task(
+    bind=True, name=PREPARE_TASK, acks_late=True, reject_on_worker_lost=True, ignore_result=True, max_retries=None
+)
+def prepare_study_task(self, study_id: int) -> dict:
+    try:
+        return prepare_study_job(int(study_id))
+    except StoreUnavailable as exc:
+        if self.request.is_eager:
+            raise
+        delay = min(RETRY_BACKOFF_MAX_SECONDS, 2 ** min(self.request.retries, 6))
+        log.warning("database unavailable (%s); preparing study %s again in %d s", exc, study_id, delay)
+        raise self.retry(countdown=delay) from exc
+
+
+@app.task(
+    bind=True, name=EVALUATE_TASK, acks_late=True, reject_on_worker_lost=True, ignore_result=True, max_retries=None
+)
 def evaluate_jobs_task(self, job_ids: list[int], fill: bool = True) -> dict:
     try:
         return evaluate_jobs([int(i) for i in job_ids], fill=bool(fill))
@@ -104,4 +216,4 @@ def evaluate_jobs_task(self, job_ids: list[int], fill: bool = True) -> dict:
         # again later instead, backing off while the database is away.
         delay = min(RETRY_BACKOFF_MAX_SECONDS, 2 ** min(self.request.retries, 6))
         log.warning("database unavailable (%s); jobs %s again in %d s", exc, job_ids, delay)
-        raise self.retry(countdown=delay)
+        raise self.retry(countdown=delay) from exc

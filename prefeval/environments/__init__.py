@@ -9,47 +9,49 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import yaml
 
 from prefeval.environments.coinworld import CoinWorldSpec, build_coinworld
 from prefeval.errors import SpecError
+from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.mdp import TabularMDP
 
-__all__ = ["SpecError", "build_environment", "load_environment", "load_spec", "spec_hash", "KINDS"]
+__all__ = ["KINDS", "SpecError", "build_environment", "load_environment", "load_spec", "spec_hash"]
 
 
-def _coinworld(spec: dict[str, Any]) -> TabularMDP:
-    return build_coinworld(CoinWorldSpec.from_dict(spec))
+def _coinworld(spec: dict[str, Any], limits: ResourceLimits) -> TabularMDP:
+    return build_coinworld(CoinWorldSpec.from_dict(spec), limits=limits)
 
 
-def _objectworld(spec: dict[str, Any]) -> TabularMDP:
+def _objectworld(spec: dict[str, Any], limits: ResourceLimits) -> TabularMDP:
     from prefeval.environments.objectworld import build_objectworld
 
-    return build_objectworld(spec)
+    return build_objectworld(spec, limits=limits)
 
 
-def _binaryworld(spec: dict[str, Any]) -> TabularMDP:
+def _binaryworld(spec: dict[str, Any], limits: ResourceLimits) -> TabularMDP:
     from prefeval.environments.binaryworld import build_binaryworld
 
-    return build_binaryworld(spec)
+    return build_binaryworld(spec, limits=limits)
 
 
-def _gridworld(spec: dict[str, Any]) -> TabularMDP:
+def _gridworld(spec: dict[str, Any], limits: ResourceLimits) -> TabularMDP:
     from prefeval.environments.gridworld import build_gridworld
 
-    return build_gridworld(spec)
+    return build_gridworld(spec, limits=limits)
 
 
-def _tabular(spec: dict[str, Any]) -> TabularMDP:
+def _tabular(spec: dict[str, Any], limits: ResourceLimits) -> TabularMDP:
     from prefeval.environments.tabular import build_tabular
 
-    return build_tabular(spec)
+    return build_tabular(spec, limits=limits)
 
 
-KINDS: dict[str, Callable[[dict[str, Any]], TabularMDP]] = {
+KINDS: dict[str, Callable[[dict[str, Any], ResourceLimits], TabularMDP]] = {
     "coinworld": _coinworld,
     "objectworld": _objectworld,
     "binaryworld": _binaryworld,
@@ -58,14 +60,18 @@ KINDS: dict[str, Callable[[dict[str, Any]], TabularMDP]] = {
 }
 
 
-def build_environment(spec: dict[str, Any]) -> TabularMDP:
-    """Build the MDP of a parsed environment specification."""
+def build_environment(spec: dict[str, Any], *, limits: ResourceLimits = NO_LIMITS) -> TabularMDP:
+    """Build the MDP of a parsed environment specification.
+
+    Over ``limits`` (states, transitions, horizon, features) it is refused with
+    ``LimitExceeded`` before anything of that size is allocated.
+    """
     if not isinstance(spec, dict):
         raise SpecError("an environment specification must be a mapping with a 'kind'")
     kind = spec.get("kind")
     if kind not in KINDS:
         raise SpecError(f"unknown environment kind {kind!r}; known kinds: {', '.join(KINDS)}")
-    return KINDS[kind](spec)
+    return KINDS[kind](spec, limits)
 
 
 def load_spec(path: str | Path) -> dict[str, Any]:
@@ -84,11 +90,11 @@ def load_spec(path: str | Path) -> dict[str, Any]:
     return spec
 
 
-def load_environment(path: str | Path) -> TabularMDP:
+def load_environment(path: str | Path, *, limits: ResourceLimits = NO_LIMITS) -> TabularMDP:
     """Read and build an environment file."""
     spec = load_spec(path)
     try:
-        return build_environment(spec)
+        return build_environment(spec, limits=limits)
     except SpecError as exc:
         raise SpecError(f"{path}: {exc}") from None
 

@@ -19,12 +19,14 @@ import numpy as np
 from prefeval.environments.gridworld import (
     DEFAULT_SLIP,
     build_grid_mdp,
+    check_grid_limits,
     check_keys,
     horizon_and_discount,
     integer_key,
     number_key,
     slip_key,
 )
+from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.mdp import TabularMDP
 
 NEIGHBOURHOOD = tuple((dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1))
@@ -50,7 +52,7 @@ class BinaryWorldSpec:
     KEYS = ("kind", "name", "size", "blue_probability", "seed", "discount", "slip")
 
     @classmethod
-    def from_dict(cls, spec: dict[str, Any]) -> "BinaryWorldSpec":
+    def from_dict(cls, spec: dict[str, Any]) -> BinaryWorldSpec:
         kind = "binaryworld"
         check_keys(kind, spec, cls.KEYS)
         _, discount = horizon_and_discount(kind, spec, allow_horizon=False)
@@ -87,10 +89,11 @@ def binaryworld_reward(features: np.ndarray) -> np.ndarray:
     return reward
 
 
-def build_binaryworld(spec: dict[str, Any] | BinaryWorldSpec) -> TabularMDP:
+def build_binaryworld(spec: dict[str, Any] | BinaryWorldSpec, *, limits: ResourceLimits = NO_LIMITS) -> TabularMDP:
     """Draw and build a binaryworld."""
     if not isinstance(spec, BinaryWorldSpec):
         spec = BinaryWorldSpec.from_dict(spec)
+    check_grid_limits("binaryworld", size=spec.size, n_features=len(FEATURE_NAMES), limits=limits)
     features = binaryworld_features(blue_cells(spec))
     return build_grid_mdp(
         size=spec.size,

@@ -16,11 +16,12 @@ base and only as far as the horizon reaches, all in numpy over whole frontiers a
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 
 from prefeval.errors import SpecError
+from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.mdp import TabularMDP
 
 ACTIONS = ("Up", "Down", "Left", "Right", "Stay")
@@ -28,6 +29,8 @@ STAY = 4
 _MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)], dtype=np.int64)
 MAX_COINS = 40  # the collected set is a bit mask inside an int64 state code
 DEFAULT_MAX_STATES = 20_000_000
+# State codes and their parts: int64 arrays, or one np.int64 (the start state).
+_Ints: TypeAlias = np.ndarray | np.int64
 
 
 @dataclass(frozen=True)
@@ -55,7 +58,7 @@ class CoinWorldSpec:
     KEYS = ("kind", "name", "grid", "coins", "n_coins", "horizon", "stay_penalty", "terminal_reward", "slip")
 
     @classmethod
-    def from_dict(cls, spec: dict[str, Any]) -> "CoinWorldSpec":
+    def from_dict(cls, spec: dict[str, Any]) -> CoinWorldSpec:
         unknown = sorted(set(spec) - set(cls.KEYS))
         if unknown:
             raise SpecError(f"coinworld: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(cls.KEYS)}")
@@ -79,9 +82,9 @@ class CoinWorldSpec:
                 raise SpecError(f"coinworld: coin {letter!r} has a value that is not a number") from None
             coin_types.append(CoinType(letter, str(entry.get("name", letter)), value))
 
-        def number(key, default, kind=float):
-            value = spec.get(key, default)
-            if value is None:
+        def number(key: str, default: float | None, kind: type[float] | type[int] = float) -> Any:
+            value: Any = spec.get(key, default)
+            if value is None and default is None:  # an optional key; null elsewhere is not a number
                 return None
             try:
                 return kind(value)
@@ -104,7 +107,7 @@ class CoinWorldSpec:
         result.layout()  # refuse a bad map now, with its row and column
         return result
 
-    def layout(self) -> "_Layout":
+    def layout(self) -> _Layout:
         return _Layout.from_spec(self)
 
 
@@ -122,11 +125,13 @@ class _Layout:
     shape: tuple[int, int]
 
     @classmethod
-    def from_spec(cls, spec: CoinWorldSpec) -> "_Layout":
+    def from_spec(cls, spec: CoinWorldSpec) -> _Layout:
         letters = {t.letter: i for i, t in enumerate(spec.coin_types)}
         n_rows, n_cols = len(spec.grid), max(len(row) for row in spec.grid)
         index = -np.ones((n_rows, n_cols), dtype=np.int64)
-        cells, coin_cells, bases = [], [], []
+        cells: list[tuple[int, int]] = []
+        coin_cells: list[tuple[int, int]] = []  # (cell, coin type)
+        bases: list[int] = []
         for r, row in enumerate(spec.grid):
             for c, ch in enumerate(row):
                 if ch == "#" or ch == " ":
@@ -172,20 +177,23 @@ class _Layout:
 class _Codes:
     """Pack (position, collected mask, in hand, done) into one int64 per state."""
 
-    def __init__(self, n_pos: int):
+    def __init__(self, n_pos: int) -> None:
         self.n_pos = n_pos
 
-    def encode(self, pos, mask, hand, done):
+    def encode(self, pos: _Ints, mask: _Ints, hand: _Ints, done: _Ints) -> _Ints:
         return ((mask * self.n_pos + pos) * 2 + hand) * 2 + done
 
-    def decode(self, code):
+    def decode(self, code: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         done = code % 2
         hand = (code // 2) % 2
         rest = code // 4
         return rest % self.n_pos, rest // self.n_pos, hand, done
 
 
-def _step(layout: _Layout, spec: CoinWorldSpec, n_coins: int, pos, mask, hand, executed: int):
+def _step(
+    layout: _Layout, spec: CoinWorldSpec, n_coins: int, pos: np.ndarray, mask: np.ndarray, hand: np.ndarray,
+    executed: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One executed action (no slip) for arrays of live states: (pos, mask, hand, done, reward)."""
     if executed == STAY:
         target = np.full_like(pos, -1)
@@ -207,7 +215,9 @@ def _step(layout: _Layout, spec: CoinWorldSpec, n_coins: int, pos, mask, hand, e
     return new_pos, new_mask, new_hand, finish.astype(np.int64), reward
 
 
-def _successor_codes(layout, spec, n_coins, codes_: _Codes, codes: np.ndarray):
+def _successor_codes(
+    layout: _Layout, spec: CoinWorldSpec, n_coins: int, codes_: _Codes, codes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """[N, 5] successor codes and rewards of each executed action; done states stay put."""
     pos, mask, hand, done = codes_.decode(codes)
     next_codes = np.empty((len(codes), len(ACTIONS)), dtype=np.int64)
@@ -231,15 +241,22 @@ class CoinWorldStates:
     """[S] bool: the episode is over (the task was completed)."""
 
 
-def coinworld_states(spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES) -> CoinWorldStates:
+def coinworld_states(
+    spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES, limits: ResourceLimits = NO_LIMITS
+) -> CoinWorldStates:
     """The collected count, coin in hand and done flag of each state of ``build_coinworld(spec)``."""
-    _, codes_, _, states, _ = _enumerate(spec, max_states)
+    _, codes_, _, states, _ = _enumerate(spec, max_states, limits)
     _, mask, hand, done = codes_.decode(states)
     return CoinWorldStates(collected=np.bitwise_count(mask).astype(np.int64), in_hand=hand == 1, done=done == 1)
 
 
-def _enumerate(spec: CoinWorldSpec, max_states: int):
+def _enumerate(
+    spec: CoinWorldSpec, max_states: int, limits: ResourceLimits = NO_LIMITS
+) -> tuple[_Layout, _Codes, int, np.ndarray, int]:
     """(layout, codes, n_coins, state codes in breadth-first order, horizon) of a coin world."""
+    where = f"coinworld {spec.name!r}"
+    limits.check_horizon(spec.horizon, where=where)  # before a search that deep
+    limits.check_features(1, 3 + len(spec.coin_types), where=where)
     layout = spec.layout()
     n_coins_on_map = len(layout.coin_value)
     n_coins = n_coins_on_map if spec.n_coins is None else spec.n_coins
@@ -247,6 +264,13 @@ def _enumerate(spec: CoinWorldSpec, max_states: int):
         raise SpecError(f"coinworld: n_coins is {n_coins} but the map has {n_coins_on_map} coins")
     if spec.horizon is not None and spec.horizon < 1:
         raise SpecError(f"coinworld: 'horizon' must be at least 1, got {spec.horizon}")
+    # Every open cell is a state (empty-handed, nothing collected) once the search walks there:
+    # a map with more open cells than the limit is refused before the search starts.
+    limits.check_states(len(layout.cells), where=where, what="open cells on the map")
+    limit_bound = False
+    if limits.max_states is not None and limits.max_states < max_states:
+        limit_bound = True
+        max_states = limits.max_states
     codes_ = _Codes(len(layout.cells))
     start = codes_.encode(np.int64(layout.base), np.int64(0), np.int64(0), np.int64(0))
 
@@ -270,6 +294,8 @@ def _enumerate(spec: CoinWorldSpec, max_states: int):
         levels.append(fresh)
         seen = np.sort(np.concatenate([seen, fresh]), kind="stable")  # a merge of two sorted runs
         if seen.size > max_states:
+            if limit_bound:
+                limits.check_states(int(seen.size), where=where, what=f"reachable states by step {depth}:")
             raise SpecError(
                 f"coinworld {spec.name!r}: more than {max_states:,} reachable states by step {depth}; "
                 "shorten the horizon, lower n_coins, or raise max_states"
@@ -277,15 +303,24 @@ def _enumerate(spec: CoinWorldSpec, max_states: int):
         if horizon is None and np.any(fresh % 2 == 1):
             horizon = depth
     if horizon is None:
-        raise SpecError(f"coinworld {spec.name!r}: the task (collect {n_coins} coins, return to base) cannot be completed")
+        raise SpecError(
+            f"coinworld {spec.name!r}: the task (collect {n_coins} coins, return to base) cannot be completed"
+        )
+    limits.check_horizon(int(horizon), where=where)  # the default: fewest steps that complete the task
 
     states = np.concatenate(levels)  # breadth-first order: the start state is index 0
     return layout, codes_, n_coins, states, int(horizon)
 
 
-def build_coinworld(spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES) -> TabularMDP:
-    """Enumerate the reachable states of a coin world and build its MDP."""
-    layout, codes_, n_coins, states, horizon = _enumerate(spec, max_states)
+def build_coinworld(
+    spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES, limits: ResourceLimits = NO_LIMITS
+) -> TabularMDP:
+    """Enumerate the reachable states of a coin world and build its MDP (under ``limits``)."""
+    layout, codes_, n_coins, states, horizon = _enumerate(spec, max_states, limits)
+    n_actions = len(ACTIONS)
+    limits.check_transitions(
+        len(states) * n_actions * n_actions, where=f"coinworld {spec.name!r}", what="transition entries S·A·5"
+    )
     order = np.argsort(states)
     sorted_states = states[order]
     next_codes, rewards = _successor_codes(layout, spec, n_coins, codes_, states)
@@ -294,11 +329,10 @@ def build_coinworld(spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES
     # States first reached at the horizon never act; their unexplored successors point home.
     next_index = np.where(known, order[where], np.arange(len(states))[:, None])
 
-    n_actions = len(ACTIONS)
     slip_matrix = np.eye(n_actions) * (1.0 - spec.slip)
     slip_matrix[:STAY, :] += (1.0 - np.eye(n_actions))[:STAY, :] * (spec.slip / 4.0)
     slip_matrix[STAY] = np.eye(n_actions)[STAY]  # Stay never slips
-    pos, mask, hand, done = codes_.decode(states)
+    pos, mask, _hand, done = codes_.decode(states)
     terminal = done == 1
     features, feature_names = _features(layout, spec, pos, mask)
     start_dist = np.zeros(len(states))
@@ -321,7 +355,9 @@ def build_coinworld(spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES
     ).validate()
 
 
-def _features(layout: _Layout, spec: CoinWorldSpec, pos, mask):
+def _features(
+    layout: _Layout, spec: CoinWorldSpec, pos: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, tuple[str, ...]]:
     """Thesis 4.1: (x, y, coin type printed on the cell, count collected of each coin type)."""
     columns = [layout.cells[pos, 1], layout.cells[pos, 0], layout.type_at[pos]]
     names = ["x", "y", "coin_type"]
@@ -336,4 +372,5 @@ def _features(layout: _Layout, spec: CoinWorldSpec, pos, mask):
 
 def _sorted_contains(sorted_values: np.ndarray, queries: np.ndarray) -> np.ndarray:
     where = np.searchsorted(sorted_values, queries).clip(max=len(sorted_values) - 1)
-    return sorted_values[where] == queries
+    contains: np.ndarray = sorted_values[where] == queries
+    return contains

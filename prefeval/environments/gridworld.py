@@ -17,12 +17,14 @@ sorts [S, A·K] outcome lists), keeps a 1000×1000 grid to a second or two and a
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, overload
 
 import numpy as np
 
 from prefeval.errors import SpecError
+from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.mdp import ExecutedActions, TabularMDP
 
 ACTIONS = ("Up", "Down", "Left", "Right", "Stay")
@@ -41,10 +43,19 @@ def check_keys(kind: str, spec: dict[str, Any], allowed: Sequence[str]) -> None:
         raise SpecError(f"{kind}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(allowed)}")
 
 
-def integer_key(kind: str, spec: dict[str, Any], key: str, default: int | None, *, minimum: int | None = None):
-    """An integer-valued key (None stays None); 2.0 is accepted, 2.5, True and "2" are not."""
+@overload
+def integer_key(kind: str, spec: dict[str, Any], key: str, default: int, *, minimum: int | None = None) -> int: ...
+@overload
+def integer_key(
+    kind: str, spec: dict[str, Any], key: str, default: None, *, minimum: int | None = None
+) -> int | None: ...
+def integer_key(
+    kind: str, spec: dict[str, Any], key: str, default: int | None, *, minimum: int | None = None
+) -> int | None:
+    """An integer-valued key (None stays None where the default is None: an optional key);
+    2.0 is accepted, 2.5, True and "2" are not."""
     value = spec.get(key, default)
-    if value is None:
+    if value is None and default is None:
         return None
     if isinstance(value, bool) or not (
         isinstance(value, (int, np.integer)) or (isinstance(value, float) and value.is_integer())
@@ -56,6 +67,16 @@ def integer_key(kind: str, spec: dict[str, Any], key: str, default: int | None, 
     return value
 
 
+@overload
+def number_key(
+    kind: str, spec: dict[str, Any], key: str, default: float, *,
+    low: float | None = None, high: float | None = None, high_open: bool = False,
+) -> float: ...
+@overload
+def number_key(
+    kind: str, spec: dict[str, Any], key: str, default: None, *,
+    low: float | None = None, high: float | None = None, high_open: bool = False,
+) -> float | None: ...
 def number_key(
     kind: str,
     spec: dict[str, Any],
@@ -65,10 +86,11 @@ def number_key(
     low: float | None = None,
     high: float | None = None,
     high_open: bool = False,
-):
-    """A finite real-valued key in [low, high] (or [low, high) with ``high_open``)."""
+) -> float | None:
+    """A finite real-valued key in [low, high] (or [low, high) with ``high_open``); None stays
+    None where the default is None (an optional key)."""
     value = spec.get(key, default)
-    if value is None:
+    if value is None and default is None:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise SpecError(f"{kind}: {key!r} must be a number, got {value!r}")
@@ -94,6 +116,17 @@ def horizon_and_discount(kind: str, spec: dict[str, Any], *, allow_horizon: bool
 
 def slip_key(kind: str, spec: dict[str, Any]) -> float:
     return number_key(kind, spec, "slip", DEFAULT_SLIP, low=0.0, high=1.0)
+
+
+def check_grid_limits(
+    kind: str, *, size: int, n_features: int, horizon: int | None = None, limits: ResourceLimits
+) -> None:
+    """An N×N grid against the limits, before any of its [S, 5, 5] arrays exists."""
+    n_states = size * size
+    limits.check_states(n_states, where=kind, what=f"size {size} makes")
+    limits.check_transitions(n_states * len(ACTIONS) * len(ACTIONS), where=kind, what="transition entries S·A·5")
+    limits.check_features(n_states, n_features, where=kind)
+    limits.check_horizon(horizon, where=kind)
 
 
 # -- dynamics ------------------------------------------------------------------------------------
@@ -216,7 +249,7 @@ class GridWorldSpec:
     STARTS = ("uniform", "corner")
 
     @classmethod
-    def from_dict(cls, spec: dict[str, Any]) -> "GridWorldSpec":
+    def from_dict(cls, spec: dict[str, Any]) -> GridWorldSpec:
         kind = "gridworld"
         check_keys(kind, spec, cls.KEYS)
         horizon, discount = horizon_and_discount(kind, spec)
@@ -235,10 +268,11 @@ class GridWorldSpec:
         )
 
 
-def build_gridworld(spec: dict[str, Any] | GridWorldSpec) -> TabularMDP:
+def build_gridworld(spec: dict[str, Any] | GridWorldSpec, *, limits: ResourceLimits = NO_LIMITS) -> TabularMDP:
     """``kind: gridworld``: features ~ N(0, 1) [S, F] float32, reward r(s') = features(s') · w."""
     if not isinstance(spec, GridWorldSpec):
         spec = GridWorldSpec.from_dict(spec)
+    check_grid_limits("gridworld", size=spec.size, n_features=spec.n_features, horizon=spec.horizon, limits=limits)
     n_states = spec.size * spec.size
     rng = np.random.default_rng(spec.seed)
     features = rng.standard_normal((n_states, spec.n_features), dtype=np.float32)

@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from prefeval.errors import SpecError
 from prefeval.environments.gridworld import (
     DEFAULT_SLIP,
     build_grid_mdp,
+    check_grid_limits,
     check_keys,
     grid_cells,
     horizon_and_discount,
@@ -38,6 +38,8 @@ from prefeval.environments.gridworld import (
     number_key,
     slip_key,
 )
+from prefeval.errors import SpecError
+from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.mdp import TabularMDP
 
 NEAR_OUTER_0 = 3.0
@@ -65,13 +67,15 @@ class ObjectWorldSpec:
     KEYS = ("kind", "name", "size", "object_probability", "n_colours", "seed", "discount", "slip")
 
     @classmethod
-    def from_dict(cls, spec: dict[str, Any]) -> "ObjectWorldSpec":
+    def from_dict(cls, spec: dict[str, Any]) -> ObjectWorldSpec:
         kind = "objectworld"
         check_keys(kind, spec, cls.KEYS)
         _, discount = horizon_and_discount(kind, spec, allow_horizon=False)
         n_colours = integer_key(kind, spec, "n_colours", 2)
         if n_colours < 2:
-            raise SpecError(f"objectworld: 'n_colours' must be at least 2 (the reward uses outer colours 0 and 1), got {n_colours}")
+            raise SpecError(
+                f"objectworld: 'n_colours' must be at least 2 (the reward uses outer colours 0 and 1), got {n_colours}"
+            )
         return cls(
             name=str(spec.get("name", kind)),
             size=integer_key(kind, spec, "size", 32, minimum=1),
@@ -151,10 +155,11 @@ def objectworld_reward(features: np.ndarray) -> np.ndarray:
     return np.where(near_first & near_second, REWARD_BOTH, np.where(near_first, REWARD_FIRST_ONLY, 0.0))
 
 
-def build_objectworld(spec: dict[str, Any] | ObjectWorldSpec) -> TabularMDP:
+def build_objectworld(spec: dict[str, Any] | ObjectWorldSpec, *, limits: ResourceLimits = NO_LIMITS) -> TabularMDP:
     """Draw and build an objectworld."""
     if not isinstance(spec, ObjectWorldSpec):
         spec = ObjectWorldSpec.from_dict(spec)
+    check_grid_limits("objectworld", size=spec.size, n_features=2 * spec.n_colours, limits=limits)
     features, names = objectworld_features(object_layout(spec))
     return build_grid_mdp(
         size=spec.size,

@@ -18,12 +18,14 @@ states that complete the task; default all terminal states), ``horizon`` (int or
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
-from prefeval.errors import SpecError
 from prefeval.environments.gridworld import check_keys, horizon_and_discount, integer_key
+from prefeval.errors import SpecError
+from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.mdp import MDPError, TabularMDP
 
 KIND = "tabular"
@@ -62,7 +64,7 @@ def _actions(spec: dict[str, Any]) -> tuple[str, ...]:
     return tuple(names)
 
 
-def _state_list(spec: dict[str, Any], key: str, n_states: int, default: list) -> np.ndarray:
+def _state_list(spec: dict[str, Any], key: str, n_states: int, default: list[int]) -> np.ndarray:
     """[S] bool mask of a list of state indices."""
     states = spec.get(key, default)
     if states is None:
@@ -79,16 +81,21 @@ def _state_list(spec: dict[str, Any], key: str, n_states: int, default: list) ->
     return mask
 
 
-def _first_bad_row(rows: list, check) -> int:
+def _first_bad_row(rows: Sequence[Any], check: Callable[[Any], bool]) -> int:
     return next(i for i, row in enumerate(rows) if not check(row))
 
 
-def _transition_columns(spec: dict[str, Any], n_states: int, actions: tuple[str, ...]):
+def _transition_columns(
+    spec: dict[str, Any], n_states: int, actions: tuple[str, ...]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The rows as arrays (state, action, next_state [R] int64; probability, reward [R])."""
     rows = spec.get("transitions")
     if not isinstance(rows, (list, tuple)) or not rows:
         raise _fail("'transitions' must be a non-empty list of [state, action, next_state, probability, reward] rows")
-    shaped = lambda row: isinstance(row, (list, tuple)) and len(row) == len(COLUMNS)
+
+    def shaped(row: Any) -> bool:
+        return isinstance(row, (list, tuple)) and len(row) == len(COLUMNS)
+
     if not all(map(shaped, rows)):
         i = _first_bad_row(rows, shaped)
         raise _fail(f"transitions row {i}: expected [state, action, next_state, probability, reward], got {rows[i]!r}")
@@ -156,7 +163,10 @@ def _transition_columns(spec: dict[str, Any], n_states: int, actions: tuple[str,
     return state, action, next_state, probability, reward
 
 
-def _outcomes(state, action, next_state, probability, reward, n_states: int, n_actions: int):
+def _outcomes(
+    state: np.ndarray, action: np.ndarray, next_state: np.ndarray, probability: np.ndarray, reward: np.ndarray,
+    n_states: int, n_actions: int, limits: ResourceLimits,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Group the rows per (state, action) into padded [S, A, K] outcome lists.
 
     Padding slots point at the state itself with probability zero, as in ``from_outcomes``.
@@ -166,6 +176,10 @@ def _outcomes(state, action, next_state, probability, reward, n_states: int, n_a
     pair_sorted = pair[order]
     counts = np.bincount(pair, minlength=n_states * n_actions)
     n_outcomes = max(1, int(counts.max()))
+    # One (state, action) with many rows pads every other pair to as many: S·A·K entries.
+    limits.check_transitions(
+        n_states * n_actions * n_outcomes, where=KIND, what=f"transition entries S·A·K (K = {n_outcomes} outcomes)"
+    )
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     slot = np.arange(len(pair)) - first[pair_sorted]
     shape = (n_states * n_actions, n_outcomes)
@@ -176,10 +190,15 @@ def _outcomes(state, action, next_state, probability, reward, n_states: int, n_a
     probabilities[pair_sorted, slot] = probability[order]
     rewards[pair_sorted, slot] = reward[order]
     full = (n_states, n_actions, n_outcomes)
-    return next_states.reshape(full), probabilities.reshape(full), rewards.reshape(full), counts.reshape(n_states, n_actions)
+    return (
+        next_states.reshape(full),
+        probabilities.reshape(full),
+        rewards.reshape(full),
+        counts.reshape(n_states, n_actions),
+    )
 
 
-def _features(spec: dict[str, Any], n_states: int) -> tuple[np.ndarray, tuple[str, ...]]:
+def _features(spec: dict[str, Any], n_states: int, limits: ResourceLimits) -> tuple[np.ndarray, tuple[str, ...]]:
     raw = spec.get("features")
     if raw is None:
         features = np.eye(n_states, dtype=np.float32)
@@ -196,6 +215,7 @@ def _features(spec: dict[str, Any], n_states: int) -> tuple[np.ndarray, tuple[st
             raise _fail(f"'features' row {i} is not a list of numbers of the same length as row 0") from None
         if features.ndim != 2 or features.shape[1] == 0:
             raise _fail(f"'features' must be [n_states][F] numbers with F >= 1, got shape {list(features.shape)}")
+        limits.check_features(n_states, features.shape[1], where=KIND)
         bad = ~np.isfinite(features)
         if bad.any():
             s, f = np.argwhere(bad)[0]
@@ -233,15 +253,23 @@ def _start(spec: dict[str, Any], n_states: int) -> np.ndarray:
     return start
 
 
-def build_tabular(spec: dict[str, Any]) -> TabularMDP:
+def build_tabular(spec: dict[str, Any], *, limits: ResourceLimits = NO_LIMITS) -> TabularMDP:
     """Check and build a ``kind: tabular`` specification."""
     check_keys(KIND, spec, KEYS)
     n_states = integer_key(KIND, spec, "n_states", None, minimum=1)
     if n_states is None:
         raise _fail("'n_states' is required")
+    limits.check_states(n_states, where=KIND)  # before the [S] masks below
+    if spec.get("features") is None:  # one-hot states are S × S: refused before the rows are read
+        limits.check_features(n_states, n_states, where=f"{KIND} (default one-hot features, F = n_states)")
+    horizon, discount = horizon_and_discount(KIND, spec)
+    limits.check_horizon(horizon, where=KIND)
+    n_actions_given = integer_key(KIND, spec, "n_actions", None, minimum=1)
+    if n_actions_given is not None:  # before a{i} names are made for each of them
+        limits.check_transitions(n_states * n_actions_given, where=KIND, what="state-action pairs S·A")
     actions = _actions(spec)
     n_actions = len(actions)
-    horizon, discount = horizon_and_discount(KIND, spec)
+    limits.check_transitions(n_states * n_actions, where=KIND, what="state-action pairs S·A")
     terminal = _state_list(spec, "terminal", n_states, [])
     goal = _state_list(spec, "goal", n_states, list(np.flatnonzero(terminal)))
     if np.any(goal & ~terminal):
@@ -256,7 +284,7 @@ def build_tabular(spec: dict[str, Any]) -> TabularMDP:
             f"transitions row {i}: state {state[i]} is terminal (absorbing); terminal states take no transitions"
         )
     next_states, probabilities, rewards, counts = _outcomes(
-        state, action, next_state, probability, reward, n_states, n_actions
+        state, action, next_state, probability, reward, n_states, n_actions, limits
     )
     live = ~terminal
     missing = (counts == 0) & live[:, None]
@@ -276,7 +304,7 @@ def build_tabular(spec: dict[str, Any]) -> TabularMDP:
             f"transitions for state {s}, action {actions[a]!r} (rows {listed}): probabilities sum to "
             f"{totals[s, a]:.6g}, not 1"
         )
-    features, feature_names = _features(spec, n_states)
+    features, feature_names = _features(spec, n_states, limits)
     try:
         return TabularMDP.from_outcomes(
             next_states=next_states,

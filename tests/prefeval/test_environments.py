@@ -289,19 +289,36 @@ def test_tabular_options():
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        ({"transitions": CHAIN["transitions"] + [[1, 0, 12, 0.0, 0.0]]},
-         r"transitions row 5: next_state 12 is out of range \(n_states is 3\)"),
-        ({"transitions": [[0, "left", 0, 1.0, 0.0], [0, "right", 1, 0.7, 0.0], [0, "right", 0, 0.2, 0.0],
-                          [1, 0, 0, 1.0, 0.0], [1, 1, 2, 1.0, 0.0]]},
-         r"state 0, action 'right' \(rows 1, 2\): probabilities sum to 0\.9, not 1"),
+        (
+            {"transitions": CHAIN["transitions"] + [[1, 0, 12, 0.0, 0.0]]},
+            r"transitions row 5: next_state 12 is out of range \(n_states is 3\)",
+        ),
+        (
+            {
+                "transitions": [
+                    [0, "left", 0, 1.0, 0.0],
+                    [0, "right", 1, 0.7, 0.0],
+                    [0, "right", 0, 0.2, 0.0],
+                    [1, 0, 0, 1.0, 0.0],
+                    [1, 1, 2, 1.0, 0.0],
+                ]
+            },
+            r"state 0, action 'right' \(rows 1, 2\): probabilities sum to 0\.9, not 1",
+        ),
         ({"colour": "red"}, r"unknown key\(s\) colour"),
         ({"transitions": CHAIN["transitions"] + [[2, 0, 2, 1.0, 0.0]]}, r"transitions row 5: state 2 is terminal"),
         ({"transitions": CHAIN["transitions"][:-1]}, r"state 1, action 'right' has no rows"),
-        ({"transitions": CHAIN["transitions"] + [[0, "jump", 0, 0.0, 0.0]]}, r"transitions row 5: unknown action 'jump'"),
+        (
+            {"transitions": CHAIN["transitions"] + [[0, "jump", 0, 0.0, 0.0]]},
+            r"transitions row 5: unknown action 'jump'",
+        ),
         ({"transitions": CHAIN["transitions"] + [[0, 7, 0, 0.0, 0.0]]}, r"transitions row 5: action 7 is out of range"),
         ({"transitions": CHAIN["transitions"] + [[0, 0, 1]]}, r"transitions row 5: expected \[state"),
         ({"transitions": CHAIN["transitions"] + [[0, 0, 1, "half", 0]]}, r"transitions row 5: probability 'half'"),
-        ({"transitions": CHAIN["transitions"] + [[0.5, 0, 1, 0, 0]]}, r"transitions row 5: state 0.5 is not an integer"),
+        (
+            {"transitions": CHAIN["transitions"] + [[0.5, 0, 1, 0, 0]]},
+            r"transitions row 5: state 0.5 is not an integer",
+        ),
         ({"goal": [1]}, r"'goal' state 1 is not terminal"),
         ({"terminal": [3]}, r"'terminal' entry 0: state 3 is out of range"),
         ({"start": 5}, r"'start' state 5 is out of range"),
