@@ -10,12 +10,13 @@ from __future__ import annotations
 import json
 import os
 import sys
+from typing import Any
 
 import click
 
+from cli.output import horizon_text, number, print_agreement, print_table, terminal_text
 from prefeval.demonstrations import read_demonstration_file, resolve_batch
 from prefeval.errors import ConfigError, EvaluationError, PrefevalError, SpecError
-from cli.output import horizon_text, number, print_agreement, print_table
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -58,8 +59,12 @@ def _load(env: str, config_path: str | None):
 
 
 @cli.command()
-@click.option("--env", "env", required=True, type=click.Path(exists=True, dir_okay=False), help="Environment YAML/JSON.")
-@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), help="Evaluation YAML (solver, score).")
+@click.option(
+    "--env", "env", required=True, type=click.Path(exists=True, dir_okay=False), help="Environment YAML/JSON."
+)
+@click.option(
+    "--config", "config_path", type=click.Path(exists=True, dir_okay=False), help="Evaluation YAML (solver, score)."
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def solve(env: str, config_path: str | None, as_json: bool) -> None:
     """Solve an environment: π*, π̃, their exact returns, β and the ties.
@@ -79,7 +84,7 @@ def solve(env: str, config_path: str | None, as_json: bool) -> None:
         beta_note = None
     except EvaluationError as exc:
         beta, beta_note = None, str(exc)
-    ties = [
+    ties: list[dict[str, Any]] = [
         {"step": int(t), "state": int(s), "actions": [mdp.action_names[a] for a, on in enumerate(acts) if on]}
         for t, s, acts in zip(solution.ties.steps, solution.ties.states, solution.ties.actions)
     ]
@@ -111,7 +116,9 @@ def solve(env: str, config_path: str | None, as_json: bool) -> None:
         ("has_ties", f"yes, {len(ties)} tie(s)" if ties else "no"),
     ]
     if config.solver != "value_iteration":
-        lines.insert(2, ("optimality_gap", f"{number(solution.optimality_gap, 6)} ({config.solver} against the exact optimum)"))
+        lines.insert(
+            2, ("optimality_gap", f"{number(solution.optimality_gap, 6)} ({config.solver} against the exact optimum)")
+        )
     for tie in ties[:5]:
         lines.append(("", f"step {tie['step']}, state {tie['state']}: {' = '.join(tie['actions'])}"))
     if len(ties) > 5:
@@ -125,12 +132,19 @@ def solve(env: str, config_path: str | None, as_json: bool) -> None:
 
 
 @cli.command()
-@click.option("--env", "env", required=True, type=click.Path(exists=True, dir_okay=False), help="Environment YAML/JSON.")
+@click.option(
+    "--env", "env", required=True, type=click.Path(exists=True, dir_okay=False), help="Environment YAML/JSON."
+)
 @click.option(
     "--demos", "demos", required=True, multiple=True, type=click.Path(exists=True, dir_okay=False),
     help="Demonstration sets: JSON (one set or a list) or JSON Lines. May be repeated.",
 )
-@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), help="Evaluation YAML (irl, solver, study options).")
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(exists=True, dir_okay=False),
+    help="Evaluation YAML (irl, solver, study options).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object per set, one per line.")
 def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json: bool) -> None:
     """Evaluate demonstration sets in-process (no database): α, β and a verdict for each.
@@ -188,13 +202,14 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
     print_agreement(evaluations)
     for e in evaluations:
         if e.verdict_reason:
-            click.echo(f"{e.participant}: undefined because {e.verdict_reason}")
-        if e.robust_verdict:
-            click.echo(
+            click.echo(terminal_text(f"{e.participant}: undefined because {e.verdict_reason}"))
+        # The ranges come with the robust verdict, or not at all.
+        if e.robust_verdict and e.alpha_range is not None and e.beta_range is not None:
+            click.echo(terminal_text(
                 f"{e.participant}: over the rewards participants could believe, alpha in "
                 f"[{number(e.alpha_range[0])}, {number(e.alpha_range[1])}], beta in "
                 f"[{number(e.beta_range[0])}, {number(e.beta_range[1])}]: {e.robust_verdict}"
-            )
+            ))
 
 
 from cli.pipeline import COMMANDS  # noqa: E402  the study pipeline's commands
@@ -205,6 +220,13 @@ for _command in COMMANDS:
 from cli.simulate import simulate  # noqa: E402  simulated participants (prefeval.simulation)
 
 cli.add_command(simulate)
+
+
+def _one_message(text: str) -> str:
+    """An error as printed: URL passwords hidden, terminal controls removed (its lines kept)."""
+    from service.settings import hide_passwords
+
+    return terminal_text(hide_passwords(text), keep="\n")
 
 
 def main() -> None:
@@ -221,12 +243,14 @@ def main() -> None:
     except PrefevalError as exc:  # every user error carries its exit code
         if debug:
             raise
-        click.echo(f"error: {exc}", err=True)
+        # A message may quote a participant's name or a server's answer: no terminal controls.
+        click.echo(f"error: {_one_message(str(exc))}", err=True)
         sys.exit(exc.exit_code)
     except Exception as exc:  # anything else is a bug: say so, in one line unless --debug
         if debug:
             raise
-        click.echo(f"error: {type(exc).__name__}: {exc} (run with --debug for the traceback)", err=True)
+        message = _one_message(f"{type(exc).__name__}: {exc}")
+        click.echo(f"error: {message} (run with --debug for the traceback)", err=True)
         sys.exit(1)
 
 

@@ -8,18 +8,18 @@ reached becomes ``StoreUnavailable``, one clear line, not a driver traceback.
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Iterator
 from functools import lru_cache
 from pathlib import Path
-from typing import Iterator
 
 from sqlalchemy import create_engine, event, inspect
 from sqlalchemy.engine import Engine
-from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy.exc import DBAPIError, DisconnectionError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.errors import StoreUnavailable
 from service.models import Base
-from service.settings import Settings
+from service.settings import Settings, hide_passwords
 
 MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
 
@@ -54,15 +54,13 @@ class Database:
     @contextlib.contextmanager
     def transaction(self) -> Iterator[Session]:
         """A session whose work commits on leaving the block, or is rolled back whole."""
-        with _unavailable_as_error(self.settings):
-            with self.sessions.begin() as session:
-                yield session
+        with _unavailable_as_error(self.settings), self.sessions.begin() as session:
+            yield session
 
     @contextlib.contextmanager
     def reading(self) -> Iterator[Session]:
-        with _unavailable_as_error(self.settings):
-            with self.sessions() as session:
-                yield session
+        with _unavailable_as_error(self.settings), self.sessions() as session:
+            yield session
 
     def check_schema(self) -> None:
         """Refuse to work on a database that ``prefeval db upgrade`` has not brought to head."""
@@ -93,15 +91,55 @@ def database(settings: Settings) -> Database:
 def _unavailable_as_error(settings: Settings) -> Iterator[None]:
     try:
         yield
-    except OperationalError as exc:
-        if not _is_connection_error(exc):
+    except (OperationalError, InterfaceError, DisconnectionError) as exc:
+        if not connection_lost(exc):
             raise
-        reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
-        raise StoreUnavailable(f"cannot reach the database {settings.describe_database()}: {reason}") from None
+        orig = getattr(exc, "orig", None)
+        reason = str(orig or exc).strip().splitlines()[0] if str(orig or exc).strip() else type(exc).__name__
+        raise StoreUnavailable(
+            f"cannot reach the database {settings.describe_database()}: {hide_passwords(reason)}"
+        ) from None
 
 
-def _is_connection_error(exc: DBAPIError) -> bool:
-    return exc.connection_invalidated or "connect" in str(exc.orig).lower() or "unable to open" in str(exc.orig).lower()
+# SQLSTATEs of a server that is going away or refuses connections (classes 08 and 57P, and
+# too many connections); other OperationalErrors (a deadlock, a cancelled query) are not.
+_LOST_SQLSTATES = ("08", "57P01", "57P02", "57P03", "53300")
+# SQLite result codes of a database file that cannot be opened or read, or that stays locked.
+_SQLITE_UNAVAILABLE = {
+    "SQLITE_CANTOPEN",
+    "SQLITE_IOERR",
+    "SQLITE_BUSY",
+    "SQLITE_LOCKED",
+    "SQLITE_NOTADB",
+    "SQLITE_FULL",
+}
+
+
+def connection_lost(exc: BaseException) -> bool:
+    """Whether a database error means the store is unreachable (not a bad statement), by type.
+
+    SQLAlchemy's ``DisconnectionError`` and ``connection_invalidated``; psycopg's
+    ``OperationalError`` without a SQLSTATE (refused, closed, timed out: the client's own) or
+    with a connection SQLSTATE, and its ``InterfaceError`` (a closed connection); sqlite3's
+    errors whose result code says the file cannot be used.
+    """
+    import sqlite3
+
+    import psycopg
+
+    if isinstance(exc, DisconnectionError):
+        return True
+    if isinstance(exc, DBAPIError) and exc.connection_invalidated:
+        return True
+    orig = getattr(exc, "orig", None)
+    if isinstance(orig, psycopg.InterfaceError):
+        return True
+    if isinstance(orig, psycopg.OperationalError):
+        state = orig.sqlstate
+        return state is None or state.startswith(_LOST_SQLSTATES)
+    if isinstance(orig, sqlite3.OperationalError):
+        return getattr(orig, "sqlite_errorname", None) in _SQLITE_UNAVAILABLE
+    return False
 
 
 def alembic_config(settings: Settings):
@@ -114,8 +152,9 @@ def alembic_config(settings: Settings):
     return config
 
 
-def upgrade(settings: Settings, revision: str = "head") -> tuple[str | None, str]:
-    """Bring the database to ``revision``; returns (revision before, revision after)."""
+def upgrade(settings: Settings, revision: str = "head") -> tuple[str | None, str | None]:
+    """Bring the database to ``revision``; returns (revision before, revision after), None for
+    an empty database."""
     from alembic import command
     from alembic.runtime.migration import MigrationContext
 
@@ -132,9 +171,10 @@ def upgrade(settings: Settings, revision: str = "head") -> tuple[str | None, str
     return before, after
 
 
-def migration_head() -> str:
-    from alembic.script import ScriptDirectory
+def migration_head() -> str | None:
+    """The newest revision in migrations/ (None only were there no revisions at all)."""
     from alembic.config import Config
+    from alembic.script import ScriptDirectory
 
     config = Config()
     config.set_main_option("script_location", str(MIGRATIONS))

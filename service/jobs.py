@@ -1,5 +1,8 @@
 """Batches and jobs in SQL: submit, claim with a lease, renew, finish once, fail, sweep.
 
+Only writes live here; the read queries (status, results, job and batch details) are in
+``service.queries`` and are re-exported below for the callers that import them from here.
+
 The job row is the truth. A worker may only work on a job it has claimed: the claim counts an
 attempt, sets a fresh lease token and an expiry, and only the holder of the current token can
 finish the job. A message delivered twice, or a worker that comes back after its lease was
@@ -12,20 +15,20 @@ import hashlib
 import os
 import socket
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import datetime, timedelta
-from typing import Any, Sequence
+from datetime import timedelta
+from typing import Any, cast
 
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import CursorResult, and_, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from prefeval.demonstrations import DemonstrationError, Problem, RawDemonstrationSet, resolve_batch
 from prefeval.evaluation import Evaluation
 from service.db import Database
-from service.errors import LimitExceeded, NotFound
+from service.errors import LimitExceeded
 from service.models import (
-    JOB_STATES,
     Batch,
     DemonstrationSetRow,
     EvaluationRow,
@@ -35,8 +38,14 @@ from service.models import (
     evaluation_columns,
     utcnow,
 )
+from service.queries import batch_detail as batch_detail  # re-exported: the API and the CLI import these from here
+from service.queries import batch_progress as batch_progress
+from service.queries import evaluation_figures as evaluation_figures
+from service.queries import job_detail as job_detail
+from service.queries import study_results as study_results
+from service.queries import study_status as study_status
 from service.settings import Settings
-from service.studies import config_of, get_study, job_counts, mdp_of
+from service.studies import config_of, get_study, mdp_of
 
 WORKER_LOST = "the worker was lost while it held the job (its lease ran out)"
 
@@ -91,7 +100,9 @@ def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings)
         raise DemonstrationError(problems)
 
 
-def submit_batch(db: Database, *, study: str, raw_sets: Sequence[RawDemonstrationSet], source: str | None = None) -> SubmittedBatch:
+def submit_batch(
+    db: Database, *, study: str, raw_sets: Sequence[RawDemonstrationSet], source: str | None = None
+) -> SubmittedBatch:
     """Validate the whole batch, then write its jobs in one transaction.
 
     A set already in the study (same content) keeps its job; the same batch sent again is
@@ -125,7 +136,9 @@ def _write_batch(session: Session, study_name, raw_sets, hashes, batch_hash, sou
         )
     }
     if batch is None:
-        batch = Batch(id=str(uuid.uuid4()), study_id=study.id, content_hash=batch_hash, n_sets=len(raw_sets), source=source)
+        batch = Batch(
+            id=str(uuid.uuid4()), study_id=study.id, content_hash=batch_hash, n_sets=len(raw_sets), source=source
+        )
         session.add(batch)
         session.flush()
     participants = {
@@ -173,7 +186,9 @@ def _write_batch(session: Session, study_name, raw_sets, hashes, batch_hash, sou
 
 def mark_published(db: Database, job_ids: Sequence[int], *, published: bool = True) -> None:
     with db.transaction() as session:
-        session.execute(update(Job).where(Job.id.in_(list(job_ids))).values(published_at=utcnow() if published else None))
+        session.execute(
+            update(Job).where(Job.id.in_(list(job_ids))).values(published_at=utcnow() if published else None)
+        )
 
 
 # --- claiming and finishing -------------------------------------------------------------
@@ -233,7 +248,8 @@ def claim_jobs(
             # Wait for a row another transaction holds (a publisher marking it, a rival claim):
             # skipping it would consume this message with the job still queued.
             query = query.with_for_update()
-        claimed, failed = [], []
+        claimed: list[Job] = []
+        failed: list[int] = []
         study_id = _take(session.scalars(query).all(), claimed, failed, None, token, worker, now, settings)
         if fill and claimed and len(claimed) < settings.chunk_size:
             extra = (
@@ -261,7 +277,12 @@ def claim_jobs(
 def _take(candidates, claimed: list, failed: list, study_id, token: str, worker: str, now, settings: Settings):
     """Claim the free jobs among ``candidates`` (one study); fail those past the attempt cap."""
     for job in candidates:
-        if job.state == "running" and job.lease_expires_at and job.lease_expires_at > now and not _holder_is_dead(job.worker):
+        if (
+            job.state == "running"
+            and job.lease_expires_at
+            and job.lease_expires_at > now
+            and not _holder_is_dead(job.worker)
+        ):
             continue  # another worker is on it
         if study_id is not None and job.study_id != study_id:
             continue  # a chunk is one study; the publisher never mixes them
@@ -291,11 +312,12 @@ def _raw_set(content: dict[str, Any]) -> RawDemonstrationSet:
 def renew_lease(db: Database, *, claim: Claim, settings: Settings, progress: float) -> int:
     """Extend the lease of the jobs still held under the claim's token; returns how many."""
     with db.transaction() as session:
-        result = session.execute(
+        # An UPDATE's result is a CursorResult, which carries the row count.
+        result = cast(CursorResult[Any], session.execute(
             update(Job)
             .where(Job.id.in_([j.job_id for j in claim.jobs]), Job.lease_token == claim.token, Job.state == "running")
             .values(lease_expires_at=utcnow() + timedelta(seconds=settings.lease_seconds), progress=progress)
-        )
+        ))
         return result.rowcount
 
 
@@ -309,11 +331,13 @@ def finish_jobs(db: Database, *, claim: Claim, evaluations: Sequence[Evaluation]
     ids = []
     with db.transaction() as session:
         study = session.get(Study, study_id)
+        assert study is not None  # the study of the claimed jobs (a foreign key; nothing deletes studies)
         for job_ref, evaluation in zip(claim.jobs, evaluations):
             query = select(Job).where(Job.id == job_ref.job_id)
             if db.dialect == "postgresql":
                 query = query.with_for_update()
             job = session.scalar(query)
+            assert job is not None  # a job this claim took (nothing deletes jobs)
             if job.state != "running" or job.lease_token != claim.token:
                 continue
             row = evaluation_row(evaluation, job=job, job_ref=job_ref, study=study)
@@ -327,14 +351,23 @@ def finish_jobs(db: Database, *, claim: Claim, evaluations: Sequence[Evaluation]
 
 def evaluation_row(evaluation: Evaluation, *, job: Job, job_ref: ClaimedJob, study: Study) -> EvaluationRow:
     return EvaluationRow(
-        job_id=job.id, study_id=study.id, batch_id=job.batch_id, participant_id=job_ref.participant_id,
-        demonstration_set_id=job.demonstration_set_id, config_hash=job.config_hash,
-        training_curve={"loss": evaluation.training_curve.loss, "visitation_gap": evaluation.training_curve.visitation_gap},
+        job_id=job.id,
+        study_id=study.id,
+        batch_id=job.batch_id,
+        participant_id=job_ref.participant_id,
+        demonstration_set_id=job.demonstration_set_id,
+        config_hash=job.config_hash,
+        training_curve={
+            "loss": evaluation.training_curve.loss,
+            "visitation_gap": evaluation.training_curve.visitation_gap,
+        },
         **{name: getattr(evaluation, name) for name in evaluation_columns()},
     )
 
 
-def release_jobs(db: Database, *, claim: Claim, job_ids: Sequence[int], error: str, settings: Settings, refund: bool = False) -> tuple[list[int], list[int]]:
+def release_jobs(
+    db: Database, *, claim: Claim, job_ids: Sequence[int], error: str, settings: Settings, refund: bool = False
+) -> tuple[list[int], list[int]]:
     """Give held jobs back after an error: queued again under the cap, else failed.
 
     ``refund`` gives the attempt back: a chunk that failed as a whole is split and each job
@@ -379,7 +412,10 @@ def jobs_to_republish(db: Database, *, settings: Settings, queued: str) -> list[
     )
     queued_lost = {
         "all": Job.state == "queued",
-        "stale": and_(Job.state == "queued", or_(Job.published_at < stale, and_(Job.published_at.is_(None), Job.created_at < stale))),
+        "stale": and_(
+            Job.state == "queued",
+            or_(Job.published_at < stale, and_(Job.published_at.is_(None), Job.created_at < stale)),
+        ),
         "unpublished": and_(Job.state == "queued", Job.published_at.is_(None), Job.created_at < stale),
     }[queued]
     with db.transaction() as session:
@@ -392,139 +428,3 @@ def jobs_to_republish(db: Database, *, settings: Settings, queued: str) -> list[
             job.published_at = now
             by_study.setdefault(job.study_id, []).append(job.id)
     return list(by_study.items())
-
-
-# --- reading ------------------------------------------------------------------------------
-
-
-def study_status(db: Database, *, study: str) -> dict[str, Any]:
-    with db.reading() as session:
-        row = get_study(session, study)
-        counts = job_counts(session, Job.study_id == row.id)
-        running = _jobs_of(session, row.id, "running", Job.progress, Job.attempts, Job.worker, Job.lease_expires_at)
-        failed = _jobs_of(session, row.id, "failed", Job.attempts, Job.error)
-        pending_mlflow = session.scalar(
-            select(func.count()).select_from(EvaluationRow).where(EvaluationRow.study_id == row.id, EvaluationRow.in_mlflow.is_(False))
-        )
-    return {
-        "study": row.name,
-        "jobs": counts,
-        "running": [
-            {"job": j, "participant": p, "progress": progress, "attempts": a, "worker": w,
-             "lease_expires_at": lease.isoformat() if lease else None}
-            for j, p, progress, a, w, lease in running
-        ],
-        "failed": [{"job": j, "participant": p, "attempts": a, "error": e} for j, p, a, e in failed],
-        "not_in_mlflow": pending_mlflow,
-    }
-
-
-def _jobs_of(session: Session, study_id: int, state: str, *columns):
-    """(job id, participant id, *columns) of a study's jobs in ``state``."""
-    return session.execute(
-        select(Job.id, Participant.external_id, *columns)
-        .join(DemonstrationSetRow, DemonstrationSetRow.id == Job.demonstration_set_id)
-        .join(Participant, Participant.id == DemonstrationSetRow.participant_id)
-        .where(Job.study_id == study_id, Job.state == state)
-        .order_by(Job.id)
-    ).all()
-
-
-def batch_progress(db: Database, *, job_ids: Sequence[int]) -> dict[str, Any]:
-    """States and mean progress of a set of jobs (``submit --wait``)."""
-    with db.reading() as session:
-        rows = session.execute(select(Job.state, Job.progress).where(Job.id.in_(list(job_ids)))).all()
-    counts = {state: 0 for state in JOB_STATES}
-    done = 0.0
-    for state, progress in rows:
-        counts[state] += 1
-        done += 1.0 if state in ("succeeded", "failed") else float(progress or 0.0)
-    return {"jobs": counts, "done": done, "total": len(rows), "finished": counts["succeeded"] + counts["failed"] == len(rows)}
-
-
-def study_results(
-    db: Database, *, study: str, verdict: str | None = None, batch: str | None = None,
-    job_ids: Sequence[int] | None = None,
-) -> list[dict[str, Any]]:
-    """One row per evaluation of the study, in the order the jobs were submitted."""
-    with db.reading() as session:
-        row = get_study(session, study)
-        query = (
-            select(EvaluationRow, Participant)
-            .join(Participant, Participant.id == EvaluationRow.participant_id)
-            .where(EvaluationRow.study_id == row.id)
-            .order_by(EvaluationRow.job_id)
-        )
-        if verdict:
-            query = query.where(EvaluationRow.verdict == verdict)
-        if batch:
-            query = query.where(EvaluationRow.batch_id.startswith(batch))
-        if job_ids is not None:
-            query = query.where(EvaluationRow.job_id.in_(list(job_ids)))
-        rows = session.execute(query).all()
-    return [
-        {
-            "participant": p.external_id,
-            "metadata": p.metadata_,
-            **evaluation_figures(e),
-            "batch": e.batch_id,
-            "job": e.job_id,
-        }
-        for e, p in rows
-    ]
-
-
-def evaluation_figures(e: EvaluationRow, *, analysis: bool = False) -> dict[str, Any]:
-    """An evaluation's figures as a study reads them; ``analysis`` adds the tie analysis."""
-    out = {
-        "alpha": e.alpha, "beta": e.beta, "horizon": e.horizon, "optimal_return": e.optimal_return,
-        "least_ideal_return": e.least_ideal_return, "learned_return": e.learned_return, "evd": e.evd,
-        "verdict": e.verdict, "verdict_reason": e.verdict_reason, "preference_case": e.preference_case,
-        "optimality_gap": e.optimality_gap, "alpha_range": e.alpha_range, "beta_range": e.beta_range,
-        "robust_verdict": e.robust_verdict, "learned_actions": e.learned_actions, "iterations": e.iterations,
-        "converged": e.converged, "mlflow_run_id": e.mlflow_run_id, "in_mlflow": e.in_mlflow,
-    }
-    if analysis:
-        out["tie_preferences"] = e.tie_preferences or []
-        out["new_ties"] = e.new_ties or []
-    return out
-
-
-def job_detail(db: Database, *, job_id: int) -> dict[str, Any]:
-    """A job's state, progress and error, with its evaluation's figures once it succeeded."""
-    with db.reading() as session:
-        job = session.get(Job, job_id)
-        if job is None:
-            raise NotFound(f"no job with id {job_id}")
-        participant = session.get(Participant, job.demonstration_set.participant_id)
-        evaluation = session.scalar(select(EvaluationRow).where(EvaluationRow.job_id == job.id))
-        study = session.get(Study, job.study_id)
-        out = {
-            "job": job.id, "study": study.name, "study_id": job.study_id, "batch": job.batch_id,
-            "participant": participant.external_id, "state": job.state, "progress": job.progress,
-            "attempts": job.attempts, "error": job.error,
-            "created_at": job.created_at.isoformat(), "started_at": _iso(job.started_at),
-            "finished_at": _iso(job.finished_at), "evaluation": None,
-        }
-        if evaluation is not None:
-            out["evaluation"] = evaluation_figures(evaluation, analysis=True)
-    return out
-
-
-def batch_detail(db: Database, *, batch_id: str) -> dict[str, Any]:
-    with db.reading() as session:
-        batch = session.get(Batch, batch_id)
-        if batch is None:
-            raise NotFound(f"no batch with id {batch_id!r}")
-        study = session.get(Study, batch.study_id)
-        job_ids = session.scalars(select(Job.id).where(Job.batch_id == batch.id).order_by(Job.id)).all()
-        counts = job_counts(session, Job.batch_id == batch.id)
-    return {
-        "batch": batch.id, "study": study.name, "study_id": study.id, "n_sets": batch.n_sets,
-        "created_at": batch.created_at.isoformat(), "job_ids": list(job_ids), "jobs": counts,
-        "done": counts["succeeded"] + counts["failed"] == len(job_ids),
-    }
-
-
-def _iso(value: datetime | None) -> str | None:
-    return value.isoformat() if value else None

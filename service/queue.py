@@ -1,13 +1,14 @@
 """The Celery app and the queue client.
 
-The service publishes by task name; ``workers.tasks`` registers the task on this app. With no
-broker configured (the embedded mode) ``publish`` runs the same task in this process with
-``Task.apply``: one code path, no server.
+The service publishes by task name; ``workers.tasks`` registers the task on this app, which
+names it in ``include`` (by name: service/ never imports workers/ in code). A worker imports
+it on start; with no broker configured (the embedded mode) ``publish`` imports it on first use
+and runs the same task in this process with ``Task.apply``: one code path, no server.
 """
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from celery import Celery
 from kombu.exceptions import ChannelError
@@ -15,13 +16,16 @@ from kombu.exceptions import ChannelError
 from service.db import Database
 from service.errors import BrokerUnavailable
 from service.jobs import jobs_to_republish, mark_published
-from service.settings import Settings
+from service.settings import Settings, hide_passwords
 
 EVALUATE_TASK = "prefeval.evaluate_jobs"
 """Learn and score a chunk of jobs of one study: args [job_ids, fill] (fill: take other queued
 jobs of the study too, up to the chunk size)."""
 
-app = Celery("prefeval")
+TASK_MODULES = ["workers.tasks"]
+"""Modules that register tasks on the app (imported by the worker and by the embedded mode)."""
+
+app = Celery("prefeval", include=TASK_MODULES)
 
 
 def configure(settings: Settings) -> Celery:
@@ -57,6 +61,17 @@ def current_settings() -> Settings:
     return settings
 
 
+def embedded_task():
+    """The evaluation task, its module imported from the app's ``include`` if nobody did yet."""
+    task = app.tasks.get(EVALUATE_TASK)
+    if task is None:
+        app.loader.import_default_modules()
+        task = app.tasks.get(EVALUATE_TASK)
+    if task is None:
+        raise RuntimeError(f"none of {TASK_MODULES} registers {EVALUATE_TASK!r}")
+    return task
+
+
 def chunks(job_ids: Sequence[int], size: int) -> list[list[int]]:
     ids = list(job_ids)
     return [ids[i:i + size] for i in range(0, len(ids), size)]
@@ -82,9 +97,7 @@ def publish(
     # Marked before sending: a worker must never find the rows locked by this update.
     mark_published(db, job_ids)
     if settings.embedded:
-        task = app.tasks.get(EVALUATE_TASK)
-        if task is None:
-            raise RuntimeError("the embedded mode needs workers.tasks imported (it registers the task)")
+        task = embedded_task()
         for part in parts:
             task.apply(args=[part, fill], throw=True)
             if on_chunk_done:
@@ -96,7 +109,7 @@ def publish(
                 app.send_task(EVALUATE_TASK, args=[part, fill], queue=settings.queue, producer=producer, retry=False)
     except Exception as exc:  # kombu raises the transport's own errors
         mark_published(db, job_ids, published=False)  # the sweep publishes never-published jobs
-        raise BrokerUnavailable(f"cannot publish to the broker {settings.broker_url}: {exc}") from None
+        raise BrokerUnavailable(hide_passwords(f"cannot publish to the broker {settings.broker_url}: {exc}")) from None
     return len(parts)
 
 
@@ -106,12 +119,11 @@ def broker_queue_length(settings: Settings) -> int | None:
         return 0
     configure(settings)
     try:
-        with app.connection_for_read() as connection:
-            with connection.channel() as channel:
-                try:
-                    return channel.queue_declare(queue=settings.queue, passive=True).message_count
-                except ChannelError:
-                    return 0  # Redis keeps no empty list: an undeclared queue holds nothing
+        with app.connection_for_read() as connection, connection.channel() as channel:
+            try:
+                return channel.queue_declare(queue=settings.queue, passive=True).message_count
+            except ChannelError:
+                return 0  # Redis keeps no empty list: an undeclared queue holds nothing
     except Exception:
         return None
 
@@ -124,7 +136,7 @@ def check_broker(settings: Settings) -> None:
         with app.connection_for_read() as connection:
             connection.ensure_connection(max_retries=1, timeout=5)
     except Exception as exc:
-        raise BrokerUnavailable(f"cannot reach the broker {settings.broker_url}: {exc}") from None
+        raise BrokerUnavailable(hide_passwords(f"cannot reach the broker {settings.broker_url}: {exc}")) from None
 
 
 def requeue_lost(db: Database, *, settings: Settings) -> int:

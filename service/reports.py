@@ -1,4 +1,9 @@
-"""Study-level views of the results: filtered pages, CSV, and the summary of a study."""
+"""Study-level views of the results: filtered pages, CSV, and the summary of a study.
+
+CSV exports are opened in spreadsheets, which run a cell that begins with ``=``, ``+``,
+``-``, ``@``, a tab or a carriage return as a formula: such text cells are prefixed with a
+single quote (OWASP's advice on CSV injection). Numbers are written as numbers.
+"""
 
 from __future__ import annotations
 
@@ -6,37 +11,15 @@ import csv
 import io
 import json
 import statistics
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from service.db import Database
-from service.jobs import study_results, study_status
+from service.queries import results_page as results_page  # re-exported: paged in SQL there
+from service.queries import study_results, study_status
 from service.studies import describe_study
 
 CSV_SKIP = ("learned_actions",)
-
-
-def results_page(
-    db: Database,
-    *,
-    study: str,
-    verdict: str | None = None,
-    batch: str | None = None,
-    metadata: dict[str, str] | None = None,
-    limit: int | None = None,
-    offset: int = 0,
-) -> tuple[int, list[dict[str, Any]]]:
-    """(matching rows in all, the page of them); ``metadata`` matches participant metadata as text."""
-    rows = study_results(db, study=study, verdict=verdict, batch=batch)
-    if metadata:
-        rows = [r for r in rows if all(_text(r["metadata"].get(k)) == v for k, v in metadata.items())]
-    end = None if limit is None else offset + limit
-    return len(rows), rows[offset:end]
-
-
-def _text(value: Any) -> str | None:
-    if value is None:
-        return None
-    return value if isinstance(value, str) else json.dumps(value)
 
 
 def results_csv(rows: Sequence[dict[str, Any]]) -> str:
@@ -45,11 +28,25 @@ def results_csv(rows: Sequence[dict[str, Any]]) -> str:
     if not rows:
         return ""
     columns = [c for c in rows[0] if c not in CSV_SKIP]
-    writer = csv.DictWriter(buffer, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
+    # RFC 4180's CRLF: the writer then quotes a cell holding a lone CR too, which "\n" would not.
+    writer = csv.DictWriter(buffer, fieldnames=columns, extrasaction="ignore", lineterminator="\r\n")
     writer.writeheader()
     for row in rows:  # nested values (metadata, ranges) as JSON in one cell
-        writer.writerow({k: json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else v for k, v in row.items()})
+        writer.writerow({k: csv_cell(v) for k, v in row.items()})
     return buffer.getvalue()
+
+
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_cell(value: Any) -> Any:
+    """A value as a CSV cell: nested values as JSON, text that a spreadsheet would run as a
+    formula behind a quote; numbers, booleans and empty cells as they are."""
+    if isinstance(value, dict | list):
+        value = json.dumps(value, sort_keys=True)
+    if isinstance(value, str) and value.startswith(FORMULA_STARTS):
+        return "'" + value
+    return value
 
 
 def study_summary(db: Database, *, study: str) -> dict[str, Any]:

@@ -4,151 +4,196 @@ With nothing set, prefeval keeps its results in ``prefeval.db`` and MLflow's in
 ``mlflow.db`` (MLflow 3's own default, artifacts in ``./mlruns``), both in the working
 directory, and runs jobs in-process (the embedded mode). Production sets the database, the
 broker and the tracking server (see ``docker-compose.yml``).
+
+``Settings`` is a pydantic-settings model: each field is read from its environment variable
+(``PREFEVAL_`` + the upper-case name; ``MLFLOW_TRACKING_URI`` for the tracking URI) and
+validated, and a bad value is a ``ConfigError`` naming the variable. ``Settings.from_env``
+is the constructor: it reads a given mapping (tests) or ``os.environ``.
 """
 
 from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass, field, fields
+from collections.abc import Mapping
+from contextvars import ContextVar
 from pathlib import Path
-from typing import Mapping
+from typing import Any, ClassVar
+
+from pydantic import Field, SecretStr, ValidationError, field_validator
+from pydantic_settings import BaseSettings, EnvSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
+from pydantic_settings.sources.utils import parse_env_vars
 
 from prefeval.errors import ConfigError
 
+# The mapping and working directory of the ``from_env`` call in progress: the environment
+# source and the working-directory defaults read them (a context variable, so threads and
+# tasks building settings at once do not see each other's).
+_SOURCE: ContextVar[tuple[Mapping[str, str], Path] | None] = ContextVar("prefeval_settings_source", default=None)
 
-@dataclass(frozen=True)
-class Settings:
-    database_url: str
+
+def _cwd() -> Path:
+    source = _SOURCE.get()
+    return source[1] if source is not None else Path.cwd().resolve()
+
+
+def _default_database() -> str:
+    return f"sqlite:///{_cwd() / 'prefeval.db'}"
+
+
+def _default_tracking() -> str:
+    return f"sqlite:///{_cwd() / 'mlflow.db'}"
+
+
+class AdminToken(SecretStr):
+    """The administrator's bearer token: masked in ``str``, ``repr`` and dumps.
+
+    ``get_secret_value()`` gives the token; ``encode()`` its bytes for ``hmac.compare_digest``.
+    """
+
+    def encode(self, encoding: str = "utf-8") -> bytes:
+        return self.get_secret_value().encode(encoding)
+
+
+def _env(variable: str, **kwargs: Any) -> Any:
+    """A field read from ``variable`` (and settable by its name in ``replace``)."""
+    return Field(validation_alias=variable, **kwargs)
+
+
+class _EnvironSource(EnvSettingsSource):
+    """The environment of ``from_env``: its mapping, else ``os.environ``; blank values are unset."""
+
+    def _load_env_vars(self) -> Mapping[str, str | None]:
+        source = _SOURCE.get()
+        environ = os.environ if source is None else source[0]
+        present = {k: v.strip() for k, v in environ.items() if isinstance(v, str) and v.strip()}
+        return parse_env_vars(present, self.case_sensitive, self.env_ignore_empty, self.env_parse_none_str)
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(
+        frozen=True,  # hashable: engines and the Celery configuration are cached per settings
+        case_sensitive=True,
+        extra="ignore",
+        validate_by_name=True,
+        validate_by_alias=True,
+        use_attribute_docstrings=True,
+        hide_input_in_errors=True,  # ConfigError shows the (masked) input itself
+    )
+
+    database_url: str = _env("PREFEVAL_DATABASE_URL", default_factory=_default_database)
     """SQLAlchemy URL; a plain ``postgresql://user@host/db`` is given the psycopg 3 driver."""
-    broker_url: str | None
+    broker_url: str | None = _env("PREFEVAL_BROKER_URL", default=None)
     """Celery broker (``redis://host:6379/0``); unset means the embedded mode."""
-    tracking_uri: str
+    tracking_uri: str = _env("MLFLOW_TRACKING_URI", default_factory=_default_tracking)
     """MLflow tracking URI: a server (``http://host:5000``) or a local store."""
-    queue: str = "prefeval"
+    queue: str = _env("PREFEVAL_QUEUE", default="prefeval", min_length=1)
     """Celery queue the jobs go on."""
-    chunk_size: int = 16
+    chunk_size: int = _env("PREFEVAL_CHUNK_SIZE", default=16, ge=1)
     """Jobs of one study learned together by one task (batched IRL)."""
-    max_attempts: int = 3
+    max_attempts: int = _env("PREFEVAL_MAX_ATTEMPTS", default=3, ge=1)
     """Attempts a job gets (each claim by a worker counts) before it is ``failed``."""
-    lease_seconds: float = 300.0
+    lease_seconds: float = _env("PREFEVAL_LEASE_SECONDS", default=300.0, gt=0, allow_inf_nan=False)
     """A running job's lease; its worker renews it every third of this while it works."""
-    requeue_after_seconds: float = 600.0
+    requeue_after_seconds: float = _env("PREFEVAL_REQUEUE_AFTER_SECONDS", default=600.0, gt=0, allow_inf_nan=False)
     """A queued job older than this, while the broker's queue is empty, is published again."""
-    sweep_seconds: float = 60.0
+    sweep_seconds: float = _env("PREFEVAL_SWEEP_SECONDS", default=60.0, ge=0, allow_inf_nan=False)
     """How often each worker looks for jobs whose lease ran out (0 turns the sweep off)."""
-    torch_threads: int = 1
+    torch_threads: int = _env("PREFEVAL_TORCH_THREADS", default=1, ge=1)
     """Torch threads per worker process: one per process is fastest on shared cores."""
-    tracking_timeout_seconds: float = 10.0
+    tracking_timeout_seconds: float = _env("PREFEVAL_TRACKING_TIMEOUT_SECONDS", default=10.0, gt=0, allow_inf_nan=False)
     """How long one MLflow request may take before the tracking server counts as down."""
-    admin_token: str | None = field(default=None, repr=False)
+    admin_token: AdminToken | None = _env("PREFEVAL_ADMIN_TOKEN", default=None)
     """Bearer token of the API's administrator (creates studies and tokens); unset: no admin."""
-    max_body_bytes: int = 10_000_000
+    max_body_bytes: int = _env("PREFEVAL_MAX_BODY_BYTES", default=10_000_000, ge=1)
     """Largest API request body."""
-    max_sets_per_batch: int = 1000
+    max_sets_per_batch: int = _env("PREFEVAL_MAX_SETS_PER_BATCH", default=1000, ge=1)
     """Demonstration sets in one submitted batch."""
-    max_trajectories_per_set: int = 100
+    max_trajectories_per_set: int = _env("PREFEVAL_MAX_TRAJECTORIES_PER_SET", default=100, ge=1)
     """Trajectories in one participant's set."""
-    max_trajectory_length: int = 10_000
+    max_trajectory_length: int = _env("PREFEVAL_MAX_TRAJECTORY_LENGTH", default=10_000, ge=1)
     """Steps in one trajectory of an infinite-horizon world (a finite one allows its horizon)."""
-    max_metadata_keys: int = 50
+    max_metadata_keys: int = _env("PREFEVAL_MAX_METADATA_KEYS", default=50, ge=1)
     """Keys of one set's metadata, nested keys counted."""
-    max_metadata_bytes: int = 8192
+    max_metadata_bytes: int = _env("PREFEVAL_MAX_METADATA_BYTES", default=8192, ge=1)
     """Size of one set's metadata as compact JSON."""
-    max_states: int = 2_000_000
+    max_states: int = _env("PREFEVAL_MAX_STATES", default=2_000_000, ge=1)
     """States of an environment (checked before anything that size is allocated)."""
-    max_transitions: int = 50_000_000
+    max_transitions: int = _env("PREFEVAL_MAX_TRANSITIONS", default=50_000_000, ge=1)
     """Stored (state, action, successor) entries of an environment: S · A · U."""
-    max_horizon: int = 1000
+    max_horizon: int = _env("PREFEVAL_MAX_HORIZON", default=1000, ge=1)
     """Steps of a finite-horizon environment."""
-    max_features: int = 1000
+    max_features: int = _env("PREFEVAL_MAX_FEATURES", default=1000, ge=1)
     """State features (the reward network's input)."""
-    max_network_parameters: int = 1_000_000
+    max_network_parameters: int = _env("PREFEVAL_MAX_NETWORK_PARAMETERS", default=1_000_000, ge=1)
     """Weights and biases of one participant's reward network."""
-    max_irl_iterations: int = 5000
+    max_irl_iterations: int = _env("PREFEVAL_MAX_IRL_ITERATIONS", default=5000, ge=1)
     """The largest ``irl.iterations`` a study may set."""
-    max_q_learning_episodes: int = 1_000_000
+    max_q_learning_episodes: int = _env("PREFEVAL_MAX_Q_LEARNING_EPISODES", default=1_000_000, ge=1)
     """The largest ``q_learning.episodes`` a study may set."""
-    job_time_limit_seconds: float = 3600.0
+    job_time_limit_seconds: float = _env("PREFEVAL_JOB_TIME_LIMIT_SECONDS", default=3600.0, gt=0, allow_inf_nan=False)
     """Wall time one chunk of jobs may take; past it the job fails with that reason."""
-    inline_solve_states: int = 20_000
+    inline_solve_states: int = _env("PREFEVAL_INLINE_SOLVE_STATES", default=20_000, ge=1)
     """Environments up to this many states are solved inside ``POST /studies``; larger ones as a
     job of their own while the study is ``preparing``."""
 
-    ENVIRONMENT = {
-        "database_url": "PREFEVAL_DATABASE_URL",
-        "broker_url": "PREFEVAL_BROKER_URL",
-        "tracking_uri": "MLFLOW_TRACKING_URI",
-        "queue": "PREFEVAL_QUEUE",
-        "chunk_size": "PREFEVAL_CHUNK_SIZE",
-        "max_attempts": "PREFEVAL_MAX_ATTEMPTS",
-        "lease_seconds": "PREFEVAL_LEASE_SECONDS",
-        "requeue_after_seconds": "PREFEVAL_REQUEUE_AFTER_SECONDS",
-        "sweep_seconds": "PREFEVAL_SWEEP_SECONDS",
-        "torch_threads": "PREFEVAL_TORCH_THREADS",
-        "tracking_timeout_seconds": "PREFEVAL_TRACKING_TIMEOUT_SECONDS",
-        "admin_token": "PREFEVAL_ADMIN_TOKEN",
-        "max_body_bytes": "PREFEVAL_MAX_BODY_BYTES",
-        "max_sets_per_batch": "PREFEVAL_MAX_SETS_PER_BATCH",
-        "max_trajectories_per_set": "PREFEVAL_MAX_TRAJECTORIES_PER_SET",
-        "max_trajectory_length": "PREFEVAL_MAX_TRAJECTORY_LENGTH",
-        "max_metadata_keys": "PREFEVAL_MAX_METADATA_KEYS",
-        "max_metadata_bytes": "PREFEVAL_MAX_METADATA_BYTES",
-        "max_states": "PREFEVAL_MAX_STATES",
-        "max_transitions": "PREFEVAL_MAX_TRANSITIONS",
-        "max_horizon": "PREFEVAL_MAX_HORIZON",
-        "max_features": "PREFEVAL_MAX_FEATURES",
-        "max_network_parameters": "PREFEVAL_MAX_NETWORK_PARAMETERS",
-        "max_irl_iterations": "PREFEVAL_MAX_IRL_ITERATIONS",
-        "max_q_learning_episodes": "PREFEVAL_MAX_Q_LEARNING_EPISODES",
-        "job_time_limit_seconds": "PREFEVAL_JOB_TIME_LIMIT_SECONDS",
-        "inline_solve_states": "PREFEVAL_INLINE_SOLVE_STATES",
-    }
-    """The environment variable that sets each field."""
+    ENVIRONMENT: ClassVar[dict[str, str]]
+    """The environment variable that sets each field (filled in below from the fields)."""
 
     @classmethod
-    def from_env(cls, environ: Mapping[str, str] | None = None, *, cwd: str | Path | None = None) -> "Settings":
-        environ = os.environ if environ is None else environ
-        cwd = Path(cwd or os.getcwd()).resolve()
-        values: dict[str, object] = {
-            "database_url": f"sqlite:///{cwd / 'prefeval.db'}",
-            "broker_url": None,
-            "tracking_uri": f"sqlite:///{cwd / 'mlflow.db'}",
-        }
-        types = {f.name: f.type for f in fields(cls)}
-        for name, variable in cls.ENVIRONMENT.items():
-            raw = environ.get(variable)
-            if raw is None or raw.strip() == "":
-                continue
-            raw = raw.strip()
-            kind = types[name]
-            try:
-                values[name] = int(raw) if kind == "int" else float(raw) if kind == "float" else raw
-            except ValueError:
-                raise ConfigError(f"{variable} must be a number, got {raw!r}") from None
-        settings = cls(**values)
-        settings.check()
-        return settings
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        # Keyword arguments, then the environment; no .env file is read behind anyone's back.
+        return init_settings, _EnvironSource(settings_cls)
 
-    def check(self) -> None:
-        for name in (
-            "chunk_size", "max_attempts", "torch_threads", "max_body_bytes", "max_sets_per_batch",
-            "max_trajectories_per_set", "max_trajectory_length", "max_metadata_keys", "max_metadata_bytes",
-            "max_states", "max_transitions", "max_horizon", "max_features", "max_network_parameters",
-            "max_irl_iterations", "max_q_learning_episodes", "inline_solve_states",
-        ):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{self.ENVIRONMENT[name]} must be at least 1, got {getattr(self, name)}")
-        for name in ("lease_seconds", "requeue_after_seconds", "tracking_timeout_seconds", "job_time_limit_seconds"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{self.ENVIRONMENT[name]} must be positive, got {getattr(self, name)}")
-        if self.sweep_seconds < 0:
-            raise ConfigError(f"{self.ENVIRONMENT['sweep_seconds']} must be >= 0, got {self.sweep_seconds}")
-        if "://" not in self.database_url:
-            raise ConfigError(
-                f"{self.ENVIRONMENT['database_url']} must be a URL such as sqlite:///prefeval.db or "
-                f"postgresql://user@host/db, got {self.database_url!r}"
-            )
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] | None = None, *, cwd: str | Path | None = None) -> Settings:
+        """The settings of ``environ`` (default ``os.environ``); defaults under ``cwd`` (default: here)."""
+        environ = os.environ if environ is None else environ
+        folder = Path(cwd or os.getcwd()).resolve()
+        token = _SOURCE.set((environ, folder))
+        try:
+            return cls()
+        except ValidationError as exc:
+            raise ConfigError(_explain(exc, environ)) from None
+        finally:
+            _SOURCE.reset(token)
+
+    def replace(self, **changes: Any) -> Settings:
+        """A copy with ``changes`` (field names), validated like the environment's values."""
+        try:
+            return type(self).model_validate({**dict(self), **changes})
+        except ValidationError as exc:
+            raise ConfigError(_explain(exc, {})) from None
+
+    @field_validator("database_url", "broker_url", "tracking_uri")
+    @classmethod
+    def _a_url(cls, value: str | None, info: Any) -> str | None:
+        if value is None:
+            return None
+        example = {
+            "database_url": "sqlite:///prefeval.db or postgresql://user@host/db",
+            "broker_url": "redis://host:6379/0",
+            "tracking_uri": "http://host:5000 or sqlite:///mlflow.db",
+        }[info.field_name]
+        if info.field_name != "tracking_uri" and "://" not in value:
+            raise ValueError(f"must be a URL such as {example}")
+        if any(c.isspace() for c in value):
+            # A URL ends at whitespace wherever one is printed, so a raw space in a password
+            # would escape the masking; URLs carry it percent-encoded (%20).
+            raise ValueError("must not contain whitespace (percent-encode it, e.g. %20)")
+        return value
+
+    def __repr_args__(self) -> Any:
+        # repr() and str() end up in logs and tracebacks: URLs there with their passwords hidden.
+        for name, value in super().__repr_args__():
+            yield name, hide_passwords(value) if isinstance(value, str) else value
 
     @property
     def embedded(self) -> bool:
@@ -164,29 +209,72 @@ class Settings:
                 return "postgresql+psycopg://" + url[len(prefix):]
         return url
 
+    def admin_token_value(self) -> str | None:
+        """The administrator's token in clear (for comparing a request's token), or None."""
+        return self.admin_token.get_secret_value() if self.admin_token is not None else None
+
     def describe_database(self) -> str:
         return hide_passwords(self.database_url)
 
     def describe(self, environ: Mapping[str, str] | None = None) -> list[tuple[str, str, str]]:
-        """(environment variable, value in use, where it came from) with passwords hidden."""
+        """(environment variable, value in use, where it came from) with passwords and the token hidden."""
         environ = os.environ if environ is None else environ
         rows = []
         for name, variable in self.ENVIRONMENT.items():
             value = getattr(self, name)
             if name == "admin_token":
-                shown = "(set, not shown)" if value else "(unset: no administrator)"
+                shown = "(set, not shown)" if value is not None else "(unset: no administrator)"
             elif value is None:
                 shown = "(unset: embedded mode, jobs run in-process)"
             else:
                 shown = hide_passwords(str(value))
-            source = "environment" if environ.get(variable, "").strip() else "default"
+            source = "environment" if str(environ.get(variable, "")).strip() else "default"
             rows.append((variable, shown, source))
         return rows
 
 
-_CREDENTIALS = re.compile(r"(://[^/\s:@]*):[^/\s@]*@")
+Settings.ENVIRONMENT = {name: str(field.validation_alias) for name, field in Settings.model_fields.items()}
+
+_VARIABLE = {**{v: v for v in Settings.ENVIRONMENT.values()}, **Settings.ENVIRONMENT}
+_SECRET_FIELDS = {"PREFEVAL_ADMIN_TOKEN"}
+
+
+def _explain(exc: ValidationError, environ: Mapping[str, str]) -> str:
+    """One line per bad value, naming its environment variable; never the token itself."""
+    lines = []
+    for error in exc.errors(include_input=False):
+        variable = _VARIABLE.get(str(error["loc"][0]), str(error["loc"][0])) if error["loc"] else "settings"
+        kind, ctx = error["type"], error.get("ctx") or {}
+        if kind in ("int_parsing", "int_from_float", "float_parsing", "int_type", "float_type"):
+            text = "must be a number" + (" (a whole one)" if kind.startswith("int") else "")
+        elif kind == "finite_number":
+            text = "must be a finite number"
+        elif kind == "greater_than_equal":
+            text = f"must be at least {ctx['ge']}" if ctx["ge"] else "must be >= 0"
+        elif kind == "greater_than":
+            text = "must be positive" if ctx["gt"] == 0 else f"must be more than {ctx['gt']}"
+        elif kind == "value_error":
+            text = str(ctx.get("error", error["msg"]))
+        else:
+            text = error["msg"].lower()
+        raw = environ.get(variable)
+        # A URL with whitespace in it could not be masked reliably: it is not echoed.
+        if raw is not None and variable not in _SECRET_FIELDS and not any(c.isspace() for c in raw.strip()):
+            text += f", got {hide_passwords(raw.strip())!r}"
+        lines.append(f"{variable} {text}")
+    return "; ".join(lines)
+
+
+# scheme://user:password@ — the password runs to the last '@' of the URL, so '/', ':', '#',
+# '?', '@' and quotes inside it stay hidden; failing that (a raw space in it, which SQLAlchemy
+# renders as it is), to the next '@' on the line. ``host:port`` is not taken for a password.
+_CREDENTIALS = re.compile(
+    r"(?P<head>[A-Za-z][A-Za-z0-9+.\-]*://[^:/@\s]*):"
+    r"(?!\d+(?:[/?#\s]|$))"  # host:5432/..., not user:password@
+    r"(?:\S*@|[^@\n]*@)"
+)
 
 
 def hide_passwords(text: str) -> str:
     """``scheme://user:secret@host`` becomes ``scheme://user:***@host``, wherever a URL is in the text."""
-    return _CREDENTIALS.sub(r"\1:***@", text)
+    return _CREDENTIALS.sub(r"\g<head>:***@", text)

@@ -49,8 +49,6 @@ def _pin_threads(settings: Settings) -> None:
 
 def run_worker(settings: Settings, *, concurrency: int, loglevel: str = "INFO") -> None:
     """Start a worker on the settings' queue (blocks until it is stopped)."""
-    import workers.tasks  # noqa: F401  registers the task
-
     configure(settings)
     check_broker(settings)
     database(settings).check_schema()

@@ -38,7 +38,10 @@ def thesis_sets(prefix: str = "P", copies: int = 1):
 
 def row_counts(db) -> dict[str, int]:
     with db.reading() as session:
-        return {name: session.scalar(select(func.count()).select_from(table)) for name, table in Base.metadata.tables.items()}
+        return {
+            name: session.scalar(select(func.count()).select_from(table))
+            for name, table in Base.metadata.tables.items()
+        }
 
 
 @pytest.fixture
@@ -50,7 +53,7 @@ def study(store):
 
 
 def test_study_is_stored_with_its_solution_once(store):
-    settings, db = store
+    _settings, db = store
     definition = load_study_file(STUDY_FILE)
     first, created = create_study(db, definition)
     again, created_again = create_study(db, definition)
@@ -69,7 +72,7 @@ def test_study_is_stored_with_its_solution_once(store):
 
 
 def test_a_taken_name_with_another_definition_is_a_conflict(store):
-    settings, db = store
+    _settings, db = store
     definition = load_study_file(STUDY_FILE)
     create_study(db, definition)
     changed = parse_study(
@@ -93,7 +96,7 @@ def test_study_file_errors_name_the_file_and_the_key(tmp_path):
 
 
 def test_same_batch_sent_again_is_the_same_jobs(study):
-    settings, db, name = study
+    _settings, db, name = study
     sets = thesis_sets(copies=2)
     first = submit_batch(db, study=name, raw_sets=sets)
     assert len(first.new_job_ids) == 6 and first.job_ids == first.new_job_ids
@@ -110,10 +113,13 @@ def test_same_batch_sent_again_is_the_same_jobs(study):
 
 
 def test_a_bad_batch_is_refused_whole_and_writes_nothing(study):
-    settings, db, name = study
+    _settings, db, name = study
     good = thesis_sets(copies=3)
     bad = parse_demonstration_sets(
-        {"participant": "B7", "trajectories": [{"actions": ["Down", "Up"]}, {"actions": ["Down", "Jump", "Right", "Left"]}]}
+        {
+            "participant": "B7",
+            "trajectories": [{"actions": ["Down", "Up"]}, {"actions": ["Down", "Jump", "Right", "Left"]}],
+        }
     )
     before = row_counts(db)
     with pytest.raises(DemonstrationError) as error:
@@ -125,7 +131,7 @@ def test_a_bad_batch_is_refused_whole_and_writes_nothing(study):
 
 
 def test_unknown_study_is_not_found(store):
-    settings, db = store
+    _settings, db = store
     with pytest.raises(NotFound, match="no study named 'nope'"):
         submit_batch(db, study="nope", raw_sets=thesis_sets())
 
@@ -142,7 +148,7 @@ def _evaluations_for(db, name, claim):
 
 def test_claim_lease_and_exactly_one_evaluation(study):
     settings, db, name = study
-    settings = dataclasses.replace(settings, lease_seconds=0.5)
+    settings = settings.replace(lease_seconds=0.5)
     submitted = submit_batch(db, study=name, raw_sets=thesis_sets())
     first = claim_jobs(db, job_ids=submitted.job_ids, settings=settings, worker="elsewhere:1")
     assert [j.job_id for j in first.jobs] == submitted.job_ids
@@ -168,7 +174,7 @@ def test_claim_lease_and_exactly_one_evaluation(study):
 
 def test_a_job_past_its_attempt_cap_fails_with_the_reason(study):
     settings, db, name = study
-    settings = dataclasses.replace(settings, lease_seconds=0.2, max_attempts=2)
+    settings = settings.replace(lease_seconds=0.2, max_attempts=2)
     job_ids = submit_batch(db, study=name, raw_sets=thesis_sets()[:1]).job_ids
     for _ in range(2):
         assert len(claim_jobs(db, job_ids=job_ids, settings=settings, worker="gone:1").jobs) == 1
@@ -183,7 +189,7 @@ def test_a_job_past_its_attempt_cap_fails_with_the_reason(study):
 
 def test_a_released_job_is_queued_again_under_the_cap_then_failed(study):
     settings, db, name = study
-    settings = dataclasses.replace(settings, max_attempts=2)
+    settings = settings.replace(max_attempts=2)
     job_ids = submit_batch(db, study=name, raw_sets=thesis_sets()[:1]).job_ids
     claim = claim_jobs(db, job_ids=job_ids, settings=settings)
     assert release_jobs(db, claim=claim, job_ids=job_ids, error="diverged", settings=settings) == (job_ids, [])
@@ -196,7 +202,7 @@ def test_a_released_job_is_queued_again_under_the_cap_then_failed(study):
 
 def test_sweep_republishes_an_expired_lease_once_and_stale_queued_jobs(study):
     settings, db, name = study
-    settings = dataclasses.replace(settings, lease_seconds=0.2, requeue_after_seconds=0.2)
+    settings = settings.replace(lease_seconds=0.2, requeue_after_seconds=0.2)
     running = submit_batch(db, study=name, raw_sets=thesis_sets("R")[:1]).job_ids
     queued = submit_batch(db, study=name, raw_sets=thesis_sets("W")[:2]).job_ids
     from service.jobs import mark_published
@@ -212,7 +218,7 @@ def test_sweep_republishes_an_expired_lease_once_and_stale_queued_jobs(study):
 
 def test_a_claim_fills_its_chunk_with_other_queued_jobs_of_the_study(study):
     settings, db, name = study
-    settings = dataclasses.replace(settings, chunk_size=4)
+    settings = settings.replace(chunk_size=4)
     ids = submit_batch(db, study=name, raw_sets=thesis_sets(copies=2)).job_ids  # 6 jobs
     alone = claim_jobs(db, job_ids=ids[5:], settings=settings, fill=False)
     assert [j.job_id for j in alone.jobs] == ids[5:]
@@ -222,3 +228,21 @@ def test_a_claim_fills_its_chunk_with_other_queued_jobs_of_the_study(study):
     assert claim_jobs(db, job_ids=ids[:1], settings=settings, fill=True).jobs == []  # taken: nothing to do
     rest = claim_jobs(db, job_ids=ids[4:5], settings=settings, fill=True)
     assert [j.job_id for j in rest.jobs] == [ids[4]]
+
+
+def test_the_embedded_mode_finds_the_task_without_anyone_importing_workers(tmp_path):
+    """The queue's app names its task modules; nothing imports workers.tasks first."""
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    script = (
+        "import sys\n"
+        "from service.queue import embedded_task\n"
+        "assert 'workers.tasks' not in sys.modules\n"
+        "print(embedded_task().name)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "prefeval.evaluate_jobs"

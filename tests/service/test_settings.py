@@ -60,3 +60,43 @@ def test_upgrade_an_empty_database_to_head_matches_the_models(backend, tmp_path,
     # The same comparison as `alembic check`: nothing autogenerate would change.
     assert schema_differences(settings) == []
     assert upgrade(settings) == (migration_head(), migration_head())  # idempotent
+
+
+def test_a_given_environment_is_the_only_one_read(tmp_path, monkeypatch):
+    monkeypatch.setenv("PREFEVAL_CHUNK_SIZE", "7")
+    assert Settings.from_env({}, cwd=tmp_path).chunk_size == 16  # the process's variable is not mixed in
+    assert Settings.from_env(cwd=tmp_path).chunk_size == 7  # os.environ when none is given
+    assert Settings.from_env({"PREFEVAL_CHUNK_SIZE": "  "}, cwd=tmp_path).chunk_size == 16  # blank is unset
+
+
+def test_every_bad_value_names_its_variable():
+    cases = {
+        "PREFEVAL_LEASE_SECONDS": ("nan", "must be a finite number"),
+        "PREFEVAL_JOB_TIME_LIMIT_SECONDS": ("0", "must be positive"),
+        "PREFEVAL_SWEEP_SECONDS": ("-1", "must be >= 0"),
+        "PREFEVAL_MAX_METADATA_KEYS": ("1.5", "must be a number"),
+        "PREFEVAL_BROKER_URL": ("cache:6379", "must be a URL"),
+        "PREFEVAL_DATABASE_URL": ("postgresql://u:pa ss@h/db", "must not contain whitespace"),
+    }
+    for variable, (raw, message) in cases.items():
+        with pytest.raises(ConfigError, match=f"{variable} {message}") as error:
+            Settings.from_env({variable: raw})
+        assert "pa ss" not in str(error.value)  # a URL that could not be masked is not echoed
+
+
+def test_replace_validates_like_the_environment(tmp_path):
+    settings = Settings.from_env({"PREFEVAL_ADMIN_TOKEN": "t"}, cwd=tmp_path)
+    changed = settings.replace(chunk_size=4, database_url="sqlite:///other.db")
+    assert (changed.chunk_size, changed.database_url, changed.admin_token_value()) == (4, "sqlite:///other.db", "t")
+    assert settings.chunk_size == 16 and hash(changed) != hash(settings)
+    with pytest.raises(ConfigError, match="PREFEVAL_CHUNK_SIZE must be at least 1"):
+        settings.replace(chunk_size=0)
+    with pytest.raises(Exception, match="frozen"):
+        settings.chunk_size = 3  # type: ignore[misc]
+
+
+def test_every_field_has_its_variable_and_a_description():
+    for name, field in Settings.model_fields.items():
+        variable = Settings.ENVIRONMENT[name]
+        assert variable == ("MLFLOW_TRACKING_URI" if name == "tracking_uri" else f"PREFEVAL_{name.upper()}")
+        assert field.description, name

@@ -1,0 +1,118 @@
+"""Reads: results paged and filtered in SQL, LIKE wildcards literal, connection loss by type."""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+
+import pytest
+from sqlalchemy import event, text
+from sqlalchemy.exc import OperationalError, ProgrammingError
+
+from service.db import Database, connection_lost
+from service.errors import StoreUnavailable
+from service.jobs import claim_jobs, finish_jobs, submit_batch
+from service.queries import results_page, study_results
+from service.studies import create_study, load_study_file
+from tests.conftest import make_settings
+from tests.service.test_jobs import STUDY_FILE, _evaluations_for, thesis_sets
+
+METADATA = [
+    {"condition": "A", "age": 31, "pilot": True},
+    {"condition": "B", "age": 40, "pilot": False},
+    {"condition": "A", "age": 40, "pilot": False, "note": "50%_off"},
+]
+
+
+@pytest.fixture
+def evaluated(store):
+    """A study with three evaluated participants, each with the metadata above."""
+    settings, db = store
+    study, _ = create_study(db, load_study_file(STUDY_FILE))
+    sets = [dataclasses.replace(s, metadata=m) for s, m in zip(thesis_sets(), METADATA)]
+    submitted = submit_batch(db, study=study.name, raw_sets=sets)
+    claim = claim_jobs(db, job_ids=submitted.job_ids, settings=settings)
+    finish_jobs(db, claim=claim, evaluations=_evaluations_for(db, study.name, claim))
+    return db, study.name, submitted
+
+
+def statements(db: Database) -> list[str]:
+    """The SQL the engine runs from now on."""
+    seen: list[str] = []
+    event.listen(db.engine, "before_cursor_execute", lambda _c, _cur, statement, *_: seen.append(statement))
+    return seen
+
+
+def test_a_page_is_counted_and_cut_in_sql(evaluated):
+    db, name, submitted = evaluated
+    everything = study_results(db, study=name)
+    assert [r["job"] for r in everything] == submitted.job_ids
+    seen = statements(db)
+    total, page = results_page(db, study=name, limit=1, offset=1)
+    assert total == 3 and [r["job"] for r in page] == submitted.job_ids[1:2]
+    selects = [s for s in seen if "evaluations" in s.lower()]
+    assert any("count(" in s.lower() for s in selects), selects
+    assert any("limit" in s.lower() and "offset" in s.lower() for s in selects), selects
+    total, page = results_page(db, study=name, limit=10, offset=5)
+    assert (total, page) == (3, [])
+
+
+@pytest.mark.parametrize(
+    ("filters", "participants"),
+    [
+        ({"condition": "A"}, [0, 2]),
+        ({"condition": "B"}, [1]),
+        ({"age": "40"}, [1, 2]),  # a number matches its JSON text
+        ({"age": "40", "condition": "A"}, [2]),
+        ({"pilot": "true"}, [0]),
+        ({"pilot": "false"}, [1, 2]),
+        ({"note": "50%_off"}, [2]),
+        ({"note": "50%"}, []),  # equality, not a pattern
+        ({"condition": "C"}, []),
+        ({"missing": "A"}, []),
+    ],
+)
+def test_metadata_is_filtered_in_sql_alike_on_both_databases(evaluated, filters, participants):
+    db, name, _ = evaluated
+    ids = [r["participant"] for r in study_results(db, study=name)]
+    total, rows = results_page(db, study=name, metadata=filters)
+    assert [r["participant"] for r in rows] == [ids[i] for i in participants]
+    assert total == len(participants)
+
+
+def test_batch_filter_takes_like_wildcards_literally(evaluated):
+    db, name, submitted = evaluated
+    assert results_page(db, study=name, batch="%")[0] == 0  # once matched every batch
+    assert results_page(db, study=name, batch="_")[0] == 0
+    assert results_page(db, study=name, batch=submitted.batch_id[:8])[0] == 3  # a prefix still works
+
+
+def closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # nothing listens once the socket is closed
+
+
+def test_a_refused_connection_is_store_unavailable(tmp_path):
+    url = f"postgresql://lab:pa/ss@127.0.0.1:{closed_port()}/prefeval"
+    settings, _ = make_settings(tmp_path, PREFEVAL_DATABASE_URL=url)
+    db = Database(settings)
+    with pytest.raises(StoreUnavailable) as error, db.reading() as session:
+        session.execute(text("SELECT 1"))
+    assert "cannot reach the database" in str(error.value) and "pa/ss" not in str(error.value)
+    db.dispose()
+
+
+def test_an_unopenable_sqlite_file_is_store_unavailable(tmp_path):
+    settings, _ = make_settings(tmp_path, PREFEVAL_DATABASE_URL=f"sqlite:///{tmp_path}/no/such/folder/x.db")
+    with pytest.raises(StoreUnavailable, match="cannot reach the database"), Database(settings).reading() as session:
+        session.execute(text("SELECT 1"))
+
+
+def test_an_sql_error_is_not_connection_loss(store):
+    """Even one whose text says "connect": the driver's exception type decides, not the words."""
+    _settings, db = store
+    with pytest.raises((OperationalError, ProgrammingError)) as error, db.reading() as session:
+        session.execute(text('SELECT * FROM "no_connect_table"'))
+    assert not isinstance(error.value, StoreUnavailable)
+    assert not connection_lost(error.value)
