@@ -1,26 +1,20 @@
 """Helpers of the pipeline benchmarks: a scratch PostgreSQL database, real ``prefeval worker``
-processes, waiting for a study's jobs, checking that each set was evaluated exactly once, and
+processes (tests/harness.py), waiting for a study's jobs, checking that each set was evaluated exactly once, and
 removing a benchmark queue's keys from Redis.
 
 Everything made here is the benchmark's own and is removed by it: databases are named
-``bench_*`` and dropped, workers are stopped by their process id, and only the Redis keys of
+``bench_*`` and dropped, workers are stopped by their process group, and only the Redis keys of
 the benchmark's queue (and its workers' entries in Celery's shared binding sets) are deleted.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import re
-import signal
-import socket
 import sqlite3
-import subprocess
-import sys
 import time
+from collections.abc import Iterable
 from datetime import datetime
-from pathlib import Path
-from typing import Iterable
 
 SAFE_DATABASE = re.compile(r"^bench_[a-z0-9_]{1,50}$")
 
@@ -46,138 +40,6 @@ def drop_database(server_url: str, name: str) -> None:
         raise ValueError(f"refusing to drop {name!r}: only bench_* databases")
     with _admin_connect(server_url) as connection:
         connection.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-
-
-# -- workers -------------------------------------------------------------------------------------
-def prefeval_command() -> str:
-    here = Path(sys.executable).with_name("prefeval")
-    if here.exists():
-        return str(here)
-    import shutil
-
-    found = shutil.which("prefeval")
-    if not found:
-        raise SystemExit("cannot find the prefeval command next to this python or on PATH")
-    return found
-
-
-def _children(pid: int) -> list[int]:
-    try:
-        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
-
-
-def process_cpu_seconds(pid: int) -> float:
-    """utime + stime of a live process, from /proc (0 when it is gone)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def run_queue_wait_seconds(pid: int) -> float:
-    """Seconds the threads of a live process waited for a CPU while runnable (/proc schedstat)."""
-    total = 0
-    try:
-        tasks = list(Path(f"/proc/{pid}/task").iterdir())
-    except OSError:
-        return 0.0
-    for task in tasks:
-        try:
-            total += int((task / "schedstat").read_text().split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-    return total / 1e9
-
-
-class Worker:
-    """One ``prefeval worker --concurrency N`` process, its output in ``log``."""
-
-    def __init__(self, *, env: dict[str, str], cwd: Path, log: Path, concurrency: int = 1) -> None:
-        self.env, self.cwd, self.log, self.concurrency = env, cwd, log, concurrency
-        self.process: subprocess.Popen | None = None
-
-    def start(self) -> "Worker":
-        with open(self.log, "wb") as out:
-            self.process = subprocess.Popen(
-                [prefeval_command(), "worker", "--concurrency", str(self.concurrency), "--loglevel", "INFO"],
-                env=self.env, cwd=self.cwd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            )
-        return self
-
-    @property
-    def pid(self) -> int:
-        assert self.process is not None
-        return self.process.pid
-
-    @property
-    def hostname(self) -> str:
-        """The Celery node name ``run_worker`` gives it."""
-        return f"prefeval-{self.pid}@{socket.gethostname()}"
-
-    def text(self) -> str:
-        try:
-            return self.log.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def wait_ready(self, timeout: float) -> float:
-        """Seconds until the worker logged 'ready.'; raises if it exited or took too long."""
-        begin = time.perf_counter()
-        while time.perf_counter() - begin < timeout:
-            if " ready." in self.text():
-                return time.perf_counter() - begin
-            if self.process.poll() is not None:
-                raise RuntimeError(f"worker {self.pid} exited with {self.process.returncode}:\n{self.tail()}")
-            time.sleep(0.1)
-        raise RuntimeError(f"worker {self.pid} not ready after {timeout:.0f} s:\n{self.tail()}")
-
-    def stop(self, timeout: float = 60.0) -> int | None:
-        """SIGTERM (Celery's warm shutdown), then SIGKILL of it and its pool children by pid."""
-        if self.process is None or self.process.poll() is not None:
-            return None if self.process is None else self.process.returncode
-        children = _children(self.pid)
-        self.process.send_signal(signal.SIGTERM)
-        try:
-            return self.process.wait(timeout)
-        except subprocess.TimeoutExpired:
-            for pid in [self.pid] + children:
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-            return self.process.wait(10)
-
-    def cpu_seconds(self) -> float:
-        """User + system CPU of the worker and its pool processes so far (live processes only)."""
-        if self.process is None or self.process.poll() is not None:
-            return 0.0
-        return sum(process_cpu_seconds(pid) for pid in [self.pid] + _children(self.pid))
-
-    def run_queue_wait_seconds(self) -> float:
-        if self.process is None or self.process.poll() is not None:
-            return 0.0
-        return sum(run_queue_wait_seconds(pid) for pid in [self.pid] + _children(self.pid))
-
-    def tail(self, lines: int = 30) -> str:
-        return "\n".join(self.text().splitlines()[-lines:])
-
-    def problems(self) -> list[str]:
-        """Log lines at WARNING or above, and tracebacks (Celery's warnings about root excluded)."""
-        keep = []
-        for line in self.text().splitlines():
-            if re.search(r"(WARNING|ERROR|CRITICAL)/", line) or line.startswith("Traceback"):
-                keep.append(line.strip())
-        return keep
-
-
-def worker_environment(settings_env: dict[str, str]) -> dict[str, str]:
-    """This process's environment without any PREFEVAL_* / MLFLOW_* of the caller, plus ours."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFEVAL_", "MLFLOW_"))}
-    env.update(settings_env)
-    return env
 
 
 # -- jobs ----------------------------------------------------------------------------------------
@@ -367,9 +229,7 @@ def queue_keys(keys: Iterable[bytes], queue: str) -> list[bytes]:
     q = queue.encode()
     mine = []
     for key in keys:
-        if key == q or key.startswith(q + PRIORITY_SEP.encode()):
-            mine.append(key)
-        elif key in (b"_kombu.binding." + q, b"_kombu.binding_permanent." + q):
+        if key == q or key.startswith(q + PRIORITY_SEP.encode()) or key in (b"_kombu.binding." + q, b"_kombu.binding_permanent." + q):
             mine.append(key)
     return mine
 

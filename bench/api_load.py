@@ -93,7 +93,6 @@ import secrets  # noqa: E402
 import shlex  # noqa: E402
 import shutil  # noqa: E402
 import signal  # noqa: E402
-import socket  # noqa: E402
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -102,22 +101,20 @@ from pathlib import Path  # noqa: E402
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
-
 from _common import REPO_ROOT, RESULTS_DIR, Tee, machine_header, results_path, seconds, table  # noqa: E402
 from _pipeline import (  # noqa: E402
-    Worker,
     batch_run_ids,
     cleanup_redis,
     create_database,
     drop_database,
     exactly_once,
     mlflow_runs,
-    prefeval_command,
     redis_keys,
     study_figures,
     study_id,
-    worker_environment,
 )
+
+from tests.harness import Process, Worker, command_environment, free_port  # noqa: E402
 
 THESIS = REPO_ROOT / "examples" / "thesis"
 CODE_DIRS = ("prefeval", "service", "workers", "cli", "migrations")
@@ -126,41 +123,21 @@ WARM_UP_STUDY = "thesis-load-warmup"
 
 
 # -- the API server ------------------------------------------------------------------------------
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _children(pid: int) -> list[int]:
-    try:
-        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
-
-
-class Server:
+class Server(Process):
     """One ``prefeval serve`` process on 127.0.0.1:``port``, its output in ``log``."""
 
     def __init__(self, *, env: dict[str, str], cwd: Path, log: Path, processes: int = 1) -> None:
-        self.env, self.cwd, self.log, self.processes = env, cwd, log, processes
+        super().__init__(log=log, env=env, cwd=cwd)
+        self.processes = processes
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.process: subprocess.Popen | None = None
 
-    def start(self) -> "Server":
-        with open(self.log, "wb") as out:
-            self.process = subprocess.Popen(
-                [prefeval_command(), "serve", "--host", "127.0.0.1", "--port", str(self.port), "--workers", str(self.processes)],
-                env=self.env, cwd=self.cwd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            )
+    def start(self) -> Server:
+        self.spawn([
+            sys.executable, "-m", "cli.main", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+            "--workers", str(self.processes),
+        ])
         return self
-
-    def text(self) -> str:
-        try:
-            return self.log.read_text(errors="replace")
-        except OSError:
-            return ""
 
     def wait_healthy(self, timeout: float) -> float:
         """Seconds until GET /health answered 200; raises if the server exited or took too long."""
@@ -178,38 +155,6 @@ class Server:
                 last = repr(exc)
             time.sleep(0.2)
         raise RuntimeError(f"prefeval serve not healthy after {timeout:.0f} s (last: {last}):\n{self.tail()}")
-
-    def stop(self, timeout: float = 30.0) -> int | None:
-        """SIGTERM (uvicorn's graceful shutdown), then SIGKILL of it and its children by pid."""
-        if self.process is None or self.process.poll() is not None:
-            return None if self.process is None else self.process.returncode
-        children = _children(self.process.pid)
-        self.process.send_signal(signal.SIGTERM)
-        try:
-            return self.process.wait(timeout)
-        except subprocess.TimeoutExpired:
-            for pid in [self.process.pid] + children:
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-            return self.process.wait(10)
-
-    def tail(self, lines: int = 30) -> str:
-        return "\n".join(self.text().splitlines()[-lines:])
-
-    def cpu_seconds(self) -> float | None:
-        """User + system CPU seconds of the server process and its API processes (from /proc)."""
-        if self.process is None:
-            return None
-        total = 0.0
-        for pid in [self.process.pid] + _children(self.process.pid):
-            try:
-                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        return total
 
     def problems(self) -> list[str]:
         """Log lines at WARNING or above, tracebacks, and access-log lines of non-2xx answers."""
@@ -243,14 +188,14 @@ class Bench:
         self.db = None
         self.cleanup: dict = {}
 
-    def __enter__(self) -> "Bench":
+    def __enter__(self) -> Bench:
         try:
             return self._set_up()
         except BaseException:
             self.__exit__(*sys.exc_info())
             raise
 
-    def _set_up(self) -> "Bench":
+    def _set_up(self) -> Bench:
         self.redis_before = redis_keys(self.args.redis_url)
         self.database_url = create_database(self.args.pg_url, self.db_name)
         self.env = {
@@ -267,7 +212,7 @@ class Bench:
         self.db = Database(self.settings)
         # MLflow puts a new experiment's artifacts under ./mlruns of the process that makes it
         # (the server makes the study's experiment): every process runs in the temp folder.
-        env = worker_environment(self.env)
+        env = command_environment(self.env)
         for i in range(self.args.workers):
             self.workers.append(Worker(env=env, cwd=self.folder, log=self.folder / f"worker-{i + 1}.log").start())
         self.server = Server(
@@ -670,7 +615,7 @@ def main(args) -> int:
             raise SystemExit(f"refusing to write {json_path}: results go under {RESULTS_DIR}")
         json_path.write_text(json.dumps({
             "command": command, "machine": machine_header(), "args": vars(args), "warm_up": warm,
-            "result": result, "figures": figures, "mlflow": mlflow, "check": {"passed": passed, "lines": check_lines + [once_line], **counts},
+            "result": result, "figures": figures, "mlflow": mlflow, "check": {"passed": passed, "lines": [*check_lines, once_line], **counts},
             "server_problems": server_problems, "worker_problems": worker_problems, "cleanup": cleanup,
             "posts": [{k: v for k, v in r.items() if k != "participants"} for r in records],
         }, indent=2, default=str) + "\n")

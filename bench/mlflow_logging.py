@@ -64,21 +64,19 @@ if ARGS is not None:  # before numpy and torch load, so BLAS and OpenMP see it
 
 import dataclasses  # noqa: E402
 import shutil  # noqa: E402
-import signal  # noqa: E402
-import socket  # noqa: E402
-import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import torch  # noqa: E402
-
 from _common import REPO_ROOT, Tee, machine_header, results_path, seconds, table  # noqa: E402
 
 from prefeval.demonstrations import read_demonstration_file, resolve_batch  # noqa: E402
 from prefeval.environments import load_environment, load_spec, spec_hash  # noqa: E402
 from prefeval.evaluation import EvaluationConfig, evaluate  # noqa: E402
-from service.tracking import RewardFigure, RunInput, Tracker, TrackingUnavailable  # noqa: E402
+from service.figures import RewardFigure  # noqa: E402
+from service.tracking import RunInput, Tracker, TrackingUnavailable  # noqa: E402
+from tests.harness import Process, free_port  # noqa: E402
 
 THESIS = REPO_ROOT / "examples" / "thesis"
 STUDY = "bench-mlflow-logging"
@@ -93,48 +91,30 @@ def participant_sets(mdp, n: int):
     ]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def start_server(folder: Path, timeout: float) -> tuple[subprocess.Popen, str, float]:
+def start_server(folder: Path, timeout: float) -> tuple[Process, str, float]:
     """An mlflow server on a free localhost port with a SQLite backend, in its own process
     group (so that stopping it stops its workers); returns it, its URI and its start-up time."""
     port = free_port()
     mlflow_cli = Path(sys.executable).with_name("mlflow")
-    command = [
+    server = Process(log=folder / "server.log", cwd=folder)
+    server.spawn([
         str(mlflow_cli) if mlflow_cli.exists() else "mlflow", "server",
         "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
         "--backend-store-uri", f"sqlite:///{folder / 'server.db'}",
         "--artifacts-destination", str(folder / "server-artifacts"),
-    ]
-    log = open(folder / "server.log", "wb")
-    process = subprocess.Popen(command, cwd=folder, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    ])
     uri = f"http://127.0.0.1:{port}"
     begin = time.perf_counter()
     probe = Tracker(tracking_uri=uri, timeout_seconds=5)
     while True:
         try:
             probe.check()  # the server migrates its new database before it answers
-            return process, uri, time.perf_counter() - begin
+            return server, uri, time.perf_counter() - begin
         except TrackingUnavailable:
-            if process.poll() is not None or time.perf_counter() - begin > timeout:
-                stop_server(process)
-                tail = (folder / "server.log").read_text(errors="replace")[-2000:]
-                raise SystemExit(f"mlflow server did not start within {timeout:.0f} s:\n{tail}")
+            if server.poll() is not None or time.perf_counter() - begin > timeout:
+                server.stop(timeout=15)
+                raise SystemExit(f"mlflow server did not start within {timeout:.0f} s:\n{server.tail()}") from None
             time.sleep(0.5)
-
-
-def stop_server(process: subprocess.Popen) -> None:
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGTERM)  # its own group: the server and its workers
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
 
 
 def measure(name: str, uri: str, mdp, items, t_evaluate: float, out, *, setup: float | None = None) -> dict:
@@ -174,8 +154,8 @@ def main(args) -> None:
     out = Tee()
     out(f"bench/mlflow_logging.py: MLflow logging of {args.participants} thesis-sample evaluations vs evaluate()")
     out(machine_header())
-    import mlflow
     import matplotlib
+    import mlflow
 
     out(f"mlflow {mlflow.__version__}, matplotlib {matplotlib.__version__}; threads {args.threads}")
     out("")
@@ -225,7 +205,7 @@ def main(args) -> None:
     finally:
         os.chdir(cwd)
         if server is not None:
-            stop_server(server)
+            server.stop(timeout=15)
         shutil.rmtree(folder, ignore_errors=True)
 
     out("")

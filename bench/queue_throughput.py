@@ -114,8 +114,6 @@ from pathlib import Path  # noqa: E402
 
 from _common import REPO_ROOT, RESULTS_DIR, Tee, machine_header, results_path, seconds, table  # noqa: E402
 from _pipeline import (  # noqa: E402
-    Worker,
-    run_queue_wait_seconds,
     batch_run_ids,
     cleanup_redis,
     create_database,
@@ -126,8 +124,9 @@ from _pipeline import (  # noqa: E402
     study_figures,
     study_id,
     wait_for_study,
-    worker_environment,
 )
+
+from tests.harness import Worker, command_environment, run_queue_wait_seconds  # noqa: E402
 
 EXAMPLES = REPO_ROOT / "examples"
 TWO_STATES = {
@@ -159,14 +158,14 @@ class Bench:
         self.cwd = os.getcwd()
 
     # -- set-up --------------------------------------------------------------------------------
-    def __enter__(self) -> "Bench":
+    def __enter__(self) -> Bench:
         try:
             return self._set_up()
         except BaseException:
             self.__exit__(*sys.exc_info())
             raise
 
-    def _set_up(self) -> "Bench":
+    def _set_up(self) -> Bench:
         self.redis_before = redis_keys(self.args.redis_url)
         self.database_url = create_database(self.args.pg_url, self.db_name)
         # The embedded rows get a database of their own: the workers' lease sweep republishes
@@ -187,14 +186,14 @@ class Bench:
         self.settings = Settings.from_env(self.env, cwd=self.folder)
         upgrade(self.settings)
         self.db = database(self.settings)
-        self.embedded_settings = dataclasses.replace(self.settings, broker_url=None, database_url=self.embedded_database_url)
+        self.embedded_settings = self.settings.replace(broker_url=None, database_url=self.embedded_database_url)
         upgrade(self.embedded_settings)
         self.embedded_db = database(self.embedded_settings)
         self.settings_used |= {self.settings, self.embedded_settings}
         return self
 
     def start_workers(self, n: int) -> None:
-        env = worker_environment(self.env)
+        env = command_environment(self.env)
         for i in range(n):
             self.workers.append(Worker(env=env, cwd=self.folder, log=self.folder / f"worker-{i + 1}.log").start())
 
@@ -250,13 +249,12 @@ class Bench:
         """
         from sqlalchemy import text
 
+        import workers.tasks  # noqa: F401  registers the task for the embedded mode
         from service.jobs import submit_batch
         from service.models import utcnow
         from service.queue import publish
 
-        import workers.tasks  # noqa: F401  registers the task for the embedded mode
-
-        settings = dataclasses.replace(self.embedded_settings if embedded else self.settings, chunk_size=chunk_size)
+        settings = (self.embedded_settings if embedded else self.settings).replace(chunk_size=chunk_size)
         self.settings_used.add(settings)
         db = self.embedded_db if embedded else self.db
         sid = study_id(db, study)

@@ -8,18 +8,19 @@ PostgreSQL the rows are locked with SKIP LOCKED, so two syncs never log the same
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import MISSING, dataclass, fields
-from typing import Sequence
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from prefeval.evaluation import Evaluation
 from prefeval.irl import TrainingCurve
 from service.db import Database
+from service.errors import TrackingUnavailable
 from service.models import Batch, EvaluationRow, Participant, Study, evaluation_columns, utcnow
 from service.settings import Settings
 from service.studies import mdp_of
-from service.tracking import RunInput, Tracker, TrackingUnavailable
+from service.tracking import RunInput, Tracker
 
 
 @dataclass(frozen=True)
@@ -35,9 +36,14 @@ class SyncReport:
 def stored_evaluation(row: EvaluationRow, participant: Participant) -> Evaluation:
     """The science core's Evaluation, read back from its row (rows from before a column was
     added read as that field's default)."""
-    defaults = {f.name: f.default_factory() if f.default_factory is not MISSING else f.default for f in fields(Evaluation)}
+    defaults = {
+        f.name: f.default_factory() if f.default_factory is not MISSING else f.default for f in fields(Evaluation)
+    }
     values = {name: getattr(row, name) for name in evaluation_columns()}
-    values = {name: defaults[name] if value is None and defaults[name] is not MISSING else value for name, value in values.items()}
+    values = {
+        name: defaults[name] if value is None and defaults[name] is not MISSING else value
+        for name, value in values.items()
+    }
     return Evaluation(
         participant=participant.external_id, metadata=dict(participant.metadata_),
         training_curve=TrainingCurve(**row.training_curve), **values,
@@ -94,12 +100,14 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
             lock = db.dialect == "postgresql"
             with db.transaction() as session:
                 study = session.get(Study, study_id, with_for_update=lock)
+                assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
                 if study.mlflow_experiment_id is None:
                     study.mlflow_experiment_id = tracker.experiment_id(study=study.name)
                 experiment_id = study.mlflow_experiment_id
             with db.transaction() as session:
                 # Locked, so that two workers finishing chunks of one batch make one batch run.
                 batch = session.get(Batch, batch_id, with_for_update=lock)
+                assert batch is not None  # an evaluation row's batch (a foreign key; nothing deletes batches)
                 if batch.mlflow_run_id is None:
                     batch.mlflow_run_id = tracker.batch_run(
                         experiment_id=experiment_id, batch_id=batch.id, study=study.name, n_sets=batch.n_sets
@@ -109,6 +117,7 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
                 new = [(row, p) for row, p in _pending(session, db, ids, locked=True) if row.mlflow_run_id is None]
                 if new:
                     study = session.get(Study, study_id)
+                    assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
                     run_ids = tracker.create_evaluation_runs(
                         experiment_id=experiment_id, parent_run_id=parent_run_id, items=_inputs(study, new)
                     )
@@ -125,10 +134,10 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
                 if not group:
                     break
                 study = session.get(Study, study_id)
+                assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
                 inputs = _inputs(study, group)
-                tracker.log_evaluation_runs(
-                    runs=[(row.mlflow_run_id, item) for (row, _), item in zip(group, inputs)], mdp=mdp_of(study.environment)
-                )
+                runs = [(row.mlflow_run_id, item) for (row, _), item in zip(group, inputs, strict=True)]
+                tracker.log_evaluation_runs(runs=runs, mdp=mdp_of(study.environment))
                 now = utcnow()
                 for row, _ in group:
                     row.in_mlflow, row.logged_at = True, now
@@ -139,5 +148,8 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
 
 
 def _count_pending(db: Database, ids: Sequence[int] | None) -> int:
+    query = select(func.count()).select_from(EvaluationRow).where(EvaluationRow.in_mlflow.is_(False))
+    if ids is not None:
+        query = query.where(EvaluationRow.id.in_(list(ids)))
     with db.reading() as session:
-        return len(_pending(session, db, ids, locked=False))
+        return session.scalar(query) or 0  # COUNT(*) always gives one row: never None

@@ -31,7 +31,9 @@ def postgres_admin():
     """An engine on the server's ``postgres`` database, for creating test databases."""
     from sqlalchemy import create_engine, text
 
-    engine = create_engine(POSTGRES.replace("postgresql://", "postgresql+psycopg://") + "/postgres", isolation_level="AUTOCOMMIT")
+    engine = create_engine(
+        POSTGRES.replace("postgresql://", "postgresql+psycopg://") + "/postgres", isolation_level="AUTOCOMMIT"
+    )
     try:
         with engine.connect() as connection:
             connection.execute(text("SELECT 1"))
@@ -100,3 +102,22 @@ def store(request, tmp_path):
     db = Database(settings)
     yield settings, db
     db.dispose()
+
+
+@pytest.fixture
+def pipeline(tmp_path, postgres_url, redis_url):
+    """``pipeline(**environment)``: a tests.pipeline.Pipeline on the test's database and Redis
+    db, its database at head; its workers are stopped afterwards."""
+    from tests.pipeline import Pipeline
+
+    made = []
+
+    def make(**overrides) -> Pipeline:
+        p = Pipeline(tmp_path, postgres_url, redis_url, **overrides)
+        p.cli("db", "upgrade")
+        made.append(p)
+        return p
+
+    yield make
+    for p in made:
+        p.stop()

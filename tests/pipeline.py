@@ -2,26 +2,24 @@
 
 ``Pipeline`` is one test's environment: a fresh PostgreSQL database, a broker, a Celery queue
 of its own, ``prefeval`` commands run as subprocesses and real ``prefeval worker`` processes
-(no eager mode), each in a process group of its own so that a test can kill it whole.
+(no eager mode, tests/harness.py), each in a process group of its own so that a test can kill
+it whole.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import pytest
 from sqlalchemy import func, select
 
 from service.db import Database
 from service.models import EvaluationRow, Job
-from tests.conftest import ROOT, make_settings
+from tests.conftest import make_settings
+from tests.harness import Worker, command_environment, wait_for
 
 
 class Pipeline:
@@ -40,10 +38,9 @@ class Pipeline:
         }
         environ.update(overrides)
         self.settings, self.environ = make_settings(tmp_path, **environ)
-        self.env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFEVAL_", "MLFLOW_"))}
-        self.env.update(self.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true")
-        self.workers: list[tuple[subprocess.Popen, Path]] = []
-        self.db = Database(dataclasses.replace(self.settings, database_url=postgres_url))
+        self.env = command_environment(self.environ)
+        self.workers: list[Worker] = []
+        self.db = Database(self.settings.replace(database_url=postgres_url))
 
     def cli(self, *args: str, check: bool = True, timeout: float = 300) -> subprocess.CompletedProcess:
         result = subprocess.run(
@@ -54,42 +51,33 @@ class Pipeline:
             assert result.returncode == 0, result.stdout + result.stderr
         return result
 
-    def start_worker(self) -> subprocess.Popen:
-        log = self.tmp_path / f"worker-{len(self.workers)}.log"
-        process = subprocess.Popen(
-            [sys.executable, "-m", "cli.main", "worker", "--concurrency", "1"], env=self.env, cwd=self.tmp_path,
-            stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True,  # its own group, to kill whole
-        )
-        self.workers.append((process, log))
-        return process
+    def start_worker(self) -> Worker:
+        worker = Worker(env=self.env, cwd=self.tmp_path, log=self.tmp_path / f"worker-{len(self.workers)}.log")
+        self.workers.append(worker.start())
+        return worker
 
-    def log_of(self, process: subprocess.Popen) -> str:
-        return next(log for p, log in self.workers if p is process).read_text()
+    def log_of(self, worker: Worker) -> str:
+        return worker.text()
 
     def wait_ready(self, timeout: float = 90) -> None:
         """Every worker still running has said it is ready."""
-        deadline = time.monotonic() + timeout
-        for process, log in self.workers:
-            while " ready." not in log.read_text():
-                assert process.poll() is None, log.read_text()
-                assert time.monotonic() < deadline, log.read_text()
-                time.sleep(0.2)
+        for worker in self.workers:
+            if worker.running:
+                worker.wait_ready(timeout)
 
     def wait_for(self, condition, timeout: float, what: str):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            value = condition()
-            if value:
-                return value
-            time.sleep(0.25)
-        logs = "\n".join(f"--- {log.name}\n" + log.read_text()[-3000:] for _, log in self.workers)
-        raise AssertionError(f"timed out waiting for {what}\njobs: {self.job_states()}\n{logs}")
+        return wait_for(condition, timeout=timeout, what=what, describe=self._describe)
+
+    def _describe(self) -> str:
+        logs = "\n".join(f"--- {w.log.name}\n" + w.text()[-3000:] for w in self.workers)
+        return f"jobs: {self.job_states()}\n{logs}"
 
     def wait_all_finished(self, n_jobs: int, timeout: float) -> list[Job]:
         """Waits until the database holds ``n_jobs`` jobs, every one succeeded or failed."""
         def finished():
             jobs = self.jobs()
-            return jobs if len(jobs) == n_jobs and all(j.state in ("succeeded", "failed") for j in jobs) else None
+            done = len(jobs) == n_jobs and all(j.state in ("succeeded", "failed") for j in jobs)
+            return jobs if done else None
 
         return self.wait_for(finished, timeout, f"all {n_jobs} jobs to finish")
 
@@ -116,7 +104,8 @@ class Pipeline:
         with self.db.reading() as session:
             return dict(
                 session.execute(
-                    select(EvaluationRow.demonstration_set_id, func.count()).group_by(EvaluationRow.demonstration_set_id)
+                    select(EvaluationRow.demonstration_set_id, func.count())
+                    .group_by(EvaluationRow.demonstration_set_id)
                 ).all()
             )
 
@@ -131,41 +120,17 @@ class Pipeline:
 
         return study_results(self.db, study=study)
 
-    def kill_worker(self, process: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
+    def kill_worker(self, worker: Worker, sig: int = signal.SIGKILL) -> None:
         """Signal the worker's whole process group (main process and pool processes)."""
-        os.killpg(process.pid, sig)
-        process.wait(timeout=30)
+        worker.signal(sig)
+        worker.wait(timeout=30)
 
     def stop(self) -> None:
-        for process, _ in self.workers:
-            if process.poll() is None:
-                os.killpg(process.pid, signal.SIGTERM)
-        for process, _ in self.workers:
-            try:
-                process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.killpg(process.pid, signal.SIGKILL)
-                process.wait()
-            try:  # pool processes left behind by a worker killed outright
-                os.killpg(process.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
+        for worker in self.workers:  # all at once: each warm shutdown takes its time
+            worker.signal(signal.SIGTERM)
+        for worker in self.workers:
+            worker.stop(timeout=20)
         self.db.dispose()
-
-
-@pytest.fixture
-def pipeline(tmp_path, postgres_url, redis_url):
-    made = []
-
-    def make(**overrides) -> Pipeline:
-        p = Pipeline(tmp_path, postgres_url, redis_url, **overrides)
-        p.cli("db", "upgrade")
-        made.append(p)
-        return p
-
-    yield make
-    for p in made:
-        p.stop()
 
 
 def write_sets(path: Path, sets) -> Path:

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
 import time
 
 import pytest
 
 from prefeval.demonstrations import parse_demonstration_sets
 from tests.conftest import THESIS
-from tests.pipeline import pipeline, write_sets  # noqa: F401  (pipeline is a fixture)
+from tests.pipeline import write_sets
 from tests.service.test_jobs import row_counts, thesis_sets
 
 pytestmark = pytest.mark.slow
@@ -43,7 +41,13 @@ def test_two_workers_finish_every_job_exactly_once(pipeline, tmp_path):
 
     # A batch with one bad trajectory is refused whole, naming it, and changes nothing.
     bad = parse_demonstration_sets(
-        {"participant": "late-1", "trajectories": [{"actions": ["Down", "Up", "Right", "Left"]}, {"actions": ["Down", "Up", "Right", "Sideways"]}]}
+        {
+            "participant": "late-1",
+            "trajectories": [
+                {"actions": ["Down", "Up", "Right", "Left"]},
+                {"actions": ["Down", "Up", "Right", "Sideways"]},
+            ],
+        }
     )
     bad_file = write_sets(tmp_path / "bad.jsonl", thesis_sets("N", copies=2) + bad)
     refused = p.cli("submit", "thesis-sample", str(bad_file), check=False)
@@ -67,11 +71,12 @@ def test_a_worker_killed_mid_job_the_job_still_finishes_once(pipeline, tmp_path)
     p.wait_ready()
     sets = thesis_sets()[:1]
     p.cli("submit", "slow", str(write_sets(tmp_path / "one.jsonl", sets)))
-    job = p.wait_for(lambda: next((j for j in p.jobs() if j.state == "running" and j.progress > 0.05), None), 120, "the job to run")
+    job = p.wait_for(
+        lambda: next((j for j in p.jobs() if j.state == "running" and j.progress > 0.05), None), 120, "the job to run"
+    )
     assert job.attempts == 1
     second = p.start_worker()  # started now, so the first worker surely holds the job
-    os.killpg(first.pid, signal.SIGKILL)  # the whole worker: main process and pool process
-    first.wait()
+    p.kill_worker(first)  # the whole worker: main process and pool process
     p.wait_ready()
     done = p.wait_for(lambda: next((j for j in p.jobs() if j.state == "succeeded"), None), 240, "the job to finish")
     assert done.attempts == 2 and done.worker != job.worker

@@ -1,96 +1,44 @@
 """Servers a fault test owns, so that breaking them never touches the shared ones.
 
 ``RedisServer`` and ``MlflowServer`` are real server processes on free ports, each in a
-process group of its own; ``TcpProxy`` is a thread in the test process forwarding a local
+process group of its own (tests/harness.py ``Process``); ``TcpProxy`` is a thread in the test process forwarding a local
 port to PostgreSQL, which can refuse connections, cut the open ones, or cut one transaction
 at a chosen statement.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
-import signal
 import socket
-import subprocess
 import sys
 import threading
-import time
 import urllib.request
 from pathlib import Path
+
+from tests.harness import Process, free_port, wait_for
 
 VENV_BIN = Path(sys.executable).parent
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def port_open(port: int, host: str = "127.0.0.1") -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=0.5):
-            return True
-    except OSError:
-        return False
-
-
-def _wait(condition, timeout: float, what: str, log: Path | None = None) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return
-        time.sleep(0.2)
-    tail = log.read_text()[-3000:] if log and log.exists() else ""
-    raise AssertionError(f"timed out waiting for {what}\n{tail}")
-
-
-class _Process:
-    """A server process in its own process group, killed whole."""
-
-    def __init__(self, log: Path):
-        self.log = log
-        self.process: subprocess.Popen | None = None
-
-    def _spawn(self, argv: list[str], env: dict[str, str] | None = None) -> None:
-        assert self.process is None or self.process.poll() is not None, "already running"
-        self.process = subprocess.Popen(
-            argv, stdout=self.log.open("a"), stderr=subprocess.STDOUT, env=env, start_new_session=True,
-        )
-
-    def signal(self, sig: int) -> None:
-        if self.process is not None and self.process.poll() is None:
-            os.killpg(self.process.pid, sig)
-
-    def kill(self) -> None:
-        """SIGKILL to the whole group: no shutdown of any kind."""
-        if self.process is None:
-            return
-        try:
-            os.killpg(self.process.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        self.process.wait(timeout=30)
-
-
-class RedisServer(_Process):
+class RedisServer(Process):
     """``redis-server`` on a port of its own, with no persistence: a restart loses every message."""
 
     def __init__(self, folder: Path, port: int | None = None):
-        super().__init__(folder / "redis.log")
+        super().__init__(log=folder / "redis.log")
         self.folder = folder
         self.port = port or free_port()
         self.url = f"redis://127.0.0.1:{self.port}/0"
 
-    def start(self) -> "RedisServer":
+    def start(self) -> RedisServer:
         binary = shutil.which("redis-server")
         assert binary, "redis-server is not installed"
-        self._spawn([
+        self.spawn([
             binary, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
             "--daemonize", "no", "--dir", str(self.folder),
         ])
-        _wait(self._pings, 20, f"redis-server on port {self.port}", self.log)
+        wait_for(self._pings, timeout=20, what=f"redis-server on port {self.port}", describe=self.tail)
         return self
 
     def client(self):
@@ -109,30 +57,27 @@ class RedisServer(_Process):
             return False
 
 
-class MlflowServer(_Process):
+class MlflowServer(Process):
     """``mlflow server`` on a port of its own: SQLite backend store, artifacts served from a folder."""
 
     def __init__(self, folder: Path, port: int | None = None):
-        super().__init__(folder / "mlflow-server.log")
+        super().__init__(log=folder / "mlflow-server.log", env=_mlflow_environment())
         self.folder = folder
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
 
-    def start(self, timeout: float = 60, wait: bool = True) -> "MlflowServer":
-        env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
-        # No job runner (huey consumers) and no telemetry: a bare tracking server starts in seconds.
-        env.update(MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false", MLFLOW_DISABLE_TELEMETRY="true")
-        self._spawn([
+    def start(self, timeout: float = 60, wait: bool = True) -> MlflowServer:
+        self.spawn([
             str(VENV_BIN / "mlflow"), "server", "--host", "127.0.0.1", "--port", str(self.port), "--workers", "1",
             "--backend-store-uri", f"sqlite:///{self.folder / 'mlflow.db'}",
             "--artifacts-destination", str(self.folder / "artifacts"),
-        ], env=env)
+        ])
         if wait:
             self.wait_healthy(timeout)
         return self
 
     def wait_healthy(self, timeout: float = 60) -> None:
-        _wait(self.healthy, timeout, f"mlflow server on port {self.port}", self.log)
+        wait_for(self.healthy, timeout=timeout, what=f"mlflow server on port {self.port}", describe=self.tail)
 
     def healthy(self) -> bool:
         if self.process is None or self.process.poll() is not None:
@@ -157,6 +102,13 @@ class MlflowServer(_Process):
             return []
         runs = client.search_runs([found.experiment_id], max_results=5000)
         return [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+
+
+def _mlflow_environment() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+    # No job runner (huey consumers) and no telemetry: a bare tracking server starts in seconds.
+    env.update(MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false", MLFLOW_DISABLE_TELEMETRY="true")
+    return env
 
 
 class TcpProxy:
@@ -193,7 +145,7 @@ class TcpProxy:
 
     def start(
         self, *, cut_before: bytes | tuple[bytes, int] | None = None, lose_reply: tuple[bytes, bytes] | None = None
-    ) -> "TcpProxy":
+    ) -> TcpProxy:
         assert not self.running
         if isinstance(cut_before, bytes):
             cut_before = (cut_before, 1)
@@ -225,7 +177,7 @@ class TcpProxy:
             while not self._stopping.is_set():
                 try:
                     client, _ = listener.accept()
-                except socket.timeout:
+                except TimeoutError:
                     continue
                 except OSError:
                     break
@@ -267,10 +219,8 @@ class TcpProxy:
                 elif state["armed"] and trigger in data:
                     self.tripped.set()
                     state["deaf"] = True
-                    try:
+                    with contextlib.suppress(OSError):
                         sink.sendall(data)
-                    except OSError:
-                        pass
                     threading.Timer(0.5, self.stop).start()  # the server acts; its answer never arrives
                     continue
             if not upstream and state["deaf"]:
@@ -286,11 +236,7 @@ class TcpProxy:
 
 
 def _close(s: socket.socket) -> None:
-    try:
+    with contextlib.suppress(OSError):
         s.shutdown(socket.SHUT_RDWR)
-    except OSError:
-        pass
-    try:
+    with contextlib.suppress(OSError):
         s.close()
-    except OSError:
-        pass

@@ -18,21 +18,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prefeval.demonstrations import parse_demonstration_sets, read_demonstration_file, resolve_batch
-from prefeval.environments import build_environment, load_environment, load_spec, spec_hash
+from prefeval.demonstrations import read_demonstration_file, resolve_batch
+from prefeval.environments import load_environment, load_spec, spec_hash
 from prefeval.evaluation import EvaluationConfig, evaluate
+from service.figures import RewardFigure
 from service.tracking import (
     CURVE_METRICS,
     EVALUATION_TAG,
     PARENT_TAG,
     SCALAR_METRICS,
-    RewardFigure,
     RunInput,
     Tracker,
     TrackingUnavailable,
-    arrival_true_reward,
-    learned_path,
-    per_cell,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -123,7 +120,9 @@ def test_batch_parent_run(tracker, logged):
     assert run.data.tags["prefeval.study"] == "thesis-sample"
     assert PARENT_TAG not in run.data.tags
     # Given its id, batch_run makes nothing new.
-    again = tracker.batch_run(experiment_id=experiment_id, batch_id=BATCH_ID, study="thesis-sample", n_sets=3, run_id=parent)
+    again = tracker.batch_run(
+        experiment_id=experiment_id, batch_id=BATCH_ID, study="thesis-sample", n_sets=3, run_id=parent
+    )
     assert again == parent
     batch_runs = client(tracker).search_runs([experiment_id], filter_string=f"tags.`prefeval.batch_id` = '{BATCH_ID}'")
     assert len([r for r in batch_runs if PARENT_TAG not in r.data.tags]) == 1
@@ -199,7 +198,7 @@ def test_params_and_tags(tracker, thesis, logged):
 def test_artifacts_with_the_reward_figure(tracker, thesis, logged, tmp_path):
     _, items = thesis
     _, _, run_ids = logged
-    for run_id, item in zip(run_ids, items):
+    for run_id in run_ids:
         names = {f.path for f in client(tracker).list_artifacts(run_id)}
         assert {"learned_reward.npy", "learned_policy.npy", "evaluation.json", "reward.png"} <= names
     run_id, item = run_ids[0], items[0]
@@ -325,61 +324,6 @@ def test_a_server_that_never_answers_fails_within_the_timeout(http_environment):
             tracker.check()
         elapsed = time.monotonic() - begin
     assert 0.9 < elapsed < 1.0 + 3
-
-
-# -- the figure's pieces -------------------------------------------------------------------------
-def test_true_reward_on_arrival_per_cell(thesis):
-    """Arriving on a coin pays its value, on the base at the end the terminal reward; the stay
-    penalty belongs to the action and is left out."""
-    mdp, _ = thesis
-    reward = arrival_true_reward(mdp)
-    rows, cols = mdp.grid_shape
-    cell = mdp.cells[:, 0] * cols + mdp.cells[:, 1]
-    best = {tuple(mdp.cells[s]): v for s, v in zip(range(mdp.n_states), reward) if v == reward[cell == cell[s]].max()}
-    spec = load_spec(THESIS / "environment.yaml")
-    values = {letter: coin["value"] for letter, coin in spec["coins"].items()}
-    for r, line in enumerate(spec["grid"]):
-        for c, ch in enumerate(line):
-            if ch in values:
-                assert best[(r, c)] == pytest.approx(values[ch])
-            elif ch == "B":
-                assert best[(r, c)] == pytest.approx(spec["terminal_reward"])
-    # No stay penalty in any state's arrival reward, but the start's: it is never arrived at
-    # from another state, so its stays are all it has.
-    start = int(np.argmax(mdp.start))
-    assert reward[start] == pytest.approx(spec["stay_penalty"])
-    assert np.delete(reward, start).min() >= 0
-    grid = per_cell(values=reward, cell_of_state=cell, shape=(rows, cols))
-    assert np.isnan(grid[0, 0]) and np.isfinite(grid[1, 1])  # a wall has no state
-
-
-def test_learned_path_follows_the_learned_actions(thesis):
-    mdp, items = thesis
-    moves = {"Up": (-1, 0), "Down": (1, 0), "Left": (0, -1), "Right": (0, 1), "Stay": (0, 0)}
-    for item in items:
-        e = item.evaluation
-        states, stays = learned_path(mdp, e.learned_policy)
-        cell = tuple(mdp.cells[states[0]])
-        expected = [cell]
-        for name in e.learned_actions:
-            cell = (cell[0] + moves[name][0], cell[1] + moves[name][1])
-            expected.append(cell)
-        assert [tuple(mdp.cells[s]) for s in states] == expected
-        assert stays == [name == "Stay" for name in e.learned_actions]
-
-
-def test_one_state_per_cell_figure():
-    """objectworld: an arrow per cell for the action at t = 0."""
-    mdp = build_environment({"kind": "objectworld", "size": 6, "seed": 0})
-    raw = parse_demonstration_sets([{"participant": "O1", "trajectories": [{"start": [0, 0], "cells": [[0, 1], [0, 2], [1, 2]]}]}])
-    demo = resolve_batch(mdp=mdp, raw_sets=raw)[0]
-    config = EvaluationConfig.from_dict({"irl": {"iterations": 2}, "score": "normalized"})
-    (evaluation,) = evaluate(mdp=mdp, demonstrations=[demo], config=config)
-    figure = RewardFigure(mdp)
-    assert figure.one_state_per_cell
-    first, second = figure.render(evaluation), figure.render(evaluation)
-    assert first.startswith(PNG_SIGNATURE) and second.startswith(PNG_SIGNATURE)
-    assert len(figure._policy_artists) == 0  # arrows are updated in place, not added
 
 
 def test_importing_tracking_does_not_import_mlflow():

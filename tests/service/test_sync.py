@@ -1,0 +1,177 @@
+"""service.sync on SQLite and a local MLflow store in tmp_path: evaluations read back from
+their rows, which ones are pending, one run per evaluation, and a tracking server that is down."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+from sqlalchemy import select, update
+
+from prefeval.demonstrations import resolve_batch
+from prefeval.evaluation import Evaluation, evaluate
+from service.db import Database, upgrade
+from service.jobs import claim_jobs, finish_jobs, submit_batch
+from service.models import Batch, EvaluationRow, Participant, Study
+from service.studies import create_study, load_study_file, mdp_of, solution_of
+from service.sync import SyncReport, stored_evaluation, sync_evaluations
+from service.tracking import EVALUATION_TAG, PARENT_TAG, RunInput, Tracker
+from tests.conftest import THESIS, make_settings
+from tests.service.test_jobs import thesis_sets
+
+HTTP_VARIABLES = (
+    "MLFLOW_HTTP_REQUEST_TIMEOUT",
+    "MLFLOW_HTTP_REQUEST_MAX_RETRIES",
+    "MLFLOW_DISABLE_TELEMETRY",
+    "MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT",
+)
+
+
+@pytest.fixture
+def stored(tmp_path, monkeypatch):
+    """(settings, db, evaluations): the thesis sample learned and committed, not yet in MLflow.
+
+    The working directory is tmp_path, where MLflow's local store puts its artifacts
+    (./mlruns); the variables a Tracker sets are put back afterwards.
+    """
+    for name in HTTP_VARIABLES:
+        if name in os.environ:
+            monkeypatch.setenv(name, os.environ[name])
+        else:
+            monkeypatch.delenv(name, raising=False)
+    monkeypatch.chdir(tmp_path)
+    settings, _ = make_settings(tmp_path)
+    upgrade(settings)
+    db = Database(settings)
+    study, _ = create_study(db, load_study_file(THESIS / "study.yaml"))
+    job_ids = submit_batch(db, study=study.name, raw_sets=thesis_sets()).job_ids
+    claim = claim_jobs(db, job_ids=job_ids, settings=settings)
+    with db.reading() as session:
+        row = session.get(Study, study.id)
+        mdp, solution = mdp_of(row.environment), solution_of(row.solution)
+    sets = resolve_batch(mdp=mdp, raw_sets=[j.raw for j in claim.jobs], pad_with_stay=False)
+    evaluations = evaluate(mdp=mdp, demonstrations=sets, solution=solution)
+    assert len(finish_jobs(db, claim=claim, evaluations=evaluations)) == len(evaluations) == 3
+    yield settings, db, evaluations
+    db.dispose()
+
+
+def rows(db) -> list[tuple[EvaluationRow, Participant]]:
+    with db.reading() as session:
+        query = select(EvaluationRow, Participant).join(Participant, Participant.id == EvaluationRow.participant_id)
+        return session.execute(query.order_by(EvaluationRow.id)).all()
+
+
+def assert_same_evaluation(read: Evaluation, original: Evaluation) -> None:
+    for field in dataclasses.fields(Evaluation):
+        got, want = getattr(read, field.name), getattr(original, field.name)
+        if isinstance(want, np.ndarray):
+            np.testing.assert_array_equal(np.asarray(got), want, err_msg=field.name)
+        elif field.name == "training_curve":
+            assert list(got.loss) == pytest.approx(list(want.loss)), field.name
+        elif isinstance(want, float):
+            assert got == pytest.approx(want, rel=1e-12), field.name
+        else:
+            assert got == want, field.name
+
+
+def mlflow_children(settings) -> list:
+    """The nested (per-evaluation) runs of the local store, read with MLflow's own client."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=settings.tracking_uri)
+    experiment = client.get_experiment_by_name("thesis-sample")
+    runs = client.search_runs([experiment.experiment_id], max_results=1000)
+    return [r for r in runs if PARENT_TAG in r.data.tags]
+
+
+# -- stored_evaluation ---------------------------------------------------------------------------
+def test_a_row_reads_back_as_the_evaluation_that_was_stored(stored):
+    _, db, evaluations = stored
+    by_participant = {e.participant: e for e in evaluations}
+    read = [stored_evaluation(row, participant) for row, participant in rows(db)]
+    assert sorted(e.participant for e in read) == sorted(by_participant)
+    for e in read:
+        assert_same_evaluation(e, by_participant[e.participant])
+
+
+def test_an_old_row_without_the_new_columns_reads_as_their_defaults(stored):
+    """Rows written before migration 0003 hold NULL in the columns it added."""
+    _, db, evaluations = stored
+    with db.transaction() as session:
+        old = {"verdict_reason": None, "optimality_gap": None, "tie_preferences": None, "new_ties": None}
+        session.execute(update(EvaluationRow).values(**old))
+    defaults = {f.name: f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+                for f in dataclasses.fields(Evaluation)}
+    assert any(e.optimality_gap or e.tie_preferences or e.new_ties for e in evaluations)  # the NULLs change something
+    for row, participant in rows(db):
+        e = stored_evaluation(row, participant)
+        assert (e.verdict_reason, e.optimality_gap, e.tie_preferences, e.new_ties) == (
+            defaults["verdict_reason"], 0.0, [], []
+        )
+        original = next(o for o in evaluations if o.participant == e.participant)
+        assert e.alpha == pytest.approx(original.alpha) and e.verdict == original.verdict
+
+
+# -- which evaluations, and once -----------------------------------------------------------------
+def test_only_the_pending_evaluations_asked_for_are_logged(stored):
+    settings, db, _ = stored
+    first, *rest = [row.id for row, _ in rows(db)]
+    assert sync_evaluations(db, settings=settings, evaluation_ids=[]) == SyncReport(logged=0, pending=0)
+
+    report = sync_evaluations(db, settings=settings, evaluation_ids=[first])
+    assert (report.logged, report.pending, report.error) == (1, 0, None)
+    assert [(row.id, row.in_mlflow) for row, _ in rows(db)] == [(first, True)] + [(i, False) for i in rest]
+    assert rows(db)[0][0].logged_at is not None
+
+    # Everything pending now: the one already in MLflow is not logged again.
+    report = sync_evaluations(db, settings=settings)
+    assert (report.logged, report.pending, report.error) == (len(rest), 0, None)
+    assert all(row.in_mlflow for row, _ in rows(db))
+    assert sync_evaluations(db, settings=settings).logged == 0
+    children = mlflow_children(settings)
+    assert sorted(int(r.data.tags[EVALUATION_TAG]) for r in children) == [first, *rest]
+
+
+def test_a_run_made_before_a_crash_is_filled_not_made_again(stored):
+    """A worker made the run of an evaluation and stored its id, then died before logging it:
+    the sync fills that run, and MLflow ends with one run per evaluation."""
+    settings, db, _ = stored
+    (row, participant), *_ = rows(db)
+    tracker = Tracker(tracking_uri=settings.tracking_uri)
+    experiment_id = tracker.experiment_id(study="thesis-sample")
+    parent = tracker.batch_run(experiment_id=experiment_id, batch_id=row.batch_id, study="thesis-sample", n_sets=3)
+    item = RunInput(
+        evaluation=stored_evaluation(row, participant), evaluation_id=row.id, environment_hash="h", config={},
+        batch_id=row.batch_id,
+    )
+    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, parent_run_id=parent, items=[item])
+    with db.transaction() as session:
+        session.get(Study, row.study_id).mlflow_experiment_id = experiment_id
+        session.get(type(row), row.id).mlflow_run_id = run_id
+        session.get(Batch, row.batch_id).mlflow_run_id = parent
+
+    report = sync_evaluations(db, settings=settings)
+    assert (report.logged, report.pending, report.error) == (3, 0, None)
+    assert rows(db)[0][0].mlflow_run_id == run_id
+    children = mlflow_children(settings)
+    assert len(children) == 3 and len({r.data.tags[EVALUATION_TAG] for r in children}) == 3
+    assert {r.data.tags[PARENT_TAG] for r in children} == {parent}
+    filled = next(r for r in children if r.info.run_id == run_id)
+    assert filled.info.status == "FINISHED" and "alpha" in filled.data.metrics
+
+
+def test_tracking_down_leaves_every_evaluation_pending_and_says_why(stored):
+    settings, db, _ = stored
+    down = settings.replace(tracking_uri="http://lab:hunter2@127.0.0.1:9", tracking_timeout_seconds=1.0)
+    assert "hunter2" in down.tracking_uri
+    report = sync_evaluations(db, settings=down)
+    assert (report.logged, report.pending) == (0, 3)
+    assert "127.0.0.1:9" in report.error and "hunter2" not in report.error and "\n" not in report.error
+    assert not any(row.in_mlflow or row.mlflow_run_id for row, _ in rows(db))
+    # Back up: the same evaluations go in, once.
+    report = sync_evaluations(db, settings=settings)
+    assert (report.logged, report.pending, report.error) == (3, 0, None)
+    assert len(mlflow_children(settings)) == 3
