@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH := torch==2.13.0
 
-.PHONY: install test demo bench bench-pipeline clean
+.PHONY: install test lint demo bench bench-pipeline clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,15 @@ install: $(VENV)/.installed
 
 test: install
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# ruff over the whole tree, mypy over the packages pyproject.toml names ([tool.mypy] files:
+# strict on prefeval/, basic on service/, workers/, cli/). Both come with the 'test' extra.
+# Both always run, so one pass lists every finding; either failing fails the target.
+lint: install
+	@status=0; \
+	$(BIN)/ruff check . || status=1; \
+	$(BIN)/mypy || status=1; \
+	exit $$status
 
 # The thesis study, embedded (SQLite, a local MLflow store, jobs in-process), in demo/.
 # DEMO_DIR=... runs it elsewhere; running it again changes nothing.

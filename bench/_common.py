@@ -11,9 +11,9 @@ import platform
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -147,7 +147,7 @@ class PeakRSS:
             self.peak = max(self.peak, rss())
             self._stop.wait(self.interval)
 
-    def __enter__(self) -> "PeakRSS":
+    def __enter__(self) -> PeakRSS:
         self.start = rss()
         self.peak = self.start
         self._stop.clear()

@@ -90,7 +90,6 @@ import traceback  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
 from _common import (  # noqa: E402
     RESULTS_DIR,
     IterationClock,
@@ -119,7 +118,7 @@ try:
         from imitation.rewards import reward_nets
         from imitation.util import logger as imit_logger
         from seals import base_envs
-except Exception as exc:  # noqa: BLE001 - report any import failure
+except Exception as exc:  # report any import failure
     IMITATION_ERROR = f"{type(exc).__name__}: {exc}"
 
 
@@ -176,7 +175,7 @@ def _breakdown(mdp, demo, args, repeats):
         t6 = time.perf_counter()
         for key, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
             times[key].append(dt)
-        del soft, visitation, reward, policies
+        del soft, visitation, reward
     return {k: float(np.median(v)) for k, v in times.items()}
 
 
@@ -191,7 +190,7 @@ def profile_prefeval(mdp, demo, args, top=18):
     pstats.Stats(prof, stream=stream).sort_stats("tottime").print_stats(top)
     lines = [ln for ln in stream.getvalue().splitlines() if ln.strip()]
     start = next(i for i, ln in enumerate(lines) if "ncalls" in ln)
-    return [lines[0]] + lines[start:]
+    return [lines[0], *lines[start:]]
 
 
 # -- imitation -------------------------------------------------------------------------------------
@@ -336,7 +335,7 @@ def main(args) -> None:
                         notes.append(f"S={n_states}: visitation cross-check prefeval vs imitation, max |diff| = {cross_check(mdp, args):.2e}")
                 except MemoryError:
                     row["imitation_note"] = "MemoryError"
-                except Exception as exc:  # noqa: BLE001 - report, keep measuring prefeval
+                except Exception as exc:  # report, keep measuring prefeval
                     row["imitation_note"] = f"failed: {type(exc).__name__}"
                     notes.append(f"S={n_states}: imitation failed:\n" + traceback.format_exc())
         rows.append(row)
@@ -349,7 +348,7 @@ def main(args) -> None:
             try:
                 parts = breakdown(mdp, demo, args)
                 breakdown_rows.append((n_states, parts))
-            except Exception as exc:  # noqa: BLE001 - private helpers may change under us
+            except Exception as exc:  # private helpers may change under us
                 notes.append(f"breakdown unavailable ({type(exc).__name__}: {exc})")
                 args.no_breakdown = True
         del mdp, demo
@@ -401,7 +400,7 @@ def main(args) -> None:
         for n_states, parts in breakdown_rows:
             total = sum(parts.values())
             brows.append([f"{n_states:,}"] + [f"{seconds(parts[k])} ({100 * parts[k] / total:.0f}%)" for k in keys] + [seconds(total)])
-        out(table(["states"] + keys + ["sum"], brows))
+        out(table(["states", *keys, "sum"], brows))
 
     if notes:
         out("")

@@ -82,13 +82,12 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
 from _common import Tee, machine_header, results_path, sample_demonstrations, table  # noqa: E402
 
 from prefeval.demonstrations import DemonstrationSet  # noqa: E402
 from prefeval.environments import build_environment  # noqa: E402
 from prefeval.evaluation import EvaluationConfig, evaluate, solve  # noqa: E402
-from prefeval.planning import evaluate_policy, soft_value_iteration  # noqa: E402
+from prefeval.planning import soft_value_iteration  # noqa: E402
 
 
 def true_state_reward(mdp) -> np.ndarray:
@@ -236,7 +235,7 @@ def main(args) -> None:
     rows = []
     for j, n in enumerate(args.n):
         rows.append([n] + [mean_std(results[label][:, j]) for label in labels])
-    out(table(["N"] + labels, rows))
+    out(table(["N", *labels], rows))
     expert = np.mean([w.expert_evd for w in worlds])
     random_ = np.mean([w.random_evd for w in worlds])
     vstar = np.mean([w.v_star for w in worlds])

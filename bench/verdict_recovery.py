@@ -80,7 +80,6 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
 from _common import REPO_ROOT, RESULTS_DIR, Tee, machine_header, results_path, seconds  # noqa: E402
 
 from prefeval.demonstrations import resolve_batch  # noqa: E402

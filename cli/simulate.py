@@ -39,13 +39,19 @@ def _study_options(config_path: str | None):
 
 
 @click.command()
-@click.option("--env", "env", required=True, type=click.Path(exists=True, dir_okay=False), help="Environment YAML/JSON.")
+@click.option(
+    "--env", "env", required=True, type=click.Path(exists=True, dir_okay=False), help="Environment YAML/JSON."
+)
 @click.option(
     "--teachers", "teachers_path", required=True, type=click.Path(exists=True, dir_okay=False),
     help="Teachers YAML: a list of {kind, participants, demonstrations, name, options}.",
 )
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="The same seed writes the same file.")
-@click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="JSON Lines file to write ('-': stdout).")
+@click.option(
+    "--seed", type=click.IntRange(min=0), default=0, show_default=True, help="The same seed writes the same file."
+)
+@click.option(
+    "--out", "out", required=True, type=click.Path(dir_okay=False), help="JSON Lines file to write ('-': stdout)."
+)
 @click.option(
     "--config", "config_path", type=click.Path(exists=True, dir_okay=False),
     help="Study file or evaluation YAML: its score mode, beta and verdict options set expected_alpha/expected_verdict.",
@@ -77,7 +83,9 @@ def simulate(env: str, teachers_path: str, seed: int, out: str, config_path: str
     if study_environment is not None:
         other = load_spec(study_environment) if isinstance(study_environment, str) else study_environment
         if spec_hash(other) != spec_hash(spec):
-            click.echo(f"note: the study in {config_path} is on another environment than {env}; simulating on {env}", err=True)
+            click.echo(
+                f"note: the study in {config_path} is on another environment than {env}; simulating on {env}", err=True
+            )
     try:
         teachers = parse_teachers(data=read_yaml(teachers_path, what="teachers file"))
     except ConfigError as exc:
@@ -93,7 +101,9 @@ def simulate(env: str, teachers_path: str, seed: int, out: str, config_path: str
     else:
         Path(out).write_text(text)
     where = "stdout" if out == "-" else out
-    click.echo(f"{len(simulation.sets)} demonstration set(s) on {simulation.mdp.name} written to {where}", err=out == "-")
+    click.echo(
+        f"{len(simulation.sets)} demonstration set(s) on {simulation.mdp.name} written to {where}", err=out == "-"
+    )
     if out == "-":
         return  # stdout holds the sets only
     rows = []

@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -59,7 +60,7 @@ class ComparisonConfig:
     """Member k starts from seed + k; the resamples come from the same seed."""
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> "ComparisonConfig":
+    def from_dict(cls, data: dict[str, Any] | None) -> ComparisonConfig:
         return config_from_dict(cls, data, section="comparisons")
 
     def check(self) -> None:
@@ -138,7 +139,9 @@ class _Answers:
     strict: torch.Tensor  # [N] bool: not ``equal``
 
 
-def _answers(mdp: TabularMDP, sets: Sequence[ComparisonSet], config: ComparisonConfig, dtype) -> _Answers:
+def _answers(
+    mdp: TabularMDP, sets: Sequence[ComparisonSet], config: ComparisonConfig, dtype: torch.dtype
+) -> _Answers:
     answer, state, coefficient, participant, label = [], [], [], [], []
     weight = []
     n = 0
@@ -157,11 +160,14 @@ def _answers(mdp: TabularMDP, sets: Sequence[ComparisonSet], config: ComparisonC
             # Seeded by the participant, so a result never depends on who else is in the batch.
             key = int.from_bytes(hashlib.sha256(comparison_set.participant.encode()).digest()[:8], "little")
             rng = np.random.default_rng([config.seed, key])
-            counts = rng.multinomial(count, np.full(count, 1.0 / count), size=config.ensemble).T
+            counts: np.ndarray = rng.multinomial(count, np.full(count, 1.0 / count), size=config.ensemble).T
         else:
             counts = np.ones((count, config.ensemble))
         weight.append(counts / count)
-    cat = lambda parts, kind: torch.as_tensor(np.concatenate(parts), dtype=kind)  # noqa: E731
+
+    def cat(parts: list[np.ndarray], kind: torch.dtype) -> torch.Tensor:
+        return torch.as_tensor(np.concatenate(parts), dtype=kind)
+
     labels = torch.as_tensor(label, dtype=dtype)
     return _Answers(
         entry_answer=cat(answer, torch.long),
@@ -213,7 +219,9 @@ def learn_from_comparisons(
         raise ConfigError(f"participant {empty[0]}: no comparisons to learn from")
     n_sets, n_members = len(comparison_sets), config.ensemble
     with threads_for(mdp.n_states * n_sets * n_members):
-        features = standardize(mdp.features, dtype) if standardize_features else torch.as_tensor(mdp.features, dtype=dtype)
+        features = (
+            standardize(mdp.features, dtype) if standardize_features else torch.as_tensor(mdp.features, dtype=dtype)
+        )
         answers = _answers(mdp, comparison_sets, config, dtype)
         network = BatchedRewardNetwork(
             n_participants=n_sets, n_features=mdp.n_features, hidden_sizes=hidden_sizes, seed=config.seed,

@@ -16,10 +16,12 @@ any problem is refused whole.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, overload
 
 import numpy as np
 
@@ -91,7 +93,7 @@ class Trajectory:
     """[L] int64: a_0 … a_{L-1}."""
 
     def __len__(self) -> int:
-        return int(len(self.actions))
+        return len(self.actions)
 
 
 @dataclass(frozen=True)
@@ -227,7 +229,9 @@ def resolve_batch(
     for index, raw in enumerate(raw_sets, start=1):
         if raw.participant in seen:
             problems.append(Problem(
-                f"appears twice in the batch (sets {seen[raw.participant]} and {index})", raw.participant, source=raw.source
+                f"appears twice in the batch (sets {seen[raw.participant]} and {index})",
+                raw.participant,
+                source=raw.source,
             ))
             continue
         seen[raw.participant] = index
@@ -240,14 +244,22 @@ def resolve_batch(
     return resolved
 
 
-def _resolve_trajectory(mdp, trajectory, pad_with_stay, problems, participant, index, source):
-    def fail(reason, step=None):
+def _resolve_trajectory(
+    mdp: TabularMDP,
+    trajectory: dict[str, Any],
+    pad_with_stay: bool,
+    problems: list[Problem],
+    participant: str,
+    index: int,
+    source: str | None,
+) -> Trajectory | None:
+    def fail(reason: str, step: int | None = None) -> None:
         problems.append(Problem(reason, participant, index, step, source))
-        return None
 
     unknown = sorted(set(trajectory) - {"actions", "cells", "states", "start"})
     if unknown:
-        return fail(f"unknown key(s) {', '.join(unknown)}")
+        fail(f"unknown key(s) {', '.join(unknown)}")
+        return None
     state = _start_state(mdp, trajectory, fail)
     if state is None:
         return None
@@ -256,49 +268,60 @@ def _resolve_trajectory(mdp, trajectory, pad_with_stay, problems, participant, i
     if "states" in trajectory:
         steps = trajectory["states"]
         if not isinstance(steps, list) or len(steps) < 1:
-            return fail("'states' must be a list of state indices, the start first")
+            fail("'states' must be a list of state indices, the start first")
+            return None
         for position, s in enumerate(steps):
             if not _is_index(s, mdp.n_states):
                 what = "start state" if position == 0 else "state"
-                return fail(
+                fail(
                     f"{what} index {s!r} is out of range (the MDP has {mdp.n_states} states)", position or None
                 )
+                return None
         states = [int(s) for s in steps]
         given = trajectory.get("actions")
         if given is not None and len(given) != len(states) - 1:
-            return fail(f"{len(states)} states need {len(states) - 1} actions, got {len(given)}")
-        for step, (s, s2) in enumerate(zip(states[:-1], states[1:]), start=1):
+            fail(f"{len(states)} states need {len(states) - 1} actions, got {len(given)}")
+            return None
+        for step, (s, s2) in enumerate(itertools.pairwise(states), start=1):
             if mdp.terminal[s]:
-                return fail(f"the episode already ended at step {step - 1}", step)
+                fail(f"the episode already ended at step {step - 1}", step)
+                return None
             if given is not None:
                 a = _action(mdp, given[step - 1])
                 if a is None:
-                    return fail(_unknown_action(mdp, given[step - 1]), step)
+                    fail(_unknown_action(mdp, given[step - 1]), step)
+                    return None
                 if _probability(mdp, s, a, s2) <= 0:
-                    return fail(f"state {s2} cannot follow state {s} under action {mdp.action_names[a]}", step)
+                    fail(f"state {s2} cannot follow state {s} under action {mdp.action_names[a]}", step)
+                    return None
             else:
                 probs = _probability(mdp, s, None, s2)
                 if probs.max() <= 0:
-                    return fail(f"state {s2} cannot follow state {s} under any action", step)
+                    fail(f"state {s2} cannot follow state {s} under any action", step)
+                    return None
                 a = int(np.argmax(probs))
             actions.append(a)
     elif "cells" in trajectory:
         if mdp.cells is None:
-            return fail("'cells' needs a grid world; give 'states' for this environment")
+            fail("'cells' needs a grid world; give 'states' for this environment")
+            return None
         cells = trajectory["cells"]
         if not isinstance(cells, list) or not all(_is_cell(c) for c in cells):
-            return fail("'cells' must be a list of [row, col] pairs")
+            fail("'cells' must be a list of [row, col] pairs")
+            return None
         if cells and tuple(cells[0]) == tuple(mdp.cells[state]):
             cells = cells[1:]  # the start cell may be listed first
         for step, cell in enumerate(cells, start=1):
             if mdp.terminal[state]:
-                return fail(f"the episode already ended at step {step - 1}", step)
+                fail(f"the episode already ended at step {step - 1}", step)
+                return None
             succ = mdp.successors[state]
             reach = mdp.probabilities[state].max(axis=0) > 0
             match = np.flatnonzero(reach & np.all(mdp.cells[succ] == np.asarray(cell), axis=1))
             if match.size == 0:
                 here = tuple(int(v) for v in mdp.cells[state])
-                return fail(f"cell {tuple(cell)} is not one move away from {here}", step)
+                fail(f"cell {tuple(cell)} is not one move away from {here}", step)
+                return None
             slot = match[0]
             actions.append(int(np.argmax(mdp.probabilities[state, :, slot])))
             state = int(succ[slot])
@@ -306,34 +329,42 @@ def _resolve_trajectory(mdp, trajectory, pad_with_stay, problems, participant, i
     else:
         names = trajectory["actions"]
         if not isinstance(names, list):
-            return fail("'actions' must be a list of action names")
+            fail("'actions' must be a list of action names")
+            return None
         if names and not mdp.deterministic:
-            return fail("action names alone do not say where a stochastic world went; give 'cells' or 'states'")
+            fail("action names alone do not say where a stochastic world went; give 'cells' or 'states'")
+            return None
         for step, name in enumerate(names, start=1):
             if mdp.terminal[state]:
-                return fail(f"the episode already ended at step {step - 1}", step)
+                fail(f"the episode already ended at step {step - 1}", step)
+                return None
             a = _action(mdp, name)
             if a is None:
-                return fail(_unknown_action(mdp, name), step)
+                fail(_unknown_action(mdp, name), step)
+                return None
             actions.append(a)
             state = int(mdp.successors[state, np.argmax(mdp.probabilities[state, a])])
             states.append(state)
 
     if not actions:
-        return fail("the trajectory has no steps")
-    if mdp.finite_horizon:
+        fail("the trajectory has no steps")
+        return None
+    if mdp.horizon is not None:
         if len(actions) > mdp.horizon:
-            return fail(f"{len(actions)} steps is longer than the horizon ({mdp.horizon})", mdp.horizon + 1)
+            fail(f"{len(actions)} steps is longer than the horizon ({mdp.horizon})", mdp.horizon + 1)
+            return None
         if len(actions) < mdp.horizon and not mdp.terminal[states[-1]]:
             if not pad_with_stay:
-                return fail(
+                fail(
                     f"stops after {len(actions)} steps, before the horizon ({mdp.horizon}), without finishing "
                     "the task (ask for padding with Stay to accept it)",
                     len(actions) + 1,
                 )
+                return None
             stay = _action(mdp, "Stay")
             if stay is None:
-                return fail("padding with Stay was asked for, but this environment has no Stay action")
+                fail("padding with Stay was asked for, but this environment has no Stay action")
+                return None
             while len(actions) < mdp.horizon:
                 actions.append(stay)
                 state = int(mdp.successors[states[-1], np.argmax(mdp.probabilities[states[-1], stay])])
@@ -341,7 +372,7 @@ def _resolve_trajectory(mdp, trajectory, pad_with_stay, problems, participant, i
     return Trajectory(np.array(states, dtype=np.int64), np.array(actions, dtype=np.int64))
 
 
-def _start_state(mdp, trajectory, fail):
+def _start_state(mdp: TabularMDP, trajectory: dict[str, Any], fail: Callable[[str], None]) -> int | None:
     start = trajectory.get("start")
     if "states" in trajectory:
         steps = trajectory["states"]
@@ -354,34 +385,41 @@ def _start_state(mdp, trajectory, fail):
             match = np.flatnonzero(np.all(mdp.cells == np.asarray(start), axis=1) & (mdp.start > 0))
             if match.size:
                 return int(match[0])
-        return fail(f"start {start!r} is not a start state of this environment")
+        fail(f"start {start!r} is not a start state of this environment")
+        return None
     candidates = np.flatnonzero(mdp.start > 0)
     if len(candidates) == 1:
         return int(candidates[0])
     if "states" in trajectory:
-        return fail("'states' must start with a state index in range")
-    return fail("this environment has several start states: give 'start' (a state index or [row, col])")
+        fail("'states' must start with a state index in range")
+        return None
+    fail("this environment has several start states: give 'start' (a state index or [row, col])")
+    return None
 
 
-def _is_index(value, n):
+def _is_index(value: object, n: int) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and 0 <= value < n
 
 
-def _is_cell(value):
+def _is_cell(value: object) -> bool:
     return isinstance(value, (list, tuple)) and len(value) == 2 and all(isinstance(v, int) for v in value)
 
 
-def _action(mdp, name):
+def _action(mdp: TabularMDP, name: object) -> int | None:
     if isinstance(name, int) and not isinstance(name, bool):
         return name if 0 <= name < mdp.n_actions else None
     return mdp.action_names.index(name) if name in mdp.action_names else None
 
 
-def _unknown_action(mdp, name):
+def _unknown_action(mdp: TabularMDP, name: object) -> str:
     return f"unknown action {name!r} (actions are {', '.join(mdp.action_names)})"
 
 
-def _probability(mdp, s, a, s2):
+@overload
+def _probability(mdp: TabularMDP, s: int, a: None, s2: int) -> np.ndarray: ...
+@overload
+def _probability(mdp: TabularMDP, s: int, a: int, s2: int) -> float: ...
+def _probability(mdp: TabularMDP, s: int, a: int | None, s2: int) -> np.ndarray | float:
     """T(s, a, s2), or over all actions [A] when a is None."""
     hit = mdp.successors[s] == s2
     probs = (mdp.probabilities[s][:, hit]).sum(axis=-1)

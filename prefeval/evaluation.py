@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,6 +27,7 @@ from prefeval.irl import IRLConfig, TrainingCurve, learn_rewards
 from prefeval.mdp import TabularMDP
 from prefeval.planning import (
     EnvironmentSolution,
+    PlanningResult,
     action_sequence,
     arrival_reward,
     distinct_actions,
@@ -35,7 +37,7 @@ from prefeval.planning import (
 )
 from prefeval.qlearning import QLearningConfig, q_learning
 from prefeval.threads import threads_for
-from prefeval.verdict import StudyOptions, Scoring, preference_case_of, scoring, verdict_of
+from prefeval.verdict import Scoring, StudyOptions, preference_case_of, scoring, verdict_of
 
 SOLVERS = ("value_iteration", "q_learning")
 
@@ -53,13 +55,15 @@ class EvaluationConfig:
     STUDY_KEYS = StudyOptions.KEYS
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> "EvaluationConfig":
+    def from_dict(cls, data: dict[str, Any] | None) -> EvaluationConfig:
         """Keys: ``irl``, ``solver``, ``q_learning`` and the study options at the top level."""
         data = dict(data or {})
         allowed = {"irl", "solver", "q_learning", *cls.STUDY_KEYS}
         unknown = sorted(set(data) - allowed)
         if unknown:
-            raise ConfigError(f"unknown configuration key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(allowed))}")
+            raise ConfigError(
+                f"unknown configuration key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(allowed))}"
+            )
         solver = data.get("solver", "value_iteration")
         if solver not in SOLVERS:
             raise ConfigError(f"'solver' must be one of {', '.join(SOLVERS)}, got {solver!r}")
@@ -87,7 +91,7 @@ class EvaluationConfig:
             parse_knowledge(known=self.study.known or {}, spec=spec)
 
     @classmethod
-    def load(cls, path: str | Path) -> "EvaluationConfig":
+    def load(cls, path: str | Path) -> EvaluationConfig:
         data = read_yaml(path, what="configuration")
         try:
             return cls.from_dict(data)
@@ -184,7 +188,9 @@ class Evaluation:
             "iterations": self.iterations,
             "converged": self.converged,
             "final_loss": self.training_curve.loss[-1] if self.training_curve.loss else None,
-            "final_visitation_gap": self.training_curve.visitation_gap[-1] if self.training_curve.visitation_gap else None,
+            "final_visitation_gap": (
+                self.training_curve.visitation_gap[-1] if self.training_curve.visitation_gap else None
+            ),
             "optimal_actions": self.optimal_actions,
             "learned_actions": self.learned_actions,
         }
@@ -207,7 +213,8 @@ def solve(*, mdp: TabularMDP, config: EvaluationConfig = EvaluationConfig()) -> 
         raise EvaluationError(
             f"Q-learning's π* returns {solution.optimal_return:.6g} where the optimum is {exact:.6g} "
             f"(optimality_gap {solution.optimality_gap:.6g}, {solution.optimality_gap / max(abs(exact), 1e-12):.2%} "
-            f"> max_optimality_gap {config.study.max_optimality_gap:.2%}): raise q_learning.episodes (now {q.episodes}), "
+            f"> max_optimality_gap {config.study.max_optimality_gap:.2%}): "
+            f"raise q_learning.episodes (now {q.episodes}), "
             f"tune q_learning.learning_rate (now {q.learning_rate:g}) or epsilon (now {q.epsilon:g}), "
             "or use solver: value_iteration"
         )
@@ -246,7 +253,12 @@ def _demonstrated_steps(mdp: TabularMDP, demonstrations: list[DemonstrationSet])
     """Every demonstrated (participant, step, state, action), one row each, as [N] arrays."""
     stationary = not mdp.finite_horizon
     parts = [
-        (np.full(len(t), p), np.zeros(len(t), dtype=np.int64) if stationary else np.arange(len(t)), t.states[:-1], t.actions)
+        (
+            np.full(len(t), p),
+            np.zeros(len(t), dtype=np.int64) if stationary else np.arange(len(t)),
+            t.states[:-1],
+            t.actions,
+        )
         for p, demo in enumerate(demonstrations)
         for t in demo.trajectories
     ]
@@ -272,6 +284,7 @@ def _tie_analysis(
     """
     names = mdp.action_names
     participant, step, state, action = _demonstrated_steps(mdp, demonstrations)
+    assert solution.optimal.best is not None  # solve_environment keeps it
     best = solution.optimal.best[..., 0].numpy()  # [T, S, A]
     rule = np.minimum(step, best.shape[0] - 1)
     # A tie is two or more distinct optimal actions where the participant was, on or off π*'s path.
@@ -281,16 +294,16 @@ def _tie_analysis(
 
     learned_q = true_q = None
     if at_tie.any():
-        learned_q = value_iteration(
+        learned_q = _queried(value_iteration(
             mdp=mdp, expected_reward=arrival_reward(mdp, learned_reward),
             query=(step[at_tie], state[at_tie], participant[at_tie]),
-        ).queried.numpy()
+        ))
     if (~optimal_here).any():
         lost = ~optimal_here
-        true_q = value_iteration(
+        true_q = _queried(value_iteration(
             mdp=mdp, expected_reward=mdp.tensors(torch.float64).expected_reward,
             query=(step[lost], state[lost], np.zeros(int(lost.sum()), dtype=np.int64)),
-        ).queried.numpy()
+        ))
 
     preferences: list[dict[tuple[int, int], dict[str, Any]]] = [{} for _ in demonstrations]
     new_ties: list[dict[tuple[int, int, int], dict[str, Any]]] = [{} for _ in demonstrations]
@@ -298,6 +311,7 @@ def _tie_analysis(
         p, t, s, a = (int(x[i]) for x in (participant, step, state, action))
         entry = preferences[p].get((t, s))
         if entry is None:
+            assert learned_q is not None  # computed: at_tie has this point
             tied = np.flatnonzero(choices[i])
             values = learned_q[row, tied]
             entry = preferences[p][(t, s)] = {
@@ -312,6 +326,7 @@ def _tie_analysis(
     for row, i in enumerate(np.flatnonzero(~optimal_here)):
         p, t, s, a = (int(x[i]) for x in (participant, step, state, action))
         if (t, s, a) not in new_ties[p]:
+            assert true_q is not None  # computed: this point is off π*
             q = true_q[row]
             new_ties[p][(t, s, a)] = {
                 **_where(mdp, t, s),
@@ -322,7 +337,20 @@ def _tie_analysis(
     return [list(d.values()) for d in preferences], [list(d.values()) for d in new_ties]
 
 
-def _evaluate(mdp, demonstrations, config, solution, progress, spec) -> list[Evaluation]:
+def _queried(result: PlanningResult) -> np.ndarray:
+    """The Q-values a value iteration kept for its ``query``."""
+    assert result.queried is not None  # value_iteration fills it whenever a query is given
+    return result.queried.numpy()
+
+
+def _evaluate(
+    mdp: TabularMDP,
+    demonstrations: list[DemonstrationSet],
+    config: EvaluationConfig,
+    solution: EnvironmentSolution | None,
+    progress: Callable[[int, int], None] | None,
+    spec: dict[str, Any] | None,
+) -> list[Evaluation]:
     options = config.study
     knowledge = None
     if options.reward_observability == "partial":
@@ -351,6 +379,7 @@ def _evaluate(mdp, demonstrations, config, solution, progress, spec) -> list[Eva
     if knowledge is not None and not unknown:
         from prefeval.observability import reward_ranges
 
+        assert spec is not None  # partial: checked above
         ranges = reward_ranges(spec=spec, knowledge=knowledge, learned_actions=learned_actions, options=options)
     tie_preferences, new_ties = _tie_analysis(mdp, solution, demonstrations, learned_reward)
 

@@ -44,9 +44,11 @@ seed so that a participant's result does not depend on who else is in the batch.
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -55,7 +57,7 @@ from prefeval.configuration import config_from_dict
 from prefeval.demonstrations import DemonstrationSet
 from prefeval.errors import ConfigError, DivergenceError
 from prefeval.mdp import TabularMDP
-from prefeval.planning import expected_visitation, log_likelihood_terms, soft_value_iteration
+from prefeval.planning import SoftSolution, expected_visitation, log_likelihood_terms, soft_value_iteration
 from prefeval.threads import threads_for
 
 LOSSES = ("likelihood", "svf_mse", "svf_mae")
@@ -88,7 +90,7 @@ class IRLConfig:
     dtype: str = "float32"
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> "IRLConfig":
+    def from_dict(cls, data: dict[str, Any] | None) -> IRLConfig:
         return config_from_dict(cls, data, section="irl")
 
     def check(self) -> None:
@@ -107,7 +109,8 @@ class IRLConfig:
 
     @property
     def torch_dtype(self) -> torch.dtype:
-        return getattr(torch, self.dtype)
+        dtype: torch.dtype = getattr(torch, self.dtype)
+        return dtype
 
 
 @dataclass(frozen=True)
@@ -140,9 +143,9 @@ class BatchedRewardNetwork(torch.nn.Module):
     """P independent MLPs f -> R̂(f), evaluated together with batched matrix products."""
 
     def __init__(
-        self, *, n_participants: int, n_features: int, hidden_sizes: tuple[int, ...], seed: int, dtype,
+        self, *, n_participants: int, n_features: int, hidden_sizes: tuple[int, ...], seed: int, dtype: torch.dtype,
         members: int = 1,
-    ):
+    ) -> None:
         """``members`` > 1 makes an ensemble per participant: column p·members + k is member k of
         participant p, initialised from ``seed + k`` (every participant's member k alike)."""
         super().__init__()
@@ -150,7 +153,7 @@ class BatchedRewardNetwork(torch.nn.Module):
         sizes = [n_features, *hidden_sizes, 1]
         self.weights = torch.nn.ParameterList()
         self.biases = torch.nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+        for fan_in, fan_out in itertools.pairwise(sizes):
             bound = 1.0 / math.sqrt(fan_in)  # torch.nn.Linear's default initialisation
             w, b = [], []
             for generator in generators:
@@ -204,46 +207,58 @@ def _propagation_steps(discount: float, mass: float, tolerance: float) -> int:
 
 
 def _demos_as_tensors(
-    mdp: TabularMDP, sets: list[DemonstrationSet], dtype, propagation_tolerance: float = 1e-6
+    mdp: TabularMDP, sets: list[DemonstrationSet], dtype: torch.dtype, propagation_tolerance: float = 1e-6
 ) -> _Demos:
     """``propagation_tolerance``: infinite horizon, the most that truncating D(ρ) may leave out
     of the gradient's L1 norm per step (the unit of the visitation gap)."""
     n_states = mdp.n_states
     visitation = np.stack([d.arrival_visitation(n_states) for d in sets], axis=1)
-    rows = {}  # (participant, length) -> start mass [S]
-    t_, s_, a_, p_, w_ = [], [], [], [], []
-    for p, demo in enumerate(sets):
+    rows: dict[tuple[int, int], np.ndarray] = {}  # (participant, length) -> start mass [S]
+    t_: list[np.ndarray] = []
+    s_: list[np.ndarray] = []
+    a_: list[np.ndarray] = []
+    p_: list[np.ndarray] = []
+    w_: list[np.ndarray] = []
+    for participant, demo in enumerate(sets):
         weight = 1.0 / len(demo.trajectories)
         for traj in demo.trajectories:
             # Finite horizon: every trajectory spans the horizon (or ends in a terminal state).
-            length = mdp.horizon if mdp.finite_horizon else len(traj)
-            start = rows.setdefault((p, length), np.zeros(n_states))
+            length = mdp.horizon if mdp.horizon is not None else len(traj)
+            start = rows.setdefault((participant, length), np.zeros(n_states))
             start[traj.states[0]] += weight
             t_.append(np.arange(len(traj)))
             s_.append(traj.states[:-1])
             a_.append(traj.actions)
-            p_.append(np.full(len(traj), p))
+            p_.append(np.full(len(traj), participant))
             w_.append(np.full(len(traj), weight))
     keys = sorted(rows)
     steps_per_trajectory = np.array([np.mean([len(t) for t in d.trajectories]) for d in sets])
-    arrival = signed_start = None
+    arrival: torch.Tensor | None = None
+    signed_start: torch.Tensor | None = None
     propagation_steps = 0
     if not mdp.finite_horizon:
         n_participants = len(sets)
         s, a, p, w = (np.concatenate(x) for x in (s_, a_, p_, w_))
         successors = mdp.successors[s]  # [N, U]
-        flat = lambda states, columns: (states * n_participants + columns).reshape(-1)
-        arrival = np.bincount(
+
+        def flat(states: np.ndarray, columns: np.ndarray) -> np.ndarray:
+            flat_index: np.ndarray = (states * n_participants + columns).reshape(-1)
+            return flat_index
+
+        arrival_mass = np.bincount(
             flat(successors, p[:, None]), weights=(w[:, None] * mdp.probabilities[s, a]).reshape(-1),
             minlength=n_states * n_participants,
         ).reshape(n_states, n_participants)
         departure = np.bincount(flat(s, p), weights=w, minlength=n_states * n_participants)
-        signed_start = mdp.discount * arrival - departure.reshape(n_states, n_participants)
-        mass = float((np.abs(signed_start).sum(axis=0) / np.maximum(steps_per_trajectory, 1)).max())
+        signed_mass = mdp.discount * arrival_mass - departure.reshape(n_states, n_participants)
+        mass = float((np.abs(signed_mass).sum(axis=0) / np.maximum(steps_per_trajectory, 1)).max())
         propagation_steps = _propagation_steps(mdp.discount, mass, propagation_tolerance)
-        arrival = torch.as_tensor(arrival, dtype=dtype)
-        signed_start = torch.as_tensor(signed_start, dtype=dtype)
-    as_long = lambda parts: torch.as_tensor(np.concatenate(parts), dtype=torch.long)
+        arrival = torch.as_tensor(arrival_mass, dtype=dtype)
+        signed_start = torch.as_tensor(signed_mass, dtype=dtype)
+
+    def as_long(parts: list[np.ndarray]) -> torch.Tensor:
+        return torch.as_tensor(np.concatenate(parts), dtype=torch.long)
+
     return _Demos(
         visitation=torch.as_tensor(visitation, dtype=dtype),
         starts=torch.as_tensor(np.stack([rows[k] for k in keys], axis=1), dtype=dtype),
@@ -262,14 +277,14 @@ def _demos_as_tensors(
     )
 
 
-def standardize(features: np.ndarray, dtype) -> torch.Tensor:
+def standardize(features: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
     """Each feature to zero mean and unit variance over the states (a constant one stays)."""
     x = torch.as_tensor(features, dtype=dtype)
     std = x.std(dim=0, unbiased=False)
     return (x - x.mean(dim=0)) / torch.where(std > 0, std, torch.ones_like(std))
 
 
-def _visitation(mdp: TabularMDP, policies, demos: _Demos, n_participants: int) -> torch.Tensor:
+def _visitation(mdp: TabularMDP, policies: list[torch.Tensor], demos: _Demos, n_participants: int) -> torch.Tensor:
     """E[μ] [S, P]: propagate each (participant, length) row, then sum rows per participant."""
     identity = len(demos.row_participant) == n_participants and bool(
         (demos.row_participant == torch.arange(n_participants)).all()
@@ -302,14 +317,19 @@ def _discounted_propagation(mdp: TabularMDP, policy: torch.Tensor, start: torch.
     if tensors.mix is None:
         weights = torch.bmm(tensors.probabilities_to, policy)  # [S, U, B]; terminal rows are 0
         index = tensors.successors.reshape(-1)
-        spread = lambda mass: mass[:, None, :]  # noqa: E731
+
+        def spread(mass: torch.Tensor) -> torch.Tensor:
+            return mass[:, None, :]
     else:  # executed actions: [E, S, B] = Σ_a π(a | s) mix[a, e], E-major like executed_index
         n_actions = policy.shape[1]
         weights = (tensors.mix.T @ policy.permute(1, 0, 2).reshape(n_actions, -1)).view(-1, n_states, n_batch)
         if tensors.any_terminal:
             weights = weights * tensors.live[None, :, None]
+        assert tensors.executed_index is not None  # tensors() sets executed_index and mix together
         index = tensors.executed_index
-        spread = lambda mass: mass[None]  # noqa: E731
+
+        def spread(mass: torch.Tensor) -> torch.Tensor:
+            return mass[None]
 
     def step(mass: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         edges = weights * spread(mass)
@@ -328,7 +348,7 @@ def _discounted_propagation(mdp: TabularMDP, policy: torch.Tensor, start: torch.
     return total
 
 
-def _likelihood_gradient(mdp: TabularMDP, soft, demos: _Demos, n_participants: int) -> torch.Tensor:
+def _likelihood_gradient(mdp: TabularMDP, soft: SoftSolution, demos: _Demos, n_participants: int) -> torch.Tensor:
     """[S, P] ∂/∂r of Σ_t w_t log π(a_t | s_t), minus the gradient of the logged loss.
 
     Finite horizon: μ_D − E[μ] (thesis Algorithm 2, line 7). Discounted infinite horizon:
@@ -336,10 +356,14 @@ def _likelihood_gradient(mdp: TabularMDP, soft, demos: _Demos, n_participants: i
     """
     if mdp.finite_horizon:
         return demos.visitation - _visitation(mdp, soft.policies, demos, n_participants)
+    # _demos_as_tensors sets both for every infinite-horizon MDP.
+    assert demos.arrival is not None and demos.signed_start is not None
     return demos.arrival + _discounted_propagation(mdp, soft.policies[0], demos.signed_start, demos.propagation_steps)
 
 
-def _negative_log_likelihood(mdp, soft, reward, demos: _Demos, n_participants: int) -> torch.Tensor:
+def _negative_log_likelihood(
+    mdp: TabularMDP, soft: SoftSolution, reward: torch.Tensor, demos: _Demos, n_participants: int
+) -> torch.Tensor:
     """[P] −Σ_t log π_t(a_t | s_t), averaged over each participant's trajectories."""
     log_p = log_likelihood_terms(
         mdp=mdp, solution=soft, state_reward=reward, steps=demos.step_t,
@@ -367,7 +391,12 @@ def learn_rewards(
         return _learn_rewards(mdp, demonstrations, config, progress)
 
 
-def _learn_rewards(mdp, demonstrations, config, progress) -> list[IRLResult]:
+def _learn_rewards(
+    mdp: TabularMDP,
+    demonstrations: list[DemonstrationSet],
+    config: IRLConfig,
+    progress: Callable[[int, int], None] | None,
+) -> list[IRLResult]:
     dtype = config.torch_dtype
     n_participants = len(demonstrations)
     features = standardize(mdp.features, dtype) if config.standardize_features else torch.as_tensor(

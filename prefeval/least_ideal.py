@@ -97,7 +97,8 @@ class _MinBackups:
 
     def q(self, values: np.ndarray, blocked: np.ndarray) -> np.ndarray:
         """[S, A] r + γ E[values(s')], +inf where ``blocked``."""
-        q = self.reward + self.discount * (self.probabilities * values[self.successors][:, None, :]).sum(axis=2)
+        expected_next = (self.probabilities * values[self.successors][:, None, :]).sum(axis=2)
+        q: np.ndarray = self.reward + self.discount * expected_next
         np.putmask(q, blocked, np.inf)
         return q
 
@@ -156,10 +157,10 @@ def _least_ideal_policy(mdp: TabularMDP, allowed: torch.Tensor | None, max_nodes
     first = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False, allowed=allowed)
     if mdp.finite_horizon or allowed is None:
         return first
-    allowed = allowed[0].numpy()  # [S, A]: stationary
+    stationary_allowed = allowed[0].numpy()  # [S, A]
     live = ~mdp.terminal
     step = mdp.probabilities > 0  # [S, A, U]
-    can_complete = _can_reach(mdp.successors, step.any(axis=1), mdp.goal)  # p* > 0
+    can_complete = _can_reach(mdp.successors, np.asarray(step.any(axis=1)), mdp.goal)  # p* > 0
 
     def completes(policy: np.ndarray) -> bool:
         """Whether stationary ``policy`` [S] (actions that keep p*) completes with p* (see above)."""
@@ -183,7 +184,7 @@ def _least_ideal_policy(mdp: TabularMDP, allowed: torch.Tensor | None, max_nodes
     scale = max(1.0, float(np.abs(backups.reward).max()) / (1.0 - mdp.discount))
     tolerance = TIE_TOLERANCE * scale
     exact = 1e-10  # what value_iteration resolves: a leaf's bound is its return
-    candidates = allowed & distinct_actions(mdp)  # identical actions: one subtree
+    candidates = stationary_allowed & distinct_actions(mdp)  # identical actions: one subtree
     n_bounds = 0
     incumbent: PlanningResult | None = None
     incumbent_value = math.inf
@@ -208,9 +209,9 @@ def _least_ideal_policy(mdp: TabularMDP, allowed: torch.Tensor | None, max_nodes
                 )
             reached = mdp.successors[state][step[state, action]]
             new = tuple(int(s) for s in np.unique(reached) if live[s] and s not in known)
-            states, actions = node.states + new, node.actions + (int(action),)
+            states, actions = node.states + new, (*node.actions, int(action))
             is_leaf = len(actions) == len(states)  # no reached state is left without an action
-            mask = allowed.copy()
+            mask = stationary_allowed.copy()
             assigned = np.asarray(states[: len(actions)])
             mask[assigned] = False
             mask[assigned, actions] = True

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 import torch
@@ -77,7 +78,7 @@ class TabularMDP:
     name: str = "mdp"
     executed: ExecutedActions | None = None
     """The factored form of the same transitions, when the world has one."""
-    _tensor_cache: dict = field(default_factory=dict, compare=False, repr=False)
+    _tensor_cache: dict[tuple[torch.dtype, str], MDPTensors] = field(default_factory=dict, compare=False, repr=False)
 
     # -- shape --------------------------------------------------------------------------------
     @property
@@ -116,8 +117,8 @@ class TabularMDP:
         next_states: np.ndarray,
         probabilities: np.ndarray,
         rewards: np.ndarray,
-        **fields,
-    ) -> "TabularMDP":
+        **fields: Any,
+    ) -> TabularMDP:
         """Build from outcome lists: ``probabilities`` [S, A, K] over ``next_states``.
 
         ``next_states`` is [S, K] when every action of a state draws from the same K outcomes
@@ -161,8 +162,8 @@ class TabularMDP:
 
     @classmethod
     def from_executed_actions(
-        cls, *, successors: np.ndarray, rewards: np.ndarray, mix: np.ndarray, terminal: np.ndarray, **fields
-    ) -> "TabularMDP":
+        cls, *, successors: np.ndarray, rewards: np.ndarray, mix: np.ndarray, terminal: np.ndarray, **fields: Any
+    ) -> TabularMDP:
         """Build from the factored form: executed action e of s leads to ``successors[s, e]``
         for reward ``rewards[s, e]``; ``mix`` [A, E] is the same in every state. Terminal
         states get no outgoing probability. The MDP keeps both forms.
@@ -180,7 +181,7 @@ class TabularMDP:
         )
         return mdp
 
-    def validate(self) -> "TabularMDP":
+    def validate(self) -> TabularMDP:
         """Check shapes and probabilities; return self so calls can chain."""
         S, U = self.successors.shape
         if S == 0:
@@ -227,7 +228,7 @@ class TabularMDP:
         return self
 
     # -- torch views --------------------------------------------------------------------------
-    def tensors(self, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> "MDPTensors":
+    def tensors(self, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> MDPTensors:
         """The arrays as torch tensors, cached per dtype and device."""
         key = (dtype, str(device))
         if key not in self._tensor_cache:
@@ -280,7 +281,8 @@ class MDPTensors:
 
     def expected_next(self, values: torch.Tensor) -> torch.Tensor:
         """E_{s' ~ T(s, a)}[values(s')]: [S, B] -> [S, A, B]; zero in terminal states."""
-        if self.mix is None:
+        # tensors() sets executed_index and mix together.
+        if self.mix is None or self.executed_index is None:
             return torch.bmm(self.probabilities, values[self.successors])
         n_states, n_batch = values.shape
         # A 1-D gather is several times faster than a row gather when there is one column.
@@ -298,7 +300,7 @@ class MDPTensors:
         """
         n_states, n_actions, n_batch = flow.shape
         out = torch.zeros(n_states, n_batch, dtype=flow.dtype, device=flow.device)
-        if self.mix is None:
+        if self.mix is None or self.executed_index is None:
             inflow = torch.bmm(self.probabilities_to, flow)  # [S, U, B]
             return out.index_add_(0, self.successors.reshape(-1), inflow.reshape(-1, n_batch))
         by_action = flow.permute(1, 0, 2).reshape(n_actions, n_states * n_batch)

@@ -83,8 +83,9 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -96,7 +97,7 @@ from prefeval.errors import ConfigError, EvaluationError
 from prefeval.mdp import TabularMDP
 from prefeval.planning import evaluate_policy, solve_environment, value_iteration
 from prefeval.threads import threads_for
-from prefeval.verdict import StudyOptions, scoring, verdict_of
+from prefeval.verdict import Scoring, StudyOptions, scoring, verdict_of
 
 MAX_RANGED_TERMS = 10
 """At most this many terms with a range: 2^k vertex worlds are built and solved."""
@@ -163,7 +164,7 @@ class RewardKnowledge:
         raise KeyError(name)
 
 
-def parse_knowledge(*, known: dict, spec: dict) -> RewardKnowledge:
+def parse_knowledge(*, known: dict[str, Any] | None, spec: dict[str, Any]) -> RewardKnowledge:
     """Read ``known:`` against the world's specification; a ConfigError names the key."""
     kind = spec.get("kind") if isinstance(spec, dict) else None
     if kind != "coinworld":
@@ -177,11 +178,11 @@ def parse_knowledge(*, known: dict, spec: dict) -> RewardKnowledge:
         raise ConfigError("'known' must map each reward term to true, false or {range: [low, high]}")
 
     # (term, letter, true value) for every term, and every name a study may use for it.
-    entries = [(c.name, c.letter, c.value) for c in world.coin_types]
+    entries: list[tuple[str, str | None, float]] = [(c.name, c.letter, c.value) for c in world.coin_types]
     entries += [("stay_penalty", None, world.stay_penalty), ("terminal_reward", None, world.terminal_reward)]
     aliases: dict[str, set[int]] = {}
     for i, (term, letter, _) in enumerate(entries):
-        for alias in {term, letter} - {None}:
+        for alias in {name for name in (term, letter) if name is not None}:
             aliases.setdefault(alias, set()).add(i)
     allowed = ", ".join(term if letter in (None, term) else f"{term} ({letter})" for term, letter, _ in entries)
 
@@ -276,7 +277,7 @@ class RewardRanges:
 
 
 def reward_ranges(
-    *, spec: dict, knowledge: RewardKnowledge, learned_actions: torch.Tensor, options: StudyOptions
+    *, spec: dict[str, Any], knowledge: RewardKnowledge, learned_actions: torch.Tensor, options: StudyOptions
 ) -> list[RewardRanges]:
     """alpha_range, beta_range and robust_verdict of each participant column of
     ``learned_actions`` ([T, S, P] int8, on the world built from ``spec``); see the module
@@ -322,13 +323,13 @@ class _Expr:
     offset: float
     weights: np.ndarray
 
-    def __add__(self, other: "_Expr") -> "_Expr":
+    def __add__(self, other: _Expr) -> _Expr:
         return _Expr(self.slope + other.slope, self.offset + other.offset, self.weights + other.weights)
 
-    def __sub__(self, other: "_Expr") -> "_Expr":
+    def __sub__(self, other: _Expr) -> _Expr:
         return self + other * -1.0
 
-    def __mul__(self, factor: float) -> "_Expr":
+    def __mul__(self, factor: float) -> _Expr:
         return _Expr(self.slope * factor, self.offset * factor, self.weights * factor)
 
     @property
@@ -356,12 +357,13 @@ class _Extreme:
 class _Box:
     """The worlds of the box of ranges: built, solved and cached once, shared by participants."""
 
-    def __init__(self, *, spec: dict, knowledge: RewardKnowledge, options: StudyOptions, mdp: TabularMDP):
+    def __init__(self, *, spec: dict[str, Any], knowledge: RewardKnowledge, options: StudyOptions, mdp: TabularMDP):
         self.spec, self.knowledge, self.options, self.mdp = spec, knowledge, options, mdp
         self.terms = [knowledge.term(name) for name in knowledge.ranged_terms]
         self.k = len(self.terms)
-        self.low = np.array([t.range[0] for t in self.terms], dtype=np.float64)
-        self.high = np.array([t.range[1] for t in self.terms], dtype=np.float64)
+        ranges = [cast(tuple[float, float], t.range) for t in self.terms]  # ranged terms have one
+        self.low = np.array([r[0] for r in ranges], dtype=np.float64)
+        self.high = np.array([r[1] for r in ranges], dtype=np.float64)
         self.normalized = options.score == "normalized"
         # R_v = R_0 + Σ_j v_j R_j, from worlds with the ranged terms at 0 and one of them at 1.
         self.reward0 = self._expected_reward(np.zeros(self.k))
@@ -369,7 +371,7 @@ class _Box:
         self._solved: dict[tuple[float, ...], _Point] = {}
         self.pools: list[list[tuple[np.ndarray, float]]] = [[], [], []]
         """Affine pieces (slope, offset) found below M, −T and −W."""
-        self._seen: list[set] = [set(), set(), set()]
+        self._seen: list[set[tuple[tuple[float, ...], float]]] = [set(), set(), set()]
         corners = itertools.product(*zip(self.low, self.high))
         nominal = np.array([t.true_value for t in self.terms])
         self.vertices = [self.solve(np.array(c, dtype=np.float64)) for c in corners] + [self.solve(nominal)]
@@ -473,7 +475,7 @@ class _Box:
     def grid(self) -> list[_Point]:
         """About GRID_POINTS worlds on a regular grid over the box (vertices included)."""
         if self._grid is None:
-            n = max(2, int(math.floor(GRID_POINTS ** (1.0 / self.k) + 1e-9))) if self.k else 1
+            n = max(2, math.floor(GRID_POINTS ** (1.0 / self.k) + 1e-9)) if self.k else 1
             axes = [np.linspace(lo, hi, n) for lo, hi in zip(self.low, self.high)]
             self._grid = [self.solve(np.array(v)) for v in itertools.product(*axes)] + self.vertices
         return self._grid
@@ -524,7 +526,7 @@ class _Box:
 
     def ratio_extreme(self, numerator: _Expr, denominator: _Expr, sense: str) -> tuple[float, _Point, bool]:
         """min or max over the box of numerator / denominator (> 0), by Dinkelbach's method."""
-        ratio = lambda p: numerator.at(p) / denominator.at(p)  # noqa: E731
+        ratio: Callable[[_Point], float] = lambda p: numerator.at(p) / denominator.at(p)  # noqa: E731
         pick = min if sense == "min" else max
         point = pick(self.vertices, key=ratio)
         for _ in range(MAX_ROUNDS):
@@ -560,7 +562,7 @@ class _Box:
                     "ranges participants knew, so α = E[R(π̂)] / E[R(π*)] means nothing there; use 'score: normalized'"
                 )
 
-    def _scoring(self, p: _Point):
+    def _scoring(self, p: _Point) -> Scoring:
         try:
             return scoring(
                 optimal_return=p.optimal_return,
@@ -609,10 +611,12 @@ class _Box:
             if "adaptable" in witnesses and "unadaptable" in witnesses:
                 robust = "depends"
             elif "adaptable" in witnesses:
+                assert lowest is not None  # found above: "unadaptable" is not a witness
                 robust = "adaptable" if lowest.bound >= -self.eps(margin) else "depends"
             else:
+                assert highest is not None  # found above: "adaptable" is not a witness
                 robust = "unadaptable" if highest.bound < self.eps(margin) else "depends"
-        at = lambda p: {t.term: float(v) for t, v in zip(self.terms, p.values)}  # noqa: E731
+        at: Callable[[_Point], dict[str, float]] = lambda p: {t.term: float(v) for t, v in zip(self.terms, p.values)}  # noqa: E731
         return RewardRanges(
             alpha_range=(float(low), float(high)),
             beta_range=self.beta_range,
@@ -654,4 +658,5 @@ def _model_minimum(
     )
     if result.status != 0:
         raise EvaluationError(f"internal: the cutting-plane programme failed ({result.message})")
+    assert result.x is not None and result.fun is not None  # status 0: solved
     return np.clip(result.x[:k], low, high), float(result.fun) + offset

@@ -10,7 +10,9 @@ Finite-horizon problems are solved by backward induction and give time-indexed p
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import torch
@@ -52,11 +54,11 @@ class Ties:
     """[N, A] bool: the tied optimal actions."""
 
     def __len__(self) -> int:
-        return int(len(self.states))
+        return len(self.states)
 
 
 def _value_scale(mdp: TabularMDP, expected_reward: torch.Tensor) -> float:
-    steps = mdp.horizon if mdp.finite_horizon else 1.0 / (1.0 - mdp.discount)
+    steps = mdp.horizon if mdp.horizon is not None else 1.0 / (1.0 - mdp.discount)
     return max(1.0, float(expected_reward.abs().max()) * steps)
 
 
@@ -70,7 +72,7 @@ def value_iteration(
     discount: float | None = None,
     tolerance: float = 1e-10,
     max_iterations: int = 100_000,
-    query: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    query: tuple[torch.Tensor | np.ndarray, torch.Tensor | np.ndarray, torch.Tensor | np.ndarray] | None = None,
 ) -> PlanningResult:
     """Bellman optimality backups; ``expected_reward`` is [S, A, B] (or [S, A]).
 
@@ -93,11 +95,14 @@ def value_iteration(
         q_steps, q_states, q_columns = (torch.as_tensor(x, dtype=torch.long) for x in query)
         queried = torch.full((len(q_states), n_actions), math.nan, dtype=expected_reward.dtype)
 
-    def backup(values_next: torch.Tensor, t: int, record: bool = False):
+    def backup(
+        values_next: torch.Tensor, t: int, record: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         q = sign * (expected_reward + gamma * tensors.expected_next(values_next))
         if blocked is not None:
             q = q.masked_fill(blocked[min(t, blocked.shape[0] - 1)], -math.inf)
         if record:
+            assert queried is not None  # record is asked for only with a query
             at = (q_steps == t) if mdp.finite_horizon else torch.ones_like(q_steps, dtype=torch.bool)
             queried[at] = sign * q[q_states[at], :, q_columns[at]]
         best_q, _ = q.max(dim=1)
@@ -105,13 +110,13 @@ def value_iteration(
         # argmax over a bool picks the first True: the lowest optimal action index.
         return sign * best_q, is_best.to(torch.int8).argmax(dim=1).to(torch.int8), is_best
 
-    if mdp.finite_horizon:
+    if mdp.horizon is not None:
         values = torch.zeros(n_states, n_batch, dtype=expected_reward.dtype)
         actions = torch.empty(mdp.horizon, n_states, n_batch, dtype=torch.int8)
         best = torch.empty(mdp.horizon, n_states, n_actions, n_batch, dtype=torch.bool) if keep_best else None
         for t in reversed(range(mdp.horizon)):  # backward induction over the horizon
             values, actions[t], is_best = backup(values, t, record=queried is not None)
-            if keep_best:
+            if best is not None:  # keep_best
                 best[t] = is_best
         return PlanningResult(values=values, actions=actions, best=best, queried=queried)
 
@@ -152,12 +157,14 @@ def evaluate_policy(
     if (actions is None) == (policy is None):
         raise ValueError("evaluate_policy takes either actions or policy")
     dtype = torch.float64 if expected_reward is None else expected_reward.dtype
+    rule: Callable[[int], torch.Tensor]
     if actions is not None:
         if actions.dim() == 2:
             actions = actions[:, :, None]
         n_batch, n_rules = actions.shape[2], actions.shape[0]
         rule = lambda t: _one_hot(actions[min(t, n_rules - 1)], mdp.n_actions, dtype)  # noqa: E731
     else:
+        assert policy is not None  # checked above: exactly one of the two
         if policy.dim() == 3:
             policy = policy[..., None]
         policy = policy.to(dtype)
@@ -170,11 +177,11 @@ def evaluate_policy(
     distribution = tensors.start[:, None].expand(-1, n_batch).clone()
     total = torch.zeros(n_batch, dtype=dtype)
     gamma = mdp.discount  # a finite horizon may be discounted too: score what value iteration optimises
-    if mdp.finite_horizon:
+    if mdp.horizon is not None:
         n_steps = mdp.horizon
     else:
         bound = max(float(reward.abs().max()) / (1.0 - gamma), 1e-300)
-        n_steps = 1 if gamma == 0 else int(math.ceil(math.log(tolerance / bound) / math.log(gamma))) + 1
+        n_steps = 1 if gamma == 0 else math.ceil(math.log(tolerance / bound) / math.log(gamma)) + 1
         n_steps = max(n_steps, 1)
     weight = 1.0
     for t in range(n_steps):
@@ -242,6 +249,7 @@ def _solve_environment(mdp: TabularMDP, optimal_actions: torch.Tensor | None) ->
         # The probability of completing the task is the value of a reward of 1 on reaching a goal.
         goal_reward = tensors.expected_next(tensors.goal[:, None])
         success = value_iteration(mdp=mdp, expected_reward=goal_reward, keep_best=True, discount=1.0)
+        assert success.best is not None  # keep_best
         allowed = success.best[..., 0]
         completion = float(success.start_values(tensors)[0])
     if allowed is not None and not mdp.finite_horizon:
@@ -254,6 +262,7 @@ def _solve_environment(mdp: TabularMDP, optimal_actions: torch.Tensor | None) ->
     least_ideal_return = float(evaluate_policy(mdp=mdp, actions=least_ideal.actions)[0])
     worst = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False)
     worst_return = float(evaluate_policy(mdp=mdp, actions=worst.actions)[0])
+    assert optimal.best is not None  # keep_best
     return EnvironmentSolution(
         optimal=optimal,
         optimal_return=optimal_return,
@@ -294,7 +303,7 @@ def find_ties(*, mdp: TabularMDP, best: torch.Tensor) -> Ties:
         uniform = uniform / uniform.sum(dim=1, keepdim=True).clamp(min=1)
         return tensors.propagate((mass[:, None] * uniform)[:, :, None])[:, 0]
 
-    reach = []
+    reach: list[torch.Tensor] = []
     if mdp.finite_horizon:
         distribution = tensors.start.clone()
         for t in range(best.shape[0]):
@@ -309,8 +318,8 @@ def find_ties(*, mdp: TabularMDP, best: torch.Tensor) -> Ties:
             reached |= new
             frontier = new
         reach.append(reached)
-    reach = torch.stack(reach)  # [T, S]
-    tied = reach & (choices.sum(dim=2) >= 2)
+    reachable = torch.stack(reach)  # [T, S]
+    tied = reachable & (choices.sum(dim=2) >= 2)
     steps, states = torch.nonzero(tied, as_tuple=True)
     return Ties(steps=steps.numpy(), states=states.numpy(), actions=choices[steps, states].numpy())
 
@@ -325,7 +334,7 @@ def action_sequence(*, mdp: TabularMDP, actions: torch.Tensor) -> list[str] | No
     if not mdp.deterministic or np.count_nonzero(mdp.start) != 1:
         return None
     state = int(np.argmax(mdp.start))
-    n_steps = mdp.horizon if mdp.finite_horizon else mdp.n_states
+    n_steps = mdp.horizon if mdp.horizon is not None else mdp.n_states
     names = []
     visited = set()
     for t in range(n_steps):
@@ -371,14 +380,15 @@ def soft_value_iteration(
     ``state_reward`` is [S, B]. Terminal states have value 0: nothing follows them. The
     infinite-horizon iteration stops when no value moves by more than ``tolerance`` times the
     largest |V| (at least 1). Written in plain differentiable torch ops, so the SVF losses can
-    backpropagate through it; without a gradient it works in place. ``initial_values`` warm-starts the infinite-horizon iteration
-    (IRL passes the previous iteration's values: the reward has moved only a little).
+    backpropagate through it; without a gradient it works in place. ``initial_values`` warm-starts
+    the infinite-horizon iteration (IRL passes the previous iteration's values: the reward has
+    moved only a little).
     """
     tensors = mdp.tensors(state_reward.dtype)
     live = tensors.live[:, None]
     in_place = not (torch.is_grad_enabled() and state_reward.requires_grad)
 
-    def backup(values_next: torch.Tensor):
+    def backup(values_next: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         q = tensors.expected_next(state_reward + mdp.discount * values_next)
         # log-sum-exp and the policy from one exponential: π = e / Σe, V = m + log Σe.
         m = q.amax(dim=1, keepdim=True)
@@ -391,13 +401,14 @@ def soft_value_iteration(
         return values, policy
 
     values = torch.zeros_like(state_reward)
-    if mdp.finite_horizon:
-        policies = [None] * mdp.horizon
+    if mdp.horizon is not None:
+        policies: list[torch.Tensor | None] = [None] * mdp.horizon
         step_values = torch.zeros((mdp.horizon + 1, *state_reward.shape), dtype=state_reward.dtype)
         for t in reversed(range(mdp.horizon)):
             values, policies[t] = backup(values)
             step_values[t] = values.detach()
-        return SoftSolution(policies=policies, step_values=step_values)
+        # The loop has filled every step.
+        return SoftSolution(policies=cast(list[torch.Tensor], policies), step_values=step_values)
     if initial_values is not None:
         values = initial_values.to(state_reward.dtype)
     # Relative, and no finer than the dtype resolves: in float32 an absolute 1e-6 is below the
@@ -434,7 +445,8 @@ def log_likelihood_terms(
     successors = tensors.successors[states]  # [N, U]
     probabilities = tensors.probabilities[states, actions]  # [N, U]
     column = columns[:, None]
-    future = state_reward.detach()[successors, column] + mdp.discount * solution.step_values[later[:, None], successors, column]
+    later_values = solution.step_values[later[:, None], successors, column]
+    future = state_reward.detach()[successors, column] + mdp.discount * later_values
     q = (probabilities * future).sum(dim=1)
     return q - solution.step_values[now, states, columns]
 
@@ -467,6 +479,7 @@ def expected_visitation(
 
 def solution_arrays(solution: EnvironmentSolution) -> dict[str, np.ndarray]:
     """Every array and figure of a solution, for storing it (``solution_from_arrays`` reads it back)."""
+    assert solution.optimal.best is not None  # solve_environment keeps it
     return {
         "optimal_values": solution.optimal.values.numpy(),
         "optimal_actions": solution.optimal.actions.numpy(),

@@ -45,7 +45,7 @@ class QLearningConfig:
     seed: int = 0
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> "QLearningConfig":
+    def from_dict(cls, data: dict[str, Any] | None) -> QLearningConfig:
         return config_from_dict(cls, data, section="q_learning")
 
     def check(self) -> None:
@@ -91,8 +91,8 @@ def q_learning(
         if state_reward.shape != (mdp.n_states,):
             raise ValueError(f"state_reward has shape {list(state_reward.shape)}, expected [{mdp.n_states}]")
     n_actions = mdp.n_actions
-    n_tables = mdp.horizon if mdp.finite_horizon else 1  # T: Q_0 … Q_{H−1}, or one stationary Q
-    episode_length = mdp.horizon if mdp.finite_horizon else config.max_steps
+    n_tables = mdp.horizon if mdp.horizon is not None else 1  # T: Q_0 … Q_{H−1}, or one stationary Q
+    episode_length = mdp.horizon if mdp.horizon is not None else config.max_steps
     rng = np.random.default_rng(config.seed)
     starts = np.flatnonzero(mdp.start > 0)
     start_p = mdp.start[starts] / mdp.start[starts].sum()

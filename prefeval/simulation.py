@@ -34,15 +34,22 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
 from prefeval.demonstrations import RawDemonstrationSet, Trajectory
 from prefeval.environments import build_environment
-from prefeval.environments.coinworld import CoinType, CoinWorldSpec, build_coinworld, coinworld_states
+from prefeval.environments.coinworld import (
+    CoinType,
+    CoinWorldSpec,
+    CoinWorldStates,
+    build_coinworld,
+    coinworld_states,
+)
 from prefeval.errors import ConfigError, SpecError
 from prefeval.mdp import TabularMDP
 from prefeval.planning import (
@@ -104,14 +111,18 @@ class Teacher:
 def parse_teachers(*, data: Any) -> tuple[Teacher, ...]:
     """Check a teachers file's content (a list of entries); every error names the entry and key."""
     if not isinstance(data, list) or not data:
-        raise ConfigError("teachers: the file must hold a non-empty list of entries, each with 'kind', 'participants', 'demonstrations'")
+        raise ConfigError(
+            "teachers: the file must hold a non-empty list of entries, "
+            "each with 'kind', 'participants', 'demonstrations'"
+        )
     kinds = [entry.get("kind") if isinstance(entry, dict) else None for entry in data]
     teachers = [_teacher(entry, i, kinds) for i, entry in enumerate(data, start=1)]
     owner: dict[str, int] = {}
     for t in teachers:
         if t.prefix in owner:
             raise ConfigError(
-                f"{t.where}: participant ids '{t.prefix}-…' are already used by entry {owner[t.prefix]}; give a different 'name'"
+                f"{t.where}: participant ids '{t.prefix}-…' are already used by entry {owner[t.prefix]}; "
+                "give a different 'name'"
             )
         owner[t.prefix] = t.entry
     return tuple(teachers)
@@ -197,6 +208,7 @@ def check_teachers(*, teachers: Sequence[Teacher], mdp: TabularMDP, coinworld: C
                 f"{t.where}: 'max_steps' is for worlds without a horizon; {mdp.name!r} has horizon {mdp.horizon}"
             )
         if t.prefer:
+            assert coinworld is not None  # 'prefer' is a thesis teacher's, checked just above
             names = [c.name for c in coinworld.coin_types]
             unknown = [p for p in t.prefer if p not in names]
             if unknown:
@@ -235,7 +247,9 @@ def preference_weights(*, coinworld: CoinWorldSpec, prefer: Sequence[str]) -> di
     most_j is how many coins of type j one episode can collect (on the map, at most n_coins).
     """
     grid = "".join(coinworld.grid)
-    n_coins = coinworld.n_coins if coinworld.n_coins is not None else sum(grid.count(c.letter) for c in coinworld.coin_types)
+    n_coins = (
+        coinworld.n_coins if coinworld.n_coins is not None else sum(grid.count(c.letter) for c in coinworld.coin_types)
+    )
     most = {c.name: min(grid.count(c.letter), n_coins) for c in coinworld.coin_types}
     weights = {c.name: 0 for c in coinworld.coin_types}
     below = 0
@@ -245,7 +259,7 @@ def preference_weights(*, coinworld: CoinWorldSpec, prefer: Sequence[str]) -> di
     return weights
 
 
-def _rebuilt(mdp: TabularMDP, coinworld: CoinWorldSpec, values: Sequence[float], **changes) -> TabularMDP:
+def _rebuilt(mdp: TabularMDP, coinworld: CoinWorldSpec, values: Sequence[float], **changes: Any) -> TabularMDP:
     """The same coin world with other coin values (and ``changes``), checked to have the same
     states, successors and transitions as ``mdp``: only the reward may differ."""
     coin_types = tuple(CoinType(c.letter, c.name, float(v)) for c, v in zip(coinworld.coin_types, values))
@@ -258,11 +272,15 @@ def _rebuilt(mdp: TabularMDP, coinworld: CoinWorldSpec, values: Sequence[float],
         and other.horizon == mdp.horizon
     )
     if not same:
-        raise SpecError(f"coinworld {coinworld.name!r}: the re-valued world does not have the same states as the true one")
+        raise SpecError(
+            f"coinworld {coinworld.name!r}: the re-valued world does not have the same states as the true one"
+        )
     return other
 
 
-def thesis_actions(*, mdp: TabularMDP, coinworld: CoinWorldSpec, threshold: float, prefer: Sequence[str]) -> torch.Tensor:
+def thesis_actions(
+    *, mdp: TabularMDP, coinworld: CoinWorldSpec, threshold: float, prefer: Sequence[str]
+) -> torch.Tensor:
     """[T, S] the thesis participant's policy: optimal under R̄, ties of R̄ broken by ``prefer``
     lexicographically and exactly, then by the lowest action index."""
     values = [c.value for c in coinworld.coin_types]
@@ -271,13 +289,16 @@ def thesis_actions(*, mdp: TabularMDP, coinworld: CoinWorldSpec, threshold: floa
     if not prefer:
         return under_bar.actions[..., 0]
     weights = preference_weights(coinworld=coinworld, prefer=prefer)
-    bonus_world = _rebuilt(mdp, coinworld, [weights[c.name] for c in coinworld.coin_types], stay_penalty=0.0, terminal_reward=0.0)
+    bonus_world = _rebuilt(
+        mdp, coinworld, [weights[c.name] for c in coinworld.coin_types], stay_penalty=0.0, terminal_reward=0.0
+    )
     bonus = bonus_world.tensors(torch.float64).expected_reward
     # Integer bonuses are compared exactly only while value_iteration's tie tolerance is below 1/2.
     largest = float(bonus.max()) * (mdp.horizon or 1)
     if largest * TIE_TOLERANCE >= 0.5:
         raise ConfigError(f"'prefer' over {len(prefer)} coins needs bonuses too large to compare exactly ({largest:g})")
     # Only R̄'s optimal actions are allowed, so the bonus decides only between what R̄ rates equal.
+    assert under_bar.best is not None  # keep_best
     return value_iteration(mdp=mdp, expected_reward=bonus, allowed=under_bar.best[..., 0]).actions[..., 0]
 
 
@@ -293,7 +314,7 @@ def optimal_q(*, mdp: TabularMDP) -> torch.Tensor:
     """Q*_t(s, a) [T, S, A] under R by exact backward induction (T = 1: stationary, converged)."""
     tensors = mdp.tensors(torch.float64)
     reward = tensors.expected_reward[:, :, None]
-    if not mdp.finite_horizon:
+    if mdp.horizon is None:
         values = value_iteration(mdp=mdp, expected_reward=reward).values
         return (reward + mdp.discount * tensors.expected_next(values))[None, :, :, 0]
     q = torch.empty(mdp.horizon, mdp.n_states, mdp.n_actions, dtype=torch.float64)
@@ -331,7 +352,7 @@ class _Policies:
     def __init__(self, mdp: TabularMDP, solution: EnvironmentSolution, coinworld: CoinWorldSpec | None):
         self.mdp, self.solution, self.coinworld = mdp, solution, coinworld
         self._shared: dict[int, TeacherPolicy] = {}
-        self._states = None
+        self._states: CoinWorldStates | None = None
 
     def of(self, teacher: Teacher, rng: np.random.Generator) -> TeacherPolicy:
         mdp = self.mdp
@@ -339,8 +360,10 @@ class _Policies:
             if teacher.entry not in self._shared:
                 self._shared[teacher.entry] = self._shared_policy(teacher)
             return self._shared[teacher.entry]
+        assert self.solution.optimal.best is not None  # solve_environment keeps it
         actions = random_optimal_actions(best=self.solution.optimal.best[..., 0], rng=rng)  # π*, ties at random
         if teacher.kind == "quits":
+            assert self.coinworld is not None  # check_teachers: a coin-world kind
             if self._states is None:
                 self._states = coinworld_states(self.coinworld)
             states = self._states
@@ -355,6 +378,7 @@ class _Policies:
         if teacher.kind == "boltzmann":
             return TeacherPolicy(policy=boltzmann_policy(mdp=self.mdp, rationality=teacher.rationality))
         cw = self.coinworld
+        assert cw is not None  # check_teachers: a coin-world kind
         actions = thesis_actions(mdp=self.mdp, coinworld=cw, threshold=teacher.threshold, prefer=teacher.prefer)
         values = intermediate_values(values=[c.value for c in cw.coin_types], threshold=teacher.threshold)
         return TeacherPolicy(
@@ -373,12 +397,13 @@ def _draw(rng: np.random.Generator, probabilities: np.ndarray, rows: int | None 
     else:  # the same count of cumulative values below u, without an [N, K] array
         index = np.searchsorted(np.cumsum(probabilities[0]), u, side="left")
     last_possible = probabilities.shape[1] - 1 - np.argmax(probabilities[:, ::-1] > 0, axis=1)
-    return np.minimum(index, last_possible)  # rounding of the cumulative sum never picks p = 0
+    drawn: np.ndarray = np.minimum(index, last_possible)  # rounding of the cumulative sum never picks p = 0
+    return drawn
 
 
 def trajectory_steps(*, mdp: TabularMDP, max_steps: int | None = None) -> int:
     """Steps of a sampled trajectory: the horizon, else ``max_steps``, else until γ^t < 1%."""
-    if mdp.finite_horizon:
+    if mdp.horizon is not None:
         return mdp.horizon
     if max_steps is not None:
         return max_steps
@@ -393,7 +418,7 @@ def sample_trajectories(
     """``n`` trajectories of ``policy`` [T, S, A] from the start distribution, through the MDP's
     transitions (slip included), until a terminal state or the horizon (``max_steps`` without one)."""
     n_steps = trajectory_steps(mdp=mdp, max_steps=max_steps)
-    policy = policy.numpy()
+    table = policy.numpy()
     state = _draw(rng, mdp.start[None], rows=n)
     states = np.empty((n, n_steps + 1), dtype=np.int64)
     actions = np.empty((n, n_steps), dtype=np.int64)
@@ -402,14 +427,16 @@ def sample_trajectories(
     live = ~mdp.terminal[state]
     length[~live] = 0
     for t in range(n_steps):  # every trajectory at once
-        action = _draw(rng, policy[min(t, len(policy) - 1), state])
+        action = _draw(rng, table[min(t, len(table) - 1), state])
         slot = _draw(rng, mdp.probabilities[state, action])
         state = np.where(live, mdp.successors[state, slot], state)
         actions[:, t], states[:, t + 1] = action, state
         ended = live & mdp.terminal[state]
         length[ended] = t + 1
         live &= ~ended
-    return [Trajectory(states=states[i, : length[i] + 1].copy(), actions=actions[i, : length[i]].copy()) for i in range(n)]
+    return [
+        Trajectory(states=states[i, : length[i] + 1].copy(), actions=actions[i, : length[i]].copy()) for i in range(n)
+    ]
 
 
 def trajectory_json(*, mdp: TabularMDP, trajectory: Trajectory) -> dict[str, Any]:

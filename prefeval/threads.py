@@ -8,8 +8,8 @@ ones on torch's setting (``torch.set_num_threads``, or ``OMP_NUM_THREADS``).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 import torch
 

@@ -11,8 +11,9 @@ reason.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 from prefeval.errors import ConfigError, EvaluationError
 
@@ -46,7 +47,9 @@ class StudyOptions:
     max_optimality_gap: float = DEFAULT_MAX_OPTIMALITY_GAP
     """A Q-learning π* further than this (relative) from the exact optimum is refused."""
 
-    KEYS = ("reward_observability", "known", "beta", "score", "pad_with_stay", "verdict_tolerance", "max_optimality_gap")
+    KEYS = (
+        "reward_observability", "known", "beta", "score", "pad_with_stay", "verdict_tolerance", "max_optimality_gap"
+    )
 
     def check(self) -> None:
         if self.reward_observability not in OBSERVABILITY:

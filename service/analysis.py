@@ -19,14 +19,24 @@ from __future__ import annotations
 import itertools
 import math
 import statistics
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from scipy import stats
 
 CONFIDENCE = 0.95
-ROW_KEYS = ("verdict", "preference_case", "alpha", "beta", "optimal_return", "least_ideal_return", "learned_return", "evd")
+ROW_KEYS = (
+    "verdict",
+    "preference_case",
+    "alpha",
+    "beta",
+    "optimal_return",
+    "least_ideal_return",
+    "learned_return",
+    "evd",
+)
 """What each participant's row must carry."""
 
 
@@ -91,7 +101,9 @@ def newcombe_interval(
     )
 
 
-def bootstrap_mean_interval(values: Sequence[float], *, seed: int, confidence: float = CONFIDENCE) -> tuple[float, float] | None:
+def bootstrap_mean_interval(
+    values: Sequence[float], *, seed: int, confidence: float = CONFIDENCE
+) -> tuple[float, float] | None:
     """Percentile bootstrap interval of the mean (seeded); None below two values or when all are equal."""
     data = np.asarray(values, dtype=np.float64)
     if len(data) < 2:
@@ -99,7 +111,12 @@ def bootstrap_mean_interval(values: Sequence[float], *, seed: int, confidence: f
     if np.all(data == data[0]):
         return float(data[0]), float(data[0])
     result = stats.bootstrap(
-        (data,), np.mean, confidence_level=confidence, n_resamples=9999, method="percentile", rng=np.random.default_rng(seed)
+        (data,),
+        np.mean,
+        confidence_level=confidence,
+        n_resamples=9999,
+        method="percentile",
+        rng=np.random.default_rng(seed),
     )
     return float(result.confidence_interval.low), float(result.confidence_interval.high)
 
@@ -141,13 +158,16 @@ def describe_group(*, by: str, value: str, rows: Sequence[Mapping[str, Any]], se
     )
 
 
-def compare_groups(*, by: str, a: Group, b: Group, alphas_a: Sequence[float], alphas_b: Sequence[float]) -> GroupComparison:
+def compare_groups(
+    *, by: str, a: Group, b: Group, alphas_a: Sequence[float], alphas_b: Sequence[float]
+) -> GroupComparison:
     decided_a, decided_b = a.adaptable + a.unadaptable, b.adaptable + b.unadaptable
     share_difference = ci = fisher_p = None
     if decided_a and decided_b:
         share_difference = a.adaptable / decided_a - b.adaptable / decided_b
         ci = list(newcombe_interval(a.adaptable, decided_a, b.adaptable, decided_b))
-        fisher_p = float(stats.fisher_exact([[a.adaptable, a.unadaptable], [b.adaptable, b.unadaptable]]).pvalue)
+        table = np.array([[a.adaptable, a.unadaptable], [b.adaptable, b.unadaptable]])
+        fisher_p = float(stats.fisher_exact(table).pvalue)
     mannwhitney_p = alpha_difference = None
     if alphas_a and alphas_b:
         alpha_difference = statistics.fmean(alphas_a) - statistics.fmean(alphas_b)
@@ -179,7 +199,9 @@ def analyse(*, rows: Sequence[Mapping[str, Any]], by: Sequence[str] = (), seed: 
         values: dict[str, list[Mapping[str, Any]]] = {}
         for r in rows:
             values.setdefault(_label((r.get("metadata") or {}).get(key)), []).append(r)
-        described = {v: describe_group(by=key, value=v, rows=members, seed=seed) for v, members in sorted(values.items())}
+        described = {
+            v: describe_group(by=key, value=v, rows=members, seed=seed) for v, members in sorted(values.items())
+        }
         groups += described.values()
         for a, b in itertools.combinations(sorted(described), 2):
             comparisons.append(compare_groups(

@@ -124,7 +124,7 @@ def evaluated() -> dict[str, dict]:
 def test_evaluate_json_has_every_key(evaluated):
     assert list(evaluated) == ["P01-adaptable", "P02-unadaptable", "P03-optimal"]
     for summary in evaluated.values():
-        assert SUMMARY_KEYS <= set(summary), SUMMARY_KEYS - set(summary)
+        assert set(summary) >= SUMMARY_KEYS, SUMMARY_KEYS - set(summary)
         assert summary["optimal_return"] == pytest.approx(150)
         assert summary["least_ideal_return"] == pytest.approx(115)
         assert summary["beta"] == pytest.approx(115 / 150)
@@ -212,7 +212,7 @@ def test_demos_with_unknown_action_fail(bad_action_demos, monkeypatch, capsys):
 
 
 def test_usage_error_exit_code(monkeypatch, capsys):
-    code, out, err = run_main(monkeypatch, capsys, "solve")
+    code, _out, err = run_main(monkeypatch, capsys, "solve")
     assert code == 2
     assert "--env" in err
 
@@ -255,7 +255,12 @@ def test_the_tabular_example_from_the_readme():
     assert solved["least_ideal_return"] == pytest.approx(9.0)  # one wasted step to the left
     assert solved["optimal_actions"] == ["right", "right"]
     lines = invoke(
-        "evaluate", "--env", str(ROOT / "examples" / "tabular" / "chain.json"), "--demos", str(ROOT / "examples" / "tabular" / "participants.json"), "--json"
+        "evaluate",
+        "--env",
+        str(ROOT / "examples" / "tabular" / "chain.json"),
+        "--demos",
+        str(ROOT / "examples" / "tabular" / "participants.json"),
+        "--json",
     ).output.splitlines()
     by_participant = {r["participant"]: r for r in map(json.loads, lines)}
     assert by_participant["C01"]["alpha"] == pytest.approx(1.0)

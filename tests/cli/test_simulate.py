@@ -48,7 +48,8 @@ def test_simulate_then_evaluate(tmp_path, teachers, fast_config):
     lines = out.read_text().splitlines()
     assert len(lines) == 7
     sets = [json.loads(line) for line in lines]
-    assert [s["metadata"]["teacher"] for s in sets] == ["thesis"] * 2 + ["optimal"] * 2 + ["quits", "boltzmann", "noisy"]
+    expected = ["thesis", "thesis", "optimal", "optimal", "quits", "boltzmann", "noisy"]
+    assert [s["metadata"]["teacher"] for s in sets] == expected
     assert sets[0]["participant"] == "P-thesis-01"
 
     result = invoke("evaluate", "--env", THESIS_ENV, "--demos", str(out), "--config", fast_config, "--json")
@@ -82,7 +83,9 @@ def test_same_seed_same_bytes(tmp_path, teachers):
 
 
 def test_out_dash_writes_the_sets_to_stdout(monkeypatch, capsys, teachers):
-    code, out, err = run_main(monkeypatch, capsys, "simulate", "--env", THESIS_ENV, "--teachers", teachers, "--out", "-")
+    code, out, err = run_main(
+        monkeypatch, capsys, "simulate", "--env", THESIS_ENV, "--teachers", teachers, "--out", "-"
+    )
     assert code == 0, err
     assert len([json.loads(line) for line in out.splitlines()]) == 7
     assert "written to stdout" in err
@@ -97,14 +100,19 @@ def test_config_sets_the_score_and_beta(tmp_path, teachers):
 
     normalized = tmp_path / "normalized.yaml"
     normalized.write_text("score: normalized\n")
-    sets = [json.loads(line) for line in simulate(tmp_path, teachers, "--config", str(normalized), name="n.jsonl").read_text().splitlines()]
+    sets = [
+        json.loads(line)
+        for line in simulate(tmp_path, teachers, "--config", str(normalized), name="n.jsonl").read_text().splitlines()
+    ]
     solved = json.loads(invoke("solve", "--env", THESIS_ENV, "--json").stdout)
     worst = solved["worst_return"]
     assert sets[0]["metadata"]["expected_alpha"] == pytest.approx((135 - worst) / (150 - worst))
 
 
 def test_a_study_file_is_a_config(tmp_path, teachers):
-    sets = [json.loads(line) for line in simulate(tmp_path, teachers, "--config", THESIS_STUDY).read_text().splitlines()]
+    sets = [
+        json.loads(line) for line in simulate(tmp_path, teachers, "--config", THESIS_STUDY).read_text().splitlines()
+    ]
     assert sets[0]["metadata"]["expected_alpha"] == pytest.approx(0.9)
     assert sets[0]["metadata"]["expected_verdict"] == "adaptable"
 
@@ -118,10 +126,19 @@ def test_the_example_teachers_file(tmp_path):
 @pytest.mark.parametrize(
     "content, message",
     [
-        ("- {kind: noisy, participants: 1, demonstrations: 1, mistake_rate: 2}\n", "teachers entry 1 (noisy): 'mistake_rate' must be a number in [0, 1]"),
-        ("- {kind: optimal, participants: 1, demonstrations: 1}\n- {kind: optimal, participants: 1, demonstrations: 1, colour: red}\n",
-         "teachers entry 2 (optimal): unknown key(s) 'colour'"),
-        ("- {kind: thesis, participants: 1, demonstrations: 1, prefer: [penny]}\n", "teachers entry 1 (thesis): 'prefer' names unknown coin(s) 'penny'"),
+        (
+            "- {kind: noisy, participants: 1, demonstrations: 1, mistake_rate: 2}\n",
+            "teachers entry 1 (noisy): 'mistake_rate' must be a number in [0, 1]",
+        ),
+        (
+            "- {kind: optimal, participants: 1, demonstrations: 1}\n"
+            "- {kind: optimal, participants: 1, demonstrations: 1, colour: red}\n",
+            "teachers entry 2 (optimal): unknown key(s) 'colour'",
+        ),
+        (
+            "- {kind: thesis, participants: 1, demonstrations: 1, prefer: [penny]}\n",
+            "teachers entry 1 (thesis): 'prefer' names unknown coin(s) 'penny'",
+        ),
         ("kind: optimal\n", "non-empty list of entries"),
         ("- [unclosed\n", "not valid YAML"),
     ],
@@ -129,8 +146,16 @@ def test_the_example_teachers_file(tmp_path):
 def test_bad_teachers_file_is_one_clear_error(monkeypatch, capsys, tmp_path, content, message):
     path = tmp_path / "teachers.yaml"
     path.write_text(content)
-    code, out, err = run_main(
-        monkeypatch, capsys, "simulate", "--env", THESIS_ENV, "--teachers", str(path), "--out", str(tmp_path / "x.jsonl")
+    code, _out, err = run_main(
+        monkeypatch,
+        capsys,
+        "simulate",
+        "--env",
+        THESIS_ENV,
+        "--teachers",
+        str(path),
+        "--out",
+        str(tmp_path / "x.jsonl"),
     )
     assert code == 1
     assert err.startswith(f"error: {path}") and message in err, err
@@ -142,7 +167,12 @@ def test_coin_world_teacher_on_another_world(monkeypatch, capsys, tmp_path):
     env = tmp_path / "grid.yaml"
     env.write_text("kind: gridworld\nsize: 3\n")
     path = tmp_path / "teachers.yaml"
-    path.write_text("- {kind: optimal, participants: 1, demonstrations: 1}\n- {kind: quits, participants: 1, demonstrations: 1, coins: 1}\n")
-    code, _, err = run_main(monkeypatch, capsys, "simulate", "--env", str(env), "--teachers", str(path), "--out", str(tmp_path / "x.jsonl"))
+    path.write_text(
+        "- {kind: optimal, participants: 1, demonstrations: 1}\n"
+        "- {kind: quits, participants: 1, demonstrations: 1, coins: 1}\n"
+    )
+    code, _, err = run_main(
+        monkeypatch, capsys, "simulate", "--env", str(env), "--teachers", str(path), "--out", str(tmp_path / "x.jsonl")
+    )
     assert code == 1
     assert "teachers entry 2 (quits): this teacher needs a coin world" in err

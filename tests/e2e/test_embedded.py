@@ -11,7 +11,7 @@ import sys
 import mlflow
 import pytest
 from click.testing import CliRunner
-from sqlalchemy import func, select
+from sqlalchemy import select
 
 from cli.main import cli
 from prefeval.demonstrations import read_demonstration_file
@@ -38,8 +38,12 @@ def demo(tmp_path_factory):
     """`prefeval demo` run once, as a user would, in a fresh working directory."""
     workdir = tmp_path_factory.mktemp("demo")
     result = subprocess.run(
-        [sys.executable, "-m", "cli.main", "demo"], cwd=workdir, env={**clean_environment(workdir), "PYTHONPATH": str(ROOT)},
-        capture_output=True, text=True, timeout=300,
+        [sys.executable, "-m", "cli.main", "demo"],
+        cwd=workdir,
+        env={**clean_environment(workdir), "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode == 0, result.stderr
     return workdir, result.stdout
@@ -84,7 +88,7 @@ def test_demo_logs_one_nested_run_per_participant(demo):
     for participant, (alpha, verdict, case) in EXPECTED.items():
         run = by_participant[participant]
         assert run.data.tags["mlflow.parentRunId"] == parents[0].info.run_id
-        assert METRICS <= set(run.data.metrics)
+        assert set(run.data.metrics) >= METRICS
         assert f"{run.data.metrics['alpha']:.6g}" == alpha
         assert run.data.tags["verdict"] == verdict and run.data.tags["preference_case"] == case
         assert run.info.run_id in out
@@ -96,12 +100,19 @@ def test_demo_logs_one_nested_run_per_participant(demo):
 def test_demo_again_changes_nothing(demo):
     workdir, first = demo
     result = subprocess.run(
-        [sys.executable, "-m", "cli.main", "demo"], cwd=workdir, env={**clean_environment(workdir), "PYTHONPATH": str(ROOT)},
-        capture_output=True, text=True, timeout=300,
+        [sys.executable, "-m", "cli.main", "demo"],
+        cwd=workdir,
+        env={**clean_environment(workdir), "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode == 0, result.stderr
     assert "already exists, unchanged" in result.stdout and "0 new" in result.stdout
-    table = lambda out: [line for line in out.splitlines() if line.startswith("P0")]
+
+    def table(out: str) -> list[str]:
+        return [line for line in out.splitlines() if line.startswith("P0")]
+
     assert table(result.stdout) == table(first)
 
 
@@ -113,8 +124,12 @@ def test_a_failing_evaluation_fails_alone_with_its_reason(tmp_path, monkeypatch)
     """A job whose evaluation raises is retried up to the cap, then failed; the rest succeed."""
     import workers.tasks
 
-    environ = {"PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}", "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
-               "PREFEVAL_MAX_ATTEMPTS": "2", "PREFEVAL_BROKER_URL": ""}
+    environ = {
+        "PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}",
+        "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
+        "PREFEVAL_MAX_ATTEMPTS": "2",
+        "PREFEVAL_BROKER_URL": "",
+    }
     for key in list(os.environ):
         if key.startswith("PREFEVAL_"):
             monkeypatch.delenv(key)
@@ -170,12 +185,17 @@ def test_submit_refuses_a_bad_batch_whole(tmp_path, monkeypatch):
     for key in list(os.environ):
         if key.startswith("PREFEVAL_"):
             monkeypatch.delenv(key)
-    environ = {"PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}", "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}"}
+    environ = {
+        "PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}",
+        "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
+    }
     _invoke(environ, "db", "upgrade")
     _invoke(environ, "study", "create", str(THESIS / "study.yaml"))
     bad = tmp_path / "bad.jsonl"
     sets = (THESIS / "participants.jsonl").read_text().splitlines()
-    bad.write_text("\n".join(sets + ['{"participant": "X9", "trajectories": [{"actions": ["Down", "Up", "Fly", "Left"]}]}']))
+    bad.write_text(
+        "\n".join([*sets, '{"participant": "X9", "trajectories": [{"actions": ["Down", "Up", "Fly", "Left"]}]}'])
+    )
     result = CliRunner().invoke(cli, ["submit", "thesis-sample", str(bad)], env=environ)
     assert result.exit_code != 0
     assert "participant X9, trajectory 1, step 3" in str(result.exception)
@@ -190,7 +210,10 @@ def test_simulated_participants_round_trip_through_submit(tmp_path, monkeypatch)
     for key in list(os.environ):
         if key.startswith("PREFEVAL_"):
             monkeypatch.delenv(key)
-    environ = {"PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}", "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}"}
+    environ = {
+        "PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}",
+        "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
+    }
     assert _invoke(environ, "db", "upgrade").exit_code == 0
     assert _invoke(environ, "study", "create", str(THESIS / "study.yaml")).exit_code == 0
     simulated = tmp_path / "simulated.jsonl"
@@ -203,7 +226,10 @@ def test_simulated_participants_round_trip_through_submit(tmp_path, monkeypatch)
     result = _invoke(environ, "submit", "thesis-sample", str(simulated))
     assert result.exit_code == 0, result.output
     assert f"{len(sets)} new" in result.output
-    rows = [json.loads(line) for line in _invoke(environ, "results", "thesis-sample", "--format", "json").output.splitlines()]
+    rows = [
+        json.loads(line)
+        for line in _invoke(environ, "results", "thesis-sample", "--format", "json").output.splitlines()
+    ]
     assert {r["participant"] for r in rows} == {s.participant for s in sets}
     assert all(r["metadata"]["expected_verdict"] in ("adaptable", "unadaptable") for r in rows)
     matched = sum(r["verdict"] == r["metadata"]["expected_verdict"] for r in rows)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 ACTIONS = ("Up", "Down", "Left", "Right", "Stay")
 MOVES = {"Up": (-1, 0), "Down": (1, 0), "Left": (0, -1), "Right": (0, 1)}
@@ -76,7 +76,7 @@ class ReferenceWorld:
 
     # -- exact expectimax over closed-loop policies (any slip) -------------------------------
     def optimal_value(self):
-        @lru_cache(maxsize=None)
+        @cache
         def value(state, t):
             if t == self.horizon or state[4]:
                 return 0.0
@@ -87,7 +87,7 @@ class ReferenceWorld:
     def least_ideal_value(self):
         """Lowest expected return among policies that complete with the highest probability."""
 
-        @lru_cache(maxsize=None)
+        @cache
         def success(state, t):
             if state[4]:
                 return 1.0
@@ -95,7 +95,7 @@ class ReferenceWorld:
                 return 0.0
             return max(self._expect(success, state, t, a, reward=False) for a in ACTIONS)
 
-        @lru_cache(maxsize=None)
+        @cache
         def worst(state, t):
             if t == self.horizon or state[4]:
                 return 0.0

@@ -16,7 +16,11 @@ THESIS = {
     "kind": "coinworld",
     "name": "thesis-sample",
     "grid": ["#Q#", "NBQ", "#D#"],
-    "coins": {"Q": {"name": "quarter", "value": 25}, "D": {"name": "dime", "value": 10}, "N": {"name": "nickel", "value": 5}},
+    "coins": {
+        "Q": {"name": "quarter", "value": 25},
+        "D": {"name": "dime", "value": 10},
+        "N": {"name": "nickel", "value": 5},
+    },
     "n_coins": 2,
     "horizon": 4,
 }

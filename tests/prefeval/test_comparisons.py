@@ -13,11 +13,11 @@ from prefeval.comparisons import (
     Comparison,
     ComparisonConfig,
     ComparisonSet,
+    _answers,
     cross_entropy,
     learn_from_comparisons,
     preference_probability,
     return_differences,
-    _answers,
 )
 from prefeval.demonstrations import Trajectory, parse_demonstration_sets, resolve_batch
 from prefeval.environments import build_environment, load_environment
@@ -36,7 +36,11 @@ def trajectory(*states: int) -> Trajectory:
 
 
 def one_answer(preferred: str) -> list[ComparisonSet]:
-    return [ComparisonSet(participant="p", comparisons=(Comparison(a=trajectory(0, 1), b=trajectory(0, 2), preferred=preferred),))]
+    return [
+        ComparisonSet(
+            participant="p", comparisons=(Comparison(a=trajectory(0, 1), b=trajectory(0, 2), preferred=preferred),)
+        )
+    ]
 
 
 @pytest.mark.parametrize("epsilon", [0.0, 0.1])
@@ -89,7 +93,12 @@ def thesis():
     mdp = load_environment("examples/thesis/environment.yaml")
     actions = ["Up", "Down", "Left", "Right", "Stay"]
     raw = parse_demonstration_sets(
-        [{"participant": "all", "trajectories": [{"actions": list(seq)} for seq in itertools.product(actions, repeat=4)]}]
+        [
+            {
+                "participant": "all",
+                "trajectories": [{"actions": list(seq)} for seq in itertools.product(actions, repeat=4)],
+            }
+        ]
     )
     (every,) = resolve_batch(mdp=mdp, raw_sets=raw, pad_with_stay=True)
     returns = every.true_returns(mdp)
@@ -104,7 +113,7 @@ def thesis():
 
 
 def true_labelled(thesis, n: int, seed: int, participant: str = "p") -> ComparisonSet:
-    mdp, trajectories, returns = thesis
+    _mdp, trajectories, returns = thesis
     rng = np.random.default_rng(seed)
     comparisons = []
     for _ in range(n):

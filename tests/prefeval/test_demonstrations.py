@@ -190,7 +190,7 @@ def test_unadaptable_trajectory_as_cells_matches_actions(thesis):
 
 def test_states_with_actions_that_do_not_match_are_refused(thesis):
     states = resolve(thesis, {"actions": ADAPTABLE}).trajectories[0].states.tolist()
-    error, problem = refusal(thesis, {"states": states, "actions": ["Down", "Up", "Left", "Left"]})
+    _error, problem = refusal(thesis, {"states": states, "actions": ["Down", "Up", "Left", "Left"]})
     assert (problem.participant, problem.trajectory, problem.step) == ("P01", 1, 3)
     assert "cannot follow" in problem.reason and "Left" in problem.reason
 
@@ -332,7 +332,7 @@ def test_batch_lists_problems_of_every_set(thesis):
 
 def test_stochastic_world_refuses_action_names(slippery):
     assert not slippery.deterministic
-    error, problem = refusal(slippery, {"actions": ADAPTABLE})
+    _error, problem = refusal(slippery, {"actions": ADAPTABLE})
     assert (problem.participant, problem.trajectory) == ("P01", 1)
     assert "stochastic" in problem.reason
     assert "'cells' or 'states'" in problem.reason

@@ -98,7 +98,9 @@ def test_alpha_equal_to_beta_is_adaptable():
 def test_study_options_unknown_fixed_beta_and_normalized_score():
     mdp = build_environment(THESIS)
     demos = sets_for(mdp, ADAPTABLE)
-    (unknown,) = evaluate(mdp=mdp, demonstrations=demos, config=EvaluationConfig.from_dict({"reward_observability": "unknown"}))
+    (unknown,) = evaluate(
+        mdp=mdp, demonstrations=demos, config=EvaluationConfig.from_dict({"reward_observability": "unknown"})
+    )
     assert unknown.verdict == "undefined" and unknown.preference_case == "undefined"
     (fixed,) = evaluate(mdp=mdp, demonstrations=demos, config=EvaluationConfig.from_dict({"beta": 0.95}))
     assert fixed.beta == 0.95 and fixed.verdict == "unadaptable"
@@ -145,7 +147,9 @@ def test_padding_with_stay_is_a_study_option():
 
 def test_stochastic_coin_world_evaluates_with_cells():
     mdp = build_environment({**THESIS, "slip": 0.1, "horizon": 5})
-    raw = parse_demonstration_sets([{"participant": "P", "trajectories": [{"cells": [[2, 1], [1, 1], [1, 2], [1, 1]]}]}])
+    raw = parse_demonstration_sets(
+        [{"participant": "P", "trajectories": [{"cells": [[2, 1], [1, 1], [1, 2], [1, 1]]}]}]
+    )
     (e,) = evaluate(mdp=mdp, demonstrations=resolve_batch(mdp=mdp, raw_sets=raw))
     assert e.learned_actions is None  # no single action sequence in a stochastic world
     assert 0 < e.alpha <= 1 and np.isfinite(e.evd)
@@ -163,5 +167,7 @@ def test_bad_configuration_names_the_key(data, message):
 
 
 def test_configuration_round_trips():
-    config = EvaluationConfig.from_dict({"irl": {"hidden_sizes": [8], "iterations": 7}, "beta": 0.5, "score": "normalized"})
+    config = EvaluationConfig.from_dict(
+        {"irl": {"hidden_sizes": [8], "iterations": 7}, "beta": 0.5, "score": "normalized"}
+    )
     assert EvaluationConfig.from_dict(config.to_dict()) == config

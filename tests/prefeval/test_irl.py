@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from prefeval import irl
 from prefeval.demonstrations import DemonstrationSet, Trajectory, parse_demonstration_sets, resolve_batch
 from prefeval.environments import build_environment
 from prefeval.errors import ConfigError, DivergenceError
-from prefeval import irl
 from prefeval.irl import IRLConfig, learn_rewards
 from prefeval.planning import expected_visitation, soft_value_iteration
 

@@ -119,7 +119,7 @@ def random_world(seed: int, *, n_states: int, n_actions: int, stochastic: bool, 
     goal, pit = n_states - 1, n_states - 2
     terminal = [goal, pit] if seed % 2 else [goal]
     live = [s for s in range(n_states) if s not in terminal]
-    onward = dict(zip(live, live[1:] + [goal]))  # action 1 can always make progress
+    onward = dict(zip(live, [*live[1:], goal]))  # action 1 can always make progress
     rows = []
     for s in live:
         for a in range(n_actions):

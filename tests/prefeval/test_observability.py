@@ -252,7 +252,7 @@ def test_at_most_ten_ranged_terms():
     spec = {"kind": "coinworld", "grid": ["B" + letters], "coins": coins}
     known = {c.lower(): {"range": [0, 2]} for c in letters}
     known.update(stay_penalty={"range": [-2, 0]}, terminal_reward={"range": [0, 200]})
-    with pytest.raises(ConfigError, match="11 terms have a range .* at most 10"):
+    with pytest.raises(ConfigError, match=r"11 terms have a range .* at most 10"):
         parse_knowledge(known=known, spec=spec)
 
 
@@ -407,7 +407,7 @@ def test_the_model_minimum_is_the_minimum_over_a_fine_grid():
         weights = [float(w) for w in rng.uniform(0.1, 2, size=2)]
         v, value = _model_minimum(slope=slope, offset=0.5, weights=weights, pools=pools, low=low, high=high)
 
-        def model(x):
+        def model(x, pools=pools, slope=slope, weights=weights):  # this iteration's programme
             pieces = [np.max([x @ g + g0 for g, g0 in pool], axis=0) for pool in pools]
             return x @ slope + 0.5 + sum(w * piece for w, piece in zip(weights, pieces))
 

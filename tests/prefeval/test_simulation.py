@@ -29,7 +29,11 @@ SLIPPERY = {
     "kind": "coinworld",
     "name": "slippery",
     "grid": ["Q..#", "NB.Q", "#D.."],
-    "coins": {"Q": {"name": "quarter", "value": 25}, "D": {"name": "dime", "value": 10}, "N": {"name": "nickel", "value": 5}},
+    "coins": {
+        "Q": {"name": "quarter", "value": 25},
+        "D": {"name": "dime", "value": 10},
+        "N": {"name": "nickel", "value": 5},
+    },
     "n_coins": 2,
     "horizon": 8,
     "slip": 0.2,
@@ -249,7 +253,10 @@ def test_every_simulated_file_round_trips(tmp_path, spec):
         ([teacher("thesis", prefer="dime")], "'prefer' must be a non-empty list of distinct coin names"),
         ([teacher("thesis", threshold=-1)], "'threshold' must be a number >= 0"),
         ([teacher("optimal", name="")], "'name' must be a non-empty string"),
-        ([teacher("optimal", name="p"), teacher("noisy", name="p")], "teachers entry 2 (noisy): participant ids 'p-…' are already used by entry 1"),
+        (
+            [teacher("optimal", name="p"), teacher("noisy", name="p")],
+            "teachers entry 2 (noisy): participant ids 'p-…' are already used by entry 1",
+        ),
     ],
 )
 def test_bad_teachers_say_which_entry_and_key(entries, message):
@@ -263,8 +270,16 @@ def test_bad_teachers_say_which_entry_and_key(entries, message):
     [
         (GRID, teacher("thesis", threshold=5), "teachers entry 2 (thesis): this teacher needs a coin world"),
         (GRID, teacher("quits", coins=1), "teachers entry 2 (quits): this teacher needs a coin world"),
-        (THESIS, teacher("optimal", max_steps=10), "teachers entry 2 (optimal): 'max_steps' is for worlds without a horizon"),
-        (THESIS, teacher("thesis", prefer=["dime", "penny"]), "teachers entry 2 (thesis): 'prefer' names unknown coin(s) 'penny'"),
+        (
+            THESIS,
+            teacher("optimal", max_steps=10),
+            "teachers entry 2 (optimal): 'max_steps' is for worlds without a horizon",
+        ),
+        (
+            THESIS,
+            teacher("thesis", prefer=["dime", "penny"]),
+            "teachers entry 2 (thesis): 'prefer' names unknown coin(s) 'penny'",
+        ),
     ],
 )
 def test_teachers_that_do_not_fit_the_world(spec, entry, message):

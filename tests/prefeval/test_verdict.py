@@ -127,7 +127,9 @@ def test_preference_case_uses_the_ties_the_participant_reached():
         {"participant": "lucky", "trajectories": [{"states": [0, 1, 3], "actions": ["go", "go"]}]},
         {"participant": "tied", "trajectories": [{"states": [0, 2, 4], "actions": ["go", "y"]}]},
     ])
-    lucky, tied = evaluate(mdp=mdp, demonstrations=resolve_batch(mdp=mdp, raw_sets=raw), config=EvaluationConfig.from_dict(FAST_IRL))
+    lucky, tied = evaluate(
+        mdp=mdp, demonstrations=resolve_batch(mdp=mdp, raw_sets=raw), config=EvaluationConfig.from_dict(FAST_IRL)
+    )
     assert lucky.has_ties and lucky.tie_preferences == [] and lucky.preference_case == "no_preference"
     assert tied.preference_case == "tie_breaking"
     assert tied.tie_preferences[0]["state"] == 2 and tied.tie_preferences[0]["taken"] == ["y"]

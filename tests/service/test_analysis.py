@@ -77,6 +77,6 @@ def test_conditions_of_the_thesis_study():
 
 def test_a_group_without_verdicts_has_no_share():
     rows = [row("undefined", 0.5, condition="C")]
-    (study, batch) = analyse(rows=rows)["groups"]
+    (study, _batch) = analyse(rows=rows)["groups"]
     assert study["undefined"] == 1 and study["share_adaptable"] is None and study["share_adaptable_ci"] is None
     assert study["alpha_ci"] is None  # one participant: no interval

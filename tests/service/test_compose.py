@@ -9,6 +9,7 @@ Makefile (the image's install).
 
 from __future__ import annotations
 
+import itertools
 import json
 import re
 import shlex
@@ -218,7 +219,7 @@ def test_images(services):
 def test_named_volumes_are_declared(compose, services):
     declared = set(compose.get("volumes") or {})
     for name, service in services.items():
-        for source, target in mounts(service):
+        for source, _target in mounts(service):
             if is_named_volume(source):
                 assert source in declared, f"{name} mounts volume {source!r} that is not under top-level volumes"
     assert any(is_named_volume(s) and t == "/var/lib/postgresql/data" for s, t in mounts(services["postgres"]))
@@ -227,7 +228,7 @@ def test_named_volumes_are_declared(compose, services):
 
 def test_redis_keeps_its_messages(services):
     args = argv(services["redis"].get("command"))
-    pairs = set(zip(args, args[1:]))
+    pairs = set(itertools.pairwise(args))
     assert ("--appendonly", "yes") in pairs, f"redis command {args} lacks --appendonly yes"
     assert ("--maxmemory-policy", "noeviction") in pairs, f"redis command {args} lacks --maxmemory-policy noeviction"
     assert "redis-cli" in healthcheck_text(services["redis"]) and "ping" in healthcheck_text(services["redis"])
