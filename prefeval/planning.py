@@ -324,27 +324,34 @@ def find_ties(*, mdp: TabularMDP, best: torch.Tensor) -> Ties:
     return Ties(steps=steps.numpy(), states=states.numpy(), actions=choices[steps, states].numpy())
 
 
-def action_sequence(*, mdp: TabularMDP, actions: torch.Tensor) -> list[str] | None:
-    """The action names a deterministic policy takes from the start, in a deterministic world.
+def policy_path(*, mdp: TabularMDP, actions: torch.Tensor | np.ndarray) -> tuple[list[int], list[int]]:
+    """(states, actions) a deterministic policy ([T, S] action indices, or [T, S, 1]) visits and
+    takes from the most likely start state, following each action's most likely successor.
 
     Stops at a terminal state or the horizon (without one: where a stationary policy comes back
-    to a state it left, since from there it loops for ever); None for stochastic worlds or
-    start distributions.
+    to a state it left, since from there it loops for ever; that state is included).
     """
-    if not mdp.deterministic or np.count_nonzero(mdp.start) != 1:
-        return None
+    table = np.asarray(actions).reshape(actions.shape[0], mdp.n_states)
     state = int(np.argmax(mdp.start))
     n_steps = mdp.horizon if mdp.horizon is not None else mdp.n_states
-    names = []
-    visited = set()
+    states, taken, visited = [state], [], set()
     for t in range(n_steps):
-        if mdp.terminal[state] or (not mdp.finite_horizon and state in visited):
+        if mdp.terminal[state] or (mdp.horizon is None and state in visited):
             break
         visited.add(state)
-        a = int(actions[min(t, actions.shape[0] - 1), state].reshape(-1)[0])
-        names.append(mdp.action_names[a])
+        a = int(table[min(t, table.shape[0] - 1), state])
+        taken.append(a)
         state = int(mdp.successors[state, np.argmax(mdp.probabilities[state, a])])
-    return names
+        states.append(state)
+    return states, taken
+
+
+def action_sequence(*, mdp: TabularMDP, actions: torch.Tensor) -> list[str] | None:
+    """The action names a deterministic policy takes from the start, in a deterministic world
+    (``policy_path``'s actions); None for stochastic worlds or start distributions."""
+    if not mdp.deterministic or np.count_nonzero(mdp.start) != 1:
+        return None
+    return [mdp.action_names[a] for a in policy_path(mdp=mdp, actions=actions)[1]]
 
 
 @dataclass(frozen=True)

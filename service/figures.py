@@ -171,7 +171,9 @@ class RewardFigure:
         """Several states per cell: the path π̂ takes from the start, step by step."""
         from matplotlib.patches import FancyArrowPatch
 
-        states = _policy_path(mdp=self.mdp, actions=np.asarray(policy))
+        from prefeval.planning import policy_path
+
+        states, _ = policy_path(mdp=self.mdp, actions=np.asarray(policy))
         cells = self.cells[states]
         stays = np.all(cells[1:] == cells[:-1], axis=1)  # per step: the agent stayed in its cell
         x, y = cells[:, 1].astype(float), cells[:, 0].astype(float)
@@ -288,25 +290,3 @@ def write_figure(folder: Path, *, figure: RewardFigure, evaluation: Evaluation) 
         logger.warning("%s of participant %r not drawn", FIGURE_NAME, evaluation.participant, exc_info=True)
         return hide_passwords(" ".join(f"{type(exc).__name__}: {exc}".split()))[:MAX_REASON_LENGTH]
     return None
-
-
-def _policy_path(*, mdp: TabularMDP, actions: np.ndarray) -> list[int]:
-    """The states a deterministic policy ``actions`` ([T, S] action indices) visits from the
-    most likely start state, taking the most likely successor of each action.
-
-    Stops at a terminal state or the horizon (without one: where the policy comes back to a
-    state it left, since from there it loops for ever). This belongs in prefeval.planning as
-    ``policy_path(*, mdp, actions) -> list[int]``, next to ``action_sequence``, which walks
-    the same path and names its actions.
-    """
-    state = int(np.argmax(mdp.start))
-    n_steps = mdp.horizon if mdp.horizon is not None else mdp.n_states
-    states, visited = [state], set()
-    for t in range(n_steps):
-        if mdp.terminal[state] or (not mdp.finite_horizon and state in visited):
-            break
-        visited.add(state)
-        a = int(actions[min(t, actions.shape[0] - 1), state])
-        state = int(mdp.successors[state, np.argmax(mdp.probabilities[state, a])])
-        states.append(state)
-    return states

@@ -12,7 +12,8 @@ import pytest
 from prefeval.demonstrations import parse_demonstration_sets, read_demonstration_file, resolve_batch
 from prefeval.environments import build_environment, load_environment, load_spec
 from prefeval.evaluation import EvaluationConfig, evaluate
-from service.figures import FIGURE_NAME, RewardFigure, _policy_path, arrival_true_reward, per_cell, write_figure
+from prefeval.planning import policy_path
+from service.figures import FIGURE_NAME, RewardFigure, arrival_true_reward, per_cell, write_figure
 from service.tracking import write_artifacts
 from tests.conftest import ROOT, THESIS
 
@@ -74,7 +75,7 @@ def test_the_path_follows_the_learned_actions(thesis):
     mdp, evaluations = thesis
     moves = {"Up": (-1, 0), "Down": (1, 0), "Left": (0, -1), "Right": (0, 1), "Stay": (0, 0)}
     for e in evaluations:
-        states = _policy_path(mdp=mdp, actions=np.asarray(e.learned_policy))
+        states, _ = policy_path(mdp=mdp, actions=np.asarray(e.learned_policy))
         cell = tuple(mdp.cells[states[0]])
         expected = [cell]
         for name in e.learned_actions:
@@ -91,7 +92,7 @@ def test_a_stationary_path_stops_where_it_loops():
     }
     mdp = build_environment(spec)
     assert not mdp.finite_horizon
-    assert _policy_path(mdp=mdp, actions=np.zeros((1, 3), dtype=np.int8)) == [0, 1, 2, 1]
+    assert policy_path(mdp=mdp, actions=np.zeros((1, 3), dtype=np.int8))[0] == [0, 1, 2, 1]
 
 
 def test_one_state_per_cell_figure():
