@@ -15,7 +15,6 @@ from typing import Any
 import click
 
 from cli.output import horizon_text, number, print_agreement, print_table, terminal_text
-from prefeval.demonstrations import read_demonstration_file, resolve_batch
 from prefeval.errors import ConfigError, EvaluationError, PrefevalError, SpecError
 
 
@@ -160,6 +159,8 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
     from prefeval.evaluation import evaluate as evaluate_sets
 
     spec, mdp, config = _load(env, config_path)
+    from prefeval.demonstrations import read_demonstration_file, resolve_batch
+
     raw_sets = [s for path in demos for s in read_demonstration_file(path)]
     sets = resolve_batch(mdp=mdp, raw_sets=raw_sets, pad_with_stay=config.study.pad_with_stay)
 

@@ -266,3 +266,21 @@ def test_the_tabular_example_from_the_readme():
     assert by_participant["C01"]["alpha"] == pytest.approx(1.0)
     assert by_participant["C02"]["alpha"] == pytest.approx(0.9)
     assert by_participant["C02"]["verdict"] == "adaptable"  # α = β
+
+
+def test_help_imports_neither_torch_nor_mlflow():
+    """`prefeval --help` and every command's --help start fast: the heavy libraries load when a
+    command that needs them runs."""
+    import subprocess
+
+    code = (
+        "import sys\n"
+        "from click.testing import CliRunner\n"
+        "from cli.main import cli\n"
+        "for args in (['--help'], ['solve', '--help'], ['submit', '--help'], ['results', '--help']):\n"
+        "    assert CliRunner().invoke(cli, args).exit_code == 0, args\n"
+        "print(sorted(m for m in ('torch', 'mlflow', 'matplotlib', 'sqlalchemy') if m in sys.modules))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
