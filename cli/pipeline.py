@@ -132,7 +132,8 @@ def _echo_study_created(name: str, created: bool) -> None:
     verb = "created" if created else "already exists, unchanged:"
     click.echo(
         f"study {name} {verb} {info['environment']['name']} ({info['environment']['n_states']:,} states), "
-        f"optimal_return {number(info['optimal_return'], 6)}, least_ideal_return {number(info['least_ideal_return'], 6)}, "
+        f"optimal_return {number(info['optimal_return'], 6)}, "
+        f"least_ideal_return {number(info['least_ideal_return'], 6)}, "
         f"beta {number(info['beta'])}{' (fixed)' if info['beta_fixed'] else ''}"
     )
 
@@ -181,7 +182,11 @@ def study_show(name: str, as_json: bool) -> None:
     env = info["environment"]
     lines = [
         ("study", info["name"] + (f" ({info['description']})" if info["description"] else "")),
-        ("environment", f"{env['name']} ({env['kind']}, {env['n_states']:,} states, horizon {env['horizon']}, {env['spec_hash'][:12]})"),
+        (
+            "environment",
+            f"{env['name']} ({env['kind']}, {env['n_states']:,} states, horizon {env['horizon']}, "
+            f"{env['spec_hash'][:12]})",
+        ),
         ("reward_observability", info["reward_observability"]),
         ("score", info["score"]),
         ("optimal_return", number(info["optimal_return"], 6)),
@@ -218,36 +223,44 @@ def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
       prefeval submit thesis-sample examples/thesis/participants.jsonl --wait
     """
     from prefeval.demonstrations import read_demonstration_file
-    from service.queue import publish
-
-    import workers.tasks  # noqa: F401  registers the task for the embedded mode
+    from service.submission import submit_and_publish
 
     settings = _settings()
     db = _database(settings)
     raw_sets = [s for path in files for s in read_demonstration_file(path)]
-    submitted = _submit(db, name, raw_sets, ", ".join(files))
-    new = submitted.new_job_ids
-    click.echo(
-        f"batch {submitted.batch_id}: {len(submitted.job_ids)} job(s), {len(new)} new"
-        + (f", {len(submitted.job_ids) - len(new)} already submitted" if len(new) < len(submitted.job_ids) else "")
-    )
-    todo = submitted.to_publish
-    if settings.embedded and todo:
-        with click.progressbar(length=len(todo), label="evaluating (embedded)", file=sys.stderr) as bar:
-            publish(db, settings=settings, job_ids=todo, on_chunk_done=lambda part: bar.update(len(part)))
-    elif todo:
-        publish(db, settings=settings, job_ids=todo)
+    bar = None
+
+    def stored(submitted):  # the batch is committed: say so before any job runs
+        nonlocal bar
+        _echo_batch(submitted)
+        if settings.embedded and submitted.to_publish:
+            bar = click.progressbar(length=len(submitted.to_publish), label="evaluating (embedded)", file=sys.stderr)
+            return lambda part: bar.update(len(part))
+        return None
+
+    try:
+        submitted = submit_and_publish(
+            db, settings=settings, study=name, raw_sets=raw_sets, source=", ".join(files), on_stored=stored
+        )
+    finally:
+        if bar is not None:
+            bar.render_finish()
+    if submitted.warning:
+        click.echo(f"warning: {submitted.warning}", err=True)
+    elif submitted.to_publish and not settings.embedded:
         click.echo(f"published to {settings.queue}; follow it with 'prefeval status {name}'")
-    if wait or settings.embedded:
+    if (wait and submitted.published) or settings.embedded:
         if not settings.embedded:
             _wait(db, submitted.job_ids)
         _print_results(_results(db, name, job_ids=submitted.job_ids), "table")
 
 
-def _submit(db, name, raw_sets, source):
-    from service.jobs import submit_batch
-
-    return submit_batch(db, study=name, raw_sets=raw_sets, source=source)
+def _echo_batch(submitted) -> None:
+    new = submitted.new_job_ids
+    click.echo(
+        f"batch {submitted.batch_id}: {len(submitted.job_ids)} job(s), {len(new)} new"
+        + (f", {len(submitted.job_ids) - len(new)} already submitted" if len(new) < len(submitted.job_ids) else "")
+    )
 
 
 def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
@@ -292,7 +305,10 @@ def _print_results(rows: list[dict], fmt: str) -> None:
     table = [
         {
             **{c: row[c] for c in TABLE_COLUMNS},
-            **{c: number(row[c], 6) for c in ("alpha", "beta", "learned_return", "optimal_return", "least_ideal_return")},
+            **{
+                c: number(row[c], 6)
+                for c in ("alpha", "beta", "learned_return", "optimal_return", "least_ideal_return")
+            },
             "mlflow_run_id": row["mlflow_run_id"] or "- (not in MLflow yet)",
         }
         for row in rows
@@ -363,7 +379,9 @@ def worker(concurrency: int, loglevel: str) -> None:
 
     settings = _settings()
     if settings.embedded:
-        raise BrokerUnavailable("no broker is configured (PREFEVAL_BROKER_URL); in the embedded mode 'submit' runs the jobs itself")
+        raise BrokerUnavailable(
+            "no broker is configured (PREFEVAL_BROKER_URL); in the embedded mode 'submit' runs the jobs itself"
+        )
     run_worker(settings, concurrency=concurrency, loglevel=loglevel)
 
 
@@ -378,8 +396,6 @@ def requeue() -> None:
       prefeval requeue
     """
     from service.queue import requeue_lost
-
-    import workers.tasks  # noqa: F401  the embedded mode runs the task here
 
     settings = _settings()
     count = requeue_lost(_database(settings), settings=settings)
@@ -419,10 +435,8 @@ def demo() -> None:
       mkdir try && cd try && prefeval demo
     """
     from service.db import upgrade
-    from service.queue import publish
     from service.studies import create_study, load_study_file
-
-    import workers.tasks  # noqa: F401
+    from service.submission import submit_and_publish
 
     settings = _settings()
     upgrade(settings)
@@ -433,9 +447,17 @@ def demo() -> None:
     participants = EXAMPLES / "thesis" / "participants.jsonl"
     from prefeval.demonstrations import read_demonstration_file
 
-    submitted = _submit(db, created_study.name, read_demonstration_file(participants), str(participants))
-    click.echo(f"batch {submitted.batch_id}: {len(submitted.job_ids)} participant(s), {len(submitted.new_job_ids)} new")
-    publish(db, settings=settings, job_ids=submitted.to_publish)
+    submitted = submit_and_publish(
+        db,
+        settings=settings,
+        study=created_study.name,
+        raw_sets=read_demonstration_file(participants),
+        source=str(participants),
+        on_stored=lambda batch: _echo_batch(batch),
+    )
+    if submitted.warning:
+        click.echo(f"warning: {submitted.warning}", err=True)
+        return
     if not settings.embedded:
         _wait(db, submitted.job_ids)
     click.echo("")
@@ -477,13 +499,11 @@ def serve(host: str, port: int, processes: int) -> None:
 
 
 def api_app():
-    """The API app of ``prefeval serve``, in each of its processes, with the task registered
-    (the embedded mode runs submitted jobs in the API process)."""
-    from service.api import create_app
+    """``prefeval serve``'s factory in each API process: service.api makes the app; importing
+    workers.tasks registers the task the embedded mode runs in the API process."""
+    from service.api import app_from_env
 
-    import workers.tasks  # noqa: F401
-
-    return create_app(_settings())
+    return app_from_env()
 
 
 @click.command()

@@ -75,12 +75,24 @@ def revoke_token(db: Database, *, token_id: int) -> dict[str, Any]:
             raise NotFound(f"no token with id {token_id}")
         if token.revoked_at is None:
             token.revoked_at = utcnow()
-        return _describe(token, session.get(Study, token.study_id).name)
+        study = session.get(Study, token.study_id)
+        assert study is not None  # a token's study is a foreign key with ON DELETE CASCADE
+        return _describe(token, study.name)
+
+
+def is_admin_token(*, settings: Settings, token: str) -> bool:
+    """Whether ``token`` is the admin token (compared in constant time; a plain str or a SecretStr setting)."""
+    secret: Any = settings.admin_token
+    if secret is not None and hasattr(secret, "get_secret_value"):
+        secret = secret.get_secret_value()
+    if not secret:
+        return False
+    return hmac.compare_digest(token.encode("utf-8", "surrogatepass"), str(secret).encode("utf-8", "surrogatepass"))
 
 
 def authenticate(db: Database, *, settings: Settings, token: str) -> Principal | None:
     """The principal a bearer token stands for, or None for a wrong or revoked token."""
-    if settings.admin_token and hmac.compare_digest(token.encode(), settings.admin_token.encode()):
+    if is_admin_token(settings=settings, token=token):
         return Principal(admin=True)
     if not token.startswith(PREFIX):
         return None

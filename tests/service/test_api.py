@@ -40,7 +40,6 @@ def api(tmp_path):
         PREFEVAL_MAX_TRAJECTORIES_PER_SET=3, PREFEVAL_MAX_TRAJECTORY_LENGTH=50,
     )
     upgrade(settings)
-    import workers.tasks  # noqa: F401  the embedded mode runs the task in-process
 
     with TestClient(create_app(settings)) as client:
         client.settings = settings
@@ -61,18 +60,24 @@ def study(api):
     return tokens
 
 
-def test_health_reports_each_dependency(api):
+def test_health_says_only_ok_without_the_admin_token_and_details_with_it(api):
     response = api.get("/health")
-    assert response.status_code == 200
-    assert response.json() == {"status": "ok", "database": "ok", "broker": "embedded", "tracking": "ok"}
+    assert response.status_code == 200 and response.json() == {"status": "ok"}
+    assert api.get("/health", headers=bearer("pfv_wrong")).json() == {"status": "ok"}
+    detailed = api.get("/health", headers=bearer(ADMIN))
+    assert detailed.json() == {"status": "ok", "database": "ok", "broker": "embedded", "tracking": "ok"}
 
 
-def test_health_is_503_when_the_database_is_not_reachable(tmp_path):
-    settings, _ = make_settings(tmp_path, PREFEVAL_DATABASE_URL="postgresql://postgres@127.0.0.1:1/none")
+def test_health_is_503_degraded_and_masks_the_password(tmp_path):
+    url = "postgresql://prefeval:s3cret-pw@127.0.0.1:1/none"
+    settings, _ = make_settings(tmp_path, PREFEVAL_DATABASE_URL=url, PREFEVAL_ADMIN_TOKEN=ADMIN)
     with TestClient(create_app(settings)) as client:
-        response = client.get("/health")
-    assert response.status_code == 503
-    assert response.json()["database"].startswith("error: cannot reach the database")
+        anyone = client.get("/health")
+        admin = client.get("/health", headers=bearer(ADMIN))
+    assert anyone.status_code == 503 and anyone.json() == {"status": "degraded"}
+    assert admin.status_code == 503 and admin.json()["status"] == "degraded"
+    assert admin.json()["database"].startswith("error: cannot reach the database")
+    assert "s3cret-pw" not in admin.text and "s3cret-pw" not in anyone.text
 
 
 def test_tokens_let_in_only_who_belongs(api, study):
@@ -80,9 +85,14 @@ def test_tokens_let_in_only_who_belongs(api, study):
     assert api.get("/studies", headers=bearer("pfv_not-a-token")).status_code == 401
     assert api.get("/studies", headers={"Authorization": "Basic abc"}).status_code == 401
     assert api.post("/studies", json=study_document("x"), headers=bearer(study["submit"])).status_code == 403
-    assert api.post("/studies/thesis-sample/tokens", json={"scope": "read"}, headers=bearer(study["read"])).status_code == 403
+    assert (
+        api.post("/studies/thesis-sample/tokens", json={"scope": "read"}, headers=bearer(study["read"])).status_code
+        == 403
+    )
     # A read token cannot submit; a submit token cannot read results.
-    assert api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(study["read"])).status_code == 403
+    assert (
+        api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(study["read"])).status_code == 403
+    )
     assert api.get("/studies/thesis-sample/results", headers=bearer(study["submit"])).status_code == 403
     # A token of another study.
     api.post("/studies", json=study_document("other"), headers=bearer(ADMIN))
@@ -126,12 +136,19 @@ def test_submit_gives_202_and_the_same_set_twice_is_the_same_job(api, study):
 
 def test_bad_input_is_422_naming_where_and_writes_nothing(api, study):
     before = row_counts(api.db)
-    bad = THESIS_SETS[:2] + [{"participant": "P9", "trajectories": [{"actions": ["Down", "Up", "Hop", "Left"]}]}]
+    bad = [*THESIS_SETS[:2], {"participant": "P9", "trajectories": [{"actions": ["Down", "Up", "Hop", "Left"]}]}]
     response = api.post("/studies/thesis-sample/batches", json=bad, headers=bearer(study["submit"]))
     assert response.status_code == 422
     problems = response.json()["problems"]
-    assert problems == [{"reason": "unknown action 'Hop' (actions are Up, Down, Left, Right, Stay)",
-                         "participant": "P9", "trajectory": 1, "step": 3, "source": "request item 3"}]
+    assert problems == [
+        {
+            "reason": "unknown action 'Hop' (actions are Up, Down, Left, Right, Stay)",
+            "participant": "P9",
+            "trajectory": 1,
+            "step": 3,
+            "source": "request item 3",
+        }
+    ]
     for body, reason in (
         (b"{not json", "not valid JSON"),
         (b"", "needs a JSON body"),
@@ -148,7 +165,10 @@ def test_limits_name_the_limit(api, study):
     huge = api.post("/studies/thesis-sample/batches", content=b"[" + b" " * 30_000 + b"]", headers=headers)
     assert huge.status_code == 413 and "PREFEVAL_MAX_BODY_BYTES" in huge.json()["detail"]
     many = [dict(THESIS_SETS[0], participant=f"M{i}") for i in range(6)]
-    assert "PREFEVAL_MAX_SETS_PER_BATCH" in api.post("/studies/thesis-sample/batches", json=many, headers=headers).json()["detail"]
+    assert (
+        "PREFEVAL_MAX_SETS_PER_BATCH"
+        in api.post("/studies/thesis-sample/batches", json=many, headers=headers).json()["detail"]
+    )
     long_set = dict(THESIS_SETS[0], trajectories=THESIS_SETS[0]["trajectories"] * 4)
     refused = api.post("/studies/thesis-sample/batches", json=long_set, headers=headers)
     assert refused.status_code == 422 and "PREFEVAL_MAX_TRAJECTORIES_PER_SET" in refused.text
@@ -157,7 +177,10 @@ def test_limits_name_the_limit(api, study):
     assert refused.status_code == 422 and "PREFEVAL_MAX_TRAJECTORY_LENGTH" in refused.text
     at_horizon = dict(THESIS_SETS[0], trajectories=[{"actions": ["Stay"] * 5}])  # within the limit, past the horizon
     refused = api.post("/studies/thesis-sample/batches", json=at_horizon, headers=headers)
-    assert refused.status_code == 422 and refused.json()["problems"][0]["reason"] == "5 steps is longer than the horizon (4)"
+    assert (
+        refused.status_code == 422
+        and refused.json()["problems"][0]["reason"] == "5 steps is longer than the horizon (4)"
+    )
 
 
 def test_studies_are_created_once_and_a_taken_name_conflicts(api):
@@ -166,14 +189,20 @@ def test_studies_are_created_once_and_a_taken_name_conflicts(api):
     assert again.status_code == 200 and again.json()["beta"] == pytest.approx(115 / 150)
     conflict = api.post("/studies", json=study_document(reward_observability="unknown"), headers=bearer(ADMIN))
     assert conflict.status_code == 409
-    by_path = api.post("/studies", json={**study_document("p"), "environment": "environment.yaml"}, headers=bearer(ADMIN))
+    by_path = api.post(
+        "/studies", json={**study_document("p"), "environment": "environment.yaml"}, headers=bearer(ADMIN)
+    )
     assert by_path.status_code == 422 and "inline" in by_path.json()["detail"]
     bad = api.post("/studies", json=study_document("q", irl={"loss": "hinge"}), headers=bearer(ADMIN))
     assert bad.status_code == 422 and "'loss' must be one of" in bad.json()["detail"]
 
 
 def test_results_filter_paginate_and_summarise(api, study):
-    sets = [dict(s, participant=f"{c}-{s['participant']}", metadata={"condition": c}) for c in ("A", "B") for s in THESIS_SETS]
+    sets = [
+        dict(s, participant=f"{c}-{s['participant']}", metadata={"condition": c})
+        for c in ("A", "B")
+        for s in THESIS_SETS
+    ]
     assert api.post("/studies/thesis-sample/batches", json=sets[:5], headers=bearer(study["submit"])).status_code == 202
     assert api.post("/studies/thesis-sample/batches", json=sets[5:], headers=bearer(study["submit"])).status_code == 202
     read = bearer(study["read"])
@@ -182,7 +211,9 @@ def test_results_filter_paginate_and_summarise(api, study):
     assert page["total"] == 6 and len(page["results"]) == 4 and len(rest["results"]) == 2
     names = [r["participant"] for r in page["results"] + rest["results"]]
     assert sorted(names) == sorted(s["participant"] for s in sets)
-    b = api.get("/studies/thesis-sample/results", params={"metadata.condition": "B", "verdict": "adaptable"}, headers=read).json()
+    b = api.get(
+        "/studies/thesis-sample/results", params={"metadata.condition": "B", "verdict": "adaptable"}, headers=read
+    ).json()
     assert sorted(r["participant"] for r in b["results"]) == ["B-P01-adaptable", "B-P03-optimal"]
     csv_text = api.get("/studies/thesis-sample/results", params={"format": "csv"}, headers=read)
     assert csv_text.headers["content-type"].startswith("text/csv") and len(csv_text.text.splitlines()) == 7
@@ -206,10 +237,27 @@ def test_the_served_app_runs_embedded_jobs(tmp_path):
 
     script = (
         "from cli.pipeline import api_app\n"
-        "from service.queue import app, EVALUATE_TASK\n"
-        "print(type(api_app()).__name__, EVALUATE_TASK in app.tasks)\n"
+        "from service.queue import EVALUATE_TASK, embedded_task\n"
+        "print(type(api_app()).__name__, embedded_task().name == EVALUATE_TASK)\n"
     )
     environ = {"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT), "HOME": str(tmp_path)}
-    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=environ, capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", script], cwd=tmp_path, env=environ, capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["FastAPI", "True"]
+
+
+def test_every_success_response_has_a_schema(api):
+    document = api.app.openapi()
+    missing = [
+        f"{method.upper()} {path} {status}"
+        for path, operations in document["paths"].items()
+        for method, operation in operations.items()
+        for status, response in operation["responses"].items()
+        if status.startswith("2") and not any(c.get("schema") for c in response.get("content", {}).values())
+    ]
+    assert missing == []
+    for path, method in (("/studies", "post"), ("/studies/{name}/batches", "post")):
+        body = document["paths"][path][method]["requestBody"]["content"]["application/json"]["schema"]
+        assert body["$ref"].rsplit("/", 1)[1] in document["components"]["schemas"]

@@ -1,0 +1,76 @@
+"""The HTTP API for study apps (FastAPI), calling the same service functions as the command line.
+
+Access: an admin token (``PREFEVAL_ADMIN_TOKEN``) creates studies and tokens; a study's
+submit token submits batches and reads that study's batches and jobs; its read token reads
+results and summaries. No token or a wrong one is 401; a token of another study or scope
+403, naming no other study; a batch or job the token may not see is the same 404 as one that
+does not exist. Bodies are checked against ``service.schema``: bad input is 422 naming the
+field (or the participant, trajectory and step), a body over the limit 413; a database or
+broker that cannot be reached 503. Nothing of a refused request is written.
+
+One router per resource; ``create_app`` puts them together.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI
+from pydantic import TypeAdapter
+
+from service.api import batches, health, results, studies, tokens
+from service.api.common import BodyLimit, install_error_handlers
+from service.schema import BatchIn, StudyIn
+from service.settings import Settings
+
+API_VERSION = "1"
+REQUEST_BODIES: dict[str, Any] = {"StudyIn": StudyIn, "Batch": BatchIn}
+"""Bodies the routes parse themselves (strictly), declared in the document under these names."""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings.from_env()
+    app = FastAPI(
+        title="prefeval",
+        version=API_VERSION,
+        description=(
+            "Is each participant's preference compatible with the task? Submit demonstration sets "
+            "of a study's participants; prefeval learns each reward with Deep MaxEnt IRL and gives "
+            "α, β and a verdict (thesis eq. 3.1, 3.2)."
+        ),
+    )
+    app.state.settings = settings
+    install_error_handlers(app)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    for module in (health, studies, tokens, batches, results):
+        app.include_router(module.router)
+    _declare_bodies(app)
+    return app
+
+
+def app_from_env() -> FastAPI:
+    """The app of ``prefeval serve`` (a uvicorn factory: one per API process)."""
+    return create_app(Settings.from_env())
+
+
+def _declare_bodies(app: FastAPI) -> None:
+    """Add the schemas of the self-parsed bodies to the OpenAPI document's components."""
+    make = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        document = make()
+        components = document.setdefault("components", {}).setdefault("schemas", {})
+        for name, model in REQUEST_BODIES.items():
+            schema = TypeAdapter(model).json_schema(ref_template="#/components/schemas/{model}")
+            for key, value in schema.pop("$defs", {}).items():
+                components.setdefault(key, value)
+            components[name] = schema
+        app.openapi_schema = document
+        return document
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+__all__ = ["API_VERSION", "app_from_env", "create_app"]

@@ -1,0 +1,102 @@
+"""Batches and jobs: submit demonstration sets, follow their jobs."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, BackgroundTasks, Depends, Path, Request
+
+from prefeval.demonstrations import parse_demonstration_sets
+from service.api.common import (
+    BODY_ERRORS,
+    ERRORS,
+    MAX_ID,
+    allow,
+    db_of,
+    json_body,
+    may_see,
+    principal,
+    request_body,
+    settings_of,
+)
+from service.errors import NotFound
+from service.jobs import batch_detail, job_detail
+from service.schema import BatchDocument, JobDocument, SubmittedDocument
+from service.submission import submit_and_publish
+from service.tokens import Principal
+
+router = APIRouter(tags=["batches"])
+
+
+def submitter(name: str, who: Principal = Depends(principal)) -> Principal:
+    """A submit token of the study (or the admin), checked before the body is read."""
+    allow(who, name, ("submit",))
+    return who
+
+
+@router.post(
+    "/studies/{name}/batches",
+    status_code=202,
+    response_model=SubmittedDocument,
+    openapi_extra=request_body("Batch", "Demonstration sets, as the command line reads them: one set or a list."),
+    responses={**ERRORS, **BODY_ERRORS},
+)
+def post_batch(
+    name: str,
+    request: Request,
+    background: BackgroundTasks,
+    who: Principal = Depends(submitter),
+    data: Any = Depends(json_body),
+) -> SubmittedDocument:
+    """Submit demonstration sets: checked whole, stored in one transaction, then queued.
+
+    The same set sent again is the same job. 202 with the batch id and the job ids;
+    ``published: false`` when the broker cannot be reached (the jobs are stored and the
+    workers' sweep publishes them).
+    """
+    raw_sets = parse_demonstration_sets(data, source="request")
+    submitted = submit_and_publish(
+        db_of(request),
+        settings=settings_of(request),
+        study=name,
+        raw_sets=raw_sets,
+        source="api",
+        run_later=background.add_task,  # the embedded mode runs the jobs here, after the answer
+    )
+    return SubmittedDocument(
+        batch_id=submitted.batch_id,
+        study=submitted.study,
+        job_ids=submitted.job_ids,
+        new_job_ids=submitted.new_job_ids,
+        published=submitted.published,
+    )
+
+
+@router.get("/batches/{batch_id}", response_model=BatchDocument, responses=ERRORS)
+def get_batch(
+    request: Request, batch_id: str = Path(max_length=36), who: Principal = Depends(principal)
+) -> dict[str, Any]:
+    """A batch's jobs and their states."""
+    missing = NotFound(f"no batch with id {batch_id!r}")  # one answer for missing and not yours
+    try:
+        info = batch_detail(db_of(request), batch_id=batch_id)
+    except NotFound:
+        raise missing from None
+    if not may_see(who, info["study"]):
+        raise missing
+    return info
+
+
+@router.get("/jobs/{job_id}", response_model=JobDocument, responses=ERRORS)
+def get_job(
+    request: Request, job_id: int = Path(ge=1, le=MAX_ID), who: Principal = Depends(principal)
+) -> dict[str, Any]:
+    """A job: state, progress, attempts, error, and its evaluation once done."""
+    missing = NotFound(f"no job with id {job_id}")
+    try:
+        info = job_detail(db_of(request), job_id=job_id)
+    except NotFound:
+        raise missing from None
+    if not may_see(who, info["study"]):
+        raise missing
+    return info

@@ -1,0 +1,185 @@
+"""What every router shares: who is asking, the request body, the error documents, the body limit."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+from fastapi import Depends, FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import ValidationError
+
+from prefeval.demonstrations import DemonstrationError
+from prefeval.errors import PrefevalError
+from service.db import Database, database
+from service.schema import ErrorDocument, parse_json, validation_errors
+from service.settings import Settings
+from service.tokens import Principal, authenticate
+
+MAX_ID = 2**63 - 1
+"""Ids are 64-bit in both databases; a larger one is refused (422), not passed to the driver."""
+bearer = HTTPBearer(auto_error=False, description="An admin token, or a study's submit or read token.")
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorDocument, "description": "No token, or a wrong or revoked one."},
+    403: {
+        "model": ErrorDocument,
+        "description": "A token of another study or scope (the refusal names no other study).",
+    },
+    404: {"model": ErrorDocument, "description": "No such study, batch or job, or one this token may not see."},
+    503: {"model": ErrorDocument, "description": "The database or the broker cannot be reached."},
+}
+BODY_ERRORS: dict[int | str, dict[str, Any]] = {
+    413: {"model": ErrorDocument, "description": "The body is over PREFEVAL_MAX_BODY_BYTES."},
+    422: {
+        "model": ErrorDocument,
+        "description": "Bad input: every problem, naming the field, participant, trajectory and step.",
+    },
+}
+
+
+class HTTPFailure(Exception):
+    def __init__(self, status: int, detail: str, problems: list[dict] | None = None, headers: dict | None = None):
+        self.status, self.detail, self.problems, self.headers = status, detail, problems or [], headers
+
+
+def settings_of(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def db_of(request: Request) -> Database:
+    return database(request.app.state.settings)
+
+
+def principal(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> Principal:
+    if credentials is None or not credentials.credentials:
+        raise HTTPFailure(
+            401, "a bearer token is required (Authorization: Bearer ...)", headers={"WWW-Authenticate": "Bearer"}
+        )
+    who = authenticate(db_of(request), settings=settings_of(request), token=credentials.credentials)
+    if who is None:
+        raise HTTPFailure(401, "the token is wrong or revoked", headers={"WWW-Authenticate": "Bearer"})
+    return who
+
+
+def admin(who: Principal = Depends(principal)) -> Principal:
+    if not who.admin:
+        raise HTTPFailure(403, "this needs the admin token")
+    return who
+
+
+def allow(who: Principal, study: str, scopes: tuple[str, ...]) -> None:
+    """Refuse a token of another study or scope; the refusal never names a study it may not see."""
+    if who.admin:
+        return
+    if who.study != study:
+        raise HTTPFailure(403, "this token belongs to another study")
+    if who.scope not in scopes:
+        raise HTTPFailure(403, f"this needs a {' or '.join(scopes)} token of this study; this one is {who.scope}")
+
+
+def may_see(who: Principal, study: str) -> bool:
+    """Whether the token may read a record of ``study`` (a batch, a job): any scope of that study."""
+    return who.admin or who.study == study
+
+
+async def json_body(request: Request) -> Any:
+    """The body decoded by the schema's strict parser (no NaN, no deep nesting, no huge integers)."""
+    return parse_json(await request.body())  # BodyLimit has bounded it already
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    def document(status: int, detail: str, problems=None, headers=None) -> JSONResponse:
+        return JSONResponse({"detail": detail, "problems": problems or []}, status_code=status, headers=headers)
+
+    @app.exception_handler(HTTPFailure)
+    async def failure(_request, exc: HTTPFailure):
+        return document(exc.status, exc.detail, exc.problems, exc.headers)
+
+    @app.exception_handler(DemonstrationError)
+    async def demonstrations(_request, exc: DemonstrationError):
+        return document(422, str(exc), [dataclasses.asdict(p) for p in exc.problems])
+
+    @app.exception_handler(PrefevalError)
+    async def user_error(_request, exc: PrefevalError):  # every user error carries its status
+        return document(exc.http_status, str(exc))
+
+    @app.exception_handler(ValidationError)
+    async def invalid_body(_request, exc: ValidationError):  # a body checked against service.schema
+        problems = validation_errors(exc)
+        return document(422, "; ".join(p["reason"] for p in problems) or "invalid request", problems)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(_request, exc: RequestValidationError):
+        problems = [{"reason": f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"} for e in exc.errors()]
+        return document(422, "; ".join(p["reason"] for p in problems) or "invalid request", problems)
+
+
+class BodyLimit:
+    """Refuse bodies over ``max_bytes`` with 413, by Content-Length or while streaming."""
+
+    def __init__(self, app, max_bytes: int):
+        self.app, self.max_bytes = app, max_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = dict(scope.get("headers") or [])
+        length = headers.get(b"content-length")
+        if length is not None and (not length.isdigit() or int(length) > self.max_bytes):
+            return await self._refuse(send)
+        seen = 0
+
+        async def limited_receive():
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge()
+            return message
+
+        try:
+            await self.app(scope, limited_receive, send)
+        except _TooLarge:
+            await self._refuse(send)
+
+    async def _refuse(self, send):
+        body = json.dumps(
+            {
+                "detail": f"the request body is over the limit of {self.max_bytes} bytes (PREFEVAL_MAX_BODY_BYTES)",
+                "problems": [],
+            }
+        ).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+            }
+        )
+        await send({"type": "http.response.body", "body": body})
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def request_body(model: Any, description: str) -> dict[str, Any]:
+    """``openapi_extra`` declaring a body the route reads itself (through ``json_body``)."""
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {
+                    "schema": {
+                        "$ref": f"#/components/schemas/{model}",
+                        "description": description,
+                    }
+                }
+            },
+        }
+    }

@@ -1,0 +1,59 @@
+"""Health: ok or degraded for anyone; each dependency's state for the admin only.
+
+The details can carry a server's address, so they are for the admin token alone, and pass
+through ``hide_passwords`` whatever the error said.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import JSONResponse
+from fastapi.security import HTTPAuthorizationCredentials
+
+from service.api.common import bearer, db_of, settings_of
+from service.queue import check_broker
+from service.schema import HealthDocument
+from service.settings import Settings, hide_passwords
+from service.tokens import is_admin_token
+
+router = APIRouter(tags=["service"])
+
+
+@router.get(
+    "/health",
+    response_model=HealthDocument,
+    response_model_exclude_none=True,
+    responses={503: {"model": HealthDocument, "description": "Something cannot be reached (degraded)."}},
+)
+def health(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> JSONResponse:
+    """Whether the database, the broker and the tracking server can be reached.
+
+    Anyone gets ``{"status": "ok"}`` or ``{"status": "degraded"}`` (503); the admin token
+    also gets each dependency's state.
+    """
+    settings = settings_of(request)
+    db = db_of(request)
+    checks = {"database": _check(lambda: db.check_schema())}
+    checks["broker"] = "embedded" if settings.embedded else _check(lambda: check_broker(settings))
+    checks["tracking"] = _check(lambda: _tracker(settings).check())
+    healthy = all(v in ("ok", "embedded") for v in checks.values())
+    shown = HealthDocument(status="ok" if healthy else "degraded")
+    if credentials is not None and is_admin_token(settings=settings, token=credentials.credentials):
+        shown = HealthDocument(status=shown.status, **checks)
+    return JSONResponse(shown.model_dump(exclude_none=True), status_code=200 if healthy else 503)
+
+
+def _tracker(settings: Settings):
+    from service.tracking import Tracker
+
+    return Tracker(tracking_uri=settings.tracking_uri, timeout_seconds=settings.tracking_timeout_seconds)
+
+
+def _check(probe: Callable[[], None]) -> str:
+    try:
+        probe()
+    except Exception as exc:  # health reports what failed instead of failing itself
+        return hide_passwords(f"error: {(str(exc).splitlines() or [type(exc).__name__])[0][:300]}")
+    return "ok"

@@ -1,0 +1,69 @@
+"""Studies: create (admin), list, describe."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import JSONResponse
+
+from service import studies
+from service.api.common import (
+    BODY_ERRORS,
+    ERRORS,
+    ErrorDocument,
+    HTTPFailure,
+    admin,
+    allow,
+    db_of,
+    json_body,
+    principal,
+    request_body,
+)
+from service.schema import StudyDocument, StudyIn, StudyListItem
+from service.tokens import SCOPES, Principal
+
+router = APIRouter(tags=["studies"])
+
+
+@router.post(
+    "/studies",
+    status_code=201,
+    response_model=StudyDocument,
+    openapi_extra=request_body("StudyIn", "A study file's content; the environment is given inline."),
+    responses={
+        **ERRORS,
+        **BODY_ERRORS,
+        200: {"model": StudyDocument, "description": "The same study already existed."},
+        409: {"model": ErrorDocument, "description": "The name is taken by another definition."},
+    },
+)
+def post_study(request: Request, who: Principal = Depends(admin), data: Any = Depends(json_body)) -> JSONResponse:
+    """Create a study (admin). Creating the same definition again returns it unchanged.
+
+    A plain ``def``: FastAPI runs it in its thread pool, so building and solving the
+    environment never holds the event loop and every other route keeps answering.
+    """
+    if isinstance(data, dict) and "environment" in data and not isinstance(data["environment"], dict):
+        raise HTTPFailure(422, "'environment' must be an inline specification (a mapping with a 'kind')")
+    StudyIn.model_validate(data)  # raises ValidationError: 422 naming the field
+    db = db_of(request)
+    definition = studies.parse_study(data, source="request", limits=studies.resource_limits(db.settings))
+    study, created = studies.create_study(db, definition)
+    info = StudyDocument.model_validate(studies.describe_study(db, study.name))
+    return JSONResponse(info.model_dump(mode="json"), status_code=201 if created else 200)
+
+
+@router.get("/studies", response_model=list[StudyListItem], responses=ERRORS)
+def get_studies(request: Request, who: Principal = Depends(principal)) -> list[dict[str, Any]]:
+    """Every study (admin), or the token's own study."""
+    with db_of(request).reading() as session:
+        rows = studies.list_studies(session)
+    return rows if who.admin else [r for r in rows if r["name"] == who.study]
+
+
+@router.get("/studies/{name}", response_model=StudyDocument, responses=ERRORS)
+def get_study_document(name: str, request: Request, who: Principal = Depends(principal)) -> dict[str, Any]:
+    """A study: environment, solution, configuration, job and verdict counts."""
+    allow(who, name, SCOPES)
+    return studies.describe_study(db_of(request), name)

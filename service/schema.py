@@ -1,0 +1,548 @@
+"""What crosses the HTTP boundary: request and response documents, and the checks on them.
+
+The API validates every body against these models and declares them as its ``response_model``,
+so ``docs/openapi.json`` describes each request and each answer. The checks that JSON alone
+cannot express live here too, for the API and the command line alike: finite numbers,
+integers within 64 bits, strings without NUL, control characters or lone surrogates, bounded
+nesting, and metadata that fits its limits and maps one-to-one onto MLflow param names.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import posixpath
+import re
+from collections.abc import Sequence
+from enum import StrEnum
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictInt,
+    ValidationError,
+    create_model,
+    model_validator,
+)
+
+from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet
+from prefeval.demonstrations import Problem as DemonstrationProblem
+from prefeval.errors import PrefevalError
+from prefeval.evaluation import SOLVERS
+from prefeval.verdict import (
+    DEFAULT_MAX_OPTIMALITY_GAP,
+    DEFAULT_VERDICT_TOLERANCE,
+    OBSERVABILITY,
+    PREFERENCE_CASES,
+    SCORES,
+    VERDICTS,
+)
+from service.models import JOB_STATES, STUDY_STATES
+from service.settings import Settings
+from service.studies import NAME_LENGTH
+from service.tokens import SCOPES
+from service.tracking import PARAM_KEY, PARAM_KEY_LENGTH
+
+Verdict = StrEnum("Verdict", {v: v for v in VERDICTS})  # type: ignore[misc]
+PreferenceCase = StrEnum("PreferenceCase", {v: v for v in PREFERENCE_CASES})  # type: ignore[misc]
+JobState = StrEnum("JobState", {v: v for v in JOB_STATES})  # type: ignore[misc]
+StudyState = StrEnum("StudyState", {v: v for v in STUDY_STATES})  # type: ignore[misc]
+Scope = StrEnum("Scope", {v: v for v in SCOPES})  # type: ignore[misc]
+RewardObservability = StrEnum("RewardObservability", {v: v for v in OBSERVABILITY})  # type: ignore[misc]
+Score = StrEnum("Score", {v: v for v in SCORES})  # type: ignore[misc]
+Solver = StrEnum("Solver", {v: v for v in SOLVERS})  # type: ignore[misc]
+
+MAX_JSON_DEPTH = 32
+"""Nesting of a request body: study files and demonstration sets need under ten levels; the
+bound keeps the JSON decoder's recursion far from Python's limit."""
+INT64 = 2**63 - 1
+_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f]")
+"""Control characters refused in any string (tab, newline and carriage return are text)."""
+_LAYOUT = re.compile(r"[\t\n\r]")
+_SURROGATE = re.compile(r"[\ud800-\udfff]")
+
+
+class BodyError(PrefevalError):
+    """A request body that is not JSON this API takes (422): the message names the field."""
+
+
+# -- bodies: parse and check what JSON alone allows ---------------------------------------------
+
+
+class _HugeInteger:
+    """Stands for an integer literal too long to convert (Python refuses over 4300 digits)."""
+
+    def __init__(self, digits: int):
+        self.digits = digits
+
+
+def _parse_int(text: str) -> int | _HugeInteger:
+    return _HugeInteger(len(text)) if len(text) > 20 else int(text)
+
+
+def json_depth(body: bytes) -> int:
+    """How deep the brackets of a JSON text nest, counted outside strings without recursion."""
+    structure = re.sub(rb'"[^"\\]*(?:\\.[^"\\]*)*"', b"", body)
+    codes = np.frombuffer(structure, dtype=np.uint8)
+    step = np.isin(codes, (ord("["), ord("{"))).astype(np.int64) - np.isin(codes, (ord("]"), ord("}")))
+    return int(np.cumsum(step).max(initial=0))
+
+
+def parse_json(body: bytes, *, max_depth: int = MAX_JSON_DEPTH) -> Any:
+    """Decode a request body; refuse deep nesting, NaN, infinities, huge integers and bad strings."""
+    if not body.strip():
+        raise BodyError("the request needs a JSON body")
+    depth = json_depth(body)
+    if depth > max_depth:
+        raise BodyError(f"the JSON body is nested {depth} levels deep; the limit is {max_depth}")
+    try:
+        # parse_constant/parse_int keep NaN and long integers as markers for check_json to name.
+        data = json.loads(body, parse_int=_parse_int, parse_constant=float)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BodyError(f"the body is not valid JSON ({exc})") from None
+    except RecursionError:  # the depth count above makes this unreachable; never a 500
+        raise BodyError(f"the JSON body is nested deeper than {max_depth} levels") from None
+    check_json(data)
+    return data
+
+
+def _where(path: Sequence[str | int]) -> str:
+    out = ""
+    for part in path:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "the body"
+
+
+def string_problem(text: str) -> str | None:
+    """What makes ``text`` unfit to store (NUL, a control character, a lone surrogate), or None."""
+    if _SURROGATE.search(text):
+        return "contains a lone surrogate (not valid Unicode text)"
+    found = _CONTROL.search(text)
+    if found:
+        return f"contains the control character {found.group()!r}"
+    return None
+
+
+def check_json(value: Any, path: tuple[str | int, ...] = ()) -> None:
+    """Refuse non-finite numbers, integers over 64 bits and unfit strings anywhere in ``value``."""
+    problem = None
+    if isinstance(value, _HugeInteger):
+        problem = f"an integer of {value.digits} digits is outside the 64-bit range"
+    elif isinstance(value, bool) or value is None:
+        return
+    elif isinstance(value, int):
+        if not -INT64 - 1 <= value <= INT64:
+            problem = "an integer outside the 64-bit range"
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            problem = f"{value} is not allowed: numbers must be finite"
+    elif isinstance(value, str):
+        problem = string_problem(value)
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            key_problem = string_problem(str(key))
+            if key_problem:
+                raise BodyError(f"{_where(path)}: the key {key!r} {key_problem}")
+            check_json(item, (*path, str(key)))
+        return
+    elif isinstance(value, (list, tuple)):
+        for index, item in enumerate(value):
+            check_json(item, (*path, index))
+        return
+    if problem:
+        raise BodyError(f"{_where(path)}: {problem}")
+
+
+# -- field types -----------------------------------------------------------------------------------
+
+
+def _identifier(text: str) -> str:
+    if _LAYOUT.search(text) or string_problem(text):
+        raise ValueError("must not contain control characters, tabs or line breaks")
+    return text
+
+
+Name = Annotated[str, Field(min_length=1, max_length=NAME_LENGTH), AfterValidator(_identifier)]
+"""A participant id, study name or label: one line of at most NAME_LENGTH characters."""
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Int64 = Annotated[StrictInt, Field(ge=-INT64 - 1, le=INT64)]
+Count = Annotated[StrictInt, Field(ge=0, le=INT64)]
+Cell = tuple[Int64, Int64]
+
+
+class _Closed(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class _Open(BaseModel):
+    """A response whose producer may add keys: they pass through, documented or not."""
+
+    model_config = ConfigDict(extra="allow")
+
+
+# -- requests --------------------------------------------------------------------------------------
+
+
+class EnvironmentIn(BaseModel):
+    """An environment specification (environments.md); its keys beyond ``kind`` depend on the kind."""
+
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
+    kind: Name
+
+
+class StudyIn(_Closed):
+    """A study file's content, the environment inline (``prefeval study create`` reads the same)."""
+
+    name: Name
+    description: Annotated[str, Field(max_length=10_000)] | None = None
+    environment: EnvironmentIn
+    reward_observability: RewardObservability
+    known: dict[Name, Any] | None = Field(
+        default=None, description="With partial: per coin type or reward term, true, false or {range: [low, high]}."
+    )
+    beta: FiniteFloat | None = Field(default=None, description="A fixed β instead of eq. 3.1.")
+    score: Score = Score("ratio")
+    pad_with_stay: StrictBool = False
+    verdict_tolerance: Annotated[FiniteFloat, Field(ge=0)] = DEFAULT_VERDICT_TOLERANCE
+    max_optimality_gap: Annotated[FiniteFloat, Field(ge=0)] = DEFAULT_MAX_OPTIMALITY_GAP
+    solver: Solver = Solver("value_iteration")
+    irl: dict[Name, Any] | None = Field(default=None, description="Deep MaxEnt IRL settings (configuration.md).")
+    q_learning: dict[Name, Any] | None = Field(default=None, description="Q-learning solver settings.")
+
+
+class TrajectoryIn(_Closed):
+    """One demonstration: action names (or indices) from the start, grid cells visited, or state indices."""
+
+    actions: list[Name | Int64] | None = None
+    cells: list[Cell] | None = None
+    states: list[Int64] | None = None
+    start: Int64 | Cell | None = Field(
+        default=None, description="A state index or [row, col], where several starts exist."
+    )
+
+    @model_validator(mode="after")
+    def _one_form(self) -> TrajectoryIn:
+        if self.actions is None and self.cells is None and self.states is None:
+            raise ValueError("a trajectory needs 'actions', 'cells' or 'states'")
+        return self
+
+
+class DemonstrationSetIn(_Closed):
+    """One participant's demonstrations, as the command line reads them."""
+
+    participant: Name = Field(description="The study's pseudonymous participant id (a number is taken as its text).")
+    metadata: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Such as the condition; limited by PREFEVAL_MAX_METADATA_KEYS and PREFEVAL_MAX_METADATA_BYTES.",
+    )
+    trajectories: list[TrajectoryIn] = Field(min_length=1)
+
+
+BatchIn = DemonstrationSetIn | Annotated[list[DemonstrationSetIn], Field(min_length=1)]
+"""A batch: one demonstration set or a list of them."""
+
+
+class TokenRequest(_Closed):
+    scope: Scope
+    label: Name | None = None
+
+
+# -- checks on demonstration sets ------------------------------------------------------------------
+
+
+def _count_keys(value: Any) -> int:
+    if isinstance(value, dict):
+        return len(value) + sum(_count_keys(v) for v in value.values())
+    if isinstance(value, list):
+        return sum(_count_keys(v) for v in value)
+    return 0
+
+
+def _flat_keys(value: dict[str, Any], prefix: str) -> list[str]:
+    """The param names service/tracking.py's ``flatten`` makes of the metadata."""
+    keys = []
+    for key, item in value.items():
+        if isinstance(item, dict) and item:
+            keys.extend(_flat_keys(item, f"{prefix}{key}."))
+        else:
+            keys.append(f"{prefix}{key}")
+    return keys
+
+
+def metadata_problems(metadata: dict[str, Any], *, settings: Settings) -> list[str]:
+    """What is wrong with one set's metadata: size, key count, and keys MLflow cannot take as they are."""
+    problems = []
+    keys = _count_keys(metadata)
+    if keys > settings.max_metadata_keys:
+        problems.append(
+            f"metadata has {keys} keys (nested keys counted); the limit is {settings.max_metadata_keys} "
+            f"({settings.ENVIRONMENT['max_metadata_keys']})"
+        )
+    size = len(json.dumps(metadata, separators=(",", ":"), ensure_ascii=False, default=str).encode("utf-8", "replace"))
+    if size > settings.max_metadata_bytes:
+        problems.append(
+            f"metadata is {size} bytes as compact JSON; the limit is {settings.max_metadata_bytes} "
+            f"({settings.ENVIRONMENT['max_metadata_bytes']})"
+        )
+    if problems:
+        return problems  # the keys of an oversized document are not worth listing
+    seen: set[str] = set()
+    for name in _flat_keys(metadata, "metadata."):
+        key = name[len("metadata.") :]
+        if not PARAM_KEY.fullmatch(name):
+            problems.append(
+                f"metadata key {key!r}: MLflow param names take only letters, digits, and _ - . / : and space"
+            )
+        elif len(name) > PARAM_KEY_LENGTH:
+            problems.append(
+                f"metadata key {key!r}: 'metadata.' and the key are over MLflow's {PARAM_KEY_LENGTH} characters"
+            )
+        elif posixpath.normpath(name) != name:
+            problems.append(
+                f"metadata key {key!r}: MLflow param names must be plain paths "
+                "(no empty, '.' or '..' parts between slashes)"
+            )
+        elif name in seen:
+            problems.append(f"metadata key {key!r} is given twice (a nested key and a dotted one name the same param)")
+        seen.add(name)
+    return problems
+
+
+def _pydantic_problem(error: Any, participant: str | None, source: str | None) -> DemonstrationProblem:
+    loc = list(error["loc"])
+    trajectory = None
+    if len(loc) >= 2 and loc[0] == "trajectories" and isinstance(loc[1], int):
+        trajectory = loc[1] + 1
+    field = _where(loc)
+    return DemonstrationProblem(f"{field}: {error['msg']}", participant, trajectory, source=source)
+
+
+def check_demonstration_sets(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings) -> None:
+    """Check every set against the schema and the metadata limits; raise listing every problem."""
+    problems: list[DemonstrationProblem] = []
+    for raw in raw_sets:
+        document = raw.to_json()
+        try:
+            check_json(document)
+        except BodyError as exc:
+            problems.append(DemonstrationProblem(str(exc), _printable(raw.participant), source=raw.source))
+            continue
+        try:
+            DemonstrationSetIn.model_validate(document)
+        except ValidationError as exc:
+            problems.extend(_pydantic_problem(e, _printable(raw.participant), raw.source) for e in exc.errors())
+            continue
+        problems.extend(
+            DemonstrationProblem(p, raw.participant, source=raw.source)
+            for p in metadata_problems(raw.metadata, settings=settings)
+        )
+    if problems:
+        raise DemonstrationError(problems)
+
+
+def _printable(text: str) -> str:
+    """A participant id fit to echo in an error (the bad one itself is the problem)."""
+    shown = text if not string_problem(text) and len(text) <= NAME_LENGTH else ascii(text[:NAME_LENGTH])
+    return shown
+
+
+def validation_errors(exc: ValidationError) -> list[dict[str, Any]]:
+    """A pydantic error as the API's problems, each naming its field."""
+    return [{"reason": f"{_where(list(e['loc']))}: {e['msg']}"} for e in exc.errors()]
+
+
+# -- responses -------------------------------------------------------------------------------------
+
+_JOB_COUNT_FIELDS: dict[str, Any] = {state: (int, Field(ge=0)) for state in JOB_STATES}
+JobCounts = create_model("JobCounts", **_JOB_COUNT_FIELDS)  # one field per job state, so the document lists them
+
+
+class Problem(BaseModel):
+    reason: str
+    participant: str | None = None
+    trajectory: int | None = Field(default=None, description="1-based index of the trajectory in its set.")
+    step: int | None = Field(default=None, description="1-based index of the step in its trajectory.")
+    source: str | None = None
+
+
+class ErrorDocument(BaseModel):
+    """Every refusal: what is wrong, and where."""
+
+    detail: str
+    problems: list[Problem] = Field(default_factory=list)
+
+
+class HealthDocument(BaseModel):
+    """ok or degraded; with the admin token also each dependency (passwords hidden)."""
+
+    status: Literal["ok", "degraded"]
+    database: str | None = None
+    broker: str | None = None
+    tracking: str | None = None
+
+
+class EnvironmentSummary(_Open):
+    name: str
+    kind: str
+    spec_hash: str
+    n_states: int
+    horizon: int | None = None
+
+
+class StudyDocument(_Open):
+    """A study; a ``preparing`` one has no solution yet (its figures are null until it is ready)."""
+
+    name: str
+    description: str | None = None
+    state: StudyState = StudyState("ready")
+    state_reason: str | None = None
+    environment: EnvironmentSummary
+    reward_observability: RewardObservability
+    score: Score
+    beta: float | None = None
+    beta_fixed: bool
+    optimal_return: float | None = None
+    least_ideal_return: float | None = None
+    has_ties: bool | None = None
+    ties: list[dict[str, Any]] | None = None
+    config: dict[str, Any]
+    mlflow_experiment_id: str | None = None
+    jobs: JobCounts  # type: ignore[valid-type]
+    verdicts: dict[Verdict, int]
+    created_at: str
+
+
+class StudyListItem(_Open):
+    name: str
+    environment: str
+    state: StudyState = StudyState("ready")
+    reward_observability: RewardObservability
+    beta: float | None = None
+    jobs: int
+    succeeded: int
+    created_at: str
+
+
+class TokenDocument(BaseModel):
+    id: int
+    study: str
+    scope: Scope
+    prefix: str
+    label: str | None = None
+    created_at: str
+    revoked_at: str | None = None
+
+
+class NewTokenDocument(TokenDocument):
+    token: str = Field(description="The token itself, shown in this response only.")
+
+
+class SubmittedDocument(BaseModel):
+    batch_id: str
+    study: str
+    job_ids: list[int]
+    new_job_ids: list[int]
+    published: bool = Field(
+        description=(
+            "False when the broker could not be reached: the jobs are stored and the workers' sweep publishes them."
+        )
+    )
+
+
+class BatchDocument(_Open):
+    batch: str
+    study: str
+    study_id: int
+    n_sets: int
+    created_at: str
+    job_ids: list[int]
+    jobs: JobCounts  # type: ignore[valid-type]
+    done: bool
+
+
+class EvaluationFigures(_Open):
+    """The figures of one evaluation: what results, jobs, the CLI and the CSV export carry
+    (service.queries.evaluation_figures reads these fields from the row)."""
+
+    alpha: float | None
+    beta: float | None
+    horizon: int | None = None
+    optimal_return: float | None
+    least_ideal_return: float | None
+    learned_return: float | None
+    evd: float | None
+    verdict: Verdict
+    verdict_reason: str | None = None
+    preference_case: PreferenceCase
+    optimality_gap: float | None = None
+    alpha_range: list[float] | None = None
+    beta_range: list[float] | None = None
+    robust_verdict: str | None = None
+    learned_actions: list[str | int] | None = None
+    iterations: int
+    converged: bool
+    mlflow_run_id: str | None = None
+    in_mlflow: bool
+
+
+class JobEvaluation(EvaluationFigures):
+    tie_preferences: list[dict[str, Any]] = Field(default_factory=list)
+    new_ties: list[dict[str, Any]] = Field(default_factory=list)
+
+
+class ResultRow(EvaluationFigures):
+    participant: str
+    metadata: dict[str, Any]
+    batch: str
+    job: int
+
+
+class JobDocument(_Open):
+    job: int
+    study: str
+    study_id: int
+    batch: str
+    participant: str
+    state: JobState
+    progress: float
+    attempts: int
+    error: str | None = None
+    created_at: str
+    started_at: str | None = None
+    finished_at: str | None = None
+    evaluation: JobEvaluation | None = None
+
+
+class ResultsPage(BaseModel):
+    study: str
+    total: int
+    limit: int
+    offset: int
+    results: list[ResultRow]
+
+
+class AlphaStatistics(BaseModel):
+    mean: float
+    median: float
+    std: float
+    min: float
+    max: float
+
+
+class SummaryDocument(_Open):
+    study: str
+    participants: int
+    evaluations: int
+    verdicts: dict[Verdict, int]
+    preference_cases: dict[PreferenceCase, int]
+    alpha: AlphaStatistics | None = None
+    beta: float | None = None
+    beta_fixed: bool
+    optimal_return: float | None = None
+    least_ideal_return: float | None = None
+    jobs: JobCounts  # type: ignore[valid-type]
