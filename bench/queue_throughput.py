@@ -249,7 +249,6 @@ class Bench:
         """
         from sqlalchemy import text
 
-        import workers.tasks  # noqa: F401  registers the task for the embedded mode
         from service.jobs import submit_batch
         from service.models import utcnow
         from service.queue import publish

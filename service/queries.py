@@ -25,6 +25,7 @@ from service.models import (
     Participant,
     Study,
 )
+from service.schema import EvaluationFigures, JobEvaluation
 from service.studies import get_study, job_counts
 
 
@@ -172,18 +173,13 @@ def results_page(
 
 
 def evaluation_figures(e: EvaluationRow, *, analysis: bool = False) -> dict[str, Any]:
-    """An evaluation's figures as a study reads them; ``analysis`` adds the tie analysis."""
-    out = {
-        "alpha": e.alpha, "beta": e.beta, "horizon": e.horizon, "optimal_return": e.optimal_return,
-        "least_ideal_return": e.least_ideal_return, "learned_return": e.learned_return, "evd": e.evd,
-        "verdict": e.verdict, "verdict_reason": e.verdict_reason, "preference_case": e.preference_case,
-        "optimality_gap": e.optimality_gap, "alpha_range": e.alpha_range, "beta_range": e.beta_range,
-        "robust_verdict": e.robust_verdict, "learned_actions": e.learned_actions, "iterations": e.iterations,
-        "converged": e.converged, "mlflow_run_id": e.mlflow_run_id, "in_mlflow": e.in_mlflow,
-    }
-    if analysis:
-        out["tie_preferences"] = e.tie_preferences or []
-        out["new_ties"] = e.new_ties or []
+    """An evaluation's figures as a study reads them, the fields of the schema's
+    EvaluationFigures (JobEvaluation with ``analysis``: the tie analysis too), in its order."""
+    model = JobEvaluation if analysis else EvaluationFigures
+    out = {name: getattr(e, name) for name in model.model_fields}
+    if analysis:  # rows from before migration 0003 have none
+        out["tie_preferences"] = out["tie_preferences"] or []
+        out["new_ties"] = out["new_ties"] or []
     return out
 
 

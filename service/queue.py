@@ -30,8 +30,14 @@ app = Celery("prefeval", include=TASK_MODULES)
 
 def configure(settings: Settings) -> Celery:
     """Point the app at the settings' broker, with the reliability options of docs/design.md."""
-    if app.conf.get("prefeval_settings") == settings:
+    previous = app.conf.get("prefeval_settings")
+    if previous == settings:
         return app  # once per process: every publish asks
+    if previous is not None and previous.broker_url != settings.broker_url:
+        # The connection and producer pools still hold the previous broker; Celery offers no
+        # public reset of the producer pool, so drop it (it is made again on first use).
+        app.close()
+        app.amqp._producer_pool = None
     app.conf.update(
         broker_url=settings.broker_url or "memory://",
         result_backend=None,  # results live in SQL

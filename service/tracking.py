@@ -57,7 +57,10 @@ CURVE_METRICS = ("loss", "visitation_gap")
 DONE_METRIC = "alpha"
 
 MAX_PARAM_LENGTH = 6000  # MLflow's limit on a param value; longer metadata is cut, not refused
-_BAD_KEY_CHARACTERS = re.compile(r"[^/\w.\- :]")  # MLflow accepts only these in param names
+PARAM_KEY = re.compile(r"[/\w.\- :]*")
+"""The characters MLflow accepts in a param name (the API refuses metadata keys outside it)."""
+PARAM_KEY_LENGTH = 250
+_BAD_KEY_CHARACTERS = re.compile(r"[^/\w.\- :]")
 _SEARCH_PAGE = 1000
 
 logger = logging.getLogger(__name__)
@@ -245,7 +248,7 @@ def run_params(item: RunInput) -> dict[str, str]:
     params: dict[str, str] = {}
 
     def put(key: str, value: Any) -> None:
-        key = _BAD_KEY_CHARACTERS.sub("_", key)[:250]
+        key = _BAD_KEY_CHARACTERS.sub("_", key)[:PARAM_KEY_LENGTH]
         params.setdefault(key, _param_value(value))  # a key made equal by the clean-up keeps the first
 
     for key, value in flatten(item.config).items():

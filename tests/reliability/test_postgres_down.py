@@ -43,6 +43,7 @@ def test_a_submit_while_postgres_refuses_fails_cleanly_and_writes_nothing(
     before = row_counts(p.db)
 
     from service.api import create_app
+    from service.errors import StoreUnavailable
 
     api = TestClient(create_app(p.settings), raise_server_exceptions=False)
 
@@ -53,7 +54,7 @@ def test_a_submit_while_postgres_refuses_fails_cleanly_and_writes_nothing(
         )
 
     def assert_refused(result, *, reason: str) -> None:
-        assert result.returncode == 1, result.stdout + result.stderr
+        assert result.returncode == StoreUnavailable.exit_code == 3, result.stdout + result.stderr
         error = result.stderr.strip()
         assert "\n" not in error and "Traceback" not in error, error
         assert error.startswith(f"error: cannot reach the database {proxied}: "), error
