@@ -317,6 +317,54 @@ def _print_results(rows: list[dict], fmt: str) -> None:
     print_agreement(rows)
 
 
+REPORT_COLUMNS = (
+    "by", "value", "participants", "adaptable", "unadaptable", "undefined", "share_adaptable", "alpha_mean",
+    "alpha_median", "alpha_ci",
+)
+COMPARISON_COLUMNS = ("by", "a", "b", "share_difference", "share_difference_ci", "fisher_p", "alpha_difference",
+                      "mannwhitney_p")
+
+
+def _cell(value) -> str:
+    if isinstance(value, list):
+        return "[" + ", ".join(number(v) for v in value) + "]"
+    return number(value) if isinstance(value, float) else "-" if value is None else str(value)
+
+
+@click.command()
+@click.argument("name")
+@click.option("--by", "by", multiple=True, metavar="KEY", help="Group by this metadata key too (repeatable).")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(0, 2**32 - 1), help="Bootstrap seed.")
+@click.option("--json", "as_json", is_flag=True, help="Print the whole report as one JSON object.")
+def report(name: str, by: tuple[str, ...], seed: int, as_json: bool) -> None:
+    """The study as a whole: each participant once (its current evaluation), groups by study,
+    batch and each --by key, and comparisons between the groups of a key.
+
+    Share adaptable with a Wilson 95% interval, α's mean and median with a seeded bootstrap 95%
+    interval; between two groups, the difference in share adaptable (Newcombe's interval,
+    Fisher's exact test) and in α (Mann–Whitney U).
+
+    \b
+    Example:
+      prefeval report thesis-sample --by condition
+    """
+    from service.reports import study_report
+
+    document = study_report(_database(_settings()), study=name, by=by, seed=seed)
+    if as_json:
+        click.echo(json.dumps(document))
+        return
+    if not document["participants"]:
+        click.echo(f"no evaluations in study {name} yet")
+        return
+    print_table([{c: _cell(g[c]) for c in REPORT_COLUMNS} for g in document["groups"]], list(REPORT_COLUMNS))
+    if document["comparisons"]:
+        click.echo("")
+        rows = [{c: _cell(x[c]) for c in COMPARISON_COLUMNS} for x in document["comparisons"]]
+        print_table(rows, list(COMPARISON_COLUMNS))
+    print_agreement(document["participants"])
+
+
 @click.command()
 @click.argument("name")
 @click.option("--format", "fmt", type=click.Choice(["table", "json", "csv"]), default="table", show_default=True)
@@ -584,4 +632,4 @@ def token_revoke(token_id: int) -> None:
     click.echo(f"token {token_id} ({info['scope']}) of study {info['study']} revoked at {info['revoked_at']}")
 
 
-COMMANDS = (db, config, study, submit, status, results, worker, requeue, sync, demo, serve, openapi, token)
+COMMANDS = (db, config, study, submit, status, results, report, worker, requeue, sync, demo, serve, openapi, token)

@@ -87,6 +87,7 @@ def _results_query(
     batch: str | None,
     metadata: dict[str, str] | None,
     job_ids: Sequence[int] | None,
+    current: bool = False,
 ) -> Select[EvaluationRow, Participant]:
     query = (
         select(EvaluationRow, Participant)
@@ -100,6 +101,13 @@ def _results_query(
         query = query.where(EvaluationRow.batch_id.startswith(batch, autoescape=True))
     if job_ids is not None:
         query = query.where(EvaluationRow.job_id.in_(list(job_ids)))
+    if current:  # each participant's latest set: the evaluation of its last job
+        latest = (
+            select(func.max(EvaluationRow.job_id))
+            .where(EvaluationRow.study_id == study_id)
+            .group_by(EvaluationRow.participant_id)
+        )
+        query = query.where(EvaluationRow.job_id.in_(latest))
     for key, value in (metadata or {}).items():
         query = query.where(_metadata_matches(db, key, value))
     return query
@@ -138,10 +146,13 @@ def _result_row(e: EvaluationRow, p: Participant) -> dict[str, Any]:
 
 def study_results(
     db: Database, *, study: str, verdict: str | None = None, batch: str | None = None,
-    job_ids: Sequence[int] | None = None, metadata: dict[str, str] | None = None,
+    job_ids: Sequence[int] | None = None, metadata: dict[str, str] | None = None, current: bool = False,
 ) -> list[dict[str, Any]]:
-    """One row per evaluation of the study, in the order the jobs were submitted."""
-    return results_page(db, study=study, verdict=verdict, batch=batch, job_ids=job_ids, metadata=metadata)[1]
+    """One row per evaluation of the study, in the order the jobs were submitted; ``current``:
+    one per participant, the evaluation of its latest set."""
+    return results_page(
+        db, study=study, verdict=verdict, batch=batch, job_ids=job_ids, metadata=metadata, current=current
+    )[1]
 
 
 def results_page(
@@ -154,6 +165,7 @@ def results_page(
     job_ids: Sequence[int] | None = None,
     limit: int | None = None,
     offset: int = 0,
+    current: bool = False,
 ) -> tuple[int, list[dict[str, Any]]]:
     """(matching rows in all, the page of them), counted and paged in SQL, in submission order.
 
@@ -163,7 +175,9 @@ def results_page(
         raise ValueError(f"limit and offset must be >= 0, got limit={limit}, offset={offset}")
     with db.reading() as session:
         row = get_study(session, study)
-        query = _results_query(db, row.id, verdict=verdict, batch=batch, metadata=metadata, job_ids=job_ids)
+        query = _results_query(
+            db, row.id, verdict=verdict, batch=batch, metadata=metadata, job_ids=job_ids, current=current
+        )
         total = session.scalar(select(func.count()).select_from(query.order_by(None).subquery())) or 0
         page = query.order_by(EvaluationRow.job_id).offset(offset)
         if limit is not None:

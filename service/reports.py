@@ -1,4 +1,4 @@
-"""Study-level views of the results: filtered pages, CSV, and the summary of a study.
+"""Study-level views of the results: filtered pages, CSV, the summary and the report of a study.
 
 CSV exports are opened in spreadsheets, which run a cell that begins with ``=``, ``+``,
 ``-``, ``@``, a tab or a carriage return as a formula: such text cells are prefixed with a
@@ -14,6 +14,8 @@ import statistics
 from collections.abc import Sequence
 from typing import Any
 
+from prefeval.verdict import VERDICTS
+from service.analysis import analyse
 from service.db import Database
 from service.queries import results_page as results_page  # re-exported: paged in SQL there
 from service.queries import study_results, study_status
@@ -50,13 +52,12 @@ def csv_cell(value: Any) -> Any:
 
 
 def study_summary(db: Database, *, study: str) -> dict[str, Any]:
-    """Counts by verdict and preference case, α statistics and β, for a whole study."""
+    """Counts by verdict and preference case, α statistics and β, one participant once (its
+    current evaluation: the latest set's), as the report counts them."""
     info = describe_study(db, study)
-    rows = study_results(db, study=study)
+    rows = study_results(db, study=study, current=True)
+    (whole,) = [g for g in analyse(rows=rows)["groups"] if g["by"] == "study"]
     alphas = [r["alpha"] for r in rows]
-    cases: dict[str, int] = {}
-    for r in rows:
-        cases[r["preference_case"]] = cases.get(r["preference_case"], 0) + 1
     alpha = None
     if alphas:
         alpha = {
@@ -68,10 +69,10 @@ def study_summary(db: Database, *, study: str) -> dict[str, Any]:
         }
     return {
         "study": info["name"],
-        "participants": len({r["participant"] for r in rows}),
-        "evaluations": len(rows),
-        "verdicts": info["verdicts"],
-        "preference_cases": cases,
+        "participants": len(rows),
+        "evaluations": len(study_results(db, study=study)),
+        "verdicts": {v: whole[v] for v in VERDICTS if whole[v]},
+        "preference_cases": whole["preference_cases"],
         "alpha": alpha,
         "beta": info["beta"],
         "beta_fixed": info["beta_fixed"],
@@ -79,3 +80,33 @@ def study_summary(db: Database, *, study: str) -> dict[str, Any]:
         "least_ideal_return": info["least_ideal_return"],
         "jobs": study_status(db, study=study)["jobs"],
     }
+
+
+def study_report(db: Database, *, study: str, by: Sequence[str] = (), seed: int = 0) -> dict[str, Any]:
+    """The study as a whole: its definition, one row per participant (its current evaluation),
+    and the groups and comparisons of ``service.analysis`` by study, batch and each ``by`` key."""
+    info = describe_study(db, study)
+    rows = study_results(db, study=study, current=True)
+    analysis = analyse(rows=rows, by=by, seed=seed)
+    return {
+        "study": info["name"],
+        "description": info.get("description"),
+        "environment": info["environment"],
+        "reward_observability": info["reward_observability"],
+        "beta": info["beta"],
+        "beta_fixed": info["beta_fixed"],
+        "by": list(by),
+        "seed": seed,
+        "prefeval_version": _version(),
+        "participants": rows,
+        **analysis,
+    }
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("prefeval")
+    except PackageNotFoundError:
+        return "unknown"

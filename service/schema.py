@@ -546,3 +546,58 @@ class SummaryDocument(_Open):
     optimal_return: float | None = None
     least_ideal_return: float | None = None
     jobs: JobCounts  # type: ignore[valid-type]
+
+
+class GroupDocument(BaseModel):
+    """The participants of one value of one grouping (service.analysis.Group)."""
+
+    by: str
+    """study, batch, or a metadata key."""
+    value: str
+    participants: int
+    adaptable: int
+    unadaptable: int
+    undefined: int
+    preference_cases: dict[PreferenceCase, int]
+    share_adaptable: float | None
+    share_adaptable_ci: list[float] | None
+    """Wilson 95% interval."""
+    alpha_mean: float | None
+    alpha_median: float | None
+    alpha_ci: list[float] | None
+    """Seeded percentile bootstrap 95% interval of α's mean."""
+    beta: float | None
+    optimal_return_mean: float | None
+    least_ideal_return_mean: float | None
+    learned_return_mean: float | None
+    evd_mean: float | None
+
+
+class ComparisonDocument(BaseModel):
+    """Two groups of one key (service.analysis.GroupComparison)."""
+
+    by: str
+    a: str
+    b: str
+    share_difference: float | None
+    share_difference_ci: list[float] | None
+    """Newcombe's 95% interval."""
+    fisher_p: float | None
+    alpha_difference: float | None
+    mannwhitney_p: float | None
+
+
+class ReportDocument(_Open):
+    study: str
+    description: str | None = None
+    environment: dict[str, Any]
+    reward_observability: RewardObservability
+    beta: float | None = None
+    beta_fixed: bool
+    by: list[str]
+    seed: int
+    prefeval_version: str
+    participants: list[ResultRow]
+    """One row per participant: its current evaluation (the latest set's)."""
+    groups: list[GroupDocument]
+    comparisons: list[ComparisonDocument]

@@ -8,8 +8,8 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import PlainTextResponse
 
 from service.api.common import ERRORS, MAX_ID, allow, db_of, principal
-from service.reports import results_csv, results_page, study_summary
-from service.schema import ResultsPage, SummaryDocument, Verdict
+from service.reports import results_csv, results_page, study_report, study_summary
+from service.schema import ReportDocument, ResultsPage, SummaryDocument, Verdict
 from service.tokens import Principal
 
 router = APIRouter(tags=["results"])
@@ -58,3 +58,18 @@ def get_summary(name: str, request: Request, who: Principal = Depends(principal)
     """Counts by verdict and preference case, α statistics and β."""
     allow(who, name, ("read",))
     return study_summary(db_of(request), study=name)
+
+
+@router.get("/studies/{name}/report", response_model=ReportDocument, responses=ERRORS)
+def get_report(
+    name: str,
+    request: Request,
+    by: list[str] = Query(default=[], max_length=10, description="Metadata keys to group by (repeat: ?by=a&by=b)."),
+    seed: int = Query(default=0, ge=0, le=2**32 - 1, description="Seed of the bootstrap intervals."),
+    who: Principal = Depends(principal),
+) -> dict[str, Any]:
+    """The study as a whole: each participant's current evaluation; groups by study, batch and
+    each ``by`` key (verdicts, share adaptable with a Wilson interval, α with a bootstrap
+    interval); comparisons between the groups of a key (Newcombe, Fisher, Mann–Whitney)."""
+    allow(who, name, ("read",))
+    return study_report(db_of(request), study=name, by=by, seed=seed)

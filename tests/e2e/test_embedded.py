@@ -238,3 +238,40 @@ def test_simulated_participants_round_trip_through_submit(tmp_path, monkeypatch)
     # The thesis-model participants chose a dime and a quarter: α 0.9, adaptable, as simulated.
     thesis_model = [r for r in rows if r["metadata"]["teacher"] == "thesis"]
     assert thesis_model and all(r["alpha"] == pytest.approx(0.9) and r["verdict"] == "adaptable" for r in thesis_model)
+
+
+def test_report_of_a_study_with_two_conditions(tmp_path, monkeypatch):
+    """The thesis study with conditions A (5 participants like P01) and B (3 like P02, 2 optimal)."""
+    from scipy import stats
+
+    for key in list(os.environ):
+        if key.startswith("PREFEVAL_"):
+            monkeypatch.delenv(key)
+    environ = {
+        "PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}",
+        "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
+    }
+    assert _invoke(environ, "db", "upgrade").exit_code == 0
+    assert _invoke(environ, "study", "create", str(THESIS / "study.yaml")).exit_code == 0
+    p01, p02, p03 = (json.loads(line) for line in (THESIS / "participants.jsonl").read_text().splitlines())
+    like = [("A", p01)] * 5 + [("B", p02)] * 3 + [("B", p03)] * 2
+    sets = [
+        {**base, "participant": f"{condition}-{i:02d}", "metadata": {"condition": condition}}
+        for i, (condition, base) in enumerate(like)
+    ]
+    path = tmp_path / "conditions.jsonl"
+    path.write_text("\n".join(json.dumps(s) for s in sets))
+    assert _invoke(environ, "submit", "thesis-sample", str(path)).exit_code == 0
+    result = _invoke(environ, "report", "thesis-sample", "--by", "condition", "--json")
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    groups = {(g["by"], g["value"]): g for g in report["groups"]}
+    assert (groups[("condition", "A")]["adaptable"], groups[("condition", "B")]["adaptable"]) == (5, 2)
+    assert groups[("condition", "B")]["unadaptable"] == 3 and groups[("study", "all")]["participants"] == 10
+    (comparison,) = report["comparisons"]
+    assert comparison["fisher_p"] == pytest.approx(stats.fisher_exact([[5, 0], [2, 3]]).pvalue)
+    assert comparison["mannwhitney_p"] == pytest.approx(
+        stats.mannwhitneyu([0.9] * 5, [8 / 150] * 3 + [1.0] * 2, alternative="two-sided").pvalue
+    )
+    table = _invoke(environ, "report", "thesis-sample", "--by", "condition").output
+    assert "condition  A" in table and "fisher_p" in table

@@ -222,6 +222,29 @@ def test_results_filter_paginate_and_summarise(api, study):
     assert summary["alpha"]["max"] == pytest.approx(1.0) and summary["alpha"]["min"] == pytest.approx(8 / 150)
     assert summary["beta"] == pytest.approx(115 / 150)
     assert api.get("/studies/nope/summary", headers=bearer(ADMIN)).status_code == 404
+    report = api.get("/studies/thesis-sample/report", params={"by": "condition"}, headers=read).json()
+    groups = {(g["by"], g["value"]): g for g in report["groups"]}
+    assert groups[("study", "all")]["participants"] == 6
+    assert (groups[("condition", "A")]["adaptable"], groups[("condition", "B")]["adaptable"]) == (2, 2)
+    (comparison,) = report["comparisons"]
+    assert (comparison["a"], comparison["b"], comparison["share_difference"]) == ("A", "B", 0.0)
+    assert comparison["fisher_p"] == pytest.approx(1.0)
+    assert api.get("/studies/thesis-sample/report", headers=bearer(study["submit"])).status_code == 403
+
+
+def test_a_resubmitted_participant_counts_once_with_its_latest_set(api, study):
+    first = dict(THESIS_SETS[1], participant="again")  # Down, Up, Stay, Stay: unadaptable
+    latest = dict(THESIS_SETS[2], participant="again")  # then an optimal set: adaptable
+    for demonstration_set in (first, latest):
+        posted = api.post("/studies/thesis-sample/batches", json=demonstration_set, headers=bearer(study["submit"]))
+        assert posted.status_code == 202
+    read = bearer(study["read"])
+    assert api.get("/studies/thesis-sample/results", headers=read).json()["total"] == 2  # every set
+    summary = api.get("/studies/thesis-sample/summary", headers=read).json()
+    assert summary["participants"] == 1 and summary["evaluations"] == 2
+    assert summary["verdicts"] == {"adaptable": 1}
+    (row,) = api.get("/studies/thesis-sample/report", headers=read).json()["participants"]
+    assert row["participant"] == "again" and row["verdict"] == "adaptable"
 
 
 def test_the_openapi_document_in_the_repository_is_current(api):
