@@ -443,10 +443,16 @@ def describe_study(db: Database, name: str) -> dict[str, Any]:
 
 
 def _describe(session: Session, study: Study) -> dict[str, Any]:
+    # Each participant once: the evaluation of its latest set (as the summary and the report).
+    latest = (
+        select(func.max(EvaluationRow.job_id))
+        .where(EvaluationRow.study_id == study.id)
+        .group_by(EvaluationRow.participant_id)
+    )
     verdicts = dict(
         session.execute(
             select(EvaluationRow.verdict, func.count())
-            .where(EvaluationRow.study_id == study.id)
+            .where(EvaluationRow.study_id == study.id, EvaluationRow.job_id.in_(latest))
             .group_by(EvaluationRow.verdict)
         ).all()
     )

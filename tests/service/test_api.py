@@ -245,6 +245,7 @@ def test_a_resubmitted_participant_counts_once_with_its_latest_set(api, study):
     assert summary["verdicts"] == {"adaptable": 1}
     (row,) = api.get("/studies/thesis-sample/report", headers=read).json()["participants"]
     assert row["participant"] == "again" and row["verdict"] == "adaptable"
+    assert api.get("/studies/thesis-sample", headers=bearer(ADMIN)).json()["verdicts"] == {"adaptable": 1}
 
 
 def test_the_openapi_document_in_the_repository_is_current(api):
