@@ -42,6 +42,7 @@ from prefeval.verdict import (
     SCORES,
     VERDICTS,
 )
+from service.analysis import Group, GroupComparison
 from service.models import JOB_STATES, STUDY_STATES
 from service.settings import Settings
 from service.studies import NAME_LENGTH
@@ -548,45 +549,6 @@ class SummaryDocument(_Open):
     jobs: JobCounts  # type: ignore[valid-type]
 
 
-class GroupDocument(BaseModel):
-    """The participants of one value of one grouping (service.analysis.Group)."""
-
-    by: str
-    """study, batch, or a metadata key."""
-    value: str
-    participants: int
-    adaptable: int
-    unadaptable: int
-    undefined: int
-    preference_cases: dict[PreferenceCase, int]
-    share_adaptable: float | None
-    share_adaptable_ci: list[float] | None
-    """Wilson 95% interval."""
-    alpha_mean: float | None
-    alpha_median: float | None
-    alpha_ci: list[float] | None
-    """Seeded percentile bootstrap 95% interval of α's mean."""
-    beta: float | None
-    optimal_return_mean: float | None
-    least_ideal_return_mean: float | None
-    learned_return_mean: float | None
-    evd_mean: float | None
-
-
-class ComparisonDocument(BaseModel):
-    """Two groups of one key (service.analysis.GroupComparison)."""
-
-    by: str
-    a: str
-    b: str
-    share_difference: float | None
-    share_difference_ci: list[float] | None
-    """Newcombe's 95% interval."""
-    fisher_p: float | None
-    alpha_difference: float | None
-    mannwhitney_p: float | None
-
-
 class ReportDocument(_Open):
     study: str
     description: str | None = None
@@ -599,5 +561,5 @@ class ReportDocument(_Open):
     prefeval_version: str
     participants: list[ResultRow]
     """One row per participant: its current evaluation (the latest set's)."""
-    groups: list[GroupDocument]
-    comparisons: list[ComparisonDocument]
+    groups: list[Group]
+    comparisons: list[GroupComparison]

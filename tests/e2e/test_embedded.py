@@ -18,6 +18,7 @@ from prefeval.demonstrations import read_demonstration_file
 from service.db import Database
 from service.models import EvaluationRow, Job
 from tests.conftest import ROOT, THESIS
+from tests.e2e.conftest import invoke
 
 EXPECTED = {  # thesis 3.3: (α, verdict, preference case), by running the pipeline, not stored
     "P01-adaptable": ("0.9", "adaptable", "new_ties"),
@@ -116,25 +117,11 @@ def test_demo_again_changes_nothing(demo):
     assert table(result.stdout) == table(first)
 
 
-def _invoke(environ, *args):
-    return CliRunner().invoke(cli, list(args), env=environ, catch_exceptions=False)
-
-
-def test_a_failing_evaluation_fails_alone_with_its_reason(tmp_path, monkeypatch):
+def test_a_failing_evaluation_fails_alone_with_its_reason(thesis_study, monkeypatch):
     """A job whose evaluation raises is retried up to the cap, then failed; the rest succeed."""
     import workers.tasks
 
-    environ = {
-        "PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}",
-        "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
-        "PREFEVAL_MAX_ATTEMPTS": "2",
-        "PREFEVAL_BROKER_URL": "",
-    }
-    for key in list(os.environ):
-        if key.startswith("PREFEVAL_"):
-            monkeypatch.delenv(key)
-    assert _invoke(environ, "db", "upgrade").exit_code == 0
-    assert _invoke(environ, "study", "create", str(THESIS / "study.yaml")).exit_code == 0
+    environ = thesis_study(PREFEVAL_MAX_ATTEMPTS="2", PREFEVAL_BROKER_URL="")
     real = workers.tasks.evaluate
     calls = []
 
@@ -145,52 +132,38 @@ def test_a_failing_evaluation_fails_alone_with_its_reason(tmp_path, monkeypatch)
         return real(demonstrations=demonstrations, **kwargs)
 
     monkeypatch.setattr(workers.tasks, "evaluate", evaluate)
-    result = _invoke(environ, "submit", "thesis-sample", str(THESIS / "participants.jsonl"))
+    result = invoke(environ, "submit", "thesis-sample", str(THESIS / "participants.jsonl"))
     assert result.exit_code == 0, result.output
     # The chunk failed whole, so each job was tried alone; P02 twice (the cap), then failed.
     assert calls[0] == list(EXPECTED) and calls.count(["P02-unadaptable"]) == 2
-    status = _invoke(environ, "status", "thesis-sample")
+    status = invoke(environ, "status", "thesis-sample")
     assert "succeeded 2, failed 1" in status.output
     assert "P02-unadaptable: failed after 2 attempt(s): FloatingPointError: the reward diverged" in status.output
-    results = _invoke(environ, "results", "thesis-sample", "--format", "json")
+    results = invoke(environ, "results", "thesis-sample", "--format", "json")
     assert sorted(line.split('"participant": "')[1].split('"')[0] for line in results.output.splitlines()) == [
         "P01-adaptable", "P03-optimal"
     ]
 
 
-def test_tracking_down_keeps_results_in_sql_until_sync(tmp_path, monkeypatch):
-    for key in list(os.environ):
-        if key.startswith("PREFEVAL_"):
-            monkeypatch.delenv(key)
-    environ = {"PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}", "MLFLOW_TRACKING_URI": "http://127.0.0.1:9",
-               "PREFEVAL_TRACKING_TIMEOUT_SECONDS": "1"}
-    assert _invoke(environ, "db", "upgrade").exit_code == 0
-    assert _invoke(environ, "study", "create", str(THESIS / "study.yaml")).exit_code == 0
-    result = _invoke(environ, "submit", "thesis-sample", str(THESIS / "participants.jsonl"))
+def test_tracking_down_keeps_results_in_sql_until_sync(thesis_study, tmp_path):
+    environ = thesis_study(MLFLOW_TRACKING_URI="http://127.0.0.1:9", PREFEVAL_TRACKING_TIMEOUT_SECONDS="1")
+    result = invoke(environ, "submit", "thesis-sample", str(THESIS / "participants.jsonl"))
     assert result.exit_code == 0, result.output
     assert "not in MLflow yet" in result.output
-    assert "3 evaluation(s) not yet in MLflow" in _invoke(environ, "status", "thesis-sample").output
+    assert "3 evaluation(s) not yet in MLflow" in invoke(environ, "status", "thesis-sample").output
     down = CliRunner().invoke(cli, ["sync"], env=environ)
     assert down.exit_code != 0 and "0 evaluation(s) logged" in down.output
     environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tmp_path / 'm.db'}"  # the server is back
-    up = _invoke(environ, "sync")
+    up = invoke(environ, "sync")
     assert up.exit_code == 0 and "3 evaluation(s) logged to MLflow, 0 still pending" in up.output
-    assert "0 evaluation(s) logged" in _invoke(environ, "sync").output  # each once
+    assert "0 evaluation(s) logged" in invoke(environ, "sync").output  # each once
     client = mlflow.MlflowClient(tracking_uri=environ["MLFLOW_TRACKING_URI"])
     runs = client.search_runs([client.get_experiment_by_name("thesis-sample").experiment_id])
     assert len([r for r in runs if "mlflow.parentRunId" in r.data.tags]) == 3
 
 
-def test_submit_refuses_a_bad_batch_whole(tmp_path, monkeypatch):
-    for key in list(os.environ):
-        if key.startswith("PREFEVAL_"):
-            monkeypatch.delenv(key)
-    environ = {
-        "PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}",
-        "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
-    }
-    _invoke(environ, "db", "upgrade")
-    _invoke(environ, "study", "create", str(THESIS / "study.yaml"))
+def test_submit_refuses_a_bad_batch_whole(thesis_study, tmp_path):
+    environ = thesis_study()
     bad = tmp_path / "bad.jsonl"
     sets = (THESIS / "participants.jsonl").read_text().splitlines()
     bad.write_text(
@@ -199,60 +172,44 @@ def test_submit_refuses_a_bad_batch_whole(tmp_path, monkeypatch):
     result = CliRunner().invoke(cli, ["submit", "thesis-sample", str(bad)], env=environ)
     assert result.exit_code != 0
     assert "participant X9, trajectory 1, step 3" in str(result.exception)
-    assert "no results yet" in _invoke(environ, "results", "thesis-sample").output
-    assert "queued 0, running 0, succeeded 0, failed 0" in _invoke(environ, "status", "thesis-sample").output
+    assert "no results yet" in invoke(environ, "results", "thesis-sample").output
+    assert "queued 0, running 0, succeeded 0, failed 0" in invoke(environ, "status", "thesis-sample").output
     assert len(read_demonstration_file(bad)) == 4
 
 
-def test_simulated_participants_round_trip_through_submit(tmp_path, monkeypatch):
+def test_simulated_participants_round_trip_through_submit(thesis_study, tmp_path):
     """prefeval simulate → submit → results: every set is accepted, stored with its metadata,
     and results count how many verdicts are the simulated ones."""
-    for key in list(os.environ):
-        if key.startswith("PREFEVAL_"):
-            monkeypatch.delenv(key)
-    environ = {
-        "PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}",
-        "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
-    }
-    assert _invoke(environ, "db", "upgrade").exit_code == 0
-    assert _invoke(environ, "study", "create", str(THESIS / "study.yaml")).exit_code == 0
+    environ = thesis_study()
     simulated = tmp_path / "simulated.jsonl"
-    made = _invoke(
+    made = invoke(
         environ, "simulate", "--env", str(THESIS / "environment.yaml"), "--teachers", str(THESIS / "teachers.yaml"),
         "--seed", "3", "--out", str(simulated),
     )
     assert made.exit_code == 0, made.output
     sets = read_demonstration_file(simulated)
-    result = _invoke(environ, "submit", "thesis-sample", str(simulated))
+    result = invoke(environ, "submit", "thesis-sample", str(simulated))
     assert result.exit_code == 0, result.output
     assert f"{len(sets)} new" in result.output
     rows = [
         json.loads(line)
-        for line in _invoke(environ, "results", "thesis-sample", "--format", "json").output.splitlines()
+        for line in invoke(environ, "results", "thesis-sample", "--format", "json").output.splitlines()
     ]
     assert {r["participant"] for r in rows} == {s.participant for s in sets}
     assert all(r["metadata"]["expected_verdict"] in ("adaptable", "unadaptable") for r in rows)
     matched = sum(r["verdict"] == r["metadata"]["expected_verdict"] for r in rows)
-    table = _invoke(environ, "results", "thesis-sample").output
+    table = invoke(environ, "results", "thesis-sample").output
     assert f"verdicts as expected: {matched} of {len(rows)} simulated participants" in table
     # The thesis-model participants chose a dime and a quarter: α 0.9, adaptable, as simulated.
     thesis_model = [r for r in rows if r["metadata"]["teacher"] == "thesis"]
     assert thesis_model and all(r["alpha"] == pytest.approx(0.9) and r["verdict"] == "adaptable" for r in thesis_model)
 
 
-def test_report_of_a_study_with_two_conditions(tmp_path, monkeypatch):
+def test_report_of_a_study_with_two_conditions(thesis_study, tmp_path):
     """The thesis study with conditions A (5 participants like P01) and B (3 like P02, 2 optimal)."""
     from scipy import stats
 
-    for key in list(os.environ):
-        if key.startswith("PREFEVAL_"):
-            monkeypatch.delenv(key)
-    environ = {
-        "PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}",
-        "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
-    }
-    assert _invoke(environ, "db", "upgrade").exit_code == 0
-    assert _invoke(environ, "study", "create", str(THESIS / "study.yaml")).exit_code == 0
+    environ = thesis_study()
     p01, p02, p03 = (json.loads(line) for line in (THESIS / "participants.jsonl").read_text().splitlines())
     like = [("A", p01)] * 5 + [("B", p02)] * 3 + [("B", p03)] * 2
     sets = [
@@ -261,8 +218,8 @@ def test_report_of_a_study_with_two_conditions(tmp_path, monkeypatch):
     ]
     path = tmp_path / "conditions.jsonl"
     path.write_text("\n".join(json.dumps(s) for s in sets))
-    assert _invoke(environ, "submit", "thesis-sample", str(path)).exit_code == 0
-    result = _invoke(environ, "report", "thesis-sample", "--by", "condition", "--json")
+    assert invoke(environ, "submit", "thesis-sample", str(path)).exit_code == 0
+    result = invoke(environ, "report", "thesis-sample", "--by", "condition", "--json")
     assert result.exit_code == 0, result.output
     report = json.loads(result.output)
     groups = {(g["by"], g["value"]): g for g in report["groups"]}
@@ -273,5 +230,5 @@ def test_report_of_a_study_with_two_conditions(tmp_path, monkeypatch):
     assert comparison["mannwhitney_p"] == pytest.approx(
         stats.mannwhitneyu([0.9] * 5, [8 / 150] * 3 + [1.0] * 2, alternative="two-sided").pvalue
     )
-    table = _invoke(environ, "report", "thesis-sample", "--by", "condition").output
+    table = invoke(environ, "report", "thesis-sample", "--by", "condition").output
     assert "condition  A" in table and "fisher_p" in table

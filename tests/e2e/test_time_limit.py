@@ -3,35 +3,18 @@ reason, once; its chunk-mates, split off and run alone, succeed."""
 
 from __future__ import annotations
 
-import os
 import time
 
-from click.testing import CliRunner
-
-from cli.main import cli
 from tests.conftest import THESIS
+from tests.e2e.conftest import invoke
 
 SLOW = "P02-unadaptable"
 
 
-def _invoke(environ, *args):
-    return CliRunner().invoke(cli, list(args), env=environ, catch_exceptions=False)
-
-
-def test_a_job_over_the_time_limit_fails_with_the_reason_and_the_others_succeed(tmp_path, monkeypatch):
+def test_a_job_over_the_time_limit_fails_with_the_reason_and_the_others_succeed(thesis_study, monkeypatch):
     import workers.tasks
 
-    for key in list(os.environ):
-        if key.startswith("PREFEVAL_"):
-            monkeypatch.delenv(key)
-    environ = {
-        "PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}",
-        "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
-        "PREFEVAL_BROKER_URL": "",
-        "PREFEVAL_JOB_TIME_LIMIT_SECONDS": "2",
-    }
-    assert _invoke(environ, "db", "upgrade").exit_code == 0
-    assert _invoke(environ, "study", "create", str(THESIS / "study.yaml")).exit_code == 0
+    environ = thesis_study(PREFEVAL_BROKER_URL="", PREFEVAL_JOB_TIME_LIMIT_SECONDS="2")
     real = workers.tasks.evaluate
     calls, slow_stopped_after = [], []
 
@@ -52,18 +35,18 @@ def test_a_job_over_the_time_limit_fails_with_the_reason_and_the_others_succeed(
             slow_stopped_after.append(time.monotonic() - started)
 
     monkeypatch.setattr(workers.tasks, "evaluate", evaluate)
-    result = _invoke(environ, "submit", "thesis-sample", str(THESIS / "participants.jsonl"))
+    result = invoke(environ, "submit", "thesis-sample", str(THESIS / "participants.jsonl"))
     assert result.exit_code == 0, result.output
     # The chunk ran past the limit and was split; the slow job alone ran past it again and
     # failed at once (no retry: it would take as long again); the others ran alone and passed.
     assert calls[0] == ["P01-adaptable", SLOW, "P03-optimal"]
     assert sorted(map(tuple, calls[1:])) == [("P01-adaptable",), (SLOW,), ("P03-optimal",)]
     assert all(elapsed < 5 for elapsed in slow_stopped_after), slow_stopped_after  # stopped at the deadline
-    status = _invoke(environ, "status", "thesis-sample")
+    status = invoke(environ, "status", "thesis-sample")
     assert "succeeded 2, failed 1" in status.output, status.output
     assert (
         f"{SLOW}: failed after 1 attempt(s): over the time limit of 2 s (PREFEVAL_JOB_TIME_LIMIT_SECONDS)"
         in status.output
     )
-    results = _invoke(environ, "results", "thesis-sample", "--format", "json")
+    results = invoke(environ, "results", "thesis-sample", "--format", "json")
     assert SLOW not in results.output and "P01-adaptable" in results.output and "P03-optimal" in results.output

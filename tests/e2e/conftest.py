@@ -1,0 +1,38 @@
+"""The embedded mode as a fresh user has it, for the end-to-end tests that run the CLI."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+
+import pytest
+from click.testing import CliRunner, Result
+
+from cli.main import cli
+from tests.conftest import THESIS
+
+
+def invoke(environ: dict[str, str], *args: str) -> Result:
+    return CliRunner().invoke(cli, list(args), env=environ, catch_exceptions=False)
+
+
+@pytest.fixture
+def thesis_study(tmp_path, monkeypatch) -> Callable[..., dict[str, str]]:
+    """``thesis_study(**variables)`` creates the thesis study in tmp_path in the embedded mode
+    (SQLite, a local MLflow store, none of the caller's PREFEVAL_ variables; ``variables`` set
+    more) and returns the environment the CLI then runs with."""
+    for key in list(os.environ):
+        if key.startswith("PREFEVAL_"):
+            monkeypatch.delenv(key)
+
+    def create(**variables: str) -> dict[str, str]:
+        environ = {
+            "PREFEVAL_DATABASE_URL": f"sqlite:///{tmp_path / 'p.db'}",
+            "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}",
+            **variables,
+        }
+        assert invoke(environ, "db", "upgrade").exit_code == 0
+        assert invoke(environ, "study", "create", str(THESIS / "study.yaml")).exit_code == 0
+        return environ
+
+    return create
