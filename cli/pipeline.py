@@ -289,18 +289,25 @@ def _results(db, name, **filters):
     return study_results(db, study=name, **filters)
 
 
-def _print_results(rows: list[dict], fmt: str) -> None:
+def _print_results(rows: list[dict], fmt: str, *, why_empty: str = "no results yet") -> None:
+    """Rows as JSON Lines, CSV (metadata as columns; the header even with no row) or a table."""
     if fmt == "json":
         for row in rows:
             click.echo(json.dumps(row))
+        if not rows:
+            click.echo(why_empty, err=True)
         return
     if fmt == "csv":
         from service.reports import results_csv
+        from service.schema import EvaluationFigures
 
-        click.echo(results_csv(rows), nl=False)
+        columns = ["participant", "metadata", *EvaluationFigures.model_fields, "batch", "job"]  # a row's order
+        click.echo(results_csv(rows, columns=columns), nl=False)
+        if not rows:
+            click.echo(why_empty, err=True)
         return
     if not rows:
-        click.echo("no results yet")
+        click.echo(why_empty)
         return
     table = [
         {
@@ -315,6 +322,16 @@ def _print_results(rows: list[dict], fmt: str) -> None:
     ]
     print_table(table, list(TABLE_COLUMNS))
     print_agreement(rows)
+
+
+def _metadata_filters(pairs: tuple[str, ...]) -> dict[str, str]:
+    filters = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise click.BadParameter(f"{pair!r} is not KEY=VALUE", param_hint="--metadata")
+        filters[key] = value
+    return filters
 
 
 REPORT_COLUMNS = (
@@ -370,15 +387,28 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool) -> None:
 @click.option("--format", "fmt", type=click.Choice(["table", "json", "csv"]), default="table", show_default=True)
 @click.option("--verdict", type=click.Choice(VERDICTS), help="Only participants with this verdict.")
 @click.option("--batch", "batch", help="Only this batch (its id, or the start of it).")
-def results(name: str, fmt: str, verdict: str | None, batch: str | None) -> None:
-    """One row per participant of study NAME: α, β, returns, verdict, preference case, MLflow run.
+@click.option(
+    "--metadata", "metadata", multiple=True, metavar="KEY=VALUE",
+    help="Only participants whose metadata KEY is VALUE (repeatable).",
+)
+@click.option("--all-sets", is_flag=True, help="Every evaluated set, not only each participant's latest.")
+def results(
+    name: str, fmt: str, verdict: str | None, batch: str | None, metadata: tuple[str, ...], all_sets: bool
+) -> None:
+    """One row per participant of study NAME (its latest set's evaluation): α, β, returns,
+    verdict, preference case, MLflow run. CSV has the metadata as ``metadata.KEY`` columns.
 
     \b
     Example:
-      prefeval results thesis-sample --format csv --verdict adaptable > adaptable.csv
+      prefeval results thesis-sample --format csv --metadata condition=A > condition-a.csv
     """
-    rows = _results(_database(_settings()), name, verdict=verdict, batch=batch)
-    _print_results(rows, fmt)
+    filters = _metadata_filters(metadata)
+    db = _database(_settings())
+    rows = _results(db, name, verdict=verdict, batch=batch, metadata=filters or None, current=not all_sets)
+    why = f"no evaluations in study {name} yet"
+    if not rows and (verdict or batch or filters) and _results(db, name, current=True):
+        why = f"no participant of study {name} matches the filter"
+    _print_results(rows, fmt, why_empty=why)
 
 
 @click.command()

@@ -20,21 +20,27 @@ from service.db import Database
 from service.queries import results_page as results_page  # re-exported: paged in SQL there
 from service.queries import study_results, study_status
 from service.studies import describe_study
+from service.tracking import flatten
 
 CSV_SKIP = ("learned_actions",)
 
 
-def results_csv(rows: Sequence[dict[str, Any]]) -> str:
-    """One line per row; metadata as a JSON object in one column."""
+def results_csv(rows: Sequence[dict[str, Any]], *, columns: Sequence[str] | None = None) -> str:
+    """One line per row, metadata flattened to ``metadata.KEY`` columns (nested keys joined by
+    dots, every key any row has, sorted). ``columns``: the other columns when there may be no
+    row (the header is written all the same); else the first row's."""
     buffer = io.StringIO()
-    if not rows:
+    columns = list(rows[0]) if rows else list(columns or [])
+    flat = [flatten(row.get("metadata") or {}, prefix="metadata.") for row in rows]
+    metadata_columns = sorted({key for f in flat for key in f})
+    fieldnames = [c for c in columns if c not in CSV_SKIP and c != "metadata"] + metadata_columns
+    if not fieldnames:
         return ""
-    columns = [c for c in rows[0] if c not in CSV_SKIP]
     # RFC 4180's CRLF: the writer then quotes a cell holding a lone CR too, which "\n" would not.
-    writer = csv.DictWriter(buffer, fieldnames=columns, extrasaction="ignore", lineterminator="\r\n")
+    writer = csv.DictWriter(buffer, fieldnames=fieldnames, extrasaction="ignore", lineterminator="\r\n")
     writer.writeheader()
-    for row in rows:  # nested values (metadata, ranges) as JSON in one cell
-        writer.writerow({k: csv_cell(v) for k, v in row.items()})
+    for row, metadata in zip(rows, flat):  # nested values (ranges, lists) as JSON in one cell
+        writer.writerow({k: csv_cell(v) for k, v in {**row, **metadata}.items()})
     return buffer.getvalue()
 
 

@@ -172,7 +172,7 @@ def test_submit_refuses_a_bad_batch_whole(thesis_study, tmp_path):
     result = CliRunner().invoke(cli, ["submit", "thesis-sample", str(bad)], env=environ)
     assert result.exit_code != 0
     assert "participant X9, trajectory 1, step 3" in str(result.exception)
-    assert "no results yet" in invoke(environ, "results", "thesis-sample").output
+    assert "no evaluations in study thesis-sample yet" in invoke(environ, "results", "thesis-sample").output
     assert "queued 0, running 0, succeeded 0, failed 0" in invoke(environ, "status", "thesis-sample").output
     assert len(read_demonstration_file(bad)) == 4
 
@@ -232,3 +232,34 @@ def test_report_of_a_study_with_two_conditions(thesis_study, tmp_path):
     )
     table = invoke(environ, "report", "thesis-sample", "--by", "condition").output
     assert "condition  A" in table and "fisher_p" in table
+
+
+def test_results_are_one_row_per_participant_with_metadata_columns(thesis_study, tmp_path):
+    environ = thesis_study()
+    assert "no evaluations in study thesis-sample yet" in invoke(environ, "results", "thesis-sample").output
+    empty = invoke(environ, "results", "thesis-sample", "--format", "csv").output.splitlines()
+    assert empty[0].startswith("participant,alpha,beta,")  # the header even with no row
+    p01, p02, _ = (json.loads(line) for line in (THESIS / "participants.jsonl").read_text().splitlines())
+    first, again = tmp_path / "first.jsonl", tmp_path / "again.jsonl"
+    first.write_text(json.dumps({**p02, "participant": "P", "metadata": {"condition": "A"}}))
+    again.write_text(json.dumps({**p01, "participant": "P", "metadata": {"condition": "A"}}))
+    for path in (first, again):
+        assert invoke(environ, "submit", "thesis-sample", str(path)).exit_code == 0
+    current = [
+        json.loads(line) for line in invoke(environ, "results", "thesis-sample", "--format", "json").output.splitlines()
+    ]
+    assert [(r["participant"], r["verdict"]) for r in current] == [("P", "adaptable")]  # its latest set
+    every = invoke(environ, "results", "thesis-sample", "--all-sets", "--format", "json").output.splitlines()
+    assert len(every) == 2
+    csv_lines = invoke(environ, "results", "thesis-sample", "--format", "csv").output.splitlines()
+    assert csv_lines[0].split(",")[-1] == "metadata.condition" and csv_lines[1].endswith(",A")
+    assert (
+        len(
+            invoke(
+                environ, "results", "thesis-sample", "--metadata", "condition=A", "--format", "json"
+            ).output.splitlines()
+        )
+        == 1
+    )
+    none = invoke(environ, "results", "thesis-sample", "--metadata", "condition=B")
+    assert "no participant of study thesis-sample matches the filter" in none.output
