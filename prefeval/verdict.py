@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from prefeval.errors import ConfigError, EvaluationError
@@ -85,7 +85,6 @@ class Scoring:
     floor: float
     """The return that scores 0: 0 for ``ratio``, the worst policy's for ``normalized``."""
     beta: float
-    beta_fixed: bool = field(default=False)
 
     def score(self, value: float) -> float:
         return (value - self.floor) / (self.optimal_return - self.floor)  # eq. 3.1, 3.2 when floor = 0
@@ -108,7 +107,7 @@ def scoring(
         if best - floor <= 1e-9 * max(1.0, abs(best)):
             raise EvaluationError(f"every policy has the same expected return ({best:g}); nothing can be scored")
     if options.beta is not None:
-        return Scoring(optimal_return=best, floor=floor, beta=float(options.beta), beta_fixed=True)
+        return Scoring(optimal_return=best, floor=floor, beta=float(options.beta))
     beta = (least_ideal_return - floor) / (best - floor)  # eq. 3.1
     return Scoring(optimal_return=best, floor=floor, beta=float(beta))
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, BackgroundTasks, Depends, Path, Request
@@ -77,14 +78,9 @@ def get_batch(
     request: Request, batch_id: str = Path(max_length=36), who: Principal = Depends(principal)
 ) -> dict[str, Any]:
     """A batch's jobs and their states."""
-    missing = NotFound(f"no batch with id {batch_id!r}")  # one answer for missing and not yours
-    try:
-        info = batch_detail(db_of(request), batch_id=batch_id)
-    except NotFound:
-        raise missing from None
-    if not may_see(who, info["study"]):
-        raise missing
-    return info
+    return _visible(
+        who, NotFound(f"no batch with id {batch_id!r}"), lambda: batch_detail(db_of(request), batch_id=batch_id)
+    )
 
 
 @router.get("/jobs/{job_id}", response_model=JobDocument, responses=ERRORS)
@@ -92,9 +88,14 @@ def get_job(
     request: Request, job_id: int = Path(ge=1, le=MAX_ID), who: Principal = Depends(principal)
 ) -> dict[str, Any]:
     """A job: state, progress, attempts, error, and its evaluation once done."""
-    missing = NotFound(f"no job with id {job_id}")
+    return _visible(who, NotFound(f"no job with id {job_id}"), lambda: job_detail(db_of(request), job_id=job_id))
+
+
+def _visible(who: Principal, missing: NotFound, load: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """What ``load`` reads, or ``missing`` both when it does not exist and when ``who`` may not
+    see its study: one answer, so a token cannot tell another study's ids from unused ones."""
     try:
-        info = job_detail(db_of(request), job_id=job_id)
+        info = load()
     except NotFound:
         raise missing from None
     if not may_see(who, info["study"]):
