@@ -31,14 +31,13 @@ import numpy as np
 import torch
 
 from prefeval.configuration import config_from_dict
-from prefeval.demonstrations import Trajectory
+from prefeval.demonstrations import LABELS, Comparison, Trajectory
 from prefeval.errors import ConfigError, DivergenceError
 from prefeval.irl import BatchedRewardNetwork, standardize
 from prefeval.mdp import TabularMDP
 from prefeval.threads import threads_for
 
-LABELS = {"a": 1.0, "b": 0.0, "equal": 0.5}
-"""P[a ≻ b] that each answer means; ``equal`` is a tie."""
+__all__ = ["LABELS", "Comparison", "ComparisonConfig", "ComparisonResult", "ComparisonSet", "learn_from_comparisons"]
 
 
 @dataclass(frozen=True)
@@ -74,20 +73,6 @@ class ComparisonConfig:
             raise ConfigError(f"comparisons: 'weight_decay' must be a finite number >= 0, got {self.weight_decay}")
         if self.iterations < 1:
             raise ConfigError(f"comparisons: 'iterations' must be at least 1, got {self.iterations}")
-
-
-@dataclass(frozen=True)
-class Comparison:
-    """One answer: trajectories ``a`` and ``b`` and which the participant preferred."""
-
-    a: Trajectory
-    b: Trajectory
-    preferred: str
-    """a | b | equal."""
-
-    @property
-    def label(self) -> float:
-        return LABELS[self.preferred]
 
 
 @dataclass(frozen=True)

@@ -8,9 +8,14 @@ start cell may be listed first, and must be when the first step is Stay), or as 
     {"participant": "P01", "metadata": {"condition": "A"},
      "trajectories": [{"actions": ["Down", "Up", "Right", "Left"]}]}
 
+Beside or instead of ``trajectories``, a set may hold the participant's pairwise answers
+(Christiano et al. 2017), each side a trajectory in any of the formats above, ``equal`` a tie:
+
+    "comparisons": [{"a": {"actions": [...]}, "b": {"cells": [...]}, "preferred": "a" | "b" | "equal"}]
+
 A file holds one set, a JSON list of sets, or JSON Lines. Every problem is reported with the
-participant, the trajectory and the step (both counted from 1) and the reason; a batch with
-any problem is refused whole.
+participant, the trajectory or the comparison and its side, the step (all counted from 1) and
+the reason; a batch with any problem is refused whole.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import json
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, overload
+from typing import Any, Protocol, overload
 
 import numpy as np
 
@@ -41,6 +46,10 @@ class Problem:
     """1-based index of the step (action) in its trajectory."""
     source: str | None = None
     """File (and line, for JSON Lines) the set came from."""
+    comparison: int | None = None
+    """1-based index of the comparison in its set."""
+    side: str | None = None
+    """Which trajectory of the comparison: a | b."""
 
     def __str__(self) -> str:
         where = []
@@ -50,6 +59,10 @@ class Problem:
             where.append(f"participant {self.participant}")
         if self.trajectory is not None:
             where.append(f"trajectory {self.trajectory}")
+        if self.comparison is not None:
+            where.append(f"comparison {self.comparison}")
+        if self.side is not None:
+            where.append(f"side {self.side}")
         if self.step is not None:
             where.append(f"step {self.step}")
         return f"{', '.join(where)}: {self.reason}" if where else self.reason
@@ -65,6 +78,11 @@ class DemonstrationError(PrefevalError, ValueError):
         super().__init__(head + ":\n  " + "\n  ".join(lines) if len(lines) > 1 else f"{head}: {lines[0]}")
 
 
+PREFERENCES = ("a", "b", "equal")
+LABELS = {"a": 1.0, "b": 0.0, "equal": 0.5}
+"""P[a ≻ b] that each answer means; ``equal`` is a tie (thesis 3.1: a tie is an answer too)."""
+
+
 @dataclass(frozen=True)
 class RawDemonstrationSet:
     """A demonstration set as submitted, before it is checked against an environment."""
@@ -73,9 +91,27 @@ class RawDemonstrationSet:
     trajectories: tuple[dict[str, Any], ...]
     metadata: dict[str, Any] = field(default_factory=dict)
     source: str | None = None
+    comparisons: tuple[dict[str, Any], ...] = ()
+    """{"a": trajectory, "b": trajectory, "preferred": "a" | "b" | "equal"}, as submitted."""
 
     def to_json(self) -> dict[str, Any]:
-        return {"participant": self.participant, "metadata": self.metadata, "trajectories": list(self.trajectories)}
+        """The submitted form. A set without comparisons has no ``comparisons`` key, so its hash
+        is what it was before comparisons existed; one with only comparisons has no ``trajectories``."""
+        out: dict[str, Any] = {"participant": self.participant, "metadata": self.metadata}
+        if self.trajectories or not self.comparisons:
+            out["trajectories"] = list(self.trajectories)
+        if self.comparisons:
+            out["comparisons"] = list(self.comparisons)
+        return out
+
+    @classmethod
+    def from_json(cls, content: dict[str, Any], *, source: str | None = None) -> RawDemonstrationSet:
+        """Back from ``to_json`` (content already checked when it was submitted)."""
+        return cls(
+            participant=content["participant"], trajectories=tuple(content.get("trajectories") or ()),
+            metadata=dict(content.get("metadata") or {}), source=source,
+            comparisons=tuple(content.get("comparisons") or ()),
+        )
 
     def content_hash(self) -> str:
         """Hash of the set's content: the same set sent again is the same job."""
@@ -97,12 +133,27 @@ class Trajectory:
 
 
 @dataclass(frozen=True)
+class Comparison:
+    """One pairwise answer: trajectories ``a`` and ``b`` and which the participant preferred."""
+
+    a: Trajectory
+    b: Trajectory
+    preferred: str
+    """a | b | equal."""
+
+    @property
+    def label(self) -> float:
+        return LABELS[self.preferred]
+
+
+@dataclass(frozen=True)
 class DemonstrationSet:
-    """One participant's demonstrations D, resolved against an MDP."""
+    """One participant's demonstrations D and comparisons, resolved against an MDP."""
 
     participant: str
     trajectories: tuple[Trajectory, ...]
     metadata: dict[str, Any] = field(default_factory=dict)
+    comparisons: tuple[Comparison, ...] = ()
 
     def arrival_visitation(self, n_states: int) -> np.ndarray:
         """μ_D [S]: visits to each state after a step, averaged over the trajectories."""
@@ -111,12 +162,14 @@ class DemonstrationSet:
 
     def true_returns(self, mdp: TabularMDP) -> np.ndarray:
         """[N] each trajectory's return under the true reward R(s, a, s')."""
-        returns = []
-        for t in self.trajectories:
-            s, a, s2 = t.states[:-1], t.actions, t.states[1:]
-            slot = np.argmax((mdp.successors[s] == s2[:, None]) & (mdp.probabilities[s, a] > 0), axis=1)
-            returns.append(float((mdp.rewards[s, a, slot] * mdp.discount ** np.arange(len(a))).sum()))
-        return np.array(returns)
+        return np.array([true_return(mdp, t) for t in self.trajectories])
+
+
+def true_return(mdp: TabularMDP, trajectory: Trajectory) -> float:
+    """The trajectory's discounted return under the true reward R(s, a, s')."""
+    s, a, s2 = trajectory.states[:-1], trajectory.actions, trajectory.states[1:]
+    slot = np.argmax((mdp.successors[s] == s2[:, None]) & (mdp.probabilities[s, a] > 0), axis=1)
+    return float((mdp.rewards[s, a, slot] * mdp.discount ** np.arange(len(a))).sum())
 
 
 # -- reading files ----------------------------------------------------------------------------
@@ -184,40 +237,96 @@ def _raw_set(item: Any, source: str | None) -> RawDemonstrationSet:
     if not isinstance(participant, (str, int)) or str(participant).strip() == "":
         raise DemonstrationError([Problem("'participant' (a non-empty id) is missing", source=source)])
     participant = str(participant)
-    unknown = sorted(set(item) - {"participant", "metadata", "trajectories"})
+    unknown = sorted(set(item) - {"participant", "metadata", "trajectories", "comparisons"}, key=str)
     problems = []
     if unknown:
-        problems.append(Problem(f"unknown key(s) {', '.join(unknown)}", participant, source=source))
+        problems.append(Problem(f"unknown key(s) {', '.join(map(str, unknown))}", participant, source=source))
     metadata = item.get("metadata") or {}
     if not isinstance(metadata, dict):
         problems.append(Problem("'metadata' must be an object", participant, source=source))
-    trajectories = item.get("trajectories")
-    if not isinstance(trajectories, list) or not trajectories:
-        problems.append(Problem("'trajectories' must be a non-empty list", participant, source=source))
+    trajectories = item.get("trajectories", [])
+    comparisons = item.get("comparisons", [])
+    if not isinstance(trajectories, list):
+        problems.append(Problem("'trajectories' must be a list", participant, source=source))
         trajectories = []
+    if not isinstance(comparisons, list):
+        problems.append(Problem("'comparisons' must be a list", participant, source=source))
+        comparisons = []
+    if not trajectories and not comparisons and not problems:
+        problems.append(Problem("'trajectories' or 'comparisons' must be a non-empty list", participant, source=source))
     for i, trajectory in enumerate(trajectories, start=1):
-        if not isinstance(trajectory, dict) or not ({"actions", "cells", "states"} & set(trajectory)):
+        if not _has_steps(trajectory):
             problems.append(Problem("a trajectory needs 'actions', 'cells' or 'states'", participant, i, source=source))
+    for i, comparison in enumerate(comparisons, start=1):
+        problems.extend(_comparison_problems(comparison, participant, i, source))
     if problems:
         raise DemonstrationError(problems)
-    return RawDemonstrationSet(participant, tuple(trajectories), dict(metadata), source)
+    return RawDemonstrationSet(participant, tuple(trajectories), dict(metadata), source, tuple(comparisons))
+
+
+def _has_steps(trajectory: Any) -> bool:
+    return isinstance(trajectory, dict) and bool({"actions", "cells", "states"} & set(trajectory))
+
+
+def _comparison_problems(comparison: Any, participant: str, index: int, source: str | None) -> list[Problem]:
+    """What is wrong with one submitted comparison's shape (its trajectories are resolved later)."""
+
+    def problem(reason: str, side: str | None = None) -> Problem:
+        return Problem(reason, participant, source=source, comparison=index, side=side)
+
+    if not isinstance(comparison, dict):
+        return [problem("a comparison must be an object with 'a', 'b' and 'preferred'")]
+    problems = []
+    unknown = sorted(set(comparison) - {"a", "b", "preferred"}, key=str)
+    if unknown:
+        problems.append(problem(f"unknown key(s) {', '.join(map(str, unknown))}"))
+    for side in ("a", "b"):
+        if side not in comparison:
+            problems.append(problem(f"'{side}' (a trajectory) is missing", side))
+        elif not _has_steps(comparison[side]):
+            problems.append(problem("a trajectory needs 'actions', 'cells' or 'states'", side))
+    preferred = comparison.get("preferred")
+    if preferred not in PREFERENCES:
+        problems.append(problem(f"'preferred' must be one of {', '.join(PREFERENCES)}, got {preferred!r}"))
+    return problems
 
 
 # -- resolving against an MDP -----------------------------------------------------------------
+
+class _Fail(Protocol):
+    """Records a problem of one trajectory (its place in the set already bound)."""
+
+    def __call__(self, reason: str, step: int | None = None) -> None: ...
+
 
 def resolve_demonstrations(
     *, mdp: TabularMDP, raw: RawDemonstrationSet, pad_with_stay: bool = False
 ) -> DemonstrationSet:
     """Turn a submitted set into state and action indices, or raise with every problem."""
     problems: list[Problem] = []
+
+    def failing(**where: Any) -> _Fail:
+        def fail(reason: str, step: int | None = None) -> None:
+            problems.append(Problem(reason, raw.participant, step=step, source=raw.source, **where))
+
+        return fail
+
     trajectories = []
     for i, trajectory in enumerate(raw.trajectories, start=1):
-        resolved = _resolve_trajectory(mdp, trajectory, pad_with_stay, problems, raw.participant, i, raw.source)
+        resolved = _resolve_trajectory(mdp, trajectory, pad_with_stay, failing(trajectory=i))
         if resolved is not None:
             trajectories.append(resolved)
+    comparisons = []
+    for i, comparison in enumerate(raw.comparisons, start=1):
+        a, b = (
+            _resolve_trajectory(mdp, comparison[side], pad_with_stay, failing(comparison=i, side=side))
+            for side in ("a", "b")
+        )
+        if a is not None and b is not None:
+            comparisons.append(Comparison(a=a, b=b, preferred=comparison["preferred"]))
     if problems:
         raise DemonstrationError(problems)
-    return DemonstrationSet(raw.participant, tuple(trajectories), raw.metadata)
+    return DemonstrationSet(raw.participant, tuple(trajectories), raw.metadata, tuple(comparisons))
 
 
 def resolve_batch(
@@ -248,14 +357,9 @@ def _resolve_trajectory(
     mdp: TabularMDP,
     trajectory: dict[str, Any],
     pad_with_stay: bool,
-    problems: list[Problem],
-    participant: str,
-    index: int,
-    source: str | None,
+    fail: _Fail,
 ) -> Trajectory | None:
-    def fail(reason: str, step: int | None = None) -> None:
-        problems.append(Problem(reason, participant, index, step, source))
-
+    """One trajectory as indices, or None after ``fail(reason, step)`` (step None: the whole)."""
     unknown = sorted(set(trajectory) - {"actions", "cells", "states", "start"})
     if unknown:
         fail(f"unknown key(s) {', '.join(unknown)}")
