@@ -124,6 +124,9 @@ class TrainingCurve:
     With a finite horizon that is Σ_s |μ_D(s) − E[μ](s)|; with a discounted infinite horizon it
     is the L1 norm of Σ_t w_t T(·|s_t, a_t) + D(ρ) (module docstring), the discounted analogue.
     The SVF losses log Σ_s |μ_D(s) − E[μ](s)|, E[μ] undiscounted over the demonstration length."""
+    comparison_loss: list[float] = field(default_factory=list)
+    """Per iteration: the Bradley–Terry cross-entropy per answer (prefeval.comparisons); empty
+    when R̂ was learned from demonstrations alone."""
 
 
 @dataclass(frozen=True)
@@ -485,3 +488,25 @@ def _learn_rewards(
         )
         for p, d in enumerate(demonstrations)
     ]
+
+
+def demonstration_gradient(
+    *, mdp: TabularMDP, demonstrations: list[DemonstrationSet], config: IRLConfig = IRLConfig()
+) -> Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+    """For learners that add the MaxEnt demonstration likelihood to a loss of their own (Ibarz
+    et al. 2018; prefeval.comparisons): a function from state rewards r [S, P], column p for
+    ``demonstrations[p]``, to (∂NLL/∂r [S, P], NLL [P]), NLL the negative log-likelihood per
+    trajectory that ``learn_rewards`` logs. The demonstrations' tensors are built once."""
+    dtype = config.torch_dtype
+    demos = _demos_as_tensors(
+        mdp, demonstrations, dtype, propagation_tolerance=max(config.soft_tolerance, torch.finfo(dtype).eps)
+    )
+    n_participants = len(demonstrations)
+
+    def gradient(reward: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        reward = reward.detach()
+        soft = soft_value_iteration(mdp=mdp, state_reward=reward, tolerance=config.soft_tolerance)
+        nll = _negative_log_likelihood(mdp, soft, reward, demos, n_participants)
+        return -_likelihood_gradient(mdp, soft, demos, n_participants), nll
+
+    return gradient
