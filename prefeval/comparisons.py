@@ -21,19 +21,20 @@ participant's members are columns of one batched computation.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 
 from prefeval.configuration import config_from_dict
-from prefeval.demonstrations import LABELS, Comparison, Trajectory
+from prefeval.demonstrations import LABELS, Comparison, DemonstrationSet, Trajectory
 from prefeval.errors import ConfigError, DivergenceError
-from prefeval.irl import BatchedRewardNetwork, standardize
+from prefeval.irl import BatchedRewardNetwork, IRLConfig, demonstration_gradient, standardize
 from prefeval.mdp import TabularMDP
 from prefeval.threads import threads_for
 
@@ -57,6 +58,10 @@ class ComparisonConfig:
     """Train each member on a resample (with replacement) of the answers; False: all of them."""
     seed: int = 0
     """Member k starts from seed + k; the resamples come from the same seed."""
+    comparison_weight: float = 1.0
+    """Learner ``both`` (Ibarz et al. 2018): loss = demonstration NLL + comparison_weight · cross-entropy."""
+    query_ties_first: bool = False
+    """Suggest pairs whose two trajectories tie under R first: where a preference shows (thesis 3.1)."""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> ComparisonConfig:
@@ -73,6 +78,12 @@ class ComparisonConfig:
             raise ConfigError(f"comparisons: 'weight_decay' must be a finite number >= 0, got {self.weight_decay}")
         if self.iterations < 1:
             raise ConfigError(f"comparisons: 'iterations' must be at least 1, got {self.iterations}")
+        if not (math.isfinite(self.comparison_weight) and self.comparison_weight >= 0.0):
+            raise ConfigError(
+                f"comparisons: 'comparison_weight' must be a finite number >= 0, got {self.comparison_weight}"
+            )
+        if self.seed < 0:
+            raise ConfigError(f"comparisons: 'seed' must be >= 0, got {self.seed}")
 
 
 @dataclass(frozen=True)
@@ -99,6 +110,10 @@ class ComparisonResult:
     """Share of the participant's strict answers (not ``equal``) that R̂ orders the same way."""
     disagreement: float
     """Mean over the participant's pairs of the variance of P̂[a ≻ b] across the members."""
+    demonstration_loss: list[float] = field(default_factory=list)
+    """Learner ``both``, per iteration: the demonstrations' MaxEnt NLL per trajectory (member mean)."""
+    visitation_gap: list[float] = field(default_factory=list)
+    """Learner ``both``, per iteration: |∂NLL/∂r|_1 (member mean), as IRL logs it but not per step."""
 
 
 def arrival_weights(mdp: TabularMDP, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]:
@@ -109,6 +124,15 @@ def arrival_weights(mdp: TabularMDP, trajectory: Trajectory) -> tuple[np.ndarray
 def preference_probability(difference: torch.Tensor, *, random_answer_rate: float) -> torch.Tensor:
     """P̂[a ≻ b] from Σ R̂(a) − Σ R̂(b), with a share of uniformly random answers."""
     return (1.0 - random_answer_rate) * torch.sigmoid(difference) + random_answer_rate / 2.0
+
+
+class _HasComparisons(Protocol):
+    """A ComparisonSet, or a DemonstrationSet (which carries its comparisons too)."""
+
+    @property
+    def participant(self) -> str: ...
+    @property
+    def comparisons(self) -> tuple[Comparison, ...]: ...
 
 
 @dataclass(frozen=True)
@@ -125,7 +149,7 @@ class _Answers:
 
 
 def _answers(
-    mdp: TabularMDP, sets: Sequence[ComparisonSet], config: ComparisonConfig, dtype: torch.dtype
+    mdp: TabularMDP, sets: Sequence[_HasComparisons], config: ComparisonConfig, dtype: torch.dtype
 ) -> _Answers:
     answer, state, coefficient, participant, label = [], [], [], [], []
     weight = []
@@ -184,17 +208,25 @@ def cross_entropy(probability: torch.Tensor, label: torch.Tensor) -> torch.Tenso
 def learn_from_comparisons(
     *,
     mdp: TabularMDP,
-    comparison_sets: Sequence[ComparisonSet],
+    comparison_sets: Sequence[_HasComparisons],
     config: ComparisonConfig = ComparisonConfig(),
     hidden_sizes: tuple[int, ...] = (32, 32),
     standardize_features: bool = True,
     dtype: torch.dtype = torch.float32,
     progress: Callable[[int, int], None] | None = None,
+    demonstrations: Sequence[DemonstrationSet] | None = None,
+    irl: IRLConfig | None = None,
+    device: torch.device | str | None = None,
 ) -> list[ComparisonResult]:
     """Learn R̂ for every participant's comparisons at once; one result per set, in order.
 
     ``hidden_sizes`` and the feature handling are those of the study's IRL settings, so a reward
     learned from comparisons is the same kind of function as one learned from demonstrations.
+
+    With ``demonstrations`` (one set per comparison set, in the same order; learner ``both``,
+    Ibarz et al. 2018), every member descends on NLL + ``comparison_weight`` · cross-entropy,
+    NLL the MaxEnt negative log-likelihood of the participant's demonstrations per trajectory
+    (``irl`` gives its soft value tolerance), through ``irl.demonstration_gradient``.
     """
     config.check()
     if not comparison_sets:
@@ -202,47 +234,78 @@ def learn_from_comparisons(
     empty = [s.participant for s in comparison_sets if not s.comparisons]
     if empty:
         raise ConfigError(f"participant {empty[0]}: no comparisons to learn from")
+    if demonstrations is not None and len(demonstrations) != len(comparison_sets):
+        raise ValueError("demonstrations: one set per comparison set")
     n_sets, n_members = len(comparison_sets), config.ensemble
-    with threads_for(mdp.n_states * n_sets * n_members):
+    target = torch.device(device) if device is not None else torch.device("cpu")
+    demonstration_term = None
+    if demonstrations is not None:  # member k of participant p is column p·K + k
+        irl_config = dataclasses.replace(irl or IRLConfig(), dtype=str(dtype).removeprefix("torch."))
+        demonstration_term = demonstration_gradient(
+            mdp=mdp, demonstrations=[d for d in demonstrations for _ in range(n_members)], config=irl_config
+        )
+    with threads_for(mdp.n_states * n_sets * n_members * (mdp.n_actions if demonstrations is not None else 1)):
         features = (
             standardize(mdp.features, dtype) if standardize_features else torch.as_tensor(mdp.features, dtype=dtype)
-        )
-        answers = _answers(mdp, comparison_sets, config, dtype)
+        ).to(target)
+        answers = _on(_answers(mdp, comparison_sets, config, dtype), target)
         network = BatchedRewardNetwork(
             n_participants=n_sets, n_features=mdp.n_features, hidden_sizes=hidden_sizes, seed=config.seed,
             dtype=dtype, members=n_members,
-        )
+        ).to(target)
         optimizer = torch.optim.Adam(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
         losses: list[list[float]] = [[] for _ in comparison_sets]
+        nlls: list[list[float]] = [[] for _ in comparison_sets]
+        gaps: list[list[float]] = [[] for _ in comparison_sets]
         for iteration in range(1, config.iterations + 1):
             optimizer.zero_grad(set_to_none=False)
-            difference = return_differences(network(features), answers, n_members)
+            reward = network(features)
+            difference = return_differences(reward, answers, n_members)
             probability = preference_probability(difference, random_answer_rate=config.random_answer_rate)
             loss = cross_entropy(probability, answers.label) * answers.weight  # [N, K]
-            per_set = torch.zeros(n_sets, n_members, dtype=dtype).index_add_(0, answers.participant, loss)
+            per_set = torch.zeros(n_sets, n_members, dtype=dtype, device=target)
+            per_set = per_set.index_add_(0, answers.participant, loss)
             total = per_set.sum()
             if not torch.isfinite(total):
                 raise DivergenceError(
                     f"the comparison loss is not finite at iteration {iteration}; lower comparisons.learning_rate"
                 )
-            total.backward()
+            if demonstration_term is None:
+                total.backward()
+            else:
+                gradient, nll = demonstration_term(reward.detach().cpu())
+                torch.autograd.backward(
+                    [config.comparison_weight * total, reward], [None, gradient.to(target, dtype)]
+                )
+                for p, (value, gap) in enumerate(zip(
+                    nll.view(n_sets, n_members).mean(dim=1).tolist(),
+                    gradient.abs().sum(dim=0).view(n_sets, n_members).mean(dim=1).tolist(),
+                )):
+                    nlls[p].append(value)
+                    gaps[p].append(gap)
+                    if not math.isfinite(value):
+                        raise DivergenceError(
+                            f"participant {comparison_sets[p].participant}: the demonstration likelihood is not "
+                            f"finite at iteration {iteration}; lower comparisons.learning_rate"
+                        )
             optimizer.step()
             for p, value in enumerate(per_set.detach().mean(dim=1).tolist()):
                 losses[p].append(value)
             if progress is not None:
                 progress(iteration, n_sets)
         with torch.no_grad():
-            raw = network(features).to(torch.float64)  # [S, P · K]
-            difference = return_differences(raw, _as_float64(answers), n_members)
+            raw = network(features).to(torch.float64).cpu()  # [S, P · K]
+            cpu_answers = _on(answers, torch.device("cpu"))
+            difference = return_differences(raw, _as_float64(cpu_answers), n_members)
             probability = preference_probability(difference, random_answer_rate=config.random_answer_rate)
             members = raw.view(mdp.n_states, n_sets, n_members)
             std = members.std(dim=0, unbiased=False, keepdim=True)
             normalised = (members - members.mean(dim=0, keepdim=True)) / torch.where(std > 0, std, torch.ones_like(std))
             learned = normalised.mean(dim=2)  # [S, P]
-            agree = _mean_agreement(learned, answers)
+            agree = _mean_agreement(learned, cpu_answers)
     out = []
     for p, comparison_set in enumerate(comparison_sets):
-        mine = answers.participant == p
+        mine = cpu_answers.participant == p
         variance = probability[mine].var(dim=1, unbiased=False) if n_members > 1 else torch.zeros(int(mine.sum()))
         out.append(
             ComparisonResult(
@@ -252,9 +315,17 @@ def learn_from_comparisons(
                 loss=losses[p],
                 accuracy=agree[p],
                 disagreement=float(variance.mean()),
+                demonstration_loss=nlls[p],
+                visitation_gap=gaps[p],
             )
         )
     return out
+
+
+def _on(answers: _Answers, device: torch.device) -> _Answers:
+    if answers.label.device == device:
+        return answers
+    return _Answers(**{f.name: getattr(answers, f.name).to(device) for f in dataclasses.fields(answers)})
 
 
 def _as_float64(answers: _Answers) -> _Answers:

@@ -4,6 +4,10 @@
     D ──► Deep MaxEnt IRL ──► R̂ ──► planning ──► π̂, α = E[R(π̂)] / E[R(π*)]   (eq. 3.2)
     verdict: adaptable iff β ≤ α (≤ 1)
 
+R̂ comes from the participant's demonstrations (``learner: demonstrations``), its pairwise
+comparisons (``comparisons``: a Bradley–Terry ensemble, prefeval.comparisons) or both at once
+(``both``, Ibarz et al. 2018); everything after R̂ is the same for the three.
+
 ``solve`` computes the environment's side once; ``evaluate`` learns every participant of a
 batch together and scores each one. All expectations are exact.
 """
@@ -12,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,12 +24,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from prefeval.comparisons import ComparisonConfig, learn_from_comparisons
 from prefeval.configuration import config_to_dict, read_yaml
-from prefeval.demonstrations import DemonstrationSet
+from prefeval.demonstrations import DemonstrationError, DemonstrationSet, Problem, RawDemonstrationSet, true_return
 from prefeval.errors import ConfigError, EvaluationError
 from prefeval.irl import IRLConfig, TrainingCurve, learn_rewards
 from prefeval.mdp import TabularMDP
 from prefeval.planning import (
+    TIE_TOLERANCE,
     EnvironmentSolution,
     PlanningResult,
     action_sequence,
@@ -40,6 +46,8 @@ from prefeval.threads import threads_for
 from prefeval.verdict import Scoring, StudyOptions, preference_case_of, scoring, verdict_of
 
 SOLVERS = ("value_iteration", "q_learning")
+LEARNERS = ("demonstrations", "comparisons", "both")
+"""What R̂ is learned from."""
 
 
 @dataclass(frozen=True)
@@ -51,14 +59,20 @@ class EvaluationConfig:
     """Planner for π* and π̂: value_iteration (exact) | q_learning (thesis Algorithm 1)."""
     q_learning: QLearningConfig = field(default_factory=QLearningConfig)
     study: StudyOptions = field(default_factory=StudyOptions)
+    learner: str = "demonstrations"
+    """What R̂ is learned from: demonstrations (Deep MaxEnt IRL) | comparisons (Bradley–Terry
+    ensemble) | both (one reward on the demonstration likelihood plus the comparison loss)."""
+    comparisons: ComparisonConfig = field(default_factory=ComparisonConfig)
+    """How R̂ is learned from comparisons (learner comparisons or both)."""
 
     STUDY_KEYS = StudyOptions.KEYS
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> EvaluationConfig:
-        """Keys: ``irl``, ``solver``, ``q_learning`` and the study options at the top level."""
+        """Keys: ``irl``, ``solver``, ``q_learning``, ``learner``, ``comparisons`` and the study
+        options at the top level."""
         data = dict(data or {})
-        allowed = {"irl", "solver", "q_learning", *cls.STUDY_KEYS}
+        allowed = {"irl", "solver", "q_learning", "learner", "comparisons", *cls.STUDY_KEYS}
         unknown = sorted(set(data) - allowed)
         if unknown:
             raise ConfigError(
@@ -67,6 +81,17 @@ class EvaluationConfig:
         solver = data.get("solver", "value_iteration")
         if solver not in SOLVERS:
             raise ConfigError(f"'solver' must be one of {', '.join(SOLVERS)}, got {solver!r}")
+        learner = data.get("learner", "demonstrations")
+        if learner not in LEARNERS:
+            raise ConfigError(f"'learner' must be one of {', '.join(LEARNERS)}, got {learner!r}")
+        if "comparisons" in data and learner == "demonstrations":
+            raise ConfigError(
+                "'comparisons' settings are read only by learner comparisons or both; "
+                "add 'learner: comparisons' (or both), or remove them"
+            )
+        comparisons = data.get("comparisons")
+        if comparisons is not None and not isinstance(comparisons, dict):
+            raise ConfigError(f"'comparisons' must be a mapping, got {comparisons!r}")
         options = StudyOptions(**{k: data[k] for k in cls.STUDY_KEYS if k in data})
         options.check()
         options = dataclasses.replace(
@@ -80,6 +105,8 @@ class EvaluationConfig:
             solver=solver,
             q_learning=QLearningConfig.from_dict(data.get("q_learning")),
             study=options,
+            learner=learner,
+            comparisons=ComparisonConfig.from_dict(comparisons),
         )
 
     def check_environment(self, spec: dict[str, Any]) -> None:
@@ -101,6 +128,9 @@ class EvaluationConfig:
     def to_dict(self) -> dict[str, Any]:
         out = {"irl": config_to_dict(self.irl), "solver": self.solver, "q_learning": config_to_dict(self.q_learning)}
         out.update(config_to_dict(self.study))
+        if self.learner != "demonstrations":  # so a demonstrations study keeps the hash it always had
+            out["learner"] = self.learner
+            out["comparisons"] = config_to_dict(self.comparisons)
         return out
 
 
@@ -158,6 +188,16 @@ class Evaluation:
     beta_range: list[float] | None = None
     robust_verdict: str | None = None
     """adaptable | unadaptable (for every such reward) | depends; None unless partial."""
+    learner: str = "demonstrations"
+    """What R̂ was learned from: demonstrations | comparisons | both."""
+    comparison_accuracy: float | None = None
+    """Share of the participant's strict answers (not ``equal``) that R̂ orders the same way;
+    None without comparisons or without a strict answer."""
+    ensemble_disagreement: float | None = None
+    """Mean over the participant's pairs of the variance of P̂[a ≻ b] across the ensemble."""
+    member_rewards: np.ndarray | None = None
+    """[K, S] the ensemble members' normalised rewards (what suggestions rank pairs by); None
+    for learner demonstrations."""
 
     def summary(self) -> dict[str, Any]:
         """The figures as plain JSON values (no per-state arrays)."""
@@ -193,6 +233,12 @@ class Evaluation:
             ),
             "optimal_actions": self.optimal_actions,
             "learned_actions": self.learned_actions,
+            "learner": self.learner,
+            "comparison_accuracy": self.comparison_accuracy,
+            "ensemble_disagreement": self.ensemble_disagreement,
+            "final_comparison_loss": (
+                self.training_curve.comparison_loss[-1] if self.training_curve.comparison_loss else None
+            ),
         }
 
 
@@ -363,7 +409,7 @@ def _evaluate(
     solution = solution if solution is not None else solve(mdp=mdp, config=config)
     scored = thresholds(solution=solution, options=options)
     beta = scored.beta
-    results = learn_rewards(mdp=mdp, demonstrations=demonstrations, config=config.irl, progress=progress)
+    results = learn(mdp=mdp, demonstrations=demonstrations, config=config, progress=progress)
     if not results:
         return []
     learned_reward = torch.as_tensor(np.stack([r.learned_reward for r in results], axis=1))
@@ -394,7 +440,8 @@ def _evaluate(
         alpha = float(scored.score(learned_return))
         if not math.isfinite(alpha):
             raise EvaluationError(f"participant {demo.participant}: α is not finite")
-        optimal = not new_ties[p]
+        contradicted, shown_at_ties = _answers_against_r(mdp, demo, solution.optimal_return)
+        optimal = not new_ties[p] and not contradicted
         verdict, reason = verdict_of(alpha=alpha, beta=beta, options=options, unknown=unknown)
         policy = learned_actions[:, :, p]
         evaluations.append(
@@ -409,7 +456,8 @@ def _evaluate(
                 verdict=verdict,
                 verdict_reason=reason,
                 preference_case=preference_case_of(
-                    demonstrations_optimal=optimal, reached_ties=bool(tie_preferences[p]), unknown=unknown
+                    demonstrations_optimal=optimal, reached_ties=bool(tie_preferences[p]) or shown_at_ties,
+                    unknown=unknown,
                 ),
                 has_ties=solution.has_ties,
                 ties=ties,
@@ -431,6 +479,103 @@ def _evaluate(
                 alpha_range=None if ranges is None else list(ranges[p].alpha_range),
                 beta_range=None if ranges is None else list(ranges[p].beta_range),
                 robust_verdict=None if ranges is None else ranges[p].robust_verdict,
+                learner=config.learner,
+                comparison_accuracy=result.accuracy,
+                ensemble_disagreement=result.disagreement,
+                member_rewards=result.member_rewards,
             )
         )
     return evaluations
+
+
+# -- what R̂ is learned from -------------------------------------------------------------------
+CONVERGED_CHANGE = 1e-3
+"""A comparison learner (fixed Adam steps, no stopping rule) counts as converged when its loss
+moved by less than this, relative, over the last tenth of the iterations."""
+
+
+@dataclass(frozen=True)
+class LearnedReward:
+    """R̂ of one participant, whatever it was learned from."""
+
+    learned_reward: np.ndarray
+    """[S] float64."""
+    curve: TrainingCurve
+    iterations: int
+    converged: bool
+    accuracy: float | None = None
+    disagreement: float | None = None
+    member_rewards: np.ndarray | None = None
+    """[K, S] the ensemble's normalised members (comparison learners)."""
+
+
+def check_learner_input(*, learner: str, sets: Sequence[DemonstrationSet | RawDemonstrationSet]) -> None:
+    """Refuse, naming every participant, sets that lack what the learner learns from."""
+    problems = []
+    for s in sets:
+        if learner in ("comparisons", "both") and not s.comparisons:
+            problems.append(Problem(f"learner {learner} needs comparisons; this set has none", s.participant))
+        if learner in ("demonstrations", "both") and not s.trajectories:
+            problems.append(
+                Problem(f"learner {learner} needs demonstrations ('trajectories'); this set has none", s.participant)
+            )
+    if problems:
+        raise DemonstrationError(problems)
+
+
+def learn(
+    *,
+    mdp: TabularMDP,
+    demonstrations: list[DemonstrationSet],
+    config: EvaluationConfig = EvaluationConfig(),
+    progress: Callable[[int, int], None] | None = None,
+) -> list[LearnedReward]:
+    """R̂ for every set, by the study's learner, as one batch."""
+    check_learner_input(learner=config.learner, sets=demonstrations)
+    if config.learner == "demonstrations":
+        return [
+            LearnedReward(
+                learned_reward=r.learned_reward, curve=r.curve, iterations=r.iterations, converged=r.converged
+            )
+            for r in learn_rewards(mdp=mdp, demonstrations=demonstrations, config=config.irl, progress=progress)
+        ]
+    both = config.learner == "both"
+    settings = config.comparisons
+    results = learn_from_comparisons(
+        mdp=mdp, comparison_sets=demonstrations, config=settings, hidden_sizes=config.irl.hidden_sizes,
+        standardize_features=config.irl.standardize_features, dtype=config.irl.torch_dtype, progress=progress,
+        demonstrations=demonstrations if both else None, irl=config.irl,
+    )
+    out = []
+    for r in results:
+        loss = (
+            [nll + settings.comparison_weight * ce for nll, ce in zip(r.demonstration_loss, r.loss)] if both else r.loss
+        )
+        back = max(1, len(loss) // 10)
+        converged = len(loss) > back and abs(loss[-1] - loss[-1 - back]) <= CONVERGED_CHANGE * max(abs(loss[-1]), 1e-12)
+        out.append(LearnedReward(
+            learned_reward=r.learned_reward,
+            curve=TrainingCurve(loss=loss, visitation_gap=r.visitation_gap, comparison_loss=r.loss),
+            iterations=settings.iterations, converged=converged, accuracy=r.accuracy, disagreement=r.disagreement,
+            member_rewards=r.member_rewards,
+        ))
+    return out
+
+
+def _answers_against_r(mdp: TabularMDP, demo: DemonstrationSet, optimal_return: float) -> tuple[bool, bool]:
+    """(an answer R contradicts, a strict answer where R ties) over the participant's comparisons.
+
+    Thesis 3.1 read for answers: ``equal`` where R differs, or a strict answer against R's
+    order, is a tie or preference R does not have (case 2b); a strict answer between two
+    trajectories R rates equal is the preference showing as a tie-breaker (case 2a).
+    """
+    if not demo.comparisons:
+        return False, False
+    returns = np.array([[true_return(mdp, c.a), true_return(mdp, c.b)] for c in demo.comparisons])
+    labels = np.array([c.label for c in demo.comparisons])
+    difference = returns[:, 0] - returns[:, 1]
+    tied = np.abs(difference) <= TIE_TOLERANCE * max(1.0, abs(optimal_return))
+    strict = labels != 0.5
+    against = strict & ~tied & ((difference > 0) != (labels > 0.5))
+    contradicted = bool((against | (~strict & ~tied)).any())
+    return contradicted, bool((strict & tied).any())
