@@ -1,7 +1,8 @@
 """Logging stored evaluations to MLflow, after their SQL commit, and again later when it failed.
 
-Each evaluation gets exactly one run: run ids are created and committed first, then the runs
-are filled and the evaluation is marked ``in_mlflow``. A crash between the two reuses the run;
+Each evaluation gets exactly one run (directly in the study's experiment, see service.tracking):
+run ids are created and committed first, then the runs are filled and the evaluation is marked
+``in_mlflow``. A crash between the two reuses the run;
 a tracking server that cannot be reached leaves the evaluations for ``prefeval sync``. On
 PostgreSQL the rows are locked with SKIP LOCKED, so two syncs never log the same one.
 """
@@ -17,7 +18,7 @@ from prefeval.evaluation import Evaluation
 from prefeval.irl import TrainingCurve
 from service.db import Database
 from service.errors import TrackingUnavailable
-from service.models import Batch, EvaluationRow, Participant, Study, evaluation_columns, utcnow
+from service.models import DemonstrationSetRow, EvaluationRow, Participant, Study, evaluation_columns, utcnow
 from service.settings import Settings
 from service.studies import mdp_of
 from service.tracking import RunInput, Tracker
@@ -71,14 +72,30 @@ def _groups(rows):
     return groups
 
 
-def _inputs(study: Study, group) -> list[RunInput]:
-    return [
-        RunInput(
+def _inputs(session, study: Study, group) -> list[RunInput]:
+    """The runs of a group of (row, participant), with their sets, the environment, and which
+    evaluation is each participant's current one (its latest job's, as ``results`` reads it)."""
+    set_ids = [row.demonstration_set_id for row, _ in group]
+    sets = {s.id: s for s in session.scalars(select(DemonstrationSetRow).where(DemonstrationSetRow.id.in_(set_ids)))}
+    siblings: dict[int, list[tuple[int, str | None]]] = {}
+    query = select(EvaluationRow.participant_id, EvaluationRow.job_id, EvaluationRow.mlflow_run_id).where(
+        EvaluationRow.study_id == study.id, EvaluationRow.participant_id.in_({p.id for _, p in group})
+    )
+    for participant_id, job_id, run_id in session.execute(query):
+        siblings.setdefault(participant_id, []).append((job_id, run_id))
+    inputs = []
+    for row, participant in group:
+        others = siblings.get(participant.id, [])
+        current = row.job_id >= max(job_id for job_id, _ in others)
+        superseded = tuple(run for job_id, run in others if current and run and job_id < row.job_id)
+        content = sets[row.demonstration_set_id]
+        inputs.append(RunInput(
             evaluation=stored_evaluation(row, participant), evaluation_id=row.id,
             environment_hash=study.environment.spec_hash, config=study.config, batch_id=row.batch_id,
-        )
-        for row, participant in group
-    ]
+            set_hash=content.content_hash, demonstrations=content.content, environment=study.environment.spec,
+            current=current, superseded=superseded,
+        ))
+    return inputs
 
 
 def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequence[int] | None = None) -> SyncReport:
@@ -89,38 +106,28 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
     try:
         tracker = Tracker(tracking_uri=settings.tracking_uri, timeout_seconds=settings.tracking_timeout_seconds)
         # Phase 1: one run id per evaluation, each committed as soon as MLflow has made it:
-        # the experiment, the batch's run, then the batch's evaluation runs (a retry finds any
-        # made before a failure under the committed batch run, by their evaluation id tag).
+        # the experiment, then the group's runs (a retry finds any made before a failure in the
+        # experiment, by their batch and evaluation id tags).
         with db.reading() as session:
             groups = {
                 key: [row.id for row, _ in group]
                 for key, group in _groups(_pending(session, db, evaluation_ids, locked=False)).items()
             }
-        for (study_id, batch_id), ids in groups.items():
+        for (study_id, _), ids in groups.items():
             lock = db.dialect == "postgresql"
             with db.transaction() as session:
                 study = session.get(Study, study_id, with_for_update=lock)
                 assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
                 if study.mlflow_experiment_id is None:
-                    study.mlflow_experiment_id = tracker.experiment_id(study=study.name)
+                    study.mlflow_experiment_id = tracker.experiment_id(study=study.name, description=study.description)
                 experiment_id = study.mlflow_experiment_id
-            with db.transaction() as session:
-                # Locked, so that two workers finishing chunks of one batch make one batch run.
-                batch = session.get(Batch, batch_id, with_for_update=lock)
-                assert batch is not None  # an evaluation row's batch (a foreign key; nothing deletes batches)
-                if batch.mlflow_run_id is None:
-                    batch.mlflow_run_id = tracker.batch_run(
-                        experiment_id=experiment_id, batch_id=batch.id, study=study.name, n_sets=batch.n_sets
-                    )
-                parent_run_id = batch.mlflow_run_id
             with db.transaction() as session:
                 new = [(row, p) for row, p in _pending(session, db, ids, locked=True) if row.mlflow_run_id is None]
                 if new:
                     study = session.get(Study, study_id)
                     assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
-                    run_ids = tracker.create_evaluation_runs(
-                        experiment_id=experiment_id, parent_run_id=parent_run_id, items=_inputs(study, new)
-                    )
+                    items = _inputs(session, study, new)
+                    run_ids = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items)
                     for (row, _), run_id in zip(new, run_ids):
                         row.mlflow_run_id = run_id
         # Phase 2: fill the runs, group by group, each committed as it reaches MLflow.
@@ -135,7 +142,7 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
                     break
                 study = session.get(Study, study_id)
                 assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
-                inputs = _inputs(study, group)
+                inputs = _inputs(session, study, group)
                 runs = [(row.mlflow_run_id, item) for (row, _), item in zip(group, inputs, strict=True)]
                 tracker.log_evaluation_runs(runs=runs, mdp=mdp_of(study.environment))
                 now = utcnow()

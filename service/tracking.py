@@ -1,16 +1,36 @@
-"""MLflow tracking: one experiment per study, a parent run per batch, one nested run per
-participant evaluation (docs/design.md, Runtime).
+"""MLflow tracking: one experiment per study, one run per participant evaluation, directly in it.
+
+Why flat: a study's participants arrive in one file or one HTTP request each, and the runs
+table must read the same both ways. A parent run per batch made 400 collapsed rows for 400
+participants posted one by one; a parent per condition needs one metadata key to be *the*
+condition and re-parents nothing when a participant changes condition. So every evaluation is a
+top-level run named after its participant, and what groups runs is a tag the UI can filter and
+group by: ``prefeval.batch_id``, ``metadata.<key>`` (``metadata.condition``), and
+``prefeval.current`` ("true" on each participant's latest evaluation, "false" on the ones it
+replaced). The study's report is one more run, ``study report`` (``prefeval.kind``
+study-report).
+
+The experiment carries the study's description (``mlflow.note.content``), the classic
+machine-learning kind (``mlflow.experimentKind``: MLflow 3 otherwise opens it as a GenAI
+experiment) and a saved view of the runs table (``mlflow.sharedViewState.prefeval``: α, β and
+the verdict as columns, filtered to the current evaluations) that ``runs_table_url`` opens.
+
+Artifacts: on a local SQLite store the experiment's artifact location is ``mlflow-artifacts:/…``
+and the files are written under ``mlruns/`` beside the store's file, so a moved study folder
+keeps its figures (``mlflow ui --artifacts-destination mlruns`` in that folder serves them); a
+server stores them where its ``--artifacts-destination`` says.
 
 The SQL database is the source of truth; MLflow is a copy for study-level analysis, written
 after the SQL commit and retried later when the tracking server is down. So every call here
 either succeeds or raises ``TrackingUnavailable``, fast, and a retry never duplicates data:
 
     experiment_id           get or create the study's experiment (name = the study)
-    batch_run               the batch's parent run, created once
-    create_evaluation_runs  one nested run per evaluation; the caller stores the run ids in SQL
-                            before logging, so a crash never makes two runs for one evaluation
-    log_evaluation_runs     params, metrics, tags and artifacts (figure included) of each run,
-                            in a few ``log_batch`` calls; a run already logged is left alone
+    create_evaluation_runs  one run per evaluation, every tag set at creation; the caller stores
+                            the run ids in SQL before logging, so a crash never makes two runs
+                            for one evaluation (a retry finds them by their evaluation id)
+    log_evaluation_runs     per run one ``log_batch`` (params and metrics), the dataset input,
+                            the artifacts (figure included); a run already logged is left alone
+    log_study_report        the study report's files on the study's report run
 
 The figure itself is service/figures.py. MLflow and matplotlib are imported on first use, so
 ``import service.tracking`` stays cheap.
@@ -18,18 +38,23 @@ The figure itself is service/figures.py. MLflow and matplotlib are imported on f
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import logging
 import math
 import os
 import re
+import shutil
+import subprocess
 import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+from urllib.parse import quote
 
 import numpy as np
 
@@ -44,9 +69,20 @@ if TYPE_CHECKING:
 STUDY_TAG = "prefeval.study"
 BATCH_TAG = "prefeval.batch_id"
 EVALUATION_TAG = "prefeval.evaluation_id"
-N_SETS_TAG = "prefeval.n_sets"
+CURRENT_TAG = "prefeval.current"
+KIND_TAG = "prefeval.kind"
+VERSION_TAG = "prefeval.version"
+COMMIT_TAG = "prefeval.commit"
 FIGURE_ERROR_TAG = "prefeval.figure_error"
-PARENT_TAG = "mlflow.parentRunId"  # MLflow's own key: the UI nests the run under its parent
+EVALUATION_KIND, REPORT_KIND = "evaluation", "study-report"
+REPORT_RUN_NAME = "study report"
+DESCRIPTION_TAG = "mlflow.note.content"  # MLflow's own keys, read by its UI
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+CLASSIC_KIND = "custom_model_development"  # "genai_development" shows "Send your first trace"
+VIEW_KEY = "prefeval"
+VIEW_TAG = f"mlflow.sharedViewState.{VIEW_KEY}"
+"""The runs table's saved view; the UI opens it with ``?viewStateShareKey=prefeval``."""
+WORKFLOW_TYPE = "machine_learning"  # the UI's ?workflowType= for classic runs (its default is genai)
 
 SCALAR_METRICS = (
     "beta", "optimal_return", "least_ideal_return", "learned_return", "evd", "iterations", "optimality_gap", "alpha",
@@ -55,13 +91,20 @@ SCALAR_METRICS = (
 CURVE_METRICS = ("loss", "visitation_gap")
 """Step metrics, one value per IRL iteration (step = iteration, from 1)."""
 DONE_METRIC = "alpha"
+VIEW_COLUMNS = ("metrics.`alpha`", "metrics.`beta`", "tags.`verdict`", "tags.`preference_case`", "metrics.`evd`")
+"""The runs table's columns in the saved view (the UI's keys), then ``tags.`metadata.<key>```."""
+MAX_VIEW_METADATA_COLUMNS = 8
 
-MAX_PARAM_LENGTH = 6000  # MLflow's limit on a param value; longer metadata is cut, not refused
+MAX_PARAM_LENGTH = 6000  # MLflow's limit on a param value; longer text is cut, not refused
+MAX_TAG_LENGTH = 8000
 PARAM_KEY = re.compile(r"[/\w.\- :]*")
-"""The characters MLflow accepts in a param name (the API refuses metadata keys outside it)."""
+"""The characters MLflow accepts in a param or tag name (the API refuses metadata keys outside it)."""
 PARAM_KEY_LENGTH = 250
 _BAD_KEY_CHARACTERS = re.compile(r"[^/\w.\- :]")
 _SEARCH_PAGE = 1000
+_PROXIED = "mlflow-artifacts:"
+LOCAL_ARTIFACTS = "mlruns"
+"""Where a local store's artifacts go, beside its database file."""
 
 logger = logging.getLogger(__name__)
 
@@ -76,8 +119,18 @@ class RunInput:
     """prefeval's SQL id, tagged on the run as ``prefeval.evaluation_id``."""
     environment_hash: str
     config: dict
-    """``EvaluationConfig.to_dict()``; logged flattened as params (``irl.learning_rate``, ``solver``, ...)."""
+    """``EvaluationConfig.to_dict()``; the settings that apply are logged as params (``irl.learning_rate``, ...)."""
     batch_id: str
+    set_hash: str
+    """The demonstration set's content hash: the dataset input's digest."""
+    demonstrations: dict
+    """The set as submitted (participant, metadata, trajectories): ``demonstrations.json``."""
+    environment: dict
+    """The environment specification: ``environment.json``."""
+    current: bool = True
+    """The participant's latest evaluation (``prefeval.current``)."""
+    superseded: tuple[str, ...] = field(default=())
+    """Run ids of the participant's earlier evaluations, whose ``prefeval.current`` turns false."""
 
 
 class Tracker:
@@ -88,9 +141,13 @@ class Tracker:
             raise ValueError(f"timeout_seconds must be positive, got {timeout_seconds!r}")
         self.tracking_uri = tracking_uri
         self.timeout_seconds = float(timeout_seconds)
+        self.artifact_root = local_artifact_root(tracking_uri)
+        """Where proxied artifacts of a local store are written (None for a server)."""
         _configure_http(self.timeout_seconds)
         mlflow = _import_mlflow()
         self._errors = _tracking_errors()
+        self._fresh: dict[str, tuple[str, str]] = {}  # runs made here, not logged: id -> (artifact URI, experiment)
+        self._views: dict[str, dict[str, Any]] = {}  # experiment id -> its saved view, as last set
         with self._guard("open the tracking store"):
             self._client = mlflow.MlflowClient(tracking_uri=tracking_uri)
 
@@ -100,15 +157,21 @@ class Tracker:
         with self._guard("be reached"):
             self._client.search_experiments(max_results=1)
 
-    def experiment_id(self, *, study: str) -> str:
-        """The study's experiment (named after the study, tagged ``prefeval.study``), made if new."""
+    def experiment_id(self, *, study: str, description: str | None = None) -> str:
+        """The study's experiment (named after the study, tagged ``prefeval.study``), made if new,
+        with the description, the classic kind and the runs table's view."""
         from mlflow.exceptions import MlflowException
 
+        wanted = {STUDY_TAG: study, EXPERIMENT_KIND_TAG: CLASSIC_KIND}
+        if description:
+            wanted[DESCRIPTION_TAG] = description[:MAX_TAG_LENGTH]
         with self._guard(f"get or create the experiment of study {study!r}"):
             experiment = self._client.get_experiment_by_name(study)
             if experiment is None:
+                location = f"{_PROXIED}/{_slug(study)}" if self.artifact_root is not None else None
                 try:
-                    return self._client.create_experiment(study, tags={STUDY_TAG: study})
+                    tags = {**wanted, VIEW_TAG: json.dumps(runs_view([]))}
+                    return self._client.create_experiment(study, artifact_location=location, tags=tags)
                 except MlflowException as exc:
                     if exc.error_code != "RESOURCE_ALREADY_EXISTS":
                         raise
@@ -118,73 +181,109 @@ class Tracker:
             if experiment.lifecycle_stage == "deleted":
                 # Runs cannot be created in a deleted experiment, and the study still has results.
                 self._client.restore_experiment(experiment.experiment_id)
-            if experiment.tags.get(STUDY_TAG) != study:
-                self._client.set_experiment_tag(experiment.experiment_id, STUDY_TAG, study)
+            if VIEW_TAG not in experiment.tags:
+                wanted[VIEW_TAG] = json.dumps(runs_view([]))
+            for key, value in wanted.items():
+                if experiment.tags.get(key) != value:
+                    self._client.set_experiment_tag(experiment.experiment_id, key, value)
             return experiment.experiment_id
 
-    def batch_run(
-        self, *, experiment_id: str, batch_id: str, study: str, n_sets: int, run_id: str | None = None
-    ) -> str:
-        """The parent run of a batch: created when ``run_id`` is None, else ``run_id`` as is."""
-        if run_id is not None:
-            return run_id
-        with self._guard(f"create the run of batch {batch_id}"):
-            tags = {BATCH_TAG: batch_id, STUDY_TAG: study, N_SETS_TAG: str(n_sets)}
-            run = self._client.create_run(experiment_id, run_name=f"batch {batch_id[:8]}", tags=tags)
-            # The parent only groups its children, and a batch is logged chunk by chunk with no
-            # call at its end; closed now, it never shows as running forever in the UI.
-            self._client.set_terminated(run.info.run_id, status="FINISHED")
-            return run.info.run_id
-
-    def create_evaluation_runs(self, *, experiment_id: str, parent_run_id: str, items: list[RunInput]) -> list[str]:
-        """One nested run per item, in order. A child of the parent that already carries an
-        item's ``prefeval.evaluation_id`` (made by an attempt that crashed before the caller
-        stored its id) is reused instead of made twice."""
+    def create_evaluation_runs(self, *, experiment_id: str, items: list[RunInput]) -> list[str]:
+        """One run per item, in order, directly in the experiment, with every tag. A run of the
+        experiment that already carries an item's ``prefeval.evaluation_id`` (made by an attempt
+        that crashed before the caller stored its id) is reused instead of made twice."""
         if not items:
             return []
-        with self._guard(f"create the runs of batch run {parent_run_id}"):
-            existing = self._children(experiment_id=experiment_id, parent_run_id=parent_run_id)
+        with self._guard(f"create the runs of experiment {experiment_id}"):
+            existing: dict[str, str] = {}
+            for batch_id in dict.fromkeys(item.batch_id for item in items):
+                existing.update(self._evaluation_runs(experiment_id=experiment_id, batch_id=batch_id))
             run_ids = []
             for item in items:
                 run_id = existing.get(str(item.evaluation_id))
                 if run_id is None:
-                    participant = item.evaluation.participant
-                    tags = {
-                        PARENT_TAG: parent_run_id,
-                        "participant": participant,
-                        EVALUATION_TAG: str(item.evaluation_id),
-                        BATCH_TAG: item.batch_id,
-                    }
-                    run_id = self._client.create_run(experiment_id, run_name=participant, tags=tags).info.run_id
+                    run = self._client.create_run(
+                        experiment_id, run_name=item.evaluation.participant, tags=run_tags(item)
+                    )
+                    run_id = run.info.run_id
+                    self._fresh[run_id] = (run.info.artifact_uri, experiment_id)
                 run_ids.append(run_id)
             return run_ids
 
     def log_evaluation_runs(self, *, runs: list[tuple[str, RunInput]], mdp: TabularMDP) -> None:
-        """Log each run's params, metrics, tags and artifacts, then mark it FINISHED.
+        """Log each run's params, metrics, dataset input and artifacts, then mark it FINISHED.
 
-        Per run: one ``get_run`` (what a previous attempt already logged), one ``log_batch``
-        (params, tags and every metric; MLflow splits it past 1000 values), one
-        ``log_artifacts`` and one ``set_terminated``. A retry re-sends params, tags and
-        artifacts (the same values, harmless) but never a metric value already there.
+        Per run: one ``log_batch`` (params, ``prefeval.current`` and every metric; MLflow
+        splits it past 1000 values), one ``log_inputs``, the artifacts and one
+        ``set_terminated``; a run not made by this Tracker is read first (``get_run``), and a
+        retry never sends a metric value already there. The saved view gains a column per new
+        metadata key; a participant's earlier runs are tagged ``prefeval.current`` false.
         """
         if not runs:
             return
         figure = RewardFigure(mdp) if RewardFigure.applies_to(mdp) else None
+        experiment_ids: dict[str, list[str]] = {}
         for run_id, item in runs:
             with self._guard(f"log run {run_id} of participant {item.evaluation.participant!r}"):
-                self._log_run(run_id, item, figure)
+                experiment_id = self._log_run(run_id, item, figure)
+                if experiment_id is not None:
+                    experiment_ids.setdefault(experiment_id, []).extend(metadata_tags(item.evaluation.metadata))
+            for old in item.superseded:
+                with self._guard(f"mark run {old} as no longer the current evaluation"):
+                    self._client.set_tag(old, CURRENT_TAG, "false")
+        for experiment_id, keys in experiment_ids.items():
+            with self._guard(f"update the runs table's view of experiment {experiment_id}"):
+                self._extend_view(experiment_id, keys)
+
+    def log_study_report(self, *, study: str, folder: Path, description: str | None = None) -> str:
+        """Log every file under ``folder`` (report.html, figures, CSV, Parquet), at its relative
+        path, on the study's report run, made once and found again by its tag; returns its id.
+
+        The run is tagged ``prefeval.current`` true so that the saved view, filtered to the
+        current evaluations, still lists it.
+        """
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise ValueError(f"the study report folder {folder} does not exist")
+        experiment_id = self.experiment_id(study=study, description=description)
+        with self._guard(f"log the report of study {study!r}"):
+            found = self._client.search_runs(
+                [experiment_id], filter_string=f"tags.`{KIND_TAG}` = '{REPORT_KIND}'", max_results=1
+            )
+            if found:
+                run_id, artifact_uri = found[0].info.run_id, found[0].info.artifact_uri
+            else:
+                tags = {KIND_TAG: REPORT_KIND, STUDY_TAG: study, CURRENT_TAG: "true", **software_tags()}
+                run = self._client.create_run(experiment_id, run_name=REPORT_RUN_NAME, tags=tags)
+                run_id, artifact_uri = run.info.run_id, run.info.artifact_uri
+            self._store_artifacts(run_id, artifact_uri, folder)
+            self._client.set_terminated(run_id, status="FINISHED")
+            return run_id
+
+    def runs_table_url(self, *, experiment_id: str, base: str) -> str:
+        """The runs table of the experiment in the classic view, with the saved view's columns."""
+        return (
+            f"{base.rstrip('/')}/#/experiments/{quote(experiment_id)}/runs"
+            f"?workflowType={WORKFLOW_TYPE}&viewStateShareKey={VIEW_KEY}"
+        )
 
     # -- internals ------------------------------------------------------------------------------
-    def _log_run(self, run_id: str, item: RunInput, figure: RewardFigure | None) -> None:
+    def _log_run(self, run_id: str, item: RunInput, figure: RewardFigure | None) -> str | None:
+        """Log one run; its experiment id, or None when a previous attempt had finished it."""
         from mlflow.entities import Metric, Param, RunTag
 
-        run = self._client.get_run(run_id)
-        logged = run.data.metrics
-        if run.info.status == "FINISHED" and DONE_METRIC in logged:
-            return  # a previous attempt finished this run
+        logged: dict[str, float] = {}
+        if run_id in self._fresh:
+            artifact_uri, experiment_id = self._fresh.pop(run_id)
+        else:  # made by an earlier attempt: see what it logged
+            run = self._client.get_run(run_id)
+            logged = run.data.metrics
+            if run.info.status == "FINISHED" and DONE_METRIC in logged:
+                return None
+            artifact_uri, experiment_id = run.info.artifact_uri, run.info.experiment_id
         evaluation = item.evaluation
         params = [Param(k, v) for k, v in run_params(item).items()]
-        tags = [RunTag(k, v) for k, v in run_tags(evaluation).items()]
+        tags = [RunTag(CURRENT_TAG, str(item.current).lower())]
         metrics = []
         if DONE_METRIC not in logged:
             now = int(time.time() * 1000)
@@ -199,35 +298,81 @@ class Tracker:
             # One value each: one already there came from the same evaluation (MLflow may have
             # split the batch between them).
             metrics += [Metric(k, v, now, 0) for k, v in run_metrics(evaluation).items() if k not in logged]
-        with tempfile.TemporaryDirectory(prefix="prefeval-run-") as folder:
-            problem = write_artifacts(Path(folder), evaluation=evaluation, figure=figure)
+        with self._artifact_folder(artifact_uri) as (folder, upload):
+            problem = write_artifacts(folder, item=item, figure=figure)
             if problem:
-                tags.append(RunTag(FIGURE_ERROR_TAG, problem))
+                tags.append(RunTag(FIGURE_ERROR_TAG, problem[:MAX_TAG_LENGTH]))
             self._client.log_batch(run_id, metrics=metrics, params=params, tags=tags)
-            self._client.log_artifacts(run_id, folder)
+            self._client.log_inputs(run_id, datasets=[dataset_input(item)])
+            if upload:
+                self._client.log_artifacts(run_id, str(folder))
         self._client.set_terminated(run_id, status="FINISHED")
+        return experiment_id
+
+    @contextmanager
+    def _artifact_folder(self, artifact_uri: str) -> Iterator[tuple[Path, bool]]:
+        """(folder, upload): the run's own artifact folder on a local store (nothing to copy),
+        else a temporary folder that ``log_artifacts`` uploads."""
+        local = self._local_path(artifact_uri)
+        if local is not None:
+            local.mkdir(parents=True, exist_ok=True)
+            yield local, False
+            return
+        with tempfile.TemporaryDirectory(prefix="prefeval-run-") as folder:
+            yield Path(folder), True
+
+    def _local_path(self, artifact_uri: str) -> Path | None:
+        if self.artifact_root is None or not artifact_uri.startswith(_PROXIED):
+            return None
+        relative = artifact_uri[len(_PROXIED):].lstrip("/")
+        path = (self.artifact_root / relative).resolve()
+        if self.artifact_root.resolve() not in path.parents:
+            raise TrackingUnavailable(f"artifact location {artifact_uri} is outside {self.artifact_root}")
+        return path
+
+    def _store_artifacts(self, run_id: str, artifact_uri: str, folder: Path) -> None:
+        local = self._local_path(artifact_uri)
+        if local is None:
+            self._client.log_artifacts(run_id, str(folder))
+        else:
+            shutil.copytree(folder, local, dirs_exist_ok=True)
+
+    def _extend_view(self, experiment_id: str, metadata_keys: list[str]) -> None:
+        """Add the metadata keys' columns to the saved view, once each (one request per new key set)."""
+        view = self._views.get(experiment_id)
+        if view is None:
+            text = self._client.get_experiment(experiment_id).tags.get(VIEW_TAG)
+            view = json.loads(text) if text else runs_view([])
+        known = set(view.get("selectedColumns", []))
+        new = [key for key in dict.fromkeys(metadata_keys) if f"tags.`{key}`" not in known]
+        shown = [c for c in view.get("selectedColumns", []) if c.startswith("tags.`metadata.")]
+        new = new[: max(0, MAX_VIEW_METADATA_COLUMNS - len(shown))]
+        if new:
+            view = runs_view([c[len("tags.`"):-1] for c in shown] + new)
+            self._client.set_experiment_tag(experiment_id, VIEW_TAG, json.dumps(view))
+        self._views[experiment_id] = view
 
     def _logged_steps(self, run_id: str, key: str) -> set[int]:
         return {m.step for m in self._client.get_metric_history(run_id, key)}
 
-    def _children(self, *, experiment_id: str, parent_run_id: str) -> dict[str, str]:
-        """{prefeval.evaluation_id: run id} of the parent's live child runs."""
-        children: dict[str, str] = {}
+    def _evaluation_runs(self, *, experiment_id: str, batch_id: str) -> dict[str, str]:
+        """{prefeval.evaluation_id: run id} of the batch's live runs."""
+        runs: dict[str, str] = {}
         token = None
         while True:
             page = self._client.search_runs(
                 [experiment_id],
-                filter_string=f"tags.`{PARENT_TAG}` = '{parent_run_id}'",
+                filter_string=f"tags.`{BATCH_TAG}` = '{_quoted(batch_id)}'",
                 max_results=_SEARCH_PAGE,
                 page_token=token,
             )
             for run in page:
                 evaluation_id = run.data.tags.get(EVALUATION_TAG)
                 if evaluation_id is not None:
-                    children.setdefault(evaluation_id, run.info.run_id)
+                    runs.setdefault(evaluation_id, run.info.run_id)
             token = page.token
             if not token:
-                return children
+                return runs
 
     @contextmanager
     def _guard(self, what: str) -> Iterator[None]:
@@ -244,19 +389,31 @@ class Tracker:
 
 # -- what a run holds ----------------------------------------------------------------------------
 def run_params(item: RunInput) -> dict[str, str]:
-    """The flattened config, the environment hash, the participant and ``metadata.<key>``."""
+    """The settings that applied to this evaluation, flattened, and the environment's hash.
+
+    Left out: what the run did not use (``q_learning.*`` and ``max_optimality_gap`` unless the
+    solver is Q-learning, ``comparisons.*`` unless comparisons were learned from, ``known``
+    under full observability), what is unset (null: β comes from eq. 3.1 and is a metric), and
+    what is not a setting (the participant and its metadata are tags).
+    """
+    config = dict(item.config)
+    solver = config.get("solver")
+    if solver != "q_learning":
+        config.pop("q_learning", None)
+        config.pop("max_optimality_gap", None)
+    if config.get("learner", "demonstrations") == "demonstrations":
+        config.pop("comparisons", None)
+    if config.get("reward_observability", "full") == "full":
+        config.pop("known", None)
+    if config.get("beta") is not None:
+        config["fixed_beta"] = config["beta"]  # a study's fixed β (thesis 6.3); the metric is `beta`
+    config.pop("beta", None)
     params: dict[str, str] = {}
-
-    def put(key: str, value: Any) -> None:
-        key = _BAD_KEY_CHARACTERS.sub("_", key)[:PARAM_KEY_LENGTH]
-        params.setdefault(key, _param_value(value))  # a key made equal by the clean-up keeps the first
-
-    for key, value in flatten(item.config).items():
-        put(key, value)
-    put("environment_hash", item.environment_hash)
-    put("participant", item.evaluation.participant)
-    for key, value in flatten(item.evaluation.metadata, prefix="metadata.").items():
-        put(key, value)
+    for key, value in flatten(config).items():
+        if value is None:
+            continue
+        params.setdefault(_clean_key(key), _param_value(value))  # a key made equal by the clean-up keeps the first
+    params["environment_hash"] = item.environment_hash
     return params
 
 
@@ -274,18 +431,96 @@ def run_metrics(evaluation: Evaluation) -> dict[str, float]:
     return out
 
 
-def run_tags(evaluation: Evaluation) -> dict[str, str]:
+def run_tags(item: RunInput) -> dict[str, str]:
+    """Every tag of an evaluation's run, set when it is made: what it is, where it came from,
+    its verdict, and the participant's metadata as ``metadata.<key>``."""
+    evaluation = item.evaluation
     tags = {
+        KIND_TAG: EVALUATION_KIND,
+        EVALUATION_TAG: str(item.evaluation_id),
+        BATCH_TAG: item.batch_id,
+        CURRENT_TAG: str(item.current).lower(),
         "participant": evaluation.participant,
         "verdict": evaluation.verdict,
         "preference_case": evaluation.preference_case,
         "converged": str(evaluation.converged).lower(),
+        **software_tags(),
     }
     if evaluation.verdict_reason:
-        tags["verdict_reason"] = evaluation.verdict_reason
+        tags["verdict_reason"] = evaluation.verdict_reason[:MAX_TAG_LENGTH]
     if evaluation.robust_verdict:
         tags["robust_verdict"] = evaluation.robust_verdict
+    for key, value in metadata_tags(evaluation.metadata).items():
+        tags.setdefault(key, value)
     return tags
+
+
+def metadata_tags(metadata: dict[str, Any]) -> dict[str, str]:
+    """``{"condition": "A"}`` → ``{"metadata.condition": "A"}``; nested keys are dotted, other
+    values JSON (``3``, ``true``)."""
+    out: dict[str, str] = {}
+    for key, value in flatten(metadata, prefix="metadata.").items():
+        out.setdefault(_clean_key(key), (value if isinstance(value, str) else json.dumps(value))[:MAX_TAG_LENGTH])
+    return out
+
+
+def dataset_input(item: RunInput):
+    """The demonstrations as the run's dataset input: digest the set's hash, source the
+    environment it was recorded in (its hash), profile its size."""
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+
+    trajectories = item.demonstrations.get("trajectories") or []
+    comparisons = item.demonstrations.get("comparisons") or []
+    dataset = Dataset(
+        name="demonstrations",
+        digest=item.set_hash[:36],
+        source_type="prefeval",
+        source=json.dumps({"environment_hash": item.environment_hash, "set_hash": item.set_hash}),
+        profile=json.dumps({"trajectories": len(trajectories), "comparisons": len(comparisons)}),
+    )
+    return DatasetInput(dataset, tags=[InputTag("mlflow.data.context", "training")])
+
+
+def runs_view(metadata_keys: list[str]) -> dict[str, Any]:
+    """The runs table's saved view (the UI's own state keys): α, β, the verdict, the preference
+    case, EVD and the metadata keys as columns, only each participant's current evaluation."""
+    return {
+        "searchFilter": f"tags.`{CURRENT_TAG}` = 'true'",
+        "orderByKey": "attributes.start_time",
+        "orderByAsc": False,
+        "selectedColumns": [*VIEW_COLUMNS, *(f"tags.`{key}`" for key in metadata_keys)],
+    }
+
+
+@functools.cache
+def software_tags() -> dict[str, str]:
+    """prefeval's version and commit, found once per process: ``git rev-parse`` where prefeval
+    runs from a checkout, else ``PREFEVAL_COMMIT`` (an image built from one), else "unknown"."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        prefeval_version = version("prefeval")
+    except PackageNotFoundError:
+        prefeval_version = "unknown"
+    commit = _git_commit() or os.environ.get("PREFEVAL_COMMIT", "").strip() or "unknown"
+    tags = {VERSION_TAG: prefeval_version, COMMIT_TAG: commit, "mlflow.source.name": f"prefeval {prefeval_version}"}
+    if commit != "unknown":
+        tags["mlflow.source.git.commit"] = commit
+    return tags
+
+
+def _git_commit() -> str | None:
+    root = Path(__file__).resolve().parents[1]
+    if not (root / ".git").exists():
+        return None
+    try:
+        done = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5, check=True
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    commit = done.stdout.strip()
+    return commit if re.fullmatch(r"[0-9a-f]{40}", commit) else None
 
 
 def flatten(data: dict[str, Any], *, prefix: str = "") -> dict[str, Any]:
@@ -299,18 +534,46 @@ def flatten(data: dict[str, Any], *, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def _clean_key(key: str) -> str:
+    return _BAD_KEY_CHARACTERS.sub("_", key)[:PARAM_KEY_LENGTH]
+
+
 def _param_value(value: Any) -> str:
-    text = value if isinstance(value, str) else json.dumps(value, default=str)  # None → null, [32, 32]
+    text = value if isinstance(value, str) else json.dumps(value, default=str)  # [32, 32], true
     return text[:MAX_PARAM_LENGTH]
 
 
-def write_artifacts(folder: Path, *, evaluation: Evaluation, figure: RewardFigure | None) -> str | None:
-    """learned_reward.npy [S], learned_policy.npy [T, S], evaluation.json, and reward.png on
-    grids. A figure that fails is left out, so that the run still gets its figures and
-    arrays, and the reason is returned (the run is tagged with it)."""
+def _quoted(value: str) -> str:
+    """A value inside '...' of an MLflow filter string."""
+    return value.replace("\\", "\\\\").replace("'", "\\'")
+
+
+def _slug(study: str) -> str:
+    """A study's artifact folder name: readable, and unique by a hash of the name."""
+    readable = re.sub(r"[^A-Za-z0-9_.-]+", "-", study).strip("-.")[:60] or "study"
+    return f"{readable}-{hashlib.sha256(study.encode()).hexdigest()[:8]}"
+
+
+def local_artifact_root(tracking_uri: str) -> Path | None:
+    """``mlruns/`` beside a local SQLite store's file (``sqlite:///path/mlflow.db``), else None."""
+    if not tracking_uri.startswith("sqlite:///"):
+        return None
+    path = Path(tracking_uri[len("sqlite:///"):].split("?", 1)[0])
+    if not path.is_absolute():
+        path = Path.cwd() / path
+    return path.parent / LOCAL_ARTIFACTS
+
+
+def write_artifacts(folder: Path, *, item: RunInput, figure: RewardFigure | None) -> str | None:
+    """learned_reward.npy [S], learned_policy.npy [T, S], evaluation.json, environment.json,
+    demonstrations.json, and reward.png on grids. A figure that fails is left out, so that the
+    run still gets its other files, and the reason is returned (the run is tagged with it)."""
+    evaluation = item.evaluation
     np.save(folder / "learned_reward.npy", np.asarray(evaluation.learned_reward))
     np.save(folder / "learned_policy.npy", np.asarray(evaluation.learned_policy))
     (folder / "evaluation.json").write_text(json.dumps(evaluation.summary(), indent=1, default=str))
+    (folder / "environment.json").write_text(json.dumps(item.environment, indent=1, default=str))
+    (folder / "demonstrations.json").write_text(json.dumps(item.demonstrations, default=str))
     return None if figure is None else write_figure(folder, figure=figure, evaluation=evaluation)
 
 

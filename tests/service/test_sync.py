@@ -14,13 +14,14 @@ from prefeval.demonstrations import resolve_batch
 from prefeval.evaluation import Evaluation, evaluate
 from service.db import Database, upgrade
 from service.jobs import claim_jobs, finish_jobs, submit_batch
-from service.models import Batch, EvaluationRow, Participant, Study
+from service.models import EvaluationRow, Participant, Study
 from service.studies import create_study, load_study_file, mdp_of, solution_of
 from service.sync import SyncReport, stored_evaluation, sync_evaluations
-from service.tracking import EVALUATION_TAG, PARENT_TAG, RunInput, Tracker
+from service.tracking import CURRENT_TAG, EVALUATION_TAG, RunInput, Tracker
 from tests.conftest import THESIS, make_settings
 from tests.service.test_jobs import thesis_sets
 
+PARENT_TAG = "mlflow.parentRunId"  # MLflow's nesting tag: prefeval's runs have none
 HTTP_VARIABLES = (
     "MLFLOW_HTTP_REQUEST_TIMEOUT",
     "MLFLOW_HTTP_REQUEST_MAX_RETRIES",
@@ -78,13 +79,14 @@ def assert_same_evaluation(read: Evaluation, original: Evaluation) -> None:
 
 
 def mlflow_children(settings) -> list:
-    """The nested (per-evaluation) runs of the local store, read with MLflow's own client."""
+    """The per-evaluation runs of the local store, read with MLflow's own client."""
     from mlflow import MlflowClient
 
     client = MlflowClient(tracking_uri=settings.tracking_uri)
     experiment = client.get_experiment_by_name("thesis-sample")
     runs = client.search_runs([experiment.experiment_id], max_results=1000)
-    return [r for r in runs if PARENT_TAG in r.data.tags]
+    assert not any(PARENT_TAG in r.data.tags for r in runs)  # every run is in the experiment itself
+    return [r for r in runs if EVALUATION_TAG in r.data.tags]
 
 
 # -- stored_evaluation ---------------------------------------------------------------------------
@@ -142,23 +144,21 @@ def test_a_run_made_before_a_crash_is_filled_not_made_again(stored):
     (row, participant), *_ = rows(db)
     tracker = Tracker(tracking_uri=settings.tracking_uri)
     experiment_id = tracker.experiment_id(study="thesis-sample")
-    parent = tracker.batch_run(experiment_id=experiment_id, batch_id=row.batch_id, study="thesis-sample", n_sets=3)
     item = RunInput(
         evaluation=stored_evaluation(row, participant), evaluation_id=row.id, environment_hash="h", config={},
-        batch_id=row.batch_id,
+        batch_id=row.batch_id, set_hash="s", demonstrations={}, environment={},
     )
-    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, parent_run_id=parent, items=[item])
+    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=[item])
     with db.transaction() as session:
         session.get(Study, row.study_id).mlflow_experiment_id = experiment_id
         session.get(type(row), row.id).mlflow_run_id = run_id
-        session.get(Batch, row.batch_id).mlflow_run_id = parent
 
     report = sync_evaluations(db, settings=settings)
     assert (report.logged, report.pending, report.error) == (3, 0, None)
     assert rows(db)[0][0].mlflow_run_id == run_id
     children = mlflow_children(settings)
     assert len(children) == 3 and len({r.data.tags[EVALUATION_TAG] for r in children}) == 3
-    assert {r.data.tags[PARENT_TAG] for r in children} == {parent}
+    assert {r.data.tags["prefeval.batch_id"] for r in children} == {row.batch_id}
     filled = next(r for r in children if r.info.run_id == run_id)
     assert filled.info.status == "FINISHED" and "alpha" in filled.data.metrics
 
@@ -175,3 +175,30 @@ def test_tracking_down_leaves_every_evaluation_pending_and_says_why(stored):
     report = sync_evaluations(db, settings=settings)
     assert (report.logged, report.pending, report.error) == (3, 0, None)
     assert len(mlflow_children(settings)) == 3
+
+
+def test_a_resubmitted_participant_turns_its_earlier_run_not_current(stored):
+    """The study's description is the experiment's; a participant's new set makes its run the
+    current one and its earlier run no longer current, as ``results`` reads it."""
+    settings, db, _ = stored
+    assert sync_evaluations(db, settings=settings).logged == 3
+    first = {r.data.tags["participant"]: r for r in mlflow_children(settings)}
+    raw = thesis_sets()[0]
+    again = dataclasses.replace(raw, trajectories=raw.trajectories[:1] * 2)  # new content: a new set
+    job_ids = submit_batch(db, study="thesis-sample", raw_sets=[again]).job_ids
+    claim = claim_jobs(db, job_ids=job_ids, settings=settings)
+    with db.reading() as session:
+        study = session.scalar(select(Study).where(Study.name == "thesis-sample"))
+        mdp, solution, description = mdp_of(study.environment), solution_of(study.solution), study.description
+    sets = resolve_batch(mdp=mdp, raw_sets=[j.raw for j in claim.jobs], pad_with_stay=False)
+    finish_jobs(db, claim=claim, evaluations=evaluate(mdp=mdp, demonstrations=sets, solution=solution))
+    assert sync_evaluations(db, settings=settings).logged == 1
+    runs = mlflow_children(settings)
+    current = {r.info.run_id for r in runs if r.data.tags[CURRENT_TAG] == "true"}
+    assert len(runs) == 4 and len(current) == 3
+    assert first[raw.participant].info.run_id not in current
+    assert {r.data.tags["participant"] for r in runs if r.info.run_id in current} == set(first)
+    from mlflow import MlflowClient
+
+    experiment = MlflowClient(tracking_uri=settings.tracking_uri).get_experiment_by_name("thesis-sample")
+    assert description and experiment.tags["mlflow.note.content"] == description

@@ -7,6 +7,7 @@ Expected values come from ``evaluate()``, never typed in.
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 import json
 import os
 import socket
@@ -21,21 +22,26 @@ import pytest
 from prefeval.demonstrations import read_demonstration_file, resolve_batch
 from prefeval.environments import load_environment, load_spec, spec_hash
 from prefeval.evaluation import EvaluationConfig, evaluate
+from service import tracking
 from service.figures import RewardFigure
 from service.tracking import (
+    CURRENT_TAG,
     CURVE_METRICS,
     EVALUATION_TAG,
-    PARENT_TAG,
     SCALAR_METRICS,
+    VIEW_TAG,
     RunInput,
     Tracker,
     TrackingUnavailable,
+    run_params,
+    software_tags,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
 THESIS = ROOT / "examples" / "thesis"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 BATCH_ID = "0123456789abcdef"
+DESCRIPTION = "The thesis sample: who went Down, Up, Right, Left, and who stayed."
 HTTP_VARIABLES = (
     "MLFLOW_HTTP_REQUEST_TIMEOUT",
     "MLFLOW_HTTP_REQUEST_MAX_RETRIES",
@@ -47,26 +53,31 @@ HTTP_VARIABLES = (
 @pytest.fixture(scope="module")
 def thesis():
     mdp = load_environment(THESIS / "environment.yaml")
-    sets = resolve_batch(mdp=mdp, raw_sets=read_demonstration_file(THESIS / "participants.jsonl"), pad_with_stay=False)
+    raw = read_demonstration_file(THESIS / "participants.jsonl")
+    sets = resolve_batch(mdp=mdp, raw_sets=raw, pad_with_stay=False)
     config = EvaluationConfig()
     evaluations = evaluate(mdp=mdp, demonstrations=sets, config=config)
+    spec = load_spec(THESIS / "environment.yaml")
     items = [
         RunInput(
             evaluation=e,
             evaluation_id=100 + i,
-            environment_hash=spec_hash(load_spec(THESIS / "environment.yaml")),
+            environment_hash=spec_hash(spec),
             config=config.to_dict(),
             batch_id=BATCH_ID,
+            set_hash=r.content_hash(),
+            demonstrations=r.to_json(),
+            environment=spec,
         )
-        for i, e in enumerate(evaluations)
+        for i, (e, r) in enumerate(zip(evaluations, raw, strict=True))
     ]
     return mdp, items
 
 
 @pytest.fixture(scope="module")
 def tracker(tmp_path_factory):
-    """A Tracker on a fresh SQLite store; the working directory is the store's folder, so that
-    MLflow's default artifact root (./mlruns) lands there too. The environment variables the
+    """A Tracker on a fresh SQLite store in its own folder (artifacts in its mlruns/); the
+    working directory is elsewhere, so nothing depends on it. The environment variables the
     Tracker sets are put back afterwards."""
     folder = tmp_path_factory.mktemp("mlflow")
     with pytest.MonkeyPatch.context() as mp:
@@ -75,19 +86,18 @@ def tracker(tmp_path_factory):
                 mp.setenv(name, os.environ[name])
             else:
                 mp.delenv(name, raising=False)
-        mp.chdir(folder)
+        mp.chdir(tmp_path_factory.mktemp("elsewhere"))
         yield Tracker(tracking_uri=f"sqlite:///{folder}/mlflow.db")
 
 
 @pytest.fixture(scope="module")
 def logged(tracker, thesis):
-    """The thesis batch logged the way the worker does it: experiment, batch run, runs, log."""
+    """The thesis batch logged the way the worker does it: experiment, runs, log."""
     mdp, items = thesis
-    experiment_id = tracker.experiment_id(study="thesis-sample")
-    parent = tracker.batch_run(experiment_id=experiment_id, batch_id=BATCH_ID, study="thesis-sample", n_sets=len(items))
-    run_ids = tracker.create_evaluation_runs(experiment_id=experiment_id, parent_run_id=parent, items=items)
+    experiment_id = tracker.experiment_id(study="thesis-sample", description=DESCRIPTION)
+    run_ids = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items)
     tracker.log_evaluation_runs(runs=list(zip(run_ids, items)), mdp=mdp)
-    return experiment_id, parent, run_ids
+    return experiment_id, run_ids
 
 
 def client(tracker):
@@ -98,55 +108,102 @@ def history(tracker, run_id, key):
     return client(tracker).get_metric_history(run_id, key)
 
 
+def artifacts(tracker, run_id) -> Path:
+    """A run's artifact folder on the local store (under mlruns/ beside mlflow.db)."""
+    uri = client(tracker).get_run(run_id).info.artifact_uri
+    assert uri.startswith("mlflow-artifacts:/"), uri
+    folder = tracker.artifact_root / uri[len("mlflow-artifacts:/"):]
+    assert folder.is_dir(), folder
+    return folder
+
+
+def names(tracker, run_id) -> set[str]:
+    return {p.name for p in artifacts(tracker, run_id).iterdir()}
+
+
 # -- structure -----------------------------------------------------------------------------------
 def test_one_experiment_per_study(tracker, logged):
-    experiment_id, _, _ = logged
+    experiment_id, _ = logged
     assert tracker.experiment_id(study="thesis-sample") == experiment_id
     other = tracker.experiment_id(study="another study")
     assert other != experiment_id
     experiment = client(tracker).get_experiment(experiment_id)
     assert experiment.name == "thesis-sample"
     assert experiment.tags["prefeval.study"] == "thesis-sample"
-    names = [e.name for e in client(tracker).search_experiments()]
-    assert names.count("thesis-sample") == 1
+    names_ = [e.name for e in client(tracker).search_experiments()]
+    assert names_.count("thesis-sample") == 1
 
 
-def test_batch_parent_run(tracker, logged):
-    experiment_id, parent, _ = logged
-    run = client(tracker).get_run(parent)
-    assert run.info.experiment_id == experiment_id
-    assert run.info.run_name == f"batch {BATCH_ID[:8]}"
-    assert run.data.tags["prefeval.batch_id"] == BATCH_ID
-    assert run.data.tags["prefeval.study"] == "thesis-sample"
-    assert PARENT_TAG not in run.data.tags
-    # Given its id, batch_run makes nothing new.
-    again = tracker.batch_run(
-        experiment_id=experiment_id, batch_id=BATCH_ID, study="thesis-sample", n_sets=3, run_id=parent
-    )
-    assert again == parent
-    batch_runs = client(tracker).search_runs([experiment_id], filter_string=f"tags.`prefeval.batch_id` = '{BATCH_ID}'")
-    assert len([r for r in batch_runs if PARENT_TAG not in r.data.tags]) == 1
-
-
-def test_one_nested_run_per_participant(tracker, thesis, logged):
+def test_the_experiment_is_classic_with_the_study_description_and_a_view(tracker, logged, thesis):
+    experiment_id, _ = logged
+    tags = client(tracker).get_experiment(experiment_id).tags
+    assert tags["mlflow.note.content"] == DESCRIPTION
+    assert tags["mlflow.experimentKind"] == "custom_model_development"
+    view = json.loads(tags[VIEW_TAG])
+    assert {"metrics.`alpha`", "metrics.`beta`", "tags.`verdict`"} <= set(view["selectedColumns"])
+    assert view["searchFilter"] == "tags.`prefeval.current` = 'true'"
+    # The view lists exactly the current evaluations: MLflow's own search with its filter.
+    shown = client(tracker).search_runs([experiment_id], filter_string=view["searchFilter"])
+    assert sorted(r.info.run_id for r in shown) == sorted(logged[1])
+    # Every metadata key of the sample became a column.
     _, items = thesis
-    experiment_id, parent, run_ids = logged
+    for key in {k for item in items for k in item.evaluation.metadata}:
+        assert f"tags.`metadata.{key}`" in view["selectedColumns"]
+    url = tracker.runs_table_url(experiment_id=experiment_id, base="http://127.0.0.1:5000/")
+    assert url == (
+        f"http://127.0.0.1:5000/#/experiments/{experiment_id}/runs?workflowType=machine_learning&viewStateShareKey=prefeval"
+    )
+
+
+def test_one_top_level_run_per_participant(tracker, thesis, logged):
+    _, items = thesis
+    experiment_id, run_ids = logged
     assert len(run_ids) == len(set(run_ids)) == len(items)
-    children = client(tracker).search_runs([experiment_id], filter_string=f"tags.`{PARENT_TAG}` = '{parent}'")
-    assert sorted(r.info.run_id for r in children) == sorted(run_ids)
+    runs = client(tracker).search_runs([experiment_id], filter_string=f"tags.`prefeval.batch_id` = '{BATCH_ID}'")
+    assert sorted(r.info.run_id for r in runs) == sorted(run_ids)
     for run_id, item in zip(run_ids, items):
         run = client(tracker).get_run(run_id)
         assert run.info.run_name == item.evaluation.participant
         assert run.info.status == "FINISHED"
-        assert run.data.tags[PARENT_TAG] == parent
-        assert run.data.tags[EVALUATION_TAG] == str(item.evaluation_id)
-        assert run.data.tags["participant"] == item.evaluation.participant
+        tags = run.data.tags
+        assert "mlflow.parentRunId" not in tags
+        assert tags[EVALUATION_TAG] == str(item.evaluation_id)
+        assert tags["prefeval.batch_id"] == BATCH_ID
+        assert tags["prefeval.kind"] == "evaluation"
+        assert tags[CURRENT_TAG] == "true"
+        assert tags["participant"] == item.evaluation.participant
+        for key, value in item.evaluation.metadata.items():
+            assert tags[f"metadata.{key}"] == value
+
+
+def test_version_and_commit_on_each_run(tracker, logged):
+    _, run_ids = logged
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    for run_id in run_ids:
+        tags = client(tracker).get_run(run_id).data.tags
+        assert tags["prefeval.version"] == importlib.metadata.version("prefeval")
+        if (ROOT / ".git").exists() and commit:
+            assert tags["prefeval.commit"] == tags["mlflow.source.git.commit"] == commit
+
+
+def test_the_commit_without_git_comes_from_the_environment(monkeypatch):
+    monkeypatch.setattr(tracking, "_git_commit", lambda: None)
+    software_tags.cache_clear()
+    try:
+        monkeypatch.setenv("PREFEVAL_COMMIT", "abc123")
+        assert software_tags()["prefeval.commit"] == "abc123"
+        software_tags.cache_clear()
+        monkeypatch.delenv("PREFEVAL_COMMIT")
+        tags = software_tags()
+        assert tags["prefeval.commit"] == "unknown" and "mlflow.source.git.commit" not in tags
+    finally:
+        software_tags.cache_clear()
 
 
 # -- content -------------------------------------------------------------------------------------
 def test_metrics_are_the_evaluation_figures(tracker, thesis, logged):
     _, items = thesis
-    _, _, run_ids = logged
+    _, run_ids = logged
     by_participant = {item.evaluation.participant: item.evaluation for item in items}
     assert by_participant["P01-adaptable"].alpha == pytest.approx(0.9)  # the sample is what we think
     for run_id, item in zip(run_ids, items):
@@ -160,7 +217,7 @@ def test_metrics_are_the_evaluation_figures(tracker, thesis, logged):
 
 def test_training_curve_is_one_step_per_iteration(tracker, thesis, logged):
     _, items = thesis
-    _, _, run_ids = logged
+    _, run_ids = logged
     for run_id, item in zip(run_ids, items):
         e = item.evaluation
         curve = {"loss": e.training_curve.loss, "visitation_gap": e.training_curve.visitation_gap}
@@ -173,9 +230,9 @@ def test_training_curve_is_one_step_per_iteration(tracker, thesis, logged):
             assert len(history(tracker, run_id, key)) == 1
 
 
-def test_params_and_tags(tracker, thesis, logged):
+def test_params_are_the_settings_that_applied(tracker, thesis, logged):
     _, items = thesis
-    _, _, run_ids = logged
+    _, run_ids = logged
     config = items[0].config
     for run_id, item in zip(run_ids, items):
         data = client(tracker).get_run(run_id).data
@@ -183,26 +240,51 @@ def test_params_and_tags(tracker, thesis, logged):
         assert p["irl.learning_rate"] == str(config["irl"]["learning_rate"])
         assert json.loads(p["irl.hidden_sizes"]) == config["irl"]["hidden_sizes"]
         assert p["irl.iterations"] == str(config["irl"]["iterations"])
-        assert p["solver"] == config["solver"]
+        assert p["solver"] == config["solver"] == "value_iteration"
         assert p["reward_observability"] == config["reward_observability"]
-        assert p["beta"] == "null"  # unset: eq. 3.1
         assert p["environment_hash"] == item.environment_hash
-        assert p["participant"] == item.evaluation.participant
-        for key, value in item.evaluation.metadata.items():
-            assert p[f"metadata.{key}"] == value
+        # Nothing the run did not use, nothing unset, nothing that is not a setting.
+        assert not [k for k in p if k.startswith(("q_learning.", "metadata.", "comparisons."))]
+        assert {"beta", "known", "participant", "max_optimality_gap"}.isdisjoint(p)
+        assert "null" not in p.values()
         assert data.tags["verdict"] == item.evaluation.verdict
         assert data.tags["preference_case"] == item.evaluation.preference_case
-        assert data.tags["participant"] == item.evaluation.participant
 
 
-def test_artifacts_with_the_reward_figure(tracker, thesis, logged, tmp_path):
+def test_q_learning_and_a_fixed_beta_are_params_when_they_apply(thesis):
     _, items = thesis
-    _, _, run_ids = logged
+    config = {**items[0].config, "solver": "q_learning", "beta": 0.5}
+    params = run_params(dataclasses.replace(items[0], config=config))
+    assert params["solver"] == "q_learning"
+    assert params["q_learning.episodes"] == str(config["q_learning"]["episodes"])
+    assert params["max_optimality_gap"] == str(config["max_optimality_gap"])
+    assert params["fixed_beta"] == "0.5" and "beta" not in params
+    assert "q_learning.discount" not in params  # unset (null): the MDP's own
+
+
+def test_the_demonstrations_are_the_dataset_input(tracker, thesis, logged):
+    _, items = thesis
+    _, run_ids = logged
+    for run_id, item in zip(run_ids, items):
+        (dataset_input,) = client(tracker).get_run(run_id).inputs.dataset_inputs
+        dataset = dataset_input.dataset
+        assert dataset.name == "demonstrations"
+        assert dataset.digest == item.set_hash[:36]
+        assert json.loads(dataset.source) == {"environment_hash": item.environment_hash, "set_hash": item.set_hash}
+        assert json.loads(dataset.profile)["trajectories"] == len(item.demonstrations["trajectories"])
+
+
+def test_artifacts_with_the_reward_figure(tracker, thesis, logged):
+    _, items = thesis
+    _, run_ids = logged
     for run_id in run_ids:
-        names = {f.path for f in client(tracker).list_artifacts(run_id)}
-        assert {"learned_reward.npy", "learned_policy.npy", "evaluation.json", "reward.png"} <= names
+        assert {
+            "learned_reward.npy", "learned_policy.npy", "evaluation.json", "reward.png", "environment.json",
+            "demonstrations.json",
+        } <= names(tracker, run_id)
     run_id, item = run_ids[0], items[0]
-    folder = Path(client(tracker).download_artifacts(run_id, "", str(tmp_path)))
+    folder = artifacts(tracker, run_id)
+    assert folder.is_relative_to(tracker.artifact_root)  # beside the store, not in the working directory
     png = (folder / "reward.png").read_bytes()
     assert png.startswith(PNG_SIGNATURE) and len(png) > 10_000
     np.testing.assert_array_equal(np.load(folder / "learned_reward.npy"), item.evaluation.learned_reward)
@@ -210,74 +292,112 @@ def test_artifacts_with_the_reward_figure(tracker, thesis, logged, tmp_path):
     assert policy.dtype == np.int8
     np.testing.assert_array_equal(policy, item.evaluation.learned_policy)
     assert json.loads((folder / "evaluation.json").read_text())["alpha"] == pytest.approx(item.evaluation.alpha)
+    assert json.loads((folder / "environment.json").read_text()) == item.environment
+    assert json.loads((folder / "demonstrations.json").read_text()) == item.demonstrations
 
 
 def test_no_figure_without_a_grid(tracker, thesis):
     mdp, items = thesis
     flat = dataclasses.replace(mdp, cells=None, grid_shape=None)
     experiment_id = tracker.experiment_id(study="no grid")
-    parent = tracker.batch_run(experiment_id=experiment_id, batch_id="flat", study="no grid", n_sets=1)
-    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, parent_run_id=parent, items=items[:1])
+    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items[:1])
     tracker.log_evaluation_runs(runs=[(run_id, items[0])], mdp=flat)
-    names = {f.path for f in client(tracker).list_artifacts(run_id)}
-    assert "reward.png" not in names and "learned_reward.npy" in names
+    assert "reward.png" not in names(tracker, run_id) and "learned_reward.npy" in names(tracker, run_id)
+
+
+def test_a_resubmitted_participant_has_one_current_run(tracker, thesis):
+    mdp, items = thesis
+    experiment_id = tracker.experiment_id(study="resubmitted")
+    first = dataclasses.replace(items[0], evaluation_id=1, batch_id="first")
+    (old,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=[first])
+    tracker.log_evaluation_runs(runs=[(old, first)], mdp=mdp)
+    second = dataclasses.replace(items[0], evaluation_id=2, batch_id="second", superseded=(old,))
+    (new,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=[second])
+    tracker.log_evaluation_runs(runs=[(new, second)], mdp=mdp)
+    assert client(tracker).get_run(old).data.tags[CURRENT_TAG] == "false"
+    assert client(tracker).get_run(new).data.tags[CURRENT_TAG] == "true"
+    current = client(tracker).search_runs([experiment_id], filter_string=f"tags.`{CURRENT_TAG}` = 'true'")
+    assert [r.info.run_id for r in current] == [new]
+
+
+def test_the_study_report_is_one_run_whatever_the_number_of_calls(tracker, tmp_path):
+    report = tmp_path / "report"
+    (report / "figures").mkdir(parents=True)
+    (report / "report.html").write_text("<html><body>α</body></html>")
+    (report / "figures" / "alpha.png").write_bytes(PNG_SIGNATURE + b"0" * 100)
+    (report / "participants.csv").write_text("participant,alpha\nP01,0.9\n")
+    first = tracker.log_study_report(study="reported", folder=report, description="a study with a report")
+    (report / "report.html").write_text("<html><body>β</body></html>")
+    again = tracker.log_study_report(study="reported", folder=report)
+    assert again == first
+    experiment_id = tracker.experiment_id(study="reported")
+    runs = client(tracker).search_runs([experiment_id])
+    assert [r.info.run_id for r in runs] == [first]
+    run = runs[0]
+    assert run.info.run_name == "study report" and run.info.status == "FINISHED"
+    assert run.data.tags["prefeval.kind"] == "study-report" and run.data.tags[CURRENT_TAG] == "true"
+    folder = artifacts(tracker, first)
+    assert (folder / "report.html").read_text() == "<html><body>β</body></html>"
+    assert (folder / "figures" / "alpha.png").read_bytes().startswith(PNG_SIGNATURE)
+    assert (folder / "participants.csv").exists()
+    assert client(tracker).get_experiment(experiment_id).tags["mlflow.note.content"] == "a study with a report"
+    with pytest.raises(ValueError, match="does not exist"):
+        tracker.log_study_report(study="reported", folder=tmp_path / "nothing")
 
 
 # -- retries -------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def retry_batch(tracker):
-    experiment_id = tracker.experiment_id(study="retries")
-    parent = tracker.batch_run(experiment_id=experiment_id, batch_id="retry-batch", study="retries", n_sets=3)
-    return experiment_id, parent
+def retry_study(tracker):
+    return tracker.experiment_id(study="retries")
 
 
-def test_relogging_a_finished_run_changes_nothing(tracker, thesis, retry_batch):
+def test_relogging_a_finished_run_changes_nothing(tracker, thesis, retry_study):
     mdp, items = thesis
-    experiment_id, parent = retry_batch
-    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, parent_run_id=parent, items=items[:1])
+    (run_id,) = tracker.create_evaluation_runs(experiment_id=retry_study, items=items[:1])
     for _ in range(2):
         tracker.log_evaluation_runs(runs=[(run_id, items[0])], mdp=mdp)
     assert len(history(tracker, run_id, "alpha")) == 1
     assert len(history(tracker, run_id, "loss")) == items[0].evaluation.iterations
+    assert len(client(tracker).get_run(run_id).inputs.dataset_inputs) == 1
 
 
-def test_retry_after_a_partial_failure_logs_each_metric_once(tracker, thesis, retry_batch):
+def test_retry_after_a_partial_failure_logs_each_metric_once(tracker, thesis, retry_study):
     """Two runs left unfinished by a failed attempt: one with every metric in (the artifacts
-    failed), one with only the first steps of its curve. The retry completes both."""
+    failed), one with only the first steps of its curve. The retry, from another Tracker (a
+    new process), completes both."""
     from mlflow.entities import Metric
 
     mdp, items = thesis
-    experiment_id, parent = retry_batch
-    done, partial = tracker.create_evaluation_runs(experiment_id=experiment_id, parent_run_id=parent, items=items[1:3])
+    batch = [dataclasses.replace(item, batch_id="partial") for item in items[1:3]]
+    done, partial = tracker.create_evaluation_runs(experiment_id=retry_study, items=batch)
     now = int(time.time() * 1000)
-    e = items[1].evaluation
+    e = batch[0].evaluation
     client(tracker).log_batch(done, metrics=[Metric(k, float(getattr(e, k)), now, 0) for k in SCALAR_METRICS])
-    first = items[2].evaluation.training_curve.loss[:5]
+    first = batch[1].evaluation.training_curve.loss[:5]
     client(tracker).log_batch(partial, metrics=[Metric("loss", v, now, step) for step, v in enumerate(first, start=1)])
 
-    tracker.log_evaluation_runs(runs=[(done, items[1]), (partial, items[2])], mdp=mdp)
-    for run_id, item in ((done, items[1]), (partial, items[2])):
+    retry = Tracker(tracking_uri=tracker.tracking_uri)
+    retry.log_evaluation_runs(runs=[(done, batch[0]), (partial, batch[1])], mdp=mdp)
+    for run_id, item in ((done, batch[0]), (partial, batch[1])):
         run = client(tracker).get_run(run_id)
         assert run.info.status == "FINISHED"
-        assert "reward.png" in {f.path for f in client(tracker).list_artifacts(run_id)}
+        assert "reward.png" in names(tracker, run_id)
         assert len(history(tracker, run_id, "alpha")) == 1
         assert run.data.metrics["alpha"] == pytest.approx(item.evaluation.alpha)
     # The run that had every metric got none again, not even its curve.
     assert history(tracker, done, "loss") == []
     steps = sorted(m.step for m in history(tracker, partial, "loss"))
-    assert steps == list(range(1, items[2].evaluation.iterations + 1))
+    assert steps == list(range(1, batch[1].evaluation.iterations + 1))
 
 
 def test_creating_runs_again_reuses_them(tracker, thesis):
     """A worker that crashed after creating runs, before storing their ids, gets them back."""
     _, items = thesis
     experiment_id = tracker.experiment_id(study="reuse")
-    parent = tracker.batch_run(experiment_id=experiment_id, batch_id="reuse-batch", study="reuse", n_sets=3)
-    first = tracker.create_evaluation_runs(experiment_id=experiment_id, parent_run_id=parent, items=items)
-    again = tracker.create_evaluation_runs(experiment_id=experiment_id, parent_run_id=parent, items=items[::-1])
+    first = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items)
+    again = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items[::-1])
     assert again == first[::-1]
-    children = client(tracker).search_runs([experiment_id], filter_string=f"tags.`{PARENT_TAG}` = '{parent}'")
-    assert len(children) == len(items)
+    assert len(client(tracker).search_runs([experiment_id])) == len(items)
 
 
 def test_a_refused_request_is_tracking_unavailable(tracker, thesis):
@@ -339,10 +459,9 @@ def test_a_figure_that_fails_does_not_stop_the_run(tracker, thesis, monkeypatch)
 
     monkeypatch.setattr(RewardFigure, "render", broken)
     experiment_id = tracker.experiment_id(study="broken figure")
-    parent = tracker.batch_run(experiment_id=experiment_id, batch_id="broken", study="broken figure", n_sets=1)
-    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, parent_run_id=parent, items=items[:1])
+    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items[:1])
     tracker.log_evaluation_runs(runs=[(run_id, items[0])], mdp=mdp)
     run = client(tracker).get_run(run_id)
     assert run.info.status == "FINISHED" and run.data.metrics["alpha"] == pytest.approx(items[0].evaluation.alpha)
     assert "no figure today" in run.data.tags["prefeval.figure_error"]
-    assert "reward.png" not in {f.path for f in client(tracker).list_artifacts(run_id)}
+    assert "reward.png" not in names(tracker, run_id) and "environment.json" in names(tracker, run_id)
