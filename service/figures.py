@@ -1,6 +1,14 @@
-"""``reward.png``, the figure logged with each participant's MLflow run: the true and the
-learned reward per grid cell side by side, with the learned policy drawn on both.
+"""``reward.png``, the figure logged with each participant's MLflow run, for grid and coin worlds.
 
+Two maps side by side. Left, the task: R as the task defines it per cell (a coin's value where
+it is picked up, the terminal reward on the base, walls hatched, coin letters and the base
+marked), with π* (optimal under R) and the participant's demonstration(s) drawn as paths.
+Right, what was learned: R̂ per cell, with π̂ (optimal under R̂) and the demonstration(s), so
+that one sees whether π̂ repeats what the participant did.
+
+It sits on the MLflow logging path, so a render must be cheap: the figure is drawn once per
+MDP (``RewardFigure.for_mdp`` keeps one per MDP), its static pixels kept, and each render
+restores them and draws only what changes (R̂, the paths, the title) before encoding the PNG.
 matplotlib is imported on first render, so ``import service.figures`` stays cheap.
 """
 
@@ -8,15 +16,18 @@ from __future__ import annotations
 
 import io
 import logging
-import math
+import threading
+import weakref
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from service.settings import hide_passwords
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
     from prefeval.evaluation import Evaluation
@@ -27,23 +38,39 @@ MAX_REASON_LENGTH = 6000  # what an MLflow tag value may hold
 
 logger = logging.getLogger(__name__)
 
-_DIRECTIONS = {"Up": (0.0, -1.0), "Down": (0.0, 1.0), "Left": (-1.0, 0.0), "Right": (1.0, 0.0)}
-"""Image coordinates (x = column, y = row, downwards) of the grid worlds' move actions."""
 _ANNOTATE_CELLS = 100  # write each cell's value when the grid has at most this many cells
-_NUMBER_STEPS = 40  # number the path's steps when it has at most this many
-_PATH = "tab:red"
+_NUMBER_STEPS = 40  # number a path's steps when it has at most this many
+_MAX_DEMONSTRATIONS = 5  # trajectories drawn per participant; the rest are left out and said so
+_STAY_LABELS = 12
+_CMAP = "viridis"
+_WALL = "0.35"
+COLOURS = {"demonstration": "#1f5fbf", "optimal": "#1a9641", "learned": "#d7301f"}
+"""Path colours: the participant's demonstration(s), π*, π̂."""
+_OFFSETS = {"demonstration": (-0.17, 0.02), "optimal": (0.17, -0.1), "learned": (0.17, -0.1)}
+"""Where in a cell each path runs (cell units, y down), the demonstration left of the policy
+so that paths through one cell stay apart. The step numbers sit at the arcs' middles, on the
+cells' borders: below a cell's top by less than the label's distance from it."""
+_LABEL_Y = -0.32
+"""Where a cell's value is written (cell units above its centre)."""
+WIDTH_PX, HEIGHT_PX = 900, 500
 
 
 class RewardFigure:
-    """``reward.png``: R and R̂ per cell side by side, with π̂ drawn on both.
+    """``reward.png``: R (the task) and R̂ (learned) per cell, with π*, π̂ and the demonstrations.
 
-    Made once per MDP and updated for each participant: building a figure's axes, ticks and
-    colour bars is most of matplotlib's time, and only R̂, π̂ and the title change. The figure
-    is matplotlib's object-oriented kind on the Agg canvas, outside pyplot, so nothing global
-    (the backend, pyplot's figure list) is touched. Not for use by two threads at once.
+    Drawn once per MDP and updated for each participant; ``render`` restores the static
+    pixels and draws only R̂, the paths and the title. The figure is matplotlib's
+    object-oriented kind on the Agg canvas, outside pyplot, so nothing global is touched.
+    ``render`` holds a lock: one figure may serve several threads, one at a time.
     """
 
-    def __init__(self, mdp: TabularMDP) -> None:
+    _cache: ClassVar[dict[int, tuple[weakref.ref, RewardFigure]]] = {}
+    """id(mdp) → (a weak reference to the MDP, its figure); MDPs hash by value, numpy arrays included."""
+    _cache_lock: ClassVar[threading.Lock] = threading.Lock()
+
+    def __init__(self, mdp: TabularMDP, *, optimal_policy: np.ndarray | None = None) -> None:
+        """``optimal_policy``: π* as [T, S] action indices; without it π* is drawn from each
+        evaluation's ``optimal_actions`` (deterministic worlds)."""
         if mdp.cells is None or mdp.grid_shape is None:
             raise ValueError(f"{mdp.name}: a reward figure needs a grid world (RewardFigure.applies_to)")
         rows, cols = mdp.grid_shape
@@ -54,188 +81,402 @@ class RewardFigure:
         self.cell_of_state = self.cells[:, 0].astype(np.int64) * cols + self.cells[:, 1].astype(np.int64)
         """[S] row * cols + col of each state."""
         self.one_state_per_cell = len(np.unique(self.cell_of_state)) == mdp.n_states
-        self.true_cells = per_cell(values=arrival_true_reward(mdp), cell_of_state=self.cell_of_state, shape=self.shape)
-        """[rows, cols] R per cell (NaN where no state is)."""
-        self._moves = np.array([_DIRECTIONS.get(name, (0.0, 0.0)) for name in mdp.action_names])
-        """[A, 2] the image-coordinate step of each action (0, 0: Stay or not a move)."""
+        self.task = task_layout(mdp)
+        self.true_cells = self.task.reward
+        """[rows, cols] R per cell as the task defines it (NaN: a wall)."""
+        self.optimal_states = (
+            None if optimal_policy is None else _policy_states(mdp, np.asarray(optimal_policy))
+        )
+        self._lock = threading.Lock()
         self._figure: Figure | None = None  # built on first render
-        self._policy_artists: list[Any] = []
+        self._background: Any = None
+        self._background_optimal: tuple[int, ...] | None = None
+        self.drawn: dict[str, Any] = {}
+        """What the last render drew, by name (for tests and for whoever wants the numbers):
+        ``learned_cells`` [rows, cols], ``paths`` {kind: [[(row, col), ...], ...]}, ``title``."""
+
+    @classmethod
+    def for_mdp(cls, mdp: TabularMDP, *, optimal_policy: np.ndarray | None = None) -> RewardFigure:
+        """The figure of ``mdp``, made once and kept while the MDP lives (its static part is
+        most of the drawing time)."""
+        with cls._cache_lock:
+            entry = cls._cache.get(id(mdp))
+            figure = entry[1] if entry is not None and entry[0]() is mdp else None
+            if figure is None or (optimal_policy is not None and figure.optimal_states is None):
+                figure = cls(mdp, optimal_policy=optimal_policy)
+                key = id(mdp)
+                cls._cache[key] = (weakref.ref(mdp, lambda _: cls._cache.pop(key, None)), figure)
+            return figure
 
     @staticmethod
     def applies_to(mdp: TabularMDP) -> bool:
         return mdp.cells is not None and mdp.grid_shape is not None
 
-    def render(self, evaluation: Evaluation) -> bytes:
-        """PNG bytes of the figure for one participant."""
-        figure = self._build() if self._figure is None else self._figure
-        learned = per_cell(
-            values=np.asarray(evaluation.learned_reward, dtype=np.float64),
-            cell_of_state=self.cell_of_state,
-            shape=self.shape,
-        )
-        self._learned_image.set_data(np.ma.masked_invalid(learned))
-        self._learned_image.set_clim(*_colour_range(learned))  # the colour bar follows
-        for text, value in zip(self._learned_texts, learned.ravel()):
-            text.set_text(f"{value:.3g}" if np.isfinite(value) else "")
-        self._title.set_text(
-            f"{evaluation.participant}: α = {evaluation.alpha:.3f}, β = {evaluation.beta:.3f}, "
-            f"{evaluation.verdict} ({evaluation.preference_case})"
-        )
-        for artist in self._policy_artists:
-            artist.remove()
-        self._policy_artists = []
-        for ax in self._axes:
-            if self.one_state_per_cell:
-                self._draw_arrows(ax, evaluation.learned_policy)
-            else:
-                self._draw_path(ax, evaluation.learned_policy)
-        buffer = io.BytesIO()
-        figure.savefig(buffer, format="png")
-        return buffer.getvalue()
+    # -- one participant ----------------------------------------------------------------------
+    def render(self, evaluation: Evaluation, *, demonstrations: Sequence[Any] | None = None) -> bytes:
+        """PNG bytes of the figure for one participant. ``demonstrations``: the participant's
+        trajectories (``prefeval.demonstrations.Trajectory`` or state-index arrays), drawn as
+        paths; None draws none."""
+        with self._lock:
+            return self._render(evaluation, demonstrations)
 
-    def _build(self) -> Figure:
+    def _render(self, evaluation: Evaluation, demonstrations: Sequence[Any] | None) -> bytes:
+        if self._figure is None:
+            self._build()
+        assert self._figure is not None
+        optimal = self.optimal_states
+        if optimal is None and evaluation.optimal_actions:
+            optimal = _named_states(self.mdp, evaluation.optimal_actions)
+        key = tuple(optimal or ())
+        if self._background is None or key != self._background_optimal:
+            # π* is static: drawn into the kept pixels, drawn again only if another one comes.
+            self._set_path("optimal", [optimal] if optimal else [])
+            self._canvas.draw()
+            self._background = self._canvas.copy_from_bbox(self._figure.bbox)
+            self._background_optimal = key
+        learned = per_cell(
+            values=np.asarray(evaluation.learned_reward, dtype=np.float64), cell_of_state=self.cell_of_state,
+            shape=self.shape, how="max",
+        )
+        low, high = _colour_range(learned)
+        self._learned_image.set_data(np.ma.masked_invalid(learned))
+        self._learned_image.set_clim(low, high)
+        self._learned_bar.set([(0, 1.02, _short(high), "black")], va="bottom")
+        self._learned_bar_low.set([(0, -0.02, _short(low), "black")], va="top")
+        if self._learned_values is not None:
+            self._learned_values.set(
+                [(c, r + _LABEL_Y, _short(v), "black") for (r, c), v in np.ndenumerate(learned) if np.isfinite(v)]
+            )
+        states = [_trajectory_states(t) for t in (demonstrations or [])]
+        shown = states[:_MAX_DEMONSTRATIONS]
+        self._set_path("demonstration", shown)
+        self._set_path("learned", [_policy_states(self.mdp, np.asarray(evaluation.learned_policy))])
+        more = f" (+{len(states) - len(shown)} not drawn)" if len(states) > len(shown) else ""
+        plural = "s" if len(states) != 1 else ""
+        note = f"{len(states)} demonstration{plural}{more}" if states else "no demonstration given"
+        self._note.set([(0.99, 0.085, note, "0.25")], ha="right")
+        title = (
+            f"{evaluation.participant}:  α = {evaluation.alpha:.3f},  β = {evaluation.beta:.3f}  →  "
+            f"{evaluation.verdict} ({evaluation.preference_case.replace('_', ' ')})"
+        )
+        self._title.set([(0.5, 0.955, title, "black")])
+        self.drawn = {
+            "true_cells": self.true_cells,
+            "learned_cells": learned,
+            "paths": {kind: [list(p) for p in paths] for kind, paths in self._paths.items()},
+            "title": title,
+        }
+        self._canvas.restore_region(self._background)
+        for artist in self._animated:
+            self._figure.draw_artist(artist)
+        return _png(self._canvas)
+
+    # -- the static figure --------------------------------------------------------------------
+    def _build(self) -> None:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
+        from matplotlib.lines import Line2D
 
         rows, cols = self.shape
-        side = min(7.0, max(3.2, 0.45 * max(rows, cols) + 1.6))
-        width, height = 2 * side + 1.6, 0.85 * side + 1.5
-        figure = Figure(figsize=(width, height), dpi=100)
-        FigureCanvasAgg(figure)
-        axes = figure.subplots(1, 2)
-        # A fixed layout (margins in inches): matplotlib's layout engines measure every text
-        # on each draw, doubling the time.
-        figure.subplots_adjust(
-            left=0.6 / width, right=1 - 0.2 / width, bottom=0.8 / height, top=1 - 0.85 / height, wspace=0.25
-        )
-        how = "the cell's state" if self.one_state_per_cell else "mean over the cell's states"
-        self._draw_cells(figure, axes[0], self.true_cells, f"$R$ (true): expected reward on arrival\n({how})")
-        self._learned_image, self._learned_texts = self._draw_cells(
-            figure, axes[1], np.full(self.shape, np.nan), f"$\\hat{{R}}$ (learned) on arrival\n({how})"
-        )
-        policy = "action at $t = 0$ in each cell" if self.one_state_per_cell else "most likely path from the start"
-        figure.text(0.5, 0.08 / height, f"red: $\\hat{{\\pi}}$, {policy}", ha="center", va="bottom", fontsize=9)
-        # Plain text: mathtext is parsed anew for every new string, a quarter of the time.
-        self._title = figure.suptitle("", fontsize=10)
-        self._figure, self._axes, self._policy_artists = figure, axes, []
-        if self.one_state_per_cell:
-            x, y = self.cells[:, 1], self.cells[:, 0]
-            zeros = np.zeros(self.mdp.n_states)
-            self._quivers = [
-                ax.quiver(
-                    x, y, zeros, zeros, angles="xy", scale_units="xy", scale=1, pivot="mid", color=_PATH, width=0.006
-                )
-                for ax in axes
-            ]
-            self._stay_marks = [ax.plot([], [], "o", color=_PATH, markersize=3, linestyle="none")[0] for ax in axes]
-        return figure
+        figure = Figure(figsize=(WIDTH_PX / 100, HEIGHT_PX / 100), dpi=100)
+        self._canvas = FigureCanvasAgg(figure)
+        # A fixed layout (figure fractions): layout engines measure every text on each draw.
+        left_ax = figure.add_axes((0.04, 0.2, 0.4, 0.67))
+        right_ax = figure.add_axes((0.53, 0.2, 0.4, 0.67))
+        self._axes = (left_ax, right_ax)
+        self._paths: dict[str, list[list[tuple[int, int]]]] = {}
+        self._path_artists: dict[str, list[dict[str, Any]]] = {}
 
-    def _draw_cells(self, figure, ax, values: np.ndarray, title: str):
-        """One panel: the per-cell values as an image with its colour bar and, on small grids,
-        each value written in its cell. Returns the image and the texts (row-major)."""
-        from matplotlib import colormaps, patheffects
-
-        rows, cols = values.shape
-        cmap = colormaps["viridis"].with_extremes(bad="0.85")  # cells with no state (walls) in light grey
-        image = ax.imshow(np.ma.masked_invalid(values), cmap=cmap, interpolation="nearest")
-        image.set_clim(*_colour_range(values))
-        figure.colorbar(image, ax=ax, shrink=0.8)
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel("column")
-        ax.set_ylabel("row")
-        if cols <= 20:
-            ax.set_xticks(range(cols))
-        if rows <= 20:
-            ax.set_yticks(range(rows))
-        texts = []
+        task = self.task
+        self._map_image(left_ax, task.reward, animated=False)
+        low, high = _colour_range(task.reward)
+        bar = self._colour_bar(figure, left_ax)
+        bar_high = _PathTexts(bar, transform=bar.transAxes, size=8.5, animated=False)
+        bar_high.set([(0, 1.02, _short(high), "black")], va="bottom")
+        bar_low = _PathTexts(bar, transform=bar.transAxes, size=8.5, animated=False)
+        bar_low.set([(0, -0.02, _short(low), "black")], va="top")
+        left_ax.set_title("$R$: the task", fontsize=11, loc="left")
+        self._learned_image = self._map_image(right_ax, np.full(self.shape, np.nan), animated=True)
+        bar = self._colour_bar(figure, right_ax)
+        self._learned_bar = _PathTexts(bar, transform=bar.transAxes, size=8.5)
+        self._learned_bar_low = _PathTexts(bar, transform=bar.transAxes, size=8.5)
+        how = "" if self.one_state_per_cell else " (the highest of the cell's states)"
+        right_ax.set_title(f"$\\hat{{R}}$: learned{how}", fontsize=11, loc="left")
+        for ax in self._axes:
+            self._walls(ax)
+        self._task_values = self._task_labels(left_ax)
+        self._learned_values = None
         if rows * cols <= _ANNOTATE_CELLS:
-            outline = [patheffects.withStroke(linewidth=2, foreground="black")]
-            for (r, c), v in np.ndenumerate(values):
-                label = f"{v:.3g}" if np.isfinite(v) else ""
-                texts.append(
-                    ax.text(
-                        c, r + 0.32, label, ha="center", va="center", fontsize=7, color="white", path_effects=outline
-                    )
-                )
-        return image, texts
+            self._learned_values = _PathTexts(
+                right_ax, transform=right_ax.transData, size=_font_size(rows, cols) + 1, weight="bold", halo=True
+            )
+        for kind, ax in (("optimal", left_ax), ("demonstration", left_ax), ("demonstration", right_ax),
+                         ("learned", right_ax)):
+            self._path_artists.setdefault(kind, []).append(self._path_pool(ax, kind, animated=kind != "optimal"))
 
-    def _draw_arrows(self, ax, policy: np.ndarray) -> None:
-        """One state per cell: an arrow per cell for π̂'s action at t = 0, a dot for Stay."""
-        moves = self._moves[np.asarray(policy)[0].astype(np.intp)]  # [S, 2], one lookup per state
-        index = list(self._axes).index(ax)
-        self._quivers[index].set_UVC(0.6 * moves[:, 0], 0.6 * moves[:, 1])
-        still = ~moves.any(axis=1)
-        self._stay_marks[index].set_data(self.cells[still, 1], self.cells[still, 0])
+        handles = [
+            Line2D([], [], color=COLOURS["demonstration"], linewidth=2.4, label="the participant's demonstration"),
+            Line2D([], [], color=COLOURS["optimal"], linewidth=2.4, label="$\\pi^*$: optimal under $R$"),
+            Line2D([], [], color=COLOURS["learned"], linewidth=2.4, label="$\\hat{\\pi}$: optimal under $\\hat{R}$"),
+        ]
+        figure.legend(handles=handles, loc="lower left", ncol=3, fontsize=10, frameon=False,
+                      bbox_to_anchor=(0.02, 0.045))
+        notes = [self.task.note] if self.task.note else []
+        notes.append("numbers: steps; square: stays")
+        figure.text(0.03, 0.035, ";  ".join(notes), ha="left", va="center", fontsize=9, color="0.25")
+        self._note = _PathTexts(figure, transform=figure.transFigure, size=9)
+        self._title = _PathTexts(figure, transform=figure.transFigure, size=12.5, weight="bold")
+        # Drawn in this order on each render: R̂, the paths' lines, the cells' labels, then the
+        # step numbers and stay labels over everything (they say what a path does).
+        pools = [pool for kind in ("demonstration", "learned") for pool in self._path_artists[kind]]
+        self._animated: list[Any] = [self._learned_image]
+        for pool in pools:
+            self._animated += [pool["under"], pool["line"], pool["heads"], pool["stays"]]
+        for texts in (self._task_values, self._learned_values, self._learned_bar, self._learned_bar_low, self._note,
+                      self._title):
+            if texts is not None:
+                self._animated += texts.collections
+        for pool in pools:
+            self._animated += [pool["badges"], *pool["numbers"].collections, *pool["stay_texts"].collections]
+        self._figure = figure
 
-    def _draw_path(self, ax, policy: np.ndarray) -> None:
-        """Several states per cell: the path π̂ takes from the start, step by step."""
-        from matplotlib.patches import FancyArrowPatch
+    def _map_image(self, ax: Axes, values: np.ndarray, *, animated: bool):
+        from matplotlib import colormaps
 
-        from prefeval.planning import policy_path
+        rows, cols = self.shape
+        cmap = colormaps[_CMAP].with_extremes(bad=_WALL)
+        image = ax.imshow(np.ma.masked_invalid(values), cmap=cmap, interpolation="nearest", animated=animated)
+        image.set_clim(*_colour_range(values))
+        ax.set_xticks(range(cols) if cols <= 20 else [])
+        ax.set_yticks(range(rows) if rows <= 20 else [])
+        ax.tick_params(labelsize=8, length=0)
+        ax.set_xticks(np.arange(-0.5, cols, 1), minor=True)
+        ax.set_yticks(np.arange(-0.5, rows, 1), minor=True)
+        if rows * cols <= 400:
+            ax.grid(which="minor", color="white", linewidth=1.0)
+        ax.tick_params(which="minor", length=0)
+        return image
 
-        states, _ = policy_path(mdp=self.mdp, actions=np.asarray(policy))
-        cells = self.cells[states]
-        stays = np.all(cells[1:] == cells[:-1], axis=1)  # per step: the agent stayed in its cell
-        x, y = cells[:, 1].astype(float), cells[:, 0].astype(float)
-        added = ax.plot(
-            x[0], y[0], "o", markersize=14, markerfacecolor="none", markeredgecolor=_PATH, markeredgewidth=2
-        )
-        numbered = len(states) - 1 <= _NUMBER_STEPS
-        stayed: dict[tuple[float, float], list[str]] = {}  # cell → the steps spent in it
-        for t in range(len(states) - 1):
-            if stays[t]:  # the agent stayed in its cell (Stay, a wall, or a change of state in place)
-                stayed.setdefault((x[t], y[t]), []).append(str(t + 1))
+    def _colour_bar(self, figure: Figure, ax: Axes) -> Axes:
+        """A colour bar's axes beside ``ax``; its two end labels are path texts (a real colour
+        bar's ticks would redraw its axis on every render)."""
+        box = ax.get_position()
+        cax = figure.add_axes((box.x1 + 0.008, box.y0 + 0.1 * box.height, 0.012, 0.8 * box.height))
+        cax.imshow(np.linspace(1, 0, 128)[:, None], aspect="auto", cmap=_CMAP)
+        cax.set_xticks([])
+        cax.set_yticks([])
+        return cax
+
+    def _walls(self, ax: Axes) -> None:
+        from matplotlib.collections import PatchCollection
+        from matplotlib.patches import Rectangle
+
+        walls = np.argwhere(~np.isfinite(self.true_cells))
+        if 0 < len(walls) <= 2500:
+            ax.add_collection(PatchCollection(
+                [Rectangle((c - 0.5, r - 0.5), 1, 1) for r, c in walls],
+                facecolor=_WALL, edgecolor="0.2", hatch="//", linewidth=0.0,
+            ))
+
+    def _task_labels(self, ax: Axes) -> _PathTexts | None:
+        """On the task map: each cell's R with its coin letter or the base ("Q  +25"), drawn
+        over the paths on each render (path texts cost next to nothing); walls say so."""
+        rows, cols = self.shape
+        task = self.task
+        if rows * cols > _ANNOTATE_CELLS:
+            if task.start is not None:
+                ax.plot(task.start[1], task.start[0], "*", color="white", markersize=12, markeredgecolor="k")
+            return None
+        size = _font_size(rows, cols)
+        items = []
+        for (r, c), value in np.ndenumerate(task.reward):
+            if not np.isfinite(value):
+                ax.text(c, r, "wall", ha="center", va="center", fontsize=size - 1, color="white")
                 continue
-            # Curved arrows, so that going there and back draws two distinct arcs.
-            added.append(
-                ax.add_patch(
-                    FancyArrowPatch(
-                        (x[t], y[t]),
-                        (x[t + 1], y[t + 1]),
-                        connectionstyle="arc3,rad=0.25",
-                        arrowstyle="-|>",
-                        mutation_scale=12,
-                        color=_PATH,
-                        linewidth=1.8,
-                    )
-                )
-            )
+            letter = task.letters[r][c] if task.letters is not None else ""
+            if (r, c) == task.start and letter == "":
+                letter = task.start_letter
+            items.append((c, r + _LABEL_Y, f"{letter}  {_signed(value)}" if letter else _signed(value), "black"))
+        labels = _PathTexts(ax, transform=ax.transData, size=size + 1, weight="bold", halo=True)
+        labels.set(items)
+        return labels
+
+    def _path_pool(self, ax: Axes, kind: str, *, animated: bool) -> dict[str, Any]:
+        """The artists of one path kind on one axes: the arcs (one line), their arrowheads (one
+        collection), stay squares, number badges and the numbers and stay labels as path texts."""
+        from matplotlib.collections import PolyCollection
+
+        colour = COLOURS[kind]
+        # A white line under the coloured one keeps the path visible on any cell colour.
+        (under,) = ax.plot([], [], color="white", linewidth=4.4, solid_capstyle="round", animated=animated, zorder=4)
+        (line,) = ax.plot([], [], color=colour, linewidth=2.2, solid_capstyle="round", animated=animated, zorder=4)
+        heads = PolyCollection([], facecolors=colour, edgecolors="none", animated=animated, zorder=5)
+        ax.add_collection(heads, autolim=False)
+        (stays,) = ax.plot([], [], "s", markersize=11, markerfacecolor="none", markeredgecolor=colour,
+                           markeredgewidth=2.0, animated=animated, zorder=5)
+        size = 8.0 if max(self.shape) <= 6 else 6.5
+        (badges,) = ax.plot([], [], "o", markersize=size + 6.5, color=colour, markeredgecolor="white",
+                            markeredgewidth=0.8, animated=animated, zorder=6)
+        numbers = _PathTexts(ax, transform=ax.transData, size=size, weight="bold", zorder=7, animated=animated)
+        stay_texts = _PathTexts(ax, transform=ax.transData, size=size + 0.5, weight="bold", zorder=7,
+                                animated=animated, halo=True)
+        return {"under": under, "line": line, "heads": heads, "stays": stays, "badges": badges, "numbers": numbers,
+                "stay_texts": stay_texts, "animated": animated}
+
+    def _set_path(self, kind: str, paths: Sequence[Sequence[int] | np.ndarray]) -> None:
+        """Point the artists of ``kind`` at ``paths`` (state sequences): arcs from cell to cell,
+        an arrowhead at each arc's end, a square where the agent stays; steps numbered when
+        there is one path of at most _NUMBER_STEPS steps."""
+        cells = [self.cells[np.asarray(p, dtype=np.int64)] for p in paths if len(p)]
+        self._paths[kind] = [[(int(r), int(c)) for r, c in cs] for cs in cells]
+        dx, dy = _OFFSETS[kind]
+        lines: list[np.ndarray] = []
+        heads: list[np.ndarray] = []
+        labels: list[tuple[float, float, str, str]] = []
+        stayed: dict[tuple[float, float], list[str]] = {}
+        numbered = len(cells) == 1 and len(cells[0]) - 1 <= _NUMBER_STEPS
+        for cs in cells:
+            x, y = cs[:, 1].astype(float) + dx, cs[:, 0].astype(float) + dy
+            start, end = np.column_stack([x[:-1], y[:-1]]), np.column_stack([x[1:], y[1:]])
+            moved = np.any(start != end, axis=1)
+            arcs, tips, middles = _arcs(start[moved], end[moved])
+            lines.append(arcs)
+            heads.append(tips)
+            steps = np.arange(1, len(start) + 1)
+            for (sx, sy), t in zip(start[~moved], steps[~moved]):
+                stayed.setdefault((float(sx), float(sy)), []).append(str(int(t)))
             if numbered:
-                # The arc bulges to the left of the direction of travel on screen (rows run
-                # downwards); the label sits on it.
-                nx, ny = (y[t + 1] - y[t]), -(x[t + 1] - x[t])
-                norm = math.hypot(nx, ny) or 1.0
-                mx, my = (x[t] + x[t + 1]) / 2 - 0.22 * nx / norm, (y[t] + y[t + 1]) / 2 - 0.22 * ny / norm
-                added.append(
-                    ax.text(
-                        mx,
-                        my,
-                        str(t + 1),
-                        color="white",
-                        fontsize=8,
-                        ha="center",
-                        va="center",
-                        bbox=dict(boxstyle="circle,pad=0.15", fc=_PATH, ec="none"),
-                    )
-                )
-        for (cx, cy), steps in stayed.items():
-            added += ax.plot(
-                cx, cy, "s", markersize=8, markerfacecolor="none", markeredgecolor=_PATH, markeredgewidth=1.5
+                labels += [(float(mx), float(my), str(int(t)), "white") for (mx, my), t in zip(middles, steps[moved])]
+        points = np.concatenate(lines) if lines else np.zeros((0, 2))
+        tips = np.concatenate(heads) if heads else np.zeros((0, 3, 2))
+        squares = list(stayed)
+        # Under the square, towards the middle of the cell: the two paths' labels side by side.
+        toward = -dx + (0.02 if dx > 0 else -0.02)
+        stay_labels = [
+            (sx + toward, r + 0.32, "stay " + ",".join(t), COLOURS[kind])
+            for (sx, sy), t in stayed.items()
+            for r in [round(sy - dy)]
+        ]
+        for pool in self._path_artists[kind]:
+            pool["under"].set_data(points[:, 0], points[:, 1])
+            pool["line"].set_data(points[:, 0], points[:, 1])
+            pool["heads"].set_verts(list(tips))
+            pool["stays"].set_data([p[0] for p in squares], [p[1] for p in squares])
+            pool["badges"].set_data([lab[0] for lab in labels], [lab[1] for lab in labels])
+            pool["numbers"].set(labels)
+            pool["stay_texts"].set(stay_labels if numbered else [], ha="left" if dx > 0 else "right")
+
+
+class _PathTexts:
+    """Many short texts drawn as one PathCollection of glyph outlines (TextPath): a hundred
+    of them draw in the time one matplotlib Text takes, which lays itself out on every draw.
+    ``halo``: a white outline under the glyphs (a second collection), readable on any colour."""
+
+    def __init__(self, parent, *, transform, size: float, weight: str = "normal", zorder: float = 6,
+                 animated: bool = True, halo: bool = False) -> None:
+        from matplotlib.collections import PathCollection
+        from matplotlib.font_manager import FontProperties
+        from matplotlib.transforms import Affine2D
+
+        self._font = FontProperties(size=size, weight=weight)
+        self._shapes: dict[str, Any] = {}  # alignment and text → its path, aligned
+        figure = parent if getattr(parent, "figure", None) is None else parent.figure
+        made = []
+        for layer in (["halo"] if halo else []) + ["text"]:
+            collection = PathCollection(
+                [], offsets=np.zeros((0, 2)), offset_transform=transform, transform=Affine2D().scale(figure.dpi / 72),
+                zorder=zorder, animated=animated,
             )
-            if numbered:
-                added.append(
-                    ax.text(
-                        cx + 0.12,
-                        cy - 0.3,
-                        "stay " + ",".join(steps),
-                        color="white",
-                        fontsize=7,
-                        ha="left",
-                        va="center",
-                        bbox=dict(boxstyle="round,pad=0.15", fc=_PATH, ec="none"),
-                    )
-                )
-        self._policy_artists += added
+            if layer == "halo":
+                collection.set_facecolor("white")
+                collection.set_edgecolor("white")
+                collection.set_linewidth(1.8)
+            else:
+                collection.set_edgecolor("none")
+            collection.set_clip_on(False)  # colour-bar labels sit outside their axes
+            if hasattr(parent, "add_collection"):
+                parent.add_collection(collection, autolim=False)
+            else:
+                parent.add_artist(collection)
+            made.append(collection)
+        self.collections = made
+        """The artists to draw, halo first."""
+        self.items: list[tuple[float, float, str]] = []
+
+    def _shape(self, text: str, ha: str, va: str):
+        key = f"{ha}{va}{text}"
+        if key not in self._shapes:
+            from matplotlib.path import Path as MplPath
+            from matplotlib.textpath import TextPath
+
+            path = TextPath((0, 0), text, prop=self._font)
+            box = path.get_extents()
+            cap = TextPath((0, 0), "0", prop=self._font).get_extents()  # centre on the digits' height
+            dx = {"left": -box.x0, "center": -(box.x0 + box.x1) / 2, "right": -box.x1}[ha]
+            dy = {"bottom": -cap.y0, "center": -(cap.y0 + cap.y1) / 2, "top": -cap.y1}[va]
+            # The offsets carry the position; the glyphs stay upright, in points, whatever the axes' direction.
+            self._shapes[key] = MplPath(path.vertices + np.array([dx, dy]), path.codes)
+        return self._shapes[key]
+
+    def set(self, items: Sequence[tuple[float, float, str, Any]], *, ha: str = "center", va: str = "center") -> None:
+        """Draw ``items``: (x, y, text, colour) each, x and y in the transform given."""
+        shown = [i for i in items if i[2]]
+        self.items = [(x, y, t) for x, y, t, _ in shown]
+        paths = [self._shape(t, ha, va) for _, _, t, _ in shown]
+        offsets = np.array([(x, y) for x, y, _, _ in shown]).reshape(-1, 2)
+        for collection in self.collections:
+            collection.set_paths(paths)
+            collection.set_offsets(offsets)
+        self.collections[-1].set_facecolor([c for *_, c in shown] or "none")
+
+
+def _arcs(start: np.ndarray, end: np.ndarray, rad: float = 0.3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Quadratic Bézier arcs from each start to each end point ([n, 2] each), all at once:
+    (polyline points with NaN between arcs [n * 10, 2], arrowhead triangles [n, 3, 2],
+    arc midpoints [n, 2]). The arc bulges to one side, so there and back are two arcs."""
+    n = len(start)
+    if n == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3, 2)), np.zeros((0, 2))
+    chord = end - start
+    normal = np.column_stack([chord[:, 1], -chord[:, 0]])  # perpendicular, same length as the chord
+    control = (start + end) / 2 + rad * normal
+    t = np.linspace(0.0, 0.86, 9)[None, :, None]  # stop short of the end: the arrowhead fills the gap
+    points = (1 - t) ** 2 * start[:, None] + 2 * (1 - t) * t * control[:, None] + t**2 * end[:, None]
+    tangent = end - control
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    side = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+    base = end - 0.2 * tangent
+    tips = np.stack([end - 0.03 * tangent, base + 0.09 * side, base - 0.09 * side], axis=1)
+    separated = np.concatenate([points, np.full((n, 1, 2), np.nan)], axis=1).reshape(-1, 2)
+    middles = 0.25 * start + 0.5 * control + 0.25 * end
+    return separated, tips, middles
+
+
+def _png(canvas) -> bytes:
+    """The canvas as PNG, RGB (no alpha channel) at zlib level 1: a third of the default
+    level's time for a file a little larger."""
+    from PIL import Image
+
+    rgba = np.asarray(canvas.buffer_rgba())
+    buffer = io.BytesIO()
+    Image.fromarray(rgba[..., :3]).save(buffer, format="png", compress_level=1)
+    return buffer.getvalue()
+
+
+def _font_size(rows: int, cols: int) -> float:
+    return float(np.clip(40 / max(rows, cols, 1), 6.5, 11))
+
+
+def _short(value: float) -> str:
+    return f"{value:.3g}" if np.isfinite(value) else ""
+
+
+def _signed(value: float) -> str:
+    """A reward as the task states it: +25, −1, 0."""
+    if value == 0:
+        return "0"
+    text = f"{abs(value):.4g}"
+    return ("+" if value > 0 else "−") + text
 
 
 def _colour_range(values: np.ndarray) -> tuple[float, float]:
@@ -246,13 +487,121 @@ def _colour_range(values: np.ndarray) -> tuple[float, float]:
     return (low - 0.5, high + 0.5) if high - low < 1e-12 else (low, high)
 
 
+def _trajectory_states(trajectory: Any) -> np.ndarray:
+    return np.asarray(getattr(trajectory, "states", trajectory), dtype=np.int64)
+
+
+def _policy_states(mdp: TabularMDP, policy: np.ndarray) -> list[int]:
+    from prefeval.planning import policy_path
+
+    return policy_path(mdp=mdp, actions=policy)[0]
+
+
+def _named_states(mdp: TabularMDP, actions: Sequence[str | int]) -> list[int]:
+    """The states a sequence of actions visits from the most likely start, each action to its
+    most likely successor (the actions an evaluation names in a deterministic world)."""
+    state = int(np.argmax(mdp.start))
+    states = [state]
+    for name in actions:
+        a = mdp.action_index(name) if isinstance(name, str) else int(name)
+        state = int(mdp.successors[state, np.argmax(mdp.probabilities[state, a])])
+        states.append(state)
+    return states
+
+
+class TaskLayout:
+    """What the task map shows, per cell: R as the task defines it, coin letters, base, walls."""
+
+    def __init__(
+        self, *, reward: np.ndarray, letters: list[list[str]] | None, start: tuple[int, int] | None,
+        start_letter: str, finish: tuple[int, int] | None, note: str,
+    ) -> None:
+        self.reward = reward
+        """[rows, cols] the reward of arriving in the cell as the task pays it (NaN: a wall)."""
+        self.letters = letters
+        """[rows][cols] the coin letter or "B" for the base, "" elsewhere; None for worlds without coins."""
+        self.start = start
+        self.start_letter = start_letter
+        self.finish = finish
+        """The cell where arriving ends the task with the terminal reward, if there is one."""
+        self.note = note
+        """What the map cannot show, e.g. the coin world's stay penalty."""
+
+
+def task_layout(mdp: TabularMDP) -> TaskLayout:
+    """The task's R per cell: of every move into the cell from another cell, the reward of
+    largest magnitude. That is a coin's value where it is picked up, the terminal reward on the
+    base when the task ends, and r(s') in worlds that pay on arrival; never an average over
+    the cell's states, which mixes in the arrivals that pay nothing (a coin already taken).
+    Stays and moves into a wall pay a cost of the action, written as a note."""
+    rows, cols = mdp.grid_shape or (0, 0)
+    n_cells = rows * cols
+    assert mdp.cells is not None
+    cell = mdp.cells[:, 0].astype(np.int64) * cols + mdp.cells[:, 1].astype(np.int64)
+    high = np.full(n_cells, -np.inf)
+    low = np.full(n_cells, np.inf)
+    goal_value = np.full(n_cells, np.nan)
+    live = ~mdp.terminal
+    for u in range(mdp.successors.shape[1]):  # slot by slot: O(S) memory on worlds of millions of states
+        target = mdp.successors[:, u]
+        moved = (cell[target] != cell) & live
+        for a in range(mdp.n_actions):
+            use = moved & (mdp.probabilities[:, a, u] > 0)
+            if not use.any():
+                continue
+            into, reward = cell[target[use]], mdp.rewards[use, a, u]
+            np.maximum.at(high, into, reward)
+            np.minimum.at(low, into, reward)
+            to_goal = mdp.goal[target[use]]
+            if to_goal.any():
+                goal_value[into[to_goal]] = reward[to_goal]
+    reached = np.isfinite(high)
+    reward = np.where(np.abs(high) >= np.abs(low), high, low)
+    # A cell with a state but no arrival from elsewhere (a start never re-entered): its states' R.
+    fallback = per_cell(values=arrival_true_reward(mdp), cell_of_state=cell, shape=(rows, cols)).ravel()
+    has_state = np.bincount(cell, minlength=n_cells) > 0
+    reward = np.where(reached, reward, np.where(has_state, fallback, np.nan)).reshape(rows, cols)
+
+    start_state = int(np.argmax(mdp.start))
+    single_start = np.count_nonzero(mdp.start) == 1
+    start = (int(mdp.cells[start_state, 0]), int(mdp.cells[start_state, 1])) if single_start else None
+    finish = None
+    finishing = np.flatnonzero(np.isfinite(goal_value))
+    if len(finishing) == 1:
+        finish = (int(finishing[0] // cols), int(finishing[0] % cols))
+
+    letters = None
+    note = ""
+    if "coin_type" in mdp.feature_names:  # the coin world: coin letters from its coin types' names
+        names = [n.removeprefix("count_") for n in mdp.feature_names if n.startswith("count_")]
+        printed = mdp.features[:, mdp.feature_names.index("coin_type")].astype(np.int64)
+        type_of_cell = np.zeros(n_cells, dtype=np.int64)
+        type_of_cell[cell] = printed
+        letters = [["" for _ in range(cols)] for _ in range(rows)]
+        for index in np.flatnonzero(type_of_cell):
+            name = names[type_of_cell[index] - 1] if type_of_cell[index] - 1 < len(names) else "?"
+            letters[index // cols][index % cols] = name[:1].upper()
+        if start is not None:
+            letters[start[0]][start[1]] = "B"
+        parts = [", ".join(f"{n[:1].upper()} {n}" for n in names)]
+        if finish is not None:
+            parts.append(f"B base, {_signed(float(reward[finish]))} when the task is done")
+        if "Stay" in mdp.action_names:
+            stay = mdp.action_index("Stay")
+            penalties = mdp.rewards[live, stay, :][mdp.probabilities[live, stay, :] > 0]
+            if penalties.size and np.all(penalties == penalties[0]) and penalties[0] != 0:
+                parts.append(f"Stay or a wall: {_signed(float(penalties[0]))}")
+        note = "; ".join(x for x in parts if x)
+    return TaskLayout(reward=reward, letters=letters, start=start, start_letter="S" if letters is None else "B",
+                      finish=finish, note=note)
+
+
 def arrival_true_reward(mdp: TabularMDP) -> np.ndarray:
     """[S] the expected true reward of arriving in each state from another state.
 
     R(s, a, s') averaged over every transition into s', weighted by its probability. Moves
     that stay in place (Stay, a wall) are left out where a state has other arrivals: their
-    cost belongs to the action, not to the state (the coin world's stay penalty), and mixing
-    it in would blur the coin and goal values the figure is for.
+    cost belongs to the action, not to the state (the coin world's stay penalty).
     """
     n = mdp.n_states
     weight, total = np.zeros(n), np.zeros(n)  # arrivals from other states
@@ -271,21 +620,33 @@ def arrival_true_reward(mdp: TabularMDP) -> np.ndarray:
         return np.where(weight > 0, total / weight, np.where(weight_all > 0, total_all / weight_all, np.nan))
 
 
-def per_cell(*, values: np.ndarray, cell_of_state: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """[rows, cols] the mean over each cell's states of a per-state value (NaN: no state there)."""
+def per_cell(
+    *, values: np.ndarray, cell_of_state: np.ndarray, shape: tuple[int, int], how: str = "mean"
+) -> np.ndarray:
+    """[rows, cols] the mean (or ``how="max"``: the highest) over each cell's states of a
+    per-state value; NaN where no state is."""
     n_cells = shape[0] * shape[1]
     finite = np.isfinite(values)
+    if how == "max":
+        out = np.full(n_cells, -np.inf)
+        np.maximum.at(out, cell_of_state[finite], values[finite])
+        return np.where(np.isfinite(out), out, np.nan).reshape(shape)
     count = np.bincount(cell_of_state[finite], minlength=n_cells)
     total = np.bincount(cell_of_state[finite], weights=values[finite], minlength=n_cells)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(count > 0, total / np.maximum(count, 1), np.nan).reshape(shape)
 
 
-def write_figure(folder: Path, *, figure: RewardFigure, evaluation: Evaluation) -> str | None:
+def write_figure(
+    folder: Path, *, figure: RewardFigure, evaluation: Evaluation, demonstrations: Sequence[Any] | None = None
+) -> str | None:
     """Write ``reward.png`` of one participant into ``folder``; on failure write nothing and
     return the reason, on one line with passwords hidden (the run is tagged with it)."""
     try:
-        (folder / FIGURE_NAME).write_bytes(figure.render(evaluation))
+        png = figure.render(evaluation) if demonstrations is None else figure.render(
+            evaluation, demonstrations=demonstrations
+        )
+        (folder / FIGURE_NAME).write_bytes(png)
     except Exception as exc:  # a plotting bug must not keep the run from being logged, ever
         logger.warning("%s of participant %r not drawn", FIGURE_NAME, evaluation.participant, exc_info=True)
         return hide_passwords(" ".join(f"{type(exc).__name__}: {exc}".split()))[:MAX_REASON_LENGTH]

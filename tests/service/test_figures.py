@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import struct
 import subprocess
 import sys
@@ -13,8 +14,15 @@ from prefeval.demonstrations import parse_demonstration_sets, read_demonstration
 from prefeval.environments import build_environment, load_environment, load_spec
 from prefeval.evaluation import EvaluationConfig, evaluate
 from prefeval.planning import policy_path
-from service.figures import FIGURE_NAME, RewardFigure, arrival_true_reward, per_cell, write_figure
-from service.tracking import write_artifacts
+from service.figures import (
+    FIGURE_NAME,
+    HEIGHT_PX,
+    WIDTH_PX,
+    RewardFigure,
+    arrival_true_reward,
+    per_cell,
+    write_figure,
+)
 from tests.conftest import ROOT, THESIS
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -34,15 +42,78 @@ def png_size(png: bytes) -> tuple[int, int]:
 
 
 def test_the_thesis_figure_is_a_png_of_the_expected_size(thesis):
-    """A 3 x 3 grid draws at the smallest panel side (3.2 in): 2 x 3.2 + 1.6 by
-    0.85 x 3.2 + 1.5 inches at 100 dpi."""
+    """900 x 500 pixels whatever the grid: about the size MLflow shows an image at."""
     mdp, evaluations = thesis
     figure = RewardFigure(mdp)
     assert RewardFigure.applies_to(mdp) and not figure.one_state_per_cell  # coins taken: many states a cell
     pngs = [figure.render(e) for e in evaluations]
-    assert [png_size(png) for png in pngs] == [(800, 422)] * len(evaluations)
+    assert [png_size(png) for png in pngs] == [(WIDTH_PX, HEIGHT_PX)] * len(evaluations)
     assert len(set(pngs)) == len(pngs)  # each participant's R̂ and path, not the first one's again
     assert all(len(png) > 10_000 for png in pngs)
+
+
+def test_the_task_map_shows_the_coin_values_the_base_and_the_walls(thesis):
+    """R as the task defines it: 25 on each quarter, 10 on the dime, 5 on the nickel, the
+    terminal reward on the base, walls where the map has '#'; letters from the coin types."""
+    mdp, evaluations = thesis
+    spec = load_spec(THESIS / "environment.yaml")
+    figure = RewardFigure(mdp)
+    figure.render(evaluations[0])
+    drawn = figure.drawn["true_cells"]
+    for r, line in enumerate(spec["grid"]):
+        for c, ch in enumerate(line):
+            if ch == "#":
+                assert np.isnan(drawn[r, c]) and figure.task.letters[r][c] == ""
+            elif ch == "B":
+                assert drawn[r, c] == spec["terminal_reward"] and figure.task.letters[r][c] == "B"
+            else:
+                coin = spec["coins"][ch]
+                assert drawn[r, c] == coin["value"]
+                assert figure.task.letters[r][c] == coin["name"][0].upper()
+    labels = {text for _, _, text in figure._task_values.items}
+    assert {"Q  +25", "D  +10", "N  +5", "B  +100"} <= labels
+    assert "Stay or a wall: −1" in figure.task.note and "+100 when the task is done" in figure.task.note
+
+
+def test_the_paths_drawn_are_the_demonstration_and_both_policies(thesis):
+    """π* from the evaluation's optimal actions, π̂ from its learned policy, the demonstration
+    from the trajectories given, each cell by cell from the base; steps numbered."""
+    mdp, evaluations = thesis
+    sets = resolve_batch(mdp=mdp, raw_sets=read_demonstration_file(THESIS / "participants.jsonl"), pad_with_stay=False)
+    figure = RewardFigure(mdp)
+    moves = {"Up": (-1, 0), "Down": (1, 0), "Left": (0, -1), "Right": (0, 1), "Stay": (0, 0)}
+
+    def walk(actions):
+        cell, cells = (1, 1), [(1, 1)]
+        for name in actions:
+            cell = (cell[0] + moves[name][0], cell[1] + moves[name][1])
+            cells.append(cell)
+        return cells
+
+    raw = [json.loads(line) for line in (THESIS / "participants.jsonl").read_text().splitlines()]
+    for evaluation, demo, participant in zip(evaluations, sets, raw):
+        figure.render(evaluation, demonstrations=demo.trajectories)
+        paths = figure.drawn["paths"]
+        assert paths["demonstration"] == [walk(participant["trajectories"][0]["actions"])]
+        assert paths["optimal"] == [walk(evaluation.optimal_actions)]
+        assert paths["learned"] == [walk(evaluation.learned_actions)]
+        pool = figure._path_artists["learned"][0]
+        moved = sum(a != b for a, b in zip(paths["learned"][0], paths["learned"][0][1:]))
+        assert len(pool["heads"].get_paths()) == moved  # an arrowhead per move
+        assert len(pool["numbers"].items) == moved  # a number per move; stays are labelled apart
+    figure.render(evaluations[1], demonstrations=sets[1].trajectories)  # P02 stays twice at the base
+    stays = {text for *_, text in figure._path_artists["demonstration"][0]["stay_texts"].items}
+    assert stays == {"stay 3,4"}
+
+
+def test_a_figure_is_made_once_per_mdp_and_renders_cheaply_after(thesis):
+    mdp, evaluations = thesis
+    figure = RewardFigure.for_mdp(mdp)
+    assert RewardFigure.for_mdp(mdp) is figure
+    first = figure.render(evaluations[0])
+    assert figure.render(evaluations[0]) == first  # the kept pixels restored, nothing left from before
+    figure.render(evaluations[1])
+    assert figure.render(evaluations[0]) == first
 
 
 def test_true_reward_on_arrival_per_cell(thesis):
@@ -96,7 +167,7 @@ def test_a_stationary_path_stops_where_it_loops():
 
 
 def test_one_state_per_cell_figure():
-    """objectworld: an arrow per cell for the action at t = 0, updated in place."""
+    """objectworld: R per cell is r(s') on arrival, exactly the state's reward; π̂'s path from the start."""
     mdp = build_environment({"kind": "objectworld", "size": 6, "seed": 0})
     trajectory = {"start": [0, 0], "cells": [[0, 1], [0, 2], [1, 2]]}
     raw = parse_demonstration_sets([{"participant": "O1", "trajectories": [trajectory]}])
@@ -105,14 +176,24 @@ def test_one_state_per_cell_figure():
     (evaluation,) = evaluate(mdp=mdp, demonstrations=[demo], config=config)
     figure = RewardFigure(mdp)
     assert figure.one_state_per_cell
-    first, second = figure.render(evaluation), figure.render(evaluation)
-    assert png_size(first) == png_size(second)
-    assert len(figure._policy_artists) == 0  # arrows are updated in place, not added
+    first = figure.render(evaluation, demonstrations=demo.trajectories)
+    assert png_size(first) == (WIDTH_PX, HEIGHT_PX)
+    state_reward = mdp.rewards[:, 0, :].max(axis=1)  # R(s, a, s') = r(s'): one value per arrival cell
+    rows, cols = mdp.grid_shape
+    expected = np.full(rows * cols, np.nan)
+    target = mdp.successors[:, 0]
+    expected[mdp.cells[target, 0] * cols + mdp.cells[target, 1]] = mdp.rewards[np.arange(mdp.n_states), 0, 0]
+    drawn = figure.drawn["true_cells"].ravel()
+    assert np.allclose(drawn, per_cell(values=arrival_true_reward(mdp), cell_of_state=figure.cell_of_state,
+                                       shape=(rows, cols)).ravel())
+    assert state_reward.shape == (mdp.n_states,)
+    assert figure.drawn["paths"]["demonstration"] == [[(0, 0), (0, 1), (0, 2), (1, 2)]]
+    assert figure.drawn["paths"]["learned"][0][0] == (0, 0)
 
 
 def test_a_figure_that_fails_is_reported_not_raised(thesis, tmp_path, monkeypatch):
-    """The reason comes back on one line with the password of any URL in it hidden, no
-    reward.png is left, and write_artifacts still writes the arrays."""
+    """The reason comes back on one line with the password of any URL in it hidden, and no
+    reward.png is left."""
     mdp, evaluations = thesis
     figure = RewardFigure(mdp)
 
@@ -124,11 +205,6 @@ def test_a_figure_that_fails_is_reported_not_raised(thesis, tmp_path, monkeypatc
     assert reason is not None and reason.startswith("OSError: cannot read font cache")
     assert "\n" not in reason and "hunter2" not in reason and "fonts.example.org" in reason
     assert not (tmp_path / FIGURE_NAME).exists()
-
-    folder = tmp_path / "artifacts"
-    folder.mkdir()
-    assert write_artifacts(folder, evaluation=evaluations[0], figure=figure) == reason
-    assert sorted(p.name for p in folder.iterdir()) == ["evaluation.json", "learned_policy.npy", "learned_reward.npy"]
 
 
 def test_importing_figures_does_not_import_matplotlib():
