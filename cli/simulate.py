@@ -62,7 +62,9 @@ def simulate(env: str, teachers_path: str, seed: int, out: str, config_path: str
     Each entry of TEACHERS is one kind of simulated participant (thesis 3.1): optimal (π*,
     ties broken at random), thesis (the intermediate reward R̄: coins within 'threshold'
     are one value, 'prefer' breaks its ties), boltzmann ('rationality'), noisy
-    ('mistake_rate', 'skip_rate') or quits (stops after 'coins' coins). Every set's metadata
+    ('mistake_rate', 'skip_rate') or quits (stops after 'coins' coins). With 'comparisons: N'
+    a teacher also answers N pairwise comparisons by its own reward ('tie_margin': equal below
+    it; 'rationality': Bradley–Terry noise); 'demonstrations: 0' for comparisons only. Every set's metadata
     carries teacher, its options, expected_alpha (exact) and expected_verdict. The file is
     ready for 'prefeval evaluate' or 'prefeval submit'.
 
@@ -119,6 +121,7 @@ def simulate(env: str, teachers_path: str, seed: int, out: str, config_path: str
             "teacher": teacher.kind,
             "participants": f"{sets[0].participant} … {sets[-1].participant}" if len(sets) > 1 else sets[0].participant,
             "trajectories": sum(len(s.trajectories) for s in sets),
+            "comparisons": sum(len(s.comparisons) for s in sets),
             "expected_alpha": number(low) if high - low < 1e-12 else f"{number(low)} – {number(high)}",
             "expected_verdict": ", ".join(f"{k} {v}" for k, v in sorted(verdicts.items())),
         })

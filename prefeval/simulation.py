@@ -25,9 +25,19 @@ Teacher kinds:
 - ``quits`` (coin worlds): π* until ``coins`` coins are collected and brought back to base,
   then Stay (the thesis's unadaptable participant of 3.3.2: Down, Up, Stay, Stay).
 
+A teacher with ``comparisons: N`` also answers N pairwise comparisons (Christiano et al. 2017):
+pairs drawn uniformly from the candidate pool that suggestions start from (``candidate_pool``:
+rollouts of π*, ties at random, of π̃ and of random policies), each labelled by the teacher's
+own reward: R for optimal, boltzmann and noisy teachers, R̄ and then the preference bonus for
+thesis teachers (lexicographic, as their policy). ``equal`` when the returns differ by less
+than ``tie_margin``; otherwise, with ``rationality``, ``a`` with the Bradley–Terry probability
+σ(rationality · (G(a) − G(b))), without it the better one; a noisy teacher answers uniformly at
+random with probability ``mistake_rate``. ``demonstrations: 0`` gives comparisons only; a quits
+teacher has no reward to compare by and takes none.
+
 Every expectation is exact (``evaluate_policy`` over the teacher's policy, stochastic ones
-included); only the demonstrations are sampled, from the teacher's policy and the MDP's
-transitions, seeded per (seed, teacher entry, participant).
+included); only the demonstrations and comparisons are sampled, from the teacher's policy and
+the MDP's transitions, seeded per (seed, teacher entry, participant).
 """
 
 from __future__ import annotations
@@ -41,7 +51,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from prefeval.demonstrations import RawDemonstrationSet, Trajectory
+from prefeval.demonstrations import RawDemonstrationSet, Trajectory, true_return
 from prefeval.environments import build_environment
 from prefeval.environments.coinworld import (
     CoinType,
@@ -55,6 +65,7 @@ from prefeval.mdp import TabularMDP
 from prefeval.planning import (
     TIE_TOLERANCE,
     EnvironmentSolution,
+    arrival_reward,
     evaluate_policy,
     solve_environment,
     value_iteration,
@@ -65,7 +76,10 @@ from prefeval.verdict import StudyOptions, scoring, verdict_of
 TEACHER_KINDS = ("optimal", "thesis", "boltzmann", "noisy", "quits")
 COIN_WORLD_KINDS = ("thesis", "quits")
 """Teachers whose model needs a coin world (coin values, collected coins, the base)."""
-COMMON_KEYS = ("kind", "participants", "demonstrations", "name", "max_steps")
+COMMON_KEYS = ("kind", "participants", "demonstrations", "name", "max_steps", "comparisons", "tie_margin")
+COMPARISON_KEYS = ("rationality",)
+"""Keys every kind but quits takes when it answers comparisons (boltzmann's own rationality too)."""
+DEFAULT_TIE_MARGIN = 1e-6
 KIND_KEYS: dict[str, tuple[str, ...]] = {
     "optimal": (),
     "thesis": ("threshold", "prefer"),
@@ -102,6 +116,12 @@ class Teacher:
     mistake_rate: float = 0.0
     skip_rate: float = 0.0
     coins: int = 0
+    comparisons: int = 0
+    """Pairwise comparisons per set."""
+    tie_margin: float = DEFAULT_TIE_MARGIN
+    """Returns closer than this are answered ``equal``."""
+    noisy_comparisons: bool = False
+    """``rationality`` was given: answers follow Bradley–Terry with it; else the better one."""
 
     @property
     def where(self) -> str:
@@ -136,6 +156,8 @@ def _teacher(entry: Any, index: int, kinds: list[Any]) -> Teacher:
         raise ConfigError(f"teachers entry {index}: 'kind' must be one of {', '.join(TEACHER_KINDS)}, got {kind!r}")
     where = f"teachers entry {index} ({kind})"
     allowed = COMMON_KEYS + KIND_KEYS[kind]
+    if entry.get("comparisons") and kind != "quits":
+        allowed += tuple(k for k in COMPARISON_KEYS if k not in allowed)
     unknown = sorted(set(entry) - set(allowed), key=str)
     if unknown:
         raise ConfigError(
@@ -160,8 +182,17 @@ def _teacher(entry: Any, index: int, kinds: list[Any]) -> Teacher:
 
     fields: dict[str, Any] = {
         "participants": integer("participants", 1),
-        "demonstrations": integer("demonstrations", 1),
+        "demonstrations": integer("demonstrations", 0),
     }
+    if "comparisons" in entry:
+        fields["comparisons"] = integer("comparisons", 0)
+        if fields["comparisons"] and kind == "quits":
+            raise ConfigError(f"{where}: a quits teacher has no reward to compare by; 'comparisons' must be 0")
+    if fields["demonstrations"] + fields.get("comparisons", 0) == 0:
+        raise ConfigError(f"{where}: 'demonstrations' and 'comparisons' are both 0: nothing to simulate")
+    if "tie_margin" in entry:
+        fields["tie_margin"] = number("tie_margin", 0.0)
+    fields["noisy_comparisons"] = "rationality" in entry
     if "max_steps" in entry:
         fields["max_steps"] = integer("max_steps", 1)
     if "name" in entry:
@@ -190,7 +221,7 @@ def _teacher(entry: Any, index: int, kinds: list[Any]) -> Teacher:
             fields[key] = number(key, 0.0, 1.0)
     if "coins" in entry:
         fields["coins"] = integer("coins", 0)
-    options = {k: entry[k] for k in KIND_KEYS[kind] if k in entry}
+    options = {k: entry[k] for k in (*KIND_KEYS[kind], *COMPARISON_KEYS, "tie_margin") if k in entry}
     return Teacher(kind=kind, prefix=prefix, entry=index, options=options, **fields)
 
 
@@ -448,6 +479,101 @@ def trajectory_json(*, mdp: TabularMDP, trajectory: Trajectory) -> dict[str, Any
     return {"states": [int(s) for s in trajectory.states], "actions": names}
 
 
+# -- comparisons --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Candidate:
+    """A trajectory that may be shown in a comparison, and the policy it is a rollout of."""
+
+    source: str
+    """optimal | least_ideal | learned | member-k | random."""
+    trajectory: Trajectory
+
+
+def candidate_pool(
+    *,
+    mdp: TabularMDP,
+    solution: EnvironmentSolution,
+    rng: np.random.Generator,
+    rewards: Mapping[str, np.ndarray] | None = None,
+    rollouts: int = 8,
+    random_rollouts: int = 16,
+    max_steps: int | None = None,
+) -> list[Candidate]:
+    """Distinct trajectories to compare: rollouts of π* (every tie at random, so each way through
+    a tie of R shows up), of π̃, of the optimal policy of each state reward in ``rewards`` (name ->
+    [S]: π̂, the ensemble's members) and of the uniformly random policy; first source kept."""
+    assert solution.optimal.best is not None  # solve_environment keeps it
+    best = solution.optimal.best[..., 0].to(torch.float64)
+    policies: list[tuple[str, torch.Tensor, int]] = [
+        ("optimal", best / best.sum(dim=-1, keepdim=True), rollouts),
+        ("least_ideal", _one_hot(solution.least_ideal.actions[..., 0], mdp.n_actions), rollouts),
+    ]
+    if rewards:
+        names = list(rewards)
+        stacked = torch.as_tensor(np.stack([rewards[n] for n in names], axis=1), dtype=torch.float64)
+        actions = value_iteration(mdp=mdp, expected_reward=arrival_reward(mdp, stacked)).actions  # [T, S, B]
+        policies += [(n, _one_hot(actions[..., i], mdp.n_actions), rollouts) for i, n in enumerate(names)]
+    uniform = torch.full((1, mdp.n_states, mdp.n_actions), 1.0 / mdp.n_actions, dtype=torch.float64)
+    policies.append(("random", uniform, random_rollouts))
+    pool: dict[bytes, Candidate] = {}
+    for source, policy, n in policies:
+        for t in sample_trajectories(mdp=mdp, policy=policy, n=n, rng=rng, max_steps=max_steps):
+            if len(t):
+                pool.setdefault(t.states.tobytes() + b"|" + t.actions.tobytes(), Candidate(source, t))
+    return list(pool.values())
+
+
+def _answer_worlds(mdp: TabularMDP, teacher: Teacher, coinworld: CoinWorldSpec | None) -> tuple[TabularMDP, ...]:
+    """The rewards a teacher compares by, most important first: R; for thesis teachers R̄, then
+    the preference bonus (the lexicographic order its policy follows)."""
+    if teacher.kind != "thesis":
+        return (mdp,)
+    assert coinworld is not None  # check_teachers: a coin-world kind
+    values = intermediate_values(values=[c.value for c in coinworld.coin_types], threshold=teacher.threshold)
+    worlds = [_rebuilt(mdp, coinworld, values)]
+    if teacher.prefer:
+        weights = preference_weights(coinworld=coinworld, prefer=teacher.prefer)
+        worlds.append(_rebuilt(
+            mdp, coinworld, [weights[c.name] for c in coinworld.coin_types], stay_penalty=0.0, terminal_reward=0.0
+        ))
+    return tuple(worlds)
+
+
+def simulate_comparisons(
+    *, teacher: Teacher, worlds: Sequence[TabularMDP], pool: Sequence[Candidate], n: int, rng: np.random.Generator
+) -> list[dict[str, Any]]:
+    """``n`` answers on pairs drawn uniformly from ``pool``: which the teacher prefers, lexicographically
+    over the returns under ``worlds``, with its noise; submitted form (``trajectory_json``)."""
+    if len(pool) < 2:
+        raise ConfigError(f"{teacher.where}: the world has fewer than two distinct trajectories to compare")
+    returns = np.array([[true_return(w, c.trajectory) for w in worlds] for c in pool])  # [C, levels]
+    first = rng.integers(len(pool), size=n)
+    second = (first + rng.integers(1, len(pool), size=n)) % len(pool)  # never the same trajectory
+    difference = returns[first] - returns[second]  # [n, levels]
+    decides = np.abs(difference) >= teacher.tie_margin
+    level = np.argmax(decides, axis=1)
+    decided = decides.any(axis=1)
+    margin = difference[np.arange(n), level]
+    if teacher.noisy_comparisons:
+        with np.errstate(over="ignore"):
+            prefer_a = rng.random(n) < 1.0 / (1.0 + np.exp(-teacher.rationality * margin))
+    else:
+        prefer_a = margin > 0
+    preferred = np.where(decided, np.where(prefer_a, "a", "b"), "equal")
+    if teacher.kind == "noisy" and teacher.mistake_rate > 0:
+        mistaken = rng.random(n) < teacher.mistake_rate
+        preferred = np.where(mistaken, np.where(rng.random(n) < 0.5, "a", "b"), preferred)
+    mdp = worlds[0]
+    return [
+        {
+            "a": trajectory_json(mdp=mdp, trajectory=pool[i].trajectory),
+            "b": trajectory_json(mdp=mdp, trajectory=pool[j].trajectory),
+            "preferred": str(answer),
+        }
+        for i, j, answer in zip(first.tolist(), second.tolist(), preferred.tolist())
+    ]
+
+
 # -- the whole simulation -----------------------------------------------------------------------
 @dataclass(frozen=True)
 class Simulation:
@@ -488,6 +614,7 @@ def simulate(
             options=options,
         )
         policies = _Policies(mdp, solution, coinworld)
+        worlds: dict[int, tuple[TabularMDP, ...]] = {}
         sets = []
         for teacher in teachers:
             width = max(2, len(str(teacher.participants)))
@@ -499,8 +626,8 @@ def simulate(
                 verdict, _ = verdict_of(alpha=alpha, beta=score.beta, options=options)
                 trajectories = sample_trajectories(
                     mdp=mdp, policy=acting.policy, n=teacher.demonstrations, rng=rng, max_steps=teacher.max_steps
-                )
-                if teacher.skip_rate > 0:
+                ) if teacher.demonstrations else []
+                if teacher.skip_rate > 0 and trajectories:
                     kept = rng.random(len(trajectories)) >= teacher.skip_rate
                     if not kept.any():
                         kept[rng.integers(len(trajectories))] = True
@@ -509,11 +636,20 @@ def simulate(
                 if acting.intermediate_reward is not None:
                     metadata["intermediate_reward"] = acting.intermediate_reward
                 metadata.update(expected_alpha=alpha, expected_verdict=verdict)
+                comparisons: list[dict[str, Any]] = []
+                if teacher.comparisons:
+                    if teacher.entry not in worlds:
+                        worlds[teacher.entry] = _answer_worlds(mdp, teacher, coinworld)
+                    pool = candidate_pool(mdp=mdp, solution=solution, rng=rng, max_steps=teacher.max_steps)
+                    comparisons = simulate_comparisons(
+                        teacher=teacher, worlds=worlds[teacher.entry], pool=pool, n=teacher.comparisons, rng=rng
+                    )
                 sets.append(
                     RawDemonstrationSet(
                         participant=f"{teacher.prefix}-{p + 1:0{width}d}",
                         trajectories=tuple(trajectory_json(mdp=mdp, trajectory=t) for t in trajectories),
                         metadata=metadata,
+                        comparisons=tuple(comparisons),
                     )
                 )
     return Simulation(mdp=mdp, solution=solution, sets=tuple(sets))

@@ -243,7 +243,7 @@ def test_every_simulated_file_round_trips(tmp_path, spec):
         ([teacher("robot")], "teachers entry 1: 'kind' must be one of"),
         ([teacher("optimal"), teacher("noisy", mistake=0.1)], "teachers entry 2 (noisy): unknown key(s) 'mistake'"),
         ([teacher("optimal", participants=0)], "teachers entry 1 (optimal): 'participants' must be an integer >= 1"),
-        ([teacher("optimal", demonstrations="3")], "'demonstrations' must be an integer >= 1, got '3'"),
+        ([teacher("optimal", demonstrations="3")], "'demonstrations' must be an integer >= 0, got '3'"),
         ([{"kind": "optimal", "participants": 2}], "teachers entry 1 (optimal): missing 'demonstrations'"),
         ([teacher("boltzmann")], "teachers entry 1 (boltzmann): missing 'rationality'"),
         ([teacher("boltzmann", rationality=True)], "'rationality' must be a number >= 0"),

@@ -1,0 +1,121 @@
+"""Active queries: the pairs worth showing a participant next (Christiano et al. 2017).
+
+Candidates are rollouts of π* (every tie of R at random), π̃, π̂, each ensemble member's
+optimal policy and the uniformly random policy (``simulation.candidate_pool``). Every pair of
+distinct candidates the participant has not answered yet is scored by the ensemble's
+disagreement on it, the variance across members of
+
+    P̂_k[a ≻ b] = (1 − ε) σ(Σ R̂_k(a) − Σ R̂_k(b)) + ε / 2,
+
+and ranked by it, highest first. With ``query_ties_first`` the pairs whose two trajectories
+have the same return under R come first: a participant's preference only shows where R ties
+(thesis 3.1), so those are the questions that tell preferences apart. Without an evaluation
+yet (no members: a cold start) every disagreement is 0 and the order is a seeded shuffle.
+The same inputs and seed give the same suggestions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from prefeval.demonstrations import Comparison, Trajectory, true_return
+from prefeval.mdp import TabularMDP
+from prefeval.planning import TIE_TOLERANCE, EnvironmentSolution
+from prefeval.simulation import candidate_pool, trajectory_json
+
+
+@dataclass(frozen=True)
+class Suggestion:
+    """One pair to show, and why."""
+
+    a: dict[str, Any]
+    """Trajectory ``a`` in the submitted JSON form."""
+    b: dict[str, Any]
+    disagreement: float
+    """Variance across the ensemble members of P̂[a ≻ b] (0 without members)."""
+    tie: bool
+    """The two trajectories have the same return under R (a tie of R)."""
+    sources: tuple[str, str]
+    """The policies the two trajectories are rollouts of (optimal, least_ideal, learned, member-k, random)."""
+    true_returns: tuple[float, float]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "a": self.a, "b": self.b, "disagreement": self.disagreement, "tie": self.tie,
+            "sources": list(self.sources), "true_returns": list(self.true_returns),
+        }
+
+
+def _key(trajectory: Trajectory) -> bytes:
+    return trajectory.states.tobytes() + b"|" + trajectory.actions.tobytes()
+
+
+def suggest_pairs(
+    *,
+    mdp: TabularMDP,
+    solution: EnvironmentSolution,
+    member_rewards: np.ndarray | None = None,
+    comparisons: Sequence[Comparison] = (),
+    n: int = 5,
+    query_ties_first: bool = False,
+    seed: int = 0,
+    random_answer_rate: float = 0.1,
+    max_steps: int | None = None,
+) -> list[Suggestion]:
+    """The ``n`` pairs to ask next, best first.
+
+    ``member_rewards`` [K, S] are the ensemble's normalised members from the participant's last
+    evaluation (``Evaluation.member_rewards``), None before any; ``comparisons`` are the
+    participant's answers so far, whose pairs (either order) are not suggested again.
+    """
+    if n < 1:
+        raise ValueError(f"n must be at least 1, got {n}")
+    rng = np.random.default_rng(seed)
+    rewards = None
+    if member_rewards is not None:
+        members = np.asarray(member_rewards, dtype=np.float64)
+        rewards = {"learned": members.mean(axis=0), **{f"member-{k + 1}": m for k, m in enumerate(members)}}
+    pool = candidate_pool(mdp=mdp, solution=solution, rng=rng, rewards=rewards, max_steps=max_steps)
+    if len(pool) < 2:
+        return []
+    first, second = np.triu_indices(len(pool), k=1)
+    asked = {frozenset((_key(c.a), _key(c.b))) for c in comparisons}
+    keys = [_key(c.trajectory) for c in pool]
+    if asked:
+        fresh = np.array([frozenset((keys[i], keys[j])) not in asked for i, j in zip(first, second)], dtype=bool)
+        first, second = first[fresh], second[fresh]
+    if len(first) == 0:
+        return []
+
+    true = np.array([true_return(mdp, c.trajectory) for c in pool])
+    tie = np.abs(true[first] - true[second]) <= TIE_TOLERANCE * max(1.0, abs(solution.optimal_return))
+    if member_rewards is None:
+        disagreement = np.zeros(len(first))
+    else:
+        # Σ_t γ^t r_k(s_{t+1}) for every candidate and member: discounted arrival counts [C, S] @ members.T.
+        weights = np.zeros((len(pool), mdp.n_states))
+        for i, c in enumerate(pool):
+            np.add.at(weights[i], c.trajectory.states[1:], mdp.discount ** np.arange(len(c.trajectory)))
+        returns = weights @ members.T  # [C, K]
+        difference = returns[first] - returns[second]  # [pairs, K]
+        probability = (1.0 - random_answer_rate) / (1.0 + np.exp(-difference)) + random_answer_rate / 2.0
+        disagreement = probability.var(axis=1)
+    shuffle = rng.permutation(len(first))  # a seeded order among equal scores (every one, at a cold start)
+    # np.lexsort sorts by the last key first: ties of R (if asked for), then disagreement, then the shuffle.
+    sort_keys = [shuffle, -disagreement] + ([~tie] if query_ties_first else [])
+    order = np.lexsort(sort_keys)[:n]
+    return [
+        Suggestion(
+            a=trajectory_json(mdp=mdp, trajectory=pool[first[i]].trajectory),
+            b=trajectory_json(mdp=mdp, trajectory=pool[second[i]].trajectory),
+            disagreement=float(disagreement[i]),
+            tie=bool(tie[i]),
+            sources=(pool[first[i]].source, pool[second[i]].source),
+            true_returns=(float(true[first[i]]), float(true[second[i]])),
+        )
+        for i in order
+    ]
