@@ -211,8 +211,9 @@ class DemonstrationSetRow(Base):
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
     content_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
     content: Mapped[dict[str, Any]]
-    """The set as submitted: participant, metadata, trajectories."""
+    """The set as submitted: participant, metadata, trajectories, and comparisons when it has any."""
     n_trajectories: Mapped[int]
+    n_comparisons: Mapped[int] = mapped_column(default=0, server_default="0")
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     participant: Mapped[Participant] = relationship()
@@ -284,7 +285,7 @@ class EvaluationRow(Base):
     learned_policy: Mapped[np.ndarray] = mapped_column(NumpyArray)
     """[T, S] int8 π̂."""
     training_curve: Mapped[dict[str, Any]]
-    """{"loss": [...], "visitation_gap": [...]} per iteration."""
+    """The TrainingCurve's fields ({"loss": [...], "visitation_gap": [...], ...}) per iteration."""
     iterations: Mapped[int]
     converged: Mapped[bool] = mapped_column(Boolean)
     optimal_actions: Mapped[list[Any] | None]
@@ -302,6 +303,14 @@ class EvaluationRow(Base):
     beta_range: Mapped[list[Any] | None]
     robust_verdict: Mapped[str | None] = mapped_column(String(20))
     """Partial observability: adaptable | unadaptable for every reward participants could believe, or depends."""
+    learner: Mapped[str] = mapped_column(String(20), default="demonstrations", server_default="demonstrations")
+    """demonstrations | comparisons | both: what R̂ was learned from."""
+    comparison_accuracy: Mapped[float | None] = mapped_column(Float)
+    """Share of the participant's strict answers that R̂ orders the same way; null without comparisons."""
+    ensemble_disagreement: Mapped[float | None] = mapped_column(Float)
+    """Mean variance across the ensemble of P̂[a ≻ b] on the participant's pairs."""
+    member_rewards: Mapped[np.ndarray | None] = mapped_column(NumpyArray)
+    """[K, S] each ensemble member's normalised R̂: what suggestions rank the next pairs with."""
     mlflow_run_id: Mapped[str | None] = mapped_column(String(64))
     in_mlflow: Mapped[bool] = mapped_column(Boolean, default=False, index=True)
     """The run is fully logged; False means ``prefeval sync`` still has it to do."""

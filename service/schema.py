@@ -30,10 +30,10 @@ from pydantic import (
     model_validator,
 )
 
-from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet
+from prefeval.demonstrations import PREFERENCES, DemonstrationError, RawDemonstrationSet
 from prefeval.demonstrations import Problem as DemonstrationProblem
 from prefeval.errors import PrefevalError
-from prefeval.evaluation import SOLVERS
+from prefeval.evaluation import LEARNERS, SOLVERS
 from prefeval.verdict import (
     DEFAULT_MAX_OPTIMALITY_GAP,
     DEFAULT_VERDICT_TOLERANCE,
@@ -57,6 +57,8 @@ Scope = StrEnum("Scope", {v: v for v in SCOPES})  # type: ignore[misc]
 RewardObservability = StrEnum("RewardObservability", {v: v for v in OBSERVABILITY})  # type: ignore[misc]
 Score = StrEnum("Score", {v: v for v in SCORES})  # type: ignore[misc]
 Solver = StrEnum("Solver", {v: v for v in SOLVERS})  # type: ignore[misc]
+Preferred = StrEnum("Preferred", {v: v for v in PREFERENCES})  # type: ignore[misc]
+Learner = StrEnum("Learner", {v: v for v in LEARNERS})  # type: ignore[misc]
 
 MAX_JSON_DEPTH = 32
 """Nesting of a request body: study files and demonstration sets need under ten levels; the
@@ -70,6 +72,11 @@ _SURROGATE = re.compile(r"[\ud800-\udfff]")
 
 class BodyError(PrefevalError):
     """A request body that is not JSON this API takes (422): the message names the field."""
+
+    def __init__(self, message: str, path: tuple[str | int, ...] = ()):
+        super().__init__(message)
+        self.path = path
+        """Where in the document the problem is (keys and list indices)."""
 
 
 # -- bodies: parse and check what JSON alone allows ---------------------------------------------
@@ -148,7 +155,7 @@ def check_json(value: Any, path: tuple[str | int, ...] = ()) -> None:
         for key, item in value.items():
             key_problem = string_problem(str(key))
             if key_problem:
-                raise BodyError(f"{_where(path)}: the key {key!r} {key_problem}")
+                raise BodyError(f"{_where(path)}: the key {key!r} {key_problem}", path)
             check_json(item, (*path, str(key)))
         return
     elif isinstance(value, (list, tuple)):
@@ -156,7 +163,7 @@ def check_json(value: Any, path: tuple[str | int, ...] = ()) -> None:
             check_json(item, (*path, index))
         return
     if problem:
-        raise BodyError(f"{_where(path)}: {problem}")
+        raise BodyError(f"{_where(path)}: {problem}", path)
 
 
 # -- field types -----------------------------------------------------------------------------------
@@ -214,6 +221,14 @@ class StudyIn(_Closed):
     solver: Solver = Solver("value_iteration")
     irl: dict[Name, Any] | None = Field(default=None, description="Deep MaxEnt IRL settings (configuration.md).")
     q_learning: dict[Name, Any] | None = Field(default=None, description="Q-learning solver settings.")
+    learner: Learner = Field(
+        default=Learner("demonstrations"),
+        description="What each participant's reward is learned from: demonstrations, comparisons or both.",
+    )
+    comparisons: dict[Name, Any] | None = Field(
+        default=None,
+        description="The comparison learner's settings (ensemble, random_answer_rate, ...; configuration.md).",
+    )
 
 
 class TrajectoryIn(_Closed):
@@ -233,15 +248,32 @@ class TrajectoryIn(_Closed):
         return self
 
 
+class ComparisonIn(_Closed):
+    """One pairwise answer: two trajectories and which one the participant preferred (``equal``: a tie)."""
+
+    a: TrajectoryIn
+    b: TrajectoryIn
+    preferred: Preferred
+
+
 class DemonstrationSetIn(_Closed):
-    """One participant's demonstrations, as the command line reads them."""
+    """One participant's demonstrations and comparisons (either may be left out), as the command line reads them."""
 
     participant: Name = Field(description="The study's pseudonymous participant id (a number is taken as its text).")
     metadata: dict[str, Any] = Field(
         default_factory=dict,
         description="Such as the condition; limited by PREFEVAL_MAX_METADATA_KEYS and PREFEVAL_MAX_METADATA_BYTES.",
     )
-    trajectories: list[TrajectoryIn] = Field(min_length=1)
+    trajectories: list[TrajectoryIn] = Field(default_factory=list, description="Demonstrations.")
+    comparisons: list[ComparisonIn] = Field(
+        default_factory=list, description="Pairwise answers; at most PREFEVAL_MAX_COMPARISONS_PER_SET."
+    )
+
+    @model_validator(mode="after")
+    def _not_empty(self) -> DemonstrationSetIn:
+        if not self.trajectories and not self.comparisons:
+            raise ValueError("'trajectories' or 'comparisons' must be a non-empty list")
+        return self
 
 
 BatchIn = DemonstrationSetIn | Annotated[list[DemonstrationSetIn], Field(min_length=1)]
@@ -316,11 +348,27 @@ def metadata_problems(metadata: dict[str, Any], *, settings: Settings) -> list[s
 
 def _pydantic_problem(error: Any, participant: str | None, source: str | None) -> DemonstrationProblem:
     loc = list(error["loc"])
-    trajectory = None
-    if len(loc) >= 2 and loc[0] == "trajectories" and isinstance(loc[1], int):
-        trajectory = loc[1] + 1
-    field = _where(loc)
-    return DemonstrationProblem(f"{field}: {error['msg']}", participant, trajectory, source=source)
+    return DemonstrationProblem(f"{_where(loc)}: {error['msg']}", participant, source=source, **_place(loc))
+
+
+def _place(loc: Sequence[str | int]) -> dict[str, Any]:
+    """The trajectory, or the comparison and its side, and the step (all from 1) a path in a set points at."""
+    where: dict[str, Any] = {}
+    steps: list[Any] = []
+    if len(loc) >= 2 and isinstance(loc[1], int):
+        if loc[0] == "trajectories":
+            where["trajectory"], steps = loc[1] + 1, loc[2:]
+        elif loc[0] == "comparisons":
+            where["comparison"] = loc[1] + 1
+            if len(loc) >= 3 and loc[2] in ("a", "b"):
+                where["side"], steps = loc[2], loc[3:]
+    # Action j is step j + 1; state j (j ≥ 1) is reached at step j, state 0 is the start.
+    if len(steps) >= 2 and isinstance(steps[1], int):
+        if steps[0] == "actions":
+            where["step"] = steps[1] + 1
+        elif steps[0] == "states" and steps[1] > 0:
+            where["step"] = steps[1]
+    return where
 
 
 def check_demonstration_sets(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings) -> None:
@@ -331,7 +379,9 @@ def check_demonstration_sets(raw_sets: Sequence[RawDemonstrationSet], *, setting
         try:
             check_json(document)
         except BodyError as exc:
-            problems.append(DemonstrationProblem(str(exc), _printable(raw.participant), source=raw.source))
+            problems.append(
+                DemonstrationProblem(str(exc), _printable(raw.participant), source=raw.source, **_place(exc.path))
+            )
             continue
         try:
             DemonstrationSetIn.model_validate(document)
@@ -344,6 +394,14 @@ def check_demonstration_sets(raw_sets: Sequence[RawDemonstrationSet], *, setting
         )
     if problems:
         raise DemonstrationError(problems)
+
+
+def body_place(path: Sequence[str | int]) -> dict[str, Any]:
+    """Where a problem at ``path`` of a batch body lies: the set (as ``source``), trajectory or
+    comparison and side, and step."""
+    if path and isinstance(path[0], int):
+        return {"source": f"request item {path[0] + 1}", **_place(path[1:])}
+    return _place(path)
 
 
 def _printable(text: str) -> str:
@@ -369,6 +427,8 @@ class Problem(BaseModel):
     trajectory: int | None = Field(default=None, description="1-based index of the trajectory in its set.")
     step: int | None = Field(default=None, description="1-based index of the step in its trajectory.")
     source: str | None = None
+    comparison: int | None = Field(default=None, description="1-based index of the comparison in its set.")
+    side: Literal["a", "b"] | None = Field(default=None, description="Which trajectory of the comparison.")
 
 
 class ErrorDocument(BaseModel):
@@ -487,6 +547,13 @@ class EvaluationFigures(_Open):
     learned_actions: list[str | int] | None = None
     iterations: int
     converged: bool
+    learner: Learner = Learner("demonstrations")
+    comparison_accuracy: float | None = Field(
+        default=None, description="Share of the participant's strict answers that R̂ orders the same way."
+    )
+    ensemble_disagreement: float | None = Field(
+        default=None, description="Mean variance across the ensemble of P̂[a ≻ b] on the participant's pairs."
+    )
     mlflow_run_id: str | None = None
     in_mlflow: bool
 
@@ -517,6 +584,32 @@ class JobDocument(_Open):
     started_at: str | None = None
     finished_at: str | None = None
     evaluation: JobEvaluation | None = None
+
+
+class SuggestedPair(BaseModel):
+    """A pair to show the participant, in the trajectory form a set takes (submit the answer as a comparison)."""
+
+    a: dict[str, Any]
+    b: dict[str, Any]
+    disagreement: float = Field(description="Variance across the ensemble's members of P̂[a ≻ b]; 0 at a cold start.")
+    tie: bool = Field(description="The two trajectories have the same return under R: where a preference shows.")
+    sources: list[str] = Field(description="The policies a and b are rollouts of (optimal, least_ideal, learned, ...).")
+    true_returns: list[float]
+
+
+class SuggestionsDocument(BaseModel):
+    """The next pairs to ask a participant, best first, and what ranked them."""
+
+    study: str
+    participant: str
+    answered: int = Field(description="Comparisons the participant has answered in its sets (never suggested again).")
+    evaluation_job: int | None = Field(
+        description="The job of the current evaluation whose ensemble ranked the pairs; null: none yet."
+    )
+    learner: Learner | None
+    ensemble: int = Field(description="Members that ranked the pairs; 0 is a cold start (a seeded order).")
+    query_ties_first: bool
+    suggestions: list[SuggestedPair]
 
 
 class ResultsPage(BaseModel):

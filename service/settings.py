@@ -113,6 +113,10 @@ class Settings(BaseSettings):
     """Trajectories in one participant's set."""
     max_trajectory_length: int = _env("PREFEVAL_MAX_TRAJECTORY_LENGTH", default=10_000, ge=1)
     """Steps in one trajectory of an infinite-horizon world (a finite one allows its horizon)."""
+    max_comparisons_per_set: int = _env("PREFEVAL_MAX_COMPARISONS_PER_SET", default=1000, ge=1)
+    """Comparisons in one participant's set (each side's steps limited as a trajectory's)."""
+    max_suggestions: int = _env("PREFEVAL_MAX_SUGGESTIONS", default=50, ge=1)
+    """Pairs one suggestions request may ask for (``n``)."""
     max_metadata_keys: int = _env("PREFEVAL_MAX_METADATA_KEYS", default=50, ge=1)
     """Keys of one set's metadata, nested keys counted."""
     max_metadata_bytes: int = _env("PREFEVAL_MAX_METADATA_BYTES", default=8192, ge=1)

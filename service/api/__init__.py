@@ -18,7 +18,7 @@ from typing import Any
 from fastapi import FastAPI
 from pydantic import TypeAdapter
 
-from service.api import batches, health, results, studies, tokens
+from service.api import batches, health, results, studies, suggestions, tokens
 from service.api.common import BodyLimit, install_error_handlers
 from service.schema import BatchIn, StudyIn
 from service.settings import Settings
@@ -42,7 +42,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     install_error_handlers(app)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
-    for module in (health, studies, tokens, batches, results):
+    for module in (health, studies, tokens, batches, results, suggestions):
         app.include_router(module.router)
     _declare_bodies(app)
     return app

@@ -15,7 +15,7 @@ from pydantic import ValidationError
 from prefeval.demonstrations import DemonstrationError
 from prefeval.errors import PrefevalError
 from service.db import Database, database
-from service.schema import ErrorDocument, parse_json, validation_errors
+from service.schema import BodyError, ErrorDocument, body_place, parse_json, validation_errors
 from service.settings import Settings
 from service.tokens import Principal, authenticate
 
@@ -102,6 +102,10 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(DemonstrationError)
     async def demonstrations(_request, exc: DemonstrationError):
         return document(422, str(exc), [dataclasses.asdict(p) for p in exc.problems])
+
+    @app.exception_handler(BodyError)
+    async def bad_body(_request, exc: BodyError):  # the path, as a set's places where it points into one
+        return document(exc.http_status, str(exc), [{"reason": str(exc), **body_place(exc.path)}])
 
     @app.exception_handler(PrefevalError)
     async def user_error(_request, exc: PrefevalError):  # every user error carries its status

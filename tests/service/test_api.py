@@ -152,7 +152,7 @@ def test_bad_input_is_422_naming_where_and_writes_nothing(api, study):
     for body, reason in (
         (b"{not json", "not valid JSON"),
         (b"", "needs a JSON body"),
-        (b'{"participant": "P1"}', "'trajectories' must be a non-empty list"),
+        (b'{"participant": "P1"}', "'trajectories' or 'comparisons' must be a non-empty list"),
         (b"[1, 2]", "a demonstration set must be an object"),
     ):
         refused = api.post("/studies/thesis-sample/batches", content=body, headers=bearer(study["submit"]))

@@ -1,0 +1,97 @@
+"""The next pairs to show a participant: ``prefeval suggest`` and the suggestions route.
+
+A participant's current evaluation (the one of its latest set) holds the ensemble members
+R̂_k the comparison learners trained; ``prefeval.suggestions.suggest_pairs`` ranks candidate
+pairs by how much the members disagree on them, leaving out the pairs the participant has
+answered in any of its sets. A participant with no evaluation yet, or one learned from
+demonstrations alone (no members), gets a cold start: the same candidates in a seeded order,
+the ties of R first when the study asks for them. An id the study has not seen is such a
+participant, so a study app can ask for a newcomer's first questions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from typing import Any
+
+from sqlalchemy import select
+
+from prefeval.demonstrations import Comparison, RawDemonstrationSet, resolve_demonstrations
+from service.db import Database
+from service.errors import Conflict, LimitExceeded
+from service.models import DemonstrationSetRow, EvaluationRow, Participant
+from service.settings import Settings
+from service.studies import config_of, get_study, mdp_of, solution_of
+
+
+def participant_suggestions(
+    db: Database, *, settings: Settings, study: str, participant: str, n: int = 5
+) -> dict[str, Any]:
+    """The ``n`` pairs to ask ``participant`` of ``study`` next, best first, and what ranked them."""
+    if not 1 <= n <= settings.max_suggestions:
+        raise LimitExceeded(
+            f"n must lie between 1 and {settings.max_suggestions} ({settings.ENVIRONMENT['max_suggestions']}), got {n}"
+        )
+    with db.reading() as session:
+        row = get_study(session, study)
+        if row.solution is None:
+            raise Conflict(f"study {row.name!r} is {row.state}; suggestions need its solution")
+        mdp, solution, config = mdp_of(row.environment), solution_of(row.solution), config_of(row)
+        person = session.scalar(
+            select(Participant).where(Participant.study_id == row.id, Participant.external_id == participant)
+        )
+        current = contents = None
+        if person is not None:
+            current = session.scalar(
+                select(EvaluationRow)
+                .where(EvaluationRow.participant_id == person.id)
+                .order_by(EvaluationRow.job_id.desc())
+                .limit(1)
+            )
+            contents = session.scalars(
+                select(DemonstrationSetRow.content)
+                .where(DemonstrationSetRow.participant_id == person.id, DemonstrationSetRow.n_comparisons > 0)
+                .order_by(DemonstrationSetRow.id)
+            ).all()
+    answered = _answered(mdp, contents or [], pad_with_stay=config.study.pad_with_stay)
+    members = None if current is None else current.member_rewards
+    options = config.comparisons
+    from prefeval.suggestions import suggest_pairs  # rollouts and planning: torch, loaded when asked
+
+    pairs = suggest_pairs(
+        mdp=mdp,
+        solution=solution,
+        member_rewards=members,
+        comparisons=answered,
+        n=n,
+        query_ties_first=options.query_ties_first,
+        seed=_seed(options.seed, participant),
+        random_answer_rate=options.random_answer_rate,
+    )
+    return {
+        "study": row.name,
+        "participant": participant,
+        "answered": len(answered),
+        "evaluation_job": None if current is None else current.job_id,
+        "learner": None if current is None else current.learner,
+        "ensemble": 0 if members is None else int(members.shape[0]),
+        "query_ties_first": options.query_ties_first,
+        "suggestions": [pair.to_json() for pair in pairs],
+    }
+
+
+def _answered(mdp, contents: list[dict[str, Any]], *, pad_with_stay: bool) -> list[Comparison]:
+    """The comparisons of every stored set (checked when submitted), resolved again."""
+    out: list[Comparison] = []
+    for content in contents:
+        raw = dataclasses.replace(RawDemonstrationSet.from_json(content), trajectories=())
+        out.extend(resolve_demonstrations(mdp=mdp, raw=raw, pad_with_stay=pad_with_stay).comparisons)
+    return out
+
+
+def _seed(study_seed: int, participant: str) -> int:
+    """The study's seed and the participant: the same questions for the same participant each
+    time it asks (until it answers), other ones for another participant."""
+    digest = hashlib.sha256(f"{study_seed}:{participant}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
