@@ -88,8 +88,8 @@ SCALAR_METRICS = (
     "beta", "optimal_return", "least_ideal_return", "learned_return", "evd", "iterations", "optimality_gap", "alpha",
 )
 """Logged after the training curve, ``alpha`` last: a run that has ``alpha`` has every metric."""
-CURVE_METRICS = ("loss", "visitation_gap")
-"""Step metrics, one value per IRL iteration (step = iteration, from 1)."""
+CURVE_METRICS = ("loss", "visitation_gap", "comparison_loss")
+"""Step metrics, one value per IRL iteration (step = iteration, from 1): TrainingCurve's fields."""
 DONE_METRIC = "alpha"
 VIEW_COLUMNS = ("metrics.`alpha`", "metrics.`beta`", "tags.`verdict`", "tags.`preference_case`", "metrics.`evd`")
 """The runs table's columns in the saved view (the UI's keys), then ``tags.`metadata.<key>```."""
@@ -260,13 +260,6 @@ class Tracker:
             self._client.set_terminated(run_id, status="FINISHED")
             return run_id
 
-    def runs_table_url(self, *, experiment_id: str, base: str) -> str:
-        """The runs table of the experiment in the classic view, with the saved view's columns."""
-        return (
-            f"{base.rstrip('/')}/#/experiments/{quote(experiment_id)}/runs"
-            f"?workflowType={WORKFLOW_TYPE}&viewStateShareKey={VIEW_KEY}"
-        )
-
     # -- internals ------------------------------------------------------------------------------
     def _log_run(self, run_id: str, item: RunInput, figure: RewardFigure | None) -> str | None:
         """Log one run; its experiment id, or None when a previous attempt had finished it."""
@@ -289,7 +282,7 @@ class Tracker:
             now = int(time.time() * 1000)
             done_steps = {key: self._logged_steps(run_id, key) if key in logged else set() for key in CURVE_METRICS}
             curve = evaluation.training_curve
-            for key, values in (("loss", curve.loss), ("visitation_gap", curve.visitation_gap)):
+            for key, values in ((key, getattr(curve, key)) for key in CURVE_METRICS):
                 metrics += [
                     Metric(key, float(v), now, step)
                     for step, v in enumerate(values, start=1)
@@ -427,6 +420,9 @@ def run_metrics(evaluation: Evaluation) -> dict[str, float]:
         value = getattr(evaluation, key)
         if value is not None:
             out[f"{key}_min"], out[f"{key}_max"] = float(value[0]), float(value[1])
+    for key in ("comparison_accuracy", "ensemble_disagreement"):  # learned from comparisons only
+        if getattr(evaluation, key) is not None:
+            out[key] = float(getattr(evaluation, key))
     out[DONE_METRIC] = float(getattr(evaluation, DONE_METRIC))
     return out
 
@@ -444,6 +440,7 @@ def run_tags(item: RunInput) -> dict[str, str]:
         "verdict": evaluation.verdict,
         "preference_case": evaluation.preference_case,
         "converged": str(evaluation.converged).lower(),
+        "learner": evaluation.learner,
         **software_tags(),
     }
     if evaluation.verdict_reason:
@@ -490,6 +487,15 @@ def runs_view(metadata_keys: list[str]) -> dict[str, Any]:
         "orderByAsc": False,
         "selectedColumns": [*VIEW_COLUMNS, *(f"tags.`{key}`" for key in metadata_keys)],
     }
+
+
+def runs_table_url(*, experiment_id: str, base: str) -> str:
+    """The experiment's runs table in the MLflow UI at ``base``: the classic view, opened on the
+    saved view (α, β and the verdict as columns)."""
+    return (
+        f"{base.rstrip('/')}/#/experiments/{quote(experiment_id)}/runs"
+        f"?workflowType={WORKFLOW_TYPE}&viewStateShareKey={VIEW_KEY}"
+    )
 
 
 @functools.cache

@@ -34,6 +34,7 @@ from service.tracking import (
     Tracker,
     TrackingUnavailable,
     run_params,
+    runs_table_url,
     software_tags,
 )
 
@@ -149,7 +150,7 @@ def test_the_experiment_is_classic_with_the_study_description_and_a_view(tracker
     _, items = thesis
     for key in {k for item in items for k in item.evaluation.metadata}:
         assert f"tags.`metadata.{key}`" in view["selectedColumns"]
-    url = tracker.runs_table_url(experiment_id=experiment_id, base="http://127.0.0.1:5000/")
+    url = runs_table_url(experiment_id=experiment_id, base="http://127.0.0.1:5000/")
     assert url == (
         f"http://127.0.0.1:5000/#/experiments/{experiment_id}/runs?workflowType=machine_learning&viewStateShareKey=prefeval"
     )

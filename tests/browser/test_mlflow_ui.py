@@ -1,0 +1,158 @@
+"""The MLflow UI over the demo study, as a researcher opens it: headless Chromium on the runs
+table that ``prefeval demo`` prints, after the study folder was moved.
+
+``prefeval demo`` runs in one folder, the folder is moved, and ``mlflow ui`` is started in the
+new place the way docs/deployment.md says (relative store and artifact paths). Expected values
+are read from the demo's own SQL results, never typed in.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import shutil
+import sqlite3
+import subprocess
+import sys
+import time
+import urllib.request
+from html.parser import HTMLParser
+from pathlib import Path
+
+import pytest
+
+from tests.harness import Process, command_environment, free_port
+
+ROOT = Path(__file__).resolve().parents[2]
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+SERVER_START_SECONDS = 240  # MLflow's server imports a lot; a loaded CI machine is slow
+UI_BUDGET_MS = 30_000  # virtual time for the JS app to fetch the runs and render the table
+
+
+@pytest.fixture(scope="module")
+def moved_demo(tmp_path_factory) -> Path:
+    """The demo study made in one folder, then moved to another."""
+    made = tmp_path_factory.mktemp("demo-made")
+    env = command_environment({})
+    done = subprocess.run(
+        [str(Path(sys.executable).with_name("prefeval")), "demo"], cwd=made, env=env,
+        capture_output=True, text=True, timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "workflowType=machine_learning" in done.stdout and "--artifacts-destination mlruns" in done.stdout
+    moved = tmp_path_factory.mktemp("demo-moved") / "study"
+    shutil.move(str(made), moved)
+    return moved
+
+
+@pytest.fixture(scope="module")
+def mlflow_ui(moved_demo):
+    """``mlflow ui`` in the moved folder on a free loopback port; its base URL."""
+    port = free_port()
+    server = Process(log=moved_demo / "mlflow-ui.log", cwd=moved_demo, env=command_environment({}))
+    server.spawn([
+        str(Path(sys.executable).with_name("mlflow")), "ui", "--backend-store-uri", "sqlite:///mlflow.db",
+        "--artifacts-destination", "mlruns", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
+    ])
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + SERVER_START_SECONDS
+    try:
+        while True:
+            try:
+                with urllib.request.urlopen(f"{base}/health", timeout=5) as answer:
+                    if answer.status == 200:
+                        break
+            except OSError:
+                pass
+            if server.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"mlflow ui did not start:\n{server.tail()}")
+            time.sleep(1)
+        yield base
+    finally:
+        server.stop(timeout=15)
+
+
+def demo_results(folder: Path) -> dict[str, dict]:
+    """{participant: alpha, beta, verdict, run id} from the demo's SQL store."""
+    with sqlite3.connect(folder / "prefeval.db") as c:
+        rows = c.execute(
+            "SELECT p.external_id, e.alpha, e.beta, e.verdict, e.mlflow_run_id, s.mlflow_experiment_id"
+            " FROM evaluations e JOIN participants p ON p.id = e.participant_id JOIN studies s ON s.id = e.study_id"
+        ).fetchall()
+    assert rows, "the demo stored no evaluations"
+    return {
+        r[0]: {"alpha": r[1], "beta": r[2], "verdict": r[3], "run_id": r[4], "experiment_id": r[5]} for r in rows
+    }
+
+
+class GridCells(HTMLParser):
+    """The text of each cell of the runs table (ag-grid: ``role=gridcell`` with a ``col-id``),
+    by the ``row-index`` of its row: the pinned and the scrolled parts of a row share it."""
+
+    VOID = frozenset({"area", "base", "br", "col", "embed", "hr", "img", "input", "link", "meta", "source", "wbr"})
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rows: dict[str, dict[str, str]] = {}
+        self._stack: list[tuple[str, str | None, list[str]]] = []
+        self._row: str | None = None
+
+    def handle_starttag(self, tag, attrs):
+        if tag in self.VOID:
+            return
+        a = dict(attrs)
+        if "row-index" in a:
+            self._row = a["row-index"]
+        self._stack.append((tag, a.get("col-id") if a.get("role") == "gridcell" else None, []))
+
+    def handle_endtag(self, tag):
+        while self._stack:
+            name, column, text = self._stack.pop()
+            if column is not None and self._row is not None:
+                self.rows.setdefault(self._row, {})[column] = "".join(text).strip()
+            elif self._stack:
+                self._stack[-1][2].extend(text)
+            if name == tag:
+                return
+
+    def handle_data(self, data):
+        if self._stack:
+            self._stack[-1][2].append(data)
+
+
+def test_a_moved_study_folder_still_serves_its_figures(moved_demo, mlflow_ui):
+    for participant, result in demo_results(moved_demo).items():
+        url = f"{mlflow_ui}/get-artifact?path=reward.png&run_uuid={result['run_id']}"
+        with urllib.request.urlopen(url, timeout=30) as answer:
+            assert answer.read(8) == PNG_SIGNATURE, participant
+        url = f"{mlflow_ui}/get-artifact?path=demonstrations.json&run_uuid={result['run_id']}"
+        with urllib.request.urlopen(url, timeout=30) as answer:
+            assert json.loads(answer.read())["participant"] == participant
+
+
+def test_the_runs_table_shows_alpha_beta_and_the_verdict(moved_demo, mlflow_ui, chromium, tmp_path):
+    results = demo_results(moved_demo)
+    (experiment_id,) = {r["experiment_id"] for r in results.values()}
+    # The page `prefeval demo` told the researcher to open, on this server.
+    url = f"{mlflow_ui}/#/experiments/{experiment_id}/runs?workflowType=machine_learning&viewStateShareKey=prefeval"
+    dom = chromium.dump_dom(url, budget_ms=UI_BUDGET_MS, window=(1600, 1000))
+    shot = chromium.screenshot(url, tmp_path / "mlflow-runs.png", budget_ms=UI_BUDGET_MS, window=(1600, 1000))
+    print(f"screenshot of the runs table: {shot}")
+    assert "Send your first trace" not in dom  # the GenAI view of an experiment without traces
+    parser = GridCells()
+    parser.feed(dom)
+    shown: dict[str, dict[str, str]] = {}
+    for cells in parser.rows.values():
+        name = cells.get("attributes.`Run Name`", "")
+        participant = next((p for p in results if name.endswith(p)), None)  # after the run's colour chip
+        if participant is not None:
+            shown[participant] = cells
+    assert sorted(shown) == sorted(results), f"runs in the table: {sorted(shown)}; DOM {len(dom)} characters"
+    for participant, result in results.items():
+        cells = shown[participant]
+        assert float(cells["metrics.`alpha`"]) == pytest.approx(result["alpha"], rel=1e-9), participant
+        assert float(cells["metrics.`beta`"]) == pytest.approx(result["beta"], rel=1e-9), participant
+        assert cells["tags.`verdict`"] == result["verdict"], participant
+    with sqlite3.connect(moved_demo / "prefeval.db") as c:
+        (description,) = c.execute("SELECT description FROM studies").fetchone()
+    assert description and html.escape(description, quote=False) in dom, "the study's description is the experiment's"
