@@ -61,6 +61,31 @@ from prefeval.planning import SoftSolution, expected_visitation, log_likelihood_
 from prefeval.threads import threads_for
 
 LOSSES = ("likelihood", "svf_mse", "svf_mae")
+DEVICES = ("auto", "cpu", "cuda")
+_auto_device = "auto"  # what ``device: auto`` means in this process (set_auto_device)
+
+
+def set_auto_device(device: str) -> None:
+    """Make ``irl.device: auto`` mean ``device`` in this process (a worker's PREFEVAL_DEVICE);
+    "auto" restores the default, cuda when torch sees one. Refused, like the config, when the
+    device is unknown or not there."""
+    global _auto_device
+    resolve_device(device, where="PREFEVAL_DEVICE")
+    _auto_device = device
+
+
+def resolve_device(device: str, *, where: str = "irl: 'device'") -> torch.device:
+    """auto | cpu | cuda -> the torch device; cuda without a CUDA device is an error, not a fallback."""
+    if device not in DEVICES:
+        raise ConfigError(f"{where} must be one of {', '.join(DEVICES)}, got {device!r}")
+    if device == "auto":
+        device = _auto_device if _auto_device != "auto" else "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        build = f"a CUDA {torch.version.cuda} build" if torch.version.cuda else "a CPU-only build"
+        raise ConfigError(
+            f"{where} is cuda, but torch ({torch.__version__}, {build}) sees no CUDA device; use cpu or auto"
+        )
+    return torch.device(device)
 
 
 @dataclass(frozen=True)
@@ -88,6 +113,10 @@ class IRLConfig:
     soft_tolerance: float = 1e-6
     """Convergence tolerance of infinite-horizon soft value iteration."""
     dtype: str = "float32"
+    device: str = "auto"
+    """auto | cpu | cuda: where every tensor of planning and IRL lives. auto is cuda when torch
+    sees a GPU, else cpu (a worker's PREFEVAL_DEVICE overrides what auto means); cuda without
+    one is refused."""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> IRLConfig:
@@ -106,6 +135,11 @@ class IRLConfig:
             raise ConfigError(f"irl: 'iterations' must be a positive integer, got {self.iterations!r}")
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"irl: 'dtype' must be float32 or float64, got {self.dtype!r}")
+        resolve_device(self.device)
+
+    @property
+    def torch_device(self) -> torch.device:
+        return resolve_device(self.device)
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -173,7 +207,7 @@ class BatchedRewardNetwork(torch.nn.Module):
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             h = torch.baddbmm(b, h, w)
             if i < last:
-                h = torch.relu(h)
+                h = torch.relu_(h)  # in place: baddbmm keeps its inputs, not its output
         return h[:, :, 0].T.contiguous()  # [S, P] row-major: every later gather reads rows
 
 
@@ -210,7 +244,8 @@ def _propagation_steps(discount: float, mass: float, tolerance: float) -> int:
 
 
 def _demos_as_tensors(
-    mdp: TabularMDP, sets: list[DemonstrationSet], dtype: torch.dtype, propagation_tolerance: float = 1e-6
+    mdp: TabularMDP, sets: list[DemonstrationSet], dtype: torch.dtype, propagation_tolerance: float = 1e-6,
+    device: torch.device | str = "cpu",
 ) -> _Demos:
     """``propagation_tolerance``: infinite horizon, the most that truncating D(ρ) may leave out
     of the gradient's L1 norm per step (the unit of the visitation gap)."""
@@ -256,24 +291,24 @@ def _demos_as_tensors(
         signed_mass = mdp.discount * arrival_mass - departure.reshape(n_states, n_participants)
         mass = float((np.abs(signed_mass).sum(axis=0) / np.maximum(steps_per_trajectory, 1)).max())
         propagation_steps = _propagation_steps(mdp.discount, mass, propagation_tolerance)
-        arrival = torch.as_tensor(arrival_mass, dtype=dtype)
-        signed_start = torch.as_tensor(signed_mass, dtype=dtype)
+        arrival = torch.as_tensor(arrival_mass, dtype=dtype, device=device)
+        signed_start = torch.as_tensor(signed_mass, dtype=dtype, device=device)
 
     def as_long(parts: list[np.ndarray]) -> torch.Tensor:
-        return torch.as_tensor(np.concatenate(parts), dtype=torch.long)
+        return torch.as_tensor(np.concatenate(parts), dtype=torch.long, device=device)
 
     return _Demos(
-        visitation=torch.as_tensor(visitation, dtype=dtype),
-        starts=torch.as_tensor(np.stack([rows[k] for k in keys], axis=1), dtype=dtype),
-        row_participant=torch.as_tensor([k[0] for k in keys], dtype=torch.long),
-        row_steps=torch.as_tensor([k[1] for k in keys], dtype=torch.long),
+        visitation=torch.as_tensor(visitation, dtype=dtype, device=device),
+        starts=torch.as_tensor(np.stack([rows[k] for k in keys], axis=1), dtype=dtype, device=device),
+        row_participant=torch.as_tensor([k[0] for k in keys], dtype=torch.long, device=device),
+        row_steps=torch.as_tensor([k[1] for k in keys], dtype=torch.long, device=device),
         n_steps=max(k[1] for k in keys),
-        steps_per_trajectory=torch.as_tensor(steps_per_trajectory, dtype=dtype),
+        steps_per_trajectory=torch.as_tensor(steps_per_trajectory, dtype=dtype, device=device),
         step_t=as_long(t_),
         step_s=as_long(s_),
         step_a=as_long(a_),
         step_p=as_long(p_),
-        step_w=torch.as_tensor(np.concatenate(w_), dtype=dtype),
+        step_w=torch.as_tensor(np.concatenate(w_), dtype=dtype, device=device),
         arrival=arrival,
         signed_start=signed_start,
         propagation_steps=propagation_steps,
@@ -290,7 +325,7 @@ def standardize(features: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
 def _visitation(mdp: TabularMDP, policies: list[torch.Tensor], demos: _Demos, n_participants: int) -> torch.Tensor:
     """E[μ] [S, P]: propagate each (participant, length) row, then sum rows per participant."""
     identity = len(demos.row_participant) == n_participants and bool(
-        (demos.row_participant == torch.arange(n_participants)).all()
+        (demos.row_participant == torch.arange(n_participants, device=demos.row_participant.device)).all()
     )
     if identity:
         active = None if mdp.finite_horizon else demos.row_steps
@@ -302,7 +337,7 @@ def _visitation(mdp: TabularMDP, policies: list[torch.Tensor], demos: _Demos, n_
     )
     if identity:
         return rows
-    out = torch.zeros(rows.shape[0], n_participants, dtype=rows.dtype)
+    out = torch.zeros(rows.shape[0], n_participants, dtype=rows.dtype, device=rows.device)
     return out.index_add_(1, demos.row_participant, rows)
 
 
@@ -315,7 +350,7 @@ def _discounted_propagation(mdp: TabularMDP, policy: torch.Tensor, start: torch.
     weights once (P_π from s to each of its successors, [S·U, B]), so that each of the many
     steps is one product and one scatter.
     """
-    tensors = mdp.tensors(start.dtype)
+    tensors = mdp.tensors(start.dtype, start.device)
     n_states, n_batch = start.shape
     if tensors.mix is None:
         weights = torch.bmm(tensors.probabilities_to, policy)  # [S, U, B]; terminal rows are 0
@@ -372,7 +407,7 @@ def _negative_log_likelihood(
         mdp=mdp, solution=soft, state_reward=reward, steps=demos.step_t,
         states=demos.step_s, actions=demos.step_a, columns=demos.step_p,
     )
-    total = torch.zeros(n_participants, dtype=log_p.dtype)
+    total = torch.zeros(n_participants, dtype=log_p.dtype, device=log_p.device)
     return total.index_add_(0, demos.step_p, -log_p * demos.step_w)
 
 
@@ -401,29 +436,33 @@ def _learn_rewards(
     progress: Callable[[int, int], None] | None,
 ) -> list[IRLResult]:
     dtype = config.torch_dtype
+    device = config.torch_device
     n_participants = len(demonstrations)
     features = standardize(mdp.features, dtype) if config.standardize_features else torch.as_tensor(
         mdp.features, dtype=dtype
     )
+    features = features.to(device)
     # Truncate D(ρ) no finer than the soft values it differentiates are converged.
     demos = _demos_as_tensors(
-        mdp, demonstrations, dtype, propagation_tolerance=max(config.soft_tolerance, torch.finfo(dtype).eps)
+        mdp, demonstrations, dtype, propagation_tolerance=max(config.soft_tolerance, torch.finfo(dtype).eps),
+        device=device,
     )
-    network = BatchedRewardNetwork(
+    network = BatchedRewardNetwork(  # initialised on the CPU, so every device starts from the same weights
         n_participants=n_participants,
         n_features=mdp.n_features,
         hidden_sizes=config.hidden_sizes,
         seed=config.seed,
         dtype=dtype,
-    )
+    ).to(device)
     optimizer = torch.optim.Adam(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
-    active = torch.ones(n_participants, dtype=torch.bool)
+    active = torch.ones(n_participants, dtype=torch.bool, device=device)
     frozen = [p.detach().clone() for p in network.parameters()]
     curves = [TrainingCurve() for _ in demonstrations]
     iterations = [config.iterations] * n_participants
     converged = [False] * n_participants
     svf = config.loss != "likelihood"
     warm_values = None  # infinite horizon: start soft value iteration where the last one ended
+    soft: SoftSolution | None = None  # the last iteration's, whose arrays the next may reuse
 
     for iteration in range(1, config.iterations + 1):
         with torch.no_grad():
@@ -436,6 +475,7 @@ def _learn_rewards(
                 state_reward=reward if svf else reward.detach(),
                 tolerance=config.soft_tolerance,
                 initial_values=warm_values,
+                reuse=None if svf else soft,
             )
             if not (svf or mdp.finite_horizon):
                 warm_values = soft.values
@@ -477,7 +517,7 @@ def _learn_rewards(
                 parameter[~active] = snapshot[~active]
 
     with torch.no_grad():
-        learned = network(features).to(torch.float64).numpy()
+        learned = network(features).to(device="cpu", dtype=torch.float64).numpy()
     return [
         IRLResult(
             participant=d.participant,
@@ -499,7 +539,8 @@ def demonstration_gradient(
     trajectory that ``learn_rewards`` logs. The demonstrations' tensors are built once."""
     dtype = config.torch_dtype
     demos = _demos_as_tensors(
-        mdp, demonstrations, dtype, propagation_tolerance=max(config.soft_tolerance, torch.finfo(dtype).eps)
+        mdp, demonstrations, dtype, propagation_tolerance=max(config.soft_tolerance, torch.finfo(dtype).eps),
+        device=config.torch_device,
     )
     n_participants = len(demonstrations)
 

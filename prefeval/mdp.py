@@ -236,8 +236,11 @@ class TabularMDP:
             rewards = torch.as_tensor(self.rewards, dtype=dtype, device=device)
             executed_index = mix = None
             if self.executed is not None:
-                # E-major order, so that a gather of [S, B] values is [E, S·B] for one matmul.
-                executed_index = torch.as_tensor(self.executed.successors.T.reshape(-1), device=device)
+                # E-major order, so that a gather of [S, B] values is [E, S·B] for one matmul;
+                # int32 (states fit), half the index traffic of every backup and propagation.
+                executed_index = torch.as_tensor(
+                    self.executed.successors.T.reshape(-1).astype(np.int32), device=device
+                )
                 mix = torch.as_tensor(self.executed.mix, dtype=dtype, device=device)
             self._tensor_cache[key] = MDPTensors(
                 successors=torch.as_tensor(self.successors, device=device),
@@ -274,7 +277,7 @@ class MDPTensors:
     """[S] 0/1: arriving there completes the task."""
 
     executed_index: torch.Tensor | None = None
-    """[E·S] int64: executed-action successors, E-major (when the MDP has that form)."""
+    """[E·S] int32: executed-action successors, E-major (when the MDP has that form)."""
     mix: torch.Tensor | None = None
     """[A, E]."""
     any_terminal: bool = True

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from types import ModuleType
 from typing import cast
 
 import numpy as np
@@ -19,6 +20,10 @@ import torch
 
 from prefeval.mdp import MDPTensors, TabularMDP
 from prefeval.threads import threads_for
+
+KERNEL_MIN_WORK = 1 << 16
+"""S·A·B from which soft backups and propagations use the compiled kernels (prefeval.kernels);
+below it the torch ops are as fast and no compilation is worth it."""
 
 TIE_TOLERANCE = 1e-9
 """Relative tolerance (times the largest possible |return|) for two values to be equal."""
@@ -354,6 +359,22 @@ def action_sequence(*, mdp: TabularMDP, actions: torch.Tensor) -> list[str] | No
     return [mdp.action_names[a] for a in policy_path(mdp=mdp, actions=actions)[1]]
 
 
+def _kernels(tensor: torch.Tensor, tensors: MDPTensors, work: int) -> ModuleType | None:
+    """prefeval.kernels where they apply: the executed-action form, a CPU float tensor outside
+    autograd and enough work; imported only then (numba takes a while to import)."""
+    if (
+        tensors.mix is None
+        or work < KERNEL_MIN_WORK
+        or tensor.device.type != "cpu"
+        or tensor.dtype not in (torch.float32, torch.float64)
+        or (torch.is_grad_enabled() and tensor.requires_grad)
+    ):
+        return None
+    from prefeval import kernels
+
+    return kernels
+
+
 @dataclass(frozen=True)
 class SoftSolution:
     """Soft (maximum entropy) value iteration under B state rewards paid on arrival."""
@@ -381,6 +402,7 @@ def soft_value_iteration(
     tolerance: float = 1e-6,
     max_iterations: int = 10_000,
     initial_values: torch.Tensor | None = None,
+    reuse: SoftSolution | None = None,
 ) -> SoftSolution:
     """V_t(s) = log Σ_a exp Q_t(s, a), Q_t(s, a) = E_{s'}[r(s') + γ V_{t+1}(s')] (Ziebart 2010).
 
@@ -389,35 +411,51 @@ def soft_value_iteration(
     largest |V| (at least 1). Written in plain differentiable torch ops, so the SVF losses can
     backpropagate through it; without a gradient it works in place. ``initial_values`` warm-starts
     the infinite-horizon iteration (IRL passes the previous iteration's values: the reward has
-    moved only a little).
+    moved only a little). ``reuse``: a finite-horizon solution nobody needs any more, whose
+    policy arrays the compiled kernels may overwrite (IRL passes the previous iteration's).
     """
-    tensors = mdp.tensors(state_reward.dtype)
+    tensors = mdp.tensors(state_reward.dtype, state_reward.device)
     live = tensors.live[:, None]
     in_place = not (torch.is_grad_enabled() and state_reward.requires_grad)
+    compiled = _kernels(state_reward, tensors, state_reward.numel() * mdp.n_actions)
+
+    recycled = list(reuse.policies) if reuse is not None and mdp.horizon is not None else []
 
     def backup(values_next: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        q = tensors.expected_next(state_reward + mdp.discount * values_next)
+        target = torch.add(state_reward, values_next, alpha=mdp.discount)
+        if compiled is not None:  # one fused pass: gather, mix, log-sum-exp and policy
+            assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
+            policy, values = compiled.soft_backup(
+                target, tensors.executed_index.view(tensors.mix.shape[1], -1), tensors.mix, tensors.live,
+                tensors.any_terminal, reuse=recycled.pop() if recycled else None,
+            )
+            return values, policy
+        # Reduce over the action axis of an [A, S, B] array (the executed-action form's Q is
+        # laid out so): contiguous, vectorised passes; the policy is a [S, A, B] view of it.
+        q = tensors.expected_next(target).permute(1, 0, 2)
         # log-sum-exp and the policy from one exponential: π = e / Σe, V = m + log Σe.
-        m = q.amax(dim=1, keepdim=True)
-        e = (q - m).exp_() if in_place else (q - m).exp()
-        z = e.sum(dim=1, keepdim=True)
+        m = q.amax(dim=0, keepdim=True)
+        e = q.sub_(m).exp_() if in_place and q.is_contiguous() else (q - m).exp()
+        z = e.sum(dim=0, keepdim=True)
         policy = e.div_(z) if in_place else e / z
-        values = (m + z.log()).squeeze(1)
+        values = (m + z.log()).squeeze(0)
         if tensors.any_terminal:
             values = torch.where(live, values, 0.0)
-        return values, policy
+        return values, policy.permute(1, 0, 2)
 
     values = torch.zeros_like(state_reward)
     if mdp.horizon is not None:
         policies: list[torch.Tensor | None] = [None] * mdp.horizon
-        step_values = torch.zeros((mdp.horizon + 1, *state_reward.shape), dtype=state_reward.dtype)
+        step_values = torch.zeros(
+            (mdp.horizon + 1, *state_reward.shape), dtype=state_reward.dtype, device=state_reward.device
+        )
         for t in reversed(range(mdp.horizon)):
             values, policies[t] = backup(values)
             step_values[t] = values.detach()
         # The loop has filled every step.
         return SoftSolution(policies=cast(list[torch.Tensor], policies), step_values=step_values)
     if initial_values is not None:
-        values = initial_values.to(state_reward.dtype)
+        values = initial_values.to(dtype=state_reward.dtype, device=state_reward.device)
     # Relative, and no finer than the dtype resolves: in float32 an absolute 1e-6 is below the
     # spacing of floats once |V| passes about 10, and the loop would never stop.
     relative = max(tolerance, 8 * torch.finfo(state_reward.dtype).eps)
@@ -445,7 +483,7 @@ def log_likelihood_terms(
 
     Computed from the stored values, so no [T, S, A] policy array is ever gathered.
     """
-    tensors = mdp.tensors(state_reward.dtype)
+    tensors = mdp.tensors(state_reward.dtype, state_reward.device)
     finite = mdp.finite_horizon
     now = steps if finite else torch.zeros_like(steps)
     later = now + 1
@@ -472,12 +510,20 @@ def expected_visitation(
     leaves (line 3 of Algorithm 3). ``active_steps`` ([B] int) stops a column after that many
     steps, for demonstration sets whose trajectories are shorter than ``n_steps``.
     """
-    tensors = mdp.tensors(start.dtype)
+    tensors = mdp.tensors(start.dtype, start.device)
+    compiled = _kernels(start, tensors, start.numel() * mdp.n_actions)
+    if compiled is not None and any(torch.is_grad_enabled() and p.requires_grad for p in policies):
+        compiled = None
     distribution = start
     visitation = torch.zeros_like(start)
     for t in range(n_steps):
         policy = policies[min(t, len(policies) - 1)]
-        distribution = tensors.propagate(distribution[:, None, :] * policy)
+        if compiled is not None:
+            assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
+            successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
+            distribution = compiled.propagate(distribution, policy, successors, tensors.mix, tensors.live)
+        else:
+            distribution = tensors.propagate(distribution[:, None, :] * policy)
         if active_steps is not None:
             distribution = distribution * (active_steps > t).to(start.dtype)
         visitation = visitation + distribution

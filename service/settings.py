@@ -18,7 +18,7 @@ import re
 from collections.abc import Mapping
 from contextvars import ContextVar
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 from pydantic import Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import BaseSettings, EnvSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
@@ -101,6 +101,8 @@ class Settings(BaseSettings):
     """How often each worker looks for jobs whose lease ran out (0 turns the sweep off)."""
     torch_threads: int = _env("PREFEVAL_TORCH_THREADS", default=1, ge=1)
     """Torch threads per worker process: one per process is fastest on shared cores."""
+    device: Literal["auto", "cpu", "cuda"] = _env("PREFEVAL_DEVICE", default="auto")
+    """What a study's ``irl.device: auto`` means in a worker: cpu, cuda, or auto (cuda when torch sees one)."""
     tracking_timeout_seconds: float = _env("PREFEVAL_TRACKING_TIMEOUT_SECONDS", default=10.0, gt=0, allow_inf_nan=False)
     """How long one MLflow request may take before the tracking server counts as down."""
     admin_token: AdminToken | None = _env("PREFEVAL_ADMIN_TOKEN", default=None)

@@ -44,7 +44,10 @@ class Sweep:
 def _pin_threads(settings: Settings) -> None:
     import torch
 
+    from prefeval.irl import set_auto_device
+
     torch.set_num_threads(settings.torch_threads)
+    set_auto_device(settings.device)  # PREFEVAL_DEVICE: refused here, at start, when there is no GPU
 
 
 def run_worker(settings: Settings, *, concurrency: int, loglevel: str = "INFO") -> None:

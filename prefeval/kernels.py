@@ -1,0 +1,280 @@
+"""Compiled CPU kernels for the two operations large IRL runs spend their time in: the soft
+(log-sum-exp) backup and the forward propagation of state mass, for MDPs with the factored
+executed-action form (grid and coin worlds).
+
+Written as torch ops, a soft backup makes about ten passes over S·A numbers (gather, mix, max,
+subtract, exp, sum, divide, log, mask), most with a temporary of their own. Here each block of
+states is gathered, mixed, exponentiated and normalised while it sits in the L1 cache, so a
+backup reads the successor indices and the values once and writes the policy once: about the
+memory traffic a backup cannot avoid. numba compiles them (on first use, then from its on-disk
+cache); ``soft_value_iteration`` and ``expected_visitation`` call them on the CPU, outside
+autograd, from ``MIN_WORK`` elements up.
+
+exp and log are polynomials in the loop (Cody–Waite reduction, then Taylor and atanh series
+cut below half a unit in the last place), because a call to libm's scalar exp stops the loop
+from vectorising and costs more than the rest of the backup; the tests hold them to numpy's.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numba
+import numpy as np
+import torch
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic, overload
+
+MIN_WORK = 1 << 16
+"""S·A·B from which the kernels are used (below it the torch ops are as fast)."""
+
+_BLOCK = 256  # states per block: its [A, block] working set stays in the L1 cache
+_FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract"}  # no reassociation: sums keep their order
+_jit = numba.njit(cache=True, fastmath=_FASTMATH, boundscheck=False, nogil=True, error_model="numpy")
+
+
+@intrinsic
+def _bits_to_real(typingctx: Any, value: Any) -> Any:
+    """The float with the bit pattern of an int32 (float32) or int64 (float64)."""
+    real, ir_type = (types.float64, ir.DoubleType()) if value.bitwidth == 64 else (types.float32, ir.FloatType())
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.bitcast(args[0], ir_type)
+
+    return real(value), codegen
+
+
+@intrinsic
+def _real_to_bits(typingctx: Any, value: Any) -> Any:
+    width = 64 if value.bitwidth == 64 else 32
+    bits = types.int64 if width == 64 else types.int32
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.bitcast(args[0], ir.IntType(width))
+
+    return bits(value), codegen
+
+
+# The intrinsics as numba calls them from compiled code (one argument, not the typing context).
+bits_to_real: Any = _bits_to_real
+real_to_bits: Any = _real_to_bits
+
+
+def _constants(double: bool) -> dict[str, Any]:
+    real = np.float64 if double else np.float32
+    bits = np.int64 if double else np.int32
+    return {
+        "real": real,
+        "bits": bits,
+        "shift": bits(52 if double else 23),
+        "bias": bits(1023 if double else 127),
+        "lowest": real(-708.0 if double else -87.0),  # exp below this is ~0; clamped, not underflowed
+        "log2e": real(1 / math.log(2.0)),
+        # ln 2 in two parts, k·hi exact for the k that occur (Cody and Waite).
+        "ln2_hi": real(0.693145751953125 if double else 0.693359375),
+        "ln2_lo": real(1.4286068203094173e-06 if double else -2.12194440e-4),
+        "ln2": real(math.log(2.0)),
+        "sqrt2": real(math.sqrt(2.0)),
+        # exp(r), |r| <= ln2/2: Taylor to r^13 (float64) or r^7; log f = 2 atanh((f−1)/(f+1)),
+        # |s| <= 0.172: to s^23 or s^11. Both cut where the next term is below half an ulp.
+        "exp_terms": tuple(real(1.0 / math.factorial(n)) for n in range(13 if double else 7, -1, -1)),
+        "log_terms": tuple(real(1.0 / (2 * n + 1)) for n in range(11 if double else 5, -1, -1)),
+    }
+
+
+def exp_nonpositive(x: float) -> float:
+    """exp(x) for x <= 0 (numba-compiled code only; the values above ``lowest`` are exact to an ulp)."""
+    return math.exp(x)
+
+
+def log_positive(x: float) -> float:
+    """log(x) for a positive normal x (numba-compiled code only)."""
+    return math.log(x)
+
+
+@overload(exp_nonpositive, inline="always")  # inlined: compiled with the caller's fastmath
+def _exp_nonpositive(x: Any) -> Any:
+    c = _constants(x.bitwidth == 64)
+    real, bits, shift, bias, lowest = c["real"], c["bits"], c["shift"], c["bias"], c["lowest"]
+    log2e, ln2_hi, ln2_lo, terms = c["log2e"], c["ln2_hi"], c["ln2_lo"], c["exp_terms"]
+    half = real(0.5)
+
+    def impl(x: Any) -> Any:
+        x = max(x, lowest)
+        k = np.floor(x * log2e + half)  # np.floor keeps the dtype; math.floor gives int64
+        r = (x - k * ln2_hi) - k * ln2_lo
+        p = terms[0]
+        for term in terms[1:]:
+            p = p * r + term
+        return p * bits_to_real(bits((bits(k) + bias) << shift))  # numba widens int32 sums: cast back
+
+    return impl
+
+
+@overload(log_positive, inline="always")
+def _log_positive(x: Any) -> Any:
+    c = _constants(x.bitwidth == 64)
+    real, bits, shift, bias, ln2, sqrt2, terms = (
+        c["real"], c["bits"], c["shift"], c["bias"], c["ln2"], c["sqrt2"], c["log_terms"]
+    )
+    mantissa = bits((1 << int(shift)) - 1)
+    one_bits = bits(int(bias) << int(shift))
+    one, half, two = real(1.0), real(0.5), real(2.0)
+
+    def impl(x: Any) -> Any:
+        pattern = real_to_bits(x)
+        k = real((pattern >> shift) - bias)
+        f = bits_to_real(bits((pattern & mantissa) | one_bits))  # x = 2^k · f, f in [1, 2)
+        big = f > sqrt2
+        f = f * half if big else f
+        k = k + one if big else k
+        s = (f - one) / (f + one)
+        s2 = s * s
+        p = terms[0]
+        for term in terms[1:]:
+            p = p * s2 + term
+        return k * ln2 + two * s * p
+
+    return impl
+
+
+@_jit
+def _soft_backup(
+    target: Any, successors: Any, mix: Any, live: Any, any_terminal: bool, policy: Any, values: Any
+) -> None:
+    """target [B, S] = r + γV_{t+1}; successors [E, S] int32; mix [A, E]; live [S] bool.
+    Writes policy [A, B, S] = π(a | s) and values [B, S] = V_t: 0 in a terminal state, whose
+    Q is 0 for every action (so its policy is uniform, as in the torch path). Column-major in
+    the batch, so that every inner loop runs over contiguous states and vectorises."""
+    n_exec, n_states = successors.shape
+    n_actions = mix.shape[0]
+    n_batch = target.shape[0]
+    zero, one = target.dtype.type(0), target.dtype.type(1)
+    q = np.empty((n_actions, _BLOCK), dtype=target.dtype)
+    g = np.empty(_BLOCK, dtype=target.dtype)
+    peak = np.empty(_BLOCK, dtype=target.dtype)
+    total = np.empty(_BLOCK, dtype=target.dtype)
+    for b in range(n_batch):
+        source = target[b]
+        value = values[b]
+        for s0 in range(0, n_states, _BLOCK):
+            n = min(_BLOCK, n_states - s0)
+            for a in range(n_actions):
+                for j in range(n):
+                    q[a, j] = zero
+            for e in range(n_exec):  # Q(s, a) = Σ_e mix[a, e] target(succ_e(s))
+                row = successors[e]
+                for j in range(n):
+                    g[j] = source[row[s0 + j]]
+                for a in range(n_actions):
+                    w = mix[a, e]
+                    if w != zero:
+                        for j in range(n):
+                            q[a, j] += w * g[j]
+            if any_terminal:
+                for j in range(n):
+                    if not live[s0 + j]:
+                        for a in range(n_actions):
+                            q[a, j] = zero
+            for j in range(n):
+                peak[j] = q[0, j]
+                total[j] = zero
+            for a in range(1, n_actions):
+                for j in range(n):
+                    peak[j] = max(peak[j], q[a, j])
+            for a in range(n_actions):
+                for j in range(n):
+                    y = exp_nonpositive(q[a, j] - peak[j])
+                    q[a, j] = y
+                    total[j] += y
+            for j in range(n):
+                v = peak[j] + log_positive(total[j])
+                value[s0 + j] = zero if any_terminal and not live[s0 + j] else v
+                total[j] = one / total[j]
+            for a in range(n_actions):
+                out = policy[a, b]
+                for j in range(n):
+                    out[s0 + j] = q[a, j] * total[j]
+
+
+@_jit
+def _propagate(mass: Any, policy: Any, successors: Any, mix: Any, live: Any, out: Any) -> None:
+    """out [B, S] = Σ_{s, a} mass(s) π(a | s) T(s, a, ·) for mass [B, S], policy [A, B, S].
+    Terminal states send nothing; blocks without mass are skipped (the early steps from a
+    few start states)."""
+    n_exec, n_states = successors.shape
+    n_actions = mix.shape[0]
+    n_batch = mass.shape[0]
+    zero = mass.dtype.type(0)
+    sent = np.empty((n_exec, _BLOCK), dtype=mass.dtype)
+    out[:] = zero
+    for b in range(n_batch):
+        source = mass[b]
+        sink = out[b]
+        for s0 in range(0, n_states, _BLOCK):
+            n = min(_BLOCK, n_states - s0)
+            largest = zero
+            for j in range(n):
+                largest = max(largest, abs(source[s0 + j]))
+            if largest == zero:
+                continue
+            for e in range(n_exec):
+                for j in range(n):
+                    sent[e, j] = zero
+            for a in range(n_actions):
+                pa = policy[a, b]
+                for e in range(n_exec):
+                    w = mix[a, e]
+                    if w != zero:
+                        for j in range(n):
+                            sent[e, j] += w * pa[s0 + j] * source[s0 + j]
+            for e in range(n_exec):
+                row = successors[e]
+                for j in range(n):
+                    if live[s0 + j]:
+                        sink[row[s0 + j]] += sent[e, j]
+
+
+def usable(tensor: torch.Tensor, work: int) -> bool:
+    """The kernels apply: a CPU float tensor outside autograd, with enough work to pay."""
+    return (
+        work >= MIN_WORK
+        and tensor.device.type == "cpu"
+        and tensor.dtype in (torch.float32, torch.float64)
+        and not (torch.is_grad_enabled() and tensor.requires_grad)
+    )
+
+
+def soft_backup(
+    target: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor, live: torch.Tensor, any_terminal: bool,
+    reuse: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(policy [S, A, B], a view of an [A, B, S] array; values [S, B]) of one soft backup of
+    target = r + γV_{t+1} [S, B]; successors [E, S] int32. ``reuse``: a policy this function
+    returned before and nobody needs any more, overwritten instead of allocating (a fresh
+    array costs its page faults again, as much as the backup itself at 10^6 states)."""
+    n_states, n_batch = target.shape
+    columns = target.detach().T.contiguous()
+    shape = (mix.shape[0], n_batch, n_states)
+    policy = reuse.permute(1, 2, 0) if reuse is not None else None
+    if policy is None or policy.shape != shape or policy.dtype != target.dtype or not policy.is_contiguous():
+        policy = torch.empty(shape, dtype=target.dtype)
+    values = torch.empty((n_batch, n_states), dtype=target.dtype)
+    _soft_backup(
+        columns.numpy(), successors.numpy(), mix.numpy(), live.numpy(), any_terminal, policy.numpy(), values.numpy()
+    )
+    return policy.permute(2, 0, 1), values.T
+
+
+def propagate(
+    mass: torch.Tensor, policy: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor, live: torch.Tensor
+) -> torch.Tensor:
+    """Next-step mass [S, B] from mass [S, B] under a policy [S, A, B] (any layout; the
+    kernel's own, from ``soft_backup``, is read without a copy)."""
+    columns = mass.detach().T.contiguous()
+    by_action = policy.detach().permute(1, 2, 0).contiguous()
+    out = torch.empty_like(columns)
+    _propagate(columns.numpy(), by_action.numpy(), successors.numpy(), mix.numpy(), live.numpy(), out.numpy())
+    return out.T

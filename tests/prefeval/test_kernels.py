@@ -1,0 +1,156 @@
+"""The compiled soft backup and propagation (prefeval.kernels) against the torch ops they
+replace, and the device option of the IRL."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import pytest
+import torch
+
+from prefeval import irl, kernels, planning
+from prefeval.environments import build_environment
+from prefeval.errors import ConfigError
+from prefeval.irl import IRLConfig, learn_rewards
+from prefeval.planning import expected_visitation, soft_value_iteration
+
+from .test_coinworld import THESIS
+
+# Terminal states, slip (every executed action mixes), several columns.
+COINS_WITH_SLIP = {
+    "kind": "coinworld", "grid": ["Q.D", "NBQ", ".D."], "coins": {"Q": 25, "D": 10, "N": 5},
+    "n_coins": 2, "horizon": 7, "slip": 0.2,
+}
+
+
+@pytest.fixture
+def compiled(monkeypatch):
+    """Use the kernels at any size (they start at KERNEL_MIN_WORK elements)."""
+    monkeypatch.setattr(planning, "KERNEL_MIN_WORK", 0)
+
+
+def torch_ops(monkeypatch):
+    monkeypatch.setattr(planning, "KERNEL_MIN_WORK", 1 << 62)
+
+
+@pytest.mark.parametrize("spec", [COINS_WITH_SLIP, {"kind": "gridworld", "size": 6, "horizon": 5, "seed": 1}])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_soft_value_iteration_and_visitation_match_the_torch_ops(monkeypatch, spec, dtype):
+    mdp = build_environment(spec)
+    assert mdp.executed is not None and (mdp.terminal.any() or spec["kind"] == "gridworld")
+    reward = torch.as_tensor(np.random.default_rng(0).normal(scale=20, size=(mdp.n_states, 3)), dtype=dtype)
+    start = torch.zeros(mdp.n_states, 3, dtype=dtype)
+    start[0, 0] = 1.0
+    start[:, 1] = 1.0 / mdp.n_states
+    start[mdp.n_states // 2, 2] = 0.5
+
+    def run():
+        soft = soft_value_iteration(mdp=mdp, state_reward=reward)
+        return soft, expected_visitation(mdp=mdp, policies=soft.policies, start=start, n_steps=mdp.horizon)
+
+    torch_ops(monkeypatch)
+    reference, reference_visitation = run()
+    monkeypatch.setattr(planning, "KERNEL_MIN_WORK", 0)
+    soft, visitation = run()
+    assert not soft.policies[0].is_contiguous()  # the kernel's own [A, B, S] layout: it did run
+    tolerance = 1e-13 if dtype == torch.float64 else 2e-5
+    assert torch.allclose(soft.step_values, reference.step_values, rtol=tolerance, atol=tolerance)
+    for p, q in zip(soft.policies, reference.policies):
+        assert torch.allclose(p, q, rtol=tolerance, atol=tolerance)
+    assert torch.allclose(visitation, reference_visitation, rtol=tolerance, atol=tolerance)
+    lost = (start.sum(0) * mdp.horizon - visitation.sum(0)).abs().max()
+    assert lost > 0.1 if mdp.terminal.any() else lost < 1e-4  # mass leaves at the goal, and only there
+
+
+def test_irl_learns_the_same_rewards_with_the_kernels(monkeypatch):
+    mdp = build_environment(COINS_WITH_SLIP)
+    rng = np.random.default_rng(2)
+    from prefeval.demonstrations import DemonstrationSet, Trajectory
+
+    def walk():
+        states, actions = [0], []
+        for _ in range(mdp.horizon):
+            a = int(rng.integers(mdp.n_actions))
+            row = mdp.probabilities[states[-1], a]
+            if row.sum() == 0:
+                break
+            actions.append(a)
+            states.append(int(mdp.successors[states[-1], rng.choice(len(row), p=row / row.sum())]))
+        return Trajectory(np.array(states), np.array(actions))
+
+    sets = [DemonstrationSet(f"p{i}", tuple(walk() for _ in range(3))) for i in range(2)]
+    config = IRLConfig(iterations=5, tolerance=0, dtype="float64")
+    torch_ops(monkeypatch)
+    reference = learn_rewards(mdp=mdp, demonstrations=sets, config=config)
+    monkeypatch.setattr(planning, "KERNEL_MIN_WORK", 0)
+    ours = learn_rewards(mdp=mdp, demonstrations=sets, config=config)
+    for a, b in zip(ours, reference):
+        np.testing.assert_allclose(a.learned_reward, b.learned_reward, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(a.curve.loss, b.curve.loss, rtol=1e-10)
+
+
+def test_reused_policy_arrays_give_the_same_solution(compiled):
+    mdp = build_environment(COINS_WITH_SLIP)
+    reward = torch.as_tensor(np.random.default_rng(3).normal(size=(mdp.n_states, 1)))
+    first = soft_value_iteration(mdp=mdp, state_reward=reward)
+    kept = [p.clone() for p in first.policies]
+    second = soft_value_iteration(mdp=mdp, state_reward=reward * 2, reuse=first)
+    assert second.policies[0].data_ptr() in {p.data_ptr() for p in first.policies}  # no new arrays
+    fresh = soft_value_iteration(mdp=mdp, state_reward=reward * 2)
+    for p, q in zip(second.policies, fresh.policies):
+        assert torch.equal(p, q)
+    assert any(not torch.equal(p, k) for p, k in zip(second.policies, kept))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_exp_and_log_are_accurate_to_the_last_place(dtype):
+    @numba.njit
+    def evaluate(x, y):
+        a, b = np.empty_like(x), np.empty_like(y)
+        for i in range(x.size):
+            a[i] = kernels.exp_nonpositive(x[i])
+            b[i] = kernels.log_positive(y[i])
+        return a, b
+
+    eps = np.finfo(dtype).eps
+    x = np.concatenate([np.linspace(-87 if dtype == np.float32 else -708, 0, 200_001), [0.0, -1e-30]]).astype(dtype)
+    y = np.exp(np.linspace(-80, 80, 200_001)).astype(dtype)
+    a, b = evaluate(x, y)
+    exact_exp = np.exp(x.astype(np.longdouble))
+    exact_log = np.log(y.astype(np.longdouble))
+    assert float(np.max(np.abs(a - exact_exp) / exact_exp)) < 2 * eps
+    assert float(np.max(np.abs(b - exact_log) / np.maximum(np.abs(exact_log), 1))) < 2 * eps
+    assert a[-2] == 1.0 and evaluate(np.array([-1e4], dtype), np.array([1.0], dtype))[0][0] < 1e-30
+
+
+def test_the_device_is_validated():
+    assert IRLConfig(device="cpu").torch_device == torch.device("cpu")
+    with pytest.raises(ConfigError, match="'device' must be one of auto, cpu, cuda"):
+        IRLConfig.from_dict({"device": "tpu"})
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match=r"cuda, but torch .* sees no CUDA device"):
+            IRLConfig.from_dict({"device": "cuda"})
+        assert IRLConfig().torch_device == torch.device("cpu")  # auto
+
+
+def test_a_worker_device_decides_what_auto_means(monkeypatch):
+    monkeypatch.setattr(irl, "_auto_device", "auto")
+    irl.set_auto_device("cpu")
+    assert IRLConfig(device="auto").torch_device == torch.device("cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="PREFEVAL_DEVICE is cuda"):
+            irl.set_auto_device("cuda")
+    with pytest.raises(ConfigError, match="PREFEVAL_DEVICE must be one of"):
+        irl.set_auto_device("gpu")
+
+
+def test_irl_on_an_explicit_device_matches_the_default():
+    mdp = build_environment(THESIS)
+    from prefeval.demonstrations import parse_demonstration_sets, resolve_batch
+
+    sets = resolve_batch(mdp=mdp, raw_sets=parse_demonstration_sets(
+        [{"participant": "a", "trajectories": [{"actions": ["Down", "Up", "Right", "Left"]}]}]
+    ))
+    on_cpu = learn_rewards(mdp=mdp, demonstrations=sets, config=IRLConfig(device="cpu", iterations=3))
+    default = learn_rewards(mdp=mdp, demonstrations=sets, config=IRLConfig(iterations=3))
+    np.testing.assert_array_equal(on_cpu[0].learned_reward, default[0].learned_reward)
