@@ -205,6 +205,16 @@ def cross_entropy(probability: torch.Tensor, label: torch.Tensor) -> torch.Tenso
     return -(label * probability.log() + (1.0 - label) * (1.0 - probability).log())
 
 
+def bradley_terry_loss(difference: torch.Tensor, label: torch.Tensor, random_answer_rate: float) -> torch.Tensor:
+    """The cross-entropy of P̂[a ≻ b] against the labels, from Σ R̂(a) − Σ R̂(b) [N, K]; with no
+    random answers through log σ, which stays finite where σ rounds to 0 or 1."""
+    if random_answer_rate > 0:
+        return cross_entropy(preference_probability(difference, random_answer_rate=random_answer_rate), label)
+    y = label.reshape(-1, *([1] * (difference.dim() - 1)))
+    logsigmoid = torch.nn.functional.logsigmoid
+    return -(y * logsigmoid(difference) + (1.0 - y) * logsigmoid(-difference))
+
+
 def learn_from_comparisons(
     *,
     mdp: TabularMDP,
@@ -261,8 +271,7 @@ def learn_from_comparisons(
             optimizer.zero_grad(set_to_none=False)
             reward = network(features)
             difference = return_differences(reward, answers, n_members)
-            probability = preference_probability(difference, random_answer_rate=config.random_answer_rate)
-            loss = cross_entropy(probability, answers.label) * answers.weight  # [N, K]
+            loss = bradley_terry_loss(difference, answers.label, config.random_answer_rate) * answers.weight  # [N, K]
             per_set = torch.zeros(n_sets, n_members, dtype=dtype, device=target)
             per_set = per_set.index_add_(0, answers.participant, loss)
             total = per_set.sum()

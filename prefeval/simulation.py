@@ -80,6 +80,8 @@ COMMON_KEYS = ("kind", "participants", "demonstrations", "name", "max_steps", "c
 COMPARISON_KEYS = ("rationality",)
 """Keys every kind but quits takes when it answers comparisons (boltzmann's own rationality too)."""
 DEFAULT_TIE_MARGIN = 1e-6
+EXPLORATION_RATES = (0.25, 0.5)
+"""Candidate pools also roll out π* taking a uniformly random action at these rates."""
 KIND_KEYS: dict[str, tuple[str, ...]] = {
     "optimal": (),
     "thesis": ("threshold", "prefer"),
@@ -485,7 +487,7 @@ class Candidate:
     """A trajectory that may be shown in a comparison, and the policy it is a rollout of."""
 
     source: str
-    """optimal | least_ideal | learned | member-k | random."""
+    """optimal | optimal+ε (π* with random actions at rate ε) | least_ideal | learned | member-k | random."""
     trajectory: Trajectory
 
 
@@ -500,8 +502,9 @@ def candidate_pool(
     max_steps: int | None = None,
 ) -> list[Candidate]:
     """Distinct trajectories to compare: rollouts of π* (every tie at random, so each way through
-    a tie of R shows up), of π̃, of the optimal policy of each state reward in ``rewards`` (name ->
-    [S]: π̂, the ensemble's members) and of the uniformly random policy; first source kept."""
+    a tie of R shows up), of π* with random actions (``EXPLORATION_RATES``), of π̃, of the
+    optimal policy of each state reward in ``rewards`` (name -> [S]: π̂, the ensemble's members)
+    and of the uniformly random policy; the first source of a trajectory is kept."""
     assert solution.optimal.best is not None  # solve_environment keeps it
     best = solution.optimal.best[..., 0].to(torch.float64)
     policies: list[tuple[str, torch.Tensor, int]] = [
@@ -514,6 +517,10 @@ def candidate_pool(
         actions = value_iteration(mdp=mdp, expected_reward=arrival_reward(mdp, stacked)).actions  # [T, S, B]
         policies += [(n, _one_hot(actions[..., i], mdp.n_actions), rollouts) for i, n in enumerate(names)]
     uniform = torch.full((1, mdp.n_states, mdp.n_actions), 1.0 / mdp.n_actions, dtype=torch.float64)
+    # π* with random actions: near-optimal trajectories that differ from π*'s in a few places,
+    # which a uniformly random walk in a larger world almost never is.
+    for rate in EXPLORATION_RATES:
+        policies.append((f"optimal+{rate:g}", (1.0 - rate) * policies[0][1] + rate * uniform, rollouts))
     policies.append(("random", uniform, random_rollouts))
     pool: dict[bytes, Candidate] = {}
     for source, policy, n in policies:
@@ -523,7 +530,7 @@ def candidate_pool(
     return list(pool.values())
 
 
-def _answer_worlds(mdp: TabularMDP, teacher: Teacher, coinworld: CoinWorldSpec | None) -> tuple[TabularMDP, ...]:
+def answer_worlds(*, mdp: TabularMDP, teacher: Teacher, coinworld: CoinWorldSpec | None) -> tuple[TabularMDP, ...]:
     """The rewards a teacher compares by, most important first: R; for thesis teachers R̄, then
     the preference bonus (the lexicographic order its policy follows)."""
     if teacher.kind != "thesis":
@@ -542,14 +549,32 @@ def _answer_worlds(mdp: TabularMDP, teacher: Teacher, coinworld: CoinWorldSpec |
 def simulate_comparisons(
     *, teacher: Teacher, worlds: Sequence[TabularMDP], pool: Sequence[Candidate], n: int, rng: np.random.Generator
 ) -> list[dict[str, Any]]:
-    """``n`` answers on pairs drawn uniformly from ``pool``: which the teacher prefers, lexicographically
-    over the returns under ``worlds``, with its noise; submitted form (``trajectory_json``)."""
+    """``n`` answers on pairs drawn uniformly from ``pool``, in the submitted form (``trajectory_json``)."""
     if len(pool) < 2:
         raise ConfigError(f"{teacher.where}: the world has fewer than two distinct trajectories to compare")
-    returns = np.array([[true_return(w, c.trajectory) for w in worlds] for c in pool])  # [C, levels]
     first = rng.integers(len(pool), size=n)
     second = (first + rng.integers(1, len(pool), size=n)) % len(pool)  # never the same trajectory
-    difference = returns[first] - returns[second]  # [n, levels]
+    pairs = [(pool[i].trajectory, pool[j].trajectory) for i, j in zip(first.tolist(), second.tolist())]
+    answers = answer_pairs(teacher=teacher, worlds=worlds, pairs=pairs, rng=rng)
+    mdp = worlds[0]
+    return [
+        {"a": trajectory_json(mdp=mdp, trajectory=a), "b": trajectory_json(mdp=mdp, trajectory=b), "preferred": answer}
+        for (a, b), answer in zip(pairs, answers)
+    ]
+
+
+def answer_pairs(
+    *,
+    teacher: Teacher,
+    worlds: Sequence[TabularMDP],
+    pairs: Sequence[tuple[Trajectory, Trajectory]],
+    rng: np.random.Generator,
+) -> list[str]:
+    """The teacher's answer (a | b | equal) on each pair: lexicographically over the returns under
+    ``worlds`` (``answer_worlds``), ``equal`` where none differs by ``tie_margin``, with its noise."""
+    n = len(pairs)
+    returns = np.array([[[true_return(w, t) for w in worlds] for t in pair] for pair in pairs]).reshape(n, 2, -1)
+    difference = returns[:, 0] - returns[:, 1]  # [n, levels]
     decides = np.abs(difference) >= teacher.tie_margin
     level = np.argmax(decides, axis=1)
     decided = decides.any(axis=1)
@@ -563,15 +588,7 @@ def simulate_comparisons(
     if teacher.kind == "noisy" and teacher.mistake_rate > 0:
         mistaken = rng.random(n) < teacher.mistake_rate
         preferred = np.where(mistaken, np.where(rng.random(n) < 0.5, "a", "b"), preferred)
-    mdp = worlds[0]
-    return [
-        {
-            "a": trajectory_json(mdp=mdp, trajectory=pool[i].trajectory),
-            "b": trajectory_json(mdp=mdp, trajectory=pool[j].trajectory),
-            "preferred": str(answer),
-        }
-        for i, j, answer in zip(first.tolist(), second.tolist(), preferred.tolist())
-    ]
+    return [str(p) for p in preferred.tolist()]
 
 
 # -- the whole simulation -----------------------------------------------------------------------
@@ -639,7 +656,7 @@ def simulate(
                 comparisons: list[dict[str, Any]] = []
                 if teacher.comparisons:
                     if teacher.entry not in worlds:
-                        worlds[teacher.entry] = _answer_worlds(mdp, teacher, coinworld)
+                        worlds[teacher.entry] = answer_worlds(mdp=mdp, teacher=teacher, coinworld=coinworld)
                     pool = candidate_pool(mdp=mdp, solution=solution, rng=rng, max_steps=teacher.max_steps)
                     comparisons = simulate_comparisons(
                         teacher=teacher, worlds=worlds[teacher.entry], pool=pool, n=teacher.comparisons, rng=rng

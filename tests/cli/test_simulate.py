@@ -140,6 +140,14 @@ def test_the_example_teachers_file(tmp_path):
             "teachers entry 1 (thesis): 'prefer' names unknown coin(s) 'penny'",
         ),
         ("kind: optimal\n", "non-empty list of entries"),
+        ("- {kind: quits, participants: 1, demonstrations: 1, coins: 1, comparisons: 3}\n",
+         "teachers entry 1 (quits): a quits teacher has no reward to compare by"),
+        ("- {kind: optimal, participants: 1, demonstrations: 0}\n",
+         "teachers entry 1 (optimal): 'demonstrations' and 'comparisons' are both 0"),
+        ("- {kind: optimal, participants: 1, demonstrations: 1, comparisons: 2, tie_margin: -1}\n",
+         "teachers entry 1 (optimal): 'tie_margin' must be a number >= 0, got -1"),
+        ("- {kind: optimal, participants: 1, demonstrations: 1, rationality: 2}\n",
+         "teachers entry 1 (optimal): unknown key(s) 'rationality'"),
         ("- [unclosed\n", "not valid YAML"),
     ],
 )
@@ -176,3 +184,57 @@ def test_coin_world_teacher_on_another_world(monkeypatch, capsys, tmp_path):
     )
     assert code == 1
     assert "teachers entry 2 (quits): this teacher needs a coin world" in err
+
+
+COMPARERS = """\
+- {kind: optimal, participants: 2, demonstrations: 0, comparisons: 12}
+- {kind: thesis, participants: 1, demonstrations: 1, comparisons: 40, threshold: 15, prefer: [dime, quarter, nickel]}
+- {kind: boltzmann, participants: 1, demonstrations: 1, comparisons: 30, rationality: 0.05, tie_margin: 0.5}
+"""
+
+
+def test_comparers(tmp_path):
+    teachers = tmp_path / "comparers.yaml"
+    teachers.write_text(COMPARERS)
+    out = simulate(tmp_path, str(teachers))
+    assert simulate(tmp_path, str(teachers), name="again.jsonl").read_bytes() == out.read_bytes()
+    assert simulate(tmp_path, str(teachers), seed="4", name="other.jsonl").read_bytes() != out.read_bytes()
+    sets = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [len(s.get("comparisons", [])) for s in sets] == [12, 12, 40, 30]
+    assert "trajectories" not in sets[0] and len(sets[2]["trajectories"]) == 1
+    assert [s["metadata"]["expected_alpha"] for s in sets[:3]] == pytest.approx([1.0, 1.0, 0.9])
+    assert sets[3]["metadata"]["tie_margin"] == 0.5 and sets[3]["metadata"]["rationality"] == 0.05
+    for s in sets:
+        for c in s["comparisons"]:
+            assert set(c) == {"a", "b", "preferred"} and c["a"] != c["b"] and c["preferred"] in ("a", "b", "equal")
+    from prefeval.demonstrations import parse_demonstration_sets, resolve_batch, true_return
+    from prefeval.environments import load_environment
+
+    mdp = load_environment(THESIS_ENV)
+    resolved = resolve_batch(mdp=mdp, raw_sets=parse_demonstration_sets(sets))
+    for c in resolved[0].comparisons:  # the optimal teacher answers by R, without noise
+        difference = true_return(mdp, c.a) - true_return(mdp, c.b)
+        assert c.preferred == ("equal" if abs(difference) < 1e-6 else "a" if difference > 0 else "b")
+    # The thesis teacher answers by R̄ (every coin 13.33), then its preference (dime first): it
+    # puts a dime and a quarter (135) above two quarters (150), against R.
+    assert any(
+        c.preferred != "equal" and (true_return(mdp, c.a) > true_return(mdp, c.b)) != (c.preferred == "a")
+        for c in resolved[2].comparisons
+    )
+    # Bradley–Terry noise at rationality 0.05 answers some pairs against R.
+    noisy = [c for c in resolved[3].comparisons if c.preferred != "equal"]
+    assert any((true_return(mdp, c.a) > true_return(mdp, c.b)) != (c.preferred == "a") for c in noisy)
+
+    result = invoke("evaluate", "--env", THESIS_ENV, "--demos", str(out), "--json", "--config", str(
+        _config(tmp_path, "learner: comparisons\ncomparisons: {iterations: 30, ensemble: 2}\n")
+    ))
+    assert result.exit_code == 0, result.output
+    summaries = [json.loads(line) for line in result.stdout.splitlines()]
+    assert [s["learner"] for s in summaries] == ["comparisons"] * 4
+    assert all(0.0 <= s["comparison_accuracy"] <= 1.0 for s in summaries)
+
+
+def _config(tmp_path, text):
+    path = tmp_path / "comparisons.yaml"
+    path.write_text(text)
+    return path
