@@ -6,6 +6,7 @@ SQL or Celery beyond which function to call.
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
 import sys
@@ -17,6 +18,8 @@ import click
 from cli.output import number, print_agreement, print_table
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+DEMO_REPORT = "report"
+"""Where ``prefeval demo`` writes the study report, in the directory it runs in."""
 VERDICTS = ("adaptable", "unadaptable", "undefined")
 TABLE_COLUMNS = (
     "participant", "alpha", "beta", "learned_return", "optimal_return", "least_ideal_return",
@@ -289,20 +292,39 @@ def _results(db, name, **filters):
     return study_results(db, study=name, **filters)
 
 
-def _print_results(rows: list[dict], fmt: str, *, why_empty: str = "no results yet") -> None:
-    """Rows as JSON Lines, CSV (metadata as columns; the header even with no row) or a table."""
-    if fmt == "json":
-        for row in rows:
-            click.echo(json.dumps(row))
-        if not rows:
-            click.echo(why_empty, err=True)
-        return
-    if fmt == "csv":
-        from service.reports import results_csv
+def _print_results(
+    rows: list[dict], fmt: str, *, why_empty: str = "no results yet", output: Path | None = None
+) -> None:
+    """Rows as one JSON array, JSON Lines, CSV or Parquet (metadata as ``metadata.KEY``
+    columns; the header or schema even with no row), or a table. ``output``: write there
+    instead of stdout. With no row, machine formats still print valid output (``[]``, the CSV
+    header) and the reason goes to stderr."""
+    if fmt in ("json", "jsonl", "csv", "parquet"):
+        from service.reports import participants_parquet, results_csv
         from service.schema import EvaluationFigures
 
         columns = ["participant", "metadata", *EvaluationFigures.model_fields, "batch", "job"]  # a row's order
-        click.echo(results_csv(rows, columns=columns), nl=False)
+        if fmt == "parquet":
+            if output is None:
+                buffer = io.BytesIO()
+                participants_parquet(rows, buffer, columns=columns)
+                sys.stdout.buffer.write(buffer.getvalue())
+                sys.stdout.buffer.flush()
+            else:
+                participants_parquet(rows, output, columns=columns)
+        else:
+            if fmt == "json":
+                text = json.dumps(rows) + "\n"
+            elif fmt == "jsonl":
+                text = "".join(json.dumps(row) + "\n" for row in rows)
+            else:
+                text = results_csv(rows, columns=columns)
+            if output is None:
+                click.echo(text, nl=False)
+            else:
+                output.write_text(text, encoding="utf-8", newline="")
+        if output is not None:
+            click.echo(f"{len(rows)} row(s) written to {output}", err=True)
         if not rows:
             click.echo(why_empty, err=True)
         return
@@ -353,7 +375,12 @@ def _cell(value) -> str:
 @click.option("--by", "by", multiple=True, metavar="KEY", help="Group by this metadata key too (repeatable).")
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(0, 2**32 - 1), help="Bootstrap seed.")
 @click.option("--json", "as_json", is_flag=True, help="Print the whole report as one JSON object.")
-def report(name: str, by: tuple[str, ...], seed: int, as_json: bool) -> None:
+@click.option(
+    "--out", "out", type=click.Path(file_okay=False, path_type=Path), metavar="DIR",
+    help="Also write report.html, the figures (PNG, SVG), participants.csv and .parquet into DIR, "
+    "and log them to the study in MLflow.",
+)
+def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path | None) -> None:
     """The study as a whole: each participant once (its current evaluation), groups by study,
     batch and each --by key, and comparisons between the groups of a key.
 
@@ -361,13 +388,23 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool) -> None:
     interval; between two groups, the difference in share adaptable (Newcombe's interval,
     Fisher's exact test) and in α (Mann–Whitney U).
 
+    With --out, the report is also written to DIR as one self-contained report.html (figures
+    embedded, nothing fetched from the network) beside its figures and the per-participant
+    exports, and logged to the study's "study report" run in MLflow; if MLflow cannot be
+    reached that is a warning, and the files are written all the same.
+
     \b
     Example:
       prefeval report thesis-sample --by condition
+      prefeval report thesis-sample --by condition --out report/
     """
     from service.reports import study_report
 
-    document = study_report(_database(_settings()), study=name, by=by, seed=seed)
+    settings = _settings()
+    db = _database(settings)
+    document = study_report(db, study=name, by=by, seed=seed)
+    if out is not None:
+        _write_report(db, settings, name, out=out, by=by, seed=seed, err=as_json)
     if as_json:
         click.echo(json.dumps(document))
         return
@@ -382,9 +419,42 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool) -> None:
     print_agreement(document["participants"])
 
 
+def _write_report(db, settings, name: str, *, out: Path, by: tuple[str, ...], seed: int, err: bool = False) -> None:
+    """Write the report folder, say where it is, then log it to MLflow (a warning if MLflow
+    cannot be reached: the files are the report, MLflow a copy)."""
+    from service.errors import TrackingUnavailable
+    from service.reports import write_report
+
+    written = write_report(db, study=name, out=out, by=by, seed=seed)
+    click.echo(f"report of study {name}: {written.html} ({len(written.files)} files in {written.folder})", err=err)
+    try:
+        from service.tracking import Tracker
+
+        tracker = Tracker(tracking_uri=settings.tracking_uri, timeout_seconds=settings.tracking_timeout_seconds)
+        run_id = tracker.log_study_report(study=name, folder=written.folder, description=_description(db, name))
+    except TrackingUnavailable as exc:
+        click.echo(f"warning: the report is not in MLflow: {exc}", err=True)
+        return
+    click.echo(f"logged to MLflow: run {run_id} (\"study report\") of experiment {name}", err=err)
+
+
+def _description(db, study: str) -> str | None:
+    from service.studies import describe_study
+
+    return describe_study(db, study).get("description")
+
+
 @click.command()
 @click.argument("name")
-@click.option("--format", "fmt", type=click.Choice(["table", "json", "csv"]), default="table", show_default=True)
+@click.option(
+    "--format", "fmt", type=click.Choice(["table", "json", "jsonl", "csv", "parquet"]), default="table",
+    show_default=True,
+    help="json: one array; jsonl: one object a line; csv and parquet: metadata as metadata.KEY columns.",
+)
+@click.option(
+    "--output", "-o", "output", type=click.Path(dir_okay=False, writable=True, path_type=Path), metavar="FILE",
+    help="Write to FILE instead of stdout (parquet needs it, or a stdout that is not a terminal).",
+)
 @click.option("--verdict", type=click.Choice(VERDICTS), help="Only participants with this verdict.")
 @click.option("--batch", "batch", help="Only this batch (its id, or the start of it).")
 @click.option(
@@ -393,22 +463,30 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool) -> None:
 )
 @click.option("--all-sets", is_flag=True, help="Every evaluated set, not only each participant's latest.")
 def results(
-    name: str, fmt: str, verdict: str | None, batch: str | None, metadata: tuple[str, ...], all_sets: bool
+    name: str, fmt: str, output: Path | None, verdict: str | None, batch: str | None, metadata: tuple[str, ...],
+    all_sets: bool,
 ) -> None:
     """One row per participant of study NAME (its latest set's evaluation): α, β, returns,
-    verdict, preference case, MLflow run. CSV has the metadata as ``metadata.KEY`` columns.
+    verdict, preference case, MLflow run. CSV and Parquet have the metadata as
+    ``metadata.KEY`` columns. Parquet is binary: it goes to --output FILE, or to stdout only
+    when stdout is not a terminal (a pipe or a file).
 
     \b
     Example:
       prefeval results thesis-sample --format csv --metadata condition=A > condition-a.csv
+      prefeval results thesis-sample --format parquet --output results.parquet
     """
+    if fmt == "parquet" and output is None and sys.stdout.isatty():
+        raise click.UsageError("parquet is binary: give --output FILE, or redirect stdout to a file or a pipe")
+    if fmt == "table" and output is not None:
+        raise click.UsageError("--output needs a file format: --format json, jsonl, csv or parquet")
     filters = _metadata_filters(metadata)
     db = _database(_settings())
     rows = _results(db, name, verdict=verdict, batch=batch, metadata=filters or None, current=not all_sets)
     why = f"no evaluations in study {name} yet"
     if not rows and (verdict or batch or filters) and _results(db, name, current=True):
         why = f"no participant of study {name} matches the filter"
-    _print_results(rows, fmt, why_empty=why)
+    _print_results(rows, fmt, why_empty=why, output=output)
 
 
 @click.command()
@@ -437,6 +515,57 @@ def status(name: str, as_json: bool) -> None:
         click.echo(f"  failed   job {job['job']} {job['participant']}: {job['error']}")
     if info["not_in_mlflow"]:
         click.echo(f"  {info['not_in_mlflow']} evaluation(s) not yet in MLflow; 'prefeval sync' logs them")
+
+
+@click.command()
+@click.argument("name")
+@click.argument("participant")
+@click.option("--n", "n", default=5, show_default=True, type=click.IntRange(min=1), help="Pairs to propose.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object (each pair in the set's trajectory form).")
+def suggest(name: str, participant: str, n: int, as_json: bool) -> None:
+    """The next N pairs to ask PARTICIPANT of study NAME to compare, best first.
+
+    Ranked by the disagreement of the ensemble of the participant's current evaluation (the ties
+    of R first when the study says query_ties_first), never a pair already answered. Without an
+    evaluation (a new participant) the candidates come in a seeded order. At most
+    PREFEVAL_MAX_SUGGESTIONS.
+
+    \b
+    Example:
+      prefeval suggest pairs P01 --n 3
+    """
+    from service.suggestions import participant_suggestions
+
+    settings = _settings()
+    document = participant_suggestions(
+        _database(settings), settings=settings, study=name, participant=participant, n=n
+    )
+    if as_json:
+        click.echo(json.dumps(document))
+        return
+    basis = (
+        f"the {document['ensemble']}-member ensemble of job {document['evaluation_job']} ({document['learner']})"
+        if document["ensemble"] else "a cold start (no ensemble yet: a seeded order)"
+    )
+    click.echo(f"participant {participant}: {document['answered']} comparison(s) answered; ranked by {basis}")
+    if not document["suggestions"]:
+        click.echo("no pair left to suggest")
+        return
+    rows = [
+        {
+            "rank": rank, "tie": "yes" if pair["tie"] else "no", "disagreement": number(pair["disagreement"]),
+            "a": _steps(pair["a"]), "b": _steps(pair["b"]),
+            "true_returns": " / ".join(number(v) for v in pair["true_returns"]),
+        }
+        for rank, pair in enumerate(document["suggestions"], start=1)
+    ]
+    print_table(rows, ["rank", "tie", "disagreement", "a", "b", "true_returns"])
+
+
+def _steps(trajectory: dict) -> str:
+    """A suggested trajectory on one line: its actions (and states where the world needs them)."""
+    text = " ".join(str(a) for a in trajectory["actions"])
+    return f"{text} (states {' '.join(str(s) for s in trajectory['states'])})" if "states" in trajectory else text
 
 
 # --- workers, requeue, sync ----------------------------------------------------------------
@@ -503,7 +632,8 @@ def sync() -> None:
 
 @click.command()
 def demo() -> None:
-    """Run the thesis sample study here: create it, submit its participants, print the results.
+    """Run the thesis sample study here: create it, submit its participants, print the results,
+    then write the study report into report/ (report.html, figures, CSV, Parquet).
 
     Uses the settings in force; with none set, everything stays in this directory
     (prefeval.db, mlflow.db, mlruns/) and the jobs run in-process.
@@ -542,15 +672,43 @@ def demo() -> None:
     _print_results(_results(db, created_study.name, job_ids=submitted.job_ids), "table")
     click.echo("")
     click.echo("Open what was logged in the MLflow UI with:")
-    click.echo(f"  {_mlflow_ui_command(settings)}")
+    for line in _mlflow_ui_command(settings, experiment_id=_experiment_of(db, created_study.name)):
+        click.echo(f"  {line}")
+    click.echo("")
+    # The study as a whole, last: the figures and tables of every participant, by condition.
+    _write_report(db, settings, created_study.name, out=Path.cwd() / DEMO_REPORT, by=("condition",), seed=0)
 
 
-def _mlflow_ui_command(settings) -> str:
+def _experiment_of(db, study: str) -> str | None:
+    from service.studies import get_study
+
+    with db.reading() as session:
+        return get_study(session, study).mlflow_experiment_id
+
+
+MLFLOW_UI_PORT = 5000
+
+
+def _mlflow_ui_command(settings, *, experiment_id: str | None) -> list[str]:
+    """How to open the study's runs table: the classic (machine-learning) view, with the saved
+    view of α, β and the verdict (service.tracking); on a local store, the ``mlflow ui`` to start
+    first, serving the artifacts from ``mlruns/`` beside the store."""
+    from service.tracking import LOCAL_ARTIFACTS, local_artifact_root, runs_table_url
+
     uri = settings.tracking_uri
-    if uri.startswith(("http://", "https://")):
-        return f"open {uri}"
+    remote = uri.startswith(("http://", "https://"))
+    base = uri.rstrip("/") if remote else f"http://127.0.0.1:{MLFLOW_UI_PORT}"
+    page = base if experiment_id is None else runs_table_url(experiment_id=experiment_id, base=base)
+    if remote:
+        return [f"open {page}"]
     mlflow = shutil.which("mlflow") or str(Path(sys.executable).with_name("mlflow"))
-    return f"cd {Path.cwd()} && {mlflow} ui --backend-store-uri {uri} --port 5000"
+    root = local_artifact_root(uri)
+    folder = root.parent if root is not None else Path.cwd()
+    return [
+        f"cd {folder} && {mlflow} ui --backend-store-uri {uri} --artifacts-destination {LOCAL_ARTIFACTS}"
+        f" --port {MLFLOW_UI_PORT}",
+        f"then open {page}",
+    ]
 
 
 # --- the HTTP API and its tokens --------------------------------------------------------------
@@ -662,4 +820,6 @@ def token_revoke(token_id: int) -> None:
     click.echo(f"token {token_id} ({info['scope']}) of study {info['study']} revoked at {info['revoked_at']}")
 
 
-COMMANDS = (db, config, study, submit, status, results, report, worker, requeue, sync, demo, serve, openapi, token)
+COMMANDS = (
+    db, config, study, submit, status, results, report, suggest, worker, requeue, sync, demo, serve, openapi, token,
+)

@@ -110,8 +110,8 @@ class Pipeline:
             )
 
     def results(self, study: str) -> list[dict]:
-        """``prefeval results STUDY --format json``, one dict per evaluation."""
-        out = self.cli("results", study, "--format", "json").stdout
+        """``prefeval results STUDY --format jsonl``, one dict per evaluation."""
+        out = self.cli("results", study, "--format", "jsonl").stdout
         return [json.loads(line) for line in out.splitlines() if line.strip()]
 
     def stored_results(self, study: str) -> list[dict]:

@@ -139,7 +139,7 @@ def test_a_failing_evaluation_fails_alone_with_its_reason(thesis_study, monkeypa
     status = invoke(environ, "status", "thesis-sample")
     assert "succeeded 2, failed 1" in status.output
     assert "P02-unadaptable: failed after 2 attempt(s): FloatingPointError: the reward diverged" in status.output
-    results = invoke(environ, "results", "thesis-sample", "--format", "json")
+    results = invoke(environ, "results", "thesis-sample", "--format", "jsonl")
     assert sorted(line.split('"participant": "')[1].split('"')[0] for line in results.output.splitlines()) == [
         "P01-adaptable", "P03-optimal"
     ]
@@ -193,7 +193,7 @@ def test_simulated_participants_round_trip_through_submit(thesis_study, tmp_path
     assert f"{len(sets)} new" in result.output
     rows = [
         json.loads(line)
-        for line in invoke(environ, "results", "thesis-sample", "--format", "json").output.splitlines()
+        for line in invoke(environ, "results", "thesis-sample", "--format", "jsonl").output.splitlines()
     ]
     assert {r["participant"] for r in rows} == {s.participant for s in sets}
     assert all(r["metadata"]["expected_verdict"] in ("adaptable", "unadaptable") for r in rows)
@@ -246,17 +246,18 @@ def test_results_are_one_row_per_participant_with_metadata_columns(thesis_study,
     for path in (first, again):
         assert invoke(environ, "submit", "thesis-sample", str(path)).exit_code == 0
     current = [
-        json.loads(line) for line in invoke(environ, "results", "thesis-sample", "--format", "json").output.splitlines()
+        json.loads(line)
+        for line in invoke(environ, "results", "thesis-sample", "--format", "jsonl").output.splitlines()
     ]
     assert [(r["participant"], r["verdict"]) for r in current] == [("P", "adaptable")]  # its latest set
-    every = invoke(environ, "results", "thesis-sample", "--all-sets", "--format", "json").output.splitlines()
+    every = invoke(environ, "results", "thesis-sample", "--all-sets", "--format", "jsonl").output.splitlines()
     assert len(every) == 2
     csv_lines = invoke(environ, "results", "thesis-sample", "--format", "csv").output.splitlines()
     assert csv_lines[0].split(",")[-1] == "metadata.condition" and csv_lines[1].endswith(",A")
     assert (
         len(
             invoke(
-                environ, "results", "thesis-sample", "--metadata", "condition=A", "--format", "json"
+                environ, "results", "thesis-sample", "--metadata", "condition=A", "--format", "jsonl"
             ).output.splitlines()
         )
         == 1

@@ -29,7 +29,7 @@ def test_two_workers_finish_every_job_exactly_once(pipeline, tmp_path):
     assert all(j.attempts == 1 for j in jobs), "no job ran twice"
     assert sorted(p.evaluations_per_set().values()) == [1] * 24
     assert len({j.worker for j in jobs}) >= 2, "both workers took jobs"
-    rows = [json.loads(line) for line in p.cli("results", "thesis-sample", "--format", "json").stdout.splitlines()]
+    rows = [json.loads(line) for line in p.cli("results", "thesis-sample", "--format", "jsonl").stdout.splitlines()]
     verdicts = {r["participant"].split("-", 1)[1]: r["verdict"] for r in rows}
     assert verdicts == {"P01-adaptable": "adaptable", "P02-unadaptable": "unadaptable", "P03-optimal": "adaptable"}
 

@@ -1,0 +1,210 @@
+"""The study report as one self-contained HTML file: figures embedded as PNG data URIs, the
+style inline, no script and no reference to anything outside the file, so that it opens the
+same from a laptop, an e-mail attachment or MLflow's artifact view.
+
+Every value that came from a participant or a study file (ids, metadata, descriptions) is
+escaped: a report is opened in a browser, and a participant id is hostile input.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from collections.abc import Mapping, Sequence
+from datetime import UTC, datetime
+from html import escape
+from typing import Any
+
+from service.study_figures import VERDICT_STYLE
+
+FIGURE_CAPTIONS = {
+    "alpha_by_group": (
+        "α of each participant: one point per participant, its marker its verdict; the dashed line is β and "
+        "the shaded band α ≥ β, where a preference is safe to adopt (adaptable); the blue bar is the group's mean α."
+    ),
+    "verdict_counts": "Participants by verdict in each group.",
+    "training_curves": (
+        "The IRL training curve of each participant's current evaluation, coloured by group: the loss "
+        "(negative log-likelihood of the demonstrations) and the gap between the demonstrations' and the "
+        "learned policy's state visitation, per iteration."
+    ),
+}
+GROUP_COLUMNS = (
+    ("by", "by"), ("value", "group"), ("participants", "participants"), ("adaptable", "adaptable"),
+    ("unadaptable", "unadaptable"), ("undefined", "undefined"), ("share_adaptable", "share adaptable"),
+    ("share_adaptable_ci", "95% CI (Wilson)"), ("alpha_mean", "α mean"), ("alpha_median", "α median"),
+    ("alpha_ci", "α mean 95% CI (bootstrap)"), ("beta", "β"), ("evd_mean", "EVD mean"),
+)
+COMPARISON_COLUMNS = (
+    ("by", "by"), ("a", "a"), ("b", "b"), ("share_difference", "share adaptable a − b"),
+    ("share_difference_ci", "95% CI (Newcombe)"), ("fisher_p", "Fisher's exact p"),
+    ("alpha_difference", "mean α a − b"), ("mannwhitney_p", "Mann–Whitney U p"),
+)
+PARTICIPANT_COLUMNS = (
+    "participant", "batch", "metadata", "alpha", "beta", "verdict", "preference_case", "learned_return",
+    "optimal_return", "least_ideal_return", "evd", "iterations", "converged", "mlflow_run_id",
+)
+MAX_PARTICIPANT_ROWS = 2000
+"""Rows of the participant table in the HTML; participants.csv and .parquet have them all."""
+
+STYLE = """
+body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 2rem auto; max-width: 75rem;
+       padding: 0 1rem; color: #1b1b1b; line-height: 1.45; }
+h1 { font-size: 1.6rem; margin-bottom: 0.2rem; } h2 { font-size: 1.25rem; margin-top: 2.2rem;
+     border-bottom: 1px solid #ddd; padding-bottom: 0.2rem; }
+.meta { color: #555; font-size: 0.9rem; }
+table { border-collapse: collapse; margin: 0.6rem 0; font-size: 0.86rem; }
+th, td { border: 1px solid #d4d4d4; padding: 0.25rem 0.5rem; text-align: left; vertical-align: top; }
+th { background: #f3f3f3; } td.number { text-align: right; font-variant-numeric: tabular-nums; }
+figure { margin: 1rem 0; } figcaption { color: #444; font-size: 0.88rem; max-width: 60rem; }
+img { max-width: 100%; height: auto; border: 1px solid #eee; }
+pre { background: #f7f7f7; padding: 0.6rem; overflow-x: auto; font-size: 0.8rem; }
+.verdict-adaptable { color: #1a7a1a; font-weight: 600; } .verdict-unadaptable { color: #b3261e; font-weight: 600; }
+.verdict-undefined { color: #666; font-weight: 600; }
+.participants { display: grid; grid-template-columns: repeat(auto-fill, minmax(30rem, 1fr)); gap: 1rem; }
+"""
+
+
+def data_uri(png: bytes) -> str:
+    return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
+
+
+def _number(value: Any, digits: int = 4) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return "–" if not math.isfinite(value) else f"{value:.{digits}g}"
+    return "–" if value is None else str(value)
+
+
+def _cell(key: str, value: Any) -> str:
+    if key == "verdict" and isinstance(value, str):
+        return f'<td class="verdict-{escape(value)}">{escape(value)}</td>'
+    if isinstance(value, list) and all(isinstance(v, int | float) for v in value):
+        return '<td class="number">[' + ", ".join(_number(v) for v in value) + "]</td>"
+    if isinstance(value, dict):
+        text = ", ".join(f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in value.items())
+        return f"<td>{escape(text)}</td>"
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return f'<td class="number">{escape(_number(value))}</td>'
+    return f"<td>{escape(_number(value))}</td>"
+
+
+def _table(rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str, str]], *, table_id: str) -> str:
+    head = "".join(f"<th>{escape(title)}</th>" for _, title in columns)
+    body = "".join("<tr>" + "".join(_cell(key, row.get(key)) for key, _ in columns) + "</tr>" for row in rows)
+    return f'<table id="{table_id}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+
+
+def _definition_list(items: Sequence[tuple[str, Any]]) -> str:
+    rows = "".join(f"<tr><th>{escape(k)}</th>{_cell(k, v)}</tr>" for k, v in items)
+    return f'<table id="settings"><tbody>{rows}</tbody></table>'
+
+
+def render_report(
+    document: Mapping[str, Any],
+    *,
+    definition: Mapping[str, Any],
+    figures: Mapping[str, bytes],
+    participant_figures: Sequence[tuple[str, bytes]] = (),
+    generated_at: datetime | None = None,
+) -> str:
+    """The HTML of a study report. ``document``: ``service.reports.study_report``'s;
+    ``definition``: the environment spec and configuration; ``figures``: name → PNG bytes."""
+    generated = (generated_at or datetime.now(UTC)).strftime("%Y-%m-%d %H:%M UTC")
+    study = str(document["study"])
+    participants = list(document["participants"])
+    environment = document["environment"]
+    whole = next((g for g in document["groups"] if g["by"] == "study"), None)
+    summary = "no evaluations yet"
+    if whole is not None and whole["participants"]:
+        share = whole["share_adaptable"]
+        summary = (
+            f"{whole['participants']} participants: {whole['adaptable']} adaptable, {whole['unadaptable']} "
+            f"unadaptable, {whole['undefined']} undefined"
+            + (f"; share adaptable {share:.1%}" if share is not None else "")
+        )
+    settings = [
+        ("environment", f"{environment['name']} ({environment['kind']}, {environment['n_states']:,} states, "
+                        f"horizon {environment['horizon']}, spec {environment['spec_hash'][:12]})"),
+        ("reward observability", document["reward_observability"]),
+        ("β", document["beta"]),
+        ("β fixed by the study", document.get("beta_fixed")),
+        ("grouped by", ", ".join(document["by"]) or "study and batch"),
+        ("bootstrap seed", document["seed"]),
+        ("study created", definition.get("created_at")),
+    ]
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        f"<title>prefeval report: {escape(study)}</title>",
+        f"<style>{STYLE}</style></head><body>",
+        f"<h1>Study {escape(study)}</h1>",
+        f'<p id="description">{escape(document.get("description") or "(no description)")}</p>',
+        f'<p class="meta">prefeval {escape(str(document["prefeval_version"]))} · generated {generated} · '
+        f'<span id="summary">{escape(summary)}</span></p>',
+        "<h2>Figures</h2>",
+    ]
+    for name, png in figures.items():
+        caption = FIGURE_CAPTIONS.get(name, name)
+        parts.append(
+            f'<figure id="figure-{escape(name)}"><img src="{data_uri(png)}" alt="{escape(caption)}">'
+            f"<figcaption>{escape(caption)} Also in {escape(name)}.png and {escape(name)}.svg.</figcaption></figure>"
+        )
+    parts += [
+        "<h2>Groups</h2>",
+        "<p>Each participant counts once, with its current evaluation (its latest set's). Share adaptable is "
+        "among participants with a verdict; its interval is Wilson's; α's interval is a seeded percentile "
+        "bootstrap of the mean.</p>",
+        _table(document["groups"], GROUP_COLUMNS, table_id="groups"),
+    ]
+    if document["comparisons"]:
+        parts += [
+            "<h2>Comparisons between groups</h2>",
+            "<p>For each pair of values of a grouping key: the difference in share adaptable with Newcombe's "
+            "interval and Fisher's exact test, and the difference in mean α with the two-sided Mann–Whitney "
+            "U test.</p>",
+            _table(document["comparisons"], COMPARISON_COLUMNS, table_id="comparisons"),
+        ]
+    shown = participants[:MAX_PARTICIPANT_ROWS]
+    more = len(participants) - len(shown)
+    parts += [
+        "<h2>Participants</h2>",
+        f"<p>{len(participants)} participants"
+        + (f"; the first {len(shown)} shown, all of them in participants.csv and participants.parquet" if more else
+           "; also in participants.csv and participants.parquet")
+        + ".</p>",
+        _table(shown, [(c, c.replace("_", " ")) for c in PARTICIPANT_COLUMNS], table_id="participants"),
+    ]
+    if participant_figures:
+        parts += [
+            "<h2>Participant figures</h2>",
+            "<p>Left, the task: R as it pays (coin values, the terminal reward on the base), with π* "
+            f"(green) and the participant's demonstration (blue). Right, R̂ as learned, with π̂ (red). "
+            f"The first {len(participant_figures)} participants; every participant's is reward.png in its "
+            "MLflow run.</p>",
+            '<div class="participants">',
+        ]
+        for participant, png in participant_figures:
+            parts.append(
+                f'<figure><img src="{data_uri(png)}" alt="reward figure of participant {escape(participant)}">'
+                f"<figcaption>{escape(participant)}</figcaption></figure>"
+            )
+        parts.append("</div>")
+    legend = ", ".join(f"{verdict}: {style[1]} {style[0].removeprefix('tab:')}" for verdict, style in
+                       VERDICT_STYLE.items())
+    parts += [
+        "<h2>Settings and environment</h2>",
+        _definition_list(settings),
+        "<h3>Evaluation configuration</h3>",
+        f"<pre>{escape(json.dumps(definition.get('config') or {}, indent=2, sort_keys=True))}</pre>",
+        "<h3>Environment specification</h3>",
+        f"<pre>{escape(json.dumps(definition.get('environment_spec') or {}, indent=2))}</pre>",
+        f'<p class="meta">Markers in the α figure: {escape(legend)}.</p>',
+        "</body></html>",
+    ]
+    return "\n".join(parts) + "\n"

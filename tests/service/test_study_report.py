@@ -1,0 +1,144 @@
+"""The study report's pieces without a database: figures, the HTML page and the Parquet export."""
+
+from __future__ import annotations
+
+import io
+import re
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from service.report_html import render_report
+from service.reports import participant_columns, participants_parquet
+from service.study_figures import (
+    FIGURE_NAMES,
+    VERDICT_STYLE,
+    figure_bytes,
+    strip_groups,
+    study_figures,
+    write_study_figures,
+)
+from tests.service.test_analysis import STUDY
+
+BETA = 115 / 150
+
+
+def participants() -> list[dict]:
+    rows = []
+    for i, r in enumerate(STUDY):
+        rows.append({**r, "participant": f"{r['metadata']['condition']}-{i:02d}", "job": i + 1})
+    rows[0]["metadata"] = {"condition": "A", "age": 31, "survey": {"done": True}}
+    return rows
+
+
+def report_document(by=("condition",)) -> dict:
+    from service.analysis import analyse
+
+    rows = participants()
+    return {
+        "study": "thesis <conditions>", "description": "A & B, <script>alert(1)</script>",
+        "environment": {"name": "thesis-sample", "kind": "coinworld", "n_states": 31, "horizon": 4,
+                        "spec_hash": "ab" * 32},
+        "reward_observability": "full", "beta": BETA, "beta_fixed": False, "by": list(by), "seed": 0,
+        "prefeval_version": "0.1.0", "participants": rows, **analyse(rows=rows, by=by, seed=0),
+    }
+
+
+CURVES = {p["participant"]: {"loss": [3.0, 2.0, 1.0], "visitation_gap": [1.0, 0.1, 0.01]} for p in participants()}
+
+
+def test_participants_are_grouped_by_the_first_key_else_by_batch():
+    rows = participants()
+    by_condition = strip_groups(rows, by=["condition", "other"])
+    assert by_condition.by == "condition" and by_condition.labels == ["A", "B"]
+    assert [len(m) for m in by_condition.members] == [5, 5]
+    by_batch = strip_groups(rows)
+    assert by_batch.by == "batch" and by_batch.labels == ["b1", "b2"]  # submission order
+    one = strip_groups([r for r in rows if r["batch"] == "b1"])
+    assert one.by == "study" and [len(m) for m in one.members] == [8]
+
+
+def test_the_alpha_strip_plot_draws_each_participant_with_its_verdict_marker():
+    figures = study_figures(report_document(), curves=CURVES)
+    assert list(figures) == list(FIGURE_NAMES)
+    ax = figures["alpha_by_group"].axes[0]
+    points = {c.get_label(): c.get_offsets() for c in ax.collections if c.get_label() in
+              {f"{v} ({n})" for v, n in (("adaptable", 7), ("unadaptable", 3), ("undefined", 0))}}
+    assert set(points) == {"adaptable (7)", "unadaptable (3)", "undefined (0)"}
+    adaptable = np.asarray(points["adaptable (7)"])
+    assert sorted(adaptable[:, 1]) == pytest.approx([0.9] * 5 + [1.0] * 2)
+    assert np.all(np.abs(adaptable[:, 0] - np.round(adaptable[:, 0])) < 0.2)  # jittered within its strip
+    unadaptable = np.asarray(points["unadaptable (3)"])
+    assert np.allclose(unadaptable[:, 1], 8 / 150) and np.all(np.round(unadaptable[:, 0]) == 1)  # condition B
+    (beta_line,) = [line for line in ax.get_lines() if line.get_label().startswith("β = ")]
+    assert beta_line.get_ydata()[0] == pytest.approx(BETA)
+    markers = {label: VERDICT_STYLE[label.split(" ")[0]][1] for label in points}
+    assert markers["unadaptable (3)"] == "X"
+
+
+def test_verdict_counts_and_training_curves():
+    figures = study_figures(report_document(), curves=CURVES)
+    bars = figures["verdict_counts"].axes[0].containers
+    assert [[int(b.get_height()) for b in c] for c in bars] == [[5, 2], [0, 3], [0, 0]]
+    loss_ax, gap_ax = figures["training_curves"].axes[:2]
+    (a, b) = loss_ax.collections
+    assert len(a.get_segments()) == 5 and len(b.get_segments()) == 5
+    assert np.allclose(a.get_segments()[0], [[1, 3.0], [2, 2.0], [3, 1.0]])
+    assert gap_ax.get_yscale() == "log"
+
+
+def test_figures_are_written_as_png_and_svg(tmp_path):
+    figures = study_figures(report_document(), curves={})  # no curve stored: said on the figure
+    written = write_study_figures(tmp_path, figures)
+    for name in FIGURE_NAMES:
+        assert written[name]["png"].read_bytes().startswith(b"\x89PNG")
+        assert b"<svg" in written[name]["svg"].read_bytes()[:500]
+    assert b"<dc:date>" not in figure_bytes(figures["verdict_counts"], "svg")  # a report again differs by its data only
+
+
+def test_the_html_report_is_self_contained_and_escapes_what_participants_sent():
+    document = report_document()
+    document["participants"][1]["participant"] = '<img src="http://evil.example/x.png">'
+    figures = {name: figure_bytes(f, "png") for name, f in study_figures(document, curves=CURVES).items()}
+    html = render_report(document, definition={"config": {"irl": {"iterations": 50}}, "environment_spec": {
+        "kind": "coinworld", "grid": ["#Q#", "NBQ", "#D#"]}}, figures=figures, participant_figures=[("A-00", b"png")])
+    assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//""", html)  # nothing fetched from anywhere
+    assert '&lt;img src=&quot;http://evil.example/x.png&quot;&gt;' in html  # the id as text, never as an image
+    assert re.sub(r"&lt;img src=&quot;http://evil\.example", "", html).count("http") == 0
+    assert "<script" not in html.lower()  # the description's script is text, not code
+    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in html and "thesis &lt;conditions&gt;" in html
+    assert html.count('src="data:image/png;base64,') == len(figures) + 1
+    assert 'id="groups"' in html and 'id="comparisons"' in html and 'id="participants"' in html
+    assert "prefeval 0.1.0" in html and "&quot;iterations&quot;: 50" in html and "NBQ" in html
+    assert 'class="verdict-unadaptable"' in html
+
+
+def test_the_parquet_export_round_trips_with_metadata_columns():
+    rows = participants()
+    buffer = io.BytesIO()
+    participants_parquet(rows, buffer)
+    table = pq.read_table(io.BytesIO(buffer.getvalue()))
+    assert table.num_rows == len(rows)
+    columns = table.column_names
+    assert "metadata" not in columns and {"metadata.condition", "metadata.age", "metadata.survey.done"} <= set(columns)
+    data = table.to_pylist()
+    assert [r["metadata.condition"] for r in data] == [r["metadata"]["condition"] for r in rows]
+    assert data[0]["metadata.age"] == 31 and data[1]["metadata.age"] is None
+    assert data[0]["metadata.survey.done"] is True
+    assert [r["alpha"] for r in data] == [r["alpha"] for r in rows]
+    assert [r["participant"] for r in data] == [r["participant"] for r in rows]
+    flat = participant_columns(rows)
+    assert list(flat[0]) == columns
+
+
+def test_a_parquet_column_of_mixed_types_becomes_text_and_an_empty_export_keeps_its_columns(tmp_path):
+    rows = [{"participant": "P1", "alpha": 1, "metadata": {"code": 7}},
+            {"participant": "P2", "alpha": 0.5, "metadata": {"code": "x7"}}]
+    path = tmp_path / "p.parquet"
+    participants_parquet(rows, path)
+    data = pq.read_table(path).to_pylist()
+    assert [r["metadata.code"] for r in data] == ["7", '"x7"']  # JSON text: 7 and "x7" stay apart
+    assert [r["alpha"] for r in data] == [1.0, 0.5]  # ints among floats are floats
+    participants_parquet([], path, columns=["participant", "metadata", "alpha"])
+    assert pq.read_table(path).column_names == ["participant", "alpha"]
