@@ -354,7 +354,7 @@ def _pydantic_problem(error: Any, participant: str | None, source: str | None) -
 def _place(loc: Sequence[str | int]) -> dict[str, Any]:
     """The trajectory, or the comparison and its side, and the step (all from 1) a path in a set points at."""
     where: dict[str, Any] = {}
-    steps: list[Any] = []
+    steps: Sequence[str | int] = ()
     if len(loc) >= 2 and isinstance(loc[1], int):
         if loc[0] == "trajectories":
             where["trajectory"], steps = loc[1] + 1, loc[2:]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import select
@@ -81,7 +82,7 @@ def participant_suggestions(
     }
 
 
-def _answered(mdp, contents: list[dict[str, Any]], *, pad_with_stay: bool) -> list[Comparison]:
+def _answered(mdp, contents: Sequence[dict[str, Any]], *, pad_with_stay: bool) -> list[Comparison]:
     """The comparisons of every stored set (checked when submitted), resolved again."""
     out: list[Comparison] = []
     for content in contents:
