@@ -2,8 +2,11 @@
 
 Candidates are rollouts of π* (every tie of R at random), π̃, π̂, each ensemble member's
 optimal policy and the uniformly random policy (``simulation.candidate_pool``). Every pair of
-distinct candidates the participant has not answered yet is scored by the ensemble's
-disagreement on it, the variance across members of
+distinct candidates the participant has not answered yet, and once there is an ensemble every
+such pair with at least one rollout of π̂ or of a member's optimal policy (the trajectories
+an agent would follow: where R̂ is wrong, such a policy exploits it, and only an answer on its
+own trajectory corrects that, as in Christiano et al.'s queries from the current policy), is
+scored by the ensemble's disagreement on it, the variance across members of
 
     P̂_k[a ≻ b] = (1 − ε) σ(Σ R̂_k(a) − Σ R̂_k(b)) + ε / 2,
 
@@ -88,6 +91,11 @@ def suggest_pairs(
     if asked:
         fresh = np.array([frozenset((keys[i], keys[j])) not in asked for i, j in zip(first, second)], dtype=bool)
         first, second = first[fresh], second[fresh]
+    if member_rewards is not None:
+        on_policy = np.array([c.source == "learned" or c.source.startswith("member-") for c in pool])
+        mine = on_policy[first] | on_policy[second]
+        if mine.sum() >= n:  # else every fresh pair, so that n can still be met
+            first, second = first[mine], second[mine]
     if len(first) == 0:
         return []
 
