@@ -30,8 +30,9 @@ lint: install
 	$(BIN)/mypy || status=1; \
 	exit $$status
 
-# The thesis study, embedded (SQLite, a local MLflow store, jobs in-process), in demo/.
-# DEMO_DIR=... runs it elsewhere; running it again changes nothing.
+# The thesis study, embedded (SQLite, a local MLflow store, jobs in-process), in demo/; it
+# ends by writing the study report to demo/report/ and printing where report.html is.
+# DEMO_DIR=... runs it elsewhere; running it again changes nothing but the report's date.
 DEMO_DIR ?= demo
 demo: install
 	mkdir -p $(DEMO_DIR)

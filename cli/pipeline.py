@@ -403,39 +403,40 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path |
     settings = _settings()
     db = _database(settings)
     document = study_report(db, study=name, by=by, seed=seed)
-    if out is not None:
-        _write_report(db, settings, name, out=out, by=by, seed=seed, err=as_json)
     if as_json:
         click.echo(json.dumps(document))
-        return
-    if not document["participants"]:
+    elif not document["participants"]:
         click.echo(f"no evaluations in study {name} yet")
-        return
-    print_table([{c: _cell(g[c]) for c in REPORT_COLUMNS} for g in document["groups"]], list(REPORT_COLUMNS))
-    if document["comparisons"]:
-        click.echo("")
-        rows = [{c: _cell(x[c]) for c in COMPARISON_COLUMNS} for x in document["comparisons"]]
-        print_table(rows, list(COMPARISON_COLUMNS))
-    print_agreement(document["participants"])
+    else:
+        print_table([{c: _cell(g[c]) for c in REPORT_COLUMNS} for g in document["groups"]], list(REPORT_COLUMNS))
+        if document["comparisons"]:
+            click.echo("")
+            rows = [{c: _cell(x[c]) for c in COMPARISON_COLUMNS} for x in document["comparisons"]]
+            print_table(rows, list(COMPARISON_COLUMNS))
+        print_agreement(document["participants"])
+    if out is not None:  # last: where the report is ends the output
+        if not as_json:
+            click.echo("")
+        _write_report(db, settings, name, out=out, by=by, seed=seed, err=as_json)
 
 
 def _write_report(db, settings, name: str, *, out: Path, by: tuple[str, ...], seed: int, err: bool = False) -> None:
-    """Write the report folder, say where it is, then log it to MLflow (a warning if MLflow
-    cannot be reached: the files are the report, MLflow a copy)."""
+    """Write the report folder, log it to MLflow (a warning if MLflow cannot be reached: the
+    files are the report, MLflow a copy), then say where it is."""
     from service.errors import TrackingUnavailable
     from service.reports import write_report
 
     written = write_report(db, study=name, out=out, by=by, seed=seed)
-    click.echo(f"report of study {name}: {written.html} ({len(written.files)} files in {written.folder})", err=err)
     try:
         from service.tracking import Tracker
 
         tracker = Tracker(tracking_uri=settings.tracking_uri, timeout_seconds=settings.tracking_timeout_seconds)
         run_id = tracker.log_study_report(study=name, folder=written.folder, description=_description(db, name))
+        click.echo(f"logged to MLflow as run {run_id} (\"study report\") of experiment {name}", err=err)
     except TrackingUnavailable as exc:
         click.echo(f"warning: the report is not in MLflow: {exc}", err=True)
-        return
-    click.echo(f"logged to MLflow: run {run_id} (\"study report\") of experiment {name}", err=err)
+    # Last, so that it is the line a reader looks for.
+    click.echo(f"report of study {name} ({len(written.files)} files in {written.folder}): {written.html}", err=err)
 
 
 def _description(db, study: str) -> str | None:

@@ -37,7 +37,7 @@ def test_report_out_writes_the_html_figures_and_exports_and_logs_them(conditions
     out = tmp_path / "report"
     result = invoke(conditions_study, "report", "thesis-sample", "--by", "condition", "--out", str(out))
     assert result.exit_code == 0, result.output
-    assert f"{out / 'report.html'}" in result.output and "logged to MLflow: run" in result.output
+    assert f"{out / 'report.html'}" in result.output and "logged to MLflow as run" in result.output
     names = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
     for figure in ("alpha_by_group", "verdict_counts", "training_curves"):
         assert {f"{figure}.png", f"{figure}.svg"} <= names
