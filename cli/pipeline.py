@@ -196,6 +196,7 @@ def study_show(name: str, as_json: bool) -> None:
         ("least_ideal_return", number(info["least_ideal_return"], 6)),
         ("beta", number(info["beta"]) + (" (fixed)" if info["beta_fixed"] else "")),
         ("has_ties", f"yes, {len(info['ties'])} tie(s)" if info["has_ties"] else "no"),
+        ("learner", " ".join([info["config"].get("learner", "demonstrations"), *_comparison_settings(info["config"])])),
         ("irl", json.dumps(info["config"]["irl"])),
         ("solver", info["config"]["solver"]),
         ("jobs", ", ".join(f"{k} {v}" for k, v in info["jobs"].items())),
@@ -205,6 +206,11 @@ def study_show(name: str, as_json: bool) -> None:
     width = max(len(k) for k, _ in lines)
     for key, value in lines:
         click.echo(f"{key.ljust(width)}  {value}")
+
+
+def _comparison_settings(config: dict) -> list[str]:
+    """The comparison learner's settings as JSON, when the study learns from comparisons."""
+    return [json.dumps(config["comparisons"])] if "comparisons" in config else []
 
 
 # --- submit, status, results ---------------------------------------------------------------
