@@ -166,7 +166,7 @@ def active_against_random(world: str, mdp, solution, args, out) -> list[dict]:
     for mode in ("random", "active"):
         rngs = [np.random.default_rng([args.seed, entry.entry, p]) for entry, p in people]
         answered: list[list[Comparison]] = [[] for _ in people]
-        members = [None] * len(people)
+        members: list[np.ndarray | None] = [None] * len(people)
         begin = time.perf_counter()
         for round_ in range(1, args.rounds + 1):
             for i, (entry, _p) in enumerate(people):

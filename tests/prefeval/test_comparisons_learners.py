@@ -165,7 +165,7 @@ def test_both_descends_on_the_demonstration_likelihood_plus_weighted_comparisons
             )[0].learned_reward
             for s in ([demo], flipped)
         ]
-        assert np.allclose(*rewards) == same
+        assert np.allclose(rewards[0], rewards[1]) == same
 
 
 def simulated(mdp, spec, teachers, seed=0):
@@ -186,7 +186,7 @@ def test_noiseless_comparers_on_the_thesis_sample_give_the_verdict_they_deserve(
     )
     optimal = [e for e in evaluations if e.metadata["teacher"] == "optimal"]
     assert np.mean([e.alpha for e in optimal]) >= 0.9 and sum(e.alpha == pytest.approx(1.0) for e in optimal) >= 4
-    assert all(e.comparison_accuracy >= 0.9 for e in evaluations)
+    assert all(e.comparison_accuracy is not None and e.comparison_accuracy >= 0.9 for e in evaluations)
     matched = sum(e.verdict == e.metadata["expected_verdict"] for e in evaluations)
     assert matched >= 8
     # The thesis teacher answers by R̄: equal where R differs, so its answers show new ties.
