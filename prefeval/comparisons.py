@@ -237,6 +237,7 @@ def learn_from_comparisons(
     Ibarz et al. 2018), every member descends on NLL + ``comparison_weight`` · cross-entropy,
     NLL the MaxEnt negative log-likelihood of the participant's demonstrations per trajectory
     (``irl`` gives its soft value tolerance), through ``irl.demonstration_gradient``.
+    ``device`` (the study's ``irl.device``, resolved) holds every tensor of the training.
     """
     config.check()
     if not comparison_sets:
@@ -250,7 +251,9 @@ def learn_from_comparisons(
     target = torch.device(device) if device is not None else torch.device("cpu")
     demonstration_term = None
     if demonstrations is not None:  # member k of participant p is column p·K + k
-        irl_config = dataclasses.replace(irl or IRLConfig(), dtype=str(dtype).removeprefix("torch."))
+        irl_config = dataclasses.replace(
+            irl or IRLConfig(), dtype=str(dtype).removeprefix("torch."), device=target.type
+        )
         demonstration_term = demonstration_gradient(
             mdp=mdp, demonstrations=[d for d in demonstrations for _ in range(n_members)], config=irl_config
         )
@@ -282,7 +285,7 @@ def learn_from_comparisons(
             if demonstration_term is None:
                 total.backward()
             else:
-                gradient, nll = demonstration_term(reward.detach().cpu())
+                gradient, nll = demonstration_term(reward.detach())
                 torch.autograd.backward(
                     [config.comparison_weight * total, reward], [None, gradient.to(target, dtype)]
                 )

@@ -544,7 +544,7 @@ def learn(
     results = learn_from_comparisons(
         mdp=mdp, comparison_sets=demonstrations, config=settings, hidden_sizes=config.irl.hidden_sizes,
         standardize_features=config.irl.standardize_features, dtype=config.irl.torch_dtype, progress=progress,
-        demonstrations=demonstrations if both else None, irl=config.irl,
+        demonstrations=demonstrations if both else None, irl=config.irl, device=config.irl.torch_device,
     )
     out = []
     for r in results:
