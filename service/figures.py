@@ -39,6 +39,7 @@ MAX_REASON_LENGTH = 6000  # what an MLflow tag value may hold
 logger = logging.getLogger(__name__)
 
 _ANNOTATE_CELLS = 100  # write each cell's value when the grid has at most this many cells
+_HALO_CELLS = 36  # outline R̂'s values (readable on any colour) up to this many cells
 _NUMBER_STEPS = 40  # number a path's steps when it has at most this many
 _MAX_DEMONSTRATIONS = 5  # trajectories drawn per participant; the rest are left out and said so
 _STAY_LABELS = 12
@@ -144,9 +145,11 @@ class RewardFigure:
         self._learned_bar.set([(0, 1.02, _short(high), "black")], va="bottom")
         self._learned_bar_low.set([(0, -0.02, _short(low), "black")], va="top")
         if self._learned_values is not None:
-            self._learned_values.set(
-                [(c, r + _LABEL_Y, _short(v), "black") for (r, c), v in np.ndenumerate(learned) if np.isfinite(v)]
-            )
+            span = (high - low) or 1.0
+            self._learned_values.set([
+                (c, r + _LABEL_Y, _short(v), "black" if self._halo or (v - low) / span > 0.6 else "white")
+                for (r, c), v in np.ndenumerate(learned) if np.isfinite(v)  # viridis is light at the top
+            ])
         states = [_trajectory_states(t) for t in (demonstrations or [])]
         shown = states[:_MAX_DEMONSTRATIONS]
         self._set_path("demonstration", shown)
@@ -207,8 +210,12 @@ class RewardFigure:
         self._task_values = self._task_labels(left_ax)
         self._learned_values = None
         if rows * cols <= _ANNOTATE_CELLS:
+            # A halo costs a second stroked drawing of every glyph: on larger grids the text
+            # takes black or white by the cell's colour instead.
+            self._halo = rows * cols <= _HALO_CELLS
             self._learned_values = _PathTexts(
-                right_ax, transform=right_ax.transData, size=_font_size(rows, cols) + 1, weight="bold", halo=True
+                right_ax, transform=right_ax.transData, size=_font_size(rows, cols) + 1, weight="bold",
+                halo=self._halo,
             )
         for kind, ax in (("optimal", left_ax), ("demonstration", left_ax), ("demonstration", right_ax),
                          ("learned", right_ax)):
