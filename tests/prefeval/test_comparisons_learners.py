@@ -220,3 +220,25 @@ def test_suggestions_at_a_cold_start_and_after_answers(thesis):
     assert all({str(s.a), str(s.b)} != {str(first.a), str(first.b)} for s in later)
     with pytest.raises(ValueError, match="n must be at least 1"):
         suggest_pairs(mdp=mdp, solution=solution, n=0)
+
+
+def test_both_batched_equals_one_at_a_time(thesis):
+    mdp, _ = thesis
+    sets = resolved(
+        mdp,
+        {"participant": "P1", "trajectories": [{"actions": ADAPTABLE}], "comparisons": [answer(OPTIMAL, QUITS, "a")]},
+        {"participant": "P2", "trajectories": [{"actions": QUITS}, {"actions": OPTIMAL}],
+         "comparisons": [answer(OPTIMAL, ADAPTABLE, "b"), answer(QUITS, ADAPTABLE, "equal")]},
+    )
+    settings = ComparisonConfig(ensemble=2, iterations=10)
+    irl = IRLConfig(dtype="float64")
+
+    def run(batch):
+        return learn_from_comparisons(
+            mdp=mdp, comparison_sets=batch, demonstrations=batch, config=settings, irl=irl, dtype=torch.float64
+        )
+
+    for together, s in zip(run(sets), sets):
+        (alone,) = run([s])
+        assert np.allclose(alone.learned_reward, together.learned_reward, atol=1e-8)
+        assert alone.demonstration_loss == pytest.approx(together.demonstration_loss, rel=1e-9)
