@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, Path, Query, Request
 
-from service.api.common import BODY_ERRORS, ERRORS, HTTPFailure, allow, db_of, principal, settings_of
+from service.api.common import ERRORS, ErrorDocument, HTTPFailure, allow, db_of, principal, settings_of
 from service.schema import SuggestionsDocument, string_problem
 from service.studies import NAME_LENGTH
 from service.suggestions import participant_suggestions
@@ -18,7 +18,11 @@ router = APIRouter(tags=["suggestions"])
 @router.get(
     "/studies/{name}/participants/{participant}/suggestions",
     response_model=SuggestionsDocument,
-    responses={**ERRORS, 422: BODY_ERRORS[422]},
+    responses={
+        **ERRORS,
+        409: {"model": ErrorDocument, "description": "The study is not ready (still preparing, or failed to)."},
+        422: {"model": ErrorDocument, "description": "n over PREFEVAL_MAX_SUGGESTIONS, or an unfit participant id."},
+    },
 )
 def get_suggestions(
     name: str,
