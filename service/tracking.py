@@ -150,6 +150,8 @@ class Tracker:
         self._views: dict[str, dict[str, Any]] = {}  # experiment id -> its saved view, as last set
         with self._guard("open the tracking store"):
             self._client = mlflow.MlflowClient(tracking_uri=tracking_uri)
+            if self.artifact_root is not None:
+                _write_ahead_log(self._client)
 
     # -- public calls ---------------------------------------------------------------------------
     def check(self) -> None:
@@ -213,9 +215,9 @@ class Tracker:
     def log_evaluation_runs(self, *, runs: list[tuple[str, RunInput]], mdp: TabularMDP) -> None:
         """Log each run's params, metrics, dataset input and artifacts, then mark it FINISHED.
 
-        Per run: one ``log_batch`` (params, ``prefeval.current`` and every metric; MLflow
-        splits it past 1000 values), one ``log_inputs``, the artifacts and one
-        ``set_terminated``; a run not made by this Tracker is read first (``get_run``), and a
+        Per run: one ``log_batch`` (params and every metric; MLflow splits it past 1000
+        values), one ``log_inputs``, the artifacts and one ``set_terminated``; a run not made
+        by this Tracker is read first (``get_run``) and gets ``prefeval.current`` again, and a
         retry never sends a metric value already there. The saved view gains a column per new
         metadata key; a participant's earlier runs are tagged ``prefeval.current`` false.
         """
@@ -266,17 +268,18 @@ class Tracker:
         from mlflow.entities import Metric, Param, RunTag
 
         logged: dict[str, float] = {}
-        if run_id in self._fresh:
+        tags = []
+        if run_id in self._fresh:  # made just now with every tag
             artifact_uri, experiment_id = self._fresh.pop(run_id)
-        else:  # made by an earlier attempt: see what it logged
+        else:  # made by an earlier attempt: see what it logged; a newer set may have come since
             run = self._client.get_run(run_id)
             logged = run.data.metrics
             if run.info.status == "FINISHED" and DONE_METRIC in logged:
                 return None
             artifact_uri, experiment_id = run.info.artifact_uri, run.info.experiment_id
+            tags.append(RunTag(CURRENT_TAG, str(item.current).lower()))
         evaluation = item.evaluation
         params = [Param(k, v) for k, v in run_params(item).items()]
-        tags = [RunTag(CURRENT_TAG, str(item.current).lower())]
         metrics = []
         if DONE_METRIC not in logged:
             now = int(time.time() * 1000)
@@ -593,6 +596,34 @@ def _configure_http(timeout_seconds: float) -> None:
     # Else set_terminated on a server fetches the run once more to print two "View run" lines
     # to stdout: a request per run and noise in a worker's log.
     os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
+
+
+def _write_ahead_log(client) -> None:
+    """A local SQLite store in WAL mode, synced at checkpoints rather than at each commit.
+
+    MLflow commits several times per call (a ``log_batch`` is four transactions), and each
+    commit of SQLite's default journal waits for the disk twice: most of what logging a run
+    cost. WAL also lets ``mlflow ui`` read while workers write. A process that crashes loses
+    nothing committed; only a power cut can drop the last commits of this copy (the SQL
+    database keeps the evaluations). Reached through MLflow's store object; a store without
+    one keeps SQLite's defaults.
+    """
+    import sqlalchemy
+
+    engine = getattr(getattr(getattr(client, "_tracking_client", None), "store", None), "engine", None)
+    if not isinstance(engine, sqlalchemy.engine.Engine) or engine.dialect.name != "sqlite":
+        return
+
+    if not sqlalchemy.event.contains(engine, "connect", _sqlite_pragmas):  # MLflow shares one engine per URI
+        sqlalchemy.event.listen(engine, "connect", _sqlite_pragmas)
+        engine.dispose()  # connections opened before the listener get the pragmas on reopening
+
+
+def _sqlite_pragmas(connection, _record) -> None:
+    cursor = connection.cursor()
+    cursor.execute("PRAGMA journal_mode=WAL")
+    cursor.execute("PRAGMA synchronous=NORMAL")
+    cursor.close()
 
 
 def _import_mlflow():

@@ -178,13 +178,17 @@ def test_one_top_level_run_per_participant(tracker, thesis, logged):
 
 
 def test_version_and_commit_on_each_run(tracker, logged):
+    """The commit is this checkout's (HEAD when the process first asked, so HEAD or an ancestor
+    of it: others may commit while the suite runs)."""
     _, run_ids = logged
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     for run_id in run_ids:
         tags = client(tracker).get_run(run_id).data.tags
         assert tags["prefeval.version"] == importlib.metadata.version("prefeval")
-        if (ROOT / ".git").exists() and commit:
-            assert tags["prefeval.commit"] == tags["mlflow.source.git.commit"] == commit
+        if (ROOT / ".git").exists():
+            commit = tags["prefeval.commit"]
+            assert commit == tags["mlflow.source.git.commit"]
+            ancestor = subprocess.run(["git", "merge-base", "--is-ancestor", commit, "HEAD"], cwd=ROOT)
+            assert ancestor.returncode == 0, commit
 
 
 def test_the_commit_without_git_comes_from_the_environment(monkeypatch):
@@ -221,12 +225,12 @@ def test_training_curve_is_one_step_per_iteration(tracker, thesis, logged):
     _, run_ids = logged
     for run_id, item in zip(run_ids, items):
         e = item.evaluation
-        curve = {"loss": e.training_curve.loss, "visitation_gap": e.training_curve.visitation_gap}
-        for key in CURVE_METRICS:
+        assert len(e.training_curve.loss) == len(e.training_curve.visitation_gap) == e.iterations
+        for key in CURVE_METRICS:  # comparison_loss: empty, the sample learns from demonstrations
+            values = getattr(e.training_curve, key)
             points = sorted(history(tracker, run_id, key), key=lambda m: m.step)
-            assert len(points) == e.iterations
-            assert [m.step for m in points] == list(range(1, e.iterations + 1))
-            np.testing.assert_allclose([m.value for m in points], curve[key], rtol=1e-12)
+            assert [m.step for m in points] == list(range(1, len(values) + 1))
+            np.testing.assert_allclose([m.value for m in points], values, rtol=1e-12)
         for key in SCALAR_METRICS:
             assert len(history(tracker, run_id, key)) == 1
 
