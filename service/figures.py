@@ -18,7 +18,7 @@ import io
 import logging
 import threading
 import weakref
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -114,14 +114,16 @@ class RewardFigure:
         return mdp.cells is not None and mdp.grid_shape is not None
 
     # -- one participant ----------------------------------------------------------------------
-    def render(self, evaluation: Evaluation, *, demonstrations: Sequence[Any] | None = None) -> bytes:
+    def render(
+        self, evaluation: Evaluation, *, demonstrations: Sequence[Any] | Mapping[str, Any] | None = None
+    ) -> bytes:
         """PNG bytes of the figure for one participant. ``demonstrations``: the participant's
-        trajectories (``prefeval.demonstrations.Trajectory`` or state-index arrays), drawn as
-        paths; None draws none."""
+        trajectories (``prefeval.demonstrations.Trajectory`` or state-index arrays), or the set
+        as submitted (a mapping with ``trajectories``), drawn as paths; None draws none."""
         with self._lock:
             return self._render(evaluation, demonstrations)
 
-    def _render(self, evaluation: Evaluation, demonstrations: Sequence[Any] | None) -> bytes:
+    def _render(self, evaluation: Evaluation, demonstrations: Sequence[Any] | Mapping[str, Any] | None) -> bytes:
         if self._figure is None:
             self._build()
         assert self._figure is not None
@@ -150,6 +152,8 @@ class RewardFigure:
                 (c, r + _LABEL_Y, _short(v), "black" if self._halo or (v - low) / span > 0.6 else "white")
                 for (r, c), v in np.ndenumerate(learned) if np.isfinite(v)  # viridis is light at the top
             ])
+        if isinstance(demonstrations, Mapping):  # a set as submitted: resolved against this MDP
+            demonstrations = _resolved(self.mdp, demonstrations)
         states = [_trajectory_states(t) for t in (demonstrations or [])]
         shown = states[:_MAX_DEMONSTRATIONS]
         self._set_path("demonstration", shown)
@@ -494,6 +498,20 @@ def _colour_range(values: np.ndarray) -> tuple[float, float]:
     return (low - 0.5, high + 0.5) if high - low < 1e-12 else (low, high)
 
 
+def _resolved(mdp: TabularMDP, raw: Mapping[str, Any]) -> tuple[Any, ...]:
+    """The trajectories of a set as submitted, as indices into ``mdp`` (none if it has none)."""
+    from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet, resolve_batch
+
+    if not raw.get("trajectories"):
+        return ()
+    try:
+        (resolved,) = resolve_batch(mdp=mdp, raw_sets=[RawDemonstrationSet.from_json(dict(raw))], pad_with_stay=False)
+    except DemonstrationError:  # evaluated after padding, say: the figure goes without the paths
+        logger.warning("the demonstrations of %r are not drawn: they do not resolve unpadded", raw.get("participant"))
+        return ()
+    return resolved.trajectories
+
+
 def _trajectory_states(trajectory: Any) -> np.ndarray:
     return np.asarray(getattr(trajectory, "states", trajectory), dtype=np.int64)
 
@@ -645,7 +663,8 @@ def per_cell(
 
 
 def write_figure(
-    folder: Path, *, figure: RewardFigure, evaluation: Evaluation, demonstrations: Sequence[Any] | None = None
+    folder: Path, *, figure: RewardFigure, evaluation: Evaluation,
+    demonstrations: Sequence[Any] | Mapping[str, Any] | None = None,
 ) -> str | None:
     """Write ``reward.png`` of one participant into ``folder``; on failure write nothing and
     return the reason, on one line with passwords hidden (the run is tagged with it)."""

@@ -223,7 +223,7 @@ class Tracker:
         """
         if not runs:
             return
-        figure = RewardFigure(mdp) if RewardFigure.applies_to(mdp) else None
+        figure = RewardFigure.for_mdp(mdp) if RewardFigure.applies_to(mdp) else None  # drawn once per MDP
         experiment_ids: dict[str, list[str]] = {}
         for run_id, item in runs:
             with self._guard(f"log run {run_id} of participant {item.evaluation.participant!r}"):
@@ -583,7 +583,9 @@ def write_artifacts(folder: Path, *, item: RunInput, figure: RewardFigure | None
     (folder / "evaluation.json").write_text(json.dumps(evaluation.summary(), indent=1, default=str))
     (folder / "environment.json").write_text(json.dumps(item.environment, indent=1, default=str))
     (folder / "demonstrations.json").write_text(json.dumps(item.demonstrations, default=str))
-    return None if figure is None else write_figure(folder, figure=figure, evaluation=evaluation)
+    if figure is None:
+        return None
+    return write_figure(folder, figure=figure, evaluation=evaluation, demonstrations=item.demonstrations)
 
 
 # -- MLflow set-up -------------------------------------------------------------------------------

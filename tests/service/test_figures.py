@@ -101,6 +101,8 @@ def test_the_paths_drawn_are_the_demonstration_and_both_policies(thesis):
         moved = sum(a != b for a, b in zip(paths["learned"][0], paths["learned"][0][1:]))
         assert len(pool["heads"].get_paths()) == moved  # an arrowhead per move
         assert len(pool["numbers"].items) == moved  # a number per move; stays are labelled apart
+    figure.render(evaluations[0], demonstrations=raw[0])  # the set as submitted, resolved by the figure
+    assert figure.drawn["paths"]["demonstration"] == [walk(raw[0]["trajectories"][0]["actions"])]
     figure.render(evaluations[1], demonstrations=sets[1].trajectories)  # P02 stays twice at the base
     stays = {text for *_, text in figure._path_artists["demonstration"][0]["stay_texts"].items}
     assert stays == {"stay 3,4"}

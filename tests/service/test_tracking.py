@@ -459,7 +459,7 @@ def test_importing_tracking_does_not_import_mlflow():
 def test_a_figure_that_fails_does_not_stop_the_run(tracker, thesis, monkeypatch):
     mdp, items = thesis
 
-    def broken(self, evaluation):
+    def broken(self, evaluation, **_):
         raise ValueError("no figure today")
 
     monkeypatch.setattr(RewardFigure, "render", broken)
