@@ -7,9 +7,8 @@ from __future__ import annotations
 import re
 from html import unescape
 
-from tests.e2e.conftest import invoke
+from tests.e2e.conftest import invoke, submit_conditions
 from tests.e2e.conftest import thesis_study as thesis_study  # the fixture, used here too
-from tests.e2e.test_report import submit_conditions
 
 CHECK = """<script>
 window.addEventListener("load", () => {

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner, Result
@@ -14,6 +16,20 @@ from tests.conftest import THESIS
 
 def invoke(environ: dict[str, str], *args: str) -> Result:
     return CliRunner().invoke(cli, list(args), env=environ, catch_exceptions=False)
+
+
+def submit_conditions(environ: dict[str, str], folder: Path) -> None:
+    """The thesis study with two conditions: A, 5 participants like P01; B, 3 like P02 and 2
+    optimal (like P03), each with ``metadata.condition``."""
+    p01, p02, p03 = (json.loads(line) for line in (THESIS / "participants.jsonl").read_text().splitlines())
+    like = [("A", p01)] * 5 + [("B", p02)] * 3 + [("B", p03)] * 2
+    sets = [
+        {**base, "participant": f"{condition}-{i:02d}", "metadata": {"condition": condition}}
+        for i, (condition, base) in enumerate(like)
+    ]
+    path = folder / "conditions.jsonl"
+    path.write_text("\n".join(json.dumps(s) for s in sets))
+    assert invoke(environ, "submit", "thesis-sample", str(path)).exit_code == 0
 
 
 @pytest.fixture

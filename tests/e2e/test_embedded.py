@@ -18,7 +18,7 @@ from prefeval.demonstrations import read_demonstration_file
 from service.db import Database
 from service.models import EvaluationRow, Job
 from tests.conftest import ROOT, THESIS
-from tests.e2e.conftest import invoke
+from tests.e2e.conftest import invoke, submit_conditions
 
 EXPECTED = {  # thesis 3.3: (α, verdict, preference case), by running the pipeline, not stored
     "P01-adaptable": ("0.9", "adaptable", "new_ties"),
@@ -76,19 +76,18 @@ def test_demo_stores_one_evaluation_per_participant(demo):
     assert all(r.learned_reward.shape == (31,) and r.learned_policy.shape == (4, 31) for r in rows)
 
 
-def test_demo_logs_one_nested_run_per_participant(demo):
+def test_demo_logs_one_run_per_participant(demo):
     workdir, out = demo
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
     experiment = client.get_experiment_by_name("thesis-sample")
-    runs = client.search_runs([experiment.experiment_id])
-    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
-    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
-    assert len(parents) == 1 and len(children) == 3
-    by_participant = {r.data.tags["participant"]: r for r in children}
+    runs = client.search_runs([experiment.experiment_id], filter_string="tags.`prefeval.kind` = 'evaluation'")
+    assert len(runs) == 3 and not any("mlflow.parentRunId" in r.data.tags for r in runs)  # in the experiment itself
+    assert len({r.data.tags["prefeval.batch_id"] for r in runs}) == 1
+    by_participant = {r.data.tags["participant"]: r for r in runs}
     assert set(by_participant) == set(EXPECTED)
     for participant, (alpha, verdict, case) in EXPECTED.items():
         run = by_participant[participant]
-        assert run.data.tags["mlflow.parentRunId"] == parents[0].info.run_id
+        assert run.data.tags["prefeval.current"] == "true"
         assert set(run.data.metrics) >= METRICS
         assert f"{run.data.metrics['alpha']:.6g}" == alpha
         assert run.data.tags["verdict"] == verdict and run.data.tags["preference_case"] == case
@@ -159,7 +158,7 @@ def test_tracking_down_keeps_results_in_sql_until_sync(thesis_study, tmp_path):
     assert "0 evaluation(s) logged" in invoke(environ, "sync").output  # each once
     client = mlflow.MlflowClient(tracking_uri=environ["MLFLOW_TRACKING_URI"])
     runs = client.search_runs([client.get_experiment_by_name("thesis-sample").experiment_id])
-    assert len([r for r in runs if "mlflow.parentRunId" in r.data.tags]) == 3
+    assert len([r for r in runs if "prefeval.evaluation_id" in r.data.tags]) == 3
 
 
 def test_submit_refuses_a_bad_batch_whole(thesis_study, tmp_path):
@@ -210,15 +209,7 @@ def test_report_of_a_study_with_two_conditions(thesis_study, tmp_path):
     from scipy import stats
 
     environ = thesis_study()
-    p01, p02, p03 = (json.loads(line) for line in (THESIS / "participants.jsonl").read_text().splitlines())
-    like = [("A", p01)] * 5 + [("B", p02)] * 3 + [("B", p03)] * 2
-    sets = [
-        {**base, "participant": f"{condition}-{i:02d}", "metadata": {"condition": condition}}
-        for i, (condition, base) in enumerate(like)
-    ]
-    path = tmp_path / "conditions.jsonl"
-    path.write_text("\n".join(json.dumps(s) for s in sets))
-    assert invoke(environ, "submit", "thesis-sample", str(path)).exit_code == 0
+    submit_conditions(environ, tmp_path)
     result = invoke(environ, "report", "thesis-sample", "--by", "condition", "--json")
     assert result.exit_code == 0, result.output
     report = json.loads(result.output)

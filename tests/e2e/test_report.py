@@ -9,21 +9,7 @@ import re
 import pyarrow.parquet as pq
 import pytest
 
-from tests.conftest import THESIS
-from tests.e2e.conftest import invoke
-
-
-def submit_conditions(environ, tmp_path) -> None:
-    """Condition A: 5 participants like P01; B: 3 like P02 and 2 optimal (P03)."""
-    p01, p02, p03 = (json.loads(line) for line in (THESIS / "participants.jsonl").read_text().splitlines())
-    like = [("A", p01)] * 5 + [("B", p02)] * 3 + [("B", p03)] * 2
-    sets = [
-        {**base, "participant": f"{condition}-{i:02d}", "metadata": {"condition": condition}}
-        for i, (condition, base) in enumerate(like)
-    ]
-    path = tmp_path / "conditions.jsonl"
-    path.write_text("\n".join(json.dumps(s) for s in sets))
-    assert invoke(environ, "submit", "thesis-sample", str(path)).exit_code == 0
+from tests.e2e.conftest import invoke, submit_conditions
 
 
 @pytest.fixture
