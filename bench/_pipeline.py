@@ -159,39 +159,26 @@ def study_figures(db, sid: int, t0: datetime) -> dict:
     }
 
 
-def mlflow_runs(tracking_uri: str, experiment_id: str | None, batch_run_ids: Iterable[str]) -> dict:
+def mlflow_runs(tracking_uri: str, experiment_id: str | None) -> dict:
     """What a local sqlite MLflow store holds for one study's experiment (None for other stores):
-    ``runs`` the runs tagged prefeval.evaluation_id and ``distinct_evaluations`` their distinct
-    ids; ``parents`` the batch (parent) runs; ``orphans`` the evaluation runs whose parent is
-    not a batch run that SQL names (a parent made twice by two workers, the first one lost)."""
-    none = {"runs": None, "distinct_evaluations": None, "parents": None, "orphans": None}
+    ``runs`` the runs tagged prefeval.evaluation_id, ``distinct_evaluations`` their distinct
+    ids, ``nested`` those under a parent run (prefeval makes every run in the experiment
+    itself: 0)."""
+    none = {"runs": None, "distinct_evaluations": None, "nested": None}
     if experiment_id is None or not tracking_uri.startswith("sqlite:///"):
         return none
     path = tracking_uri[len("sqlite:///"):]
-    named = set(batch_run_ids)
     with sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30) as c:
-        children = c.execute(
+        runs = c.execute(
             "SELECT t.value, p.value FROM runs r JOIN tags t ON t.run_uuid = r.run_uuid"
             " LEFT JOIN tags p ON p.run_uuid = r.run_uuid AND p.key = 'mlflow.parentRunId'"
             " WHERE r.experiment_id = ? AND r.lifecycle_stage = 'active' AND t.key = 'prefeval.evaluation_id'",
             (int(experiment_id),),
         ).fetchall()
-        (parents,) = c.execute(
-            "SELECT count(*) FROM runs r JOIN tags t ON t.run_uuid = r.run_uuid"
-            " WHERE r.experiment_id = ? AND r.lifecycle_stage = 'active' AND t.key = 'prefeval.n_sets'",
-            (int(experiment_id),),
-        ).fetchone()
     return {
-        "runs": len(children), "distinct_evaluations": len({e for e, _ in children}),
-        "parents": parents, "orphans": sum(1 for _, parent in children if parent not in named),
+        "runs": len(runs), "distinct_evaluations": len({e for e, _ in runs}),
+        "nested": sum(1 for _, parent in runs if parent is not None),
     }
-
-
-def batch_run_ids(db, sid: int) -> list[str]:
-    from sqlalchemy import text
-
-    with db.engine.connect() as c:
-        return [r[0] for r in c.execute(text("SELECT mlflow_run_id FROM batches WHERE study_id = :s AND mlflow_run_id IS NOT NULL"), {"s": sid})]
 
 
 def exactly_once(figures: dict, n_sets: int, mlflow: dict) -> tuple[bool, str]:

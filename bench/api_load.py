@@ -103,7 +103,6 @@ import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 from _common import REPO_ROOT, RESULTS_DIR, Tee, machine_header, results_path, seconds, table  # noqa: E402
 from _pipeline import (  # noqa: E402
-    batch_run_ids,
     cleanup_redis,
     create_database,
     drop_database,
@@ -528,7 +527,7 @@ def main(args) -> int:
             done_at_posts = c.execute(text("SELECT count(*) FROM jobs WHERE study_id = :s AND state = 'succeeded'"), {"s": sid}).scalar()
         state = wait_for_jobs(bench.db, sid, n, timeout=args.timeout, stall=args.stall)
         figures = study_figures(bench.db, sid, t0)
-        mlflow = mlflow_runs(bench.tracking_uri, figures["mlflow_experiment_id"], batch_run_ids(bench.db, sid))
+        mlflow = mlflow_runs(bench.tracking_uri, figures["mlflow_experiment_id"])
         timeline = job_timeline(bench.db, sid)
         ok_sql, check_lines, counts = sql_check(bench.db, sid, expected, records)
         once, once_line = exactly_once(figures, n, {"runs": mlflow["runs"], "distinct_evaluations": mlflow["distinct_evaluations"]})
@@ -594,7 +593,7 @@ def main(args) -> int:
     if figures["errors"]:
         out(f"   job errors: {figures['errors'][:3]}")
     out(f"=> {'PASS' if passed else 'FAIL'}: " + (f"each of the {n} participants has exactly one evaluation" if passed else "see above"))
-    out(f"MLflow: {mlflow['parents']} batch run(s) for {len(records)} posts, {mlflow['orphans']} evaluation run(s) under a batch run SQL does not name")
+    out(f"MLflow: {mlflow['runs']} evaluation run(s) for {len(records)} posts, {mlflow['nested']} of them under a parent run")
     out(f"server log warnings/errors/non-2xx: {len(server_problems)}" + "".join(f"\n   {p[:300]}" for p in server_problems[:10]))
     out(f"worker log warnings/errors: {len(worker_problems)}" + "".join(f"\n   {p[:300]}" for p in worker_problems[:10]))
     if result["code_changed"]:

@@ -1,36 +1,40 @@
-"""Time MLflow logging takes per participant evaluation, against the time of evaluate().
+"""Time MLflow logging takes per participant evaluation: today's path against issue 12's
+baseline, in one process, and against the time of evaluate().
 
 What it measures
     P participant evaluations (default 32) on the thesis sample: the three demonstration sets
     of examples/thesis/participants.jsonl, replicated under new participant ids, evaluated as
     one batch by ``evaluate()`` (default ``EvaluationConfig``; the thesis sample's tensor
-    cache warmed by one untimed call first). Then logged the way a worker does it, with
-    ``service.tracking.Tracker``:
+    cache warmed by one untimed call first). Then logged the way a worker does it, each path
+    in a fresh local SQLite store of its own in a temporary folder (removed at the end):
 
-      create  ``create_evaluation_runs``: one nested run per evaluation (one search request
-              for runs an earlier attempt made, then one create_run each);
-      log     ``log_evaluation_runs``: per run a get_run, one log_batch (params, tags,
-              scalar metrics and the training curve as step metrics), the artifacts
-              (learned_reward.npy, learned_policy.npy, evaluation.json and the reward.png
-              figure) and set_terminated.
+      baseline  the path issue 12 measured (192 ms per evaluation): service/tracking.py and
+                service/figures.py of commit 752482e, read from git and loaded into this
+                process: a batch parent run, a nested run per evaluation, get_run, log_batch,
+                log_artifacts through a temporary folder and the reward figure of that commit;
+      now       service.tracking as it is: one top-level run per evaluation made with its tags,
+                one log_batch (params and metrics, the curve as step metrics), the dataset
+                input, the artifacts (environment.json, demonstrations.json, arrays,
+                evaluation.json, reward.png) written straight into the store's mlruns/, and a
+                store in WAL mode;
+      now, no figure  the same with the MDP given without its grid: what the figure costs;
+      now, server     (--server) an ``mlflow server`` started here on a free localhost port,
+                SQLite backend, artifacts served by it; stopped at the end.
 
-    Against, each in a fresh store in a temporary folder (removed at the end):
-      sqlite              a local SQLite store (``sqlite:///…/mlflow.db``), artifacts on disk;
-      sqlite, no figure   the same without reward.png (the MDP given without its grid), to
-                          show what the figure costs;
-      server              (--server) an ``mlflow server`` process started here on a free
-                          localhost port, SQLite backend, artifacts served by it; stopped at
-                          the end.
-    The store's first use (MLflow creates and migrates the database) and the experiment and
-    batch run are done before timing and reported apart. "ratio" is logging time over the
-    time evaluate() took for the same batch in this process.
+    The paths take turns, --rounds times (default 3), each round a new batch of P runs in
+    each store, so that the machine's load falls on all of them alike; a path's figure is the
+    median over the rounds. The stores' first use (MLflow creates and migrates the database)
+    and the experiment (and, for the baseline, the batch run) are made before timing.
+    "vs baseline" is the path's time per evaluation over the baseline's; "ratio to
+    evaluate()" its time for the batch over evaluate()'s for the same batch.
 
 Rerun
-    .venv/bin/python bench/mlflow_logging.py                     # 32 evaluations, sqlite, ~30 s
-    .venv/bin/python bench/mlflow_logging.py --server            # + an mlflow server, ~1 min
-    .venv/bin/python bench/mlflow_logging.py --participants 96 --server
+    .venv/bin/python bench/mlflow_logging.py                     # 32 evaluations x 3 rounds, ~1 min
+    .venv/bin/python bench/mlflow_logging.py --server            # + an mlflow server
+    .venv/bin/python bench/mlflow_logging.py --participants 96 --rounds 5
+    Needs git and this repository's history for the baseline (--no-baseline skips it).
     Output goes to stdout and bench/results/mlflow_logging[-quick].txt (--out, --no-save).
-    --quick: 9 evaluations. --threads (default 1) as in the other benchmarks.
+    --quick: 9 evaluations, 2 rounds. --threads (default 1) as in the other benchmarks.
 """
 
 from __future__ import annotations
@@ -43,7 +47,9 @@ import sys
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--participants", type=int, default=None, help="evaluations in the batch (default 32, quick 9)")
-    p.add_argument("--quick", action="store_true", help="9 evaluations")
+    p.add_argument("--quick", action="store_true", help="9 evaluations, 2 rounds")
+    p.add_argument("--rounds", type=int, default=None, help="turns each path takes (default 3, quick 2)")
+    p.add_argument("--no-baseline", action="store_true", help="skip the baseline path (no git history)")
     p.add_argument("--server", action="store_true", help="also against an mlflow server started here")
     p.add_argument("--server-start-timeout", type=float, default=90.0, help="seconds to wait for the server to answer")
     p.add_argument("--threads", type=int, default=1)
@@ -52,6 +58,10 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if args.participants is None:
         args.participants = 9 if args.quick else 32
+    if args.rounds is None:
+        args.rounds = 2 if args.quick else 3
+    if args.participants < 1 or args.rounds < 1:
+        p.error("--participants and --rounds must be positive")
     return args
 
 
@@ -64,12 +74,15 @@ if ARGS is not None:  # before numpy and torch load, so BLAS and OpenMP see it
 
 import dataclasses  # noqa: E402
 import shutil  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+import types  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import torch  # noqa: E402
-from _common import REPO_ROOT, Tee, machine_header, results_path, seconds, table  # noqa: E402
+from _common import REPO_ROOT, Tee, machine_header, results_path, table  # noqa: E402
 
 from prefeval.demonstrations import read_demonstration_file, resolve_batch  # noqa: E402
 from prefeval.environments import load_environment, load_spec, spec_hash  # noqa: E402
@@ -80,15 +93,75 @@ from tests.harness import Process, free_port  # noqa: E402
 
 THESIS = REPO_ROOT / "examples" / "thesis"
 STUDY = "bench-mlflow-logging"
+BASELINE_COMMIT = "752482e"
+"""The commit whose logging issue 12 measured (192 ms per evaluation, 131 ms of it the figure)."""
 
 
 def participant_sets(mdp, n: int):
-    """n demonstration sets: the thesis sets, replicated under new participant ids."""
-    base = resolve_batch(mdp=mdp, raw_sets=read_demonstration_file(THESIS / "participants.jsonl"), pad_with_stay=False)
-    return [
-        dataclasses.replace(base[i % len(base)], participant=f"{base[i % len(base)].participant}-{i + 1:03d}")
-        for i in range(n)
-    ]
+    """n demonstration sets, raw and resolved: the thesis sets, replicated under new participant ids."""
+    base = read_demonstration_file(THESIS / "participants.jsonl")
+    raw = [dataclasses.replace(base[i % len(base)], participant=f"{base[i % len(base)].participant}-{i + 1:03d}")
+           for i in range(n)]
+    return raw, resolve_batch(mdp=mdp, raw_sets=raw, pad_with_stay=False)
+
+
+def baseline_modules() -> tuple[types.ModuleType, types.ModuleType]:
+    """(tracking, figures) of BASELINE_COMMIT, loaded from git into this process; the old
+    tracking module imports the old figure module."""
+    def source(path: str) -> str:
+        return subprocess.run(
+            ["git", "show", f"{BASELINE_COMMIT}:{path}"], cwd=REPO_ROOT, capture_output=True, text=True, check=True
+        ).stdout
+
+    figures = types.ModuleType("_baseline_figures")
+    figures.__file__ = f"{BASELINE_COMMIT}:service/figures.py"
+    sys.modules[figures.__name__] = figures  # dataclasses and typing look modules up by name
+    exec(compile(source("service/figures.py"), figures.__file__, "exec"), figures.__dict__)
+    text = source("service/tracking.py")
+    assert "from service.figures import" in text
+    tracking = types.ModuleType("_baseline_tracking")
+    tracking.__file__ = f"{BASELINE_COMMIT}:service/tracking.py"
+    sys.modules[tracking.__name__] = tracking
+    exec(compile(text.replace("from service.figures import", "from _baseline_figures import"), tracking.__file__, "exec"),
+         tracking.__dict__)
+    return tracking, figures
+
+
+class LoggingPath:
+    """One way of logging: a tracker on its own store, and how it logs a batch."""
+
+    def __init__(self, name: str, tracker, log_batch, mdp) -> None:
+        self.name, self.tracker, self.log_batch, self.mdp = name, tracker, log_batch, mdp
+        self.per_evaluation: list[float] = []
+
+
+def now_path(name: str, uri: str, mdp, make_items) -> LoggingPath:
+    tracker = Tracker(tracking_uri=uri, timeout_seconds=30)
+    experiment_id = tracker.experiment_id(study=STUDY, description="bench/mlflow_logging.py")
+
+    def log_batch(tag: str) -> None:
+        items = make_items(tag)
+        run_ids = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items)
+        tracker.log_evaluation_runs(runs=list(zip(run_ids, items)), mdp=mdp)
+
+    return LoggingPath(name, tracker, log_batch, mdp)
+
+
+def baseline_path(uri: str, mdp, evaluations, environment_hash: str, config: dict, tracking) -> LoggingPath:
+    tracker = tracking.Tracker(tracking_uri=uri, timeout_seconds=30)
+    experiment_id = tracker.experiment_id(study=STUDY)
+
+    def log_batch(tag: str) -> None:
+        items = [
+            tracking.RunInput(evaluation=e, evaluation_id=i + 1, environment_hash=environment_hash, config=config,
+                              batch_id=f"baseline-{tag}")
+            for i, e in enumerate(evaluations)
+        ]
+        parent = tracker.batch_run(experiment_id=experiment_id, batch_id=items[0].batch_id, study=STUDY, n_sets=len(items))
+        run_ids = tracker.create_evaluation_runs(experiment_id=experiment_id, parent_run_id=parent, items=items)
+        tracker.log_evaluation_runs(runs=list(zip(run_ids, items)), mdp=mdp)
+
+    return LoggingPath(f"baseline ({BASELINE_COMMIT})", tracker, log_batch, mdp)
 
 
 def start_server(folder: Path, timeout: float) -> tuple[Process, str, float]:
@@ -117,42 +190,20 @@ def start_server(folder: Path, timeout: float) -> tuple[Process, str, float]:
             time.sleep(0.5)
 
 
-def measure(name: str, uri: str, mdp, items, t_evaluate: float, out, *, setup: float | None = None) -> dict:
-    """Create and log the batch on ``uri``; every figure in seconds."""
+def figure_time(figure_class, mdp, evaluations) -> float:
+    """Seconds per render of reward.png, the figure already built."""
+    figure = figure_class(mdp)
+    figure.render(evaluations[0])
     begin = time.perf_counter()
-    tracker = Tracker(tracking_uri=uri, timeout_seconds=30)  # a local store is made and migrated here
-    tracker.check()
-    first_use = time.perf_counter() - begin if setup is None else setup
-    begin = time.perf_counter()
-    experiment_id = tracker.experiment_id(study=STUDY)
-    parent = tracker.batch_run(experiment_id=experiment_id, batch_id=items[0].batch_id, study=STUDY, n_sets=len(items))
-    t_parent = time.perf_counter() - begin
-    begin = time.perf_counter()
-    run_ids = tracker.create_evaluation_runs(experiment_id=experiment_id, parent_run_id=parent, items=items)
-    t_create = time.perf_counter() - begin
-    begin = time.perf_counter()
-    tracker.log_evaluation_runs(runs=list(zip(run_ids, items)), mdp=mdp)
-    t_log = time.perf_counter() - begin
-    n = len(items)
-    row = {
-        "store": name,
-        "first_use": first_use,
-        "parent": t_parent,
-        "create": t_create / n,
-        "log": t_log / n,
-        "total": (t_create + t_log) / n,
-        "batch": t_create + t_log,
-        "ratio": (t_create + t_log) / t_evaluate,
-    }
-    out(f"  {name}: create {row['create'] * 1e3:.1f} ms + log {row['log'] * 1e3:.1f} ms per evaluation; "
-        f"batch {row['batch']:.2f} s = {row['ratio']:.2f}x evaluate()")
-    return row
+    for e in evaluations:
+        figure.render(e)
+    return (time.perf_counter() - begin) / len(evaluations)
 
 
 def main(args) -> None:
     torch.set_num_threads(args.threads)
     out = Tee()
-    out(f"bench/mlflow_logging.py: MLflow logging of {args.participants} thesis-sample evaluations vs evaluate()")
+    out(f"bench/mlflow_logging.py: MLflow logging of {args.participants} thesis-sample evaluations, {args.rounds} rounds")
     out(machine_header())
     import matplotlib
     import mlflow
@@ -162,69 +213,80 @@ def main(args) -> None:
 
     mdp = load_environment(THESIS / "environment.yaml")
     config = EvaluationConfig()
-    sets = participant_sets(mdp, args.participants)
+    raw, sets = participant_sets(mdp, args.participants)
     begin = time.perf_counter()
     evaluate(mdp=mdp, demonstrations=sets[:1], config=config)  # warms torch and the MDP's tensor cache
     t_cold = time.perf_counter() - begin
     begin = time.perf_counter()
     evaluations = evaluate(mdp=mdp, demonstrations=sets, config=config)
     t_evaluate = time.perf_counter() - begin
-    iterations = sum(e.iterations for e in evaluations) / len(evaluations)
-    out(f"  evaluate(): {t_evaluate:.2f} s for {len(evaluations)} evaluations ({t_evaluate / len(evaluations) * 1e3:.1f} ms each; "
-        f"{iterations:.0f} IRL iterations on average); the process's first evaluate() of one set took {t_cold:.2f} s")
+    n = len(evaluations)
+    out(f"  evaluate(): {t_evaluate:.2f} s for {n} evaluations ({t_evaluate / n * 1e3:.1f} ms each); "
+        f"the process's first evaluate() of one set took {t_cold:.2f} s")
 
-    environment_hash = spec_hash(load_spec(THESIS / "environment.yaml"))
+    spec = load_spec(THESIS / "environment.yaml")
+    environment_hash = spec_hash(spec)
     batch_id = "bench-" + os.urandom(6).hex()
 
-    def items_for(tag: str):
+    def make_items(tag: str):
         return [
             RunInput(evaluation=e, evaluation_id=i + 1, environment_hash=environment_hash, config=config.to_dict(),
-                     batch_id=f"{batch_id}-{tag}")
-            for i, e in enumerate(evaluations)
+                     batch_id=f"{batch_id}-{tag}", set_hash=r.content_hash(), demonstrations=r.to_json(),
+                     environment=spec)
+            for i, (e, r) in enumerate(zip(evaluations, raw, strict=True))
         ]
 
-    figure = RewardFigure(mdp)
-    figure.render(evaluations[0])  # the first draw builds the figure
-    begin = time.perf_counter()
-    for e in evaluations:
-        figure.render(e)
-    t_figure = (time.perf_counter() - begin) / len(evaluations)
-    out(f"  reward.png alone: {t_figure * 1e3:.1f} ms per evaluation (figure already built)")
+    baseline = None if args.no_baseline else baseline_modules()
+    figures = {"now": figure_time(RewardFigure, mdp, evaluations)}
+    if baseline is not None:
+        figures["baseline"] = figure_time(baseline[1].RewardFigure, mdp, evaluations)
+    out("  reward.png alone: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in figures.items()) + " per evaluation")
 
     folder = Path(tempfile.mkdtemp(prefix="prefeval-bench-mlflow-"))
     cwd = os.getcwd()
-    rows, server = [], None
+    server = None
+    paths: list[LoggingPath] = []
     try:
-        os.chdir(folder)  # MLflow's default artifact root for a local store is ./mlruns
+        os.chdir(folder)  # the baseline's local store puts its artifacts in ./mlruns
+        if baseline is not None:
+            paths.append(baseline_path(f"sqlite:///{folder / 'baseline.db'}", mdp, evaluations, environment_hash,
+                                       config.to_dict(), baseline[0]))
+        paths.append(now_path("now", f"sqlite:///{folder / 'now' / 'mlflow.db'}", mdp, make_items))
         no_grid = dataclasses.replace(mdp, cells=None, grid_shape=None)
-        rows.append(measure("sqlite", f"sqlite:///{folder / 'figures.db'}", mdp, items_for("a"), t_evaluate, out))
-        rows.append(measure("sqlite, no figure", f"sqlite:///{folder / 'plain.db'}", no_grid, items_for("b"), t_evaluate, out))
+        paths.append(now_path("now, no figure", f"sqlite:///{folder / 'plain' / 'mlflow.db'}", no_grid, make_items))
         if args.server:
             server, uri, startup = start_server(folder, args.server_start_timeout)
-            rows.append(measure("server (sqlite backend)", uri, mdp, items_for("c"), t_evaluate, out, setup=startup))
+            out(f"  mlflow server answered after {startup:.1f} s")
+            paths.append(now_path("now, server (sqlite backend)", uri, mdp, make_items))
+        for path in paths:  # the first batch of each store pays its first writes: untimed
+            path.log_batch("warm-up")
+        for round_ in range(args.rounds):
+            for path in paths:
+                begin = time.perf_counter()
+                path.log_batch(f"r{round_}")
+                path.per_evaluation.append((time.perf_counter() - begin) / n)
+            out(f"  round {round_ + 1}: " + ", ".join(f"{p.name} {p.per_evaluation[-1] * 1e3:.1f} ms" for p in paths)
+                + f"; load {os.getloadavg()[0]:.2f}")
     finally:
         os.chdir(cwd)
         if server is not None:
             server.stop(timeout=15)
         shutil.rmtree(folder, ignore_errors=True)
 
+    base = statistics.median(paths[0].per_evaluation) if baseline is not None else None
+    rows = []
+    for path in paths:
+        median = statistics.median(path.per_evaluation)
+        rows.append([
+            path.name, f"{median * 1e3:.1f}", f"{min(path.per_evaluation) * 1e3:.1f}",
+            f"{median / base:.3f}" if base else "-", f"{median * n / t_evaluate:.2f}x",
+        ])
     out("")
-    out(
-        table(
-            ["store", "create ms/eval", "log ms/eval", "total ms/eval", f"batch of {args.participants} s", "ratio to evaluate()",
-             "first use s", "experiment + batch run s"],
-            [
-                [r["store"], f"{r['create'] * 1e3:.1f}", f"{r['log'] * 1e3:.1f}", f"{r['total'] * 1e3:.1f}", seconds(r["batch"]),
-                 f"{r['ratio']:.2f}x", seconds(r["first_use"]), seconds(r["parent"])]
-                for r in rows
-            ],
-        )
-    )
-    out(f"  evaluate(): {t_evaluate:.2f} s for the batch ({t_evaluate / len(evaluations) * 1e3:.1f} ms per evaluation; "
-        f"a process's first call, one set: {t_cold:.2f} s); reward.png alone: {t_figure * 1e3:.1f} ms per evaluation")
-    out("  create: create_evaluation_runs; log: log_evaluation_runs (params, metrics, curve, artifacts, figure); per evaluation")
-    out("  ratio: (create + log) of the batch / evaluate() of the batch, same process")
-    out("  first use: the store's first request (a new database is created and migrated; for the server, its start-up)")
+    out(table(["path", "ms per evaluation (median)", "min", "vs baseline", "ratio to evaluate()"], rows))
+    out(f"  evaluate(): {t_evaluate / n * 1e3:.1f} ms per evaluation (batch of {n}); reward.png alone: "
+        + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in figures.items()))
+    out("  per evaluation: runs made, params, metrics, curve, dataset input, artifacts and figure, run finished")
+    out(f"  load average at the end {os.getloadavg()[0]:.2f} (other processes slow every timing; the paths took turns)")
     out.save(results_path("mlflow_logging", args.quick, args.out, args.no_save))
 
 

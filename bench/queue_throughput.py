@@ -114,7 +114,6 @@ from pathlib import Path  # noqa: E402
 
 from _common import REPO_ROOT, RESULTS_DIR, Tee, machine_header, results_path, seconds, table  # noqa: E402
 from _pipeline import (  # noqa: E402
-    batch_run_ids,
     cleanup_redis,
     create_database,
     drop_database,
@@ -280,7 +279,7 @@ class Bench:
         cpu_after = self.cpu_seconds(embedded)
         cpu, cpu_wait = cpu_after[0] - cpu_before[0], cpu_after[1] - cpu_before[1]
         figures = study_figures(db, sid, t0)
-        mlflow = mlflow_runs(self.tracking_uri, figures["mlflow_experiment_id"], batch_run_ids(db, sid))
+        mlflow = mlflow_runs(self.tracking_uri, figures["mlflow_experiment_id"])
         once, once_line = exactly_once(figures, len(sets), mlflow)
         total = figures["all_in_mlflow_s"] if state["finished"] else None
         busy = figures["learn_s"] + figures["mlflow_s"]
@@ -505,11 +504,8 @@ def main(args) -> int:
         out("   rows whose lost jobs this script published again (*): " + ", ".join(f"{r['study']} ({r['lost']} lost)" for r in recovered))
     if warm["lost"]:
         out(f"   warm-up: {warm['lost']} lost")
-    mlflow_notes = [
-        f"{r['study']}: {r['mlflow_parents']} batch runs for 1 batch, {r['mlflow_orphans']} evaluation run(s) under a batch run SQL does not name"
-        for r in all_rows if (r["mlflow_parents"] or 0) > 1 or (r["mlflow_orphans"] or 0) > 0
-    ]
-    out("MLflow batch runs: " + ("one per batch, every evaluation run under it" if not mlflow_notes else "; ".join(mlflow_notes)))
+    mlflow_notes = [f"{r['study']}: {r['mlflow_nested']} evaluation run(s) under a parent" for r in all_rows if r["mlflow_nested"]]
+    out("MLflow runs: " + ("every evaluation run directly in its experiment" if not mlflow_notes else "; ".join(mlflow_notes)))
     out(f"worker log warnings/errors: {len(problems)}" + "".join(f"\n   {p_[:300]}" for p_ in problems[:10]))
     cleanup = bench.cleanup
     if cleanup.get("kept"):
