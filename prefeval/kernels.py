@@ -33,6 +33,7 @@ MIN_WORK = 1 << 16
 _BLOCK = 256  # states per block: its [A, block] working set stays in the L1 cache
 _FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract"}  # no reassociation: sums keep their order
 _jit = numba.njit(cache=True, fastmath=_FASTMATH, boundscheck=False, nogil=True, error_model="numpy")
+_exact_jit = numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")  # no fused multiply-adds
 
 
 @intrinsic
@@ -247,6 +248,215 @@ def usable(tensor: torch.Tensor, work: int) -> bool:
     )
 
 
+@_jit
+def _max_backup(
+    reward: Any, values_next: Any, discount: float, successors: Any, mix: Any, live: Any, restricted: bool,
+    allowed: Any, sign: float, tie_tolerance: float, values: Any, actions: Any, best: Any,
+) -> None:
+    """One Bellman optimality backup. reward [A, B, S] expected reward; values_next [B, S];
+    allowed [S, A] bool, read when ``restricted``. Writes values [B, S] = the best Q (sign
+    = -1: the least), actions [B, S] int8 = the lowest best action and best [S, A, B] bool
+    (the caller's layout) = every action within ``tie_tolerance`` of it. A terminal state's
+    Q is its reward."""
+    n_exec, n_states = successors.shape
+    n_actions = mix.shape[0]
+    n_batch = values_next.shape[0]
+    zero = values_next.dtype.type(0)
+    q = np.empty((n_actions, _BLOCK), dtype=values_next.dtype)
+    g = np.empty(_BLOCK, dtype=values_next.dtype)
+    peak = np.empty(_BLOCK, dtype=values_next.dtype)
+    for b in range(n_batch):
+        source = values_next[b]
+        for s0 in range(0, n_states, _BLOCK):
+            n = min(_BLOCK, n_states - s0)
+            for a in range(n_actions):
+                for j in range(n):
+                    q[a, j] = zero
+            for e in range(n_exec):
+                row = successors[e]
+                for j in range(n):
+                    g[j] = source[row[s0 + j]]
+                for a in range(n_actions):
+                    w = mix[a, e]
+                    if w != zero:
+                        for j in range(n):
+                            q[a, j] += w * g[j]
+            for a in range(n_actions):  # in the torch path's order of operations, for the same ties
+                ra = reward[a, b]
+                for j in range(n):
+                    x = sign * (ra[s0 + j] + discount * (q[a, j] if live[s0 + j] else zero))
+                    q[a, j] = x if not restricted or allowed[s0 + j, a] else -np.inf
+            for j in range(n):
+                peak[j] = q[0, j]
+            for a in range(1, n_actions):
+                for j in range(n):
+                    peak[j] = max(peak[j], q[a, j])
+            for j in range(n):
+                values[b, s0 + j] = sign * peak[j]
+                actions[b, s0 + j] = n_actions
+            for a in range(n_actions - 1, -1, -1):  # downwards: the lowest best action is written last
+                for j in range(n):
+                    on = q[a, j] >= peak[j] - tie_tolerance
+                    best[s0 + j, a, b] = on
+                    if on:
+                        actions[b, s0 + j] = a
+
+
+@_jit
+def _follow_actions(
+    mass: Any, actions: Any, reward: Any, successors: Any, mix: Any, live: Any, out: Any, earned: Any
+) -> None:
+    """One step of a deterministic policy: out [B, S] = the next state distribution from mass
+    [B, S] under actions [B, S], earned [B] += Σ_s mass(s) reward(s, action(s)) for reward
+    [A, B, S]. Terminal states and states without mass send nothing."""
+    n_exec, n_states = successors.shape
+    n_batch = mass.shape[0]
+    zero = mass.dtype.type(0)
+    out[:] = zero
+    for b in range(n_batch):
+        source = mass[b]
+        sink = out[b]
+        act = actions[b]
+        total = zero
+        for s in range(n_states):
+            d = source[s]
+            if d == zero or not live[s]:
+                continue
+            a = act[s]
+            total += d * reward[a, b, s]
+            for e in range(n_exec):
+                w = mix[a, e]
+                if w != zero:
+                    sink[successors[e, s]] += d * w
+        earned[b] += total
+
+
+def max_backup(
+    reward: torch.Tensor, values_next: torch.Tensor, discount: float, successors: torch.Tensor, mix: torch.Tensor,
+    live: torch.Tensor, allowed: torch.Tensor | None, sign: float, tie_tolerance: float,
+    best: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(values [S, B] and actions [S, B] int8, views of batch-major arrays; best [S, A, B]
+    bool, written into ``best`` when given) of one optimality backup; reward [A, B, S],
+    allowed [S, A] or None."""
+    n_states, n_batch = values_next.shape
+    values = torch.empty((n_batch, n_states), dtype=values_next.dtype)
+    actions = torch.empty((n_batch, n_states), dtype=torch.int8)
+    if best is None:
+        best = torch.empty((n_states, mix.shape[0], n_batch), dtype=torch.bool)
+    restricted = allowed is not None
+    _max_backup(
+        reward.numpy(), values_next.T.contiguous().numpy(), discount, successors.numpy(), mix.numpy(), live.numpy(),
+        restricted, (allowed if allowed is not None else live[:, None]).contiguous().numpy(), sign, tie_tolerance,
+        values.numpy(), actions.numpy(), best.numpy(),
+    )
+    return values.T, actions.T, best
+
+
+def follow_actions(
+    mass: torch.Tensor, actions: torch.Tensor, reward: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor,
+    live: torch.Tensor, earned: torch.Tensor,
+) -> torch.Tensor:
+    """Next state distribution [S, B] of mass [S, B] under actions [S, B]; adds each column's
+    expected reward (reward [A, B, S]) to ``earned`` [B] in place."""
+    columns = mass.T.contiguous()
+    out = torch.empty_like(columns)
+    _follow_actions(
+        columns.numpy(), actions.T.contiguous().numpy(), reward.numpy(), successors.numpy(), mix.numpy(),
+        live.numpy(), out.numpy(), earned.numpy(),
+    )
+    return out.T
+
+
+@_jit
+def _tie_step(mass: Any, best: Any, distinct: Any, successors: Any, mix: Any, live: Any, out: Any, tied: Any) -> None:
+    """One step of play uniform over the optimal choices: out [S] = next mass from mass [S];
+    tied [S] = the state has mass and two or more distinct optimal actions (best, distinct
+    [S, A] bool). Only states with mass are visited: optimal play reaches few."""
+    n_exec, n_states = successors.shape
+    n_actions = mix.shape[0]
+    zero = mass.dtype.type(0)
+    out[:] = zero
+    tied[:] = False
+    for s in range(n_states):
+        d = mass[s]
+        if d == zero or not live[s]:
+            continue
+        count = 0
+        for a in range(n_actions):
+            if best[s, a] and distinct[s, a]:
+                count += 1
+        tied[s] = count >= 2
+        share = d / max(count, 1)
+        for a in range(n_actions):
+            if best[s, a] and distinct[s, a]:
+                for e in range(n_exec):
+                    w = mix[a, e]
+                    if w != zero:
+                        out[successors[e, s]] += share * w
+
+
+def tie_step(
+    mass: torch.Tensor, best: torch.Tensor, distinct: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor,
+    live: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(next mass [S], tied [S] bool) of ``_tie_step``; best and distinct [S, A] bool."""
+    out = torch.empty_like(mass)
+    tied = torch.empty(mass.shape, dtype=torch.bool)
+    _tie_step(
+        mass.numpy(), best.contiguous().numpy(), distinct.numpy(), successors.numpy(), mix.numpy(), live.numpy(),
+        out.numpy(), tied.numpy(),
+    )
+    return out, tied
+
+
+@_exact_jit
+def _executed_slots(executed: Any, rewards: Any, mix: Any, terminal: Any) -> tuple[Any, Any, Any]:
+    """TabularMDP.from_executed_actions' arrays, state by state: executed actions that reach the
+    same state share a slot (in the order of the successors' indices), T(s, a, slot) sums
+    mix[a, e] over them and R(s, a, slot) is their probability-weighted mean reward. The same
+    additions in the same order as the numpy construction, so the same numbers."""
+    n_states, n_exec = executed.shape
+    n_actions = mix.shape[0]
+    slot = np.empty((n_states, n_exec), dtype=np.int64)
+    n_slots = 1
+    for s in range(n_states):
+        row = executed[s]
+        for e in range(n_exec):  # the rank of row[e] among the distinct values of the row
+            rank = 0
+            for f in range(n_exec):
+                if row[f] < row[e]:
+                    first = True
+                    for h in range(f):  # count each smaller value once
+                        if row[h] == row[f]:
+                            first = False
+                            break
+                    if first:
+                        rank += 1
+            slot[s, e] = rank
+            n_slots = max(n_slots, rank + 1)
+    successors = np.empty((n_states, n_slots), dtype=np.int64)
+    probabilities = np.zeros((n_states, n_actions, n_slots))
+    slot_rewards = np.zeros((n_states, n_actions, n_slots))
+    for s in range(n_states):
+        for u in range(n_slots):
+            successors[s, u] = s  # unused slots: the state itself
+        for e in range(n_exec):
+            successors[s, slot[s, e]] = executed[s, e]
+        if terminal[s]:
+            continue
+        for e in range(n_exec):
+            u = slot[s, e]
+            for a in range(n_actions):
+                probabilities[s, a, u] += mix[a, e]
+                slot_rewards[s, a, u] += mix[a, e] * rewards[s, e]
+        for a in range(n_actions):
+            for u in range(n_slots):
+                if probabilities[s, a, u] > 0:
+                    slot_rewards[s, a, u] /= probabilities[s, a, u]
+    return successors, probabilities, slot_rewards
+
+
 def soft_backup(
     target: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor, live: torch.Tensor, any_terminal: bool,
     reuse: torch.Tensor | None = None,
@@ -278,3 +488,15 @@ def propagate(
     out = torch.empty_like(columns)
     _propagate(columns.numpy(), by_action.numpy(), successors.numpy(), mix.numpy(), live.numpy(), out.numpy())
     return out.T
+
+
+def executed_slots(
+    executed: np.ndarray, rewards: np.ndarray, mix: np.ndarray, terminal: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(successors [S, U] int64, probabilities and rewards [S, A, U] float64) of the executed-
+    action form ``executed`` [S, E], ``rewards`` [S, E], ``mix`` [A, E]; terminal rows are 0."""
+    successors, probabilities, slot_rewards = _executed_slots(
+        np.ascontiguousarray(executed, dtype=np.int64), np.ascontiguousarray(rewards, dtype=np.float64),
+        np.ascontiguousarray(mix, dtype=np.float64), np.ascontiguousarray(terminal, dtype=np.bool_),
+    )
+    return successors, probabilities, slot_rewards

@@ -169,17 +169,50 @@ class TabularMDP:
         states get no outgoing probability. The MDP keeps both forms.
         """
         mix = np.asarray(mix, dtype=np.float64)
-        probabilities = np.broadcast_to(mix[None], (len(successors), *mix.shape)).copy()
+        executed = np.asarray(successors, dtype=np.int64)
+        rewards = np.asarray(rewards, dtype=np.float64)
+        n_states, n_exec = executed.shape
+        n_actions = mix.shape[0]
+        if n_states * n_exec >= 1 << 18:  # large worlds: compiled, state by state, the same numbers
+            from prefeval.kernels import executed_slots
+
+            successors, probabilities, slot_rewards = executed_slots(executed, rewards, mix, terminal)
+            return cls(
+                successors=successors, probabilities=probabilities, rewards=slot_rewards, terminal=terminal,
+                executed=ExecutedActions(successors=executed, mix=mix), **fields,
+            )
+        # What from_outcomes does for any outcome lists, for this form directly: the executed
+        # actions that reach the same state share a slot, and T(s, a, slot) is the sum of
+        # mix[a, e] over its executed actions. No [S, A, E] copy of the mix, one float64
+        # [S, A, U] array for each of T and R (a million-state coin world is 250 MB apiece).
+        order = np.argsort(executed, axis=1, kind="stable")
+        ordered = np.take_along_axis(executed, order, axis=1)
+        slot_of_ordered = np.zeros_like(ordered)
+        np.cumsum(ordered[:, 1:] != ordered[:, :-1], axis=1, out=slot_of_ordered[:, 1:])
+        slot = np.empty_like(slot_of_ordered)
+        np.put_along_axis(slot, order, slot_of_ordered, axis=1)
+        del order, ordered
+        n_slots = int(slot_of_ordered[:, -1].max()) + 1
+        del slot_of_ordered
+        rows = np.arange(n_states)
+        slot_successors = np.repeat(rows[:, None], n_slots, axis=1)  # unused slots: the state itself
+        slot_successors[rows[:, None], slot] = executed
+        probabilities = np.zeros((n_states, n_actions, n_slots))
+        slot_rewards = np.zeros((n_states, n_actions, n_slots))
+        for e in range(n_exec):  # E executed actions, each over all states at once
+            probabilities[rows, :, slot[:, e]] += mix[:, e]
+            slot_rewards[rows, :, slot[:, e]] += mix[:, e] * rewards[:, e, None]
+        np.divide(slot_rewards, probabilities, out=slot_rewards, where=probabilities > 0)  # the mean reward
         probabilities[terminal] = 0.0
-        mdp = cls.from_outcomes(
-            next_states=successors,
+        slot_rewards[terminal] = 0.0
+        return cls(
+            successors=slot_successors,
             probabilities=probabilities,
-            rewards=np.asarray(rewards, dtype=np.float64)[:, None, :],
+            rewards=slot_rewards,
             terminal=terminal,
-            executed=ExecutedActions(successors=np.asarray(successors, dtype=np.int64), mix=mix),
+            executed=ExecutedActions(successors=executed, mix=mix),
             **fields,
         )
-        return mdp
 
     def validate(self) -> TabularMDP:
         """Check shapes and probabilities; return self so calls can chain."""

@@ -86,23 +86,39 @@ def value_iteration(
     ``query`` = (steps, states, columns), each [N] int: the Q-values at those points are kept
     as they pass (``queried``), so no [T, S, A] array is ever stored (stationary: step ignored).
     """
-    tensors = mdp.tensors(expected_reward.dtype)
+    tensors = mdp.tensors(expected_reward.dtype, expected_reward.device)
+    device = expected_reward.device
     if expected_reward.dim() == 2:
         expected_reward = expected_reward[:, :, None]
     sign = 1.0 if maximize else -1.0
     tie_tol = TIE_TOLERANCE * _value_scale(mdp, expected_reward)
     gamma = mdp.discount if discount is None else discount
     n_states, n_actions, n_batch = expected_reward.shape
-    blocked = None if allowed is None else ~allowed[:, :, :, None]
 
     queried = None
     if query is not None:
-        q_steps, q_states, q_columns = (torch.as_tensor(x, dtype=torch.long) for x in query)
-        queried = torch.full((len(q_states), n_actions), math.nan, dtype=expected_reward.dtype)
+        q_steps, q_states, q_columns = (torch.as_tensor(x, dtype=torch.long, device=device) for x in query)
+        queried = torch.full((len(q_states), n_actions), math.nan, dtype=expected_reward.dtype, device=device)
+
+    compiled = None if query is not None else _kernels(expected_reward, tensors, expected_reward.numel())
+    blocked = None if allowed is None or compiled is not None else ~allowed[:, :, :, None]
+    if compiled is not None:  # the kernel's layouts: reward [A, B, S], blocked actions [A, S] per step
+        assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
+        by_action = expected_reward.permute(1, 2, 0).contiguous()
+        successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
+    best_out: torch.Tensor | None = None  # where the kernel writes step t's best actions
 
     def backup(
         values_next: torch.Tensor, t: int, record: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if compiled is not None:  # one fused pass per block of states
+            return cast(
+                tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+                compiled.max_backup(
+                    by_action, values_next, gamma, successors, tensors.mix, tensors.live,
+                    None if allowed is None else allowed[min(t, allowed.shape[0] - 1)], sign, tie_tol, best_out,
+                ),
+            )
         q = sign * (expected_reward + gamma * tensors.expected_next(values_next))
         if blocked is not None:
             q = q.masked_fill(blocked[min(t, blocked.shape[0] - 1)], -math.inf)
@@ -116,16 +132,20 @@ def value_iteration(
         return sign * best_q, is_best.to(torch.int8).argmax(dim=1).to(torch.int8), is_best
 
     if mdp.horizon is not None:
-        values = torch.zeros(n_states, n_batch, dtype=expected_reward.dtype)
-        actions = torch.empty(mdp.horizon, n_states, n_batch, dtype=torch.int8)
-        best = torch.empty(mdp.horizon, n_states, n_actions, n_batch, dtype=torch.bool) if keep_best else None
+        values = torch.zeros(n_states, n_batch, dtype=expected_reward.dtype, device=device)
+        actions = torch.empty(mdp.horizon, n_states, n_batch, dtype=torch.int8, device=device)
+        best = (
+            torch.empty(mdp.horizon, n_states, n_actions, n_batch, dtype=torch.bool, device=device)
+            if keep_best else None
+        )
         for t in reversed(range(mdp.horizon)):  # backward induction over the horizon
+            best_out = best[t] if best is not None and compiled is not None else None
             values, actions[t], is_best = backup(values, t, record=queried is not None)
-            if best is not None:  # keep_best
+            if best is not None and best_out is None:  # keep_best (the kernel wrote it in place)
                 best[t] = is_best
         return PlanningResult(values=values, actions=actions, best=best, queried=queried)
 
-    values = torch.zeros(n_states, n_batch, dtype=expected_reward.dtype)
+    values = torch.zeros(n_states, n_batch, dtype=expected_reward.dtype, device=device)
     threshold = tolerance * (1.0 - gamma) / gamma if 0.0 < gamma < 1.0 else tolerance
     for _ in range(max_iterations):
         new_values, greedy, is_best = backup(values, 0)
@@ -175,12 +195,13 @@ def evaluate_policy(
         policy = policy.to(dtype)
         n_batch, n_rules = policy.shape[3], policy.shape[0]
         rule = lambda t: policy[min(t, n_rules - 1)]  # noqa: E731
-    tensors = mdp.tensors(dtype)
+    device = actions.device if actions is not None else cast(torch.Tensor, policy).device
+    tensors = mdp.tensors(dtype, device)
     reward = tensors.expected_reward if expected_reward is None else expected_reward
     if reward.dim() == 2:
         reward = reward[:, :, None]
     distribution = tensors.start[:, None].expand(-1, n_batch).clone()
-    total = torch.zeros(n_batch, dtype=dtype)
+    total = torch.zeros(n_batch, dtype=dtype, device=device)
     gamma = mdp.discount  # a finite horizon may be discounted too: score what value iteration optimises
     if mdp.horizon is not None:
         n_steps = mdp.horizon
@@ -188,7 +209,21 @@ def evaluate_policy(
         bound = max(float(reward.abs().max()) / (1.0 - gamma), 1e-300)
         n_steps = 1 if gamma == 0 else math.ceil(math.log(tolerance / bound) / math.log(gamma)) + 1
         n_steps = max(n_steps, 1)
+    work = reward.shape[0] * reward.shape[1] * n_batch
+    compiled = None if actions is None else _kernels(reward, tensors, work)
     weight = 1.0
+    if compiled is not None:  # deterministic actions: follow them state by state, no one-hot [S, A, B]
+        assert tensors.executed_index is not None and tensors.mix is not None and actions is not None
+        by_action = reward.expand(-1, -1, n_batch).permute(1, 2, 0).contiguous()
+        successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
+        for t in range(n_steps):
+            earned = torch.zeros(n_batch, dtype=dtype)
+            distribution = compiled.follow_actions(
+                distribution, actions[min(t, n_rules - 1)], by_action, successors, tensors.mix, tensors.live, earned
+            )
+            total += weight * earned
+            weight *= gamma
+        return total
     for t in range(n_steps):
         flow = distribution[:, None, :] * rule(t)
         total += weight * (flow * reward).sum(dim=(0, 1))
@@ -300,33 +335,53 @@ def distinct_actions(mdp: TabularMDP) -> np.ndarray:
 def find_ties(*, mdp: TabularMDP, best: torch.Tensor) -> Ties:
     """Ties of the optimal values ``best`` ([T, S, A] bool) in states optimal play can reach."""
     tensors = mdp.tensors(torch.float64)
-    choices = best & torch.as_tensor(distinct_actions(mdp))[None]
+    distinct = torch.as_tensor(distinct_actions(mdp))
+    compiled = _kernels(tensors.start, tensors, mdp.n_states * mdp.n_actions)
 
-    def step(mass: torch.Tensor, t: int) -> torch.Tensor:
-        """Propagate ``mass`` [S] one step under play uniform over step t's optimal choices."""
-        uniform = choices[t].to(torch.float64)
-        uniform = uniform / uniform.sum(dim=1, keepdim=True).clamp(min=1)
-        return tensors.propagate((mass[:, None] * uniform)[:, :, None])[:, 0]
+    def step(mass: torch.Tensor, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mass [S] one step on under play uniform over step t's optimal choices, the number
+        of those choices [S])."""
+        choices = best[t] & distinct
+        count = choices.sum(dim=1, dtype=torch.int8)
+        if compiled is not None:  # the uniform policy laid out [A, 1, S], as the kernel reads it
+            assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
+            uniform = choices.T.to(torch.float64).div_(count.clamp(min=1))[:, None, :]
+            successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
+            return compiled.propagate(
+                mass[:, None], uniform.permute(2, 0, 1), successors, tensors.mix, tensors.live
+            )[:, 0], count
+        uniform = choices.to(torch.float64) / count.clamp(min=1)[:, None]
+        return tensors.propagate((mass[:, None] * uniform)[:, :, None])[:, 0], count
 
-    reach: list[torch.Tensor] = []
-    if mdp.finite_horizon:
+    tied: list[torch.Tensor] = []  # [S] bool per step: reachable with two or more optimal choices
+    if mdp.finite_horizon and compiled is not None:  # one pass over the states optimal play reaches
+        assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
+        successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
         distribution = tensors.start.clone()
         for t in range(best.shape[0]):
-            reach.append((distribution > 0) & tensors.live)
-            distribution = step(distribution, t)
+            distribution, tied_now = compiled.tie_step(
+                distribution, best[t], distinct, successors, tensors.mix, tensors.live
+            )
+            tied.append(tied_now)
+    elif mdp.finite_horizon:
+        distribution = tensors.start.clone()
+        for t in range(best.shape[0]):
+            reachable = (distribution > 0) & tensors.live
+            distribution, count = step(distribution, t)
+            tied.append(reachable & (count >= 2))
     else:
         # Stationary: a state counts if optimal play reaches it at any time.
         reached = (tensors.start > 0) & tensors.live
         frontier = reached.clone()
+        count = (best[0] & distinct).sum(dim=1, dtype=torch.int8)
         while frontier.any():
-            new = (step(frontier.to(torch.float64), 0) > 0) & ~reached & tensors.live
+            mass, count = step(frontier.to(torch.float64), 0)
+            new = (mass > 0) & ~reached & tensors.live
             reached |= new
             frontier = new
-        reach.append(reached)
-    reachable = torch.stack(reach)  # [T, S]
-    tied = reachable & (choices.sum(dim=2) >= 2)
-    steps, states = torch.nonzero(tied, as_tuple=True)
-    return Ties(steps=steps.numpy(), states=states.numpy(), actions=choices[steps, states].numpy())
+        tied.append(reached & (count >= 2))
+    steps, states = torch.nonzero(torch.stack(tied), as_tuple=True)
+    return Ties(steps=steps.numpy(), states=states.numpy(), actions=(best[steps, states] & distinct[states]).numpy())
 
 
 def policy_path(*, mdp: TabularMDP, actions: torch.Tensor | np.ndarray) -> tuple[list[int], list[int]]:

@@ -29,6 +29,9 @@ STAY = 4
 _MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)], dtype=np.int64)
 MAX_COINS = 40  # the collected set is a bit mask inside an int64 state code
 DEFAULT_MAX_STATES = 20_000_000
+DENSE_CODES = 1 << 25
+"""Up to this many possible state codes, the search marks the states it has seen in a table
+indexed by code (a byte each) instead of merging sorted arrays every step."""
 # State codes and their parts: int64 arrays, or one np.int64 (the start state).
 _Ints: TypeAlias = np.ndarray | np.int64
 
@@ -277,7 +280,12 @@ def _enumerate(
     # Breadth-first search, a whole frontier per step, up to the horizon (or, with no horizon
     # given, until the first finished state: that depth is the default horizon).
     levels = [np.array([start], dtype=np.int64)]
-    seen = levels[0]
+    n_codes = codes_.encode(np.int64(0), np.int64(1) << n_coins_on_map, np.int64(0), np.int64(0))
+    marked = np.zeros(int(n_codes), dtype=bool) if n_codes <= DENSE_CODES else None
+    if marked is not None:
+        marked[start] = True
+    seen = levels[0]  # sorted, when there is no table
+    n_seen = 1
     horizon = spec.horizon
     depth = 0
     while horizon is None or depth < horizon:
@@ -286,16 +294,23 @@ def _enumerate(
         if frontier.size == 0:
             break
         nxt, _ = _successor_codes(layout, spec, n_coins, codes_, frontier)
-        nxt = np.unique(nxt)
-        fresh = nxt[~_sorted_contains(seen, nxt)]
+        if marked is not None:
+            nxt = nxt[~marked[nxt]]  # most successors are known: drop them before sorting
+            fresh = np.unique(nxt)
+            marked[fresh] = True
+        else:
+            nxt = np.unique(nxt)
+            fresh = nxt[~_sorted_contains(seen, nxt)]
         depth += 1
         if fresh.size == 0:
             break
         levels.append(fresh)
-        seen = np.sort(np.concatenate([seen, fresh]), kind="stable")  # a merge of two sorted runs
-        if seen.size > max_states:
+        n_seen += fresh.size
+        if marked is None:
+            seen = np.sort(np.concatenate([seen, fresh]), kind="stable")  # a merge of two sorted runs
+        if n_seen > max_states:
             if limit_bound:
-                limits.check_states(int(seen.size), where=where, what=f"reachable states by step {depth}:")
+                limits.check_states(int(n_seen), where=where, what=f"reachable states by step {depth}:")
             raise SpecError(
                 f"coinworld {spec.name!r}: more than {max_states:,} reachable states by step {depth}; "
                 "shorten the horizon, lower n_coins, or raise max_states"

@@ -154,3 +154,34 @@ def test_irl_on_an_explicit_device_matches_the_default():
     on_cpu = learn_rewards(mdp=mdp, demonstrations=sets, config=IRLConfig(device="cpu", iterations=3))
     default = learn_rewards(mdp=mdp, demonstrations=sets, config=IRLConfig(iterations=3))
     np.testing.assert_array_equal(on_cpu[0].learned_reward, default[0].learned_reward)
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        COINS_WITH_SLIP,
+        {**THESIS, "horizon": 6},  # ties, a deterministic world
+        {"kind": "gridworld", "size": 5, "seed": 2},  # infinite horizon, discounted
+    ],
+)
+def test_the_environment_solution_is_the_same_with_the_kernels(monkeypatch, spec):
+    mdp = build_environment(spec)
+
+    def solve():
+        from prefeval.planning import solve_environment
+
+        mdp._tensor_cache.clear()
+        return solve_environment(mdp=mdp)
+
+    torch_ops(monkeypatch)
+    reference = solve()
+    monkeypatch.setattr(planning, "KERNEL_MIN_WORK", 0)
+    ours = solve()
+    for a, b in ((ours.optimal, reference.optimal), (ours.least_ideal, reference.least_ideal)):
+        assert torch.allclose(a.values, b.values, rtol=1e-12, atol=1e-12)
+        assert torch.equal(a.actions, b.actions)
+    assert torch.equal(ours.optimal.best, reference.optimal.best)
+    for field in ("optimal_return", "least_ideal_return", "worst_return", "completion_probability"):
+        assert getattr(ours, field) == pytest.approx(getattr(reference, field), rel=1e-12, abs=1e-12)
+    np.testing.assert_array_equal(ours.ties.states, reference.ties.states)
+    np.testing.assert_array_equal(ours.ties.steps, reference.ties.steps)

@@ -1,0 +1,148 @@
+"""Build and solve a large coin world (`prefeval solve`'s work), against the code before the
+fast builder and the compiled planning kernels.
+
+What it measures
+    examples/coinworld/large.yaml: 9×9, 16 coins, ``n_coins: 7``, horizon 50 (1,183,861
+    reachable states). Each measurement is a child process that builds the environment and
+    runs ``prefeval.evaluation.solve`` (π*, π̃, their exact returns, the completion
+    probability, the ties), then prints its times and its peak resident memory (ru_maxrss):
+    so every figure is one process's own, with nothing left over from another run.
+
+    The baseline is the prefeval package as it was at BASELINE (``git archive`` into a
+    temporary folder, put first on the child's path): the generic ``from_outcomes``
+    construction and torch-op planning. Baseline and current run alternately, twice each,
+    on a smaller version of the same map (``--small-coins``, default 5: about 300,000 states)
+    and the ratio of the faster of each pair is reported; the full-size world is measured
+    once each (``--no-full-baseline`` skips the baseline there: about 90 s and 5.5 GiB).
+
+    The current code's first run compiles its numba kernels into numba's cache; a warm-up
+    child does that first, and its time is printed too (a fresh checkout pays it once).
+
+    Targets (issue 12): the 1.18M-state world built and solved >= 4x faster than before, in
+    <= 3 GiB.
+
+Rerun
+    .venv/bin/python bench/coinworld_scale.py                  # ~4 min
+    .venv/bin/python bench/coinworld_scale.py --no-full-baseline
+    Output: stdout and bench/results/coinworld_scale.txt (--out, --no-save).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import REPO_ROOT, Tee, gib, machine_header, results_path, table
+
+BASELINE = "b37aed3"
+"""The last commit before the fast coin-world construction and the compiled kernels."""
+SPEC = REPO_ROOT / "examples" / "coinworld" / "large.yaml"
+
+CHILD = r"""
+import json, resource, sys, time
+import torch, yaml
+torch.set_num_threads(1)
+from prefeval.environments import build_environment
+from prefeval.evaluation import solve
+spec = yaml.safe_load(open(sys.argv[1]))
+spec["n_coins"] = int(sys.argv[2])
+begin = time.perf_counter()
+mdp = build_environment(spec)
+built = time.perf_counter()
+solution = solve(mdp=mdp)
+solved = time.perf_counter()
+print(json.dumps({
+    "states": mdp.n_states, "build": built - begin, "solve": solved - built, "total": solved - begin,
+    "optimal_return": solution.optimal_return, "least_ideal_return": solution.least_ideal_return,
+    "ties": len(solution.ties), "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+    "prefeval": __import__("prefeval").__file__,
+}))
+"""
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--small-coins", type=int, default=5, help="n_coins of the smaller world the ratio is measured on")
+    p.add_argument("--no-full-baseline", action="store_true", help="skip the baseline at full size")
+    p.add_argument("--baseline", default=BASELINE, help="git revision of the baseline")
+    p.add_argument("--out", default=None)
+    p.add_argument("--no-save", action="store_true")
+    return p.parse_args(argv)
+
+
+def run_child(path: Path | None, n_coins: int) -> dict:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env["PYTHONPATH"] = os.pathsep.join(str(p) for p in (path, REPO_ROOT) if p is not None)
+    done = subprocess.run(
+        [sys.executable, "-c", CHILD, str(SPEC), str(n_coins)], env=env, capture_output=True, text=True, check=False,
+        cwd=path or REPO_ROOT,
+    )
+    if done.returncode != 0:
+        raise SystemExit(f"child failed ({done.returncode}):\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def load() -> str:
+    return f"load {os.getloadavg()[0]:.2f}"
+
+
+def main(args) -> None:
+    out = Tee()
+    out("bench/coinworld_scale.py: build + solve of a large coin world, current vs " + args.baseline)
+    out(machine_header())
+    with tempfile.TemporaryDirectory(prefix="prefeval-baseline-") as tmp:
+        archive = subprocess.run(["git", "archive", args.baseline, "prefeval"], cwd=REPO_ROOT, capture_output=True, check=True)
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
+        baseline = Path(tmp)
+        warm = run_child(None, 1)
+        out(f"warm-up (compiles the kernels into numba's cache on a fresh checkout): {warm['total']:.1f} s, {load()}")
+
+        rows, pairs = [], {"baseline": [], "current": []}
+        for _ in range(2):
+            for name, path in (("baseline", baseline), ("current", None)):
+                result = run_child(path, args.small_coins)
+                result["load"] = load()
+                pairs[name].append(result)
+        small = {name: min(results, key=lambda r: r["total"]) for name, results in pairs.items()}
+        assert small["baseline"]["states"] == small["current"]["states"]
+        for key in ("optimal_return", "least_ideal_return", "ties"):  # the same solution, not just the same speed
+            assert abs(small["baseline"][key] - small["current"][key]) <= 1e-9 * max(1.0, abs(small["baseline"][key])), key
+        for name in ("baseline", "current"):
+            r = small[name]
+            rows.append([name, f"{r['states']:,}", f"{r['build']:.2f}", f"{r['solve']:.2f}", f"{r['total']:.2f}", gib(r["peak_rss"]), r["load"]])
+        speed_small = small["baseline"]["total"] / small["current"]["total"]
+
+        full = {"current": run_child(None, 7)}
+        full["current"]["load"] = load()
+        if not args.no_full_baseline:
+            full["baseline"] = run_child(baseline, 7)
+            full["baseline"]["load"] = load()
+        for name in ("baseline", "current"):
+            if name in full:
+                r = full[name]
+                rows.append([f"{name} (full)", f"{r['states']:,}", f"{r['build']:.2f}", f"{r['solve']:.2f}", f"{r['total']:.2f}", gib(r["peak_rss"]), r["load"]])
+
+    out("")
+    out(table(["code", "states", "build s", "solve s", "total s", "peak RSS GiB", "load (1 min) after"], rows, align="lrrrrrl"))
+    out("")
+    out(f"same process pairs, n_coins {args.small_coins}: current is {speed_small:.1f}x faster "
+        f"(peak RSS {small['current']['peak_rss'] / small['baseline']['peak_rss']:.2f}x the baseline's)")
+    c = full["current"]
+    out("Targets:")
+    if "baseline" in full:
+        ratio = full["baseline"]["total"] / c["total"]
+        out(f"  >= 4x faster at {c['states']:,} states: {ratio:.1f}x -> {'MET' if ratio >= 4 else 'NOT MET'}")
+    else:
+        out(f"  >= 4x faster at {c['states']:,} states: not measured at full size (--no-full-baseline); {speed_small:.1f}x on the smaller world")
+    out(f"  <= 3 GiB peak RSS at {c['states']:,} states: {gib(c['peak_rss'])} GiB -> {'MET' if c['peak_rss'] <= 3 * 2**30 else 'NOT MET'}")
+    out.save(results_path("coinworld_scale", False, args.out, args.no_save))
+
+
+if __name__ == "__main__":
+    main(parse_args())
