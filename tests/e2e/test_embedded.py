@@ -61,6 +61,17 @@ def test_demo_prints_the_thesis_verdicts(demo):
     assert re.search(r"mlflow ui --backend-store-uri sqlite:///\S+/mlflow\.db", out)
 
 
+def test_demo_ends_by_writing_the_report(demo):
+    workdir, out = demo
+    last = out.strip().splitlines()[-1]
+    assert last.startswith("report of study thesis-sample") and last.endswith(str(workdir / "report" / "report.html"))
+    html = (workdir / "report" / "report.html").read_text()
+    assert html.count('src="data:image/png;base64,') == 3 + 3  # the study's figures, a figure per participant
+    assert {"alpha_by_group.png", "verdict_counts.png", "participants.parquet"} <= {
+        p.name for p in (workdir / "report").iterdir()
+    }
+
+
 def test_demo_stores_one_evaluation_per_participant(demo):
     workdir, _ = demo
     from service.settings import Settings
