@@ -13,7 +13,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from sqlalchemy import create_engine, event, inspect
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import DBAPIError, DisconnectionError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -61,6 +61,13 @@ class Database:
     def reading(self) -> Iterator[Session]:
         with _unavailable_as_error(self.settings), self.sessions() as session:
             yield session
+
+    @contextlib.contextmanager
+    def connection(self) -> Iterator[Connection]:
+        """A Core connection in a transaction, committed on leaving the block (or rolled back
+        whole): for the hot paths (a submit's token and marks), without an ORM session."""
+        with _unavailable_as_error(self.settings), self.engine.begin() as connection:
+            yield connection
 
     def check_schema(self) -> None:
         """Refuse to work on a database that ``prefeval db upgrade`` has not brought to head."""

@@ -15,6 +15,10 @@ built. One of up to ``inline_solve_states`` states is solved while it is created
 is stored ``preparing`` and solved by a job of its own (``prepare_study``, the
 ``prefeval.prepare_study`` task), while jobs submitted to it wait unpublished until it is
 ``ready``.
+
+The science core (torch, through the environments, planning and evaluation modules) is
+imported by the functions that build or solve, not here: ``prefeval status``, ``results`` and
+``study show`` read studies without it.
 """
 
 from __future__ import annotations
@@ -23,27 +27,31 @@ import hashlib
 import io
 import json
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import bindparam, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from prefeval.configuration import read_yaml
-from prefeval.environments import build_environment, load_spec, spec_hash
 from prefeval.errors import ConfigError, LimitExceeded, PrefevalError, SpecError
-from prefeval.evaluation import EvaluationConfig, solve, thresholds
 from prefeval.limits import NO_LIMITS, ResourceLimits
-from prefeval.mdp import TabularMDP
-from prefeval.planning import EnvironmentSolution, solution_arrays, solution_from_arrays
+from prefeval.verdict import StudyOptions, scoring
 from service.db import Database
 from service.errors import Conflict, NotFound, StudyFileError
 from service.models import JOB_STATES, Environment, EvaluationRow, Job, Solution, Study, utcnow
 from service.settings import Settings
+
+if TYPE_CHECKING:
+    from prefeval.demonstrations import DemonstrationSet, RawDemonstrationSet
+    from prefeval.evaluation import EvaluationConfig
+    from prefeval.mdp import TabularMDP
+    from prefeval.planning import EnvironmentSolution
 
 log = logging.getLogger("prefeval.studies")
 
@@ -94,6 +102,9 @@ def parse_study(
     ``limits`` default to those of the settings in the environment (what the server runs under).
     Refusals are ``StudyFileError`` (422), or ``LimitExceeded`` naming the limit's setting.
     """
+    from prefeval.environments import load_spec
+    from prefeval.evaluation import EvaluationConfig
+
     limits = resource_limits(Settings.from_env()) if limits is None else limits
     if not isinstance(data, dict):
         raise StudyFileError(
@@ -142,6 +153,8 @@ def load_study_file(path: str | Path, *, limits: ResourceLimits | None = None) -
 
 @lru_cache(maxsize=16)
 def _mdp(spec_json: str, limits: ResourceLimits) -> TabularMDP:
+    from prefeval.environments import build_environment
+
     return build_environment(json.loads(spec_json), limits=limits)
 
 
@@ -157,6 +170,8 @@ def mdp_of(environment: Environment) -> TabularMDP:
 
 @lru_cache(maxsize=16)
 def _solution(solution_id: int, arrays: bytes) -> EnvironmentSolution:
+    from prefeval.planning import solution_from_arrays
+
     with np.load(io.BytesIO(arrays), allow_pickle=False) as stored:
         return solution_from_arrays(dict(stored))
 
@@ -167,7 +182,15 @@ def solution_of(solution: Solution) -> EnvironmentSolution:
 
 
 def config_of(study: Study) -> EvaluationConfig:
+    from prefeval.evaluation import EvaluationConfig
+
     return EvaluationConfig.from_dict(study.config)
+
+
+def study_options_of(config: dict[str, Any]) -> StudyOptions:
+    """The study options of a stored configuration (``EvaluationConfig.to_dict()``: checked and
+    normalised when the study was created), without the science core."""
+    return StudyOptions(**{key: config[key] for key in StudyOptions.KEYS if key in config})
 
 
 SOLUTION_RULES = 2
@@ -191,6 +214,9 @@ def create_study(db: Database, definition: StudyDefinition) -> tuple[Study, bool
     ``preparing`` and solved by ``prepare_study`` (a job of its own; in the embedded mode run
     right after the commit, in this process). Blocking: the API calls it in a thread.
     """
+    from prefeval.environments import spec_hash
+    from prefeval.evaluation import solve, thresholds
+
     settings = db.settings
     with db.reading() as session:
         existing = session.scalar(select(Study).where(Study.name == definition.name))
@@ -314,6 +340,8 @@ def prepare_study(db: Database, *, study_id: int) -> list[int]:
     E[R(π*)] ≤ 0, memory) fails the study with the reason, and its waiting jobs with it.
     Running it twice is harmless: a study no longer ``preparing`` is left as it is.
     """
+    from prefeval.evaluation import solve, thresholds
+
     with db.reading() as session:
         study = session.get(Study, study_id)
         if study is None or study.state != "preparing":
@@ -381,6 +409,8 @@ def study_state_of_jobs(db: Database, *, job_ids: list[int]) -> tuple[int, str, 
 
 
 def _same_or_conflict(session: Session, study: Study, definition: StudyDefinition) -> Study:
+    from prefeval.environments import spec_hash
+
     environment = session.get(Environment, study.environment_id)
     assert environment is not None  # the study's environment (a foreign key; nothing deletes them)
     if environment.spec_hash != spec_hash(definition.environment_spec) or study.config_hash != definition.config_hash:
@@ -392,6 +422,8 @@ def _same_or_conflict(session: Session, study: Study, definition: StudyDefinitio
 
 
 def _solution_row(environment, mdp, solved: EnvironmentSolution, solver, solver_hash) -> Solution:
+    from prefeval.planning import solution_arrays
+
     buffer = io.BytesIO()
     arrays: dict[str, Any] = solution_arrays(solved)  # as Any: numpy's stub would match allow_pickle too
     np.savez_compressed(buffer, **arrays)
@@ -420,14 +452,98 @@ def get_study(session: Session, name: str) -> Study:
     return study
 
 
-def study_beta(study: Study) -> float | None:
-    """β as the study applies it: fixed, or eq. 3.1 (or its normalized form) from the solution.
+# --- what a submit needs of its study ------------------------------------------------------------
+
+CHECKER_CACHE_SIZE = 32
+"""Studies whose environment a process keeps built for checking submitted sets (an MDP each)."""
+
+
+@dataclass(frozen=True)
+class SubmitContext:
+    """A study as a submit needs it: its identity, read with one indexed query per submit, and
+    what checking a set against its environment takes, built once per process."""
+
+    id: int
+    name: str
+    config_hash: str
+    environment_hash: str
+    mdp: TabularMDP
+    pad_with_stay: bool
+
+    def check(self, raw_sets: Sequence[RawDemonstrationSet]) -> list[DemonstrationSet]:
+        """Every set resolved against the environment; raises DemonstrationError listing every problem."""
+        from prefeval.demonstrations import resolve_batch
+
+        return resolve_batch(mdp=self.mdp, raw_sets=list(raw_sets), pad_with_stay=self.pad_with_stay)
+
+
+_studies, _environments = Study.__table__, Environment.__table__
+_SUBMIT_STUDY = (  # built once: a submit runs it with its name
+    select(_studies.c.id, _studies.c.name, _studies.c.config_hash, _environments.c.spec_hash)
+    .join(_environments, _environments.c.id == _studies.c.environment_id)
+    .where(_studies.c.name == bindparam("name"))
+)
+
+
+def submit_context(db: Database, session: Session, name: str) -> SubmitContext:
+    """The study ``name`` for a submit (NotFound naming the known studies when there is none).
+
+    The MDP and the padding rule are cached under the study's id, its environment's hash and
+    its configuration's hash: content hashes, so a cached entry can never disagree with the row
+    it was built from (another database, or a study made again under the same name, has other
+    keys), and nothing needs invalidating. At most ``CHECKER_CACHE_SIZE`` studies are kept.
+    """
+    row = session.connection().execute(_SUBMIT_STUDY, {"name": name}).first()
+    if row is None:
+        get_study(session, name)  # raises NotFound with the hint
+        raise AssertionError("unreachable")
+    mdp, pad = _checker(db, row.id, row.spec_hash, row.config_hash)
+    return SubmitContext(
+        id=row.id, name=row.name, config_hash=row.config_hash, environment_hash=row.spec_hash,
+        mdp=mdp, pad_with_stay=pad,
+    )
+
+
+@lru_cache(maxsize=CHECKER_CACHE_SIZE)
+def _checker(db: Database, study_id: int, environment_hash: str, config_hash: str) -> tuple[TabularMDP, bool]:
+    """(MDP, pad_with_stay) of a study, from its rows; see ``submit_context``."""
+    with db.reading() as session:
+        spec, config = session.execute(
+            select(Environment.spec, Study.config)
+            .join(Study, Study.environment_id == Environment.id)
+            .where(Study.id == study_id, Environment.spec_hash == environment_hash, Study.config_hash == config_hash)
+        ).one()
+    return build_mdp(spec), study_options_of(config).pad_with_stay
+
+
+def study_beta(study: Study, solution: Any = None) -> float | None:
+    """β as the study applies it: fixed, or eq. 3.1 (or its normalized form) from the solution's
+    returns (``solution``: a row with them, by default the study's solution).
 
     None while a study has no solution (``preparing`` or ``failed``) and no fixed β.
     """
-    if study.solution is None:
+    if solution is None and study.solution_id is not None:
+        solution = study.solution
+    if solution is None:
         return study.beta
-    return thresholds(solution=solution_of(study.solution), options=config_of(study).study).beta
+    return scoring(
+        optimal_return=solution.optimal_return, least_ideal_return=solution.least_ideal_return,
+        worst_return=solution.worst_return, options=study_options_of(study.config),
+    ).beta
+
+
+SOLUTION_FIGURES = (
+    Solution.id, Solution.optimal_return, Solution.least_ideal_return, Solution.worst_return, Solution.has_ties,
+    Solution.ties,
+)
+"""What describing a study reads of its solution: not the arrays (megabytes for a large world)."""
+
+
+def _solution_figures(session: Session, solution_ids: Sequence[int | None]) -> dict[int | None, Any]:
+    ids = [i for i in solution_ids if i is not None]
+    if not ids:
+        return {}
+    return {row.id: row for row in session.execute(select(*SOLUTION_FIGURES).where(Solution.id.in_(ids)))}
 
 
 def job_counts(session: Session, *conditions) -> dict[str, int]:
@@ -456,7 +572,7 @@ def _describe(session: Session, study: Study) -> dict[str, Any]:
             .group_by(EvaluationRow.verdict)
         ).all()
     )
-    solution = study.solution
+    solution = _solution_figures(session, [study.solution_id]).get(study.solution_id)
     environment = study.environment
     return {
         "name": study.name,
@@ -469,7 +585,7 @@ def _describe(session: Session, study: Study) -> dict[str, Any]:
         },
         "reward_observability": study.reward_observability,
         "score": study.score,
-        "beta": study_beta(study),
+        "beta": study_beta(study, solution),
         "beta_fixed": study.beta is not None,
         # None until the study is ready: its solution is still being computed.
         "optimal_return": None if solution is None else solution.optimal_return,
@@ -489,14 +605,21 @@ def list_studies(session: Session) -> list[dict[str, Any]]:
     done = dict(
         session.execute(select(Job.study_id, func.count()).where(Job.state == "succeeded").group_by(Job.study_id)).all()
     )
+    studies = session.scalars(select(Study).order_by(Study.created_at)).all()
+    solutions = _solution_figures(session, [study.solution_id for study in studies])
+    environments = dict(
+        session.execute(select(Environment.id, Environment.name).where(
+            Environment.id.in_({study.environment_id for study in studies})
+        )).tuples().all()
+    )
     rows = []
-    for study in session.scalars(select(Study).order_by(Study.created_at)):
+    for study in studies:
         rows.append({
             "name": study.name,
-            "environment": study.environment.name,
+            "environment": environments[study.environment_id],
             "state": study.state,
             "reward_observability": study.reward_observability,
-            "beta": study_beta(study),
+            "beta": study_beta(study, solutions.get(study.solution_id)),
             "jobs": counts.get(study.id, 0),
             "succeeded": done.get(study.id, 0),
             "created_at": study.created_at.isoformat(timespec="seconds"),

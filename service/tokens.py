@@ -13,7 +13,7 @@ import secrets
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 
 from service.db import Database
 from service.errors import NotFound
@@ -96,11 +96,16 @@ def authenticate(db: Database, *, settings: Settings, token: str) -> Principal |
         return Principal(admin=True)
     if not token.startswith(PREFIX):
         return None
-    with db.reading() as session:
-        row = session.execute(
-            select(Token, Study.name).join(Study, Study.id == Token.study_id).where(Token.token_hash == _hash(token))
-        ).first()
-    if row is None or row[0].revoked_at is not None:
+    with db.connection() as sql:  # every request asks: Core, the statement built once
+        row = sql.execute(_FIND_TOKEN, {"hash": _hash(token)}).first()
+    if row is None or row.revoked_at is not None:
         return None
-    record, study = row
-    return Principal(admin=False, study_id=record.study_id, study=study, scope=record.scope, token_id=record.id)
+    return Principal(admin=False, study_id=row.study_id, study=row.name, scope=row.scope, token_id=row.id)
+
+
+_tokens, _studies = Token.__table__, Study.__table__
+_FIND_TOKEN = (
+    select(_tokens.c.id, _tokens.c.study_id, _tokens.c.scope, _tokens.c.revoked_at, _studies.c.name)
+    .join(_studies, _studies.c.id == _tokens.c.study_id)
+    .where(_tokens.c.token_hash == bindparam("hash"))
+)
