@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import struct
 import subprocess
@@ -106,6 +107,17 @@ def test_the_paths_drawn_are_the_demonstration_and_both_policies(thesis):
     figure.render(evaluations[1], demonstrations=sets[1].trajectories)  # P02 stays twice at the base
     stays = {text for *_, text in figure._path_artists["demonstration"][0]["stay_texts"].items}
     assert stays == {"stay 3,4"}
+
+
+def test_the_png_decodes_to_the_canvas_pixels(thesis):
+    """The PNG is written by hand (for speed): PIL reads it back pixel for pixel."""
+    from PIL import Image
+
+    mdp, evaluations = thesis
+    figure = RewardFigure(mdp)
+    png = figure.render(evaluations[0])
+    decoded = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+    assert np.array_equal(decoded, np.asarray(figure._canvas.buffer_rgba())[..., :3])
 
 
 def test_a_figure_is_made_once_per_mdp_and_renders_cheaply_after(thesis):
