@@ -392,6 +392,7 @@ class _PathTexts:
 
         self._font = FontProperties(size=size, weight=weight)
         self._shapes: dict[str, Any] = {}  # alignment and text → its path, aligned
+        self._digit_height: tuple[float, float] | None = None
         figure = parent if getattr(parent, "figure", None) is None else parent.figure
         made = []
         for layer in (["halo"] if halo else []) + ["text"]:
@@ -422,10 +423,15 @@ class _PathTexts:
             from matplotlib.textpath import TextPath
 
             path = TextPath((0, 0), text, prop=self._font)
-            box = path.get_extents()
-            cap = TextPath((0, 0), "0", prop=self._font).get_extents()  # centre on the digits' height
-            dx = {"left": -box.x0, "center": -(box.x0 + box.x1) / 2, "right": -box.x1}[ha]
-            dy = {"bottom": -cap.y0, "center": -(cap.y0 + cap.y1) / 2, "top": -cap.y1}[va]
+            # The control points' box: close enough to align by, and a tenth of get_extents' time.
+            xs = path.vertices[:, 0] if len(path.vertices) else np.zeros(1)
+            x0, x1 = float(xs.min()), float(xs.max())
+            if self._digit_height is None:  # centre every text on the digits' height, so that rows line up
+                digit = TextPath((0, 0), "0", prop=self._font).vertices[:, 1]
+                self._digit_height = (float(digit.min()), float(digit.max()))
+            y0, y1 = self._digit_height
+            dx = {"left": -x0, "center": -(x0 + x1) / 2, "right": -x1}[ha]
+            dy = {"bottom": -y0, "center": -(y0 + y1) / 2, "top": -y1}[va]
             # The offsets carry the position; the glyphs stay upright, in points, whatever the axes' direction.
             self._shapes[key] = MplPath(path.vertices + np.array([dx, dy]), path.codes)
         return self._shapes[key]
