@@ -100,7 +100,7 @@ def main(args) -> None:
         archive = subprocess.run(["git", "archive", args.baseline, "prefeval"], cwd=REPO_ROOT, capture_output=True, check=True)
         subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
         baseline = Path(tmp)
-        warm = run_child(None, 1)
+        warm = run_child(None, 3)  # large enough for every kernel
         out(f"warm-up (compiles the kernels into numba's cache on a fresh checkout): {warm['total']:.1f} s, {load()}")
 
         rows, pairs = [], {"baseline": [], "current": []}
@@ -109,6 +109,7 @@ def main(args) -> None:
                 result = run_child(path, args.small_coins)
                 result["load"] = load()
                 pairs[name].append(result)
+                out(f"  {name}, n_coins {args.small_coins}: {result['states']:,} states, {result['total']:.1f} s, {result['load']}")
         small = {name: min(results, key=lambda r: r["total"]) for name, results in pairs.items()}
         assert small["baseline"]["states"] == small["current"]["states"]
         for key in ("optimal_return", "least_ideal_return", "ties"):  # the same solution, not just the same speed
@@ -120,6 +121,7 @@ def main(args) -> None:
 
         full = {"current": run_child(None, 7)}
         full["current"]["load"] = load()
+        out(f"  current, n_coins 7: {full['current']['total']:.1f} s, {full['current']['load']}")
         if not args.no_full_baseline:
             full["baseline"] = run_child(baseline, 7)
             full["baseline"]["load"] = load()

@@ -87,6 +87,7 @@ import io  # noqa: E402
 import pstats  # noqa: E402
 import time  # noqa: E402
 import traceback  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -193,6 +194,70 @@ def profile_prefeval(mdp, demo, args, top=18):
     return [lines[0], *lines[start:]]
 
 
+@contextmanager
+def kernels_from(work: int):
+    """Use prefeval's compiled kernels from ``work`` elements per backup (0: always, 1 << 62: never)."""
+    import prefeval.planning as planning
+
+    previous = planning.KERNEL_MIN_WORK
+    planning.KERNEL_MIN_WORK = work
+    try:
+        yield
+    finally:
+        planning.KERNEL_MIN_WORK = previous
+
+
+def against_the_bound(mdp, demo, args, repeats=3):
+    """The soft value iteration (50 backups) and the policy propagation of one iteration, with
+    the compiled kernels and with the torch ops (interleaved, best of ``repeats``), against
+    what the memory traffic and the exponentials need at least on this machine: bytes
+    moved / the copy bandwidth measured here, and S·A exp per backup at torch's vectorised
+    exp rate measured here."""
+    from prefeval import irl as irl_module
+
+    dtype = getattr(torch, args.dtype)
+    item = torch.finfo(dtype).bits // 8
+    demos = irl_module._demos_as_tensors(mdp, [demo], dtype)
+    reward = torch.randn(mdp.n_states, 1, dtype=dtype)
+    best = {}
+    previous = None
+    for _ in range(repeats):
+        for name, work in (("compiled", 0), ("torch ops", 1 << 62)):
+            with kernels_from(work):
+                begin = time.perf_counter()
+                soft = soft_value_iteration(mdp=mdp, state_reward=reward, reuse=previous if name == "compiled" else None)
+                middle = time.perf_counter()
+                irl_module._visitation(mdp, soft.policies, demos, 1)
+                end = time.perf_counter()
+            if name == "compiled":
+                previous = soft
+            best[(name, "backward")] = min(best.get((name, "backward"), 1e9), middle - begin)
+            best[(name, "forward")] = min(best.get((name, "forward"), 1e9), end - middle)
+            del soft
+    S, A, E, H = mdp.n_states, mdp.n_actions, mdp.executed.mix.shape[1], mdp.horizon
+    source = np.ones(max(S * A, 1 << 22), dtype=np.float32)
+    sink = np.empty_like(source)
+    copy = min(timed(lambda: np.copyto(sink, source)) for _ in range(5))
+    bandwidth = 2 * source.nbytes / copy  # read + write
+    x = torch.zeros(S * A, dtype=dtype)
+    exp_rate = S * A / min(timed(lambda: torch.exp(x, out=x)) for _ in range(5))
+    # A backup reads the E int32 successor indices and the values it gathers, writes π and V;
+    # a propagation reads π, the indices and the mass and writes the next mass.
+    backup_bytes = E * S * 4 + 2 * S * item + A * S * item + S * item
+    propagate_bytes = A * S * item + E * S * 4 + 2 * S * item
+    bound = {
+        "backward": H * (backup_bytes / bandwidth + S * A / exp_rate),
+        "forward": H * propagate_bytes / bandwidth,
+    }
+    return best, bound, bandwidth, exp_rate
+
+
+def timed(fn) -> float:
+    begin = time.perf_counter()
+    fn()
+    return time.perf_counter() - begin
+
+
 # -- imitation -------------------------------------------------------------------------------------
 def dense_bytes(n_states: int, n_actions: int) -> int:
     return n_states * n_actions * n_states * 8
@@ -262,13 +327,15 @@ def time_imitation(mdp, demo, args):
     return result
 
 
-def cross_check(mdp, args) -> float:
-    """max |Δ| of prefeval's vs imitation's visitation for one time-indexed policy (states 1..H)."""
+def cross_check(mdp, args, compiled: bool = False) -> float:
+    """max |Δ| of prefeval's vs imitation's visitation for one time-indexed policy (states 1..H);
+    ``compiled``: prefeval's soft value iteration and propagation in its numba kernels."""
     torch.manual_seed(0)
     r = torch.randn(mdp.n_states, 1, dtype=torch.float64)
-    policies = soft_value_iteration(mdp=mdp, state_reward=r).policies
-    start = torch.as_tensor(mdp.start, dtype=torch.float64)[:, None]
-    ours = expected_visitation(mdp=mdp, policies=policies, start=start, n_steps=mdp.horizon)[:, 0].numpy()
+    with kernels_from(0 if compiled else 1 << 62):
+        policies = soft_value_iteration(mdp=mdp, state_reward=r).policies
+        start = torch.as_tensor(mdp.start, dtype=torch.float64)[:, None]
+        ours = expected_visitation(mdp=mdp, policies=policies, start=start, n_steps=mdp.horizon)[:, 0].numpy()
     pi = torch.stack([p[:, :, 0] for p in policies]).numpy()
     env = base_envs.TabularModelPOMDP(
         transition_matrix=dense_transitions(mdp),
@@ -332,7 +399,10 @@ def main(args) -> None:
                     row["imitation_rss"] = theirs["rss"]
                     row["imitation_build"] = theirs["build"]
                     if n_states <= 4096:
-                        notes.append(f"S={n_states}: visitation cross-check prefeval vs imitation, max |diff| = {cross_check(mdp, args):.2e}")
+                        notes.append(
+                            f"S={n_states}: visitation cross-check prefeval vs imitation, max |diff| = {cross_check(mdp, args):.2e} "
+                            f"(torch ops), {cross_check(mdp, args, compiled=True):.2e} (compiled kernels)"
+                        )
                 except MemoryError:
                     row["imitation_note"] = "MemoryError"
                 except Exception as exc:  # report, keep measuring prefeval
@@ -406,6 +476,24 @@ def main(args) -> None:
         out("")
         for n in notes:
             out(n)
+
+    largest_size = max(args.sizes)
+    mdp = build_environment({"kind": "gridworld", "size": largest_size, "horizon": args.horizon, "seed": 0})
+    demo = sample_demonstrations(mdp, n_trajectories=args.trajectories, length=args.horizon, rng=np.random.default_rng(1))
+    best, bound, bandwidth, exp_rate = against_the_bound(mdp, demo, args)
+    out("")
+    out(
+        f"Against the bound at {mdp.n_states:,} states (copy bandwidth here {bandwidth / 1e9:.1f} GB/s, torch exp "
+        f"{exp_rate / 1e9:.2f} G/s; load {os.getloadavg()[0]:.2f}):"
+    )
+    brows = []
+    for part, what in (("backward", f"soft value iteration, {args.horizon} backups"), ("forward", f"propagation, {args.horizon} steps")):
+        c, t = best[("compiled", part)], best[("torch ops", part)]
+        brows.append([what, seconds(t), seconds(c), f"{t / c:.1f}x", seconds(bound[part]), f"{c / bound[part]:.1f}x"])
+    out(table(["part of one iteration", "torch ops s", "compiled s", "speed-up", "bound s", "compiled / bound"], brows, align="lrrrrr"))
+    out("  bound: bytes a backup or propagation must move / the copy bandwidth, plus S*A exp at torch's rate")
+    del mdp, demo
+    gc.collect()
 
     if args.profile:
         size = max(args.sizes)

@@ -234,7 +234,7 @@ def _propagate(mass: Any, policy: Any, successors: Any, mix: Any, live: Any, out
             for e in range(n_exec):
                 row = successors[e]
                 for j in range(n):
-                    if live[s0 + j]:
+                    if live[s0 + j] and source[s0 + j] != zero:
                         sink[row[s0 + j]] += sent[e, j]
 
 
