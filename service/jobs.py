@@ -11,6 +11,7 @@ taken over, therefore finds nothing to do, and a set gets exactly one evaluation
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import socket
@@ -18,14 +19,13 @@ import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
-from sqlalchemy import CursorResult, and_, or_, select, update
+from sqlalchemy import CursorResult, Table, and_, bindparam, insert, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from prefeval.demonstrations import DemonstrationError, Problem, RawDemonstrationSet, resolve_batch
-from prefeval.evaluation import Evaluation
+from prefeval.demonstrations import DemonstrationError, Problem, RawDemonstrationSet
 from service.db import Database
 from service.errors import LimitExceeded
 from service.models import (
@@ -45,7 +45,10 @@ from service.queries import job_detail as job_detail
 from service.queries import study_results as study_results
 from service.queries import study_status as study_status
 from service.settings import Settings
-from service.studies import config_of, get_study, mdp_of
+from service.studies import SubmitContext, submit_context
+
+if TYPE_CHECKING:
+    from prefeval.evaluation import Evaluation
 
 WORKER_LOST = "the worker was lost while it held the job (its lease ran out)"
 
@@ -66,15 +69,6 @@ def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def validate_batch(db: Database, *, study: str, raw_sets: Sequence[RawDemonstrationSet]) -> None:
-    """Check every set against the study's environment; raises DemonstrationError listing every problem."""
-    with db.reading() as session:
-        row = get_study(session, study)
-        mdp = mdp_of(row.environment)
-        pad = config_of(row).study.pad_with_stay
-    resolve_batch(mdp=mdp, raw_sets=list(raw_sets), pad_with_stay=pad)
-
-
 def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings) -> None:
     """The API's input limits on a parsed batch (the horizon bounds finite worlds' trajectories)."""
     if len(raw_sets) > settings.max_sets_per_batch:
@@ -83,19 +77,31 @@ def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings)
             f"({settings.ENVIRONMENT['max_sets_per_batch']})"
         )
     problems = []
-    for raw in raw_sets:
-        if len(raw.trajectories) > settings.max_trajectories_per_set:
+
+    def too_long(steps_of: Any, raw: RawDemonstrationSet, **where: Any) -> None:
+        lists = steps_of.values() if isinstance(steps_of, dict) else ()  # a bad shape is the schema's to refuse
+        steps = max((len(v) for v in lists if isinstance(v, list)), default=0)
+        if steps > settings.max_trajectory_length:
             problems.append(Problem(
-                f"{len(raw.trajectories)} trajectories; the limit is {settings.max_trajectories_per_set} "
-                f"({settings.ENVIRONMENT['max_trajectories_per_set']})", raw.participant, source=raw.source,
+                f"{steps} entries; the limit is {settings.max_trajectory_length} "
+                f"({settings.ENVIRONMENT['max_trajectory_length']})", raw.participant, source=raw.source, **where,
             ))
-        for index, trajectory in enumerate(raw.trajectories, start=1):
-            steps = max((len(v) for v in trajectory.values() if isinstance(v, list)), default=0)
-            if steps > settings.max_trajectory_length:
+
+    for raw in raw_sets:
+        for what, count, limit in (
+            ("trajectories", len(raw.trajectories), "max_trajectories_per_set"),
+            ("comparisons", len(raw.comparisons), "max_comparisons_per_set"),
+        ):
+            if count > getattr(settings, limit):
                 problems.append(Problem(
-                    f"{steps} entries; the limit is {settings.max_trajectory_length} "
-                    f"({settings.ENVIRONMENT['max_trajectory_length']})", raw.participant, index, source=raw.source,
+                    f"{count} {what}; the limit is {getattr(settings, limit)} ({settings.ENVIRONMENT[limit]})",
+                    raw.participant, source=raw.source,
                 ))
+        for index, trajectory in enumerate(raw.trajectories, start=1):
+            too_long(trajectory, raw, trajectory=index)
+        for index, comparison in enumerate(raw.comparisons, start=1):
+            for side in ("a", "b"):
+                too_long(comparison.get(side), raw, comparison=index, side=side)
     if problems:
         raise DemonstrationError(problems)
 
@@ -111,84 +117,133 @@ def submit_batch(
     """
     if not raw_sets:
         raise DemonstrationError([Problem("the batch has no demonstration sets")])
-    validate_batch(db, study=study, raw_sets=raw_sets)  # duplicates within the batch included
     hashes = [s.content_hash() for s in raw_sets]
     batch_hash = hashlib.sha256("".join(sorted(hashes)).encode()).hexdigest()
     for attempt in range(3):  # a concurrent submit of the same sets wins a unique key: read its rows
         try:
             with db.transaction() as session:
-                return _write_batch(session, study, raw_sets, hashes, batch_hash, source)
+                context = submit_context(db, session, study)  # the environment built once per process
+                if attempt == 0:
+                    context.check(raw_sets)  # every set against the environment, duplicates within the batch included
+                return _write_batch(session, context, raw_sets, hashes, batch_hash, source)
         except IntegrityError:
             if attempt == 2:
                 raise
     raise AssertionError("unreachable")
 
 
-def _write_batch(session: Session, study_name, raw_sets, hashes, batch_hash, source) -> SubmittedBatch:
-    study = get_study(session, study_name)
-    batch = session.scalar(select(Batch).where(Batch.study_id == study.id, Batch.content_hash == batch_hash))
-    existing_sets = {
-        row.content_hash: row
-        for row in session.scalars(
-            select(DemonstrationSetRow).where(
-                DemonstrationSetRow.study_id == study.id, DemonstrationSetRow.content_hash.in_(hashes)
-            )
+# The submit path in SQL Core, its statements built once: a submit is one participant at a time
+# from many study apps, and building statements and ORM objects was most of its time.
+_batches, _sets, _participants, _jobs = (
+    cast(Table, model.__table__) for model in (Batch, DemonstrationSetRow, Participant, Job)
+)
+_FIND_BATCH = select(_batches.c.id).where(
+    _batches.c.study_id == bindparam("study"), _batches.c.content_hash == bindparam("hash")
+)
+_FIND_SETS = select(_sets.c.content_hash, _sets.c.id).where(
+    _sets.c.study_id == bindparam("study"), _sets.c.content_hash.in_(bindparam("hashes", expanding=True))
+)
+_FIND_PARTICIPANTS = select(_participants.c.external_id, _participants.c.id, _participants.c["metadata"]).where(
+    _participants.c.study_id == bindparam("study"), _participants.c.external_id.in_(bindparam("ids", expanding=True))
+)
+_FIND_JOBS = select(_jobs.c.demonstration_set_id, _jobs.c.id, _jobs.c.state, _jobs.c.published_at).where(
+    _jobs.c.demonstration_set_id.in_(bindparam("sets", expanding=True)), _jobs.c.config_hash == bindparam("config")
+)
+_ADD_BATCH = insert(_batches)
+_ADD_PARTICIPANTS = insert(_participants).returning(_participants.c.id, sort_by_parameter_order=True)
+_ADD_SETS = insert(_sets).returning(_sets.c.id, sort_by_parameter_order=True)
+_ADD_JOBS = insert(_jobs).returning(_jobs.c.id, sort_by_parameter_order=True)
+_SET_METADATA = update(_participants).where(_participants.c.id == bindparam("participant")).values(
+    metadata=bindparam("merged")
+)
+_MARK_PUBLISHED = update(_jobs).where(_jobs.c.id.in_(bindparam("ids", expanding=True))).values(
+    published_at=bindparam("published")
+)
+
+
+def _write_batch(session: Session, study: SubmitContext, raw_sets, hashes, batch_hash, source) -> SubmittedBatch:
+    """The batch's rows: new participants, sets and jobs, one statement each kind for the whole batch."""
+    sql = session.connection()
+    batch_id = sql.execute(_FIND_BATCH, {"study": study.id, "hash": batch_hash}).scalar()
+    existing_sets = dict(sql.execute(_FIND_SETS, {"study": study.id, "hashes": hashes}).all())
+    if batch_id is None:
+        batch_id = str(uuid.uuid4())
+        sql.execute(_ADD_BATCH, {
+            "id": batch_id, "study_id": study.id, "content_hash": batch_hash, "n_sets": len(raw_sets), "source": source,
+        })
+    stored = {
+        external_id: (participant_id, metadata)
+        for external_id, participant_id, metadata in sql.execute(
+            _FIND_PARTICIPANTS, {"study": study.id, "ids": list({raw.participant for raw in raw_sets})}
         )
     }
-    if batch is None:
-        batch = Batch(
-            id=str(uuid.uuid4()), study_id=study.id, content_hash=batch_hash, n_sets=len(raw_sets), source=source
-        )
-        session.add(batch)
-        session.flush()
-    participants = {
-        p.external_id: p
-        for p in session.scalars(
-            select(Participant).where(
-                Participant.study_id == study.id, Participant.external_id.in_([s.participant for s in raw_sets])
-            )
-        )
-    }
-    job_ids, new_job_ids, unpublished = [], [], []
-    for raw, content_hash in zip(raw_sets, hashes):
-        participant = participants.get(raw.participant)
-        if participant is None:
-            participant = Participant(study_id=study.id, external_id=raw.participant, metadata_=dict(raw.metadata))
-            session.add(participant)
-            participants[raw.participant] = participant
-        elif raw.metadata and participant.metadata_ != raw.metadata:
-            participant.metadata_ = {**participant.metadata_, **raw.metadata}
-        row = existing_sets.get(content_hash)
-        if row is None:
-            session.flush()
-            row = DemonstrationSetRow(
-                study_id=study.id, participant_id=participant.id, content_hash=content_hash,
-                content=raw.to_json(), n_trajectories=len(raw.trajectories),
-            )
-            session.add(row)
-            session.flush()
-        job = session.scalar(
-            select(Job).where(Job.demonstration_set_id == row.id, Job.config_hash == study.config_hash)
-        )
-        if job is None:
-            job = Job(study_id=study.id, batch_id=batch.id, demonstration_set_id=row.id, config_hash=study.config_hash)
-            session.add(job)
-            session.flush()
-            new_job_ids.append(job.id)
-        elif job.state == "queued" and job.published_at is None:
-            unpublished.append(job.id)
-        job_ids.append(job.id)
+    # A participant's metadata: what is stored (a new one: its first set's), updated by each set with other values.
+    metadata: dict[str, dict[str, Any]] = {}
+    for raw in raw_sets:
+        current = metadata.get(raw.participant)
+        if current is None and raw.participant not in stored:
+            metadata[raw.participant] = dict(raw.metadata)
+            continue
+        if current is None:
+            current = stored[raw.participant][1]
+        if raw.metadata and current != raw.metadata:
+            current = {**current, **raw.metadata}
+        metadata[raw.participant] = current
+    participant_ids = {external_id: participant_id for external_id, (participant_id, _) in stored.items()}
+    new_participants = [external_id for external_id in metadata if external_id not in stored]
+    if new_participants:
+        rows = [{"study_id": study.id, "external_id": p, "metadata": metadata[p]} for p in new_participants]
+        participant_ids.update(zip(new_participants, sql.execute(_ADD_PARTICIPANTS, rows).scalars()))
+    changed = [
+        {"participant": participant_ids[p], "merged": m}
+        for p, m in metadata.items() if p in stored and m != stored[p][1]
+    ]
+    if changed:
+        sql.execute(_SET_METADATA, changed)
+
+    new_sets = [(raw, h) for raw, h in zip(raw_sets, hashes) if h not in existing_sets]
+    set_ids = dict(existing_sets)
+    if new_sets:
+        rows = [
+            {
+                "study_id": study.id, "participant_id": participant_ids[raw.participant], "content_hash": h,
+                "content": raw.to_json(), "n_trajectories": len(raw.trajectories),
+                "n_comparisons": len(raw.comparisons),
+            }
+            for raw, h in new_sets
+        ]
+        set_ids.update(zip([h for _, h in new_sets], sql.execute(_ADD_SETS, rows).scalars()))
+    # Only a set stored before can have a job already.
+    jobs = {}
+    if existing_sets:
+        found = sql.execute(_FIND_JOBS, {"sets": list(existing_sets.values()), "config": study.config_hash})
+        jobs = {set_id: (job_id, state, published_at) for set_id, job_id, state, published_at in found}
+    to_add = [h for h in hashes if set_ids[h] not in jobs]
+    if to_add:
+        rows = [
+            {
+                "study_id": study.id, "batch_id": batch_id, "demonstration_set_id": set_ids[h],
+                "config_hash": study.config_hash,
+            }
+            for h in to_add
+        ]
+        added = dict(zip(to_add, sql.execute(_ADD_JOBS, rows).scalars()))
+    else:
+        added = {}
+    job_ids = [added[h] if h in added else jobs[set_ids[h]][0] for h in hashes]
+    unpublished = [
+        jobs[set_ids[h]][0] for h in hashes
+        if h not in added and jobs[set_ids[h]][1] == "queued" and jobs[set_ids[h]][2] is None
+    ]
     return SubmittedBatch(
-        batch_id=batch.id, study=study.name, job_ids=job_ids, new_job_ids=new_job_ids,
-        to_publish=new_job_ids + unpublished,
+        batch_id=batch_id, study=study.name, job_ids=job_ids, new_job_ids=list(added.values()),
+        to_publish=list(added.values()) + unpublished,
     )
 
 
 def mark_published(db: Database, job_ids: Sequence[int], *, published: bool = True) -> None:
-    with db.transaction() as session:
-        session.execute(
-            update(Job).where(Job.id.in_(list(job_ids))).values(published_at=utcnow() if published else None)
-        )
+    with db.connection() as sql:
+        sql.execute(_MARK_PUBLISHED, {"ids": list(job_ids), "published": utcnow() if published else None})
 
 
 # --- claiming and finishing -------------------------------------------------------------
@@ -268,7 +323,7 @@ def claim_jobs(
             jobs.append(
                 ClaimedJob(
                     job_id=job.id, demonstration_set_id=row.id, participant_id=row.participant_id,
-                    batch_id=job.batch_id, raw=_raw_set(row.content),
+                    batch_id=job.batch_id, raw=RawDemonstrationSet.from_json(row.content),
                 )
             )
     return Claim(token=token, study_id=study_id or 0, jobs=jobs, failed=failed)
@@ -300,13 +355,6 @@ def _take(candidates, claimed: list, failed: list, study_id, token: str, worker:
         job.progress, job.started_at = 0.0, now
         claimed.append(job)
     return study_id
-
-
-def _raw_set(content: dict[str, Any]) -> RawDemonstrationSet:
-    return RawDemonstrationSet(
-        participant=content["participant"], trajectories=tuple(content["trajectories"]),
-        metadata=dict(content.get("metadata") or {}),
-    )
 
 
 def renew_lease(db: Database, *, claim: Claim, settings: Settings, progress: float) -> int:
@@ -357,10 +405,7 @@ def evaluation_row(evaluation: Evaluation, *, job: Job, job_ref: ClaimedJob, stu
         participant_id=job_ref.participant_id,
         demonstration_set_id=job.demonstration_set_id,
         config_hash=job.config_hash,
-        training_curve={
-            "loss": evaluation.training_curve.loss,
-            "visitation_gap": evaluation.training_curve.visitation_gap,
-        },
+        training_curve=dataclasses.asdict(evaluation.training_curve),
         **{name: getattr(evaluation, name) for name in evaluation_columns()},
     )
 

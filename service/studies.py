@@ -469,12 +469,27 @@ class SubmitContext:
     environment_hash: str
     mdp: TabularMDP
     pad_with_stay: bool
+    learner: str = "demonstrations"
+    """What the study learns from: a set without it is refused at submit."""
 
     def check(self, raw_sets: Sequence[RawDemonstrationSet]) -> list[DemonstrationSet]:
-        """Every set resolved against the environment; raises DemonstrationError listing every problem."""
-        from prefeval.demonstrations import resolve_batch
+        """Every set resolved against the environment, each holding what the study's learner needs;
+        raises DemonstrationError listing every problem."""
+        from prefeval.demonstrations import DemonstrationError, resolve_batch
+        from prefeval.evaluation import check_learner_input
 
-        return resolve_batch(mdp=self.mdp, raw_sets=list(raw_sets), pad_with_stay=self.pad_with_stay)
+        problems = []
+        try:
+            check_learner_input(learner=self.learner, sets=raw_sets)
+        except DemonstrationError as exc:
+            problems.extend(exc.problems)
+        try:
+            resolved = resolve_batch(mdp=self.mdp, raw_sets=list(raw_sets), pad_with_stay=self.pad_with_stay)
+        except DemonstrationError as exc:
+            problems.extend(exc.problems)
+        if problems:
+            raise DemonstrationError(problems)
+        return resolved
 
 
 _studies, _environments = Study.__table__, Environment.__table__
@@ -497,23 +512,26 @@ def submit_context(db: Database, session: Session, name: str) -> SubmitContext:
     if row is None:
         get_study(session, name)  # raises NotFound with the hint
         raise AssertionError("unreachable")
-    mdp, pad = _checker(db, row.id, row.spec_hash, row.config_hash)
+    mdp, pad, learner = _checker(db, row.id, row.spec_hash, row.config_hash)
     return SubmitContext(
         id=row.id, name=row.name, config_hash=row.config_hash, environment_hash=row.spec_hash,
-        mdp=mdp, pad_with_stay=pad,
+        mdp=mdp, pad_with_stay=pad, learner=learner,
     )
 
 
 @lru_cache(maxsize=CHECKER_CACHE_SIZE)
-def _checker(db: Database, study_id: int, environment_hash: str, config_hash: str) -> tuple[TabularMDP, bool]:
-    """(MDP, pad_with_stay) of a study, from its rows; see ``submit_context``."""
+def _checker(
+    db: Database, study_id: int, environment_hash: str, config_hash: str
+) -> tuple[TabularMDP, bool, str]:
+    """(MDP, pad_with_stay, learner) of a study, from its rows; see ``submit_context``."""
     with db.reading() as session:
         spec, config = session.execute(
             select(Environment.spec, Study.config)
             .join(Study, Study.environment_id == Environment.id)
             .where(Study.id == study_id, Environment.spec_hash == environment_hash, Study.config_hash == config_hash)
         ).one()
-    return build_mdp(spec), study_options_of(config).pad_with_stay
+    # EvaluationConfig.to_dict() writes the learner only when it is not demonstrations.
+    return build_mdp(spec), study_options_of(config).pad_with_stay, config.get("learner", "demonstrations")
 
 
 def study_beta(study: Study, solution: Any = None) -> float | None:
@@ -607,11 +625,11 @@ def list_studies(session: Session) -> list[dict[str, Any]]:
     )
     studies = session.scalars(select(Study).order_by(Study.created_at)).all()
     solutions = _solution_figures(session, [study.solution_id for study in studies])
-    environments = dict(
-        session.execute(select(Environment.id, Environment.name).where(
-            Environment.id.in_({study.environment_id for study in studies})
-        )).tuples().all()
-    )
+    environments = {
+        environment_id: name for environment_id, name in session.execute(
+            select(Environment.id, Environment.name).where(Environment.id.in_({s.environment_id for s in studies}))
+        )
+    }
     rows = []
     for study in studies:
         rows.append({
