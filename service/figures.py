@@ -362,13 +362,9 @@ class RewardFigure:
         points = np.concatenate(lines) if lines else np.zeros((0, 2))
         tips = np.concatenate(heads) if heads else np.zeros((0, 3, 2))
         squares = list(stayed)
-        # Under the square, towards the middle of the cell: the two paths' labels side by side.
-        toward = -dx + (0.02 if dx > 0 else -0.02)
-        stay_labels = [
-            (sx + toward, r + 0.32, "stay " + ",".join(t), COLOURS[kind])
-            for (sx, sy), t in stayed.items()
-            for r in [round(sy - dy)]
-        ]
+        # Beside the square, away from the middle of the cell, where the other path keeps.
+        outward = 0.11 if dx > 0 else -0.11
+        stay_labels = [(sx + outward, sy, "stay " + ",".join(t), COLOURS[kind]) for (sx, sy), t in stayed.items()]
         for pool in self._path_artists[kind]:
             pool["under"].set_data(points[:, 0], points[:, 1])
             pool["line"].set_data(points[:, 0], points[:, 1])
