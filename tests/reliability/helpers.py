@@ -42,8 +42,8 @@ def assert_once_each(p, jobs, n_sets: int) -> None:
 
 
 def assert_one_run_each(server: MlflowServer, study: str, results: list[dict]) -> None:
-    """One finished nested MLflow run per evaluation, the one whose id SQL holds."""
-    runs = server.nested_runs(study)
+    """One finished MLflow run per evaluation, the one whose id SQL holds."""
+    runs = server.evaluation_runs(study)
     per_participant = Counter(r.data.tags.get("participant") for r in runs)
     assert per_participant == Counter(r["participant"] for r in results), per_participant
     assert {r.info.run_id for r in runs} == {r["mlflow_run_id"] for r in results}

@@ -94,14 +94,14 @@ class MlflowServer(Process):
 
         return MlflowClient(tracking_uri=self.url)
 
-    def nested_runs(self, experiment: str) -> list:
-        """The experiment's runs that have a parent (one per participant evaluation)."""
+    def evaluation_runs(self, experiment: str) -> list:
+        """The experiment's runs of participant evaluations (tagged with their evaluation id)."""
         client = self.client()
         found = client.get_experiment_by_name(experiment)
         if found is None:
             return []
         runs = client.search_runs([found.experiment_id], max_results=5000)
-        return [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+        return [r for r in runs if "prefeval.evaluation_id" in r.data.tags]
 
 
 def _mlflow_environment() -> dict[str, str]:

@@ -88,20 +88,16 @@ def _run(pipeline, tmp_path, server: MlflowServer) -> None:
 
     results = p.stored_results(study)
     assert_one_run_each(server, study, results)
-    # One parent run per batch, each holding its own three participants.
-    runs = server.nested_runs(study)
-    parents = Counter(r.data.tags["mlflow.parentRunId"] for r in runs)
-    assert sorted(parents.values()) == [3, 3, 3]
-    client = server.client()
-    experiment = client.get_experiment_by_name(study).experiment_id
-    top = [r for r in client.search_runs([experiment]) if "mlflow.parentRunId" not in r.data.tags]
-    assert sorted(r.info.run_id for r in top) == sorted(parents), "no batch run made twice"
-    assert {r.data.tags["prefeval.batch_id"] for r in top} == {r["batch"] for r in results}
+    # One run per participant, directly in the experiment, three per batch.
+    runs = server.evaluation_runs(study)
+    assert not any("mlflow.parentRunId" in r.data.tags for r in runs)
+    assert sorted(Counter(r.data.tags["prefeval.batch_id"] for r in runs).values()) == [3, 3, 3]
+    assert {r.data.tags["prefeval.batch_id"] for r in runs} == {r["batch"] for r in results}
 
 
 def test_mlflow_going_down_in_the_middle_of_logging_makes_no_second_run(pipeline, mlflow_server, tmp_path):
-    # The tracking server through a proxy that cuts the third run creation: the batch's run
-    # and the first participant's run exist, then the server is gone.
+    # The tracking server through a proxy that cuts the third run creation: the first two
+    # participants' runs exist, then the server is gone.
     proxy = TcpProxy(("127.0.0.1", mlflow_server.port)).start(cut_before=(b"/api/2.0/mlflow/runs/create", 3))
     try:
         p = pipeline(MLFLOW_TRACKING_URI=f"http://127.0.0.1:{proxy.port}", PREFEVAL_TRACKING_TIMEOUT_SECONDS=2)
@@ -114,7 +110,7 @@ def test_mlflow_going_down_in_the_middle_of_logging_makes_no_second_run(pipeline
         assert proxy.tripped.is_set()
         proxy.start()
         assert "3 evaluation(s) logged to MLflow, 0 still pending" in p.cli("sync").stdout
-        runs = mlflow_server.nested_runs(study)
+        runs = mlflow_server.evaluation_runs(study)
         assert Counter(r.data.tags["participant"] for r in runs) == Counter(s.participant for s in thesis_sets())
     finally:
         proxy.stop()
