@@ -3,7 +3,8 @@
 One task learns a chunk of jobs of one study together (batched Deep MaxEnt IRL). A heartbeat
 thread renews the chunk's lease while it works, so a worker that dies is noticed one lease
 later, and writes the progress. The evaluations are committed first and logged to MLflow
-after; when the tracking server is down they wait in SQL for ``prefeval sync``.
+after, by a thread of the worker process while it learns the next chunk (``MlflowLogger``);
+when the tracking server is down they wait in SQL for ``prefeval sync``.
 
 Each chunk gets ``job_time_limit_seconds``: the heartbeat checks the deadline at every IRL
 iteration (in a worker and in the embedded mode alike) and Celery's soft and hard time limits
@@ -15,11 +16,14 @@ wait: they are published again by ``prepare_study_task`` once its solution is st
 from __future__ import annotations
 
 import logging
+import os
+import queue
 import threading
 import time
 
 from celery import signals
 from celery.exceptions import SoftTimeLimitExceeded
+from sqlalchemy import select
 
 from prefeval.demonstrations import DemonstrationError, resolve_batch
 from prefeval.errors import PrefevalError
@@ -27,7 +31,7 @@ from prefeval.evaluation import evaluate
 from service.db import Database, database
 from service.errors import StoreUnavailable
 from service.jobs import Claim, claim_jobs, finish_jobs, mark_published, release_jobs, renew_lease
-from service.models import Study
+from service.models import EvaluationRow, Study, utcnow
 from service.queue import EVALUATE_TASK, app, current_settings, publish
 from service.settings import Settings
 from service.studies import PREPARE_TASK, config_of, fail_study, mdp_of, prepare_study, solution_of, study_state_of_jobs
@@ -80,11 +84,17 @@ class Heartbeat:
         self._thread.join()
 
 
-def evaluate_jobs(job_ids: list[int], fill: bool = True) -> dict:
-    """Claim, learn, store and log a chunk of jobs; what it did, for the log."""
+def evaluate_jobs(job_ids: list[int], fill: bool = True, background: bool = False) -> dict:
+    """Claim, learn, store and log a chunk of jobs; what it did, for the log.
+
+    ``background``: hand the committed evaluations to this process's MLflow logger thread
+    instead of logging them before returning (what a worker does; the embedded mode logs
+    them before the command ends).
+    """
     settings = current_settings()
     db = database(settings)
     started = time.monotonic()
+    logger = mlflow_logger(settings) if background else None  # before the commit: its leftovers pass skips ours
     held_back = _held_back(db, job_ids)
     if held_back is not None:
         return held_back
@@ -128,6 +138,9 @@ def evaluate_jobs(job_ids: list[int], fill: bool = True) -> dict:
             publish(db, settings=settings, job_ids=requeued, fill=False)
         return {"claimed": len(held), "requeued": requeued, "failed": failed}
     evaluation_ids = finish_jobs(db, claim=claim, evaluations=evaluations)
+    if logger is not None:
+        logger.submit(evaluation_ids)
+        return {"claimed": len(held), "succeeded": len(evaluation_ids), "to_mlflow": len(evaluation_ids)}
     sync = sync_evaluations(db, settings=settings, evaluation_ids=evaluation_ids)
     return {
         "claimed": len(held),
@@ -135,6 +148,84 @@ def evaluate_jobs(job_ids: list[int], fill: bool = True) -> dict:
         "in_mlflow": sync.logged,
         "mlflow_error": sync.error,
     }
+
+
+class MlflowLogger:
+    """Logs committed evaluations to MLflow from a thread of the worker process, one chunk at a
+    time in the order they were committed, while the process learns the next chunk.
+
+    Nothing is lost with the process: an evaluation is in SQL before it is handed over, and one
+    the thread did not log stays ``in_mlflow`` false. The thread's first pass logs those
+    committed before it started (a previous process's leftovers); ``prefeval sync`` logs them
+    all by hand.
+    Each pass writes its outcome to the worker's log (``in_mlflow``, ``mlflow_error``).
+    """
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.started = utcnow()
+        self._queue: queue.Queue[list[int] | None] = queue.Queue()
+        self._queue.put(None)  # first: what was left pending before this process started
+        self._thread = threading.Thread(target=self._run, name="prefeval-mlflow", daemon=True)
+        self._thread.start()
+
+    def submit(self, evaluation_ids: list[int]) -> None:
+        if evaluation_ids:
+            self._queue.put(list(evaluation_ids))
+
+    def drain(self, timeout: float) -> bool:
+        """Wait until what was handed over is logged (or given up on); False on timeout."""
+        deadline = time.monotonic() + timeout
+        while self._queue.unfinished_tasks and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return not self._queue.unfinished_tasks
+
+    def _run(self) -> None:
+        db = database(self.settings)
+        while True:
+            ids = self._queue.get()
+            try:
+                if ids is None:
+                    ids = left_pending(db, before=self.started)
+                sync = sync_evaluations(db, settings=self.settings, evaluation_ids=ids)
+                if ids:
+                    log.info("MLflow %s", {"evaluations": ids, "in_mlflow": sync.logged, "mlflow_error": sync.error})
+            except Exception as exc:  # the database away: the evaluations wait in SQL for the next pass or sync
+                log.warning("could not log evaluations %s to MLflow: %s", ids, exc)
+            finally:
+                self._queue.task_done()
+
+
+def left_pending(db: Database, *, before) -> list[int]:
+    """Evaluations committed before ``before`` and not yet in MLflow."""
+    with db.reading() as session:
+        query = select(EvaluationRow.id).where(EvaluationRow.in_mlflow.is_(False), EvaluationRow.created_at < before)
+        return list(session.scalars(query.order_by(EvaluationRow.id)))
+
+
+_LOGGERS: dict[int, MlflowLogger] = {}
+_LOGGERS_LOCK = threading.Lock()
+
+
+def mlflow_logger(settings: Settings) -> MlflowLogger:
+    """This process's logger (one per process: a forked pool child starts its own)."""
+    with _LOGGERS_LOCK:
+        logger = _LOGGERS.get(os.getpid())
+        if logger is None:
+            logger = _LOGGERS[os.getpid()] = MlflowLogger(settings)
+        return logger
+
+
+DRAIN_SECONDS = 60.0
+
+
+@signals.worker_process_shutdown.connect
+def _drain_mlflow_logger(**_kwargs) -> None:
+    """A pool process that stops gives its logger a minute to finish; what is left waits in
+    SQL for the next worker or ``prefeval sync``."""
+    logger = _LOGGERS.get(os.getpid())
+    if logger is not None and not logger.drain(DRAIN_SECONDS):
+        log.warning("stopped with evaluations not yet in MLflow; the next worker or 'prefeval sync' logs them")
 
 
 def _last_attempt(settings: Settings) -> Settings:
@@ -208,7 +299,8 @@ def prepare_study_task(self, study_id: int) -> dict:
 )
 def evaluate_jobs_task(self, job_ids: list[int], fill: bool = True) -> dict:
     try:
-        return evaluate_jobs([int(i) for i in job_ids], fill=bool(fill))
+        # A worker logs to MLflow beside learning; the embedded mode (eager) before it returns.
+        return evaluate_jobs([int(i) for i in job_ids], fill=bool(fill), background=not self.request.is_eager)
     except StoreUnavailable as exc:
         if self.request.is_eager:  # the embedded mode: the caller sees the error
             raise
