@@ -573,29 +573,36 @@ def task_layout(mdp: TabularMDP) -> TaskLayout:
     n_cells = rows * cols
     assert mdp.cells is not None
     cell = mdp.cells[:, 0].astype(np.int64) * cols + mdp.cells[:, 1].astype(np.int64)
-    high = np.full(n_cells, -np.inf)
-    low = np.full(n_cells, np.inf)
+    # 0 to start with: the largest and smallest arrival reward with 0 among them, which is the
+    # same pick of largest magnitude, and only the (few) transitions that pay need the
+    # unbuffered ufunc.at; the rest just mark their cell reached.
+    high, low = np.zeros(n_cells), np.zeros(n_cells)
+    reached = np.zeros(n_cells, dtype=bool)
     goal_value = np.full(n_cells, np.nan)
     live = ~mdp.terminal
+    moving = (cell[mdp.successors] != cell[:, None]) & live[:, None]  # [S, U] bool
     for u in range(mdp.successors.shape[1]):  # slot by slot: O(S) memory on worlds of millions of states
-        target = mdp.successors[:, u]
-        moved = (cell[target] != cell) & live
         for a in range(mdp.n_actions):
-            use = moved & (mdp.probabilities[:, a, u] > 0)
-            if not use.any():
+            use = np.flatnonzero(moving[:, u] & (mdp.probabilities[:, a, u] > 0))
+            if not use.size:
                 continue
-            into, reward = cell[target[use]], mdp.rewards[use, a, u]
-            np.maximum.at(high, into, reward)
-            np.minimum.at(low, into, reward)
-            to_goal = mdp.goal[target[use]]
-            if to_goal.any():
+            target = mdp.successors[use, u]
+            into = cell[target]
+            reached[into] = True
+            reward = mdp.rewards[use, a, u]
+            pays = reward != 0
+            if pays.any():
+                np.maximum.at(high, into[pays], reward[pays])
+                np.minimum.at(low, into[pays], reward[pays])
+                to_goal = pays & mdp.goal[target]
                 goal_value[into[to_goal]] = reward[to_goal]
-    reached = np.isfinite(high)
     reward = np.where(np.abs(high) >= np.abs(low), high, low)
-    # A cell with a state but no arrival from elsewhere (a start never re-entered): its states' R.
-    fallback = per_cell(values=arrival_true_reward(mdp), cell_of_state=cell, shape=(rows, cols)).ravel()
     has_state = np.bincount(cell, minlength=n_cells) > 0
-    reward = np.where(reached, reward, np.where(has_state, fallback, np.nan)).reshape(rows, cols)
+    unreached = has_state & ~reached
+    if unreached.any():  # a cell with a state but no arrival from elsewhere (a start never re-entered)
+        fallback = per_cell(values=arrival_true_reward(mdp), cell_of_state=cell, shape=(rows, cols)).ravel()
+        reward = np.where(unreached, fallback, reward)
+    reward = np.where(has_state, reward, np.nan).reshape(rows, cols)
 
     start_state = int(np.argmax(mdp.start))
     single_start = np.count_nonzero(mdp.start) == 1
