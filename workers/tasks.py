@@ -185,15 +185,24 @@ class MlflowLogger:
         while True:
             ids = self._queue.get()
             try:
+                self._log(db, ids)
+            finally:
+                self._queue.task_done()
+
+    def _log(self, db: Database, ids: list[int] | None) -> None:
+        for attempt in range(STORE_RETRIES + 1):
+            try:
                 if ids is None:
                     ids = left_pending(db, before=self.started)
                 sync = sync_evaluations(db, settings=self.settings, evaluation_ids=ids)
                 if ids:
                     log.info("MLflow %s", {"evaluations": ids, "in_mlflow": sync.logged, "mlflow_error": sync.error})
-            except Exception as exc:  # the database away: the evaluations wait in SQL for the next pass or sync
-                log.warning("could not log evaluations %s to MLflow: %s", ids, exc)
-            finally:
-                self._queue.task_done()
+                return
+            except Exception as exc:  # the database away: try again, backing off, as a task would
+                delay = min(RETRY_BACKOFF_MAX_SECONDS, 2**attempt)
+                log.warning("could not log evaluations %s to MLflow (%s); again in %d s", ids, exc, delay)
+                time.sleep(delay)
+        log.warning("gave up logging evaluations %s to MLflow; 'prefeval sync' logs them", ids)
 
 
 def left_pending(db: Database, *, before) -> list[int]:
@@ -217,6 +226,8 @@ def mlflow_logger(settings: Settings) -> MlflowLogger:
 
 
 DRAIN_SECONDS = 60.0
+STORE_RETRIES = 8
+"""Tries of a pass while the database is away (backing off to RETRY_BACKOFF_MAX_SECONDS)."""
 
 
 @signals.worker_process_shutdown.connect
