@@ -117,7 +117,7 @@ def test_tokens_are_stored_only_as_hashes_and_never_logged(api, study, caplog):
     client = mlflow.MlflowClient(tracking_uri=api.settings.tracking_uri)
     runs = client.search_runs([client.get_experiment_by_name("thesis-sample").experiment_id])
     logged = json.dumps([(r.data.params, r.data.tags) for r in runs])
-    assert len(runs) == 4 and all(token not in logged for token in study.values())
+    assert len(runs) == 3 and all(token not in logged for token in study.values())  # one run per participant
 
 
 def test_submit_gives_202_and_the_same_set_twice_is_the_same_job(api, study):
