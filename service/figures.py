@@ -262,11 +262,11 @@ class RewardFigure:
         ax.set_xticks(range(cols) if cols <= 20 else [])
         ax.set_yticks(range(rows) if rows <= 20 else [])
         ax.tick_params(labelsize=8, length=0)
-        ax.set_xticks(np.arange(-0.5, cols, 1), minor=True)
-        ax.set_yticks(np.arange(-0.5, rows, 1), minor=True)
-        if rows * cols <= 400:
+        if rows * cols <= 400:  # cell borders; on a large grid a tick per cell would be most of the build
+            ax.set_xticks(np.arange(-0.5, cols, 1), minor=True)
+            ax.set_yticks(np.arange(-0.5, rows, 1), minor=True)
             ax.grid(which="minor", color="white", linewidth=1.0)
-        ax.tick_params(which="minor", length=0)
+            ax.tick_params(which="minor", length=0)
         return image
 
     def _colour_bar(self, figure: Figure, ax: Axes) -> Axes:
