@@ -273,7 +273,7 @@ def _echo_batch(submitted) -> None:
 
 
 def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
-    from service.jobs import batch_progress
+    from service.queries import batch_progress
 
     state = batch_progress(db, job_ids=job_ids)
     with click.progressbar(length=len(job_ids), label="evaluating", file=sys.stderr) as bar:
@@ -293,7 +293,7 @@ def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
 
 
 def _results(db, name, **filters):
-    from service.jobs import study_results
+    from service.queries import study_results
 
     return study_results(db, study=name, **filters)
 
@@ -506,7 +506,7 @@ def status(name: str, as_json: bool) -> None:
     Example:
       prefeval status thesis-sample
     """
-    from service.jobs import study_status
+    from service.queries import study_status
 
     info = study_status(_database(_settings()), study=name)
     if as_json:

@@ -15,6 +15,12 @@ if TYPE_CHECKING:
 
 T = TypeVar("T", bound="DataclassInstance")
 
+SOLVERS = ("value_iteration", "q_learning")
+"""Planners for π* and π̂ (``EvaluationConfig.solver``)."""
+LEARNERS = ("demonstrations", "comparisons", "both")
+"""What R̂ is learned from (``EvaluationConfig.learner``). Both here, not in prefeval.evaluation, so
+that the service's schema names them without importing torch."""
+
 
 def read_yaml(path: str | Path, *, what: str, error: type[Exception] = ConfigError) -> Any:
     """A YAML file's content; an unreadable or malformed file is ``error`` naming the file."""

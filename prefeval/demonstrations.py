@@ -26,12 +26,14 @@ import json
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, overload
+from typing import TYPE_CHECKING, Any, Protocol, overload
 
 import numpy as np
 
 from prefeval.errors import PrefevalError
-from prefeval.mdp import TabularMDP
+
+if TYPE_CHECKING:  # only annotations: reading and checking sets needs no torch
+    from prefeval.mdp import TabularMDP
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from prefeval.comparisons import ComparisonConfig, learn_from_comparisons
-from prefeval.configuration import config_to_dict, read_yaml
+from prefeval.configuration import LEARNERS, SOLVERS, config_to_dict, read_yaml
 from prefeval.demonstrations import DemonstrationError, DemonstrationSet, Problem, RawDemonstrationSet, true_return
 from prefeval.errors import ConfigError, EvaluationError
 from prefeval.irl import IRLConfig, TrainingCurve, learn_rewards
@@ -44,10 +44,6 @@ from prefeval.planning import (
 from prefeval.qlearning import QLearningConfig, q_learning
 from prefeval.threads import threads_for
 from prefeval.verdict import Scoring, StudyOptions, preference_case_of, scoring, verdict_of
-
-SOLVERS = ("value_iteration", "q_learning")
-LEARNERS = ("demonstrations", "comparisons", "both")
-"""What R̂ is learned from."""
 
 
 @dataclass(frozen=True)

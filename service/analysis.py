@@ -24,7 +24,6 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 CONFIDENCE = 0.95
 ROW_KEYS = (
@@ -82,6 +81,8 @@ class GroupComparison:
 
 
 def wilson_interval(successes: int, trials: int, *, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    from scipy import stats  # imported here: it takes seconds, and only the report needs it
+
     interval = stats.binomtest(successes, trials).proportion_ci(confidence_level=confidence, method="wilson")
     return float(interval.low), float(interval.high)
 
@@ -105,6 +106,8 @@ def bootstrap_mean_interval(
     values: Sequence[float], *, seed: int, confidence: float = CONFIDENCE
 ) -> tuple[float, float] | None:
     """Percentile bootstrap interval of the mean (seeded); None below two values or when all are equal."""
+    from scipy import stats
+
     data = np.asarray(values, dtype=np.float64)
     if len(data) < 2:
         return None
@@ -161,6 +164,8 @@ def describe_group(*, by: str, value: str, rows: Sequence[Mapping[str, Any]], se
 def compare_groups(
     *, by: str, a: Group, b: Group, alphas_a: Sequence[float], alphas_b: Sequence[float]
 ) -> GroupComparison:
+    from scipy import stats
+
     decided_a, decided_b = a.adaptable + a.unadaptable, b.adaptable + b.unadaptable
     share_difference = ci = fisher_p = None
     if decided_a and decided_b:

@@ -30,10 +30,10 @@ from pydantic import (
     model_validator,
 )
 
+from prefeval.configuration import LEARNERS, SOLVERS
 from prefeval.demonstrations import PREFERENCES, DemonstrationError, RawDemonstrationSet
 from prefeval.demonstrations import Problem as DemonstrationProblem
 from prefeval.errors import PrefevalError
-from prefeval.evaluation import LEARNERS, SOLVERS
 from prefeval.verdict import (
     DEFAULT_MAX_OPTIMALITY_GAP,
     DEFAULT_VERDICT_TOLERANCE,
