@@ -59,6 +59,7 @@ bench: $(BENCH_VENV)/.installed
 	$(BENCH_BIN)/python bench/irl_iteration.py $(BENCH_ARGS)
 	$(BENCH_BIN)/python bench/batched_participants.py $(BENCH_ARGS)
 	$(BENCH_BIN)/python bench/objectworld_evd.py $(BENCH_ARGS)
+	$(BENCH_BIN)/python bench/coinworld_scale.py $(BENCH_ARGS)
 
 # The pipeline's own figures: queue overhead, end to end with two workers, the API under
 # load, MLflow logging. They need the PostgreSQL and Redis that .ci/run starts.

@@ -11,7 +11,7 @@ What it measures
     The baseline is the prefeval package as it was at BASELINE (``git archive`` into a
     temporary folder, put first on the child's path): the generic ``from_outcomes``
     construction and torch-op planning. Baseline and current run alternately, twice each,
-    on a smaller version of the same map (``--small-coins``, default 5: about 300,000 states)
+    on a smaller version of the same map (``--small-coins``, default 4: 249,585 states)
     and the ratio of the faster of each pair is reported; the full-size world is measured
     once each (``--no-full-baseline`` skips the baseline there: about 90 s and 5.5 GiB).
 
@@ -22,7 +22,8 @@ What it measures
     <= 3 GiB.
 
 Rerun
-    .venv/bin/python bench/coinworld_scale.py                  # ~4 min
+    .venv/bin/python bench/coinworld_scale.py                  # ~8 min on 2 busy cores, 5.5 GiB
+    .venv/bin/python bench/coinworld_scale.py --quick          # ~1 min: the ratio at n_coins 3
     .venv/bin/python bench/coinworld_scale.py --no-full-baseline
     Output: stdout and bench/results/coinworld_scale.txt (--out, --no-save).
 """
@@ -68,12 +69,16 @@ print(json.dumps({
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--small-coins", type=int, default=5, help="n_coins of the smaller world the ratio is measured on")
+    p.add_argument("--small-coins", type=int, default=4, help="n_coins of the smaller world the ratio is measured on")
+    p.add_argument("--quick", action="store_true", help="n_coins 3 for the ratio, no baseline at full size")
     p.add_argument("--no-full-baseline", action="store_true", help="skip the baseline at full size")
     p.add_argument("--baseline", default=BASELINE, help="git revision of the baseline")
     p.add_argument("--out", default=None)
     p.add_argument("--no-save", action="store_true")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.quick:
+        args.small_coins, args.no_full_baseline = 3, True
+    return args
 
 
 def run_child(path: Path | None, n_coins: int) -> dict:
@@ -143,7 +148,7 @@ def main(args) -> None:
     else:
         out(f"  >= 4x faster at {c['states']:,} states: not measured at full size (--no-full-baseline); {speed_small:.1f}x on the smaller world")
     out(f"  <= 3 GiB peak RSS at {c['states']:,} states: {gib(c['peak_rss'])} GiB -> {'MET' if c['peak_rss'] <= 3 * 2**30 else 'NOT MET'}")
-    out.save(results_path("coinworld_scale", False, args.out, args.no_save))
+    out.save(results_path("coinworld_scale", args.quick, args.out, args.no_save))
 
 
 if __name__ == "__main__":
