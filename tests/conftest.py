@@ -90,14 +90,20 @@ def make_settings(tmp_path: Path, **overrides):
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
-def store(request, tmp_path):
-    """(settings, Database) at head, on SQLite and on the real PostgreSQL."""
-    from service.db import Database, upgrade
-
+def empty_settings(request, tmp_path):
+    """Settings on an empty database (no schema yet), SQLite and the real PostgreSQL."""
     overrides = {}
     if request.param == "postgresql":
         overrides["PREFEVAL_DATABASE_URL"] = request.getfixturevalue("postgres_url")
-    settings, _ = make_settings(tmp_path, **overrides)
+    return make_settings(tmp_path, **overrides)[0]
+
+
+@pytest.fixture
+def store(empty_settings):
+    """(settings, Database) at head, on SQLite and on the real PostgreSQL."""
+    from service.db import Database, upgrade
+
+    settings = empty_settings
     upgrade(settings)
     db = Database(settings)
     yield settings, db

@@ -169,12 +169,8 @@ def test_comparisons_take_part_in_the_dedup_hash(store):
     assert "comparisons" not in rows[2].content  # a set without comparisons is stored (and hashed) as before
 
 
-@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
-def test_migration_0005_keeps_evaluations_as_demonstrations_and_goes_back(backend, tmp_path, request):
-    overrides = {}
-    if backend == "postgresql":
-        overrides["PREFEVAL_DATABASE_URL"] = request.getfixturevalue("postgres_url")
-    settings, _ = make_settings(tmp_path, **overrides)
+def test_migration_0005_keeps_evaluations_as_demonstrations_and_goes_back(empty_settings):
+    settings = empty_settings
     upgrade(settings)
     db = Database(settings)
     study, _ = create_study(db, load_study_file(THESIS / "study.yaml"))

@@ -9,7 +9,6 @@ from prefeval.errors import ConfigError
 from service.db import migration_head, schema_differences, upgrade
 from service.models import Base
 from service.settings import Settings
-from tests.conftest import make_settings
 
 
 def test_defaults_work_with_nothing_set(tmp_path):
@@ -45,12 +44,8 @@ def test_describe_hides_passwords_and_names_the_source():
     assert all("s3cret" not in value for value, _ in rows.values())
 
 
-@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
-def test_upgrade_an_empty_database_to_head_matches_the_models(backend, tmp_path, request):
-    overrides = {}
-    if backend == "postgresql":
-        overrides["PREFEVAL_DATABASE_URL"] = request.getfixturevalue("postgres_url")
-    settings, _ = make_settings(tmp_path, **overrides)
+def test_upgrade_an_empty_database_to_head_matches_the_models(empty_settings):
+    settings = empty_settings
     before, after = upgrade(settings)
     assert (before, after) == (None, migration_head())
     engine = create_engine(settings.sqlalchemy_url)

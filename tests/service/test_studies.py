@@ -190,14 +190,10 @@ def test_a_study_that_cannot_be_solved_fails_with_the_reason_and_so_do_its_jobs(
     db.dispose()
 
 
-@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
-def test_migration_0004_matches_the_models_and_keeps_studies_ready(backend, tmp_path, request):
+def test_migration_0004_matches_the_models_and_keeps_studies_ready(empty_settings):
     from sqlalchemy import create_engine, text
 
-    overrides = {}
-    if backend == "postgresql":
-        overrides["PREFEVAL_DATABASE_URL"] = request.getfixturevalue("postgres_url")
-    settings, _ = make_settings(tmp_path, **overrides)
+    settings = empty_settings
     assert upgrade(settings, "0003")[1] == "0003"
     engine = create_engine(settings.sqlalchemy_url)
     now = "2026-01-01 00:00:00+00:00"
