@@ -80,7 +80,7 @@ def study_summary(db: Database, *, study: str) -> dict[str, Any]:
     return {
         "study": info["name"],
         "participants": len(rows),
-        "evaluations": len(study_results(db, study=study)),
+        "evaluations": results_page(db, study=study, limit=0)[0],  # counted in SQL, no row read
         "verdicts": {v: whole[v] for v in VERDICTS if whole[v]},
         "preference_cases": whole["preference_cases"],
         "alpha": alpha,
