@@ -147,6 +147,8 @@ def test_bad_input_is_422_naming_where_and_writes_nothing(api, study):
             "trajectory": 1,
             "step": 3,
             "source": "request item 3",
+            "comparison": None,
+            "side": None,
         }
     ]
     for body, reason in (
