@@ -459,19 +459,20 @@ def _executed_slots(executed: Any, rewards: Any, mix: Any, terminal: Any) -> tup
 
 def soft_backup(
     target: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor, live: torch.Tensor, any_terminal: bool,
-    reuse: torch.Tensor | None = None,
+    reuse: torch.Tensor | None = None, values_out: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(policy [S, A, B], a view of an [A, B, S] array; values [S, B]) of one soft backup of
     target = r + γV_{t+1} [S, B]; successors [E, S] int32. ``reuse``: a policy this function
     returned before and nobody needs any more, overwritten instead of allocating (a fresh
-    array costs its page faults again, as much as the backup itself at 10^6 states)."""
+    array costs its page faults again, as much as the backup itself at 10^6 states).
+    ``values_out``: a contiguous [B, S] array to write V into (no copy afterwards)."""
     n_states, n_batch = target.shape
     columns = target.detach().T.contiguous()
     shape = (mix.shape[0], n_batch, n_states)
     policy = reuse.permute(1, 2, 0) if reuse is not None else None
     if policy is None or policy.shape != shape or policy.dtype != target.dtype or not policy.is_contiguous():
         policy = torch.empty(shape, dtype=target.dtype)
-    values = torch.empty((n_batch, n_states), dtype=target.dtype)
+    values = values_out if values_out is not None else torch.empty((n_batch, n_states), dtype=target.dtype)
     _soft_backup(
         columns.numpy(), successors.numpy(), mix.numpy(), live.numpy(), any_terminal, policy.numpy(), values.numpy()
     )

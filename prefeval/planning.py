@@ -499,6 +499,26 @@ def soft_value_iteration(
         return values, policy.permute(1, 0, 2)
 
     values = torch.zeros_like(state_reward)
+    if mdp.horizon is not None and compiled is not None:
+        # V_t written by the kernel straight into a [T + 1, B, S] array (step_values is its
+        # [T + 1, S, B] view), reused from ``reuse`` like the policies: a fresh 200 MB array
+        # at 10^6 states and horizon 50 costs its page faults every iteration.
+        assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
+        shape = (mdp.horizon + 1, state_reward.shape[1], state_reward.shape[0])
+        storage = reuse.step_values.permute(0, 2, 1) if reuse is not None else None
+        fits = storage is not None and (storage.shape, storage.dtype) == (shape, state_reward.dtype)
+        if storage is None or not (fits and storage.is_contiguous()):  # else: the kernel's own array, again
+            storage = torch.empty(shape, dtype=state_reward.dtype)
+        storage[mdp.horizon].zero_()
+        successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
+        kernel_policies: list[torch.Tensor | None] = [None] * mdp.horizon
+        for t in reversed(range(mdp.horizon)):
+            target = torch.add(state_reward, storage[t + 1].T, alpha=mdp.discount)
+            kernel_policies[t], _ = compiled.soft_backup(
+                target, successors, tensors.mix, tensors.live, tensors.any_terminal,
+                reuse=recycled.pop() if recycled else None, values_out=storage[t],
+            )
+        return SoftSolution(policies=cast(list[torch.Tensor], kernel_policies), step_values=storage.permute(0, 2, 1))
     if mdp.horizon is not None:
         policies: list[torch.Tensor | None] = [None] * mdp.horizon
         step_values = torch.zeros(

@@ -99,6 +99,8 @@ def test_reused_policy_arrays_give_the_same_solution(compiled):
     fresh = soft_value_iteration(mdp=mdp, state_reward=reward * 2)
     for p, q in zip(second.policies, fresh.policies):
         assert torch.equal(p, q)
+    assert second.step_values.data_ptr() == first.step_values.data_ptr()  # the values' array too
+    assert torch.equal(second.step_values, fresh.step_values) and second.step_values[-1].abs().max() == 0
     assert any(not torch.equal(p, k) for p, k in zip(second.policies, kept))
 
 
