@@ -258,12 +258,10 @@ def learn_from_comparisons(
             mdp=mdp, demonstrations=[d for d in demonstrations for _ in range(n_members)], config=irl_config
         )
     with threads_for(mdp.n_states * n_sets * n_members * (mdp.n_actions if demonstrations is not None else 1)):
-        features = (
-            standardize(mdp.features, dtype) if standardize_features else torch.as_tensor(mdp.features, dtype=dtype)
-        ).to(target)
+        features = reward_inputs(mdp, dtype, standardize_features).to(target)
         answers = _on(_answers(mdp, comparison_sets, config, dtype), target)
         network = BatchedRewardNetwork(
-            n_participants=n_sets, n_features=mdp.n_features, hidden_sizes=hidden_sizes, seed=config.seed,
+            n_participants=n_sets, n_features=features.shape[1], hidden_sizes=hidden_sizes, seed=config.seed,
             dtype=dtype, members=n_members,
         ).to(target)
         optimizer = torch.optim.Adam(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
@@ -332,6 +330,25 @@ def learn_from_comparisons(
             )
         )
     return out
+
+
+def reward_inputs(mdp: TabularMDP, dtype: torch.dtype, standardize_features: bool) -> torch.Tensor:
+    """The network's input [S, F (+1)]: the state features, and whether the state is terminal.
+
+    A state reward paid on arrival is paid once in a terminal state and on every arrival
+    elsewhere, so a return compared by Bradley–Terry depends on which states end the episode.
+    The task's features need not say so (coin world: collecting a coin and standing on its cell
+    afterwards are the same state; only the finished state is paid once), and without the flag
+    R̂ credits the coins as a per-step bonus that π̂ collects by standing still. The flag is part
+    of the MDP the learner plans in, not of the reward.
+    """
+    x = standardize(mdp.features, dtype) if standardize_features else torch.as_tensor(mdp.features, dtype=dtype)
+    if not mdp.terminal.any() or mdp.terminal.all():
+        return x
+    flag = torch.as_tensor(mdp.terminal[:, None], dtype=dtype)
+    if standardize_features:
+        flag = standardize(mdp.terminal[:, None].astype(np.float64), dtype)
+    return torch.cat([x, flag], dim=1)
 
 
 def _on(answers: _Answers, device: torch.device) -> _Answers:

@@ -15,14 +15,22 @@ from prefeval.comparisons import (
     cross_entropy,
     learn_from_comparisons,
     preference_probability,
+    reward_inputs,
 )
-from prefeval.demonstrations import DemonstrationError, parse_demonstration_sets, resolve_batch
-from prefeval.environments import load_environment, load_spec
+from prefeval.demonstrations import (
+    Comparison,
+    DemonstrationError,
+    DemonstrationSet,
+    parse_demonstration_sets,
+    resolve_batch,
+)
+from prefeval.environments import build_environment, load_environment, load_spec
+from prefeval.environments.coinworld import CoinWorldSpec
 from prefeval.errors import ConfigError
-from prefeval.evaluation import EvaluationConfig, evaluate
-from prefeval.irl import BatchedRewardNetwork, IRLConfig, demonstration_gradient, standardize
+from prefeval.evaluation import Evaluation, EvaluationConfig, evaluate
+from prefeval.irl import BatchedRewardNetwork, IRLConfig, demonstration_gradient
 from prefeval.planning import solve_environment
-from prefeval.simulation import parse_teachers, simulate
+from prefeval.simulation import answer_pairs, answer_worlds, candidate_pool, parse_teachers, simulate
 from prefeval.suggestions import suggest_pairs
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -142,11 +150,10 @@ def test_both_descends_on_the_demonstration_likelihood_plus_weighted_comparisons
     )
     # Same initial networks: the comparison part of the first iteration is the comparison learner's.
     assert both.loss == pytest.approx(alone.loss)
-    network = BatchedRewardNetwork(n_participants=1, n_features=mdp.n_features, hidden_sizes=(32, 32), seed=0,
+    inputs = reward_inputs(mdp, torch.float64, standardize_features=True)
+    network = BatchedRewardNetwork(n_participants=1, n_features=inputs.shape[1], hidden_sizes=(32, 32), seed=0,
                                    dtype=torch.float64, members=2)
-    _, nll = demonstration_gradient(mdp=mdp, demonstrations=[demo, demo], config=irl)(
-        network(standardize(mdp.features, torch.float64))
-    )
+    _, nll = demonstration_gradient(mdp=mdp, demonstrations=[demo, demo], config=irl)(network(inputs))
     assert both.demonstration_loss == pytest.approx([float(nll.mean())])
     config = EvaluationConfig.from_dict({"learner": "both", "irl": {"dtype": "float64"},
                                          "comparisons": {"ensemble": 2, "iterations": 1, "comparison_weight": 2.5}})
@@ -191,6 +198,51 @@ def test_noiseless_comparers_on_the_thesis_sample_give_the_verdict_they_deserve(
     assert matched >= 8
     # The thesis teacher answers by R̄: equal where R differs, so its answers show new ties.
     assert all(e.preference_case == "new_ties" for e in evaluations if e.metadata["teacher"] == "thesis")
+
+
+COINS_5X5 = {  # bench/comparisons.py's larger world: 294 states, optimal = a quarter and the dime
+    "kind": "coinworld", "name": "coins-5x5", "grid": [".Q...", "..#..", "N.B.D", ".....", "...Q."],
+    "coins": {"N": {"name": "nickel", "value": 5}, "D": {"name": "dime", "value": 10},
+              "Q": {"name": "quarter", "value": 25}},
+    "n_coins": 2, "horizon": 10, "slip": 0.0,
+}
+
+
+def test_noiseless_comparers_asked_what_the_ensemble_suggests_teach_a_larger_coin_world():
+    """Christiano et al.'s loop: 20 uniform pairs of the pool, then twice the 20 pairs the last
+    ensemble disagrees on most (its members' and π̂'s rollouts among them); 60 answers by R."""
+    mdp = build_environment(COINS_5X5)
+    solution = solve_environment(mdp=mdp)
+    participants, per_round = 10, 20
+    entry = {"kind": "optimal", "participants": participants, "demonstrations": 0, "comparisons": 1}
+    (teacher,) = parse_teachers(data=[entry])
+    metadata = [s.metadata for s in simulated(mdp, COINS_5X5, [entry]).sets]
+    worlds = answer_worlds(mdp=mdp, teacher=teacher, coinworld=CoinWorldSpec.from_dict(COINS_5X5))
+    rngs = [np.random.default_rng([7, p]) for p in range(participants)]
+    answered: list[list[Comparison]] = [[] for _ in range(participants)]
+    evaluations: list[Evaluation] = []
+    for round_ in range(3):
+        for p, rng in enumerate(rngs):
+            if round_ == 0:
+                pool = candidate_pool(mdp=mdp, solution=solution, rng=rng)
+                first = rng.integers(len(pool), size=per_round)
+                second = (first + rng.integers(1, len(pool), size=per_round)) % len(pool)
+                pairs = [(pool[a].trajectory, pool[b].trajectory) for a, b in zip(first, second)]
+            else:
+                suggested = suggest_pairs(mdp=mdp, solution=solution, member_rewards=evaluations[p].member_rewards,
+                                          comparisons=answered[p], n=per_round, seed=int(rng.integers(2**31)))
+                (shown,) = resolved(mdp, {"participant": "shown", "comparisons": [
+                    {"a": s.a, "b": s.b, "preferred": "equal"} for s in suggested]})
+                pairs = [(c.a, c.b) for c in shown.comparisons]
+            labels = answer_pairs(teacher=teacher, worlds=worlds, pairs=pairs, rng=rng)
+            answered[p] += [Comparison(a=a, b=b, preferred=label) for (a, b), label in zip(pairs, labels)]
+        sets = [DemonstrationSet(participant=f"optimal-{p + 1}", trajectories=(), metadata=metadata[p],
+                                 comparisons=tuple(answered[p])) for p in range(participants)]
+        evaluations = evaluate(mdp=mdp, demonstrations=sets, solution=solution,
+                               config=EvaluationConfig.from_dict({"learner": "comparisons"}))
+    assert all(len(a) == 60 for a in answered)
+    alphas = [e.alpha for e in evaluations]
+    assert np.mean(alphas) >= 0.95, alphas
 
 
 def test_suggestions_rank_ties_first_then_by_disagreement_and_are_seeded(thesis):
