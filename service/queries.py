@@ -12,7 +12,7 @@ from datetime import datetime
 from typing import Any
 
 from sqlalchemy import Select, false, func, or_, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, load_only
 
 from service.db import Database
 from service.errors import NotFound
@@ -134,6 +134,11 @@ def _metadata_matches(db: Database, key: str, value: str) -> Any:
     return condition
 
 
+RESULT_COLUMNS = tuple(
+    getattr(EvaluationRow, name) for name in (*EvaluationFigures.model_fields, "batch_id", "job_id")
+)
+
+
 def _result_row(e: EvaluationRow, p: Participant) -> dict[str, Any]:
     return {
         "participant": p.external_id,
@@ -179,7 +184,8 @@ def results_page(
             db, row.id, verdict=verdict, batch=batch, metadata=metadata, job_ids=job_ids, current=current
         )
         total = session.scalar(select(func.count()).select_from(query.order_by(None).subquery())) or 0
-        page = query.order_by(EvaluationRow.job_id).offset(offset)
+        # Only the columns a row shows: not the learned reward, policy and curve (kilobytes each).
+        page = query.options(load_only(*RESULT_COLUMNS)).order_by(EvaluationRow.job_id).offset(offset)
         if limit is not None:
             page = page.limit(limit)
         rows = session.execute(page).all()
