@@ -11,6 +11,7 @@ import csv
 import io
 import json
 import statistics
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,7 +67,8 @@ def study_summary(db: Database, *, study: str) -> dict[str, Any]:
     current evaluation: the latest set's), as the report counts them."""
     info = describe_study(db, study)
     rows = study_results(db, study=study, current=True)
-    (whole,) = [g for g in analyse(rows=rows)["groups"] if g["by"] == "study"]
+    # Counts only: the report's groups (one per batch, each with a bootstrap) took seconds at 10,000 participants.
+    verdicts, cases = Counter(r["verdict"] for r in rows), Counter(r["preference_case"] for r in rows)
     alphas = [r["alpha"] for r in rows]
     alpha = None
     if alphas:
@@ -81,8 +83,8 @@ def study_summary(db: Database, *, study: str) -> dict[str, Any]:
         "study": info["name"],
         "participants": len(rows),
         "evaluations": results_page(db, study=study, limit=0)[0],  # counted in SQL, no row read
-        "verdicts": {v: whole[v] for v in VERDICTS if whole[v]},
-        "preference_cases": whole["preference_cases"],
+        "verdicts": {v: verdicts[v] for v in VERDICTS if verdicts[v]},
+        "preference_cases": dict(sorted(cases.items())),
         "alpha": alpha,
         "beta": info["beta"],
         "beta_fixed": info["beta_fixed"],
