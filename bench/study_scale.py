@@ -67,6 +67,7 @@ import asyncio  # noqa: E402
 import contextlib  # noqa: E402
 import json  # noqa: E402
 import shlex  # noqa: E402
+import signal  # noqa: E402
 import subprocess  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -76,7 +77,7 @@ import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 from _common import REPO_ROOT, Tee, machine_header, results_path, seconds, table  # noqa: E402
 from _pipeline import study_figures, study_id  # noqa: E402
-from api_load import Bench, load, wait_for_jobs  # noqa: E402
+from api_load import Bench, _terminate, load, wait_for_jobs  # noqa: E402
 
 from tests.harness import command_environment  # noqa: E402
 
@@ -189,6 +190,8 @@ def mib(n: int) -> str:
 
 
 def main(args) -> int:
+    signal.signal(signal.SIGTERM, _terminate)  # stopped: the clean-up of ``with Bench`` still runs
+    signal.signal(signal.SIGHUP, _terminate)
     out = Tee()
     save_to = results_path("study_scale", args.quick, args.out, args.no_save)
     out(f"study_scale: {' '.join(shlex.quote(a) for a in sys.argv)}")
