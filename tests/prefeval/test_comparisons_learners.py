@@ -209,11 +209,11 @@ COINS_5X5 = {  # bench/comparisons.py's larger world: 294 states, optimal = a qu
 
 
 def test_noiseless_comparers_asked_what_the_ensemble_suggests_teach_a_larger_coin_world():
-    """Christiano et al.'s loop: 20 uniform pairs of the pool, then twice the 20 pairs the last
-    ensemble disagrees on most (its members' and π̂'s rollouts among them); 60 answers by R."""
+    """Christiano et al.'s loop: 10 uniform pairs of the pool, then five times the 10 pairs the
+    last ensemble disagrees on most (its members' and π̂'s rollouts among them); 60 answers by R."""
     mdp = build_environment(COINS_5X5)
     solution = solve_environment(mdp=mdp)
-    participants, per_round = 10, 20
+    participants, per_round = 10, 10
     entry = {"kind": "optimal", "participants": participants, "demonstrations": 0, "comparisons": 1}
     (teacher,) = parse_teachers(data=[entry])
     metadata = [s.metadata for s in simulated(mdp, COINS_5X5, [entry]).sets]
@@ -221,7 +221,7 @@ def test_noiseless_comparers_asked_what_the_ensemble_suggests_teach_a_larger_coi
     rngs = [np.random.default_rng([7, p]) for p in range(participants)]
     answered: list[list[Comparison]] = [[] for _ in range(participants)]
     evaluations: list[Evaluation] = []
-    for round_ in range(3):
+    for round_ in range(6):
         for p, rng in enumerate(rngs):
             if round_ == 0:
                 pool = candidate_pool(mdp=mdp, solution=solution, rng=rng)
