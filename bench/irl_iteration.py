@@ -27,7 +27,7 @@ What it measures
     ``mce_occupancy_measures`` agree for the same time-indexed policy, and with --profile a
     cProfile of prefeval's iterations at the largest size.
 
-    Targets: >= 100x faster than imitation at 4,096 states; <= 5 s per iteration at 10^6.
+    Targets: >= 100x faster than imitation at 4,096 states; <= 1.5 s per iteration at 10^6 (issue 12).
 
 Rerun
     make bench                                  # every script, in .venv-bench
@@ -457,10 +457,10 @@ def main(args) -> None:
         out("  >= 100x faster than imitation at 4,096 states: not measured (needs --sizes 64 and imitation)")
     largest = max(rows, key=lambda r: r["S"])
     if largest["S"] >= 10**6:
-        ok = largest["prefeval"] <= 5.0
-        out(f"  <= 5 s per iteration at 10^6 states: {largest['prefeval']:.2f} s -> {'MET' if ok else 'NOT MET'}")
+        ok = largest["prefeval"] <= 1.5
+        out(f"  <= 1.5 s per iteration at 10^6 states: {largest['prefeval']:.2f} s -> {'MET' if ok else 'NOT MET'}")
     else:
-        out(f"  <= 5 s per iteration at 10^6 states: not measured (largest run: {largest['S']:,} states, {largest['prefeval']:.2f} s)")
+        out(f"  <= 1.5 s per iteration at 10^6 states: not measured (largest run: {largest['S']:,} states, {largest['prefeval']:.2f} s)")
 
     if breakdown_rows:
         out("")
