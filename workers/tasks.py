@@ -159,11 +159,15 @@ class MlflowLogger:
     committed before it started (a previous process's leftovers); ``prefeval sync`` logs them
     all by hand.
     Each pass writes its outcome to the worker's log (``in_mlflow``, ``mlflow_error``).
+    What a pass could not log (the tracking server away or dropping a connection) is tried
+    again with the next pass, or after a back-off when no pass comes.
     """
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.started = utcnow()
+        self._unlogged: list[int] = []
+        self._retry_seconds = MLFLOW_RETRY_FIRST_SECONDS
         self._queue: queue.Queue[list[int] | None] = queue.Queue()
         self._queue.put(None)  # first: what was left pending before this process started
         self._thread = threading.Thread(target=self._run, name="prefeval-mlflow", daemon=True)
@@ -183,7 +187,12 @@ class MlflowLogger:
     def _run(self) -> None:
         db = database(self.settings)
         while True:
-            ids = self._queue.get()
+            try:
+                ids = self._queue.get(timeout=self._retry_seconds if self._unlogged else None)
+            except queue.Empty:  # nothing new: try again what MLflow refused before
+                self._log(db, [])
+                self._retry_seconds = min(RETRY_BACKOFF_MAX_SECONDS, 2 * self._retry_seconds)
+                continue
             try:
                 self._log(db, ids)
             finally:
@@ -194,9 +203,13 @@ class MlflowLogger:
             try:
                 if ids is None:
                     ids = left_pending(db, before=self.started)
+                ids = sorted(set(self._unlogged) | set(ids))
                 sync = sync_evaluations(db, settings=self.settings, evaluation_ids=ids)
                 if ids:
                     log.info("MLflow %s", {"evaluations": ids, "in_mlflow": sync.logged, "mlflow_error": sync.error})
+                self._unlogged = not_in_mlflow(db, ids) if sync.pending else []
+                if not self._unlogged:
+                    self._retry_seconds = MLFLOW_RETRY_FIRST_SECONDS
                 return
             except Exception as exc:  # the database away: try again, backing off, as a task would
                 delay = min(RETRY_BACKOFF_MAX_SECONDS, 2**attempt)
@@ -209,6 +222,13 @@ def left_pending(db: Database, *, before) -> list[int]:
     """Evaluations committed before ``before`` and not yet in MLflow."""
     with db.reading() as session:
         query = select(EvaluationRow.id).where(EvaluationRow.in_mlflow.is_(False), EvaluationRow.created_at < before)
+        return list(session.scalars(query.order_by(EvaluationRow.id)))
+
+
+def not_in_mlflow(db: Database, ids: list[int]) -> list[int]:
+    """Those of ``ids`` not yet in MLflow."""
+    with db.reading() as session:
+        query = select(EvaluationRow.id).where(EvaluationRow.in_mlflow.is_(False), EvaluationRow.id.in_(ids))
         return list(session.scalars(query.order_by(EvaluationRow.id)))
 
 
@@ -226,6 +246,8 @@ def mlflow_logger(settings: Settings) -> MlflowLogger:
 
 
 DRAIN_SECONDS = 60.0
+MLFLOW_RETRY_FIRST_SECONDS = 2.0
+"""The first wait before evaluations MLflow refused are tried again (doubling to RETRY_BACKOFF_MAX_SECONDS)."""
 STORE_RETRIES = 8
 """Tries of a pass while the database is away (backing off to RETRY_BACKOFF_MAX_SECONDS)."""
 

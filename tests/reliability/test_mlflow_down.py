@@ -59,7 +59,8 @@ def _run(pipeline, tmp_path, server: MlflowServer) -> None:
     # Gone: connections refused.
     server.kill()
     pending += submit("gone")
-    p.wait_for(lambda: p.log_of(worker).count("'in_mlflow': 0") == 2, 30, "the worker to give up on MLflow")
+    # The worker tries what MLflow refused again (backing off), so there may be more than two.
+    p.wait_for(lambda: p.log_of(worker).count("'in_mlflow': 0") >= 2, 30, "the worker to give up on MLflow")
     assert "Connection refused" in p.log_of(worker)
 
     jobs = p.jobs()
@@ -81,9 +82,10 @@ def _run(pipeline, tmp_path, server: MlflowServer) -> None:
     error = refused.stderr.strip()
     assert error.startswith(f"error: MLflow: MLflow tracking at {server.url} could not") and "\n" not in error
 
-    # Back (the same store): one sync logs the six, a second logs nothing.
+    # Back (the same store): one sync logs what the worker's own retries have not yet, a
+    # second logs nothing; either way one run each.
     server.start()
-    assert "6 evaluation(s) logged to MLflow, 0 still pending" in p.cli("sync").stdout
+    assert "0 still pending" in p.cli("sync").stdout
     assert "0 evaluation(s) logged to MLflow, 0 still pending" in p.cli("sync").stdout
 
     results = p.stored_results(study)
@@ -109,7 +111,9 @@ def test_mlflow_going_down_in_the_middle_of_logging_makes_no_second_run(pipeline
         p.wait_for(lambda: "'in_mlflow': 0" in p.log_of(worker), 30, "the worker to give up on MLflow")
         assert proxy.tripped.is_set()
         proxy.start()
-        assert "3 evaluation(s) logged to MLflow, 0 still pending" in p.cli("sync").stdout
+        # sync and the worker's own retry share the work (each skips rows the other holds).
+        assert "still pending" in p.cli("sync").stdout
+        p.wait_in_mlflow(3)
         runs = mlflow_server.evaluation_runs(study)
         assert Counter(r.data.tags["participant"] for r in runs) == Counter(s.participant for s in thesis_sets())
     finally:
