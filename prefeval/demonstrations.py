@@ -23,7 +23,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, overload
@@ -530,3 +530,17 @@ def _probability(mdp: TabularMDP, s: int, a: int | None, s2: int) -> np.ndarray 
     hit = mdp.successors[s] == s2
     probs = (mdp.probabilities[s][:, hit]).sum(axis=-1)
     return probs if a is None else float(probs[a])
+
+
+def check_learner_input(*, learner: str, sets: Sequence[DemonstrationSet | RawDemonstrationSet]) -> None:
+    """Refuse, naming every participant, sets that lack what the learner learns from."""
+    problems = []
+    for s in sets:
+        if learner in ("comparisons", "both") and not s.comparisons:
+            problems.append(Problem(f"learner {learner} needs comparisons; this set has none", s.participant))
+        if learner in ("demonstrations", "both") and not s.trajectories:
+            problems.append(
+                Problem(f"learner {learner} needs demonstrations ('trajectories'); this set has none", s.participant)
+            )
+    if problems:
+        raise DemonstrationError(problems)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +26,11 @@ import torch
 
 from prefeval.comparisons import ComparisonConfig, learn_from_comparisons
 from prefeval.configuration import LEARNERS, SOLVERS, config_to_dict, read_yaml
-from prefeval.demonstrations import DemonstrationError, DemonstrationSet, Problem, RawDemonstrationSet, true_return
+from prefeval.demonstrations import (
+    DemonstrationSet,
+    check_learner_input,
+    true_return,
+)
 from prefeval.errors import ConfigError, EvaluationError
 from prefeval.irl import IRLConfig, TrainingCurve, learn_rewards
 from prefeval.mdp import TabularMDP
@@ -503,20 +507,6 @@ class LearnedReward:
     disagreement: float | None = None
     member_rewards: np.ndarray | None = None
     """[K, S] the ensemble's normalised members (comparison learners)."""
-
-
-def check_learner_input(*, learner: str, sets: Sequence[DemonstrationSet | RawDemonstrationSet]) -> None:
-    """Refuse, naming every participant, sets that lack what the learner learns from."""
-    problems = []
-    for s in sets:
-        if learner in ("comparisons", "both") and not s.comparisons:
-            problems.append(Problem(f"learner {learner} needs comparisons; this set has none", s.participant))
-        if learner in ("demonstrations", "both") and not s.trajectories:
-            problems.append(
-                Problem(f"learner {learner} needs demonstrations ('trajectories'); this set has none", s.participant)
-            )
-    if problems:
-        raise DemonstrationError(problems)
 
 
 def learn(

@@ -475,8 +475,7 @@ class SubmitContext:
     def check(self, raw_sets: Sequence[RawDemonstrationSet]) -> list[DemonstrationSet]:
         """Every set resolved against the environment, each holding what the study's learner needs;
         raises DemonstrationError listing every problem."""
-        from prefeval.demonstrations import DemonstrationError, resolve_batch
-        from prefeval.evaluation import check_learner_input
+        from prefeval.demonstrations import DemonstrationError, check_learner_input, resolve_batch
 
         problems = []
         try:
