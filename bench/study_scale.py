@@ -13,6 +13,12 @@ What it measures
     submitted by ``prefeval submit`` processes, --cli-batch sets per file; the others and the coin
     world's are posted by --clients concurrent study apps, one participant per POST.
 
+    After the jobs, the reads are also timed in this process against the query code of --baseline
+    (service/analysis.py, queries.py and reports.py as that commit had them, loaded from git), on
+    the same database, alternately, best of 2: the summary, the report, a deep page by offset and
+    by cursor, and the whole study as JSON; with each call's peak memory above what the process
+    held before it (VmHWM, reset through /proc/self/clear_refs).
+
     Printed: submit throughput (API posts/s and CLI sets/s), time from the first submit to the
     last result committed in SQL and to the last evaluation in MLflow, the time of each read
     (GET results pages as JSON and CSV, the first and the last page; GET summary; GET report;
@@ -22,6 +28,8 @@ What it measures
 Rerun
     .venv/bin/python bench/study_scale.py --quick                 # 200 + 20 participants, a few minutes
     .venv/bin/python bench/study_scale.py --participants 10000    # the full study: long on 2 cores
+    .venv/bin/python bench/study_scale.py --participants 10000 --keep, then --database bench_api_<pid>
+                                                                  # the reads again, on that database
     Needs PostgreSQL (--pg-url) and Redis (--redis-url) as bench/api_load.py. Output goes to stdout
     and bench/results/study_scale[-quick].txt (--out, --no-save).
 """
@@ -48,6 +56,11 @@ def parse_args(argv=None):
     p.add_argument("--pg-url", default="postgresql://postgres@127.0.0.1")
     p.add_argument("--redis-url", default="redis://127.0.0.1:6379/11")
     p.add_argument("--keep", action="store_true")
+    p.add_argument("--database", default=None, metavar="NAME",
+                   help="only the reads, on the database of an earlier run kept with --keep (bench_api_<pid>): "
+                        "a server of its own, no workers, nothing submitted")
+    p.add_argument("--baseline", default="dfbcdb7", metavar="REV",
+                   help="the commit whose service/{analysis,queries,reports}.py the reads are compared against")
     p.add_argument("--out", default=None)
     p.add_argument("--no-save", action="store_true")
     args = p.parse_args(argv)
@@ -69,7 +82,9 @@ import json  # noqa: E402
 import shlex  # noqa: E402
 import signal  # noqa: E402
 import subprocess  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
+import types  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import httpx  # noqa: E402
@@ -77,7 +92,7 @@ import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 from _common import REPO_ROOT, Tee, machine_header, results_path, seconds, table  # noqa: E402
 from _pipeline import study_figures, study_id  # noqa: E402
-from api_load import Bench, _terminate, load, wait_for_jobs  # noqa: E402
+from api_load import Bench, Server, _terminate, load, wait_for_jobs  # noqa: E402
 
 from tests.harness import command_environment  # noqa: E402
 
@@ -189,6 +204,227 @@ def mib(n: int) -> str:
     return f"{n / 2**20:.0f}"
 
 
+def measure_reads(
+    url: str, read: str, n_thesis: int, *, env: dict, folder: Path, baseline: tuple[str, Path] | None = None
+) -> list[list]:
+    """The reads of the thesis study over HTTP and by the command line: [label, seconds, status,
+    kB, peak MiB]; ``baseline`` (rev, its files): each command of that commit's too."""
+    reads = http_reads(url, read, n_thesis)
+    commands = [(f"prefeval results --format {fmt} (whole study)",
+                 ["results", "thesis-scale", "--format", fmt, "--output", str(folder / f"results.{fmt}")])
+                for fmt in ("json", "jsonl", "csv", "parquet")]
+    commands.append(("prefeval report --json", ["report", "thesis-scale", "--json"]))
+    for label, argv in commands:
+        if baseline is not None:  # the same command of the baseline's tree, just before today's
+            rev, tree = baseline
+            old_env = {**env, "PYTHONPATH": str(tree)}
+            code, took, rss, _ = run_measured([sys.executable, "-m", "cli.main", *argv], env=old_env, cwd=folder)
+            reads.append([f"{label}, {rev}", f"{took:.2f}", code, "-", mib(rss)])
+        code, took, rss, _ = run_measured([sys.executable, "-m", "cli.main", *argv], env=env, cwd=folder)
+        reads.append([label, f"{took:.2f}", code, "-", mib(rss)])
+    return reads
+
+
+def http_reads(url: str, read: str, n_thesis: int, *, label: str = "", with_cursor: bool = True) -> list[list]:
+    """GET results pages (JSON, CSV; the first, the last by offset and by cursor), summary and
+    report: [label, best seconds of 3, status, kB, "-"]."""
+    reads = []
+    with httpx.Client(base_url=url, timeout=600) as client:
+        last = max(0, n_thesis - 1000)
+        before_last = client.get(f"/studies/thesis-scale/results?limit=1&offset={max(0, last - 1)}",
+                                 headers={"Authorization": f"Bearer {read}"}).json()
+        cursor = before_last["results"][0]["job"] if before_last.get("results") and last else None
+        for name, path in (
+            ("results JSON, first page of 1000", "/studies/thesis-scale/results?limit=1000"),
+            (f"results JSON, last page (offset {last})", f"/studies/thesis-scale/results?limit=1000&offset={last}"),
+            ("results JSON, last page (cursor)", "/studies/thesis-scale/results?limit=1000"
+             + (f"&cursor={cursor}" if cursor is not None else "")),
+            ("results CSV, first page of 1000", "/studies/thesis-scale/results?limit=1000&format=csv"),
+            ("results JSON, verdict filter, 100", "/studies/thesis-scale/results?limit=100&verdict=unadaptable"),
+            ("summary", "/studies/thesis-scale/summary"),
+            ("report", "/studies/thesis-scale/report"),
+        ):
+            if "cursor" in name and not with_cursor:
+                continue
+            took, status, size = timed_get(client, path, read)
+            reads.append([name + label, f"{took:.3f}", status, f"{size / 1e3:.1f}", "-"])
+    return reads
+
+
+def baseline_tree(rev: str, folder: Path) -> Path:
+    """The files of commit ``rev`` (git archive: the repository itself is not touched), for its
+    command line to run on the same database."""
+    tree = folder / f"baseline-{rev}"
+    tree.mkdir()
+    archive = subprocess.run(["git", "archive", rev], cwd=REPO_ROOT, capture_output=True, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+    return tree
+
+
+BASELINE_MODULES = ("analysis", "queries", "reports")
+
+
+def baseline_modules(rev: str) -> dict[str, types.ModuleType]:
+    """service/analysis.py, queries.py and reports.py as commit ``rev`` had them, as modules of
+    their own (importing each other, and today's service for the rest)."""
+    modules = {}
+    for name in BASELINE_MODULES:
+        source = subprocess.run(["git", "show", f"{rev}:service/{name}.py"], cwd=REPO_ROOT, capture_output=True,
+                                text=True, check=True).stdout
+        for other in BASELINE_MODULES:
+            source = source.replace(f"from service.{other} import", f"from _baseline_{other} import")
+        module = types.ModuleType(f"_baseline_{name}")
+        sys.modules[module.__name__] = module  # dataclasses look their module up
+        exec(compile(source, f"{rev}:service/{name}.py", "exec"), module.__dict__)
+        modules[name] = module
+    return modules
+
+
+def _memory(field: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+def timed_call(call, repeats: int = 2) -> tuple[float, int, object]:
+    """(best seconds of ``repeats``, the most memory one call added to this process's resident
+    memory, the last result)."""
+    best, peak, result = float("inf"), 0, None
+    for _ in range(repeats):
+        result = None
+        with contextlib.suppress(OSError):
+            Path("/proc/self/clear_refs").write_text("5")  # VmHWM back to VmRSS
+        before = _memory("VmRSS")
+        begin = time.perf_counter()
+        result = call()
+        best = min(best, time.perf_counter() - begin)
+        peak = max(peak, _memory("VmHWM") - before)
+    return best, peak, result
+
+
+def _groups_agree(new: dict, old: dict) -> bool:
+    """The report's groups and comparisons the same; the means of the returns to rounding (SQL sums them)."""
+    means = ("optimal_return_mean", "least_ideal_return_mean", "learned_return_mean", "evd_mean")
+    if new["comparisons"] != old["comparisons"] or len(new["groups"]) != len(old["groups"]):
+        return False
+    for a, b in zip(new["groups"], old["groups"]):
+        if {k: v for k, v in a.items() if k not in means} != {k: v for k, v in b.items() if k not in means}:
+            return False
+        if not all((a[k] is None) == (b[k] is None) and (a[k] is None or abs(a[k] - b[k]) <= 1e-12 * abs(b[k]) + 1e-300)
+                   for k in means):
+            return False
+    return True
+
+
+def _settled(rows: list[dict]) -> list[dict]:
+    """Rows without what the workers still change while they log to MLflow."""
+    return [{k: v for k, v in r.items() if k not in ("mlflow_run_id", "in_mlflow")} for r in rows]
+
+
+def compare_with_baseline(db, study: str, rev: str) -> str:
+    """The reads in this process: --baseline's query code against today's, on the same database."""
+    from service import queries, reports
+
+    old = baseline_modules(rev)
+    total = queries.results_page(db, study=study, limit=0)[0]
+    deep = max(0, total - 1000)
+    cursor = queries.results_page(db, study=study, limit=1, offset=deep - 1)[1][0]["job"] if deep else None
+
+    def whole_json_old():
+        return len(json.dumps(old["queries"].study_results(db, study=study, current=True)))
+
+    def whole_json_new():  # the text prefeval results --format json writes, a page at a time
+        pages = queries.iter_results(db, study=study, current=True)
+        return 2 + sum(len(", ".join(json.dumps(r) for r in page)) + 2 for page in pages) - 2
+
+    cases = [
+        ("summary", lambda: old["reports"].study_summary(db, study=study), lambda: reports.study_summary(db, study=study)),
+        ("report (every group, participants)", lambda: old["reports"].study_report(db, study=study),
+         lambda: reports.study_report(db, study=study)),
+        (f"a page of 1000 at offset {deep} / by cursor",
+         lambda: old["queries"].results_page(db, study=study, limit=1000, offset=deep),
+         lambda: queries.results_page(db, study=study, limit=1000, after=cursor)),
+        ("the whole study as JSON (one list / pages)", whole_json_old, whole_json_new),
+    ]
+    rows, agree = [], {}
+    for label, before, after in cases:
+        old_s, old_peak, old_result = timed_call(before)
+        new_s, new_peak, new_result = timed_call(after)
+        if label.startswith("report"):
+            agree[label] = _groups_agree(new_result, old_result) and (
+                _settled(new_result["participants"]) == _settled(old_result["participants"]))
+        elif label.startswith("a page"):
+            agree[label] = _settled(old_result[1]) == _settled(new_result[1])
+        elif label.startswith("the whole"):
+            rows = [r for page in queries.iter_results(db, study=study, current=True) for r in page]
+            agree[label] = _settled(rows) == _settled(old["queries"].study_results(db, study=study, current=True))
+        else:
+            agree[label] = old_result == new_result
+        rows.append([label, f"{old_s:.2f}", f"{new_s:.2f}", f"{old_s / new_s:.1f}x", mib(old_peak), mib(new_peak),
+                     "yes" if agree[label] else "NO"])
+    load_now = os.getloadavg()[0]
+    return (f"in process, {rev} against today (best of 2 each, alternately; load average {load_now:.1f}):\n"
+            + table(["read", f"{rev} s", "today s", "speed-up", f"{rev} +MiB", "today +MiB", "same result"], rows))
+
+
+def reads_only(args) -> int:
+    """--database: the reads of a kept run again (a server of its own on that database, no workers)."""
+    import secrets
+
+    from service.db import Database
+    from service.settings import Settings
+
+    out = Tee()
+    save_to = results_path("study_scale-reads", args.quick, args.out, args.no_save)
+    out(f"study_scale: {' '.join(shlex.quote(a) for a in sys.argv)}")
+    out(machine_header())
+    url = args.pg_url.rstrip("/") + "/" + args.database
+    folder = Path(tempfile.mkdtemp(prefix="prefeval-bench-reads-"))
+    admin = secrets.token_hex(24)
+    settings_env = {"PREFEVAL_DATABASE_URL": url, "PREFEVAL_BROKER_URL": args.redis_url,
+                    "PREFEVAL_QUEUE": f"bench-reads-{os.getpid()}", "MLFLOW_TRACKING_URI": f"sqlite:///{folder / 'mlflow.db'}"}
+    env = command_environment(settings_env)
+    db = Database(Settings.from_env(settings_env, cwd=folder))
+    server = Server(env={**env, "PREFEVAL_ADMIN_TOKEN": admin}, cwd=folder, log=folder / "serve.log").start()
+    try:
+        server.wait_healthy(120)
+        with httpx.Client(base_url=server.url, timeout=60) as client:
+            made = client.post("/studies/thesis-scale/tokens", json={"scope": "read"},
+                               headers={"Authorization": f"Bearer {admin}"})
+            made.raise_for_status()
+            read = made.json()["token"]
+        from service.queries import results_page
+
+        n_thesis = results_page(db, study="thesis-scale", limit=0)[0]
+        out(f"reads of database {args.database}: {n_thesis} thesis-scale evaluations")
+        tree = baseline_tree(args.baseline, folder)
+        reads = measure_reads(server.url, read, n_thesis, env=env, folder=folder, baseline=(args.baseline, tree))
+        memory = [["prefeval serve", mib(max(group_peaks(server)))]]
+        server.stop()
+        # The baseline's server on the same database: the same GETs (it has no cursor).
+        old_env = {**env, "PREFEVAL_ADMIN_TOKEN": admin, "PYTHONPATH": str(tree)}
+        server = Server(env=old_env, cwd=folder, log=folder / "serve-baseline.log").start()
+        server.wait_healthy(120)
+        reads += http_reads(server.url, read, n_thesis, label=f", {args.baseline}", with_cursor=False)
+        memory.append([f"prefeval serve, {args.baseline}", mib(max(group_peaks(server)))])
+        out("")
+        out(table(["read", "seconds (best of 3 for HTTP)", "status / exit", "kB", "peak MiB"], reads))
+        out("")
+        out(table(["process", "peak RSS MiB"], memory))
+        out("")
+        out(compare_with_baseline(db, "thesis-scale", args.baseline))
+    finally:
+        server.stop()
+        db.dispose()
+        import shutil
+
+        shutil.rmtree(folder, ignore_errors=True)
+    out(f"load average at the end {os.getloadavg()[0]:.2f}")
+    out.save(save_to)
+    return 0
+
+
 def main(args) -> int:
     signal.signal(signal.SIGTERM, _terminate)  # stopped: the clean-up of ``with Bench`` still runs
     signal.signal(signal.SIGHUP, _terminate)
@@ -258,27 +494,12 @@ def main(args) -> int:
             for name, (state, f) in finished.items()
         ]))
 
-        reads = []
-        read = tokens["thesis-scale"]["read"]
-        with httpx.Client(base_url=bench.server.url, timeout=600) as client:
-            last = max(0, n_thesis - 1000)
-            for label, path in (
-                ("results JSON, first page of 1000", "/studies/thesis-scale/results?limit=1000"),
-                (f"results JSON, last page (offset {last})", f"/studies/thesis-scale/results?limit=1000&offset={last}"),
-                ("results CSV, first page of 1000", "/studies/thesis-scale/results?limit=1000&format=csv"),
-                ("results JSON, verdict filter, 100", "/studies/thesis-scale/results?limit=100&verdict=unadaptable"),
-                ("summary", "/studies/thesis-scale/summary"),
-                ("report", "/studies/thesis-scale/report"),
-            ):
-                took, status, size = timed_get(client, path, read)
-                reads.append([label, f"{took:.3f}", status, f"{size / 1e3:.1f}", "-"])
-        for fmt in ("json", "csv"):
-            code, took, rss, _ = run_measured([sys.executable, "-m", "cli.main", "results", "thesis-scale", "--format", fmt], env=env, cwd=folder)
-            reads.append([f"prefeval results --format {fmt} (whole study)", f"{took:.2f}", code, "-", mib(rss)])
-        code, took, rss, _ = run_measured([sys.executable, "-m", "cli.main", "report", "thesis-scale", "--json"], env=env, cwd=folder)
-        reads.append(["prefeval report --json", f"{took:.2f}", code, "-", mib(rss)])
+        reads = measure_reads(bench.server.url, tokens["thesis-scale"]["read"], n_thesis, env=env, folder=folder,
+                              baseline=(args.baseline, baseline_tree(args.baseline, folder)))
         out("")
         out(table(["read", "seconds (best of 3 for HTTP)", "status / exit", "kB", "peak MiB"], reads))
+        out("")
+        out(compare_with_baseline(bench.db, "thesis-scale", args.baseline))
 
         memory = [["prefeval serve", mib(max(group_peaks(bench.server)))]]
         for i, w in enumerate(bench.workers):
@@ -295,4 +516,4 @@ def main(args) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(ARGS))
+    sys.exit(reads_only(ARGS) if ARGS.database else main(ARGS))

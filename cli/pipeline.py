@@ -6,7 +6,9 @@ SQL or Celery beyond which function to call.
 
 from __future__ import annotations
 
+import contextlib
 import io
+import itertools
 import json
 import shutil
 import sys
@@ -298,42 +300,8 @@ def _results(db, name, **filters):
     return study_results(db, study=name, **filters)
 
 
-def _print_results(
-    rows: list[dict], fmt: str, *, why_empty: str = "no results yet", output: Path | None = None
-) -> None:
-    """Rows as one JSON array, JSON Lines, CSV or Parquet (metadata as ``metadata.KEY``
-    columns; the header or schema even with no row), or a table. ``output``: write there
-    instead of stdout. With no row, machine formats still print valid output (``[]``, the CSV
-    header) and the reason goes to stderr."""
-    if fmt in ("json", "jsonl", "csv", "parquet"):
-        from service.reports import participants_parquet, results_csv
-        from service.schema import EvaluationFigures
-
-        columns = ["participant", "metadata", *EvaluationFigures.model_fields, "batch", "job"]  # a row's order
-        if fmt == "parquet":
-            if output is None:
-                buffer = io.BytesIO()
-                participants_parquet(rows, buffer, columns=columns)
-                sys.stdout.buffer.write(buffer.getvalue())
-                sys.stdout.buffer.flush()
-            else:
-                participants_parquet(rows, output, columns=columns)
-        else:
-            if fmt == "json":
-                text = json.dumps(rows) + "\n"
-            elif fmt == "jsonl":
-                text = "".join(json.dumps(row) + "\n" for row in rows)
-            else:
-                text = results_csv(rows, columns=columns)
-            if output is None:
-                click.echo(text, nl=False)
-            else:
-                output.write_text(text, encoding="utf-8", newline="")
-        if output is not None:
-            click.echo(f"{len(rows)} row(s) written to {output}", err=True)
-        if not rows:
-            click.echo(why_empty, err=True)
-        return
+def _print_results(rows: list[dict], fmt: str = "table", *, why_empty: str = "no results yet") -> None:
+    """Rows as a table (``_export_results`` writes the file formats)."""
     if not rows:
         click.echo(why_empty)
         return
@@ -350,6 +318,51 @@ def _print_results(
     ]
     print_table(table, list(TABLE_COLUMNS))
     print_agreement(rows)
+
+
+def _export_results(db, name: str, fmt: str, *, output: Path | None, filters: dict) -> int:
+    """The study's rows as one JSON array, JSON Lines, CSV or Parquet (metadata as
+    ``metadata.KEY`` columns; the header or schema even with no row), to ``output`` or stdout,
+    read from SQL a page at a time (each page after the last one's job): a study of any size
+    in the memory of a page. Returns the rows written."""
+    from service.queries import ROW_KEYS, iter_results
+    from service.reports import csv_chunks, metadata_columns, parquet_pages
+
+    def pages(**options):
+        return iter_results(db, study=name, **filters, **options)
+
+    if fmt == "parquet":
+        if output is not None:
+            return parquet_pages(pages, output, columns=ROW_KEYS)
+        buffer = io.BytesIO()  # Parquet's footer is written last: stdout may be a pipe
+        written = parquet_pages(pages, buffer, columns=ROW_KEYS)
+        sys.stdout.buffer.write(buffer.getvalue())
+        sys.stdout.buffer.flush()
+        return written
+    written = 0
+
+    def counted(rows):
+        nonlocal written
+        written += len(rows)
+        return rows
+
+    if fmt == "csv":
+        keys = metadata_columns(pages(metadata_only=True))
+        chunks = csv_chunks((counted(p) for p in pages()), columns=ROW_KEYS, metadata_columns=keys)
+    elif fmt == "jsonl":
+        chunks = ("".join(json.dumps(row) + "\n" for row in counted(p)) for p in pages())
+    else:  # what json.dumps(rows) writes: "[", the rows joined by ", ", "]"
+        chunks = itertools.chain(
+            ["["], ((", " if written > len(p) else "") + ", ".join(json.dumps(row) for row in p)
+                    for p in map(counted, pages())), ["]\n"])
+    with contextlib.ExitStack() as stack:
+        sink = stack.enter_context(output.open("w", encoding="utf-8", newline="")) if output else None
+        for chunk in chunks:
+            if sink is None:
+                click.echo(chunk, nl=False)
+            else:
+                sink.write(chunk)
+    return written
 
 
 def _metadata_filters(pairs: tuple[str, ...]) -> dict[str, str]:
@@ -489,11 +502,27 @@ def results(
         raise click.UsageError("--output needs a file format: --format json, jsonl, csv or parquet")
     filters = _metadata_filters(metadata)
     db = _database(_settings())
-    rows = _results(db, name, verdict=verdict, batch=batch, metadata=filters or None, current=not all_sets)
+    selection = {"verdict": verdict, "batch": batch, "metadata": filters or None, "current": not all_sets}
     why = f"no evaluations in study {name} yet"
-    if not rows and (verdict or batch or filters) and _results(db, name, current=True):
-        why = f"no participant of study {name} matches the filter"
-    _print_results(rows, fmt, why_empty=why, output=output)
+    if fmt == "table":
+        rows = _results(db, name, **selection)
+        if not rows and (verdict or batch or filters) and _any_results(db, name):
+            why = f"no participant of study {name} matches the filter"
+        _print_results(rows, fmt, why_empty=why)
+        return
+    written = _export_results(db, name, fmt, output=output, filters=selection)
+    if output is not None:
+        click.echo(f"{written} row(s) written to {output}", err=True)
+    if not written:  # the output is still valid ([], the CSV header): the reason goes to stderr
+        if (verdict or batch or filters) and _any_results(db, name):
+            why = f"no participant of study {name} matches the filter"
+        click.echo(why, err=True)
+
+
+def _any_results(db, name: str) -> bool:
+    from service.queries import results_page
+
+    return results_page(db, study=name, limit=0)[0] > 0
 
 
 @click.command()

@@ -16,11 +16,13 @@ table, and the difference in α's mean with the Mann–Whitney U test (two-sided
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import statistics
+from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -80,7 +82,9 @@ class GroupComparison:
     mannwhitney_p: float | None
 
 
+@functools.lru_cache(maxsize=4096)
 def wilson_interval(successes: int, trials: int, *, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Cached: a study of one-participant batches asks for the same few (k, n) thousands of times."""
     from scipy import stats  # imported here: it takes seconds, and only the report needs it
 
     interval = stats.binomtest(successes, trials).proportion_ci(confidence_level=confidence, method="wilson")
@@ -102,8 +106,14 @@ def newcombe_interval(
     )
 
 
+BOOTSTRAP_RESAMPLES = 9999
+BOOTSTRAP_CHUNK = 2**18
+"""Resampled values per scipy batch: all 9,999 resamples of 10,000 values at once took 1.6 GiB
+(indices and values) and longer than chunks that stay in the cache; the draws are the same."""
+
+
 def bootstrap_mean_interval(
-    values: Sequence[float], *, seed: int, confidence: float = CONFIDENCE
+    values: Sequence[float] | np.ndarray, *, seed: int, confidence: float = CONFIDENCE
 ) -> tuple[float, float] | None:
     """Percentile bootstrap interval of the mean (seeded); None below two values or when all are equal."""
     from scipy import stats
@@ -117,7 +127,8 @@ def bootstrap_mean_interval(
         (data,),
         np.mean,
         confidence_level=confidence,
-        n_resamples=9999,
+        n_resamples=BOOTSTRAP_RESAMPLES,
+        batch=max(1, BOOTSTRAP_CHUNK // len(data)),
         method="percentile",
         rng=np.random.default_rng(seed),
     )
@@ -129,31 +140,26 @@ def _mean(values: Iterable[float | None]) -> float | None:
     return statistics.fmean(present) if present else None
 
 
-def describe_group(*, by: str, value: str, rows: Sequence[Mapping[str, Any]], seed: int = 0) -> Group:
-    """One group's figures from its participants' rows (one row per participant)."""
-    verdicts = [r["verdict"] for r in rows]
-    adaptable, unadaptable = verdicts.count("adaptable"), verdicts.count("unadaptable")
-    decided = adaptable + unadaptable
-    cases: dict[str, int] = {}
-    for r in rows:
-        cases[r["preference_case"]] = cases.get(r["preference_case"], 0) + 1
-    alphas = [float(r["alpha"]) for r in rows]
-    interval = bootstrap_mean_interval(alphas, seed=seed)
-    betas = sorted({float(r["beta"]) for r in rows})
-    return Group(
-        by=by,
-        value=value,
-        participants=len(rows),
-        adaptable=adaptable,
-        unadaptable=unadaptable,
-        undefined=len(rows) - decided,
-        preference_cases=dict(sorted(cases.items())),
-        share_adaptable=adaptable / decided if decided else None,
-        share_adaptable_ci=list(wilson_interval(adaptable, decided)) if decided else None,
-        alpha_mean=statistics.fmean(alphas) if alphas else None,
-        alpha_median=statistics.median(alphas) if alphas else None,
-        alpha_ci=list(interval) if interval else None,
-        beta=betas[0] if len(betas) == 1 else _mean(betas),
+@dataclass(frozen=True)
+class GroupCounts:
+    """What a group's figures need besides α's values: counts and means, as SQL aggregates them
+    (``service.queries.group_counts``) or as ``count_rows`` counts a list of rows."""
+
+    verdicts: Mapping[str, int]
+    preference_cases: Mapping[str, int]
+    betas: Sequence[float]
+    """Its distinct β values."""
+    optimal_return_mean: float | None
+    least_ideal_return_mean: float | None
+    learned_return_mean: float | None
+    evd_mean: float | None
+
+
+def count_rows(rows: Sequence[Mapping[str, Any]]) -> GroupCounts:
+    return GroupCounts(
+        verdicts=Counter(r["verdict"] for r in rows),
+        preference_cases=Counter(r["preference_case"] for r in rows),
+        betas=sorted({float(r["beta"]) for r in rows}),
         optimal_return_mean=_mean(r["optimal_return"] for r in rows),
         least_ideal_return_mean=_mean(r["least_ideal_return"] for r in rows),
         learned_return_mean=_mean(r["learned_return"] for r in rows),
@@ -161,8 +167,50 @@ def describe_group(*, by: str, value: str, rows: Sequence[Mapping[str, Any]], se
     )
 
 
+def median(values: np.ndarray) -> float:
+    """``statistics.median`` of an array (the same value: the middle one, or the mean of two)."""
+    ordered = np.sort(values)
+    middle = len(ordered) // 2
+    return float(ordered[middle]) if len(ordered) % 2 else (float(ordered[middle - 1]) + float(ordered[middle])) / 2
+
+
+def group_of(*, by: str, value: str, counts: GroupCounts, alphas: np.ndarray, seed: int = 0) -> Group:
+    """One group's figures from its counts and its participants' α (in submission order: the
+    bootstrap resamples them in that order)."""
+    adaptable, unadaptable = counts.verdicts.get("adaptable", 0), counts.verdicts.get("unadaptable", 0)
+    decided = adaptable + unadaptable
+    participants = sum(counts.verdicts.values())
+    interval = bootstrap_mean_interval(alphas, seed=seed)
+    betas = sorted(counts.betas)
+    return Group(
+        by=by,
+        value=value,
+        participants=participants,
+        adaptable=adaptable,
+        unadaptable=unadaptable,
+        undefined=participants - decided,
+        preference_cases=dict(sorted((k, v) for k, v in counts.preference_cases.items() if v)),
+        share_adaptable=adaptable / decided if decided else None,
+        share_adaptable_ci=list(wilson_interval(adaptable, decided)) if decided else None,
+        alpha_mean=math.fsum(alphas.tolist()) / len(alphas) if len(alphas) else None,  # statistics.fmean's sum
+        alpha_median=median(alphas) if len(alphas) else None,
+        alpha_ci=list(interval) if interval else None,
+        beta=betas[0] if len(betas) == 1 else _mean(betas),
+        optimal_return_mean=counts.optimal_return_mean,
+        least_ideal_return_mean=counts.least_ideal_return_mean,
+        learned_return_mean=counts.learned_return_mean,
+        evd_mean=counts.evd_mean,
+    )
+
+
+def describe_group(*, by: str, value: str, rows: Sequence[Mapping[str, Any]], seed: int = 0) -> Group:
+    """One group's figures from its participants' rows (one row per participant)."""
+    alphas = np.array([float(r["alpha"]) for r in rows], dtype=np.float64)
+    return group_of(by=by, value=value, counts=count_rows(rows), alphas=alphas, seed=seed)
+
+
 def compare_groups(
-    *, by: str, a: Group, b: Group, alphas_a: Sequence[float], alphas_b: Sequence[float]
+    *, by: str, a: Group, b: Group, alphas_a: Sequence[float] | np.ndarray, alphas_b: Sequence[float] | np.ndarray
 ) -> GroupComparison:
     from scipy import stats
 
@@ -174,7 +222,7 @@ def compare_groups(
         table = np.array([[a.adaptable, a.unadaptable], [b.adaptable, b.unadaptable]])
         fisher_p = float(stats.fisher_exact(table).pvalue)
     mannwhitney_p = alpha_difference = None
-    if alphas_a and alphas_b:
+    if len(alphas_a) and len(alphas_b):
         alpha_difference = statistics.fmean(alphas_a) - statistics.fmean(alphas_b)
         mannwhitney_p = float(stats.mannwhitneyu(alphas_a, alphas_b, alternative="two-sided").pvalue)
     return GroupComparison(
@@ -183,34 +231,72 @@ def compare_groups(
     )
 
 
-def _label(value: Any) -> str:
+def label(value: Any) -> str:
+    """A metadata value as a group's name: text as itself, null or missing as "(none)"."""
     return "(none)" if value is None else value if isinstance(value, str) else str(value)
+
+
+@dataclass(frozen=True)
+class Grouping:
+    """The groups of one grouping (``by``: "study", "batch" or a metadata key), in report order."""
+
+    by: str
+    counts: dict[str, GroupCounts]
+    alphas: dict[str, np.ndarray]
+    """Each group's α, in submission order."""
+
+
+def analyse_groupings(groupings: Sequence[Grouping], *, seed: int = 0) -> dict[str, Any]:
+    """The report's groups (every group of every grouping) and comparisons (between every pair
+    of groups of each metadata key)."""
+    groups: list[Group] = []
+    comparisons: list[GroupComparison] = []
+    for grouping in groupings:
+        described = {
+            value: group_of(by=grouping.by, value=value, counts=counts, alphas=grouping.alphas[value], seed=seed)
+            for value, counts in grouping.counts.items()
+        }
+        groups += described.values()
+        if grouping.by in ("study", "batch"):
+            continue
+        for a, b in itertools.combinations(sorted(described), 2):
+            comparisons.append(compare_groups(
+                by=grouping.by, a=described[a], b=described[b],
+                alphas_a=grouping.alphas[a], alphas_b=grouping.alphas[b],
+            ))
+    return {"groups": [_plain(g) for g in groups], "comparisons": [_plain(c) for c in comparisons]}
+
+
+def _plain(figures: Group | GroupComparison) -> dict[str, Any]:
+    """``dataclasses.asdict`` without its deep copy (a tenth of the report's time at 5,000
+    groups): the lists and dicts in a group are its own already."""
+    return {f.name: getattr(figures, f.name) for f in fields(figures)}
+
+
+def _grouping(by: str, members: Mapping[str, Sequence[Mapping[str, Any]]]) -> Grouping:
+    return Grouping(
+        by=by,
+        counts={value: count_rows(rows) for value, rows in members.items()},
+        alphas={value: np.array([r["alpha"] for r in rows], dtype=np.float64) for value, rows in members.items()},
+    )
 
 
 def analyse(*, rows: Sequence[Mapping[str, Any]], by: Sequence[str] = (), seed: int = 0) -> dict[str, Any]:
     """Groups and comparisons of a study's participants (one row each, with ``batch`` and
     ``metadata``): the whole study, each batch, and each value of every ``by`` metadata key;
-    comparisons between every pair of values of each ``by`` key."""
+    comparisons between every pair of values of each ``by`` key. The report computes the same
+    from SQL aggregates (``service.reports.study_analysis``); this is the computation from rows."""
     missing = [key for key in ROW_KEYS if rows and key not in rows[0]]
     if missing:
         raise ValueError(f"participant rows lack {', '.join(missing)}")
-    groups: list[Group] = [describe_group(by="study", value="all", rows=rows, seed=seed)]
+    groupings = [_grouping("study", {"all": rows})]
     batches: dict[str, list[Mapping[str, Any]]] = {}
     for r in rows:
         batches.setdefault(str(r.get("batch")), []).append(r)
-    groups += [describe_group(by="batch", value=b, rows=members, seed=seed) for b, members in batches.items()]
-    comparisons: list[GroupComparison] = []
+    groupings.append(_grouping("batch", batches))
     for key in by:
         values: dict[str, list[Mapping[str, Any]]] = {}
         for r in rows:
-            values.setdefault(_label((r.get("metadata") or {}).get(key)), []).append(r)
-        described = {
-            v: describe_group(by=key, value=v, rows=members, seed=seed) for v, members in sorted(values.items())
-        }
-        groups += described.values()
-        for a, b in itertools.combinations(sorted(described), 2):
-            comparisons.append(compare_groups(
-                by=key, a=described[a], b=described[b],
-                alphas_a=[float(r["alpha"]) for r in values[a]], alphas_b=[float(r["alpha"]) for r in values[b]],
-            ))
-    return {"groups": [asdict(g) for g in groups], "comparisons": [asdict(c) for c in comparisons]}
+            values.setdefault(label((r.get("metadata") or {}).get(key)), []).append(r)
+        groupings.append(_grouping(key, dict(sorted(values.items()))))
+    return analyse_groupings(groupings, seed=seed)

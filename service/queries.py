@@ -7,13 +7,17 @@ filtered and paged in SQL: a page of a large study reads that page, not the stud
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import math
+from collections import Counter
+from collections.abc import Iterator, Sequence
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import Select, false, func, or_, select
-from sqlalchemy.orm import Session, load_only
+import numpy as np
+from sqlalchemy import ColumnElement, Select, Text, cast, false, func, null, or_, select
+from sqlalchemy.orm import Session
 
+from service.analysis import GroupCounts, Grouping, label
 from service.db import Database
 from service.errors import NotFound
 from service.models import (
@@ -83,10 +87,10 @@ def _results_query(
     db: Database,
     study_id: int,
     *,
-    verdict: str | None,
-    batch: str | None,
-    metadata: dict[str, str] | None,
-    job_ids: Sequence[int] | None,
+    verdict: str | None = None,
+    batch: str | None = None,
+    metadata: dict[str, str] | None = None,
+    job_ids: Sequence[int] | None = None,
     current: bool = False,
 ) -> Select[EvaluationRow, Participant]:
     query = (
@@ -101,16 +105,21 @@ def _results_query(
         query = query.where(EvaluationRow.batch_id.startswith(batch, autoescape=True))
     if job_ids is not None:
         query = query.where(EvaluationRow.job_id.in_(list(job_ids)))
-    if current:  # each participant's latest set: the evaluation of its last job
-        latest = (
-            select(func.max(EvaluationRow.job_id))
-            .where(EvaluationRow.study_id == study_id)
-            .group_by(EvaluationRow.participant_id)
-        )
-        query = query.where(EvaluationRow.job_id.in_(latest))
+    if current:
+        query = query.where(_current(study_id))
     for key, value in (metadata or {}).items():
         query = query.where(_metadata_matches(db, key, value))
     return query
+
+
+def _current(study_id: int) -> ColumnElement[bool]:
+    """Each participant's latest set: the evaluation of its last job."""
+    latest = (
+        select(func.max(EvaluationRow.job_id))
+        .where(EvaluationRow.study_id == study_id)
+        .group_by(EvaluationRow.participant_id)
+    )
+    return EvaluationRow.job_id.in_(latest)
 
 
 def _metadata_matches(db: Database, key: str, value: str) -> Any:
@@ -134,19 +143,24 @@ def _metadata_matches(db: Database, key: str, value: str) -> Any:
     return condition
 
 
-RESULT_COLUMNS = tuple(
-    getattr(EvaluationRow, name) for name in (*EvaluationFigures.model_fields, "batch_id", "job_id")
-)
+RESULT_FIELDS = (*EvaluationFigures.model_fields, "batch_id", "job_id")
+RESULT_COLUMNS = tuple(getattr(EvaluationRow, name) for name in RESULT_FIELDS)
+ROW_KEYS = ("participant", "metadata", *EvaluationFigures.model_fields, "batch", "job")
+"""A result row's keys, in its order."""
+PAGE_SIZE = 1000
+"""Rows per page when a whole study is read page by page (``iter_results``)."""
 
 
-def _result_row(e: EvaluationRow, p: Participant) -> dict[str, Any]:
-    return {
-        "participant": p.external_id,
-        "metadata": p.metadata_,
-        **evaluation_figures(e),
-        "batch": e.batch_id,
-        "job": e.job_id,
-    }
+def _row_query(db: Database, study_id: int, **filters: Any) -> Select[Any]:
+    """The result rows as plain columns (no ORM objects: a tenth of the time at 10,000 rows),
+    only those a row shows, not the learned reward, policy and curve (kilobytes each)."""
+    return _results_query(db, study_id, **filters).with_only_columns(
+        Participant.external_id, Participant.metadata_, *RESULT_COLUMNS
+    )
+
+
+def _result_row(values: Sequence[Any]) -> dict[str, Any]:
+    return dict(zip(ROW_KEYS, values))
 
 
 def study_results(
@@ -170,26 +184,199 @@ def results_page(
     job_ids: Sequence[int] | None = None,
     limit: int | None = None,
     offset: int = 0,
+    after: int | None = None,
     current: bool = False,
+    count: bool = True,
+    metadata_only: bool = False,
 ) -> tuple[int, list[dict[str, Any]]]:
     """(matching rows in all, the page of them), counted and paged in SQL, in submission order.
 
+    ``after``: the page starts after the row of this job (the last row of the page before: a
+    keyset cursor, which reads only its page where ``offset`` reads every row it skips).
     ``metadata`` matches participant metadata as text (see ``_metadata_matches``).
+    ``count=False``: the total is not counted (-1).
     """
     if offset < 0 or (limit is not None and limit < 0):
         raise ValueError(f"limit and offset must be >= 0, got limit={limit}, offset={offset}")
     with db.reading() as session:
         row = get_study(session, study)
-        query = _results_query(
-            db, row.id, verdict=verdict, batch=batch, metadata=metadata, job_ids=job_ids, current=current
+        filters: dict[str, Any] = {
+            "verdict": verdict, "batch": batch, "metadata": metadata, "job_ids": job_ids, "current": current,
+        }
+        total = -1
+        if count:
+            matching = _results_query(db, row.id, **filters).with_only_columns(EvaluationRow.id)
+            total = session.scalar(select(func.count()).select_from(matching.subquery())) or 0
+        return total, _page(
+            session, db, row.id, filters, limit=limit, offset=offset, after=after, metadata_only=metadata_only
         )
-        total = session.scalar(select(func.count()).select_from(query.order_by(None).subquery())) or 0
-        # Only the columns a row shows: not the learned reward, policy and curve (kilobytes each).
-        page = query.options(load_only(*RESULT_COLUMNS)).order_by(EvaluationRow.job_id).offset(offset)
-        if limit is not None:
-            page = page.limit(limit)
-        rows = session.execute(page).all()
-        return total, [_result_row(e, p) for e, p in rows]
+
+
+def _page(
+    session: Session, db: Database, study_id: int, filters: dict[str, Any], *,
+    limit: int | None = None, offset: int = 0, after: int | None = None, metadata_only: bool = False,
+) -> list[dict[str, Any]]:
+    if metadata_only:
+        page = _results_query(db, study_id, **filters).with_only_columns(Participant.metadata_, EvaluationRow.job_id)
+    else:
+        page = _row_query(db, study_id, **filters)
+    page = page.order_by(EvaluationRow.job_id)
+    if after is not None:
+        page = page.where(EvaluationRow.job_id > after)
+    if offset:
+        page = page.offset(offset)
+    if limit is not None:
+        page = page.limit(limit)
+    if metadata_only:
+        return [{"metadata": metadata, "job": job} for metadata, job in session.execute(page)]
+    return [_result_row(r) for r in session.execute(page)]
+
+
+def iter_results(
+    db: Database, *, study: str, page_size: int | None = None, metadata_only: bool = False, **filters: Any
+) -> Iterator[list[dict[str, Any]]]:
+    """The rows of ``study_results`` page by page (keyset: each page the rows after the last
+    one's job, each in its own read), so that a whole study is never in memory at once.
+    ``metadata_only``: rows of "metadata" and "job" only (a CSV's header needs every key)."""
+    page_size = page_size or PAGE_SIZE
+    after = None
+    while True:
+        _, page = results_page(
+            db, study=study, limit=page_size, after=after, count=False, metadata_only=metadata_only, **filters
+        )
+        if page:
+            yield page
+        if len(page) < page_size:
+            return
+        after = page[-1]["job"]
+
+
+# --- the report's groups, aggregated in SQL ---------------------------------------------------
+
+MEANS = ("optimal_return", "least_ideal_return", "learned_return", "evd")
+"""The columns whose mean each group of the report gives."""
+
+
+def _metadata_text(db: Database, key: str) -> ColumnElement[Any]:
+    """The JSON text of the participant's metadata ``key`` (null where it has none): a value
+    SQL can group by on both databases (PostgreSQL's json has no equality)."""
+    if '"' in key or "\\" in key:
+        return null()  # no metadata key holds them (see _metadata_matches): every participant has none
+    if db.dialect == "sqlite":
+        return Participant.metadata_.op("->", return_type=Text)(f'$."{key}"')
+    return cast(Participant.metadata_.op("->")(key), Text)
+
+
+def _group_label(text: str | None) -> str:
+    return label(None if text is None else json.loads(text))
+
+
+def report_groupings(
+    db: Database, *, study: str, by: Sequence[str] = (), rows: bool = False
+) -> tuple[list[Grouping], list[dict[str, Any]]]:
+    """The report's groupings of the study's current evaluations (one per participant): the
+    study, its batches (in submission order) and each ``by`` metadata key (its values sorted);
+    with ``rows``, the participants' result rows too, from the same snapshot.
+
+    Counts by verdict and preference case, the distinct β and the sums of the means are
+    aggregated in SQL, per group; only α is read per participant, as one array (its bootstrap,
+    median and Mann–Whitney test need the values), in submission order.
+    """
+    with db.reading() as session:
+        _snapshot(db, session)
+        row = get_study(session, study)
+        base = (
+            select().select_from(EvaluationRow)
+            .join(Participant, Participant.id == EvaluationRow.participant_id)
+            .where(EvaluationRow.study_id == row.id, _current(row.id))
+        )
+        keys = {"batch": EvaluationRow.batch_id, **{key: _metadata_text(db, key) for key in by}}
+        per_row = session.execute(
+            base.add_columns(EvaluationRow.alpha, *keys.values()).order_by(EvaluationRow.job_id)
+        ).all()
+        alphas = np.array([r[0] for r in per_row], dtype=np.float64)
+        groupings = [Grouping(by="study", counts=_group_counts(session, base, None, str), alphas={"all": alphas})]
+        for i, (name, key) in enumerate(keys.items(), start=1):
+            to_label = str if name == "batch" else _group_label
+            members = _members([to_label(r[i]) for r in per_row], alphas)
+            if name != "batch":
+                members = dict(sorted(members.items()))
+            counts = _group_counts(session, base, key, to_label)
+            groupings.append(Grouping(by=name, counts={v: counts[v] for v in members}, alphas=members))
+        found = _page(session, db, row.id, {"current": True}) if rows else []
+    if not per_row:  # no participant: the study's group still is there, empty
+        groupings[0] = Grouping(by="study", counts={"all": GroupCounts({}, {}, [], None, None, None, None)},
+                                alphas={"all": alphas})
+    return groupings, found
+
+
+def _snapshot(db: Database, session: Session) -> None:
+    """The statements of this read see one snapshot of PostgreSQL (an evaluation committed
+    between two of them would make the counts disagree with α); SQLite reads are serialised."""
+    if db.dialect == "postgresql":
+        session.connection(execution_options={"isolation_level": "REPEATABLE READ"})
+
+
+def _group_counts(session: Session, base: Select[Any], key: Any, to_label: Any) -> dict[str, GroupCounts]:
+    """label → its counts, from one GROUP BY of (key, verdict, preference case) and one of the
+    distinct (key, β); ``key`` None: the whole study, labelled "all". Groups of keys that one
+    label names (the metadata texts ``"1"`` and ``1``) are counted as one."""
+    group = [] if key is None else [key]
+    sums = [x for column in MEANS for x in (func.sum(getattr(EvaluationRow, column)),
+                                            func.count(getattr(EvaluationRow, column)))]
+    cells = session.execute(
+        base.add_columns(*group, EvaluationRow.verdict, EvaluationRow.preference_case, func.count(), *sums)
+        .group_by(*group, EvaluationRow.verdict, EvaluationRow.preference_case)
+    ).all()
+    betas = session.execute(base.add_columns(*group, EvaluationRow.beta).distinct()).all()
+
+    def name(r: Any) -> str:
+        return "all" if key is None else to_label(r[0])
+
+    found: dict[str, dict[str, Any]] = {}
+    for r in cells:
+        verdict, case, n, *partial = r[len(group):]
+        into = found.setdefault(name(r), {"verdicts": Counter(), "cases": Counter(), "sums": [[] for _ in MEANS],
+                                          "counts": [0] * len(MEANS), "betas": set()})
+        into["verdicts"][verdict] += n
+        into["cases"][case] += n
+        for j in range(len(MEANS)):
+            if partial[2 * j + 1]:
+                into["sums"][j].append(partial[2 * j])
+                into["counts"][j] += partial[2 * j + 1]
+    for r in betas:
+        found[name(r)]["betas"].add(float(r[-1]))
+    return {
+        value: GroupCounts(
+            verdicts=f["verdicts"], preference_cases=f["cases"], betas=sorted(f["betas"]),
+            **{f"{column}_mean": math.fsum(f["sums"][j]) / f["counts"][j] if f["counts"][j] else None
+               for j, column in enumerate(MEANS)},
+        )
+        for value, f in found.items()
+    }
+
+
+def _members(labels: list[str], alphas: np.ndarray) -> dict[str, np.ndarray]:
+    """label → the α of its rows, in row order; labels in the order they first appear."""
+    if not labels:
+        return {}
+    names, first, inverse = np.unique(np.array(labels, dtype=object), return_index=True, return_inverse=True)
+    order = np.argsort(inverse, kind="stable")
+    pieces = np.split(alphas[order], np.cumsum(np.bincount(inverse))[:-1])
+    return {str(names[k]): pieces[k] for k in np.argsort(first, kind="stable")}
+
+
+def study_alphas(db: Database, *, study: str) -> tuple[np.ndarray, dict[str, int]]:
+    """(α of each participant's current evaluation in submission order, preference case → count),
+    for the summary."""
+    with db.reading() as session:
+        row = get_study(session, study)
+        where = (EvaluationRow.study_id == row.id, _current(row.id))
+        alphas = session.scalars(select(EvaluationRow.alpha).where(*where).order_by(EvaluationRow.job_id)).all()
+        cases = session.execute(
+            select(EvaluationRow.preference_case, func.count()).where(*where).group_by(EvaluationRow.preference_case)
+        ).all()
+    return np.array(alphas, dtype=np.float64), dict(cases)
 
 
 def evaluation_figures(e: EvaluationRow, *, analysis: bool = False) -> dict[str, Any]:

@@ -11,8 +11,7 @@ import csv
 import io
 import json
 import statistics
-from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -20,10 +19,10 @@ from typing import Any, BinaryIO
 from sqlalchemy import func, select
 
 from prefeval.verdict import VERDICTS
-from service.analysis import analyse
+from service.analysis import analyse_groupings
 from service.db import Database
+from service.queries import report_groupings, study_alphas
 from service.queries import results_page as results_page  # re-exported: paged in SQL there
-from service.queries import study_results, study_status
 from service.studies import describe_study, get_study
 from service.tracking import flatten
 
@@ -34,19 +33,38 @@ def results_csv(rows: Sequence[dict[str, Any]], *, columns: Sequence[str] | None
     """One line per row, metadata flattened to ``metadata.KEY`` columns (nested keys joined by
     dots, every key any row has, sorted). ``columns``: the other columns when there may be no
     row (the header is written all the same); else the first row's."""
-    buffer = io.StringIO()
-    columns = list(rows[0]) if rows else list(columns or [])
-    flat = [flatten(row.get("metadata") or {}, prefix="metadata.") for row in rows]
-    metadata_columns = sorted({key for f in flat for key in f})
-    fieldnames = [c for c in columns if c not in CSV_SKIP and c != "metadata"] + metadata_columns
+    return "".join(csv_chunks([rows], columns=list(rows[0]) if rows else list(columns or []),
+                              metadata_columns=metadata_columns([rows])))
+
+
+def metadata_columns(pages: Iterable[Sequence[dict[str, Any]]]) -> list[str]:
+    """Every ``metadata.KEY`` column any row of the pages has, sorted."""
+    return sorted(
+        {key for page in pages for row in page for key in flatten(row.get("metadata") or {}, prefix="metadata.")}
+    )
+
+
+def csv_chunks(
+    pages: Iterable[Sequence[dict[str, Any]]], *, columns: Sequence[str], metadata_columns: Sequence[str]
+) -> Iterator[str]:
+    """The CSV of ``results_csv``, one piece per page: the header (``columns`` and the
+    ``metadata_columns`` every row of every page is written with), then each page's lines."""
+    fieldnames = [c for c in columns if c not in CSV_SKIP and c != "metadata"] + list(metadata_columns)
     if not fieldnames:
-        return ""
+        return
+    buffer = io.StringIO()
     # RFC 4180's CRLF: the writer then quotes a cell holding a lone CR too, which "\n" would not.
     writer = csv.DictWriter(buffer, fieldnames=fieldnames, extrasaction="ignore", lineterminator="\r\n")
     writer.writeheader()
-    for row, metadata in zip(rows, flat):  # nested values (ranges, lists) as JSON in one cell
-        writer.writerow({k: csv_cell(v) for k, v in {**row, **metadata}.items()})
-    return buffer.getvalue()
+    for page in pages:
+        for row in page:  # nested values (ranges, lists) as JSON in one cell
+            metadata = flatten(row.get("metadata") or {}, prefix="metadata.")
+            writer.writerow({k: csv_cell(v) for k, v in {**row, **metadata}.items()})
+        yield buffer.getvalue()
+        buffer.seek(0)
+        buffer.truncate()
+    if buffer.tell():  # the header of no row
+        yield buffer.getvalue()
 
 
 FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
@@ -64,42 +82,43 @@ def csv_cell(value: Any) -> Any:
 
 def study_summary(db: Database, *, study: str) -> dict[str, Any]:
     """Counts by verdict and preference case, α statistics and β, one participant once (its
-    current evaluation: the latest set's), as the report counts them."""
-    info = describe_study(db, study)
-    rows = study_results(db, study=study, current=True)
-    # Counts only: the report's groups (one per batch, each with a bootstrap) took seconds at 10,000 participants.
-    verdicts, cases = Counter(r["verdict"] for r in rows), Counter(r["preference_case"] for r in rows)
-    alphas = [r["alpha"] for r in rows]
+    current evaluation: the latest set's), as the report counts them: counted in SQL, α read
+    as one column."""
+    info = describe_study(db, study)  # its verdicts are the current evaluations' (counted in SQL)
+    alphas, cases = study_alphas(db, study=study)
+    values = alphas.tolist()
     alpha = None
-    if alphas:
+    if values:
         alpha = {
-            "mean": statistics.fmean(alphas),
-            "median": statistics.median(alphas),
-            "std": statistics.pstdev(alphas),
-            "min": min(alphas),
-            "max": max(alphas),
+            "mean": statistics.fmean(values),
+            "median": statistics.median(values),
+            "std": statistics.pstdev(values),
+            "min": min(values),
+            "max": max(values),
         }
     return {
         "study": info["name"],
-        "participants": len(rows),
+        "participants": len(values),
         "evaluations": results_page(db, study=study, limit=0)[0],  # counted in SQL, no row read
-        "verdicts": {v: verdicts[v] for v in VERDICTS if verdicts[v]},
+        "verdicts": {v: info["verdicts"][v] for v in VERDICTS if info["verdicts"].get(v)},
         "preference_cases": dict(sorted(cases.items())),
         "alpha": alpha,
         "beta": info["beta"],
         "beta_fixed": info["beta_fixed"],
         "optimal_return": info["optimal_return"],
         "least_ideal_return": info["least_ideal_return"],
-        "jobs": study_status(db, study=study)["jobs"],
+        "jobs": info["jobs"],
     }
 
 
-def study_report(db: Database, *, study: str, by: Sequence[str] = (), seed: int = 0) -> dict[str, Any]:
-    """The study as a whole: its definition, one row per participant (its current evaluation),
-    and the groups and comparisons of ``service.analysis`` by study, batch and each ``by`` key."""
+def study_report(
+    db: Database, *, study: str, by: Sequence[str] = (), seed: int = 0, participants: bool = True
+) -> dict[str, Any]:
+    """The study as a whole: its definition, one row per participant (its current evaluation;
+    ``participants=False``: none, for a caller that prints only the groups), and the groups and
+    comparisons of ``service.analysis`` by study, batch and each ``by`` key, aggregated in SQL."""
     info = describe_study(db, study)
-    rows = study_results(db, study=study, current=True)
-    analysis = analyse(rows=rows, by=by, seed=seed)
+    groupings, rows = report_groupings(db, study=study, by=by, rows=participants)
     return {
         "study": info["name"],
         "description": info.get("description"),
@@ -111,7 +130,7 @@ def study_report(db: Database, *, study: str, by: Sequence[str] = (), seed: int 
         "seed": seed,
         "prefeval_version": _version(),
         "participants": rows,
-        **analysis,
+        **analyse_groupings(groupings, seed=seed),
     }
 
 
@@ -134,11 +153,11 @@ PARTICIPANT_FIGURES = 12
 TABLE_SKIP = (*CSV_SKIP, "in_mlflow")
 
 
-def participant_columns(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Each participant row with its metadata flattened to ``metadata.KEY`` columns (every key
-    any row has; missing ones None), in the CSV's column order, for the Parquet export."""
+def participant_columns(rows: Sequence[dict[str, Any]], keys: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """Each participant row with its metadata flattened to ``metadata.KEY`` columns (``keys``,
+    else every key any row has; missing ones None), in the CSV's column order, for Parquet."""
     flat = [flatten(row.get("metadata") or {}, prefix="metadata.") for row in rows]
-    keys = sorted({key for f in flat for key in f})
+    keys = sorted({key for f in flat for key in f}) if keys is None else keys
     out = []
     for row, metadata in zip(rows, flat):
         record = {k: v for k, v in row.items() if k not in CSV_SKIP and k != "metadata"}
@@ -147,29 +166,98 @@ def participant_columns(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def _column_values(values: list[Any]) -> list[Any]:
-    """One Parquet column's values: kept when they share one scalar type (ints among floats
-    become floats), else JSON text, so that a column never mixes types."""
-    present = [v for v in values if v is not None]
-    kinds = {bool if isinstance(v, bool) else float if isinstance(v, int | float) else type(v) for v in present}
-    if kinds <= {bool} or kinds <= {str} or kinds == {float}:
-        return [float(v) if kinds == {float} and v is not None else v for v in values]
-    if kinds <= {list} and all(isinstance(x, int | float) and not isinstance(x, bool) for v in present for x in v):
-        return values
-    return [None if v is None else json.dumps(v, sort_keys=True) for v in values]
+class _ColumnKind:
+    """What one Parquet column holds, over every row of the export: its values' scalar types
+    (ints among floats count as floats) and, for lists, their elements' types."""
+
+    def __init__(self) -> None:
+        self.kinds: set[type] = set()
+        self.elements: set[type] = set()
+
+    def add(self, values: Iterable[Any]) -> None:
+        for v in values:
+            if v is None:
+                continue
+            kind = bool if isinstance(v, bool) else float if isinstance(v, int | float) else type(v)
+            self.kinds.add(kind)
+            if kind is list:
+                self.elements.update(
+                    type(x) if isinstance(x, int | float) and not isinstance(x, bool) else object for x in v
+                )
+
+    def arrow(self) -> tuple[Any, str]:
+        """(the column's Arrow type, how a value is written: "keep", "float" or "json"): a
+        column never mixes types; one that would is JSON text."""
+        import pyarrow as pa
+
+        if self.kinds <= {bool}:
+            return (pa.bool_() if self.kinds else pa.null()), "keep"
+        if self.kinds <= {str}:
+            return pa.string(), "keep"
+        if self.kinds == {float}:
+            return pa.float64(), "float"
+        if self.kinds <= {list} and object not in self.elements:
+            element = pa.float64() if float in self.elements else pa.int64() if int in self.elements else pa.null()
+            return pa.list_(element), "keep"
+        return pa.string(), "json"
+
+
+def _written(values: list[Any], how: str) -> list[Any]:
+    if how == "float":
+        return [None if v is None else float(v) for v in values]
+    if how == "json":
+        return [None if v is None else json.dumps(v, sort_keys=True) for v in values]
+    return values
 
 
 def participants_parquet(rows: Sequence[dict[str, Any]], path: Path | BinaryIO, *, columns: Sequence[str] = ()) -> None:
     """The per-participant results as Parquet, metadata as ``metadata.KEY`` columns. ``columns``:
     the columns when there is no row, so that an empty export still has its schema."""
+    parquet_pages(lambda: [rows], path, columns=columns)
+
+
+def parquet_pages(
+    pages: Callable[[], Iterable[Sequence[dict[str, Any]]]], path: Path | BinaryIO, *, columns: Sequence[str] = ()
+) -> int:
+    """``participants_parquet`` of the rows of ``pages()``, a row group per page: read twice,
+    once for the columns and their types, once to write, so that no more than a page is in
+    memory. Returns the rows written."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    records = participant_columns(rows)
-    names = list(records[0]) if records else [c for c in columns if c not in CSV_SKIP and c != "metadata"]
-    data = {name: _column_values([r.get(name) for r in records]) for name in names}
-    table = pa.table({name: pa.array(values, type=None if values else pa.string()) for name, values in data.items()})
-    pq.write_table(table, str(path) if isinstance(path, Path) else path)
+    names: list[str] | None = None
+    keys: set[str] = set()
+    kinds: dict[str, _ColumnKind] = {}
+    for page in pages():
+        flat = [flatten(row.get("metadata") or {}, prefix="metadata.") for row in page]
+        keys.update(key for f in flat for key in f)
+        if names is None and page:
+            names = [k for k in page[0] if k not in CSV_SKIP and k != "metadata"]
+        for name in names or []:
+            kinds.setdefault(name, _ColumnKind()).add(row.get(name) for row in page)
+        for key in {key for f in flat for key in f}:
+            kinds.setdefault(key, _ColumnKind()).add(f.get(key) for f in flat)
+    if names is None:  # no row: the columns as text, an empty table
+        base = [c for c in columns if c not in CSV_SKIP and c != "metadata"]
+        pq.write_table(pa.table({name: pa.array([], type=pa.string()) for name in base}),
+                       str(path) if isinstance(path, Path) else path)
+        return 0
+    metadata_keys = sorted(keys)
+    types = {name: kinds[name].arrow() for name in [*names, *metadata_keys]}
+    schema = pa.schema([(name, arrow) for name, (arrow, _) in types.items()])
+    written = 0
+    with pq.ParquetWriter(str(path) if isinstance(path, Path) else path, schema) as writer:
+        for page in pages():
+            records = participant_columns(page, metadata_keys)
+            if not records:
+                continue
+            writer.write_table(pa.table(
+                {name: pa.array(_written([r.get(name) for r in records], how), type=arrow)
+                 for name, (arrow, how) in types.items()},
+                schema=schema,
+            ))
+            written += len(records)
+    return written
 
 
 def study_definition(db: Database, *, study: str) -> dict[str, Any]:

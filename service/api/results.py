@@ -6,8 +6,9 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import PlainTextResponse
+from pydantic import Field
 
-from service.api.common import ERRORS, MAX_ID, allow, db_of, principal
+from service.api.common import ERRORS, MAX_ID, HTTPFailure, allow, db_of, principal
 from service.reports import results_csv, results_page, study_report, study_summary
 from service.schema import ReportDocument, ResultsPage, SummaryDocument, Verdict
 from service.tokens import Principal
@@ -15,14 +16,22 @@ from service.tokens import Principal
 router = APIRouter(tags=["results"])
 
 
+class ResultsCursorPage(ResultsPage):
+    next_cursor: int | None = Field(
+        default=None,
+        description="Give it as ?cursor= for the next page (the last row's job); null on the last page.",
+    )
+
+
 @router.get(
     "/studies/{name}/results",
-    response_model=ResultsPage,
+    response_model=ResultsCursorPage,
     responses={
         **ERRORS,
         200: {
             "content": {"text/csv": {"schema": {"type": "string"}}},
-            "description": "The page; with format=csv, CSV with the total in X-Total-Count.",
+            "description": "The page; with format=csv, CSV with the total in X-Total-Count and the next "
+            "page's cursor in X-Next-Cursor (absent on the last page).",
         },
     },
 )
@@ -32,12 +41,21 @@ def get_results(
     verdict: Verdict | None = Query(default=None),
     batch: str | None = Query(default=None, max_length=36, description="A batch id, or the start of one."),
     limit: int = Query(default=100, ge=1, le=1000),
-    offset: int = Query(default=0, ge=0, le=MAX_ID),
+    offset: int = Query(
+        default=0, ge=0, le=MAX_ID, description="Rows to skip (each read and dropped: slower deep in a study)."
+    ),
+    cursor: int | None = Query(
+        default=None, ge=0, le=MAX_ID,
+        description="The page before's next_cursor: the rows after it, found by index however deep (not with offset).",
+    ),
     format: str = Query(default="json", pattern="^(json|csv)$"),
     who: Principal = Depends(principal),
 ) -> Any:
-    """One row per participant. Filter participant metadata with ``metadata.KEY=VALUE``."""
+    """One row per evaluated set, in submission order. Filter participant metadata with
+    ``metadata.KEY=VALUE``. Page with ``cursor`` (each page's ``next_cursor``), or ``offset``."""
     allow(who, name, ("read",))
+    if cursor is not None and offset:
+        raise HTTPFailure(422, "give cursor or offset, not both: a cursor already says where the page starts")
     metadata = {k[len("metadata.") :]: v for k, v in request.query_params.items() if k.startswith("metadata.")}
     total, rows = results_page(
         db_of(request),
@@ -45,12 +63,18 @@ def get_results(
         verdict=str(verdict) if verdict else None,
         batch=batch,
         metadata=metadata,
-        limit=limit,
+        limit=limit + 1,  # one more than the page: is there a next one?
         offset=offset,
+        after=cursor,
     )
+    rows, more = rows[:limit], len(rows) > limit
+    next_cursor = rows[-1]["job"] if more else None
     if format == "csv":
-        return PlainTextResponse(results_csv(rows), media_type="text/csv", headers={"X-Total-Count": str(total)})
-    return {"study": name, "total": total, "limit": limit, "offset": offset, "results": rows}
+        headers = {"X-Total-Count": str(total), **({"X-Next-Cursor": str(next_cursor)} if more else {})}
+        return PlainTextResponse(results_csv(rows), media_type="text/csv", headers=headers)
+    return {
+        "study": name, "total": total, "limit": limit, "offset": offset, "next_cursor": next_cursor, "results": rows,
+    }
 
 
 @router.get("/studies/{name}/summary", response_model=SummaryDocument, responses=ERRORS)

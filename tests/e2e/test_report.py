@@ -62,19 +62,32 @@ def test_report_out_without_mlflow_warns_and_writes_the_files(thesis_study, tmp_
     assert (out / "report.html").is_file() and (out / "participants.parquet").is_file()
 
 
-def test_results_as_parquet_and_json(conditions_study, tmp_path):
+def test_results_as_parquet_and_json(conditions_study, tmp_path, monkeypatch):
+    import service.queries
+    from service.db import Database
+    from service.reports import participants_parquet, results_csv
+    from service.settings import Settings
+
+    db = Database(Settings.from_env(conditions_study, cwd=tmp_path))
+    every = service.queries.study_results(db, study="thesis-sample", current=True)  # one read
+    db.dispose()
+    monkeypatch.setattr(service.queries, "PAGE_SIZE", 3)  # the export reads 4 pages of 3, 3, 3, 1
     path = tmp_path / "r.parquet"
     result = invoke(conditions_study, "results", "thesis-sample", "--format", "parquet", "--output", str(path))
     assert result.exit_code == 0, result.output
     rows = pq.read_table(path).to_pylist()
     assert len(rows) == 10 and {r["metadata.condition"] for r in rows} == {"A", "B"}
+    participants_parquet(every, tmp_path / "whole.parquet")
+    assert pq.read_table(path).equals(pq.read_table(tmp_path / "whole.parquet"))  # pages make no difference
     piped = invoke(conditions_study, "results", "thesis-sample", "--format", "parquet", "--metadata", "condition=A")
     assert piped.exit_code == 0  # stdout is not a terminal here: the bytes go there
     assert len(pq.read_table(io.BytesIO(piped.stdout_bytes)).to_pylist()) == 5
-    array = json.loads(invoke(conditions_study, "results", "thesis-sample", "--format", "json").stdout)
-    assert isinstance(array, list) and len(array) == 10
+    array = invoke(conditions_study, "results", "thesis-sample", "--format", "json").stdout
+    assert array == json.dumps(every) + "\n" and len(json.loads(array)) == 10
     lines = invoke(conditions_study, "results", "thesis-sample", "--format", "jsonl").stdout.splitlines()
-    assert len(lines) == 10 and all(json.loads(line)["participant"] for line in lines)
+    assert len(lines) == 10 and [json.loads(line) for line in lines] == every
+    csv_text = invoke(conditions_study, "results", "thesis-sample", "--format", "csv").stdout_bytes.decode()
+    assert csv_text == results_csv(every)
 
 
 def test_empty_results_stay_valid_and_say_why_on_stderr(thesis_study, tmp_path):
