@@ -40,6 +40,7 @@ MAX_REASON_LENGTH = 6000  # what an MLflow tag value may hold
 logger = logging.getLogger(__name__)
 
 _ANNOTATE_CELLS = 100  # write each cell's value when the grid has at most this many cells
+_MESH_CELLS = 2500  # R̂ as a mesh of cells up to this many, as an image above (a cost per pixel, not per cell)
 _HALO_CELLS = 36  # outline R̂'s values (readable on any colour) up to this many cells
 _NUMBER_STEPS = 40  # number a path's steps when it has at most this many
 _MAX_DEMONSTRATIONS = 5  # trajectories drawn per participant; the rest are left out and said so
@@ -143,7 +144,10 @@ class RewardFigure:
             shape=self.shape, how="max",
         )
         low, high = _colour_range(learned)
-        self._learned_image.set_data(np.ma.masked_invalid(learned))
+        if self._learned_mesh:
+            self._learned_image.set_array(np.ma.masked_invalid(learned))
+        else:
+            self._learned_image.set_data(np.ma.masked_invalid(learned))
         self._learned_image.set_clim(low, high)
         self._learned_bar.set([(0, 1.02, _short(high), "black")], va="bottom")
         self._learned_bar_low.set([(0, -0.02, _short(low), "black")], va="top")
@@ -204,7 +208,18 @@ class RewardFigure:
         bar_low = _PathTexts(bar, transform=bar.transAxes, size=8.5, animated=False)
         bar_low.set([(0, -0.02, _short(low), "black")], va="top")
         left_ax.set_title("$R$: the task", fontsize=11, loc="left")
-        self._learned_image = self._map_image(right_ax, np.full(self.shape, np.nan), animated=True)
+        self._learned_mesh = rows * cols <= _MESH_CELLS
+        self._learned_image = self._map_image(right_ax, np.full(self.shape, np.nan), animated=not self._learned_mesh)
+        if self._learned_mesh:
+            # R̂ as a mesh of cells over the static image: it draws in a fifth of the time of an
+            # image, which is resampled to every pixel of the axes on each render.
+            limits = right_ax.get_xlim(), right_ax.get_ylim()
+            self._learned_image = right_ax.pcolormesh(
+                np.arange(cols + 1) - 0.5, np.arange(rows + 1) - 0.5, np.full(self.shape, np.nan),
+                cmap=self._learned_image.get_cmap(), shading="flat", antialiased=False, animated=True,
+            )
+            right_ax.set_xlim(limits[0])
+            right_ax.set_ylim(limits[1])
         bar = self._colour_bar(figure, right_ax)
         self._learned_bar = _PathTexts(bar, transform=bar.transAxes, size=8.5)
         self._learned_bar_low = _PathTexts(bar, transform=bar.transAxes, size=8.5)
@@ -403,6 +418,9 @@ class _PathTexts:
             else:
                 collection.set_edgecolor("none")
             collection.set_clip_on(False)  # colour-bar labels sit outside their axes
+            # Two urls (Agg ignores them) keep matplotlib off its one-path shortcut, whose size
+            # check walks every Bézier segment of the outline: a title's 5,000, 6 ms a render.
+            collection.set_urls([None, None])
             if hasattr(parent, "add_collection"):
                 parent.add_collection(collection, autolim=False)
             else:
@@ -467,19 +485,22 @@ def _arcs(start: np.ndarray, end: np.ndarray, rad: float = 0.3) -> tuple[np.ndar
 
 
 def _png(canvas) -> bytes:
-    """The canvas as an RGB PNG: rows unfiltered, zlib level 1. On this figure that is half
-    the time of PIL's encoder at its fastest level (12 against 26 ms, 2 cores) for a file of
-    the same size; the format is PNG's plainest (one IHDR, one IDAT, IEND), which every reader takes."""
-    rgb = np.asarray(canvas.buffer_rgba())[..., :3]
-    height, width, _ = rgb.shape
-    rows = np.zeros((height, 1 + 3 * width), dtype=np.uint8)  # each row: filter type 0, then its pixels
-    rows[:, 1:] = rgb.reshape(height, -1)
+    """The canvas as an RGBA PNG: rows unfiltered, zlib level 1. On this figure that is a
+    fifth of the time of PIL's encoder at its fastest level (5 against 26 ms, 2 cores) for a
+    file of about the same size; RGBA because the canvas is, so the rows are one plain copy
+    (dropping alpha costs more in the strided copy than zlib saves). The format is PNG's
+    plainest (one IHDR, one IDAT, IEND), which every reader takes."""
+    rgba = np.asarray(canvas.buffer_rgba())
+    height, width, _ = rgba.shape
+    rows = np.empty((height, 1 + 4 * width), dtype=np.uint8)  # each row: filter type 0, then its pixels
+    rows[:, 0] = 0
+    rows[:, 1:] = rgba.reshape(height, -1)
 
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
-    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8 bits, truecolour, no interlace
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows.tobytes(), 1)) + chunk(
+    header = struct.pack(">IIBBBBB", width, height, 8, 6, 0, 0, 0)  # 8 bits, RGBA, no interlace
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows.data, 1)) + chunk(
         b"IEND", b""
     )
 

@@ -28,8 +28,9 @@ either succeeds or raises ``TrackingUnavailable``, fast, and a retry never dupli
     create_evaluation_runs  one run per evaluation, every tag set at creation; the caller stores
                             the run ids in SQL before logging, so a crash never makes two runs
                             for one evaluation (a retry finds them by their evaluation id)
-    log_evaluation_runs     per run one ``log_batch`` (params and metrics), the dataset input,
-                            the artifacts (figure included); a run already logged is left alone
+    log_evaluation_runs     per run the artifacts (figure included), the dataset input, the
+                            status, then one ``log_batch`` (params and metrics); a run already
+                            logged (it has ``alpha``) is left alone
     log_study_report        the study report's files on the study's report run
 
 The figure itself is service/figures.py. MLflow and matplotlib are imported on first use, so
@@ -213,12 +214,13 @@ class Tracker:
             return run_ids
 
     def log_evaluation_runs(self, *, runs: list[tuple[str, RunInput]], mdp: TabularMDP) -> None:
-        """Log each run's params, metrics, dataset input and artifacts, then mark it FINISHED.
+        """Log each run's artifacts, dataset input, status (FINISHED), params and metrics.
 
-        Per run: one ``log_batch`` (params and every metric; MLflow splits it past 1000
-        values), one ``log_inputs``, the artifacts and one ``set_terminated``; a run not made
-        by this Tracker is read first (``get_run``) and gets ``prefeval.current`` again, and a
-        retry never sends a metric value already there. The saved view gains a column per new
+        Per run: the artifacts, one ``log_inputs``, one ``set_terminated`` and last one
+        ``log_batch`` (params and every metric, ``alpha`` last; MLflow splits it past 1000
+        values), so that a run with ``alpha`` is complete; a run not made by this Tracker is
+        read first (``get_run``) and gets ``prefeval.current`` again, and a retry never sends
+        a metric value already there. The saved view gains a column per new
         metadata key; a participant's earlier runs are tagged ``prefeval.current`` false.
         """
         if not runs:
@@ -298,11 +300,14 @@ class Tracker:
             problem = write_artifacts(folder, item=item, figure=figure)
             if problem:
                 tags.append(RunTag(FIGURE_ERROR_TAG, problem[:MAX_TAG_LENGTH]))
-            self._client.log_batch(run_id, metrics=metrics, params=params, tags=tags)
-            self._client.log_inputs(run_id, datasets=[dataset_input(item)])
             if upload:
                 self._client.log_artifacts(run_id, str(folder))
+        # The input and the status before the batch: MLflow's store reads the whole run back
+        # in each call, and before the batch that is its tags alone. ``alpha`` (in the batch)
+        # is what says a run is complete, so a run finished without it is logged again.
+        self._client.log_inputs(run_id, datasets=[dataset_input(item)])
         self._client.set_terminated(run_id, status="FINISHED")
+        self._client.log_batch(run_id, metrics=metrics, params=params, tags=tags)
         return experiment_id
 
     @contextmanager
