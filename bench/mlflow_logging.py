@@ -25,8 +25,9 @@ What it measures
     each store, so that the machine's load falls on all of them alike; a path's figure is the
     median over the rounds. The stores' first use (MLflow creates and migrates the database)
     and the experiment (and, for the baseline, the batch run) are made before timing.
-    "vs baseline" is the path's time per evaluation over the baseline's; "ratio to
-    evaluate()" its time for the batch over evaluate()'s for the same batch.
+    "vs baseline" is the path's time per evaluation over the baseline's, "CPU vs baseline" the
+    same for this process's CPU time (a server path's CPU is mostly the server's, not counted);
+    "ratio to evaluate()" its time for the batch over evaluate()'s for the same batch.
 
 Rerun
     .venv/bin/python bench/mlflow_logging.py                     # 32 evaluations x 3 rounds, ~1 min
@@ -133,6 +134,8 @@ class LoggingPath:
     def __init__(self, name: str, tracker, log_batch, mdp) -> None:
         self.name, self.tracker, self.log_batch, self.mdp = name, tracker, log_batch, mdp
         self.per_evaluation: list[float] = []
+        self.cpu_per_evaluation: list[float] = []
+        """This process's CPU time per evaluation: what the load of other processes changes least."""
 
 
 def now_path(name: str, uri: str, mdp, make_items) -> LoggingPath:
@@ -262,9 +265,10 @@ def main(args) -> None:
             path.log_batch("warm-up")
         for round_ in range(args.rounds):
             for path in paths:
-                begin = time.perf_counter()
+                begin, cpu = time.perf_counter(), time.process_time()
                 path.log_batch(f"r{round_}")
                 path.per_evaluation.append((time.perf_counter() - begin) / n)
+                path.cpu_per_evaluation.append((time.process_time() - cpu) / n)
             out(f"  round {round_ + 1}: " + ", ".join(f"{p.name} {p.per_evaluation[-1] * 1e3:.1f} ms" for p in paths)
                 + f"; load {os.getloadavg()[0]:.2f}")
     finally:
@@ -274,15 +278,20 @@ def main(args) -> None:
         shutil.rmtree(folder, ignore_errors=True)
 
     base = statistics.median(paths[0].per_evaluation) if baseline is not None else None
+    base_cpu = statistics.median(paths[0].cpu_per_evaluation) if baseline is not None else None
     rows = []
     for path in paths:
         median = statistics.median(path.per_evaluation)
         rows.append([
             path.name, f"{median * 1e3:.1f}", f"{min(path.per_evaluation) * 1e3:.1f}",
-            f"{median / base:.3f}" if base else "-", f"{median * n / t_evaluate:.2f}x",
+            f"{statistics.median(path.cpu_per_evaluation) * 1e3:.1f}",
+            f"{median / base:.3f}" if base else "-",
+            f"{statistics.median(path.cpu_per_evaluation) / base_cpu:.3f}" if base_cpu else "-",
+            f"{median * n / t_evaluate:.2f}x",
         ])
     out("")
-    out(table(["path", "ms per evaluation (median)", "min", "vs baseline", "ratio to evaluate()"], rows))
+    out(table(["path", "ms per evaluation (median)", "min", "CPU ms", "vs baseline", "CPU vs baseline",
+               "ratio to evaluate()"], rows))
     out(f"  evaluate(): {t_evaluate / n * 1e3:.1f} ms per evaluation (batch of {n}); reward.png alone: "
         + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in figures.items()))
     out("  per evaluation: runs made, params, metrics, curve, dataset input, artifacts and figure, run finished")
