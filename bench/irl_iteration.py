@@ -48,6 +48,10 @@ import argparse
 import os
 import sys
 
+BASELINE = "752482e"
+"""Issue 12's starting point: soft backups and propagation as torch ops, 3.95-4.14 s per
+iteration at 10^6 states."""
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -63,6 +67,9 @@ def parse_args(argv=None):
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-imitation", action="store_true")
     p.add_argument("--no-breakdown", action="store_true")
+    p.add_argument("--baseline", default=BASELINE, help="git revision timed against the current code at the largest size")
+    p.add_argument("--no-baseline", action="store_true", help="skip the baseline (it needs this repository's git history)")
+    p.add_argument("--baseline-rounds", type=int, default=2, help="child processes of each, taking turns (default 2)")
     p.add_argument("--profile", action="store_true", help="cProfile prefeval's iterations at the largest size")
     p.add_argument("--out", default=None, help="output file (under bench/results/)")
     p.add_argument("--no-save", action="store_true")
@@ -74,7 +81,8 @@ def parse_args(argv=None):
     return args
 
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+BENCH_DIR = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, BENCH_DIR)
 from _threads import pin_threads  # noqa: E402
 
 ARGS = parse_args() if __name__ == "__main__" else None
@@ -84,14 +92,19 @@ if ARGS is not None:  # before numpy and torch load, so BLAS and OpenMP see it
 import cProfile  # noqa: E402
 import gc  # noqa: E402
 import io  # noqa: E402
+import json  # noqa: E402
 import pstats  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 import traceback  # noqa: E402
 from contextlib import contextmanager  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from _common import (  # noqa: E402
+    REPO_ROOT,
     RESULTS_DIR,
     IterationClock,
     PeakRSS,
@@ -157,17 +170,22 @@ def _breakdown(mdp, demo, args, repeats):
     defaults = IRLConfig()
     opt = torch.optim.Adam(net.parameters(), lr=defaults.learning_rate, weight_decay=defaults.weight_decay)
     times = {k: [] for k in ("network forward", "soft value iteration", "policy propagation", "backward", "log-likelihood", "Adam step")}
+    by_chunks = getattr(net, "chunked", lambda _: False)(features)  # as learn_rewards goes on large CPU worlds
+    soft = None
     for _ in range(repeats):
         t0 = time.perf_counter()
-        reward = net(features)
+        reward = net.rewards(features) if by_chunks else net(features)
         t1 = time.perf_counter()
         with torch.no_grad():
-            soft = soft_value_iteration(mdp=mdp, state_reward=reward.detach())
+            soft = soft_value_iteration(mdp=mdp, state_reward=reward.detach(), reuse=soft)
             t2 = time.perf_counter()
             visitation = irl_module._visitation(mdp, soft.policies, demos, 1)
         t3 = time.perf_counter()
         opt.zero_grad()
-        reward.backward(visitation - demos.visitation)
+        if by_chunks:
+            net.accumulate_gradient(features, visitation - demos.visitation)
+        else:
+            reward.backward(visitation - demos.visitation)
         t4 = time.perf_counter()
         with torch.no_grad():
             irl_module._negative_log_likelihood(mdp, soft, reward, demos, 1)
@@ -176,7 +194,7 @@ def _breakdown(mdp, demo, args, repeats):
         t6 = time.perf_counter()
         for key, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
             times[key].append(dt)
-        del soft, visitation, reward
+        del visitation, reward
     return {k: float(np.median(v)) for k, v in times.items()}
 
 
@@ -241,13 +259,16 @@ def against_the_bound(mdp, demo, args, repeats=3):
     bandwidth = 2 * source.nbytes / copy  # read + write
     x = torch.zeros(S * A, dtype=dtype)
     exp_rate = S * A / min(timed(lambda: torch.exp(x, out=x)) for _ in range(5))
-    # A backup reads the E int32 successor indices and the values it gathers, writes π and V;
-    # a propagation reads π, the indices and the mass and writes the next mass.
-    backup_bytes = E * S * 4 + 2 * S * item + A * S * item + S * item
-    propagate_bytes = A * S * item + E * S * 4 + 2 * S * item
+    # A backup forms r + γV_{t+1} (reads two arrays, writes one), reads the E int32 successor
+    # indices and the target it gathers, and writes V_t; a propagation forms the same target,
+    # reads the indices, the target, V_t and the mass, and writes the next mass. Each takes
+    # S·A exponentials (the propagation recomputes π_t = exp(Q_t − V_t) instead of storing it).
+    target_bytes = 3 * S * item
+    backup_bytes = target_bytes + E * S * 4 + S * item + S * item
+    propagate_bytes = target_bytes + E * S * 4 + 4 * S * item
     bound = {
         "backward": H * (backup_bytes / bandwidth + S * A / exp_rate),
-        "forward": H * propagate_bytes / bandwidth,
+        "forward": H * (propagate_bytes / bandwidth + S * A / exp_rate),
     }
     return best, bound, bandwidth, exp_rate
 
@@ -256,6 +277,73 @@ def timed(fn) -> float:
     begin = time.perf_counter()
     fn()
     return time.perf_counter() - begin
+
+
+# -- the baseline commit ----------------------------------------------------------------------------
+CHILD = r"""
+import json, resource, sys, time
+import numpy as np, torch
+torch.set_num_threads(1)
+sys.path.insert(1, sys.argv[1])
+import prefeval
+from prefeval.environments import build_environment
+from prefeval.irl import IRLConfig, learn_rewards
+from _common import sample_demonstrations
+size, iterations, horizon, n_trajectories, dtype = int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), sys.argv[6]
+mdp = build_environment({"kind": "gridworld", "size": size, "horizon": horizon, "seed": 0})
+demo = sample_demonstrations(mdp, n_trajectories=n_trajectories, length=horizon, rng=np.random.default_rng(0))
+learn_rewards(mdp=mdp, demonstrations=[demo], config=IRLConfig(iterations=1, tolerance=0.0, dtype=dtype))  # compiles
+wall, cpu = [], []
+def stamp(iteration, n_active):
+    wall.append(time.perf_counter())
+    cpu.append(time.process_time())
+config = IRLConfig(iterations=iterations + 1, tolerance=0.0, dtype=dtype)
+result = learn_rewards(mdp=mdp, demonstrations=[demo], config=config, progress=stamp)
+print(json.dumps({
+    "wall": float(np.median(np.diff(wall))), "cpu": float(np.median(np.diff(cpu))), "loss": result[0].curve.loss,
+    "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, "prefeval": prefeval.__file__,
+}))
+"""
+
+
+def run_child(tree: Path | None, size: int, args) -> dict:
+    """One iteration timing in a child process, with the package of ``tree`` (None: this one)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+    env["PYTHONPATH"] = os.pathsep.join(str(p) for p in (tree, REPO_ROOT) if p is not None)
+    done = subprocess.run(
+        [sys.executable, "-c", CHILD, str(BENCH_DIR), str(size), str(args.iterations), str(args.horizon),
+         str(args.trajectories), args.dtype],
+        env=env, capture_output=True, text=True, check=False, cwd=tree or REPO_ROOT,
+    )
+    if done.returncode != 0:
+        raise RuntimeError(f"child failed ({done.returncode}):\n{done.stderr[-3000:]}")
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    expected = str(tree or REPO_ROOT)
+    if not result["prefeval"].startswith(expected):
+        raise RuntimeError(f"the child imported {result['prefeval']}, not the package under {expected}")
+    return result
+
+
+def against_the_baseline(size: int, args) -> tuple[dict, dict, list[str]]:
+    """The current code and ``args.baseline`` (git archive in a temporary folder), one child
+    process each per round, taking turns; the faster of each's rounds, and a line per run."""
+    lines, runs = [], {"baseline": [], "current": []}
+    with tempfile.TemporaryDirectory(prefix="prefeval-baseline-") as tmp:
+        archive = subprocess.run(["git", "archive", args.baseline, "prefeval"], cwd=REPO_ROOT, capture_output=True, check=True)
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
+        for _ in range(args.baseline_rounds):
+            for name, tree in (("baseline", Path(tmp)), ("current", None)):
+                result = run_child(tree, size, args)
+                result["load"] = os.getloadavg()[0]
+                runs[name].append(result)
+                lines.append(
+                    f"  {name}: {result['wall']:.2f} s/it wall, {result['cpu']:.2f} s/it CPU, "
+                    f"peak RSS {gib(result['peak_rss'])} GiB, load {result['load']:.1f}"
+                )
+    best = {name: min(results, key=lambda r: r["cpu"]) for name, results in runs.items()}
+    # The same computation, not only the same speed: the losses of every iteration agree.
+    np.testing.assert_allclose(best["current"]["loss"], best["baseline"]["loss"], rtol=1e-4)
+    return best["baseline"], best["current"], lines
 
 
 # -- imitation -------------------------------------------------------------------------------------
@@ -461,6 +549,29 @@ def main(args) -> None:
         out(f"  <= 1.5 s per iteration at 10^6 states: {largest['prefeval']:.2f} s -> {'MET' if ok else 'NOT MET'}")
     else:
         out(f"  <= 1.5 s per iteration at 10^6 states: not measured (largest run: {largest['S']:,} states, {largest['prefeval']:.2f} s)")
+
+    if not args.no_baseline:
+        size = max(args.sizes)
+        out("")
+        out(f"Against {args.baseline} (issue 12's start) at {size * size:,} states, child processes taking turns:")
+        try:
+            before, now, lines = against_the_baseline(size, args)
+        except (RuntimeError, subprocess.CalledProcessError, AssertionError) as exc:
+            out(f"  not measured: {type(exc).__name__}: {str(exc)[-600:]}")
+        else:
+            for line in lines:
+                out(line)
+            out(table(
+                ["code", "s/it wall", "s/it CPU", "peak RSS GiB"],
+                [[name, seconds(r["wall"]), seconds(r["cpu"]), gib(r["peak_rss"])] for name, r in (
+                    (args.baseline, before), ("current", now))],
+                align="lrrr",
+            ))
+            out(
+                f"  current / {args.baseline}: {now['cpu'] / before['cpu']:.2f}x the CPU time per iteration "
+                f"({before['cpu'] / now['cpu']:.1f}x faster), {now['peak_rss'] / before['peak_rss']:.2f}x the peak RSS; "
+                "the faster round of each by CPU time, the losses of every iteration equal to 1e-4"
+            )
 
     if breakdown_rows:
         out("")

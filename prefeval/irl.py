@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -57,7 +57,13 @@ from prefeval.configuration import config_from_dict
 from prefeval.demonstrations import DemonstrationSet
 from prefeval.errors import ConfigError, DivergenceError
 from prefeval.mdp import TabularMDP
-from prefeval.planning import SoftSolution, expected_visitation, log_likelihood_terms, soft_value_iteration
+from prefeval.planning import (
+    SoftSolution,
+    ValuePolicies,
+    expected_visitation,
+    log_likelihood_terms,
+    soft_value_iteration,
+)
 from prefeval.threads import threads_for
 
 LOSSES = ("likelihood", "svf_mse", "svf_mae")
@@ -176,6 +182,11 @@ class IRLResult:
     """The visitation gap fell below the tolerance before the iteration cap."""
 
 
+CHUNK_STATES = 16_384
+"""States per chunk of the reward network's passes on the CPU (``BatchedRewardNetwork.chunked``):
+at one participant its [S, 32] activations are 2 MB, within the L2 cache."""
+
+
 class BatchedRewardNetwork(torch.nn.Module):
     """P independent MLPs f -> R̂(f), evaluated together with batched matrix products."""
 
@@ -209,6 +220,26 @@ class BatchedRewardNetwork(torch.nn.Module):
             if i < last:
                 h = torch.relu_(h)  # in place: baddbmm keeps its inputs, not its output
         return h[:, :, 0].T.contiguous()  # [S, P] row-major: every later gather reads rows
+
+    def chunked(self, features: torch.Tensor) -> bool:
+        """Whether ``rewards`` and ``accumulate_gradient`` go by chunks of states: on the CPU beyond
+        CHUNK_STATES, where the [P, S, width] activations of one pass no longer fit a cache and
+        writing and reading them back costs more than computing them twice."""
+        return features.device.type == "cpu" and features.shape[0] > CHUNK_STATES
+
+    def rewards(self, features: torch.Tensor) -> torch.Tensor:
+        """features [S, F] -> rewards [S, P], outside autograd (``accumulate_gradient`` recomputes what it needs)."""
+        with torch.no_grad():
+            if not self.chunked(features):
+                return self.forward(features)
+            return torch.cat([self.forward(part) for part in features.split(CHUNK_STATES)])
+
+    def accumulate_gradient(self, features: torch.Tensor, reward_gradient: torch.Tensor) -> None:
+        """Adds ∂L/∂θ = Σ_s ∂L/∂r(s) ∂r(s)/∂θ to the parameters' gradients for ∂L/∂r
+        ``reward_gradient`` [S, P], recomputing the forward pass one chunk of states at a time."""
+        with torch.enable_grad():
+            for part, gradient in zip(features.split(CHUNK_STATES), reward_gradient.split(CHUNK_STATES), strict=True):
+                self(part).backward(gradient)
 
 
 @dataclass(frozen=True)
@@ -322,7 +353,7 @@ def standardize(features: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
     return (x - x.mean(dim=0)) / torch.where(std > 0, std, torch.ones_like(std))
 
 
-def _visitation(mdp: TabularMDP, policies: list[torch.Tensor], demos: _Demos, n_participants: int) -> torch.Tensor:
+def _visitation(mdp: TabularMDP, policies: Sequence[torch.Tensor], demos: _Demos, n_participants: int) -> torch.Tensor:
     """E[μ] [S, P]: propagate each (participant, length) row, then sum rows per participant."""
     identity = len(demos.row_participant) == n_participants and bool(
         (demos.row_participant == torch.arange(n_participants, device=demos.row_participant.device)).all()
@@ -330,7 +361,10 @@ def _visitation(mdp: TabularMDP, policies: list[torch.Tensor], demos: _Demos, n_
     if identity:
         active = None if mdp.finite_horizon else demos.row_steps
     else:
-        policies = [p.index_select(2, demos.row_participant) for p in policies]
+        if isinstance(policies, ValuePolicies):
+            policies = policies.columns(demos.row_participant)
+        else:
+            policies = [p.index_select(2, demos.row_participant) for p in policies]
         active = demos.row_steps
     rows = expected_visitation(
         mdp=mdp, policies=policies, start=demos.starts, n_steps=demos.n_steps, active_steps=active
@@ -468,7 +502,10 @@ def _learn_rewards(
         with torch.no_grad():
             for snapshot, parameter in zip(frozen, network.parameters()):
                 snapshot[active] = parameter[active]
-        reward = network(features)  # line 3: r^n = nn_forward(f, θ^n)
+        # line 3: r^n = nn_forward(f, θ^n); on large CPU worlds outside autograd, the backward
+        # pass recomputing it by chunks (BatchedRewardNetwork.chunked)
+        by_chunks = not svf and network.chunked(features)
+        reward = network.rewards(features) if by_chunks else network(features)
         with torch.set_grad_enabled(svf):
             soft = soft_value_iteration(  # line 4: the MaxEnt policy under r^n
                 mdp=mdp,
@@ -491,7 +528,10 @@ def _learn_rewards(
             gap = difference.detach().abs().sum(0) / demos.steps_per_trajectory
         else:  # lines 5 and 7: ∂L/∂r of the log-likelihood L; we descend on the logged −L
             gradient = _likelihood_gradient(mdp, soft, demos, n_participants)
-            reward.backward(-gradient * mask)
+            if by_chunks:
+                network.accumulate_gradient(features, -gradient * mask)
+            else:
+                reward.backward(-gradient * mask)
             loss = _negative_log_likelihood(mdp, soft, reward, demos, n_participants)
             gap = gradient.abs().sum(0) / demos.steps_per_trajectory
 
@@ -516,8 +556,7 @@ def _learn_rewards(
             for snapshot, parameter in zip(frozen, network.parameters()):
                 parameter[~active] = snapshot[~active]
 
-    with torch.no_grad():
-        learned = network(features).to(device="cpu", dtype=torch.float64).numpy()
+    learned = network.rewards(features).to(device="cpu", dtype=torch.float64).numpy()
     return [
         IRLResult(
             participant=d.participant,

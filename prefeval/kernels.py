@@ -5,8 +5,10 @@ executed-action form (grid and coin worlds).
 Written as torch ops, a soft backup makes about ten passes over S·A numbers (gather, mix, max,
 subtract, exp, sum, divide, log, mask), most with a temporary of their own. Here each block of
 states is gathered, mixed, exponentiated and normalised while it sits in the L1 cache, so a
-backup reads the successor indices and the values once and writes the policy once: about the
-memory traffic a backup cannot avoid. numba compiles them (on first use, then from its on-disk
+backup reads the successor indices and r + γV_{t+1} once and writes V_t. A finite horizon
+keeps no policy arrays (they would be most of the traffic, and 1 GB at 10^6 states and
+horizon 50): the propagation recomputes π_t = exp(Q_t − V_t) block by block, only where there
+is mass. numba compiles them (on first use, then from its on-disk
 cache); ``soft_value_iteration`` and ``expected_visitation`` call them on the CPU, outside
 autograd, from ``MIN_WORK`` elements up.
 
@@ -143,75 +145,63 @@ def _log_positive(x: Any) -> Any:
 
 @_jit
 def _soft_backup(
-    target: Any, successors: Any, mix: Any, live: Any, any_terminal: bool, policy: Any, values: Any
+    target: Any, successors: Any, mix: Any, live: Any, any_terminal: bool, values: Any, policy: Any
 ) -> None:
     """target [B, S] = r + γV_{t+1}; successors [E, S] int32; mix [A, E]; live [S] bool.
-    Writes policy [A, B, S] = π(a | s) and values [B, S] = V_t: 0 in a terminal state, whose
-    Q is 0 for every action (so its policy is uniform, as in the torch path). Column-major in
-    the batch, so that every inner loop runs over contiguous states and vectorises."""
-    n_exec, n_states = successors.shape
+    Writes values [B, S] = V_t: 0 in a terminal state, whose Q is 0 for every action (so its
+    policy is uniform, as in the torch path), and, unless ``policy`` is empty, policy [A, B, S]
+    = π(a | s). Column-major in the batch, so that every inner loop runs over contiguous states
+    and vectorises. A finite horizon keeps no policies: the [A, B, S] array each step would
+    write (and the propagation read back) is most of a backup's memory traffic at 10^6 states,
+    and ``_propagate`` recomputes π from V_t and the same target where it needs it."""
+    n_states = successors.shape[1]
     n_actions = mix.shape[0]
-    n_batch = target.shape[0]
+    keep_policy = policy.shape[0] > 0
     zero, one = target.dtype.type(0), target.dtype.type(1)
     q = np.empty((n_actions, _BLOCK), dtype=target.dtype)
     g = np.empty(_BLOCK, dtype=target.dtype)
     peak = np.empty(_BLOCK, dtype=target.dtype)
     total = np.empty(_BLOCK, dtype=target.dtype)
-    for b in range(n_batch):
+    for b in range(target.shape[0]):
         source = target[b]
         value = values[b]
         for s0 in range(0, n_states, _BLOCK):
             n = min(_BLOCK, n_states - s0)
-            for a in range(n_actions):
-                for j in range(n):
-                    q[a, j] = zero
-            for e in range(n_exec):  # Q(s, a) = Σ_e mix[a, e] target(succ_e(s))
-                row = successors[e]
-                for j in range(n):
-                    g[j] = source[row[s0 + j]]
-                for a in range(n_actions):
-                    w = mix[a, e]
-                    if w != zero:
-                        for j in range(n):
-                            q[a, j] += w * g[j]
+            _block_q(source, successors, mix, s0, n, g, q)
+            _block_exp(q, live, any_terminal, s0, n, peak, total)
+            for j in range(n):  # no branch in this loop: it would stop the log from vectorising
+                value[s0 + j] = peak[j] + log_positive(total[j])
             if any_terminal:
                 for j in range(n):
                     if not live[s0 + j]:
-                        for a in range(n_actions):
-                            q[a, j] = zero
-            for j in range(n):
-                peak[j] = q[0, j]
-                total[j] = zero
-            for a in range(1, n_actions):
+                        value[s0 + j] = zero
+            if keep_policy:
                 for j in range(n):
-                    peak[j] = max(peak[j], q[a, j])
-            for a in range(n_actions):
-                for j in range(n):
-                    y = exp_nonpositive(q[a, j] - peak[j])
-                    q[a, j] = y
-                    total[j] += y
-            for j in range(n):
-                v = peak[j] + log_positive(total[j])
-                value[s0 + j] = zero if any_terminal and not live[s0 + j] else v
-                total[j] = one / total[j]
-            for a in range(n_actions):
-                out = policy[a, b]
-                for j in range(n):
-                    out[s0 + j] = q[a, j] * total[j]
+                    total[j] = one / total[j]
+                for a in range(n_actions):
+                    out = policy[a, b]
+                    for j in range(n):
+                        out[s0 + j] = q[a, j] * total[j]
 
 
 @_jit
-def _propagate(mass: Any, policy: Any, successors: Any, mix: Any, live: Any, out: Any) -> None:
-    """out [B, S] = Σ_{s, a} mass(s) π(a | s) T(s, a, ·) for mass [B, S], policy [A, B, S].
-    Terminal states send nothing; blocks without mass are skipped (the early steps from a
-    few start states)."""
+def _propagate(
+    mass: Any, policy: Any, target: Any, values: Any, successors: Any, mix: Any, live: Any, out: Any
+) -> None:
+    """out [B, S] = Σ_{s, a} mass(s) π(a | s) T(s, a, ·) for mass [B, S]: π from ``policy``
+    [A, B, S] or, when that is empty, recomputed as π_t(a | s) = exp(Q_t(s, a) − V_t(s)) from
+    target = r + γV_{t+1} [B, S] (Q_t as ``_soft_backup`` computed it) and V_t = ``values``
+    [B, S]. Terminal states send nothing; blocks without mass are skipped (the early steps
+    from a few start states)."""
     n_exec, n_states = successors.shape
     n_actions = mix.shape[0]
-    n_batch = mass.shape[0]
+    from_values = policy.shape[0] == 0
     zero = mass.dtype.type(0)
+    flow = np.empty((n_actions, _BLOCK), dtype=mass.dtype)
+    g = np.empty(_BLOCK, dtype=mass.dtype)
     sent = np.empty((n_exec, _BLOCK), dtype=mass.dtype)
     out[:] = zero
-    for b in range(n_batch):
+    for b in range(mass.shape[0]):
         source = mass[b]
         sink = out[b]
         for s0 in range(0, n_states, _BLOCK):
@@ -221,21 +211,73 @@ def _propagate(mass: Any, policy: Any, successors: Any, mix: Any, live: Any, out
                 largest = max(largest, abs(source[s0 + j]))
             if largest == zero:
                 continue
+            if from_values:
+                value = values[b]
+                _block_q(target[b], successors, mix, s0, n, g, flow)
+                for a in range(n_actions):
+                    for j in range(n):  # mass(s) π_t(a | s)
+                        flow[a, j] = exp_nonpositive(flow[a, j] - value[s0 + j]) * source[s0 + j]
+            else:
+                for a in range(n_actions):
+                    pa = policy[a, b]
+                    for j in range(n):
+                        flow[a, j] = pa[s0 + j] * source[s0 + j]
             for e in range(n_exec):
                 for j in range(n):
                     sent[e, j] = zero
             for a in range(n_actions):
-                pa = policy[a, b]
                 for e in range(n_exec):
                     w = mix[a, e]
                     if w != zero:
                         for j in range(n):
-                            sent[e, j] += w * pa[s0 + j] * source[s0 + j]
+                            sent[e, j] += w * flow[a, j]
             for e in range(n_exec):
                 row = successors[e]
                 for j in range(n):
                     if live[s0 + j] and source[s0 + j] != zero:
                         sink[row[s0 + j]] += sent[e, j]
+
+
+@numba.njit(inline="always", cache=True, fastmath=_FASTMATH, boundscheck=False, nogil=True, error_model="numpy")
+def _block_exp(q: Any, live: Any, any_terminal: bool, s0: int, n: int, peak: Any, total: Any) -> None:
+    """In place over the n states of a block: Q of terminal states to 0, then q = exp(Q − max_a Q)
+    with peak = max_a Q and total = Σ_a q, so that V = peak + log total and π = q / total."""
+    zero = q.dtype.type(0)
+    n_actions = q.shape[0]
+    if any_terminal:
+        for j in range(n):
+            if not live[s0 + j]:
+                for a in range(n_actions):
+                    q[a, j] = zero
+    for j in range(n):
+        peak[j] = q[0, j]
+        total[j] = zero
+    for a in range(1, n_actions):
+        for j in range(n):
+            peak[j] = max(peak[j], q[a, j])
+    for a in range(n_actions):
+        for j in range(n):
+            y = exp_nonpositive(q[a, j] - peak[j])
+            q[a, j] = y
+            total[j] += y
+
+
+@numba.njit(inline="always", cache=True, fastmath=_FASTMATH, boundscheck=False, nogil=True, error_model="numpy")
+def _block_q(target: Any, successors: Any, mix: Any, s0: int, n: int, g: Any, q: Any) -> None:
+    """q [A, :n] = Q(s, a) = Σ_e mix[a, e] target(succ_e(s)) for the n states from s0 (g: scratch)."""
+    zero = q.dtype.type(0)
+    for a in range(mix.shape[0]):
+        for j in range(n):
+            q[a, j] = zero
+    for e in range(successors.shape[0]):
+        row = successors[e]
+        for j in range(n):
+            g[j] = target[row[s0 + j]]
+        for a in range(mix.shape[0]):
+            w = mix[a, e]
+            if w != zero:
+                for j in range(n):
+                    q[a, j] += w * g[j]
 
 
 def usable(tensor: torch.Tensor, work: int) -> bool:
@@ -458,23 +500,17 @@ def _executed_slots(executed: Any, rewards: Any, mix: Any, terminal: Any) -> tup
 
 
 def soft_backup(
-    target: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor, live: torch.Tensor, any_terminal: bool,
-    reuse: torch.Tensor | None = None, values_out: torch.Tensor | None = None,
+    target: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor, live: torch.Tensor, any_terminal: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(policy [S, A, B], a view of an [A, B, S] array; values [S, B]) of one soft backup of
-    target = r + γV_{t+1} [S, B]; successors [E, S] int32. ``reuse``: a policy this function
-    returned before and nobody needs any more, overwritten instead of allocating (a fresh
-    array costs its page faults again, as much as the backup itself at 10^6 states).
-    ``values_out``: a contiguous [B, S] array to write V into (no copy afterwards)."""
+    target = r + γV_{t+1} [S, B]; successors [E, S] int32. The stationary backup of an infinite
+    horizon; a finite horizon keeps no policies (``soft_values``)."""
     n_states, n_batch = target.shape
     columns = target.detach().T.contiguous()
-    shape = (mix.shape[0], n_batch, n_states)
-    policy = reuse.permute(1, 2, 0) if reuse is not None else None
-    if policy is None or policy.shape != shape or policy.dtype != target.dtype or not policy.is_contiguous():
-        policy = torch.empty(shape, dtype=target.dtype)
-    values = values_out if values_out is not None else torch.empty((n_batch, n_states), dtype=target.dtype)
+    policy = torch.empty((mix.shape[0], n_batch, n_states), dtype=target.dtype)
+    values = torch.empty((n_batch, n_states), dtype=target.dtype)
     _soft_backup(
-        columns.numpy(), successors.numpy(), mix.numpy(), live.numpy(), any_terminal, policy.numpy(), values.numpy()
+        columns.numpy(), successors.numpy(), mix.numpy(), live.numpy(), any_terminal, values.numpy(), policy.numpy()
     )
     return policy.permute(2, 0, 1), values.T
 
@@ -487,7 +523,10 @@ def propagate(
     columns = mass.detach().T.contiguous()
     by_action = policy.detach().permute(1, 2, 0).contiguous()
     out = torch.empty_like(columns)
-    _propagate(columns.numpy(), by_action.numpy(), successors.numpy(), mix.numpy(), live.numpy(), out.numpy())
+    unused = np.empty((0, 0), dtype=out.numpy().dtype)
+    _propagate(
+        columns.numpy(), by_action.numpy(), unused, unused, successors.numpy(), mix.numpy(), live.numpy(), out.numpy()
+    )
     return out.T
 
 
@@ -501,3 +540,29 @@ def executed_slots(
         np.ascontiguousarray(mix, dtype=np.float64), np.ascontiguousarray(terminal, dtype=np.bool_),
     )
     return successors, probabilities, slot_rewards
+
+
+def soft_values(
+    target: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor, live: torch.Tensor, any_terminal: bool,
+    out: torch.Tensor,
+) -> None:
+    """Writes V_t into ``out`` [B, S] from target = r + γV_{t+1} [B, S] (both contiguous, one
+    dtype); successors [E, S] int32. No policy is kept: ``soft_propagate`` recomputes it."""
+    no_policy = np.empty((0, 0, 0), dtype=out.numpy().dtype)
+    _soft_backup(target.numpy(), successors.numpy(), mix.numpy(), live.numpy(), any_terminal, out.numpy(), no_policy)
+
+
+def soft_propagate(
+    mass: torch.Tensor, target: torch.Tensor, values: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor,
+    live: torch.Tensor,
+) -> torch.Tensor:
+    """Next-step mass [S, B] from mass [S, B] under the soft policy of step t, read from its
+    target = r + γV_{t+1} and V_t ([B, S] each, as ``soft_values`` used and wrote them)."""
+    columns = mass.detach().T.contiguous()
+    out = torch.empty_like(columns)
+    no_policy = np.empty((0, 0, 0), dtype=out.numpy().dtype)
+    _propagate(
+        columns.numpy(), no_policy, target.numpy(), values.numpy(), successors.numpy(), mix.numpy(), live.numpy(),
+        out.numpy(),
+    )
+    return out.T

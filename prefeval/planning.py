@@ -10,10 +10,10 @@ Finite-horizon problems are solved by backward induction and give time-indexed p
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import ModuleType
-from typing import cast
+from typing import cast, overload
 
 import numpy as np
 import torch
@@ -430,12 +430,51 @@ def _kernels(tensor: torch.Tensor, tensors: MDPTensors, work: int) -> ModuleType
     return kernels
 
 
+class ValuePolicies(Sequence[torch.Tensor]):
+    """The time-indexed soft policies of a finite horizon, read from the soft values on demand:
+    π_t(a | s) = softmax_a Q_t(s, a), Q_t from r + γV_{t+1}. The compiled kernels keep no
+    [T, A, S, B] policy array (1 GB at 10^6 states and horizon 50, written and read back every
+    IRL iteration); ``expected_visitation`` recomputes each step's policy inside its kernel,
+    and an item asked for here is built with the torch ops."""
+
+    def __init__(self, mdp: TabularMDP, reward_rows: torch.Tensor, value_rows: torch.Tensor) -> None:
+        self.mdp = mdp
+        self.reward_rows = reward_rows
+        """[B, S] contiguous: the state reward."""
+        self.value_rows = value_rows
+        """[T + 1, B, S] contiguous: V_t, as the kernels wrote it."""
+
+    def __len__(self) -> int:
+        return self.value_rows.shape[0] - 1
+
+    def columns(self, index: torch.Tensor) -> ValuePolicies:
+        """The policies of batch columns ``index`` (for the propagation of several rows per column)."""
+        return ValuePolicies(self.mdp, self.reward_rows.index_select(0, index), self.value_rows.index_select(1, index))
+
+    @overload
+    def __getitem__(self, t: int) -> torch.Tensor: ...
+
+    @overload
+    def __getitem__(self, t: slice) -> list[torch.Tensor]: ...
+
+    def __getitem__(self, t: int | slice) -> torch.Tensor | list[torch.Tensor]:
+        if isinstance(t, slice):
+            return [self[i] for i in range(len(self))[t]]
+        if not -len(self) <= t < len(self):
+            raise IndexError(t)
+        t %= len(self)
+        tensors = self.mdp.tensors(self.reward_rows.dtype, self.reward_rows.device)
+        target = torch.add(self.reward_rows, self.value_rows[t + 1], alpha=self.mdp.discount).T
+        return torch.softmax(tensors.expected_next(target), dim=1)
+
+
 @dataclass(frozen=True)
 class SoftSolution:
     """Soft (maximum entropy) value iteration under B state rewards paid on arrival."""
 
-    policies: list[torch.Tensor]
-    """T tensors [S, A, B]: π_t(a | s); one stationary tensor for infinite horizon."""
+    policies: Sequence[torch.Tensor]
+    """T tensors [S, A, B]: π_t(a | s); one stationary tensor for infinite horizon (from the
+    compiled kernels a ``ValuePolicies``, which builds each on demand)."""
     step_values: torch.Tensor
     """[T + 1, S, B] soft values V_t, detached (V_T = 0). For infinite horizon [2, S, B]: the
     converged V and the V its last backup started from."""
@@ -467,14 +506,12 @@ def soft_value_iteration(
     backpropagate through it; without a gradient it works in place. ``initial_values`` warm-starts
     the infinite-horizon iteration (IRL passes the previous iteration's values: the reward has
     moved only a little). ``reuse``: a finite-horizon solution nobody needs any more, whose
-    policy arrays the compiled kernels may overwrite (IRL passes the previous iteration's).
+    values array the compiled kernels may overwrite (IRL passes the previous iteration's).
     """
     tensors = mdp.tensors(state_reward.dtype, state_reward.device)
     live = tensors.live[:, None]
     in_place = not (torch.is_grad_enabled() and state_reward.requires_grad)
     compiled = _kernels(state_reward, tensors, state_reward.numel() * mdp.n_actions)
-
-    recycled = list(reuse.policies) if reuse is not None and mdp.horizon is not None else []
 
     def backup(values_next: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         target = torch.add(state_reward, values_next, alpha=mdp.discount)
@@ -482,7 +519,7 @@ def soft_value_iteration(
             assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
             policy, values = compiled.soft_backup(
                 target, tensors.executed_index.view(tensors.mix.shape[1], -1), tensors.mix, tensors.live,
-                tensors.any_terminal, reuse=recycled.pop() if recycled else None,
+                tensors.any_terminal,
             )
             return values, policy
         # Reduce over the action axis of an [A, S, B] array (the executed-action form's Q is
@@ -501,8 +538,8 @@ def soft_value_iteration(
     values = torch.zeros_like(state_reward)
     if mdp.horizon is not None and compiled is not None:
         # V_t written by the kernel straight into a [T + 1, B, S] array (step_values is its
-        # [T + 1, S, B] view), reused from ``reuse`` like the policies: a fresh 200 MB array
-        # at 10^6 states and horizon 50 costs its page faults every iteration.
+        # [T + 1, S, B] view), reused from ``reuse``: a fresh 200 MB array at 10^6 states and
+        # horizon 50 costs its page faults every iteration. No policy is kept (ValuePolicies).
         assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
         shape = (mdp.horizon + 1, state_reward.shape[1], state_reward.shape[0])
         storage = reuse.step_values.permute(0, 2, 1) if reuse is not None else None
@@ -511,14 +548,15 @@ def soft_value_iteration(
             storage = torch.empty(shape, dtype=state_reward.dtype)
         storage[mdp.horizon].zero_()
         successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
-        kernel_policies: list[torch.Tensor | None] = [None] * mdp.horizon
+        reward_rows = state_reward.detach().T.contiguous()
+        target = torch.empty_like(reward_rows)
         for t in reversed(range(mdp.horizon)):
-            target = torch.add(state_reward, storage[t + 1].T, alpha=mdp.discount)
-            kernel_policies[t], _ = compiled.soft_backup(
-                target, successors, tensors.mix, tensors.live, tensors.any_terminal,
-                reuse=recycled.pop() if recycled else None, values_out=storage[t],
-            )
-        return SoftSolution(policies=cast(list[torch.Tensor], kernel_policies), step_values=storage.permute(0, 2, 1))
+            # r + γV_{t+1} in one vectorised pass: gathering it is then one load per successor
+            torch.add(reward_rows, storage[t + 1], alpha=mdp.discount, out=target)
+            compiled.soft_values(target, successors, tensors.mix, tensors.live, tensors.any_terminal, out=storage[t])
+        return SoftSolution(
+            policies=ValuePolicies(mdp, reward_rows, storage), step_values=storage.permute(0, 2, 1)
+        )
     if mdp.horizon is not None:
         policies: list[torch.Tensor | None] = [None] * mdp.horizon
         step_values = torch.zeros(
@@ -574,7 +612,7 @@ def log_likelihood_terms(
 def expected_visitation(
     *,
     mdp: TabularMDP,
-    policies: list[torch.Tensor],
+    policies: Sequence[torch.Tensor],
     start: torch.Tensor,
     n_steps: int,
     active_steps: torch.Tensor | None = None,
@@ -587,21 +625,32 @@ def expected_visitation(
     """
     tensors = mdp.tensors(start.dtype, start.device)
     compiled = _kernels(start, tensors, start.numel() * mdp.n_actions)
-    if compiled is not None and any(torch.is_grad_enabled() and p.requires_grad for p in policies):
+    from_values = isinstance(policies, ValuePolicies) and policies.mdp is mdp and compiled is not None
+    if compiled is not None and not from_values and any(torch.is_grad_enabled() and p.requires_grad for p in policies):
         compiled = None
+    successors = None if compiled is None else tensors.executed_index.view(tensors.mix.shape[1], -1)  # type: ignore[union-attr]
     distribution = start
     visitation = torch.zeros_like(start)
+    if from_values:
+        assert isinstance(policies, ValuePolicies)
+        rewards, values = policies.reward_rows.to(start.dtype), policies.value_rows.to(start.dtype)
+        target = torch.empty_like(rewards)
     for t in range(n_steps):
-        policy = policies[min(t, len(policies) - 1)]
-        if compiled is not None:
-            assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
-            successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
-            distribution = compiled.propagate(distribution, policy, successors, tensors.mix, tensors.live)
+        k = min(t, len(policies) - 1)
+        if from_values:  # the policy of step k recomputed in the kernel from V_k and r + γV_{k+1}
+            assert compiled is not None and successors is not None
+            torch.add(rewards, values[k + 1], alpha=mdp.discount, out=target)  # as soft_value_iteration did
+            distribution = compiled.soft_propagate(
+                distribution, target, values[k], successors, tensors.mix, tensors.live
+            )
+        elif compiled is not None:
+            assert successors is not None and tensors.mix is not None  # _kernels checked
+            distribution = compiled.propagate(distribution, policies[k], successors, tensors.mix, tensors.live)
         else:
-            distribution = tensors.propagate(distribution[:, None, :] * policy)
-        if active_steps is not None:
+            distribution = tensors.propagate(distribution[:, None, :] * policies[k])
+        if active_steps is not None and bool((active_steps <= t).any()):
             distribution = distribution * (active_steps > t).to(start.dtype)
-        visitation = visitation + distribution
+        visitation += distribution
     return visitation
 
 

@@ -52,19 +52,25 @@ def test_soft_value_iteration_and_visitation_match_the_torch_ops(monkeypatch, sp
     reference, reference_visitation = run()
     monkeypatch.setattr(planning, "KERNEL_MIN_WORK", 0)
     soft, visitation = run()
-    assert not soft.policies[0].is_contiguous()  # the kernel's own [A, B, S] layout: it did run
+    assert isinstance(soft.policies, planning.ValuePolicies)  # the kernels ran, and kept no policy arrays
     tolerance = 1e-13 if dtype == torch.float64 else 2e-5
     assert torch.allclose(soft.step_values, reference.step_values, rtol=tolerance, atol=tolerance)
-    for p, q in zip(soft.policies, reference.policies):
+    for p, q in zip(soft.policies, reference.policies, strict=True):
         assert torch.allclose(p, q, rtol=tolerance, atol=tolerance)
     assert torch.allclose(visitation, reference_visitation, rtol=tolerance, atol=tolerance)
+    # The propagation kernel that reads given policy arrays agrees too.
+    given = expected_visitation(mdp=mdp, policies=list(soft.policies), start=start, n_steps=mdp.horizon)
+    assert torch.allclose(given, reference_visitation, rtol=tolerance, atol=tolerance)
+    # Several rows per column (trajectories of several lengths) read the same policies.
+    rows = soft.policies.columns(torch.tensor([2, 0]))
+    assert torch.allclose(rows[1][..., 0], soft.policies[1][..., 2])
+    assert torch.allclose(rows[-1][..., 1], soft.policies[-1][..., 0])
     lost = (start.sum(0) * mdp.horizon - visitation.sum(0)).abs().max()
     assert lost > 0.1 if mdp.terminal.any() else lost < 1e-4  # mass leaves at the goal, and only there
 
 
-def test_irl_learns_the_same_rewards_with_the_kernels(monkeypatch):
-    mdp = build_environment(COINS_WITH_SLIP)
-    rng = np.random.default_rng(2)
+def random_walk_sets(mdp, rng, n_sets=2, n_trajectories=3):
+    """Demonstration sets of uniformly random walks from state 0 (they may stop in a terminal state)."""
     from prefeval.demonstrations import DemonstrationSet, Trajectory
 
     def walk():
@@ -78,7 +84,28 @@ def test_irl_learns_the_same_rewards_with_the_kernels(monkeypatch):
             states.append(int(mdp.successors[states[-1], rng.choice(len(row), p=row / row.sum())]))
         return Trajectory(np.array(states), np.array(actions))
 
-    sets = [DemonstrationSet(f"p{i}", tuple(walk() for _ in range(3))) for i in range(2)]
+    return [DemonstrationSet(f"p{i}", tuple(walk() for _ in range(n_trajectories))) for i in range(n_sets)]
+
+
+def test_irl_by_chunks_of_states_learns_the_same_rewards(monkeypatch):
+    mdp = build_environment(COINS_WITH_SLIP)
+    sets = random_walk_sets(mdp, np.random.default_rng(4))
+    config = IRLConfig(iterations=5, tolerance=0, dtype="float64")
+    whole = learn_rewards(mdp=mdp, demonstrations=sets, config=config)
+    monkeypatch.setattr(irl, "CHUNK_STATES", 7)  # the states split into many chunks, the last one short
+    assert mdp.n_states % 7 and irl.BatchedRewardNetwork(
+        n_participants=1, n_features=mdp.n_features, hidden_sizes=(4,), seed=0, dtype=torch.float64
+    ).chunked(torch.zeros(mdp.n_states, mdp.n_features))
+    chunks = learn_rewards(mdp=mdp, demonstrations=sets, config=config)
+    for a, b in zip(chunks, whole, strict=True):
+        np.testing.assert_allclose(a.learned_reward, b.learned_reward, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(a.curve.loss, b.curve.loss, rtol=1e-10)
+        assert a.learned_reward.std() > 0
+
+
+def test_irl_learns_the_same_rewards_with_the_kernels(monkeypatch):
+    mdp = build_environment(COINS_WITH_SLIP)
+    sets = random_walk_sets(mdp, np.random.default_rng(2))
     config = IRLConfig(iterations=5, tolerance=0, dtype="float64")
     torch_ops(monkeypatch)
     reference = learn_rewards(mdp=mdp, demonstrations=sets, config=config)
@@ -89,19 +116,18 @@ def test_irl_learns_the_same_rewards_with_the_kernels(monkeypatch):
         np.testing.assert_allclose(a.curve.loss, b.curve.loss, rtol=1e-10)
 
 
-def test_reused_policy_arrays_give_the_same_solution(compiled):
+def test_a_reused_values_array_gives_the_same_solution(compiled):
     mdp = build_environment(COINS_WITH_SLIP)
     reward = torch.as_tensor(np.random.default_rng(3).normal(size=(mdp.n_states, 1)))
     first = soft_value_iteration(mdp=mdp, state_reward=reward)
-    kept = [p.clone() for p in first.policies]
+    kept = first.step_values.clone()
     second = soft_value_iteration(mdp=mdp, state_reward=reward * 2, reuse=first)
-    assert second.policies[0].data_ptr() in {p.data_ptr() for p in first.policies}  # no new arrays
+    assert second.step_values.data_ptr() == first.step_values.data_ptr()  # no new array
     fresh = soft_value_iteration(mdp=mdp, state_reward=reward * 2)
-    for p, q in zip(second.policies, fresh.policies):
-        assert torch.equal(p, q)
-    assert second.step_values.data_ptr() == first.step_values.data_ptr()  # the values' array too
     assert torch.equal(second.step_values, fresh.step_values) and second.step_values[-1].abs().max() == 0
-    assert any(not torch.equal(p, k) for p, k in zip(second.policies, kept))
+    assert not torch.equal(second.step_values, kept)
+    for p, q in zip(second.policies, fresh.policies, strict=True):
+        assert torch.equal(p, q)
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
