@@ -43,6 +43,14 @@ What it measures
     Postgres round trips, the disk). Ratios compare rows of this one run (machines are
     noisy).
 
+    4. Against the baseline. The thesis row with --workers workers of --baseline (default
+       752482e, the commit issue 12 measured at 10.2 participants/s), run in the same run, right
+       after this tree's thesis row: that commit's own bench/queue_throughput.py, from a
+       ``git archive`` of it in a temporary folder (its code first on the path of the script
+       and of its workers), with a scratch database, Redis queue, MLflow store and workers of
+       its own, and the same participants, chunk size and exactly-once check.
+       "now / baseline" is this tree's participants/s over that one's; --no-baseline skips it.
+
     Before timing, each worker pool process and this process run a few jobs of each world, so
     no row pays for the first MLflow import and store set-up (reported as the warm-up).
     Each row checks, in SQL and in the MLflow store, that every set was evaluated exactly
@@ -53,6 +61,8 @@ Rerun
     .venv/bin/python bench/queue_throughput.py --quick     # 48 jobs, 32 participants, 1-2.5 min
     .venv/bin/python bench/queue_throughput.py             # 200 jobs, 64 participants, 3.5-5 min
     .venv/bin/python bench/queue_throughput.py --chunk-sizes 16 --no-one-worker --participants 32
+    .venv/bin/python bench/queue_throughput.py --chunk-sizes 16 --jobs 16 --no-one-worker --no-embedded --probe 0
+                                                           # the thesis rows, now and at 752482e, ~3 min
     Needs PostgreSQL (--pg-url, default postgresql://postgres@127.0.0.1, a user that may create
     databases) and Redis (--redis-url, default redis://127.0.0.1:6379/13). The caller's
     PREFEVAL_* and MLFLOW_* variables are not used. Output goes to stdout and
@@ -66,6 +76,9 @@ import argparse
 import os
 import sys
 
+BASELINE_COMMIT = "752482e"
+"""Issue 12's starting commit: 10.2 thesis participants/s with two workers, bound by MLflow logging."""
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -77,6 +90,8 @@ def parse_args(argv=None):
     p.add_argument("--workers", type=int, default=2, help="worker processes (each --concurrency 1)")
     p.add_argument("--no-one-worker", action="store_true", help="skip the thesis row with one worker")
     p.add_argument("--no-embedded", action="store_true", help="skip the embedded rows")
+    p.add_argument("--baseline", default=BASELINE_COMMIT, help="commit whose thesis row runs in the same run (default %(default)s)")
+    p.add_argument("--no-baseline", action="store_true", help="skip the baseline commit's thesis row")
     p.add_argument("--tries", type=int, default=3, help="tries of a row while the queue loses jobs (the last is recovered)")
     p.add_argument("--probe", type=int, default=None, help="single-job batches of the lost-job probe (default 10, quick 6; 0 skips)")
     p.add_argument("--timeout", type=float, default=120.0, help="seconds one row may take before it counts as failed")
@@ -108,6 +123,7 @@ import dataclasses  # noqa: E402
 import json  # noqa: E402
 import shlex  # noqa: E402
 import shutil  # noqa: E402
+import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -378,6 +394,43 @@ def warm_up(bench: Bench, args) -> dict:
     return report
 
 
+def baseline_row(args, commit: str) -> dict:
+    """The thesis row with ``args.workers`` workers of ``commit``'s own bench/queue_throughput.py,
+    run from a ``git archive`` of the commit: its own database, queue, MLflow store and workers
+    (its tests/harness.py puts the archive first on their path); the row as its JSON gives it,
+    with the commit's exactly-once check and the trivial row and warm-up it reported."""
+    with tempfile.TemporaryDirectory(prefix="prefeval-bench-baseline-") as tmp:
+        root = Path(tmp)
+        archive = subprocess.run(["git", "archive", commit], cwd=REPO_ROOT, capture_output=True, check=True)
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
+        (root / "bench" / "results").mkdir(parents=True, exist_ok=True)
+        # The commit logs a chunk to MLflow in one go after its commit; on a loaded machine that
+        # takes longer than the 15 s its wait allows without progress, so it gets --timeout.
+        pipeline = root / "bench" / "_pipeline.py"
+        text = pipeline.read_text()
+        assert "stall: float = 15.0" in text, f"{commit}'s bench/_pipeline.py has no 15 s stall limit to raise"
+        pipeline.write_text(text.replace("stall: float = 15.0", f"stall: float = {args.timeout!r}"))
+        saved = root / "bench" / "results" / "baseline.txt"
+        argv = [
+            sys.executable, str(root / "bench" / "queue_throughput.py"), "--participants", str(args.participants),
+            "--workers", str(args.workers), "--thesis-chunk-size", str(args.thesis_chunk_size), "--chunk-sizes", "16",
+            "--jobs", "1", "--no-embedded", "--no-one-worker", "--probe", "0", "--tries", str(args.tries),
+            "--timeout", str(args.timeout), "--pg-url", args.pg_url, "--redis-url", args.redis_url, "--out", str(saved),
+        ]
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFEVAL_", "MLFLOW_"))}
+        env["PYTHONPATH"] = tmp  # the commit's packages, not this tree's (installed in the venv as editable)
+        done = subprocess.run(argv, cwd=tmp, env=env, capture_output=True, text=True, timeout=20 * args.timeout)
+        result = saved.with_suffix(".json")
+        if not result.exists():
+            raise SystemExit(f"the baseline run of {commit} failed ({done.returncode}):\n{(done.stdout + done.stderr)[-3000:]}")
+        data = json.loads(result.read_text())
+    row = find(data["end_to_end"], "queue", processes=args.workers)
+    if row is None:
+        raise SystemExit(f"the baseline run of {commit} has no thesis row with {args.workers} workers")
+    return {**row, "mode": f"queue at {commit}", "study": f"{row['study']} at {commit}", "machine": data["machine"], "warm_up": data["warm_up"],
+            "lost_tries": row.get("lost_tries", []), "errors": row.get("errors", [])}
+
+
 HEADERS = ["mode", "procs", "chunk", "sets", "tasks", "submit s", "to succeeded s", "to MLflow s", "per s", "learn s", "MLflow s", "busy", "CPU s", "CPU wait s", "once"]
 
 
@@ -433,6 +486,9 @@ def main(args) -> int:
                 rows_trivial.append(bench.measure(f"trivial-c{chunk}-embedded", "trivial", args.jobs, chunk_size=chunk, embedded=True, processes=1))
         c = args.thesis_chunk_size  # 2. end to end
         rows_thesis.append(bench.measure(f"thesis-queue-{W}w", "thesis", args.participants, chunk_size=c, embedded=False, processes=W))
+        baseline = None
+        if not args.no_baseline:  # next to this tree's row, so that both see the same load
+            baseline = baseline_row(args, args.baseline)
         if not args.no_embedded:
             rows_thesis.append(bench.measure("thesis-embedded", "thesis", args.participants, chunk_size=c, embedded=True, processes=1))
         if args.probe:
@@ -463,7 +519,7 @@ def main(args) -> int:
             f"embedded {fmt_ratio(ratios[f'trivial_embedded_c{big}_over_c{small}'])}")
     out("")
     out(f"2. end to end: thesis study (default IRL), {args.participants} participants per row, chunk {c}, MLflow logging included")
-    out(table(HEADERS, [row_cells(r) for r in rows_thesis]))
+    out(table(HEADERS, [row_cells(r) for r in rows_thesis + ([baseline] if baseline else [])]))
     q2, q1, e = find(rows_thesis, "queue", processes=W), find(rows_thesis, "queue", processes=1) if W > 1 else None, find(rows_thesis, "embedded")
     ratios["thesis_participants_per_s"] = q2["per_s"] if q2 else None
     ratios["thesis_queue_over_embedded"] = ratio(q2, e)
@@ -472,7 +528,14 @@ def main(args) -> int:
     out(f"   participants/s with {W} workers: {q2['per_s']:.2f}" if q2 and q2["per_s"] else "   participants/s: -")
     out(f"   {W} workers / 1 worker {fmt_ratio(ratios[f'thesis_{W}w_over_1w'])}, {W} workers / embedded "
         f"{fmt_ratio(ratios['thesis_queue_over_embedded'])}, 1 worker / embedded {fmt_ratio(ratios['thesis_1w_over_embedded'])}")
-    all_rows = rows_trivial + rows_thesis
+    if baseline is not None:
+        ratios["thesis_now_over_baseline"] = ratio(q2, baseline)
+        ratios["thesis_baseline_participants_per_s"] = baseline["per_s"]
+        out(f"   {W} workers, now / {args.baseline}: {fmt_ratio(ratios['thesis_now_over_baseline'])} participants/s; "
+            f"CPU per participant {q2['cpu_s'] / q2['sets'] * 1e3:.0f} ms against {baseline['cpu_s'] / baseline['sets'] * 1e3:.0f} ms; "
+            f"load average after the rows {q2['load_average_after']:.1f} and {baseline['load_average_after']:.1f}"
+            if q2 and q2["per_s"] else f"   now / {args.baseline}: -")
+    all_rows = rows_trivial + rows_thesis + ([baseline] if baseline else [])
     few = [r["study"] for r in all_rows if r["tasks"] < r["processes"]]
     if few:
         out(f"   fewer tasks than workers (some workers had nothing to do): {', '.join(few)}")
@@ -504,7 +567,10 @@ def main(args) -> int:
         out("   rows whose lost jobs this script published again (*): " + ", ".join(f"{r['study']} ({r['lost']} lost)" for r in recovered))
     if warm["lost"]:
         out(f"   warm-up: {warm['lost']} lost")
-    mlflow_notes = [f"{r['study']}: {r['mlflow_nested']} evaluation run(s) under a parent" for r in all_rows if r["mlflow_nested"]]
+    mlflow_notes = [f"{r['study']}: {r['mlflow_nested']} evaluation run(s) under a parent" for r in all_rows if r.get("mlflow_nested")] + [
+        f"{r['study']}: under {r['mlflow_parents']} batch run(s), as that commit made them"
+        for r in all_rows if r.get("mlflow_parents")
+    ]
     out("MLflow runs: " + ("every evaluation run directly in its experiment" if not mlflow_notes else "; ".join(mlflow_notes)))
     out(f"worker log warnings/errors: {len(problems)}" + "".join(f"\n   {p_[:300]}" for p_ in problems[:10]))
     cleanup = bench.cleanup
@@ -521,7 +587,7 @@ def main(args) -> int:
             raise SystemExit(f"refusing to write {json_path}: results go under {RESULTS_DIR}")
         json_path.write_text(json.dumps({
             "command": command, "machine": machine_header(), "args": vars(args), "warm_up": warm,
-            "queue_overhead": rows_trivial, "end_to_end": rows_thesis, "ratios": ratios, "probe": probe,
+            "queue_overhead": rows_trivial, "end_to_end": rows_thesis, "baseline": baseline, "ratios": ratios, "probe": probe,
             "lost_jobs": lost_total, "empty_claims": empty_claims,
             "exactly_once": ok, "worker_problems": problems, "cleanup": cleanup,
         }, indent=2, default=str) + "\n")
