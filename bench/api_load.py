@@ -23,9 +23,9 @@ What it measures
     the first POST to the last job's ``finished_at`` (its evaluation committed in SQL: "to
     succeeded"), and to the last evaluation's MLflow ``logged_at`` ("to MLflow").
 
-    Before timing, a warm-up study goes through the same API until every worker process has
-    run a job (the first MLflow use and torch start-up are not counted; --no-warm-up counts
-    them). Then the check, printed PASS/FAIL: every post answered 202 with one new job per
+    Before timing, a warm-up study goes through the same API, from C concurrent clients, until
+    every worker process has run a job (the first MLflow use, torch start-up and the server
+    opening its pooled database connections are not counted; --no-warm-up counts them). Then the check, printed PASS/FAIL: every post answered 202 with one new job per
     set and published; in SQL exactly the C x N expected participants, each with one
     demonstration set and exactly one evaluation; one evaluation per demonstration set; every
     job succeeded at its first attempt (no job attempted twice); the job ids the API returned
@@ -62,6 +62,8 @@ def parse_args(argv=None):
     p.add_argument("--think-time", type=float, default=0.0, help="seconds a client waits between its posts (default 0)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (each --concurrency 1)")
     p.add_argument("--serve-workers", type=int, default=1, help="API processes (prefeval serve --workers)")
+    p.add_argument("--worker-nice", type=int, default=None, choices=range(20), metavar="0-19",
+                   help="the workers' PREFEVAL_WORKER_NICE (default: unset, their default 10)")
     p.add_argument("--no-warm-up", action="store_true", help="count the workers' first jobs too")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds the jobs may take after the last post")
     p.add_argument("--stall", type=float, default=90.0, help="give up when no job changed state for this long (default 90 s)")
@@ -203,6 +205,8 @@ class Bench:
             "PREFEVAL_QUEUE": self.queue,
             "MLFLOW_TRACKING_URI": self.tracking_uri,
         }
+        if self.args.worker_nice is not None:
+            self.env["PREFEVAL_WORKER_NICE"] = str(self.args.worker_nice)
         from service.db import Database, upgrade
         from service.settings import Settings
 
@@ -419,14 +423,17 @@ def sql_check(db, sid: int, expected: set[str], records: list[dict]) -> tuple[bo
 
 
 def warm_up(bench: Bench, token: str, sid: int) -> dict:
-    """Posts through the API until every worker process has run a job (at most 4 rounds)."""
+    """Posts through the API until every worker process has run a job (at most 4 rounds), from
+    as many concurrent clients as the timed load: the server's pool then holds the connections
+    it serves them with, as a server that has been running does."""
     from sqlalchemy import text
 
     begin = time.perf_counter()
     posted = 0
     seen = 0
+    clients = bench.args.clients
     for round_ in range(4):
-        sets = participant_sets(f"w{round_}", 1, 2 * bench.args.workers)
+        sets = participant_sets(f"w{round_}", clients, -(-2 * bench.args.workers // clients))
         records = asyncio.run(load(bench.server.url, token, WARM_UP_STUDY, sets, 1, 0.0, time.perf_counter()))
         bad = [r for r in records if r["status"] != 202]
         if bad:

@@ -31,19 +31,31 @@ def _sqlite_pragmas(dbapi_connection, _record) -> None:
     cursor.close()
 
 
+POOL_SIZE = 10
+"""PostgreSQL connections a process keeps open; 5 more may be opened at a peak."""
+
+
 def make_engine(url: str) -> Engine:
     if url.startswith("sqlite"):
         engine = create_engine(url, connect_args={"timeout": 30})
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
-    return create_engine(url, pool_pre_ping=True, pool_size=5, max_overflow=5, connect_args={"connect_timeout": 10})
+    # Connections beyond pool_size are closed when given back, and opening one starts a server
+    # process: keep one for each request the API serves at once (8 clients posting together
+    # in bench/api_load.py) rather than opening and closing them under load.
+    return create_engine(
+        url, pool_pre_ping=True, pool_size=POOL_SIZE, max_overflow=5, connect_args={"connect_timeout": 10}
+    )
 
 
 class Database:
     """One engine and its session factory."""
 
+    root: Database
+    """The database that owns the engine: itself, or the one a ``one_connection`` block came from."""
+
     def __init__(self, settings: Settings):
-        self.settings = settings
+        self.settings, self.root = settings, self
         self.engine = make_engine(settings.sqlalchemy_url)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
 
@@ -69,6 +81,15 @@ class Database:
         with _unavailable_as_error(self.settings), self.engine.begin() as connection:
             yield connection
 
+    @contextlib.contextmanager
+    def one_connection(self) -> Iterator[Database]:
+        """This database on one pooled connection for a block: each ``transaction``, ``reading``
+        and ``connection`` inside is still a transaction of its own, in turn, on that connection.
+        A submit (its batch, then its publish marks) then checks a connection out, and pings
+        it, once instead of once per transaction."""
+        with _unavailable_as_error(self.settings), self.engine.connect() as connection:
+            yield _OnOneConnection(self, connection)
+
     def check_schema(self) -> None:
         """Refuse to work on a database that ``prefeval db upgrade`` has not brought to head."""
         with _unavailable_as_error(self.settings):
@@ -86,6 +107,36 @@ class Database:
 
     def dispose(self) -> None:
         self.engine.dispose()
+
+
+class _OnOneConnection(Database):
+    """A ``Database`` whose blocks run on one connection, checked out by ``Database.one_connection``."""
+
+    def __init__(self, root: Database, connection: Connection):  # no engine of its own
+        self.settings, self.engine, self.sessions, self.root = root.settings, root.engine, root.sessions, root
+        self._connection = connection
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[Session]:
+        with _unavailable_as_error(self.settings), self.sessions(bind=self._connection) as session, session.begin():
+            yield session
+
+    @contextlib.contextmanager
+    def reading(self) -> Iterator[Session]:
+        with _unavailable_as_error(self.settings), self.sessions(bind=self._connection) as session:
+            yield session
+
+    @contextlib.contextmanager
+    def connection(self) -> Iterator[Connection]:
+        with _unavailable_as_error(self.settings), self._connection.begin():
+            yield self._connection
+
+    @contextlib.contextmanager
+    def one_connection(self) -> Iterator[Database]:
+        yield self
+
+    def dispose(self) -> None:  # the engine is the root's
+        pass
 
 
 @lru_cache(maxsize=8)

@@ -511,7 +511,8 @@ def submit_context(db: Database, session: Session, name: str) -> SubmitContext:
     if row is None:
         get_study(session, name)  # raises NotFound with the hint
         raise AssertionError("unreachable")
-    mdp, pad, learner = _checker(db, row.id, row.spec_hash, row.config_hash)
+    # The root database: one cache entry per engine, and a miss reads on a connection of its own.
+    mdp, pad, learner = _checker(db.root, row.id, row.spec_hash, row.config_hash)
     return SubmitContext(
         id=row.id, name=row.name, config_hash=row.config_hash, environment_hash=row.spec_hash,
         mdp=mdp, pad_with_stay=pad, learner=learner,

@@ -58,7 +58,7 @@ def submit_and_publish(
     todo = submitted.to_publish
     if todo:
         if settings.embedded and run_later is not None:
-            run_later(publish, db, settings=settings, job_ids=todo)
+            run_later(publish, db.root, settings=settings, job_ids=todo)  # after ``db``'s block may have ended
         else:
             try:
                 publish(db, settings=settings, job_ids=todo, on_chunk_done=on_chunk_done)

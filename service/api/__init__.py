@@ -13,6 +13,7 @@ One router per resource; ``create_app`` puts them together.
 
 from __future__ import annotations
 
+import gc
 from typing import Any
 
 from fastapi import FastAPI
@@ -50,7 +51,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 def app_from_env() -> FastAPI:
     """The app of ``prefeval serve`` (a uvicorn factory: one per API process)."""
-    return create_app(Settings.from_env())
+    app = create_app(Settings.from_env())
+    freeze_startup_objects()
+    return app
+
+
+def freeze_startup_objects() -> None:
+    """Import what a submit loads (the environments, and torch with them; the broker's client),
+    then move every object alive into the garbage collector's permanent generation. A full
+    collection of the ~220,000 objects of a started server took 250-290 ms on the 2-core
+    development machine, and it stops every request at once (all 8 clients of
+    bench/api_load.py stalled together, its p99); objects made later are collected as usual."""
+    import prefeval.environments  # noqa: F401
+    import service.queue  # noqa: F401
+
+    gc.collect()
+    gc.freeze()
 
 
 def _declare_bodies(app: FastAPI) -> None:

@@ -6,6 +6,8 @@ from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, BackgroundTasks, Depends, Path, Request
+from fastapi.security import HTTPAuthorizationCredentials
+from starlette.concurrency import run_in_threadpool
 
 from prefeval.demonstrations import parse_demonstration_sets
 from service.api.common import (
@@ -13,10 +15,12 @@ from service.api.common import (
     ERRORS,
     MAX_ID,
     allow,
+    bearer,
     db_of,
     json_body,
     may_see,
     principal,
+    principal_of,
     request_body,
     settings_of,
 )
@@ -29,12 +33,6 @@ from service.tokens import Principal
 router = APIRouter(tags=["batches"])
 
 
-def submitter(name: str, who: Principal = Depends(principal)) -> Principal:
-    """A submit token of the study (or the admin), checked before the body is read."""
-    allow(who, name, ("submit",))
-    return who
-
-
 @router.post(
     "/studies/{name}/batches",
     status_code=202,
@@ -42,12 +40,11 @@ def submitter(name: str, who: Principal = Depends(principal)) -> Principal:
     openapi_extra=request_body("Batch", "Demonstration sets, as the command line reads them: one set or a list."),
     responses={**ERRORS, **BODY_ERRORS},
 )
-def post_batch(
+async def post_batch(
     name: str,
     request: Request,
     background: BackgroundTasks,
-    who: Principal = Depends(submitter),
-    data: Any = Depends(json_body),
+    credentials: HTTPAuthorizationCredentials | None = Depends(bearer),
 ) -> SubmittedDocument:
     """Submit demonstration sets: checked whole, stored in one transaction, then queued.
 
@@ -55,15 +52,29 @@ def post_batch(
     ``published: false`` when the broker cannot be reached (the jobs are stored and the
     workers' sweep publishes them).
     """
-    raw_sets = parse_demonstration_sets(data, source="request")
-    submitted = submit_and_publish(
-        db_of(request),
-        settings=settings_of(request),
-        study=name,
-        raw_sets=raw_sets,
-        source="api",
-        run_later=background.add_task,  # the embedded mode runs the jobs here, after the answer
-    )
+    # The busiest route: two hops to a thread, one to check the token before the body is read
+    # and one to store the batch and mark its jobs published on a single pooled connection (no
+    # connection is held while a client sends its body).
+    await run_in_threadpool(_submitter, request, name, credentials)
+    data = await json_body(request)
+    return await run_in_threadpool(_submit, request, name, data, background)
+
+
+def _submitter(request: Request, name: str, credentials: HTTPAuthorizationCredentials | None) -> None:
+    """Refuse anything but a submit token of the study (or the admin's)."""
+    allow(principal_of(credentials, db=db_of(request), settings=settings_of(request)), name, ("submit",))
+
+
+def _submit(request: Request, name: str, data: Any, background: BackgroundTasks) -> SubmittedDocument:
+    with db_of(request).one_connection() as db:
+        submitted = submit_and_publish(
+            db,
+            settings=settings_of(request),
+            study=name,
+            raw_sets=parse_demonstration_sets(data, source="request"),
+            source="api",
+            run_later=background.add_task,  # the embedded mode runs the jobs here, after the answer
+        )
     return SubmittedDocument(
         batch_id=submitted.batch_id,
         study=submitted.study,

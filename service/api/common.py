@@ -55,11 +55,16 @@ def db_of(request: Request) -> Database:
 
 
 def principal(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> Principal:
+    return principal_of(credentials, db=db_of(request), settings=settings_of(request))
+
+
+def principal_of(credentials: HTTPAuthorizationCredentials | None, *, db: Database, settings: Settings) -> Principal:
+    """Who the bearer token stands for; 401 without one, or for a wrong or revoked one."""
     if credentials is None or not credentials.credentials:
         raise HTTPFailure(
             401, "a bearer token is required (Authorization: Bearer ...)", headers={"WWW-Authenticate": "Bearer"}
         )
-    who = authenticate(db_of(request), settings=settings_of(request), token=credentials.credentials)
+    who = authenticate(db, settings=settings, token=credentials.credentials)
     if who is None:
         raise HTTPFailure(401, "the token is wrong or revoked", headers={"WWW-Authenticate": "Bearer"})
     return who
