@@ -25,7 +25,8 @@ What it measures
 
     Before timing, a warm-up study goes through the same API, from C concurrent clients, until
     every worker process has run a job (the first MLflow use, torch start-up and the server
-    opening its pooled database connections are not counted; --no-warm-up counts them). Then the check, printed PASS/FAIL: every post answered 202 with one new job per
+    opening its pooled database connections are not counted; --no-warm-up counts them).
+    Then the check, printed PASS/FAIL: every post answered 202 with one new job per
     set and published; in SQL exactly the C x N expected participants, each with one
     demonstration set and exactly one evaluation; one evaluation per demonstration set; every
     job succeeded at its first attempt (no job attempted twice); the job ids the API returned
@@ -39,6 +40,7 @@ Rerun
     .venv/bin/python bench/api_load.py --quick     # 4 clients x 10 participants, ~40 s
     .venv/bin/python bench/api_load.py             # 8 clients x 50 participants, ~1.5 min at 472f46c
     .venv/bin/python bench/api_load.py --sets-per-post 5 --think-time 0.5
+    .venv/bin/python bench/api_load.py --worker-nice 0   # workers at the API's CPU priority
     Needs PostgreSQL (--pg-url, default postgresql://postgres@127.0.0.1, a user that may create
     databases) and Redis (--redis-url, default redis://127.0.0.1:6379/11). The caller's
     PREFEVAL_* and MLFLOW_* variables are not used. Output goes to stdout and
