@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import html
 import json
+import os
 import shutil
 import sqlite3
 import subprocess
@@ -27,6 +28,8 @@ ROOT = Path(__file__).resolve().parents[2]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SERVER_START_SECONDS = 240  # MLflow's server imports a lot; a loaded CI machine is slow
 UI_BUDGET_MS = 30_000  # virtual time for the JS app to fetch the runs and render the table
+SCREENSHOT_VARIABLE = "PREFEVAL_TEST_SCREENSHOTS"
+"""A folder: the runs table is also saved there as mlflow-runs.png (a second browser run)."""
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +69,7 @@ def mlflow_ui(moved_demo):
                 pass
             if server.poll() is not None or time.monotonic() > deadline:
                 raise AssertionError(f"mlflow ui did not start:\n{server.tail()}")
-            time.sleep(1)
+            time.sleep(0.2)
         yield base
     finally:
         server.stop(timeout=15)
@@ -130,14 +133,17 @@ def test_a_moved_study_folder_still_serves_its_figures(moved_demo, mlflow_ui):
             assert json.loads(answer.read())["participant"] == participant
 
 
-def test_the_runs_table_shows_alpha_beta_and_the_verdict(moved_demo, mlflow_ui, chromium, tmp_path):
+def test_the_runs_table_shows_alpha_beta_and_the_verdict(moved_demo, mlflow_ui, chromium):
     results = demo_results(moved_demo)
     (experiment_id,) = {r["experiment_id"] for r in results.values()}
     # The page `prefeval demo` told the researcher to open, on this server.
     url = f"{mlflow_ui}/#/experiments/{experiment_id}/runs?workflowType=machine_learning&viewStateShareKey=prefeval"
     dom = chromium.dump_dom(url, budget_ms=UI_BUDGET_MS, window=(1600, 1000))
-    shot = chromium.screenshot(url, tmp_path / "mlflow-runs.png", budget_ms=UI_BUDGET_MS, window=(1600, 1000))
-    print(f"screenshot of the runs table: {shot}")
+    if os.environ.get(SCREENSHOT_VARIABLE):  # for a person to look at; a second browser run
+        shot = chromium.screenshot(
+            url, Path(os.environ[SCREENSHOT_VARIABLE]) / "mlflow-runs.png", budget_ms=UI_BUDGET_MS, window=(1600, 1000)
+        )
+        print(f"screenshot of the runs table: {shot}")
     assert "Send your first trace" not in dom  # the GenAI view of an experiment without traces
     parser = GridCells()
     parser.feed(dom)
