@@ -51,6 +51,8 @@ def parse_args(argv=None):
     p.add_argument("--cli-batch", type=int, default=500, help="sets per 'prefeval submit' file")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--serve-workers", type=int, default=1)
+    p.add_argument("--worker-nice", type=int, default=None, choices=range(20), metavar="0-19",
+                   help="the workers' niceness (PREFEVAL_WORKER_NICE), as bench/api_load.py")
     p.add_argument("--timeout", type=float, default=7200.0, help="seconds the jobs may take after the last submit")
     p.add_argument("--stall", type=float, default=300.0)
     p.add_argument("--pg-url", default="postgresql://postgres@127.0.0.1")
@@ -205,49 +207,58 @@ def mib(n: int) -> str:
 
 
 def measure_reads(
-    url: str, read: str, n_thesis: int, *, env: dict, folder: Path, baseline: tuple[str, Path] | None = None
+    servers: list[tuple[str, str, bool]], read: str, n_thesis: int, *, env: dict, folder: Path,
+    baseline: tuple[str, Path] | None = None,
 ) -> list[list]:
-    """The reads of the thesis study over HTTP and by the command line: [label, seconds, status,
-    kB, peak MiB]; ``baseline`` (rev, its files): each command of that commit's too."""
-    reads = http_reads(url, read, n_thesis)
+    """The reads of the thesis study over HTTP (``servers``: see http_reads) and by the command
+    line (best of 2, its peak the larger): [label, seconds, status, kB, peak MiB]; ``baseline``
+    (rev, its files): each command of that commit's too, in turn with today's."""
+    reads = http_reads(servers, read, n_thesis)
     commands = [(f"prefeval results --format {fmt} (whole study)",
                  ["results", "thesis-scale", "--format", fmt, "--output", str(folder / f"results.{fmt}")])
                 for fmt in ("json", "jsonl", "csv", "parquet")]
     commands.append(("prefeval report --json", ["report", "thesis-scale", "--json"]))
-    for label, argv in commands:
-        if baseline is not None:  # the same command of the baseline's tree, just before today's
-            rev, tree = baseline
-            old_env = {**env, "PYTHONPATH": str(tree)}
-            code, took, rss, _ = run_measured([sys.executable, "-m", "cli.main", *argv], env=old_env, cwd=folder)
-            reads.append([f"{label}, {rev}", f"{took:.2f}", code, "-", mib(rss)])
-        code, took, rss, _ = run_measured([sys.executable, "-m", "cli.main", *argv], env=env, cwd=folder)
-        reads.append([label, f"{took:.2f}", code, "-", mib(rss)])
+    for label, argv in commands:  # best of 2 each, the baseline's and today's in turn
+        runs = [(f"{label}, {baseline[0]}", {**env, "PYTHONPATH": str(baseline[1])})] if baseline else []
+        runs.append((label, env))
+        best: dict[str, tuple[float, int, int]] = {}
+        for _ in range(2):
+            for name, run_env in runs:
+                code, took, rss, _ = run_measured([sys.executable, "-m", "cli.main", *argv], env=run_env, cwd=folder)
+                seen = best.get(name)
+                best[name] = (min(took, seen[0]) if seen else took, code if not seen else max(code, seen[1]),
+                              max(rss, seen[2]) if seen else rss)
+        reads += [[name, f"{took:.2f}", code, "-", mib(rss)] for name, (took, code, rss) in best.items()]
     return reads
 
 
-def http_reads(url: str, read: str, n_thesis: int, *, label: str = "", with_cursor: bool = True) -> list[list]:
+def http_reads(servers: list[tuple[str, str, bool]], read: str, n_thesis: int) -> list[list]:
     """GET results pages (JSON, CSV; the first, the last by offset and by cursor), summary and
-    report: [label, best seconds of 3, status, kB, "-"]."""
+    report of each server (label, url, whether it takes a cursor), one after the other on each
+    GET so that they share the load: [label, best seconds of 3, status, kB, "-"]."""
     reads = []
-    with httpx.Client(base_url=url, timeout=600) as client:
-        last = max(0, n_thesis - 1000)
-        before_last = client.get(f"/studies/thesis-scale/results?limit=1&offset={max(0, last - 1)}",
-                                 headers={"Authorization": f"Bearer {read}"}).json()
-        cursor = before_last["results"][0]["job"] if before_last.get("results") and last else None
-        for name, path in (
-            ("results JSON, first page of 1000", "/studies/thesis-scale/results?limit=1000"),
-            (f"results JSON, last page (offset {last})", f"/studies/thesis-scale/results?limit=1000&offset={last}"),
-            ("results JSON, last page (cursor)", "/studies/thesis-scale/results?limit=1000"
-             + (f"&cursor={cursor}" if cursor is not None else "")),
-            ("results CSV, first page of 1000", "/studies/thesis-scale/results?limit=1000&format=csv"),
-            ("results JSON, verdict filter, 100", "/studies/thesis-scale/results?limit=100&verdict=unadaptable"),
-            ("summary", "/studies/thesis-scale/summary"),
-            ("report", "/studies/thesis-scale/report"),
-        ):
+    clients = [(label, httpx.Client(base_url=url, timeout=600), with_cursor) for label, url, with_cursor in servers]
+    last = max(0, n_thesis - 1000)
+    before_last = clients[0][1].get(f"/studies/thesis-scale/results?limit=1&offset={max(0, last - 1)}",
+                                    headers={"Authorization": f"Bearer {read}"}).json()
+    cursor = before_last["results"][0]["job"] if before_last.get("results") and last else None
+    for name, path in (
+        ("results JSON, first page of 1000", "/studies/thesis-scale/results?limit=1000"),
+        (f"results JSON, last page (offset {last})", f"/studies/thesis-scale/results?limit=1000&offset={last}"),
+        ("results JSON, last page (cursor)", "/studies/thesis-scale/results?limit=1000"
+         + (f"&cursor={cursor}" if cursor is not None else "")),
+        ("results CSV, first page of 1000", "/studies/thesis-scale/results?limit=1000&format=csv"),
+        ("results JSON, verdict filter, 100", "/studies/thesis-scale/results?limit=100&verdict=unadaptable"),
+        ("summary", "/studies/thesis-scale/summary"),
+        ("report", "/studies/thesis-scale/report"),
+    ):
+        for label, client, with_cursor in clients:
             if "cursor" in name and not with_cursor:
                 continue
             took, status, size = timed_get(client, path, read)
             reads.append([name + label, f"{took:.3f}", status, f"{size / 1e3:.1f}", "-"])
+    for _, client, _ in clients:
+        client.close()
     return reads
 
 
@@ -357,8 +368,8 @@ def compare_with_baseline(db, study: str, rev: str) -> str:
         elif label.startswith("a page"):
             agree[label] = _settled(old_result[1]) == _settled(new_result[1])
         elif label.startswith("the whole"):
-            rows = [r for page in queries.iter_results(db, study=study, current=True) for r in page]
-            agree[label] = _settled(rows) == _settled(old["queries"].study_results(db, study=study, current=True))
+            paged = [r for page in queries.iter_results(db, study=study, current=True) for r in page]
+            agree[label] = _settled(paged) == _settled(old["queries"].study_results(db, study=study, current=True))
         else:
             agree[label] = old_result == new_result
         rows.append([label, f"{old_s:.2f}", f"{new_s:.2f}", f"{old_s / new_s:.1f}x", mib(old_peak), mib(new_peak),
@@ -369,7 +380,8 @@ def compare_with_baseline(db, study: str, rev: str) -> str:
 
 
 def reads_only(args) -> int:
-    """--database: the reads of a kept run again (a server of its own on that database, no workers)."""
+    """--database: the reads of a kept run again: a server of today's code and one of --baseline's on that
+    database, side by side, no workers; the command lines of both."""
     import secrets
 
     from service.db import Database
@@ -386,9 +398,14 @@ def reads_only(args) -> int:
                     "PREFEVAL_QUEUE": f"bench-reads-{os.getpid()}", "MLFLOW_TRACKING_URI": f"sqlite:///{folder / 'mlflow.db'}"}
     env = command_environment(settings_env)
     db = Database(Settings.from_env(settings_env, cwd=folder))
+    tree = baseline_tree(args.baseline, folder)
     server = Server(env={**env, "PREFEVAL_ADMIN_TOKEN": admin}, cwd=folder, log=folder / "serve.log").start()
+    # The baseline's server on the same database, beside it: the same GETs, in turn (it has no cursor).
+    old_server = Server(env={**env, "PREFEVAL_ADMIN_TOKEN": admin, "PYTHONPATH": str(tree)}, cwd=folder,
+                        log=folder / "serve-baseline.log").start()
     try:
         server.wait_healthy(120)
+        old_server.wait_healthy(120)
         with httpx.Client(base_url=server.url, timeout=60) as client:
             made = client.post("/studies/thesis-scale/tokens", json={"scope": "read"},
                                headers={"Authorization": f"Bearer {admin}"})
@@ -398,24 +415,18 @@ def reads_only(args) -> int:
 
         n_thesis = results_page(db, study="thesis-scale", limit=0)[0]
         out(f"reads of database {args.database}: {n_thesis} thesis-scale evaluations")
-        tree = baseline_tree(args.baseline, folder)
-        reads = measure_reads(server.url, read, n_thesis, env=env, folder=folder, baseline=(args.baseline, tree))
-        memory = [["prefeval serve", mib(max(group_peaks(server)))]]
-        server.stop()
-        # The baseline's server on the same database: the same GETs (it has no cursor).
-        old_env = {**env, "PREFEVAL_ADMIN_TOKEN": admin, "PYTHONPATH": str(tree)}
-        server = Server(env=old_env, cwd=folder, log=folder / "serve-baseline.log").start()
-        server.wait_healthy(120)
-        reads += http_reads(server.url, read, n_thesis, label=f", {args.baseline}", with_cursor=False)
-        memory.append([f"prefeval serve, {args.baseline}", mib(max(group_peaks(server)))])
+        servers = [("", server.url, True), (f", {args.baseline}", old_server.url, False)]
+        reads = measure_reads(servers, read, n_thesis, env=env, folder=folder, baseline=(args.baseline, tree))
         out("")
         out(table(["read", "seconds (best of 3 for HTTP)", "status / exit", "kB", "peak MiB"], reads))
         out("")
-        out(table(["process", "peak RSS MiB"], memory))
+        out(table(["process", "peak RSS MiB"], [["prefeval serve", mib(max(group_peaks(server)))],
+                                                 [f"prefeval serve, {args.baseline}", mib(max(group_peaks(old_server)))]]))
         out("")
         out(compare_with_baseline(db, "thesis-scale", args.baseline))
     finally:
         server.stop()
+        old_server.stop()
         db.dispose()
         import shutil
 
@@ -494,8 +505,8 @@ def main(args) -> int:
             for name, (state, f) in finished.items()
         ]))
 
-        reads = measure_reads(bench.server.url, tokens["thesis-scale"]["read"], n_thesis, env=env, folder=folder,
-                              baseline=(args.baseline, baseline_tree(args.baseline, folder)))
+        reads = measure_reads([("", bench.server.url, True)], tokens["thesis-scale"]["read"], n_thesis, env=env,
+                              folder=folder, baseline=(args.baseline, baseline_tree(args.baseline, folder)))
         out("")
         out(table(["read", "seconds (best of 3 for HTTP)", "status / exit", "kB", "peak MiB"], reads))
         out("")

@@ -260,9 +260,9 @@ MEANS = ("optimal_return", "least_ideal_return", "learned_return", "evd")
 def _metadata_text(db: Database, key: str) -> ColumnElement[Any]:
     """The JSON text of the participant's metadata ``key`` (null where it has none): a value
     SQL can group by on both databases (PostgreSQL's json has no equality)."""
-    if '"' in key or "\\" in key:
-        return null()  # no metadata key holds them (see _metadata_matches): every participant has none
     if db.dialect == "sqlite":
+        if '"' in key or "\\" in key:
+            return null()  # a JSON path cannot name such a key; no metadata key holds them (_metadata_matches)
         return Participant.metadata_.op("->", return_type=Text)(f'$."{key}"')
     return cast(Participant.metadata_.op("->")(key), Text)
 

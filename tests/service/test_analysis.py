@@ -80,3 +80,17 @@ def test_a_group_without_verdicts_has_no_share():
     (study, _batch) = analyse(rows=rows)["groups"]
     assert study["undefined"] == 1 and study["share_adaptable"] is None and study["share_adaptable_ci"] is None
     assert study["alpha_ci"] is None  # one participant: no interval
+
+
+def test_the_bootstrap_in_chunks_draws_what_one_batch_draws():
+    """Chunked to bound its memory (BOOTSTRAP_CHUNK values at a time), the interval is scipy's
+    with every resample drawn at once, to the last bit."""
+    import numpy as np
+
+    from service.analysis import BOOTSTRAP_CHUNK, BOOTSTRAP_RESAMPLES
+
+    values = np.random.default_rng(5).random(301)
+    assert BOOTSTRAP_CHUNK // len(values) < BOOTSTRAP_RESAMPLES  # it does draw in several chunks
+    whole = stats.bootstrap((values,), np.mean, confidence_level=0.95, n_resamples=BOOTSTRAP_RESAMPLES,
+                            method="percentile", rng=np.random.default_rng(7)).confidence_interval
+    assert bootstrap_mean_interval(values, seed=7) == (whole.low, whole.high)

@@ -42,7 +42,7 @@ def study_of_batches(store):
 
 def test_the_report_in_sql_agrees_with_the_computation_from_rows(study_of_batches):
     db, name = study_of_batches
-    by = ["condition", "dose", "pilot", "missing"]
+    by = ["condition", "dose", "pilot", "missing", 'no "such" key']
     report = study_report(db, study=name, by=by, seed=3)
     rows = study_results(db, study=name, current=True)
     assert report["participants"] == rows and len(rows) == 10  # 12 sets, two of them replaced
@@ -59,7 +59,7 @@ def test_the_report_in_sql_agrees_with_the_computation_from_rows(study_of_batche
         assert [sql[k] for k in MEANS] == pytest.approx([from_rows[k] for k in MEANS], rel=1e-12)
     assert report["comparisons"] == direct["comparisons"]
     sizes = [len([g for g in report["groups"] if g["by"] == key]) for key in by]
-    assert sizes[0] == 3 and sizes[3] == 1  # A, B, C; "(none)" only
+    assert sizes[0] == 3 and sizes[3] == sizes[4] == 1  # A, B, C; "(none)" only
     assert len(report["comparisons"]) == sum(n * (n - 1) // 2 for n in sizes)
     assert study_report(db, study=name, by=["condition"], participants=False)["participants"] == []
 
