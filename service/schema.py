@@ -618,6 +618,10 @@ class ResultsPage(BaseModel):
     limit: int
     offset: int
     results: list[ResultRow]
+    next_cursor: int | None = Field(
+        default=None,
+        description="Give it as ?cursor= for the next page (the last row's job); null on the last page.",
+    )
 
 
 class AlphaStatistics(BaseModel):

@@ -6,7 +6,6 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import PlainTextResponse
-from pydantic import Field
 
 from service.api.common import ERRORS, MAX_ID, HTTPFailure, allow, db_of, principal
 from service.reports import results_csv, results_page, study_report, study_summary
@@ -16,16 +15,9 @@ from service.tokens import Principal
 router = APIRouter(tags=["results"])
 
 
-class ResultsCursorPage(ResultsPage):
-    next_cursor: int | None = Field(
-        default=None,
-        description="Give it as ?cursor= for the next page (the last row's job); null on the last page.",
-    )
-
-
 @router.get(
     "/studies/{name}/results",
-    response_model=ResultsCursorPage,
+    response_model=ResultsPage,
     responses={
         **ERRORS,
         200: {
