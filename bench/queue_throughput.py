@@ -192,6 +192,9 @@ class Bench:
             "PREFEVAL_BROKER_URL": self.args.redis_url,
             "PREFEVAL_QUEUE": self.queue,
             "MLFLOW_TRACKING_URI": self.tracking_uri,
+            # The CPU priority of the baseline's workers (and of this process), so that a
+            # loaded machine shares its cores between the two rows alike.
+            "PREFEVAL_WORKER_NICE": "0",
         }
         # MLflow puts a new experiment's artifacts under ./mlruns of the process that makes it.
         os.chdir(self.folder)
