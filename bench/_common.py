@@ -191,13 +191,19 @@ class IterationClock:
 
     def __init__(self) -> None:
         self.stamps: list[float] = []
+        self.cpu_stamps: list[float] = []
 
     def __call__(self, iteration: int, n_active: int) -> None:
         self.stamps.append(time.perf_counter())
+        self.cpu_stamps.append(time.process_time())
 
     def intervals(self) -> np.ndarray:
         """Seconds between consecutive iteration ends: each is one full training iteration."""
         return np.diff(np.asarray(self.stamps))
+
+    def cpu_intervals(self) -> np.ndarray:
+        """The process's CPU seconds in each iteration: what other processes' load changes least."""
+        return np.diff(np.asarray(self.cpu_stamps))
 
 
 # -- demonstrations ------------------------------------------------------------------------------

@@ -147,7 +147,10 @@ def time_prefeval(mdp, demo, args):
         total = time.perf_counter() - begin
     intervals = clock.intervals()
     first = clock.stamps[0] - begin
-    return {"per_iteration": float(np.median(intervals)), "min": float(intervals.min()), "first": first, "total": total, "rss": mem.growth}
+    return {
+        "per_iteration": float(np.median(intervals)), "cpu_per_iteration": float(np.median(clock.cpu_intervals())),
+        "min": float(intervals.min()), "first": first, "total": total, "rss": mem.growth,
+    }
 
 
 def breakdown(mdp, demo, args, repeats=2):
@@ -173,25 +176,25 @@ def _breakdown(mdp, demo, args, repeats):
     by_chunks = getattr(net, "chunked", lambda _: False)(features)  # as learn_rewards goes on large CPU worlds
     soft = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         reward = net.rewards(features) if by_chunks else net(features)
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         with torch.no_grad():
             soft = soft_value_iteration(mdp=mdp, state_reward=reward.detach(), reuse=soft)
-            t2 = time.perf_counter()
+            t2 = time.process_time()
             visitation = irl_module._visitation(mdp, soft.policies, demos, 1)
-        t3 = time.perf_counter()
+        t3 = time.process_time()
         opt.zero_grad()
         if by_chunks:
             net.accumulate_gradient(features, visitation - demos.visitation)
         else:
             reward.backward(visitation - demos.visitation)
-        t4 = time.perf_counter()
+        t4 = time.process_time()
         with torch.no_grad():
             irl_module._negative_log_likelihood(mdp, soft, reward, demos, 1)
-        t5 = time.perf_counter()
+        t5 = time.process_time()
         opt.step()
-        t6 = time.perf_counter()
+        t6 = time.process_time()
         for key, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
             times[key].append(dt)
         del visitation, reward
@@ -242,11 +245,11 @@ def against_the_bound(mdp, demo, args, repeats=3):
     for _ in range(repeats):
         for name, work in (("compiled", 0), ("torch ops", 1 << 62)):
             with kernels_from(work):
-                begin = time.perf_counter()
+                begin = time.process_time()
                 soft = soft_value_iteration(mdp=mdp, state_reward=reward, reuse=previous if name == "compiled" else None)
-                middle = time.perf_counter()
+                middle = time.process_time()
                 irl_module._visitation(mdp, soft.policies, demos, 1)
-                end = time.perf_counter()
+                end = time.process_time()
             if name == "compiled":
                 previous = soft
             best[(name, "backward")] = min(best.get((name, "backward"), 1e9), middle - begin)
@@ -274,15 +277,19 @@ def against_the_bound(mdp, demo, args, repeats=3):
 
 
 def timed(fn) -> float:
-    begin = time.perf_counter()
+    begin = time.process_time()
     fn()
-    return time.perf_counter() - begin
+    return time.process_time() - begin
 
 
 # -- the baseline commit ----------------------------------------------------------------------------
 CHILD = r"""
-import json, resource, sys, time
+import json, re, sys, time
 import numpy as np, torch
+
+def peak_rss():  # this process's own high-water mark: ru_maxrss keeps the forking parent's across exec
+    return int(re.search(r"VmHWM:\s+(\d+) kB", open("/proc/self/status").read()).group(1)) * 1024
+
 torch.set_num_threads(1)
 sys.path.insert(1, sys.argv[1])
 import prefeval
@@ -301,7 +308,7 @@ config = IRLConfig(iterations=iterations + 1, tolerance=0.0, dtype=dtype)
 result = learn_rewards(mdp=mdp, demonstrations=[demo], config=config, progress=stamp)
 print(json.dumps({
     "wall": float(np.median(np.diff(wall))), "cpu": float(np.median(np.diff(cpu))), "loss": result[0].curve.loss,
-    "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, "prefeval": prefeval.__file__,
+    "peak_rss": peak_rss(), "prefeval": prefeval.__file__,
 }))
 """
 
@@ -467,6 +474,7 @@ def main(args) -> None:
             "N": size,
             "build": built,
             "prefeval": ours["per_iteration"],
+            "prefeval_cpu": ours["cpu_per_iteration"],
             "prefeval_first": ours["first"],
             "prefeval_rss": ours["rss"],
             "imitation": None,
@@ -513,7 +521,7 @@ def main(args) -> None:
         gc.collect()
 
     out("")
-    headers = ["states", "grid", "prefeval s/it", "imitation s/it", "speed-up", "prefeval RSS+ GiB", "imitation RSS+ GiB", "build s (ours / dense)"]
+    headers = ["states", "grid", "prefeval s/it", "prefeval CPU s/it", "imitation s/it", "speed-up", "prefeval RSS+ GiB", "imitation RSS+ GiB", "build s (ours / dense)"]
     table_rows = []
     for r in rows:
         imit = seconds(r["imitation"]) if r["imitation"] is not None else r["imitation_note"]
@@ -524,6 +532,7 @@ def main(args) -> None:
                 f"{r['S']:,}",
                 f"{r['N']}x{r['N']}",
                 seconds(r["prefeval"]),
+                seconds(r["prefeval_cpu"]),
                 imit,
                 f"{r['imitation'] / r['prefeval']:.0f}x" if r["imitation"] else "-",
                 gib(r["prefeval_rss"]),
@@ -531,8 +540,11 @@ def main(args) -> None:
                 f"{seconds(r['build'])} / {seconds(r['imitation_build'])}",
             ]
         )
-    out(table(headers, table_rows, align="lrrrrrrr"))
-    out("  s/it: median seconds of one training iteration; RSS+: peak resident-memory growth during the run (sampled)")
+    out(table(headers, table_rows, align="lrrrrrrrr"))
+    out(
+        "  s/it: median seconds of one training iteration; CPU s/it: the process's CPU seconds in it (one thread: on an "
+        "idle machine the two agree); RSS+: peak resident-memory growth during the run (sampled)"
+    )
 
     out("")
     out("Targets:")
@@ -546,7 +558,11 @@ def main(args) -> None:
     largest = max(rows, key=lambda r: r["S"])
     if largest["S"] >= 10**6:
         ok = largest["prefeval"] <= 1.5
-        out(f"  <= 1.5 s per iteration at 10^6 states: {largest['prefeval']:.2f} s -> {'MET' if ok else 'NOT MET'}")
+        out(
+            f"  <= 1.5 s per iteration at 10^6 states: {largest['prefeval']:.2f} s -> {'MET' if ok else 'NOT MET'} "
+            f"({largest['prefeval_cpu']:.2f} s of CPU, {'MET' if largest['prefeval_cpu'] <= 1.5 else 'NOT MET'} "
+            f"on an idle machine; load {os.getloadavg()[0]:.1f})"
+        )
     else:
         out(f"  <= 1.5 s per iteration at 10^6 states: not measured (largest run: {largest['S']:,} states, {largest['prefeval']:.2f} s)")
 
@@ -575,7 +591,7 @@ def main(args) -> None:
 
     if breakdown_rows:
         out("")
-        out("prefeval iteration by component (seconds, each timed alone; the sum is close to s/it):")
+        out("prefeval iteration by component (CPU seconds, each timed alone; the sum is close to CPU s/it):")
         keys = list(breakdown_rows[0][1])
         brows = []
         for n_states, parts in breakdown_rows:
@@ -602,7 +618,7 @@ def main(args) -> None:
         c, t = best[("compiled", part)], best[("torch ops", part)]
         brows.append([what, seconds(t), seconds(c), f"{t / c:.1f}x", seconds(bound[part]), f"{c / bound[part]:.1f}x"])
     out(table(["part of one iteration", "torch ops s", "compiled s", "speed-up", "bound s", "compiled / bound"], brows, align="lrrrrr"))
-    out("  bound: bytes a backup or propagation must move / the copy bandwidth, plus S*A exp at torch's rate")
+    out("  bound: bytes a backup or propagation must move / the copy bandwidth, plus S*A exp at torch's rate; every time here in CPU seconds")
     del mdp, demo
     gc.collect()
 
