@@ -24,6 +24,8 @@ x-prefeval-env: &prefeval-env
   PREFEVAL_SWEEP_SECONDS: "60"
   # One torch thread per worker process: scale with --scale worker=N, not threads.
   PREFEVAL_TORCH_THREADS: "1"
+  # Workers below the API's priority where they share a host (0 on a machine of their own).
+  PREFEVAL_WORKER_NICE: "10"
   PREFEVAL_TRACKING_TIMEOUT_SECONDS: "10"
 
 x-prefeval-image: &prefeval-image

@@ -99,6 +99,10 @@ class Settings(BaseSettings):
     """A queued job older than this, while the broker's queue is empty, is published again."""
     sweep_seconds: float = _env("PREFEVAL_SWEEP_SECONDS", default=60.0, ge=0, allow_inf_nan=False)
     """How often each worker looks for jobs whose lease ran out (0 turns the sweep off)."""
+    worker_nice: int = _env("PREFEVAL_WORKER_NICE", default=10, ge=0, le=19)
+    """The CPU niceness of ``prefeval worker`` and its pool processes (0: the API's priority, 19:
+    the lowest). Learning is batch work and a submit is a person waiting: on a host the API
+    shares, the scheduler gives a nice-0 process about nine times the CPU of a nice-10 one."""
     torch_threads: int = _env("PREFEVAL_TORCH_THREADS", default=1, ge=1)
     """Torch threads per worker process: one per process is fastest on shared cores."""
     device: Literal["auto", "cpu", "cuda"] = _env("PREFEVAL_DEVICE", default="auto")

@@ -10,7 +10,6 @@ import threading
 
 from celery import signals
 
-from prefeval.errors import ConfigError
 from service.db import database
 from service.queue import app, check_broker, configure, requeue_lost
 from service.settings import Settings
@@ -52,26 +51,6 @@ def _pin_threads(settings: Settings) -> None:
     set_auto_device(settings.device)  # PREFEVAL_DEVICE: refused here, at start, when there is no GPU
 
 
-NICE_VARIABLE = "PREFEVAL_WORKER_NICE"
-DEFAULT_NICE = 10
-"""Learning is batch work and a submit is a person waiting: on a host the API shares, the
-scheduler gives a nice-0 process about nine times the CPU of a nice-10 one."""
-
-
-def worker_nice(environ: dict[str, str] | os._Environ[str] = os.environ) -> int:
-    """The niceness a worker runs at: ``PREFEVAL_WORKER_NICE`` (0 to 19), else ``DEFAULT_NICE``."""
-    raw = environ.get(NICE_VARIABLE, "").strip()
-    if not raw:
-        return DEFAULT_NICE
-    try:
-        value = int(raw)
-    except ValueError:
-        value = -1
-    if not 0 <= value <= 19:
-        raise ConfigError(f"{NICE_VARIABLE}: a niceness from 0 (the API's priority) to 19 (the lowest), got {raw!r}")
-    return value
-
-
 def lower_priority(nice: int) -> int:
     """Run this process (and the pool processes it forks) at ``nice``, or lower where it already
     is (raising a priority needs privileges); returns the niceness it runs at."""
@@ -82,8 +61,8 @@ def lower_priority(nice: int) -> int:
 
 def run_worker(settings: Settings, *, concurrency: int, loglevel: str = "INFO") -> None:
     """Start a worker on the settings' queue (blocks until it is stopped)."""
-    nice = lower_priority(worker_nice())  # first: a bad value refuses to start
-    log.info("worker at niceness %d (%s)", nice, NICE_VARIABLE)
+    nice = lower_priority(settings.worker_nice)
+    log.info("worker at niceness %d (PREFEVAL_WORKER_NICE)", nice)
     configure(settings)
     check_broker(settings)
     database(settings).check_schema()

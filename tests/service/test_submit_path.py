@@ -10,10 +10,10 @@ from sqlalchemy import event, func, select, text
 
 from prefeval.errors import ConfigError
 from service.models import Job
+from service.settings import Settings
 from service.submission import submit_and_publish
 from tests.conftest import ROOT
 from tests.service.test_jobs import study, thesis_sets  # noqa: F401 (a fixture)
-from workers.worker import DEFAULT_NICE, NICE_VARIABLE, worker_nice
 
 
 def checkouts(db) -> list[int]:
@@ -65,15 +65,15 @@ def test_a_batch_stored_on_one_connection_checks_out_once_and_runs_its_jobs_afte
         assert session.scalar(select(func.count()).select_from(Job)) == len(sets)
 
 
-@pytest.mark.parametrize(("raw", "expected"), [(None, DEFAULT_NICE), ("", DEFAULT_NICE), ("0", 0), (" 19 ", 19)])
+@pytest.mark.parametrize(("raw", "expected"), [(None, 10), ("", 10), ("0", 0), (" 19 ", 19)])
 def test_worker_nice_reads_the_variable(raw, expected):
-    assert worker_nice({} if raw is None else {NICE_VARIABLE: raw}) == expected
+    assert Settings.from_env({} if raw is None else {"PREFEVAL_WORKER_NICE": raw}).worker_nice == expected
 
 
 @pytest.mark.parametrize("raw", ["-1", "20", "ten", "1.5"])
 def test_a_bad_worker_nice_is_refused_naming_the_variable(raw):
-    with pytest.raises(ConfigError, match=f"{NICE_VARIABLE}.*{raw!r}"):
-        worker_nice({NICE_VARIABLE: raw})
+    with pytest.raises(ConfigError, match="PREFEVAL_WORKER_NICE"):
+        Settings.from_env({"PREFEVAL_WORKER_NICE": raw})
 
 
 @pytest.mark.parametrize(("start", "asked"), [(0, 7), (5, 2)])
