@@ -7,8 +7,8 @@ subtract, exp, sum, divide, log, mask), most with a temporary of their own. Here
 states is gathered, mixed, exponentiated and normalised while it sits in the L1 cache, so a
 backup reads the successor indices and r + γV_{t+1} once and writes V_t. A finite horizon
 keeps no policy arrays (they would be most of the traffic, and 1 GB at 10^6 states and
-horizon 50): the propagation recomputes π_t = exp(Q_t − V_t) block by block, only where there
-is mass. numba compiles them (on first use, then from its on-disk
+horizon 50): the propagation recomputes π_t from r + γV_{t+1} block by block, as the backup
+computed it, only where there is mass. numba compiles them (on first use, then from its on-disk
 cache); ``soft_value_iteration`` and ``expected_visitation`` call them on the CPU, outside
 autograd, from ``MIN_WORK`` elements up.
 
@@ -153,7 +153,7 @@ def _soft_backup(
     = π(a | s). Column-major in the batch, so that every inner loop runs over contiguous states
     and vectorises. A finite horizon keeps no policies: the [A, B, S] array each step would
     write (and the propagation read back) is most of a backup's memory traffic at 10^6 states,
-    and ``_propagate`` recomputes π from V_t and the same target where it needs it."""
+    and ``_propagate`` recomputes π from the same target where it needs it."""
     n_states = successors.shape[1]
     n_actions = mix.shape[0]
     keep_policy = policy.shape[0] > 0
@@ -186,19 +186,21 @@ def _soft_backup(
 
 @_jit
 def _propagate(
-    mass: Any, policy: Any, target: Any, values: Any, successors: Any, mix: Any, live: Any, out: Any
+    mass: Any, policy: Any, target: Any, successors: Any, mix: Any, live: Any, any_terminal: bool, out: Any
 ) -> None:
     """out [B, S] = Σ_{s, a} mass(s) π(a | s) T(s, a, ·) for mass [B, S]: π from ``policy``
-    [A, B, S] or, when that is empty, recomputed as π_t(a | s) = exp(Q_t(s, a) − V_t(s)) from
-    target = r + γV_{t+1} [B, S] (Q_t as ``_soft_backup`` computed it) and V_t = ``values``
-    [B, S]. Terminal states send nothing; blocks without mass are skipped (the early steps
-    from a few start states)."""
+    [A, B, S] or, when that is empty, recomputed from target = r + γV_{t+1} [B, S] exactly as
+    ``_soft_backup`` computes it (the same operations in the same order: the same bits).
+    Terminal states send nothing; blocks without mass are skipped (the early steps from a few
+    start states)."""
     n_exec, n_states = successors.shape
     n_actions = mix.shape[0]
     from_values = policy.shape[0] == 0
-    zero = mass.dtype.type(0)
+    zero, one = mass.dtype.type(0), mass.dtype.type(1)
     flow = np.empty((n_actions, _BLOCK), dtype=mass.dtype)
     g = np.empty(_BLOCK, dtype=mass.dtype)
+    peak = np.empty(_BLOCK, dtype=mass.dtype)
+    total = np.empty(_BLOCK, dtype=mass.dtype)
     sent = np.empty((n_exec, _BLOCK), dtype=mass.dtype)
     out[:] = zero
     for b in range(mass.shape[0]):
@@ -212,11 +214,13 @@ def _propagate(
             if largest == zero:
                 continue
             if from_values:
-                value = values[b]
                 _block_q(target[b], successors, mix, s0, n, g, flow)
+                _block_exp(flow, live, any_terminal, s0, n, peak, total)
+                for j in range(n):
+                    total[j] = one / total[j]
                 for a in range(n_actions):
-                    for j in range(n):  # mass(s) π_t(a | s)
-                        flow[a, j] = exp_nonpositive(flow[a, j] - value[s0 + j]) * source[s0 + j]
+                    for j in range(n):  # mass(s) π_t(a | s), π_t as the backup's policy
+                        flow[a, j] = (flow[a, j] * total[j]) * source[s0 + j]
             else:
                 for a in range(n_actions):
                     pa = policy[a, b]
@@ -525,7 +529,7 @@ def propagate(
     out = torch.empty_like(columns)
     unused = np.empty((0, 0), dtype=out.numpy().dtype)
     _propagate(
-        columns.numpy(), by_action.numpy(), unused, unused, successors.numpy(), mix.numpy(), live.numpy(), out.numpy()
+        columns.numpy(), by_action.numpy(), unused, successors.numpy(), mix.numpy(), live.numpy(), False, out.numpy()
     )
     return out.T
 
@@ -553,16 +557,16 @@ def soft_values(
 
 
 def soft_propagate(
-    mass: torch.Tensor, target: torch.Tensor, values: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor,
-    live: torch.Tensor,
+    mass: torch.Tensor, target: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor, live: torch.Tensor,
+    any_terminal: bool,
 ) -> torch.Tensor:
-    """Next-step mass [S, B] from mass [S, B] under the soft policy of step t, read from its
-    target = r + γV_{t+1} and V_t ([B, S] each, as ``soft_values`` used and wrote them)."""
+    """Next-step mass [S, B] from mass [S, B] under the soft policy of target = r + γV_{t+1}
+    [B, S], recomputed block by block as ``soft_backup`` computes it."""
     columns = mass.detach().T.contiguous()
     out = torch.empty_like(columns)
     no_policy = np.empty((0, 0, 0), dtype=out.numpy().dtype)
     _propagate(
-        columns.numpy(), no_policy, target.numpy(), values.numpy(), successors.numpy(), mix.numpy(), live.numpy(),
+        columns.numpy(), no_policy, target.numpy(), successors.numpy(), mix.numpy(), live.numpy(), any_terminal,
         out.numpy(),
     )
     return out.T

@@ -435,7 +435,7 @@ class ValuePolicies(Sequence[torch.Tensor]):
     π_t(a | s) = softmax_a Q_t(s, a), Q_t from r + γV_{t+1}. The compiled kernels keep no
     [T, A, S, B] policy array (1 GB at 10^6 states and horizon 50, written and read back every
     IRL iteration); ``expected_visitation`` recomputes each step's policy inside its kernel,
-    and an item asked for here is built with the torch ops."""
+    and an item asked for here is computed by the same kernel code: the same numbers."""
 
     def __init__(self, mdp: TabularMDP, reward_rows: torch.Tensor, value_rows: torch.Tensor) -> None:
         self.mdp = mdp
@@ -462,10 +462,19 @@ class ValuePolicies(Sequence[torch.Tensor]):
             return [self[i] for i in range(len(self))[t]]
         if not -len(self) <= t < len(self):
             raise IndexError(t)
-        t %= len(self)
+        from prefeval import kernels  # only the kernels make a ValuePolicies
+
         tensors = self.mdp.tensors(self.reward_rows.dtype, self.reward_rows.device)
-        target = torch.add(self.reward_rows, self.value_rows[t + 1], alpha=self.mdp.discount).T
-        return torch.softmax(tensors.expected_next(target), dim=1)
+        assert tensors.executed_index is not None and tensors.mix is not None
+        policy, _ = kernels.soft_backup(
+            self.target(t % len(self)).T, tensors.executed_index.view(tensors.mix.shape[1], -1), tensors.mix,
+            tensors.live, tensors.any_terminal,
+        )
+        return policy
+
+    def target(self, t: int, out: torch.Tensor | None = None) -> torch.Tensor:
+        """[B, S] r + γV_{t+1}, what π_t is computed from (into ``out`` when given)."""
+        return torch.add(self.reward_rows, self.value_rows[t + 1], alpha=self.mdp.discount, out=out)
 
 
 @dataclass(frozen=True)
@@ -548,15 +557,15 @@ def soft_value_iteration(
             storage = torch.empty(shape, dtype=state_reward.dtype)
         storage[mdp.horizon].zero_()
         successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
-        reward_rows = state_reward.detach().T.contiguous()
-        target = torch.empty_like(reward_rows)
+        kept = ValuePolicies(mdp, state_reward.detach().T.contiguous(), storage)
+        target = torch.empty_like(kept.reward_rows)
         for t in reversed(range(mdp.horizon)):
             # r + γV_{t+1} in one vectorised pass: gathering it is then one load per successor
-            torch.add(reward_rows, storage[t + 1], alpha=mdp.discount, out=target)
-            compiled.soft_values(target, successors, tensors.mix, tensors.live, tensors.any_terminal, out=storage[t])
-        return SoftSolution(
-            policies=ValuePolicies(mdp, reward_rows, storage), step_values=storage.permute(0, 2, 1)
-        )
+            compiled.soft_values(
+                kept.target(t, out=target), successors, tensors.mix, tensors.live, tensors.any_terminal,
+                out=storage[t],
+            )
+        return SoftSolution(policies=kept, step_values=storage.permute(0, 2, 1))
     if mdp.horizon is not None:
         policies: list[torch.Tensor | None] = [None] * mdp.horizon
         step_values = torch.zeros(
@@ -625,23 +634,25 @@ def expected_visitation(
     """
     tensors = mdp.tensors(start.dtype, start.device)
     compiled = _kernels(start, tensors, start.numel() * mdp.n_actions)
-    from_values = isinstance(policies, ValuePolicies) and policies.mdp is mdp and compiled is not None
+    from_values = (
+        isinstance(policies, ValuePolicies) and policies.mdp is mdp and policies.reward_rows.dtype == start.dtype
+        and compiled is not None
+    )
     if compiled is not None and not from_values and any(torch.is_grad_enabled() and p.requires_grad for p in policies):
         compiled = None
     successors = None if compiled is None else tensors.executed_index.view(tensors.mix.shape[1], -1)  # type: ignore[union-attr]
     distribution = start
     visitation = torch.zeros_like(start)
     if from_values:
-        assert isinstance(policies, ValuePolicies)
-        rewards, values = policies.reward_rows.to(start.dtype), policies.value_rows.to(start.dtype)
-        target = torch.empty_like(rewards)
+        assert isinstance(policies, ValuePolicies) and policies.reward_rows.dtype == start.dtype
+        target = torch.empty_like(policies.reward_rows)
     for t in range(n_steps):
         k = min(t, len(policies) - 1)
-        if from_values:  # the policy of step k recomputed in the kernel from V_k and r + γV_{k+1}
-            assert compiled is not None and successors is not None
-            torch.add(rewards, values[k + 1], alpha=mdp.discount, out=target)  # as soft_value_iteration did
+        if from_values:  # π_k recomputed in the kernel from r + γV_{k+1}, as the backup computed it
+            assert isinstance(policies, ValuePolicies) and compiled is not None and successors is not None
             distribution = compiled.soft_propagate(
-                distribution, target, values[k], successors, tensors.mix, tensors.live
+                distribution, policies.target(k, out=target), successors, tensors.mix, tensors.live,
+                tensors.any_terminal,
             )
         elif compiled is not None:
             assert successors is not None and tensors.mix is not None  # _kernels checked

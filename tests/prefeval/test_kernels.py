@@ -58,9 +58,9 @@ def test_soft_value_iteration_and_visitation_match_the_torch_ops(monkeypatch, sp
     for p, q in zip(soft.policies, reference.policies, strict=True):
         assert torch.allclose(p, q, rtol=tolerance, atol=tolerance)
     assert torch.allclose(visitation, reference_visitation, rtol=tolerance, atol=tolerance)
-    # The propagation kernel that reads given policy arrays agrees too.
+    # The policies asked for are the very numbers the propagation recomputed in its kernel.
     given = expected_visitation(mdp=mdp, policies=list(soft.policies), start=start, n_steps=mdp.horizon)
-    assert torch.allclose(given, reference_visitation, rtol=tolerance, atol=tolerance)
+    assert torch.equal(given, visitation)
     # Several rows per column (trajectories of several lengths) read the same policies.
     rows = soft.policies.columns(torch.tensor([2, 0]))
     assert torch.allclose(rows[1][..., 0], soft.policies[1][..., 2])
