@@ -35,6 +35,9 @@ MIN_WORK = 1 << 16
 _BLOCK = 256  # states per block: its [A, block] working set stays in the L1 cache
 _FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract"}  # no reassociation: sums keep their order
 _jit = numba.njit(cache=True, fastmath=_FASTMATH, boundscheck=False, nogil=True, error_model="numpy")
+_inline_jit = numba.njit(  # a block helper, compiled into the kernel that calls it
+    inline="always", cache=True, fastmath=_FASTMATH, boundscheck=False, nogil=True, error_model="numpy"
+)
 _exact_jit = numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")  # no fused multiply-adds
 
 
@@ -242,7 +245,7 @@ def _propagate(
                         sink[row[s0 + j]] += sent[e, j]
 
 
-@numba.njit(inline="always", cache=True, fastmath=_FASTMATH, boundscheck=False, nogil=True, error_model="numpy")
+@_inline_jit
 def _block_exp(q: Any, live: Any, any_terminal: bool, s0: int, n: int, peak: Any, total: Any) -> None:
     """In place over the n states of a block: Q of terminal states to 0, then q = exp(Q − max_a Q)
     with peak = max_a Q and total = Σ_a q, so that V = peak + log total and π = q / total."""
@@ -266,7 +269,7 @@ def _block_exp(q: Any, live: Any, any_terminal: bool, s0: int, n: int, peak: Any
             total[j] += y
 
 
-@numba.njit(inline="always", cache=True, fastmath=_FASTMATH, boundscheck=False, nogil=True, error_model="numpy")
+@_inline_jit
 def _block_q(target: Any, successors: Any, mix: Any, s0: int, n: int, g: Any, q: Any) -> None:
     """q [A, :n] = Q(s, a) = Σ_e mix[a, e] target(succ_e(s)) for the n states from s0 (g: scratch)."""
     zero = q.dtype.type(0)

@@ -315,6 +315,12 @@ class MDPTensors:
     """[A, E]."""
     any_terminal: bool = True
 
+    @property
+    def executed_rows(self) -> torch.Tensor:
+        """[E, S] int32: ``executed_index`` one row per executed action, as the compiled kernels read it."""
+        assert self.executed_index is not None and self.mix is not None  # the executed-action form
+        return self.executed_index.view(self.mix.shape[1], -1)
+
     def expected_next(self, values: torch.Tensor) -> torch.Tensor:
         """E_{s' ~ T(s, a)}[values(s')]: [S, B] -> [S, A, B]; zero in terminal states."""
         # tensors() sets executed_index and mix together.

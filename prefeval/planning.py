@@ -103,9 +103,9 @@ def value_iteration(
     compiled = None if query is not None else _kernels(expected_reward, tensors, expected_reward.numel())
     blocked = None if allowed is None or compiled is not None else ~allowed[:, :, :, None]
     if compiled is not None:  # the kernel's layouts: reward [A, B, S], blocked actions [A, S] per step
-        assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
+        assert tensors.mix is not None  # _kernels checked
         by_action = expected_reward.permute(1, 2, 0).contiguous()
-        successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
+        successors = tensors.executed_rows
     best_out: torch.Tensor | None = None  # where the kernel writes step t's best actions
 
     def backup(
@@ -213,9 +213,9 @@ def evaluate_policy(
     compiled = None if actions is None else _kernels(reward, tensors, work)
     weight = 1.0
     if compiled is not None:  # deterministic actions: follow them state by state, no one-hot [S, A, B]
-        assert tensors.executed_index is not None and tensors.mix is not None and actions is not None
+        assert tensors.mix is not None and actions is not None
         by_action = reward.expand(-1, -1, n_batch).permute(1, 2, 0).contiguous()
-        successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
+        successors = tensors.executed_rows
         for t in range(n_steps):
             earned = torch.zeros(n_batch, dtype=dtype)
             distribution = compiled.follow_actions(
@@ -344,9 +344,9 @@ def find_ties(*, mdp: TabularMDP, best: torch.Tensor) -> Ties:
         choices = best[t] & distinct
         count = choices.sum(dim=1, dtype=torch.int8)
         if compiled is not None:  # the uniform policy laid out [A, 1, S], as the kernel reads it
-            assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
+            assert tensors.mix is not None  # _kernels checked
             uniform = choices.T.to(torch.float64).div_(count.clamp(min=1))[:, None, :]
-            successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
+            successors = tensors.executed_rows
             return compiled.propagate(
                 mass[:, None], uniform.permute(2, 0, 1), successors, tensors.mix, tensors.live
             )[:, 0], count
@@ -355,8 +355,8 @@ def find_ties(*, mdp: TabularMDP, best: torch.Tensor) -> Ties:
 
     tied: list[torch.Tensor] = []  # [S] bool per step: reachable with two or more optimal choices
     if mdp.finite_horizon and compiled is not None:  # one pass over the states optimal play reaches
-        assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
-        successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
+        assert tensors.mix is not None  # _kernels checked
+        successors = tensors.executed_rows
         distribution = tensors.start.clone()
         for t in range(best.shape[0]):
             distribution, tied_now = compiled.tie_step(
@@ -465,9 +465,9 @@ class ValuePolicies(Sequence[torch.Tensor]):
         from prefeval import kernels  # only the kernels make a ValuePolicies
 
         tensors = self.mdp.tensors(self.reward_rows.dtype, self.reward_rows.device)
-        assert tensors.executed_index is not None and tensors.mix is not None
+        assert tensors.mix is not None
         policy, _ = kernels.soft_backup(
-            self.target(t % len(self)).T, tensors.executed_index.view(tensors.mix.shape[1], -1), tensors.mix,
+            self.target(t % len(self)).T, tensors.executed_rows, tensors.mix,
             tensors.live, tensors.any_terminal,
         )
         return policy
@@ -525,9 +525,9 @@ def soft_value_iteration(
     def backup(values_next: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         target = torch.add(state_reward, values_next, alpha=mdp.discount)
         if compiled is not None:  # one fused pass: gather, mix, log-sum-exp and policy
-            assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
+            assert tensors.mix is not None  # _kernels checked
             policy, values = compiled.soft_backup(
-                target, tensors.executed_index.view(tensors.mix.shape[1], -1), tensors.mix, tensors.live,
+                target, tensors.executed_rows, tensors.mix, tensors.live,
                 tensors.any_terminal,
             )
             return values, policy
@@ -549,14 +549,14 @@ def soft_value_iteration(
         # V_t written by the kernel straight into a [T + 1, B, S] array (step_values is its
         # [T + 1, S, B] view), reused from ``reuse``: a fresh 200 MB array at 10^6 states and
         # horizon 50 costs its page faults every iteration. No policy is kept (ValuePolicies).
-        assert tensors.executed_index is not None and tensors.mix is not None  # _kernels checked
+        assert tensors.mix is not None  # _kernels checked
         shape = (mdp.horizon + 1, state_reward.shape[1], state_reward.shape[0])
         storage = reuse.step_values.permute(0, 2, 1) if reuse is not None else None
         fits = storage is not None and (storage.shape, storage.dtype) == (shape, state_reward.dtype)
         if storage is None or not (fits and storage.is_contiguous()):  # else: the kernel's own array, again
             storage = torch.empty(shape, dtype=state_reward.dtype)
         storage[mdp.horizon].zero_()
-        successors = tensors.executed_index.view(tensors.mix.shape[1], -1)
+        successors = tensors.executed_rows
         kept = ValuePolicies(mdp, state_reward.detach().T.contiguous(), storage)
         target = torch.empty_like(kept.reward_rows)
         for t in reversed(range(mdp.horizon)):
@@ -634,29 +634,31 @@ def expected_visitation(
     """
     tensors = mdp.tensors(start.dtype, start.device)
     compiled = _kernels(start, tensors, start.numel() * mdp.n_actions)
+    # Policies the kernels keep as values: π_k recomputed in the kernel, as the backup computed it.
     from_values = (
-        isinstance(policies, ValuePolicies) and policies.mdp is mdp and policies.reward_rows.dtype == start.dtype
-        and compiled is not None
+        policies if isinstance(policies, ValuePolicies) and policies.mdp is mdp
+        and policies.reward_rows.dtype == start.dtype and compiled is not None else None
     )
-    if compiled is not None and not from_values and any(torch.is_grad_enabled() and p.requires_grad for p in policies):
+    if compiled is not None and from_values is None and any(
+        torch.is_grad_enabled() and p.requires_grad for p in policies
+    ):
         compiled = None
-    successors = None if compiled is None else tensors.executed_index.view(tensors.mix.shape[1], -1)  # type: ignore[union-attr]
     distribution = start
     visitation = torch.zeros_like(start)
-    if from_values:
-        assert isinstance(policies, ValuePolicies) and policies.reward_rows.dtype == start.dtype
-        target = torch.empty_like(policies.reward_rows)
+    target = None if from_values is None else torch.empty_like(from_values.reward_rows)
     for t in range(n_steps):
         k = min(t, len(policies) - 1)
-        if from_values:  # π_k recomputed in the kernel from r + γV_{k+1}, as the backup computed it
-            assert isinstance(policies, ValuePolicies) and compiled is not None and successors is not None
-            distribution = compiled.soft_propagate(
-                distribution, policies.target(k, out=target), successors, tensors.mix, tensors.live,
-                tensors.any_terminal,
-            )
-        elif compiled is not None:
-            assert successors is not None and tensors.mix is not None  # _kernels checked
-            distribution = compiled.propagate(distribution, policies[k], successors, tensors.mix, tensors.live)
+        if compiled is not None:
+            assert tensors.mix is not None  # _kernels checked
+            if from_values is not None:
+                distribution = compiled.soft_propagate(
+                    distribution, from_values.target(k, out=target), tensors.executed_rows, tensors.mix,
+                    tensors.live, tensors.any_terminal,
+                )
+            else:
+                distribution = compiled.propagate(
+                    distribution, policies[k], tensors.executed_rows, tensors.mix, tensors.live
+                )
         else:
             distribution = tensors.propagate(distribution[:, None, :] * policies[k])
         if active_steps is not None and bool((active_steps <= t).any()):
