@@ -351,10 +351,10 @@ def _export_results(db, name: str, fmt: str, *, output: Path | None, filters: di
         chunks = csv_chunks((counted(p) for p in pages()), columns=ROW_KEYS, metadata_columns=keys)
     elif fmt == "jsonl":
         chunks = ("".join(json.dumps(row) + "\n" for row in counted(p)) for p in pages())
-    else:  # what json.dumps(rows) writes: "[", the rows joined by ", ", "]"
+    else:  # what json.dumps(rows) writes: "[", the rows joined by ", ", "]" (pages are never empty)
         chunks = itertools.chain(
-            ["["], ((", " if written > len(p) else "") + ", ".join(json.dumps(row) for row in p)
-                    for p in map(counted, pages())), ["]\n"])
+            ["["], (("" if i == 0 else ", ") + ", ".join(json.dumps(row) for row in counted(p))
+                    for i, p in enumerate(pages())), ["]\n"])
     with contextlib.ExitStack() as stack:
         sink = stack.enter_context(output.open("w", encoding="utf-8", newline="")) if output else None
         for chunk in chunks:
