@@ -173,7 +173,7 @@ def _breakdown(mdp, demo, args, repeats):
     defaults = IRLConfig()
     opt = torch.optim.Adam(net.parameters(), lr=defaults.learning_rate, weight_decay=defaults.weight_decay)
     times = {k: [] for k in ("network forward", "soft value iteration", "policy propagation", "backward", "log-likelihood", "Adam step")}
-    by_chunks = getattr(net, "chunked", lambda _: False)(features)  # as learn_rewards goes on large CPU worlds
+    by_chunks = net.chunked(features)  # as learn_rewards goes on large CPU worlds
     soft = None
     for _ in range(repeats):
         t0 = time.process_time()
