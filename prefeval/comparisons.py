@@ -257,7 +257,7 @@ def learn_from_comparisons(
         demonstration_term = demonstration_gradient(
             mdp=mdp, demonstrations=[d for d in demonstrations for _ in range(n_members)], config=irl_config
         )
-    with threads_for(mdp.n_states * n_sets * n_members * (mdp.n_actions if demonstrations is not None else 1)):
+    with threads_for(mdp.n_states * n_members * (mdp.n_actions if demonstrations is not None else 1)):
         features = reward_inputs(mdp, dtype, standardize_features).to(target)
         answers = _on(_answers(mdp, comparison_sets, config, dtype), target)
         network = BatchedRewardNetwork(

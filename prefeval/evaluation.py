@@ -291,7 +291,7 @@ def evaluate(
     ``spec`` (the environment's specification) is needed for ``reward_observability: partial``,
     whose ranges are taken over variants of the world.
     """
-    with threads_for(mdp.n_states * mdp.n_actions * max(1, len(demonstrations))):
+    with threads_for(mdp.n_states * mdp.n_actions):  # by the world, never the batch (KERNEL_MIN_WORK)
         return _evaluate(mdp, demonstrations, config, solution, progress, spec)
 
 

@@ -212,14 +212,18 @@ class BatchedRewardNetwork(torch.nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """features [S, F] -> rewards [S, P · members]."""
-        n_participants = self.weights[0].shape[0]
-        h = features[None].expand(n_participants, -1, -1)
+        n_networks = self.weights[0].shape[0]
+        # A lone network runs as a batch of two views of itself: torch's matrix products take
+        # another path for a batch of one, which rounds differently, and a participant's R̂
+        # must not depend on who else is in its batch (the second column's gradient is zero).
+        rows = max(n_networks, 2)
+        h = features[None].expand(rows, -1, -1)
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b, h, w)
+            h = torch.baddbmm(b.expand(rows, -1, -1), h, w.expand(rows, -1, -1))
             if i < last:
                 h = torch.relu_(h)  # in place: baddbmm keeps its inputs, not its output
-        return h[:, :, 0].T.contiguous()  # [S, P] row-major: every later gather reads rows
+        return h[:n_networks, :, 0].T.contiguous()  # [S, P] row-major: every later gather reads rows
 
     def chunked(self, features: torch.Tensor) -> bool:
         """Whether ``rewards`` and ``accumulate_gradient`` go by chunks of states: on the CPU beyond
@@ -459,7 +463,7 @@ def learn_rewards(
     config.check()
     if not demonstrations:
         return []
-    with threads_for(mdp.n_states * mdp.n_actions * len(demonstrations)):
+    with threads_for(mdp.n_states * mdp.n_actions):  # by the world, never the batch (KERNEL_MIN_WORK)
         return _learn_rewards(mdp, demonstrations, config, progress)
 
 

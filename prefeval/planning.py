@@ -21,9 +21,11 @@ import torch
 from prefeval.mdp import MDPTensors, TabularMDP
 from prefeval.threads import threads_for
 
-KERNEL_MIN_WORK = 1 << 16
-"""S·A·B from which soft backups and propagations use the compiled kernels (prefeval.kernels);
-below it the torch ops are as fast and no compilation is worth it."""
+KERNEL_MIN_WORK = 1 << 14
+"""S·A from which backups and propagations use the compiled kernels (prefeval.kernels); below
+it the torch ops are as fast and no compilation is worth it. The world's size alone decides,
+never the batch: the two paths round differently, and a participant's R̂ and α must not depend
+on who else is in its batch (docs/results.md, one answer on every path)."""
 
 TIE_TOLERANCE = 1e-9
 """Relative tolerance (times the largest possible |return|) for two values to be equal."""
@@ -100,7 +102,7 @@ def value_iteration(
         q_steps, q_states, q_columns = (torch.as_tensor(x, dtype=torch.long, device=device) for x in query)
         queried = torch.full((len(q_states), n_actions), math.nan, dtype=expected_reward.dtype, device=device)
 
-    compiled = None if query is not None else _kernels(expected_reward, tensors, expected_reward.numel())
+    compiled = None if query is not None else _kernels(expected_reward, tensors, mdp)
     blocked = None if allowed is None or compiled is not None else ~allowed[:, :, :, None]
     if compiled is not None:  # the kernel's layouts: reward [A, B, S], blocked actions [A, S] per step
         assert tensors.mix is not None  # _kernels checked
@@ -209,8 +211,7 @@ def evaluate_policy(
         bound = max(float(reward.abs().max()) / (1.0 - gamma), 1e-300)
         n_steps = 1 if gamma == 0 else math.ceil(math.log(tolerance / bound) / math.log(gamma)) + 1
         n_steps = max(n_steps, 1)
-    work = reward.shape[0] * reward.shape[1] * n_batch
-    compiled = None if actions is None else _kernels(reward, tensors, work)
+    compiled = None if actions is None else _kernels(reward, tensors, mdp)
     weight = 1.0
     if compiled is not None:  # deterministic actions: follow them state by state, no one-hot [S, A, B]
         assert tensors.mix is not None and actions is not None
@@ -226,7 +227,8 @@ def evaluate_policy(
         return total
     for t in range(n_steps):
         flow = distribution[:, None, :] * rule(t)
-        total += weight * (flow * reward).sum(dim=(0, 1))
+        # each column's sum over one contiguous row: the same order whatever the batch's width
+        total += weight * (flow * reward).permute(2, 0, 1).reshape(n_batch, -1).sum(dim=1)
         distribution = tensors.propagate(flow)
         weight *= gamma
     return total
@@ -336,7 +338,7 @@ def find_ties(*, mdp: TabularMDP, best: torch.Tensor) -> Ties:
     """Ties of the optimal values ``best`` ([T, S, A] bool) in states optimal play can reach."""
     tensors = mdp.tensors(torch.float64)
     distinct = torch.as_tensor(distinct_actions(mdp))
-    compiled = _kernels(tensors.start, tensors, mdp.n_states * mdp.n_actions)
+    compiled = _kernels(tensors.start, tensors, mdp)
 
     def step(mass: torch.Tensor, t: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(mass [S] one step on under play uniform over step t's optimal choices, the number
@@ -414,12 +416,12 @@ def action_sequence(*, mdp: TabularMDP, actions: torch.Tensor) -> list[str] | No
     return [mdp.action_names[a] for a in policy_path(mdp=mdp, actions=actions)[1]]
 
 
-def _kernels(tensor: torch.Tensor, tensors: MDPTensors, work: int) -> ModuleType | None:
+def _kernels(tensor: torch.Tensor, tensors: MDPTensors, mdp: TabularMDP) -> ModuleType | None:
     """prefeval.kernels where they apply: the executed-action form, a CPU float tensor outside
-    autograd and enough work; imported only then (numba takes a while to import)."""
+    autograd and a large enough world; imported only then (numba takes a while to import)."""
     if (
         tensors.mix is None
-        or work < KERNEL_MIN_WORK
+        or mdp.n_states * mdp.n_actions < KERNEL_MIN_WORK
         or tensor.device.type != "cpu"
         or tensor.dtype not in (torch.float32, torch.float64)
         or (torch.is_grad_enabled() and tensor.requires_grad)
@@ -520,7 +522,7 @@ def soft_value_iteration(
     tensors = mdp.tensors(state_reward.dtype, state_reward.device)
     live = tensors.live[:, None]
     in_place = not (torch.is_grad_enabled() and state_reward.requires_grad)
-    compiled = _kernels(state_reward, tensors, state_reward.numel() * mdp.n_actions)
+    compiled = _kernels(state_reward, tensors, mdp)
 
     def backup(values_next: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         target = torch.add(state_reward, values_next, alpha=mdp.discount)
@@ -537,7 +539,7 @@ def soft_value_iteration(
         # log-sum-exp and the policy from one exponential: π = e / Σe, V = m + log Σe.
         m = q.amax(dim=0, keepdim=True)
         e = q.sub_(m).exp_() if in_place and q.is_contiguous() else (q - m).exp()
-        z = e.sum(dim=0, keepdim=True)
+        z = _sum_over_actions(e)
         policy = e.div_(z) if in_place else e / z
         values = (m + z.log()).squeeze(0)
         if tensors.any_terminal:
@@ -591,6 +593,15 @@ def soft_value_iteration(
     return SoftSolution(policies=[policy], step_values=torch.stack([values.detach(), previous.detach()]))
 
 
+def _sum_over_actions(e: torch.Tensor) -> torch.Tensor:
+    """[A, S, B] -> [1, S, B], added action by action: a vectorised sum over the first axis
+    adds in an order that depends on an element's position, and so on the batch's width."""
+    total = e[0].clone()
+    for a in range(1, e.shape[0]):
+        total += e[a]
+    return total[None]
+
+
 def log_likelihood_terms(
     *,
     mdp: TabularMDP,
@@ -633,7 +644,7 @@ def expected_visitation(
     steps, for demonstration sets whose trajectories are shorter than ``n_steps``.
     """
     tensors = mdp.tensors(start.dtype, start.device)
-    compiled = _kernels(start, tensors, start.numel() * mdp.n_actions)
+    compiled = _kernels(start, tensors, mdp)
     # Policies the kernels keep as values: π_k recomputed in the kernel, as the backup computed it.
     from_values = (
         policies if isinstance(policies, ValuePolicies) and policies.mdp is mdp

@@ -72,7 +72,9 @@ class CoinWorldSpec:
         if not isinstance(coins, dict):
             raise SpecError("coinworld: 'coins' must map a letter to {name, value}")
         coin_types = []
-        for letter, entry in coins.items():
+        # By letter, not as written: a stored spec comes back with its keys reordered (JSON
+        # columns sort them), and the feature columns must not depend on that.
+        for letter, entry in sorted(coins.items(), key=lambda item: str(item[0])):
             if not isinstance(letter, str) or len(letter) != 1 or not letter.isalpha() or letter == "B":
                 raise SpecError(f"coinworld: coin key {letter!r} must be one letter other than B")
             if isinstance(entry, (int, float)):

@@ -17,8 +17,10 @@ from cli.main import cli
 from prefeval.demonstrations import read_demonstration_file
 from service.db import Database
 from service.models import EvaluationRow, Job
+from service.settings import Settings
 from tests.conftest import ROOT, THESIS
 from tests.e2e.conftest import invoke, submit_conditions
+from tests.e2e.same_answer import assert_identical, in_process, stored
 
 EXPECTED = {  # thesis 3.3: (α, verdict, preference case), by running the pipeline, not stored
     "P01-adaptable": ("0.9", "adaptable", "new_ties"),
@@ -190,7 +192,7 @@ def test_submit_refuses_a_bad_batch_whole(thesis_study, tmp_path):
 def test_simulated_participants_round_trip_through_submit(thesis_study, tmp_path):
     """prefeval simulate → submit → results: every set is accepted, stored with its metadata,
     and results count how many verdicts are the simulated ones."""
-    environ = thesis_study()
+    environ = thesis_study(PREFEVAL_CHUNK_SIZE="4")  # batches of 4, where evaluate takes all at once
     simulated = tmp_path / "simulated.jsonl"
     made = invoke(
         environ, "simulate", "--env", str(THESIS / "environment.yaml"), "--teachers", str(THESIS / "teachers.yaml"),
@@ -213,6 +215,12 @@ def test_simulated_participants_round_trip_through_submit(thesis_study, tmp_path
     # The thesis-model participants chose a dime and a quarter: α 0.9, adaptable, as simulated.
     thesis_model = [r for r in rows if r["metadata"]["teacher"] == "thesis"]
     assert thesis_model and all(r["alpha"] == pytest.approx(0.9) and r["verdict"] == "adaptable" for r in thesis_model)
+    # One answer on every path: the embedded submit stored what evaluate computes, bit for bit.
+    db = Database(Settings.from_env(environ))
+    try:
+        assert_identical(stored(db), in_process(sets))
+    finally:
+        db.dispose()
 
 
 def test_report_of_a_study_with_two_conditions(thesis_study, tmp_path):

@@ -9,6 +9,7 @@ import pytest
 
 from prefeval.demonstrations import parse_demonstration_sets
 from tests.conftest import THESIS
+from tests.e2e.same_answer import assert_identical, in_process, stored
 from tests.pipeline import write_sets
 from tests.service.test_jobs import row_counts, thesis_sets
 
@@ -32,6 +33,9 @@ def test_two_workers_finish_every_job_exactly_once(pipeline, tmp_path):
     rows = [json.loads(line) for line in p.cli("results", "thesis-sample", "--format", "jsonl").stdout.splitlines()]
     verdicts = {r["participant"].split("-", 1)[1]: r["verdict"] for r in rows}
     assert verdicts == {"P01-adaptable": "adaptable", "P02-unadaptable": "unadaptable", "P03-optimal": "adaptable"}
+    # One answer on every path: workers learning in chunks of 3 stored what one evaluate call of
+    # all 24 computes, bit for bit.
+    assert_identical(stored(p.db), in_process(sets))
 
     # The same batch again: the same jobs, nothing new, nothing run again.
     counts = row_counts(p.db)

@@ -63,10 +63,11 @@ def test_thesis_sample_rules_step_by_step():
     assert rewards == [10.0, 0.0, 25.0, 100.0]  # dime, back to base, quarter, home with 2 coins
     assert mdp.terminal[states[-1]] and mdp.goal[states[-1]]
     assert not mdp.terminal[states[-2]]
-    # Features: (x, y, coin type printed on the cell, count of quarter, dime, nickel).
-    assert mdp.feature_names == ("x", "y", "coin_type", "count_quarter", "count_dime", "count_nickel")
-    assert mdp.features[states[1]].tolist() == [1, 2, 2, 0, 1, 0]  # on the dime cell, one dime
-    assert mdp.features[states[3]].tolist() == [2, 1, 1, 1, 1, 0]  # right quarter, one of each
+    # Features: (x, y, coin type printed on the cell, count of dime, nickel, quarter): coin
+    # types by letter (D, N, Q), whatever order the file gives them in.
+    assert mdp.feature_names == ("x", "y", "coin_type", "count_dime", "count_nickel", "count_quarter")
+    assert mdp.features[states[1]].tolist() == [1, 2, 1, 1, 0, 0]  # on the dime cell, one dime
+    assert mdp.features[states[3]].tolist() == [2, 1, 3, 1, 0, 1]  # right quarter, a dime and a quarter
 
     _, rewards = follow(mdp, ["Down", "Up", "Stay", "Stay"])
     assert rewards == [10.0, 0.0, -1.0, -1.0]

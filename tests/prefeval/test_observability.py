@@ -208,7 +208,7 @@ def test_missing_terms_are_named_with_the_allowed_ones():
         parse_knowledge(known={"quarter": True, "dime": True, "stay_penalty": True}, spec=SPEC)
     message = str(error.value)
     assert "known: missing term(s) nickel, terminal_reward" in message
-    assert "quarter (Q), dime (D), nickel (N), stay_penalty, terminal_reward" in message
+    assert "dime (D), nickel (N), quarter (Q), stay_penalty, terminal_reward" in message
 
 
 def test_a_range_that_excludes_the_truth_is_refused():
@@ -228,7 +228,7 @@ def test_a_bad_range_is_refused(bad):
 @pytest.mark.parametrize(
     "known, message",
     [
-        ({**knowing(), "penny": True}, r"known\.penny: not a reward term of this coin world; allowed: quarter \(Q\)"),
+        ({**knowing(), "penny": True}, r"known\.penny: not a reward term of this coin world; allowed: dime \(D\)"),
         ({**knowing(), "dime": {"rnge": [5, 15]}}, r"known\.dime: unknown key\(s\) rnge"),
         ({**knowing(), "dime": {"known": True, "range": [5, 15]}}, r"known\.dime: give either 'known' or 'range'"),
         ({**knowing(), "dime": {"known": "yes"}}, r"known\.dime\.known: must be true or false"),
@@ -304,7 +304,7 @@ def test_two_ranged_terms(mdp, brute):
         mdp=mdp,
     )
     corners = {tuple(p.values) for p in box.vertices}
-    assert corners == {(20, 5), (20, 40), (30, 5), (30, 40), (25, 10)}  # 2^2 vertices and the truth
+    assert corners == {(5, 20), (40, 20), (5, 30), (40, 30), (10, 25)}  # (dime, quarter): 2^2 vertices and the truth
     ranges = {"quarter": (20, 30), "dime": (5, 40)}
     assert_matches_brute(mdp, brute, ranges, [ADAPTABLE, UNADAPTABLE, OPTIMAL])
     ranges = {"dime": (5, 40), "terminal_reward": (-10, 100)}
