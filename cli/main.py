@@ -14,7 +14,7 @@ from typing import Any
 
 import click
 
-from cli.output import horizon_text, number, print_agreement, print_table, terminal_text
+from cli.output import horizon_text, interval, number, print_agreement, print_table, terminal_text
 from prefeval.errors import ConfigError, EvaluationError, PrefevalError, SpecError
 
 
@@ -187,6 +187,7 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
         {
             "participant": e.participant,
             "alpha": number(e.alpha),
+            "alpha_interval": interval(e.alpha_min, e.alpha_max),
             "beta": number(e.beta),
             "learned_return": number(e.learned_return, 6),
             "optimal_return": number(e.optimal_return, 6),
@@ -203,7 +204,7 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
     print_agreement(evaluations)
     for e in evaluations:
         if e.verdict_reason:
-            click.echo(terminal_text(f"{e.participant}: undefined because {e.verdict_reason}"))
+            click.echo(terminal_text(f"{e.participant}: {e.verdict} because {e.verdict_reason}"))
         # The ranges come with the robust verdict, or not at all.
         if e.robust_verdict and e.alpha_range is not None and e.beta_range is not None:
             click.echo(terminal_text(

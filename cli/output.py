@@ -43,6 +43,14 @@ def number(value: float | None, digits: int = 4) -> str:
     return f"{value:.{digits}g}" if abs(value) < 1e6 else f"{value:.4e}"
 
 
+def interval(low: float | None, high: float | None, digits: int = 6) -> str:
+    """α's interval over R̂'s optimal policies and seeds: one number where it is one."""
+    if low is None or high is None:
+        return "-"
+    low_text, high_text = number(low, digits), number(high, digits)
+    return low_text if low_text == high_text else f"{low_text}..{high_text}"
+
+
 def print_table(rows: list[dict], columns: list[str]) -> None:
     """Columns aligned to their widest cell; every cell on one line, cleaned of controls."""
     cells = [{c: terminal_text(r[c]) for c in columns} for r in rows]

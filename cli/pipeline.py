@@ -17,14 +17,14 @@ from pathlib import Path
 
 import click
 
-from cli.output import number, print_agreement, print_table
+from cli.output import interval, number, print_agreement, print_table
+from prefeval.verdict import VERDICTS
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 DEMO_REPORT = "report"
 """Where ``prefeval demo`` writes the study report, in the directory it runs in."""
-VERDICTS = ("adaptable", "unadaptable", "undefined")
 TABLE_COLUMNS = (
-    "participant", "alpha", "beta", "learned_return", "optimal_return", "least_ideal_return",
+    "participant", "alpha", "alpha_interval", "beta", "learned_return", "optimal_return", "least_ideal_return",
     "verdict", "preference_case", "mlflow_run_id",
 )
 
@@ -307,7 +307,8 @@ def _print_results(rows: list[dict], fmt: str = "table", *, why_empty: str = "no
         return
     table = [
         {
-            **{c: row[c] for c in TABLE_COLUMNS},
+            **{c: row[c] for c in TABLE_COLUMNS if c in row},
+            "alpha_interval": interval(row["alpha_min"], row["alpha_max"]),
             **{
                 c: number(row[c], 6)
                 for c in ("alpha", "beta", "learned_return", "optimal_return", "least_ideal_return")

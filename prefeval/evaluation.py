@@ -40,14 +40,20 @@ from prefeval.planning import (
     PlanningResult,
     action_sequence,
     arrival_reward,
+    completion_probabilities,
     distinct_actions,
     evaluate_policy,
+    greedy_set_extremes,
     solve_environment,
     value_iteration,
 )
 from prefeval.qlearning import QLearningConfig, q_learning
 from prefeval.threads import threads_for
-from prefeval.verdict import Scoring, StudyOptions, preference_case_of, scoring, verdict_of
+from prefeval.verdict import Scoring, StudyOptions, preference_case_of, scoring, verdict_of_set
+
+DEFAULT_SEED_ENSEMBLE = 3
+"""Seeds R̂ is learned from by default: enough to see a verdict that one seed decides."""
+MAX_SEED_ENSEMBLE = 32
 
 
 @dataclass(frozen=True)
@@ -64,6 +70,9 @@ class EvaluationConfig:
     ensemble) | both (one reward on the demonstration likelihood plus the comparison loss)."""
     comparisons: ComparisonConfig = field(default_factory=ComparisonConfig)
     """How R̂ is learned from comparisons (learner comparisons or both)."""
+    seed_ensemble: int = DEFAULT_SEED_ENSEMBLE
+    """R̂ is learned this many times, from the learner's seed and the next ones; α's interval and
+    the verdict take every one into account (docs/results.md, identifiability). 1: the seed alone."""
 
     STUDY_KEYS = StudyOptions.KEYS
 
@@ -72,7 +81,7 @@ class EvaluationConfig:
         """Keys: ``irl``, ``solver``, ``q_learning``, ``learner``, ``comparisons`` and the study
         options at the top level."""
         data = dict(data or {})
-        allowed = {"irl", "solver", "q_learning", "learner", "comparisons", *cls.STUDY_KEYS}
+        allowed = {"irl", "solver", "q_learning", "learner", "comparisons", "seed_ensemble", *cls.STUDY_KEYS}
         unknown = sorted(set(data) - allowed)
         if unknown:
             raise ConfigError(
@@ -92,6 +101,12 @@ class EvaluationConfig:
         comparisons = data.get("comparisons")
         if comparisons is not None and not isinstance(comparisons, dict):
             raise ConfigError(f"'comparisons' must be a mapping, got {comparisons!r}")
+        seed_ensemble = data.get("seed_ensemble", DEFAULT_SEED_ENSEMBLE)
+        whole = isinstance(seed_ensemble, int) and not isinstance(seed_ensemble, bool)
+        if not whole or not 1 <= seed_ensemble <= MAX_SEED_ENSEMBLE:
+            raise ConfigError(
+                f"'seed_ensemble' must be a whole number from 1 to {MAX_SEED_ENSEMBLE}, got {seed_ensemble!r}"
+            )
         options = StudyOptions(**{k: data[k] for k in cls.STUDY_KEYS if k in data})
         options.check()
         options = dataclasses.replace(
@@ -107,6 +122,7 @@ class EvaluationConfig:
             study=options,
             learner=learner,
             comparisons=ComparisonConfig.from_dict(comparisons),
+            seed_ensemble=seed_ensemble,
         )
 
     def check_environment(self, spec: dict[str, Any]) -> None:
@@ -126,8 +142,11 @@ class EvaluationConfig:
             raise ConfigError(f"{path}: {exc}") from None
 
     def to_dict(self) -> dict[str, Any]:
-        out = {"irl": config_to_dict(self.irl), "solver": self.solver, "q_learning": config_to_dict(self.q_learning)}
+        out: dict[str, Any] = {
+            "irl": config_to_dict(self.irl), "solver": self.solver, "q_learning": config_to_dict(self.q_learning)
+        }
         out.update(config_to_dict(self.study))
+        out["seed_ensemble"] = self.seed_ensemble
         if self.learner != "demonstrations":  # so a demonstrations study keeps the hash it always had
             out["learner"] = self.learner
             out["comparisons"] = config_to_dict(self.comparisons)
@@ -198,6 +217,22 @@ class Evaluation:
     member_rewards: np.ndarray | None = None
     """[K, S] the ensemble members' normalised rewards (what suggestions rank pairs by); None
     for learner demonstrations."""
+    alpha_min: float | None = None
+    """The lowest α of any policy optimal under R̂ (every tie of R̂ broken every way), over every
+    seed of the ensemble; ``alpha`` is one of them (seed ``irl.seed``, ties to the lowest index)."""
+    alpha_max: float | None = None
+    """The highest such α. Where ``alpha_min`` < β ≤ ``alpha_max`` the data do not decide the
+    verdict: it is ``depends``."""
+    seed_alphas: list[float] | None = None
+    """α of π̂ (ties to the lowest index) for each seed of the ensemble, the learner's seed first."""
+    relative_alpha: float | None = None
+    """(E[R(π̂)] − E[R(π̃)]) / (E[R(π*)] − E[R(π̃)]): 1 at π*, 0 at π̃; unchanged by scaling R or
+    by a constant added to the terminal reward, where α and β move (docs/results.md, units).
+    None when π* and π̃ return the same."""
+    learned_completion: float | None = None
+    """The probability that π̂ completes the task (reaches a goal)."""
+    required_completion: float | None = None
+    """The probability of completing that the study requires of π̂ and of π̃'s class."""
 
     def summary(self) -> dict[str, Any]:
         """The figures as plain JSON values (no per-state arrays)."""
@@ -239,6 +274,12 @@ class Evaluation:
             "final_comparison_loss": (
                 self.training_curve.comparison_loss[-1] if self.training_curve.comparison_loss else None
             ),
+            "alpha_min": self.alpha_min,
+            "alpha_max": self.alpha_max,
+            "seed_alphas": self.seed_alphas,
+            "relative_alpha": self.relative_alpha,
+            "learned_completion": self.learned_completion,
+            "required_completion": self.required_completion,
         }
 
 
@@ -409,18 +450,26 @@ def _evaluate(
     solution = solution if solution is not None else solve(mdp=mdp, config=config)
     scored = thresholds(solution=solution, options=options)
     beta = scored.beta
-    results = learn(mdp=mdp, demonstrations=demonstrations, config=config, progress=progress)
+    ensemble = learn_ensemble(mdp=mdp, demonstrations=demonstrations, config=config, progress=progress)
+    results = ensemble[0]
     if not results:
         return []
-    learned_reward = torch.as_tensor(np.stack([r.learned_reward for r in results], axis=1))
+    n_sets, n_seeds = len(results), len(ensemble)
+    # Every seed's R̂ as one batch, the learner's seed first: columns k·P + p.
+    every_reward = torch.as_tensor(np.stack([r.learned_reward for run in ensemble for r in run], axis=1))
+    learned_reward = every_reward[:, :n_sets]
     if config.solver == "q_learning":
-        learned_actions = torch.stack(
-            [q_learning(mdp=mdp, config=config.q_learning, state_reward=r.learned_reward).actions for r in results],
+        every_actions = torch.stack(
+            [q_learning(mdp=mdp, config=config.q_learning, state_reward=r.learned_reward).actions for run in ensemble
+             for r in run],
             dim=-1,
         )
     else:  # greedy and time-indexed under R̂, ties to the lowest action index
-        learned_actions = value_iteration(mdp=mdp, expected_reward=arrival_reward(mdp, learned_reward)).actions
-    learned_returns = evaluate_policy(mdp=mdp, actions=learned_actions)
+        every_actions = value_iteration(mdp=mdp, expected_reward=arrival_reward(mdp, every_reward)).actions
+    every_return = evaluate_policy(mdp=mdp, actions=every_actions)
+    learned_actions, learned_returns = every_actions[:, :, :n_sets], every_return[:n_sets]
+    learned_completion = completion_probabilities(mdp=mdp, actions=learned_actions)
+    spread = _optimal_set_spread(mdp, config, every_reward, every_actions, every_return, n_seeds)
     ranges = None
     if knowledge is not None and not unknown:
         from prefeval.observability import reward_ranges
@@ -435,14 +484,24 @@ def _evaluate(
     ]
     optimal_actions = action_sequence(mdp=mdp, actions=solution.optimal.actions)
     evaluations = []
+    required_completion = solution.completion_probability
     for p, (demo, result) in enumerate(zip(demonstrations, results)):
         learned_return = float(learned_returns[p])
         alpha = float(scored.score(learned_return))
         if not math.isfinite(alpha):
             raise EvaluationError(f"participant {demo.participant}: α is not finite")
+        seed_alphas = [float(scored.score(float(v))) for v in spread.returns[:, p]]
+        # π̂ is one of the R̂-optimal policies: its α lies in their range (up to rounding).
+        alpha_min = min(alpha, float(scored.score(float(spread.low[:, p].min()))))
+        alpha_max = max(alpha, float(scored.score(float(spread.high[:, p].max()))))
         contradicted, shown_at_ties = _answers_against_r(mdp, demo, solution.optimal_return)
         optimal = not new_ties[p] and not contradicted
-        verdict, reason = verdict_of(alpha=alpha, beta=beta, options=options, unknown=unknown)
+        verdict, reason = verdict_of_set(
+            alpha_min=alpha_min, alpha_max=alpha_max, beta=beta, options=options, unknown=unknown,
+            completion_min=float(spread.completion_low[:, p].min()),
+            completion_max=float(spread.completion_high[:, p].max()),
+            required_completion=required_completion, seeds=n_seeds,
+        )
         policy = learned_actions[:, :, p]
         evaluations.append(
             Evaluation(
@@ -483,9 +542,65 @@ def _evaluate(
                 comparison_accuracy=result.accuracy,
                 ensemble_disagreement=result.disagreement,
                 member_rewards=result.member_rewards,
+                alpha_min=alpha_min,
+                alpha_max=alpha_max,
+                seed_alphas=seed_alphas,
+                relative_alpha=relative_alpha(solution=solution, learned_return=learned_return),
+                learned_completion=float(learned_completion[p]),
+                required_completion=required_completion,
             )
         )
     return evaluations
+
+
+def relative_alpha(*, solution: EnvironmentSolution, learned_return: float) -> float | None:
+    """(E[R(π̂)] − E[R(π̃)]) / (E[R(π*)] − E[R(π̃)]), or None where π* and π̃ return the same."""
+    span = solution.optimal_return - solution.least_ideal_return
+    scale = max(abs(solution.optimal_return), abs(solution.least_ideal_return), 1.0)
+    if abs(span) <= TIE_TOLERANCE * scale:
+        return None
+    return (learned_return - solution.least_ideal_return) / span
+
+
+@dataclass(frozen=True)
+class _SetSpread:
+    """What every policy optimal under each seed's R̂ returns, for [K, P] seeds × participants."""
+
+    returns: torch.Tensor
+    """[K, P] E[R] of each seed's π̂ (ties to the lowest action index)."""
+    low: torch.Tensor
+    """[K, P] the lowest E[R] of any policy optimal under that R̂."""
+    high: torch.Tensor
+    completion_low: torch.Tensor
+    """[K, P] the lowest probability of completing the task among those policies."""
+    completion_high: torch.Tensor
+
+
+def _optimal_set_spread(
+    mdp: TabularMDP, config: EvaluationConfig, every_reward: torch.Tensor, every_actions: torch.Tensor,
+    every_return: torch.Tensor, n_seeds: int,
+) -> _SetSpread:
+    """Over every seed's R̂ ([S, K·P]): the range of E[R] and of completing over its optimal policies.
+
+    A Q-learning π̂ is one policy per R̂, not a set: its range is its own return."""
+    def by_seed(values: torch.Tensor) -> torch.Tensor:
+        return values.reshape(n_seeds, -1)
+
+    tensors = mdp.tensors(torch.float64)
+    completion = torch.ones_like(every_return)
+    goal = tensors.expected_next(tensors.goal[:, None])[:, :, 0]  # a reward of 1 on reaching a goal
+    if config.solver == "q_learning":
+        if mdp.goal.any():
+            completion = completion_probabilities(mdp=mdp, actions=every_actions)
+        return _SetSpread(*(by_seed(x) for x in (every_return, every_return, every_return, completion, completion)))
+    learned = arrival_reward(mdp, every_reward)
+    low, high = greedy_set_extremes(mdp=mdp, learned_reward=learned, scored_reward=tensors.expected_reward)
+    completion_low = completion_high = completion
+    if mdp.goal.any():
+        completion_low, completion_high = greedy_set_extremes(
+            mdp=mdp, learned_reward=learned, scored_reward=goal, scored_discount=1.0
+        )
+    return _SetSpread(*(by_seed(x) for x in (every_return, low, high, completion_low, completion_high)))
 
 
 # -- what R̂ is learned from -------------------------------------------------------------------
@@ -507,6 +622,44 @@ class LearnedReward:
     disagreement: float | None = None
     member_rewards: np.ndarray | None = None
     """[K, S] the ensemble's normalised members (comparison learners)."""
+
+
+def learn_ensemble(
+    *,
+    mdp: TabularMDP,
+    demonstrations: list[DemonstrationSet],
+    config: EvaluationConfig = EvaluationConfig(),
+    progress: Callable[[int, int], None] | None = None,
+) -> list[list[LearnedReward]]:
+    """R̂ of every set for each of ``config.seed_ensemble`` seeds: [K][P], the learner's own seed
+    first (so ``[0]`` is what ``learn`` gives). Seed k shifts the IRL seed by k and the comparison
+    ensemble's by k times its members, so that no two runs share a network's start.
+    ``progress(iteration, n_active)`` counts every run's iterations within the one cap."""
+    n_seeds = config.seed_ensemble
+    runs = []
+    for k in range(n_seeds):
+        seeded = dataclasses.replace(
+            config,
+            irl=dataclasses.replace(config.irl, seed=config.irl.seed + k),
+            comparisons=dataclasses.replace(
+                config.comparisons, seed=config.comparisons.seed + k * config.comparisons.ensemble
+            ),
+        )
+        report = None if progress is None else _share_of(progress, k, n_seeds, config)
+        runs.append(learn(mdp=mdp, demonstrations=demonstrations, config=seeded, progress=report))
+    return runs
+
+
+def _share_of(
+    progress: Callable[[int, int], None], k: int, n_seeds: int, config: EvaluationConfig
+) -> Callable[[int, int], None]:
+    """Run k of n's iterations as a part of one run's cap, so that progress still ends at the cap."""
+    cap = config.irl.iterations if config.learner == "demonstrations" else config.comparisons.iterations
+
+    def report(iteration: int, active: int) -> None:
+        progress((k * cap + iteration) // n_seeds, active)
+
+    return report
 
 
 def learn(

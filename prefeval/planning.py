@@ -161,6 +161,71 @@ def value_iteration(
     )
 
 
+def greedy_set_extremes(
+    *,
+    mdp: TabularMDP,
+    learned_reward: torch.Tensor,
+    scored_reward: torch.Tensor,
+    scored_discount: float | None = None,
+    tolerance: float = 1e-10,
+    max_iterations: int = 100_000,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """([B] lowest, [B] highest) expected return under ``scored_reward`` ([S, A]) over every
+    deterministic policy that is greedy under ``learned_reward`` ([S, A, B]): all of R̂'s optimal
+    actions kept, as ``value_iteration`` marks them (the same tie tolerance), so the policy it
+    picks by the lowest action index is one of them.
+
+    Exact, by value iteration under the scored reward restricted to those actions. With a
+    horizon, R̂'s backup and the two restricted ones run in one backward pass, so no [T, S, A, B]
+    mask is kept. ``scored_discount`` (default the MDP's) is 1 to score the goal's arrival as a
+    probability of completing.
+    """
+    tensors = mdp.tensors(learned_reward.dtype, learned_reward.device)
+    n_states, _, n_batch = learned_reward.shape
+    gamma = mdp.discount
+    scored_gamma = gamma if scored_discount is None else scored_discount
+    tie_tol = TIE_TOLERANCE * _value_scale(mdp, learned_reward)
+    scored = scored_reward.to(learned_reward.dtype)[:, :, None]
+
+    def restricted(values: torch.Tensor, best: torch.Tensor, sign: float) -> torch.Tensor:
+        q = sign * (scored + scored_gamma * tensors.expected_next(values))
+        return sign * q.masked_fill(~best, -math.inf).amax(dim=1)
+
+    def greedy(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        q = learned_reward + gamma * tensors.expected_next(values)
+        best_q = q.amax(dim=1)
+        return best_q, q >= best_q[:, None, :] - tie_tol
+
+    zeros = torch.zeros(n_states, n_batch, dtype=learned_reward.dtype, device=learned_reward.device)
+    low, high = zeros, zeros.clone()
+    if mdp.horizon is not None:
+        learned = zeros.clone()
+        for _ in range(mdp.horizon):  # backward induction: R̂'s best actions at t, then R's values over them
+            learned, best = greedy(learned)
+            low, high = restricted(low, best, -1.0), restricted(high, best, 1.0)
+    else:
+        kept = value_iteration(mdp=mdp, expected_reward=learned_reward, keep_best=True, tolerance=tolerance).best
+        assert kept is not None  # keep_best
+        stationary = kept[0]
+        threshold = tolerance * (1.0 - scored_gamma) / scored_gamma if 0.0 < scored_gamma < 1.0 else tolerance
+        for _ in range(max_iterations):
+            new_low, new_high = restricted(low, stationary, -1.0), restricted(high, stationary, 1.0)
+            delta = float(torch.maximum((new_low - low).abs().max(), (new_high - high).abs().max()))
+            low, high = new_low, new_high
+            if delta <= threshold:
+                break
+    return tensors.start @ low, tensors.start @ high
+
+
+def completion_probabilities(*, mdp: TabularMDP, actions: torch.Tensor) -> torch.Tensor:
+    """[B] the probability that each deterministic policy ([T, S, B]) reaches a goal state."""
+    tensors = mdp.tensors(torch.float64)
+    if not mdp.goal.any():
+        return torch.ones(actions.shape[-1], dtype=torch.float64)
+    goal = tensors.expected_next(tensors.goal[:, None])
+    return evaluate_policy(mdp=mdp, actions=actions, expected_reward=goal)
+
+
 def arrival_reward(mdp: TabularMDP, state_reward: torch.Tensor) -> torch.Tensor:
     """Expected reward [S, A, B] of a state reward r(s') [S, B] paid on arrival in s'."""
     return mdp.tensors(state_reward.dtype).expected_next(state_reward)

@@ -19,10 +19,12 @@ from prefeval.errors import ConfigError, EvaluationError
 
 OBSERVABILITY = ("full", "partial", "unknown")
 SCORES = ("ratio", "normalized")
-VERDICTS = ("adaptable", "unadaptable", "undefined")
+VERDICTS = ("adaptable", "unadaptable", "depends", "undefined")
 PREFERENCE_CASES = ("no_preference", "tie_breaking", "new_ties", "undefined")
 DEFAULT_VERDICT_TOLERANCE = 1e-6
 """Slack of every comparison of the verdict: α = β counts as adaptable, α = 1 + 1e-9 as ≤ 1."""
+PROBABILITY_TOLERANCE = 1e-9
+"""Absolute slack of comparisons between probabilities (of completing the task)."""
 DEFAULT_MAX_OPTIMALITY_GAP = 0.01
 """Largest gap of a non-exact π*, relative to |E[R(π*)]| of the exact optimum, that is accepted."""
 
@@ -112,8 +114,13 @@ def scoring(
     return Scoring(optimal_return=best, floor=floor, beta=float(beta))
 
 
-def verdict_of(*, alpha: float, beta: float, options: StudyOptions, unknown: bool = False) -> tuple[str, str | None]:
-    """(verdict, reason): the reason says why a verdict is ``undefined``, else None."""
+def verdict_of(
+    *, alpha: float, beta: float, options: StudyOptions, unknown: bool = False, completes: bool = True
+) -> tuple[str, str | None]:
+    """(verdict, reason): the reason says why a verdict is ``undefined``, else None.
+
+    ``completes``: π̂ reaches a goal with the study's required probability; one that does not
+    is ``unadaptable`` whatever α says (thesis 6.3: β exists to make π̂ complete the task)."""
     tolerance = options.verdict_tolerance
     if unknown or options.reward_observability == "unknown":
         return "undefined", "participants did not know the reward, so no preference can be read (thesis 3.1.3)"
@@ -124,7 +131,53 @@ def verdict_of(*, alpha: float, beta: float, options: StudyOptions, unknown: boo
         )
     if alpha > 1 + tolerance:
         return "undefined", f"α = {alpha:.6g} > 1: π̂ scores above π*, so π* is not optimal"
-    return ("adaptable" if alpha >= beta - tolerance else "unadaptable"), None
+    return ("adaptable" if completes and alpha >= beta - tolerance else "unadaptable"), None
+
+
+def verdict_of_set(
+    *,
+    alpha_min: float,
+    alpha_max: float,
+    beta: float,
+    options: StudyOptions,
+    unknown: bool = False,
+    completion_min: float = 1.0,
+    completion_max: float = 1.0,
+    required_completion: float = 1.0,
+    seeds: int = 1,
+) -> tuple[str, str | None]:
+    """The verdict over a set of π̂ (every policy optimal under R̂, for every seed): ``adaptable``
+    or ``unadaptable`` only where every one of them is, else ``depends`` with the reason.
+
+    The bounds come from different policies, so the test is one-sided each way: where the
+    lowest α clears β and the least completing one completes, every policy is adaptable; where
+    the highest α or the most completing one fails, none is."""
+    slack = PROBABILITY_TOLERANCE
+    worst, _ = verdict_of(
+        alpha=alpha_min, beta=beta, options=options, unknown=unknown,
+        completes=completion_min >= required_completion - slack,
+    )
+    best, reason = verdict_of(
+        alpha=alpha_max, beta=beta, options=options, unknown=unknown,
+        completes=completion_max >= required_completion - slack,
+    )
+    if best == "undefined":
+        return best, reason
+    if worst == "adaptable":
+        return "adaptable", None
+    if best == "unadaptable":
+        if completion_max < required_completion - slack:
+            return "unadaptable", (
+                f"π̂ completes the task with probability {completion_max:.10g} < the required "
+                f"{required_completion:.10g} (thesis 6.3: β exists to make π̂ complete the task)"
+            )
+        return "unadaptable", None
+    where = "R̂'s tied optimal actions" + (f" and its {seeds} seeds" if seeds > 1 else "")
+    return "depends", (
+        f"α ranges over [{alpha_min:.6g}, {alpha_max:.6g}] across {where}"
+        + (f", completion over [{completion_min:.6g}, {completion_max:.6g}]" if completion_min < completion_max else "")
+        + f": the demonstrations do not decide it against β = {beta:.6g}"
+    )
 
 
 def preference_case_of(*, demonstrations_optimal: bool, reached_ties: bool, unknown: bool = False) -> str:

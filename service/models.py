@@ -311,6 +311,19 @@ class EvaluationRow(Base):
     """Mean variance across the ensemble of P̂[a ≻ b] on the participant's pairs."""
     member_rewards: Mapped[np.ndarray | None] = mapped_column(NumpyArray)
     """[K, S] each ensemble member's normalised R̂: what suggestions rank the next pairs with."""
+    alpha_min: Mapped[float | None] = mapped_column(Float)
+    """The lowest α over every policy optimal under R̂, for every seed; null before migration 0006."""
+    alpha_max: Mapped[float | None] = mapped_column(Float)
+    seed_alphas: Mapped[list[Any] | None]
+    """α of π̂ for each seed of the ensemble, the learner's seed first."""
+    relative_alpha: Mapped[float | None] = mapped_column(Float)
+    """(E[R(π̂)] − E[R(π̃)]) / (E[R(π*)] − E[R(π̃)]): α in units that shifting R does not move."""
+    learned_completion: Mapped[float | None] = mapped_column(Float)
+    """The probability that π̂ completes the task."""
+    required_completion: Mapped[float | None] = mapped_column(Float)
+    """The probability of completing the study requires (by default π*'s own)."""
+    reward_inputs: Mapped[str] = mapped_column(String(20), default="state", server_default="state")
+    """state | state_action | transition: what the learned reward reads, r(s), r(s, a) or r(s, a, s′)."""
     mlflow_run_id: Mapped[str | None] = mapped_column(String(64))
     in_mlflow: Mapped[bool] = mapped_column(Boolean, default=False, index=True)
     """The run is fully logged; False means ``prefeval sync`` still has it to do."""

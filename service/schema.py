@@ -554,6 +554,24 @@ class EvaluationFigures(_Open):
     ensemble_disagreement: float | None = Field(
         default=None, description="Mean variance across the ensemble of P̂[a ≻ b] on the participant's pairs."
     )
+    alpha_min: float | None = Field(
+        default=None, description="The lowest α over every policy optimal under R̂, for every seed of the ensemble."
+    )
+    alpha_max: float | None = Field(
+        default=None, description="The highest such α; the verdict is `depends` where the two straddle β."
+    )
+    seed_alphas: list[float] | None = Field(default=None, description="α of π̂ for each seed, the learner's first.")
+    relative_alpha: float | None = Field(
+        default=None,
+        description="(E[R(π̂)] − E[R(π̃)]) / (E[R(π*)] − E[R(π̃)]): 1 at π*, 0 at π̃, unmoved by shifting R.",
+    )
+    learned_completion: float | None = Field(default=None, description="The probability that π̂ completes the task.")
+    required_completion: float | None = Field(
+        default=None, description="The probability of completing the task the study requires (default: π*'s)."
+    )
+    reward_inputs: str = Field(
+        default="state", description="What the learned reward reads: state, state_action or transition."
+    )
     mlflow_run_id: str | None = None
     in_mlflow: bool
 

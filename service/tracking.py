@@ -428,7 +428,11 @@ def run_metrics(evaluation: Evaluation) -> dict[str, float]:
         value = getattr(evaluation, key)
         if value is not None:
             out[f"{key}_min"], out[f"{key}_max"] = float(value[0]), float(value[1])
-    for key in ("comparison_accuracy", "ensemble_disagreement"):  # learned from comparisons only
+    optional = (  # comparisons only; null before migration 0006 or where it means nothing
+        "comparison_accuracy", "ensemble_disagreement", "alpha_min", "alpha_max", "relative_alpha",
+        "learned_completion", "required_completion",
+    )
+    for key in optional:
         if getattr(evaluation, key) is not None:
             out[key] = float(getattr(evaluation, key))
     out[DONE_METRIC] = float(getattr(evaluation, DONE_METRIC))

@@ -156,8 +156,13 @@ def test_evaluate_thesis_optimal(evaluated):
 def test_evaluate_table():
     result = invoke("evaluate", "--env", THESIS_ENV, "--demos", THESIS_DEMOS)
     assert result.exit_code == 0, result.output
-    header, *rows, beta_line = result.stdout.splitlines()
+    header, *rows, beta_line, reason = result.stdout.splitlines()
     assert beta_line == "beta 0.7667 at horizon 4 steps"
+    # A π̂ that never completes the task is unadaptable, and the table says why.
+    assert reason == (
+        "P02-unadaptable: unadaptable because π̂ completes the task with probability 0 < the required 1 "
+        "(thesis 6.3: β exists to make π̂ complete the task)"
+    )
     columns = re.split(r"\s{2,}", header.strip())
     assert columns[0] == "participant" and "verdict" in columns and "alpha" in columns
     table = {cells[0]: dict(zip(columns, cells)) for cells in (re.split(r"\s{2,}", r.strip()) for r in rows)}
@@ -167,6 +172,7 @@ def test_evaluate_table():
         "P03-optimal": "adaptable",
     }
     assert float(table["P01-adaptable"]["alpha"]) == pytest.approx(0.9)
+    assert table["P01-adaptable"]["alpha_interval"] == "0.9"  # no seed and no tie of R̂ moves it
     assert table["P03-optimal"]["preference_case"] == "tie_breaking"
 
 
