@@ -5,15 +5,20 @@ are equal. The Bradley–Terry model reads that answer as
 
     P̂[σ¹ ≻ σ²] = exp Σ R̂(σ¹) / (exp Σ R̂(σ¹) + exp Σ R̂(σ²)) = σ(Σ R̂(σ¹) − Σ R̂(σ²)),
 
-with Σ R̂(σ) the trajectory's return under R̂ (a state reward paid on arrival, discounted by γ^t
-as everywhere in prefeval). As Christiano et al., a fixed share of answers is assumed to be
-uniformly random (``random_answer_rate``, default 0.1), so P = (1 − ε) σ(Δ) + ε / 2 and a
+with Σ R̂(σ) the trajectory's return under R̂, discounted by γ^t as everywhere in prefeval: the
+sum over its steps s_t -a_t-> s_{t+1} of r(s_{t+1}) (a state reward paid on arrival),
+r(s_t, a_t) or r(s_t, a_t, s_{t+1}) (``reward_inputs``, prefeval.rewards). As Christiano et al.,
+a fixed share of answers is assumed to be uniformly random (``random_answer_rate``, default
+0.1), so P = (1 − ε) σ(Δ) + ε / 2 and a
 single wrong answer cannot push R̂ to infinity. The loss is the cross-entropy against the
 label: 1 for ``a``, 0 for ``b`` and 0.5 for ``equal`` (thesis 3.1: a tie is an answer too).
 
 R̂ is the mean of an ensemble (default 5 members), each trained on a bootstrap resample of the
-participant's answers and initialised from its own seed, each normalised (zero mean, unit
-standard deviation over the states: Bradley–Terry fixes neither) before the mean. The spread
+participant's answers and initialised from its own seed, each scaled to unit standard deviation
+over its entries (Bradley–Terry fixes no scale) before the mean. A member is not centred: with
+absorbing terminal states episodes have different lengths, and subtracting a constant from
+every entry adds a constant per step, which changes the value of episodes of different lengths
+and so the member's optimal policy (dividing by a positive number changes no policy). The spread
 of the members' P̂ on a pair is the ensemble's disagreement, which ranks the pairs worth asking
 next. The reward network is the one Deep MaxEnt IRL uses (``BatchedRewardNetwork``): every
 participant's members are columns of one batched computation.
@@ -36,6 +41,7 @@ from prefeval.demonstrations import LABELS, Comparison, DemonstrationSet, Trajec
 from prefeval.errors import ConfigError, DivergenceError
 from prefeval.irl import BatchedRewardNetwork, IRLConfig, demonstration_gradient, standardize
 from prefeval.mdp import TabularMDP
+from prefeval.rewards import check_reward_inputs, network_inputs, reward_shape, step_entries
 from prefeval.threads import threads_for
 
 __all__ = ["LABELS", "Comparison", "ComparisonConfig", "ComparisonResult", "ComparisonSet", "learn_from_comparisons"]
@@ -59,7 +65,8 @@ class ComparisonConfig:
     seed: int = 0
     """Member k starts from seed + k; the resamples come from the same seed."""
     comparison_weight: float = 1.0
-    """Learner ``both`` (Ibarz et al. 2018): loss = demonstration NLL + comparison_weight · cross-entropy."""
+    """Learner ``both`` (one reward on both likelihoods, as DemPref, Palan et al. 2019, and Bıyık et
+    al. 2022): loss = demonstration NLL + comparison_weight · cross-entropy."""
     query_ties_first: bool = False
     """Suggest pairs whose two trajectories tie under R first: where a preference shows (thesis 3.1)."""
 
@@ -101,9 +108,10 @@ class ComparisonResult:
 
     participant: str
     learned_reward: np.ndarray
-    """[S] float64: the mean of the normalised members."""
+    """float64, the mean of the normalised members: [S], [S, A] or [S, A, U] by ``reward_inputs``."""
     member_rewards: np.ndarray
-    """[K, S] float64: each member, normalised."""
+    """[K, ...] float64: each member, scaled to unit standard deviation (the shape of ``learned_reward``
+    after the member axis); each has the optimal policy of the network it came from."""
     loss: list[float]
     """Per iteration: the cross-entropy per answer, averaged over the members."""
     accuracy: float | None
@@ -118,7 +126,14 @@ class ComparisonResult:
 
 def arrival_weights(mdp: TabularMDP, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]:
     """(states [L], weights [L]): the return under a state reward r is Σ weights · r[states]."""
-    return trajectory.states[1:], mdp.discount ** np.arange(len(trajectory), dtype=np.float64)
+    return return_weights(mdp, trajectory, "state")
+
+
+def return_weights(mdp: TabularMDP, trajectory: Trajectory, reward_inputs: str) -> tuple[np.ndarray, np.ndarray]:
+    """(entries [L], weights [L]): the return under a reward r of ``reward_inputs`` is
+    Σ weights · r.flat[entries], one entry per step (prefeval.rewards.step_entries)."""
+    entries = step_entries(mdp=mdp, states=trajectory.states, actions=trajectory.actions, reward_inputs=reward_inputs)
+    return entries, mdp.discount ** np.arange(len(trajectory), dtype=np.float64)
 
 
 def preference_probability(difference: torch.Tensor, *, random_answer_rate: float) -> torch.Tensor:
@@ -137,10 +152,11 @@ class _HasComparisons(Protocol):
 
 @dataclass(frozen=True)
 class _Answers:
-    """A batch's answers as tensors: Δ[n] = Σ_e coefficient_e · r[state_e, column of n]."""
+    """A batch's answers as tensors: Δ[n] = Σ_e coefficient_e · r[entry_e, column of n], r's rows
+    the entries of the reward array in row-major order (states, (s, a) or (s, a, u))."""
 
     entry_answer: torch.Tensor  # [E] which answer an entry of a or b belongs to
-    entry_state: torch.Tensor  # [E] arrival state
+    entry_state: torch.Tensor  # [E] the reward row paid: arrival state, (s, a) or (s, a, u) flattened
     entry_coefficient: torch.Tensor  # [E] +γ^t for a, −γ^t for b
     participant: torch.Tensor  # [N] participant of each answer
     label: torch.Tensor  # [N]
@@ -149,7 +165,8 @@ class _Answers:
 
 
 def _answers(
-    mdp: TabularMDP, sets: Sequence[_HasComparisons], config: ComparisonConfig, dtype: torch.dtype
+    mdp: TabularMDP, sets: Sequence[_HasComparisons], config: ComparisonConfig, dtype: torch.dtype,
+    reward_inputs: str = "state",
 ) -> _Answers:
     answer, state, coefficient, participant, label = [], [], [], [], []
     weight = []
@@ -158,7 +175,7 @@ def _answers(
         count = len(comparison_set.comparisons)
         for comparison in comparison_set.comparisons:
             for trajectory, sign in ((comparison.a, 1.0), (comparison.b, -1.0)):
-                states, weights = arrival_weights(mdp, trajectory)
+                states, weights = return_weights(mdp, trajectory, reward_inputs)
                 answer.append(np.full(len(states), n))
                 state.append(states)
                 coefficient.append(sign * weights)
@@ -190,7 +207,8 @@ def _answers(
 
 
 def return_differences(reward: torch.Tensor, answers: _Answers, n_members: int) -> torch.Tensor:
-    """Σ r(a) − Σ r(b) for every answer and member: reward [S, P · K] -> [N, K]."""
+    """Σ r(a) − Σ r(b) for every answer and member: reward [R, P · K] -> [N, K], R the rows of
+    the reward array (S, S·A or S·A·U, as ``_answers`` was built for)."""
     n_states = reward.shape[0]
     by_member = reward.view(n_states, -1, n_members)  # [S, P, K]
     entry_participant = answers.participant[answers.entry_answer]
@@ -227,19 +245,24 @@ def learn_from_comparisons(
     demonstrations: Sequence[DemonstrationSet] | None = None,
     irl: IRLConfig | None = None,
     device: torch.device | str | None = None,
+    reward_inputs: str = "state",
 ) -> list[ComparisonResult]:
     """Learn R̂ for every participant's comparisons at once; one result per set, in order.
 
     ``hidden_sizes`` and the feature handling are those of the study's IRL settings, so a reward
     learned from comparisons is the same kind of function as one learned from demonstrations.
 
-    With ``demonstrations`` (one set per comparison set, in the same order; learner ``both``,
-    Ibarz et al. 2018), every member descends on NLL + ``comparison_weight`` · cross-entropy,
-    NLL the MaxEnt negative log-likelihood of the participant's demonstrations per trajectory
-    (``irl`` gives its soft value tolerance), through ``irl.demonstration_gradient``.
-    ``device`` (the study's ``irl.device``, resolved) holds every tensor of the training.
+    With ``demonstrations`` (one set per comparison set, in the same order; learner ``both``),
+    every member descends on NLL + ``comparison_weight`` · cross-entropy on one reward, NLL the
+    MaxEnt negative log-likelihood of the participant's demonstrations per trajectory (``irl``
+    gives its soft value tolerance), through ``irl.demonstration_gradient``: demonstrations and
+    preferences in one likelihood, as DemPref (Palan et al. 2019) and Bıyık et al. 2022 (Ibarz
+    et al. 2018 instead pretrain a policy on demonstrations and learn the reward from
+    preferences alone). ``device`` (the study's ``irl.device``, resolved) holds every tensor of
+    the training. ``reward_inputs`` (prefeval.rewards): R̂ is r(s), r(s, a) or r(s, a, s′).
     """
     config.check()
+    check_reward_inputs(reward_inputs)
     if not comparison_sets:
         return []
     empty = [s.participant for s in comparison_sets if not s.comparisons]
@@ -255,11 +278,16 @@ def learn_from_comparisons(
             irl or IRLConfig(), dtype=str(dtype).removeprefix("torch."), device=target.type
         )
         demonstration_term = demonstration_gradient(
-            mdp=mdp, demonstrations=[d for d in demonstrations for _ in range(n_members)], config=irl_config
+            mdp=mdp, demonstrations=[d for d in demonstrations for _ in range(n_members)], config=irl_config,
+            reward_inputs=reward_inputs,
         )
+    shape = reward_shape(mdp, reward_inputs)
     with threads_for(mdp.n_states * n_sets * n_members * (mdp.n_actions if demonstrations is not None else 1)):
-        features = reward_inputs(mdp, dtype, standardize_features).to(target)
-        answers = _on(_answers(mdp, comparison_sets, config, dtype), target)
+        features = network_inputs(
+            mdp=mdp, state_features=state_inputs(mdp, dtype, standardize_features).to(target),
+            reward_inputs=reward_inputs,
+        )
+        answers = _on(_answers(mdp, comparison_sets, config, dtype, reward_inputs), target)
         network = BatchedRewardNetwork(
             n_participants=n_sets, n_features=features.shape[1], hidden_sizes=hidden_sizes, seed=config.seed,
             dtype=dtype, members=n_members,
@@ -283,7 +311,8 @@ def learn_from_comparisons(
             if demonstration_term is None:
                 total.backward()
             else:
-                gradient, nll = demonstration_term(reward.detach())
+                gradient, nll = demonstration_term(reward.detach().view(*shape, -1))
+                gradient = gradient.reshape(reward.shape)
                 torch.autograd.backward(
                     [config.comparison_weight * total, reward], [None, gradient.to(target, dtype)]
                 )
@@ -308,10 +337,8 @@ def learn_from_comparisons(
             cpu_answers = _on(answers, torch.device("cpu"))
             difference = return_differences(raw, _as_float64(cpu_answers), n_members)
             probability = preference_probability(difference, random_answer_rate=config.random_answer_rate)
-            members = raw.view(mdp.n_states, n_sets, n_members)
-            std = members.std(dim=0, unbiased=False, keepdim=True)
-            normalised = (members - members.mean(dim=0, keepdim=True)) / torch.where(std > 0, std, torch.ones_like(std))
-            learned = normalised.mean(dim=2)  # [S, P]
+            normalised = normalised_members(raw.view(raw.shape[0], n_sets, n_members))
+            learned = normalised.mean(dim=2)  # [R, P]
             agree = _mean_agreement(learned, cpu_answers)
     out = []
     for p, comparison_set in enumerate(comparison_sets):
@@ -320,8 +347,8 @@ def learn_from_comparisons(
         out.append(
             ComparisonResult(
                 participant=comparison_set.participant,
-                learned_reward=learned[:, p].numpy().copy(),
-                member_rewards=normalised[:, p, :].T.numpy().copy(),
+                learned_reward=learned[:, p].numpy().reshape(shape).copy(),
+                member_rewards=normalised[:, p, :].T.numpy().reshape(n_members, *shape).copy(),
                 loss=losses[p],
                 accuracy=agree[p],
                 disagreement=float(variance.mean()),
@@ -332,8 +359,19 @@ def learn_from_comparisons(
     return out
 
 
-def reward_inputs(mdp: TabularMDP, dtype: torch.dtype, standardize_features: bool) -> torch.Tensor:
-    """The network's input [S, F (+1)]: the state features, and whether the state is terminal.
+def normalised_members(members: torch.Tensor) -> torch.Tensor:
+    """Each member ([R, P, K]: rows of the reward, participant, member) divided by its standard
+    deviation over the rows (1 where that is 0). Not centred: a constant per entry is a constant
+    per step, which changes the optimal policy where episodes have different lengths; a positive
+    scale changes no policy."""
+    std = members.std(dim=0, unbiased=False, keepdim=True)
+    return members / torch.where(std > 0, std, torch.ones_like(std))
+
+
+def state_inputs(mdp: TabularMDP, dtype: torch.dtype, standardize_features: bool) -> torch.Tensor:
+    """The network's state input [S, F (+1)]: the state features, and whether the state is terminal
+    (``prefeval.rewards.network_inputs`` adds the action and the next state for the other
+    reward inputs).
 
     A state reward paid on arrival is paid once in a terminal state and on every arrival
     elsewhere, so a return compared by Bradley–Terry depends on which states end the episode.

@@ -6,7 +6,10 @@
 
 R̂ comes from the participant's demonstrations (``learner: demonstrations``), its pairwise
 comparisons (``comparisons``: a Bradley–Terry ensemble, prefeval.comparisons) or both at once
-(``both``, Ibarz et al. 2018); everything after R̂ is the same for the three.
+(``both``: one reward on the demonstration likelihood plus the comparison loss, as DemPref,
+Palan et al. 2019, and Bıyık et al. 2022); everything after R̂ is the same for the three. R̂ is
+r(s), r(s, a) or r(s, a, s′) (``reward_inputs``, prefeval.rewards); planning reads each as
+one expected reward per step (``planning_reward``).
 
 ``solve`` computes the environment's side once; ``evaluate`` learns every participant of a
 batch together and scores each one. All expectations are exact.
@@ -39,13 +42,13 @@ from prefeval.planning import (
     EnvironmentSolution,
     PlanningResult,
     action_sequence,
-    arrival_reward,
     distinct_actions,
     evaluate_policy,
     solve_environment,
     value_iteration,
 )
 from prefeval.qlearning import QLearningConfig, q_learning
+from prefeval.rewards import check_reward_inputs, expected_reward, slot_reward
 from prefeval.threads import threads_for
 from prefeval.verdict import Scoring, StudyOptions, preference_case_of, scoring, verdict_of
 
@@ -64,15 +67,18 @@ class EvaluationConfig:
     ensemble) | both (one reward on the demonstration likelihood plus the comparison loss)."""
     comparisons: ComparisonConfig = field(default_factory=ComparisonConfig)
     """How R̂ is learned from comparisons (learner comparisons or both)."""
+    reward_inputs: str = "state"
+    """What R̂ is a function of (prefeval.rewards): state r(s′) paid on arrival | state_action
+    r(s, a) | transition r(s, a, s′); the same for every learner."""
 
     STUDY_KEYS = StudyOptions.KEYS
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> EvaluationConfig:
-        """Keys: ``irl``, ``solver``, ``q_learning``, ``learner``, ``comparisons`` and the study
-        options at the top level."""
+        """Keys: ``irl``, ``solver``, ``q_learning``, ``learner``, ``comparisons``,
+        ``reward_inputs`` and the study options at the top level."""
         data = dict(data or {})
-        allowed = {"irl", "solver", "q_learning", "learner", "comparisons", *cls.STUDY_KEYS}
+        allowed = {"irl", "solver", "q_learning", "learner", "comparisons", "reward_inputs", *cls.STUDY_KEYS}
         unknown = sorted(set(data) - allowed)
         if unknown:
             raise ConfigError(
@@ -107,6 +113,7 @@ class EvaluationConfig:
             study=options,
             learner=learner,
             comparisons=ComparisonConfig.from_dict(comparisons),
+            reward_inputs=check_reward_inputs(data.get("reward_inputs", "state")),
         )
 
     def check_environment(self, spec: dict[str, Any]) -> None:
@@ -131,6 +138,8 @@ class EvaluationConfig:
         if self.learner != "demonstrations":  # so a demonstrations study keeps the hash it always had
             out["learner"] = self.learner
             out["comparisons"] = config_to_dict(self.comparisons)
+        if self.reward_inputs != "state":  # likewise for a state-reward study
+            out["reward_inputs"] = self.reward_inputs
         return out
 
 
@@ -160,7 +169,8 @@ class Evaluation:
     evd: float
     """Expected value difference of π̂ (Levine et al. 2011): E[R(π*)] − E[R(π̂)]."""
     learned_reward: np.ndarray
-    """[S] R̂ per state."""
+    """R̂, by ``reward_inputs``: [S] r(s′) paid on arrival (state), [S, A] r(s, a) (state_action)
+    or [S, A, U] r(s, a, s′) (transition, aligned with ``mdp.successors``)."""
     learned_policy: np.ndarray
     """[T, S] int8 π̂, time-indexed (T = horizon) or stationary (T = 1)."""
     training_curve: TrainingCurve
@@ -196,8 +206,11 @@ class Evaluation:
     ensemble_disagreement: float | None = None
     """Mean over the participant's pairs of the variance of P̂[a ≻ b] across the ensemble."""
     member_rewards: np.ndarray | None = None
-    """[K, S] the ensemble members' normalised rewards (what suggestions rank pairs by); None
-    for learner demonstrations."""
+    """[K, ...] the ensemble members' rewards, each scaled to unit standard deviation, the shape of
+    ``learned_reward`` after the member axis (what suggestions rank pairs by); None for learner
+    demonstrations."""
+    reward_inputs: str = "state"
+    """What R̂ is a function of: state | state_action | transition (the shape of ``learned_reward``)."""
 
     def summary(self) -> dict[str, Any]:
         """The figures as plain JSON values (no per-state arrays)."""
@@ -234,6 +247,7 @@ class Evaluation:
             "optimal_actions": self.optimal_actions,
             "learned_actions": self.learned_actions,
             "learner": self.learner,
+            "reward_inputs": self.reward_inputs,
             "comparison_accuracy": self.comparison_accuracy,
             "ensemble_disagreement": self.ensemble_disagreement,
             "final_comparison_loss": (
@@ -341,7 +355,7 @@ def _tie_analysis(
     learned_q = true_q = None
     if at_tie.any():
         learned_q = _queried(value_iteration(
-            mdp=mdp, expected_reward=arrival_reward(mdp, learned_reward),
+            mdp=mdp, expected_reward=planning_reward(mdp=mdp, learned_reward=learned_reward),
             query=(step[at_tie], state[at_tie], participant[at_tie]),
         ))
     if (~optimal_here).any():
@@ -412,14 +426,21 @@ def _evaluate(
     results = learn(mdp=mdp, demonstrations=demonstrations, config=config, progress=progress)
     if not results:
         return []
-    learned_reward = torch.as_tensor(np.stack([r.learned_reward for r in results], axis=1))
+    learned_reward = torch.as_tensor(np.stack([r.learned_reward for r in results], axis=-1))
     if config.solver == "q_learning":
         learned_actions = torch.stack(
-            [q_learning(mdp=mdp, config=config.q_learning, state_reward=r.learned_reward).actions for r in results],
+            [
+                q_learning(
+                    mdp=mdp, config=config.q_learning, reward=slot_reward(mdp=mdp, reward=r.learned_reward)
+                ).actions
+                for r in results
+            ],
             dim=-1,
         )
     else:  # greedy and time-indexed under R̂, ties to the lowest action index
-        learned_actions = value_iteration(mdp=mdp, expected_reward=arrival_reward(mdp, learned_reward)).actions
+        learned_actions = value_iteration(
+            mdp=mdp, expected_reward=planning_reward(mdp=mdp, learned_reward=learned_reward)
+        ).actions
     learned_returns = evaluate_policy(mdp=mdp, actions=learned_actions)
     ranges = None
     if knowledge is not None and not unknown:
@@ -483,9 +504,17 @@ def _evaluate(
                 comparison_accuracy=result.accuracy,
                 ensemble_disagreement=result.disagreement,
                 member_rewards=result.member_rewards,
+                reward_inputs=config.reward_inputs,
             )
         )
     return evaluations
+
+
+def planning_reward(*, mdp: TabularMDP, learned_reward: torch.Tensor) -> torch.Tensor:
+    """The expected reward [S, A, B] π̂ is planned under, from B learned rewards of any shape
+    ([S, B], [S, A, B] or [S, A, U, B]; ``Evaluation.learned_reward`` stacked on a last axis):
+    the one place where R̂ becomes an expected reward (prefeval.rewards.expected_reward)."""
+    return expected_reward(mdp=mdp, reward=learned_reward)
 
 
 # -- what R̂ is learned from -------------------------------------------------------------------
@@ -499,14 +528,14 @@ class LearnedReward:
     """R̂ of one participant, whatever it was learned from."""
 
     learned_reward: np.ndarray
-    """[S] float64."""
+    """float64 [S], [S, A] or [S, A, U] by ``reward_inputs`` (``Evaluation.learned_reward``)."""
     curve: TrainingCurve
     iterations: int
     converged: bool
     accuracy: float | None = None
     disagreement: float | None = None
     member_rewards: np.ndarray | None = None
-    """[K, S] the ensemble's normalised members (comparison learners)."""
+    """[K, ...] the ensemble's scaled members (comparison learners)."""
 
 
 def learn(
@@ -523,7 +552,10 @@ def learn(
             LearnedReward(
                 learned_reward=r.learned_reward, curve=r.curve, iterations=r.iterations, converged=r.converged
             )
-            for r in learn_rewards(mdp=mdp, demonstrations=demonstrations, config=config.irl, progress=progress)
+            for r in learn_rewards(
+                mdp=mdp, demonstrations=demonstrations, config=config.irl, progress=progress,
+                reward_inputs=config.reward_inputs,
+            )
         ]
     both = config.learner == "both"
     settings = config.comparisons
@@ -531,6 +563,7 @@ def learn(
         mdp=mdp, comparison_sets=demonstrations, config=settings, hidden_sizes=config.irl.hidden_sizes,
         standardize_features=config.irl.standardize_features, dtype=config.irl.torch_dtype, progress=progress,
         demonstrations=demonstrations if both else None, irl=config.irl, device=config.irl.torch_device,
+        reward_inputs=config.reward_inputs,
     )
     out = []
     for r in results:

@@ -33,6 +33,20 @@ iteration, truncated once the terms it leaves out are below the soft value toler
 visitation gap (logged, and the stopping rule) is the L1 norm of the step per demonstrated
 step in both cases: |μ_D − E[μ]| with a finite horizon, its discounted analogue without.
 
+Rewards on actions and transitions (``reward_inputs``, prefeval.rewards): the network reads the
+state features with a one-hot action (r(s, a)), and the next state's features (r(s, a, s′)),
+and soft value iteration adds r̄(s, a) = Σ_u T(s, a, u) r(s, a, u) (r(s, a) itself) to Q. From
+Q(s, a) = r̄(s, a) + E_{s'}[γ V(s')], ∂V(s)/∂r̄(x, b) is the discounted state-action visitation
+from s counted from k = 0, so the same steps give
+
+    ∂L/∂r̄(s, a) = μ_D(s, a) − E[μ(s, a)]                       (finite horizon; E over t < H)
+                 = μ_D(s, a) + π(a | s) (ρ + γ D(ρ))(s)          (discounted, live s)
+
+with μ_D(s, a) = Σ_t w_t e_{(s_t, a_t)}, ρ and D as above (ρ + γ D(ρ) = Σ_{k≥0} γ^k ρ P_π^k),
+and ∂L/∂r(s, a, u) = T(s, a, u) ∂L/∂r̄(s, a). The finite-horizon step is exact under the same
+conditions as for states (γ = 1, deterministic); the tests check both by finite differences.
+These run as torch ops (the compiled kernels take state rewards only).
+
 Linear MaxEnt (Ziebart et al. 2008) is the same code with no hidden layer. The SVF losses of
 thesis 4.3.2 (mean squared or absolute error between E[μ] and μ_D) backpropagate through the
 soft value iteration and the propagation instead of using the closed-form gradient.
@@ -60,10 +74,12 @@ from prefeval.mdp import TabularMDP
 from prefeval.planning import (
     SoftSolution,
     ValuePolicies,
+    expected_action_visitation,
     expected_visitation,
     log_likelihood_terms,
     soft_value_iteration,
 )
+from prefeval.rewards import action_reward, check_reward_inputs, network_inputs, reward_shape
 from prefeval.threads import threads_for
 
 LOSSES = ("likelihood", "svf_mse", "svf_mae")
@@ -160,7 +176,8 @@ class TrainingCurve:
     loss: list[float] = field(default_factory=list)
     """Per iteration: the negative log-likelihood per trajectory (or the SVF loss)."""
     visitation_gap: list[float] = field(default_factory=list)
-    """Per iteration: Σ_s |∂L/∂r(s)| divided by the steps per trajectory, L the log-likelihood.
+    """Per iteration: Σ_s |∂L/∂r(s)| divided by the steps per trajectory, L the log-likelihood
+    (Σ over the entries of r(s, a) or r(s, a, s′) for those rewards).
     With a finite horizon that is Σ_s |μ_D(s) − E[μ](s)|; with a discounted infinite horizon it
     is the L1 norm of Σ_t w_t T(·|s_t, a_t) + D(ρ) (module docstring), the discounted analogue.
     The SVF losses log Σ_s |μ_D(s) − E[μ](s)|, E[μ] undiscounted over the demonstration length."""
@@ -175,7 +192,8 @@ class IRLResult:
 
     participant: str
     learned_reward: np.ndarray
-    """[S] float64: R̂(s), paid on arrival in s."""
+    """float64 R̂: [S] r(s) paid on arrival in s, [S, A] r(s, a) or [S, A, U] r(s, a, s′)
+    (aligned with ``mdp.successors``), by ``reward_inputs`` (prefeval.rewards)."""
     curve: TrainingCurve
     iterations: int
     converged: bool
@@ -263,6 +281,7 @@ class _Demos:
     arrival: torch.Tensor | None = None  # [S, P] Σ_t w_t T(·|s_t, a_t)
     signed_start: torch.Tensor | None = None  # [S, P] ρ = Σ_t w_t (γ T(·|s_t, a_t) − e_{s_t})
     propagation_steps: int = 0  # terms of D(ρ) kept
+    action_visitation: torch.Tensor | None = None  # [S, A, P] μ_D(s, a) = Σ_t w_t e_{(s_t, a_t)}; action rewards
 
 
 def _propagation_steps(discount: float, mass: float, tolerance: float) -> int:
@@ -276,10 +295,11 @@ def _propagation_steps(discount: float, mass: float, tolerance: float) -> int:
 
 def _demos_as_tensors(
     mdp: TabularMDP, sets: list[DemonstrationSet], dtype: torch.dtype, propagation_tolerance: float = 1e-6,
-    device: torch.device | str = "cpu",
+    device: torch.device | str = "cpu", reward_inputs: str = "state",
 ) -> _Demos:
     """``propagation_tolerance``: infinite horizon, the most that truncating D(ρ) may leave out
-    of the gradient's L1 norm per step (the unit of the visitation gap)."""
+    of the gradient's L1 norm per step (the unit of the visitation gap). ``reward_inputs`` other
+    than state also builds μ_D(s, a)."""
     n_states = mdp.n_states
     visitation = np.stack([d.arrival_visitation(n_states) for d in sets], axis=1)
     rows: dict[tuple[int, int], np.ndarray] = {}  # (participant, length) -> start mass [S]
@@ -328,6 +348,15 @@ def _demos_as_tensors(
     def as_long(parts: list[np.ndarray]) -> torch.Tensor:
         return torch.as_tensor(np.concatenate(parts), dtype=torch.long, device=device)
 
+    action_visitation = None
+    if reward_inputs != "state":
+        s, a, p, w = (np.concatenate(x) for x in (s_, a_, p_, w_))
+        flat_index = (s * mdp.n_actions + a) * len(sets) + p
+        counts = np.bincount(flat_index, weights=w, minlength=mdp.n_states * mdp.n_actions * len(sets))
+        action_visitation = torch.as_tensor(
+            counts.reshape(mdp.n_states, mdp.n_actions, len(sets)), dtype=dtype, device=device
+        )
+
     return _Demos(
         visitation=torch.as_tensor(visitation, dtype=dtype, device=device),
         starts=torch.as_tensor(np.stack([rows[k] for k in keys], axis=1), dtype=dtype, device=device),
@@ -343,6 +372,7 @@ def _demos_as_tensors(
         arrival=arrival,
         signed_start=signed_start,
         propagation_steps=propagation_steps,
+        action_visitation=action_visitation,
     )
 
 
@@ -353,8 +383,11 @@ def standardize(features: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
     return (x - x.mean(dim=0)) / torch.where(std > 0, std, torch.ones_like(std))
 
 
-def _visitation(mdp: TabularMDP, policies: Sequence[torch.Tensor], demos: _Demos, n_participants: int) -> torch.Tensor:
-    """E[μ] [S, P]: propagate each (participant, length) row, then sum rows per participant."""
+def _visitation(
+    mdp: TabularMDP, policies: Sequence[torch.Tensor], demos: _Demos, n_participants: int, actions: bool = False
+) -> torch.Tensor:
+    """E[μ] [S, P]: propagate each (participant, length) row, then sum rows per participant.
+    ``actions``: the state-action visitation E[μ(s, a)] [S, A, P] instead."""
     identity = len(demos.row_participant) == n_participants and bool(
         (demos.row_participant == torch.arange(n_participants, device=demos.row_participant.device)).all()
     )
@@ -366,13 +399,12 @@ def _visitation(mdp: TabularMDP, policies: Sequence[torch.Tensor], demos: _Demos
         else:
             policies = [p.index_select(2, demos.row_participant) for p in policies]
         active = demos.row_steps
-    rows = expected_visitation(
-        mdp=mdp, policies=policies, start=demos.starts, n_steps=demos.n_steps, active_steps=active
-    )
+    propagation = expected_action_visitation if actions else expected_visitation
+    rows = propagation(mdp=mdp, policies=policies, start=demos.starts, n_steps=demos.n_steps, active_steps=active)
     if identity:
         return rows
-    out = torch.zeros(rows.shape[0], n_participants, dtype=rows.dtype, device=rows.device)
-    return out.index_add_(1, demos.row_participant, rows)
+    out = torch.zeros(*rows.shape[:-1], n_participants, dtype=rows.dtype, device=rows.device)
+    return out.index_add_(rows.dim() - 1, demos.row_participant, rows)
 
 
 def _discounted_propagation(mdp: TabularMDP, policy: torch.Tensor, start: torch.Tensor, n_steps: int) -> torch.Tensor:
@@ -433,13 +465,60 @@ def _likelihood_gradient(mdp: TabularMDP, soft: SoftSolution, demos: _Demos, n_p
     return demos.arrival + _discounted_propagation(mdp, soft.policies[0], demos.signed_start, demos.propagation_steps)
 
 
-def _negative_log_likelihood(
-    mdp: TabularMDP, soft: SoftSolution, reward: torch.Tensor, demos: _Demos, n_participants: int
+def _action_likelihood_gradient(
+    mdp: TabularMDP, soft: SoftSolution, demos: _Demos, n_participants: int
 ) -> torch.Tensor:
-    """[P] −Σ_t log π_t(a_t | s_t), averaged over each participant's trajectories."""
+    """[S, A, P] ∂/∂r̄(s, a) of Σ_t w_t log π(a_t | s_t) for an action reward r̄ (module docstring).
+
+    Finite horizon: μ_D(s, a) − E[μ(s, a)]. Discounted infinite horizon: μ_D(s, a) +
+    π(a | s) (ρ + γ D(ρ))(s) on live states, the same ρ and D as for a state reward.
+    """
+    assert demos.action_visitation is not None  # built for every reward_inputs but state
+    if mdp.finite_horizon:
+        return demos.action_visitation - _visitation(mdp, soft.policies, demos, n_participants, actions=True)
+    assert demos.signed_start is not None  # _demos_as_tensors sets it for every infinite-horizon MDP
+    policy = soft.policies[0]
+    propagated = _discounted_propagation(mdp, policy, demos.signed_start, demos.propagation_steps)
+    discounted = torch.add(demos.signed_start, propagated, alpha=mdp.discount)  # Σ_{k≥0} γ^k ρ P_π^k
+    tensors = mdp.tensors(policy.dtype, policy.device)
+    if tensors.any_terminal:
+        discounted = discounted * tensors.live[:, None]
+    return demos.action_visitation + policy * discounted[:, None, :]
+
+
+def _reward_gradient(
+    mdp: TabularMDP, soft: SoftSolution, demos: _Demos, n_participants: int, reward_inputs: str
+) -> torch.Tensor:
+    """∂L/∂r of the log-likelihood for a reward of ``reward_inputs``, the reward's shape:
+    [S, P], [S, A, P], or [S, A, U, P] = T(s, a, u) ∂L/∂r̄(s, a)."""
+    if reward_inputs == "state":
+        return _likelihood_gradient(mdp, soft, demos, n_participants)
+    gradient = _action_likelihood_gradient(mdp, soft, demos, n_participants)
+    if reward_inputs == "state_action":
+        return gradient
+    probabilities = mdp.tensors(gradient.dtype, gradient.device).probabilities
+    return probabilities[..., None] * gradient[:, :, None, :]
+
+
+def _planning_rewards(
+    mdp: TabularMDP, reward: torch.Tensor, reward_inputs: str
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """(state reward [S, P] or None, action reward r̄ [S, A, P] or None) of a learned reward
+    array of ``reward_inputs``, as soft value iteration takes them."""
+    if reward_inputs == "state":
+        return reward, None
+    return None, action_reward(mdp=mdp, reward=reward)
+
+
+def _negative_log_likelihood(
+    mdp: TabularMDP, soft: SoftSolution, reward: torch.Tensor | None, demos: _Demos, n_participants: int,
+    acting: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """[P] −Σ_t log π_t(a_t | s_t), averaged over each participant's trajectories (``reward``
+    the state reward, ``acting`` the action reward r̄ [S, A, P], as the values were solved under)."""
     log_p = log_likelihood_terms(
         mdp=mdp, solution=soft, state_reward=reward, steps=demos.step_t,
-        states=demos.step_s, actions=demos.step_a, columns=demos.step_p,
+        states=demos.step_s, actions=demos.step_a, columns=demos.step_p, action_reward=acting,
     )
     total = torch.zeros(n_participants, dtype=log_p.dtype, device=log_p.device)
     return total.index_add_(0, demos.step_p, -log_p * demos.step_w)
@@ -451,16 +530,19 @@ def learn_rewards(
     demonstrations: list[DemonstrationSet],
     config: IRLConfig = IRLConfig(),
     progress: Callable[[int, int], None] | None = None,
+    reward_inputs: str = "state",
 ) -> list[IRLResult]:
     """Learn R̂ for every demonstration set at once; returns one result per set, in order.
 
+    ``reward_inputs`` (prefeval.rewards): R̂ is r(s), r(s, a) or r(s, a, s′).
     ``progress(iteration, n_active)`` is called after every iteration.
     """
     config.check()
+    check_reward_inputs(reward_inputs)
     if not demonstrations:
         return []
     with threads_for(mdp.n_states * mdp.n_actions * len(demonstrations)):
-        return _learn_rewards(mdp, demonstrations, config, progress)
+        return _learn_rewards(mdp, demonstrations, config, progress, reward_inputs)
 
 
 def _learn_rewards(
@@ -468,6 +550,7 @@ def _learn_rewards(
     demonstrations: list[DemonstrationSet],
     config: IRLConfig,
     progress: Callable[[int, int], None] | None,
+    reward_inputs: str = "state",
 ) -> list[IRLResult]:
     dtype = config.torch_dtype
     device = config.torch_device
@@ -475,15 +558,16 @@ def _learn_rewards(
     features = standardize(mdp.features, dtype) if config.standardize_features else torch.as_tensor(
         mdp.features, dtype=dtype
     )
-    features = features.to(device)
+    features = network_inputs(mdp=mdp, state_features=features.to(device), reward_inputs=reward_inputs)
+    shape = (*reward_shape(mdp, reward_inputs), n_participants)  # of the reward array, rows = features' rows
     # Truncate D(ρ) no finer than the soft values it differentiates are converged.
     demos = _demos_as_tensors(
         mdp, demonstrations, dtype, propagation_tolerance=max(config.soft_tolerance, torch.finfo(dtype).eps),
-        device=device,
+        device=device, reward_inputs=reward_inputs,
     )
     network = BatchedRewardNetwork(  # initialised on the CPU, so every device starts from the same weights
         n_participants=n_participants,
-        n_features=mdp.n_features,
+        n_features=features.shape[1],
         hidden_sizes=config.hidden_sizes,
         seed=config.seed,
         dtype=dtype,
@@ -507,12 +591,16 @@ def _learn_rewards(
         by_chunks = not svf and network.chunked(features)
         reward = network.rewards(features) if by_chunks else network(features)
         with torch.set_grad_enabled(svf):
+            state_reward, paid_for_acting = _planning_rewards(
+                mdp, (reward if svf else reward.detach()).view(shape), reward_inputs
+            )
             soft = soft_value_iteration(  # line 4: the MaxEnt policy under r^n
                 mdp=mdp,
-                state_reward=reward if svf else reward.detach(),
+                state_reward=state_reward,
                 tolerance=config.soft_tolerance,
                 initial_values=warm_values,
                 reuse=None if svf else soft,
+                action_reward=paid_for_acting,
             )
             if not (svf or mdp.finite_horizon):
                 warm_values = soft.values
@@ -527,12 +615,17 @@ def _learn_rewards(
             loss = per_participant.detach()
             gap = difference.detach().abs().sum(0) / demos.steps_per_trajectory
         else:  # lines 5 and 7: ∂L/∂r of the log-likelihood L; we descend on the logged −L
-            gradient = _likelihood_gradient(mdp, soft, demos, n_participants)
+            gradient = _reward_gradient(mdp, soft, demos, n_participants, reward_inputs)
+            if reward_inputs != "state":
+                gradient = gradient.reshape(reward.shape)  # one row per input row
             if by_chunks:
                 network.accumulate_gradient(features, -gradient * mask)
             else:
                 reward.backward(-gradient * mask)
-            loss = _negative_log_likelihood(mdp, soft, reward, demos, n_participants)
+            if reward_inputs == "state":
+                loss = _negative_log_likelihood(mdp, soft, reward, demos, n_participants)
+            else:
+                loss = _negative_log_likelihood(mdp, soft, state_reward, demos, n_participants, acting=paid_for_acting)
             gap = gradient.abs().sum(0) / demos.steps_per_trajectory
 
         for p in torch.nonzero(active).flatten().tolist():
@@ -556,11 +649,11 @@ def _learn_rewards(
             for snapshot, parameter in zip(frozen, network.parameters()):
                 parameter[~active] = snapshot[~active]
 
-    learned = network.rewards(features).to(device="cpu", dtype=torch.float64).numpy()
+    learned = network.rewards(features).to(device="cpu", dtype=torch.float64).numpy().reshape(shape)
     return [
         IRLResult(
             participant=d.participant,
-            learned_reward=learned[:, p].copy(),
+            learned_reward=learned[..., p].copy(),
             curve=curves[p],
             iterations=iterations[p],
             converged=converged[p],
@@ -570,23 +663,30 @@ def _learn_rewards(
 
 
 def demonstration_gradient(
-    *, mdp: TabularMDP, demonstrations: list[DemonstrationSet], config: IRLConfig = IRLConfig()
+    *, mdp: TabularMDP, demonstrations: list[DemonstrationSet], config: IRLConfig = IRLConfig(),
+    reward_inputs: str = "state",
 ) -> Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
-    """For learners that add the MaxEnt demonstration likelihood to a loss of their own (Ibarz
-    et al. 2018; prefeval.comparisons): a function from state rewards r [S, P], column p for
-    ``demonstrations[p]``, to (∂NLL/∂r [S, P], NLL [P]), NLL the negative log-likelihood per
-    trajectory that ``learn_rewards`` logs. The demonstrations' tensors are built once."""
+    """For learners that add the MaxEnt demonstration likelihood to a loss of their own (learner
+    ``both``, prefeval.comparisons: DemPref, Palan et al. 2019; Bıyık et al. 2022): a function
+    from rewards r of ``reward_inputs`` ([S, P], [S, A, P] or [S, A, U, P]), column p for
+    ``demonstrations[p]``, to (∂NLL/∂r, the same shape; NLL [P]), NLL the negative
+    log-likelihood per trajectory that ``learn_rewards`` logs. The demonstrations' tensors are
+    built once."""
+    check_reward_inputs(reward_inputs)
     dtype = config.torch_dtype
     demos = _demos_as_tensors(
         mdp, demonstrations, dtype, propagation_tolerance=max(config.soft_tolerance, torch.finfo(dtype).eps),
-        device=config.torch_device,
+        device=config.torch_device, reward_inputs=reward_inputs,
     )
     n_participants = len(demonstrations)
 
     def gradient(reward: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         reward = reward.detach()
-        soft = soft_value_iteration(mdp=mdp, state_reward=reward, tolerance=config.soft_tolerance)
-        nll = _negative_log_likelihood(mdp, soft, reward, demos, n_participants)
-        return -_likelihood_gradient(mdp, soft, demos, n_participants), nll
+        state_reward, paid_for_acting = _planning_rewards(mdp, reward, reward_inputs)
+        soft = soft_value_iteration(
+            mdp=mdp, state_reward=state_reward, tolerance=config.soft_tolerance, action_reward=paid_for_acting
+        )
+        nll = _negative_log_likelihood(mdp, soft, state_reward, demos, n_participants, acting=paid_for_acting)
+        return -_reward_gradient(mdp, soft, demos, n_participants, reward_inputs), nll
 
     return gradient

@@ -501,15 +501,20 @@ class SoftSolution:
 def soft_value_iteration(
     *,
     mdp: TabularMDP,
-    state_reward: torch.Tensor,
+    state_reward: torch.Tensor | None = None,
     tolerance: float = 1e-6,
     max_iterations: int = 10_000,
     initial_values: torch.Tensor | None = None,
     reuse: SoftSolution | None = None,
+    action_reward: torch.Tensor | None = None,
 ) -> SoftSolution:
     """V_t(s) = log Σ_a exp Q_t(s, a), Q_t(s, a) = E_{s'}[r(s') + γ V_{t+1}(s')] (Ziebart 2010).
 
-    ``state_reward`` is [S, B]. Terminal states have value 0: nothing follows them. The
+    ``state_reward`` is [S, B], paid on arrival. ``action_reward`` [S, A, B] is r̄(s, a), paid
+    for acting (prefeval.rewards: an action or transition reward's expectation), added to Q:
+    Q_t(s, a) = r̄(s, a) + E_{s'}[r(s') + γ V_{t+1}(s')]; give either or both (a missing state
+    reward is 0). With an action reward the torch ops run (the compiled kernels take a state
+    reward only). Terminal states have value 0: nothing follows them. The
     infinite-horizon iteration stops when no value moves by more than ``tolerance`` times the
     largest |V| (at least 1). Written in plain differentiable torch ops, so the SVF losses can
     backpropagate through it; without a gradient it works in place. ``initial_values`` warm-starts
@@ -517,10 +522,18 @@ def soft_value_iteration(
     moved only a little). ``reuse``: a finite-horizon solution nobody needs any more, whose
     values array the compiled kernels may overwrite (IRL passes the previous iteration's).
     """
+    if state_reward is None:
+        if action_reward is None:
+            raise ValueError("soft_value_iteration takes a state_reward, an action_reward or both")
+        state_reward = action_reward.new_zeros(action_reward.shape[0], action_reward.shape[2])
     tensors = mdp.tensors(state_reward.dtype, state_reward.device)
     live = tensors.live[:, None]
-    in_place = not (torch.is_grad_enabled() and state_reward.requires_grad)
-    compiled = _kernels(state_reward, tensors, state_reward.numel() * mdp.n_actions)
+    grad = torch.is_grad_enabled()
+    in_place = not (
+        grad and (state_reward.requires_grad or (action_reward is not None and action_reward.requires_grad))
+    )
+    compiled = _kernels(state_reward, tensors, state_reward.numel() * mdp.n_actions) if action_reward is None else None
+    by_action = None if action_reward is None else action_reward.permute(1, 0, 2)  # [A, S, B], as q is laid out
 
     def backup(values_next: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         target = torch.add(state_reward, values_next, alpha=mdp.discount)
@@ -534,6 +547,8 @@ def soft_value_iteration(
         # Reduce over the action axis of an [A, S, B] array (the executed-action form's Q is
         # laid out so): contiguous, vectorised passes; the policy is a [S, A, B] view of it.
         q = tensors.expected_next(target).permute(1, 0, 2)
+        if by_action is not None:
+            q = q + by_action
         # log-sum-exp and the policy from one exponential: π = e / Σe, V = m + log Σe.
         m = q.amax(dim=0, keepdim=True)
         e = q.sub_(m).exp_() if in_place and q.is_contiguous() else (q - m).exp()
@@ -595,17 +610,22 @@ def log_likelihood_terms(
     *,
     mdp: TabularMDP,
     solution: SoftSolution,
-    state_reward: torch.Tensor,
+    state_reward: torch.Tensor | None,
     steps: torch.Tensor,
     states: torch.Tensor,
     actions: torch.Tensor,
     columns: torch.Tensor,
+    action_reward: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """log π_t(a | s) = Q_t(s, a) − V_t(s) at N demonstrated steps (time, state, action, column).
 
-    Computed from the stored values, so no [T, S, A] policy array is ever gathered.
+    Computed from the stored values, so no [T, S, A] policy array is ever gathered. The rewards
+    are those ``solution`` was solved under (``soft_value_iteration``): ``state_reward`` [S, B]
+    or None, ``action_reward`` [S, A, B] or None.
     """
-    tensors = mdp.tensors(state_reward.dtype, state_reward.device)
+    reference = state_reward if state_reward is not None else action_reward
+    assert reference is not None  # soft_value_iteration had one of them
+    tensors = mdp.tensors(reference.dtype, reference.device)
     finite = mdp.finite_horizon
     now = steps if finite else torch.zeros_like(steps)
     later = now + 1
@@ -613,8 +633,12 @@ def log_likelihood_terms(
     probabilities = tensors.probabilities[states, actions]  # [N, U]
     column = columns[:, None]
     later_values = solution.step_values[later[:, None], successors, column]
-    future = state_reward.detach()[successors, column] + mdp.discount * later_values
+    future = mdp.discount * later_values
+    if state_reward is not None:
+        future = state_reward.detach()[successors, column] + future
     q = (probabilities * future).sum(dim=1)
+    if action_reward is not None:
+        q = q + action_reward.detach()[states, actions, columns]
     return q - solution.step_values[now, states, columns]
 
 
@@ -664,6 +688,33 @@ def expected_visitation(
         if active_steps is not None and bool((active_steps <= t).any()):
             distribution = distribution * (active_steps > t).to(start.dtype)
         visitation += distribution
+    return visitation
+
+
+def expected_action_visitation(
+    *,
+    mdp: TabularMDP,
+    policies: Sequence[torch.Tensor],
+    start: torch.Tensor,
+    n_steps: int,
+    active_steps: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Expected state-action visitation E[μ(s, a)] [S, A, B] = Σ_t P(s_t = s) π_t(a | s) over
+    the steps t < ``n_steps`` taken from live states (terminal states do not act): the
+    visitation an action reward is paid by. ``start`` [S, B] and ``active_steps`` as for
+    ``expected_visitation``; torch ops (the compiled kernels propagate state mass only)."""
+    tensors = mdp.tensors(start.dtype, start.device)
+    live = tensors.live[:, None, None].to(start.dtype) if tensors.any_terminal else None
+    distribution = start
+    visitation = torch.zeros(start.shape[0], mdp.n_actions, start.shape[1], dtype=start.dtype, device=start.device)
+    for t in range(n_steps):
+        if active_steps is not None and bool((active_steps <= t).any()):
+            distribution = distribution * (active_steps > t).to(start.dtype)
+        flow = distribution[:, None, :] * policies[min(t, len(policies) - 1)]
+        if live is not None:
+            flow = flow * live
+        visitation += flow
+        distribution = tensors.propagate(flow)
     return visitation
 
 

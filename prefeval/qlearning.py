@@ -80,9 +80,12 @@ class QLearningResult:
 
 
 def q_learning(
-    *, mdp: TabularMDP, config: QLearningConfig = QLearningConfig(), state_reward: np.ndarray | None = None
+    *, mdp: TabularMDP, config: QLearningConfig = QLearningConfig(), state_reward: np.ndarray | None = None,
+    reward: np.ndarray | None = None,
 ) -> QLearningResult:
-    """Algorithm 1 under the true reward R(s, a, s'), or under a state reward [S] paid on arrival."""
+    """Algorithm 1 under the true reward R(s, a, s'), under a state reward [S] paid on arrival, or
+    under ``reward`` [S, A, U] paid per (s, a, successor slot) as ``mdp.rewards`` is laid out (a
+    learned reward of any shape through ``prefeval.rewards.slot_reward``)."""
     gamma = mdp.discount if config.discount is None else float(config.discount)
     if not mdp.finite_horizon and gamma >= 1.0:
         raise ConfigError("q_learning: 'discount' must be below 1 on an infinite-horizon MDP")
@@ -90,6 +93,13 @@ def q_learning(
         state_reward = np.asarray(state_reward, dtype=np.float64)
         if state_reward.shape != (mdp.n_states,):
             raise ValueError(f"state_reward has shape {list(state_reward.shape)}, expected [{mdp.n_states}]")
+    if reward is not None:
+        if state_reward is not None:
+            raise ValueError("q_learning takes a state_reward or a reward, not both")
+        reward = np.asarray(reward, dtype=np.float64)
+        if reward.shape != mdp.rewards.shape:
+            raise ValueError(f"reward has shape {list(reward.shape)}, expected {list(mdp.rewards.shape)}")
+    paid = mdp.rewards if reward is None else reward
     n_actions = mdp.n_actions
     n_tables = mdp.horizon if mdp.horizon is not None else 1  # T: Q_0 … Q_{H−1}, or one stationary Q
     episode_length = mdp.horizon if mdp.horizon is not None else config.max_steps
@@ -126,7 +136,7 @@ def q_learning(
             a = random_action[step] if explore[step] else int(values.argmax())
             slot = min(int(cumulative[s, a].searchsorted(pick[step], side="right")), last_slot)
             s2 = int(mdp.successors[s, slot])
-            r = mdp.rewards[s, a, slot] if state_reward is None else state_reward[s2]
+            r = paid[s, a, slot] if state_reward is None else state_reward[s2]
             t2 = t + 1 if mdp.finite_horizon else 0
             nxt = q.get(s2)  # an unvisited row is all 0, as Algorithm 1 initialises it
             future = 0.0 if terminal[s2] or t2 == n_tables or nxt is None else nxt[t2].max()

@@ -65,11 +65,11 @@ from prefeval.mdp import TabularMDP
 from prefeval.planning import (
     TIE_TOLERANCE,
     EnvironmentSolution,
-    arrival_reward,
     evaluate_policy,
     solve_environment,
     value_iteration,
 )
+from prefeval.rewards import expected_reward
 from prefeval.threads import threads_for
 from prefeval.verdict import StudyOptions, scoring, verdict_of
 
@@ -503,7 +503,8 @@ def candidate_pool(
 ) -> list[Candidate]:
     """Distinct trajectories to compare: rollouts of π* (every tie at random, so each way through
     a tie of R shows up), of π* with random actions (``EXPLORATION_RATES``), of π̃, of the
-    optimal policy of each state reward in ``rewards`` (name -> [S]: π̂, the ensemble's members)
+    optimal policy of each learned reward in ``rewards`` (name -> [S], [S, A] or [S, A, U], all of
+    one shape: π̂, the ensemble's members)
     and of the uniformly random policy; the first source of a trajectory is kept."""
     assert solution.optimal.best is not None  # solve_environment keeps it
     best = solution.optimal.best[..., 0].to(torch.float64)
@@ -513,8 +514,9 @@ def candidate_pool(
     ]
     if rewards:
         names = list(rewards)
-        stacked = torch.as_tensor(np.stack([rewards[n] for n in names], axis=1), dtype=torch.float64)
-        actions = value_iteration(mdp=mdp, expected_reward=arrival_reward(mdp, stacked)).actions  # [T, S, B]
+        stacked = torch.as_tensor(np.stack([rewards[n] for n in names], axis=-1), dtype=torch.float64)
+        expected = expected_reward(mdp=mdp, reward=stacked)
+        actions = value_iteration(mdp=mdp, expected_reward=expected).actions  # [T, S, B]
         policies += [(n, _one_hot(actions[..., i], mdp.n_actions), rollouts) for i, n in enumerate(names)]
     uniform = torch.full((1, mdp.n_states, mdp.n_actions), 1.0 / mdp.n_actions, dtype=torch.float64)
     # π* with random actions: near-optimal trajectories that differ from π*'s in a few places,

@@ -28,6 +28,7 @@ import numpy as np
 from prefeval.demonstrations import Comparison, Trajectory, true_return
 from prefeval.mdp import TabularMDP
 from prefeval.planning import TIE_TOLERANCE, EnvironmentSolution
+from prefeval.rewards import inputs_of, step_entries
 from prefeval.simulation import candidate_pool, trajectory_json
 
 
@@ -71,7 +72,8 @@ def suggest_pairs(
 ) -> list[Suggestion]:
     """The ``n`` pairs to ask next, best first.
 
-    ``member_rewards`` [K, S] are the ensemble's normalised members from the participant's last
+    ``member_rewards`` [K, ...] ([K, S], [K, S, A] or [K, S, A, U] by the study's reward inputs)
+    are the ensemble's scaled members from the participant's last
     evaluation (``Evaluation.member_rewards``), None before any; ``comparisons`` are the
     participant's answers so far, whose pairs (either order) are not suggested again.
     """
@@ -104,11 +106,16 @@ def suggest_pairs(
     if member_rewards is None:
         disagreement = np.zeros(len(first))
     else:
-        # Σ_t γ^t r_k(s_{t+1}) for every candidate and member: discounted arrival counts [C, S] @ members.T.
-        weights = np.zeros((len(pool), mdp.n_states))
+        # Σ_t γ^t r_k(step t) for every candidate and member: discounted counts of the reward's
+        # entries each step is paid by [C, R] @ the members flattened to [R, K].
+        kind = inputs_of(mdp, members[0], batched=False)
+        flat = members.reshape(len(members), -1)
+        weights = np.zeros((len(pool), flat.shape[1]))
         for i, c in enumerate(pool):
-            np.add.at(weights[i], c.trajectory.states[1:], mdp.discount ** np.arange(len(c.trajectory)))
-        returns = weights @ members.T  # [C, K]
+            trajectory = c.trajectory
+            entries = step_entries(mdp=mdp, states=trajectory.states, actions=trajectory.actions, reward_inputs=kind)
+            np.add.at(weights[i], entries, mdp.discount ** np.arange(len(c.trajectory)))
+        returns = weights @ flat.T  # [C, K]
         difference = returns[first] - returns[second]  # [pairs, K]
         probability = (1.0 - random_answer_rate) / (1.0 + np.exp(-difference)) + random_answer_rate / 2.0
         disagreement = probability.var(axis=1)

@@ -135,7 +135,9 @@ def test_sixty_true_comparisons_on_the_thesis_sample_give_an_optimal_policy(thes
     assert alpha_of(mdp, result.learned_reward) == pytest.approx(1.0)
     assert result.accuracy > 0.9 and result.loss[-1] < result.loss[0]
     assert result.member_rewards.shape == (5, mdp.n_states)
-    assert np.allclose(result.member_rewards.mean(axis=1), 0, atol=1e-9)  # each member normalised
+    # Each member scaled to unit spread, not centred (a constant per step would change π̂).
+    assert np.allclose(result.member_rewards.std(axis=1), 1.0, atol=1e-9)
+    assert not np.allclose(result.member_rewards.mean(axis=1), 0, atol=1e-3)
 
 
 def test_disagreement_falls_as_comparisons_grow(thesis):

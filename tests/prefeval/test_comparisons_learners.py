@@ -15,7 +15,7 @@ from prefeval.comparisons import (
     cross_entropy,
     learn_from_comparisons,
     preference_probability,
-    reward_inputs,
+    state_inputs,
 )
 from prefeval.demonstrations import (
     Comparison,
@@ -150,7 +150,7 @@ def test_both_descends_on_the_demonstration_likelihood_plus_weighted_comparisons
     )
     # Same initial networks: the comparison part of the first iteration is the comparison learner's.
     assert both.loss == pytest.approx(alone.loss)
-    inputs = reward_inputs(mdp, torch.float64, standardize_features=True)
+    inputs = state_inputs(mdp, torch.float64, standardize_features=True)
     network = BatchedRewardNetwork(n_participants=1, n_features=inputs.shape[1], hidden_sizes=(32, 32), seed=0,
                                    dtype=torch.float64, members=2)
     _, nll = demonstration_gradient(mdp=mdp, demonstrations=[demo, demo], config=irl)(network(inputs))
