@@ -4,7 +4,9 @@ Two maps side by side. Left, the task: R as the task defines it per cell (a coin
 it is picked up, the terminal reward on the base, walls hatched, coin letters and the base
 marked), with π* (optimal under R) and the participant's demonstration(s) drawn as paths.
 Right, what was learned: R̂ per cell, with π̂ (optimal under R̂) and the demonstration(s), so
-that one sees whether π̂ repeats what the participant did.
+that one sees whether π̂ repeats what the participant did. A reward on actions (r(s, a), or
+r(s, a, s′) as its expectation r̄(s, a)) is drawn as each state's mean over its actions, and
+the note under the maps says so.
 
 It sits on the MLflow logging path, so a render must be cheap: the figure is drawn once per
 MDP (``RewardFigure.for_mdp`` keeps one per MDP), its static pixels kept, and each render
@@ -139,10 +141,8 @@ class RewardFigure:
             self._canvas.draw()
             self._background = self._canvas.copy_from_bbox(self._figure.bbox)
             self._background_optimal = key
-        learned = per_cell(
-            values=np.asarray(evaluation.learned_reward, dtype=np.float64), cell_of_state=self.cell_of_state,
-            shape=self.shape, how="max",
-        )
+        state_values, reduced = learned_state_values(self.mdp, np.asarray(evaluation.learned_reward))
+        learned = per_cell(values=state_values, cell_of_state=self.cell_of_state, shape=self.shape, how="max")
         low, high = _colour_range(learned)
         if self._learned_mesh:
             self._learned_image.set_array(np.ma.masked_invalid(learned))
@@ -166,6 +166,8 @@ class RewardFigure:
         more = f" (+{len(states) - len(shown)} not drawn)" if len(states) > len(shown) else ""
         plural = "s" if len(states) != 1 else ""
         note = f"{len(states)} demonstration{plural}{more}" if states else "no demonstration given"
+        if reduced:
+            note = f"{reduced};  {note}"
         self._note.set([(0.99, 0.085, note, "0.25")], ha="right")
         title = (
             f"{evaluation.participant}:  α = {evaluation.alpha:.3f},  β = {evaluation.beta:.3f}  →  "
@@ -681,6 +683,23 @@ def arrival_true_reward(mdp: TabularMDP) -> np.ndarray:
             total += np.bincount(target[moved], weights=pr[moved], minlength=n)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(weight > 0, total / weight, np.where(weight_all > 0, total_all / weight_all, np.nan))
+
+
+def learned_state_values(mdp: TabularMDP, learned_reward: np.ndarray) -> tuple[np.ndarray, str | None]:
+    """([S] a value per state to draw R̂ by, how it was made from R̂ or None): a state reward as
+    it is; r(s, a) [S, A] as the mean over the actions of s; r(s, a, s′) [S, A, U] as the mean
+    over the actions of its expectation Σ_u T(s, a, u) r(s, a, u). Terminal states, which do
+    not act, are NaN for the last two."""
+    reward = np.asarray(learned_reward, dtype=np.float64)
+    if reward.ndim == 1:
+        return reward, None
+    if reward.ndim == 3:
+        reward = (mdp.probabilities * reward).sum(axis=-1)
+        how = "learned r(s, a, s'): per state, the mean over actions of its expectation"
+    else:
+        how = "learned r(s, a): per state, the mean over actions"
+    values: np.ndarray = np.where(mdp.terminal, np.nan, reward.mean(axis=1))
+    return values, how
 
 
 def per_cell(

@@ -579,7 +579,8 @@ def local_artifact_root(tracking_uri: str) -> Path | None:
 
 
 def write_artifacts(folder: Path, *, item: RunInput, figure: RewardFigure | None) -> str | None:
-    """learned_reward.npy [S], learned_policy.npy [T, S], evaluation.json, environment.json,
+    """learned_reward.npy ([S], [S, A] or [S, A, U] by the reward inputs), learned_policy.npy [T, S],
+    evaluation.json, environment.json,
     demonstrations.json, and reward.png on grids. A figure that fails is left out, so that the
     run still gets its other files, and the reason is returned (the run is tagged with it)."""
     evaluation = item.evaluation

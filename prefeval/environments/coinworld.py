@@ -29,6 +29,8 @@ STAY = 4
 _MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)], dtype=np.int64)
 MAX_COINS = 40  # the collected set is a bit mask inside an int64 state code
 DEFAULT_MAX_STATES = 20_000_000
+N_FIXED_FEATURES = 5
+"""Feature columns besides one count per coin type: x, y, coin_type (first), in_hand, done (last)."""
 DENSE_CODES = 1 << 25
 """Up to this many possible state codes, the search marks the states it has seen in a table
 indexed by code (a byte each) instead of merging sorted arrays every step."""
@@ -259,7 +261,7 @@ def _enumerate(
     """(layout, codes, n_coins, state codes in breadth-first order, horizon) of a coin world."""
     where = f"coinworld {spec.name!r}"
     limits.check_horizon(spec.horizon, where=where)  # before a search that deep
-    limits.check_features(1, 3 + len(spec.coin_types), where=where)
+    limits.check_features(1, N_FIXED_FEATURES + len(spec.coin_types), where=where)
     layout = spec.layout()
     n_coins_on_map = len(layout.coin_value)
     n_coins = n_coins_on_map if spec.n_coins is None else spec.n_coins
@@ -347,9 +349,9 @@ def build_coinworld(
     slip_matrix = np.eye(n_actions) * (1.0 - spec.slip)
     slip_matrix[:STAY, :] += (1.0 - np.eye(n_actions))[:STAY, :] * (spec.slip / 4.0)
     slip_matrix[STAY] = np.eye(n_actions)[STAY]  # Stay never slips
-    pos, mask, _hand, done = codes_.decode(states)
+    pos, mask, hand, done = codes_.decode(states)
     terminal = done == 1
-    features, feature_names = _features(layout, spec, pos, mask)
+    features, feature_names = _features(layout, spec, pos, mask, hand, done)
     start_dist = np.zeros(len(states))
     start_dist[0] = 1.0
     return TabularMDP.from_executed_actions(
@@ -371,9 +373,11 @@ def build_coinworld(
 
 
 def _features(
-    layout: _Layout, spec: CoinWorldSpec, pos: np.ndarray, mask: np.ndarray
+    layout: _Layout, spec: CoinWorldSpec, pos: np.ndarray, mask: np.ndarray, hand: np.ndarray, done: np.ndarray
 ) -> tuple[np.ndarray, tuple[str, ...]]:
-    """Thesis 4.1: (x, y, coin type printed on the cell, count collected of each coin type)."""
+    """Thesis 4.1: (x, y, coin type printed on the cell, count collected of each coin type), then
+    what else the state is: a coin in hand, the task done. Without the last two, standing with
+    a coin in hand and without one, or the finished state and the base, look alike."""
     columns = [layout.cells[pos, 1], layout.cells[pos, 0], layout.type_at[pos]]
     names = ["x", "y", "coin_type"]
     for t, coin_type in enumerate(spec.coin_types):
@@ -382,6 +386,8 @@ def _features(
             type_bits |= np.int64(1) << np.int64(i)
         columns.append(np.bitwise_count(mask & type_bits))
         names.append(f"count_{coin_type.name}")
+    columns += [hand, done]
+    names += ["in_hand", "done"]
     return np.stack(columns, axis=1).astype(np.float32), tuple(names)
 
 

@@ -63,10 +63,13 @@ def test_thesis_sample_rules_step_by_step():
     assert rewards == [10.0, 0.0, 25.0, 100.0]  # dime, back to base, quarter, home with 2 coins
     assert mdp.terminal[states[-1]] and mdp.goal[states[-1]]
     assert not mdp.terminal[states[-2]]
-    # Features: (x, y, coin type printed on the cell, count of quarter, dime, nickel).
-    assert mdp.feature_names == ("x", "y", "coin_type", "count_quarter", "count_dime", "count_nickel")
-    assert mdp.features[states[1]].tolist() == [1, 2, 2, 0, 1, 0]  # on the dime cell, one dime
-    assert mdp.features[states[3]].tolist() == [2, 1, 1, 1, 1, 0]  # right quarter, one of each
+    # Features: (x, y, coin type printed on the cell, count of quarter, dime, nickel, in hand, done).
+    assert mdp.feature_names == (
+        "x", "y", "coin_type", "count_quarter", "count_dime", "count_nickel", "in_hand", "done"
+    )
+    assert mdp.features[states[1]].tolist() == [1, 2, 2, 0, 1, 0, 1, 0]  # on the dime cell, one dime in hand
+    assert mdp.features[states[3]].tolist() == [2, 1, 1, 1, 1, 0, 1, 0]  # right quarter, one of each
+    assert mdp.features[states[4]].tolist() == [1, 1, 0, 1, 1, 0, 0, 1]  # home, done
 
     _, rewards = follow(mdp, ["Down", "Up", "Stay", "Stay"])
     assert rewards == [10.0, 0.0, -1.0, -1.0]

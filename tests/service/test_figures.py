@@ -224,3 +224,25 @@ def test_a_figure_that_fails_is_reported_not_raised(thesis, tmp_path, monkeypatc
 def test_importing_figures_does_not_import_matplotlib():
     code = "import sys, service.figures; assert 'matplotlib' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, timeout=60)
+
+
+@pytest.mark.parametrize("reward_inputs", ["state_action", "transition"])
+def test_a_reward_on_actions_is_drawn_as_each_states_mean_over_actions(thesis, reward_inputs):
+    """R̂(s, a) (and r(s, a, s′) by its expectation) per cell: the highest over the cell's live
+    states of the mean over actions, computed here state by state; the note says so."""
+    import dataclasses
+
+    mdp, evaluations = thesis
+    shape = (mdp.n_states, mdp.n_actions) if reward_inputs == "state_action" else mdp.probabilities.shape
+    reward = np.random.default_rng(0).normal(size=shape)
+    evaluation = dataclasses.replace(evaluations[0], learned_reward=reward, reward_inputs=reward_inputs)
+    figure = RewardFigure(mdp)
+    assert png_size(figure.render(evaluation)) == (WIDTH_PX, HEIGHT_PX)
+    expected = np.full(mdp.grid_shape, -np.inf)
+    for s in np.flatnonzero(~mdp.terminal):
+        per_action = reward[s] if reward.ndim == 2 else [mdp.probabilities[s, a] @ reward[s, a] for a in range(5)]
+        r, c = mdp.cells[s]
+        expected[r, c] = max(expected[r, c], float(np.mean(per_action)))
+    expected[np.isinf(expected)] = np.nan
+    assert np.allclose(figure.drawn["learned_cells"], expected, equal_nan=True)
+    assert any("mean over actions" in text for *_, text in figure._note.items)
