@@ -217,6 +217,21 @@ def test_only_an_action_reward_recovers_a_teacher_that_never_bumps(hidden_sizes)
     assert alphas["state"] <= 0.5
 
 
+@pytest.mark.parametrize("kind", ["state_action", "transition"])
+def test_learner_both_takes_action_rewards(kind):
+    """Demonstrations and answers on one r(s, a): the demonstration term's gradient has the
+    reward's shape, and the teacher who never bumps is recovered."""
+    mdp = build_environment(SHUTTLE)
+    shuttle = Trajectory(np.array([0, 1, 0, 1, 0]), np.array([2, 1, 2, 1]))
+    bumps = Trajectory(np.array([0, 1, 1, 1, 1]), np.array([2, 0, 2, 0]))
+    teacher = DemonstrationSet("p", (shuttle,), comparisons=(Comparison(shuttle, bumps, "a"),))
+    config = EvaluationConfig.from_dict({"learner": "both", "reward_inputs": kind})
+    (e,) = evaluate(mdp=mdp, demonstrations=[teacher], config=config)
+    assert e.learned_reward.shape == reward_shape(mdp, kind) and e.member_rewards.shape[1:] == reward_shape(mdp, kind)
+    assert e.learned_actions == ["Right", "Left", "Right", "Left"] and e.alpha == 1.0
+    assert e.training_curve.visitation_gap and e.training_curve.comparison_loss
+
+
 def test_reward_inputs_is_a_study_setting():
     assert "reward_inputs" not in EvaluationConfig().to_dict()  # the default keeps a study's hash
     config = EvaluationConfig.from_dict({"reward_inputs": "transition"})
