@@ -15,7 +15,6 @@ batch together and scores each one. All expectations are exact.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,12 +39,14 @@ from prefeval.planning import (
     PlanningResult,
     action_sequence,
     arrival_reward,
+    completion_probabilities,
     distinct_actions,
     evaluate_policy,
     solve_environment,
     value_iteration,
 )
 from prefeval.qlearning import QLearningConfig, q_learning
+from prefeval.stationary import PROBABILITY_TOLERANCE
 from prefeval.threads import threads_for
 from prefeval.verdict import Scoring, StudyOptions, preference_case_of, scoring, verdict_of
 
@@ -99,6 +100,8 @@ class EvaluationConfig:
             beta=None if options.beta is None else float(options.beta),
             verdict_tolerance=float(options.verdict_tolerance),
             max_optimality_gap=float(options.max_optimality_gap),
+            completion_probability=None if options.completion_probability is None
+            else float(options.completion_probability),
         )
         return cls(
             irl=IRLConfig.from_dict(data.get("irl")),
@@ -170,7 +173,8 @@ class Evaluation:
     learned_actions: list[str] | None
     score: str = "ratio"
     verdict_reason: str | None = None
-    """Why the verdict is ``undefined``; None when there is a verdict."""
+    """Why the verdict is ``undefined``, or why π̂ is unadaptable for not completing the task;
+    None otherwise."""
     horizon: int | None = None
     """Steps of the world (None: discounted infinite horizon); β depends on it."""
     optimality_gap: float = 0.0
@@ -198,6 +202,12 @@ class Evaluation:
     member_rewards: np.ndarray | None = None
     """[K, S] the ensemble members' normalised rewards (what suggestions rank pairs by); None
     for learner demonstrations."""
+    learned_completion: float | None = None
+    """π̂'s exact probability of completing the task (reaching a goal; 1.0 in a world without
+    goal states)."""
+    required_completion: float | None = None
+    """The probability of completing that adaptable requires (the solution's p_req: π*'s own by
+    default, or the study's ``completion_probability``)."""
 
     def summary(self) -> dict[str, Any]:
         """The figures as plain JSON values (no per-state arrays)."""
@@ -236,6 +246,8 @@ class Evaluation:
             "learner": self.learner,
             "comparison_accuracy": self.comparison_accuracy,
             "ensemble_disagreement": self.ensemble_disagreement,
+            "learned_completion": self.learned_completion,
+            "required_completion": self.required_completion,
             "final_comparison_loss": (
                 self.training_curve.comparison_loss[-1] if self.training_curve.comparison_loss else None
             ),
@@ -251,7 +263,9 @@ def solve(*, mdp: TabularMDP, config: EvaluationConfig = EvaluationConfig()) -> 
     optimal_actions = None
     if config.solver == "q_learning":
         optimal_actions = q_learning(mdp=mdp, config=config.q_learning).actions[:, :, None]
-    solution = solve_environment(mdp=mdp, optimal_actions=optimal_actions)
+    solution = solve_environment(
+        mdp=mdp, optimal_actions=optimal_actions, completion_probability=config.study.completion_probability
+    )
     exact = solution.optimal_return + solution.optimality_gap
     allowed = config.study.max_optimality_gap * max(abs(exact), 1e-12)
     if solution.optimality_gap > allowed:
@@ -421,6 +435,8 @@ def _evaluate(
     else:  # greedy and time-indexed under R̂, ties to the lowest action index
         learned_actions = value_iteration(mdp=mdp, expected_reward=arrival_reward(mdp, learned_reward)).actions
     learned_returns = evaluate_policy(mdp=mdp, actions=learned_actions)
+    learned_completions = completion_probabilities(mdp=mdp, actions=learned_actions)
+    required = solution.completion_threshold
     ranges = None
     if knowledge is not None and not unknown:
         from prefeval.observability import reward_ranges
@@ -437,12 +453,14 @@ def _evaluate(
     evaluations = []
     for p, (demo, result) in enumerate(zip(demonstrations, results)):
         learned_return = float(learned_returns[p])
-        alpha = float(scored.score(learned_return))
-        if not math.isfinite(alpha):
-            raise EvaluationError(f"participant {demo.participant}: α is not finite")
+        alpha = float(scored.score(learned_return))  # a non-finite α gets the verdict undefined, with the reason
         contradicted, shown_at_ties = _answers_against_r(mdp, demo, solution.optimal_return)
         optimal = not new_ties[p] and not contradicted
-        verdict, reason = verdict_of(alpha=alpha, beta=beta, options=options, unknown=unknown)
+        completion = float(learned_completions[p])
+        verdict, reason = verdict_of(
+            alpha=alpha, beta=beta, options=options, unknown=unknown,
+            completes=completion >= required - PROBABILITY_TOLERANCE, completion=(completion, required),
+        )
         policy = learned_actions[:, :, p]
         evaluations.append(
             Evaluation(
@@ -483,6 +501,8 @@ def _evaluate(
                 comparison_accuracy=result.accuracy,
                 ensemble_disagreement=result.disagreement,
                 member_rewards=result.member_rewards,
+                learned_completion=completion,
+                required_completion=required,
             )
         )
     return evaluations

@@ -53,9 +53,18 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from prefeval import stationary
 from prefeval.errors import EvaluationError
 from prefeval.mdp import TabularMDP
-from prefeval.planning import TIE_TOLERANCE, PlanningResult, distinct_actions, value_iteration
+from prefeval.planning import (
+    TIE_TOLERANCE,
+    PlanningResult,
+    completion_probabilities,
+    distinct_actions,
+    evaluate_policy,
+    value_iteration,
+)
+from prefeval.stationary import PROBABILITY_TOLERANCE
 from prefeval.threads import threads_for
 
 DEFAULT_MAX_NODES = 100_000
@@ -64,6 +73,13 @@ a few milliseconds on a small world, so the default gives up within minutes)."""
 BOUND_RESOLUTION = 1e-6
 """Inner nodes stop raising their bound once it can rise by less than this (times the largest
 possible |value|): any iterate is a valid lower bound, and a finer one prunes hardly more."""
+BOUND_SWEEPS = 1_000
+"""Min backups of one bound before it is finished exactly by policy iteration (sparse solves):
+at γ close to 1 a backup contracts by only γ."""
+LOCAL_PAIRS = 256
+"""The most (step, state) decisions one round of the local search changes (the most visited)."""
+LOCAL_ROUNDS = 1_000
+"""Rounds of the local search (each keeps one change that lowers the return)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,6 +110,7 @@ class _MinBackups:
     start: np.ndarray
     """[S]."""
     discount: float
+    mdp: TabularMDP
 
     def q(self, values: np.ndarray, blocked: np.ndarray) -> np.ndarray:
         """[S, A] r + γ E[values(s')], +inf where ``blocked``."""
@@ -120,7 +137,7 @@ class _MinBackups:
         blocked = ~allowed
         gamma = self.discount
         value = float(self.start @ values)
-        for _ in range(max_iterations):
+        for _ in range(min(max_iterations, BOUND_SWEEPS)):
             raised = np.maximum(self.q(values, blocked).min(axis=1), values)  # rounding never lowers it
             rise = float((raised - values).max())
             values = raised
@@ -128,42 +145,72 @@ class _MinBackups:
             if value >= stop_at:
                 return values, value, False
             if rise * gamma <= resolution * (1.0 - gamma):  # a contraction: at most this much left
-                break
-        return values, value, True
+                return values, value, True
+        # Slow contraction (γ close to 1): the restricted minimum itself, exactly; it is at
+        # least every iterate, so still a lower bound of every completion of the node.
+        exact, _ = stationary.policy_iteration(
+            mdp=self.mdp, reward=self.reward, discount=gamma, actions=self.q(values, blocked).argmin(axis=1),
+            allowed=allowed, maximize=False,
+        )
+        values = np.maximum(exact, values)
+        value = float(self.start @ values)
+        return values, value, value < stop_at
 
 
 def least_ideal_policy(
     *,
     mdp: TabularMDP,
     allowed: torch.Tensor | None,
+    required: float | None = None,
+    incumbent: torch.Tensor | None = None,
     max_nodes: int = DEFAULT_MAX_NODES,
 ) -> PlanningResult:
-    """π̃ for ``mdp``: the lowest-return policy among those that complete the task with the
-    highest achievable probability (see the module docstring).
+    """π̃ for ``mdp``: the lowest-return policy among those that complete the task (see the
+    module docstring).
 
-    ``allowed`` ([T, S, A] bool) holds the actions that keep that probability (the ``best`` of
-    the completion value iteration), or None when the world has no goal states: then π̃ is the
-    minimum over all policies. Finite horizons and worlds without goals return min value
-    iteration over ``allowed`` (exact there); an infinite horizon returns a stationary policy,
-    actions [1, S, 1] int8. Raises EvaluationError when the search needs more than
-    ``max_nodes`` nodes.
+    ``allowed`` ([T, S, A] bool) holds the actions that keep the highest achievable probability
+    p* (the ``best`` of the completion value iteration), or None when the world has no goal
+    states: then π̃ is the minimum over all policies. ``required``: None for the class of the
+    policies that complete with p*; a probability below p* for those that complete with at
+    least it (PROBABILITY_TOLERANCE below counts). ``incumbent`` (actions [T, S, 1]) is a policy
+    known to be in the class (π*): π̃ never returns more than it. An infinite horizon returns a
+    stationary policy, actions [1, S, 1] int8. Raises EvaluationError when the search needs more
+    than ``max_nodes`` nodes.
     """
     with threads_for(mdp.n_states * mdp.n_actions):  # small value iterations
-        return _least_ideal_policy(mdp, allowed, max_nodes)
+        return _least_ideal_policy(mdp, allowed, required, incumbent, max_nodes)
 
 
-def _least_ideal_policy(mdp: TabularMDP, allowed: torch.Tensor | None, max_nodes: int) -> PlanningResult:
+def _least_ideal_policy(
+    mdp: TabularMDP,
+    allowed: torch.Tensor | None,
+    required: float | None,
+    incumbent: torch.Tensor | None,
+    max_nodes: int,
+) -> PlanningResult:
     tensors = mdp.tensors(torch.float64)
-    first = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False, allowed=allowed)
-    if mdp.finite_horizon or allowed is None:
-        return first
-    stationary_allowed = allowed[0].numpy()  # [S, A]
+    if allowed is None:
+        return value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False)
+    if mdp.finite_horizon:
+        if required is not None:
+            return _constrained_time_indexed(mdp, required, allowed, incumbent)
+        first = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False, allowed=allowed)
+        return _no_worse_than(mdp, first, incumbent)
+    keep_best = required is None  # the class: completing with p*, or with at least ``required``
+    first = value_iteration(
+        mdp=mdp, expected_reward=tensors.expected_reward, maximize=False, allowed=allowed if keep_best else None
+    )
+    stationary_allowed = allowed[0].numpy() if keep_best else np.ones((mdp.n_states, mdp.n_actions), dtype=bool)
     live = ~mdp.terminal
     step = mdp.probabilities > 0  # [S, A, U]
     can_complete = _can_reach(mdp.successors, np.asarray(step.any(axis=1)), mdp.goal)  # p* > 0
 
     def completes(policy: np.ndarray) -> bool:
-        """Whether stationary ``policy`` [S] (actions that keep p*) completes with p* (see above)."""
+        """Whether stationary ``policy`` [S] is in the class (see the module docstring)."""
+        if not keep_best:
+            assert required is not None
+            reach = stationary.reach_probabilities(mdp=mdp, weights=stationary.policy_weights(mdp=mdp, actions=policy))
+            return float(mdp.start @ reach) >= required - PROBABILITY_TOLERANCE
         edges = step[np.arange(mdp.n_states), policy]  # [S, U]
         reached = _reached(mdp.successors, edges, mdp.start > 0)
         leaves = _can_reach(mdp.successors, edges, mdp.terminal)
@@ -171,7 +218,7 @@ def _least_ideal_policy(mdp: TabularMDP, allowed: torch.Tensor | None, max_nodes
 
     greedy = first.actions[0, :, 0].numpy().astype(np.int64)
     if completes(greedy):
-        return first  # step 1: the minimum over a superset, and it completes
+        return _no_worse_than(mdp, first, incumbent)  # step 1: the minimum over a superset, and it completes
 
     # Step 2: branch and bound. Bounds closer than value_iteration's tie tolerance are equal.
     backups = _MinBackups(
@@ -180,21 +227,25 @@ def _least_ideal_policy(mdp: TabularMDP, allowed: torch.Tensor | None, max_nodes
         reward=tensors.expected_reward.numpy(),
         start=mdp.start,
         discount=mdp.discount,
+        mdp=mdp,
     )
     scale = max(1.0, float(np.abs(backups.reward).max()) / (1.0 - mdp.discount))
     tolerance = TIE_TOLERANCE * scale
     exact = 1e-10  # what value_iteration resolves: a leaf's bound is its return
     candidates = stationary_allowed & distinct_actions(mdp)  # identical actions: one subtree
     n_bounds = 0
-    incumbent: PlanningResult | None = None
-    incumbent_value = math.inf
+    best: PlanningResult | None = None
+    best_value = math.inf
+    if incumbent is not None:  # π*, in the class: the search only looks for something cheaper
+        best = _policy_result(mdp, incumbent)
+        best_value = float(mdp.start @ best.values[:, 0].numpy())
 
     roots = tuple(int(s) for s in np.flatnonzero((mdp.start > 0) & live))
     root_values = first.values[:, 0].numpy()
     stack = [_Node(states=roots, actions=(), values=root_values, bound=float(mdp.start @ root_values))]
     while stack:
         node = stack.pop()
-        if node.bound >= incumbent_value - tolerance:
+        if node.bound >= best_value - tolerance:
             continue  # the incumbent moved since this node was pushed
         state = node.states[len(node.actions)]
         known = set(node.states)
@@ -219,7 +270,7 @@ def _least_ideal_policy(mdp: TabularMDP, allowed: torch.Tensor | None, max_nodes
             values, value, kept = backups.raise_bound(
                 allowed=mask,
                 values=node.values,
-                stop_at=incumbent_value - tolerance,
+                stop_at=best_value - tolerance,
                 resolution=exact if is_leaf else BOUND_RESOLUTION * scale,
             )
             if not kept:
@@ -229,20 +280,197 @@ def _least_ideal_policy(mdp: TabularMDP, allowed: torch.Tensor | None, max_nodes
                 continue
             policy = backups.q(values, ~mask).argmin(axis=1)  # the states a leaf never reaches do not matter
             if completes(policy):  # a whole policy: its bound is its return
-                incumbent_value = value
-                incumbent = PlanningResult(
+                best_value = value
+                best = PlanningResult(
                     values=torch.as_tensor(values)[:, None],
                     actions=torch.as_tensor(policy, dtype=torch.int8)[None, :, None],
                     best=None,
                 )
         # Best-first: the lowest bound is popped next, so the first leaf is a good incumbent.
         stack.extend(sorted(children, key=lambda c: c.bound, reverse=True))
-    if incumbent is None:  # cannot happen with exact arithmetic: a policy that completes with p* exists
+    if best is None:  # cannot happen with exact arithmetic: a policy that completes exists
         raise EvaluationError(
-            f"no stationary policy of {mdp.name!r} completes the task with the highest achievable "
+            f"no stationary policy of {mdp.name!r} completes the task with the required "
             "probability within the numerical tolerance; give the world a horizon, or fix 'beta' in the study"
         )
-    return incumbent
+    return best
+
+
+def _policy_result(mdp: TabularMDP, actions: torch.Tensor) -> PlanningResult:
+    """A deterministic policy (actions [T, S, 1]) with its exact values under R at step 0."""
+    tensors = mdp.tensors(torch.float64)
+    reward = tensors.expected_reward
+    if mdp.horizon is None:
+        rule = actions[-1, :, 0].numpy().astype(np.int64)
+        values = stationary.discounted_values(
+            mdp=mdp, weights=stationary.policy_weights(mdp=mdp, actions=rule),
+            reward=reward.numpy()[np.arange(mdp.n_states), rule], discount=mdp.discount,
+        )
+        return PlanningResult(values=torch.as_tensor(values)[:, None], actions=actions, best=None)
+    value = torch.zeros(mdp.n_states, 1, dtype=torch.float64)
+    for t in reversed(range(mdp.horizon)):
+        q = reward[:, :, None] + mdp.discount * tensors.expected_next(value)  # [S, A, 1]
+        value = q.gather(1, actions[min(t, actions.shape[0] - 1)].long()[:, None, :])[:, 0, :]
+    return PlanningResult(values=value, actions=actions, best=None)
+
+
+def _no_worse_than(mdp: TabularMDP, found: PlanningResult, incumbent: torch.Tensor | None) -> PlanningResult:
+    """``found``, or the incumbent where that returns less by more than the tie tolerance."""
+    if incumbent is None:
+        return found
+    found_return = float(evaluate_policy(mdp=mdp, actions=found.actions)[0])
+    incumbent_return = float(evaluate_policy(mdp=mdp, actions=incumbent)[0])
+    steps = mdp.horizon if mdp.horizon is not None else 1.0 / (1.0 - mdp.discount)
+    scale = max(1.0, float(mdp.tensors(torch.float64).expected_reward.abs().max()) * steps)
+    return _policy_result(mdp, incumbent) if incumbent_return < found_return - TIE_TOLERANCE * scale else found
+
+
+# -- finite horizon, a required probability below p*: the Lagrangian search ----------------------
+@dataclass(frozen=True)
+class _Candidate:
+    """A deterministic time-indexed policy with its exact figures."""
+
+    actions: torch.Tensor
+    """[H, S, 1] int8."""
+    value: float
+    """E[R] from the start."""
+    probability: float
+    """Probability of completing the task from the start."""
+
+
+def _lagrangian(mdp: TabularMDP, lam: float) -> _Candidate:
+    """argmin over time-indexed deterministic policies of E[R] − λ·P(complete), by backward
+    induction on both figures at once; among the actions tied for that minimum the one with
+    the highest probability of completing (then the lowest index): the right end of the hull
+    edge at λ."""
+    assert mdp.horizon is not None
+    tensors = mdp.tensors(torch.float64)
+    reward = tensors.expected_reward
+    goal_next = tensors.expected_next(tensors.goal[:, None])[:, :, 0]
+    scale = max(1.0, float(reward.abs().max()) * mdp.horizon)
+    tie = TIE_TOLERANCE * (scale + lam)
+    value = torch.zeros(mdp.n_states, 1, dtype=torch.float64)
+    probability = torch.zeros_like(value)
+    actions = torch.empty(mdp.horizon, mdp.n_states, 1, dtype=torch.int8)
+    for t in reversed(range(mdp.horizon)):
+        q_value = reward + mdp.discount * tensors.expected_next(value)[:, :, 0]
+        q_probability = goal_next + tensors.expected_next(probability)[:, :, 0]
+        # What is decided at step t weighs γ^t in the return and 1 in the probability.
+        objective = mdp.discount**t * q_value - lam * q_probability
+        tied = objective <= objective.min(dim=1, keepdim=True).values + tie
+        choice = torch.where(tied, q_probability, -math.inf).argmax(dim=1, keepdim=True)
+        actions[t, :, 0] = choice[:, 0].to(torch.int8)
+        value, probability = q_value.gather(1, choice), q_probability.gather(1, choice)
+    start = tensors.start
+    return _Candidate(actions=actions, value=float(start @ value[:, 0]), probability=float(start @ probability[:, 0]))
+
+
+def _figures(mdp: TabularMDP, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """([K] returns, [K] probabilities of completing) of K policies [H, S, K]."""
+    return evaluate_policy(mdp=mdp, actions=actions), completion_probabilities(mdp=mdp, actions=actions)
+
+
+def _occupancy(mdp: TabularMDP, actions: torch.Tensor) -> torch.Tensor:
+    """[H, S] the probability of being in each live state at each step under ``actions`` [H, S]."""
+    assert mdp.horizon is not None
+    tensors = mdp.tensors(torch.float64)
+    distribution = tensors.start[:, None].clone()
+    out = torch.zeros(mdp.horizon, mdp.n_states, dtype=torch.float64)
+    for t in range(mdp.horizon):
+        out[t] = distribution[:, 0] * tensors.live
+        one_hot = torch.nn.functional.one_hot(actions[t].long(), mdp.n_actions).to(torch.float64)
+        distribution = tensors.propagate(distribution[:, None, :] * one_hot[:, :, None])
+    return out
+
+
+def _constrained_time_indexed(
+    mdp: TabularMDP, required: float, allowed: torch.Tensor, incumbent: torch.Tensor | None
+) -> PlanningResult:
+    """min E[R(π)] over time-indexed deterministic π with P(complete) ≥ ``required`` (< p*).
+
+    A constrained MDP; over deterministic policies it is NP-hard in general (a knapsack), so:
+    1. The Lagrangian min E[R] − λ·P over λ ≥ 0, by parametric search: the policies it gives are
+       the vertices of the lower convex hull of the (P, E[R]) points of all policies. Starting
+       from λ = 0 (the unconstrained minimum; taken if it completes) and λ = ∞ (the minimum over
+       the actions that keep p*: completing with p*), each step takes the λ of the line through
+       the two current vertices, which either finds a vertex below that line (it replaces the
+       feasible or the infeasible end) or proves the two adjacent. It ends at the hull edge that
+       spans ``required``; its right end is the best *vertex* in the class.
+    2. Every mix of the two ends' decisions is optimal for that edge's λ too, so lies on the same
+       line, where a lower return is a lower probability: a greedy walk from the right end
+       switches, one (step, state) decision at a time, to the left end's action while the policy
+       stays in the class and its return falls (at most WALK_PAIRS decisions, the most visited).
+    3. π̃ is the lowest-return of those policies and ``incumbent`` (π*, in the class).
+    The line also bounds every policy of the class from below, deterministic or not, at
+    R_right − λ·(P_right − required): where the result meets it, it is exactly optimal.
+    """
+    assert mdp.horizon is not None
+    tensors = mdp.tensors(torch.float64)
+    scale = max(1.0, float(tensors.expected_reward.abs().max()) * mdp.horizon)
+    tolerance = TIE_TOLERANCE * scale
+    feasible = required - PROBABILITY_TOLERANCE
+    low = _lagrangian(mdp, 0.0)
+    candidates: list[_Candidate] = []
+    if low.probability >= feasible:
+        candidates.append(low)  # the unconstrained minimum completes: nothing is cheaper
+    else:
+        restricted = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False, allowed=allowed)
+        returns, probabilities = _figures(mdp, restricted.actions)
+        high = _Candidate(restricted.actions, float(returns[0]), float(probabilities[0]))
+        for _ in range(10_000):  # one step per hull vertex
+            if high.probability - low.probability <= PROBABILITY_TOLERANCE or high.value <= low.value + tolerance:
+                break
+            lam = (high.value - low.value) / (high.probability - low.probability)
+            middle = _lagrangian(mdp, lam)
+            line = high.value - lam * high.probability
+            if middle.value - lam * middle.probability >= line - TIE_TOLERANCE * (scale + lam):
+                break  # adjacent: no vertex below the line through the two
+            if middle.probability >= feasible:
+                high = middle
+            else:
+                low = middle
+        candidates.append(high)
+    if incumbent is not None:
+        returns, probabilities = _figures(mdp, incumbent)
+        candidates.append(_Candidate(incumbent, float(returns[0]), float(probabilities[0])))
+    chosen = min((c for c in candidates if c.probability >= feasible), key=lambda c: c.value)
+    if chosen is not low:  # the unconstrained minimum cannot be improved on
+        chosen = _improve(mdp, chosen, feasible, tolerance)
+    return _policy_result(mdp, chosen.actions)
+
+
+def _improve(mdp: TabularMDP, start: _Candidate, feasible: float, tolerance: float) -> _Candidate:
+    """Step 2 of ``_constrained_time_indexed``: local search from ``start``. Each round tries every
+    single change of one (step, state) decision to another action (at the most visited
+    LOCAL_PAIRS decisions: the others barely move either figure) and keeps the one that lowers
+    the return most while the policy stays in the class, until none does."""
+    current = start.actions[:, :, 0].clone()
+    value = start.value
+    probability = start.probability
+    distinct = torch.as_tensor(distinct_actions(mdp))  # [S, A]: identical actions are one change
+    for _ in range(LOCAL_ROUNDS):
+        visited = _occupancy(mdp, current)
+        steps, states = torch.nonzero(visited > 0, as_tuple=True)
+        if len(steps) > LOCAL_PAIRS:
+            keep = torch.argsort(visited[steps, states], descending=True)[:LOCAL_PAIRS]
+            steps, states = steps[keep], states[keep]
+        changes = [
+            (t, s, a) for t, s in zip(steps.tolist(), states.tolist())
+            for a in torch.nonzero(distinct[s])[:, 0].tolist() if a != int(current[t, s])
+        ]
+        if not changes:
+            break
+        t_index, s_index, a_index = (torch.as_tensor(x) for x in zip(*changes))
+        trial = current[:, :, None].repeat(1, 1, len(changes))
+        trial[t_index, s_index, torch.arange(len(changes))] = a_index.to(torch.int8)
+        returns, probabilities = _figures(mdp, trial)
+        better = (probabilities >= feasible) & (returns < value - tolerance)
+        if not better.any():
+            break
+        k = int(torch.where(better, returns, math.inf).argmin())
+        current = trial[:, :, k].clone()
+        value, probability = float(returns[k]), float(probabilities[k])
+    return _Candidate(current[:, :, None], value, probability)
 
 
 def _reached(successors: np.ndarray, edges: np.ndarray, seeds: np.ndarray) -> np.ndarray:

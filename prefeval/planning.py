@@ -18,7 +18,10 @@ from typing import cast, overload
 import numpy as np
 import torch
 
+from prefeval import stationary
+from prefeval.errors import EvaluationError
 from prefeval.mdp import MDPTensors, TabularMDP
+from prefeval.stationary import PROBABILITY_TOLERANCE
 from prefeval.threads import threads_for
 
 KERNEL_MIN_WORK = 1 << 16
@@ -27,6 +30,9 @@ below it the torch ops are as fast and no compilation is worth it."""
 
 TIE_TOLERANCE = 1e-9
 """Relative tolerance (times the largest possible |return|) for two values to be equal."""
+VALUE_ITERATION_STEPS = 1_000
+"""Sweeps of discounted value iteration without a horizon before it hands over to policy
+iteration (about γ = 0.97 and above need more to reach the tolerance)."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +84,7 @@ def value_iteration(
     tolerance: float = 1e-10,
     max_iterations: int = 100_000,
     query: tuple[torch.Tensor | np.ndarray, torch.Tensor | np.ndarray, torch.Tensor | np.ndarray] | None = None,
+    tie_tolerance: float | None = None,
 ) -> PlanningResult:
     """Bellman optimality backups; ``expected_reward`` is [S, A, B] (or [S, A]).
 
@@ -85,14 +92,22 @@ def value_iteration(
     to the actions that complete the task with the highest achievable probability.
     ``query`` = (steps, states, columns), each [N] int: the Q-values at those points are kept
     as they pass (``queried``), so no [T, S, A] array is ever stored (stationary: step ignored).
+    ``tie_tolerance``: the absolute slack of "equals the best" (default TIE_TOLERANCE times the
+    largest possible |return|; probabilities pass PROBABILITY_TOLERANCE).
+
+    Without a horizon and with γ < 1, value iteration that has not converged after
+    VALUE_ITERATION_STEPS sweeps (γ close to 1: it contracts by γ per sweep) finishes by policy
+    iteration with exact sparse solves (prefeval.stationary), column by column; the greedy
+    actions and ``best`` then come from one last backup of those exact values, as they would
+    from converged value iteration.
     """
     tensors = mdp.tensors(expected_reward.dtype, expected_reward.device)
     device = expected_reward.device
     if expected_reward.dim() == 2:
         expected_reward = expected_reward[:, :, None]
     sign = 1.0 if maximize else -1.0
-    tie_tol = TIE_TOLERANCE * _value_scale(mdp, expected_reward)
     gamma = mdp.discount if discount is None else discount
+    tie_tol = TIE_TOLERANCE * _value_scale(mdp, expected_reward) if tie_tolerance is None else tie_tolerance
     n_states, n_actions, n_batch = expected_reward.shape
 
     queried = None
@@ -147,16 +162,45 @@ def value_iteration(
 
     values = torch.zeros(n_states, n_batch, dtype=expected_reward.dtype, device=device)
     threshold = tolerance * (1.0 - gamma) / gamma if 0.0 < gamma < 1.0 else tolerance
-    for _ in range(max_iterations):
+    discounted = 0.0 < gamma < 1.0
+    converged = False
+    for _ in range(min(max_iterations, VALUE_ITERATION_STEPS) if discounted else max_iterations):
         new_values, greedy, is_best = backup(values, 0)
         delta = float((new_values - values).abs().max())
         values = new_values
         if delta <= threshold:
+            converged = True
             break
+    if discounted and not converged:
+        values = _policy_iteration_values(
+            mdp, expected_reward, gamma, greedy, None if allowed is None else allowed[0], maximize, tie_tol
+        )
     new_values, greedy, is_best = backup(values, 0, record=queried is not None)
     return PlanningResult(
         values=new_values, actions=greedy[None], best=is_best[None] if keep_best else None, queried=queried
     )
+
+
+def _policy_iteration_values(
+    mdp: TabularMDP,
+    expected_reward: torch.Tensor,
+    gamma: float,
+    greedy: torch.Tensor,
+    allowed: torch.Tensor | None,
+    maximize: bool,
+    tie_tol: float,
+) -> torch.Tensor:
+    """[S, B] the exact optimal values, by policy iteration from value iteration's ``greedy``."""
+    reward = expected_reward.detach().to(torch.float64).cpu().numpy()
+    mask = None if allowed is None else allowed.cpu().numpy()
+    columns = [
+        stationary.policy_iteration(
+            mdp=mdp, reward=reward[:, :, b], discount=gamma, actions=greedy[:, b].cpu().numpy(),
+            allowed=mask, maximize=maximize, tolerance=tie_tol,
+        )[0]
+        for b in range(reward.shape[2])
+    ]
+    return torch.as_tensor(np.stack(columns, axis=1), dtype=expected_reward.dtype, device=expected_reward.device)
 
 
 def arrival_reward(mdp: TabularMDP, state_reward: torch.Tensor) -> torch.Tensor:
@@ -171,16 +215,52 @@ def evaluate_policy(
     policy: torch.Tensor | None = None,
     expected_reward: torch.Tensor | None = None,
     tolerance: float = 1e-12,
+    discount: float | None = None,
 ) -> torch.Tensor:
     """Exact expected return [B] of B policies: deterministic ``actions`` ([T, S, B] or [T, S])
     or stochastic ``policy`` (π_t(a | s) as [T, S, A, B] or [T, S, A]); give one of the two.
 
-    The state distribution is propagated forward from the start and the expected reward of
-    each step is summed; nothing is sampled. With an infinite horizon the sum stops once
-    γ^t times the largest possible value is below ``tolerance``.
+    With a horizon the state distribution is propagated forward from the start and the expected
+    reward of each step is summed; nothing is sampled. Without one, the T − 1 time-indexed rules
+    are propagated the same way and the last, stationary, rule is evaluated exactly by a sparse
+    linear solve per distinct policy, (I − γ P_π) v = r_π (prefeval.stationary): instant where a
+    forward sum at γ = 0.99999 needs millions of steps. ``discount`` replaces the world's γ (it
+    must be below 1 without a horizon). ``tolerance`` is kept for callers; the solve is exact.
     """
+    return _evaluate(mdp, actions, policy, expected_reward, mdp.discount if discount is None else discount, False)
+
+
+def completion_probabilities(*, mdp: TabularMDP, actions: torch.Tensor) -> torch.Tensor:
+    """[B] float64: the exact probability that each deterministic policy (``actions`` [T, S, B] or
+    [T, S], time-indexed or stationary) arrives in a goal state; 1.0 for every policy of a world
+    without goal states (there is no task to fail).
+
+    With a horizon it is the policy's expected return under a reward of 1 on arrival in a goal,
+    undiscounted; without one the stationary rule's probability of *ever* arriving is one sparse
+    linear solve on the states from which it can reach a goal (prefeval.stationary), never a
+    truncated sum (a chain that leaks slowly to the goal converges arbitrarily slowly).
+    """
+    n_batch = 1 if actions.dim() == 2 else actions.shape[2]
+    if not mdp.goal.any():
+        return torch.ones(n_batch, dtype=torch.float64)
+    tensors = mdp.tensors(torch.float64)
+    goal_reward = tensors.expected_next(tensors.goal[:, None])
+    return _evaluate(mdp, actions, None, goal_reward, 1.0, True)
+
+
+def _evaluate(
+    mdp: TabularMDP,
+    actions: torch.Tensor | None,
+    policy: torch.Tensor | None,
+    expected_reward: torch.Tensor | None,
+    gamma: float,
+    reach: bool,
+) -> torch.Tensor:
+    """evaluate_policy; ``reach``: the reward is the arrival in a goal and γ = 1 (completion)."""
     if (actions is None) == (policy is None):
         raise ValueError("evaluate_policy takes either actions or policy")
+    if mdp.horizon is None and gamma >= 1.0 and not reach:
+        raise ValueError("without a horizon a return needs a discount below 1")
     dtype = torch.float64 if expected_reward is None else expected_reward.dtype
     rule: Callable[[int], torch.Tensor]
     if actions is not None:
@@ -202,13 +282,9 @@ def evaluate_policy(
         reward = reward[:, :, None]
     distribution = tensors.start[:, None].expand(-1, n_batch).clone()
     total = torch.zeros(n_batch, dtype=dtype, device=device)
-    gamma = mdp.discount  # a finite horizon may be discounted too: score what value iteration optimises
-    if mdp.horizon is not None:
-        n_steps = mdp.horizon
-    else:
-        bound = max(float(reward.abs().max()) / (1.0 - gamma), 1e-300)
-        n_steps = 1 if gamma == 0 else math.ceil(math.log(tolerance / bound) / math.log(gamma)) + 1
-        n_steps = max(n_steps, 1)
+    # A finite horizon may be discounted too: score what value iteration optimises. Without one,
+    # the time-indexed rules before the stationary one are summed here, the rest solved below.
+    n_steps = mdp.horizon if mdp.horizon is not None else n_rules - 1
     work = reward.shape[0] * reward.shape[1] * n_batch
     compiled = None if actions is None else _kernels(reward, tensors, work)
     weight = 1.0
@@ -223,13 +299,50 @@ def evaluate_policy(
             )
             total += weight * earned
             weight *= gamma
+    else:
+        for t in range(n_steps):
+            flow = distribution[:, None, :] * rule(t)
+            total += weight * (flow * reward).sum(dim=(0, 1))
+            distribution = tensors.propagate(flow)
+            weight *= gamma
+    if mdp.horizon is not None:
         return total
-    for t in range(n_steps):
-        flow = distribution[:, None, :] * rule(t)
-        total += weight * (flow * reward).sum(dim=(0, 1))
-        distribution = tensors.propagate(flow)
-        weight *= gamma
-    return total
+    last = actions[-1] if actions is not None else cast(torch.Tensor, policy)[-1]
+    tail = _stationary_tail(mdp, last, reward, gamma, reach).to(device)  # [S, B]: the stationary rule
+    return total + weight * (distribution.to(torch.float64) * tail).sum(dim=0).to(dtype)
+
+
+def _stationary_tail(
+    mdp: TabularMDP, rule: torch.Tensor, reward: torch.Tensor, gamma: float, reach: bool
+) -> torch.Tensor:
+    """[S, B] float64 exact values of a stationary rule (actions [S, B] or π(a | s) [S, A, B]):
+    one sparse factorisation per distinct policy (participants often share one)."""
+    reward_np = reward.detach().to(torch.float64).cpu().numpy()  # [S, A, 1 or B]
+    rows = np.arange(mdp.n_states)
+    n_batch = rule.shape[-1]
+    out = np.zeros((mdp.n_states, n_batch))
+    if rule.dim() == 2:  # deterministic
+        chosen = rule.detach().cpu().numpy().astype(np.int64)
+        distinct, inverse = np.unique(chosen, axis=1, return_inverse=True)
+        groups = [(distinct[:, k], np.flatnonzero(inverse.reshape(-1) == k)) for k in range(distinct.shape[1])]
+        for column, members in groups:
+            weights = stationary.policy_weights(mdp=mdp, actions=column)
+            if reach:
+                out[:, members] = stationary.reach_probabilities(mdp=mdp, weights=weights)[:, None]
+                continue
+            r = reward_np[rows, column]  # [S, 1 or B]
+            r = r[:, members] if r.shape[1] > 1 else r
+            out[:, members] = stationary.discounted_values(mdp=mdp, weights=weights, reward=r, discount=gamma)
+        return torch.as_tensor(out)
+    pi = rule.detach().to(torch.float64).cpu().numpy()  # [S, A, B]
+    for b in range(n_batch):
+        weights = np.einsum("sa,sau->su", pi[:, :, b], mdp.probabilities)
+        if reach:
+            out[:, b] = stationary.reach_probabilities(mdp=mdp, weights=weights)
+            continue
+        r = (pi[:, :, b] * reward_np[:, :, min(b, reward_np.shape[2] - 1)]).sum(axis=1)
+        out[:, b] = stationary.discounted_values(mdp=mdp, weights=weights, reward=r, discount=gamma)
+    return torch.as_tensor(out)
 
 
 def _one_hot(actions: torch.Tensor, n_actions: int, dtype: torch.dtype) -> torch.Tensor:
@@ -248,10 +361,20 @@ class EnvironmentSolution:
     worst_return: float
     """The lowest expected return of any policy (the floor of ``score: normalized``)."""
     completion_probability: float
-    """The highest achievable probability of completing the task (1.0 without goal states)."""
+    """The highest achievable probability of completing the task, p* (1.0 without goal states)."""
     ties: Ties
     exact_optimal_return: float | None = None
     """E[R] of the exact optimum; differs from ``optimal_return`` only for a non-exact π*."""
+    optimal_completion: float | None = None
+    """π*'s own probability of completing the task (None: a solution stored before it was kept)."""
+    required_completion: float | None = None
+    """p_req: the probability of completing that puts a policy in π̃'s class and that π̂ must
+    reach for a verdict of adaptable; by default the lowest of π*'s and of every other optimal
+    policy's (p* where that is 0), else the study's ``completion_probability``. None: a solution stored before the
+    rule, whose π̃ kept p* (``completion_probability``). Of the exact optimum's policies even for
+    a Q-learning π*, which may complete less."""
+    least_ideal_completion: float | None = None
+    """π̃'s probability of completing the task (at least ``required_completion``)."""
 
     @property
     def optimality_gap(self) -> float:
@@ -263,46 +386,73 @@ class EnvironmentSolution:
     def has_ties(self) -> bool:
         return len(self.ties) > 0
 
+    @property
+    def completion_threshold(self) -> float:
+        """``required_completion``, or p* for a solution stored before it."""
+        return self.completion_probability if self.required_completion is None else self.required_completion
 
-def solve_environment(*, mdp: TabularMDP, optimal_actions: torch.Tensor | None = None) -> EnvironmentSolution:
-    """π*, π̃ and their exact returns (docs/design.md, evaluation rules).
+
+def solve_environment(
+    *, mdp: TabularMDP, optimal_actions: torch.Tensor | None = None, completion_probability: float | None = None
+) -> EnvironmentSolution:
+    """π*, π̃ and their exact returns (docs/design.md and docs/results.md, evaluation rules).
 
     ``optimal_actions`` replaces π* by another solver's policy (Q-learning); the ties and the
-    least ideal policy always come from exact dynamic programming.
+    least ideal policy always come from exact dynamic programming. ``completion_probability``
+    (the study's) is the probability of completing the task that puts a policy in π̃'s class;
+    None: the exact π*'s own, or where R's ties let optimal policies complete with different
+    probabilities the lowest of them, so every optimal policy, π* included, is in the class (a
+    Q-learning π* may fall outside it). Where that is 0 (no optimal policy ever reaches a goal:
+    R does not reward the task) it is p*, the highest achievable, as before the rule: the task
+    is still to complete, and a deterministic world keeps exactly its π̃ and β. Probabilities
+    compare with the absolute PROBABILITY_TOLERANCE. Raises EvaluationError for a
+    ``completion_probability`` above what any policy achieves.
     """
     with threads_for(mdp.n_states * mdp.n_actions):
-        return _solve_environment(mdp, optimal_actions)
+        return _solve_environment(mdp, optimal_actions, completion_probability)
 
 
-def _solve_environment(mdp: TabularMDP, optimal_actions: torch.Tensor | None) -> EnvironmentSolution:
+def _solve_environment(
+    mdp: TabularMDP, optimal_actions: torch.Tensor | None, completion_probability: float | None
+) -> EnvironmentSolution:
+    from prefeval.least_ideal import least_ideal_policy  # it imports this module
+
     tensors = mdp.tensors(torch.float64)
     optimal = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, keep_best=True)
+    assert optimal.best is not None  # keep_best
+    exact_best = optimal.best
     exact_optimal_return = float(evaluate_policy(mdp=mdp, actions=optimal.actions)[0])
     optimal_return = exact_optimal_return
     if optimal_actions is not None:
         optimal = PlanningResult(values=optimal.values, actions=optimal_actions, best=optimal.best)
         optimal_return = float(evaluate_policy(mdp=mdp, actions=optimal.actions)[0])
+    optimal_completion = float(completion_probabilities(mdp=mdp, actions=optimal.actions)[0])
 
-    allowed = None
-    completion = 1.0
-    if mdp.goal.any():
-        # The probability of completing the task is the value of a reward of 1 on reaching a goal.
-        goal_reward = tensors.expected_next(tensors.goal[:, None])
-        success = value_iteration(mdp=mdp, expected_reward=goal_reward, keep_best=True, discount=1.0)
-        assert success.best is not None  # keep_best
-        allowed = success.best[..., 0]
-        completion = float(success.start_values(tensors)[0])
-    if allowed is not None and not mdp.finite_horizon:
-        # A loop can keep the completion value without ever reaching a goal (docs/design.md).
-        from prefeval.least_ideal import least_ideal_policy  # it imports this module
-
-        least_ideal = least_ideal_policy(mdp=mdp, allowed=allowed)
+    if not mdp.goal.any():  # every policy completes: π̃ is the minimum over all of them
+        completion = required = 1.0
+        least_ideal = least_ideal_policy(mdp=mdp, allowed=None)
     else:
-        least_ideal = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False, allowed=allowed)
+        completion, allowed = _highest_completion(mdp)
+        # Of the exact optimum's policies: a Q-learning π* that fails the task must not lower the bar.
+        default = _lowest_optimal_completion(mdp, exact_best[..., 0])
+        if default <= PROBABILITY_TOLERANCE:  # R does not reward the task at all: it is still the task
+            default = completion
+        required = default if completion_probability is None else float(completion_probability)
+        if required > completion + PROBABILITY_TOLERANCE:
+            raise EvaluationError(
+                f"completion_probability is {required:.10g}, but no policy of {mdp.name!r} completes the task "
+                f"with more than {completion:.10g}; lower it, or leave it out (π*'s own, {default:.10g})"
+            )
+        least_ideal = least_ideal_policy(
+            mdp=mdp,
+            allowed=allowed,
+            required=None if required >= completion - PROBABILITY_TOLERANCE else required,
+            incumbent=optimal.actions if optimal_completion >= required - PROBABILITY_TOLERANCE else None,
+        )
     least_ideal_return = float(evaluate_policy(mdp=mdp, actions=least_ideal.actions)[0])
+    least_ideal_completion = float(completion_probabilities(mdp=mdp, actions=least_ideal.actions)[0])
     worst = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False)
     worst_return = float(evaluate_policy(mdp=mdp, actions=worst.actions)[0])
-    assert optimal.best is not None  # keep_best
     return EnvironmentSolution(
         optimal=optimal,
         optimal_return=optimal_return,
@@ -310,9 +460,42 @@ def _solve_environment(mdp: TabularMDP, optimal_actions: torch.Tensor | None) ->
         least_ideal_return=least_ideal_return,
         worst_return=worst_return,
         completion_probability=completion,
-        ties=find_ties(mdp=mdp, best=optimal.best[..., 0]),
+        ties=find_ties(mdp=mdp, best=exact_best[..., 0]),
         exact_optimal_return=exact_optimal_return,
+        optimal_completion=optimal_completion,
+        required_completion=required,
+        least_ideal_completion=least_ideal_completion,
     )
+
+
+def _highest_completion(mdp: TabularMDP) -> tuple[float, torch.Tensor]:
+    """(p*, [T, S, A] bool: the actions that keep the highest achievable probability of
+    completing, within the absolute PROBABILITY_TOLERANCE), exactly: backward induction with a
+    horizon, policy iteration on sparse solves without one."""
+    tensors = mdp.tensors(torch.float64)
+    if mdp.finite_horizon:
+        # The probability of completing is the value of a reward of 1 on reaching a goal.
+        goal_reward = tensors.expected_next(tensors.goal[:, None])
+        success = value_iteration(
+            mdp=mdp, expected_reward=goal_reward, keep_best=True, discount=1.0, tie_tolerance=PROBABILITY_TOLERANCE
+        )
+        assert success.best is not None  # keep_best
+        return float(success.start_values(tensors)[0]), success.best[..., 0]
+    values, _ = stationary.optimal_reach(mdp=mdp)
+    q = stationary.completion_q(mdp=mdp, values=values)
+    allowed = q >= values[:, None] - PROBABILITY_TOLERANCE
+    return float(mdp.start @ values), torch.as_tensor(allowed)[None]
+
+
+def _lowest_optimal_completion(mdp: TabularMDP, best: torch.Tensor) -> float:
+    """The lowest probability of completing over the policies optimal under R (``best`` [T, S, A])."""
+    tensors = mdp.tensors(torch.float64)
+    if mdp.finite_horizon:
+        goal_reward = tensors.expected_next(tensors.goal[:, None])
+        lowest = value_iteration(mdp=mdp, expected_reward=goal_reward, maximize=False, allowed=best, discount=1.0)
+        return float(lowest.start_values(tensors)[0])
+    values, _ = stationary.optimal_reach(mdp=mdp, allowed=best[0].numpy(), maximize=False)
+    return float(mdp.start @ values)
 
 
 def distinct_actions(mdp: TabularMDP) -> np.ndarray:
@@ -680,6 +863,12 @@ def solution_arrays(solution: EnvironmentSolution) -> dict[str, np.ndarray]:
             [
                 solution.optimal_return, solution.least_ideal_return, solution.worst_return,
                 solution.completion_probability, solution.optimal_return + solution.optimality_gap,
+                *(
+                    math.nan if x is None else x
+                    for x in (
+                        solution.optimal_completion, solution.required_completion, solution.least_ideal_completion
+                    )
+                ),
             ]
         ),
         "tie_steps": solution.ties.steps,
@@ -692,6 +881,10 @@ def solution_from_arrays(arrays: dict[str, np.ndarray]) -> EnvironmentSolution:
     returns = [float(v) for v in arrays["returns"]]
     optimal_return, least_ideal_return, worst_return, completion = returns[:4]
     exact_optimal_return = returns[4] if len(returns) > 4 else optimal_return  # stored before the gap was kept
+    # Stored before the completion rule: None (the verdict then requires p*, as π̃ did).
+    optimal_completion, required_completion, least_ideal_completion = (
+        None if len(returns) <= i or math.isnan(returns[i]) else returns[i] for i in (5, 6, 7)
+    )
     return EnvironmentSolution(
         optimal=PlanningResult(
             values=torch.as_tensor(arrays["optimal_values"]),
@@ -709,4 +902,7 @@ def solution_from_arrays(arrays: dict[str, np.ndarray]) -> EnvironmentSolution:
         completion_probability=completion,
         ties=Ties(steps=arrays["tie_steps"], states=arrays["tie_states"], actions=arrays["tie_actions"]),
         exact_optimal_return=exact_optimal_return,
+        optimal_completion=optimal_completion,
+        required_completion=required_completion,
+        least_ideal_completion=least_ideal_completion,
     )

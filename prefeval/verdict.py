@@ -3,9 +3,11 @@
     β = E[R(π̃)] / E[R(π*)]        α = E[R(π̂)] / E[R(π*)]       adaptable iff β ≤ α ≤ 1
 
 A verdict is only given where it means something: never when the study says participants did
-not know R (thesis 3.1.3), and never when β > 1 or α > 1 beyond the study's tolerance, which
-can only happen when π* is not optimal (a Q-learning π*). Then it is ``undefined`` with the
-reason.
+not know R (thesis 3.1.3), never when β > 1 or α > 1 beyond the study's tolerance, which can
+only happen when π* is not optimal (a Q-learning π*), and never for a NaN α or β. Then it is
+``undefined`` with the reason. Adaptable also needs π̂ to complete the task with the required
+probability (thesis 6.3: β exists to make π̂ complete the task): a π̂ that does not is
+``unadaptable`` whatever α says, in both score modes.
 """
 
 from __future__ import annotations
@@ -46,9 +48,14 @@ class StudyOptions:
     """Slack of β ≤ α ≤ 1 and of the checks β ≤ 1, α ≤ 1."""
     max_optimality_gap: float = DEFAULT_MAX_OPTIMALITY_GAP
     """A Q-learning π* further than this (relative) from the exact optimum is refused."""
+    completion_probability: float | None = None
+    """The probability of reaching a goal that counts as completing the task, for π̃'s class and
+    for π̂'s verdict, in (0, 1]; None: π*'s own (the lowest of every optimal policy's), so π* is
+    always in π̃'s class."""
 
     KEYS = (
-        "reward_observability", "known", "beta", "score", "pad_with_stay", "verdict_tolerance", "max_optimality_gap"
+        "reward_observability", "known", "beta", "score", "pad_with_stay", "verdict_tolerance", "max_optimality_gap",
+        "completion_probability",
     )
 
     def check(self) -> None:
@@ -64,6 +71,9 @@ class StudyOptions:
             value = getattr(self, key)
             if not _is_number(value) or not 0 <= value < math.inf:
                 raise ConfigError(f"{key!r} must be a finite number >= 0, got {value!r}")
+        p = self.completion_probability
+        if p is not None and (not _is_number(p) or not 0 < p <= 1):
+            raise ConfigError(f"'completion_probability' must be a number in (0, 1] or null, got {p!r}")
         if self.known is not None and self.reward_observability != "partial":
             raise ConfigError("'known' describes partial observability: set 'reward_observability: partial' with it")
         if self.reward_observability == "partial" and not isinstance(self.known, dict):
@@ -90,16 +100,33 @@ class Scoring:
         return (value - self.floor) / (self.optimal_return - self.floor)  # eq. 3.1, 3.2 when floor = 0
 
 
+ZERO_OPTIMUM = 1e-9
+"""E[R(π*)] at most this times the scale of the returns counts as 0 for ratio scoring."""
+
+
+def return_scale(*, optimal_return: float, least_ideal_return: float, worst_return: float) -> float:
+    """The size of the returns a zero optimum is judged against: the largest |E[R]| of π*, π̃
+    and the worst policy. It is in the task's own units (no floor of 1: a world whose rewards are
+    all 1e-12 still scores), and of the order of the rewards summed over the episode, max
+    |reward| × horizon (or × 1/(1 − γ)) where some policy collects the largest rewards all along.
+    Rounding leaves a return that is 0 in exact arithmetic at about 1e-16 of that (0.1 + 0.2 −
+    0.3 = 5.55e-17 next to returns of size 0.3), far below ZERO_OPTIMUM of it."""
+    return max(abs(optimal_return), abs(least_ideal_return), abs(worst_return))
+
+
 def scoring(
     *, optimal_return: float, least_ideal_return: float, worst_return: float, options: StudyOptions
 ) -> Scoring:
-    """The scoring of one reward: refuses ratio scoring when E[R(π*)] ≤ 0 (it means nothing)."""
+    """The scoring of one reward: refuses ratio scoring when E[R(π*)] ≤ 0 or is 0 up to
+    rounding (within ZERO_OPTIMUM of ``return_scale``): α = E[R(π̂)] / E[R(π*)] then means
+    nothing (5.55e-17 would give α = −1.26e16)."""
     best = optimal_return
+    scale = return_scale(optimal_return=best, least_ideal_return=least_ideal_return, worst_return=worst_return)
     if options.score == "ratio":
-        if best <= 0:
+        if not best > ZERO_OPTIMUM * scale:
             raise EvaluationError(
-                f"optimal_return is {best:g} (≤ 0), so α = E[R(π̂)] / E[R(π*)] means nothing; "
-                "use 'score: normalized' for this environment"
+                f"optimal_return is {best:.10g} (≤ 0, or 0 up to rounding against returns of size {scale:.6g}), "
+                "so α = E[R(π̂)] / E[R(π*)] means nothing; use 'score: normalized' for this environment"
             )
         floor = 0.0
     else:
@@ -112,18 +139,41 @@ def scoring(
     return Scoring(optimal_return=best, floor=floor, beta=float(beta))
 
 
-def verdict_of(*, alpha: float, beta: float, options: StudyOptions, unknown: bool = False) -> tuple[str, str | None]:
-    """(verdict, reason): the reason says why a verdict is ``undefined``, else None."""
+def verdict_of(
+    *,
+    alpha: float,
+    beta: float,
+    options: StudyOptions,
+    unknown: bool = False,
+    completes: bool = True,
+    completion: tuple[float, float] | None = None,
+) -> tuple[str, str | None]:
+    """(verdict, reason): the reason says why a verdict is ``undefined`` or why π̂ does not
+    complete the task, else None.
+
+    ``completes``: π̂ reaches a goal with the required probability; ``completion`` = (π̂'s
+    probability, the required one), for the reason. The undefined cases come first.
+    """
     tolerance = options.verdict_tolerance
     if unknown or options.reward_observability == "unknown":
         return "undefined", "participants did not know the reward, so no preference can be read (thesis 3.1.3)"
+    if not math.isfinite(beta):
+        return "undefined", f"β = {beta} is not finite: the returns it is computed from are not"
+    if not math.isfinite(alpha):
+        return "undefined", f"α = {alpha} is not finite: π̂'s return, or the returns it is scored against, are not"
     if beta > 1 + tolerance:
         return "undefined", (
-            f"β = {beta:.6g} > 1: the least ideal policy scores above π*, so π* is not optimal "
+            f"β = {beta:.10g} > 1: the least ideal policy scores above π*, so π* is not optimal "
             "(a solver that is not exact, or a fixed beta above 1)"
         )
     if alpha > 1 + tolerance:
-        return "undefined", f"α = {alpha:.6g} > 1: π̂ scores above π*, so π* is not optimal"
+        return "undefined", f"α = {alpha:.10g} > 1: π̂ scores above π*, so π* is not optimal"
+    if not completes:
+        how = (
+            "does not complete the task with the required probability" if completion is None
+            else f"completes the task with probability {completion[0]:.6g} < the required {completion[1]:.6g}"
+        )
+        return "unadaptable", f"π̂ {how} (thesis 6.3: β exists to make π̂ complete the task)"
     return ("adaptable" if alpha >= beta - tolerance else "unadaptable"), None
 
 

@@ -1,4 +1,5 @@
-"""π̃ is the lowest-return policy among those that complete the task with the highest probability.
+"""π̃ is the lowest-return policy among those that complete the task with the required probability:
+by default π*'s own (the lowest of every optimal policy's), or the study's (here p*, the highest).
 
 Checked against brute force: every stationary deterministic policy (no horizon) or every
 time-indexed deterministic policy (small horizons) of small tabular worlds, each evaluated
@@ -15,7 +16,7 @@ import torch
 
 from prefeval.environments import build_environment
 from prefeval.errors import EvaluationError
-from prefeval.evaluation import solve
+from prefeval.evaluation import EvaluationConfig, solve
 from prefeval.least_ideal import least_ideal_policy
 from prefeval.planning import evaluate_policy, value_iteration
 from prefeval.threads import threads_for
@@ -98,8 +99,19 @@ def time_indexed_brute_force(spec: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def least_ideal_by_brute_force(returns: np.ndarray, completion: np.ndarray) -> tuple[float, float]:
+    """(π̃'s return, p*) with the class of the policies that complete with p* (the study's rule
+    completion_probability: p*)."""
     best = completion.max()
     return float(returns[completion >= best - 1e-12].min()), float(best)
+
+
+def default_least_ideal_by_brute_force(returns: np.ndarray, completion: np.ndarray) -> tuple[float, float]:
+    """(π̃'s return, p_req) with the default class: completing at least as likely as every optimal
+    policy (as likely as possible where no optimal policy completes at all)."""
+    required = completion[returns >= returns.max() - 1e-9].min()
+    if required <= 1e-9:
+        required = completion.max()
+    return float(returns[completion >= required - 1e-9].min()), float(required)
 
 
 def stationary_policy_figures(spec: dict, actions: np.ndarray) -> tuple[float, float]:
@@ -217,17 +229,36 @@ def test_a_loop_that_never_reaches_the_goal_is_not_the_least_ideal_policy():
     assert taken == ["b", "a", "a"]
 
 
-@pytest.mark.parametrize("spec", STATIONARY, ids=lambda spec: spec["name"])
-def test_stationary_least_ideal_matches_brute_force(spec):
-    mdp = build_environment(spec)
-    solution = solve(mdp=mdp)
-    _, returns, completion = stationary_brute_force(spec)
-    expected, best = least_ideal_by_brute_force(returns, completion)
-    assert solution.completion_probability == pytest.approx(best, abs=1e-9)
+def highest_completion_config(spec: dict, completion: np.ndarray) -> EvaluationConfig:
+    """The study that requires p* (nothing to require where p* is 0: every policy is in the class)."""
+    best = float(min(1.0, completion.max()))
+    return EvaluationConfig.from_dict({"completion_probability": best} if best > 0 else {})
+
+
+def solved_as_brute_force_says(spec: dict, rule: str, returns: np.ndarray, completion: np.ndarray):
+    """(solution, π̃'s return, p_req) of the study rule (default, or requiring p*), checked
+    against the brute force's returns and probabilities of completing of every policy."""
+    if rule == "default":
+        solution = solve(mdp=build_environment(spec))
+        expected, required = default_least_ideal_by_brute_force(returns, completion)
+    else:
+        solution = solve(mdp=build_environment(spec), config=highest_completion_config(spec, completion))
+        expected, required = least_ideal_by_brute_force(returns, completion)
+    assert solution.completion_probability == pytest.approx(completion.max(), abs=1e-9)
+    assert solution.required_completion == pytest.approx(required, abs=1e-9)
     assert solution.least_ideal_return == pytest.approx(expected, abs=1e-9)
-    # And the policy itself is one of those: it completes with the highest probability.
+    return solution, expected, required
+
+
+@pytest.mark.parametrize("rule", ["default", "highest"])
+@pytest.mark.parametrize("spec", STATIONARY, ids=lambda spec: spec["name"])
+def test_stationary_least_ideal_matches_brute_force(spec, rule):
+    _, returns, completion = stationary_brute_force(spec)
+    solution, expected, required = solved_as_brute_force_says(spec, rule, returns, completion)
+    # And the policy itself is one of those: it completes with the required probability.
     value, reach = stationary_policy_figures(spec, solution.least_ideal.actions[0, :, 0].numpy())
-    assert reach == pytest.approx(best, abs=1e-9)
+    assert reach >= required - 1e-9
+    assert solution.least_ideal_completion == pytest.approx(reach, abs=1e-9)
     assert value == pytest.approx(expected, abs=1e-9)
 
 
@@ -241,14 +272,11 @@ def test_the_brute_force_worlds_include_ones_where_the_old_rule_was_wrong():
     assert wrong >= 4
 
 
+@pytest.mark.parametrize("rule", ["default", "highest"])
 @pytest.mark.parametrize("spec", TIME_INDEXED, ids=lambda spec: f"{spec['name']}-horizon{spec['horizon']}")
-def test_time_indexed_least_ideal_matches_brute_force(spec):
-    mdp = build_environment(spec)
-    solution = solve(mdp=mdp)
+def test_time_indexed_least_ideal_matches_brute_force(spec, rule):
     returns, completion = time_indexed_brute_force(spec)
-    expected, best = least_ideal_by_brute_force(returns, completion)
-    assert solution.completion_probability == pytest.approx(best, abs=1e-9)
-    assert solution.least_ideal_return == pytest.approx(expected, abs=1e-9)
+    solved_as_brute_force_says(spec, rule, returns, completion)
 
 
 def test_a_world_without_goals_keeps_the_minimum_over_all_policies():
