@@ -396,11 +396,12 @@ def _constrained_time_indexed(
        the two current vertices, which either finds a vertex below that line (it replaces the
        feasible or the infeasible end) or proves the two adjacent. It ends at the hull edge that
        spans ``required``; its right end is the best *vertex* in the class.
-    2. Every mix of the two ends' decisions is optimal for that edge's λ too, so lies on the same
-       line, where a lower return is a lower probability: a greedy walk from the right end
-       switches, one (step, state) decision at a time, to the left end's action while the policy
-       stays in the class and its return falls (at most WALK_PAIRS decisions, the most visited).
-    3. π̃ is the lowest-return of those policies and ``incumbent`` (π*, in the class).
+    2. The optimum need not be a vertex: a policy above the hull with a probability just over
+       ``required`` can return less than the edge's right end. So a local search (``_improve``)
+       starts from every feasible vertex the search passed and from ``incumbent`` (π*, in the
+       class), changing one (step, state) decision at a time while the policy stays in the
+       class and its return falls.
+    3. π̃ is the lowest-return policy those searches end at.
     The line also bounds every policy of the class from below, deterministic or not, at
     R_right − λ·(P_right − required): where the result meets it, it is exactly optimal.
     """
@@ -426,16 +427,16 @@ def _constrained_time_indexed(
             if middle.value - lam * middle.probability >= line - TIE_TOLERANCE * (scale + lam):
                 break  # adjacent: no vertex below the line through the two
             if middle.probability >= feasible:
+                candidates.append(high)  # every feasible vertex on the way starts a local search too
                 high = middle
             else:
                 low = middle
         candidates.append(high)
-    if incumbent is not None:
-        returns, probabilities = _figures(mdp, incumbent)
-        candidates.append(_Candidate(incumbent, float(returns[0]), float(probabilities[0])))
-    chosen = min((c for c in candidates if c.probability >= feasible), key=lambda c: c.value)
-    if chosen is not low:  # the unconstrained minimum cannot be improved on
-        chosen = _improve(mdp, chosen, feasible, tolerance)
+        if incumbent is not None:
+            returns, probabilities = _figures(mdp, incumbent)
+            candidates.append(_Candidate(incumbent, float(returns[0]), float(probabilities[0])))
+        candidates = [_improve(mdp, c, feasible, tolerance) for c in candidates if c.probability >= feasible]
+    chosen = min(candidates, key=lambda c: c.value)
     return _policy_result(mdp, chosen.actions)
 
 

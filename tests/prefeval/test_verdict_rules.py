@@ -202,7 +202,7 @@ def test_a_study_s_completion_probability_gives_a_policy_of_the_class_mostly_the
             assert solution.least_ideal_return >= least - 1e-9, spec["name"]
             total += 1
             exact += abs(solution.least_ideal_return - least) <= 1e-9
-    assert total >= 40 and exact >= 0.8 * total
+    assert total >= 40 and exact >= 0.9 * total
 
 
 def test_an_optimal_policy_completes_as_required_in_the_slip_corridor():
