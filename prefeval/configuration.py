@@ -20,6 +20,13 @@ SOLVERS = ("value_iteration", "q_learning")
 LEARNERS = ("demonstrations", "comparisons", "both")
 """What R̂ is learned from (``EvaluationConfig.learner``). Both here, not in prefeval.evaluation, so
 that the service's schema names them without importing torch."""
+DEFAULT_SEED_ENSEMBLE = 3
+"""Seeds R̂ is learned from by default (``EvaluationConfig.seed_ensemble``): enough to see a
+verdict that one seed decides."""
+MAX_SEED_ENSEMBLE = 32
+REWARD_INPUTS = ("state", "state_action", "transition")
+"""What the learned reward reads (``EvaluationConfig.reward_inputs``, prefeval.rewards): r(s′) paid
+on arrival, r(s, a), r(s, a, s′)."""
 
 
 def read_yaml(path: str | Path, *, what: str, error: type[Exception] = ConfigError) -> Any:

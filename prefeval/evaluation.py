@@ -28,7 +28,14 @@ import numpy as np
 import torch
 
 from prefeval.comparisons import ComparisonConfig, learn_from_comparisons
-from prefeval.configuration import LEARNERS, SOLVERS, config_to_dict, read_yaml
+from prefeval.configuration import (
+    DEFAULT_SEED_ENSEMBLE,
+    LEARNERS,
+    MAX_SEED_ENSEMBLE,
+    SOLVERS,
+    config_to_dict,
+    read_yaml,
+)
 from prefeval.demonstrations import (
     DemonstrationSet,
     check_learner_input,
@@ -53,10 +60,6 @@ from prefeval.qlearning import QLearningConfig, q_learning
 from prefeval.rewards import check_reward_inputs, expected_reward, slot_reward
 from prefeval.threads import threads_for
 from prefeval.verdict import Scoring, StudyOptions, preference_case_of, scoring, verdict_of_set
-
-DEFAULT_SEED_ENSEMBLE = 3
-"""Seeds R̂ is learned from by default: enough to see a verdict that one seed decides."""
-MAX_SEED_ENSEMBLE = 32
 
 
 @dataclass(frozen=True)
@@ -122,6 +125,8 @@ class EvaluationConfig:
             beta=None if options.beta is None else float(options.beta),
             verdict_tolerance=float(options.verdict_tolerance),
             max_optimality_gap=float(options.max_optimality_gap),
+            completion_probability=None if options.completion_probability is None
+            else float(options.completion_probability),
         )
         return cls(
             irl=IRLConfig.from_dict(data.get("irl")),
@@ -201,7 +206,8 @@ class Evaluation:
     learned_actions: list[str] | None
     score: str = "ratio"
     verdict_reason: str | None = None
-    """Why the verdict is ``undefined``; None when there is a verdict."""
+    """Why the verdict is ``undefined``, or why π̂ is unadaptable for not completing the task;
+    None otherwise."""
     horizon: int | None = None
     """Steps of the world (None: discounted infinite horizon); β depends on it."""
     optimality_gap: float = 0.0
@@ -245,9 +251,11 @@ class Evaluation:
     by a constant added to the terminal reward, where α and β move (docs/results.md, units).
     None when π* and π̃ return the same."""
     learned_completion: float | None = None
-    """The probability that π̂ completes the task (reaches a goal)."""
+    """π̂'s exact probability of completing the task (reaching a goal; 1.0 in a world without
+    goal states)."""
     required_completion: float | None = None
-    """The probability of completing that the study requires of π̂ and of π̃'s class."""
+    """The probability of completing that adaptable requires (the solution's p_req: π*'s own by
+    default, or the study's ``completion_probability``)."""
 
     def summary(self) -> dict[str, Any]:
         """The figures as plain JSON values (no per-state arrays)."""
@@ -287,6 +295,8 @@ class Evaluation:
             "reward_inputs": self.reward_inputs,
             "comparison_accuracy": self.comparison_accuracy,
             "ensemble_disagreement": self.ensemble_disagreement,
+            "learned_completion": self.learned_completion,
+            "required_completion": self.required_completion,
             "final_comparison_loss": (
                 self.training_curve.comparison_loss[-1] if self.training_curve.comparison_loss else None
             ),
@@ -294,8 +304,6 @@ class Evaluation:
             "alpha_max": self.alpha_max,
             "seed_alphas": self.seed_alphas,
             "relative_alpha": self.relative_alpha,
-            "learned_completion": self.learned_completion,
-            "required_completion": self.required_completion,
         }
 
 
@@ -308,7 +316,9 @@ def solve(*, mdp: TabularMDP, config: EvaluationConfig = EvaluationConfig()) -> 
     optimal_actions = None
     if config.solver == "q_learning":
         optimal_actions = q_learning(mdp=mdp, config=config.q_learning).actions[:, :, None]
-    solution = solve_environment(mdp=mdp, optimal_actions=optimal_actions)
+    solution = solve_environment(
+        mdp=mdp, optimal_actions=optimal_actions, completion_probability=config.study.completion_probability
+    )
     exact = solution.optimal_return + solution.optimality_gap
     allowed = config.study.max_optimality_gap * max(abs(exact), 1e-12)
     if solution.optimality_gap > allowed:
@@ -506,16 +516,15 @@ def _evaluate(
     ]
     optimal_actions = action_sequence(mdp=mdp, actions=solution.optimal.actions)
     evaluations = []
-    required_completion = solution.completion_probability
+    required_completion = solution.completion_threshold
     for p, (demo, result) in enumerate(zip(demonstrations, results)):
         learned_return = float(learned_returns[p])
-        alpha = float(scored.score(learned_return))
-        if not math.isfinite(alpha):
-            raise EvaluationError(f"participant {demo.participant}: α is not finite")
+        alpha = float(scored.score(learned_return))  # a non-finite α gets the verdict undefined, with the reason
         seed_alphas = [float(scored.score(float(v))) for v in spread.returns[:, p]]
-        # π̂ is one of the R̂-optimal policies: its α lies in their range (up to rounding).
-        alpha_min = min(alpha, float(scored.score(float(spread.low[:, p].min()))))
-        alpha_max = max(alpha, float(scored.score(float(spread.high[:, p].max()))))
+        alpha_min = alpha_max = alpha
+        if math.isfinite(alpha):  # π̂ is one of the R̂-optimal policies: its α lies in their range (up to rounding)
+            alpha_min = min(alpha, float(scored.score(float(spread.low[:, p].min()))))
+            alpha_max = max(alpha, float(scored.score(float(spread.high[:, p].max()))))
         contradicted, shown_at_ties = _answers_against_r(mdp, demo, solution.optimal_return)
         optimal = not new_ties[p] and not contradicted
         verdict, reason = verdict_of_set(
@@ -662,29 +671,27 @@ def learn_ensemble(
     progress: Callable[[int, int], None] | None = None,
 ) -> list[list[LearnedReward]]:
     """R̂ of every set for each of ``config.seed_ensemble`` seeds: [K][P], the learner's own seed
-    first (so ``[0]`` is what ``learn`` gives). Seed k shifts the IRL seed by k and the comparison
-    ensemble's by k times its members, so that no two runs share a network's start.
-    ``progress(iteration, n_active)`` counts every run's iterations within the one cap."""
+    first (so ``[0]`` is what ``learn`` gives). Deep MaxEnt learns every seed in the one batch
+    (seed k starts from irl.seed + k); a comparison ensemble runs once per seed, its members'
+    seeds shifted by k times its size so that no two runs share a network's start."""
     n_seeds = config.seed_ensemble
+    if config.learner == "demonstrations":
+        flat = learn(mdp=mdp, demonstrations=demonstrations, config=config, progress=progress, seeds=n_seeds)
+        return [flat[k::n_seeds] for k in range(n_seeds)]
     runs = []
     for k in range(n_seeds):
         seeded = dataclasses.replace(
-            config,
-            irl=dataclasses.replace(config.irl, seed=config.irl.seed + k),
-            comparisons=dataclasses.replace(
+            config, comparisons=dataclasses.replace(
                 config.comparisons, seed=config.comparisons.seed + k * config.comparisons.ensemble
             ),
         )
-        report = None if progress is None else _share_of(progress, k, n_seeds, config)
+        report = None if progress is None else _share_of(progress, k, n_seeds, config.comparisons.iterations)
         runs.append(learn(mdp=mdp, demonstrations=demonstrations, config=seeded, progress=report))
     return runs
 
 
-def _share_of(
-    progress: Callable[[int, int], None], k: int, n_seeds: int, config: EvaluationConfig
-) -> Callable[[int, int], None]:
+def _share_of(progress: Callable[[int, int], None], k: int, n_seeds: int, cap: int) -> Callable[[int, int], None]:
     """Run k of n's iterations as a part of one run's cap, so that progress still ends at the cap."""
-    cap = config.irl.iterations if config.learner == "demonstrations" else config.comparisons.iterations
 
     def report(iteration: int, active: int) -> None:
         progress((k * cap + iteration) // n_seeds, active)
@@ -698,8 +705,10 @@ def learn(
     demonstrations: list[DemonstrationSet],
     config: EvaluationConfig = EvaluationConfig(),
     progress: Callable[[int, int], None] | None = None,
+    seeds: int = 1,
 ) -> list[LearnedReward]:
-    """R̂ for every set, by the study's learner, as one batch."""
+    """R̂ for every set, by the study's learner, as one batch. ``seeds`` (Deep MaxEnt only): each
+    set from irl.seed and the next seeds too, results p·seeds + k."""
     check_learner_input(learner=config.learner, sets=demonstrations)
     if config.learner == "demonstrations":
         return [
@@ -708,9 +717,11 @@ def learn(
             )
             for r in learn_rewards(
                 mdp=mdp, demonstrations=demonstrations, config=config.irl, progress=progress,
-                reward_inputs=config.reward_inputs,
+                reward_inputs=config.reward_inputs, seeds=seeds,
             )
         ]
+    if seeds != 1:
+        raise ValueError("a comparison learner runs once per seed (learn_ensemble)")
     both = config.learner == "both"
     settings = config.comparisons
     results = learn_from_comparisons(

@@ -535,10 +535,14 @@ def learn_rewards(
     config: IRLConfig = IRLConfig(),
     progress: Callable[[int, int], None] | None = None,
     reward_inputs: str = "state",
+    seeds: int = 1,
 ) -> list[IRLResult]:
     """Learn R̂ for every demonstration set at once; returns one result per set, in order.
 
     ``reward_inputs`` (prefeval.rewards): R̂ is r(s), r(s, a) or r(s, a, s′).
+    ``seeds`` > 1: each set is learned from ``config.seed`` and the next seeds too, all in the
+    one batch; results p·seeds + k (set p, seed k). A participant's result does not depend on
+    its batch, so seed 0's columns are what ``seeds=1`` gives.
     ``progress(iteration, n_active)`` is called after every iteration.
     """
     config.check()
@@ -546,7 +550,7 @@ def learn_rewards(
     if not demonstrations:
         return []
     with threads_for(mdp.n_states * mdp.n_actions):  # by the world, never the batch (KERNEL_MIN_WORK)
-        return _learn_rewards(mdp, demonstrations, config, progress, reward_inputs)
+        return _learn_rewards(mdp, demonstrations, config, progress, reward_inputs, seeds)
 
 
 def _learn_rewards(
@@ -555,9 +559,12 @@ def _learn_rewards(
     config: IRLConfig,
     progress: Callable[[int, int], None] | None,
     reward_inputs: str = "state",
+    seeds: int = 1,
 ) -> list[IRLResult]:
     dtype = config.torch_dtype
     device = config.torch_device
+    n_sets = len(demonstrations)
+    demonstrations = [d for d in demonstrations for _ in range(seeds)]  # column p·seeds + k
     n_participants = len(demonstrations)
     features = standardize(mdp.features, dtype) if config.standardize_features else torch.as_tensor(
         mdp.features, dtype=dtype
@@ -570,11 +577,12 @@ def _learn_rewards(
         device=device, reward_inputs=reward_inputs,
     )
     network = BatchedRewardNetwork(  # initialised on the CPU, so every device starts from the same weights
-        n_participants=n_participants,
+        n_participants=n_sets,
         n_features=features.shape[1],
         hidden_sizes=config.hidden_sizes,
         seed=config.seed,
         dtype=dtype,
+        members=seeds,  # member k of each set starts from seed + k
     ).to(device)
     optimizer = torch.optim.Adam(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     active = torch.ones(n_participants, dtype=torch.bool, device=device)

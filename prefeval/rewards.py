@@ -30,11 +30,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from prefeval.configuration import REWARD_INPUTS as REWARD_INPUTS  # named where the schema reads it
 from prefeval.errors import ConfigError
 from prefeval.mdp import TabularMDP
-
-REWARD_INPUTS = ("state", "state_action", "transition")
-"""What R̂ is a function of (``EvaluationConfig.reward_inputs``)."""
 
 
 def check_reward_inputs(value: object) -> str:

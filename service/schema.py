@@ -30,7 +30,7 @@ from pydantic import (
     model_validator,
 )
 
-from prefeval.configuration import LEARNERS, SOLVERS
+from prefeval.configuration import LEARNERS, MAX_SEED_ENSEMBLE, REWARD_INPUTS, SOLVERS
 from prefeval.demonstrations import PREFERENCES, DemonstrationError, RawDemonstrationSet
 from prefeval.demonstrations import Problem as DemonstrationProblem
 from prefeval.errors import PrefevalError
@@ -59,6 +59,7 @@ Score = StrEnum("Score", {v: v for v in SCORES})  # type: ignore[misc]
 Solver = StrEnum("Solver", {v: v for v in SOLVERS})  # type: ignore[misc]
 Preferred = StrEnum("Preferred", {v: v for v in PREFERENCES})  # type: ignore[misc]
 Learner = StrEnum("Learner", {v: v for v in LEARNERS})  # type: ignore[misc]
+RewardInputs = StrEnum("RewardInputs", {v: v for v in REWARD_INPUTS})  # type: ignore[misc]
 
 MAX_JSON_DEPTH = 32
 """Nesting of a request body: study files and demonstration sets need under ten levels; the
@@ -228,6 +229,15 @@ class StudyIn(_Closed):
     comparisons: dict[Name, Any] | None = Field(
         default=None,
         description="The comparison learner's settings (ensemble, random_answer_rate, ...; configuration.md).",
+    )
+    reward_inputs: RewardInputs | None = Field(
+        default=None, description="What the learned reward reads: state r(s′), state_action r(s, a), transition."
+    )
+    seed_ensemble: Annotated[StrictInt, Field(ge=1, le=MAX_SEED_ENSEMBLE)] | None = Field(
+        default=None, description="How many seeds R̂ is learned from; α's interval and the verdict use every one."
+    )
+    completion_probability: Annotated[FiniteFloat, Field(gt=0, le=1)] | None = Field(
+        default=None, description="The probability of completing the task π̂ and π̃ need (default: π*'s own)."
     )
 
 

@@ -193,15 +193,18 @@ def study_options_of(config: dict[str, Any]) -> StudyOptions:
     return StudyOptions(**{key: config[key] for key in StudyOptions.KEYS if key in config})
 
 
-SOLUTION_RULES = 2
+SOLUTION_RULES = 3
 """Raised when the rules of a solution change (2: stationary π̃ completes the task; time-indexed
-Q-learning), so a stored solution of older rules is never reused."""
+Q-learning; 3: π̃'s class is the policies that complete with π*'s own probability, or the
+study's completion_probability), so a stored solution of older rules is never reused."""
 
 
 def _solver_settings(config: EvaluationConfig) -> dict[str, Any]:
     settings: dict[str, Any] = {"solver": config.solver, "rules": SOLUTION_RULES}
     if config.solver == "q_learning":
         settings["q_learning"] = config.to_dict()["q_learning"]
+    if config.study.completion_probability is not None:  # it changes π̃
+        settings["completion_probability"] = config.study.completion_probability
     return settings
 
 
