@@ -65,8 +65,10 @@ def simulate(env: str, teachers_path: str, seed: int, out: str, config_path: str
     ('mistake_rate', 'skip_rate') or quits (stops after 'coins' coins). With 'comparisons: N'
     a teacher also answers N pairwise comparisons by its own reward ('tie_margin': equal below
     it; 'rationality': Bradley–Terry noise); 'demonstrations: 0' for comparisons only. Every set's metadata
-    carries teacher, its options, expected_alpha (exact) and expected_verdict. The file is
-    ready for 'prefeval evaluate' or 'prefeval submit'.
+    carries teacher, its options, expected_alpha and expected_verdict (exact, of the policy
+    optimal under the teacher's own reward: R for optimal, boltzmann and noisy, so α 1) and
+    behaviour_alpha (exact, of the teacher's own, possibly noisy, policy). The file is ready
+    for 'prefeval evaluate' or 'prefeval submit'.
 
     \b
     Example:
@@ -113,8 +115,6 @@ def simulate(env: str, teachers_path: str, seed: int, out: str, config_path: str
     for teacher in teachers:
         sets = simulation.sets[start : start + teacher.participants]
         start += teacher.participants
-        alphas = [s.metadata["expected_alpha"] for s in sets]
-        low, high = min(alphas), max(alphas)
         verdicts = Counter(s.metadata["expected_verdict"] for s in sets)
         rows.append({
             "entry": teacher.entry,
@@ -122,7 +122,14 @@ def simulate(env: str, teachers_path: str, seed: int, out: str, config_path: str
             "participants": f"{sets[0].participant} … {sets[-1].participant}" if len(sets) > 1 else sets[0].participant,
             "trajectories": sum(len(s.trajectories) for s in sets),
             "comparisons": sum(len(s.comparisons) for s in sets),
-            "expected_alpha": number(low) if high - low < 1e-12 else f"{number(low)} – {number(high)}",
+            "expected_alpha": _span([s.metadata["expected_alpha"] for s in sets]),
+            "behaviour_alpha": _span([s.metadata["behaviour_alpha"] for s in sets]),
             "expected_verdict": ", ".join(f"{k} {v}" for k, v in sorted(verdicts.items())),
         })
     print_table(rows, list(rows[0]))
+
+
+def _span(values: list[float]) -> str:
+    """One value, or the range of a group's values."""
+    low, high = min(values), max(values)
+    return number(low) if high - low < 1e-12 else f"{number(low)} – {number(high)}"

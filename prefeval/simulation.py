@@ -3,9 +3,28 @@
 Thesis 3.1 models a participant as acting on an intermediate reward R̄, derived from the true
 reward R, in which values the participant thinks differ too little to matter are equal (a tie),
 and preference breaks those ties: R̄ ──preference──► R̂. A simulated participant (a *teacher*)
-makes that model executable. Its policy is known exactly, so the α of its own policy under R
-(``expected_alpha``, eq. 3.2) and the verdict it deserves (``expected_verdict``) are known
-before any IRL runs, and an evaluation can be checked against them.
+makes that model executable. Its own reward is known exactly, so the α an evaluation should
+give it and the verdict it deserves are known before any IRL runs, and an evaluation can be
+checked against them.
+
+α (eq. 3.2) is defined on π̂, the policy optimal under the *learned* reward, not on the
+demonstrations. A correct learner recovers the teacher's own reward (up to what the data
+decide), so the truth is the α of the policy optimal under the teacher's own reward:
+
+- ``expected_alpha``: that α; ``expected_verdict``: its verdict (``verdict_of`` with β).
+  - optimal, boltzmann, noisy: their reward is R, so the truth is π*'s α (1: every
+    R-optimal policy has the same return), adaptable whenever β ≤ 1. The noise of a
+    Boltzmann or noisy teacher is execution, not preference; a greedy π̂ removes it.
+  - thesis: R̄ with the preference; their policy is already the deterministic optimum of R̄
+    and then the preference bonus, so the truth is the α of that policy.
+  - quits: their behaviour (π* until ``coins`` coins are back at base, then Stay) is not
+    optimal under R, so their own reward is read as R truncated there: after that point
+    nothing pays or costs (no coin, no completion reward, no Stay penalty). The behaviour is
+    an optimal policy of that reward (where π*'s first coins are the most valuable ones
+    within reach, as on every map here), so the truth is the α of the behaviour: the
+    thesis's unadaptable P02.
+- ``behaviour_alpha``: the α of the teacher's behaviour policy itself (stochastic for
+  boltzmann and noisy), exact; what its demonstrations are worth under R on average.
 
 Teacher kinds:
 
@@ -36,8 +55,9 @@ random with probability ``mistake_rate``. ``demonstrations: 0`` gives comparison
 teacher has no reward to compare by and takes none.
 
 Every expectation is exact (``evaluate_policy`` over the teacher's policy, stochastic ones
-included); only the demonstrations and comparisons are sampled, from the teacher's policy and
-the MDP's transitions, seeded per (seed, teacher entry, participant).
+included; π*'s return from ``solve_environment``); only the demonstrations and comparisons
+are sampled, from the teacher's policy and the MDP's transitions, seeded per (seed, teacher
+entry, participant).
 """
 
 from __future__ import annotations
@@ -76,6 +96,8 @@ from prefeval.verdict import StudyOptions, scoring, verdict_of
 TEACHER_KINDS = ("optimal", "thesis", "boltzmann", "noisy", "quits")
 COIN_WORLD_KINDS = ("thesis", "quits")
 """Teachers whose model needs a coin world (coin values, collected coins, the base)."""
+REWARD_R_KINDS = ("optimal", "boltzmann", "noisy")
+"""Teachers whose own reward is R: the truth is π*'s α, whatever noise their behaviour has."""
 COMMON_KEYS = ("kind", "participants", "demonstrations", "name", "max_steps", "comparisons", "tie_margin")
 COMPARISON_KEYS = ("rationality",)
 """Keys every kind but quits takes when it answers comparisons (boltzmann's own rationality too)."""
@@ -600,7 +622,8 @@ class Simulation:
     solution: EnvironmentSolution
     sets: tuple[RawDemonstrationSet, ...]
     """One per participant, in the teachers file's order; ``metadata`` carries ``teacher``, its
-    options, ``expected_alpha`` and ``expected_verdict``."""
+    options, ``expected_alpha`` and ``expected_verdict`` (the policy optimal under the
+    teacher's own reward) and ``behaviour_alpha`` (the teacher's own policy)."""
 
 
 def simulate(
@@ -638,8 +661,10 @@ def simulate(
             for p in range(teacher.participants):
                 rng = np.random.default_rng(np.random.SeedSequence([seed, teacher.entry, p]))
                 acting = policies.of(teacher, rng)
-                expected_return = float(evaluate_policy(mdp=mdp, policy=acting.policy)[0])
-                alpha = float(score.score(expected_return))
+                behaviour_alpha = float(score.score(float(evaluate_policy(mdp=mdp, policy=acting.policy)[0])))
+                # The truth is the α of the policy optimal under the teacher's own reward.
+                own_optimum = teacher.kind in REWARD_R_KINDS
+                alpha = float(score.score(solution.optimal_return)) if own_optimum else behaviour_alpha
                 verdict, _ = verdict_of(alpha=alpha, beta=score.beta, options=options)
                 trajectories = sample_trajectories(
                     mdp=mdp, policy=acting.policy, n=teacher.demonstrations, rng=rng, max_steps=teacher.max_steps
@@ -652,7 +677,7 @@ def simulate(
                 metadata: dict[str, Any] = {"teacher": teacher.kind, **teacher.options}
                 if acting.intermediate_reward is not None:
                     metadata["intermediate_reward"] = acting.intermediate_reward
-                metadata.update(expected_alpha=alpha, expected_verdict=verdict)
+                metadata.update(expected_alpha=alpha, expected_verdict=verdict, behaviour_alpha=behaviour_alpha)
                 comparisons: list[dict[str, Any]] = []
                 if teacher.comparisons:
                     if teacher.entry not in worlds:

@@ -83,6 +83,7 @@ def test_thesis_teacher_dime_and_quarter_is_adaptable_at_0_9():
     assert raw.metadata["threshold"] == 15 and raw.metadata["prefer"] == ["dime", "quarter", "nickel"]
     assert raw.metadata["intermediate_reward"] == pytest.approx({"quarter": 40 / 3, "dime": 40 / 3, "nickel": 40 / 3})
     assert abs(raw.metadata["expected_alpha"] - 0.9) < 1e-12
+    assert raw.metadata["behaviour_alpha"] == raw.metadata["expected_alpha"]  # R̄'s optimum is its policy
     assert raw.metadata["expected_verdict"] == "adaptable"
     [demo] = resolved(sim)
     [trajectory] = demo.trajectories
@@ -130,6 +131,7 @@ def test_quits_after_one_coin_is_unadaptable():
     for raw in one_coin:
         assert raw.metadata["expected_verdict"] == "unadaptable"
         assert raw.metadata["expected_alpha"] == pytest.approx((25 - 2) / 150, abs=1e-12)  # a quarter, back, Stay, Stay
+        assert raw.metadata["behaviour_alpha"] == raw.metadata["expected_alpha"]  # its truncated R's optimum
         assert raw.trajectories[0]["actions"][2:] == ["Stay", "Stay"]
     assert none.trajectories[0]["actions"] == ["Stay"] * 4
     assert none.metadata["expected_alpha"] == pytest.approx(-4 / 150, abs=1e-12)
@@ -144,6 +146,113 @@ def test_coinworld_states_match_the_mdp():
         counts = mdp.features[:, [i for i, n in enumerate(mdp.feature_names) if n.startswith("count_")]]
         assert np.array_equal(table.collected, counts.sum(axis=1).astype(np.int64))
         assert not table.in_hand[0] and table.collected[0] == 0
+
+
+# -- teachers whose reward is R: the truth is π*'s, the behaviour's α kept apart --------------
+
+FORK = {
+    # Horizon 3, slip-like outcomes, a trap (3) and a goal (4); no two actions tie anywhere,
+    # so the noisy teacher's π* is one policy and the brute force below can follow it.
+    "kind": "tabular", "name": "fork", "n_states": 5, "actions": ["go", "safe", "wait"],
+    "transitions": [
+        [0, "go", 1, 0.7, 0.0], [0, "go", 3, 0.3, -5.0], [0, "safe", 2, 1.0, 1.0], [0, "wait", 0, 1.0, -1.0],
+        [1, "go", 4, 0.9, 10.0], [1, "go", 3, 0.1, -5.0], [1, "safe", 4, 1.0, 6.0], [1, "wait", 1, 1.0, -1.0],
+        [2, "go", 4, 0.5, 9.0], [2, "go", 2, 0.5, -2.0], [2, "safe", 4, 1.0, 3.0], [2, "wait", 2, 1.0, -1.0],
+    ],
+    "terminal": [3, 4], "goal": [4], "start": 0, "horizon": 3,
+}
+
+
+def outcomes(mdp, s: int, a: int) -> list[tuple[int, float, float]]:
+    """(next state, probability, reward) of (s, a), straight from the MDP's tables."""
+    p = mdp.probabilities[s, a]
+    return [(int(mdp.successors[s, u]), float(p[u]), float(mdp.rewards[s, a, u])) for u in np.flatnonzero(p > 0)]
+
+
+def brute_q(mdp, s: int, steps_left: int) -> list[float]:
+    """Q*(s, ·) with ``steps_left`` steps to go, by recursion over every future (no DP tables)."""
+    return [
+        sum(p * (r + (0.0 if mdp.terminal[n] or steps_left == 1 else max(brute_q(mdp, n, steps_left - 1))))
+            for n, p, r in outcomes(mdp, s, a))
+        for a in range(mdp.n_actions)
+    ]
+
+
+def brute_expected_return(mdp, policy) -> float:
+    """E[return] of ``policy(t, s) -> [A] probabilities``: every trajectory enumerated, each
+    weighted by the product of its action and outcome probabilities."""
+    total = 0.0
+
+    def walk(t: int, s: int, weight: float, collected: float) -> None:
+        nonlocal total
+        if t == mdp.horizon or mdp.terminal[s]:
+            total += weight * collected
+            return
+        for a, pa in enumerate(policy(t, s)):
+            for n, p, r in outcomes(mdp, s, a) if pa > 0 else ():
+                walk(t + 1, n, weight * pa * p, collected + r)
+
+    for s0 in np.flatnonzero(mdp.start > 0):
+        walk(0, int(s0), float(mdp.start[s0]), 0.0)
+    return total
+
+
+def boltzmann_brute(mdp, rationality: float):
+    def policy(t, s):
+        q = np.array(brute_q(mdp, s, mdp.horizon - t))
+        w = np.exp(rationality * (q - q.max()))
+        return w / w.sum()
+    return policy
+
+
+def noisy_brute(mdp, mistake_rate: float):
+    def policy(t, s):
+        q = np.array(brute_q(mdp, s, mdp.horizon - t))
+        assert np.sum(q >= q.max() - 1e-9) == 1  # no tie: π* is one policy here
+        return (1 - mistake_rate) * (q == q.max()) + mistake_rate / mdp.n_actions
+    return policy
+
+
+@pytest.mark.parametrize(
+    "spec, entry, brute",
+    [
+        (THESIS, teacher("boltzmann", rationality=0.03), lambda mdp: boltzmann_brute(mdp, 0.03)),
+        (FORK, teacher("boltzmann", rationality=0.3), lambda mdp: boltzmann_brute(mdp, 0.3)),
+        (FORK, teacher("noisy", mistake_rate=0.3), lambda mdp: noisy_brute(mdp, 0.3)),
+    ],
+    ids=["thesis-boltzmann", "fork-boltzmann", "fork-noisy"],
+)
+def test_behaviour_alpha_is_the_exact_alpha_of_the_behaviour(spec, entry, brute):
+    sim = run(spec, entry, seed=3)
+    mdp = sim.mdp
+    optimum = max(brute_q(mdp, int(np.argmax(mdp.start)), mdp.horizon))
+    assert sim.solution.optimal_return == pytest.approx(optimum, abs=1e-9)
+    behaviour = brute_expected_return(mdp, brute(mdp)) / optimum
+    metadata = sim.sets[0].metadata
+    assert metadata["behaviour_alpha"] == pytest.approx(behaviour, abs=1e-9)
+    assert behaviour < 1 - 1e-3  # the noise costs something, and the truth does not pay it
+    assert metadata["expected_alpha"] == 1.0 and metadata["expected_verdict"] == "adaptable"
+
+
+def test_teachers_with_reward_r_are_expected_adaptable_at_alpha_one_however_noisy():
+    # On the thesis sample these behaviours score below β = 0.767 (the old "truth" called
+    # them unadaptable), but their reward is R: a correct learner's π̂ is π*.
+    sim = run(
+        THESIS,
+        teacher("boltzmann", participants=3, rationality=0.03),
+        teacher("noisy", participants=3, mistake_rate=0.3),
+        teacher("optimal", participants=2),
+    )
+    beta = sim.solution.least_ideal_return / sim.solution.optimal_return
+    assert beta == pytest.approx(115 / 150)
+    for raw in sim.sets:
+        assert raw.metadata["expected_alpha"] == 1.0 and raw.metadata["expected_verdict"] == "adaptable"
+    noisy_behaviour = [raw.metadata["behaviour_alpha"] for raw in sim.sets[:6]]
+    assert all(a < beta for a in noisy_behaviour), noisy_behaviour
+    assert [raw.metadata["behaviour_alpha"] for raw in sim.sets[6:]] == pytest.approx([1.0, 1.0], abs=1e-12)
+    # A fixed β above 1 leaves no verdict to expect, α 1 or not.
+    fixed = run(THESIS, teacher("noisy", mistake_rate=0.3), options=StudyOptions(beta=1.5))
+    assert fixed.sets[0].metadata["expected_verdict"] == "undefined"
 
 
 # -- stochastic teachers: exact expected α against Monte Carlo --------------------------------
@@ -164,15 +273,15 @@ def monte_carlo_alpha(sim, optimal_return: float) -> tuple[float, float]:
     ],
     ids=["thesis-boltzmann", "thesis-noisy", "slip-boltzmann", "slip-noisy"],
 )
-def test_stochastic_expected_alpha_matches_monte_carlo(spec, entry):
+def test_stochastic_behaviour_alpha_matches_monte_carlo(spec, entry):
     sim = run(spec, entry, seed=7)
-    expected = sim.sets[0].metadata["expected_alpha"]
+    expected = sim.sets[0].metadata["behaviour_alpha"]
     estimate, standard_error = monte_carlo_alpha(sim, sim.solution.optimal_return)
     assert 0 < expected < 1 - 1e-3  # the noise costs something
     assert abs(estimate - expected) < 4 * standard_error, (estimate, expected, standard_error)
 
 
-def test_infinite_horizon_expected_alpha_matches_monte_carlo():
+def test_infinite_horizon_behaviour_alpha_matches_monte_carlo():
     # No horizon: trajectories run to max_steps (γ^150 is negligible); normalized scoring.
     options = StudyOptions(score="normalized")
     sim = run(GRID, teacher("boltzmann", demonstrations=3000, rationality=2.0, max_steps=150), seed=2, options=options)
@@ -182,8 +291,9 @@ def test_infinite_horizon_expected_alpha_matches_monte_carlo():
     span = solution.optimal_return - solution.worst_return
     estimate = (returns.mean() - solution.worst_return) / span
     standard_error = returns.std(ddof=1) / math.sqrt(len(returns)) / span
-    expected = sim.sets[0].metadata["expected_alpha"]
+    expected = sim.sets[0].metadata["behaviour_alpha"]
     assert abs(estimate - expected) < 4 * standard_error, (estimate, expected, standard_error)
+    assert sim.sets[0].metadata["expected_alpha"] == 1.0  # its reward is R
     assert all(len(t["actions"]) == 150 for t in sim.sets[0].trajectories)
 
 
@@ -228,7 +338,7 @@ def test_every_simulated_file_round_trips(tmp_path, spec):
     assert [s.participant for s in sets] == [raw.participant for raw in sim.sets]
     assert len({s.participant for s in sets}) == len(sets)
     for raw in raw_sets:
-        assert {"teacher", "expected_alpha", "expected_verdict"} <= set(raw.metadata)
+        assert {"teacher", "expected_alpha", "expected_verdict", "behaviour_alpha"} <= set(raw.metadata)
         key = "actions" if spec is THESIS else "states"  # names alone only in a deterministic world
         assert all(set(t) == ({"actions"} if key == "actions" else {"states", "actions"}) for t in raw.trajectories)
 
