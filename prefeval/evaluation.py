@@ -24,10 +24,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from prefeval.comparisons import ComparisonConfig, learn_from_comparisons
+from prefeval.comparisons import ComparisonConfig, arrival_weights, learn_from_comparisons
 from prefeval.configuration import LEARNERS, SOLVERS, config_to_dict, read_yaml
 from prefeval.demonstrations import (
     DemonstrationSet,
+    Trajectory,
     check_learner_input,
     true_return,
 )
@@ -148,7 +149,8 @@ class Evaluation:
     verdict: str
     """adaptable | unadaptable | undefined."""
     preference_case: str
-    """no_preference | tie_breaking | new_ties | undefined (thesis 3.1), from the ties reached."""
+    """no_preference | tie_breaking | new_ties | undefined (thesis 3.1), from the ties reached
+    and the departures from R that R̂ kept (``preference_case_of``)."""
     has_ties: bool
     """R has ties in states optimal play reaches (the world's, not the participant's)."""
     ties: list[dict[str, Any]]
@@ -383,6 +385,57 @@ def _tie_analysis(
     return [list(d.values()) for d in preferences], [list(d.values()) for d in new_ties]
 
 
+def _kept_departures(
+    mdp: TabularMDP, solution: EnvironmentSolution, new_ties: list[list[dict[str, Any]]], learned_actions: torch.Tensor
+) -> list[bool]:
+    """Per participant: at the step and state of one of its ``new_ties``, π̂ (``learned_actions``
+    [T, S, B]) gets there and takes an action that is not optimal under R either, i.e. R̂ learned
+    that departure as preferred (case 2b). Departures π̂ does not repeat, or only where it never
+    goes, are execution noise."""
+    points = [(p, e["step"], e["state"]) for p, entries in enumerate(new_ties) for e in entries]
+    if not points:
+        return [False] * len(new_ties)
+    participant, step, state = (np.array(column, dtype=np.int64) for column in zip(*points))
+    assert solution.optimal.best is not None  # solve_environment keeps it
+    best = solution.optimal.best[..., 0].numpy()  # [T, S, A]
+    actions = learned_actions.numpy()
+    chosen = actions[np.minimum(step, actions.shape[0] - 1), state, participant]
+    departs = ~best[np.minimum(step, best.shape[0] - 1), state, chosen]
+    kept = departs & _reached(mdp, learned_actions, step, state, participant)
+    return [bool(kept[participant == p].any()) for p in range(len(new_ties))]
+
+
+def _reached(
+    mdp: TabularMDP, learned_actions: torch.Tensor, step: np.ndarray, state: np.ndarray, participant: np.ndarray
+) -> np.ndarray:
+    """[N] bool: π̂ of ``participant`` reaches ``state`` at ``step`` with positive probability
+    (without a horizon: at any time; the demonstrated steps are all 0 there)."""
+    tensors = mdp.tensors(torch.float64)
+    n_batch = learned_actions.shape[-1]
+
+    def flow(mass: torch.Tensor, t: int) -> torch.Tensor:  # [S, B] -> [S, B], one step of π̂
+        taken = learned_actions[min(t, learned_actions.shape[0] - 1)].long()  # [S, B]
+        policy = torch.nn.functional.one_hot(taken, mdp.n_actions).to(torch.float64).permute(0, 2, 1)
+        return tensors.propagate(mass[:, None, :] * policy)
+
+    start = tensors.start[:, None].expand(mdp.n_states, n_batch).clone()
+    out = np.zeros(len(step), dtype=bool)
+    if mdp.finite_horizon:
+        mass = start
+        for t in range(int(step.max()) + 1):
+            here = step == t
+            out[here] = (mass[state[here], participant[here]] > 0).numpy()
+            mass = flow(mass, t)
+        return out
+    reached = start > 0
+    frontier = reached.clone()
+    while frontier.any():
+        new = (flow(frontier.to(torch.float64), 0) > 0) & ~reached
+        reached |= new
+        frontier = new
+    return reached[state, participant].numpy()
+
+
 def _queried(result: PlanningResult) -> np.ndarray:
     """The Q-values a value iteration kept for its ``query``."""
     assert result.queried is not None  # value_iteration fills it whenever a query is given
@@ -428,6 +481,7 @@ def _evaluate(
         assert spec is not None  # partial: checked above
         ranges = reward_ranges(spec=spec, knowledge=knowledge, learned_actions=learned_actions, options=options)
     tie_preferences, new_ties = _tie_analysis(mdp, solution, demonstrations, learned_reward)
+    kept = _kept_departures(mdp, solution, new_ties, learned_actions)
 
     ties = [
         {"step": int(t), "state": int(s), "actions": [mdp.action_names[a] for a in np.flatnonzero(acts)]}
@@ -440,7 +494,10 @@ def _evaluate(
         alpha = float(scored.score(learned_return))
         if not math.isfinite(alpha):
             raise EvaluationError(f"participant {demo.participant}: α is not finite")
-        contradicted, shown_at_ties = _answers_against_r(mdp, demo, solution.optimal_return)
+        departs = learned_return < solution.optimal_return - TIE_TOLERANCE * max(1.0, abs(solution.optimal_return))
+        contradicted, answers_kept, shown_at_ties = _answers_against_r(
+            mdp, demo, solution.optimal_return, result.learned_reward, departs
+        )
         optimal = not new_ties[p] and not contradicted
         verdict, reason = verdict_of(alpha=alpha, beta=beta, options=options, unknown=unknown)
         policy = learned_actions[:, :, p]
@@ -456,8 +513,8 @@ def _evaluate(
                 verdict=verdict,
                 verdict_reason=reason,
                 preference_case=preference_case_of(
-                    demonstrations_optimal=optimal, reached_ties=bool(tie_preferences[p]) or shown_at_ties,
-                    unknown=unknown,
+                    preference_kept=kept[p] or answers_kept,
+                    reached_ties=bool(tie_preferences[p]) or shown_at_ties, unknown=unknown,
                 ),
                 has_ties=solution.has_ties,
                 ties=ties,
@@ -548,20 +605,36 @@ def learn(
     return out
 
 
-def _answers_against_r(mdp: TabularMDP, demo: DemonstrationSet, optimal_return: float) -> tuple[bool, bool]:
-    """(an answer R contradicts, a strict answer where R ties) over the participant's comparisons.
+def _answers_against_r(
+    mdp: TabularMDP, demo: DemonstrationSet, optimal_return: float, learned_reward: np.ndarray, learned_departs: bool
+) -> tuple[bool, bool, bool]:
+    """(an answer R contradicts, one of them R̂ keeps, a strict answer where R ties) over the
+    participant's comparisons.
 
     Thesis 3.1 read for answers: ``equal`` where R differs, or a strict answer against R's
     order, is a tie or preference R does not have (case 2b); a strict answer between two
-    trajectories R rates equal is the preference showing as a tie-breaker (case 2a).
+    trajectories R rates equal is the preference showing as a tie-breaker (case 2a). R̂ [S]
+    keeps a strict answer against R when it orders that pair the answer's way (a mistake the
+    participant's other answers outvote is not kept); an ``equal`` has no direction for R̂ to
+    follow, so it is kept when π̂ departs from R (``learned_departs``).
     """
     if not demo.comparisons:
-        return False, False
+        return False, False, False
     returns = np.array([[true_return(mdp, c.a), true_return(mdp, c.b)] for c in demo.comparisons])
     labels = np.array([c.label for c in demo.comparisons])
     difference = returns[:, 0] - returns[:, 1]
     tied = np.abs(difference) <= TIE_TOLERANCE * max(1.0, abs(optimal_return))
     strict = labels != 0.5
-    against = strict & ~tied & ((difference > 0) != (labels > 0.5))
-    contradicted = bool((against | (~strict & ~tied)).any())
-    return contradicted, bool((strict & tied).any())
+    reversed_ = strict & ~tied & ((difference > 0) != (labels > 0.5))
+    levelled = ~strict & ~tied
+    learned = np.array([[_learned_return(mdp, t, learned_reward) for t in (c.a, c.b)] for c in demo.comparisons])
+    learned_difference = learned[:, 0] - learned[:, 1]
+    followed = np.where(labels > 0.5, learned_difference > 0, learned_difference < 0)
+    kept = (reversed_ & followed).any() or (levelled.any() and learned_departs)
+    return bool((reversed_ | levelled).any()), bool(kept), bool((strict & tied).any())
+
+
+def _learned_return(mdp: TabularMDP, trajectory: Trajectory, learned_reward: np.ndarray) -> float:
+    """A trajectory's return under R̂ [S], paid on arrival (as the learners read it)."""
+    states, weights = arrival_weights(mdp, trajectory)
+    return float(weights @ learned_reward[states])

@@ -21,6 +21,9 @@ OBSERVABILITY = ("full", "partial", "unknown")
 SCORES = ("ratio", "normalized")
 VERDICTS = ("adaptable", "unadaptable", "undefined")
 PREFERENCE_CASES = ("no_preference", "tie_breaking", "new_ties", "undefined")
+"""Thesis 3.1: ``new_ties`` (case 2b) where the participant departs from R and π̂ keeps the
+departure; else ``tie_breaking`` (case 2a) where its evidence passed through ties of R, or
+``no_preference``; ``undefined`` where R was unknown to participants."""
 DEFAULT_VERDICT_TOLERANCE = 1e-6
 """Slack of every comparison of the verdict: α = β counts as adaptable, α = 1 + 1e-9 as ≤ 1."""
 DEFAULT_MAX_OPTIMALITY_GAP = 0.01
@@ -127,12 +130,19 @@ def verdict_of(*, alpha: float, beta: float, options: StudyOptions, unknown: boo
     return ("adaptable" if alpha >= beta - tolerance else "unadaptable"), None
 
 
-def preference_case_of(*, demonstrations_optimal: bool, reached_ties: bool, unknown: bool = False) -> str:
-    """Thesis 3.1: which case the participant's preference is, from the ties it actually reached."""
+def preference_case_of(*, preference_kept: bool, reached_ties: bool, unknown: bool = False) -> str:
+    """Thesis 3.1: which case the participant's preference is (``PREFERENCE_CASES``).
+
+    ``preference_kept``: the participant departs from R somewhere and R̂ learned the departure,
+    so that π̂ departs from R too (``prefeval.evaluation`` decides it: at the place of a
+    demonstrated non-optimal action, or for answers against R, anywhere π̂ goes). A departure
+    that π̂ does not keep is execution noise of a participant acting on R, not a preference.
+    ``reached_ties``: the participant's evidence passed through ties of R.
+    """
     if unknown:
         return "undefined"
-    if not demonstrations_optimal:
-        return "new_ties"  # case 2b: the participant's R̄ made ties R does not have
+    if preference_kept:
+        return "new_ties"  # case 2b: the participant's R̄ made ties (or an order) R does not have
     return "tie_breaking" if reached_ties else "no_preference"  # case 2a / definition 1
 
 

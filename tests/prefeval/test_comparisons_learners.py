@@ -114,14 +114,29 @@ def test_a_comparisons_evaluation_says_what_it_learned_from(thesis):
 
 def test_a_strict_answer_at_a_tie_of_r_is_a_tie_breaking_preference_and_one_against_r_a_new_tie(thesis):
     mdp, solution = thesis
-    config = EvaluationConfig.from_dict({"learner": "comparisons", "comparisons": {"iterations": 5, "ensemble": 1}})
+    config = EvaluationConfig.from_dict(
+        {"learner": "comparisons", "comparisons": {"iterations": 50, "ensemble": 1, "bootstrap": False}}
+    )
     tie_break = {"participant": "T", "comparisons": [answer(OPTIMAL, ["Right", "Left", "Up", "Down"], "a")]}
     against = {"participant": "N", "comparisons": [answer(QUITS, OPTIMAL, "a")]}
     levelled = {"participant": "E", "comparisons": [answer(QUITS, OPTIMAL, "equal")]}
-    cases = [e.preference_case for e in evaluate(
-        mdp=mdp, demonstrations=resolved(mdp, tie_break, against, levelled), config=config, solution=solution
-    )]
-    assert cases == ["tie_breaking", "new_ties", "new_ties"]
+    # By R three times, then once against it on the same pair: the other answers outvote it.
+    outvoted = {"participant": "M", "comparisons": [answer(OPTIMAL, QUITS, "a")] * 3 + [answer(QUITS, OPTIMAL, "a")]}
+    sets = resolved(mdp, tie_break, against, levelled, outvoted)
+    t, n, e, m = evaluate(mdp=mdp, demonstrations=sets, config=config, solution=solution)
+
+    def learned_return(evaluation, trajectory):  # R̂ paid on arrival, summed by hand (no discount here)
+        return sum(evaluation.learned_reward[s] for s in trajectory.states[1:])
+
+    assert t.preference_case == "tie_breaking"
+    quits, optimal = sets[1].comparisons[0].a, sets[1].comparisons[0].b
+    assert learned_return(n, quits) > learned_return(n, optimal)  # R̂ kept the answer against R
+    assert n.preference_case == "new_ties"
+    # An equal answer has no direction for R̂: it counts where π̂ departs from R.
+    assert e.preference_case == ("new_ties" if e.alpha < 1 - 1e-9 else "no_preference")
+    last = sets[3].comparisons[-1]
+    assert learned_return(m, last.b) > learned_return(m, last.a)  # R̂ orders the mistaken pair R's way
+    assert m.preference_case == "no_preference" and not m.demonstrations_optimal
 
 
 def test_without_random_answers_the_loss_stays_finite():
