@@ -1,39 +1,51 @@
 """Verdict recovery: does the evaluation give simulated participants the verdict they deserve?
 
 What it measures
-    Simulated participants (prefeval.simulation, thesis 3.1) whose policy is known, so the α of
-    their own policy under R (``expected_alpha``, exact) and their verdict (``expected_verdict``)
-    are known before IRL runs. Each is evaluated by ``prefeval.evaluation.evaluate`` from its
-    demonstrations: Deep MaxEnt IRL -> R̂ -> greedy π̂ -> α -> verdict. Reported per world,
-    teacher kind, learner and number of demonstrations per participant:
+    Simulated participants (prefeval.simulation, thesis 3.1) whose own reward is known, so the
+    α of the policy optimal under it (``expected_alpha``, exact) and the verdict that deserves
+    (``expected_verdict``) are known before IRL runs: π*'s (α 1) for teachers whose reward is
+    R, however noisy their behaviour (its α is ``behaviour_alpha``). Each is evaluated by
+    ``prefeval.evaluation.evaluate`` from its demonstrations: Deep MaxEnt IRL -> R̂ -> greedy
+    π̂ -> α -> verdict, once per IRL seed. Reported per world, teacher kind, learner, reward
+    input and number of demonstrations per participant:
 
-      accuracy   the share of participants whose verdict equals expected_verdict;
-      |Δα|       the mean |α − expected_alpha|.
+      accuracy   the share of (participant, seed) evaluations whose verdict equals expected_verdict;
+      |Δα|       the mean |α − expected_alpha| over the same evaluations;
+      spread     α's seed spread: max − min of α over the seeds, per participant, averaged.
 
-    Worlds (slip 0, the coin world rules of DESIGN.md):
+    Worlds (the coin world rules of DESIGN.md):
       thesis     examples/thesis/environment.yaml: 31 states, horizon 4, β = 0.767;
       coins-9x9  COIN_WORLD below: a 9×9 map, 4 coin types (penny 1, nickel 5, dime 10,
                  quarter 25; two quarters), 2 coins to collect, horizon 16: 1,453 states,
-                 β = 0.667. The optimum is both quarters, which the horizon 16 just allows.
+                 β = 0.667. The optimum is both quarters, which the horizon 16 just allows;
+      slip-5x5   SLIP_WORLD: a 5×5 map, two quarters and two dimes two steps from the base,
+                 2 coins, slip 0.1, horizon 10 (8 complete: 2 spare): 317 states, β = 0.781;
+      corridor   CORRIDOR: one row "Q...B.D..N", 2 coins, horizon 16 (12 complete: 4 spare,
+                 spent free by moving or at −1 by Stay): 44 states, β = 0.837.
 
     Teachers (TEACHERS below; ``--participants`` each, default 20):
       optimal    π*, ties at random per participant                  expected α = 1;
-      thesis     R̄ with every coin within 15 of the next one value (5, 10, 25 and 1, 5, 10, 25
-                 are each one group, so R̄ ties every coin); the preference decides: thesis
-                 world dime > quarter > nickel (a dime and a quarter, α = 0.9); 9×9
+      thesis     R̄ with every coin within 15 of the next one value (each world's coins are one
+                 group, so R̄ ties every coin); the preference decides: thesis world
+                 dime > quarter > nickel (a dime and a quarter, α = 0.9); 9×9
                  nickel > penny > dime > quarter (a nickel and a penny, α = 0.707 > β);
-      boltzmann  π ∝ exp(0.1 · Q*);
-      noisy      π* with a random action 10% of the time, 25% of trajectories not submitted;
+                 slip-5x5 dime > quarter (two dimes, α = 0.792); corridor nickel > dime >
+                 quarter (the nickel and the dime, α = 0.852);
+      boltzmann  π ∝ exp(0.1 · Q*)                                    expected α = 1;
+      noisy      π* with a random action 10% of the time, 25% of trajectories not submitted
+                                                                      expected α = 1;
       quits      one coin back to base, then Stay (the thesis's P02)     unadaptable.
 
     Learners: deep = IRLConfig defaults (hidden (32, 32), 100 iterations, tolerance 1e-3);
     linear = the same with hidden_sizes [] (linear MaxEnt over the same state features).
-    All participants of one (world, learner, demonstrations) are one ``evaluate`` call.
+    Reward inputs (``--reward-inputs``, the evaluation key ``reward_inputs``): state r(s),
+    state_action r(s, a), transition r(s, a, s′). All participants of one (world, learner,
+    input, demonstrations, seed) are one ``evaluate`` call.
 
 Rerun
-    .venv/bin/python bench/verdict_recovery.py --quick    # 5 participants, 1 and 4 demos, 20 iterations
-    .venv/bin/python bench/verdict_recovery.py            # the full table: about 3 min on 2 busy cores
-    .venv/bin/python bench/verdict_recovery.py --worlds thesis --participants 40
+    .venv/bin/python bench/verdict_recovery.py --quick    # 5 participants, 4 demos, 20 iterations, deep
+    .venv/bin/python bench/verdict_recovery.py            # the full table
+    .venv/bin/python bench/verdict_recovery.py --worlds thesis corridor --reward-inputs state --participants 40
     Output: stdout, bench/results/verdict_recovery[-quick].txt and .json (--out, --no-save),
     and the figure docs/images/verdict_recovery.png (quick: bench/results/verdict_recovery-quick.png).
     --threads (default 1): on a shared 2-core machine one thread is several times faster.
@@ -45,23 +57,30 @@ import argparse
 import os
 import sys
 
+WORLDS = ("thesis", "coins-9x9", "slip-5x5", "corridor")
+REWARD_INPUTS = ("state", "state_action", "transition")
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="5 participants, 1 and 4 demonstrations, 20 iterations")
-    p.add_argument("--worlds", nargs="+", choices=("thesis", "coins-9x9"), default=["thesis", "coins-9x9"])
+    p.add_argument("--quick", action="store_true", help="5 participants, 4 demonstrations, 20 iterations, deep only")
+    p.add_argument("--worlds", nargs="+", choices=WORLDS, default=list(WORLDS))
     p.add_argument("--participants", type=int, default=None, help="per teacher kind (default 20, quick 5)")
-    p.add_argument("--demos", type=int, nargs="+", default=None, help="demonstrations per participant (default 1 2 4 8)")
-    p.add_argument("--learners", nargs="+", choices=("deep", "linear"), default=["deep", "linear"])
+    p.add_argument("--demos", type=int, nargs="+", default=None, help="demonstrations per participant (default 1 2 4 8, quick 4)")
+    p.add_argument("--learners", nargs="+", choices=("deep", "linear"), default=None, help="default deep linear (quick deep)")
+    p.add_argument("--reward-inputs", nargs="+", choices=REWARD_INPUTS, default=list(REWARD_INPUTS),
+                   help="what R̂ is a function of (the evaluation key reward_inputs)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="IRL seeds (irl.seed) per participant")
     p.add_argument("--iterations", type=int, default=None, help="IRL iteration cap (default IRLConfig's, quick 20)")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="the simulation's seed")
     p.add_argument("--out", default=None, help="text output path (under bench/results/)")
     p.add_argument("--figure", default=None, help="PNG path (default docs/images/verdict_recovery.png)")
     p.add_argument("--no-save", action="store_true")
     args = p.parse_args(argv)
     args.participants = args.participants or (5 if args.quick else 20)
-    args.demos = args.demos or ([1, 4] if args.quick else [1, 2, 4, 8])
+    args.demos = args.demos or ([4] if args.quick else [1, 2, 4, 8])
+    args.learners = args.learners or (["deep"] if args.quick else ["deep", "linear"])
     if args.iterations is None and args.quick:
         args.iterations = 20
     return args
@@ -87,7 +106,7 @@ from prefeval.environments import build_environment, load_spec  # noqa: E402
 from prefeval.evaluation import EvaluationConfig, evaluate  # noqa: E402
 from prefeval.planning import solve_environment  # noqa: E402
 from prefeval.simulation import parse_teachers, simulate  # noqa: E402
-from prefeval.verdict import verdict_agreement  # noqa: E402
+from prefeval.verdict import DEFAULT_VERDICT_TOLERANCE, verdict_agreement  # noqa: E402
 
 COIN_WORLD = {
     "kind": "coinworld",
@@ -113,15 +132,41 @@ COIN_WORLD = {
     "horizon": 16,
     "slip": 0.0,
 }
+SLIP_WORLD = {  # every coin two steps from the base; 8 steps complete, 2 spare
+    "kind": "coinworld",
+    "name": "slip-5x5",
+    "grid": [".....", ".D#Q.", "..B..", ".Q#D.", "....."],
+    "coins": {"Q": {"name": "quarter", "value": 25}, "D": {"name": "dime", "value": 10}},
+    "n_coins": 2,
+    "horizon": 10,
+    "slip": 0.1,
+}
+CORRIDOR = {  # the dime and a quarter take 12 steps; 4 spare, free to spend moving
+    "kind": "coinworld",
+    "name": "corridor",
+    "grid": ["Q...B.D..N"],
+    "coins": {
+        "Q": {"name": "quarter", "value": 25},
+        "D": {"name": "dime", "value": 10},
+        "N": {"name": "nickel", "value": 5},
+    },
+    "n_coins": 2,
+    "horizon": 16,
+}
 KINDS = ("optimal", "thesis", "boltzmann", "noisy", "quits")
-THESIS_PREFERENCE = {"thesis": ["dime", "quarter", "nickel"], "coins-9x9": ["nickel", "penny", "dime", "quarter"]}
+THESIS_PREFERENCE = {
+    "thesis": ["dime", "quarter", "nickel"],
+    "coins-9x9": ["nickel", "penny", "dime", "quarter"],
+    "slip-5x5": ["dime", "quarter"],
+    "corridor": ["nickel", "dime", "quarter"],
+}
 LEARNERS = {"deep": None, "linear": []}  # hidden_sizes: None keeps IRLConfig's default (32, 32)
 
 
 def spec_of(world: str) -> dict:
     if world == "thesis":
         return load_spec(REPO_ROOT / "examples" / "thesis" / "environment.yaml")
-    return COIN_WORLD
+    return {"coins-9x9": COIN_WORLD, "slip-5x5": SLIP_WORLD, "corridor": CORRIDOR}[world]
 
 
 def teachers_of(world: str, participants: int, demonstrations: int) -> list[dict]:
@@ -142,13 +187,44 @@ def describe(entry: dict) -> str:
     return entry["kind"] + (f" ({', '.join(f'{k} {v}' for k, v in options.items())})" if options else "")
 
 
-def config_of(learner: str, iterations: int | None) -> EvaluationConfig:
-    irl = {}
+def config_of(learner: str, iterations: int | None, reward_inputs: str, seed: int) -> EvaluationConfig:
+    irl: dict = {"seed": seed}
     if LEARNERS[learner] is not None:
         irl["hidden_sizes"] = LEARNERS[learner]
     if iterations is not None:
         irl["iterations"] = iterations
-    return EvaluationConfig.from_dict({"irl": irl})
+    data: dict = {"irl": irl}
+    if reward_inputs != "state":  # the default; passed only when it is not, so older configs still load
+        data["reward_inputs"] = reward_inputs
+    return EvaluationConfig.from_dict(data)
+
+
+def cell_of(group_by_seed: list[list], entry: dict, beta: float) -> dict:
+    """One (teacher entry, world, learner, input, demonstrations) cell: evaluations [seed][participant]."""
+    flat = [e for group in group_by_seed for e in group]
+    matched, total = verdict_agreement(flat)
+    expected = np.array([e.metadata["expected_alpha"] for e in group_by_seed[0]])
+    alphas = np.array([[e.alpha for e in group] for group in group_by_seed])  # [seeds, participants]
+    at_beta = int(np.sum(np.abs(alphas - beta) <= DEFAULT_VERDICT_TOLERANCE))
+    return {
+        "teacher": entry["kind"],
+        "teacher_entry": describe(entry),
+        "participants": alphas.shape[1],
+        "expected_alpha_mean": float(expected.mean()),
+        "behaviour_alpha_mean": float(np.mean([e.metadata["behaviour_alpha"] for e in group_by_seed[0]])),
+        "expected_verdicts": {
+            v: sum(e.metadata["expected_verdict"] == v for e in group_by_seed[0]) for v in ("adaptable", "unadaptable")
+        },
+        "matched": matched,
+        "evaluations": total,
+        "accuracy": matched / total,
+        "mean_abs_alpha_error": float(np.abs(alphas - expected[None]).mean()),
+        "seed_spread": float((alphas.max(axis=0) - alphas.min(axis=0)).mean()),
+        "at_beta": at_beta,
+        "alphas": alphas.tolist(),
+        "verdicts": [[e.verdict for e in group] for group in group_by_seed],
+        "iterations": [[e.iterations for e in group] for group in group_by_seed],
+    }
 
 
 def run_world(world: str, args, out) -> tuple[dict, list[dict]]:
@@ -173,66 +249,64 @@ def run_world(world: str, args, out) -> tuple[dict, list[dict]]:
         simulation = simulate(spec=spec, teachers=parse_teachers(data=entries), seed=args.seed, mdp=mdp, solution=solution)
         sets = resolve_batch(mdp=mdp, raw_sets=list(simulation.sets))
         for learner in args.learners:
-            begin = time.perf_counter()
-            evaluations = evaluate(mdp=mdp, demonstrations=sets, config=config_of(learner, args.iterations), solution=solution)
-            elapsed = time.perf_counter() - begin
-            matched_all, total_all = verdict_agreement(evaluations)
-            out(f"  {n_demos} demonstration(s), {learner}: {len(sets)} participants in {seconds(elapsed)} s, "
-                f"{matched_all}/{total_all} verdicts recovered")
-            for k, entry in enumerate(entries):
-                group = evaluations[k * args.participants : (k + 1) * args.participants]
-                matched, total = verdict_agreement(group)
-                expected = np.array([e.metadata["expected_alpha"] for e in group])
-                alphas = np.array([e.alpha for e in group])
-                cells.append({
-                    "world": world,
-                    "learner": learner,
-                    "demonstrations": n_demos,
-                    "teacher": entry["kind"],
-                    "teacher_entry": describe(entry),
-                    "participants": len(group),
-                    "trajectories": sum(len(s.trajectories) for s in sets[k * args.participants : (k + 1) * args.participants]),
-                    "expected_alpha_mean": float(expected.mean()),
-                    "expected_verdicts": {v: sum(e.metadata["expected_verdict"] == v for e in group) for v in ("adaptable", "unadaptable")},
-                    "matched": matched,
-                    "accuracy": matched / total,
-                    "mean_abs_alpha_error": float(np.abs(alphas - expected).mean()),
-                    "alphas": alphas.tolist(),
-                    "verdicts": [e.verdict for e in group],
-                    "iterations": [e.iterations for e in group],
-                    "seconds_of_call": elapsed,
-                })
+            for inputs in args.reward_inputs:
+                begin = time.perf_counter()
+                by_seed = [
+                    evaluate(mdp=mdp, demonstrations=sets, config=config_of(learner, args.iterations, inputs, seed),
+                             solution=solution)
+                    for seed in args.seeds
+                ]
+                elapsed = time.perf_counter() - begin
+                matched_all, total_all = verdict_agreement([e for evaluations in by_seed for e in evaluations])
+                out(f"  {n_demos} demonstration(s), {learner}, {inputs}: {len(sets)} participants × "
+                    f"{len(args.seeds)} seeds in {seconds(elapsed)} s, {matched_all}/{total_all} verdicts recovered")
+                for k, entry in enumerate(entries):
+                    part = slice(k * args.participants, (k + 1) * args.participants)
+                    cell = cell_of([evaluations[part] for evaluations in by_seed], entry, beta)
+                    cells.append({
+                        "world": world, "learner": learner, "reward_inputs": inputs, "demonstrations": n_demos,
+                        "trajectories": sum(len(s.trajectories) for s in sets[part]),
+                        "seconds_of_calls": elapsed, **cell,
+                    })
     return info, cells
 
 
 def markdown(worlds: list[dict], cells: list[dict], args) -> list[str]:
     demos = args.demos
     lines = [
-        "| world | teacher | expected α | expected verdict | learner | "
+        "| world | teacher | expected α | behaviour α | expected verdict | learner | reward | "
         + " | ".join(f"{n} demo{'s' if n > 1 else ''}" for n in demos) + " |",
-        "|---|---|---|---|---|" + "---|" * len(demos),
+        "|---|---|---|---|---|---|---|" + "---|" * len(demos),
     ]
     for w in worlds:
         for kind in KINDS:
             for learner in args.learners:
-                row = {c["demonstrations"]: c for c in cells if c["world"] == w["world"] and c["teacher"] == kind and c["learner"] == learner}
-                if not row:
-                    continue
-                first = row[demos[0]]
-                expected = ", ".join(f"{v} {n}" for v, n in first["expected_verdicts"].items() if n)
-                values = " | ".join(f"{row[n]['accuracy']:.0%} / {row[n]['mean_abs_alpha_error']:.3f}" for n in demos)
-                lines.append(
-                    f"| {w['world']} (β {w['beta']:.3f}) | {first['teacher_entry']} | {first['expected_alpha_mean']:.3f} | "
-                    f"{expected} | {learner} | {values} |"
-                )
+                for inputs in args.reward_inputs:
+                    row = {
+                        c["demonstrations"]: c for c in cells
+                        if (c["world"], c["teacher"], c["learner"], c["reward_inputs"]) == (w["world"], kind, learner, inputs)
+                    }
+                    if not row:
+                        continue
+                    first = row[demos[0]]
+                    expected = ", ".join(f"{v} {n}" for v, n in first["expected_verdicts"].items() if n)
+                    values = " | ".join(
+                        f"{row[n]['accuracy']:.0%} / {row[n]['mean_abs_alpha_error']:.3f} / {row[n]['seed_spread']:.3f}"
+                        + (f" ({row[n]['at_beta']} at α = β)" if row[n]["at_beta"] else "")
+                        for n in demos
+                    )
+                    lines.append(
+                        f"| {w['world']} (β {w['beta']:.3f}) | {first['teacher_entry']} | {first['expected_alpha_mean']:.3f} | "
+                        f"{first['behaviour_alpha_mean']:.3f} | {expected} | {learner} | {inputs} | {values} |"
+                    )
     return lines
 
 
 def figure(worlds: list[dict], cells: list[dict], args, path: Path) -> None:
     """Accuracy (top) and mean |Δα| (bottom) against demonstrations, one column per world.
 
-    Many lines coincide (several kinds at 100 % or 0 %): each kind is shifted a little
-    sideways so that all of them stay visible.
+    Line style: the learner; marker: the reward input. Many lines coincide (several kinds at
+    100 % or 0 %): each kind is shifted a little sideways so that all of them stay visible.
     """
     import matplotlib
 
@@ -240,23 +314,28 @@ def figure(worlds: list[dict], cells: list[dict], args, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     colours = dict(zip(KINDS, ("tab:blue", "tab:green", "tab:orange", "tab:red", "tab:purple")))
-    fig, axes = plt.subplots(2, len(worlds), figsize=(5.6 * len(worlds), 7.4), sharex=True, squeeze=False,
+    markers = dict(zip(REWARD_INPUTS, ("o", "s", "^")))
+    styles = {"deep": "-", "linear": "--"}
+    fig, axes = plt.subplots(2, len(worlds), figsize=(5.0 * len(worlds), 7.4), sharex=True, squeeze=False,
                              gridspec_kw={"height_ratios": (3, 2)})
     for column, w in enumerate(worlds):
         for k, kind in enumerate(KINDS):
-            for learner, style, marker in (("deep", "-", "o"), ("linear", "--", "s")):
-                points = sorted(
-                    (c["demonstrations"], c["accuracy"], c["mean_abs_alpha_error"]) for c in cells
-                    if c["world"] == w["world"] and c["teacher"] == kind and c["learner"] == learner
-                )
-                if not points:
-                    continue
-                n, accuracy, error = zip(*points)
-                x = [v * 2 ** (0.05 * (k - 2) + (0.015 if learner == "linear" else 0.0)) for v in n]
-                for row, y in ((0, accuracy), (1, error)):
-                    axes[row][column].plot(x, y, linestyle=style, marker=marker, color=colours[kind], markersize=5,
-                                           label=f"{kind}, {learner}", alpha=0.85)
-        axes[0][column].set_title(f"{w['world']}: {w['n_states']:,} states, horizon {w['horizon']}, β {w['beta']:.2f}")
+            for learner in args.learners:
+                for i, inputs in enumerate(args.reward_inputs):
+                    points = sorted(
+                        (c["demonstrations"], c["accuracy"], c["mean_abs_alpha_error"]) for c in cells
+                        if (c["world"], c["teacher"], c["learner"], c["reward_inputs"]) == (w["world"], kind, learner, inputs)
+                    )
+                    if not points:
+                        continue
+                    n, accuracy, error = zip(*points)
+                    shift = 0.05 * (k - 2) + 0.012 * i + (0.006 if learner == "linear" else 0.0)
+                    x = [v * 2 ** shift for v in n]
+                    for row, y in ((0, accuracy), (1, error)):
+                        axes[row][column].plot(x, y, linestyle=styles[learner], marker=markers[inputs], color=colours[kind],
+                                               markersize=5, label=f"{kind}, {learner}, {inputs}", alpha=0.85)
+        axes[0][column].set_title(f"{w['world']}: {w['n_states']:,} states, horizon {w['horizon']}, β {w['beta']:.2f}",
+                                  fontsize=9)
         axes[0][column].set_ylim(-0.04, 1.04)
         axes[1][column].set_xlabel("demonstrations per participant")
         for row in (0, 1):
@@ -267,9 +346,9 @@ def figure(worlds: list[dict], cells: list[dict], args, path: Path) -> None:
     axes[0][0].set_ylabel("verdict accuracy\n(verdict = expected_verdict)")
     axes[1][0].set_ylabel("mean |α − expected_alpha|")
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="center right", fontsize=8, frameon=False)
-    fig.suptitle(f"Verdict recovery, {args.participants} simulated participants per point "
-                 "(deep MaxEnt solid, linear MaxEnt dashed; kinds shifted sideways)", fontsize=10)
+    fig.legend(handles, labels, loc="center right", fontsize=7, frameon=False)
+    fig.suptitle(f"Verdict recovery, {args.participants} simulated participants × {len(args.seeds)} IRL seeds per point "
+                 "(deep MaxEnt solid, linear dashed; marker: reward input; kinds shifted sideways)", fontsize=10)
     fig.tight_layout(rect=(0, 0, 0.84, 0.96))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -283,8 +362,11 @@ def main(args) -> None:
     out(machine_header())
     iterations = args.iterations if args.iterations is not None else "IRLConfig's default"
     out(f"{args.participants} participants per teacher kind; demonstrations {args.demos}; learners {args.learners}; "
-        f"IRL iterations {iterations}; threads {args.threads}; seed {args.seed}")
+        f"reward inputs {args.reward_inputs}; IRL seeds {args.seeds}; IRL iterations {iterations}; "
+        f"threads {args.threads}; simulation seed {args.seed}")
     out("")
+    for inputs in args.reward_inputs:  # refuse a key this tree's EvaluationConfig lacks before anything runs
+        config_of(args.learners[0], args.iterations, inputs, args.seeds[0])
     begin = time.perf_counter()
     worlds, cells = [], []
     for world in args.worlds:
@@ -293,12 +375,15 @@ def main(args) -> None:
         cells.extend(world_cells)
     runtime = time.perf_counter() - begin
     out("")
-    out("accuracy / mean |α − expected_alpha| by demonstrations per participant:")
+    out("accuracy / mean |α − expected_alpha| / α's seed spread, by demonstrations per participant")
+    out("(over every participant and IRL seed; expected α: the optimum of the teacher's own reward;")
+    out("behaviour α: the teacher's own policy's):")
     out("")
     for line in markdown(worlds, cells, args):
         out(line)
     out("")
-    out(f"runtime {runtime:.0f} s (simulation, IRL, planning; {len(cells) // len(KINDS)} evaluate calls)")
+    out(f"runtime {runtime:.0f} s (simulation, IRL, planning; "
+        f"{len(cells) // len(KINDS) * len(args.seeds)} evaluate calls)")
 
     text_path = results_path("verdict_recovery", args.quick, args.out, args.no_save)
     out.save(text_path)
