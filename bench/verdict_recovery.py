@@ -349,7 +349,7 @@ def figure(worlds: list[dict], cells: list[dict], args, path: Path) -> None:
     fig.legend(handles, labels, loc="center right", fontsize=7, frameon=False)
     fig.suptitle(f"Verdict recovery, {args.participants} simulated participants × {len(args.seeds)} IRL seeds per point "
                  "(deep MaxEnt solid, linear dashed; marker: reward input; kinds shifted sideways)", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 0.84, 0.96))
+    fig.tight_layout(rect=(0, 0, 0.9, 0.96))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -400,7 +400,7 @@ def main(args) -> None:
     }, indent=1))
     print(f"(saved to {json_path.relative_to(REPO_ROOT) if REPO_ROOT in json_path.parents else json_path})")
     default_figure = RESULTS_DIR / "verdict_recovery-quick.png" if args.quick else REPO_ROOT / "docs" / "images" / "verdict_recovery.png"
-    figure_path = Path(args.figure) if args.figure else default_figure
+    figure_path = Path(args.figure).resolve() if args.figure else default_figure
     figure(worlds, cells, args, figure_path)
     print(f"(figure saved to {figure_path.relative_to(REPO_ROOT) if REPO_ROOT in figure_path.resolve().parents else figure_path})")
 
