@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 from alembic import command
 from sqlalchemy import create_engine, select, text
 
-from prefeval.demonstrations import parse_demonstration_sets
+from prefeval.demonstrations import parse_demonstration_sets, resolve_batch
+from prefeval.evaluation import evaluate
 from service.db import Database, alembic_config, schema_differences, upgrade
 from service.jobs import claim_jobs, finish_jobs, submit_batch
 from service.models import EvaluationRow, Study
@@ -28,9 +30,6 @@ def test_migration_0006_says_old_studies_learned_one_seed_and_goes_back(empty_se
     with db.reading() as session:
         row = session.get(Study, study.id)
         mdp, solution, config = mdp_of(row.environment), solution_of(row.solution), config_of(row)
-    from prefeval.demonstrations import resolve_batch
-    from prefeval.evaluation import evaluate
-
     sets = resolve_batch(mdp=mdp, raw_sets=[j.raw for j in claim.jobs])
     finish_jobs(db, claim=claim, evaluations=evaluate(mdp=mdp, demonstrations=sets, config=config, solution=solution))
     db.dispose()
@@ -38,11 +37,11 @@ def test_migration_0006_says_old_studies_learned_one_seed_and_goes_back(empty_se
     command.downgrade(alembic_config(settings), "0005")  # the configuration as 0005's code wrote it
     engine = create_engine(settings.sqlalchemy_url)
     with engine.connect() as connection:
-        columns = [c for c in connection.execute(text("SELECT * FROM evaluations")).keys()]
+        columns = list(connection.execute(text("SELECT * FROM evaluations")).keys())
         (config_text,) = connection.execute(text("SELECT config FROM studies")).scalars().all()
     engine.dispose()
     assert "alpha_min" not in columns and "reward_inputs" not in columns
-    assert "seed_ensemble" not in (config_text if isinstance(config_text, dict) else __import__("json").loads(config_text))
+    assert "seed_ensemble" not in (config_text if isinstance(config_text, dict) else json.loads(config_text))
 
     upgrade(settings)  # up again: the old study learned one seed, its evaluation on states
     assert schema_differences(settings) == []
