@@ -6,12 +6,14 @@ What it measures
     (``expected_verdict``) are known before IRL runs: π*'s (α 1) for teachers whose reward is
     R, however noisy their behaviour (its α is ``behaviour_alpha``). Each is evaluated by
     ``prefeval.evaluation.evaluate`` from its demonstrations: Deep MaxEnt IRL -> R̂ -> greedy
-    π̂ -> α -> verdict, once per IRL seed. Reported per world, teacher kind, learner, reward
-    input and number of demonstrations per participant:
+    π̂ -> α -> verdict, R̂ learned from ``--seed-ensemble`` seeds (the evaluation key
+    ``seed_ensemble``). Reported per world, teacher kind, learner, reward input and number of
+    demonstrations per participant:
 
-      accuracy   the share of (participant, seed) evaluations whose verdict equals expected_verdict;
-      |Δα|       the mean |α − expected_alpha| over the same evaluations;
-      spread     α's seed spread: max − min of α over the seeds, per participant, averaged.
+      accuracy   the share of participants whose verdict (over every seed and every tie of R̂:
+                 adaptable, unadaptable or depends) equals expected_verdict; a ``depends`` is a miss;
+      |Δα|       the mean |α − expected_alpha| of the point α (the learner's seed);
+      spread     α's seed spread: max − min of ``seed_alphas``, per participant, averaged.
 
     Worlds (the coin world rules of DESIGN.md):
       thesis     examples/thesis/environment.yaml: 31 states, horizon 4, β = 0.767;
@@ -70,7 +72,10 @@ def parse_args(argv=None):
     p.add_argument("--learners", nargs="+", choices=("deep", "linear"), default=None, help="default deep linear (quick deep)")
     p.add_argument("--reward-inputs", nargs="+", choices=REWARD_INPUTS, default=list(REWARD_INPUTS),
                    help="what R̂ is a function of (the evaluation key reward_inputs)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="IRL seeds (irl.seed) per participant")
+    p.add_argument("--completion-probability", type=float, default=None,
+                   help="the study's completion_probability (default: π*'s own); changes only worlds with slip")
+    p.add_argument("--seed-ensemble", type=int, default=3,
+                   help="seeds R̂ is learned from per participant (the evaluation key seed_ensemble)")
     p.add_argument("--iterations", type=int, default=None, help="IRL iteration cap (default IRLConfig's, quick 20)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0, help="the simulation's seed")
@@ -106,7 +111,7 @@ from prefeval.environments import build_environment, load_spec  # noqa: E402
 from prefeval.evaluation import EvaluationConfig, evaluate  # noqa: E402
 from prefeval.planning import solve_environment  # noqa: E402
 from prefeval.simulation import parse_teachers, simulate  # noqa: E402
-from prefeval.verdict import DEFAULT_VERDICT_TOLERANCE, verdict_agreement  # noqa: E402
+from prefeval.verdict import DEFAULT_VERDICT_TOLERANCE, StudyOptions, verdict_agreement  # noqa: E402
 
 COIN_WORLD = {
     "kind": "coinworld",
@@ -187,50 +192,54 @@ def describe(entry: dict) -> str:
     return entry["kind"] + (f" ({', '.join(f'{k} {v}' for k, v in options.items())})" if options else "")
 
 
-def config_of(learner: str, iterations: int | None, reward_inputs: str, seed: int) -> EvaluationConfig:
-    irl: dict = {"seed": seed}
+def config_of(
+    learner: str, iterations: int | None, reward_inputs: str, seeds: int, completion: float | None = None
+) -> EvaluationConfig:
+    irl: dict = {}
     if LEARNERS[learner] is not None:
         irl["hidden_sizes"] = LEARNERS[learner]
     if iterations is not None:
         irl["iterations"] = iterations
-    data: dict = {"irl": irl}
-    if reward_inputs != "state":  # the default; passed only when it is not, so older configs still load
-        data["reward_inputs"] = reward_inputs
-    return EvaluationConfig.from_dict(data)
+    return EvaluationConfig.from_dict(
+        {"irl": irl, "reward_inputs": reward_inputs, "seed_ensemble": seeds, "completion_probability": completion}
+    )
 
 
-def cell_of(group_by_seed: list[list], entry: dict, beta: float) -> dict:
-    """One (teacher entry, world, learner, input, demonstrations) cell: evaluations [seed][participant]."""
-    flat = [e for group in group_by_seed for e in group]
-    matched, total = verdict_agreement(flat)
-    expected = np.array([e.metadata["expected_alpha"] for e in group_by_seed[0]])
-    alphas = np.array([[e.alpha for e in group] for group in group_by_seed])  # [seeds, participants]
-    at_beta = int(np.sum(np.abs(alphas - beta) <= DEFAULT_VERDICT_TOLERANCE))
+def cell_of(evaluations: list, entry: dict, beta: float) -> dict:
+    """One (teacher entry, world, learner, input, demonstrations) cell: one evaluation per
+    participant, its verdict over every seed of the ensemble and every tie of R̂."""
+    matched, total = verdict_agreement(evaluations)
+    expected = np.array([e.metadata["expected_alpha"] for e in evaluations])
+    alphas = np.array([e.alpha for e in evaluations])  # the point α: the learner's seed, ties to the lowest index
+    seed_alphas = np.array([e.seed_alphas for e in evaluations])  # [participants, seeds]
     return {
         "teacher": entry["kind"],
         "teacher_entry": describe(entry),
-        "participants": alphas.shape[1],
+        "participants": len(evaluations),
         "expected_alpha_mean": float(expected.mean()),
-        "behaviour_alpha_mean": float(np.mean([e.metadata["behaviour_alpha"] for e in group_by_seed[0]])),
+        "behaviour_alpha_mean": float(np.mean([e.metadata["behaviour_alpha"] for e in evaluations])),
         "expected_verdicts": {
-            v: sum(e.metadata["expected_verdict"] == v for e in group_by_seed[0]) for v in ("adaptable", "unadaptable")
+            v: sum(e.metadata["expected_verdict"] == v for e in evaluations) for v in ("adaptable", "unadaptable")
         },
         "matched": matched,
         "evaluations": total,
         "accuracy": matched / total,
-        "mean_abs_alpha_error": float(np.abs(alphas - expected[None]).mean()),
-        "seed_spread": float((alphas.max(axis=0) - alphas.min(axis=0)).mean()),
-        "at_beta": at_beta,
+        "depends": sum(e.verdict == "depends" for e in evaluations),
+        "mean_abs_alpha_error": float(np.abs(alphas - expected).mean()),
+        "seed_spread": float((seed_alphas.max(axis=1) - seed_alphas.min(axis=1)).mean()),
+        "at_beta": int(np.sum(np.abs(alphas - beta) <= DEFAULT_VERDICT_TOLERANCE)),
         "alphas": alphas.tolist(),
-        "verdicts": [[e.verdict for e in group] for group in group_by_seed],
-        "iterations": [[e.iterations for e in group] for group in group_by_seed],
+        "alpha_interval": [[e.alpha_min, e.alpha_max] for e in evaluations],
+        "seed_alphas": seed_alphas.tolist(),
+        "verdicts": [e.verdict for e in evaluations],
+        "iterations": [e.iterations for e in evaluations],
     }
 
 
 def run_world(world: str, args, out) -> tuple[dict, list[dict]]:
     spec = spec_of(world)
     mdp = build_environment(spec)
-    solution = solve_environment(mdp=mdp)
+    solution = solve_environment(mdp=mdp, completion_probability=args.completion_probability)
     beta = solution.least_ideal_return / solution.optimal_return
     info = {
         "world": world,
@@ -246,23 +255,23 @@ def run_world(world: str, args, out) -> tuple[dict, list[dict]]:
     cells = []
     for n_demos in args.demos:
         entries = teachers_of(world, args.participants, n_demos)
-        simulation = simulate(spec=spec, teachers=parse_teachers(data=entries), seed=args.seed, mdp=mdp, solution=solution)
+        simulation = simulate(
+            spec=spec, teachers=parse_teachers(data=entries), seed=args.seed, mdp=mdp, solution=solution,
+            options=StudyOptions(completion_probability=args.completion_probability),
+        )
         sets = resolve_batch(mdp=mdp, raw_sets=list(simulation.sets))
         for learner in args.learners:
             for inputs in args.reward_inputs:
                 begin = time.perf_counter()
-                by_seed = [
-                    evaluate(mdp=mdp, demonstrations=sets, config=config_of(learner, args.iterations, inputs, seed),
-                             solution=solution)
-                    for seed in args.seeds
-                ]
+                config = config_of(learner, args.iterations, inputs, args.seed_ensemble, args.completion_probability)
+                evaluations = evaluate(mdp=mdp, demonstrations=sets, config=config, solution=solution)
                 elapsed = time.perf_counter() - begin
-                matched_all, total_all = verdict_agreement([e for evaluations in by_seed for e in evaluations])
+                matched_all, total_all = verdict_agreement(evaluations)
                 out(f"  {n_demos} demonstration(s), {learner}, {inputs}: {len(sets)} participants × "
-                    f"{len(args.seeds)} seeds in {seconds(elapsed)} s, {matched_all}/{total_all} verdicts recovered")
+                    f"{args.seed_ensemble} seeds in {seconds(elapsed)} s, {matched_all}/{total_all} verdicts recovered")
                 for k, entry in enumerate(entries):
                     part = slice(k * args.participants, (k + 1) * args.participants)
-                    cell = cell_of([evaluations[part] for evaluations in by_seed], entry, beta)
+                    cell = cell_of(evaluations[part], entry, beta)
                     cells.append({
                         "world": world, "learner": learner, "reward_inputs": inputs, "demonstrations": n_demos,
                         "trajectories": sum(len(s.trajectories) for s in sets[part]),
@@ -293,6 +302,7 @@ def markdown(worlds: list[dict], cells: list[dict], args) -> list[str]:
                     values = " | ".join(
                         f"{row[n]['accuracy']:.0%} / {row[n]['mean_abs_alpha_error']:.3f} / {row[n]['seed_spread']:.3f}"
                         + (f" ({row[n]['at_beta']} at α = β)" if row[n]["at_beta"] else "")
+                        + (f" ({row[n]['depends']} depends)" if row[n]["depends"] else "")
                         for n in demos
                     )
                     lines.append(
@@ -347,7 +357,7 @@ def figure(worlds: list[dict], cells: list[dict], args, path: Path) -> None:
     axes[1][0].set_ylabel("mean |α − expected_alpha|")
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="center right", fontsize=7, frameon=False)
-    fig.suptitle(f"Verdict recovery, {args.participants} simulated participants × {len(args.seeds)} IRL seeds per point "
+    fig.suptitle(f"Verdict recovery, {args.participants} simulated participants × {args.seed_ensemble} IRL seeds per point "
                  "(deep MaxEnt solid, linear dashed; marker: reward input; kinds shifted sideways)", fontsize=10)
     fig.tight_layout(rect=(0, 0, 0.9, 0.96))
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -362,11 +372,11 @@ def main(args) -> None:
     out(machine_header())
     iterations = args.iterations if args.iterations is not None else "IRLConfig's default"
     out(f"{args.participants} participants per teacher kind; demonstrations {args.demos}; learners {args.learners}; "
-        f"reward inputs {args.reward_inputs}; IRL seeds {args.seeds}; IRL iterations {iterations}; "
+        f"reward inputs {args.reward_inputs}; IRL seed ensemble {args.seed_ensemble}; IRL iterations {iterations}; "
         f"threads {args.threads}; simulation seed {args.seed}")
     out("")
     for inputs in args.reward_inputs:  # refuse a key this tree's EvaluationConfig lacks before anything runs
-        config_of(args.learners[0], args.iterations, inputs, args.seeds[0])
+        config_of(args.learners[0], args.iterations, inputs, args.seed_ensemble)
     begin = time.perf_counter()
     worlds, cells = [], []
     for world in args.worlds:
@@ -376,14 +386,14 @@ def main(args) -> None:
     runtime = time.perf_counter() - begin
     out("")
     out("accuracy / mean |α − expected_alpha| / α's seed spread, by demonstrations per participant")
-    out("(over every participant and IRL seed; expected α: the optimum of the teacher's own reward;")
+    out("(the verdict over every seed and tie of R̂, the point α; expected α: the optimum of the teacher's own reward;")
     out("behaviour α: the teacher's own policy's):")
     out("")
     for line in markdown(worlds, cells, args):
         out(line)
     out("")
     out(f"runtime {runtime:.0f} s (simulation, IRL, planning; "
-        f"{len(cells) // len(KINDS) * len(args.seeds)} evaluate calls)")
+        f"{len(cells) // len(KINDS)} evaluate calls)")
 
     text_path = results_path("verdict_recovery", args.quick, args.out, args.no_save)
     out.save(text_path)

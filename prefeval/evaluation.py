@@ -162,11 +162,10 @@ class EvaluationConfig:
         }
         out.update(config_to_dict(self.study))
         out["seed_ensemble"] = self.seed_ensemble
-        if self.learner != "demonstrations":  # so a demonstrations study keeps the hash it always had
+        out["reward_inputs"] = self.reward_inputs  # both always: a missing key means what studies before them used
+        if self.learner != "demonstrations":
             out["learner"] = self.learner
             out["comparisons"] = config_to_dict(self.comparisons)
-        if self.reward_inputs != "state":  # likewise for a state-reward study
-            out["reward_inputs"] = self.reward_inputs
         return out
 
 

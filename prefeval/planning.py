@@ -288,7 +288,9 @@ def evaluate_policy(
     return _evaluate(mdp, actions, policy, expected_reward, mdp.discount if discount is None else discount, False)
 
 
-def completion_probabilities(*, mdp: TabularMDP, actions: torch.Tensor) -> torch.Tensor:
+def completion_probabilities(
+    *, mdp: TabularMDP, actions: torch.Tensor | None = None, policy: torch.Tensor | None = None
+) -> torch.Tensor:
     """[B] float64: the exact probability that each deterministic policy (``actions`` [T, S, B] or
     [T, S], time-indexed or stationary) arrives in a goal state; 1.0 for every policy of a world
     without goal states (there is no task to fail).
@@ -298,12 +300,16 @@ def completion_probabilities(*, mdp: TabularMDP, actions: torch.Tensor) -> torch
     linear solve on the states from which it can reach a goal (prefeval.stationary), never a
     truncated sum (a chain that leaks slowly to the goal converges arbitrarily slowly).
     """
-    n_batch = 1 if actions.dim() == 2 else actions.shape[2]
+    if actions is not None:
+        n_batch = 1 if actions.dim() == 2 else actions.shape[2]
+    else:
+        assert policy is not None, "completion_probabilities takes actions or policy"
+        n_batch = 1 if policy.dim() == 3 else policy.shape[3]
     if not mdp.goal.any():
         return torch.ones(n_batch, dtype=torch.float64)
     tensors = mdp.tensors(torch.float64)
     goal_reward = tensors.expected_next(tensors.goal[:, None])
-    return _evaluate(mdp, actions, None, goal_reward, 1.0, True)
+    return _evaluate(mdp, actions, policy, goal_reward, 1.0, True)
 
 
 def _evaluate(

@@ -85,13 +85,14 @@ from prefeval.mdp import TabularMDP
 from prefeval.planning import (
     TIE_TOLERANCE,
     EnvironmentSolution,
+    completion_probabilities,
     evaluate_policy,
     solve_environment,
     value_iteration,
 )
 from prefeval.rewards import expected_reward
 from prefeval.threads import threads_for
-from prefeval.verdict import StudyOptions, scoring, verdict_of
+from prefeval.verdict import PROBABILITY_TOLERANCE, StudyOptions, scoring, verdict_of
 
 TEACHER_KINDS = ("optimal", "thesis", "boltzmann", "noisy", "quits")
 COIN_WORLD_KINDS = ("thesis", "quits")
@@ -667,7 +668,12 @@ def simulate(
                 # The truth is the α of the policy optimal under the teacher's own reward.
                 own_optimum = teacher.kind in REWARD_R_KINDS
                 alpha = float(score.score(solution.optimal_return)) if own_optimum else behaviour_alpha
-                verdict, _ = verdict_of(alpha=alpha, beta=score.beta, options=options)
+                # π* completes as the study requires by construction; a thesis or quits teacher's own
+                # optimum is its behaviour, which may not.
+                completes = own_optimum or float(
+                    completion_probabilities(mdp=mdp, policy=acting.policy)[0]
+                ) >= solution.completion_threshold - PROBABILITY_TOLERANCE
+                verdict, _ = verdict_of(alpha=alpha, beta=score.beta, options=options, completes=completes)
                 trajectories = sample_trajectories(
                     mdp=mdp, policy=acting.policy, n=teacher.demonstrations, rng=rng, max_steps=teacher.max_steps
                 ) if teacher.demonstrations else []

@@ -41,11 +41,12 @@ def tabular(name: str, n_states: int, actions: list[str], rows: list, **fields) 
 def forced(monkeypatch, rewards: list[np.ndarray]) -> None:
     """``evaluate`` learns exactly these state rewards R̂ (one per set), so π̂ is what the test says."""
 
-    def learn(*, mdp, demonstrations, config, progress=None):
-        return [
+    def learn(*, mdp, demonstrations, config, progress=None, seeds=1):
+        return [  # every seed of the ensemble learns the same R̂: results p·seeds + k
             LearnedReward(learned_reward=np.asarray(r, dtype=np.float64), curve=TrainingCurve(loss=[0.0]),
                           iterations=1, converged=True)
             for r, _ in zip(rewards, demonstrations)
+            for _ in range(seeds)
         ]
 
     monkeypatch.setattr(evaluation_module, "learn", learn)

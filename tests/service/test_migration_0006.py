@@ -23,7 +23,9 @@ def test_migration_0006_says_old_studies_learned_one_seed_and_goes_back(empty_se
     upgrade(settings)
     db = Database(settings)
     definition = load_study_file(THESIS / "study.yaml")
-    definition = dataclasses.replace(definition, config=dataclasses.replace(definition.config, seed_ensemble=1))
+    definition = dataclasses.replace(  # what every study stored before 0006 learned with
+        definition, config=dataclasses.replace(definition.config, seed_ensemble=1, reward_inputs="state")
+    )
     study, _ = create_study(db, definition)
     submit_batch(db, study="thesis-sample", raw_sets=parse_demonstration_sets(THESIS_SETS[0]))
     claim = claim_jobs(db, job_ids=[1], settings=settings)
@@ -41,7 +43,8 @@ def test_migration_0006_says_old_studies_learned_one_seed_and_goes_back(empty_se
         (config_text,) = connection.execute(text("SELECT config FROM studies")).scalars().all()
     engine.dispose()
     assert "alpha_min" not in columns and "reward_inputs" not in columns
-    assert "seed_ensemble" not in (config_text if isinstance(config_text, dict) else json.loads(config_text))
+    config_then = config_text if isinstance(config_text, dict) else json.loads(config_text)
+    assert "seed_ensemble" not in config_then and "reward_inputs" not in config_then
 
     upgrade(settings)  # up again: the old study learned one seed, its evaluation on states
     assert schema_differences(settings) == []
@@ -49,6 +52,7 @@ def test_migration_0006_says_old_studies_learned_one_seed_and_goes_back(empty_se
     with db.reading() as session:
         stored = session.scalars(select(Study)).one()
         (evaluation,) = session.scalars(select(EvaluationRow)).all()
-        assert config_of(stored).seed_ensemble == 1 and stored.config_hash == study.config_hash
+        assert (config_of(stored).seed_ensemble, config_of(stored).reward_inputs) == (1, "state")
+        assert stored.config_hash == study.config_hash
     db.dispose()
     assert (evaluation.reward_inputs, evaluation.alpha_min, evaluation.seed_alphas) == ("state", None, None)
