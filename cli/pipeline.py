@@ -377,7 +377,7 @@ def _metadata_filters(pairs: tuple[str, ...]) -> dict[str, str]:
 
 
 REPORT_COLUMNS = (
-    "by", "value", "participants", "adaptable", "unadaptable", "undefined", "share_adaptable", "alpha_mean",
+    "by", "value", "participants", "adaptable", "unadaptable", "depends", "undefined", "share_adaptable", "alpha_mean",
     "alpha_median", "alpha_ci",
 )
 COMPARISON_COLUMNS = ("by", "a", "b", "share_difference", "share_difference_ci", "fisher_p", "alpha_difference",

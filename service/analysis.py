@@ -50,10 +50,13 @@ class Group:
     participants: int
     adaptable: int
     unadaptable: int
+    depends: int
+    """The data do not decide the verdict (α's interval over R̂'s optimal policies straddles β)."""
     undefined: int
     preference_cases: dict[str, int]
     share_adaptable: float | None
-    """Among the participants with a verdict (adaptable or unadaptable); None when none has."""
+    """Among the participants with a verdict (adaptable or unadaptable, not depends or undefined);
+    None when none has."""
     share_adaptable_ci: list[float] | None
     alpha_mean: float | None
     alpha_median: float | None
@@ -179,6 +182,7 @@ def group_of(*, by: str, value: str, counts: GroupCounts, alphas: np.ndarray, se
     bootstrap resamples them in that order)."""
     adaptable, unadaptable = counts.verdicts.get("adaptable", 0), counts.verdicts.get("unadaptable", 0)
     decided = adaptable + unadaptable
+    depends = counts.verdicts.get("depends", 0)
     participants = sum(counts.verdicts.values())
     interval = bootstrap_mean_interval(alphas, seed=seed)
     betas = sorted(counts.betas)
@@ -188,7 +192,8 @@ def group_of(*, by: str, value: str, counts: GroupCounts, alphas: np.ndarray, se
         participants=participants,
         adaptable=adaptable,
         unadaptable=unadaptable,
-        undefined=participants - decided,
+        depends=depends,
+        undefined=participants - decided - depends,
         preference_cases=dict(sorted((k, v) for k, v in counts.preference_cases.items() if v)),
         share_adaptable=adaptable / decided if decided else None,
         share_adaptable_ci=list(wilson_interval(adaptable, decided)) if decided else None,

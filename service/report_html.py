@@ -32,7 +32,8 @@ FIGURE_CAPTIONS = {
 }
 GROUP_COLUMNS = (
     ("by", "by"), ("value", "group"), ("participants", "participants"), ("adaptable", "adaptable"),
-    ("unadaptable", "unadaptable"), ("undefined", "undefined"), ("share_adaptable", "share adaptable"),
+    ("unadaptable", "unadaptable"), ("depends", "depends"), ("undefined", "undefined"),
+    ("share_adaptable", "share adaptable"),
     ("share_adaptable_ci", "95% CI (Wilson)"), ("alpha_mean", "α mean"), ("alpha_median", "α median"),
     ("alpha_ci", "α mean 95% CI (bootstrap)"), ("beta", "β"), ("evd_mean", "EVD mean"),
 )
@@ -42,7 +43,8 @@ COMPARISON_COLUMNS = (
     ("alpha_difference", "mean α a − b"), ("mannwhitney_p", "Mann–Whitney U p"),
 )
 PARTICIPANT_COLUMNS = (
-    "participant", "batch", "metadata", "alpha", "beta", "verdict", "preference_case", "learned_return",
+    "participant", "batch", "metadata", "alpha", "alpha_min", "alpha_max", "relative_alpha", "beta", "verdict",
+    "preference_case", "learned_return",
     "optimal_return", "least_ideal_return", "evd", "iterations", "converged", "mlflow_run_id",
 )
 MAX_PARTICIPANT_ROWS = 2000
@@ -124,7 +126,7 @@ def render_report(
         share = whole["share_adaptable"]
         summary = (
             f"{whole['participants']} participants: {whole['adaptable']} adaptable, {whole['unadaptable']} "
-            f"unadaptable, {whole['undefined']} undefined"
+            f"unadaptable, {whole['depends']} depends, {whole['undefined']} undefined"
             + (f"; share adaptable {share:.1%}" if share is not None else "")
         )
     settings = [

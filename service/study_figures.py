@@ -22,6 +22,7 @@ VERDICT_STYLE = {
     # verdict: (colour, marker); colour-blind-safe pairs from matplotlib's tab10
     "adaptable": ("tab:green", "o"),
     "unadaptable": ("tab:red", "X"),
+    "depends": ("tab:orange", "D"),
     "undefined": ("tab:gray", "^"),
 }
 ADAPTABLE_FILL = "#d9f0d3"
@@ -137,11 +138,12 @@ def verdict_counts(groups: StripGroups) -> Figure:
     labels, members, note = _shown(groups)
     figure = _figure(max(5.0, 1.1 * len(labels) + 2.5), 3.8)
     ax = figure.add_subplot()
-    width = 0.26
+    width = 0.8 / len(VERDICT_STYLE)
     x = np.arange(len(labels))
     for k, (verdict, (colour, _)) in enumerate(VERDICT_STYLE.items()):
         counts = [sum(p["verdict"] == verdict for p in m) for m in members]
-        bars = ax.bar(x + (k - 1) * width, counts, width, color=colour, edgecolor="black", linewidth=0.5, label=verdict)
+        offset = (k - (len(VERDICT_STYLE) - 1) / 2) * width
+        bars = ax.bar(x + offset, counts, width, color=colour, edgecolor="black", linewidth=0.5, label=verdict)
         ax.bar_label(bars, fontsize=8, padding=1)
     ax.set_xticks(x, [f"{label}\n(n = {len(m)})" for label, m in zip(labels, members)])
     ax.set_ylabel("participants")

@@ -233,7 +233,8 @@ def test_learner_both_takes_action_rewards(kind):
 
 
 def test_reward_inputs_is_a_study_setting():
-    assert "reward_inputs" not in EvaluationConfig().to_dict()  # the default keeps a study's hash
+    # Always written: a stored configuration without it is one from before (migration 0006).
+    assert EvaluationConfig().to_dict()["reward_inputs"] == "state"
     config = EvaluationConfig.from_dict({"reward_inputs": "transition"})
     assert config.reward_inputs == "transition" and config.to_dict()["reward_inputs"] == "transition"
     assert EvaluationConfig.from_dict(config.to_dict()) == config

@@ -85,7 +85,8 @@ def _run(pipeline, tmp_path, server: MlflowServer) -> None:
     # Back (the same store): one sync logs what the worker's own retries have not yet, a
     # second logs nothing; either way one run each.
     server.start()
-    assert "0 still pending" in p.cli("sync").stdout
+    assert "evaluation(s) logged to MLflow" in p.cli("sync").stdout  # what the worker does not hold
+    p.wait_in_mlflow(9)  # the worker's retry logs the rest (it holds its rows while it logs them)
     assert "0 evaluation(s) logged to MLflow, 0 still pending" in p.cli("sync").stdout
 
     results = p.stored_results(study)

@@ -80,7 +80,8 @@ def test_the_alpha_strip_plot_draws_each_participant_with_its_verdict_marker():
 def test_verdict_counts_and_training_curves():
     figures = study_figures(report_document(), curves=CURVES)
     bars = figures["verdict_counts"].axes[0].containers
-    assert [[int(b.get_height()) for b in c] for c in bars] == [[5, 2], [0, 3], [0, 0]]
+    # adaptable, unadaptable, depends, undefined per condition
+    assert [[int(b.get_height()) for b in c] for c in bars] == [[5, 2], [0, 3], [0, 0], [0, 0]]
     loss_ax, gap_ax = figures["training_curves"].axes[:2]
     (a, b) = loss_ax.collections
     assert len(a.get_segments()) == 5 and len(b.get_segments()) == 5
