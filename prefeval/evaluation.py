@@ -2,7 +2,12 @@
 
     M ──► planning ──► π*, π̃, β = E[R(π̃)] / E[R(π*)]                       (eq. 3.1)
     D ──► Deep MaxEnt IRL ──► R̂ ──► planning ──► π̂, α = E[R(π̂)] / E[R(π*)]   (eq. 3.2)
-    verdict: adaptable iff β ≤ α (≤ 1)
+    verdict: adaptable iff π̂ completes the task and β ≤ α (≤ 1), for every π̂ the data allow
+
+π̂ is not one policy where R̂'s optimal actions tie or the learner's seed decides: R̂ is learned
+from ``seed_ensemble`` seeds in one batch, and α's interval [alpha_min, alpha_max] covers every
+policy optimal under each seed's R̂ (``planning.greedy_set_extremes``); the verdict is
+``depends`` where that interval straddles β (docs/results.md, identifiability).
 
 R̂ comes from the participant's demonstrations (``learner: demonstrations``), its pairwise
 comparisons (``comparisons``: a Bradley–Terry ensemble, prefeval.comparisons) or both at once
@@ -181,7 +186,8 @@ class Evaluation:
     learned_return: float
     alpha: float
     verdict: str
-    """adaptable | unadaptable | undefined."""
+    """adaptable | unadaptable | depends | undefined: over every policy optimal under R̂, for every
+    seed of the ensemble (``alpha_min``, ``alpha_max``)."""
     preference_case: str
     """no_preference | tie_breaking | new_ties | undefined (thesis 3.1), from the ties reached
     and the departures from R that R̂ kept (``preference_case_of``)."""
@@ -207,8 +213,8 @@ class Evaluation:
     learned_actions: list[str] | None
     score: str = "ratio"
     verdict_reason: str | None = None
-    """Why the verdict is ``undefined``, or why π̂ is unadaptable for not completing the task;
-    None otherwise."""
+    """Why the verdict is ``undefined`` or ``depends``, or why π̂ is unadaptable for not completing
+    the task; None otherwise."""
     horizon: int | None = None
     """Steps of the world (None: discounted infinite horizon); β depends on it."""
     optimality_gap: float = 0.0
