@@ -76,8 +76,6 @@ possible |value|): any iterate is a valid lower bound, and a finer one prunes ha
 BOUND_SWEEPS = 1_000
 """Min backups of one bound before it is finished exactly by policy iteration (sparse solves):
 at γ close to 1 a backup contracts by only γ."""
-LOCAL_PAIRS = 256
-"""The most (step, state) decisions one round of the local search changes (the most visited)."""
 LOCAL_ROUNDS = 1_000
 """Rounds of the local search (each keeps one change that lowers the return)."""
 
@@ -441,37 +439,44 @@ def _constrained_time_indexed(
 
 
 def _improve(mdp: TabularMDP, start: _Candidate, feasible: float, tolerance: float) -> _Candidate:
-    """Step 2 of ``_constrained_time_indexed``: local search from ``start``. Each round tries every
-    single change of one (step, state) decision to another action (at the most visited
-    LOCAL_PAIRS decisions: the others barely move either figure) and keeps the one that lowers
-    the return most while the policy stays in the class, until none does."""
+    """Step 2 of ``_constrained_time_indexed``: local search from ``start``. Each round weighs
+    every single change of one (step, state) decision to another action and keeps the one that
+    lowers the return most while the policy stays in the class, until none does.
+
+    A change at (t, s) alone moves the return by γ^t d_t(s) (Q_t(s, a) − V_t(s)) exactly (before t
+    nothing changed, after t the policy is the same), and the probability of completing by the
+    same with the goal's Q: one backward and one forward pass per round weigh every change."""
+    assert mdp.horizon is not None
+    tensors = mdp.tensors(torch.float64)
+    goal = tensors.expected_next(tensors.goal[:, None])[:, :, 0]  # a reward of 1 on reaching a goal
     current = start.actions[:, :, 0].clone()
-    value = start.value
-    probability = start.probability
     distinct = torch.as_tensor(distinct_actions(mdp))  # [S, A]: identical actions are one change
+    rows = torch.arange(mdp.n_states)
+    weights = mdp.discount ** torch.arange(mdp.horizon, dtype=torch.float64)
     for _ in range(LOCAL_ROUNDS):
-        visited = _occupancy(mdp, current)
-        steps, states = torch.nonzero(visited > 0, as_tuple=True)
-        if len(steps) > LOCAL_PAIRS:
-            keep = torch.argsort(visited[steps, states], descending=True)[:LOCAL_PAIRS]
-            steps, states = steps[keep], states[keep]
-        changes = [
-            (t, s, a) for t, s in zip(steps.tolist(), states.tolist())
-            for a in torch.nonzero(distinct[s])[:, 0].tolist() if a != int(current[t, s])
-        ]
-        if not changes:
+        visited = _occupancy(mdp, current) * weights[:, None]  # [H, S] γ^t d_t(s)
+        gain = torch.empty(mdp.horizon, mdp.n_states, mdp.n_actions, dtype=torch.float64)
+        lift = torch.empty_like(gain)
+        v_return = torch.zeros(mdp.n_states, dtype=torch.float64)
+        v_goal = torch.zeros_like(v_return)
+        for t in reversed(range(mdp.horizon)):  # Q^π of the return and of completing, backwards
+            q_return = tensors.expected_reward + mdp.discount * tensors.expected_next(v_return[:, None])[:, :, 0]
+            q_goal = goal + tensors.expected_next(v_goal[:, None])[:, :, 0]
+            chosen = current[t].long()
+            v_return, v_goal = q_return[rows, chosen], q_goal[rows, chosen]
+            gain[t] = q_return - v_return[:, None]
+            lift[t] = q_goal - v_goal[:, None]
+        moved = visited[:, :, None] * gain  # [H, S, A] the return's change
+        probability = float(tensors.start @ v_goal)
+        allowed = (visited > 0)[:, :, None] & distinct[None] & (moved < -tolerance)
+        allowed &= probability + visited[:, :, None] * lift >= feasible
+        if not allowed.any():
             break
-        t_index, s_index, a_index = (torch.as_tensor(x) for x in zip(*changes))
-        trial = current[:, :, None].repeat(1, 1, len(changes))
-        trial[t_index, s_index, torch.arange(len(changes))] = a_index.to(torch.int8)
-        returns, probabilities = _figures(mdp, trial)
-        better = (probabilities >= feasible) & (returns < value - tolerance)
-        if not better.any():
-            break
-        k = int(torch.where(better, returns, math.inf).argmin())
-        current = trial[:, :, k].clone()
-        value, probability = float(returns[k]), float(probabilities[k])
-    return _Candidate(current[:, :, None], value, probability)
+        step, state, action = (int(i) for i in np.unravel_index(int(torch.where(allowed, moved, math.inf).argmin()),
+                                                                 moved.shape))
+        current[step, state] = action
+    returns, probabilities = _figures(mdp, current[:, :, None])  # exact, as every other figure is
+    return _Candidate(current[:, :, None], float(returns[0]), float(probabilities[0]))
 
 
 def _reached(successors: np.ndarray, edges: np.ndarray, seeds: np.ndarray) -> np.ndarray:
