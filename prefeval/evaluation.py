@@ -60,6 +60,7 @@ from prefeval.planning import (
     evaluate_policy,
     greedy_set_extremes,
     solve_environment,
+    state_occupancy,
     value_iteration,
 )
 from prefeval.qlearning import QLearningConfig, q_learning
@@ -482,27 +483,16 @@ def _reached(
 ) -> np.ndarray:
     """[N] bool: π̂ of ``participant`` reaches ``state`` at ``step`` with positive probability
     (without a horizon: at any time; the demonstrated steps are all 0 there)."""
-    tensors = mdp.tensors(torch.float64)
-    n_batch = learned_actions.shape[-1]
-
-    def flow(mass: torch.Tensor, t: int) -> torch.Tensor:  # [S, B] -> [S, B], one step of π̂
-        taken = learned_actions[min(t, learned_actions.shape[0] - 1)].long()  # [S, B]
-        policy = torch.nn.functional.one_hot(taken, mdp.n_actions).to(torch.float64).permute(0, 2, 1)
-        return tensors.propagate(mass[:, None, :] * policy)
-
-    start = tensors.start[:, None].expand(mdp.n_states, n_batch).clone()
-    out = np.zeros(len(step), dtype=bool)
     if mdp.finite_horizon:
-        mass = start
-        for t in range(int(step.max()) + 1):
-            here = step == t
-            out[here] = (mass[state[here], participant[here]] > 0).numpy()
-            mass = flow(mass, t)
-        return out
-    reached = start > 0
+        occupancy = state_occupancy(mdp=mdp, actions=learned_actions, n_steps=int(step.max()) + 1)
+        return (occupancy[step, state, participant] > 0).numpy()
+    # Stationary π̂: the states any number of its steps reaches, breadth first.
+    tensors = mdp.tensors(torch.float64)
+    policy = torch.nn.functional.one_hot(learned_actions[0].long(), mdp.n_actions).to(torch.float64).permute(0, 2, 1)
+    reached = tensors.start[:, None].expand(mdp.n_states, learned_actions.shape[-1]) > 0
     frontier = reached.clone()
     while frontier.any():
-        new = (flow(frontier.to(torch.float64), 0) > 0) & ~reached
+        new = (tensors.propagate(frontier.to(torch.float64)[:, None, :] * policy) > 0) & ~reached
         reached |= new
         frontier = new
     return reached[state, participant].numpy()
@@ -557,9 +547,10 @@ def _evaluate(
             mdp=mdp, expected_reward=planning_reward(mdp=mdp, learned_reward=every_reward)
         ).actions
     every_return = evaluate_policy(mdp=mdp, actions=every_actions)
+    every_completion = completion_probabilities(mdp=mdp, actions=every_actions)
     learned_actions, learned_returns = every_actions[:, :, :n_sets], every_return[:n_sets]
-    learned_completion = completion_probabilities(mdp=mdp, actions=learned_actions)
-    spread = _optimal_set_spread(mdp, config, every_reward, every_actions, every_return, n_seeds)
+    learned_completion = every_completion[:n_sets]
+    spread = _optimal_set_spread(mdp, config, every_reward, every_return, every_completion, n_seeds)
     ranges = None
     if knowledge is not None and not unknown:
         from prefeval.observability import reward_ranges
@@ -671,26 +662,26 @@ class _SetSpread:
 
 
 def _optimal_set_spread(
-    mdp: TabularMDP, config: EvaluationConfig, every_reward: torch.Tensor, every_actions: torch.Tensor,
-    every_return: torch.Tensor, n_seeds: int,
+    mdp: TabularMDP, config: EvaluationConfig, every_reward: torch.Tensor, every_return: torch.Tensor,
+    every_completion: torch.Tensor, n_seeds: int,
 ) -> _SetSpread:
-    """Over every seed's R̂ ([S, ..., K·P]): the range of E[R] and of completing over its optimal policies.
+    """Over every seed's R̂ ([S, ..., K·P]): the range of E[R] and of completing over its optimal
+    policies, from each π̂'s own return and completion ([K·P]).
 
-    A Q-learning π̂ is one policy per R̂, not a set: its range is its own return."""
+    A Q-learning π̂ is one policy per R̂, not a set: its range is its own figures."""
     def by_seed(values: torch.Tensor) -> torch.Tensor:
         return values.reshape(n_seeds, -1)
 
-    tensors = mdp.tensors(torch.float64)
-    completion = torch.ones_like(every_return)
-    goal = tensors.expected_next(tensors.goal[:, None])[:, :, 0]  # a reward of 1 on reaching a goal
     if config.solver == "q_learning":
-        if mdp.goal.any():
-            completion = completion_probabilities(mdp=mdp, actions=every_actions)
-        return _SetSpread(*(by_seed(x) for x in (every_return, every_return, every_return, completion, completion)))
+        return _SetSpread(*(by_seed(x) for x in (
+            every_return, every_return, every_return, every_completion, every_completion
+        )))
+    tensors = mdp.tensors(torch.float64)
     learned = planning_reward(mdp=mdp, learned_reward=every_reward)
     low, high = greedy_set_extremes(mdp=mdp, learned_reward=learned, scored_reward=tensors.expected_reward)
-    completion_low = completion_high = completion
+    completion_low = completion_high = every_completion  # 1 for every policy of a world without goals
     if mdp.goal.any():
+        goal = tensors.expected_next(tensors.goal[:, None])[:, :, 0]  # a reward of 1 on reaching a goal
         completion_low, completion_high = greedy_set_extremes(
             mdp=mdp, learned_reward=learned, scored_reward=goal, scored_discount=1.0
         )

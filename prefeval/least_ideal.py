@@ -62,6 +62,7 @@ from prefeval.planning import (
     completion_probabilities,
     distinct_actions,
     evaluate_policy,
+    state_occupancy,
     value_iteration,
 )
 from prefeval.stationary import PROBABILITY_TOLERANCE
@@ -368,19 +369,6 @@ def _figures(mdp: TabularMDP, actions: torch.Tensor) -> tuple[torch.Tensor, torc
     return evaluate_policy(mdp=mdp, actions=actions), completion_probabilities(mdp=mdp, actions=actions)
 
 
-def _occupancy(mdp: TabularMDP, actions: torch.Tensor) -> torch.Tensor:
-    """[H, S] the probability of being in each live state at each step under ``actions`` [H, S]."""
-    assert mdp.horizon is not None
-    tensors = mdp.tensors(torch.float64)
-    distribution = tensors.start[:, None].clone()
-    out = torch.zeros(mdp.horizon, mdp.n_states, dtype=torch.float64)
-    for t in range(mdp.horizon):
-        out[t] = distribution[:, 0] * tensors.live
-        one_hot = torch.nn.functional.one_hot(actions[t].long(), mdp.n_actions).to(torch.float64)
-        distribution = tensors.propagate(distribution[:, None, :] * one_hot[:, :, None])
-    return out
-
-
 def _constrained_time_indexed(
     mdp: TabularMDP, required: float, allowed: torch.Tensor, incumbent: torch.Tensor | None
 ) -> PlanningResult:
@@ -454,7 +442,7 @@ def _improve(mdp: TabularMDP, start: _Candidate, feasible: float, tolerance: flo
     rows = torch.arange(mdp.n_states)
     weights = mdp.discount ** torch.arange(mdp.horizon, dtype=torch.float64)
     for _ in range(LOCAL_ROUNDS):
-        visited = _occupancy(mdp, current) * weights[:, None]  # [H, S] γ^t d_t(s)
+        visited = state_occupancy(mdp=mdp, actions=current[:, :, None])[..., 0] * weights[:, None]  # γ^t d_t(s)
         gain = torch.empty(mdp.horizon, mdp.n_states, mdp.n_actions, dtype=torch.float64)
         lift = torch.empty_like(gain)
         v_return = torch.zeros(mdp.n_states, dtype=torch.float64)

@@ -414,6 +414,22 @@ def _one_hot(actions: torch.Tensor, n_actions: int, dtype: torch.dtype) -> torch
     return torch.nn.functional.one_hot(actions.long(), n_actions).to(dtype).permute(0, 2, 1)
 
 
+def state_occupancy(*, mdp: TabularMDP, actions: torch.Tensor, n_steps: int | None = None) -> torch.Tensor:
+    """[T, S, B] the probability of being in each live state at each step t < ``n_steps`` (default
+    the horizon) under deterministic ``actions`` ([T′, S, B], time-indexed or stationary)."""
+    tensors = mdp.tensors(torch.float64)
+    n_steps = mdp.horizon if n_steps is None else n_steps
+    assert n_steps is not None, "a world without a horizon needs n_steps"
+    n_batch = actions.shape[2]
+    distribution = tensors.start[:, None].expand(mdp.n_states, n_batch).clone()
+    out = torch.zeros(n_steps, mdp.n_states, n_batch, dtype=torch.float64)
+    for t in range(n_steps):
+        out[t] = distribution * tensors.live[:, None]
+        policy = _one_hot(actions[min(t, actions.shape[0] - 1)], mdp.n_actions, torch.float64)
+        distribution = tensors.propagate(distribution[:, None, :] * policy)
+    return out
+
+
 @dataclass(frozen=True)
 class EnvironmentSolution:
     """Everything about M that does not depend on a participant (computed once per MDP)."""
