@@ -76,8 +76,8 @@ from prefeval.demonstrations import Comparison, DemonstrationSet, resolve_batch 
 from prefeval.environments import build_environment, load_spec  # noqa: E402
 from prefeval.environments.coinworld import CoinWorldSpec  # noqa: E402
 from prefeval.evaluation import EvaluationConfig, evaluate  # noqa: E402
-from prefeval.planning import solve_environment  # noqa: E402
 from prefeval.simulation import answer_pairs, answer_worlds, candidate_pool, parse_teachers, simulate  # noqa: E402
+from prefeval.solution import solve_environment  # noqa: E402
 from prefeval.suggestions import suggest_pairs  # noqa: E402
 from prefeval.verdict import verdict_agreement  # noqa: E402
 

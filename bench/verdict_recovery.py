@@ -109,8 +109,8 @@ from _common import REPO_ROOT, RESULTS_DIR, Tee, machine_header, results_path, s
 from prefeval.demonstrations import resolve_batch  # noqa: E402
 from prefeval.environments import build_environment, load_spec  # noqa: E402
 from prefeval.evaluation import EvaluationConfig, evaluate  # noqa: E402
-from prefeval.planning import solve_environment  # noqa: E402
 from prefeval.simulation import parse_teachers, simulate  # noqa: E402
+from prefeval.solution import solve_environment  # noqa: E402
 from prefeval.verdict import DEFAULT_VERDICT_TOLERANCE, StudyOptions, verdict_agreement  # noqa: E402
 
 COIN_WORLD = {

@@ -52,19 +52,18 @@ from prefeval.irl import IRLConfig, TrainingCurve, learn_rewards
 from prefeval.mdp import TabularMDP
 from prefeval.planning import (
     TIE_TOLERANCE,
-    EnvironmentSolution,
     PlanningResult,
     action_sequence,
     completion_probabilities,
     distinct_actions,
     evaluate_policy,
     greedy_set_extremes,
-    solve_environment,
     state_occupancy,
     value_iteration,
 )
 from prefeval.qlearning import QLearningConfig, q_learning
 from prefeval.rewards import check_reward_inputs, expected_reward, slot_reward
+from prefeval.solution import EnvironmentSolution, solve_environment
 from prefeval.threads import threads_for
 from prefeval.verdict import Scoring, StudyOptions, preference_case_of, scoring, verdict_of_set
 

@@ -95,7 +95,8 @@ from prefeval.environments import build_environment
 from prefeval.environments.coinworld import CoinWorldSpec
 from prefeval.errors import ConfigError, EvaluationError
 from prefeval.mdp import TabularMDP
-from prefeval.planning import evaluate_policy, solve_environment, value_iteration
+from prefeval.planning import evaluate_policy, value_iteration
+from prefeval.solution import solve_environment
 from prefeval.threads import threads_for
 from prefeval.verdict import Scoring, StudyOptions, scoring, verdict_of
 

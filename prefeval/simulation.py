@@ -82,15 +82,9 @@ from prefeval.environments.coinworld import (
 )
 from prefeval.errors import ConfigError, SpecError
 from prefeval.mdp import TabularMDP
-from prefeval.planning import (
-    TIE_TOLERANCE,
-    EnvironmentSolution,
-    completion_probabilities,
-    evaluate_policy,
-    solve_environment,
-    value_iteration,
-)
+from prefeval.planning import TIE_TOLERANCE, completion_probabilities, evaluate_policy, value_iteration
 from prefeval.rewards import expected_reward
+from prefeval.solution import EnvironmentSolution, solve_environment
 from prefeval.threads import threads_for
 from prefeval.verdict import PROBABILITY_TOLERANCE, StudyOptions, scoring, verdict_of
 

@@ -27,9 +27,10 @@ import numpy as np
 
 from prefeval.demonstrations import Comparison, Trajectory, true_return
 from prefeval.mdp import TabularMDP
-from prefeval.planning import TIE_TOLERANCE, EnvironmentSolution
+from prefeval.planning import TIE_TOLERANCE
 from prefeval.rewards import inputs_of, step_entries
 from prefeval.simulation import candidate_pool, trajectory_json
+from prefeval.solution import EnvironmentSolution
 
 
 @dataclass(frozen=True)

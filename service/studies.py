@@ -51,7 +51,7 @@ if TYPE_CHECKING:
     from prefeval.demonstrations import DemonstrationSet, RawDemonstrationSet
     from prefeval.evaluation import EvaluationConfig
     from prefeval.mdp import TabularMDP
-    from prefeval.planning import EnvironmentSolution
+    from prefeval.solution import EnvironmentSolution
 
 log = logging.getLogger("prefeval.studies")
 
@@ -170,7 +170,7 @@ def mdp_of(environment: Environment) -> TabularMDP:
 
 @lru_cache(maxsize=16)
 def _solution(solution_id: int, arrays: bytes) -> EnvironmentSolution:
-    from prefeval.planning import solution_from_arrays
+    from prefeval.solution import solution_from_arrays
 
     with np.load(io.BytesIO(arrays), allow_pickle=False) as stored:
         return solution_from_arrays(dict(stored))
@@ -425,7 +425,7 @@ def _same_or_conflict(session: Session, study: Study, definition: StudyDefinitio
 
 
 def _solution_row(environment, mdp, solved: EnvironmentSolution, solver, solver_hash) -> Solution:
-    from prefeval.planning import solution_arrays
+    from prefeval.solution import solution_arrays
 
     buffer = io.BytesIO()
     arrays: dict[str, Any] = solution_arrays(solved)  # as Any: numpy's stub would match allow_pickle too

@@ -8,7 +8,8 @@ import pytest
 from prefeval.environments import build_environment
 from prefeval.environments.coinworld import CoinWorldSpec, build_coinworld
 from prefeval.errors import SpecError
-from prefeval.planning import action_sequence, evaluate_policy, solve_environment
+from prefeval.planning import action_sequence, evaluate_policy
+from prefeval.solution import solve_environment
 
 from .coinworld_reference import ReferenceWorld
 

@@ -29,8 +29,8 @@ from prefeval.environments.coinworld import CoinWorldSpec
 from prefeval.errors import ConfigError
 from prefeval.evaluation import Evaluation, EvaluationConfig, evaluate
 from prefeval.irl import BatchedRewardNetwork, IRLConfig, demonstration_gradient
-from prefeval.planning import solve_environment
 from prefeval.simulation import answer_pairs, answer_worlds, candidate_pool, parse_teachers, simulate
+from prefeval.solution import solve_environment
 from prefeval.suggestions import suggest_pairs
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -361,9 +361,9 @@ def test_build_environment_dispatches(spec, n_states):
 
 def test_solve_environment_on_objectworld():
     try:
-        from prefeval.planning import solve_environment
+        from prefeval.solution import solve_environment
     except ImportError as exc:  # planning.py is written alongside; do not fail this file on it
-        pytest.skip(f"prefeval.planning.solve_environment does not import yet: {exc}")
+        pytest.skip(f"prefeval.solution.solve_environment does not import yet: {exc}")
     mdp = build_objectworld({"size": 8, "object_probability": 0.25, "seed": 1})
     assert np.ptp(mdp.rewards) > 0  # a non-constant reward, so the two policies must differ
     solution = solve_environment(mdp=mdp)

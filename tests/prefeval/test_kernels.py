@@ -196,7 +196,7 @@ def test_the_environment_solution_is_the_same_with_the_kernels(monkeypatch, spec
     mdp = build_environment(spec)
 
     def solve():
-        from prefeval.planning import solve_environment
+        from prefeval.solution import solve_environment
 
         mdp._tensor_cache.clear()
         return solve_environment(mdp=mdp)

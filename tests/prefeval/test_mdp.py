@@ -10,7 +10,8 @@ import torch
 
 from prefeval.environments import build_environment
 from prefeval.mdp import TabularMDP
-from prefeval.planning import log_likelihood_terms, soft_value_iteration, solve_environment
+from prefeval.planning import log_likelihood_terms, soft_value_iteration
+from prefeval.solution import solve_environment
 
 from .test_coinworld import THESIS
 

@@ -27,7 +27,8 @@ from prefeval.observability import (
     parse_knowledge,
     reward_ranges,
 )
-from prefeval.planning import evaluate_policy, solve_environment
+from prefeval.planning import evaluate_policy
+from prefeval.solution import solve_environment
 from prefeval.threads import threads_for
 from prefeval.verdict import StudyOptions
 

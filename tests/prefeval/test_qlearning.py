@@ -11,8 +11,9 @@ import torch
 from prefeval.configuration import config_to_dict
 from prefeval.environments import build_environment, load_environment, load_spec
 from prefeval.errors import ConfigError
-from prefeval.planning import evaluate_policy, solve_environment, value_iteration
+from prefeval.planning import evaluate_policy, value_iteration
 from prefeval.qlearning import QLearningConfig, q_learning
+from prefeval.solution import solve_environment
 
 # One live state. "wait" stays for 1, "leap" ends the episode for 3. With three steps the
 # optimum is wait, wait, leap (5): the best action at state 0 depends on the steps left, and

@@ -22,7 +22,8 @@ from prefeval.environments import build_environment
 from prefeval.errors import ConfigError, EvaluationError
 from prefeval.evaluation import EvaluationConfig, LearnedReward, evaluate, solve, thresholds
 from prefeval.irl import TrainingCurve
-from prefeval.planning import completion_probabilities, evaluate_policy, solution_arrays, solution_from_arrays
+from prefeval.planning import completion_probabilities, evaluate_policy
+from prefeval.solution import solution_arrays, solution_from_arrays
 from prefeval.verdict import StudyOptions, scoring, verdict_of
 
 from .test_least_ideal import (
