@@ -104,7 +104,6 @@ MAX_RANGED_TERMS = 10
 """At most this many terms with a range: 2^k vertex worlds are built and solved."""
 REWARD_TERMS = ("stay_penalty", "terminal_reward")
 """The coin world's reward terms besides its coin values."""
-ROBUST_VERDICTS = ("adaptable", "unadaptable", "depends", "undefined")
 GRID_POINTS = 257
 """Points of the grid over the box where a figure is not exact (normalized scoring)."""
 RELATIVE_TOLERANCE = 1e-9
