@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 CONFIDENCE = 0.95
-ROW_KEYS = (
+ANALYSED_KEYS = (
     "verdict",
     "preference_case",
     "alpha",
@@ -38,7 +38,7 @@ ROW_KEYS = (
     "learned_return",
     "evd",
 )
-"""What each participant's row must carry."""
+"""What each participant's row must carry to be analysed (a result row, service.queries.ROW_KEYS, has more)."""
 
 
 @dataclass(frozen=True)
@@ -291,7 +291,7 @@ def analyse(*, rows: Sequence[Mapping[str, Any]], by: Sequence[str] = (), seed: 
     ``metadata``): the whole study, each batch, and each value of every ``by`` metadata key;
     comparisons between every pair of values of each ``by`` key. The report computes the same
     from SQL aggregates (``service.reports.study_analysis``); this is the computation from rows."""
-    missing = [key for key in ROW_KEYS if rows and key not in rows[0]]
+    missing = [key for key in ANALYSED_KEYS if rows and key not in rows[0]]
     if missing:
         raise ValueError(f"participant rows lack {', '.join(missing)}")
     groupings = [_grouping("study", {"all": rows})]
