@@ -20,7 +20,6 @@ the reason; a batch with any problem is refused whole.
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 import json
 from collections.abc import Callable, Iterable, Sequence
@@ -31,6 +30,7 @@ from typing import TYPE_CHECKING, Any, Protocol, overload
 import numpy as np
 
 from prefeval.errors import PrefevalError
+from prefeval.hashing import canonical_hash
 
 if TYPE_CHECKING:  # only annotations: reading and checking sets needs no torch
     from prefeval.mdp import TabularMDP
@@ -117,8 +117,7 @@ class RawDemonstrationSet:
 
     def content_hash(self) -> str:
         """Hash of the set's content: the same set sent again is the same job."""
-        canonical = json.dumps(self.to_json(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(canonical.encode()).hexdigest()
+        return canonical_hash(self.to_json())
 
 
 @dataclass(frozen=True)

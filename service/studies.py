@@ -23,7 +23,6 @@ imported by the functions that build or solve, not here: ``prefeval status``, ``
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import logging
@@ -40,6 +39,7 @@ from sqlalchemy.orm import Session
 
 from prefeval.configuration import read_yaml
 from prefeval.errors import ConfigError, LimitExceeded, PrefevalError, SpecError
+from prefeval.hashing import canonical_hash
 from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.verdict import StudyOptions, scoring
 from service.db import Database
@@ -73,11 +73,7 @@ class StudyDefinition:
 
     @property
     def config_hash(self) -> str:
-        return _hash(self.config.to_dict())
-
-
-def _hash(value: Any) -> str:
-    return hashlib.sha256(json.dumps(value, sort_keys=True, separators=(",", ":"), default=str).encode()).hexdigest()
+        return canonical_hash(self.config.to_dict())
 
 
 def resource_limits(settings: Settings) -> ResourceLimits:
@@ -236,7 +232,7 @@ def create_study(db: Database, definition: StudyDefinition) -> tuple[Study, bool
     limits.check_network(definition.config.irl.hidden_sizes, n_features=mdp.n_features)
     env_hash = spec_hash(definition.environment_spec)
     solver = _solver_settings(definition.config)
-    solver_hash = _hash(solver)
+    solver_hash = canonical_hash(solver)
     solution = None
     with db.reading() as session:
         environment = session.scalar(select(Environment).where(Environment.spec_hash == env_hash))
@@ -352,7 +348,7 @@ def prepare_study(db: Database, *, study_id: int) -> list[int]:
         spec, env_hash = study.environment.spec, study.environment.spec_hash
         config = config_of(study)
     solver = _solver_settings(config)
-    solver_hash = _hash(solver)
+    solver_hash = canonical_hash(solver)
     try:
         mdp = build_mdp(spec)  # checked against the limits when the study was created
         with db.reading() as session:

@@ -7,8 +7,6 @@ An environment file is YAML (JSON is YAML too) with a ``kind``: ``coinworld``, `
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -17,6 +15,7 @@ import yaml
 
 from prefeval.environments.coinworld import CoinWorldSpec, build_coinworld
 from prefeval.errors import SpecError
+from prefeval.hashing import canonical_hash
 from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.mdp import TabularMDP
 
@@ -101,5 +100,4 @@ def load_environment(path: str | Path, *, limits: ResourceLimits = NO_LIMITS) ->
 
 def spec_hash(spec: dict[str, Any]) -> str:
     """Content hash of a specification: the same environment written twice hashes the same."""
-    canonical = json.dumps(spec, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(canonical.encode()).hexdigest()
+    return canonical_hash(spec)
