@@ -37,7 +37,7 @@ if TYPE_CHECKING:  # only annotations: reading and checking sets needs no torch
 
 
 @dataclass(frozen=True)
-class Problem:
+class DemonstrationProblem:
     """One thing wrong with the input, and where."""
 
     reason: str
@@ -73,7 +73,7 @@ class Problem:
 class DemonstrationError(PrefevalError, ValueError):
     """Demonstrations that cannot be used; ``problems`` lists every one found."""
 
-    def __init__(self, problems: Iterable[Problem]):
+    def __init__(self, problems: Iterable[DemonstrationProblem]):
         self.problems = list(problems)
         lines = [str(p) for p in self.problems]
         head = f"{len(lines)} problem(s) in the demonstrations" if len(lines) > 1 else "bad demonstration"
@@ -196,7 +196,8 @@ def read_demonstration_file(path: str | Path) -> list[RawDemonstrationSet]:
     try:
         text = path.read_text()
     except OSError as exc:
-        raise DemonstrationError([Problem(f"cannot read the file ({exc.strerror})", source=str(path))]) from None
+        unread = DemonstrationProblem(f"cannot read the file ({exc.strerror})", source=str(path))
+        raise DemonstrationError([unread]) from None
     try:
         return parse_demonstration_sets(json.loads(text), source=str(path))
     except json.JSONDecodeError as whole:
@@ -204,7 +205,7 @@ def read_demonstration_file(path: str | Path) -> list[RawDemonstrationSet]:
         if not _is_json(first) or len(text.strip().splitlines()) == 1:
             # Not JSON Lines either: report the one real syntax error, with its place.
             problem = f"not valid JSON ({whole.msg}, line {whole.lineno}, column {whole.colno})"
-            raise DemonstrationError([Problem(problem, source=str(path))]) from None
+            raise DemonstrationError([DemonstrationProblem(problem, source=str(path))]) from None
     sets, problems = [], []
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -213,13 +214,13 @@ def read_demonstration_file(path: str | Path) -> list[RawDemonstrationSet]:
         try:
             sets.extend(parse_demonstration_sets(json.loads(line), source=where))
         except json.JSONDecodeError as exc:
-            problems.append(Problem(f"not valid JSON ({exc.msg}, column {exc.colno})", source=where))
+            problems.append(DemonstrationProblem(f"not valid JSON ({exc.msg}, column {exc.colno})", source=where))
         except DemonstrationError as exc:
             problems.extend(exc.problems)
     if problems:
         raise DemonstrationError(problems)
     if not sets:
-        raise DemonstrationError([Problem("no demonstration sets in the file", source=str(path))])
+        raise DemonstrationError([DemonstrationProblem("no demonstration sets in the file", source=str(path))])
     return sets
 
 
@@ -233,31 +234,37 @@ def _is_json(text: str) -> bool:
 
 def _raw_set(item: Any, source: str | None) -> RawDemonstrationSet:
     if not isinstance(item, dict):
-        raise DemonstrationError([Problem("a demonstration set must be an object", source=source)])
+        raise DemonstrationError([DemonstrationProblem("a demonstration set must be an object", source=source)])
     participant = item.get("participant")
     if not isinstance(participant, (str, int)) or str(participant).strip() == "":
-        raise DemonstrationError([Problem("'participant' (a non-empty id) is missing", source=source)])
+        raise DemonstrationError([DemonstrationProblem("'participant' (a non-empty id) is missing", source=source)])
     participant = str(participant)
     unknown = sorted(set(item) - {"participant", "metadata", "trajectories", "comparisons"}, key=str)
     problems = []
     if unknown:
-        problems.append(Problem(f"unknown key(s) {', '.join(map(str, unknown))}", participant, source=source))
+        problems.append(
+            DemonstrationProblem(f"unknown key(s) {', '.join(map(str, unknown))}", participant, source=source)
+        )
     metadata = item.get("metadata") or {}
     if not isinstance(metadata, dict):
-        problems.append(Problem("'metadata' must be an object", participant, source=source))
+        problems.append(DemonstrationProblem("'metadata' must be an object", participant, source=source))
     trajectories = item.get("trajectories", [])
     comparisons = item.get("comparisons", [])
     if not isinstance(trajectories, list):
-        problems.append(Problem("'trajectories' must be a list", participant, source=source))
+        problems.append(DemonstrationProblem("'trajectories' must be a list", participant, source=source))
         trajectories = []
     if not isinstance(comparisons, list):
-        problems.append(Problem("'comparisons' must be a list", participant, source=source))
+        problems.append(DemonstrationProblem("'comparisons' must be a list", participant, source=source))
         comparisons = []
     if not trajectories and not comparisons and not problems:
-        problems.append(Problem("'trajectories' or 'comparisons' must be a non-empty list", participant, source=source))
+        problems.append(
+            DemonstrationProblem("'trajectories' or 'comparisons' must be a non-empty list", participant, source=source)
+        )
     for i, trajectory in enumerate(trajectories, start=1):
         if not _has_steps(trajectory):
-            problems.append(Problem("a trajectory needs 'actions', 'cells' or 'states'", participant, i, source=source))
+            problems.append(
+                DemonstrationProblem("a trajectory needs 'actions', 'cells' or 'states'", participant, i, source=source)
+            )
     for i, comparison in enumerate(comparisons, start=1):
         problems.extend(_comparison_problems(comparison, participant, i, source))
     if problems:
@@ -269,11 +276,13 @@ def _has_steps(trajectory: Any) -> bool:
     return isinstance(trajectory, dict) and bool({"actions", "cells", "states"} & set(trajectory))
 
 
-def _comparison_problems(comparison: Any, participant: str, index: int, source: str | None) -> list[Problem]:
+def _comparison_problems(
+    comparison: Any, participant: str, index: int, source: str | None
+) -> list[DemonstrationProblem]:
     """What is wrong with one submitted comparison's shape (its trajectories are resolved later)."""
 
-    def problem(reason: str, side: str | None = None) -> Problem:
-        return Problem(reason, participant, source=source, comparison=index, side=side)
+    def problem(reason: str, side: str | None = None) -> DemonstrationProblem:
+        return DemonstrationProblem(reason, participant, source=source, comparison=index, side=side)
 
     if not isinstance(comparison, dict):
         return [problem("a comparison must be an object with 'a', 'b' and 'preferred'")]
@@ -304,11 +313,11 @@ def resolve_demonstrations(
     *, mdp: TabularMDP, raw: RawDemonstrationSet, pad_with_stay: bool = False
 ) -> DemonstrationSet:
     """Turn a submitted set into state and action indices, or raise with every problem."""
-    problems: list[Problem] = []
+    problems: list[DemonstrationProblem] = []
 
     def failing(**where: Any) -> _Fail:
         def fail(reason: str, step: int | None = None) -> None:
-            problems.append(Problem(reason, raw.participant, step=step, source=raw.source, **where))
+            problems.append(DemonstrationProblem(reason, raw.participant, step=step, source=raw.source, **where))
 
         return fail
 
@@ -338,7 +347,7 @@ def resolve_batch(
     seen: dict[str, int] = {}
     for index, raw in enumerate(raw_sets, start=1):
         if raw.participant in seen:
-            problems.append(Problem(
+            problems.append(DemonstrationProblem(
                 f"appears twice in the batch (sets {seen[raw.participant]} and {index})",
                 raw.participant,
                 source=raw.source,
@@ -536,10 +545,14 @@ def check_learner_input(*, learner: str, sets: Sequence[DemonstrationSet | RawDe
     problems = []
     for s in sets:
         if learner in ("comparisons", "both") and not s.comparisons:
-            problems.append(Problem(f"learner {learner} needs comparisons; this set has none", s.participant))
+            problems.append(
+                DemonstrationProblem(f"learner {learner} needs comparisons; this set has none", s.participant)
+            )
         if learner in ("demonstrations", "both") and not s.trajectories:
             problems.append(
-                Problem(f"learner {learner} needs demonstrations ('trajectories'); this set has none", s.participant)
+                DemonstrationProblem(
+                    f"learner {learner} needs demonstrations ('trajectories'); this set has none", s.participant
+                )
             )
     if problems:
         raise DemonstrationError(problems)

@@ -25,7 +25,7 @@ from sqlalchemy import CursorResult, Table, and_, bindparam, insert, or_, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from prefeval.demonstrations import DemonstrationError, Problem, RawDemonstrationSet
+from prefeval.demonstrations import DemonstrationError, DemonstrationProblem, RawDemonstrationSet
 from service.db import Database
 from service.errors import LimitExceeded
 from service.models import (
@@ -82,7 +82,7 @@ def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings)
         lists = steps_of.values() if isinstance(steps_of, dict) else ()  # a bad shape is the schema's to refuse
         steps = max((len(v) for v in lists if isinstance(v, list)), default=0)
         if steps > settings.max_trajectory_length:
-            problems.append(Problem(
+            problems.append(DemonstrationProblem(
                 f"{steps} entries; the limit is {settings.max_trajectory_length} "
                 f"({settings.ENVIRONMENT['max_trajectory_length']})", raw.participant, source=raw.source, **where,
             ))
@@ -93,7 +93,7 @@ def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings)
             ("comparisons", len(raw.comparisons), "max_comparisons_per_set"),
         ):
             if count > getattr(settings, limit):
-                problems.append(Problem(
+                problems.append(DemonstrationProblem(
                     f"{count} {what}; the limit is {getattr(settings, limit)} ({settings.ENVIRONMENT[limit]})",
                     raw.participant, source=raw.source,
                 ))
@@ -116,7 +116,7 @@ def submit_batch(
     this returns, that is after the commit.
     """
     if not raw_sets:
-        raise DemonstrationError([Problem("the batch has no demonstration sets")])
+        raise DemonstrationError([DemonstrationProblem("the batch has no demonstration sets")])
     hashes = [s.content_hash() for s in raw_sets]
     batch_hash = hashlib.sha256("".join(sorted(hashes)).encode()).hexdigest()
     for attempt in range(3):  # a concurrent submit of the same sets wins a unique key: read its rows

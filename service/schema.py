@@ -31,8 +31,7 @@ from pydantic import (
 )
 
 from prefeval.configuration import LEARNERS, MAX_SEED_ENSEMBLE, REWARD_INPUTS, SOLVERS
-from prefeval.demonstrations import PREFERENCES, DemonstrationError, RawDemonstrationSet
-from prefeval.demonstrations import Problem as DemonstrationProblem
+from prefeval.demonstrations import PREFERENCES, DemonstrationError, DemonstrationProblem, RawDemonstrationSet
 from prefeval.errors import PrefevalError
 from prefeval.verdict import (
     DEFAULT_MAX_OPTIMALITY_GAP,

@@ -19,8 +19,8 @@ import pytest
 
 from prefeval.demonstrations import (
     DemonstrationError,
+    DemonstrationProblem,
     DemonstrationSet,
-    Problem,
     RawDemonstrationSet,
     parse_demonstration_sets,
     read_demonstration_file,
@@ -70,7 +70,9 @@ def resolve(mdp, *trajectories, participant="P01", pad_with_stay=False):
     return resolve_demonstrations(mdp=mdp, raw=raw, pad_with_stay=pad_with_stay)
 
 
-def refusal(mdp, *trajectories, participant="P01", pad_with_stay=False) -> tuple[DemonstrationError, Problem]:
+def refusal(
+    mdp, *trajectories, participant="P01", pad_with_stay=False
+) -> tuple[DemonstrationError, DemonstrationProblem]:
     with pytest.raises(DemonstrationError) as info:
         resolve(mdp, *trajectories, participant=participant, pad_with_stay=pad_with_stay)
     assert len(info.value.problems) == 1, info.value.problems
