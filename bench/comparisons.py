@@ -15,7 +15,7 @@ What it measures
 
     Active against random queries (learner comparisons): rounds of 10 answers; after each
     round the ensemble is retrained; ``active`` asks the next 10 pairs that
-    ``prefeval.suggestions.suggest_pairs`` ranks first (with the last round's members), ``random``
+    ``prefeval.active_queries.suggest_pairs`` ranks first (with the last round's members), ``random``
     10 more uniform pairs of the pool. Reported: |Δα| after each round, and the answers active
     queries need to reach the |Δα| random ones end with.
 
@@ -72,13 +72,13 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import REPO_ROOT, RESULTS_DIR, Tee, machine_header, results_path, seconds  # noqa: E402
 
+from prefeval.active_queries import suggest_pairs  # noqa: E402
 from prefeval.demonstrations import Comparison, DemonstrationSet, resolve_batch  # noqa: E402
 from prefeval.environments import build_environment, load_spec  # noqa: E402
 from prefeval.environments.coinworld import CoinWorldSpec  # noqa: E402
 from prefeval.evaluation import EvaluationConfig, evaluate  # noqa: E402
 from prefeval.simulation import answer_pairs, answer_worlds, candidate_pool, parse_teachers, simulate  # noqa: E402
 from prefeval.solution import solve_environment  # noqa: E402
-from prefeval.suggestions import suggest_pairs  # noqa: E402
 from prefeval.verdict import verdict_agreement  # noqa: E402
 
 COIN_WORLD = {

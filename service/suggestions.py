@@ -1,7 +1,7 @@
 """The next pairs to show a participant: ``prefeval suggest`` and the suggestions route.
 
 A participant's current evaluation (the one of its latest set) holds the ensemble members
-R̂_k the comparison learners trained; ``prefeval.suggestions.suggest_pairs`` ranks candidate
+R̂_k the comparison learners trained; ``prefeval.active_queries.suggest_pairs`` ranks candidate
 pairs by how much the members disagree on them, leaving out the pairs the participant has
 answered in any of its sets. A participant with no evaluation yet, or one learned from
 demonstrations alone (no members), gets a cold start: the same candidates in a seeded order,
@@ -58,7 +58,7 @@ def participant_suggestions(
     answered = _answered(mdp, contents or [], pad_with_stay=config.study.pad_with_stay)
     members = None if current is None else current.member_rewards
     options = config.comparisons
-    from prefeval.suggestions import suggest_pairs  # rollouts and planning: torch, loaded when asked
+    from prefeval.active_queries import suggest_pairs  # rollouts and planning: torch, loaded when asked
 
     pairs = suggest_pairs(
         mdp=mdp,

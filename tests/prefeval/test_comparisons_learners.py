@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from prefeval.active_queries import suggest_pairs
 from prefeval.comparisons import (
     ComparisonConfig,
     bradley_terry_loss,
@@ -31,7 +32,6 @@ from prefeval.evaluation import Evaluation, EvaluationConfig, evaluate
 from prefeval.irl import BatchedRewardNetwork, IRLConfig, demonstration_gradient
 from prefeval.simulation import answer_pairs, answer_worlds, candidate_pool, parse_teachers, simulate
 from prefeval.solution import solve_environment
-from prefeval.suggestions import suggest_pairs
 
 ROOT = Path(__file__).resolve().parents[2]
 THESIS_ENV = ROOT / "examples" / "thesis" / "environment.yaml"
