@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH := torch==2.13.0
 
-.PHONY: install test lint demo bench bench-pipeline clean
+.PHONY: install test test-fast lint demo bench bench-pipeline clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -18,8 +18,14 @@ $(VENV)/.installed: $(BIN)/python pyproject.toml
 
 install: $(VENV)/.installed
 
+# --durations=25: the slowest set-ups and tests, printed at every run, so a slow one shows.
 test: install
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest --durations=25 $(PYTEST_ARGS)
+
+# The unit and service tiers only (tests/prefeval, tests/cli, tests/service): no real worker,
+# server or browser. The tiers are markers set by folder (tests/conftest.py).
+test-fast: install
+	$(BIN)/python -m pytest -m "unit or service" --durations=10 $(PYTEST_ARGS)
 
 # ruff over the whole tree, mypy over the packages pyproject.toml names ([tool.mypy] files:
 # strict on prefeval/, basic on service/, workers/, cli/). Both come with the 'test' extra.

@@ -18,8 +18,8 @@ from sqlalchemy import func, select
 
 from service.db import Database
 from service.models import EvaluationRow, Job
-from tests.conftest import make_settings
 from tests.harness import Worker, command_environment, wait_for
+from tests.samples import make_settings
 
 
 class Pipeline:

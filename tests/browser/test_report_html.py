@@ -7,8 +7,7 @@ from __future__ import annotations
 import re
 from html import unescape
 
-from tests.e2e.conftest import invoke, submit_conditions
-from tests.e2e.conftest import thesis_study as thesis_study  # the fixture, used here too
+from tests.samples import invoke, submit_conditions
 
 CHECK = """<script>
 window.addEventListener("load", () => {

@@ -13,9 +13,8 @@ import pytest
 from service.db import Database, upgrade
 from service.jobs import claim_jobs, finish_jobs, submit_batch
 from service.studies import create_study, load_study_file
-from tests.conftest import ROOT, make_settings
 from tests.harness import command_environment
-from tests.service.test_jobs import STUDY_FILE, _evaluations_for, thesis_sets
+from tests.samples import ROOT, STUDY_FILE, evaluations_for, make_settings, thesis_sets
 
 HEAVY = ("torch", "mlflow")
 # The command runs as `prefeval` does; at exit (sys.exit included) it prints what it imported.
@@ -39,7 +38,7 @@ def evaluated_study(tmp_path_factory):
         study, _ = create_study(db, load_study_file(STUDY_FILE))
         submitted = submit_batch(db, study=study.name, raw_sets=thesis_sets())
         claim = claim_jobs(db, job_ids=submitted.job_ids, settings=settings)
-        finish_jobs(db, claim=claim, evaluations=_evaluations_for(db, study.name, claim))
+        finish_jobs(db, claim=claim, evaluations=evaluations_for(db, study.name, claim))
     finally:
         db.dispose()
     return command_environment(environ), study.name

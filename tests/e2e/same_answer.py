@@ -8,7 +8,7 @@ from sqlalchemy import select
 from prefeval.demonstrations import RawDemonstrationSet, resolve_batch
 from prefeval.environments import build_environment, load_spec
 from prefeval.evaluation import EvaluationConfig, evaluate
-from tests.conftest import THESIS
+from tests.samples import THESIS
 
 
 def in_process(raw_sets: list[RawDemonstrationSet]) -> dict[str, tuple[np.ndarray, float, float]]:

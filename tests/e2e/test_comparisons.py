@@ -18,7 +18,7 @@ from prefeval.evaluation import EvaluationConfig, evaluate
 from service.api import create_app
 from service.models import DemonstrationSetRow, EvaluationRow
 from service.studies import build_mdp
-from tests.conftest import THESIS
+from tests.samples import THESIS
 
 pytestmark = pytest.mark.slow
 

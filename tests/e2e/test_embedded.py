@@ -18,9 +18,8 @@ from prefeval.demonstrations import read_demonstration_file
 from service.db import Database
 from service.models import EvaluationRow, Job
 from service.settings import Settings
-from tests.conftest import ROOT, THESIS
-from tests.e2e.conftest import invoke, submit_conditions
 from tests.e2e.same_answer import assert_identical, in_process, stored
+from tests.samples import ROOT, THESIS, invoke, submit_conditions
 
 EXPECTED = {  # thesis 3.3: (α, verdict, preference case), by running the pipeline, not stored
     "P01-adaptable": ("0.9", "adaptable", "new_ties"),

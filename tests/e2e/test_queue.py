@@ -8,16 +8,15 @@ import time
 import pytest
 
 from prefeval.demonstrations import parse_demonstration_sets
-from tests.conftest import THESIS
 from tests.e2e.same_answer import assert_identical, in_process, stored
 from tests.pipeline import write_sets
-from tests.service.test_jobs import row_counts, thesis_sets
+from tests.samples import THESIS, row_counts, thesis_sets
 
 pytestmark = pytest.mark.slow
 
 
 def test_two_workers_finish_every_job_exactly_once(pipeline, tmp_path):
-    p = pipeline(PREFEVAL_CHUNK_SIZE=3)
+    p = pipeline(upgrade_by_cli=True, PREFEVAL_CHUNK_SIZE=3)
     p.cli("study", "create", str(THESIS / "study.yaml"))
     p.start_worker(), p.start_worker()
     p.wait_ready()

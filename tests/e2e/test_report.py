@@ -9,7 +9,7 @@ import re
 import pyarrow.parquet as pq
 import pytest
 
-from tests.e2e.conftest import invoke, submit_conditions
+from tests.samples import invoke, submit_conditions
 
 
 @pytest.fixture

@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import time
 
-from tests.conftest import THESIS
-from tests.e2e.conftest import invoke
+from tests.samples import THESIS, invoke
 
 SLOW = "P02-unadaptable"
 

@@ -174,7 +174,7 @@ def test_the_seed_ensemble_keeps_the_learners_seed_first():
 def test_relative_alpha_is_unchanged_by_a_constant_on_the_terminal_reward():
     """α and β move with the terminal reward; (E[R(π̂)] − E[R(π̃)]) / (E[R(π*)] − E[R(π̃)]) does not."""
     from prefeval.environments import load_spec
-    from tests.conftest import THESIS
+    from tests.samples import THESIS
 
     base = load_spec(THESIS / "environment.yaml")
     seen = []

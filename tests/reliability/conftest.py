@@ -25,8 +25,8 @@ def mlflow_server(tmp_path_factory):
 
 
 @pytest.fixture
-def pipeline(request, tmp_path, postgres_url):
-    """``pipeline(**environment)``: a Pipeline on the test's database, tracking to an MLflow server.
+def pipeline(request, tmp_path, migrated_postgres_url):
+    """``pipeline(**environment)``: a Pipeline on the test's database (at head), tracking to an MLflow server.
 
     Unless the test names its own, the broker is the shared Redis (db 12) and the tracking
     server the session's.
@@ -37,9 +37,8 @@ def pipeline(request, tmp_path, postgres_url):
         broker = overrides.pop("PREFEVAL_BROKER_URL", None) or request.getfixturevalue("redis_url")
         if "MLFLOW_TRACKING_URI" not in overrides:
             overrides["MLFLOW_TRACKING_URI"] = request.getfixturevalue("mlflow_server").url
-        p = Pipeline(tmp_path, postgres_url, broker, **overrides)
+        p = Pipeline(tmp_path, migrated_postgres_url, broker, **overrides)
         made.append(p)
-        p.cli("db", "upgrade")
         return p
 
     yield make

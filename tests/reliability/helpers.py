@@ -6,8 +6,8 @@ from collections import Counter
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from tests.conftest import THESIS
 from tests.reliability.servers import MlflowServer, TcpProxy
+from tests.samples import THESIS
 
 
 def through(proxy: TcpProxy, url: str) -> str:

@@ -17,7 +17,7 @@ from sqlalchemy import select
 from service.models import DemonstrationSetRow, Participant
 from tests.pipeline import write_sets
 from tests.reliability.helpers import assert_one_run_each, study_file
-from tests.service.test_jobs import thesis_sets
+from tests.samples import thesis_sets
 
 pytestmark = pytest.mark.slow
 

@@ -20,7 +20,7 @@ from sqlalchemy import select
 from service.models import Job
 from tests.pipeline import write_sets
 from tests.reliability.helpers import assert_once_each, assert_one_run_each, study_file, through
-from tests.service.test_jobs import row_counts, thesis_sets
+from tests.samples import row_counts, thesis_sets
 
 pytestmark = pytest.mark.slow
 

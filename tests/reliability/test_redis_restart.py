@@ -11,7 +11,7 @@ import pytest
 
 from tests.pipeline import write_sets
 from tests.reliability.helpers import SLOW_IRL, assert_once_each, assert_one_run_each, study_file
-from tests.service.test_jobs import thesis_sets
+from tests.samples import thesis_sets
 
 pytestmark = pytest.mark.slow
 

@@ -8,23 +8,9 @@ import pytest
 from scipy import stats
 
 from service.analysis import analyse, bootstrap_mean_interval, newcombe_interval, wilson_interval
+from tests.samples import ANALYSIS_STUDY, analysis_row
 
 Z = stats.norm.ppf(0.975)
-
-
-def row(verdict: str, alpha: float, *, condition: str, batch: str = "b1", case: str = "new_ties") -> dict:
-    return {
-        "participant": f"{condition}-{alpha}-{verdict}", "metadata": {"condition": condition}, "batch": batch,
-        "verdict": verdict, "preference_case": case, "alpha": alpha, "beta": 115 / 150,
-        "optimal_return": 150.0, "least_ideal_return": 115.0, "learned_return": 150 * alpha, "evd": 150 * (1 - alpha),
-    }
-
-
-# The thesis study of the issue: A has 5 participants like P01 (α 0.9, adaptable); B has 3 like
-# P02 (α 8/150, unadaptable) and 2 optimal ones (α 1, adaptable).
-STUDY = [row("adaptable", 0.9, condition="A") for _ in range(5)] + [
-    row("unadaptable", 8 / 150, condition="B") for _ in range(3)
-] + [row("adaptable", 1.0, condition="B", batch="b2", case="tie_breaking") for _ in range(2)]
 
 
 @pytest.mark.parametrize("k, n", [(0, 5), (3, 10), (7, 7), (56, 70)])
@@ -51,7 +37,7 @@ def test_bootstrap_interval_is_seeded_and_brackets_the_mean():
 
 
 def test_conditions_of_the_thesis_study():
-    report = analyse(rows=STUDY, by=["condition"], seed=0)
+    report = analyse(rows=ANALYSIS_STUDY, by=["condition"], seed=0)
     groups = {(g["by"], g["value"]): g for g in report["groups"]}
     a, b = groups[("condition", "A")], groups[("condition", "B")]
     assert (a["participants"], a["adaptable"], a["unadaptable"]) == (5, 5, 0)
@@ -76,7 +62,7 @@ def test_conditions_of_the_thesis_study():
 
 
 def test_a_group_without_verdicts_has_no_share():
-    rows = [row("undefined", 0.5, condition="C")]
+    rows = [analysis_row("undefined", 0.5, condition="C")]
     (study, _batch) = analyse(rows=rows)["groups"]
     assert study["undefined"] == 1 and study["share_adaptable"] is None and study["share_adaptable_ci"] is None
     assert study["alpha_ci"] is None  # one participant: no interval

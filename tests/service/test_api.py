@@ -7,57 +7,16 @@ import logging
 
 import mlflow
 import pytest
-import yaml
 from fastapi.testclient import TestClient
 
 from service.api import create_app
-from service.db import Database, upgrade
-from tests.conftest import ROOT, THESIS, make_settings
-from tests.service.test_jobs import row_counts
+from tests.samples import ADMIN, ROOT, THESIS_SETS, bearer, make_settings, row_counts, study_document
 
-ADMIN = "admin-secret-for-tests"
-THESIS_SETS = [json.loads(line) for line in (THESIS / "participants.jsonl").read_text().splitlines()]
-
-
-def study_document(name: str = "thesis-sample", **extra) -> dict:
-    return {
-        "name": name,
-        "environment": yaml.safe_load((THESIS / "environment.yaml").read_text()),
-        "reward_observability": "full",
-        **extra,
-    }
-
-
-def bearer(token: str) -> dict:
-    return {"Authorization": f"Bearer {token}"}
-
-
-@pytest.fixture
-def api(tmp_path):
-    """An embedded API on SQLite: a submit runs its jobs after the response (TestClient waits for them)."""
-    settings, _ = make_settings(
-        tmp_path, PREFEVAL_ADMIN_TOKEN=ADMIN, PREFEVAL_MAX_BODY_BYTES=20_000, PREFEVAL_MAX_SETS_PER_BATCH=5,
-        PREFEVAL_MAX_TRAJECTORIES_PER_SET=3, PREFEVAL_MAX_TRAJECTORY_LENGTH=50,
-    )
-    upgrade(settings)
-
-    with TestClient(create_app(settings)) as client:
-        client.settings = settings
-        client.db = Database(settings)
-        yield client
-        client.db.dispose()
-
-
-@pytest.fixture
-def study(api):
-    response = api.post("/studies", json=study_document(), headers=bearer(ADMIN))
-    assert response.status_code == 201, response.text
-    tokens = {}
-    for scope in ("submit", "read"):
-        made = api.post("/studies/thesis-sample/tokens", json={"scope": scope}, headers=bearer(ADMIN))
-        assert made.status_code == 201
-        tokens[scope] = made.json()["token"]
-    return tokens
+API_SETTINGS = {
+    "PREFEVAL_MAX_BODY_BYTES": 20_000, "PREFEVAL_MAX_SETS_PER_BATCH": 5, "PREFEVAL_MAX_TRAJECTORIES_PER_SET": 3,
+    "PREFEVAL_MAX_TRAJECTORY_LENGTH": 50,
+}
+"""Small limits, so that a test reaches each with a small body (the ``api`` fixture reads them)."""
 
 
 def test_health_says_only_ok_without_the_admin_token_and_details_with_it(api):
@@ -80,20 +39,20 @@ def test_health_is_503_degraded_and_masks_the_password(tmp_path):
     assert "s3cret-pw" not in admin.text and "s3cret-pw" not in anyone.text
 
 
-def test_tokens_let_in_only_who_belongs(api, study):
+def test_tokens_let_in_only_who_belongs(api, tokens):
     assert api.get("/studies").status_code == 401
     assert api.get("/studies", headers=bearer("pfv_not-a-token")).status_code == 401
     assert api.get("/studies", headers={"Authorization": "Basic abc"}).status_code == 401
-    assert api.post("/studies", json=study_document("x"), headers=bearer(study["submit"])).status_code == 403
+    assert api.post("/studies", json=study_document("x"), headers=bearer(tokens["submit"])).status_code == 403
     assert (
-        api.post("/studies/thesis-sample/tokens", json={"scope": "read"}, headers=bearer(study["read"])).status_code
+        api.post("/studies/thesis-sample/tokens", json={"scope": "read"}, headers=bearer(tokens["read"])).status_code
         == 403
     )
     # A read token cannot submit; a submit token cannot read results.
     assert (
-        api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(study["read"])).status_code == 403
+        api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(tokens["read"])).status_code == 403
     )
-    assert api.get("/studies/thesis-sample/results", headers=bearer(study["submit"])).status_code == 403
+    assert api.get("/studies/thesis-sample/results", headers=bearer(tokens["submit"])).status_code == 403
     # A token of another study.
     api.post("/studies", json=study_document("other"), headers=bearer(ADMIN))
     other = api.post("/studies/other/tokens", json={"scope": "submit"}, headers=bearer(ADMIN)).json()
@@ -106,38 +65,38 @@ def test_tokens_let_in_only_who_belongs(api, study):
     assert api.get("/studies", headers=bearer(other["token"])).status_code == 401
 
 
-def test_tokens_are_stored_only_as_hashes_and_never_logged(api, study, caplog):
+def test_tokens_are_stored_only_as_hashes_and_never_logged(api, tokens, caplog):
     caplog.set_level(logging.DEBUG)
-    api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(study["submit"]))
+    api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(tokens["submit"]))
     dump = "\n".join(
         "\n".join(str(v) for v in row) for row in api.db.engine.connect().exec_driver_sql("SELECT * FROM tokens")
     )
-    for token in study.values():
+    for token in tokens.values():
         assert token not in dump and token not in caplog.text
     client = mlflow.MlflowClient(tracking_uri=api.settings.tracking_uri)
     runs = client.search_runs([client.get_experiment_by_name("thesis-sample").experiment_id])
     logged = json.dumps([(r.data.params, r.data.tags) for r in runs])
-    assert len(runs) == 3 and all(token not in logged for token in study.values())  # one run per participant
+    assert len(runs) == 3 and all(token not in logged for token in tokens.values())  # one run per participant
 
 
-def test_submit_gives_202_and_the_same_set_twice_is_the_same_job(api, study):
-    first = api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(study["submit"]))
+def test_submit_gives_202_and_the_same_set_twice_is_the_same_job(api, tokens):
+    first = api.post("/studies/thesis-sample/batches", json=THESIS_SETS, headers=bearer(tokens["submit"]))
     assert first.status_code == 202, first.text
     body = first.json()
     assert len(body["job_ids"]) == 3 and body["new_job_ids"] == body["job_ids"] and body["published"]
-    again = api.post("/studies/thesis-sample/batches", json=THESIS_SETS[1], headers=bearer(study["submit"])).json()
+    again = api.post("/studies/thesis-sample/batches", json=THESIS_SETS[1], headers=bearer(tokens["submit"])).json()
     assert again["job_ids"] == [body["job_ids"][1]] and again["new_job_ids"] == []
-    batch = api.get(f"/batches/{body['batch_id']}", headers=bearer(study["submit"])).json()
+    batch = api.get(f"/batches/{body['batch_id']}", headers=bearer(tokens["submit"])).json()
     assert batch["jobs"]["succeeded"] == 3 and batch["done"]
-    job = api.get(f"/jobs/{body['job_ids'][0]}", headers=bearer(study["submit"])).json()
+    job = api.get(f"/jobs/{body['job_ids'][0]}", headers=bearer(tokens["submit"])).json()
     assert job["state"] == "succeeded" and job["participant"] == "P01-adaptable"
     assert job["evaluation"]["alpha"] == pytest.approx(0.9) and job["evaluation"]["verdict"] == "adaptable"
 
 
-def test_bad_input_is_422_naming_where_and_writes_nothing(api, study):
+def test_bad_input_is_422_naming_where_and_writes_nothing(api, tokens):
     before = row_counts(api.db)
     bad = [*THESIS_SETS[:2], {"participant": "P9", "trajectories": [{"actions": ["Down", "Up", "Hop", "Left"]}]}]
-    response = api.post("/studies/thesis-sample/batches", json=bad, headers=bearer(study["submit"]))
+    response = api.post("/studies/thesis-sample/batches", json=bad, headers=bearer(tokens["submit"]))
     assert response.status_code == 422
     problems = response.json()["problems"]
     assert problems == [
@@ -157,13 +116,13 @@ def test_bad_input_is_422_naming_where_and_writes_nothing(api, study):
         (b'{"participant": "P1"}', "'trajectories' or 'comparisons' must be a non-empty list"),
         (b"[1, 2]", "a demonstration set must be an object"),
     ):
-        refused = api.post("/studies/thesis-sample/batches", content=body, headers=bearer(study["submit"]))
+        refused = api.post("/studies/thesis-sample/batches", content=body, headers=bearer(tokens["submit"]))
         assert refused.status_code == 422 and reason in refused.text
     assert row_counts(api.db) == before
 
 
-def test_limits_name_the_limit(api, study):
-    headers = bearer(study["submit"])
+def test_limits_name_the_limit(api, tokens):
+    headers = bearer(tokens["submit"])
     huge = api.post("/studies/thesis-sample/batches", content=b"[" + b" " * 30_000 + b"]", headers=headers)
     assert huge.status_code == 413 and "PREFEVAL_MAX_BODY_BYTES" in huge.json()["detail"]
     many = [dict(THESIS_SETS[0], participant=f"M{i}") for i in range(6)]
@@ -199,15 +158,16 @@ def test_studies_are_created_once_and_a_taken_name_conflicts(api):
     assert bad.status_code == 422 and "'loss' must be one of" in bad.json()["detail"]
 
 
-def test_results_filter_paginate_and_summarise(api, study):
+def test_results_filter_paginate_and_summarise(api, tokens):
     sets = [
         dict(s, participant=f"{c}-{s['participant']}", metadata={"condition": c})
         for c in ("A", "B")
         for s in THESIS_SETS
     ]
-    assert api.post("/studies/thesis-sample/batches", json=sets[:5], headers=bearer(study["submit"])).status_code == 202
-    assert api.post("/studies/thesis-sample/batches", json=sets[5:], headers=bearer(study["submit"])).status_code == 202
-    read = bearer(study["read"])
+    submit = bearer(tokens["submit"])
+    assert api.post("/studies/thesis-sample/batches", json=sets[:5], headers=submit).status_code == 202
+    assert api.post("/studies/thesis-sample/batches", json=sets[5:], headers=submit).status_code == 202
+    read = bearer(tokens["read"])
     page = api.get("/studies/thesis-sample/results", params={"limit": 4, "offset": 0}, headers=read).json()
     rest = api.get("/studies/thesis-sample/results", params={"limit": 4, "offset": 4}, headers=read).json()
     assert page["total"] == 6 and len(page["results"]) == 4 and len(rest["results"]) == 2
@@ -231,16 +191,16 @@ def test_results_filter_paginate_and_summarise(api, study):
     (comparison,) = report["comparisons"]
     assert (comparison["a"], comparison["b"], comparison["share_difference"]) == ("A", "B", 0.0)
     assert comparison["fisher_p"] == pytest.approx(1.0)
-    assert api.get("/studies/thesis-sample/report", headers=bearer(study["submit"])).status_code == 403
+    assert api.get("/studies/thesis-sample/report", headers=bearer(tokens["submit"])).status_code == 403
 
 
-def test_a_resubmitted_participant_counts_once_with_its_latest_set(api, study):
+def test_a_resubmitted_participant_counts_once_with_its_latest_set(api, tokens):
     first = dict(THESIS_SETS[1], participant="again")  # Down, Up, Stay, Stay: unadaptable
     latest = dict(THESIS_SETS[2], participant="again")  # then an optimal set: adaptable
     for demonstration_set in (first, latest):
-        posted = api.post("/studies/thesis-sample/batches", json=demonstration_set, headers=bearer(study["submit"]))
+        posted = api.post("/studies/thesis-sample/batches", json=demonstration_set, headers=bearer(tokens["submit"]))
         assert posted.status_code == 202
-    read = bearer(study["read"])
+    read = bearer(tokens["read"])
     assert api.get("/studies/thesis-sample/results", headers=read).json()["total"] == 2  # every set
     summary = api.get("/studies/thesis-sample/summary", headers=read).json()
     assert summary["participants"] == 1 and summary["evaluations"] == 2

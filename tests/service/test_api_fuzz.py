@@ -23,7 +23,7 @@ from service.api import create_app
 from service.db import Database, upgrade
 from service.studies import create_study, parse_study
 from service.tokens import create_token
-from tests.conftest import THESIS, make_settings
+from tests.samples import THESIS, make_settings
 
 ADMIN = "fuzz-admin-token"
 _workdir = Path(tempfile.mkdtemp(prefix="prefeval-fuzz-"))

@@ -16,52 +16,38 @@ import time
 import httpx
 import pytest
 import yaml
-from fastapi.testclient import TestClient
 
 from service.api import create_app
-from service.db import Database, upgrade
+from service.db import upgrade
 from service.schema import MAX_JSON_DEPTH, json_depth, parse_json
-from tests.conftest import ROOT, THESIS, make_settings
-from tests.service.test_jobs import row_counts
+from tests.samples import ADMIN, ROOT, THESIS, bearer, make_settings, row_counts
 
-ADMIN = "admin-secret-for-hardening"
 SET = json.loads((THESIS / "participants.jsonl").read_text().splitlines()[0])
 ENVIRONMENT = yaml.safe_load((THESIS / "environment.yaml").read_text())
 NO_BROKER = "redis://:broker-pw@127.0.0.1:1/0"
-
-
-def bearer(token: str) -> dict:
-    return {"Authorization": f"Bearer {token}"}
+API_SETTINGS = {
+    "PREFEVAL_BROKER_URL": NO_BROKER, "PREFEVAL_MAX_BODY_BYTES": 1_000_000, "PREFEVAL_MAX_METADATA_KEYS": 5,
+    "PREFEVAL_MAX_METADATA_BYTES": 400,
+}
 
 
 @pytest.fixture
-def api(tmp_path):
-    settings, environ = make_settings(
-        tmp_path,
-        PREFEVAL_ADMIN_TOKEN=ADMIN,
-        PREFEVAL_BROKER_URL=NO_BROKER,
-        PREFEVAL_MAX_BODY_BYTES=1_000_000,
-        PREFEVAL_MAX_METADATA_KEYS=5,
-        PREFEVAL_MAX_METADATA_BYTES=400,
-    )
-    upgrade(settings)
-    with TestClient(create_app(settings)) as client:
-        client.settings, client.environ, client.db = settings, environ, Database(settings)
-        tokens = {}
-        for name in ("a", "b"):
-            made = client.post(
-                "/studies",
-                json={"name": name, "environment": ENVIRONMENT, "reward_observability": "full"},
-                headers=bearer(ADMIN),
-            )
-            assert made.status_code == 201, made.text
-            for scope in ("submit", "read"):
-                tokens[f"{name}-{scope}"] = client.post(
-                    f"/studies/{name}/tokens", json={"scope": scope}, headers=bearer(ADMIN)
-                ).json()["token"]
-        client.tokens = tokens
-        yield client
-        client.db.dispose()
+def api(api):
+    """The service tests' app with two studies, ``a`` and ``b``; ``api.tokens`` their tokens."""
+    tokens = {}
+    for name in ("a", "b"):
+        made = api.post(
+            "/studies",
+            json={"name": name, "environment": ENVIRONMENT, "reward_observability": "full"},
+            headers=bearer(ADMIN),
+        )
+        assert made.status_code == 201, made.text
+        for scope in ("submit", "read"):
+            tokens[f"{name}-{scope}"] = api.post(
+                f"/studies/{name}/tokens", json={"scope": scope}, headers=bearer(ADMIN)
+            ).json()["token"]
+    api.tokens = tokens
+    return api
 
 
 def post_raw(api, body: bytes | str, study: str = "a"):

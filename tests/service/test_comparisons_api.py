@@ -6,20 +6,16 @@ import json
 
 import pytest
 from alembic import command
-from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, select, text
 
 from prefeval.demonstrations import DemonstrationError, parse_demonstration_sets, resolve_batch
 from prefeval.evaluation import evaluate
-from service.api import create_app
 from service.db import Database, alembic_config, schema_differences, upgrade
 from service.jobs import claim_jobs, finish_jobs, submit_batch
 from service.models import DemonstrationSetRow, EvaluationRow
 from service.schema import check_demonstration_sets
 from service.studies import config_of, create_study, load_study_file, mdp_of, solution_of
-from tests.conftest import THESIS, make_settings
-from tests.service.test_api import ADMIN, THESIS_SETS, bearer, study_document
-from tests.service.test_jobs import row_counts
+from tests.samples import ADMIN, THESIS, THESIS_SETS, bearer, make_settings, row_counts, study_document
 
 OPTIMAL = {"actions": ["Up", "Down", "Right", "Left"]}  # E[R] 150
 ADAPTABLE = {"actions": ["Down", "Up", "Right", "Left"]}  # 135
@@ -35,16 +31,7 @@ COMPARING = {
 }
 
 
-@pytest.fixture
-def api(tmp_path):
-    settings, _ = make_settings(
-        tmp_path, PREFEVAL_ADMIN_TOKEN=ADMIN, PREFEVAL_MAX_TRAJECTORY_LENGTH=50, PREFEVAL_MAX_COMPARISONS_PER_SET=4,
-    )
-    upgrade(settings)
-    with TestClient(create_app(settings)) as client:
-        client.db = Database(settings)
-        yield client
-        client.db.dispose()
+API_SETTINGS = {"PREFEVAL_MAX_TRAJECTORY_LENGTH": 50, "PREFEVAL_MAX_COMPARISONS_PER_SET": 4}
 
 
 @pytest.fixture

@@ -24,7 +24,7 @@ from service.figures import (
     per_cell,
     write_figure,
 )
-from tests.conftest import ROOT, THESIS
+from tests.samples import ROOT, THESIS
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

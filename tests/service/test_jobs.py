@@ -8,8 +8,7 @@ import time
 import pytest
 from sqlalchemy import func, select
 
-from prefeval.demonstrations import DemonstrationError, parse_demonstration_sets, read_demonstration_file, resolve_batch
-from prefeval.evaluation import evaluate
+from prefeval.demonstrations import DemonstrationError, parse_demonstration_sets
 from service.errors import Conflict, NotFound, StudyFileError
 from service.jobs import (
     claim_jobs,
@@ -19,37 +18,9 @@ from service.jobs import (
     study_results,
     submit_batch,
 )
-from service.models import Base, EvaluationRow, Job
+from service.models import EvaluationRow, Job
 from service.studies import create_study, load_study_file, mdp_of, parse_study, solution_of
-from tests.conftest import THESIS
-
-STUDY_FILE = THESIS / "study.yaml"
-
-
-def thesis_sets(prefix: str = "P", copies: int = 1):
-    """The thesis participants, ``copies`` times over with distinct ids."""
-    base = read_demonstration_file(THESIS / "participants.jsonl")
-    return [
-        dataclasses.replace(s, participant=f"{prefix}{k}-{s.participant}", source=None)
-        for k in range(copies)
-        for s in base
-    ]
-
-
-def row_counts(db) -> dict[str, int]:
-    with db.reading() as session:
-        return {
-            name: session.scalar(select(func.count()).select_from(table))
-            for name, table in Base.metadata.tables.items()
-        }
-
-
-@pytest.fixture
-def study(store):
-    settings, db = store
-    created, is_new = create_study(db, load_study_file(STUDY_FILE))
-    assert is_new
-    return settings, db, created.name
+from tests.samples import STUDY_FILE, THESIS, evaluations_for, row_counts, thesis_sets
 
 
 def test_study_is_stored_with_its_solution_once(store):
@@ -136,16 +107,6 @@ def test_unknown_study_is_not_found(store):
         submit_batch(db, study="nope", raw_sets=thesis_sets())
 
 
-def _evaluations_for(db, name, claim):
-    with db.reading() as session:
-        from service.models import Study
-
-        row = session.scalar(select(Study).where(Study.name == name))
-        mdp, solution = mdp_of(row.environment), solution_of(row.solution)
-    sets = resolve_batch(mdp=mdp, raw_sets=[j.raw for j in claim.jobs], pad_with_stay=False)
-    return evaluate(mdp=mdp, demonstrations=sets, solution=solution)
-
-
 def test_claim_lease_and_exactly_one_evaluation(study):
     settings, db, name = study
     settings = settings.replace(lease_seconds=0.5)
@@ -157,7 +118,7 @@ def test_claim_lease_and_exactly_one_evaluation(study):
     time.sleep(0.6)
     second = claim_jobs(db, job_ids=submitted.job_ids, settings=settings, worker="elsewhere:2")
     assert len(second.jobs) == 3 and second.token != first.token
-    evaluations = _evaluations_for(db, name, second)
+    evaluations = evaluations_for(db, name, second)
     # The first holder comes back late: its lease was taken over, so it stores nothing.
     assert finish_jobs(db, claim=first, evaluations=evaluations) == []
     ids = finish_jobs(db, claim=second, evaluations=evaluations)
@@ -235,7 +196,7 @@ def test_the_embedded_mode_finds_the_task_without_anyone_importing_workers(tmp_p
     import subprocess
     import sys
 
-    from tests.conftest import ROOT
+    from tests.samples import ROOT
 
     script = (
         "import sys\n"

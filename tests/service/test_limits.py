@@ -11,7 +11,7 @@ from prefeval.errors import LimitExceeded, PrefevalError
 from prefeval.evaluation import EvaluationConfig
 from service.db import Database, upgrade
 from service.studies import StudyDefinition, create_study
-from tests.conftest import make_settings
+from tests.samples import make_settings
 
 
 def test_create_study_checks_the_limits_itself(tmp_path):

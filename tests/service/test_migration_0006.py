@@ -14,8 +14,7 @@ from service.db import Database, alembic_config, schema_differences, upgrade
 from service.jobs import claim_jobs, finish_jobs, submit_batch
 from service.models import EvaluationRow, Study
 from service.studies import config_of, create_study, load_study_file, mdp_of, solution_of
-from tests.conftest import THESIS
-from tests.service.test_api import THESIS_SETS
+from tests.samples import THESIS, THESIS_SETS
 
 
 def test_migration_0006_says_old_studies_learned_one_seed_and_goes_back(empty_settings):

@@ -14,8 +14,7 @@ from service.errors import StoreUnavailable
 from service.jobs import claim_jobs, finish_jobs, submit_batch
 from service.queries import results_page, study_results
 from service.studies import create_study, load_study_file
-from tests.conftest import make_settings
-from tests.service.test_jobs import STUDY_FILE, _evaluations_for, thesis_sets
+from tests.samples import STUDY_FILE, evaluations_for, make_settings, thesis_sets
 
 METADATA = [
     {"condition": "A", "age": 31, "pilot": True},
@@ -32,7 +31,7 @@ def evaluated(store):
     sets = [dataclasses.replace(s, metadata=m) for s, m in zip(thesis_sets(), METADATA)]
     submitted = submit_batch(db, study=study.name, raw_sets=sets)
     claim = claim_jobs(db, job_ids=submitted.job_ids, settings=settings)
-    finish_jobs(db, claim=claim, evaluations=_evaluations_for(db, study.name, claim))
+    finish_jobs(db, claim=claim, evaluations=evaluations_for(db, study.name, claim))
     return db, study.name, submitted
 
 

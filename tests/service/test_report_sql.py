@@ -11,7 +11,7 @@ from service.jobs import claim_jobs, finish_jobs, submit_batch
 from service.queries import iter_results, results_page, study_results
 from service.reports import study_report, study_summary
 from service.studies import create_study, load_study_file
-from tests.service.test_jobs import STUDY_FILE, _evaluations_for, thesis_sets
+from tests.samples import STUDY_FILE, evaluations_for, thesis_sets
 
 # Three batches; the metadata values a group is named after: text, a number and its text (one
 # group, "1"), a boolean, null and missing ("(none)"), a nested value.
@@ -36,7 +36,7 @@ def study_of_batches(store):
         sets = [dataclasses.replace(s, metadata=m) for s, m in zip(sets, metadata)]
         submitted = submit_batch(db, study=study.name, raw_sets=sets)
         claim = claim_jobs(db, job_ids=submitted.job_ids, settings=settings)
-        finish_jobs(db, claim=claim, evaluations=_evaluations_for(db, study.name, claim))
+        finish_jobs(db, claim=claim, evaluations=evaluations_for(db, study.name, claim))
     return db, study.name
 
 

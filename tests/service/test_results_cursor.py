@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from tests.service.test_api import THESIS_SETS, api, bearer, study  # noqa: F401 (fixtures)
+from tests.samples import THESIS_SETS, bearer
 
 
-def test_cursor_pages_are_the_offset_pages_and_end_with_no_cursor(api, study):  # noqa: F811
+def test_cursor_pages_are_the_offset_pages_and_end_with_no_cursor(api, tokens):
     sets = [dict(s, participant=f"{c}-{s['participant']}", metadata={"condition": c}) for c in "AB"
             for s in THESIS_SETS]
     for chunk in (sets[:3], sets[3:]):
-        posted = api.post("/studies/thesis-sample/batches", json=chunk, headers=bearer(study["submit"]))
+        posted = api.post("/studies/thesis-sample/batches", json=chunk, headers=bearer(tokens["submit"]))
         assert posted.status_code == 202
-    read = bearer(study["read"])
+    read = bearer(tokens["read"])
 
     def get(**params):
         answer = api.get("/studies/thesis-sample/results", params=params, headers=read)

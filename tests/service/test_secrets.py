@@ -12,7 +12,7 @@ from sqlalchemy.engine import URL, make_url
 from service.errors import BrokerUnavailable
 from service.queue import check_broker, publish
 from service.settings import Settings, hide_passwords
-from tests.conftest import make_settings
+from tests.samples import make_settings
 
 HOSTILE = [
     "s3cret",

@@ -21,7 +21,7 @@ from service.studies import (
     resource_limits,
     study_beta,
 )
-from tests.conftest import THESIS, make_settings
+from tests.samples import THESIS, make_settings
 
 ENVIRONMENT = str(THESIS / "environment.yaml")
 

@@ -19,14 +19,14 @@ from service.study_figures import (
     study_figures,
     write_study_figures,
 )
-from tests.service.test_analysis import STUDY
+from tests.samples import ANALYSIS_STUDY
 
 BETA = 115 / 150
 
 
 def participants() -> list[dict]:
     rows = []
-    for i, r in enumerate(STUDY):
+    for i, r in enumerate(ANALYSIS_STUDY):
         rows.append({**r, "participant": f"{r['metadata']['condition']}-{i:02d}", "job": i + 1})
     rows[0]["metadata"] = {"condition": "A", "age": 31, "survey": {"done": True}}
     return rows

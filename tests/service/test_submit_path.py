@@ -12,8 +12,7 @@ from prefeval.errors import ConfigError
 from service.models import Job
 from service.settings import Settings
 from service.submission import submit_and_publish
-from tests.conftest import ROOT
-from tests.service.test_jobs import study, thesis_sets  # noqa: F401 (a fixture)
+from tests.samples import ROOT, thesis_sets
 
 
 def checkouts(db) -> list[int]:
@@ -23,7 +22,7 @@ def checkouts(db) -> list[int]:
     return seen
 
 
-def test_one_connection_runs_each_block_as_its_own_transaction_on_one_checkout(study):  # noqa: F811
+def test_one_connection_runs_each_block_as_its_own_transaction_on_one_checkout(study):
     _settings, db, _name = study
     with db.connection() as sql:
         sql.execute(text("CREATE TABLE scratch (x INTEGER)"))
@@ -43,7 +42,7 @@ def test_one_connection_runs_each_block_as_its_own_transaction_on_one_checkout(s
     assert pinned.root is db and db.root is db
 
 
-def test_a_batch_stored_on_one_connection_checks_out_once_and_runs_its_jobs_after_the_block(study):  # noqa: F811
+def test_a_batch_stored_on_one_connection_checks_out_once_and_runs_its_jobs_after_the_block(study):
     settings, db, name = study
     sets = thesis_sets()
     submit_and_publish(db, settings=settings, study=name, raw_sets=sets[:1], run_later=lambda *a, **k: None)  # warm

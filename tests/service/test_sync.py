@@ -18,8 +18,7 @@ from service.models import EvaluationRow, Participant, Study
 from service.studies import create_study, load_study_file, mdp_of, solution_of
 from service.sync import SyncReport, stored_evaluation, sync_evaluations
 from service.tracking import CURRENT_TAG, EVALUATION_TAG, RunInput, Tracker
-from tests.conftest import THESIS, make_settings
-from tests.service.test_jobs import thesis_sets
+from tests.samples import THESIS, make_settings, thesis_sets
 
 PARENT_TAG = "mlflow.parentRunId"  # MLflow's nesting tag: prefeval's runs have none
 HTTP_VARIABLES = (
