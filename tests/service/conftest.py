@@ -1,6 +1,8 @@
-"""The one ``api`` fixture of the service tests, and the thesis study's tokens on it."""
+"""The service tests' fixtures: the one ``api``, the thesis study's tokens on it, a clock."""
 
 from __future__ import annotations
+
+from datetime import datetime, timedelta
 
 import pytest
 from fastapi.testclient import TestClient
@@ -38,4 +40,28 @@ def tokens(api) -> dict[str, str]:
         answer = api.post("/studies/thesis-sample/tokens", json={"scope": scope}, headers=bearer(ADMIN))
         assert answer.status_code == 201
         made[scope] = answer.json()["token"]
+    return made
+
+
+class Clock:
+    """The time the job code reads (``service.jobs.utcnow``), moved by the test: a lease runs
+    out when the test says so, not after a sleep."""
+
+    def __init__(self, now: datetime):
+        self.now = now
+
+    def __call__(self) -> datetime:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += timedelta(seconds=seconds)
+
+
+@pytest.fixture
+def clock(monkeypatch) -> Clock:
+    from service import jobs
+    from service.models import utcnow
+
+    made = Clock(utcnow())
+    monkeypatch.setattr(jobs, "utcnow", made)
     return made

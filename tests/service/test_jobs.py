@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import pytest
 from sqlalchemy import func, select
@@ -107,7 +106,7 @@ def test_unknown_study_is_not_found(store):
         submit_batch(db, study="nope", raw_sets=thesis_sets())
 
 
-def test_claim_lease_and_exactly_one_evaluation(study):
+def test_claim_lease_and_exactly_one_evaluation(study, clock):
     settings, db, name = study
     settings = settings.replace(lease_seconds=0.5)
     submitted = submit_batch(db, study=name, raw_sets=thesis_sets())
@@ -115,7 +114,7 @@ def test_claim_lease_and_exactly_one_evaluation(study):
     assert [j.job_id for j in first.jobs] == submitted.job_ids
     # A redelivered message finds the jobs held: nothing to do while the lease runs.
     assert claim_jobs(db, job_ids=submitted.job_ids, settings=settings, worker="elsewhere:2").jobs == []
-    time.sleep(0.6)
+    clock.advance(0.6)
     second = claim_jobs(db, job_ids=submitted.job_ids, settings=settings, worker="elsewhere:2")
     assert len(second.jobs) == 3 and second.token != first.token
     evaluations = evaluations_for(db, name, second)
@@ -133,13 +132,13 @@ def test_claim_lease_and_exactly_one_evaluation(study):
     assert [r["alpha"] for r in rows] == pytest.approx([e.alpha for e in evaluations])
 
 
-def test_a_job_past_its_attempt_cap_fails_with_the_reason(study):
+def test_a_job_past_its_attempt_cap_fails_with_the_reason(study, clock):
     settings, db, name = study
     settings = settings.replace(lease_seconds=0.2, max_attempts=2)
     job_ids = submit_batch(db, study=name, raw_sets=thesis_sets()[:1]).job_ids
     for _ in range(2):
         assert len(claim_jobs(db, job_ids=job_ids, settings=settings, worker="gone:1").jobs) == 1
-        time.sleep(0.3)  # the worker dies: its lease runs out
+        clock.advance(0.3)  # the worker dies: its lease runs out
     third = claim_jobs(db, job_ids=job_ids, settings=settings)
     assert third.jobs == [] and third.failed == job_ids
     with db.reading() as session:
@@ -161,7 +160,7 @@ def test_a_released_job_is_queued_again_under_the_cap_then_failed(study):
         assert (job.state, job.attempts) == ("failed", 2) and job.error == "failed after 2 attempt(s): diverged"
 
 
-def test_sweep_republishes_an_expired_lease_once_and_stale_queued_jobs(study):
+def test_sweep_republishes_an_expired_lease_once_and_stale_queued_jobs(study, clock):
     settings, db, name = study
     settings = settings.replace(lease_seconds=0.2, requeue_after_seconds=0.2)
     running = submit_batch(db, study=name, raw_sets=thesis_sets("R")[:1]).job_ids
@@ -171,7 +170,7 @@ def test_sweep_republishes_an_expired_lease_once_and_stale_queued_jobs(study):
     mark_published(db, running + queued)
     claim_jobs(db, job_ids=running, settings=settings, worker="gone:1")
     assert jobs_to_republish(db, settings=settings, queued="stale") == []  # nothing is late yet
-    time.sleep(0.3)
+    clock.advance(0.3)
     assert jobs_to_republish(db, settings=settings, queued="unpublished") == [(1, running)]
     assert jobs_to_republish(db, settings=settings, queued="unpublished") == []  # once per expiry
     assert jobs_to_republish(db, settings=settings, queued="stale") == [(1, queued)]
