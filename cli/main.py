@@ -15,7 +15,10 @@ from typing import Any
 import click
 
 from cli.output import horizon_text, interval, number, print_agreement, print_table, terminal_text
-from prefeval.errors import ConfigError, EvaluationError, PrefevalError, SpecError
+from prefeval.errors import ConfigError, ErrorCode, EvaluationError, PrefevalError, SpecError
+
+EXIT_CODES: dict[ErrorCode, int] = {"invalid": 1, "not_found": 1, "forbidden": 1, "conflict": 1, "unavailable": 3}
+"""What ``prefeval`` exits with for each kind of user error: 3 where a server is down (worth a retry)."""
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -242,12 +245,12 @@ def main() -> None:
     except click.ClickException as exc:
         exc.show()
         sys.exit(exc.exit_code)
-    except PrefevalError as exc:  # every user error carries its exit code
+    except PrefevalError as exc:
         if debug:
             raise
         # A message may quote a participant's name or a server's answer: no terminal controls.
         click.echo(f"error: {_one_message(str(exc))}", err=True)
-        sys.exit(exc.exit_code)
+        sys.exit(EXIT_CODES[exc.code])
     except Exception as exc:  # anything else is a bug: say so, in one line unless --debug
         if debug:
             raise

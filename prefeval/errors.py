@@ -1,21 +1,24 @@
 """Errors a user can act on. Each message says what is wrong and where.
 
-Every one derives from ``PrefevalError``, which carries what the command line exits with and
-what the HTTP API answers, so neither keeps its own map of errors.
+Every one derives from ``PrefevalError`` and carries a neutral ``code``, what kind of failure it
+is; what a code becomes is the transport's business: the HTTP status in ``service.api.common``,
+the exit code in ``cli.main``.
 """
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import ClassVar, Literal
+
+ErrorCode = Literal["invalid", "not_found", "forbidden", "conflict", "unavailable"]
+ERROR_CODES: tuple[ErrorCode, ...] = ("invalid", "not_found", "forbidden", "conflict", "unavailable")
 
 
 class PrefevalError(Exception):
     """Base of every error a user can act on (bad input, a refused request, a server down)."""
 
-    exit_code: ClassVar[int] = 1
-    """What ``prefeval`` exits with."""
-    http_status: ClassVar[int] = 422
-    """What the HTTP API answers."""
+    code: ClassVar[ErrorCode] = "invalid"
+    """invalid (the input, a setting or a limit), not_found, forbidden, conflict, or unavailable
+    (a server that cannot be reached: trying again later may help)."""
 
 
 class SpecError(PrefevalError, ValueError):

@@ -1,10 +1,10 @@
-"""The service layer's errors a user can act on; each carries its exit code and HTTP status."""
+"""The service layer's errors a user can act on; each carries its neutral ``code`` (prefeval.errors)."""
 
 from __future__ import annotations
 
 from typing import ClassVar
 
-from prefeval.errors import LimitExceeded, PrefevalError
+from prefeval.errors import ErrorCode, LimitExceeded, PrefevalError
 
 __all__ = [
     "BrokerUnavailable", "Conflict", "Forbidden", "LimitExceeded", "NotFound", "ServiceError",
@@ -19,40 +19,37 @@ class ServiceError(PrefevalError):
 class StoreUnavailable(ServiceError):
     """The database cannot be reached, or its schema is not at head."""
 
-    exit_code: ClassVar[int] = 3
-    http_status: ClassVar[int] = 503
+    code: ClassVar[ErrorCode] = "unavailable"
 
 
 class BrokerUnavailable(ServiceError):
     """The Celery broker cannot be reached."""
 
-    exit_code: ClassVar[int] = 3
-    http_status: ClassVar[int] = 503
+    code: ClassVar[ErrorCode] = "unavailable"
 
 
 class TrackingUnavailable(ServiceError):
     """The MLflow tracking server cannot be reached (results wait in SQL for ``prefeval sync``)."""
 
-    exit_code: ClassVar[int] = 3
-    http_status: ClassVar[int] = 503
+    code: ClassVar[ErrorCode] = "unavailable"
 
 
 class NotFound(ServiceError):
     """A study, batch or job that does not exist (or that the caller may not see)."""
 
-    http_status: ClassVar[int] = 404
+    code: ClassVar[ErrorCode] = "not_found"
 
 
 class Forbidden(ServiceError):
     """The caller's token does not allow this; the message never names another study."""
 
-    http_status: ClassVar[int] = 403
+    code: ClassVar[ErrorCode] = "forbidden"
 
 
 class Conflict(ServiceError):
     """The request contradicts what is stored (a study name taken by another definition)."""
 
-    http_status: ClassVar[int] = 409
+    code: ClassVar[ErrorCode] = "conflict"
 
 
 class StudyFileError(ServiceError):

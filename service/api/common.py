@@ -13,13 +13,17 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
 
 from prefeval.demonstrations import DemonstrationError
-from prefeval.errors import PrefevalError
+from prefeval.errors import ErrorCode, PrefevalError
 from service.db import Database, database
 from service.schema import BodyError, ErrorDocument, body_place, parse_json, validation_errors
 from service.settings import Settings
 from service.tokens import Principal, authenticate
 
 MAX_ID = 2**63 - 1
+HTTP_STATUS: dict[ErrorCode, int] = {
+    "invalid": 422, "not_found": 404, "forbidden": 403, "conflict": 409, "unavailable": 503,
+}
+"""What the API answers for each kind of user error (prefeval.errors.ErrorCode)."""
 """Ids are 64-bit in both databases; a larger one is refused (422), not passed to the driver."""
 bearer = HTTPBearer(auto_error=False, description="An admin token, or a study's submit or read token.")
 
@@ -110,11 +114,11 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(BodyError)
     async def bad_body(_request, exc: BodyError):  # the path, as a set's places where it points into one
-        return document(exc.http_status, str(exc), [{"reason": str(exc), **body_place(exc.path)}])
+        return document(HTTP_STATUS[exc.code], str(exc), [{"reason": str(exc), **body_place(exc.path)}])
 
     @app.exception_handler(PrefevalError)
-    async def user_error(_request, exc: PrefevalError):  # every user error carries its status
-        return document(exc.http_status, str(exc))
+    async def user_error(_request, exc: PrefevalError):
+        return document(HTTP_STATUS[exc.code], str(exc))
 
     @app.exception_handler(ValidationError)
     async def invalid_body(_request, exc: ValidationError):  # a body checked against service.schema

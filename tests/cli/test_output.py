@@ -46,6 +46,6 @@ def test_an_error_message_is_cleaned_and_masked(monkeypatch, capsys):
     with pytest.raises(SystemExit) as exit_:
         cli.main.main()
     err = capsys.readouterr().err
-    assert exit_.value.code == ConfigError.exit_code
+    assert exit_.value.code == cli.main.EXIT_CODES[ConfigError.code] == 1
     assert "\x1b" not in err and "\x07" not in err and "pa/ss" not in err
     assert "error: participant P1 at postgresql://lab:***@db/p\nsecond line" in err

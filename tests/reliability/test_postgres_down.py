@@ -42,6 +42,7 @@ def test_a_submit_while_postgres_refuses_fails_cleanly_and_writes_nothing(
     second_file = write_sets(tmp_path / "second.jsonl", second)
     before = row_counts(p.db)
 
+    from cli.main import EXIT_CODES
     from service.api import create_app
     from service.errors import StoreUnavailable
 
@@ -54,7 +55,7 @@ def test_a_submit_while_postgres_refuses_fails_cleanly_and_writes_nothing(
         )
 
     def assert_refused(result, *, reason: str) -> None:
-        assert result.returncode == StoreUnavailable.exit_code == 3, result.stdout + result.stderr
+        assert result.returncode == EXIT_CODES[StoreUnavailable.code] == 3, result.stdout + result.stderr
         error = result.stderr.strip()
         assert "\n" not in error and "Traceback" not in error, error
         assert error.startswith(f"error: cannot reach the database {proxied}: "), error

@@ -291,3 +291,17 @@ def test_an_objectworld_of_size_2000_is_refused_at_once_naming_the_limit(api):
     assert response.status_code in (413, 422), response.text
     assert "PREFEVAL_MAX_STATES" in response.json()["detail"]
     assert api.get("/openapi.json").status_code == 200
+
+
+def test_every_kind_of_user_error_has_a_status_and_an_exit_code():
+    from cli.main import EXIT_CODES
+    from prefeval.errors import ERROR_CODES, PrefevalError
+    from service.api.common import HTTP_STATUS
+
+    assert set(HTTP_STATUS) == set(EXIT_CODES) == set(ERROR_CODES)
+    kinds = [PrefevalError]
+    while kinds:  # every subclass, loaded or not yet named here, declares a known code
+        kind = kinds.pop()
+        assert kind.code in ERROR_CODES, kind
+        kinds.extend(kind.__subclasses__())
+    assert HTTP_STATUS["unavailable"] == 503 and EXIT_CODES["unavailable"] == 3

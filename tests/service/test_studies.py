@@ -8,6 +8,7 @@ from sqlalchemy import select
 
 from prefeval.demonstrations import read_demonstration_file
 from prefeval.errors import LimitExceeded
+from service.api.common import HTTP_STATUS
 from service.db import Database, schema_differences, upgrade
 from service.errors import Conflict, StudyFileError
 from service.jobs import submit_batch
@@ -87,7 +88,7 @@ def test_parse_study_refuses_what_is_over_a_limit(changes, setting, limits):
     with pytest.raises(LimitExceeded) as info:
         parse_study(definition(**changes), source="study.yaml", limits=limits)
     assert str(info.value).startswith("study.yaml: ") and f"({setting})" in str(info.value)
-    assert LimitExceeded.http_status == 422
+    assert HTTP_STATUS[LimitExceeded.code] == 422
 
 
 def test_limits_follow_the_settings(tmp_path):
