@@ -243,11 +243,11 @@ def test_a_slow_study_creation_leaves_every_other_route_answering(tmp_path, monk
 
     settings, _ = make_settings(tmp_path, PREFEVAL_ADMIN_TOKEN=ADMIN)
     upgrade(settings)
-    started, real = threading.Event(), service.studies.build_mdp
+    started, release, real = threading.Event(), threading.Event(), service.studies.build_mdp
 
     def slow_build(spec, **options):  # what an objectworld of size 2000 did: seconds of work in the request
         started.set()
-        time.sleep(3)
+        release.wait(30)  # busy until the test has had its answer from another route
         return real(spec, **options)
 
     monkeypatch.setattr(service.studies, "build_mdp", slow_build)
@@ -269,10 +269,10 @@ def test_a_slow_study_creation_leaves_every_other_route_answering(tmp_path, monk
         creator = threading.Thread(target=create)
         creator.start()
         assert started.wait(10), "the study creation never began"
-        began = time.monotonic()
-        answer = httpx.get(f"{base}/openapi.json", timeout=5)
-        assert answer.status_code == 200 and time.monotonic() - began < 1.0
-        assert creator.is_alive(), "the slow creation should still be running"
+        answer = httpx.get(f"{base}/openapi.json", timeout=10)
+        assert answer.status_code == 200
+        assert creator.is_alive(), "another route answered only after the slow creation ended"
+        release.set()
         creator.join(60)
         assert outcome["response"].status_code == 201, outcome["response"].text
     finally:
