@@ -11,7 +11,6 @@ taken over, therefore finds nothing to do, and a set gets exactly one evaluation
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import os
 import socket
@@ -35,7 +34,6 @@ from service.models import (
     Job,
     Participant,
     Study,
-    evaluation_columns,
     utcnow,
 )
 from service.queries import batch_detail as batch_detail  # re-exported: the API and the CLI import these from here
@@ -44,6 +42,7 @@ from service.queries import evaluation_figures as evaluation_figures
 from service.queries import job_detail as job_detail
 from service.queries import study_results as study_results
 from service.queries import study_status as study_status
+from service.records import row_from_evaluation
 from service.settings import Settings
 from service.studies import SubmitContext, submit_context
 
@@ -398,15 +397,9 @@ def finish_jobs(db: Database, *, claim: Claim, evaluations: Sequence[Evaluation]
 
 
 def evaluation_row(evaluation: Evaluation, *, job: Job, job_ref: ClaimedJob, study: Study) -> EvaluationRow:
-    return EvaluationRow(
-        job_id=job.id,
-        study_id=study.id,
-        batch_id=job.batch_id,
-        participant_id=job_ref.participant_id,
-        demonstration_set_id=job.demonstration_set_id,
-        config_hash=job.config_hash,
-        training_curve=dataclasses.asdict(evaluation.training_curve),
-        **{name: getattr(evaluation, name) for name in evaluation_columns()},
+    return row_from_evaluation(
+        evaluation, job_id=job.id, study_id=study.id, batch_id=job.batch_id, participant_id=job_ref.participant_id,
+        demonstration_set_id=job.demonstration_set_id, config_hash=job.config_hash,
     )
 
 

@@ -7,7 +7,6 @@ policies) are stored as ``.npy`` bytes.
 
 from __future__ import annotations
 
-import dataclasses
 import io
 from datetime import UTC, datetime
 from typing import Any, ClassVar
@@ -348,12 +347,3 @@ class Token(Base):
     label: Mapped[str | None] = mapped_column(String(200))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     revoked_at: Mapped[datetime | None]
-
-
-def evaluation_columns() -> tuple[str, ...]:
-    """The Evaluation fields an evaluation row keeps under the same name (all but the
-    participant's identity, which is its own table, and the curve, kept as a mapping)."""
-    from prefeval.evaluation import Evaluation
-
-    skip = {"participant", "metadata", "training_curve"}
-    return tuple(f.name for f in dataclasses.fields(Evaluation) if f.name not in skip)

@@ -293,8 +293,8 @@ def participant_figures(db: Database, *, study: str, limit: int = PARTICIPANT_FI
     from prefeval.demonstrations import RawDemonstrationSet, resolve_batch
     from service.figures import RewardFigure
     from service.models import DemonstrationSetRow, EvaluationRow, Participant
+    from service.records import evaluation_from_row
     from service.studies import config_of, mdp_of
-    from service.sync import stored_evaluation
 
     with db.reading() as session:
         row = get_study(session, study)
@@ -315,7 +315,7 @@ def participant_figures(db: Database, *, study: str, limit: int = PARTICIPANT_FI
             .order_by(EvaluationRow.job_id)
             .limit(limit)
         ).all()
-        items = [(stored_evaluation(e, p), RawDemonstrationSet.from_json(d.content)) for e, p, d in found]
+        items = [(evaluation_from_row(e, p), RawDemonstrationSet.from_json(d.content)) for e, p, d in found]
     figure = RewardFigure.for_mdp(mdp, optimal_policy=optimal_policy)
     out = []
     for evaluation, raw in items:

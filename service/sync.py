@@ -10,15 +10,14 @@ PostgreSQL the rows are locked with SKIP LOCKED, so two syncs never log the same
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import MISSING, dataclass, fields
+from dataclasses import dataclass
 
 from sqlalchemy import func, select
 
-from prefeval.evaluation import Evaluation
-from prefeval.irl import TrainingCurve
 from service.db import Database
 from service.errors import TrackingUnavailable
-from service.models import DemonstrationSetRow, EvaluationRow, Participant, Study, evaluation_columns, utcnow
+from service.models import DemonstrationSetRow, EvaluationRow, Participant, Study, utcnow
+from service.records import evaluation_from_row
 from service.settings import Settings
 from service.studies import mdp_of
 from service.tracking import RunInput, Tracker
@@ -32,23 +31,6 @@ class SyncReport:
     """Evaluations still not in MLflow afterwards (of those asked for)."""
     error: str | None = None
     """Why the rest could not be logged (the tracking server is down, say)."""
-
-
-def stored_evaluation(row: EvaluationRow, participant: Participant) -> Evaluation:
-    """The science core's Evaluation, read back from its row (rows from before a column was
-    added read as that field's default)."""
-    defaults = {
-        f.name: f.default_factory() if f.default_factory is not MISSING else f.default for f in fields(Evaluation)
-    }
-    values = {name: getattr(row, name) for name in evaluation_columns()}
-    values = {
-        name: defaults[name] if value is None and defaults[name] is not MISSING else value
-        for name, value in values.items()
-    }
-    return Evaluation(
-        participant=participant.external_id, metadata=dict(participant.metadata_),
-        training_curve=TrainingCurve(**row.training_curve), **values,
-    )
 
 
 def _pending(session, db: Database, ids: Sequence[int] | None, *, locked: bool):
@@ -90,7 +72,7 @@ def _inputs(session, study: Study, group) -> list[RunInput]:
         superseded = tuple(run for job_id, run in others if current and run and job_id < row.job_id)
         content = sets[row.demonstration_set_id]
         inputs.append(RunInput(
-            evaluation=stored_evaluation(row, participant), evaluation_id=row.id,
+            evaluation=evaluation_from_row(row, participant), evaluation_id=row.id,
             environment_hash=study.environment.spec_hash, config=study.config, batch_id=row.batch_id,
             set_hash=content.content_hash, demonstrations=content.content, environment=study.environment.spec,
             current=current, superseded=superseded,

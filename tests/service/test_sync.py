@@ -15,8 +15,9 @@ from prefeval.evaluation import Evaluation, evaluate
 from service.db import Database, upgrade
 from service.jobs import claim_jobs, finish_jobs, submit_batch
 from service.models import EvaluationRow, Participant, Study
+from service.records import evaluation_from_row
 from service.studies import create_study, load_study_file, mdp_of, solution_of
-from service.sync import SyncReport, stored_evaluation, sync_evaluations
+from service.sync import SyncReport, sync_evaluations
 from service.tracking import CURRENT_TAG, EVALUATION_TAG, RunInput, Tracker
 from tests.samples import THESIS, make_settings, thesis_sets
 
@@ -88,11 +89,11 @@ def mlflow_children(settings) -> list:
     return [r for r in runs if EVALUATION_TAG in r.data.tags]
 
 
-# -- stored_evaluation ---------------------------------------------------------------------------
+# -- evaluation_from_row -------------------------------------------------------------------------
 def test_a_row_reads_back_as_the_evaluation_that_was_stored(stored):
     _, db, evaluations = stored
     by_participant = {e.participant: e for e in evaluations}
-    read = [stored_evaluation(row, participant) for row, participant in rows(db)]
+    read = [evaluation_from_row(row, participant) for row, participant in rows(db)]
     assert sorted(e.participant for e in read) == sorted(by_participant)
     for e in read:
         assert_same_evaluation(e, by_participant[e.participant])
@@ -108,7 +109,7 @@ def test_an_old_row_without_the_new_columns_reads_as_their_defaults(stored):
                 for f in dataclasses.fields(Evaluation)}
     assert any(e.optimality_gap or e.tie_preferences or e.new_ties for e in evaluations)  # the NULLs change something
     for row, participant in rows(db):
-        e = stored_evaluation(row, participant)
+        e = evaluation_from_row(row, participant)
         assert (e.verdict_reason, e.optimality_gap, e.tie_preferences, e.new_ties) == (
             defaults["verdict_reason"], 0.0, [], []
         )
@@ -144,7 +145,7 @@ def test_a_run_made_before_a_crash_is_filled_not_made_again(stored):
     tracker = Tracker(tracking_uri=settings.tracking_uri)
     experiment_id = tracker.experiment_id(study="thesis-sample")
     item = RunInput(
-        evaluation=stored_evaluation(row, participant), evaluation_id=row.id, environment_hash="h", config={},
+        evaluation=evaluation_from_row(row, participant), evaluation_id=row.id, environment_hash="h", config={},
         batch_id=row.batch_id, set_hash="s", demonstrations={}, environment={},
     )
     (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=[item])
