@@ -59,6 +59,7 @@ from urllib.parse import quote
 
 import numpy as np
 
+from prefeval.record import field_types, figures
 from service.errors import TrackingUnavailable
 from service.figures import RewardFigure, write_figure
 from service.settings import hide_passwords
@@ -85,13 +86,25 @@ VIEW_TAG = f"mlflow.sharedViewState.{VIEW_KEY}"
 """The runs table's saved view; the UI opens it with ``?viewStateShareKey=prefeval``."""
 WORKFLOW_TYPE = "machine_learning"  # the UI's ?workflowType= for classic runs (its default is genai)
 
+
+
+def _always_a_number(name: str) -> bool:
+    """A metric figure whose type has no None: every run logs it."""
+    return field_types()[name] in (int, float)
+
+
+DONE_METRIC = "alpha"
+METRIC_FIGURES = tuple(f.name for f, figure in figures() if figure.mlflow in ("metric", "range", "count"))
+"""The figures a run logs as metrics (prefeval.record), in the fields' order; ``alpha`` goes last."""
 SCALAR_METRICS = (
-    "beta", "optimal_return", "least_ideal_return", "learned_return", "evd", "iterations", "optimality_gap", "alpha",
+    *(f.name for f, figure in figures() if figure.mlflow == "metric" and f.name != DONE_METRIC
+      and _always_a_number(f.name)),
+    DONE_METRIC,
 )
 """Logged after the training curve, ``alpha`` last: a run that has ``alpha`` has every metric."""
+TAG_FIGURES = tuple(f.name for f, figure in figures() if figure.mlflow == "tag")
 CURVE_METRICS = ("loss", "visitation_gap", "comparison_loss")
 """Step metrics, one value per IRL iteration (step = iteration, from 1): TrainingCurve's fields."""
-DONE_METRIC = "alpha"
 VIEW_COLUMNS = ("metrics.`alpha`", "metrics.`beta`", "tags.`verdict`", "tags.`preference_case`", "metrics.`evd`")
 """The runs table's columns in the saved view (the UI's keys), then ``tags.`metadata.<key>```."""
 MAX_VIEW_METADATA_COLUMNS = 8
@@ -419,23 +432,20 @@ def run_params(item: RunInput) -> dict[str, str]:
 
 
 def run_metrics(evaluation: Evaluation) -> dict[str, float]:
-    """The scalar figures, the tie analysis as counts (all of it is in evaluation.json) and a
-    range as its two ends; ``alpha`` last."""
-    out = {key: float(getattr(evaluation, key)) for key in SCALAR_METRICS if key != DONE_METRIC}
-    out["tie_preferences_count"] = float(len(evaluation.tie_preferences))
-    out["new_ties_count"] = float(len(evaluation.new_ties))
-    for key in ("alpha_range", "beta_range"):
+    """The metric figures (those None here left out), the tie analysis as counts (all of it is in
+    evaluation.json) and a range as its two ends; ``alpha`` last."""
+    kinds = {f.name: figure.mlflow for f, figure in figures()}
+    out: dict[str, float] = {}
+    for key in (*(name for name in METRIC_FIGURES if name != DONE_METRIC), DONE_METRIC):
         value = getattr(evaluation, key)
-        if value is not None:
+        if kinds[key] == "count":
+            out[f"{key}_count"] = float(len(value))
+        elif value is None:
+            continue
+        elif kinds[key] == "range":
             out[f"{key}_min"], out[f"{key}_max"] = float(value[0]), float(value[1])
-    optional = (  # comparisons only; null before migration 0006 or where it means nothing
-        "comparison_accuracy", "ensemble_disagreement", "alpha_min", "alpha_max", "relative_alpha",
-        "learned_completion", "required_completion",
-    )
-    for key in optional:
-        if getattr(evaluation, key) is not None:
-            out[key] = float(getattr(evaluation, key))
-    out[DONE_METRIC] = float(getattr(evaluation, DONE_METRIC))
+        else:
+            out[key] = float(value)
     return out
 
 
@@ -448,17 +458,12 @@ def run_tags(item: RunInput) -> dict[str, str]:
         EVALUATION_TAG: str(item.evaluation_id),
         BATCH_TAG: item.batch_id,
         CURRENT_TAG: str(item.current).lower(),
-        "participant": evaluation.participant,
-        "verdict": evaluation.verdict,
-        "preference_case": evaluation.preference_case,
-        "converged": str(evaluation.converged).lower(),
-        "learner": evaluation.learner,
-        **software_tags(),
     }
-    if evaluation.verdict_reason:
-        tags["verdict_reason"] = evaluation.verdict_reason[:MAX_TAG_LENGTH]
-    if evaluation.robust_verdict:
-        tags["robust_verdict"] = evaluation.robust_verdict
+    for key in TAG_FIGURES:  # a None or empty figure (no reason, no robust verdict) is no tag
+        value = getattr(evaluation, key)
+        if value is not None and value != "":
+            tags[key] = str(value).lower() if isinstance(value, bool) else str(value)[:MAX_TAG_LENGTH]
+    tags.update(software_tags())
     for key, value in metadata_tags(evaluation.metadata).items():
         tags.setdefault(key, value)
     return tags
