@@ -15,7 +15,7 @@ import posixpath
 import re
 from collections.abc import Sequence
 from enum import StrEnum
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (
@@ -33,6 +33,7 @@ from pydantic import (
 from prefeval.configuration import LEARNERS, MAX_SEED_ENSEMBLE, REWARD_INPUTS, SOLVERS
 from prefeval.demonstrations import PREFERENCES, DemonstrationError, DemonstrationProblem, RawDemonstrationSet
 from prefeval.errors import PrefevalError
+from prefeval.record import field_types, figures
 from prefeval.verdict import (
     DEFAULT_MAX_OPTIMALITY_GAP,
     DEFAULT_VERDICT_TOLERANCE,
@@ -42,7 +43,7 @@ from prefeval.verdict import (
     VERDICTS,
 )
 from service.analysis import Group, GroupComparison
-from service.models import JOB_STATES, STUDY_STATES
+from service.models import JOB_STATES, STUDY_STATES, EvaluationRow
 from service.settings import Settings
 from service.studies import NAME_LENGTH
 from service.tokens import SCOPES
@@ -535,54 +536,57 @@ class BatchDocument(_Open):
     done: bool
 
 
-class EvaluationFigures(_Open):
-    """The figures of one evaluation: what results, jobs, the CLI and the CSV export carry
-    (service.queries.evaluation_figures reads these fields from the row)."""
+API_ORDER = (
+    "alpha", "beta", "horizon", "optimal_return", "least_ideal_return", "learned_return", "evd", "verdict",
+    "verdict_reason", "preference_case", "optimality_gap", "alpha_range", "beta_range", "robust_verdict",
+    "learned_actions", "iterations", "converged", "learner", "comparison_accuracy", "ensemble_disagreement",
+    "alpha_min", "alpha_max", "seed_alphas", "relative_alpha", "learned_completion", "required_completion",
+    "reward_inputs",
+)
+"""The API figures' order from before they were declared on Evaluation, kept so that documents and
+CSV columns do not move; a new API figure follows them, in the fields' order."""
+FIGURE_ENUMS: dict[tuple[str, ...], type[StrEnum]] = {
+    VERDICTS: Verdict, PREFERENCE_CASES: PreferenceCase, LEARNERS: Learner,
+}
+"""The API's enum of a text figure's ``choices``."""
 
-    alpha: float | None
-    beta: float | None
-    horizon: int | None = None
-    optimal_return: float | None
-    least_ideal_return: float | None
-    learned_return: float | None
-    evd: float | None
-    verdict: Verdict
-    verdict_reason: str | None = None
-    preference_case: PreferenceCase
-    optimality_gap: float | None = None
-    alpha_range: list[float] | None = None
-    beta_range: list[float] | None = None
-    robust_verdict: str | None = None
-    learned_actions: list[str | int] | None = None
-    iterations: int
-    converged: bool
-    learner: Learner = Learner("demonstrations")
-    comparison_accuracy: float | None = Field(
-        default=None, description="Share of the participant's strict answers that R̂ orders the same way."
+
+def _figure_fields() -> dict[str, Any]:
+    """EvaluationFigures' fields: each API figure (prefeval.record) as its row column serves it:
+    a nullable column may be null (default None), one with a server default has that default,
+    any other is required. Then the row's own MLflow state."""
+    types = field_types()
+    declared = [(f.name, figure) for f, figure in figures() if figure.api]
+    rank = {name: i for i, name in enumerate(API_ORDER)}
+    declared.sort(key=lambda item: rank.get(item[0], len(rank)))  # stable: new figures in the fields' order
+    out: dict[str, Any] = {}
+    for name, figure in declared:
+        if name not in EvaluationRow.__table__.columns:
+            raise LookupError(f"the API figure {name!r} has no EvaluationRow column (service/models.py)")
+        column = EvaluationRow.__table__.columns[name]
+        kind = FIGURE_ENUMS[figure.choices] if figure.choices else figure.api_type or types[name]
+        if kind is float or column.nullable:
+            kind = kind | None  # a float's NaN (α where the verdict is undefined) is sent as null
+        default: Any = ...
+        if column.nullable:
+            default = None
+        elif column.server_default is not None:
+            default = kind(column.server_default.arg) if figure.choices else column.server_default.arg
+        out[name] = (kind, Field(default, description=figure.description))
+    out["mlflow_run_id"] = (str | None, None)
+    out["in_mlflow"] = (bool, ...)
+    return out
+
+
+if TYPE_CHECKING:
+    EvaluationFigures = _Open
+else:
+    EvaluationFigures = create_model(
+        "EvaluationFigures", __base__=_Open, __module__=__name__,
+        __doc__="The figures of one evaluation: what results, jobs, the CLI and the CSV export carry\n"
+        "(service.queries.evaluation_figures reads these fields from the row).",
+        **_figure_fields(),
     )
-    ensemble_disagreement: float | None = Field(
-        default=None, description="Mean variance across the ensemble of P̂[a ≻ b] on the participant's pairs."
-    )
-    alpha_min: float | None = Field(
-        default=None, description="The lowest α over every policy optimal under R̂, for every seed of the ensemble."
-    )
-    alpha_max: float | None = Field(
-        default=None, description="The highest such α; the verdict is `depends` where the two straddle β."
-    )
-    seed_alphas: list[float] | None = Field(default=None, description="α of π̂ for each seed, the learner's first.")
-    relative_alpha: float | None = Field(
-        default=None,
-        description="(E[R(π̂)] − E[R(π̃)]) / (E[R(π*)] − E[R(π̃)]): 1 at π*, 0 at π̃, unmoved by shifting R.",
-    )
-    learned_completion: float | None = Field(default=None, description="The probability that π̂ completes the task.")
-    required_completion: float | None = Field(
-        default=None, description="The probability of completing the task the study requires (default: π*'s)."
-    )
-    reward_inputs: str = Field(
-        default="state", description="What the learned reward reads: state, state_action or transition."
-    )
-    mlflow_run_id: str | None = None
-    in_mlflow: bool
 
 
 class JobEvaluation(EvaluationFigures):
