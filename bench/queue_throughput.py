@@ -267,9 +267,9 @@ class Bench:
         """
         from sqlalchemy import text
 
+        from service.dispatch import publish
         from service.jobs import submit_batch
         from service.models import utcnow
-        from service.queue import publish
 
         settings = (self.embedded_settings if embedded else self.settings).replace(chunk_size=chunk_size)
         self.settings_used.add(settings)

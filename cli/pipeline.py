@@ -639,7 +639,7 @@ def requeue() -> None:
     Example:
       prefeval requeue
     """
-    from service.queue import requeue_lost
+    from service.dispatch import requeue_lost
 
     settings = _settings()
     count = requeue_lost(_database(settings), settings=settings)

@@ -28,11 +28,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-JOB_STATES = ("queued", "running", "succeeded", "failed")
-STUDY_STATES = ("preparing", "ready", "failed")
-"""preparing: its environment is being solved by a job of its own; jobs submitted meanwhile wait."""
-HASH_LENGTH = 64
-"""SHA-256 hex digests identify environments, demonstration sets, batches and configurations."""
+from service.vocabulary import HASH_LENGTH
 
 
 def utcnow() -> datetime:

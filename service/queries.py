@@ -21,7 +21,6 @@ from service.analysis import GroupCounts, Grouping, label
 from service.db import Database
 from service.errors import NotFound
 from service.models import (
-    JOB_STATES,
     Batch,
     DemonstrationSetRow,
     EvaluationRow,
@@ -31,6 +30,7 @@ from service.models import (
 )
 from service.schema import EvaluationFigures, JobEvaluation
 from service.studies import get_study, job_counts
+from service.vocabulary import JOB_STATES
 
 
 def study_status(db: Database, *, study: str) -> dict[str, Any]:

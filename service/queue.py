@@ -1,21 +1,18 @@
-"""The Celery app and the queue client.
+"""The Celery app, its configuration and the broker checks (no SQL here: service.dispatch
+publishes jobs and marks them).
 
 The service publishes by task name; ``workers.tasks`` registers the task on this app, which
 names it in ``include`` (by name: service/ never imports workers/ in code). A worker imports
-it on start; with no broker configured (the embedded mode) ``publish`` imports it on first use
-and runs the same task in this process with ``Task.apply``: one code path, no server.
+it on start; with no broker configured (the embedded mode) ``embedded_task`` imports it on
+first use and runs the same task in this process with ``Task.apply``: one code path, no server.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-
 from celery import Celery
 from kombu.exceptions import ChannelError
 
-from service.db import Database
 from service.errors import BrokerUnavailable
-from service.jobs import jobs_to_republish, mark_published
 from service.settings import Settings, hide_passwords
 
 EVALUATE_TASK = "prefeval.evaluate_jobs"
@@ -78,47 +75,6 @@ def embedded_task():
     return task
 
 
-def chunks(job_ids: Sequence[int], size: int) -> list[list[int]]:
-    ids = list(job_ids)
-    return [ids[i:i + size] for i in range(0, len(ids), size)]
-
-
-def publish(
-    db: Database,
-    *,
-    settings: Settings,
-    job_ids: Sequence[int],
-    fill: bool = True,
-    on_chunk_done: Callable[[list[int]], None] | None = None,
-) -> int:
-    """Send the jobs of one study in chunks of ``chunk_size``; returns the number of messages.
-
-    Call it after the jobs' transaction committed, so a worker never gets an id it cannot read.
-    ``fill=False`` keeps a job alone (a retry after its chunk failed).
-    """
-    if not job_ids:
-        return 0
-    configure(settings)
-    parts = chunks(job_ids, settings.chunk_size)
-    # Marked before sending: a worker must never find the rows locked by this update.
-    mark_published(db, job_ids)
-    if settings.embedded:
-        task = embedded_task()
-        for part in parts:
-            task.apply(args=[part, fill], throw=True)
-            if on_chunk_done:
-                on_chunk_done(part)
-        return len(parts)
-    try:
-        with app.producer_or_acquire() as producer:  # a pooled connection, not a new one per publish
-            for part in parts:
-                app.send_task(EVALUATE_TASK, args=[part, fill], queue=settings.queue, producer=producer, retry=False)
-    except Exception as exc:  # kombu raises the transport's own errors
-        mark_published(db, job_ids, published=False)  # the sweep publishes never-published jobs
-        raise BrokerUnavailable(hide_passwords(f"cannot publish to the broker {settings.broker_url}: {exc}")) from None
-    return len(parts)
-
-
 def broker_queue_length(settings: Settings) -> int | None:
     """Messages waiting in the broker's queue (None when it cannot be told)."""
     if settings.embedded:
@@ -143,23 +99,3 @@ def check_broker(settings: Settings) -> None:
             connection.ensure_connection(max_retries=1, timeout=5)
     except Exception as exc:
         raise BrokerUnavailable(hide_passwords(f"cannot reach the broker {settings.broker_url}: {exc}")) from None
-
-
-def requeue_lost(db: Database, *, settings: Settings) -> int:
-    """Publish again the jobs whose message may be lost (see ``jobs_to_republish``); returns how many."""
-    if settings.embedded:
-        queued = "all"
-    else:
-        waiting = broker_queue_length(settings)
-        queued = "stale" if waiting == 0 else "unpublished"
-    groups = jobs_to_republish(db, settings=settings, queued=queued)
-    published, failure = 0, None
-    for _study, job_ids in groups:
-        try:  # every group gets its try: publish marks a failed one unpublished for the next sweep
-            publish(db, settings=settings, job_ids=job_ids)
-            published += len(job_ids)
-        except BrokerUnavailable as exc:
-            failure = exc
-    if failure is not None:
-        raise failure
-    return published

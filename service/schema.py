@@ -43,11 +43,10 @@ from prefeval.verdict import (
     VERDICTS,
 )
 from service.analysis import Group, GroupComparison
-from service.models import JOB_STATES, STUDY_STATES, EvaluationRow
+from service.models import EvaluationRow
 from service.settings import Settings
-from service.studies import NAME_LENGTH
-from service.tokens import SCOPES
 from service.tracking import PARAM_KEY, PARAM_KEY_LENGTH
+from service.vocabulary import JOB_STATES, NAME_LENGTH, SCOPES, STUDY_STATES
 
 Verdict = StrEnum("Verdict", {v: v for v in VERDICTS})  # type: ignore[misc]
 PreferenceCase = StrEnum("PreferenceCase", {v: v for v in PREFERENCE_CASES})  # type: ignore[misc]

@@ -44,8 +44,10 @@ from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.verdict import StudyOptions, scoring
 from service.db import Database
 from service.errors import Conflict, NotFound, StudyFileError
-from service.models import JOB_STATES, Environment, EvaluationRow, Job, Solution, Study, utcnow
+from service.models import Environment, EvaluationRow, Job, Solution, Study, utcnow
+from service.queue import app, configure
 from service.settings import Settings
+from service.vocabulary import JOB_STATES, NAME_LENGTH
 
 if TYPE_CHECKING:
     from prefeval.demonstrations import DemonstrationSet, RawDemonstrationSet
@@ -59,7 +61,6 @@ PREPARE_TASK = "prefeval.prepare_study"
 """Solve a ``preparing`` study's environment and publish its waiting jobs: args [study_id]."""
 
 STUDY_KEYS = {"name", "description", "environment"}
-NAME_LENGTH = 200
 
 
 @dataclass(frozen=True)
@@ -315,9 +316,6 @@ def publish_prepare(settings: Settings, *, study_id: int) -> bool:
 
     The study stays ``preparing`` then; creating it again sends the job again.
     """
-    # Imported here: service.queue imports service.jobs, which imports this module.
-    from service.queue import app, configure
-
     configure(settings)
     try:
         with app.producer_or_acquire() as producer:

@@ -20,8 +20,8 @@ from service.errors import NotFound
 from service.models import Study, Token, utcnow
 from service.settings import Settings
 from service.studies import get_study
+from service.vocabulary import SCOPES
 
-SCOPES = ("submit", "read")
 PREFIX = "pfv_"
 
 

@@ -29,10 +29,11 @@ from prefeval.demonstrations import DemonstrationError, resolve_batch
 from prefeval.errors import PrefevalError
 from prefeval.evaluation import evaluate
 from service.db import Database, database
+from service.dispatch import publish
 from service.errors import StoreUnavailable
 from service.jobs import Claim, claim_jobs, finish_jobs, mark_published, release_jobs, renew_lease
 from service.models import EvaluationRow, Study, utcnow
-from service.queue import EVALUATE_TASK, app, current_settings, publish
+from service.queue import EVALUATE_TASK, app, current_settings
 from service.settings import Settings
 from service.studies import PREPARE_TASK, config_of, fail_study, mdp_of, prepare_study, solution_of, study_state_of_jobs
 from service.sync import sync_evaluations

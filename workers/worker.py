@@ -11,7 +11,8 @@ import threading
 from celery import signals
 
 from service.db import database
-from service.queue import app, check_broker, configure, requeue_lost
+from service.dispatch import requeue_lost
+from service.queue import app, check_broker, configure
 from service.settings import Settings
 
 log = logging.getLogger("prefeval.worker")

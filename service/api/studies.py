@@ -21,7 +21,8 @@ from service.api.common import (
     request_body,
 )
 from service.schema import StudyDocument, StudyIn, StudyListItem
-from service.tokens import SCOPES, Principal
+from service.tokens import Principal
+from service.vocabulary import SCOPES
 
 router = APIRouter(tags=["studies"])
 

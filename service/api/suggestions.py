@@ -8,9 +8,9 @@ from fastapi import APIRouter, Depends, Path, Query, Request
 
 from service.api.common import ERRORS, ErrorDocument, HTTPFailure, allow, db_of, principal, settings_of
 from service.schema import SuggestionsDocument, string_problem
-from service.studies import NAME_LENGTH
 from service.suggestions import participant_suggestions
 from service.tokens import Principal
+from service.vocabulary import NAME_LENGTH
 
 router = APIRouter(tags=["suggestions"])
 

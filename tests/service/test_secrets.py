@@ -9,8 +9,9 @@ import pytest
 from redis.connection import parse_url as parse_redis_url
 from sqlalchemy.engine import URL, make_url
 
+from service.dispatch import publish
 from service.errors import BrokerUnavailable
-from service.queue import check_broker, publish
+from service.queue import check_broker
 from service.settings import Settings, hide_passwords
 from tests.samples import make_settings
 

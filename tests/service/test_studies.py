@@ -142,7 +142,8 @@ def test_a_large_study_prepares_inline_in_the_embedded_mode(tmp_path, limits):
 def test_a_large_study_is_preparing_and_its_waiting_jobs_run_once_it_is_ready(tmp_path, limits):
     """31 states over inline_solve_states 10: created preparing at once, solved by its own job."""
     import workers.tasks as tasks
-    from service.queue import configure, publish
+    from service.dispatch import publish
+    from service.queue import configure
 
     settings, db = open_db(tmp_path, PREFEVAL_INLINE_SOLVE_STATES="10", PREFEVAL_BROKER_URL="memory://")
     configure(settings)

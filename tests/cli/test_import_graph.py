@@ -1,27 +1,34 @@
-"""No import circle inside prefeval/: every import counts, at module level, inside a function or
-under TYPE_CHECKING, since an import inside a function only hides a circle until it runs."""
+"""The import graph of prefeval/, service/, workers/ and cli/: no circle anywhere, and no
+import from a lower layer to a higher one. Every import counts, at module level, inside a
+function or under TYPE_CHECKING, since an import inside a function only hides a circle until
+it runs."""
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
 
-import prefeval
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
-PACKAGE = Path(prefeval.__file__).parent
+from tests.samples import ROOT
+
+LAYERS = ("prefeval", "service", "workers", "cli")
+"""Lowest first: a module imports its own layer or lower ones (docs/design.md)."""
 
 
 def module_name(path: Path) -> str:
-    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    parts = path.relative_to(ROOT).with_suffix("").parts
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
 def modules() -> dict[str, Path]:
-    return {module_name(path): path for path in sorted(PACKAGE.rglob("*.py"))}
+    return {module_name(path): path for layer in LAYERS for path in sorted((ROOT / layer).rglob("*.py"))}
 
 
 def imported(name: str, path: Path, known: set[str]) -> set[str]:
-    """The prefeval modules ``name`` (at ``path``) imports anywhere in its text."""
+    """The modules of ours that ``name`` (at ``path``) imports anywhere in its text."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
@@ -51,39 +58,18 @@ def import_graph() -> dict[str, set[str]]:
 
 
 def circles(graph: dict[str, set[str]]) -> list[list[str]]:
-    """One circle per strongly connected component of more than one module (Tarjan), as the
-    path a → … → a, so a failure names the modules to untangle."""
-    index: dict[str, int] = {}
-    low: dict[str, int] = {}
-    stack: list[str] = []
-    on_stack: set[str] = set()
-    components: list[set[str]] = []
-
-    def visit(node: str) -> None:
-        index[node] = low[node] = len(index)
-        stack.append(node)
-        on_stack.add(node)
-        for nxt in sorted(graph[node]):
-            if nxt not in index:
-                visit(nxt)
-                low[node] = min(low[node], low[nxt])
-            elif nxt in on_stack:
-                low[node] = min(low[node], index[nxt])
-        if low[node] == index[node]:
-            component = set()
-            while True:
-                member = stack.pop()
-                on_stack.discard(member)
-                component.add(member)
-                if member == node:
-                    break
-            if len(component) > 1:
-                components.append(component)
-
-    for node in sorted(graph):
-        if node not in index:
-            visit(node)
-    return [_circle_in(graph, component) for component in components]
+    """One circle per strongly connected component of more than one module, as the path
+    a → … → a, so a failure names the modules to untangle."""
+    names = sorted(graph)
+    index = {name: i for i, name in enumerate(names)}
+    edges = [(index[a], index[b]) for a in names for b in graph[a]]
+    rows, cols = (np.array(side, dtype=np.int64) for side in zip(*edges, strict=True)) if edges else ([], [])
+    adjacency = csr_matrix((np.ones(len(edges)), (rows, cols)), shape=(len(names), len(names)))
+    _count, labels = connected_components(adjacency, directed=True, connection="strong")
+    components = {}
+    for name in names:
+        components.setdefault(labels[index[name]], set()).add(name)
+    return [_circle_in(graph, c) for c in sorted(components.values(), key=min) if len(c) > 1]
 
 
 def _circle_in(graph: dict[str, set[str]], component: set[str]) -> list[str]:
@@ -101,16 +87,32 @@ def _circle_in(graph: dict[str, set[str]], component: set[str]) -> list[str]:
                     paths[nxt] = [*paths[node], nxt]
                     following.append(nxt)
         frontier = following
-    raise AssertionError(f"{sorted(component)} is not strongly connected")  # Tarjan gave it
+    raise AssertionError(f"{sorted(component)} is not strongly connected")
 
 
-def test_no_import_circle_in_prefeval():
+def test_no_import_circle_anywhere():
     found = circles(import_graph())
-    assert not found, "import circles in prefeval/: " + "; ".join(" → ".join(c) for c in found)
+    assert not found, "import circles: " + "; ".join(" → ".join(c) for c in found)
 
 
-def test_the_graph_sees_the_layers_of_planning():
-    """The walk finds the imports the solution's layering rests on, function-level ones too."""
+def test_no_layer_imports_a_higher_one():
+    rank = {layer: i for i, layer in enumerate(LAYERS)}
+    upward = [
+        f"{a} → {b}" for a, targets in sorted(import_graph().items()) for b in sorted(targets)
+        if rank[b.split(".")[0]] > rank[a.split(".")[0]]
+    ]
+    assert not upward, "imports of a higher layer: " + "; ".join(upward)
+
+
+def test_the_rooms_of_service_keep_to_their_jobs():
+    graph = import_graph()
+    assert not graph["service.vocabulary"], "the vocabulary imports nothing of ours"
+    sql = {"service.db", "service.models", "service.jobs", "service.studies", "service.queries"}
+    assert not graph["service.queue"] & sql, "the Celery app holds no SQL (service.dispatch does)"
+    assert not graph["service.schema"] & {"service.studies", "service.tokens"}
+
+
+def test_the_graph_sees_function_level_imports_and_the_solution_layering():
     graph = import_graph()
     assert {"prefeval.planning", "prefeval.least_ideal"} <= graph["prefeval.solution"]
     assert "prefeval.planning" in graph["prefeval.least_ideal"]
