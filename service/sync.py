@@ -9,18 +9,25 @@ PostgreSQL the rows are locked with SKIP LOCKED, so two syncs never log the same
 
 from __future__ import annotations
 
+import logging
+import os
+import queue
+import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from sqlalchemy import func, select
 
-from service.db import Database
+from service.db import Database, database
 from service.errors import TrackingUnavailable
 from service.models import DemonstrationSetRow, EvaluationRow, Participant, Study, utcnow
 from service.records import evaluation_from_row
 from service.settings import Settings
 from service.studies import mdp_of
 from service.tracking import RunInput, Tracker
+
+log = logging.getLogger("prefeval.worker")
 
 
 @dataclass(frozen=True)
@@ -142,3 +149,114 @@ def _count_pending(db: Database, ids: Sequence[int] | None) -> int:
         query = query.where(EvaluationRow.id.in_(list(ids)))
     with db.reading() as session:
         return session.scalar(query) or 0  # COUNT(*) always gives one row: never None
+
+
+# -- the background mode: a worker's thread ----------------------------------------------------
+
+MLFLOW_RETRY_FIRST_SECONDS = 2.0
+"""The first wait before evaluations MLflow refused are tried again (doubling to RETRY_BACKOFF_MAX_SECONDS)."""
+RETRY_BACKOFF_MAX_SECONDS = 60
+STORE_RETRIES = 8
+"""Tries of a pass while the database is away (backing off to RETRY_BACKOFF_MAX_SECONDS)."""
+
+
+class BackgroundSync:
+    """``sync_evaluations`` in the background: logs committed evaluations to MLflow from a thread
+    of the worker process, one chunk at a time in the order they were committed, while the
+    process learns the next chunk.
+
+    Nothing is lost with the process: an evaluation is in SQL before it is handed over, and one
+    the thread did not log stays ``in_mlflow`` false. The thread's first pass logs those
+    committed before it started (a previous process's leftovers); ``prefeval sync`` logs them
+    all by hand.
+    Each pass writes its outcome to the worker's log (``in_mlflow``, ``mlflow_error``).
+    What a pass could not log (the tracking server away or dropping a connection) is tried
+    again with the next pass, or after a back-off when no pass comes.
+    """
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.started = utcnow()
+        self._unlogged: list[int] = []
+        self._retry_seconds = MLFLOW_RETRY_FIRST_SECONDS
+        self._queue: queue.Queue[list[int] | None] = queue.Queue()
+        self._queue.put(None)  # first: what was left pending before this process started
+        self._thread = threading.Thread(target=self._run, name="prefeval-mlflow", daemon=True)
+        self._thread.start()
+
+    def submit(self, evaluation_ids: list[int]) -> None:
+        if evaluation_ids:
+            self._queue.put(list(evaluation_ids))
+
+    def drain(self, timeout: float) -> bool:
+        """Wait until what was handed over is logged (or given up on); False on timeout."""
+        deadline = time.monotonic() + timeout
+        while self._queue.unfinished_tasks and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return not self._queue.unfinished_tasks
+
+    def _run(self) -> None:
+        db = database(self.settings)
+        while True:
+            try:
+                ids = self._queue.get(timeout=self._retry_seconds if self._unlogged else None)
+            except queue.Empty:  # nothing new: try again what MLflow refused before
+                self._log(db, [])
+                self._retry_seconds = min(RETRY_BACKOFF_MAX_SECONDS, 2 * self._retry_seconds)
+                continue
+            try:
+                self._log(db, ids)
+            finally:
+                self._queue.task_done()
+
+    def _log(self, db: Database, ids: list[int] | None) -> None:
+        for attempt in range(STORE_RETRIES + 1):
+            try:
+                if ids is None:
+                    ids = left_pending(db, before=self.started)
+                ids = sorted(set(self._unlogged) | set(ids))
+                sync = sync_evaluations(db, settings=self.settings, evaluation_ids=ids)
+                if ids:
+                    log.info("MLflow %s", {"evaluations": ids, "in_mlflow": sync.logged, "mlflow_error": sync.error})
+                self._unlogged = not_in_mlflow(db, ids) if sync.pending else []
+                if not self._unlogged:
+                    self._retry_seconds = MLFLOW_RETRY_FIRST_SECONDS
+                return
+            except Exception as exc:  # the database away: try again, backing off, as a task would
+                delay = min(RETRY_BACKOFF_MAX_SECONDS, 2**attempt)
+                log.warning("could not log evaluations %s to MLflow (%s); again in %d s", ids, exc, delay)
+                time.sleep(delay)
+        log.warning("gave up logging evaluations %s to MLflow; 'prefeval sync' logs them", ids)
+
+
+def left_pending(db: Database, *, before) -> list[int]:
+    """Evaluations committed before ``before`` and not yet in MLflow."""
+    with db.reading() as session:
+        query = select(EvaluationRow.id).where(EvaluationRow.in_mlflow.is_(False), EvaluationRow.created_at < before)
+        return list(session.scalars(query.order_by(EvaluationRow.id)))
+
+
+def not_in_mlflow(db: Database, ids: list[int]) -> list[int]:
+    """Those of ``ids`` not yet in MLflow."""
+    with db.reading() as session:
+        query = select(EvaluationRow.id).where(EvaluationRow.in_mlflow.is_(False), EvaluationRow.id.in_(ids))
+        return list(session.scalars(query.order_by(EvaluationRow.id)))
+
+
+_BACKGROUND: dict[int, BackgroundSync] = {}
+_BACKGROUND_LOCK = threading.Lock()
+
+
+def background_sync(settings: Settings) -> BackgroundSync:
+    """This process's background sync (one per process: a forked pool child starts its own)."""
+    with _BACKGROUND_LOCK:
+        running = _BACKGROUND.get(os.getpid())
+        if running is None:
+            running = _BACKGROUND[os.getpid()] = BackgroundSync(settings)
+        return running
+
+
+def drain_background_sync(timeout: float) -> bool:
+    """Wait until this process's background sync logged what it was handed; True without one."""
+    running = _BACKGROUND.get(os.getpid())
+    return running is None or running.drain(timeout)

@@ -130,10 +130,10 @@ def test_demo_again_changes_nothing(demo):
 
 def test_a_failing_evaluation_fails_alone_with_its_reason(thesis_study, monkeypatch):
     """A job whose evaluation raises is retried up to the cap, then failed; the rest succeed."""
-    import workers.tasks
+    import service.running
 
     environ = thesis_study(PREFEVAL_MAX_ATTEMPTS="2", PREFEVAL_BROKER_URL="")
-    real = workers.tasks.evaluate
+    real = service.running.evaluate
     calls = []
 
     def evaluate(*, demonstrations, **kwargs):
@@ -142,7 +142,7 @@ def test_a_failing_evaluation_fails_alone_with_its_reason(thesis_study, monkeypa
             raise FloatingPointError("the reward diverged")
         return real(demonstrations=demonstrations, **kwargs)
 
-    monkeypatch.setattr(workers.tasks, "evaluate", evaluate)
+    monkeypatch.setattr(service.running, "evaluate", evaluate)
     result = invoke(environ, "submit", "thesis-sample", str(THESIS / "participants.jsonl"))
     assert result.exit_code == 0, result.output
     # The chunk failed whole, so each job was tried alone; P02 twice (the cap), then failed.

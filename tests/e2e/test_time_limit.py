@@ -11,10 +11,10 @@ SLOW = "P02-unadaptable"
 
 
 def test_a_job_over_the_time_limit_fails_with_the_reason_and_the_others_succeed(thesis_study, monkeypatch):
-    import workers.tasks
+    import service.running
 
     environ = thesis_study(PREFEVAL_BROKER_URL="", PREFEVAL_JOB_TIME_LIMIT_SECONDS="2")
-    real = workers.tasks.evaluate
+    real = service.running.evaluate
     calls, slow_stopped_after = [], []
 
     def evaluate(*, demonstrations, progress, **kwargs):
@@ -33,7 +33,7 @@ def test_a_job_over_the_time_limit_fails_with_the_reason_and_the_others_succeed(
         finally:
             slow_stopped_after.append(time.monotonic() - started)
 
-    monkeypatch.setattr(workers.tasks, "evaluate", evaluate)
+    monkeypatch.setattr(service.running, "evaluate", evaluate)
     result = invoke(environ, "submit", "thesis-sample", str(THESIS / "participants.jsonl"))
     assert result.exit_code == 0, result.output
     # The chunk ran past the limit and was split; the slow job alone ran past it again and

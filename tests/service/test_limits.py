@@ -38,7 +38,7 @@ def test_celery_time_limits_follow_the_setting(tmp_path):
 
 def test_the_heartbeat_stops_a_chunk_past_its_deadline(tmp_path):
     from service.jobs import Claim
-    from workers.tasks import Heartbeat, JobTimeLimit
+    from service.running import Heartbeat, JobTimeLimit
 
     settings, _ = make_settings(tmp_path, PREFEVAL_JOB_TIME_LIMIT_SECONDS="0.2")
     heartbeat = Heartbeat(None, Claim(token="t", study_id=1, jobs=[], failed=[]), settings, iterations=10)

@@ -207,11 +207,11 @@ def test_a_resubmitted_participant_turns_its_earlier_run_not_current(stored):
 def test_the_worker_logger_logs_what_was_left_pending_then_what_it_is_handed(stored):
     """A worker's MLflow thread: its first pass logs the evaluations committed before it
     started (an earlier process's leftovers), then each chunk handed over, once."""
-    from workers.tasks import MlflowLogger, left_pending
+    from service.sync import BackgroundSync, left_pending
 
     settings, db, _ = stored
     ids = [row.id for row, _ in rows(db)]
-    logger = MlflowLogger(settings)
+    logger = BackgroundSync(settings)
     assert logger.drain(120)
     assert all(row.in_mlflow for row, _ in rows(db))
     assert left_pending(db, before=logger.started) == []
