@@ -126,10 +126,11 @@ class Pipeline:
         worker.wait(timeout=30)
 
     def stop(self) -> None:
-        for worker in self.workers:  # all at once: each warm shutdown takes its time
-            worker.signal(signal.SIGTERM)
+        """Kills every worker: the test is over, and a warm shutdown would wait for its task."""
+        for worker in self.workers:  # all groups at once, then reap each
+            worker.signal(signal.SIGKILL)
         for worker in self.workers:
-            worker.stop(timeout=20)
+            worker.kill()
         self.db.dispose()
 
 
