@@ -8,7 +8,9 @@ it whole.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -50,6 +52,29 @@ class Pipeline:
         if check:
             assert result.returncode == 0, result.stdout + result.stderr
         return result
+
+    def invoke(self, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+        """``prefeval ARGS`` in this process (click's CliRunner) with the commands' environment
+        and folder: what ``cli`` does without an interpreter's start-up and imports each time.
+        For what a command prints or stores; where its exit as a process is what is checked
+        (exit code, one-line error), use ``cli``: here errors are raised, not printed.
+        """
+        from click.testing import CliRunner
+
+        from cli.main import cli
+
+        env: dict[str, str | None] = {k: None for k in os.environ if k.startswith(("PREFEVAL_", "MLFLOW_"))}
+        env.update(self.environ, MLFLOW_DISABLE_TELEMETRY="true")
+        saved = dict(os.environ)  # commands set variables of their own (MLflow's timeouts): none outlive it
+        try:
+            with contextlib.chdir(self.tmp_path):
+                result = CliRunner().invoke(cli, list(args), env=env, catch_exceptions=False)
+        finally:
+            os.environ.clear()
+            os.environ.update(saved)
+        if check:
+            assert result.exit_code == 0, result.stdout + result.stderr
+        return subprocess.CompletedProcess(["prefeval", *args], result.exit_code, result.stdout, result.stderr)
 
     def start_worker(self) -> Worker:
         worker = Worker(env=self.env, cwd=self.tmp_path, log=self.tmp_path / f"worker-{len(self.workers)}.log")
@@ -111,7 +136,7 @@ class Pipeline:
 
     def results(self, study: str) -> list[dict]:
         """``prefeval results STUDY --format jsonl``, one dict per evaluation."""
-        out = self.cli("results", study, "--format", "jsonl").stdout
+        out = self.invoke("results", study, "--format", "jsonl").stdout
         return [json.loads(line) for line in out.splitlines() if line.strip()]
 
     def stored_results(self, study: str) -> list[dict]:
