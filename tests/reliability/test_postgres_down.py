@@ -28,14 +28,15 @@ ADMIN = "admin-token-of-the-fault-test"
 
 
 def test_a_submit_while_postgres_refuses_fails_cleanly_and_writes_nothing(
-    postgres_proxy, pipeline, postgres_url, mlflow_server, tmp_path
+    postgres_proxy, pipeline, migrated_postgres_url, mlflow_server, tmp_path
 ):
-    proxied = through(postgres_proxy, postgres_url)
+    # The pipeline's own database (at head), reached through the proxy.
+    proxied = through(postgres_proxy, migrated_postgres_url)
     p = pipeline(PREFEVAL_DATABASE_URL=proxied, PREFEVAL_ADMIN_TOKEN=ADMIN)
     study = "postgres-down"
-    p.cli("study", "create", str(study_file(tmp_path, study)))
-    submit_token = p.cli("token", "create", study, "--scope", "submit").stdout.strip()
-    worker = p.start_worker()  # its database connections go through the proxy too
+    worker = p.start_worker()  # its database connections go through the proxy too; it starts meanwhile
+    p.invoke("study", "create", str(study_file(tmp_path, study)))
+    submit_token = p.invoke("token", "create", study, "--scope", "submit").stdout.strip()
     p.wait_ready()
     first, second = thesis_sets("first"), thesis_sets("second")
     first_file = write_sets(tmp_path / "first.jsonl", first)
@@ -97,9 +98,9 @@ def test_a_submit_while_postgres_refuses_fails_cleanly_and_writes_nothing(
     # Back: the same submits succeed; the worker, cut off meanwhile, finishes everything once.
     postgres_proxy.start()
     os.killpg(worker.pid, signal.SIGCONT)
-    out = p.cli("submit", study, str(first_file), "--wait").stdout
+    out = p.invoke("submit", study, str(first_file), "--wait").stdout
     assert "3 job(s), 3 new" in out
-    out = p.cli("submit", study, str(second_file), "--wait").stdout
+    out = p.invoke("submit", study, str(second_file), "--wait").stdout
     assert "3 job(s), 0 new, 3 already submitted" in out
     again = post(first, submit_token)
     assert again.status_code == 202 and again.json()["new_job_ids"] == [], again.text
@@ -111,14 +112,17 @@ def test_a_submit_while_postgres_refuses_fails_cleanly_and_writes_nothing(
     assert_one_run_each(mlflow_server, study, p.stored_results(study))
 
 
-def test_a_message_delivered_while_postgres_is_down_is_not_dropped(postgres_proxy, pipeline, postgres_url, tmp_path):
-    p = pipeline(PREFEVAL_DATABASE_URL=through(postgres_proxy, postgres_url), PREFEVAL_REQUEUE_AFTER_SECONDS=600)
+def test_a_message_delivered_while_postgres_is_down_is_not_dropped(
+    postgres_proxy, pipeline, migrated_postgres_url, tmp_path
+):
+    proxied = through(postgres_proxy, migrated_postgres_url)
+    p = pipeline(PREFEVAL_DATABASE_URL=proxied, PREFEVAL_REQUEUE_AFTER_SECONDS=600)
     study = "postgres-down-at-delivery"
-    p.cli("study", "create", str(study_file(tmp_path, study)))
-    worker = p.start_worker()
+    worker = p.start_worker()  # it starts up while the study is made
+    p.invoke("study", "create", str(study_file(tmp_path, study)))
     p.wait_ready()
     os.killpg(worker.pid, signal.SIGSTOP)  # the message waits in Redis
-    p.cli("submit", study, str(write_sets(tmp_path / "batch.jsonl", thesis_sets())))
+    p.invoke("submit", study, str(write_sets(tmp_path / "batch.jsonl", thesis_sets())))
     postgres_proxy.stop()
     os.killpg(worker.pid, signal.SIGCONT)  # the worker takes the message while PostgreSQL is down
     # The task cannot claim: it sends its message again with a back-off instead of dropping it.
