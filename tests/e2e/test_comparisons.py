@@ -46,14 +46,14 @@ def test_a_comparisons_study_through_the_queue_sql_mlflow_and_suggestions(pipeli
     )
     (tmp_path / "teachers.yaml").write_text(TEACHERS)
     p = pipeline(PREFEVAL_CHUNK_SIZE=2)  # two chunks: the learner runs batched in each
-    p.cli("study", "create", str(study))
-    p.cli(
+    p.start_worker()  # it starts up while the study is made and the comparers simulated
+    p.invoke("study", "create", str(study))
+    p.invoke(
         "simulate", "--env", str(THESIS / "environment.yaml"), "--teachers", str(tmp_path / "teachers.yaml"),
         "--out", str(tmp_path / "sets.jsonl"), "--config", str(study),
     )
-    p.start_worker()
     p.wait_ready()
-    out = p.cli("submit", "pairs", str(tmp_path / "sets.jsonl"), "--wait").stdout
+    out = p.invoke("submit", "pairs", str(tmp_path / "sets.jsonl"), "--wait").stdout
     assert "4 job(s), 4 new" in out
     jobs = p.jobs()
     assert {j.state for j in jobs} == {"succeeded"} and all(j.attempts == 1 for j in jobs)
@@ -81,7 +81,7 @@ def test_a_comparisons_study_through_the_queue_sql_mlflow_and_suggestions(pipeli
         # float32 sums in another batch shape (chunks of 2 here, 4 in-process) differ in the last digits.
         assert np.allclose(evaluation.member_rewards, mine.member_rewards, atol=5e-3)
         assert len(evaluation.training_curve["comparison_loss"]) == COMPARISONS["iterations"]
-    header = p.cli("results", "pairs", "--format", "csv").stdout.splitlines()[0].split(",")
+    header = p.invoke("results", "pairs", "--format", "csv").stdout.splitlines()[0].split(",")
     assert {"learner", "comparison_accuracy", "ensemble_disagreement"} <= set(header)
 
     # MLflow: the learner, the comparison figures and the comparison learning curve.
@@ -100,10 +100,10 @@ def test_a_comparisons_study_through_the_queue_sql_mlflow_and_suggestions(pipeli
         assert curve[-1].value < curve[0].value  # it learned
 
     # The same file again is the same four jobs.
-    assert "4 job(s), 0 new, 4 already submitted" in p.cli("submit", "pairs", str(tmp_path / "sets.jsonl")).stdout
+    assert "4 job(s), 0 new, 4 already submitted" in p.invoke("submit", "pairs", str(tmp_path / "sets.jsonl")).stdout
 
     # Suggestions through the API (a read token) and the command line: the same document.
-    token = p.cli("token", "create", "pairs", "--scope", "read").stdout.strip()
+    token = p.invoke("token", "create", "pairs", "--scope", "read").stdout.strip()
     participant = rows[0]["participant"]
     with TestClient(create_app(p.settings)) as api:
         answer = api.get(
@@ -124,6 +124,6 @@ def test_a_comparisons_study_through_the_queue_sql_mlflow_and_suggestions(pipeli
     assert not any(frozenset((json.dumps(s["a"]), json.dumps(s["b"]))) in answered for s in document["suggestions"])
     assert max(s["disagreement"] for s in document["suggestions"]) > 0
     assert (newcomer["ensemble"], newcomer["answered"], newcomer["evaluation_job"]) == (0, 0, None)
-    assert json.loads(p.cli("suggest", "pairs", participant, "--n", "6", "--json").stdout) == document
-    table = p.cli("suggest", "pairs", participant, "--n", "2").stdout
+    assert json.loads(p.invoke("suggest", "pairs", participant, "--n", "6", "--json").stdout) == document
+    table = p.invoke("suggest", "pairs", participant, "--n", "2").stdout
     assert f"participant {participant}: 20 comparison(s) answered" in table and "disagreement" in table

@@ -17,19 +17,19 @@ pytestmark = pytest.mark.slow
 
 def test_two_workers_finish_every_job_exactly_once(pipeline, tmp_path):
     p = pipeline(upgrade_by_cli=True, PREFEVAL_CHUNK_SIZE=3)
-    p.cli("study", "create", str(THESIS / "study.yaml"))
-    p.start_worker(), p.start_worker()
+    p.start_worker(), p.start_worker()  # after the upgrade (they check the schema), while the study is made
+    p.invoke("study", "create", str(THESIS / "study.yaml"))
     p.wait_ready()
     sets = thesis_sets(copies=8)  # 24 participants, 8 messages of 3
     batch_file = write_sets(tmp_path / "batch.jsonl", sets)
-    out = p.cli("submit", "thesis-sample", str(batch_file), "--wait").stdout
+    out = p.invoke("submit", "thesis-sample", str(batch_file), "--wait").stdout
     assert "24 job(s), 24 new" in out
     jobs = p.jobs()
     assert len(jobs) == 24 and {j.state for j in jobs} == {"succeeded"}
     assert all(j.attempts == 1 for j in jobs), "no job ran twice"
     assert sorted(p.evaluations_per_set().values()) == [1] * 24
     assert len({j.worker for j in jobs}) >= 2, "both workers took jobs"
-    rows = [json.loads(line) for line in p.cli("results", "thesis-sample", "--format", "jsonl").stdout.splitlines()]
+    rows = [json.loads(line) for line in p.invoke("results", "thesis-sample", "--format", "jsonl").stdout.splitlines()]
     verdicts = {r["participant"].split("-", 1)[1]: r["verdict"] for r in rows}
     assert verdicts == {"P01-adaptable": "adaptable", "P02-unadaptable": "unadaptable", "P03-optimal": "adaptable"}
     # One answer on every path: workers learning in chunks of 3 stored what one evaluate call of
@@ -38,7 +38,7 @@ def test_two_workers_finish_every_job_exactly_once(pipeline, tmp_path):
 
     # The same batch again: the same jobs, nothing new, nothing run again.
     counts = row_counts(p.db)
-    again = p.cli("submit", "thesis-sample", str(batch_file)).stdout
+    again = p.invoke("submit", "thesis-sample", str(batch_file)).stdout
     assert "24 job(s), 0 new, 24 already submitted" in again
     assert row_counts(p.db) == counts
 
@@ -62,18 +62,19 @@ def test_two_workers_finish_every_job_exactly_once(pipeline, tmp_path):
 
 
 def test_a_worker_killed_mid_job_the_job_still_finishes_once(pipeline, tmp_path):
-    # A long IRL run (no early stop), so that the worker is surely killed in the middle of it.
+    # A long IRL run (no early stop), so that the worker is surely killed in the middle of it
+    # (it is killed just past 5 %: 1500 iterations leave seconds of margin on a loaded machine).
     study = tmp_path / "slow.yaml"
     study.write_text(
         f"name: slow\nenvironment: {THESIS / 'environment.yaml'}\nreward_observability: full\n"
-        "irl: {iterations: 3000, tolerance: 0.0}\n"
+        "irl: {iterations: 1500, tolerance: 0.0}\n"
     )
     p = pipeline()
-    p.cli("study", "create", str(study))
-    first = p.start_worker()
+    first = p.start_worker()  # it starts up while the study is made
+    p.invoke("study", "create", str(study))
     p.wait_ready()
     sets = thesis_sets()[:1]
-    p.cli("submit", "slow", str(write_sets(tmp_path / "one.jsonl", sets)))
+    p.invoke("submit", "slow", str(write_sets(tmp_path / "one.jsonl", sets)))
     job = p.wait_for(
         lambda: next((j for j in p.jobs() if j.state == "running" and j.progress > 0.05), None), 120, "the job to run"
     )

@@ -27,9 +27,9 @@ MAX_ATTEMPTS = 2
 def test_one_failing_evaluation_fails_alone_and_the_rest_of_its_chunk_succeeds(pipeline, mlflow_server, tmp_path):
     p = pipeline(PREFEVAL_CHUNK_SIZE=16, PREFEVAL_MAX_ATTEMPTS=MAX_ATTEMPTS)
     study = "failing-job"
-    p.cli("study", "create", str(study_file(tmp_path, study)))
+    p.invoke("study", "create", str(study_file(tmp_path, study)))
     sets = thesis_sets(copies=2)  # 6 participants
-    out = p.cli("submit", study, str(write_sets(tmp_path / "batch.jsonl", sets))).stdout
+    out = p.invoke("submit", study, str(write_sets(tmp_path / "batch.jsonl", sets))).stdout
     assert "6 job(s), 6 new" in out
     import redis
 
@@ -65,7 +65,7 @@ def test_one_failing_evaluation_fails_alone_and_the_rest_of_its_chunk_succeeds(p
     assert victim_set not in per_set
     assert sorted(per_set) == sorted(j.demonstration_set_id for j in others) and set(per_set.values()) == {1}
 
-    status = p.cli("status", study).stdout
+    status = p.invoke("status", study).stdout
     assert "succeeded 5, failed 1" in status
     line = next(line for line in status.splitlines() if line.strip().startswith("failed"))
     assert f"job {job.id} {victim}: failed after {MAX_ATTEMPTS} attempt(s):" in line

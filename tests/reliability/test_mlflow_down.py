@@ -35,14 +35,14 @@ def test_evaluations_made_while_mlflow_is_down_are_logged_once_by_sync(pipeline,
 def _run(pipeline, tmp_path, server: MlflowServer) -> None:
     p = pipeline(MLFLOW_TRACKING_URI=server.url, PREFEVAL_TRACKING_TIMEOUT_SECONDS=2, PREFEVAL_CHUNK_SIZE=3)
     study = "mlflow-down"
-    p.cli("study", "create", str(study_file(tmp_path, study)))
-    worker = p.start_worker()
+    worker = p.start_worker()  # it starts up while the study is made
+    p.invoke("study", "create", str(study_file(tmp_path, study)))
     server.wait_healthy()
     p.wait_ready()
 
     def submit(prefix: str) -> list[str]:
         sets = thesis_sets(prefix)
-        p.cli("submit", study, str(write_sets(tmp_path / f"{prefix}.jsonl", sets)), "--wait")
+        p.invoke("submit", study, str(write_sets(tmp_path / f"{prefix}.jsonl", sets)), "--wait")
         return [s.participant for s in sets]
 
     # Up: the worker logs each evaluation right after its commit.
@@ -71,7 +71,7 @@ def _run(pipeline, tmp_path, server: MlflowServer) -> None:
         assert rows[participant]["in_mlflow"] is True and rows[participant]["mlflow_run_id"]
     for participant in pending:
         assert rows[participant]["in_mlflow"] is False and rows[participant]["mlflow_run_id"] is None
-    status = p.cli("status", study).stdout
+    status = p.invoke("status", study).stdout
     assert "succeeded 9, failed 0" in status
     assert "6 evaluation(s) not yet in MLflow; 'prefeval sync' logs them" in status
 
@@ -85,9 +85,9 @@ def _run(pipeline, tmp_path, server: MlflowServer) -> None:
     # Back (the same store): one sync logs what the worker's own retries have not yet, a
     # second logs nothing; either way one run each.
     server.start()
-    assert "evaluation(s) logged to MLflow" in p.cli("sync").stdout  # what the worker does not hold
+    assert "evaluation(s) logged to MLflow" in p.invoke("sync").stdout  # what the worker does not hold
     p.wait_in_mlflow(9)  # the worker's retry logs the rest (it holds its rows while it logs them)
-    assert "0 evaluation(s) logged to MLflow, 0 still pending" in p.cli("sync").stdout
+    assert "0 evaluation(s) logged to MLflow, 0 still pending" in p.invoke("sync").stdout
 
     results = p.stored_results(study)
     assert_one_run_each(server, study, results)
@@ -105,15 +105,15 @@ def test_mlflow_going_down_in_the_middle_of_logging_makes_no_second_run(pipeline
     try:
         p = pipeline(MLFLOW_TRACKING_URI=f"http://127.0.0.1:{proxy.port}", PREFEVAL_TRACKING_TIMEOUT_SECONDS=2)
         study = "mlflow-cut-mid-logging"
-        p.cli("study", "create", str(study_file(tmp_path, study)))
-        worker = p.start_worker()
+        worker = p.start_worker()  # it starts up while the study is made
+        p.invoke("study", "create", str(study_file(tmp_path, study)))
         p.wait_ready()
-        p.cli("submit", study, str(write_sets(tmp_path / "batch.jsonl", thesis_sets())), "--wait")
+        p.invoke("submit", study, str(write_sets(tmp_path / "batch.jsonl", thesis_sets())), "--wait")
         p.wait_for(lambda: "'in_mlflow': 0" in p.log_of(worker), 30, "the worker to give up on MLflow")
         assert proxy.tripped.is_set()
         proxy.start()
         # sync and the worker's own retry share the work (each skips rows the other holds).
-        assert "still pending" in p.cli("sync").stdout
+        assert "still pending" in p.invoke("sync").stdout
         p.wait_in_mlflow(3)
         runs = mlflow_server.evaluation_runs(study)
         assert Counter(r.data.tags["participant"] for r in runs) == Counter(s.participant for s in thesis_sets())

@@ -20,12 +20,12 @@ def test_jobs_whose_messages_a_redis_restart_lost_are_published_again(own_redis,
     p = pipeline(PREFEVAL_BROKER_URL=own_redis.url, PREFEVAL_CHUNK_SIZE=2, PREFEVAL_REQUEUE_AFTER_SECONDS=2)
     queue = p.settings.queue
     fast, slow = "redis-restart", "redis-restart-slow"
-    p.cli("study", "create", str(study_file(tmp_path, fast)))
-    p.cli("study", "create", str(study_file(tmp_path, slow, SLOW_IRL)))
+    p.invoke("study", "create", str(study_file(tmp_path, fast)))
+    p.invoke("study", "create", str(study_file(tmp_path, slow, SLOW_IRL)))
 
     # 1. A batch submitted while no worker runs: its messages sit in Redis, then Redis restarts.
     first = thesis_sets("A", copies=2)  # 6 sets, 3 messages of 2
-    p.cli("submit", fast, str(write_sets(tmp_path / "first.jsonl", first)))
+    p.invoke("submit", fast, str(write_sets(tmp_path / "first.jsonl", first)))
     assert own_redis.client().llen(queue) == 3
     own_redis.kill()
     own_redis.start()
@@ -38,7 +38,7 @@ def test_jobs_whose_messages_a_redis_restart_lost_are_published_again(own_redis,
 
     # 2. Redis restarts again under running workers: two chunks under way, one waiting in Redis.
     second = thesis_sets("B", copies=2)
-    p.cli("submit", slow, str(write_sets(tmp_path / "second.jsonl", second)))
+    p.invoke("submit", slow, str(write_sets(tmp_path / "second.jsonl", second)))
     p.wait_for(lambda: sum(j.state == "running" for j in p.jobs()) == 4, 120, "two chunks under way")
     assert sum(j.state == "queued" for j in p.jobs()) == 2
     assert own_redis.client().llen(queue) == 1, "the third chunk's message waits in Redis"
@@ -49,7 +49,7 @@ def test_jobs_whose_messages_a_redis_restart_lost_are_published_again(own_redis,
 
     # 3. The reconnected workers take a batch published after the restart.
     third = thesis_sets("C")
-    out = p.cli("submit", fast, str(write_sets(tmp_path / "third.jsonl", third)), "--wait").stdout
+    out = p.invoke("submit", fast, str(write_sets(tmp_path / "third.jsonl", third)), "--wait").stdout
     assert "3 job(s), 3 new" in out
     total = len(first) + len(second) + len(third)
     jobs = p.wait_all_finished(total, timeout=60)

@@ -27,11 +27,11 @@ def test_a_worker_killed_mid_chunk_the_chunk_finishes_once_elsewhere(pipeline, m
     lease = 4 if what == "worker_group" else 300
     p = pipeline(PREFEVAL_CHUNK_SIZE=3, PREFEVAL_LEASE_SECONDS=lease)
     study = f"killed-{what.replace('_', '-')}"
-    p.cli("study", "create", str(study_file(tmp_path, study, SLOW_IRL)))
-    workers = [p.start_worker(), p.start_worker()]
+    workers = [p.start_worker(), p.start_worker()]  # they start up while the study is made
+    p.invoke("study", "create", str(study_file(tmp_path, study, SLOW_IRL)))
     p.wait_ready()
     sets = thesis_sets(copies=2)  # 6 participants: two chunks of 3, one for each worker
-    p.cli("submit", study, str(write_sets(tmp_path / "batch.jsonl", sets)))
+    p.invoke("submit", study, str(write_sets(tmp_path / "batch.jsonl", sets)))
 
     def claimed():
         return [j for j in p.jobs() if j.state == "running"] or None
