@@ -13,7 +13,7 @@ $(BIN)/python:
 # torch first, pinned, so that no loose requirement pulls a multi-GB CUDA build.
 $(VENV)/.installed: $(BIN)/python pyproject.toml
 	$(BIN)/pip install $(TORCH)
-	$(BIN)/pip install -e '.[test]'
+	$(BIN)/pip install -e '.[test,lint]'
 	touch $@
 
 install: $(VENV)/.installed
@@ -22,7 +22,7 @@ test: install
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 # ruff over the whole tree, mypy over the packages pyproject.toml names ([tool.mypy] files:
-# strict on prefeval/, basic on service/, workers/, cli/). Both come with the 'test' extra.
+# strict on prefeval/, basic on service/, workers/, cli/). Both come with the 'lint' extra.
 # Both always run, so one pass lists every finding; either failing fails the target.
 lint: install
 	@status=0; \
