@@ -4,18 +4,30 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH := torch==2.13.0
 
-.PHONY: install test lint demo bench bench-pipeline clean
+.PHONY: install install-runtime lock test lint demo bench bench-pipeline clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --upgrade pip
 
-# torch first, pinned, so that no loose requirement pulls a multi-GB CUDA build.
-$(VENV)/.installed: $(BIN)/python pyproject.toml
-	$(BIN)/pip install $(TORCH)
-	$(BIN)/pip install -e '.[test,lint]'
+# torch first, pinned, --no-deps: no loose requirement then pulls a multi-GB CUDA build, and
+# its dependencies come from the lock. Everything else is the hashed lock of requirements/
+# (make lock), then prefeval itself, editable, without dependencies.
+# install-runtime (make demo): the runtime lock only. install (make test, make lint): the
+# same pins plus the test and lint extras.
+$(VENV)/.installed-runtime: $(BIN)/python pyproject.toml requirements/runtime.txt
+	$(BIN)/pip install --no-deps $(TORCH)
+	$(BIN)/pip install --require-hashes -r requirements/runtime.txt
+	$(BIN)/pip install --no-deps -e .
+	$(BIN)/pip check
 	touch $@
 
+$(VENV)/.installed: $(VENV)/.installed-runtime requirements/dev.txt
+	$(BIN)/pip install --require-hashes -r requirements/dev.txt
+	$(BIN)/pip check
+	touch $@
+
+install-runtime: $(VENV)/.installed-runtime
 install: $(VENV)/.installed
 
 test: install
@@ -34,12 +46,13 @@ lint: install
 # ends by writing the study report to demo/report/ and printing where report.html is.
 # DEMO_DIR=... runs it elsewhere; running it again changes nothing but the report's date.
 DEMO_DIR ?= demo
-demo: install
+demo: install-runtime
 	mkdir -p $(DEMO_DIR)
 	cd $(DEMO_DIR) && env -u PREFEVAL_DATABASE_URL -u PREFEVAL_BROKER_URL -u MLFLOW_TRACKING_URI $(CURDIR)/$(BIN)/prefeval demo
 
 # make bench: the benchmarks in their own venv, so that imitation (the 'bench' extra) and its
-# dependencies never enter .venv. torch first, pinned, as above. Results: bench/results/.
+# dependencies never enter .venv. torch first, pinned, then requirements/bench.txt, as above.
+# Results: bench/results/.
 # BENCH_ARGS=--quick for a fast run.
 BENCH_VENV := .venv-bench
 BENCH_BIN := $(BENCH_VENV)/bin
@@ -50,9 +63,11 @@ $(BENCH_BIN)/python:
 	echo '*' > $(BENCH_VENV)/.gitignore
 	$(BENCH_BIN)/pip install --upgrade pip
 
-$(BENCH_VENV)/.installed: $(BENCH_BIN)/python pyproject.toml
-	$(BENCH_BIN)/pip install $(TORCH)
-	$(BENCH_BIN)/pip install -e '.[bench]'
+$(BENCH_VENV)/.installed: $(BENCH_BIN)/python pyproject.toml requirements/bench.txt
+	$(BENCH_BIN)/pip install --no-deps $(TORCH)
+	$(BENCH_BIN)/pip install --require-hashes -r requirements/bench.txt
+	$(BENCH_BIN)/pip install --no-deps -e .
+	$(BENCH_BIN)/pip check
 	touch $@
 
 bench: $(BENCH_VENV)/.installed
@@ -67,6 +82,34 @@ bench-pipeline: install
 	$(BIN)/python bench/queue_throughput.py $(BENCH_ARGS)
 	$(BIN)/python bench/api_load.py $(BENCH_ARGS)
 	$(BIN)/python bench/mlflow_logging.py --server $(BENCH_ARGS)
+
+# make lock: the hashed lock files requirements/*.txt from pyproject.toml, with pip-compile
+# in a venv of its own; existing pins are kept unless LOCK_ARGS=--upgrade. runtime.txt is
+# the dependencies, dev.txt adds the test and lint extras, bench.txt the bench extra; both
+# are constrained to runtime.txt's pins, so every venv runs the same runtime versions.
+# torch is resolved, pinned to $(TORCH), so that its own dependencies are locked, but left out
+# of the files (installed first, above). For that pip must find torch's CPU build: the
+# development machine's PIP_FIND_LINKS has it; elsewhere set
+# PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu. A CUDA build would bring
+# nvidia-* packages: the recipe fails on them.
+LOCK_VENV := .venv-lock
+LOCK_BIN := $(LOCK_VENV)/bin
+LOCK_ARGS ?=
+COMPILE := CUSTOM_COMPILE_COMMAND="make lock" $(LOCK_BIN)/pip-compile --quiet --generate-hashes \
+	--strip-extras --unsafe-package torch --no-emit-index-url --no-emit-find-links \
+	-c $(LOCK_VENV)/torch.txt $(LOCK_ARGS)
+
+$(LOCK_BIN)/pip-compile:
+	$(PYTHON) -m venv $(LOCK_VENV)
+	echo '*' > $(LOCK_VENV)/.gitignore
+	$(LOCK_BIN)/pip install --upgrade pip pip-tools==7.7.0
+
+lock: $(LOCK_BIN)/pip-compile
+	echo '$(TORCH)' > $(LOCK_VENV)/torch.txt
+	$(COMPILE) -o requirements/runtime.txt pyproject.toml
+	$(COMPILE) -c requirements/runtime.txt --extra test --extra lint -o requirements/dev.txt pyproject.toml
+	$(COMPILE) -c requirements/runtime.txt --extra bench -o requirements/bench.txt pyproject.toml
+	! grep -n '^nvidia-\|^torch==' requirements/*.txt
 
 clean:
 	rm -rf $(VENV) build *.egg-info $(DEMO_DIR)

@@ -1,4 +1,5 @@
-"""pyproject.toml declares what the code imports, and nothing it does not.
+"""pyproject.toml declares what the code imports, and nothing it does not; the lock files
+agree with it.
 
 Every top-level import of a third-party module in the packages must come from a runtime
 dependency, and every one in tests/ from a runtime or a 'test' dependency: one that arrives
@@ -96,4 +97,53 @@ def test_every_runtime_dependency_is_imported():
 def test_every_test_dependency_is_imported():
     unused = declared("test") - declared() - imported_distributions(third_party_imports("tests"))
     assert not unused, f"'test' extra entries that no test imports: {sorted(unused)}"
+
+
+# --------------------------------------------------------------------------- the lock files
+
+LOCKS = {"runtime": (), "dev": ("test", "lint"), "bench": ("bench",)}
+"""requirements/<name>.txt and the extras it adds to the dependencies (make lock)."""
+
+
+def pins(name: str) -> dict[str, str]:
+    text = (ROOT / "requirements" / f"{name}.txt").read_text()
+    return {canonical(m[1]): m[2] for m in re.finditer(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;\\]+)", text, re.M)}
+
+
+@pytest.mark.parametrize("name", LOCKS)
+def test_lock_is_hashed_and_leaves_torch_out(name):
+    text = (ROOT / "requirements" / f"{name}.txt").read_text()
+    entries = re.split(r"\n(?=[A-Za-z0-9])", text.split("\n", 1)[1])
+    unhashed = [e.split()[0] for e in entries if re.match(r"[A-Za-z0-9]", e) and "--hash=sha256:" not in e]
+    assert not unhashed, f"requirements/{name}.txt pins without a hash: {unhashed}"
+    # torch is installed first, pinned, from its CPU build; a CUDA build would bring nvidia-*.
+    locked = pins(name)
+    assert "torch" not in locked
+    assert not [p for p in locked if p.startswith(("nvidia-", "triton"))], f"a CUDA torch in requirements/{name}.txt"
+
+
+@pytest.mark.parametrize("name", LOCKS)
+def test_lock_agrees_with_pyproject(name):
+    """A requirement edited in pyproject.toml without `make lock` fails here."""
+    requirements = list(project()["dependencies"])
+    for extra in LOCKS[name]:
+        requirements += project()["optional-dependencies"][extra]
+    locked = pins(name)
+    problems = []
+    for requirement in map(Requirement, requirements):
+        key = canonical(requirement.name)
+        if key == "torch":
+            continue
+        if key not in locked:
+            problems.append(f"{requirement} is not locked")
+        elif not requirement.specifier.contains(locked[key], prereleases=True):
+            problems.append(f"{requirement} is locked at {locked[key]}")
+    assert not problems, f"requirements/{name}.txt is out of date (make lock): {problems}"
+
+
+@pytest.mark.parametrize("name", [n for n in LOCKS if n != "runtime"])
+def test_locks_share_the_runtime_pins(name):
+    runtime, other = pins("runtime"), pins(name)
+    differ = {p: (v, other.get(p)) for p, v in runtime.items() if other.get(p) != v}
+    assert not differ, f"requirements/{name}.txt moves runtime pins (runtime, {name}): {differ}"
 
