@@ -120,7 +120,7 @@ from _pipeline import (  # noqa: E402
 from tests.harness import Process, Worker, command_environment, free_port  # noqa: E402
 
 THESIS = REPO_ROOT / "examples" / "thesis"
-CODE_DIRS = ("prefeval", "service", "workers", "cli", "migrations")
+CODE_DIRS = ("prefeval", "service", "workers", "cli")
 STUDY = "thesis-load"
 WARM_UP_STUDY = "thesis-load-warmup"
 

@@ -21,7 +21,8 @@ from service.errors import StoreUnavailable
 from service.models import Base
 from service.settings import Settings, hide_passwords
 
-MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
+# Package data (pyproject.toml), so that a non-editable install has them too.
+MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 
 
 def _sqlite_pragmas(dbapi_connection, _record) -> None:
@@ -230,7 +231,7 @@ def upgrade(settings: Settings, revision: str = "head") -> tuple[str | None, str
 
 
 def migration_head() -> str | None:
-    """The newest revision in migrations/ (None only were there no revisions at all)."""
+    """The newest revision in service/migrations/ (None only were there no revisions at all)."""
     from alembic.config import Config
     from alembic.script import ScriptDirectory
 

@@ -1,5 +1,5 @@
-"""pyproject.toml declares what the code imports, and nothing it does not; the lock files
-agree with it.
+"""pyproject.toml declares what the code imports, the lock files agree with it, and the wheel
+carries the migrations.
 
 Every top-level import of a third-party module in the packages must come from a runtime
 dependency, and every one in tests/ from a runtime or a 'test' dependency: one that arrives
@@ -147,3 +147,26 @@ def test_locks_share_the_runtime_pins(name):
     differ = {p: (v, other.get(p)) for p, v in runtime.items() if other.get(p) != v}
     assert not differ, f"requirements/{name}.txt moves runtime pins (runtime, {name}): {differ}"
 
+
+# --------------------------------------------------------------------------- package data
+
+
+def test_wheel_carries_every_migration_file():
+    """service/migrations/ is not a package: only [tool.setuptools.package-data] puts it in."""
+    from fnmatch import fnmatch
+
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    patterns = tool["package-data"]["service"]
+    files = [p.relative_to(ROOT / "service").as_posix() for p in (ROOT / "service" / "migrations").rglob("*")
+             if p.is_file() and "__pycache__" not in p.parts]
+    assert "migrations/env.py" in files and "migrations/script.py.mako" in files
+    left_out = [f for f in files if not any(fnmatch(f, pattern) and f.count("/") == pattern.count("/")
+                                            for pattern in patterns)]
+    assert not left_out, f"package data leaves these out of the wheel: {left_out}"
+
+
+def test_migrations_are_found_inside_the_package():
+    from service import db
+
+    assert db.MIGRATIONS == ROOT / "service" / "migrations"
+    assert (db.MIGRATIONS / "env.py").is_file()

@@ -551,7 +551,7 @@ def test_dockerignore_keeps_local_state_out(path):
 
 def test_dockerignore_keeps_what_the_install_needs():
     project = pyproject()
-    needed = ["pyproject.toml", project["project"]["readme"], "migrations/env.py"]
+    needed = ["pyproject.toml", project["project"]["readme"], "service/migrations/env.py"]
     for package in project["tool"]["setuptools"]["packages"]["find"]["include"]:
         needed.append(package.rstrip("*") + "/__init__.py")
     patterns = ignore_patterns()
