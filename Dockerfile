@@ -7,15 +7,21 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
-# torch first, pinned, from the CPU index: the project's loose `torch` requirement is then
-# already met, so pip never pulls a multi-GB CUDA build. Its own layer, cached across code edits.
-RUN pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
+# torch first, pinned, from the CPU index, without its dependencies: the runtime lock has
+# them, and the project's `torch` requirement is then already met, so pip never pulls a
+# multi-GB CUDA build. Its own layer, cached across code and lock edits.
+RUN pip install --no-deps torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
 
 WORKDIR /app
+# The locked dependencies (make lock), hashed, before the code: a code edit leaves this layer
+# cached, only a lock edit rebuilds it.
+COPY requirements/runtime.txt /app/requirements/runtime.txt
+RUN pip install --require-hashes -r requirements/runtime.txt
+
 COPY . /app
-# Editable, so that the Alembic `migrations/` folder at the repository root stays next to the
-# packages that look for it.
-RUN pip install -e .
+# Not editable, and no dependencies left to fetch: the Alembic scripts are package data
+# (service/migrations/), and pip check fails the build on a lock that misses one.
+RUN pip install --no-deps . && pip check
 
 # Not root. /mlartifacts is created here, owned by that user, so that the named volume
 # docker-compose.yml mounts there (MLflow's artifact store) starts out writable by it.

@@ -496,15 +496,33 @@ def test_dockerfile_installs_pinned_cpu_torch_first():
     assert first == 0, f"{installs[0][1]!r} is pip-installed before torch"
     assert "--index-url https://download.pytorch.org/whl/cpu" in " ".join(shlex.split(cmd))
 
-    editable = [(n, i) for n, (i, cmd) in enumerate(installs)
-                if re.search(r"\s-e\s+['\"]?\.(\[[^\]]*\])?['\"]?(\s|$)", cmd + " ")]
-    assert editable, "the project is not installed with `pip install -e .`"
-    assert first < editable[0][0]
+    # Without torch's dependencies: the lock, installed next, holds them, hashed.
+    assert "--no-deps" in shlex.split(cmd)
     instructions = dockerfile_instructions()
-    copies = [i for i, (ins, args) in enumerate(instructions)
-              if ins == "COPY" and args.split()[0] == "." and args.split()[-1] in ("/app", "/app/", ".", "./")]
-    assert copies and copies[0] < editable[0][1], "the repository is not copied to /app before `pip install -e .`"
-    # The pin satisfies pyproject's torch range, so `pip install -e .` keeps it.
+    copies = [(i, args.split()) for i, (ins, args) in enumerate(instructions) if ins == "COPY"]
+    code = [i for i, args in copies if args[0] == "." and args[-1] in ("/app", "/app/", ".", "./")]
+    assert code, "the repository is not copied to /app"
+
+    # The runtime lock is copied alone and installed, hash-checked, before the code: a code
+    # edit then leaves the dependency layer cached.
+    locks = [(n, i) for n, (i, c) in enumerate(installs) if "requirements/runtime.txt" in shlex.split(c)]
+    assert locks, "the Dockerfile does not install requirements/runtime.txt"
+    lock_n, lock_i = locks[0]
+    assert first < lock_n and "--require-hashes" in shlex.split(installs[lock_n][1])
+    assert any(i < lock_i and args[0] == "requirements/runtime.txt" for i, args in copies), (
+        "requirements/runtime.txt is not copied on its own before it is installed"
+    )
+    assert lock_i < code[0], "the code is copied before the dependencies are installed"
+
+    # The project: after the code, not editable (its migrations are package data), and with
+    # nothing left to fetch.
+    project = [(n, i, c) for n, (i, c) in enumerate(installs)
+               if re.search(r"\s['\"]?\.(\[[^\]]*\])?['\"]?(\s|$)", c + " ")]
+    assert project, "the project is not pip-installed from /app"
+    for _, i, c in project:
+        assert i > code[0] and " -e " not in f" {c} " and "--editable" not in c, f"{c!r}: editable or before the code"
+        assert "--no-deps" in shlex.split(c), f"{c!r} may resolve dependencies outside the lock"
+    # The pin satisfies pyproject's torch range, so that pip check passes.
     requirement = next(Requirement(r) for r in pyproject()["project"]["dependencies"]
                        if Requirement(r).name == "torch")
     assert requirement.specifier.contains(pin.split("==", 1)[1], prereleases=True)
@@ -541,8 +559,8 @@ def ignored(path: str, patterns: list[str]) -> bool:
 
 
 @pytest.mark.parametrize("path", [
-    ".venv/bin/python", ".venv-bench/bin/python", ".git/HEAD", "mlruns/0/meta.yaml", "prefeval.db",
-    "mlflow.db", "bench/results/run.json", "prefeval/__pycache__/mdp.cpython-311.pyc",
+    ".venv/bin/python", ".venv-bench/bin/python", ".venv-lock/bin/python", ".git/HEAD", "mlruns/0/meta.yaml",
+    "prefeval.db", "mlflow.db", "bench/results/run.json", "prefeval/__pycache__/mdp.cpython-311.pyc",
     "prefeval.egg-info/PKG-INFO",
 ])
 def test_dockerignore_keeps_local_state_out(path):
@@ -551,7 +569,7 @@ def test_dockerignore_keeps_local_state_out(path):
 
 def test_dockerignore_keeps_what_the_install_needs():
     project = pyproject()
-    needed = ["pyproject.toml", project["project"]["readme"], "service/migrations/env.py"]
+    needed = ["pyproject.toml", project["project"]["readme"], "service/migrations/env.py", "requirements/runtime.txt"]
     for package in project["tool"]["setuptools"]["packages"]["find"]["include"]:
         needed.append(package.rstrip("*") + "/__init__.py")
     patterns = ignore_patterns()
