@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.samples import POSTGRES, REDIS, STUDY_FILE, THESIS, invoke, make_settings, migrated_sqlite, mlflow_store
+from tests.samples import POSTGRES, REDIS, STUDY_FILE, THESIS, invoke, make_settings, mlflow_store
 
 TIERS = {"prefeval": "unit", "cli": "unit", "service": "service", "e2e": "e2e", "browser": "browser",
          "reliability": "reliability"}
@@ -60,11 +60,7 @@ def postgres_url(postgres_admin):
     with postgres_admin.connect() as connection:
         connection.execute(text(f'CREATE DATABASE "{name}"'))
     yield f"{POSTGRES}/{name}"
-    from service.db import database
-
-    database.cache_clear()
-    with postgres_admin.connect() as connection:
-        connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    _drop_postgres(postgres_admin, name)
 
 
 @pytest.fixture
@@ -105,14 +101,23 @@ class Templates:
         self._postgres: dict[bool, str] = {}
 
     def sqlite(self, path: Path, *, with_study: bool = False) -> str:
+        shutil.copyfile(self._sqlite_template(with_study), path)
+        return f"sqlite:///{path}"
+
+    def _sqlite_template(self, with_study: bool) -> Path:
         if with_study not in self._sqlite:
             template = self.folder / f"prefeval-{'study' if with_study else 'head'}.db"
-            migrated_sqlite(template)
+            url = f"sqlite:///{template}"
             if with_study:
-                _create_thesis_study(f"sqlite:///{template}")
+                shutil.copyfile(self._sqlite_template(False), template)
+                _create_thesis_study(url)
+            else:
+                from service.db import upgrade
+                from service.settings import Settings
+
+                upgrade(Settings.from_env({"PREFEVAL_DATABASE_URL": url}, cwd=self.folder))
             self._sqlite[with_study] = template
-        shutil.copyfile(self._sqlite[with_study], path)
-        return f"sqlite:///{path}"
+        return self._sqlite[with_study]
 
     def postgres(self, name: str, *, with_study: bool = False) -> str:
         from sqlalchemy import text

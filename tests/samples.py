@@ -69,19 +69,6 @@ def mlflow_store(path: Path) -> str:
     return f"sqlite:///{path}"
 
 
-def migrated_sqlite(path: Path) -> str:
-    """``sqlite:///path``, a prefeval database at head: a copy of one migrated once per process."""
-    if "sqlite" not in _templates:
-        from service.db import upgrade
-        from service.settings import Settings
-
-        template = _template_folder() / "prefeval.db"
-        upgrade(Settings.from_env({"PREFEVAL_DATABASE_URL": f"sqlite:///{template}"}, cwd=template.parent))
-        _templates["sqlite"] = template
-    shutil.copyfile(_templates["sqlite"], path)
-    return f"sqlite:///{path}"
-
-
 def thesis_sets(prefix: str = "P", copies: int = 1):
     """The thesis participants as parsed sets, ``copies`` times over with distinct ids."""
     from prefeval.demonstrations import read_demonstration_file
