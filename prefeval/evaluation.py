@@ -220,12 +220,16 @@ def evaluate(
     solution: EnvironmentSolution | None = None,
     progress: Callable[[int, int], None] | None = None,
     spec: dict[str, Any] | None = None,
+    auto_device: str = "auto",
 ) -> list[Evaluation]:
     """Evaluate every demonstration set on ``mdp``; their IRL runs as one batch.
 
     ``spec`` (the environment's specification) is needed for ``reward_observability: partial``,
-    whose ranges are taken over variants of the world.
+    whose ranges are taken over variants of the world. ``auto_device``: what ``irl.device:
+    auto`` means here, cpu, cuda or auto (cuda when torch sees one); a worker passes its
+    PREFEVAL_DEVICE.
     """
+    config = dataclasses.replace(config, irl=config.irl.with_auto_device(auto_device))
     with threads_for(mdp.n_states * mdp.n_actions):  # by the world, never the batch (KERNEL_MIN_WORK)
         return _evaluate(mdp, demonstrations, config, solution, progress, spec)
 

@@ -61,7 +61,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -84,24 +84,17 @@ from prefeval.threads import threads_for
 
 LOSSES = ("likelihood", "svf_mse", "svf_mae")
 DEVICES = ("auto", "cpu", "cuda")
-_auto_device = "auto"  # what ``device: auto`` means in this process (set_auto_device)
-
-
-def set_auto_device(device: str) -> None:
-    """Make ``irl.device: auto`` mean ``device`` in this process (a worker's PREFEVAL_DEVICE);
-    "auto" restores the default, cuda when torch sees one. Refused, like the config, when the
-    device is unknown or not there."""
-    global _auto_device
-    resolve_device(device, where="PREFEVAL_DEVICE")
-    _auto_device = device
+AUTO_MEANS = "the device auto stands for (a worker's PREFEVAL_DEVICE)"
 
 
 def resolve_device(device: str, *, where: str = "irl: 'device'") -> torch.device:
-    """auto | cpu | cuda -> the torch device; cuda without a CUDA device is an error, not a fallback."""
+    """auto | cpu | cuda -> the torch device; auto is cuda when torch sees one, else cpu; cuda
+    without a CUDA device is an error, not a fallback. What auto means is no state of this
+    module: a caller that means something else by it says so (``IRLConfig.with_auto_device``)."""
     if device not in DEVICES:
         raise ConfigError(f"{where} must be one of {', '.join(DEVICES)}, got {device!r}")
     if device == "auto":
-        device = _auto_device if _auto_device != "auto" else "cuda" if torch.cuda.is_available() else "cpu"
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     if device == "cuda" and not torch.cuda.is_available():
         build = f"a CUDA {torch.version.cuda} build" if torch.version.cuda else "a CPU-only build"
         raise ConfigError(
@@ -137,8 +130,8 @@ class IRLConfig:
     dtype: str = "float32"
     device: str = "auto"
     """auto | cpu | cuda: where every tensor of planning and IRL lives. auto is cuda when torch
-    sees a GPU, else cpu (a worker's PREFEVAL_DEVICE overrides what auto means); cuda without
-    one is refused."""
+    sees a GPU, else cpu, unless the caller says what it means (``with_auto_device``: a worker's
+    PREFEVAL_DEVICE); cuda without one is refused."""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> IRLConfig:
@@ -158,6 +151,14 @@ class IRLConfig:
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"irl: 'dtype' must be float32 or float64, got {self.dtype!r}")
         resolve_device(self.device)
+
+    def with_auto_device(self, auto: str) -> IRLConfig:
+        """This config with ``device: auto`` read as ``auto`` (cpu, cuda, or auto itself): what the
+        caller says auto means where it runs. An explicit cpu or cuda is kept as it is."""
+        if self.device != "auto":
+            return self
+        resolve_device(auto, where=AUTO_MEANS)  # refused here, naming where auto's meaning came from
+        return replace(self, device=auto)
 
     @property
     def torch_device(self) -> torch.device:

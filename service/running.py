@@ -113,7 +113,8 @@ def evaluate_jobs(
         sets = resolve_batch(mdp=mdp, raw_sets=[j.raw for j in claim.jobs], pad_with_stay=config.study.pad_with_stay)
         with Heartbeat(db, claim, settings, config.irl.iterations, started=started) as heartbeat:
             evaluations = evaluate(
-                mdp=mdp, demonstrations=sets, config=config, solution=solution, progress=heartbeat.update, spec=spec
+                mdp=mdp, demonstrations=sets, config=config, solution=solution, progress=heartbeat.update, spec=spec,
+                auto_device=settings.device,
             )
     except Exception as exc:
         if isinstance(exc, time_limit_errors):  # the caller's backstop: past the deadline outside the IRL

@@ -46,10 +46,10 @@ class Sweep:
 def _pin_threads(settings: Settings) -> None:
     import torch
 
-    from prefeval.irl import set_auto_device
+    from prefeval.irl import resolve_device
 
     torch.set_num_threads(settings.torch_threads)
-    set_auto_device(settings.device)  # PREFEVAL_DEVICE: refused here, at start, when there is no GPU
+    resolve_device(settings.device, where="PREFEVAL_DEVICE")  # refused here, at start, when there is no GPU
 
 
 def lower_priority(nice: int) -> int:

@@ -161,15 +161,35 @@ def test_the_device_is_validated():
         assert IRLConfig().torch_device == torch.device("cpu")  # auto
 
 
-def test_a_worker_device_decides_what_auto_means(monkeypatch):
-    monkeypatch.setattr(irl, "_auto_device", "auto")
-    irl.set_auto_device("cpu")
-    assert IRLConfig(device="auto").torch_device == torch.device("cpu")
+def test_the_caller_says_what_auto_means():
+    assert IRLConfig().with_auto_device("cpu").torch_device == torch.device("cpu")
+    assert IRLConfig(device="cpu").with_auto_device("cuda").device == "cpu"  # an explicit device is kept
+    assert IRLConfig().with_auto_device("auto") == IRLConfig()
     if not torch.cuda.is_available():
-        with pytest.raises(ConfigError, match="PREFEVAL_DEVICE is cuda"):
-            irl.set_auto_device("cuda")
-    with pytest.raises(ConfigError, match="PREFEVAL_DEVICE must be one of"):
-        irl.set_auto_device("gpu")
+        with pytest.raises(ConfigError, match=r"auto stands for \(a worker's PREFEVAL_DEVICE\) is cuda, but"):
+            IRLConfig().with_auto_device("cuda")
+        with pytest.raises(ConfigError, match="PREFEVAL_DEVICE is cuda"):  # the worker's check at start
+            irl.resolve_device("cuda", where="PREFEVAL_DEVICE")
+    with pytest.raises(ConfigError, match=r"auto stands for .* must be one of auto, cpu, cuda, got 'gpu'"):
+        IRLConfig().with_auto_device("gpu")
+
+
+def test_prefeval_irl_keeps_no_device_state_of_its_own():
+    """What auto means travels with the call: no global statement, no module-level mutable value."""
+    import ast
+    import inspect
+    import types
+
+    tree = ast.parse(inspect.getsource(irl))
+    assert not [node for node in ast.walk(tree) if isinstance(node, (ast.Global, ast.Nonlocal))]
+    mutable = {
+        name for name, value in vars(irl).items()
+        if not name.startswith("__") and isinstance(value, (list, dict, set, bytearray, types.SimpleNamespace))
+    }
+    assert not mutable, f"module-level mutable values in prefeval.irl: {sorted(mutable)}"
+    assert not hasattr(irl, "set_auto_device") and not hasattr(irl, "_auto_device")
+    IRLConfig().with_auto_device("cpu")  # says nothing about any other config
+    assert IRLConfig().torch_device == irl.resolve_device("auto")
 
 
 def test_irl_on_an_explicit_device_matches_the_default():
@@ -182,6 +202,24 @@ def test_irl_on_an_explicit_device_matches_the_default():
     on_cpu = learn_rewards(mdp=mdp, demonstrations=sets, config=IRLConfig(device="cpu", iterations=3))
     default = learn_rewards(mdp=mdp, demonstrations=sets, config=IRLConfig(iterations=3))
     np.testing.assert_array_equal(on_cpu[0].learned_reward, default[0].learned_reward)
+
+
+def test_an_evaluation_told_auto_means_cpu_is_the_default_one_on_a_cpu():
+    if torch.cuda.is_available():
+        pytest.skip("auto is cuda here")
+    from prefeval.demonstrations import parse_demonstration_sets, resolve_batch
+    from prefeval.evaluation import EvaluationConfig, evaluate
+
+    mdp = build_environment(THESIS)
+    sets = resolve_batch(mdp=mdp, raw_sets=parse_demonstration_sets(
+        [{"participant": "a", "trajectories": [{"actions": ["Down", "Up", "Right", "Left"]}]}]
+    ))
+    config = EvaluationConfig(irl=IRLConfig(iterations=3), seed_ensemble=1)
+    told, default = (
+        evaluate(mdp=mdp, demonstrations=sets, config=config, **extra)[0] for extra in ({"auto_device": "cpu"}, {})
+    )
+    np.testing.assert_array_equal(told.learned_reward, default.learned_reward)
+    assert (told.alpha, told.verdict) == (default.alpha, default.verdict)
 
 
 @pytest.mark.parametrize(
