@@ -267,6 +267,7 @@ class Bench:
         """
         from sqlalchemy import text
 
+        from service.context import Context
         from service.dispatch import publish
         from service.jobs import submit_batch
         from service.models import utcnow
@@ -274,6 +275,7 @@ class Bench:
         settings = (self.embedded_settings if embedded else self.settings).replace(chunk_size=chunk_size)
         self.settings_used.add(settings)
         db = self.embedded_db if embedded else self.db
+        context = Context(settings=settings, database=db)
         sid = study_id(db, study)
         cpu_before = self.cpu_seconds(embedded)
         t0 = utcnow()
@@ -282,7 +284,7 @@ class Bench:
         submit_s = time.perf_counter() - begin
         if len(submitted.new_job_ids) != len(sets):
             raise RuntimeError(f"{study}: {len(sets)} sets made {len(submitted.new_job_ids)} new jobs")
-        messages = publish(db, settings=settings, job_ids=submitted.new_job_ids)
+        messages = publish(context, job_ids=submitted.new_job_ids)
         publish_s = time.perf_counter() - begin - submit_s
         broker = {} if embedded else {"redis_url": self.args.redis_url, "queue": self.queue}
         lost, republished = 0, 0
@@ -293,7 +295,7 @@ class Bench:
                 break
             with db.engine.connect() as c:
                 stuck = [r[0] for r in c.execute(text("SELECT id FROM jobs WHERE study_id = :s AND state = 'queued' ORDER BY id"), {"s": sid})]
-            messages += publish(db, settings=settings, job_ids=stuck)
+            messages += publish(context, job_ids=stuck)
             republished += 1
         cpu_after = self.cpu_seconds(embedded)
         cpu, cpu_wait = cpu_after[0] - cpu_before[0], cpu_after[1] - cpu_before[1]

@@ -1,7 +1,8 @@
 """The study pipeline's commands: database, studies, submit, workers, status, results, demo.
 
-Each command reads the one Settings object and calls the service layer; nothing here knows
-SQL or Celery beyond which function to call.
+Each command builds its context (service.context: the settings, database, queue and tracker)
+from the environment once, and calls the service layer with it; nothing here knows SQL or
+Celery beyond which function to call.
 """
 
 from __future__ import annotations
@@ -29,16 +30,23 @@ TABLE_COLUMNS = (
 )
 
 
+def _context():
+    """The command's context (service.context): built from the environment once per command,
+    the one place the command line reads its settings."""
+    from service.context import Context
+
+    meta = click.get_current_context().find_root().meta
+    if "prefeval.context" not in meta:
+        meta["prefeval.context"] = Context.from_env()
+    return meta["prefeval.context"]
+
+
 def _settings():
-    from service.settings import Settings
-
-    return Settings.from_env()
+    return _context().settings
 
 
-def _database(settings, *, check: bool = True):
-    from service.db import database
-
-    db = database(settings)
+def _database(*, check: bool = True):
+    db = _context().database
     if check:
         db.check_schema()
     return db
@@ -122,18 +130,17 @@ def study_create(study_file: str) -> None:
     Example:
       prefeval study create examples/thesis/study.yaml
     """
-    from service.studies import create_study, load_study_file
+    from service.studies import create_study, load_study_file, resource_limits
 
-    definition = load_study_file(study_file)
-    settings = _settings()
-    created_study, created = create_study(_database(settings), definition)
+    definition = load_study_file(study_file, limits=resource_limits(_settings()))
+    created_study, created = create_study(_database(), definition)
     _echo_study_created(created_study.name, created)
 
 
 def _echo_study_created(name: str, created: bool) -> None:
     from service.studies import describe_study
 
-    info = describe_study(_database(_settings(), check=False), name)
+    info = describe_study(_database(check=False), name)
     verb = "created" if created else "already exists, unchanged:"
     click.echo(
         f"study {name} {verb} {info['environment']['name']} ({info['environment']['n_states']:,} states), "
@@ -154,7 +161,7 @@ def study_list(as_json: bool) -> None:
     """
     from service.studies import list_studies
 
-    with _database(_settings()).reading() as session:
+    with _database().reading() as session:
         rows = list_studies(session)
     if as_json:
         for row in rows:
@@ -180,7 +187,7 @@ def study_show(name: str, as_json: bool) -> None:
     """
     from service.studies import describe_study
 
-    info = describe_study(_database(_settings()), name)
+    info = describe_study(_database(), name)
     if as_json:
         click.echo(json.dumps(info))
         return
@@ -237,7 +244,7 @@ def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
     from service.submission import submit_and_publish
 
     settings = _settings()
-    db = _database(settings)
+    db = _database()
     raw_sets = [s for path in files for s in read_demonstration_file(path)]
     bar = None
 
@@ -251,7 +258,7 @@ def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
 
     try:
         submitted = submit_and_publish(
-            db, settings=settings, study=name, raw_sets=raw_sets, source=", ".join(files), on_stored=stored
+            _context(), study=name, raw_sets=raw_sets, source=", ".join(files), on_stored=stored
         )
     finally:
         if bar is not None:
@@ -420,8 +427,7 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path |
     """
     from service.reports import study_report
 
-    settings = _settings()
-    db = _database(settings)
+    db = _database()
     document = study_report(db, study=name, by=by, seed=seed)
     if as_json:
         click.echo(json.dumps(document))
@@ -437,10 +443,10 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path |
     if out is not None:  # last: where the report is ends the output
         if not as_json:
             click.echo("")
-        _write_report(db, settings, name, out=out, by=by, seed=seed, err=as_json)
+        _write_report(db, name, out=out, by=by, seed=seed, err=as_json)
 
 
-def _write_report(db, settings, name: str, *, out: Path, by: tuple[str, ...], seed: int, err: bool = False) -> None:
+def _write_report(db, name: str, *, out: Path, by: tuple[str, ...], seed: int, err: bool = False) -> None:
     """Write the report folder, log it to MLflow (a warning if MLflow cannot be reached: the
     files are the report, MLflow a copy), then say where it is."""
     from service.errors import TrackingUnavailable
@@ -448,9 +454,7 @@ def _write_report(db, settings, name: str, *, out: Path, by: tuple[str, ...], se
 
     written = write_report(db, study=name, out=out, by=by, seed=seed)
     try:
-        from service.tracking import Tracker
-
-        tracker = Tracker(tracking_uri=settings.tracking_uri, timeout_seconds=settings.tracking_timeout_seconds)
+        tracker = _context().tracker  # opened here: a tracking server that is down is a warning
         run_id = tracker.log_study_report(study=name, folder=written.folder, description=_description(db, name))
         click.echo(f"logged to MLflow as run {run_id} (\"study report\") of experiment {name}", err=err)
     except TrackingUnavailable as exc:
@@ -502,7 +506,7 @@ def results(
     if fmt == "table" and output is not None:
         raise click.UsageError("--output needs a file format: --format json, jsonl, csv or parquet")
     filters = _metadata_filters(metadata)
-    db = _database(_settings())
+    db = _database()
     selection = {"verdict": verdict, "batch": batch, "metadata": filters or None, "current": not all_sets}
     why = f"no evaluations in study {name} yet"
     if fmt == "table":
@@ -538,7 +542,7 @@ def status(name: str, as_json: bool) -> None:
     """
     from service.queries import study_status
 
-    info = study_status(_database(_settings()), study=name)
+    info = study_status(_database(), study=name)
     if as_json:
         click.echo(json.dumps(info))
         return
@@ -575,7 +579,7 @@ def suggest(name: str, participant: str, n: int, as_json: bool) -> None:
 
     settings = _settings()
     document = participant_suggestions(
-        _database(settings), settings=settings, study=name, participant=participant, n=n
+        _database(), settings=settings, study=name, participant=participant, n=n
     )
     if as_json:
         click.echo(json.dumps(document))
@@ -618,15 +622,9 @@ def worker(concurrency: int, loglevel: str) -> None:
     Example:
       PREFEVAL_BROKER_URL=redis://localhost:6379/0 prefeval worker --concurrency 2
     """
-    from service.errors import BrokerUnavailable
     from workers.worker import run_worker
 
-    settings = _settings()
-    if settings.embedded:
-        raise BrokerUnavailable(
-            "no broker is configured (PREFEVAL_BROKER_URL); in the embedded mode 'submit' runs the jobs itself"
-        )
-    run_worker(settings, concurrency=concurrency, loglevel=loglevel)
+    run_worker(concurrency=concurrency, loglevel=loglevel)  # the worker builds its own context
 
 
 @click.command()
@@ -641,8 +639,8 @@ def requeue() -> None:
     """
     from service.dispatch import requeue_lost
 
-    settings = _settings()
-    count = requeue_lost(_database(settings), settings=settings)
+    _database()  # refuse a database that is not at head
+    count = requeue_lost(_context())
     click.echo(f"{count} job(s) published again" if count else "nothing to publish again")
 
 
@@ -658,7 +656,7 @@ def sync() -> None:
     from service.sync import sync_evaluations
 
     settings = _settings()
-    report = sync_evaluations(_database(settings), settings=settings)
+    report = sync_evaluations(_database(), settings=settings)
     click.echo(f"{report.logged} evaluation(s) logged to MLflow, {report.pending} still pending")
     if report.error:
         raise ServiceError(f"MLflow: {report.error}")
@@ -680,21 +678,20 @@ def demo() -> None:
       mkdir try && cd try && prefeval demo
     """
     from service.db import upgrade
-    from service.studies import create_study, load_study_file
+    from service.studies import create_study, load_study_file, resource_limits
     from service.submission import submit_and_publish
 
     settings = _settings()
     upgrade(settings)
-    db = _database(settings)
-    definition = load_study_file(EXAMPLES / "thesis" / "study.yaml")
+    db = _database()
+    definition = load_study_file(EXAMPLES / "thesis" / "study.yaml", limits=resource_limits(settings))
     created_study, created = create_study(db, definition)
     _echo_study_created(created_study.name, created)
     participants = EXAMPLES / "thesis" / "participants.jsonl"
     from prefeval.demonstrations import read_demonstration_file
 
     submitted = submit_and_publish(
-        db,
-        settings=settings,
+        _context(),
         study=created_study.name,
         raw_sets=read_demonstration_file(participants),
         source=str(participants),
@@ -713,7 +710,7 @@ def demo() -> None:
         click.echo(f"  {line}")
     click.echo("")
     # The study as a whole, last: the figures and tables of every participant, by condition.
-    _write_report(db, settings, created_study.name, out=Path.cwd() / DEMO_REPORT, by=("condition",), seed=0)
+    _write_report(db, created_study.name, out=Path.cwd() / DEMO_REPORT, by=("condition",), seed=0)
 
 
 def _experiment_of(db, study: str) -> str | None:
@@ -765,7 +762,7 @@ def serve(host: str, port: int, processes: int) -> None:
     import uvicorn
 
     settings = _settings()
-    _database(settings)  # refuse to start on a database that is not at head
+    _database()  # refuse to start on a database that is not at head
     if not settings.admin_token:
         click.echo("note: PREFEVAL_ADMIN_TOKEN is unset, so no one can create studies or tokens over HTTP", err=True)
     uvicorn.run("cli.pipeline:api_app", factory=True, host=host, port=port, workers=processes, log_level="info")
@@ -817,7 +814,7 @@ def token_create(name: str, scope: str, label: str | None) -> None:
     """
     from service.tokens import create_token
 
-    secret, info = create_token(_database(_settings()), study=name, scope=scope, label=label)
+    secret, info = create_token(_database(), study=name, scope=scope, label=label)
     click.echo(secret)
     click.echo(f"token {info['id']} ({scope}) for study {name}; it is not shown again", err=True)
 
@@ -833,7 +830,7 @@ def token_list(name: str) -> None:
     """
     from service.tokens import list_tokens
 
-    rows = list_tokens(_database(_settings()), study=name)
+    rows = list_tokens(_database(), study=name)
     if not rows:
         click.echo(f"study {name} has no tokens")
         return
@@ -853,7 +850,7 @@ def token_revoke(token_id: int) -> None:
     """
     from service.tokens import revoke_token
 
-    info = revoke_token(_database(_settings()), token_id=token_id)
+    info = revoke_token(_database(), token_id=token_id)
     click.echo(f"token {token_id} ({info['scope']}) of study {info['study']} revoked at {info['revoked_at']}")
 
 

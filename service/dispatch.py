@@ -7,12 +7,16 @@ tell a job whose message was never sent from one a worker holds.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 from service.db import Database
 from service.errors import BrokerUnavailable
 from service.jobs import jobs_to_republish, mark_published
-from service.queue import EVALUATE_TASK, app, broker_queue_length, configure, embedded_task
-from service.settings import Settings, hide_passwords
+from service.queue import EVALUATE_TASK, broker_queue_length, embedded_task
+from service.settings import hide_passwords
+
+if TYPE_CHECKING:
+    from service.context import Context
 
 
 def chunks(job_ids: Sequence[int], size: int) -> list[list[int]]:
@@ -21,28 +25,32 @@ def chunks(job_ids: Sequence[int], size: int) -> list[list[int]]:
 
 
 def publish(
-    db: Database,
+    context: Context,
     *,
-    settings: Settings,
     job_ids: Sequence[int],
     fill: bool = True,
     on_chunk_done: Callable[[list[int]], None] | None = None,
+    db: Database | None = None,
 ) -> int:
     """Send the jobs of one study in chunks of ``chunk_size``; returns the number of messages.
 
     Call it after the jobs' transaction committed, so a worker never gets an id it cannot read.
-    ``fill=False`` keeps a job alone (a retry after its chunk failed).
+    ``fill=False`` keeps a job alone (a retry after its chunk failed). ``db``: where to mark
+    them (a ``one_connection`` block's database); by default the context's.
     """
     if not job_ids:
         return 0
-    configure(settings)
+    settings = context.settings
+    db = context.database if db is None else db
+    app = context.queue
     parts = chunks(job_ids, settings.chunk_size)
     # Marked before sending: a worker must never find the rows locked by this update.
     mark_published(db, job_ids)
     if settings.embedded:
         task = embedded_task()
         for part in parts:
-            task.apply(args=[part, fill], throw=True)
+            # In-process, never serialised: the task runs on the caller's context, not a worker's.
+            task.apply(args=[part, fill], kwargs={"context": context}, throw=True)
             if on_chunk_done:
                 on_chunk_done(part)
         return len(parts)
@@ -57,8 +65,9 @@ def publish(
 
 
 
-def requeue_lost(db: Database, *, settings: Settings) -> int:
+def requeue_lost(context: Context) -> int:
     """Publish again the jobs whose message may be lost (see ``jobs_to_republish``); returns how many."""
+    settings, db = context.settings, context.database
     if settings.embedded:
         queued = "all"
     else:
@@ -68,7 +77,7 @@ def requeue_lost(db: Database, *, settings: Settings) -> int:
     published, failure = 0, None
     for _study, job_ids in groups:
         try:  # every group gets its try: publish marks a failed one unpublished for the next sweep
-            publish(db, settings=settings, job_ids=job_ids)
+            publish(context, job_ids=job_ids)
             published += len(job_ids)
         except BrokerUnavailable as exc:
             failure = exc

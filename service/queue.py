@@ -9,6 +9,8 @@ first use and runs the same task in this process with ``Task.apply``: one code p
 
 from __future__ import annotations
 
+from typing import Any
+
 from celery import Celery
 from kombu.exceptions import ChannelError
 
@@ -25,17 +27,11 @@ TASK_MODULES = ["workers.tasks"]
 app = Celery("prefeval", include=TASK_MODULES)
 
 
-def configure(settings: Settings) -> Celery:
-    """Point the app at the settings' broker, with the reliability options of docs/design.md."""
-    previous = app.conf.get("prefeval_settings")
-    if previous == settings:
-        return app  # once per process: every publish asks
-    if previous is not None and previous.broker_url != settings.broker_url:
-        # The connection and producer pools still hold the previous broker; Celery offers no
-        # public reset of the producer pool, so drop it (it is made again on first use).
-        app.close()
-        app.amqp._producer_pool = None
-    app.conf.update(
+def celery_configuration(settings: Settings) -> dict[str, Any]:
+    """Celery's own configuration for the settings: the broker and the reliability options of
+    docs/design.md. Only this goes into ``app.conf``; prefeval's settings travel in the caller's
+    context (service.context), never on the app."""
+    return dict(
         broker_url=settings.broker_url or "memory://",
         result_backend=None,  # results live in SQL
         task_ignore_result=True,
@@ -51,17 +47,22 @@ def configure(settings: Settings) -> Celery:
         # sweep usually gets there first.
         broker_transport_options={"visibility_timeout": max(60, int(2 * settings.lease_seconds))},
         worker_hijack_root_logger=False,
-        prefeval_settings=settings,
     )
+
+
+def configure(settings: Settings) -> Celery:
+    """Point the app at the settings' broker, with the reliability options of docs/design.md."""
+    wanted = celery_configuration(settings)
+    if all(app.conf.get(key) == value for key, value in wanted.items()):
+        return app  # already so: every publish asks
+    previous = app.conf.get("broker_url")
+    if previous is not None and previous != wanted["broker_url"]:
+        # The connection and producer pools still hold the previous broker; Celery offers no
+        # public reset of the producer pool, so drop it (it is made again on first use).
+        app.close()
+        app.amqp._producer_pool = None
+    app.conf.update(**wanted)
     return app
-
-
-def current_settings() -> Settings:
-    settings = app.conf.get("prefeval_settings")
-    if settings is None:
-        settings = Settings.from_env()
-        configure(settings)
-    return settings
 
 
 def embedded_task():

@@ -23,7 +23,8 @@ import time
 from prefeval.demonstrations import DemonstrationError, resolve_batch
 from prefeval.errors import PrefevalError
 from prefeval.evaluation import evaluate
-from service.db import Database, database
+from service.context import Context
+from service.db import Database
 from service.dispatch import publish
 from service.jobs import Claim, claim_jobs, finish_jobs, mark_published, release_jobs, renew_lease
 from service.models import Study
@@ -79,7 +80,7 @@ class Heartbeat:
 
 
 def evaluate_jobs(
-    settings: Settings,
+    context: Context,
     job_ids: list[int],
     fill: bool = True,
     background: bool = False,
@@ -92,7 +93,7 @@ def evaluate_jobs(
     embedded mode logs them before the command ends). ``time_limit_errors``: what the caller's
     own time limit raises inside the work (Celery's soft limit), read as ``JobTimeLimit``.
     """
-    db = database(settings)
+    settings, db = context.settings, context.database
     started = time.monotonic()
     logger = background_sync(settings) if background else None  # before the commit: its leftovers pass skips ours
     held_back = _held_back(db, job_ids)
@@ -119,7 +120,7 @@ def evaluate_jobs(
     except Exception as exc:
         if isinstance(exc, time_limit_errors):  # the caller's backstop: past the deadline outside the IRL
             exc = JobTimeLimit(time_limit_reason(settings))
-        return after_failure(db, settings, claim, exc)
+        return after_failure(context, claim, exc)
     evaluation_ids = finish_jobs(db, claim=claim, evaluations=evaluations)
     if logger is not None:
         logger.submit(evaluation_ids)
@@ -133,7 +134,7 @@ def evaluate_jobs(
     }
 
 
-def after_failure(db: Database, settings: Settings, claim: Claim, exc: Exception) -> dict:
+def after_failure(context: Context, claim: Claim, exc: Exception) -> dict:
     """The failure policy of a claimed chunk; what was done, for the log.
 
     A chunk of several jobs is split, each job published alone (one participant's failure must
@@ -142,6 +143,7 @@ def after_failure(db: Database, settings: Settings, claim: Claim, exc: Exception
     long again). Bad input and the time limit are reported as they are; anything else with its
     type, since it is a bug.
     """
+    settings, db = context.settings, context.database
     held = [j.job_id for j in claim.jobs]
     reason = str(exc) if isinstance(exc, (DemonstrationError, JobTimeLimit)) else f"{type(exc).__name__}: {exc}"
     if isinstance(exc, JobTimeLimit) and len(held) == 1:
@@ -151,12 +153,12 @@ def after_failure(db: Database, settings: Settings, claim: Claim, exc: Exception
     if len(held) > 1:
         requeued, failed = release_jobs(db, claim=claim, job_ids=held, error=reason, settings=settings, refund=True)
         for job_id in requeued:
-            publish(db, settings=settings, job_ids=[job_id], fill=False)
+            publish(context, job_ids=[job_id], fill=False)
         return {"claimed": len(held), "split": requeued, "failed": failed}
     requeued, failed = release_jobs(db, claim=claim, job_ids=held, error=reason, settings=settings)
     log.warning("job %s failed (%s); %s", held, reason, "will be retried" if requeued else "giving up")
     if requeued:
-        publish(db, settings=settings, job_ids=requeued, fill=False)
+        publish(context, job_ids=requeued, fill=False)
     return {"claimed": len(held), "requeued": requeued, "failed": failed}
 
 
@@ -181,10 +183,9 @@ def _held_back(db: Database, job_ids: list[int]) -> dict | None:
     return {"claimed": 0, "failed": fail_study(db, study_id=study_id, reason=reason or "the study failed to prepare")}
 
 
-def prepare_study_job(settings: Settings, study_id: int) -> dict:
+def prepare_study_job(context: Context, study_id: int) -> dict:
     """Solve a preparing study, then publish the jobs that waited for it."""
-    db = database(settings)
-    waiting = prepare_study(db, study_id=study_id)
+    waiting = prepare_study(context.database, study_id=study_id)
     if waiting:
-        publish(db, settings=settings, job_ids=waiting)
+        publish(context, job_ids=waiting)
     return {"study": study_id, "published": len(waiting)}

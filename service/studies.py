@@ -96,7 +96,8 @@ def parse_study(
 ) -> StudyDefinition:
     """Check a study mapping; ``environment`` may be a path relative to ``base_dir``.
 
-    ``limits`` default to those of the settings in the environment (what the server runs under).
+    ``limits`` default to those of the settings in the environment, for a script or a test; the
+    command line and the API pass their context's (``resource_limits(context.settings)``).
     Refusals are ``StudyFileError`` (422), or ``LimitExceeded`` naming the limit's setting.
     """
     from prefeval.environments import load_spec

@@ -13,12 +13,13 @@ from dataclasses import dataclass
 from typing import Any
 
 from prefeval.demonstrations import RawDemonstrationSet
+from service.context import Context
 from service.db import Database
 from service.dispatch import publish
 from service.errors import BrokerUnavailable
 from service.jobs import SubmittedBatch, check_limits, submit_batch
 from service.schema import check_demonstration_sets
-from service.settings import Settings, hide_passwords
+from service.settings import hide_passwords
 
 
 @dataclass(frozen=True)
@@ -35,21 +36,25 @@ class Submission:
 
 
 def submit_and_publish(
-    db: Database,
+    context: Context,
     *,
-    settings: Settings,
     study: str,
     raw_sets: Sequence[RawDemonstrationSet],
     source: str | None = None,
     on_stored: Callable[[SubmittedBatch], Callable[[list[int]], None] | None] | None = None,
     run_later: Callable[..., Any] | None = None,
+    db: Database | None = None,
 ) -> Submission:
     """Check, store and publish a batch; see the module's docstring.
 
     ``on_stored`` is called once the batch is committed (the CLI prints it there) and may
     return a callback for each finished chunk of the embedded mode. ``run_later(fn, *args,
-    **kwargs)`` defers the embedded mode's in-process run (the API's background task).
+    **kwargs)`` defers the embedded mode's in-process run (the API's background task). ``db``:
+    where to store and mark the batch (a ``one_connection`` block's database); by default the
+    context's.
     """
+    settings = context.settings
+    db = context.database if db is None else db
     check_limits(raw_sets, settings=settings)
     check_demonstration_sets(raw_sets, settings=settings)
     submitted = submit_batch(db, study=study, raw_sets=raw_sets, source=source)
@@ -58,10 +63,10 @@ def submit_and_publish(
     todo = submitted.to_publish
     if todo:
         if settings.embedded and run_later is not None:
-            run_later(publish, db.root, settings=settings, job_ids=todo)  # after ``db``'s block may have ended
+            run_later(publish, context, job_ids=todo)  # on the context's database: ``db``'s block may have ended
         else:
             try:
-                publish(db, settings=settings, job_ids=todo, on_chunk_done=on_chunk_done)
+                publish(context, job_ids=todo, on_chunk_done=on_chunk_done, db=db)
             except BrokerUnavailable as exc:
                 published = False
                 warning = (

@@ -1,6 +1,11 @@
 """Celery tasks: thin wrappers of the job code (service.running), with Celery's own parts:
 the time limits, the retries while the database is away, and draining the background sync
-when a pool process stops."""
+when a pool process stops.
+
+A task runs on a context (service.context): in a worker, the worker process's own, built from
+the environment it started with (``worker_context``); in the embedded mode, the one its caller
+passes in-process (``context``, never in a message).
+"""
 
 from __future__ import annotations
 
@@ -9,8 +14,9 @@ import logging
 from celery import signals
 from celery.exceptions import SoftTimeLimitExceeded
 
+from service.context import Context
 from service.errors import StoreUnavailable
-from service.queue import EVALUATE_TASK, app, current_settings
+from service.queue import EVALUATE_TASK, app
 from service.running import evaluate_jobs, prepare_study_job
 from service.settings import Settings
 from service.studies import PREPARE_TASK
@@ -19,6 +25,27 @@ from service.sync import RETRY_BACKOFF_MAX_SECONDS, drain_background_sync
 log = logging.getLogger("prefeval.worker")
 
 DRAIN_SECONDS = 60.0
+
+_worker_context: Context | None = None
+"""This worker process's context (``worker_context``); a pool process forked from the worker inherits it."""
+
+
+def worker_context() -> Context:
+    """The context of this worker process: built from the environment it started with, once
+    (``run_worker`` builds it before the pool starts)."""
+    global _worker_context
+    if _worker_context is None:
+        _worker_context = Context.from_env()
+    return _worker_context
+
+
+def _context_of(task, given: Context | None) -> Context:
+    """The caller's context when the task runs in-process (``Task.apply``), else this worker's."""
+    if not task.request.is_eager:
+        return worker_context()
+    if given is None:  # in a caller's process the environment is not the worker's to read
+        raise RuntimeError(f"{task.name} run in-process needs its caller's context (service.dispatch passes it)")
+    return given
 
 
 @signals.worker_process_shutdown.connect
@@ -46,15 +73,15 @@ def celery_time_limits(settings: Settings) -> tuple[float, float]:
 def _set_time_limits(**_kwargs) -> None:
     """Task time limits from the settings, before the worker takes a message (they are read per
     request from the task, and the settings are only known at run time)."""
-    evaluate_jobs_task.soft_time_limit, evaluate_jobs_task.time_limit = celery_time_limits(current_settings())
+    evaluate_jobs_task.soft_time_limit, evaluate_jobs_task.time_limit = celery_time_limits(worker_context().settings)
 
 
 @app.task(
     bind=True, name=PREPARE_TASK, acks_late=True, reject_on_worker_lost=True, ignore_result=True, max_retries=None
 )
-def prepare_study_task(self, study_id: int) -> dict:
+def prepare_study_task(self, study_id: int, context: Context | None = None) -> dict:
     try:
-        return prepare_study_job(current_settings(), int(study_id))
+        return prepare_study_job(_context_of(self, context), int(study_id))
     except StoreUnavailable as exc:
         if self.request.is_eager:
             raise
@@ -66,11 +93,12 @@ def prepare_study_task(self, study_id: int) -> dict:
 @app.task(
     bind=True, name=EVALUATE_TASK, acks_late=True, reject_on_worker_lost=True, ignore_result=True, max_retries=None
 )
-def evaluate_jobs_task(self, job_ids: list[int], fill: bool = True) -> dict:
+def evaluate_jobs_task(self, job_ids: list[int], fill: bool = True, context: Context | None = None) -> dict:
     try:
         # A worker logs to MLflow beside learning; the embedded mode (eager) before it returns.
         return evaluate_jobs(
-            current_settings(), [int(i) for i in job_ids], fill=bool(fill), background=not self.request.is_eager,
+            _context_of(self, context), [int(i) for i in job_ids], fill=bool(fill),
+            background=not self.request.is_eager,
             time_limit_errors=(SoftTimeLimitExceeded,),
         )
     except StoreUnavailable as exc:

@@ -1,5 +1,10 @@
 """Running a Celery worker: one torch thread per pool process, the periodic lease sweep, and a
-lower CPU priority than the API's (``PREFEVAL_WORKER_NICE``)."""
+lower CPU priority than the API's (``PREFEVAL_WORKER_NICE``).
+
+``run_worker`` is the worker's entry point: it builds the worker's context from the environment
+it starts with (``workers.tasks.worker_context``), and every pool process, forked from it,
+runs its tasks on that context.
+"""
 
 from __future__ import annotations
 
@@ -10,10 +15,12 @@ import threading
 
 from celery import signals
 
-from service.db import database
+from service.context import Context
 from service.dispatch import requeue_lost
-from service.queue import app, check_broker, configure
+from service.errors import BrokerUnavailable
+from service.queue import check_broker
 from service.settings import Settings
+from workers.tasks import worker_context
 
 log = logging.getLogger("prefeval.worker")
 
@@ -21,8 +28,8 @@ log = logging.getLogger("prefeval.worker")
 class Sweep:
     """Publishes again, every ``sweep_seconds``, the jobs whose lease ran out or whose message was lost."""
 
-    def __init__(self, settings: Settings):
-        self.settings = settings
+    def __init__(self, context: Context):
+        self.context, self.settings = context, context.settings
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="prefeval-sweep", daemon=True)
 
@@ -36,7 +43,7 @@ class Sweep:
     def _run(self) -> None:
         while not self._stop.wait(self.settings.sweep_seconds):
             try:
-                count = requeue_lost(database(self.settings), settings=self.settings)
+                count = requeue_lost(self.context)
                 if count:
                     log.info("published %d job(s) again", count)
             except Exception as exc:  # the next sweep tries again
@@ -60,19 +67,25 @@ def lower_priority(nice: int) -> int:
     return os.getpriority(os.PRIO_PROCESS, 0)
 
 
-def run_worker(settings: Settings, *, concurrency: int, loglevel: str = "INFO") -> None:
-    """Start a worker on the settings' queue (blocks until it is stopped)."""
+def run_worker(*, concurrency: int, loglevel: str = "INFO") -> None:
+    """Start a worker on the queue of the environment's settings (blocks until it is stopped)."""
+    context = worker_context()
+    settings = context.settings
+    if settings.embedded:
+        raise BrokerUnavailable(
+            "no broker is configured (PREFEVAL_BROKER_URL); in the embedded mode 'submit' runs the jobs itself"
+        )
     nice = lower_priority(settings.worker_nice)
     log.info("worker at niceness %d (PREFEVAL_WORKER_NICE)", nice)
-    configure(settings)
+    app = context.queue
     check_broker(settings)
-    database(settings).check_schema()
-    sweep = Sweep(settings)
+    context.database.check_schema()
+    sweep = Sweep(context)
 
     @signals.worker_process_init.connect(weak=False)
     def _child_started(**_kwargs) -> None:
         # A forked pool process must not share the parent's pooled connections.
-        database(settings).engine.dispose(close=False)
+        context.database.engine.dispose(close=False)
         _pin_threads(settings)
 
     @signals.worker_ready.connect(weak=False)

@@ -8,7 +8,9 @@ does not exist. Bodies are checked against ``service.schema``: bad input is 422 
 field (or the participant, trajectory and step), a body over the limit 413; a database or
 broker that cannot be reached 503. Nothing of a refused request is written.
 
-One router per resource; ``create_app`` puts them together.
+One router per resource; ``create_app`` puts them together and builds the app's context
+(service.context: settings, database, queue, tracker), which the routes read from
+``app.state.context``.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pydantic import TypeAdapter
 
 from service.api import batches, health, results, studies, suggestions, tokens
 from service.api.common import BodyLimit, install_error_handlers
+from service.context import Context
 from service.schema import BatchIn, StudyIn
 from service.settings import Settings
 
@@ -40,7 +43,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             "α, β and a verdict (thesis eq. 3.1, 3.2)."
         ),
     )
-    app.state.settings = settings
+    app.state.context = Context.of(settings)
     install_error_handlers(app)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     for module in (health, studies, tokens, batches, results, suggestions):

@@ -16,6 +16,7 @@ from service.api.common import (
     MAX_ID,
     allow,
     bearer,
+    context_of,
     db_of,
     json_body,
     may_see,
@@ -68,8 +69,8 @@ def _submitter(request: Request, name: str, credentials: HTTPAuthorizationCreden
 def _submit(request: Request, name: str, data: Any, background: BackgroundTasks) -> SubmittedDocument:
     with db_of(request).one_connection() as db:
         submitted = submit_and_publish(
-            db,
-            settings=settings_of(request),
+            context_of(request),
+            db=db,
             study=name,
             raw_sets=parse_demonstration_sets(data, source="request"),
             source="api",

@@ -14,7 +14,8 @@ from pydantic import ValidationError
 
 from prefeval.demonstrations import DemonstrationError
 from prefeval.errors import ErrorCode, PrefevalError
-from service.db import Database, database
+from service.context import Context
+from service.db import Database
 from service.schema import BodyError, ErrorDocument, body_place, parse_json, validation_errors
 from service.settings import Settings
 from service.tokens import Principal, authenticate
@@ -50,12 +51,17 @@ class HTTPFailure(Exception):
         self.status, self.detail, self.problems, self.headers = status, detail, problems or [], headers
 
 
+def context_of(request: Request) -> Context:
+    """The app's context, built once by ``create_app``."""
+    return request.app.state.context
+
+
 def settings_of(request: Request) -> Settings:
-    return request.app.state.settings
+    return context_of(request).settings
 
 
 def db_of(request: Request) -> Database:
-    return database(request.app.state.settings)
+    return context_of(request).database
 
 
 def principal(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> Principal:

@@ -12,10 +12,10 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials
 
-from service.api.common import bearer, db_of, settings_of
+from service.api.common import bearer, context_of
 from service.queue import check_broker
 from service.schema import HealthDocument
-from service.settings import Settings, hide_passwords
+from service.settings import hide_passwords
 from service.tokens import is_admin_token
 
 router = APIRouter(tags=["service"])
@@ -33,22 +33,16 @@ def health(request: Request, credentials: HTTPAuthorizationCredentials | None = 
     Anyone gets ``{"status": "ok"}`` or ``{"status": "degraded"}`` (503); the admin token
     also gets each dependency's state.
     """
-    settings = settings_of(request)
-    db = db_of(request)
-    checks = {"database": _check(lambda: db.check_schema())}
+    context = context_of(request)
+    settings = context.settings
+    checks = {"database": _check(lambda: context.database.check_schema())}
     checks["broker"] = "embedded" if settings.embedded else _check(lambda: check_broker(settings))
-    checks["tracking"] = _check(lambda: _tracker(settings).check())
+    checks["tracking"] = _check(lambda: context.tracker.check())
     healthy = all(v in ("ok", "embedded") for v in checks.values())
     shown = HealthDocument(status="ok" if healthy else "degraded")
     if credentials is not None and is_admin_token(settings=settings, token=credentials.credentials):
         shown = HealthDocument(status=shown.status, **checks)
     return JSONResponse(shown.model_dump(exclude_none=True), status_code=200 if healthy else 503)
-
-
-def _tracker(settings: Settings):
-    from service.tracking import Tracker
-
-    return Tracker(tracking_uri=settings.tracking_uri, timeout_seconds=settings.tracking_timeout_seconds)
 
 
 def _check(probe: Callable[[], None]) -> str:

@@ -14,3 +14,15 @@ def test_a_new_broker_gets_new_connection_and_producer_pools(tmp_path):
     configure(refused.replace(broker_url="memory://"))
     with app.producer_or_acquire() as producer:
         assert producer.connection.as_uri().startswith("memory://")
+
+
+def test_the_app_holds_celerys_configuration_only_and_each_context_points_it_at_its_broker(tmp_path):
+    from service.context import Context
+    from service.queue import celery_configuration
+
+    memory = Settings.from_env({"PREFEVAL_BROKER_URL": "memory://", "PREFEVAL_QUEUE": "one"}, cwd=tmp_path)
+    redis = memory.replace(broker_url="redis://127.0.0.1:1/0", queue="two")
+    first, second = Context.of(memory), Context.of(redis)
+    assert second.queue.conf.broker_url == "redis://127.0.0.1:1/0" and app.conf.task_default_queue == "two"
+    assert first.queue.conf.broker_url == "memory://" and app.conf.task_default_queue == "one"
+    assert "prefeval_settings" not in app.conf and set(celery_configuration(memory)) <= set(app.conf)

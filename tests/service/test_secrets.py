@@ -117,6 +117,7 @@ def test_broker_errors_hide_the_password(tmp_path):
 
 
 def test_a_failed_publish_hides_the_password(tmp_path):
+    from service.context import Context
     from service.db import Database, upgrade
 
     url = f"redis://:pa/ss@w0rd@127.0.0.1:{closed_port()}/0"
@@ -124,7 +125,7 @@ def test_a_failed_publish_hides_the_password(tmp_path):
     upgrade(settings)
     db = Database(settings)
     with pytest.raises(BrokerUnavailable) as error:
-        publish(db, settings=settings, job_ids=[1])
+        publish(Context(settings=settings, database=db), job_ids=[1])
     db.dispose()
     assert "cannot publish to the broker redis://:***@127.0.0.1" in str(error.value)
     assert "pa/ss" not in str(error.value) and "w0rd" not in str(error.value)

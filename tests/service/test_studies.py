@@ -142,11 +142,11 @@ def test_a_large_study_prepares_inline_in_the_embedded_mode(tmp_path, limits):
 def test_a_large_study_is_preparing_and_its_waiting_jobs_run_once_it_is_ready(tmp_path, limits):
     """31 states over inline_solve_states 10: created preparing at once, solved by its own job."""
     from service import running
+    from service.context import Context
     from service.dispatch import publish
-    from service.queue import configure
 
     settings, db = open_db(tmp_path, PREFEVAL_INLINE_SOLVE_STATES="10", PREFEVAL_BROKER_URL="memory://")
-    configure(settings)
+    context = Context(settings=settings, database=db)
     study, created = create_study(db, parse_study(definition(), limits=limits))
     assert created and study.state == "preparing" and study.solution_id is None
     described = describe_study(db, "pilot")
@@ -154,37 +154,37 @@ def test_a_large_study_is_preparing_and_its_waiting_jobs_run_once_it_is_ready(tm
 
     # A batch submitted meanwhile is accepted; its message reaches a worker, which leaves it waiting.
     submitted = submit_batch(db, study="pilot", raw_sets=read_demonstration_file(THESIS / "participants.jsonl"))
-    publish(db, settings=settings, job_ids=submitted.to_publish)
+    publish(context, job_ids=submitted.to_publish)
     waiting = list(submitted.to_publish)
-    assert running.evaluate_jobs(settings, waiting) == {"claimed": 0, "waiting": waiting}
+    assert running.evaluate_jobs(context, waiting) == {"claimed": 0, "waiting": waiting}
     with db.reading() as session:
         jobs = session.scalars(select(Job)).all()
         assert {j.state for j in jobs} == {"queued"} and all(j.published_at is None and j.attempts == 0 for j in jobs)
 
     # The prepare job stores the solution, makes the study ready and publishes the waiting jobs.
-    assert running.prepare_study_job(settings, study.id) == {"study": study.id, "published": 3}
+    assert running.prepare_study_job(context, study.id) == {"study": study.id, "published": 3}
     described = describe_study(db, "pilot")
     assert described["state"] == "ready" and described["beta"] == pytest.approx(23 / 30)
     with db.reading() as session:
         assert all(j.published_at is not None for j in session.scalars(select(Job)))
-    result = running.evaluate_jobs(settings, list(submitted.to_publish))
+    result = running.evaluate_jobs(context, list(submitted.to_publish))
     assert result["succeeded"] == 3
     assert describe_study(db, "pilot")["jobs"]["succeeded"] == 3
-    assert running.prepare_study_job(settings, study.id) == {"study": study.id, "published": 0}  # idempotent
+    assert running.prepare_study_job(context, study.id) == {"study": study.id, "published": 0}  # idempotent
     db.dispose()
 
 
 def test_a_study_that_cannot_be_solved_fails_with_the_reason_and_so_do_its_jobs(tmp_path, limits):
     from service import running
-    from service.queue import configure
+    from service.context import Context
 
     settings, db = open_db(tmp_path, PREFEVAL_INLINE_SOLVE_STATES="10", PREFEVAL_BROKER_URL="memory://")
-    configure(settings)
+    context = Context(settings=settings, database=db)
     # Q-learning with 1 episode is far from the optimum: refused when the solution is computed.
     spec = definition(solver="q_learning", q_learning={"episodes": 1})
     study, _ = create_study(db, parse_study(spec, limits=limits))
     submitted = submit_batch(db, study="pilot", raw_sets=read_demonstration_file(THESIS / "participants.jsonl"))
-    assert running.prepare_study_job(settings, study.id)["published"] == 0
+    assert running.prepare_study_job(context, study.id)["published"] == 0
     described = describe_study(db, "pilot")
     assert described["state"] == "failed" and "max_optimality_gap" in described["state_reason"]
     with db.reading() as session:

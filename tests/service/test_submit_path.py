@@ -9,6 +9,7 @@ import pytest
 from sqlalchemy import event, func, select, text
 
 from prefeval.errors import ConfigError
+from service.context import Context
 from service.models import Job
 from service.settings import Settings
 from service.submission import submit_and_publish
@@ -44,19 +45,21 @@ def test_one_connection_runs_each_block_as_its_own_transaction_on_one_checkout(s
 
 def test_a_batch_stored_on_one_connection_checks_out_once_and_runs_its_jobs_after_the_block(study):
     settings, db, name = study
+    context = Context(settings=settings, database=db)
     sets = thesis_sets()
-    submit_and_publish(db, settings=settings, study=name, raw_sets=sets[:1], run_later=lambda *a, **k: None)  # warm
+    submit_and_publish(context, study=name, raw_sets=sets[:1], run_later=lambda *a, **k: None)  # warm
     later = []
     seen = checkouts(db)
     with db.one_connection() as pinned:
         submitted = submit_and_publish(
-            pinned, settings=settings, study=name, raw_sets=sets[1:],
+            context, db=pinned, study=name, raw_sets=sets[1:],
             run_later=lambda fn, *args, **kwargs: later.append((fn, args, kwargs)),
         )
     assert len(seen) == 1 and len(submitted.new_job_ids) == len(sets) - 1
     assert settings.embedded and len(later) == 1
     fn, args, kwargs = later[0]
-    assert args[0] is db  # the deferred run gets the engine's database, not the block's ended connection
+    # The deferred run gets the context, whose database is the engine's, not the block's ended connection.
+    assert args[0] is context and "db" not in kwargs
     fn(*args, **kwargs)
     with db.reading() as session:
         states = session.scalars(select(Job.state).where(Job.id.in_(submitted.new_job_ids))).all()
