@@ -26,6 +26,7 @@ x-prefeval-env: &prefeval-env
   PREFEVAL_TORCH_THREADS: "1"
   # Workers below the API's priority where they share a host (0 on a machine of their own).
   PREFEVAL_WORKER_NICE: "10"
+  PREFEVAL_BROKER_TIMEOUT_SECONDS: "5"
   PREFEVAL_TRACKING_TIMEOUT_SECONDS: "10"
 
 x-prefeval-image: &prefeval-image

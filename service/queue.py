@@ -42,10 +42,17 @@ def celery_configuration(settings: Settings) -> dict[str, Any]:
         worker_prefetch_multiplier=1,
         task_default_queue=settings.queue,
         broker_connection_retry_on_startup=True,
-        broker_connection_timeout=5,
+        broker_connection_timeout=settings.broker_timeout_seconds,  # a submit waits this long at most
         # Unacked messages come back after this long (a worker killed outright); the lease
         # sweep usually gets there first.
-        broker_transport_options={"visibility_timeout": max(60, int(2 * settings.lease_seconds))},
+        broker_transport_options={
+            "visibility_timeout": max(60, int(2 * settings.lease_seconds)),
+            # How long a publish retries its connection. Here, not only in the connection's
+            # timeout: kombu keys its process-wide pools by URL and these options alone.
+            "connect_retries_timeout": settings.broker_timeout_seconds,
+            # kombu's first pause (2 s) would outlast a short timeout: retry sooner.
+            "interval_start": 0.1, "interval_step": 0.5, "interval_max": 1.0,
+        },
         worker_hijack_root_logger=False,
     )
 
@@ -55,10 +62,11 @@ def configure(settings: Settings) -> Celery:
     wanted = celery_configuration(settings)
     if all(app.conf.get(key) == value for key, value in wanted.items()):
         return app  # already so: every publish asks
-    previous = app.conf.get("broker_url")
-    if previous is not None and previous != wanted["broker_url"]:
-        # The connection and producer pools still hold the previous broker; Celery offers no
-        # public reset of the producer pool, so drop it (it is made again on first use).
+    pooled = ("broker_url", "broker_connection_timeout", "broker_transport_options")
+    if app.conf.get("broker_url") is not None and any(app.conf.get(k) != wanted[k] for k in pooled):
+        # The connection and producer pools keep the connections' options they were made
+        # with; Celery offers no public reset of the producer pool, so drop it (it is made
+        # again on first use).
         app.close()
         app.amqp._producer_pool = None
     app.conf.update(**wanted)

@@ -107,6 +107,9 @@ class Settings(BaseSettings):
     """Torch threads per worker process: one per process is fastest on shared cores."""
     device: Literal["auto", "cpu", "cuda"] = _env("PREFEVAL_DEVICE", default="auto")
     """What a study's ``irl.device: auto`` means in a worker: cpu, cuda, or auto (cuda when torch sees one)."""
+    broker_timeout_seconds: float = _env("PREFEVAL_BROKER_TIMEOUT_SECONDS", default=5.0, gt=0, allow_inf_nan=False)
+    """How long a publish keeps trying to reach the broker before the broker counts as down
+    (a submit then stores its jobs and answers ``published: false``; the sweep publishes them)."""
     tracking_timeout_seconds: float = _env("PREFEVAL_TRACKING_TIMEOUT_SECONDS", default=10.0, gt=0, allow_inf_nan=False)
     """How long one MLflow request may take before the tracking server counts as down."""
     admin_token: AdminToken | None = _env("PREFEVAL_ADMIN_TOKEN", default=None)

@@ -33,6 +33,7 @@ _settings, _ = make_settings(
     _workdir,
     PREFEVAL_ADMIN_TOKEN=ADMIN,
     PREFEVAL_BROKER_URL="redis://127.0.0.1:1/0",
+    PREFEVAL_BROKER_TIMEOUT_SECONDS=0.2,  # refused at once: no need to keep trying
     MLFLOW_TRACKING_URI="http://127.0.0.1:1",
     PREFEVAL_TRACKING_TIMEOUT_SECONDS=1,
     PREFEVAL_MAX_BODY_BYTES=100_000,

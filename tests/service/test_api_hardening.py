@@ -26,7 +26,8 @@ SET = json.loads((THESIS / "participants.jsonl").read_text().splitlines()[0])
 ENVIRONMENT = yaml.safe_load((THESIS / "environment.yaml").read_text())
 NO_BROKER = "redis://:broker-pw@127.0.0.1:1/0"
 API_SETTINGS = {
-    "PREFEVAL_BROKER_URL": NO_BROKER, "PREFEVAL_MAX_BODY_BYTES": 1_000_000, "PREFEVAL_MAX_METADATA_KEYS": 5,
+    "PREFEVAL_BROKER_URL": NO_BROKER, "PREFEVAL_BROKER_TIMEOUT_SECONDS": 0.2,  # refused at once: no more tries
+    "PREFEVAL_MAX_BODY_BYTES": 1_000_000, "PREFEVAL_MAX_METADATA_KEYS": 5,
     "PREFEVAL_MAX_METADATA_BYTES": 400,
 }
 

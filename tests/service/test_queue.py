@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from service.queue import app, configure
 from service.settings import Settings
 
@@ -26,3 +28,24 @@ def test_the_app_holds_celerys_configuration_only_and_each_context_points_it_at_
     assert second.queue.conf.broker_url == "redis://127.0.0.1:1/0" and app.conf.task_default_queue == "two"
     assert first.queue.conf.broker_url == "memory://" and app.conf.task_default_queue == "one"
     assert "prefeval_settings" not in app.conf and set(celery_configuration(memory)) <= set(app.conf)
+
+
+def test_a_publish_to_a_refused_broker_gives_up_after_the_broker_timeout(tmp_path):
+    """PREFEVAL_BROKER_TIMEOUT_SECONDS bounds how long a submit keeps trying (kombu's retry
+    loop runs until the connect timeout): the request is answered, not held."""
+    import time
+
+    from kombu.exceptions import OperationalError
+
+    from service.context import Context
+
+    settings = Settings.from_env(
+        {"PREFEVAL_BROKER_URL": "redis://127.0.0.1:1/0", "PREFEVAL_BROKER_TIMEOUT_SECONDS": "0.3"}, cwd=tmp_path
+    )
+    assert configure(settings).conf.broker_connection_timeout == 0.3
+    context = Context.of(settings)
+    started = time.monotonic()
+    with pytest.raises(OperationalError, match="Connection refused"):
+        context.queue.send_task("prefeval.none", args=[], retry=False)  # as publish sends
+    # Against the default of 5 s, which a 6-second retry loop showed before the setting.
+    assert time.monotonic() - started < 3
