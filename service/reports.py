@@ -24,7 +24,7 @@ from service.db import Database
 from service.queries import report_groupings, study_alphas
 from service.queries import results_page as results_page  # re-exported: paged in SQL there
 from service.studies import describe_study, get_study
-from service.tracking import flatten
+from service.vocabulary import flatten
 
 CSV_SKIP = ("learned_actions",)
 

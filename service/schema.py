@@ -45,8 +45,7 @@ from prefeval.verdict import (
 from service.analysis import Group, GroupComparison
 from service.models import EvaluationRow
 from service.settings import Settings
-from service.tracking import PARAM_KEY, PARAM_KEY_LENGTH
-from service.vocabulary import JOB_STATES, NAME_LENGTH, SCOPES, STUDY_STATES
+from service.vocabulary import JOB_STATES, NAME_LENGTH, PARAM_KEY, PARAM_KEY_LENGTH, SCOPES, STUDY_STATES
 
 Verdict = StrEnum("Verdict", {v: v for v in VERDICTS})  # type: ignore[misc]
 PreferenceCase = StrEnum("PreferenceCase", {v: v for v in PREFERENCE_CASES})  # type: ignore[misc]
@@ -306,7 +305,7 @@ def _count_keys(value: Any) -> int:
 
 
 def _flat_keys(value: dict[str, Any], prefix: str) -> list[str]:
-    """The param names service/tracking.py's ``flatten`` makes of the metadata."""
+    """The param names ``service.vocabulary.flatten`` makes of the metadata, a repeated one twice."""
     keys = []
     for key, item in value.items():
         if isinstance(item, dict) and item:

@@ -63,6 +63,7 @@ from prefeval.record import field_types, figures
 from service.errors import TrackingUnavailable
 from service.figures import RewardFigure, write_figure
 from service.settings import hide_passwords
+from service.vocabulary import PARAM_KEY_LENGTH, flatten
 
 if TYPE_CHECKING:
     from prefeval.evaluation import Evaluation
@@ -111,9 +112,6 @@ MAX_VIEW_METADATA_COLUMNS = 8
 
 MAX_PARAM_LENGTH = 6000  # MLflow's limit on a param value; longer text is cut, not refused
 MAX_TAG_LENGTH = 8000
-PARAM_KEY = re.compile(r"[/\w.\- :]*")
-"""The characters MLflow accepts in a param or tag name (the API refuses metadata keys outside it)."""
-PARAM_KEY_LENGTH = 250
 _BAD_KEY_CHARACTERS = re.compile(r"[^/\w.\- :]")
 _SEARCH_PAGE = 1000
 _PROXIED = "mlflow-artifacts:"
@@ -544,17 +542,6 @@ def _git_commit() -> str | None:
         return None
     commit = done.stdout.strip()
     return commit if re.fullmatch(r"[0-9a-f]{40}", commit) else None
-
-
-def flatten(data: dict[str, Any], *, prefix: str = "") -> dict[str, Any]:
-    """``{"irl": {"learning_rate": 0.01}}`` → ``{"irl.learning_rate": 0.01}``; lists stay values."""
-    out: dict[str, Any] = {}
-    for key, value in data.items():
-        if isinstance(value, dict) and value:
-            out.update(flatten(value, prefix=f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 def _clean_key(key: str) -> str:
