@@ -20,7 +20,7 @@ RUN pip install --require-hashes -r requirements/runtime.txt
 
 COPY . /app
 # Not editable, and no dependencies left to fetch: the Alembic scripts are package data
-# (service/migrations/), and pip check fails the build on a lock that misses one.
+# (service/store/migrations/), and pip check fails the build on a lock that misses one.
 RUN pip install --no-deps . && pip check
 
 # Not root. /mlartifacts is created here, owned by that user, so that the named volume

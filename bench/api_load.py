@@ -209,8 +209,8 @@ class Bench:
         }
         if self.args.worker_nice is not None:
             self.env["PREFEVAL_WORKER_NICE"] = str(self.args.worker_nice)
-        from service.db import Database, upgrade
         from service.settings import Settings
+        from service.store.db import Database, upgrade
 
         self.settings = Settings.from_env(self.env, cwd=self.folder)
         upgrade(self.settings)
@@ -489,7 +489,7 @@ def ms(x: float | None) -> str:
 
 
 def main(args) -> int:
-    from service.models import utcnow
+    from service.store.models import utcnow
 
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGHUP, _terminate)

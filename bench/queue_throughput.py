@@ -198,8 +198,8 @@ class Bench:
         }
         # MLflow puts a new experiment's artifacts under ./mlruns of the process that makes it.
         os.chdir(self.folder)
-        from service.db import database, upgrade
         from service.settings import Settings
+        from service.store.db import database, upgrade
 
         self.settings = Settings.from_env(self.env, cwd=self.folder)
         upgrade(self.settings)
@@ -224,7 +224,7 @@ class Bench:
         for worker in self.workers + self.stopped:
             worker.stop()
         for settings in self.settings_used:
-            from service.db import database
+            from service.store.db import database
 
             database(settings).dispose()
         os.chdir(self.cwd)
@@ -269,7 +269,7 @@ class Bench:
 
         from service.dispatch import publish
         from service.jobs import submit_batch
-        from service.models import utcnow
+        from service.store.models import utcnow
 
         settings = (self.embedded_settings if embedded else self.settings).replace(chunk_size=chunk_size)
         self.settings_used.add(settings)

@@ -384,8 +384,8 @@ def reads_only(args) -> int:
     database, side by side, no workers; the command lines of both."""
     import secrets
 
-    from service.db import Database
     from service.settings import Settings
+    from service.store.db import Database
 
     out = Tee()
     save_to = results_path("study_scale-reads", args.quick, args.out, args.no_save)
@@ -461,7 +461,7 @@ def main(args) -> int:
         out(f"load: {n_thesis - n_cli} thesis + {n_coins} coin-world participants posted by {args.clients} clients (one per POST), "
             f"{n_cli} thesis participants by 'prefeval submit' in files of {args.cli_batch}; {args.workers} workers")
 
-        from service.models import utcnow
+        from service.store.models import utcnow
 
         t0 = utcnow()
         clock0 = time.perf_counter()

@@ -36,7 +36,7 @@ def _settings():
 
 
 def _database(settings, *, check: bool = True):
-    from service.db import database
+    from service.store.db import database
 
     db = database(settings)
     if check:
@@ -66,7 +66,7 @@ def db_upgrade(revision: str) -> None:
     Example:
       prefeval db upgrade
     """
-    from service.db import upgrade
+    from service.store.db import upgrade
 
     settings = _settings()
     before, after = upgrade(settings, revision)
@@ -679,7 +679,7 @@ def demo() -> None:
     Example:
       mkdir try && cd try && prefeval demo
     """
-    from service.db import upgrade
+    from service.store.db import upgrade
     from service.studies import create_study, load_study_file
     from service.submission import submit_and_publish
 

@@ -1,7 +1,7 @@
 """One record of an evaluation: the ``Evaluation`` dataclass, each field declaring what it is.
 
 A field's ``metadata=figure(...)`` (``Figure``) says whether it is in the summary, kept in a
-column of the evaluation row, logged to MLflow (and how) and served by the API; service.records,
+column of the evaluation row, logged to MLflow (and how) and served by the API; service.store.records,
 service.tracking and service.schema read that and nothing else. Free of torch, so that the
 commands and the API that only read rows stay quick to start (the training curve's class,
 prefeval.irl's, is imported for type checking only).
@@ -25,14 +25,14 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class Figure:
-    """What one ``Evaluation`` field is to the code that keeps, logs and serves it (service.records,
+    """What one ``Evaluation`` field is to the code that keeps, logs and serves it (service.store.records,
     service.tracking, service.schema): declared once, in the field's ``metadata["figure"]``. A
     field without one is a summary figure kept in a column of its name, and nothing else."""
 
     summary: bool = True
     """In ``summary()`` (the CLI's JSON, the run's evaluation.json): plain JSON values only."""
     column: bool = True
-    """Kept in the evaluation row's column of the same name (service.models.EvaluationRow)."""
+    """Kept in the evaluation row's column of the same name (service.store.models.EvaluationRow)."""
     mlflow: str | None = None
     """How the run logs it (MLFLOW_KINDS): metric (when not None), range (``<name>_min`` and
     ``<name>_max``), count (``<name>_count``, its length), tag (text; None or empty: none)."""
@@ -69,7 +69,7 @@ class Evaluation:
 
     The fields are in ``summary()``'s order; each says what it is (``figure``, ``Figure``), and
     the row, the MLflow run and the API take it from there. A new figure is a field here, its
-    column in service/models.py with a migration, and the docs (docs/development.md)."""
+    column in service/store/models.py with a migration, and the docs (docs/development.md)."""
 
     # The participant's own row keeps these two; run_tags tags metadata as metadata.<key>.
     participant: str = field(metadata=figure(column=False, mlflow="tag"))

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-from service.db import Database
 from service.errors import BrokerUnavailable
 from service.jobs import jobs_to_republish, mark_published
 from service.queue import EVALUATE_TASK, app, broker_queue_length, configure, embedded_task
 from service.settings import Settings, hide_passwords
+from service.store.db import Database
 
 
 def chunks(job_ids: Sequence[int], size: int) -> list[list[int]]:

@@ -25,9 +25,16 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from prefeval.demonstrations import DemonstrationError, DemonstrationProblem, RawDemonstrationSet
-from service.db import Database
 from service.errors import LimitExceeded
-from service.models import (
+from service.queries import batch_detail as batch_detail  # re-exported: the API and the CLI import these from here
+from service.queries import batch_progress as batch_progress
+from service.queries import evaluation_figures as evaluation_figures
+from service.queries import job_detail as job_detail
+from service.queries import study_results as study_results
+from service.queries import study_status as study_status
+from service.settings import Settings
+from service.store.db import Database
+from service.store.models import (
     Batch,
     DemonstrationSetRow,
     EvaluationRow,
@@ -36,14 +43,7 @@ from service.models import (
     Study,
     utcnow,
 )
-from service.queries import batch_detail as batch_detail  # re-exported: the API and the CLI import these from here
-from service.queries import batch_progress as batch_progress
-from service.queries import evaluation_figures as evaluation_figures
-from service.queries import job_detail as job_detail
-from service.queries import study_results as study_results
-from service.queries import study_status as study_status
-from service.records import row_from_evaluation
-from service.settings import Settings
+from service.store.records import row_from_evaluation
 from service.studies import SubmitContext, submit_context
 
 if TYPE_CHECKING:

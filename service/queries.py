@@ -18,9 +18,10 @@ from sqlalchemy import ColumnElement, Select, Text, cast, false, func, null, or_
 from sqlalchemy.orm import Session
 
 from service.analysis import GroupCounts, Grouping, label
-from service.db import Database
 from service.errors import NotFound
-from service.models import (
+from service.schema import EvaluationFigures, JobEvaluation
+from service.store.db import Database
+from service.store.models import (
     Batch,
     DemonstrationSetRow,
     EvaluationRow,
@@ -28,7 +29,6 @@ from service.models import (
     Participant,
     Study,
 )
-from service.schema import EvaluationFigures, JobEvaluation
 from service.studies import get_study, job_counts
 from service.vocabulary import JOB_STATES
 

@@ -20,9 +20,9 @@ from sqlalchemy import func, select
 
 from prefeval.verdict import VERDICTS
 from service.analysis import analyse_groupings
-from service.db import Database
 from service.queries import report_groupings, study_alphas
 from service.queries import results_page as results_page  # re-exported: paged in SQL there
+from service.store.db import Database
 from service.studies import describe_study, get_study
 from service.vocabulary import flatten
 
@@ -271,7 +271,7 @@ def study_definition(db: Database, *, study: str) -> dict[str, Any]:
 
 def training_curves(db: Database, *, study: str) -> dict[str, dict[str, list[float]]]:
     """participant → its current evaluation's training curve ({"loss": [...], ...})."""
-    from service.models import EvaluationRow, Participant
+    from service.store.models import EvaluationRow, Participant
 
     with db.reading() as session:
         row = get_study(session, study)
@@ -292,8 +292,8 @@ def participant_figures(db: Database, *, study: str, limit: int = PARTICIPANT_FI
     with its demonstrations and π*; none for worlds without a grid."""
     from prefeval.demonstrations import RawDemonstrationSet, resolve_batch
     from service.figures import RewardFigure
-    from service.models import DemonstrationSetRow, EvaluationRow, Participant
-    from service.records import evaluation_from_row
+    from service.store.models import DemonstrationSetRow, EvaluationRow, Participant
+    from service.store.records import evaluation_from_row
     from service.studies import config_of, mdp_of
 
     with db.reading() as session:

@@ -23,11 +23,11 @@ import time
 from prefeval.demonstrations import DemonstrationError, resolve_batch
 from prefeval.errors import PrefevalError
 from prefeval.evaluation import evaluate
-from service.db import Database, database
 from service.dispatch import publish
 from service.jobs import Claim, claim_jobs, finish_jobs, mark_published, release_jobs, renew_lease
-from service.models import Study
 from service.settings import Settings
+from service.store.db import Database, database
+from service.store.models import Study
 from service.studies import config_of, fail_study, mdp_of, prepare_study, solution_of, study_state_of_jobs
 from service.sync import background_sync, sync_evaluations
 

@@ -43,8 +43,8 @@ from prefeval.verdict import (
     VERDICTS,
 )
 from service.analysis import Group, GroupComparison
-from service.models import EvaluationRow
 from service.settings import Settings
+from service.store.models import EvaluationRow
 from service.vocabulary import JOB_STATES, NAME_LENGTH, PARAM_KEY, PARAM_KEY_LENGTH, SCOPES, STUDY_STATES
 
 Verdict = StrEnum("Verdict", {v: v for v in VERDICTS})  # type: ignore[misc]
@@ -560,7 +560,7 @@ def _figure_fields() -> dict[str, Any]:
     out: dict[str, Any] = {}
     for name, figure in declared:
         if name not in EvaluationRow.__table__.columns:
-            raise LookupError(f"the API figure {name!r} has no EvaluationRow column (service/models.py)")
+            raise LookupError(f"the API figure {name!r} has no EvaluationRow column (service/store/models.py)")
         column = EvaluationRow.__table__.columns[name]
         kind = FIGURE_ENUMS[figure.choices] if figure.choices else figure.api_type or types[name]
         if kind is float or column.nullable:

@@ -42,11 +42,11 @@ from prefeval.errors import ConfigError, LimitExceeded, PrefevalError, SpecError
 from prefeval.hashing import canonical_hash
 from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.verdict import StudyOptions, scoring
-from service.db import Database
 from service.errors import Conflict, NotFound, StudyFileError
-from service.models import Environment, EvaluationRow, Job, Solution, Study, utcnow
 from service.queue import app, configure
 from service.settings import Settings
+from service.store.db import Database
+from service.store.models import Environment, EvaluationRow, Job, Solution, Study, utcnow
 from service.vocabulary import JOB_STATES, NAME_LENGTH
 
 if TYPE_CHECKING:

@@ -13,12 +13,12 @@ from dataclasses import dataclass
 from typing import Any
 
 from prefeval.demonstrations import RawDemonstrationSet
-from service.db import Database
 from service.dispatch import publish
 from service.errors import BrokerUnavailable
 from service.jobs import SubmittedBatch, check_limits, submit_batch
 from service.schema import check_demonstration_sets
 from service.settings import Settings, hide_passwords
+from service.store.db import Database
 
 
 @dataclass(frozen=True)

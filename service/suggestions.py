@@ -19,10 +19,10 @@ from typing import Any
 from sqlalchemy import select
 
 from prefeval.demonstrations import Comparison, RawDemonstrationSet, resolve_demonstrations
-from service.db import Database
 from service.errors import Conflict, LimitExceeded
-from service.models import DemonstrationSetRow, EvaluationRow, Participant
 from service.settings import Settings
+from service.store.db import Database
+from service.store.models import DemonstrationSetRow, EvaluationRow, Participant
 from service.studies import config_of, get_study, mdp_of, solution_of
 
 

@@ -19,11 +19,11 @@ from dataclasses import dataclass
 
 from sqlalchemy import func, select
 
-from service.db import Database, database
 from service.errors import TrackingUnavailable
-from service.models import DemonstrationSetRow, EvaluationRow, Participant, Study, utcnow
-from service.records import evaluation_from_row
 from service.settings import Settings
+from service.store.db import Database, database
+from service.store.models import DemonstrationSetRow, EvaluationRow, Participant, Study, utcnow
+from service.store.records import evaluation_from_row
 from service.studies import mdp_of
 from service.tracking import RunInput, Tracker
 

@@ -15,10 +15,10 @@ from typing import Any
 
 from sqlalchemy import bindparam, select
 
-from service.db import Database
 from service.errors import NotFound
-from service.models import Study, Token, utcnow
 from service.settings import Settings
+from service.store.db import Database
+from service.store.models import Study, Token, utcnow
 from service.studies import get_study
 from service.vocabulary import SCOPES
 

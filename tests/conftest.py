@@ -112,8 +112,8 @@ class Templates:
                 shutil.copyfile(self._sqlite_template(False), template)
                 _create_thesis_study(url)
             else:
-                from service.db import upgrade
                 from service.settings import Settings
+                from service.store.db import upgrade
 
                 upgrade(Settings.from_env({"PREFEVAL_DATABASE_URL": url}, cwd=self.folder))
             self._sqlite[with_study] = template
@@ -140,8 +140,8 @@ class Templates:
             if with_study:
                 _create_thesis_study(url)
             else:
-                from service.db import upgrade
                 from service.settings import Settings
+                from service.store.db import upgrade
 
                 upgrade(Settings.from_env({"PREFEVAL_DATABASE_URL": url}, cwd=self.folder))
             self._postgres[with_study] = template
@@ -156,8 +156,8 @@ class Templates:
 
 
 def _create_thesis_study(url: str) -> None:
-    from service.db import Database
     from service.settings import Settings
+    from service.store.db import Database
     from service.studies import create_study, load_study_file
 
     db = Database(Settings.from_env({"PREFEVAL_DATABASE_URL": url}, cwd=THESIS))
@@ -191,7 +191,7 @@ def _database_url(backend: str, request, templates: Templates, tmp_path: Path, *
 def _drop_postgres(admin, name: str) -> None:
     from sqlalchemy import text
 
-    from service.db import database
+    from service.store.db import database
 
     database.cache_clear()
     with admin.connect() as connection:
@@ -207,7 +207,7 @@ def migrated_postgres_url(request, templates, postgres_admin, tmp_path):
 @pytest.fixture(params=["sqlite", "postgresql"])
 def store(request, templates, tmp_path):
     """(settings, Database) at head, on SQLite and on the real PostgreSQL."""
-    from service.db import Database
+    from service.store.db import Database
 
     url = _database_url(request.param, request, templates, tmp_path, with_study=False)
     settings = make_settings(tmp_path, PREFEVAL_DATABASE_URL=url)[0]
@@ -219,7 +219,7 @@ def store(request, templates, tmp_path):
 @pytest.fixture(params=["sqlite", "postgresql"])
 def study(request, templates, tmp_path):
     """(settings, Database, name): a store holding the thesis study, on SQLite and PostgreSQL."""
-    from service.db import Database
+    from service.store.db import Database
 
     url = _database_url(request.param, request, templates, tmp_path, with_study=True)
     settings = make_settings(tmp_path, PREFEVAL_DATABASE_URL=url)[0]

@@ -18,8 +18,8 @@ from pathlib import Path
 
 from sqlalchemy import func, select
 
-from service.db import Database
-from service.models import EvaluationRow, Job
+from service.store.db import Database
+from service.store.models import EvaluationRow, Job
 from tests.harness import Worker, command_environment, wait_for
 from tests.samples import make_settings
 

@@ -97,7 +97,7 @@ def bearer(token: str) -> dict:
 
 def row_counts(db) -> dict[str, int]:
     """Rows per table: what "nothing was written" is checked against."""
-    from service.models import Base
+    from service.store.models import Base
 
     with db.reading() as session:
         return {
@@ -110,7 +110,7 @@ def evaluations_for(db, name: str, claim):
     """The evaluations of a claim's jobs, computed in this process from the stored study."""
     from prefeval.demonstrations import resolve_batch
     from prefeval.evaluation import evaluate
-    from service.models import Study
+    from service.store.models import Study
     from service.studies import mdp_of, solution_of
 
     with db.reading() as session:

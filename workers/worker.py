@@ -10,10 +10,10 @@ import threading
 
 from celery import signals
 
-from service.db import database
 from service.dispatch import requeue_lost
 from service.queue import app, check_broker, configure
 from service.settings import Settings
+from service.store.db import database
 
 log = logging.getLogger("prefeval.worker")
 

@@ -14,9 +14,9 @@ from pydantic import ValidationError
 
 from prefeval.demonstrations import DemonstrationError
 from prefeval.errors import ErrorCode, PrefevalError
-from service.db import Database, database
 from service.schema import BodyError, ErrorDocument, body_place, parse_json, validation_errors
 from service.settings import Settings
+from service.store.db import Database, database
 from service.tokens import Principal, authenticate
 
 MAX_ID = 2**63 - 1

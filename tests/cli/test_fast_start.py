@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
-from service.db import Database, upgrade
 from service.jobs import claim_jobs, finish_jobs, submit_batch
+from service.store.db import Database, upgrade
 from service.studies import create_study, load_study_file
 from tests.harness import command_environment
 from tests.samples import ROOT, STUDY_FILE, evaluations_for, make_settings, thesis_sets

@@ -152,12 +152,13 @@ def test_locks_share_the_runtime_pins(name):
 
 
 def test_wheel_carries_every_migration_file():
-    """service/migrations/ is not a package: only [tool.setuptools.package-data] puts it in."""
+    """service/store/migrations/ is not a package: only [tool.setuptools.package-data] puts it in."""
     from fnmatch import fnmatch
 
     tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-    patterns = tool["package-data"]["service"]
-    files = [p.relative_to(ROOT / "service").as_posix() for p in (ROOT / "service" / "migrations").rglob("*")
+    patterns = tool["package-data"]["service.store"]
+    store = ROOT / "service" / "store"
+    files = [p.relative_to(store).as_posix() for p in (store / "migrations").rglob("*")
              if p.is_file() and "__pycache__" not in p.parts]
     assert "migrations/env.py" in files and "migrations/script.py.mako" in files
     left_out = [f for f in files if not any(fnmatch(f, pattern) and f.count("/") == pattern.count("/")
@@ -166,7 +167,7 @@ def test_wheel_carries_every_migration_file():
 
 
 def test_migrations_are_found_inside_the_package():
-    from service import db
+    from service.store import db
 
-    assert db.MIGRATIONS == ROOT / "service" / "migrations"
+    assert db.MIGRATIONS == ROOT / "service" / "store" / "migrations"
     assert (db.MIGRATIONS / "env.py").is_file()

@@ -25,7 +25,7 @@ def in_process(raw_sets: list[RawDemonstrationSet]) -> dict[str, tuple[np.ndarra
 
 def stored(db) -> dict[str, tuple[np.ndarray, float, float]]:
     """participant -> (R̂, α, final loss) as the workers stored them."""
-    from service.models import EvaluationRow, Participant
+    from service.store.models import EvaluationRow, Participant
 
     with db.reading() as session:
         rows = session.execute(select(Participant.external_id, EvaluationRow).join(EvaluationRow.participant)).all()

@@ -16,7 +16,7 @@ from prefeval.demonstrations import read_demonstration_file, resolve_batch
 from prefeval.environments import load_spec
 from prefeval.evaluation import EvaluationConfig, evaluate
 from service.api import create_app
-from service.models import DemonstrationSetRow, EvaluationRow
+from service.store.models import DemonstrationSetRow, EvaluationRow
 from service.studies import build_mdp
 from tests.samples import THESIS
 

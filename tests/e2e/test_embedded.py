@@ -15,9 +15,9 @@ from sqlalchemy import select
 
 from cli.main import cli
 from prefeval.demonstrations import read_demonstration_file
-from service.db import Database
-from service.models import EvaluationRow, Job
 from service.settings import Settings
+from service.store.db import Database
+from service.store.models import EvaluationRow, Job
 from tests.e2e.same_answer import assert_identical, in_process, stored
 from tests.samples import ROOT, THESIS, invoke, submit_conditions
 

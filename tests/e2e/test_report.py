@@ -64,9 +64,9 @@ def test_report_out_without_mlflow_warns_and_writes_the_files(thesis_study, tmp_
 
 def test_results_as_parquet_and_json(conditions_study, tmp_path, monkeypatch):
     import service.queries
-    from service.db import Database
     from service.reports import participants_parquet, results_csv
     from service.settings import Settings
+    from service.store.db import Database
 
     db = Database(Settings.from_env(conditions_study, cwd=tmp_path))
     every = service.queries.study_results(db, study="thesis-sample", current=True)  # one read

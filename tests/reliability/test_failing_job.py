@@ -14,7 +14,7 @@ import copy
 import pytest
 from sqlalchemy import select
 
-from service.models import DemonstrationSetRow, Participant
+from service.store.models import DemonstrationSetRow, Participant
 from tests.pipeline import write_sets
 from tests.reliability.helpers import assert_one_run_each, study_file
 from tests.samples import thesis_sets

@@ -17,7 +17,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
-from service.models import Job
+from service.store.models import Job
 from tests.pipeline import write_sets
 from tests.reliability.helpers import assert_once_each, assert_one_run_each, study_file, through
 from tests.samples import row_counts, thesis_sets

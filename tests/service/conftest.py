@@ -19,7 +19,7 @@ def api(request, tmp_path, templates):
     go on top of ``API_DEFAULTS``. ``api.settings``, ``api.environ`` and ``api.db`` are the
     app's own."""
     from service.api import create_app
-    from service.db import Database
+    from service.store.db import Database
 
     overrides = {**API_DEFAULTS, **getattr(request.module, "API_SETTINGS", {})}
     url = templates.sqlite(tmp_path / "prefeval.db")
@@ -60,7 +60,7 @@ class Clock:
 @pytest.fixture
 def clock(monkeypatch) -> Clock:
     from service import jobs
-    from service.models import utcnow
+    from service.store.models import utcnow
 
     made = Clock(utcnow())
     monkeypatch.setattr(jobs, "utcnow", made)

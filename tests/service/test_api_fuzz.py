@@ -20,7 +20,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from service.api import create_app
-from service.db import Database, upgrade
+from service.store.db import Database, upgrade
 from service.studies import create_study, parse_study
 from service.tokens import create_token
 from tests.samples import THESIS, make_settings

@@ -18,8 +18,8 @@ import pytest
 import yaml
 
 from service.api import create_app
-from service.db import upgrade
 from service.schema import MAX_JSON_DEPTH, json_depth, parse_json
+from service.store.db import upgrade
 from tests.samples import ADMIN, ROOT, THESIS, bearer, make_settings, row_counts
 
 SET = json.loads((THESIS / "participants.jsonl").read_text().splitlines()[0])

@@ -569,7 +569,9 @@ def test_dockerignore_keeps_local_state_out(path):
 
 def test_dockerignore_keeps_what_the_install_needs():
     project = pyproject()
-    needed = ["pyproject.toml", project["project"]["readme"], "service/migrations/env.py", "requirements/runtime.txt"]
+    needed = [
+        "pyproject.toml", project["project"]["readme"], "service/store/migrations/env.py", "requirements/runtime.txt",
+    ]
     for package in project["tool"]["setuptools"]["packages"]["find"]["include"]:
         needed.append(package.rstrip("*") + "/__init__.py")
     patterns = ignore_patterns()

@@ -17,7 +17,7 @@ from service.jobs import (
     study_results,
     submit_batch,
 )
-from service.models import EvaluationRow, Job
+from service.store.models import EvaluationRow, Job
 from service.studies import create_study, load_study_file, mdp_of, parse_study, solution_of
 from tests.samples import STUDY_FILE, THESIS, evaluations_for, row_counts, thesis_sets
 

@@ -9,7 +9,7 @@ import pytest
 
 from prefeval.errors import LimitExceeded, PrefevalError
 from prefeval.evaluation import EvaluationConfig
-from service.db import Database, upgrade
+from service.store.db import Database, upgrade
 from service.studies import StudyDefinition, create_study
 from tests.samples import make_settings
 

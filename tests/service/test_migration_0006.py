@@ -10,9 +10,9 @@ from sqlalchemy import create_engine, select, text
 
 from prefeval.demonstrations import parse_demonstration_sets, resolve_batch
 from prefeval.evaluation import evaluate
-from service.db import Database, alembic_config, schema_differences, upgrade
 from service.jobs import claim_jobs, finish_jobs, submit_batch
-from service.models import EvaluationRow, Study
+from service.store.db import Database, alembic_config, schema_differences, upgrade
+from service.store.models import EvaluationRow, Study
 from service.studies import config_of, create_study, load_study_file, mdp_of, solution_of
 from tests.samples import THESIS, THESIS_SETS
 

@@ -117,7 +117,7 @@ def test_broker_errors_hide_the_password(tmp_path):
 
 
 def test_a_failed_publish_hides_the_password(tmp_path):
-    from service.db import Database, upgrade
+    from service.store.db import Database, upgrade
 
     url = f"redis://:pa/ss@w0rd@127.0.0.1:{closed_port()}/0"
     settings, _ = make_settings(tmp_path, PREFEVAL_BROKER_URL=url)

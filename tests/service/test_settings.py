@@ -6,9 +6,9 @@ import pytest
 from sqlalchemy import create_engine, inspect
 
 from prefeval.errors import ConfigError
-from service.db import migration_head, schema_differences, upgrade
-from service.models import Base
 from service.settings import Settings
+from service.store.db import migration_head, schema_differences, upgrade
+from service.store.models import Base
 
 
 def test_defaults_work_with_nothing_set(tmp_path):

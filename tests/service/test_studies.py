@@ -9,10 +9,10 @@ from sqlalchemy import select
 from prefeval.demonstrations import read_demonstration_file
 from prefeval.errors import LimitExceeded
 from service.api.common import HTTP_STATUS
-from service.db import Database, schema_differences, upgrade
 from service.errors import Conflict, StudyFileError
 from service.jobs import submit_batch
-from service.models import Job, Study
+from service.store.db import Database, schema_differences, upgrade
+from service.store.models import Job, Study
 from service.studies import (
     create_study,
     describe_study,

@@ -9,8 +9,8 @@ import pytest
 from sqlalchemy import event, func, select, text
 
 from prefeval.errors import ConfigError
-from service.models import Job
 from service.settings import Settings
+from service.store.models import Job
 from service.submission import submit_and_publish
 from tests.samples import ROOT, thesis_sets
 

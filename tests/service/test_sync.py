@@ -12,10 +12,10 @@ from sqlalchemy import select, update
 
 from prefeval.demonstrations import resolve_batch
 from prefeval.evaluation import Evaluation, evaluate
-from service.db import Database, upgrade
 from service.jobs import claim_jobs, finish_jobs, submit_batch
-from service.models import EvaluationRow, Participant, Study
-from service.records import evaluation_from_row
+from service.store.db import Database, upgrade
+from service.store.models import EvaluationRow, Participant, Study
+from service.store.records import evaluation_from_row
 from service.studies import create_study, load_study_file, mdp_of, solution_of
 from service.sync import SyncReport, sync_evaluations
 from service.tracking import CURRENT_TAG, EVALUATION_TAG, RunInput, Tracker

@@ -18,8 +18,8 @@ from sqlalchemy.exc import DBAPIError, DisconnectionError, InterfaceError, Opera
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.errors import StoreUnavailable
-from service.models import Base
 from service.settings import Settings, hide_passwords
+from service.store.models import Base
 
 # Package data (pyproject.toml), so that a non-editable install has them too.
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
@@ -231,7 +231,7 @@ def upgrade(settings: Settings, revision: str = "head") -> tuple[str | None, str
 
 
 def migration_head() -> str | None:
-    """The newest revision in service/migrations/ (None only were there no revisions at all)."""
+    """The newest revision in service/store/migrations/ (None only were there no revisions at all)."""
     from alembic.config import Config
     from alembic.script import ScriptDirectory
 

@@ -3,8 +3,8 @@
 from alembic import context
 from sqlalchemy import create_engine, pool
 
-from service.models import Base
 from service.settings import Settings
+from service.store.models import Base
 
 config = context.config
 url = config.get_main_option("sqlalchemy.url") or Settings.from_env().sqlalchemy_url

@@ -12,7 +12,7 @@ from dataclasses import MISSING
 from typing import Any
 
 from prefeval.record import Evaluation, figures
-from service.models import EvaluationRow, Participant
+from service.store.models import EvaluationRow, Participant
 
 CURVE = "training_curve"
 
