@@ -88,7 +88,8 @@ from _common import REPO_ROOT, Tee, machine_header, results_path, table  # noqa:
 from prefeval.demonstrations import read_demonstration_file, resolve_batch  # noqa: E402
 from prefeval.environments import load_environment, load_spec, spec_hash  # noqa: E402
 from prefeval.evaluation import EvaluationConfig, evaluate  # noqa: E402
-from service.figures import RewardFigure  # noqa: E402
+from service.render.figures import RewardFigure  # noqa: E402
+from service.sync import with_figures  # noqa: E402
 from service.tracking import RunInput, Tracker, TrackingUnavailable  # noqa: E402
 from tests.harness import Process, free_port  # noqa: E402
 
@@ -145,7 +146,7 @@ def now_path(name: str, uri: str, mdp, make_items) -> LoggingPath:
     def log_batch(tag: str) -> None:
         items = make_items(tag)
         run_ids = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items)
-        tracker.log_evaluation_runs(runs=list(zip(run_ids, items)), mdp=mdp)
+        tracker.log_evaluation_runs(runs=list(zip(run_ids, with_figures(items, mdp))))  # drawn as sync does
 
     return LoggingPath(name, tracker, log_batch, mdp)
 

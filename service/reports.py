@@ -291,7 +291,7 @@ def participant_figures(db: Database, *, study: str, limit: int = PARTICIPANT_FI
     """(participant, reward.png) of the first ``limit`` participants' current evaluations, each
     with its demonstrations and π*; none for worlds without a grid."""
     from prefeval.demonstrations import RawDemonstrationSet, resolve_batch
-    from service.figures import RewardFigure
+    from service.render.figures import RewardFigure
     from service.store.models import DemonstrationSetRow, EvaluationRow, Participant
     from service.store.records import evaluation_from_row
     from service.studies import config_of, mdp_of
@@ -336,9 +336,9 @@ def write_report(db: Database, *, study: str, out: Path, by: Sequence[str] = (),
     """Write the study's report into ``out``: report.html (self-contained: figures embedded),
     each figure as PNG and SVG, participants.csv and participants.parquet, reward figures of the
     first participants. Files of an earlier report in ``out`` are replaced."""
-    from service.report_html import render_report
+    from service.render.report_html import render_report
+    from service.render.study_figures import figure_bytes, study_figures, write_study_figures
     from service.schema import EvaluationFigures
-    from service.study_figures import figure_bytes, study_figures, write_study_figures
 
     out.mkdir(parents=True, exist_ok=True)
     document = study_report(db, study=study, by=by, seed=seed)

@@ -1,7 +1,8 @@
 """Logging stored evaluations to MLflow, after their SQL commit, and again later when it failed.
 
 Each evaluation gets exactly one run (directly in the study's experiment, see service.tracking):
-run ids are created and committed first, then the runs are filled and the evaluation is marked
+run ids are created and committed first, then the runs are filled (with the reward figure,
+drawn here: the MLflow client only uploads what it is given) and the evaluation is marked
 ``in_mlflow``. A crash between the two reuses the run;
 a tracking server that cannot be reached leaves the evaluations for ``prefeval sync``. On
 PostgreSQL the rows are locked with SKIP LOCKED, so two syncs never log the same one.
@@ -9,6 +10,7 @@ PostgreSQL the rows are locked with SKIP LOCKED, so two syncs never log the same
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import queue
@@ -16,16 +18,21 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from sqlalchemy import func, select
 
 from service.errors import TrackingUnavailable
+from service.render.figures import FIGURE_NAME, RewardFigure, draw_figure
 from service.settings import Settings
 from service.store.db import Database, database
 from service.store.models import DemonstrationSetRow, EvaluationRow, Participant, Study, utcnow
 from service.store.records import evaluation_from_row
 from service.studies import mdp_of
 from service.tracking import RunInput, Tracker
+
+if TYPE_CHECKING:
+    from prefeval.mdp import TabularMDP
 
 log = logging.getLogger("prefeval.worker")
 
@@ -87,6 +94,20 @@ def _inputs(session, study: Study, group) -> list[RunInput]:
     return inputs
 
 
+def with_figures(items: list[RunInput], mdp: TabularMDP) -> list[RunInput]:
+    """The items with their ``reward.png`` on grid worlds (the figure built once per MDP), or
+    with the reason it could not be drawn; unchanged elsewhere."""
+    if not RewardFigure.applies_to(mdp):
+        return items
+    figure = RewardFigure.for_mdp(mdp)
+    drawn = []
+    for item in items:
+        png, problem = draw_figure(figure, evaluation=item.evaluation, demonstrations=item.demonstrations)
+        files = {**item.files, FIGURE_NAME: png} if png is not None else item.files
+        drawn.append(dataclasses.replace(item, files=files, figure_error=problem))
+    return drawn
+
+
 def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequence[int] | None = None) -> SyncReport:
     """Log the evaluations not yet in MLflow (all of them, or those of ``evaluation_ids``)."""
     if evaluation_ids is not None and not evaluation_ids:
@@ -131,9 +152,9 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
                     break
                 study = session.get(Study, study_id)
                 assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
-                inputs = _inputs(session, study, group)
+                inputs = with_figures(_inputs(session, study, group), mdp_of(study.environment))
                 runs = [(row.mlflow_run_id, item) for (row, _), item in zip(group, inputs, strict=True)]
-                tracker.log_evaluation_runs(runs=runs, mdp=mdp_of(study.environment))
+                tracker.log_evaluation_runs(runs=runs)
                 now = utcnow()
                 for row, _ in group:
                     row.in_mlflow, row.logged_at = True, now

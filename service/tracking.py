@@ -28,13 +28,14 @@ either succeeds or raises ``TrackingUnavailable``, fast, and a retry never dupli
     create_evaluation_runs  one run per evaluation, every tag set at creation; the caller stores
                             the run ids in SQL before logging, so a crash never makes two runs
                             for one evaluation (a retry finds them by their evaluation id)
-    log_evaluation_runs     per run the artifacts (figure included), the dataset input, the
-                            status, then one ``log_batch`` (params and metrics); a run already
-                            logged (it has ``alpha``) is left alone
+    log_evaluation_runs     per run the artifacts (the files it is given included), the dataset
+                            input, the status, then one ``log_batch`` (params and metrics); a run
+                            already logged (it has ``alpha``) is left alone
     log_study_report        the study report's files on the study's report run
 
-The figure itself is service/figures.py. MLflow and matplotlib are imported on first use, so
-``import service.tracking`` stays cheap.
+Nothing here draws: the caller gives each run its figure as bytes (``RunInput.files``;
+service.sync draws reward.png with service.render.figures). MLflow is imported on first use,
+so ``import service.tracking`` stays cheap.
 """
 
 from __future__ import annotations
@@ -61,13 +62,11 @@ import numpy as np
 
 from prefeval.record import field_types, figures
 from service.errors import TrackingUnavailable
-from service.figures import RewardFigure, write_figure
 from service.settings import hide_passwords
 from service.vocabulary import PARAM_KEY_LENGTH, flatten
 
 if TYPE_CHECKING:
     from prefeval.evaluation import Evaluation
-    from prefeval.mdp import TabularMDP
 
 STUDY_TAG = "prefeval.study"
 BATCH_TAG = "prefeval.batch_id"
@@ -143,6 +142,10 @@ class RunInput:
     """The participant's latest evaluation (``prefeval.current``)."""
     superseded: tuple[str, ...] = field(default=())
     """Run ids of the participant's earlier evaluations, whose ``prefeval.current`` turns false."""
+    files: dict[str, bytes] = field(default_factory=dict)
+    """More artifacts, file name → content, made by the caller: ``reward.png`` on grid worlds."""
+    figure_error: str | None = None
+    """Why the caller could not draw a figure: the run is tagged ``prefeval.figure_error``."""
 
 
 class Tracker:
@@ -224,7 +227,7 @@ class Tracker:
                 run_ids.append(run_id)
             return run_ids
 
-    def log_evaluation_runs(self, *, runs: list[tuple[str, RunInput]], mdp: TabularMDP) -> None:
+    def log_evaluation_runs(self, *, runs: list[tuple[str, RunInput]]) -> None:
         """Log each run's artifacts, dataset input, status (FINISHED), params and metrics.
 
         Per run: the artifacts, one ``log_inputs``, one ``set_terminated`` and last one
@@ -236,11 +239,10 @@ class Tracker:
         """
         if not runs:
             return
-        figure = RewardFigure.for_mdp(mdp) if RewardFigure.applies_to(mdp) else None  # drawn once per MDP
         experiment_ids: dict[str, list[str]] = {}
         for run_id, item in runs:
             with self._guard(f"log run {run_id} of participant {item.evaluation.participant!r}"):
-                experiment_id = self._log_run(run_id, item, figure)
+                experiment_id = self._log_run(run_id, item)
                 if experiment_id is not None:
                     experiment_ids.setdefault(experiment_id, []).extend(metadata_tags(item.evaluation.metadata))
             for old in item.superseded:
@@ -276,7 +278,7 @@ class Tracker:
             return run_id
 
     # -- internals ------------------------------------------------------------------------------
-    def _log_run(self, run_id: str, item: RunInput, figure: RewardFigure | None) -> str | None:
+    def _log_run(self, run_id: str, item: RunInput) -> str | None:
         """Log one run; its experiment id, or None when a previous attempt had finished it."""
         from mlflow.entities import Metric, Param, RunTag
 
@@ -307,10 +309,10 @@ class Tracker:
             # One value each: one already there came from the same evaluation (MLflow may have
             # split the batch between them).
             metrics += [Metric(k, v, now, 0) for k, v in run_metrics(evaluation).items() if k not in logged]
+        if item.figure_error:
+            tags.append(RunTag(FIGURE_ERROR_TAG, item.figure_error[:MAX_TAG_LENGTH]))
         with self._artifact_folder(artifact_uri) as (folder, upload):
-            problem = write_artifacts(folder, item=item, figure=figure)
-            if problem:
-                tags.append(RunTag(FIGURE_ERROR_TAG, problem[:MAX_TAG_LENGTH]))
+            write_artifacts(folder, item=item)
             if upload:
                 self._client.log_artifacts(run_id, str(folder))
         # The input and the status before the batch: MLflow's store reads the whole run back
@@ -574,20 +576,18 @@ def local_artifact_root(tracking_uri: str) -> Path | None:
     return path.parent / LOCAL_ARTIFACTS
 
 
-def write_artifacts(folder: Path, *, item: RunInput, figure: RewardFigure | None) -> str | None:
+def write_artifacts(folder: Path, *, item: RunInput) -> None:
     """learned_reward.npy ([S], [S, A] or [S, A, U] by the reward inputs), learned_policy.npy [T, S],
-    evaluation.json, environment.json,
-    demonstrations.json, and reward.png on grids. A figure that fails is left out, so that the
-    run still gets its other files, and the reason is returned (the run is tagged with it)."""
+    evaluation.json, environment.json, demonstrations.json, and the item's ``files`` (reward.png
+    on grids, drawn by the caller)."""
     evaluation = item.evaluation
     np.save(folder / "learned_reward.npy", np.asarray(evaluation.learned_reward))
     np.save(folder / "learned_policy.npy", np.asarray(evaluation.learned_policy))
     (folder / "evaluation.json").write_text(json.dumps(evaluation.summary(), indent=1, default=str))
     (folder / "environment.json").write_text(json.dumps(item.environment, indent=1, default=str))
     (folder / "demonstrations.json").write_text(json.dumps(item.demonstrations, default=str))
-    if figure is None:
-        return None
-    return write_figure(folder, figure=figure, evaluation=evaluation, demonstrations=item.demonstrations)
+    for name, content in item.files.items():
+        (folder / name).write_bytes(content)
 
 
 # -- MLflow set-up -------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""service.figures on the thesis sample: the reward figure, its pieces, and a figure that fails."""
+"""service.render.figures on the thesis sample: the reward figure, its pieces, and a figure that fails."""
 
 from __future__ import annotations
 
@@ -15,14 +15,13 @@ from prefeval.demonstrations import parse_demonstration_sets, read_demonstration
 from prefeval.environments import build_environment, load_environment, load_spec
 from prefeval.evaluation import EvaluationConfig, evaluate
 from prefeval.planning import policy_path
-from service.figures import (
-    FIGURE_NAME,
+from service.render.figures import (
     HEIGHT_PX,
     WIDTH_PX,
     RewardFigure,
     arrival_true_reward,
+    draw_figure,
     per_cell,
-    write_figure,
 )
 from tests.samples import ROOT, THESIS
 
@@ -205,9 +204,9 @@ def test_one_state_per_cell_figure():
     assert figure.drawn["paths"]["learned"][0][0] == (0, 0)
 
 
-def test_a_figure_that_fails_is_reported_not_raised(thesis, tmp_path, monkeypatch):
+def test_a_figure_that_fails_is_reported_not_raised(thesis, monkeypatch):
     """The reason comes back on one line with the password of any URL in it hidden, and no
-    reward.png is left."""
+    reward.png."""
     mdp, evaluations = thesis
     figure = RewardFigure(mdp)
 
@@ -215,14 +214,13 @@ def test_a_figure_that_fails_is_reported_not_raised(thesis, tmp_path, monkeypatc
         raise OSError("cannot read font cache\nfrom http://lab:hunter2@fonts.example.org/cache")
 
     monkeypatch.setattr(RewardFigure, "render", broken)
-    reason = write_figure(tmp_path, figure=figure, evaluation=evaluations[0])
-    assert reason is not None and reason.startswith("OSError: cannot read font cache")
+    png, reason = draw_figure(figure, evaluation=evaluations[0])
+    assert png is None and reason is not None and reason.startswith("OSError: cannot read font cache")
     assert "\n" not in reason and "hunter2" not in reason and "fonts.example.org" in reason
-    assert not (tmp_path / FIGURE_NAME).exists()
 
 
 def test_importing_figures_does_not_import_matplotlib():
-    code = "import sys, service.figures; assert 'matplotlib' not in sys.modules"
+    code = "import sys, service.render.figures; assert 'matplotlib' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, timeout=60)
 
 

@@ -9,9 +9,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from service.report_html import render_report
-from service.reports import participant_columns, participants_parquet
-from service.study_figures import (
+from service.render.report_html import render_report
+from service.render.study_figures import (
     FIGURE_NAMES,
     VERDICT_STYLE,
     figure_bytes,
@@ -19,6 +18,7 @@ from service.study_figures import (
     study_figures,
     write_study_figures,
 )
+from service.reports import participant_columns, participants_parquet
 from tests.samples import ANALYSIS_STUDY
 
 BETA = 115 / 150

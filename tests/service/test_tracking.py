@@ -23,7 +23,8 @@ from prefeval.demonstrations import read_demonstration_file, resolve_batch
 from prefeval.environments import load_environment, load_spec, spec_hash
 from prefeval.evaluation import EvaluationConfig, evaluate
 from service import tracking
-from service.figures import RewardFigure
+from service.render.figures import RewardFigure
+from service.sync import with_figures
 from service.tracking import (
     CURRENT_TAG,
     CURVE_METRICS,
@@ -72,7 +73,7 @@ def thesis():
         )
         for i, (e, r) in enumerate(zip(evaluations, raw, strict=True))
     ]
-    return mdp, items
+    return mdp, with_figures(items, mdp)  # reward.png drawn as service.sync gives it to the tracker
 
 
 @pytest.fixture(scope="module")
@@ -94,10 +95,10 @@ def tracker(tmp_path_factory):
 @pytest.fixture(scope="module")
 def logged(tracker, thesis):
     """The thesis batch logged the way the worker does it: experiment, runs, log."""
-    mdp, items = thesis
+    _, items = thesis
     experiment_id = tracker.experiment_id(study="thesis-sample", description=DESCRIPTION)
     run_ids = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items)
-    tracker.log_evaluation_runs(runs=list(zip(run_ids, items)), mdp=mdp)
+    tracker.log_evaluation_runs(runs=list(zip(run_ids, items)))
     return experiment_id, run_ids
 
 
@@ -304,21 +305,23 @@ def test_artifacts_with_the_reward_figure(tracker, thesis, logged):
 def test_no_figure_without_a_grid(tracker, thesis):
     mdp, items = thesis
     flat = dataclasses.replace(mdp, cells=None, grid_shape=None)
+    (item,) = with_figures([dataclasses.replace(items[0], files={})], flat)
+    assert not item.files and item.figure_error is None
     experiment_id = tracker.experiment_id(study="no grid")
-    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items[:1])
-    tracker.log_evaluation_runs(runs=[(run_id, items[0])], mdp=flat)
+    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=[item])
+    tracker.log_evaluation_runs(runs=[(run_id, item)])
     assert "reward.png" not in names(tracker, run_id) and "learned_reward.npy" in names(tracker, run_id)
 
 
 def test_a_resubmitted_participant_has_one_current_run(tracker, thesis):
-    mdp, items = thesis
+    _, items = thesis
     experiment_id = tracker.experiment_id(study="resubmitted")
     first = dataclasses.replace(items[0], evaluation_id=1, batch_id="first")
     (old,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=[first])
-    tracker.log_evaluation_runs(runs=[(old, first)], mdp=mdp)
+    tracker.log_evaluation_runs(runs=[(old, first)])
     second = dataclasses.replace(items[0], evaluation_id=2, batch_id="second", superseded=(old,))
     (new,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=[second])
-    tracker.log_evaluation_runs(runs=[(new, second)], mdp=mdp)
+    tracker.log_evaluation_runs(runs=[(new, second)])
     assert client(tracker).get_run(old).data.tags[CURRENT_TAG] == "false"
     assert client(tracker).get_run(new).data.tags[CURRENT_TAG] == "true"
     current = client(tracker).search_runs([experiment_id], filter_string=f"tags.`{CURRENT_TAG}` = 'true'")
@@ -357,10 +360,10 @@ def retry_study(tracker):
 
 
 def test_relogging_a_finished_run_changes_nothing(tracker, thesis, retry_study):
-    mdp, items = thesis
+    _, items = thesis
     (run_id,) = tracker.create_evaluation_runs(experiment_id=retry_study, items=items[:1])
     for _ in range(2):
-        tracker.log_evaluation_runs(runs=[(run_id, items[0])], mdp=mdp)
+        tracker.log_evaluation_runs(runs=[(run_id, items[0])])
     assert len(history(tracker, run_id, "alpha")) == 1
     assert len(history(tracker, run_id, "loss")) == items[0].evaluation.iterations
     assert len(client(tracker).get_run(run_id).inputs.dataset_inputs) == 1
@@ -372,7 +375,7 @@ def test_retry_after_a_partial_failure_logs_each_metric_once(tracker, thesis, re
     new process), completes both."""
     from mlflow.entities import Metric
 
-    mdp, items = thesis
+    _, items = thesis
     batch = [dataclasses.replace(item, batch_id="partial") for item in items[1:3]]
     done, partial = tracker.create_evaluation_runs(experiment_id=retry_study, items=batch)
     now = int(time.time() * 1000)
@@ -382,7 +385,7 @@ def test_retry_after_a_partial_failure_logs_each_metric_once(tracker, thesis, re
     client(tracker).log_batch(partial, metrics=[Metric("loss", v, now, step) for step, v in enumerate(first, start=1)])
 
     retry = Tracker(tracking_uri=tracker.tracking_uri)
-    retry.log_evaluation_runs(runs=[(done, batch[0]), (partial, batch[1])], mdp=mdp)
+    retry.log_evaluation_runs(runs=[(done, batch[0]), (partial, batch[1])])
     for run_id, item in ((done, batch[0]), (partial, batch[1])):
         run = client(tracker).get_run(run_id)
         assert run.info.status == "FINISHED"
@@ -406,9 +409,9 @@ def test_creating_runs_again_reuses_them(tracker, thesis):
 
 
 def test_a_refused_request_is_tracking_unavailable(tracker, thesis):
-    mdp, items = thesis
+    _, items = thesis
     with pytest.raises(TrackingUnavailable) as caught:
-        tracker.log_evaluation_runs(runs=[("0" * 32, items[0])], mdp=mdp)
+        tracker.log_evaluation_runs(runs=[("0" * 32, items[0])])
     message = str(caught.value)
     assert "\n" not in message and "sqlite:///" in message
 
@@ -463,9 +466,10 @@ def test_a_figure_that_fails_does_not_stop_the_run(tracker, thesis, monkeypatch)
         raise ValueError("no figure today")
 
     monkeypatch.setattr(RewardFigure, "render", broken)
+    (item,) = with_figures([dataclasses.replace(items[0], files={})], mdp)
     experiment_id = tracker.experiment_id(study="broken figure")
-    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items[:1])
-    tracker.log_evaluation_runs(runs=[(run_id, items[0])], mdp=mdp)
+    (run_id,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=[item])
+    tracker.log_evaluation_runs(runs=[(run_id, item)])
     run = client(tracker).get_run(run_id)
     assert run.info.status == "FINISHED" and run.data.metrics["alpha"] == pytest.approx(items[0].evaluation.alpha)
     assert "no figure today" in run.data.tags["prefeval.figure_error"]

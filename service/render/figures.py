@@ -11,7 +11,7 @@ the note under the maps says so.
 It sits on the MLflow logging path, so a render must be cheap: the figure is drawn once per
 MDP (``RewardFigure.for_mdp`` keeps one per MDP), its static pixels kept, and each render
 restores them and draws only what changes (R̂, the paths, the title) before encoding the PNG.
-matplotlib is imported on first render, so ``import service.figures`` stays cheap.
+matplotlib is imported on first render, so ``import service.render.figures`` stays cheap.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import threading
 import weakref
 import zlib
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -719,18 +718,16 @@ def per_cell(
         return np.where(count > 0, total / np.maximum(count, 1), np.nan).reshape(shape)
 
 
-def write_figure(
-    folder: Path, *, figure: RewardFigure, evaluation: Evaluation,
-    demonstrations: Sequence[Any] | Mapping[str, Any] | None = None,
-) -> str | None:
-    """Write ``reward.png`` of one participant into ``folder``; on failure write nothing and
-    return the reason, on one line with passwords hidden (the run is tagged with it)."""
+def draw_figure(
+    figure: RewardFigure, *, evaluation: Evaluation, demonstrations: Sequence[Any] | Mapping[str, Any] | None = None,
+) -> tuple[bytes | None, str | None]:
+    """(``reward.png`` of one participant, None); on failure (None, the reason, on one line with
+    passwords hidden: the run is tagged with it)."""
     try:
         png = figure.render(evaluation) if demonstrations is None else figure.render(
             evaluation, demonstrations=demonstrations
         )
-        (folder / FIGURE_NAME).write_bytes(png)
     except Exception as exc:  # a plotting bug must not keep the run from being logged, ever
         logger.warning("%s of participant %r not drawn", FIGURE_NAME, evaluation.participant, exc_info=True)
-        return hide_passwords(" ".join(f"{type(exc).__name__}: {exc}".split()))[:MAX_REASON_LENGTH]
-    return None
+        return None, hide_passwords(" ".join(f"{type(exc).__name__}: {exc}".split()))[:MAX_REASON_LENGTH]
+    return png, None

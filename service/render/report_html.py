@@ -16,7 +16,7 @@ from datetime import UTC, datetime
 from html import escape
 from typing import Any
 
-from service.study_figures import VERDICT_STYLE
+from service.render.study_figures import VERDICT_STYLE
 
 FIGURE_CAPTIONS = {
     "alpha_by_group": (
