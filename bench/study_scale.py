@@ -335,7 +335,7 @@ def _settled(rows: list[dict]) -> list[dict]:
 
 def compare_with_baseline(db, study: str, rev: str) -> str:
     """The reads in this process: --baseline's query code against today's, on the same database."""
-    from service import queries, reports
+    from service.read import queries, reports
 
     old = baseline_modules(rev)
     total = queries.results_page(db, study=study, limit=0)[0]
@@ -411,7 +411,7 @@ def reads_only(args) -> int:
                                headers={"Authorization": f"Bearer {admin}"})
             made.raise_for_status()
             read = made.json()["token"]
-        from service.queries import results_page
+        from service.read.queries import results_page
 
         n_thesis = results_page(db, study="thesis-scale", limit=0)[0]
         out(f"reads of database {args.database}: {n_thesis} thesis-scale evaluations")

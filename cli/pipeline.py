@@ -275,7 +275,7 @@ def _echo_batch(submitted) -> None:
 
 
 def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
-    from service.queries import batch_progress
+    from service.read.queries import batch_progress
 
     state = batch_progress(db, job_ids=job_ids)
     with click.progressbar(length=len(job_ids), label="evaluating", file=sys.stderr) as bar:
@@ -295,7 +295,7 @@ def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
 
 
 def _results(db, name, **filters):
-    from service.queries import study_results
+    from service.read.queries import study_results
 
     return study_results(db, study=name, **filters)
 
@@ -326,8 +326,8 @@ def _export_results(db, name: str, fmt: str, *, output: Path | None, filters: di
     ``metadata.KEY`` columns; the header or schema even with no row), to ``output`` or stdout,
     read from SQL a page at a time (each page after the last one's job): a study of any size
     in the memory of a page. Returns the rows written."""
-    from service.queries import ROW_KEYS, iter_results
-    from service.reports import csv_chunks, metadata_columns, parquet_pages
+    from service.read.queries import ROW_KEYS, iter_results
+    from service.read.reports import csv_chunks, metadata_columns, parquet_pages
 
     def pages(**options):
         return iter_results(db, study=name, **filters, **options)
@@ -418,7 +418,7 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path |
       prefeval report thesis-sample --by condition
       prefeval report thesis-sample --by condition --out report/
     """
-    from service.reports import study_report
+    from service.read.reports import study_report
 
     settings = _settings()
     db = _database(settings)
@@ -444,7 +444,7 @@ def _write_report(db, settings, name: str, *, out: Path, by: tuple[str, ...], se
     """Write the report folder, log it to MLflow (a warning if MLflow cannot be reached: the
     files are the report, MLflow a copy), then say where it is."""
     from service.errors import TrackingUnavailable
-    from service.reports import write_report
+    from service.read.reports import write_report
 
     written = write_report(db, study=name, out=out, by=by, seed=seed)
     try:
@@ -521,7 +521,7 @@ def results(
 
 
 def _any_results(db, name: str) -> bool:
-    from service.queries import results_page
+    from service.read.queries import results_page
 
     return results_page(db, study=name, limit=0)[0] > 0
 
@@ -536,7 +536,7 @@ def status(name: str, as_json: bool) -> None:
     Example:
       prefeval status thesis-sample
     """
-    from service.queries import study_status
+    from service.read.queries import study_status
 
     info = study_status(_database(_settings()), study=name)
     if as_json:

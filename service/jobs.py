@@ -1,7 +1,7 @@
 """Batches and jobs in SQL: submit, claim with a lease, renew, finish once, fail, sweep.
 
 Only writes live here; the read queries (status, results, job and batch details) are in
-``service.queries`` and are re-exported below for the callers that import them from here.
+``service.read.queries``.
 
 The job row is the truth. A worker may only work on a job it has claimed: the claim counts an
 attempt, sets a fresh lease token and an expiry, and only the holder of the current token can
@@ -26,12 +26,6 @@ from sqlalchemy.orm import Session
 
 from prefeval.demonstrations import DemonstrationError, DemonstrationProblem, RawDemonstrationSet
 from service.errors import LimitExceeded
-from service.queries import batch_detail as batch_detail  # re-exported: the API and the CLI import these from here
-from service.queries import batch_progress as batch_progress
-from service.queries import evaluation_figures as evaluation_figures
-from service.queries import job_detail as job_detail
-from service.queries import study_results as study_results
-from service.queries import study_status as study_status
 from service.settings import Settings
 from service.store.db import Database
 from service.store.models import (

@@ -42,7 +42,8 @@ from prefeval.verdict import (
     SCORES,
     VERDICTS,
 )
-from service.analysis import Group, GroupComparison
+from service.read.analysis import Group, GroupComparison
+from service.read.queries import SERVED_FIGURES
 from service.settings import Settings
 from service.store.models import EvaluationRow
 from service.vocabulary import JOB_STATES, NAME_LENGTH, PARAM_KEY, PARAM_KEY_LENGTH, SCOPES, STUDY_STATES
@@ -534,15 +535,6 @@ class BatchDocument(_Open):
     done: bool
 
 
-API_ORDER = (
-    "alpha", "beta", "horizon", "optimal_return", "least_ideal_return", "learned_return", "evd", "verdict",
-    "verdict_reason", "preference_case", "optimality_gap", "alpha_range", "beta_range", "robust_verdict",
-    "learned_actions", "iterations", "converged", "learner", "comparison_accuracy", "ensemble_disagreement",
-    "alpha_min", "alpha_max", "seed_alphas", "relative_alpha", "learned_completion", "required_completion",
-    "reward_inputs",
-)
-"""The API figures' order from before they were declared on Evaluation, kept so that documents and
-CSV columns do not move; a new API figure follows them, in the fields' order."""
 FIGURE_ENUMS: dict[tuple[str, ...], type[StrEnum]] = {
     VERDICTS: Verdict, PREFERENCE_CASES: PreferenceCase, LEARNERS: Learner,
 }
@@ -550,17 +542,14 @@ FIGURE_ENUMS: dict[tuple[str, ...], type[StrEnum]] = {
 
 
 def _figure_fields() -> dict[str, Any]:
-    """EvaluationFigures' fields: each API figure (prefeval.record) as its row column serves it:
-    a nullable column may be null (default None), one with a server default has that default,
-    any other is required. Then the row's own MLflow state."""
+    """EvaluationFigures' fields: each API figure (prefeval.record), in the read model's order,
+    as its row column serves it: a nullable column may be null (default None), one with a server
+    default has that default, any other is required. Then the row's own MLflow state."""
     types = field_types()
-    declared = [(f.name, figure) for f, figure in figures() if figure.api]
-    rank = {name: i for i, name in enumerate(API_ORDER)}
-    declared.sort(key=lambda item: rank.get(item[0], len(rank)))  # stable: new figures in the fields' order
+    declared = {f.name: figure for f, figure in figures() if figure.api}
     out: dict[str, Any] = {}
-    for name, figure in declared:
-        if name not in EvaluationRow.__table__.columns:
-            raise LookupError(f"the API figure {name!r} has no EvaluationRow column (service/store/models.py)")
+    for name in SERVED_FIGURES:
+        figure = declared[name]
         column = EvaluationRow.__table__.columns[name]
         kind = FIGURE_ENUMS[figure.choices] if figure.choices else figure.api_type or types[name]
         if kind is float or column.nullable:
@@ -582,7 +571,7 @@ else:
     EvaluationFigures = create_model(
         "EvaluationFigures", __base__=_Open, __module__=__name__,
         __doc__="The figures of one evaluation: what results, jobs, the CLI and the CSV export carry\n"
-        "(service.queries.evaluation_figures reads these fields from the row).",
+        "(service.read.queries.evaluation_figures reads these fields from the row).",
         **_figure_fields(),
     )
 

@@ -141,7 +141,7 @@ class Pipeline:
 
     def stored_results(self, study: str) -> list[dict]:
         """What ``prefeval results STUDY --format json`` prints, read in this process."""
-        from service.jobs import study_results
+        from service.read.queries import study_results
 
         return study_results(self.db, study=study)
 

@@ -25,7 +25,7 @@ from service.api.common import (
     settings_of,
 )
 from service.errors import NotFound
-from service.jobs import batch_detail, job_detail
+from service.read.queries import batch_detail, job_detail
 from service.schema import BatchDocument, JobDocument, SubmittedDocument
 from service.submission import submit_and_publish
 from service.tokens import Principal

@@ -114,7 +114,7 @@ def render_report(
     participant_figures: Sequence[tuple[str, bytes]] = (),
     generated_at: datetime | None = None,
 ) -> str:
-    """The HTML of a study report. ``document``: ``service.reports.study_report``'s;
+    """The HTML of a study report. ``document``: ``service.read.reports.study_report``'s;
     ``definition``: the environment spec and configuration; ``figures``: name → PNG bytes."""
     generated = (generated_at or datetime.now(UTC)).strftime("%Y-%m-%d %H:%M UTC")
     study = str(document["study"])

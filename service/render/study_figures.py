@@ -1,6 +1,6 @@
 """The study report's figures: α of every participant against β, verdict counts, training curves.
 
-Each function takes the report's plain rows (``service.reports.study_report``) and returns a
+Each function takes the report's plain rows (``service.read.reports.study_report``) and returns a
 matplotlib Figure on the Agg canvas, outside pyplot, so nothing global is touched;
 ``write_study_figures`` saves each as PNG and SVG. matplotlib is imported on first use.
 """

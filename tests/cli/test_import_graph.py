@@ -107,7 +107,7 @@ def test_no_layer_imports_a_higher_one():
 def test_the_rooms_of_service_keep_to_their_jobs():
     graph = import_graph()
     assert not graph["service.vocabulary"], "the vocabulary imports nothing of ours"
-    sql = {"service.store.db", "service.store.models", "service.jobs", "service.studies", "service.queries"}
+    sql = {"service.store.db", "service.store.models", "service.jobs", "service.studies", "service.read.queries"}
     assert not graph["service.queue"] & sql, "the Celery app holds no SQL (service.dispatch does)"
     assert not graph["service.schema"] & {"service.studies", "service.tokens"}
 

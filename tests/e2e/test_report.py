@@ -63,15 +63,15 @@ def test_report_out_without_mlflow_warns_and_writes_the_files(thesis_study, tmp_
 
 
 def test_results_as_parquet_and_json(conditions_study, tmp_path, monkeypatch):
-    import service.queries
-    from service.reports import participants_parquet, results_csv
+    import service.read.queries
+    from service.read.reports import participants_parquet, results_csv
     from service.settings import Settings
     from service.store.db import Database
 
     db = Database(Settings.from_env(conditions_study, cwd=tmp_path))
-    every = service.queries.study_results(db, study="thesis-sample", current=True)  # one read
+    every = service.read.queries.study_results(db, study="thesis-sample", current=True)  # one read
     db.dispose()
-    monkeypatch.setattr(service.queries, "PAGE_SIZE", 3)  # the export reads 4 pages of 3, 3, 3, 1
+    monkeypatch.setattr(service.read.queries, "PAGE_SIZE", 3)  # the export reads 4 pages of 3, 3, 3, 1
     path = tmp_path / "r.parquet"
     result = invoke(conditions_study, "results", "thesis-sample", "--format", "parquet", "--output", str(path))
     assert result.exit_code == 0, result.output

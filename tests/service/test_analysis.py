@@ -7,7 +7,7 @@ import math
 import pytest
 from scipy import stats
 
-from service.analysis import analyse, bootstrap_mean_interval, newcombe_interval, wilson_interval
+from service.read.analysis import analyse, bootstrap_mean_interval, newcombe_interval, wilson_interval
 from tests.samples import ANALYSIS_STUDY, analysis_row
 
 Z = stats.norm.ppf(0.975)
@@ -73,7 +73,7 @@ def test_the_bootstrap_in_chunks_draws_what_one_batch_draws():
     with every resample drawn at once, to the last bit."""
     import numpy as np
 
-    from service.analysis import BOOTSTRAP_CHUNK, BOOTSTRAP_RESAMPLES
+    from service.read.analysis import BOOTSTRAP_CHUNK, BOOTSTRAP_RESAMPLES
 
     values = np.random.default_rng(5).random(301)
     assert BOOTSTRAP_CHUNK // len(values) < BOOTSTRAP_RESAMPLES  # it does draw in several chunks

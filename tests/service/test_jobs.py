@@ -14,9 +14,9 @@ from service.jobs import (
     finish_jobs,
     jobs_to_republish,
     release_jobs,
-    study_results,
     submit_batch,
 )
+from service.read.queries import study_results
 from service.store.models import EvaluationRow, Job
 from service.studies import create_study, load_study_file, mdp_of, parse_study, solution_of
 from tests.samples import STUDY_FILE, THESIS, evaluations_for, row_counts, thesis_sets

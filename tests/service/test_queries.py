@@ -11,7 +11,7 @@ from sqlalchemy.exc import OperationalError, ProgrammingError
 
 from service.errors import StoreUnavailable
 from service.jobs import claim_jobs, finish_jobs, submit_batch
-from service.queries import results_page, study_results
+from service.read.queries import results_page, study_results
 from service.store.db import Database, connection_lost
 from service.studies import create_study, load_study_file
 from tests.samples import STUDY_FILE, evaluations_for, make_settings, thesis_sets

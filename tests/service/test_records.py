@@ -13,7 +13,8 @@ import pytest
 from sqlalchemy import JSON, Boolean, Float, Integer, String
 
 from prefeval.record import field_types, figures
-from service.schema import EvaluationFigures
+from service.read.queries import EVALUATION_FIGURES, TIE_ANALYSIS
+from service.schema import EvaluationFigures, JobEvaluation
 from service.store.models import EvaluationRow, NumpyArray
 from service.tracking import SCALAR_METRICS, TAG_FIGURES
 
@@ -77,7 +78,14 @@ def test_each_api_figure_is_in_evaluation_figures_as_its_column_serves_it(name):
 def test_the_api_has_no_field_that_is_neither_a_figure_nor_the_rows():
     strays = sorted(set(EvaluationFigures.model_fields) - set(API) - ROW_ONLY)
     assert not strays, strays
-    assert all(name in COLUMNS for name in EvaluationFigures.model_fields)  # service.queries reads them from the row
+    assert all(name in COLUMNS for name in EvaluationFigures.model_fields)  # the read model reads them from the row
+
+
+def test_the_documents_carry_the_read_models_figures_in_its_order():
+    """The read model takes its columns from prefeval.record, not from the API; the documents
+    follow it."""
+    assert tuple(EvaluationFigures.model_fields) == EVALUATION_FIGURES
+    assert tuple(JobEvaluation.model_fields) == (*EVALUATION_FIGURES, *TIE_ANALYSIS)
 
 
 def test_mlflow_figures_are_numbers_or_text():

@@ -6,10 +6,10 @@ import dataclasses
 
 import pytest
 
-from service.analysis import analyse
 from service.jobs import claim_jobs, finish_jobs, submit_batch
-from service.queries import iter_results, results_page, study_results
-from service.reports import study_report, study_summary
+from service.read.analysis import analyse
+from service.read.queries import iter_results, results_page, study_results
+from service.read.reports import study_report, study_summary
 from service.studies import create_study, load_study_file
 from tests.samples import STUDY_FILE, evaluations_for, thesis_sets
 

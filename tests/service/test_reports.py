@@ -7,7 +7,7 @@ import io
 
 import pytest
 
-from service.reports import csv_cell, results_csv
+from service.read.reports import csv_cell, results_csv
 
 ATTACKS = [
     '=HYPERLINK("http://evil.example/?"&A1,"click")',

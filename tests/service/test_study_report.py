@@ -9,6 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from service.read.reports import participant_columns, participants_parquet
 from service.render.report_html import render_report
 from service.render.study_figures import (
     FIGURE_NAMES,
@@ -18,7 +19,6 @@ from service.render.study_figures import (
     study_figures,
     write_study_figures,
 )
-from service.reports import participant_columns, participants_parquet
 from tests.samples import ANALYSIS_STUDY
 
 BETA = 115 / 150
@@ -33,7 +33,7 @@ def participants() -> list[dict]:
 
 
 def report_document(by=("condition",)) -> dict:
-    from service.analysis import analyse
+    from service.read.analysis import analyse
 
     rows = participants()
     return {

@@ -19,9 +19,8 @@ from typing import Any, BinaryIO
 from sqlalchemy import func, select
 
 from prefeval.verdict import VERDICTS
-from service.analysis import analyse_groupings
-from service.queries import report_groupings, study_alphas
-from service.queries import results_page as results_page  # re-exported: paged in SQL there
+from service.read.analysis import analyse_groupings
+from service.read.queries import ROW_KEYS, report_groupings, results_page, study_alphas
 from service.store.db import Database
 from service.studies import describe_study, get_study
 from service.vocabulary import flatten
@@ -116,7 +115,7 @@ def study_report(
 ) -> dict[str, Any]:
     """The study as a whole: its definition, one row per participant (its current evaluation;
     ``participants=False``: none, for a caller that prints only the groups), and the groups and
-    comparisons of ``service.analysis`` by study, batch and each ``by`` key, aggregated in SQL."""
+    comparisons of ``service.read.analysis`` by study, batch and each ``by`` key, aggregated in SQL."""
     info = describe_study(db, study)
     groupings, rows = report_groupings(db, study=study, by=by, rows=participants)
     return {
@@ -338,7 +337,6 @@ def write_report(db: Database, *, study: str, out: Path, by: Sequence[str] = (),
     first participants. Files of an earlier report in ``out`` are replaced."""
     from service.render.report_html import render_report
     from service.render.study_figures import figure_bytes, study_figures, write_study_figures
-    from service.schema import EvaluationFigures
 
     out.mkdir(parents=True, exist_ok=True)
     document = study_report(db, study=study, by=by, seed=seed)
@@ -357,7 +355,7 @@ def write_report(db: Database, *, study: str, out: Path, by: Sequence[str] = (),
         path.write_bytes(png)
         files.append(path)
     rows = document["participants"]
-    columns = ["participant", "metadata", *EvaluationFigures.model_fields, "batch", "job"]
+    columns = list(ROW_KEYS)
     (out / PARTICIPANTS_CSV).write_text(results_csv(rows, columns=columns), newline="")
     participants_parquet(rows, out / PARTICIPANTS_PARQUET, columns=columns)
     files += [out / PARTICIPANTS_CSV, out / PARTICIPANTS_PARQUET]

@@ -38,7 +38,7 @@ ANALYSED_KEYS = (
     "learned_return",
     "evd",
 )
-"""What each participant's row must carry to be analysed (a result row, service.queries.ROW_KEYS, has more)."""
+"""What each participant's row must carry to be analysed (a result row, service.read.queries.ROW_KEYS, has more)."""
 
 
 @dataclass(frozen=True)
@@ -146,7 +146,7 @@ def _mean(values: Iterable[float | None]) -> float | None:
 @dataclass(frozen=True)
 class GroupCounts:
     """What a group's figures need besides α's values: counts and means, as SQL aggregates them
-    (``service.queries.group_counts``) or as ``count_rows`` counts a list of rows."""
+    (``service.read.queries.group_counts``) or as ``count_rows`` counts a list of rows."""
 
     verdicts: Mapping[str, int]
     preference_cases: Mapping[str, int]
@@ -290,7 +290,7 @@ def analyse(*, rows: Sequence[Mapping[str, Any]], by: Sequence[str] = (), seed: 
     """Groups and comparisons of a study's participants (one row each, with ``batch`` and
     ``metadata``): the whole study, each batch, and each value of every ``by`` metadata key;
     comparisons between every pair of values of each ``by`` key. The report computes the same
-    from SQL aggregates (``service.reports.study_analysis``); this is the computation from rows."""
+    from SQL aggregates (``service.read.reports.study_analysis``); this is the computation from rows."""
     missing = [key for key in ANALYSED_KEYS if rows and key not in rows[0]]
     if missing:
         raise ValueError(f"participant rows lack {', '.join(missing)}")

@@ -1,7 +1,9 @@
 """Reading studies' jobs, batches and results: queries only, nothing here writes.
 
 The writes (submit, claim, leases, release, the sweep) are in ``service.jobs``. Results are
-filtered and paged in SQL: a page of a large study reads that page, not the study.
+filtered and paged in SQL: a page of a large study reads that page, not the study. A result's
+figures are those prefeval.record declares ``api`` (``EVALUATION_FIGURES``), each read from
+its EvaluationRow column; the API's documents take their fields from here.
 """
 
 from __future__ import annotations
@@ -17,9 +19,9 @@ import numpy as np
 from sqlalchemy import ColumnElement, Select, Text, cast, false, func, null, or_, select
 from sqlalchemy.orm import Session
 
-from service.analysis import GroupCounts, Grouping, label
+from prefeval.record import figures
 from service.errors import NotFound
-from service.schema import EvaluationFigures, JobEvaluation
+from service.read.analysis import GroupCounts, Grouping, label
 from service.store.db import Database
 from service.store.models import (
     Batch,
@@ -31,6 +33,35 @@ from service.store.models import (
 )
 from service.studies import get_study, job_counts
 from service.vocabulary import JOB_STATES
+
+API_ORDER = (
+    "alpha", "beta", "horizon", "optimal_return", "least_ideal_return", "learned_return", "evd", "verdict",
+    "verdict_reason", "preference_case", "optimality_gap", "alpha_range", "beta_range", "robust_verdict",
+    "learned_actions", "iterations", "converged", "learner", "comparison_accuracy", "ensemble_disagreement",
+    "alpha_min", "alpha_max", "seed_alphas", "relative_alpha", "learned_completion", "required_completion",
+    "reward_inputs",
+)
+"""The API figures' order from before they were declared on Evaluation, kept so that documents and
+CSV columns do not move; a new API figure follows them, in the fields' order."""
+
+
+def _served_figures() -> tuple[str, ...]:
+    """The Evaluation fields declared ``api`` (prefeval.record), in API_ORDER; each is read from
+    the EvaluationRow column of its name."""
+    rank = {name: i for i, name in enumerate(API_ORDER)}
+    names = sorted((f.name for f, figure in figures() if figure.api), key=lambda n: rank.get(n, len(rank)))
+    for name in names:
+        if name not in EvaluationRow.__table__.columns:
+            raise LookupError(f"the API figure {name!r} has no EvaluationRow column (service/store/models.py)")
+    return tuple(names)
+
+
+SERVED_FIGURES = _served_figures()
+EVALUATION_FIGURES = (*SERVED_FIGURES, "mlflow_run_id", "in_mlflow")
+"""The figures of one evaluation, then the row's own MLflow state: what results, jobs, the CLI
+and the CSV export carry, in this order (the API's EvaluationFigures has these fields)."""
+TIE_ANALYSIS = ("tie_preferences", "new_ties")
+"""What a job's evaluation carries besides (the API's JobEvaluation)."""
 
 
 def study_status(db: Database, *, study: str) -> dict[str, Any]:
@@ -143,9 +174,9 @@ def _metadata_matches(db: Database, key: str, value: str) -> Any:
     return condition
 
 
-RESULT_FIELDS = (*EvaluationFigures.model_fields, "batch_id", "job_id")
+RESULT_FIELDS = (*EVALUATION_FIGURES, "batch_id", "job_id")
 RESULT_COLUMNS = tuple(getattr(EvaluationRow, name) for name in RESULT_FIELDS)
-ROW_KEYS = ("participant", "metadata", *EvaluationFigures.model_fields, "batch", "job")
+ROW_KEYS = ("participant", "metadata", *EVALUATION_FIGURES, "batch", "job")
 """A result row's keys, in its order."""
 PAGE_SIZE = 1000
 """Rows per page when a whole study is read page by page (``iter_results``)."""
@@ -380,10 +411,10 @@ def study_alphas(db: Database, *, study: str) -> tuple[np.ndarray, dict[str, int
 
 
 def evaluation_figures(e: EvaluationRow, *, analysis: bool = False) -> dict[str, Any]:
-    """An evaluation's figures as a study reads them, the fields of the schema's
-    EvaluationFigures (JobEvaluation with ``analysis``: the tie analysis too), in its order."""
-    model = JobEvaluation if analysis else EvaluationFigures
-    out = {name: getattr(e, name) for name in model.model_fields}
+    """An evaluation's figures as a study reads them, EVALUATION_FIGURES in order (with
+    ``analysis``: the tie analysis too)."""
+    names = (*EVALUATION_FIGURES, *TIE_ANALYSIS) if analysis else EVALUATION_FIGURES
+    out = {name: getattr(e, name) for name in names}
     if analysis:  # rows from before migration 0003 have none
         out["tie_preferences"] = out["tie_preferences"] or []
         out["new_ties"] = out["new_ties"] or []
