@@ -1,10 +1,10 @@
 """One record of an evaluation: the ``Evaluation`` dataclass, each field declaring what it is.
 
 A field's ``metadata=figure(...)`` (``Figure``) says whether it is in the summary, kept in a
-column of the evaluation row, logged to MLflow (and how) and served by the API; service.store.records,
-service.tracking and service.schema read that and nothing else. Free of torch, so that the
-commands and the API that only read rows stay quick to start (the training curve's class,
-prefeval.irl's, is imported for type checking only).
+column of the evaluation row, logged to MLflow (and how) and served by the API;
+service.store.records, service.read.queries, service.tracking and service.api.documents read
+that and nothing else. Free of torch, so that the commands and the API that only read rows stay
+quick to start (the training curve's class, prefeval.irl's, is imported for type checking only).
 """
 
 from __future__ import annotations
@@ -25,9 +25,10 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class Figure:
-    """What one ``Evaluation`` field is to the code that keeps, logs and serves it (service.store.records,
-    service.tracking, service.schema): declared once, in the field's ``metadata["figure"]``. A
-    field without one is a summary figure kept in a column of its name, and nothing else."""
+    """What one ``Evaluation`` field is to the code that keeps, logs and serves it
+    (service.store.records, service.read.queries, service.tracking, service.api.documents):
+    declared once, in the field's ``metadata["figure"]``. A field without one is a summary figure
+    kept in a column of its name, and nothing else."""
 
     summary: bool = True
     """In ``summary()`` (the CLI's JSON, the run's evaluation.json): plain JSON values only."""

@@ -25,7 +25,6 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from prefeval.demonstrations import DemonstrationError, DemonstrationProblem, RawDemonstrationSet
-from service.errors import LimitExceeded
 from service.settings import Settings
 from service.store.db import Database
 from service.store.models import (
@@ -60,43 +59,6 @@ class SubmittedBatch:
 
 def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
-
-
-def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings) -> None:
-    """The API's input limits on a parsed batch (the horizon bounds finite worlds' trajectories)."""
-    if len(raw_sets) > settings.max_sets_per_batch:
-        raise LimitExceeded(
-            f"the batch has {len(raw_sets)} demonstration sets; the limit is {settings.max_sets_per_batch} "
-            f"({settings.ENVIRONMENT['max_sets_per_batch']})"
-        )
-    problems = []
-
-    def too_long(steps_of: Any, raw: RawDemonstrationSet, **where: Any) -> None:
-        lists = steps_of.values() if isinstance(steps_of, dict) else ()  # a bad shape is the schema's to refuse
-        steps = max((len(v) for v in lists if isinstance(v, list)), default=0)
-        if steps > settings.max_trajectory_length:
-            problems.append(DemonstrationProblem(
-                f"{steps} entries; the limit is {settings.max_trajectory_length} "
-                f"({settings.ENVIRONMENT['max_trajectory_length']})", raw.participant, source=raw.source, **where,
-            ))
-
-    for raw in raw_sets:
-        for what, count, limit in (
-            ("trajectories", len(raw.trajectories), "max_trajectories_per_set"),
-            ("comparisons", len(raw.comparisons), "max_comparisons_per_set"),
-        ):
-            if count > getattr(settings, limit):
-                problems.append(DemonstrationProblem(
-                    f"{count} {what}; the limit is {getattr(settings, limit)} ({settings.ENVIRONMENT[limit]})",
-                    raw.participant, source=raw.source,
-                ))
-        for index, trajectory in enumerate(raw.trajectories, start=1):
-            too_long(trajectory, raw, trajectory=index)
-        for index, comparison in enumerate(raw.comparisons, start=1):
-            for side in ("a", "b"):
-                too_long(comparison.get(side), raw, comparison=index, side=side)
-    if problems:
-        raise DemonstrationError(problems)
 
 
 def submit_batch(

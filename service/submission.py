@@ -15,8 +15,8 @@ from typing import Any
 from prefeval.demonstrations import RawDemonstrationSet
 from service.dispatch import publish
 from service.errors import BrokerUnavailable
-from service.jobs import SubmittedBatch, check_limits, submit_batch
-from service.schema import check_demonstration_sets
+from service.inputs import check_demonstration_sets, check_limits
+from service.jobs import SubmittedBatch, submit_batch
 from service.settings import Settings, hide_passwords
 from service.store.db import Database
 

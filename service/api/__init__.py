@@ -4,7 +4,7 @@ Access: an admin token (``PREFEVAL_ADMIN_TOKEN``) creates studies and tokens; a 
 submit token submits batches and reads that study's batches and jobs; its read token reads
 results and summaries. No token or a wrong one is 401; a token of another study or scope
 403, naming no other study; a batch or job the token may not see is the same 404 as one that
-does not exist. Bodies are checked against ``service.schema``: bad input is 422 naming the
+does not exist. Bodies are checked against ``service.inputs``: bad input is 422 naming the
 field (or the participant, trajectory and step), a body over the limit 413; a database or
 broker that cannot be reached 503. Nothing of a refused request is written.
 
@@ -21,7 +21,7 @@ from pydantic import TypeAdapter
 
 from service.api import batches, health, results, studies, suggestions, tokens
 from service.api.common import BodyLimit, install_error_handlers
-from service.schema import BatchIn, StudyIn
+from service.inputs import BatchIn, StudyIn
 from service.settings import Settings
 
 API_VERSION = "1"

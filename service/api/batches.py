@@ -24,9 +24,9 @@ from service.api.common import (
     request_body,
     settings_of,
 )
+from service.api.documents import BatchDocument, JobDocument, SubmittedDocument
 from service.errors import NotFound
 from service.read.queries import batch_detail, job_detail
-from service.schema import BatchDocument, JobDocument, SubmittedDocument
 from service.submission import submit_and_publish
 from service.tokens import Principal
 

@@ -14,7 +14,8 @@ from pydantic import ValidationError
 
 from prefeval.demonstrations import DemonstrationError
 from prefeval.errors import ErrorCode, PrefevalError
-from service.schema import BodyError, ErrorDocument, body_place, parse_json, validation_errors
+from service.api.documents import ErrorDocument
+from service.inputs import BodyError, body_place, parse_json, validation_errors
 from service.settings import Settings
 from service.store.db import Database, database
 from service.tokens import Principal, authenticate
@@ -96,7 +97,7 @@ def may_see(who: Principal, study: str) -> bool:
 
 
 async def json_body(request: Request) -> Any:
-    """The body decoded by the schema's strict parser (no NaN, no deep nesting, no huge integers)."""
+    """The body decoded by the strict parser of service.inputs (no NaN, no deep nesting, no huge integers)."""
     return parse_json(await request.body())  # BodyLimit has bounded it already
 
 
@@ -121,7 +122,7 @@ def install_error_handlers(app: FastAPI) -> None:
         return document(HTTP_STATUS[exc.code], str(exc))
 
     @app.exception_handler(ValidationError)
-    async def invalid_body(_request, exc: ValidationError):  # a body checked against service.schema
+    async def invalid_body(_request, exc: ValidationError):  # a body checked against service.inputs
         problems = validation_errors(exc)
         return document(422, "; ".join(p["reason"] for p in problems) or "invalid request", problems)
 

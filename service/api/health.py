@@ -13,8 +13,8 @@ from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials
 
 from service.api.common import bearer, db_of, settings_of
+from service.api.documents import HealthDocument
 from service.queue import check_broker
-from service.schema import HealthDocument
 from service.settings import Settings, hide_passwords
 from service.tokens import is_admin_token
 

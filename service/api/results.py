@@ -8,9 +8,9 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import PlainTextResponse
 
 from service.api.common import ERRORS, MAX_ID, HTTPFailure, allow, db_of, principal
+from service.api.documents import ReportDocument, ResultsPage, SummaryDocument, Verdict
 from service.read.queries import results_page
 from service.read.reports import results_csv, study_report, study_summary
-from service.schema import ReportDocument, ResultsPage, SummaryDocument, Verdict
 from service.tokens import Principal
 
 router = APIRouter(tags=["results"])

@@ -20,7 +20,8 @@ from service.api.common import (
     principal,
     request_body,
 )
-from service.schema import StudyDocument, StudyIn, StudyListItem
+from service.api.documents import StudyDocument, StudyListItem
+from service.inputs import StudyIn
 from service.tokens import Principal
 from service.vocabulary import SCOPES
 

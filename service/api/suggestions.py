@@ -7,7 +7,8 @@ from typing import Any
 from fastapi import APIRouter, Depends, Path, Query, Request
 
 from service.api.common import ERRORS, ErrorDocument, HTTPFailure, allow, db_of, principal, settings_of
-from service.schema import SuggestionsDocument, string_problem
+from service.api.documents import SuggestionsDocument
+from service.inputs import string_problem
 from service.suggestions import participant_suggestions
 from service.tokens import Principal
 from service.vocabulary import NAME_LENGTH

@@ -7,7 +7,8 @@ from typing import Any
 from fastapi import APIRouter, Depends, Path, Request
 
 from service.api.common import ERRORS, MAX_ID, admin, db_of
-from service.schema import NewTokenDocument, TokenDocument, TokenRequest
+from service.api.documents import NewTokenDocument, TokenDocument
+from service.inputs import TokenRequest
 from service.tokens import Principal, create_token, revoke_token
 
 router = APIRouter(tags=["tokens"])

@@ -109,7 +109,7 @@ def test_the_rooms_of_service_keep_to_their_jobs():
     assert not graph["service.vocabulary"], "the vocabulary imports nothing of ours"
     sql = {"service.store.db", "service.store.models", "service.jobs", "service.studies", "service.read.queries"}
     assert not graph["service.queue"] & sql, "the Celery app holds no SQL (service.dispatch does)"
-    assert not graph["service.schema"] & {"service.studies", "service.tokens"}
+    assert not graph["service.inputs"] & {"service.studies", "service.tokens"}
 
 
 def test_the_graph_sees_function_level_imports_and_the_solution_layering():

@@ -18,7 +18,7 @@ import pytest
 import yaml
 
 from service.api import create_app
-from service.schema import MAX_JSON_DEPTH, json_depth, parse_json
+from service.inputs import MAX_JSON_DEPTH, json_depth, parse_json
 from service.store.db import upgrade
 from tests.samples import ADMIN, ROOT, THESIS, bearer, make_settings, row_counts
 

@@ -10,8 +10,8 @@ from sqlalchemy import create_engine, select, text
 
 from prefeval.demonstrations import DemonstrationError, parse_demonstration_sets, resolve_batch
 from prefeval.evaluation import evaluate
+from service.inputs import check_demonstration_sets
 from service.jobs import claim_jobs, finish_jobs, submit_batch
-from service.schema import check_demonstration_sets
 from service.store.db import Database, alembic_config, schema_differences, upgrade
 from service.store.models import DemonstrationSetRow, EvaluationRow
 from service.studies import config_of, create_study, load_study_file, mdp_of, solution_of

@@ -13,8 +13,8 @@ import pytest
 from sqlalchemy import JSON, Boolean, Float, Integer, String
 
 from prefeval.record import field_types, figures
+from service.api.documents import EvaluationFigures, JobEvaluation
 from service.read.queries import EVALUATION_FIGURES, TIE_ANALYSIS
-from service.schema import EvaluationFigures, JobEvaluation
 from service.store.models import EvaluationRow, NumpyArray
 from service.tracking import SCALAR_METRICS, TAG_FIGURES
 

@@ -1,0 +1,285 @@
+"""What the API answers: the response documents, declared as each route's ``response_model``,
+so that ``docs/openapi.json`` describes every answer. The requests' models and checks are
+``service.inputs``; the figures of an evaluation are the read model's (service.read.queries).
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import TYPE_CHECKING, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, create_model
+
+from prefeval.configuration import LEARNERS
+from prefeval.record import field_types, figures
+from prefeval.verdict import PREFERENCE_CASES, VERDICTS
+from service.inputs import Learner, RewardObservability, Scope, Score
+from service.read.analysis import Group, GroupComparison
+from service.read.queries import SERVED_FIGURES
+from service.store.models import EvaluationRow
+from service.vocabulary import JOB_STATES, STUDY_STATES
+
+Verdict = StrEnum("Verdict", {v: v for v in VERDICTS})  # type: ignore[misc]
+PreferenceCase = StrEnum("PreferenceCase", {v: v for v in PREFERENCE_CASES})  # type: ignore[misc]
+JobState = StrEnum("JobState", {v: v for v in JOB_STATES})  # type: ignore[misc]
+StudyState = StrEnum("StudyState", {v: v for v in STUDY_STATES})  # type: ignore[misc]
+
+
+class _Open(BaseModel):
+    """A response whose producer may add keys: they pass through, documented or not."""
+
+    model_config = ConfigDict(extra="allow")
+
+
+_JOB_COUNT_FIELDS: dict[str, Any] = {state: (int, Field(ge=0)) for state in JOB_STATES}
+JobCounts = create_model("JobCounts", **_JOB_COUNT_FIELDS)  # one field per job state, so the document lists them
+
+
+class Problem(BaseModel):
+    reason: str
+    participant: str | None = None
+    trajectory: int | None = Field(default=None, description="1-based index of the trajectory in its set.")
+    step: int | None = Field(default=None, description="1-based index of the step in its trajectory.")
+    source: str | None = None
+    comparison: int | None = Field(default=None, description="1-based index of the comparison in its set.")
+    side: Literal["a", "b"] | None = Field(default=None, description="Which trajectory of the comparison.")
+
+
+class ErrorDocument(BaseModel):
+    """Every refusal: what is wrong, and where."""
+
+    detail: str
+    problems: list[Problem] = Field(default_factory=list)
+
+
+class HealthDocument(BaseModel):
+    """ok or degraded; with the admin token also each dependency (passwords hidden)."""
+
+    status: Literal["ok", "degraded"]
+    database: str | None = None
+    broker: str | None = None
+    tracking: str | None = None
+
+
+class EnvironmentSummary(_Open):
+    name: str
+    kind: str
+    spec_hash: str
+    n_states: int
+    horizon: int | None = None
+
+
+class StudyDocument(_Open):
+    """A study; a ``preparing`` one has no solution yet (its figures are null until it is ready)."""
+
+    name: str
+    description: str | None = None
+    state: StudyState = StudyState("ready")
+    state_reason: str | None = None
+    environment: EnvironmentSummary
+    reward_observability: RewardObservability
+    score: Score
+    beta: float | None = None
+    beta_fixed: bool
+    optimal_return: float | None = None
+    least_ideal_return: float | None = None
+    has_ties: bool | None = None
+    ties: list[dict[str, Any]] | None = None
+    config: dict[str, Any]
+    mlflow_experiment_id: str | None = None
+    jobs: JobCounts  # type: ignore[valid-type]
+    verdicts: dict[Verdict, int]
+    created_at: str
+
+
+class StudyListItem(_Open):
+    name: str
+    environment: str
+    state: StudyState = StudyState("ready")
+    reward_observability: RewardObservability
+    beta: float | None = None
+    jobs: int
+    succeeded: int
+    created_at: str
+
+
+class TokenDocument(BaseModel):
+    id: int
+    study: str
+    scope: Scope
+    prefix: str
+    label: str | None = None
+    created_at: str
+    revoked_at: str | None = None
+
+
+class NewTokenDocument(TokenDocument):
+    token: str = Field(description="The token itself, shown in this response only.")
+
+
+class SubmittedDocument(BaseModel):
+    batch_id: str
+    study: str
+    job_ids: list[int]
+    new_job_ids: list[int]
+    published: bool = Field(
+        description=(
+            "False when the broker could not be reached: the jobs are stored and the workers' sweep publishes them."
+        )
+    )
+
+
+class BatchDocument(_Open):
+    batch: str
+    study: str
+    study_id: int
+    n_sets: int
+    created_at: str
+    job_ids: list[int]
+    jobs: JobCounts  # type: ignore[valid-type]
+    done: bool
+
+
+FIGURE_ENUMS: dict[tuple[str, ...], type[StrEnum]] = {
+    VERDICTS: Verdict, PREFERENCE_CASES: PreferenceCase, LEARNERS: Learner,
+}
+"""The API's enum of a text figure's ``choices``."""
+
+
+def _figure_fields() -> dict[str, Any]:
+    """EvaluationFigures' fields: each API figure (prefeval.record), in the read model's order,
+    as its row column serves it: a nullable column may be null (default None), one with a server
+    default has that default, any other is required. Then the row's own MLflow state."""
+    types = field_types()
+    declared = {f.name: figure for f, figure in figures() if figure.api}
+    out: dict[str, Any] = {}
+    for name in SERVED_FIGURES:
+        figure = declared[name]
+        column = EvaluationRow.__table__.columns[name]
+        kind = FIGURE_ENUMS[figure.choices] if figure.choices else figure.api_type or types[name]
+        if kind is float or column.nullable:
+            kind = kind | None  # a float's NaN (α where the verdict is undefined) is sent as null
+        default: Any = ...
+        if column.nullable:
+            default = None
+        elif column.server_default is not None:
+            default = kind(column.server_default.arg) if figure.choices else column.server_default.arg
+        out[name] = (kind, Field(default, description=figure.description))
+    out["mlflow_run_id"] = (str | None, None)
+    out["in_mlflow"] = (bool, ...)
+    return out
+
+
+if TYPE_CHECKING:
+    EvaluationFigures = _Open
+else:
+    EvaluationFigures = create_model(
+        "EvaluationFigures", __base__=_Open, __module__=__name__,
+        __doc__="The figures of one evaluation: what results, jobs, the CLI and the CSV export carry\n"
+        "(service.read.queries.evaluation_figures reads these fields from the row).",
+        **_figure_fields(),
+    )
+
+
+class JobEvaluation(EvaluationFigures):
+    tie_preferences: list[dict[str, Any]] = Field(default_factory=list)
+    new_ties: list[dict[str, Any]] = Field(default_factory=list)
+
+
+class ResultRow(EvaluationFigures):
+    participant: str
+    metadata: dict[str, Any]
+    batch: str
+    job: int
+
+
+class JobDocument(_Open):
+    job: int
+    study: str
+    study_id: int
+    batch: str
+    participant: str
+    state: JobState
+    progress: float
+    attempts: int
+    error: str | None = None
+    created_at: str
+    started_at: str | None = None
+    finished_at: str | None = None
+    evaluation: JobEvaluation | None = None
+
+
+class SuggestedPair(BaseModel):
+    """A pair to show the participant, in the trajectory form a set takes (submit the answer as a comparison)."""
+
+    a: dict[str, Any]
+    b: dict[str, Any]
+    disagreement: float = Field(description="Variance across the ensemble's members of P̂[a ≻ b]; 0 at a cold start.")
+    tie: bool = Field(description="The two trajectories have the same return under R: where a preference shows.")
+    sources: list[str] = Field(description="The policies a and b are rollouts of (optimal, least_ideal, learned, ...).")
+    true_returns: list[float]
+
+
+class SuggestionsDocument(BaseModel):
+    """The next pairs to ask a participant, best first, and what ranked them."""
+
+    study: str
+    participant: str
+    answered: int = Field(description="Comparisons the participant has answered in its sets (never suggested again).")
+    evaluation_job: int | None = Field(
+        description="The job of the current evaluation whose ensemble ranked the pairs; null: none yet."
+    )
+    learner: Learner | None
+    ensemble: int = Field(description="Members that ranked the pairs; 0 is a cold start (a seeded order).")
+    query_ties_first: bool
+    suggestions: list[SuggestedPair]
+
+
+class ResultsPage(BaseModel):
+    study: str
+    total: int
+    limit: int
+    offset: int
+    results: list[ResultRow]
+    next_cursor: int | None = Field(
+        default=None,
+        description="Give it as ?cursor= for the next page (the last row's job); null on the last page.",
+    )
+
+
+class AlphaStatistics(BaseModel):
+    mean: float
+    median: float
+    std: float
+    min: float
+    max: float
+
+
+class SummaryDocument(_Open):
+    study: str
+    participants: int
+    evaluations: int
+    verdicts: dict[Verdict, int]
+    preference_cases: dict[PreferenceCase, int]
+    alpha: AlphaStatistics | None = None
+    beta: float | None = None
+    beta_fixed: bool
+    optimal_return: float | None = None
+    least_ideal_return: float | None = None
+    jobs: JobCounts  # type: ignore[valid-type]
+
+
+class ReportDocument(_Open):
+    study: str
+    description: str | None = None
+    environment: dict[str, Any]
+    reward_observability: RewardObservability
+    beta: float | None = None
+    beta_fixed: bool
+    by: list[str]
+    seed: int
+    prefeval_version: str
+    participants: list[ResultRow]
+    """One row per participant: its current evaluation (the latest set's)."""
+    groups: list[Group]
+    comparisons: list[GroupComparison]
