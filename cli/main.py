@@ -44,6 +44,7 @@ def cli(ctx: click.Context, debug: bool) -> None:
 
 def _load(env: str, config_path: str | None):
     """(spec, mdp, config) of an environment file and an optional configuration file."""
+    # Lazy, as every import of the science core here: torch would slow every `prefeval --help`.
     from prefeval.environments import build_environment, load_spec
     from prefeval.evaluation import EvaluationConfig
 
@@ -75,7 +76,7 @@ def solve(env: str, config_path: str | None, as_json: bool) -> None:
     Example:
       prefeval solve --env examples/thesis/environment.yaml --json
     """
-    from prefeval.evaluation import solve as solve_env
+    from prefeval.evaluation import solve as solve_env  # lazy: torch (see _load)
     from prefeval.evaluation import thresholds
     from prefeval.planning import action_sequence
 
@@ -159,10 +160,11 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
       prefeval evaluate --env examples/thesis/environment.yaml \\
           --demos examples/thesis/participants.jsonl --json
     """
+    # Lazy: numpy and torch (see _load).
+    from prefeval.demonstrations import read_demonstration_file, resolve_batch
     from prefeval.evaluation import evaluate as evaluate_sets
 
     spec, mdp, config = _load(env, config_path)
-    from prefeval.demonstrations import read_demonstration_file, resolve_batch
 
     raw_sets = [s for path in demos for s in read_demonstration_file(path)]
     sets = resolve_batch(mdp=mdp, raw_sets=raw_sets, pad_with_stay=config.study.pad_with_stay)
@@ -229,7 +231,7 @@ cli.add_command(simulate)
 
 def _one_message(text: str) -> str:
     """An error as printed: URL passwords hidden, terminal controls removed (its lines kept)."""
-    from service.settings import hide_passwords
+    from service.settings import hide_passwords  # lazy: pydantic-settings would slow `prefeval --help`
 
     return terminal_text(hide_passwords(text), keep="\n")
 

@@ -11,6 +11,8 @@ import re
 
 import click
 
+from prefeval.verdict import verdict_agreement
+
 # ESC sequences (CSI ``ESC [ ... final``, OSC/DCS/APC/PM/SOS strings up to BEL or ST, and the
 # two-byte ones), and their 8-bit C1 forms (CSI U+009B, OSC U+009D, ...).
 _ESCAPES = re.compile(
@@ -67,8 +69,6 @@ def horizon_text(horizon: int | None, discount: float) -> str:
 
 def print_agreement(evaluations) -> None:
     """Simulated participants carry ``expected_verdict``: say how many verdicts match it."""
-    from prefeval.verdict import verdict_agreement
-
     matched, total = verdict_agreement(evaluations)
     if total:
         click.echo(f"verdicts as expected: {matched} of {total} simulated participants ({matched / total:.0%})")

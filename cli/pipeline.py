@@ -19,6 +19,7 @@ import click
 
 from cli.output import interval, number, print_agreement, print_table
 from prefeval.verdict import VERDICTS
+from service.errors import BrokerUnavailable, ServiceError, TrackingUnavailable
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 DEMO_REPORT = "report"
@@ -30,13 +31,13 @@ TABLE_COLUMNS = (
 
 
 def _settings():
-    from service.settings import Settings
+    from service.settings import Settings  # lazy: `prefeval --help` stays fast
 
     return Settings.from_env()
 
 
 def _database(settings, *, check: bool = True):
-    from service.store.db import database
+    from service.store.db import database  # lazy: `prefeval --help` stays fast
 
     db = database(settings)
     if check:
@@ -66,7 +67,7 @@ def db_upgrade(revision: str) -> None:
     Example:
       prefeval db upgrade
     """
-    from service.store.db import upgrade
+    from service.store.db import upgrade  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
     before, after = upgrade(settings, revision)
@@ -122,7 +123,7 @@ def study_create(study_file: str) -> None:
     Example:
       prefeval study create examples/thesis/study.yaml
     """
-    from service.studies import create_study, load_study_file
+    from service.studies import create_study, load_study_file  # lazy: `prefeval --help` stays fast
 
     definition = load_study_file(study_file)
     settings = _settings()
@@ -131,7 +132,7 @@ def study_create(study_file: str) -> None:
 
 
 def _echo_study_created(name: str, created: bool) -> None:
-    from service.studies import describe_study
+    from service.studies import describe_study  # lazy: `prefeval --help` stays fast
 
     info = describe_study(_database(_settings(), check=False), name)
     verb = "created" if created else "already exists, unchanged:"
@@ -152,7 +153,7 @@ def study_list(as_json: bool) -> None:
     Example:
       prefeval study list
     """
-    from service.studies import list_studies
+    from service.studies import list_studies  # lazy: `prefeval --help` stays fast
 
     with _database(_settings()).reading() as session:
         rows = list_studies(session)
@@ -178,7 +179,7 @@ def study_show(name: str, as_json: bool) -> None:
     Example:
       prefeval study show thesis-sample
     """
-    from service.studies import describe_study
+    from service.studies import describe_study  # lazy: `prefeval --help` stays fast
 
     info = describe_study(_database(_settings()), name)
     if as_json:
@@ -233,7 +234,7 @@ def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
     Example:
       prefeval submit thesis-sample examples/thesis/participants.jsonl --wait
     """
-    from prefeval.demonstrations import read_demonstration_file
+    from prefeval.demonstrations import read_demonstration_file  # lazy: `prefeval --help` stays fast
     from service.submission import submit_and_publish
 
     settings = _settings()
@@ -275,7 +276,7 @@ def _echo_batch(submitted) -> None:
 
 
 def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
-    from service.read.queries import batch_progress
+    from service.read.queries import batch_progress  # lazy: `prefeval --help` stays fast
 
     state = batch_progress(db, job_ids=job_ids)
     with click.progressbar(length=len(job_ids), label="evaluating", file=sys.stderr) as bar:
@@ -295,7 +296,7 @@ def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
 
 
 def _results(db, name, **filters):
-    from service.read.queries import study_results
+    from service.read.queries import study_results  # lazy: `prefeval --help` stays fast
 
     return study_results(db, study=name, **filters)
 
@@ -326,7 +327,7 @@ def _export_results(db, name: str, fmt: str, *, output: Path | None, filters: di
     ``metadata.KEY`` columns; the header or schema even with no row), to ``output`` or stdout,
     read from SQL a page at a time (each page after the last one's job): a study of any size
     in the memory of a page. Returns the rows written."""
-    from service.read.queries import ROW_KEYS, iter_results
+    from service.read.queries import ROW_KEYS, iter_results  # lazy: `prefeval --help` stays fast
     from service.read.reports import csv_chunks, metadata_columns, parquet_pages
 
     def pages(**options):
@@ -418,7 +419,7 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path |
       prefeval report thesis-sample --by condition
       prefeval report thesis-sample --by condition --out report/
     """
-    from service.read.reports import study_report
+    from service.read.reports import study_report  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
     db = _database(settings)
@@ -443,12 +444,11 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path |
 def _write_report(db, settings, name: str, *, out: Path, by: tuple[str, ...], seed: int, err: bool = False) -> None:
     """Write the report folder, log it to MLflow (a warning if MLflow cannot be reached: the
     files are the report, MLflow a copy), then say where it is."""
-    from service.errors import TrackingUnavailable
-    from service.read.reports import write_report
+    from service.read.reports import write_report  # lazy: `prefeval --help` stays fast
 
     written = write_report(db, study=name, out=out, by=by, seed=seed)
     try:
-        from service.tracking import Tracker
+        from service.tracking import Tracker  # lazy: `prefeval --help` stays fast
 
         tracker = Tracker(tracking_uri=settings.tracking_uri, timeout_seconds=settings.tracking_timeout_seconds)
         run_id = tracker.log_study_report(study=name, folder=written.folder, description=_description(db, name))
@@ -460,7 +460,7 @@ def _write_report(db, settings, name: str, *, out: Path, by: tuple[str, ...], se
 
 
 def _description(db, study: str) -> str | None:
-    from service.studies import describe_study
+    from service.studies import describe_study  # lazy: `prefeval --help` stays fast
 
     return describe_study(db, study).get("description")
 
@@ -521,7 +521,7 @@ def results(
 
 
 def _any_results(db, name: str) -> bool:
-    from service.read.queries import results_page
+    from service.read.queries import results_page  # lazy: `prefeval --help` stays fast
 
     return results_page(db, study=name, limit=0)[0] > 0
 
@@ -536,7 +536,7 @@ def status(name: str, as_json: bool) -> None:
     Example:
       prefeval status thesis-sample
     """
-    from service.read.queries import study_status
+    from service.read.queries import study_status  # lazy: `prefeval --help` stays fast
 
     info = study_status(_database(_settings()), study=name)
     if as_json:
@@ -571,7 +571,7 @@ def suggest(name: str, participant: str, n: int, as_json: bool) -> None:
     Example:
       prefeval suggest pairs P01 --n 3
     """
-    from service.suggestions import participant_suggestions
+    from service.suggestions import participant_suggestions  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
     document = participant_suggestions(
@@ -618,8 +618,7 @@ def worker(concurrency: int, loglevel: str) -> None:
     Example:
       PREFEVAL_BROKER_URL=redis://localhost:6379/0 prefeval worker --concurrency 2
     """
-    from service.errors import BrokerUnavailable
-    from workers.worker import run_worker
+    from workers.worker import run_worker  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
     if settings.embedded:
@@ -639,7 +638,7 @@ def requeue() -> None:
     Example:
       prefeval requeue
     """
-    from service.dispatch import requeue_lost
+    from service.dispatch import requeue_lost  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
     count = requeue_lost(_database(settings), settings=settings)
@@ -654,8 +653,7 @@ def sync() -> None:
     Example:
       MLFLOW_TRACKING_URI=http://localhost:5000 prefeval sync
     """
-    from service.errors import ServiceError
-    from service.sync import sync_evaluations
+    from service.sync import sync_evaluations  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
     report = sync_evaluations(_database(settings), settings=settings)
@@ -679,7 +677,7 @@ def demo() -> None:
     Example:
       mkdir try && cd try && prefeval demo
     """
-    from service.store.db import upgrade
+    from service.store.db import upgrade  # lazy: `prefeval --help` stays fast
     from service.studies import create_study, load_study_file
     from service.submission import submit_and_publish
 
@@ -690,7 +688,7 @@ def demo() -> None:
     created_study, created = create_study(db, definition)
     _echo_study_created(created_study.name, created)
     participants = EXAMPLES / "thesis" / "participants.jsonl"
-    from prefeval.demonstrations import read_demonstration_file
+    from prefeval.demonstrations import read_demonstration_file  # lazy: `prefeval --help` stays fast
 
     submitted = submit_and_publish(
         db,
@@ -717,7 +715,7 @@ def demo() -> None:
 
 
 def _experiment_of(db, study: str) -> str | None:
-    from service.studies import get_study
+    from service.studies import get_study  # lazy: `prefeval --help` stays fast
 
     with db.reading() as session:
         return get_study(session, study).mlflow_experiment_id
@@ -730,6 +728,7 @@ def _mlflow_ui_command(settings, *, experiment_id: str | None) -> list[str]:
     """How to open the study's runs table: the classic (machine-learning) view, with the saved
     view of α, β and the verdict (service.tracking); on a local store, the ``mlflow ui`` to start
     first, serving the artifacts from ``mlruns/`` beside the store."""
+    # Lazy: `prefeval --help` stays fast.
     from service.tracking import LOCAL_ARTIFACTS, local_artifact_root, runs_table_url
 
     uri = settings.tracking_uri
@@ -762,7 +761,7 @@ def serve(host: str, port: int, processes: int) -> None:
     Example:
       PREFEVAL_ADMIN_TOKEN=$(openssl rand -hex 32) prefeval serve --host 0.0.0.0 --port 8000
     """
-    import uvicorn
+    import uvicorn  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
     _database(settings)  # refuse to start on a database that is not at head
@@ -774,7 +773,7 @@ def serve(host: str, port: int, processes: int) -> None:
 def api_app():
     """``prefeval serve``'s factory in each API process: service.api makes the app; importing
     workers.tasks registers the task the embedded mode runs in the API process."""
-    from service.api import app_from_env
+    from service.api import app_from_env  # lazy: `prefeval --help` stays fast
 
     return app_from_env()
 
@@ -787,7 +786,7 @@ def openapi() -> None:
     Example:
       prefeval openapi > openapi.json
     """
-    from service.api import create_app
+    from service.api import create_app  # lazy: `prefeval --help` stays fast
 
     click.echo(json.dumps(create_app(_settings()).openapi(), indent=2, sort_keys=True))
 
@@ -815,7 +814,7 @@ def token_create(name: str, scope: str, label: str | None) -> None:
     Example:
       prefeval token create thesis-sample --scope read
     """
-    from service.tokens import create_token
+    from service.tokens import create_token  # lazy: `prefeval --help` stays fast
 
     secret, info = create_token(_database(_settings()), study=name, scope=scope, label=label)
     click.echo(secret)
@@ -831,7 +830,7 @@ def token_list(name: str) -> None:
     Example:
       prefeval token list thesis-sample
     """
-    from service.tokens import list_tokens
+    from service.tokens import list_tokens  # lazy: `prefeval --help` stays fast
 
     rows = list_tokens(_database(_settings()), study=name)
     if not rows:
@@ -851,7 +850,7 @@ def token_revoke(token_id: int) -> None:
     Example:
       prefeval token revoke 3
     """
-    from service.tokens import revoke_token
+    from service.tokens import revoke_token  # lazy: `prefeval --help` stays fast
 
     info = revoke_token(_database(_settings()), token_id=token_id)
     click.echo(f"token {token_id} ({info['scope']}) of study {info['study']} revoked at {info['revoked_at']}")

@@ -9,6 +9,8 @@ from pathlib import Path
 import click
 
 from cli.output import number, print_table
+from prefeval.errors import ConfigError
+from prefeval.verdict import StudyOptions
 
 STUDY_FILE_KEYS = ("name", "description", "environment")
 """Keys of a study file that are not evaluation settings (service.studies reads the same)."""
@@ -16,10 +18,9 @@ STUDY_FILE_KEYS = ("name", "description", "environment")
 
 def _study_options(config_path: str | None):
     """The score mode and verdict options of an evaluation config or a study file (None: defaults)."""
+    # Lazy: yaml and torch (through the evaluation) would slow every `prefeval --help`.
     from prefeval.configuration import read_yaml
-    from prefeval.errors import ConfigError
     from prefeval.evaluation import EvaluationConfig
-    from prefeval.verdict import StudyOptions
 
     if config_path is None:
         return StudyOptions(), None
@@ -76,9 +77,9 @@ def simulate(env: str, teachers_path: str, seed: int, out: str, config_path: str
           --teachers examples/thesis/teachers.yaml --seed 1 --out simulated.jsonl
       prefeval evaluate --env examples/thesis/environment.yaml --demos simulated.jsonl
     """
+    # Lazy: yaml and torch (the environments, the simulation) would slow every `prefeval --help`.
     from prefeval.configuration import read_yaml
     from prefeval.environments import load_environment, load_spec, spec_hash
-    from prefeval.errors import ConfigError
     from prefeval.simulation import parse_teachers
     from prefeval.simulation import simulate as simulate_sets
 

@@ -38,6 +38,13 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from prefeval.configuration import read_yaml
+from prefeval.demonstrations import (
+    DemonstrationError,
+    DemonstrationSet,
+    RawDemonstrationSet,
+    check_learner_input,
+    resolve_batch,
+)
 from prefeval.errors import ConfigError, LimitExceeded, PrefevalError, SpecError
 from prefeval.hashing import canonical_hash
 from prefeval.limits import NO_LIMITS, ResourceLimits
@@ -50,7 +57,6 @@ from service.store.models import Environment, EvaluationRow, Job, Solution, Stud
 from service.vocabulary import JOB_STATES, NAME_LENGTH
 
 if TYPE_CHECKING:
-    from prefeval.demonstrations import DemonstrationSet, RawDemonstrationSet
     from prefeval.evaluation import EvaluationConfig
     from prefeval.mdp import TabularMDP
     from prefeval.solution import EnvironmentSolution
@@ -99,7 +105,7 @@ def parse_study(
     ``limits`` default to those of the settings in the environment (what the server runs under).
     Refusals are ``StudyFileError`` (422), or ``LimitExceeded`` naming the limit's setting.
     """
-    from prefeval.environments import load_spec
+    from prefeval.environments import load_spec  # torch: lazy, so that reading studies never loads it
     from prefeval.evaluation import EvaluationConfig
 
     limits = resource_limits(Settings.from_env()) if limits is None else limits
@@ -150,7 +156,7 @@ def load_study_file(path: str | Path, *, limits: ResourceLimits | None = None) -
 
 @lru_cache(maxsize=16)
 def _mdp(spec_json: str, limits: ResourceLimits) -> TabularMDP:
-    from prefeval.environments import build_environment
+    from prefeval.environments import build_environment  # torch: lazy, so that reading studies never loads it
 
     return build_environment(json.loads(spec_json), limits=limits)
 
@@ -167,7 +173,7 @@ def mdp_of(environment: Environment) -> TabularMDP:
 
 @lru_cache(maxsize=16)
 def _solution(solution_id: int, arrays: bytes) -> EnvironmentSolution:
-    from prefeval.solution import solution_from_arrays
+    from prefeval.solution import solution_from_arrays  # torch: lazy, so that reading studies never loads it
 
     with np.load(io.BytesIO(arrays), allow_pickle=False) as stored:
         return solution_from_arrays(dict(stored))
@@ -179,7 +185,7 @@ def solution_of(solution: Solution) -> EnvironmentSolution:
 
 
 def config_of(study: Study) -> EvaluationConfig:
-    from prefeval.evaluation import EvaluationConfig
+    from prefeval.evaluation import EvaluationConfig  # torch: lazy, so that reading studies never loads it
 
     return EvaluationConfig.from_dict(study.config)
 
@@ -214,7 +220,7 @@ def create_study(db: Database, definition: StudyDefinition) -> tuple[Study, bool
     ``preparing`` and solved by ``prepare_study`` (a job of its own; in the embedded mode run
     right after the commit, in this process). Blocking: the API calls it in a thread.
     """
-    from prefeval.environments import spec_hash
+    from prefeval.environments import spec_hash  # torch: lazy, so that reading studies never loads it
     from prefeval.evaluation import solve, thresholds
 
     settings = db.settings
@@ -337,7 +343,7 @@ def prepare_study(db: Database, *, study_id: int) -> list[int]:
     E[R(π*)] ≤ 0, memory) fails the study with the reason, and its waiting jobs with it.
     Running it twice is harmless: a study no longer ``preparing`` is left as it is.
     """
-    from prefeval.evaluation import solve, thresholds
+    from prefeval.evaluation import solve, thresholds  # torch: lazy, so that reading studies never loads it
 
     with db.reading() as session:
         study = session.get(Study, study_id)
@@ -406,7 +412,7 @@ def study_state_of_jobs(db: Database, *, job_ids: list[int]) -> tuple[int, str, 
 
 
 def _same_or_conflict(session: Session, study: Study, definition: StudyDefinition) -> Study:
-    from prefeval.environments import spec_hash
+    from prefeval.environments import spec_hash  # torch: lazy, so that reading studies never loads it
 
     environment = session.get(Environment, study.environment_id)
     assert environment is not None  # the study's environment (a foreign key; nothing deletes them)
@@ -419,7 +425,7 @@ def _same_or_conflict(session: Session, study: Study, definition: StudyDefinitio
 
 
 def _solution_row(environment, mdp, solved: EnvironmentSolution, solver, solver_hash) -> Solution:
-    from prefeval.solution import solution_arrays
+    from prefeval.solution import solution_arrays  # torch: lazy, so that reading studies never loads it
 
     buffer = io.BytesIO()
     arrays: dict[str, Any] = solution_arrays(solved)  # as Any: numpy's stub would match allow_pickle too
@@ -472,8 +478,6 @@ class SubmitContext:
     def check(self, raw_sets: Sequence[RawDemonstrationSet]) -> list[DemonstrationSet]:
         """Every set resolved against the environment, each holding what the study's learner needs;
         raises DemonstrationError listing every problem."""
-        from prefeval.demonstrations import DemonstrationError, check_learner_input, resolve_batch
-
         problems = []
         try:
             check_learner_input(learner=self.learner, sets=raw_sets)

@@ -54,11 +54,15 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
 import numpy as np
+import requests
+import sqlalchemy
+import sqlalchemy.exc
 
 from prefeval.record import field_types, figures
 from service.errors import TrackingUnavailable
@@ -177,7 +181,7 @@ class Tracker:
     def experiment_id(self, *, study: str, description: str | None = None) -> str:
         """The study's experiment (named after the study, tagged ``prefeval.study``), made if new,
         with the description, the classic kind and the runs table's view."""
-        from mlflow.exceptions import MlflowException
+        from mlflow.exceptions import MlflowException  # mlflow: seconds to import, loaded on first use
 
         wanted = {STUDY_TAG: study, EXPERIMENT_KIND_TAG: CLASSIC_KIND}
         if description:
@@ -280,7 +284,7 @@ class Tracker:
     # -- internals ------------------------------------------------------------------------------
     def _log_run(self, run_id: str, item: RunInput) -> str | None:
         """Log one run; its experiment id, or None when a previous attempt had finished it."""
-        from mlflow.entities import Metric, Param, RunTag
+        from mlflow.entities import Metric, Param, RunTag  # mlflow: loaded on first use
 
         logged: dict[str, float] = {}
         tags = []
@@ -481,7 +485,7 @@ def metadata_tags(metadata: dict[str, Any]) -> dict[str, str]:
 def dataset_input(item: RunInput):
     """The demonstrations as the run's dataset input: digest the set's hash, source the
     environment it was recorded in (its hash), profile its size."""
-    from mlflow.entities import Dataset, DatasetInput, InputTag
+    from mlflow.entities import Dataset, DatasetInput, InputTag  # mlflow: loaded on first use
 
     trajectories = item.demonstrations.get("trajectories") or []
     comparisons = item.demonstrations.get("comparisons") or []
@@ -519,8 +523,6 @@ def runs_table_url(*, experiment_id: str, base: str) -> str:
 def software_tags() -> dict[str, str]:
     """prefeval's version and commit, found once per process: ``git rev-parse`` where prefeval
     runs from a checkout, else ``PREFEVAL_COMMIT`` (an image built from one), else "unknown"."""
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         prefeval_version = version("prefeval")
     except PackageNotFoundError:
@@ -612,8 +614,6 @@ def _write_ahead_log(client) -> None:
     database keeps the evaluations). Reached through MLflow's store object; a store without
     one keeps SQLite's defaults.
     """
-    import sqlalchemy
-
     engine = getattr(getattr(getattr(client, "_tracking_client", None), "store", None), "engine", None)
     if not isinstance(engine, sqlalchemy.engine.Engine) or engine.dialect.name != "sqlite":
         return
@@ -634,28 +634,16 @@ def _import_mlflow():
     # MLflow 3 starts a usage-telemetry client when imported, which calls out to the network;
     # off unless the deployment asks for it.
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-    import mlflow
+    import mlflow  # mlflow: seconds to import, loaded on first use (and after the line above)
 
     return mlflow
 
 
 def _tracking_errors() -> tuple[type[BaseException], ...]:
-    from mlflow.exceptions import MlflowException
+    from mlflow.exceptions import MlflowException  # mlflow: loaded on first use
 
-    errors: list[type[BaseException]] = [MlflowException, OSError]  # OSError: local artifact copies
-    try:
-        import requests
-
-        errors.append(requests.RequestException)
-    except ImportError:  # pragma: no cover - MLflow depends on requests
-        pass
-    try:
-        import sqlalchemy.exc
-
-        errors.append(sqlalchemy.exc.SQLAlchemyError)
-    except ImportError:  # pragma: no cover
-        pass
-    return tuple(errors)
+    # OSError: local artifact copies; requests: a server's HTTP; SQLAlchemy: a local store.
+    return (MlflowException, OSError, requests.RequestException, sqlalchemy.exc.SQLAlchemyError)
 
 
 def _one_line(text: str, limit: int = 400) -> str:

@@ -44,6 +44,7 @@ class Sweep:
 
 
 def _pin_threads(settings: Settings) -> None:
+    # torch at the worker's start: importing this module (lower_priority, the sweep) stays light.
     import torch
 
     from prefeval.irl import set_auto_device

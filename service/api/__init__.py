@@ -62,6 +62,7 @@ def freeze_startup_objects() -> None:
     collection of the ~220,000 objects of a started server took 250-290 ms on the 2-core
     development machine, and it stops every request at once (all 8 clients of
     bench/api_load.py stalled together, its p99); objects made later are collected as usual."""
+    # Loaded here, for the freeze: at module level torch would come with every import of the API.
     import prefeval.environments  # noqa: F401
     import service.queue  # noqa: F401
 

@@ -17,6 +17,7 @@ from service.api.documents import HealthDocument
 from service.queue import check_broker
 from service.settings import Settings, hide_passwords
 from service.tokens import is_admin_token
+from service.tracking import Tracker
 
 router = APIRouter(tags=["service"])
 
@@ -46,8 +47,6 @@ def health(request: Request, credentials: HTTPAuthorizationCredentials | None = 
 
 
 def _tracker(settings: Settings):
-    from service.tracking import Tracker
-
     return Tracker(tracking_uri=settings.tracking_uri, timeout_seconds=settings.tracking_timeout_seconds)
 
 

@@ -88,7 +88,7 @@ class GroupComparison:
 @functools.lru_cache(maxsize=4096)
 def wilson_interval(successes: int, trials: int, *, confidence: float = CONFIDENCE) -> tuple[float, float]:
     """Cached: a study of one-participant batches asks for the same few (k, n) thousands of times."""
-    from scipy import stats  # imported here: it takes seconds, and only the report needs it
+    from scipy import stats  # lazy: it takes a second to import, and only the report needs it
 
     interval = stats.binomtest(successes, trials).proportion_ci(confidence_level=confidence, method="wilson")
     return float(interval.low), float(interval.high)
@@ -119,7 +119,7 @@ def bootstrap_mean_interval(
     values: Sequence[float] | np.ndarray, *, seed: int, confidence: float = CONFIDENCE
 ) -> tuple[float, float] | None:
     """Percentile bootstrap interval of the mean (seeded); None below two values or when all are equal."""
-    from scipy import stats
+    from scipy import stats  # lazy: as in wilson_interval
 
     data = np.asarray(values, dtype=np.float64)
     if len(data) < 2:
@@ -217,7 +217,7 @@ def describe_group(*, by: str, value: str, rows: Sequence[Mapping[str, Any]], se
 def compare_groups(
     *, by: str, a: Group, b: Group, alphas_a: Sequence[float] | np.ndarray, alphas_b: Sequence[float] | np.ndarray
 ) -> GroupComparison:
-    from scipy import stats
+    from scipy import stats  # lazy: as in wilson_interval
 
     decided_a, decided_b = a.adaptable + a.unadaptable, b.adaptable + b.unadaptable
     share_difference = ci = fisher_p = None

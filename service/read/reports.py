@@ -10,19 +10,27 @@ from __future__ import annotations
 import csv
 import io
 import json
+import re
 import statistics
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, BinaryIO
 
 from sqlalchemy import func, select
 
+from prefeval.demonstrations import RawDemonstrationSet, resolve_batch
 from prefeval.verdict import VERDICTS
 from service.read.analysis import analyse_groupings
 from service.read.queries import ROW_KEYS, report_groupings, results_page, study_alphas
+from service.render.figures import RewardFigure
+from service.render.report_html import render_report
+from service.render.study_figures import figure_bytes, study_figures, write_study_figures
 from service.store.db import Database
-from service.studies import describe_study, get_study
+from service.store.models import DemonstrationSetRow, EvaluationRow, Participant
+from service.store.records import evaluation_from_row
+from service.studies import config_of, describe_study, get_study, mdp_of
 from service.vocabulary import flatten
 
 CSV_SKIP = ("learned_actions",)
@@ -134,8 +142,6 @@ def study_report(
 
 
 def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         return version("prefeval")
     except PackageNotFoundError:
@@ -187,7 +193,7 @@ class _ColumnKind:
     def arrow(self) -> tuple[Any, str]:
         """(the column's Arrow type, how a value is written: "keep", "float" or "json"): a
         column never mixes types; one that would is JSON text."""
-        import pyarrow as pa
+        import pyarrow as pa  # lazy: a large library that only the Parquet export needs
 
         if self.kinds <= {bool}:
             return (pa.bool_() if self.kinds else pa.null()), "keep"
@@ -221,7 +227,7 @@ def parquet_pages(
     """``participants_parquet`` of the rows of ``pages()``, a row group per page: read twice,
     once for the columns and their types, once to write, so that no more than a page is in
     memory. Returns the rows written."""
-    import pyarrow as pa
+    import pyarrow as pa  # lazy: a large library that only the Parquet export needs
     import pyarrow.parquet as pq
 
     names: list[str] | None = None
@@ -270,8 +276,6 @@ def study_definition(db: Database, *, study: str) -> dict[str, Any]:
 
 def training_curves(db: Database, *, study: str) -> dict[str, dict[str, list[float]]]:
     """participant → its current evaluation's training curve ({"loss": [...], ...})."""
-    from service.store.models import EvaluationRow, Participant
-
     with db.reading() as session:
         row = get_study(session, study)
         latest = (
@@ -289,12 +293,6 @@ def training_curves(db: Database, *, study: str) -> dict[str, dict[str, list[flo
 def participant_figures(db: Database, *, study: str, limit: int = PARTICIPANT_FIGURES) -> list[tuple[str, bytes]]:
     """(participant, reward.png) of the first ``limit`` participants' current evaluations, each
     with its demonstrations and π*; none for worlds without a grid."""
-    from prefeval.demonstrations import RawDemonstrationSet, resolve_batch
-    from service.render.figures import RewardFigure
-    from service.store.models import DemonstrationSetRow, EvaluationRow, Participant
-    from service.store.records import evaluation_from_row
-    from service.studies import config_of, mdp_of
-
     with db.reading() as session:
         row = get_study(session, study)
         mdp = mdp_of(row.environment)
@@ -335,9 +333,6 @@ def write_report(db: Database, *, study: str, out: Path, by: Sequence[str] = (),
     """Write the study's report into ``out``: report.html (self-contained: figures embedded),
     each figure as PNG and SVG, participants.csv and participants.parquet, reward figures of the
     first participants. Files of an earlier report in ``out`` are replaced."""
-    from service.render.report_html import render_report
-    from service.render.study_figures import figure_bytes, study_figures, write_study_figures
-
     out.mkdir(parents=True, exist_ok=True)
     document = study_report(db, study=study, by=by, seed=seed)
     definition = study_definition(db, study=study)
@@ -369,7 +364,5 @@ def write_report(db: Database, *, study: str, out: Path, by: Sequence[str] = (),
 
 def _file_name(text: str) -> str:
     """A participant id as a file name: letters, digits, dot, dash and underscore kept."""
-    import re
-
     cleaned = re.sub(r"[^\w.\-]", "_", text)[:100].lstrip(".")
     return cleaned or "participant"

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet, resolve_batch
 from service.settings import hide_passwords
 
 if TYPE_CHECKING:
@@ -186,6 +187,7 @@ class RewardFigure:
 
     # -- the static figure --------------------------------------------------------------------
     def _build(self) -> None:
+        # matplotlib on first render: a process that never draws never loads it.
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
         from matplotlib.lines import Line2D
@@ -269,7 +271,7 @@ class RewardFigure:
         self._figure = figure
 
     def _map_image(self, ax: Axes, values: np.ndarray, *, animated: bool):
-        from matplotlib import colormaps
+        from matplotlib import colormaps  # matplotlib: on first render, as in _build
 
         rows, cols = self.shape
         cmap = colormaps[_CMAP].with_extremes(bad=_WALL)
@@ -296,7 +298,7 @@ class RewardFigure:
         return cax
 
     def _walls(self, ax: Axes) -> None:
-        from matplotlib.collections import PatchCollection
+        from matplotlib.collections import PatchCollection  # matplotlib: on first render, as in _build
         from matplotlib.patches import Rectangle
 
         walls = np.argwhere(~np.isfinite(self.true_cells))
@@ -332,7 +334,7 @@ class RewardFigure:
     def _path_pool(self, ax: Axes, kind: str, *, animated: bool) -> dict[str, Any]:
         """The artists of one path kind on one axes: the arcs (one line), their arrowheads (one
         collection), stay squares, number badges and the numbers and stay labels as path texts."""
-        from matplotlib.collections import PolyCollection
+        from matplotlib.collections import PolyCollection  # matplotlib: on first render, as in _build
 
         colour = COLOURS[kind]
         # A white line under the coloured one keeps the path visible on any cell colour.
@@ -398,7 +400,7 @@ class _PathTexts:
 
     def __init__(self, parent, *, transform, size: float, weight: str = "normal", zorder: float = 6,
                  animated: bool = True, halo: bool = False) -> None:
-        from matplotlib.collections import PathCollection
+        from matplotlib.collections import PathCollection  # matplotlib: on first render, as in _build
         from matplotlib.font_manager import FontProperties
         from matplotlib.transforms import Affine2D
 
@@ -434,7 +436,7 @@ class _PathTexts:
     def _shape(self, text: str, ha: str, va: str):
         key = f"{ha}{va}{text}"
         if key not in self._shapes:
-            from matplotlib.path import Path as MplPath
+            from matplotlib.path import Path as MplPath  # matplotlib: on first render, as in _build
             from matplotlib.textpath import TextPath
 
             path = TextPath((0, 0), text, prop=self._font)
@@ -532,8 +534,6 @@ def _colour_range(values: np.ndarray) -> tuple[float, float]:
 
 def _resolved(mdp: TabularMDP, raw: Mapping[str, Any]) -> tuple[Any, ...]:
     """The trajectories of a set as submitted, as indices into ``mdp`` (none if it has none)."""
-    from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet, resolve_batch
-
     if not raw.get("trajectories"):
         return ()
     try:
@@ -549,7 +549,7 @@ def _trajectory_states(trajectory: Any) -> np.ndarray:
 
 
 def _policy_states(mdp: TabularMDP, policy: np.ndarray) -> list[int]:
-    from prefeval.planning import policy_path
+    from prefeval.planning import policy_path  # torch: lazy, so that importing the figures does not load it
 
     return policy_path(mdp=mdp, actions=policy)[0]
 

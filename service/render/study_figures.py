@@ -71,6 +71,7 @@ def _metadata_value(key: str):
 
 
 def _figure(width: float, height: float) -> Figure:
+    # matplotlib on first use: importing the report's modules does not load it.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -133,7 +134,7 @@ def alpha_strip(groups: StripGroups, *, beta: float | None, seed: int = 0) -> Fi
 
 def verdict_counts(groups: StripGroups) -> Figure:
     """Participants by verdict in each group: grouped bars, each with its count written on it."""
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import MaxNLocator  # matplotlib: on first use, as in _figure
 
     labels, members, note = _shown(groups)
     figure = _figure(max(5.0, 1.1 * len(labels) + 2.5), 3.8)
@@ -158,7 +159,7 @@ def verdict_counts(groups: StripGroups) -> Figure:
 def training_curves(groups: StripGroups, curves: Mapping[str, Mapping[str, Sequence[float]]]) -> Figure:
     """Each participant's IRL training curve (loss and visitation gap per iteration) overlaid,
     coloured by group. ``curves``: participant → {"loss": [...], "visitation_gap": [...]}."""
-    from matplotlib import colormaps
+    from matplotlib import colormaps  # matplotlib: on first use, as in _figure
     from matplotlib.collections import LineCollection
 
     labels, members, note = _shown(groups)
@@ -201,7 +202,7 @@ def training_curves(groups: StripGroups, curves: Mapping[str, Mapping[str, Seque
 def figure_bytes(figure: Figure, fmt: str) -> bytes:
     """The figure as PNG or SVG bytes, the SVG without a date and with fixed ids, so that a
     report written again differs where its data does."""
-    import matplotlib
+    import matplotlib  # matplotlib: on first use, as in _figure
 
     buffer = io.BytesIO()
     with matplotlib.rc_context({"svg.hashsalt": "prefeval"}):

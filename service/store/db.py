@@ -8,10 +8,17 @@ reached becomes ``StoreUnavailable``, one clear line, not a driver traceback.
 from __future__ import annotations
 
 import contextlib
+import sqlite3
 from collections.abc import Iterator
 from functools import lru_cache
 from pathlib import Path
 
+import psycopg
+from alembic import command
+from alembic.autogenerate import compare_metadata
+from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
 from sqlalchemy import create_engine, event, inspect
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import DBAPIError, DisconnectionError, InterfaceError, OperationalError
@@ -182,10 +189,6 @@ def connection_lost(exc: BaseException) -> bool:
     with a connection SQLSTATE, and its ``InterfaceError`` (a closed connection); sqlite3's
     errors whose result code says the file cannot be used.
     """
-    import sqlite3
-
-    import psycopg
-
     if isinstance(exc, DisconnectionError):
         return True
     if isinstance(exc, DBAPIError) and exc.connection_invalidated:
@@ -202,8 +205,6 @@ def connection_lost(exc: BaseException) -> bool:
 
 
 def alembic_config(settings: Settings):
-    from alembic.config import Config
-
     config = Config()
     config.set_main_option("script_location", str(MIGRATIONS))
     # ConfigParser interpolation would read a % in a password as a reference.
@@ -214,9 +215,6 @@ def alembic_config(settings: Settings):
 def upgrade(settings: Settings, revision: str = "head") -> tuple[str | None, str | None]:
     """Bring the database to ``revision``; returns (revision before, revision after), None for
     an empty database."""
-    from alembic import command
-    from alembic.runtime.migration import MigrationContext
-
     db = Database(settings)
     try:
         with _unavailable_as_error(settings):
@@ -232,9 +230,6 @@ def upgrade(settings: Settings, revision: str = "head") -> tuple[str | None, str
 
 def migration_head() -> str | None:
     """The newest revision in service/store/migrations/ (None only were there no revisions at all)."""
-    from alembic.config import Config
-    from alembic.script import ScriptDirectory
-
     config = Config()
     config.set_main_option("script_location", str(MIGRATIONS))
     return ScriptDirectory.from_config(config).get_current_head()
@@ -242,9 +237,6 @@ def migration_head() -> str | None:
 
 def schema_differences(settings: Settings) -> list:
     """What Alembic's autogenerate would change to make the database match the models ([] when none)."""
-    from alembic.autogenerate import compare_metadata
-    from alembic.runtime.migration import MigrationContext
-
     engine = make_engine(settings.sqlalchemy_url)
     try:
         with engine.connect() as connection:

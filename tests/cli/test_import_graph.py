@@ -6,6 +6,9 @@ it runs."""
 from __future__ import annotations
 
 import ast
+import io
+import re
+import tokenize
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +121,92 @@ def test_the_graph_sees_function_level_imports_and_the_solution_layering():
     assert "prefeval.planning" in graph["prefeval.least_ideal"]
     assert not {"prefeval.solution", "prefeval.least_ideal"} & graph["prefeval.planning"]
     assert "prefeval.kernels" in graph["prefeval.planning"]  # imported inside a function only
+
+
+def _comments(source: str) -> tuple[dict[int, str], set[int]]:
+    """(line → the text of its comment, the lines that hold nothing but a comment)."""
+    comments: dict[int, str] = {}
+    code: set[int] = set()
+    for token in tokenize.generate_tokens(io.StringIO(source).readline):
+        if token.type == tokenize.COMMENT:
+            comments[token.start[0]] = token.string
+        elif token.type not in (tokenize.NL, tokenize.NEWLINE, tokenize.INDENT, tokenize.DEDENT, tokenize.ENDMARKER):
+            code.update(range(token.start[0], token.end[0] + 1))
+    return comments, set(comments) - code
+
+
+def _a_reason(comment: str) -> bool:
+    """A comment that says something, not only ``noqa`` or ``type: ignore``."""
+    text = re.sub(r"noqa(:\s*[A-Z]+[0-9]+(,\s*[A-Z]+[0-9]+)*)?|type:\s*ignore(\[[^]]*\])?", "", comment)
+    return bool(re.search(r"\w", text))
+
+
+def _type_checking(node: ast.AST) -> bool:
+    """An ``if TYPE_CHECKING:`` (or ``typing.TYPE_CHECKING``) block."""
+    if not isinstance(node, ast.If):
+        return False
+    test = node.test
+    name = test.id if isinstance(test, ast.Name) else test.attr if isinstance(test, ast.Attribute) else None
+    return name == "TYPE_CHECKING"
+
+
+def unexplained_imports(source: str) -> list[int]:
+    """The lines of imports inside functions (not under ``if TYPE_CHECKING:``) that give no
+    reason: a comment on their line or a comment line right above. Adjacent imports share the
+    reason of the first (one comment above a group of them)."""
+    comments, comment_lines = _comments(source)
+
+    def explained(node: ast.stmt) -> bool:
+        above = node.lineno - 1
+        return any(_a_reason(comments[line]) for line in (node.lineno, above)
+                   if line in comments and (line == node.lineno or line in comment_lines))
+
+    found: list[int] = []
+
+    def visit(node: ast.AST, in_function: bool) -> None:
+        in_function = in_function or isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda)
+        fields = ("orelse",) if _type_checking(node) else ("body", "orelse", "finalbody", "handlers")
+        for field in fields:
+            statements = getattr(node, field, None)
+            if not isinstance(statements, list):
+                continue
+            reason = False  # the reason of the run of imports this statement continues
+            for statement in statements:
+                if in_function and isinstance(statement, ast.Import | ast.ImportFrom):
+                    reason = reason or explained(statement)
+                    if not reason:
+                        found.append(statement.lineno)
+                else:
+                    reason = False
+                visit(statement, in_function)
+
+    visit(ast.parse(source), False)
+    return found
+
+
+def test_every_import_inside_a_function_says_why():
+    """An import inside a function hides what a module needs; the only ones kept are lazy on
+    purpose (torch, matplotlib, mlflow, scipy.stats, pyarrow out of processes that do not need
+    them; `prefeval --help` fast), each with its reason."""
+    bare = [
+        f"{path.relative_to(ROOT)}:{line}"
+        for layer in ("service", "workers", "cli") for path in sorted((ROOT / layer).rglob("*.py"))
+        for line in unexplained_imports(path.read_text())
+    ]
+    assert not bare, "imports inside functions without a comment saying why: " + ", ".join(bare)
+
+
+def test_the_import_check_finds_an_unexplained_import():
+    source = (
+        "from typing import TYPE_CHECKING\n"
+        "if TYPE_CHECKING:\n    import torch\n"
+        "def f():\n    import json\n"
+        "def g():\n    # torch: loaded on first use\n    import torch\n\n    import numpy\n"
+        "def h():\n    import os  # noqa: F401\n"
+        "def k():\n    import re  # re: lazy for a reason\n    x = 1\n    import io\n"
+        "def m():\n    if TYPE_CHECKING:\n        import abc\n    else:\n        import csv\n"
+    )
+    assert unexplained_imports(source) == [5, 12, 16, 21]
 
 
 def test_a_circle_is_named():
