@@ -107,12 +107,48 @@ def test_no_layer_imports_a_higher_one():
     assert not upward, "imports of a higher layer: " + "; ".join(upward)
 
 
+FOUNDATION = ("service.settings", "service.errors", "service.vocabulary")
+"""The rooms of service/ that every other may import; they import none (docs/design.md)."""
+
+
+def _in(name: str, rooms: tuple[str, ...]) -> bool:
+    """Whether module ``name`` is one of ``rooms`` or inside one (a room is a module or a package)."""
+    return any(name == room or name.startswith(room + ".") for room in rooms)
+
+
+def _outside(graph: dict[str, set[str]], room: str, allowed: tuple[str, ...]) -> list[str]:
+    """The imports of service/ by the modules of ``room`` that are neither in it nor ``allowed``."""
+    return sorted(
+        f"{a} → {b}" for a in graph if _in(a, (room,)) for b in graph[a]
+        if b.startswith("service.") and not _in(b, (room, *allowed))
+    )
+
+
 def test_the_rooms_of_service_keep_to_their_jobs():
+    """store, render, tracking, queue, inputs < studies < read < the use cases < api."""
     graph = import_graph()
-    assert not graph["service.vocabulary"], "the vocabulary imports nothing of ours"
-    sql = {"service.store.db", "service.store.models", "service.jobs", "service.studies", "service.read.queries"}
-    assert not graph["service.queue"] & sql, "the Celery app holds no SQL (service.dispatch does)"
-    assert not graph["service.inputs"] & {"service.studies", "service.tokens"}
+    for name in FOUNDATION:
+        assert not _outside(graph, name, ()), f"{name} imports nothing of service/"
+    assert not _outside(graph, "service.store", FOUNDATION), "the store imports nothing above it but the foundation"
+    assert not _outside(graph, "service.render", FOUNDATION), "drawing reads no SQL and talks to no MLflow"
+    assert not _outside(graph, "service.tracking", FOUNDATION), "the MLflow client draws nothing and reads no SQL"
+    assert not _outside(graph, "service.queue", FOUNDATION), "the Celery app holds no SQL (service.dispatch does)"
+    assert not _outside(graph, "service.inputs", FOUNDATION), "the input contract needs no MLflow client or store"
+    # The read model reads the store, draws the report with render, and finds studies by name
+    # and builds their worlds through service.studies; it writes nothing and serves nothing.
+    read = _outside(graph, "service.read", (*FOUNDATION, "service.store", "service.render", "service.studies"))
+    assert not read, f"the read model imports a use case, the MLflow client or the API: {read}"
+    assert not _outside(graph, "service.studies", (*FOUNDATION, "service.store", "service.queue")), (
+        "service.studies, which the read model uses, imports no other use case"
+    )
+    http = sorted(f"{a} → {b}" for a in graph if not _in(a, ("service.api",)) and a.startswith("service")
+                  for b in graph[a] if _in(b, ("service.api",)))
+    assert not http, f"only the API imports the API: {http}"
+
+
+def test_a_room_that_imports_above_itself_is_named():
+    graph = {"service.store.db": {"service.settings", "service.jobs"}, "service.store.models": {"service.store.db"}}
+    assert _outside(graph, "service.store", FOUNDATION) == ["service.store.db → service.jobs"]
 
 
 def test_the_graph_sees_function_level_imports_and_the_solution_layering():
