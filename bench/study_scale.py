@@ -81,6 +81,7 @@ ARGS = parse_args() if __name__ == "__main__" else None
 import asyncio  # noqa: E402
 import contextlib  # noqa: E402
 import json  # noqa: E402
+import re  # noqa: E402
 import shlex  # noqa: E402
 import signal  # noqa: E402
 import subprocess  # noqa: E402
@@ -273,17 +274,29 @@ def baseline_tree(rev: str, folder: Path) -> Path:
 
 
 BASELINE_MODULES = ("analysis", "queries", "reports")
+MOVED = {
+    "service.db": "service.store.db", "service.models": "service.store.models",
+    "service.records": "service.store.records", "service.schema": "service.api.documents",
+    "service.figures": "service.render.figures", "service.study_figures": "service.render.study_figures",
+    "service.report_html": "service.render.report_html", "service.tracking import flatten": "service.vocabulary import flatten",
+}
+"""Where what an older commit's modules import is today (service/ in rooms, issue 18)."""
 
 
 def baseline_modules(rev: str) -> dict[str, types.ModuleType]:
     """service/analysis.py, queries.py and reports.py as commit ``rev`` had them, as modules of
-    their own (importing each other, and today's service for the rest)."""
+    their own (importing each other, and today's service for the rest, where it is now)."""
     modules = {}
     for name in BASELINE_MODULES:
         source = subprocess.run(["git", "show", f"{rev}:service/{name}.py"], cwd=REPO_ROOT, capture_output=True,
                                 text=True, check=True).stdout
         for other in BASELINE_MODULES:
             source = source.replace(f"from service.{other} import", f"from _baseline_{other} import")
+        for old, new in MOVED.items():
+            source = re.sub(rf"\bfrom {re.escape(old)}\b", f"from {new}", source)
+        if "    JOB_STATES,\n" in source:  # moved from the models to the vocabulary
+            source = source.replace("    JOB_STATES,\n", "").replace(
+                "from service.errors import", "from service.vocabulary import JOB_STATES\nfrom service.errors import", 1)
         module = types.ModuleType(f"_baseline_{name}")
         sys.modules[module.__name__] = module  # dataclasses look their module up
         exec(compile(source, f"{rev}:service/{name}.py", "exec"), module.__dict__)
