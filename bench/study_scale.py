@@ -81,6 +81,7 @@ ARGS = parse_args() if __name__ == "__main__" else None
 import asyncio  # noqa: E402
 import contextlib  # noqa: E402
 import json  # noqa: E402
+import re  # noqa: E402
 import shlex  # noqa: E402
 import signal  # noqa: E402
 import subprocess  # noqa: E402
@@ -273,17 +274,29 @@ def baseline_tree(rev: str, folder: Path) -> Path:
 
 
 BASELINE_MODULES = ("analysis", "queries", "reports")
+MOVED = {
+    "service.db": "service.store.db", "service.models": "service.store.models",
+    "service.records": "service.store.records", "service.schema": "service.api.documents",
+    "service.figures": "service.render.figures", "service.study_figures": "service.render.study_figures",
+    "service.report_html": "service.render.report_html", "service.tracking import flatten": "service.vocabulary import flatten",
+}
+"""Where what an older commit's modules import is today (service/ in rooms, issue 18)."""
 
 
 def baseline_modules(rev: str) -> dict[str, types.ModuleType]:
     """service/analysis.py, queries.py and reports.py as commit ``rev`` had them, as modules of
-    their own (importing each other, and today's service for the rest)."""
+    their own (importing each other, and today's service for the rest, where it is now)."""
     modules = {}
     for name in BASELINE_MODULES:
         source = subprocess.run(["git", "show", f"{rev}:service/{name}.py"], cwd=REPO_ROOT, capture_output=True,
                                 text=True, check=True).stdout
         for other in BASELINE_MODULES:
             source = source.replace(f"from service.{other} import", f"from _baseline_{other} import")
+        for old, new in MOVED.items():
+            source = re.sub(rf"\bfrom {re.escape(old)}\b", f"from {new}", source)
+        if "    JOB_STATES,\n" in source:  # moved from the models to the vocabulary
+            source = source.replace("    JOB_STATES,\n", "").replace(
+                "from service.errors import", "from service.vocabulary import JOB_STATES\nfrom service.errors import", 1)
         module = types.ModuleType(f"_baseline_{name}")
         sys.modules[module.__name__] = module  # dataclasses look their module up
         exec(compile(source, f"{rev}:service/{name}.py", "exec"), module.__dict__)
@@ -335,7 +348,7 @@ def _settled(rows: list[dict]) -> list[dict]:
 
 def compare_with_baseline(db, study: str, rev: str) -> str:
     """The reads in this process: --baseline's query code against today's, on the same database."""
-    from service import queries, reports
+    from service.read import queries, reports
 
     old = baseline_modules(rev)
     total = queries.results_page(db, study=study, limit=0)[0]
@@ -384,8 +397,8 @@ def reads_only(args) -> int:
     database, side by side, no workers; the command lines of both."""
     import secrets
 
-    from service.db import Database
     from service.settings import Settings
+    from service.store.db import Database
 
     out = Tee()
     save_to = results_path("study_scale-reads", args.quick, args.out, args.no_save)
@@ -411,7 +424,7 @@ def reads_only(args) -> int:
                                headers={"Authorization": f"Bearer {admin}"})
             made.raise_for_status()
             read = made.json()["token"]
-        from service.queries import results_page
+        from service.read.queries import results_page
 
         n_thesis = results_page(db, study="thesis-scale", limit=0)[0]
         out(f"reads of database {args.database}: {n_thesis} thesis-scale evaluations")
@@ -461,7 +474,7 @@ def main(args) -> int:
         out(f"load: {n_thesis - n_cli} thesis + {n_coins} coin-world participants posted by {args.clients} clients (one per POST), "
             f"{n_cli} thesis participants by 'prefeval submit' in files of {args.cli_batch}; {args.workers} workers")
 
-        from service.models import utcnow
+        from service.store.models import utcnow
 
         t0 = utcnow()
         clock0 = time.perf_counter()

@@ -20,6 +20,7 @@ import click
 
 from cli.output import interval, number, print_agreement, print_table
 from prefeval.verdict import VERDICTS
+from service.errors import ServiceError, TrackingUnavailable
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 DEMO_REPORT = "report"
@@ -33,7 +34,7 @@ TABLE_COLUMNS = (
 def _context():
     """The command's context (service.context): built from the environment once per command,
     the one place the command line reads its settings."""
-    from service.context import Context
+    from service.context import Context  # lazy: `prefeval --help` stays fast
 
     meta = click.get_current_context().find_root().meta
     if "prefeval.context" not in meta:
@@ -74,7 +75,7 @@ def db_upgrade(revision: str) -> None:
     Example:
       prefeval db upgrade
     """
-    from service.db import upgrade
+    from service.store.db import upgrade  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
     before, after = upgrade(settings, revision)
@@ -130,7 +131,7 @@ def study_create(study_file: str) -> None:
     Example:
       prefeval study create examples/thesis/study.yaml
     """
-    from service.studies import create_study, load_study_file, resource_limits
+    from service.studies import create_study, load_study_file, resource_limits  # lazy: `prefeval --help` stays fast
 
     definition = load_study_file(study_file, limits=resource_limits(_settings()))
     created_study, created = create_study(_database(), definition)
@@ -138,7 +139,7 @@ def study_create(study_file: str) -> None:
 
 
 def _echo_study_created(name: str, created: bool) -> None:
-    from service.studies import describe_study
+    from service.studies import describe_study  # lazy: `prefeval --help` stays fast
 
     info = describe_study(_database(check=False), name)
     verb = "created" if created else "already exists, unchanged:"
@@ -159,7 +160,7 @@ def study_list(as_json: bool) -> None:
     Example:
       prefeval study list
     """
-    from service.studies import list_studies
+    from service.studies import list_studies  # lazy: `prefeval --help` stays fast
 
     with _database().reading() as session:
         rows = list_studies(session)
@@ -185,7 +186,7 @@ def study_show(name: str, as_json: bool) -> None:
     Example:
       prefeval study show thesis-sample
     """
-    from service.studies import describe_study
+    from service.studies import describe_study  # lazy: `prefeval --help` stays fast
 
     info = describe_study(_database(), name)
     if as_json:
@@ -240,7 +241,7 @@ def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
     Example:
       prefeval submit thesis-sample examples/thesis/participants.jsonl --wait
     """
-    from prefeval.demonstrations import read_demonstration_file
+    from prefeval.demonstrations import read_demonstration_file  # lazy: `prefeval --help` stays fast
     from service.submission import submit_and_publish
 
     settings = _settings()
@@ -282,7 +283,7 @@ def _echo_batch(submitted) -> None:
 
 
 def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
-    from service.queries import batch_progress
+    from service.read.queries import batch_progress  # lazy: `prefeval --help` stays fast
 
     state = batch_progress(db, job_ids=job_ids)
     with click.progressbar(length=len(job_ids), label="evaluating", file=sys.stderr) as bar:
@@ -302,7 +303,7 @@ def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
 
 
 def _results(db, name, **filters):
-    from service.queries import study_results
+    from service.read.queries import study_results  # lazy: `prefeval --help` stays fast
 
     return study_results(db, study=name, **filters)
 
@@ -333,8 +334,8 @@ def _export_results(db, name: str, fmt: str, *, output: Path | None, filters: di
     ``metadata.KEY`` columns; the header or schema even with no row), to ``output`` or stdout,
     read from SQL a page at a time (each page after the last one's job): a study of any size
     in the memory of a page. Returns the rows written."""
-    from service.queries import ROW_KEYS, iter_results
-    from service.reports import csv_chunks, metadata_columns, parquet_pages
+    from service.read.queries import ROW_KEYS, iter_results  # lazy: `prefeval --help` stays fast
+    from service.read.reports import csv_chunks, metadata_columns, parquet_pages
 
     def pages(**options):
         return iter_results(db, study=name, **filters, **options)
@@ -425,7 +426,7 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path |
       prefeval report thesis-sample --by condition
       prefeval report thesis-sample --by condition --out report/
     """
-    from service.reports import study_report
+    from service.read.reports import study_report  # lazy: `prefeval --help` stays fast
 
     db = _database()
     document = study_report(db, study=name, by=by, seed=seed)
@@ -449,8 +450,7 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path |
 def _write_report(db, name: str, *, out: Path, by: tuple[str, ...], seed: int, err: bool = False) -> None:
     """Write the report folder, log it to MLflow (a warning if MLflow cannot be reached: the
     files are the report, MLflow a copy), then say where it is."""
-    from service.errors import TrackingUnavailable
-    from service.reports import write_report
+    from service.read.reports import write_report  # lazy: `prefeval --help` stays fast
 
     written = write_report(db, study=name, out=out, by=by, seed=seed)
     try:
@@ -464,7 +464,7 @@ def _write_report(db, name: str, *, out: Path, by: tuple[str, ...], seed: int, e
 
 
 def _description(db, study: str) -> str | None:
-    from service.studies import describe_study
+    from service.studies import describe_study  # lazy: `prefeval --help` stays fast
 
     return describe_study(db, study).get("description")
 
@@ -525,7 +525,7 @@ def results(
 
 
 def _any_results(db, name: str) -> bool:
-    from service.queries import results_page
+    from service.read.queries import results_page  # lazy: `prefeval --help` stays fast
 
     return results_page(db, study=name, limit=0)[0] > 0
 
@@ -540,7 +540,7 @@ def status(name: str, as_json: bool) -> None:
     Example:
       prefeval status thesis-sample
     """
-    from service.queries import study_status
+    from service.read.queries import study_status  # lazy: `prefeval --help` stays fast
 
     info = study_status(_database(), study=name)
     if as_json:
@@ -575,7 +575,7 @@ def suggest(name: str, participant: str, n: int, as_json: bool) -> None:
     Example:
       prefeval suggest pairs P01 --n 3
     """
-    from service.suggestions import participant_suggestions
+    from service.suggestions import participant_suggestions  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
     document = participant_suggestions(
@@ -622,7 +622,7 @@ def worker(concurrency: int, loglevel: str) -> None:
     Example:
       PREFEVAL_BROKER_URL=redis://localhost:6379/0 prefeval worker --concurrency 2
     """
-    from workers.worker import run_worker
+    from workers.worker import run_worker  # lazy: `prefeval --help` stays fast
 
     run_worker(concurrency=concurrency, loglevel=loglevel)  # the worker builds its own context
 
@@ -637,7 +637,7 @@ def requeue() -> None:
     Example:
       prefeval requeue
     """
-    from service.dispatch import requeue_lost
+    from service.dispatch import requeue_lost  # lazy: `prefeval --help` stays fast
 
     _database()  # refuse a database that is not at head
     count = requeue_lost(_context())
@@ -652,8 +652,7 @@ def sync() -> None:
     Example:
       MLFLOW_TRACKING_URI=http://localhost:5000 prefeval sync
     """
-    from service.errors import ServiceError
-    from service.sync import sync_evaluations
+    from service.sync import sync_evaluations  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
     report = sync_evaluations(_database(), settings=settings)
@@ -677,7 +676,7 @@ def demo() -> None:
     Example:
       mkdir try && cd try && prefeval demo
     """
-    from service.db import upgrade
+    from service.store.db import upgrade  # lazy: `prefeval --help` stays fast
     from service.studies import create_study, load_study_file, resource_limits
     from service.submission import submit_and_publish
 
@@ -688,7 +687,7 @@ def demo() -> None:
     created_study, created = create_study(db, definition)
     _echo_study_created(created_study.name, created)
     participants = EXAMPLES / "thesis" / "participants.jsonl"
-    from prefeval.demonstrations import read_demonstration_file
+    from prefeval.demonstrations import read_demonstration_file  # lazy: `prefeval --help` stays fast
 
     submitted = submit_and_publish(
         _context(),
@@ -714,7 +713,7 @@ def demo() -> None:
 
 
 def _experiment_of(db, study: str) -> str | None:
-    from service.studies import get_study
+    from service.studies import get_study  # lazy: `prefeval --help` stays fast
 
     with db.reading() as session:
         return get_study(session, study).mlflow_experiment_id
@@ -727,6 +726,7 @@ def _mlflow_ui_command(settings, *, experiment_id: str | None) -> list[str]:
     """How to open the study's runs table: the classic (machine-learning) view, with the saved
     view of α, β and the verdict (service.tracking); on a local store, the ``mlflow ui`` to start
     first, serving the artifacts from ``mlruns/`` beside the store."""
+    # Lazy: `prefeval --help` stays fast.
     from service.tracking import LOCAL_ARTIFACTS, local_artifact_root, runs_table_url
 
     uri = settings.tracking_uri
@@ -759,7 +759,7 @@ def serve(host: str, port: int, processes: int) -> None:
     Example:
       PREFEVAL_ADMIN_TOKEN=$(openssl rand -hex 32) prefeval serve --host 0.0.0.0 --port 8000
     """
-    import uvicorn
+    import uvicorn  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
     _database()  # refuse to start on a database that is not at head
@@ -771,7 +771,7 @@ def serve(host: str, port: int, processes: int) -> None:
 def api_app():
     """``prefeval serve``'s factory in each API process: service.api makes the app; importing
     workers.tasks registers the task the embedded mode runs in the API process."""
-    from service.api import app_from_env
+    from service.api import app_from_env  # lazy: `prefeval --help` stays fast
 
     return app_from_env()
 
@@ -784,7 +784,7 @@ def openapi() -> None:
     Example:
       prefeval openapi > openapi.json
     """
-    from service.api import create_app
+    from service.api import create_app  # lazy: `prefeval --help` stays fast
 
     click.echo(json.dumps(create_app(_settings()).openapi(), indent=2, sort_keys=True))
 
@@ -812,7 +812,7 @@ def token_create(name: str, scope: str, label: str | None) -> None:
     Example:
       prefeval token create thesis-sample --scope read
     """
-    from service.tokens import create_token
+    from service.tokens import create_token  # lazy: `prefeval --help` stays fast
 
     secret, info = create_token(_database(), study=name, scope=scope, label=label)
     click.echo(secret)
@@ -828,7 +828,7 @@ def token_list(name: str) -> None:
     Example:
       prefeval token list thesis-sample
     """
-    from service.tokens import list_tokens
+    from service.tokens import list_tokens  # lazy: `prefeval --help` stays fast
 
     rows = list_tokens(_database(), study=name)
     if not rows:
@@ -848,7 +848,7 @@ def token_revoke(token_id: int) -> None:
     Example:
       prefeval token revoke 3
     """
-    from service.tokens import revoke_token
+    from service.tokens import revoke_token  # lazy: `prefeval --help` stays fast
 
     info = revoke_token(_database(), token_id=token_id)
     click.echo(f"token {token_id} ({info['scope']}) of study {info['study']} revoked at {info['revoked_at']}")

@@ -17,8 +17,8 @@ from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from service.db import Database, database
 from service.settings import Settings
+from service.store.db import Database, database
 
 if TYPE_CHECKING:
     from celery import Celery
@@ -33,7 +33,7 @@ class Context:
 
     settings: Settings
     database: Database
-    """The settings' database: ``service.db.database`` by default (one engine per settings)."""
+    """The settings' database: ``service.store.db.database`` by default (one engine per settings)."""
 
     @classmethod
     def of(cls, settings: Settings) -> Context:
@@ -55,6 +55,6 @@ class Context:
     @cached_property
     def tracker(self) -> Tracker:
         """The MLflow tracker of the settings' tracking URI, opened on first use (MLflow is heavy)."""
-        from service.tracking import Tracker
+        from service.tracking import Tracker  # lazy: MLflow loads only where something is logged
 
         return Tracker(tracking_uri=self.settings.tracking_uri, timeout_seconds=self.settings.tracking_timeout_seconds)

@@ -9,11 +9,11 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
-from service.db import Database
 from service.errors import BrokerUnavailable
 from service.jobs import jobs_to_republish, mark_published
 from service.queue import EVALUATE_TASK, broker_queue_length, embedded_task
 from service.settings import hide_passwords
+from service.store.db import Database
 
 if TYPE_CHECKING:
     from service.context import Context

@@ -14,12 +14,12 @@ from typing import Any
 
 from prefeval.demonstrations import RawDemonstrationSet
 from service.context import Context
-from service.db import Database
 from service.dispatch import publish
 from service.errors import BrokerUnavailable
-from service.jobs import SubmittedBatch, check_limits, submit_batch
-from service.schema import check_demonstration_sets
+from service.inputs import check_demonstration_sets, check_limits
+from service.jobs import SubmittedBatch, submit_batch
 from service.settings import hide_passwords
+from service.store.db import Database
 
 
 @dataclass(frozen=True)

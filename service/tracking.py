@@ -28,13 +28,14 @@ either succeeds or raises ``TrackingUnavailable``, fast, and a retry never dupli
     create_evaluation_runs  one run per evaluation, every tag set at creation; the caller stores
                             the run ids in SQL before logging, so a crash never makes two runs
                             for one evaluation (a retry finds them by their evaluation id)
-    log_evaluation_runs     per run the artifacts (figure included), the dataset input, the
-                            status, then one ``log_batch`` (params and metrics); a run already
-                            logged (it has ``alpha``) is left alone
+    log_evaluation_runs     per run the artifacts (the files it is given included), the dataset
+                            input, the status, then one ``log_batch`` (params and metrics); a run
+                            already logged (it has ``alpha``) is left alone
     log_study_report        the study report's files on the study's report run
 
-The figure itself is service/figures.py. MLflow and matplotlib are imported on first use, so
-``import service.tracking`` stays cheap.
+Nothing here draws: the caller gives each run its figure as bytes (``RunInput.files``;
+service.sync draws reward.png with service.render.figures). MLflow is imported on first use,
+so ``import service.tracking`` stays cheap.
 """
 
 from __future__ import annotations
@@ -53,20 +54,23 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
 import numpy as np
+import requests
+import sqlalchemy
+import sqlalchemy.exc
 
 from prefeval.record import field_types, figures
 from service.errors import TrackingUnavailable
-from service.figures import RewardFigure, write_figure
 from service.settings import hide_passwords
+from service.vocabulary import PARAM_KEY_LENGTH, flatten
 
 if TYPE_CHECKING:
     from prefeval.evaluation import Evaluation
-    from prefeval.mdp import TabularMDP
 
 STUDY_TAG = "prefeval.study"
 BATCH_TAG = "prefeval.batch_id"
@@ -111,9 +115,6 @@ MAX_VIEW_METADATA_COLUMNS = 8
 
 MAX_PARAM_LENGTH = 6000  # MLflow's limit on a param value; longer text is cut, not refused
 MAX_TAG_LENGTH = 8000
-PARAM_KEY = re.compile(r"[/\w.\- :]*")
-"""The characters MLflow accepts in a param or tag name (the API refuses metadata keys outside it)."""
-PARAM_KEY_LENGTH = 250
 _BAD_KEY_CHARACTERS = re.compile(r"[^/\w.\- :]")
 _SEARCH_PAGE = 1000
 _PROXIED = "mlflow-artifacts:"
@@ -145,6 +146,10 @@ class RunInput:
     """The participant's latest evaluation (``prefeval.current``)."""
     superseded: tuple[str, ...] = field(default=())
     """Run ids of the participant's earlier evaluations, whose ``prefeval.current`` turns false."""
+    files: dict[str, bytes] = field(default_factory=dict)
+    """More artifacts, file name → content, made by the caller: ``reward.png`` on grid worlds."""
+    figure_error: str | None = None
+    """Why the caller could not draw a figure: the run is tagged ``prefeval.figure_error``."""
 
 
 class Tracker:
@@ -176,7 +181,7 @@ class Tracker:
     def experiment_id(self, *, study: str, description: str | None = None) -> str:
         """The study's experiment (named after the study, tagged ``prefeval.study``), made if new,
         with the description, the classic kind and the runs table's view."""
-        from mlflow.exceptions import MlflowException
+        from mlflow.exceptions import MlflowException  # mlflow: seconds to import, loaded on first use
 
         wanted = {STUDY_TAG: study, EXPERIMENT_KIND_TAG: CLASSIC_KIND}
         if description:
@@ -226,7 +231,7 @@ class Tracker:
                 run_ids.append(run_id)
             return run_ids
 
-    def log_evaluation_runs(self, *, runs: list[tuple[str, RunInput]], mdp: TabularMDP) -> None:
+    def log_evaluation_runs(self, *, runs: list[tuple[str, RunInput]]) -> None:
         """Log each run's artifacts, dataset input, status (FINISHED), params and metrics.
 
         Per run: the artifacts, one ``log_inputs``, one ``set_terminated`` and last one
@@ -238,11 +243,10 @@ class Tracker:
         """
         if not runs:
             return
-        figure = RewardFigure.for_mdp(mdp) if RewardFigure.applies_to(mdp) else None  # drawn once per MDP
         experiment_ids: dict[str, list[str]] = {}
         for run_id, item in runs:
             with self._guard(f"log run {run_id} of participant {item.evaluation.participant!r}"):
-                experiment_id = self._log_run(run_id, item, figure)
+                experiment_id = self._log_run(run_id, item)
                 if experiment_id is not None:
                     experiment_ids.setdefault(experiment_id, []).extend(metadata_tags(item.evaluation.metadata))
             for old in item.superseded:
@@ -278,9 +282,9 @@ class Tracker:
             return run_id
 
     # -- internals ------------------------------------------------------------------------------
-    def _log_run(self, run_id: str, item: RunInput, figure: RewardFigure | None) -> str | None:
+    def _log_run(self, run_id: str, item: RunInput) -> str | None:
         """Log one run; its experiment id, or None when a previous attempt had finished it."""
-        from mlflow.entities import Metric, Param, RunTag
+        from mlflow.entities import Metric, Param, RunTag  # mlflow: loaded on first use
 
         logged: dict[str, float] = {}
         tags = []
@@ -309,10 +313,10 @@ class Tracker:
             # One value each: one already there came from the same evaluation (MLflow may have
             # split the batch between them).
             metrics += [Metric(k, v, now, 0) for k, v in run_metrics(evaluation).items() if k not in logged]
+        if item.figure_error:
+            tags.append(RunTag(FIGURE_ERROR_TAG, item.figure_error[:MAX_TAG_LENGTH]))
         with self._artifact_folder(artifact_uri) as (folder, upload):
-            problem = write_artifacts(folder, item=item, figure=figure)
-            if problem:
-                tags.append(RunTag(FIGURE_ERROR_TAG, problem[:MAX_TAG_LENGTH]))
+            write_artifacts(folder, item=item)
             if upload:
                 self._client.log_artifacts(run_id, str(folder))
         # The input and the status before the batch: MLflow's store reads the whole run back
@@ -481,7 +485,7 @@ def metadata_tags(metadata: dict[str, Any]) -> dict[str, str]:
 def dataset_input(item: RunInput):
     """The demonstrations as the run's dataset input: digest the set's hash, source the
     environment it was recorded in (its hash), profile its size."""
-    from mlflow.entities import Dataset, DatasetInput, InputTag
+    from mlflow.entities import Dataset, DatasetInput, InputTag  # mlflow: loaded on first use
 
     trajectories = item.demonstrations.get("trajectories") or []
     comparisons = item.demonstrations.get("comparisons") or []
@@ -519,8 +523,6 @@ def runs_table_url(*, experiment_id: str, base: str) -> str:
 def software_tags() -> dict[str, str]:
     """prefeval's version and commit, found once per process: ``git rev-parse`` where prefeval
     runs from a checkout, else ``PREFEVAL_COMMIT`` (an image built from one), else "unknown"."""
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         prefeval_version = version("prefeval")
     except PackageNotFoundError:
@@ -544,17 +546,6 @@ def _git_commit() -> str | None:
         return None
     commit = done.stdout.strip()
     return commit if re.fullmatch(r"[0-9a-f]{40}", commit) else None
-
-
-def flatten(data: dict[str, Any], *, prefix: str = "") -> dict[str, Any]:
-    """``{"irl": {"learning_rate": 0.01}}`` → ``{"irl.learning_rate": 0.01}``; lists stay values."""
-    out: dict[str, Any] = {}
-    for key, value in data.items():
-        if isinstance(value, dict) and value:
-            out.update(flatten(value, prefix=f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 def _clean_key(key: str) -> str:
@@ -587,20 +578,18 @@ def local_artifact_root(tracking_uri: str) -> Path | None:
     return path.parent / LOCAL_ARTIFACTS
 
 
-def write_artifacts(folder: Path, *, item: RunInput, figure: RewardFigure | None) -> str | None:
+def write_artifacts(folder: Path, *, item: RunInput) -> None:
     """learned_reward.npy ([S], [S, A] or [S, A, U] by the reward inputs), learned_policy.npy [T, S],
-    evaluation.json, environment.json,
-    demonstrations.json, and reward.png on grids. A figure that fails is left out, so that the
-    run still gets its other files, and the reason is returned (the run is tagged with it)."""
+    evaluation.json, environment.json, demonstrations.json, and the item's ``files`` (reward.png
+    on grids, drawn by the caller)."""
     evaluation = item.evaluation
     np.save(folder / "learned_reward.npy", np.asarray(evaluation.learned_reward))
     np.save(folder / "learned_policy.npy", np.asarray(evaluation.learned_policy))
     (folder / "evaluation.json").write_text(json.dumps(evaluation.summary(), indent=1, default=str))
     (folder / "environment.json").write_text(json.dumps(item.environment, indent=1, default=str))
     (folder / "demonstrations.json").write_text(json.dumps(item.demonstrations, default=str))
-    if figure is None:
-        return None
-    return write_figure(folder, figure=figure, evaluation=evaluation, demonstrations=item.demonstrations)
+    for name, content in item.files.items():
+        (folder / name).write_bytes(content)
 
 
 # -- MLflow set-up -------------------------------------------------------------------------------
@@ -625,8 +614,6 @@ def _write_ahead_log(client) -> None:
     database keeps the evaluations). Reached through MLflow's store object; a store without
     one keeps SQLite's defaults.
     """
-    import sqlalchemy
-
     engine = getattr(getattr(getattr(client, "_tracking_client", None), "store", None), "engine", None)
     if not isinstance(engine, sqlalchemy.engine.Engine) or engine.dialect.name != "sqlite":
         return
@@ -647,28 +634,16 @@ def _import_mlflow():
     # MLflow 3 starts a usage-telemetry client when imported, which calls out to the network;
     # off unless the deployment asks for it.
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-    import mlflow
+    import mlflow  # mlflow: seconds to import, loaded on first use (and after the line above)
 
     return mlflow
 
 
 def _tracking_errors() -> tuple[type[BaseException], ...]:
-    from mlflow.exceptions import MlflowException
+    from mlflow.exceptions import MlflowException  # mlflow: loaded on first use
 
-    errors: list[type[BaseException]] = [MlflowException, OSError]  # OSError: local artifact copies
-    try:
-        import requests
-
-        errors.append(requests.RequestException)
-    except ImportError:  # pragma: no cover - MLflow depends on requests
-        pass
-    try:
-        import sqlalchemy.exc
-
-        errors.append(sqlalchemy.exc.SQLAlchemyError)
-    except ImportError:  # pragma: no cover
-        pass
-    return tuple(errors)
+    # OSError: local artifact copies; requests: a server's HTTP; SQLAlchemy: a local store.
+    return (MlflowException, OSError, requests.RequestException, sqlalchemy.exc.SQLAlchemyError)
 
 
 def _one_line(text: str, limit: int = 400) -> str:

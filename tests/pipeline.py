@@ -18,8 +18,8 @@ from pathlib import Path
 
 from sqlalchemy import func, select
 
-from service.db import Database
-from service.models import EvaluationRow, Job
+from service.store.db import Database
+from service.store.models import EvaluationRow, Job
 from tests.harness import Worker, command_environment, wait_for
 from tests.samples import make_settings
 
@@ -141,7 +141,7 @@ class Pipeline:
 
     def stored_results(self, study: str) -> list[dict]:
         """What ``prefeval results STUDY --format json`` prints, read in this process."""
-        from service.jobs import study_results
+        from service.read.queries import study_results
 
         return study_results(self.db, study=study)
 

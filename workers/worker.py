@@ -51,6 +51,7 @@ class Sweep:
 
 
 def _pin_threads(settings: Settings) -> None:
+    # torch at the worker's start: importing this module (lower_priority, the sweep) stays light.
     import torch
 
     from prefeval.irl import resolve_device

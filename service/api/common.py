@@ -14,10 +14,11 @@ from pydantic import ValidationError
 
 from prefeval.demonstrations import DemonstrationError
 from prefeval.errors import ErrorCode, PrefevalError
+from service.api.documents import ErrorDocument
 from service.context import Context
-from service.db import Database
-from service.schema import BodyError, ErrorDocument, body_place, parse_json, validation_errors
+from service.inputs import BodyError, body_place, parse_json, validation_errors
 from service.settings import Settings
+from service.store.db import Database
 from service.tokens import Principal, authenticate
 
 MAX_ID = 2**63 - 1
@@ -102,7 +103,7 @@ def may_see(who: Principal, study: str) -> bool:
 
 
 async def json_body(request: Request) -> Any:
-    """The body decoded by the schema's strict parser (no NaN, no deep nesting, no huge integers)."""
+    """The body decoded by the strict parser of service.inputs (no NaN, no deep nesting, no huge integers)."""
     return parse_json(await request.body())  # BodyLimit has bounded it already
 
 
@@ -127,7 +128,7 @@ def install_error_handlers(app: FastAPI) -> None:
         return document(HTTP_STATUS[exc.code], str(exc))
 
     @app.exception_handler(ValidationError)
-    async def invalid_body(_request, exc: ValidationError):  # a body checked against service.schema
+    async def invalid_body(_request, exc: ValidationError):  # a body checked against service.inputs
         problems = validation_errors(exc)
         return document(422, "; ".join(p["reason"] for p in problems) or "invalid request", problems)
 

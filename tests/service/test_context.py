@@ -11,7 +11,7 @@ import pytest
 from sqlalchemy import func, select
 
 from service.context import Context
-from service.models import EvaluationRow, Job
+from service.store.models import EvaluationRow, Job
 from tests.harness import command_environment
 from tests.samples import ROOT, make_settings, thesis_sets
 

@@ -9,9 +9,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from service.report_html import render_report
-from service.reports import participant_columns, participants_parquet
-from service.study_figures import (
+from service.read.reports import participant_columns, participants_parquet
+from service.render.report_html import render_report
+from service.render.study_figures import (
     FIGURE_NAMES,
     VERDICT_STYLE,
     figure_bytes,
@@ -33,7 +33,7 @@ def participants() -> list[dict]:
 
 
 def report_document(by=("condition",)) -> dict:
-    from service.analysis import analyse
+    from service.read.analysis import analyse
 
     rows = participants()
     return {

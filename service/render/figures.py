@@ -11,7 +11,7 @@ the note under the maps says so.
 It sits on the MLflow logging path, so a render must be cheap: the figure is drawn once per
 MDP (``RewardFigure.for_mdp`` keeps one per MDP), its static pixels kept, and each render
 restores them and draws only what changes (R̂, the paths, the title) before encoding the PNG.
-matplotlib is imported on first render, so ``import service.figures`` stays cheap.
+matplotlib is imported on first render, so ``import service.render.figures`` stays cheap.
 """
 
 from __future__ import annotations
@@ -22,11 +22,11 @@ import threading
 import weakref
 import zlib
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet, resolve_batch
 from service.settings import hide_passwords
 
 if TYPE_CHECKING:
@@ -187,6 +187,7 @@ class RewardFigure:
 
     # -- the static figure --------------------------------------------------------------------
     def _build(self) -> None:
+        # matplotlib on first render: a process that never draws never loads it.
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
         from matplotlib.lines import Line2D
@@ -270,7 +271,7 @@ class RewardFigure:
         self._figure = figure
 
     def _map_image(self, ax: Axes, values: np.ndarray, *, animated: bool):
-        from matplotlib import colormaps
+        from matplotlib import colormaps  # matplotlib: on first render, as in _build
 
         rows, cols = self.shape
         cmap = colormaps[_CMAP].with_extremes(bad=_WALL)
@@ -297,7 +298,7 @@ class RewardFigure:
         return cax
 
     def _walls(self, ax: Axes) -> None:
-        from matplotlib.collections import PatchCollection
+        from matplotlib.collections import PatchCollection  # matplotlib: on first render, as in _build
         from matplotlib.patches import Rectangle
 
         walls = np.argwhere(~np.isfinite(self.true_cells))
@@ -333,7 +334,7 @@ class RewardFigure:
     def _path_pool(self, ax: Axes, kind: str, *, animated: bool) -> dict[str, Any]:
         """The artists of one path kind on one axes: the arcs (one line), their arrowheads (one
         collection), stay squares, number badges and the numbers and stay labels as path texts."""
-        from matplotlib.collections import PolyCollection
+        from matplotlib.collections import PolyCollection  # matplotlib: on first render, as in _build
 
         colour = COLOURS[kind]
         # A white line under the coloured one keeps the path visible on any cell colour.
@@ -399,7 +400,7 @@ class _PathTexts:
 
     def __init__(self, parent, *, transform, size: float, weight: str = "normal", zorder: float = 6,
                  animated: bool = True, halo: bool = False) -> None:
-        from matplotlib.collections import PathCollection
+        from matplotlib.collections import PathCollection  # matplotlib: on first render, as in _build
         from matplotlib.font_manager import FontProperties
         from matplotlib.transforms import Affine2D
 
@@ -435,7 +436,7 @@ class _PathTexts:
     def _shape(self, text: str, ha: str, va: str):
         key = f"{ha}{va}{text}"
         if key not in self._shapes:
-            from matplotlib.path import Path as MplPath
+            from matplotlib.path import Path as MplPath  # matplotlib: on first render, as in _build
             from matplotlib.textpath import TextPath
 
             path = TextPath((0, 0), text, prop=self._font)
@@ -533,8 +534,6 @@ def _colour_range(values: np.ndarray) -> tuple[float, float]:
 
 def _resolved(mdp: TabularMDP, raw: Mapping[str, Any]) -> tuple[Any, ...]:
     """The trajectories of a set as submitted, as indices into ``mdp`` (none if it has none)."""
-    from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet, resolve_batch
-
     if not raw.get("trajectories"):
         return ()
     try:
@@ -550,7 +549,7 @@ def _trajectory_states(trajectory: Any) -> np.ndarray:
 
 
 def _policy_states(mdp: TabularMDP, policy: np.ndarray) -> list[int]:
-    from prefeval.planning import policy_path
+    from prefeval.planning import policy_path  # torch: lazy, so that importing the figures does not load it
 
     return policy_path(mdp=mdp, actions=policy)[0]
 
@@ -719,18 +718,16 @@ def per_cell(
         return np.where(count > 0, total / np.maximum(count, 1), np.nan).reshape(shape)
 
 
-def write_figure(
-    folder: Path, *, figure: RewardFigure, evaluation: Evaluation,
-    demonstrations: Sequence[Any] | Mapping[str, Any] | None = None,
-) -> str | None:
-    """Write ``reward.png`` of one participant into ``folder``; on failure write nothing and
-    return the reason, on one line with passwords hidden (the run is tagged with it)."""
+def draw_figure(
+    figure: RewardFigure, *, evaluation: Evaluation, demonstrations: Sequence[Any] | Mapping[str, Any] | None = None,
+) -> tuple[bytes | None, str | None]:
+    """(``reward.png`` of one participant, None); on failure (None, the reason, on one line with
+    passwords hidden: the run is tagged with it)."""
     try:
         png = figure.render(evaluation) if demonstrations is None else figure.render(
             evaluation, demonstrations=demonstrations
         )
-        (folder / FIGURE_NAME).write_bytes(png)
     except Exception as exc:  # a plotting bug must not keep the run from being logged, ever
         logger.warning("%s of participant %r not drawn", FIGURE_NAME, evaluation.participant, exc_info=True)
-        return hide_passwords(" ".join(f"{type(exc).__name__}: {exc}".split()))[:MAX_REASON_LENGTH]
-    return None
+        return None, hide_passwords(" ".join(f"{type(exc).__name__}: {exc}".split()))[:MAX_REASON_LENGTH]
+    return png, None

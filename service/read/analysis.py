@@ -38,7 +38,7 @@ ANALYSED_KEYS = (
     "learned_return",
     "evd",
 )
-"""What each participant's row must carry to be analysed (a result row, service.queries.ROW_KEYS, has more)."""
+"""What each participant's row must carry to be analysed (a result row, service.read.queries.ROW_KEYS, has more)."""
 
 
 @dataclass(frozen=True)
@@ -88,7 +88,7 @@ class GroupComparison:
 @functools.lru_cache(maxsize=4096)
 def wilson_interval(successes: int, trials: int, *, confidence: float = CONFIDENCE) -> tuple[float, float]:
     """Cached: a study of one-participant batches asks for the same few (k, n) thousands of times."""
-    from scipy import stats  # imported here: it takes seconds, and only the report needs it
+    from scipy import stats  # lazy: it takes a second to import, and only the report needs it
 
     interval = stats.binomtest(successes, trials).proportion_ci(confidence_level=confidence, method="wilson")
     return float(interval.low), float(interval.high)
@@ -119,7 +119,7 @@ def bootstrap_mean_interval(
     values: Sequence[float] | np.ndarray, *, seed: int, confidence: float = CONFIDENCE
 ) -> tuple[float, float] | None:
     """Percentile bootstrap interval of the mean (seeded); None below two values or when all are equal."""
-    from scipy import stats
+    from scipy import stats  # lazy: as in wilson_interval
 
     data = np.asarray(values, dtype=np.float64)
     if len(data) < 2:
@@ -146,7 +146,7 @@ def _mean(values: Iterable[float | None]) -> float | None:
 @dataclass(frozen=True)
 class GroupCounts:
     """What a group's figures need besides α's values: counts and means, as SQL aggregates them
-    (``service.queries.group_counts``) or as ``count_rows`` counts a list of rows."""
+    (``service.read.queries.group_counts``) or as ``count_rows`` counts a list of rows."""
 
     verdicts: Mapping[str, int]
     preference_cases: Mapping[str, int]
@@ -217,7 +217,7 @@ def describe_group(*, by: str, value: str, rows: Sequence[Mapping[str, Any]], se
 def compare_groups(
     *, by: str, a: Group, b: Group, alphas_a: Sequence[float] | np.ndarray, alphas_b: Sequence[float] | np.ndarray
 ) -> GroupComparison:
-    from scipy import stats
+    from scipy import stats  # lazy: as in wilson_interval
 
     decided_a, decided_b = a.adaptable + a.unadaptable, b.adaptable + b.unadaptable
     share_difference = ci = fisher_p = None
@@ -290,7 +290,7 @@ def analyse(*, rows: Sequence[Mapping[str, Any]], by: Sequence[str] = (), seed: 
     """Groups and comparisons of a study's participants (one row each, with ``batch`` and
     ``metadata``): the whole study, each batch, and each value of every ``by`` metadata key;
     comparisons between every pair of values of each ``by`` key. The report computes the same
-    from SQL aggregates (``service.reports.study_analysis``); this is the computation from rows."""
+    from SQL aggregates (``service.read.reports.study_analysis``); this is the computation from rows."""
     missing = [key for key in ANALYSED_KEYS if rows and key not in rows[0]]
     if missing:
         raise ValueError(f"participant rows lack {', '.join(missing)}")

@@ -10,21 +10,28 @@ from __future__ import annotations
 import csv
 import io
 import json
+import re
 import statistics
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, BinaryIO
 
 from sqlalchemy import func, select
 
+from prefeval.demonstrations import RawDemonstrationSet, resolve_batch
 from prefeval.verdict import VERDICTS
-from service.analysis import analyse_groupings
-from service.db import Database
-from service.queries import report_groupings, study_alphas
-from service.queries import results_page as results_page  # re-exported: paged in SQL there
-from service.studies import describe_study, get_study
-from service.tracking import flatten
+from service.read.analysis import analyse_groupings
+from service.read.queries import ROW_KEYS, report_groupings, results_page, study_alphas
+from service.render.figures import RewardFigure
+from service.render.report_html import render_report
+from service.render.study_figures import figure_bytes, study_figures, write_study_figures
+from service.store.db import Database
+from service.store.models import DemonstrationSetRow, EvaluationRow, Participant
+from service.store.records import evaluation_from_row
+from service.studies import config_of, describe_study, get_study, mdp_of
+from service.vocabulary import flatten
 
 CSV_SKIP = ("learned_actions",)
 
@@ -116,7 +123,7 @@ def study_report(
 ) -> dict[str, Any]:
     """The study as a whole: its definition, one row per participant (its current evaluation;
     ``participants=False``: none, for a caller that prints only the groups), and the groups and
-    comparisons of ``service.analysis`` by study, batch and each ``by`` key, aggregated in SQL."""
+    comparisons of ``service.read.analysis`` by study, batch and each ``by`` key, aggregated in SQL."""
     info = describe_study(db, study)
     groupings, rows = report_groupings(db, study=study, by=by, rows=participants)
     return {
@@ -135,8 +142,6 @@ def study_report(
 
 
 def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         return version("prefeval")
     except PackageNotFoundError:
@@ -188,7 +193,7 @@ class _ColumnKind:
     def arrow(self) -> tuple[Any, str]:
         """(the column's Arrow type, how a value is written: "keep", "float" or "json"): a
         column never mixes types; one that would is JSON text."""
-        import pyarrow as pa
+        import pyarrow as pa  # lazy: a large library that only the Parquet export needs
 
         if self.kinds <= {bool}:
             return (pa.bool_() if self.kinds else pa.null()), "keep"
@@ -222,7 +227,7 @@ def parquet_pages(
     """``participants_parquet`` of the rows of ``pages()``, a row group per page: read twice,
     once for the columns and their types, once to write, so that no more than a page is in
     memory. Returns the rows written."""
-    import pyarrow as pa
+    import pyarrow as pa  # lazy: a large library that only the Parquet export needs
     import pyarrow.parquet as pq
 
     names: list[str] | None = None
@@ -271,8 +276,6 @@ def study_definition(db: Database, *, study: str) -> dict[str, Any]:
 
 def training_curves(db: Database, *, study: str) -> dict[str, dict[str, list[float]]]:
     """participant → its current evaluation's training curve ({"loss": [...], ...})."""
-    from service.models import EvaluationRow, Participant
-
     with db.reading() as session:
         row = get_study(session, study)
         latest = (
@@ -290,12 +293,6 @@ def training_curves(db: Database, *, study: str) -> dict[str, dict[str, list[flo
 def participant_figures(db: Database, *, study: str, limit: int = PARTICIPANT_FIGURES) -> list[tuple[str, bytes]]:
     """(participant, reward.png) of the first ``limit`` participants' current evaluations, each
     with its demonstrations and π*; none for worlds without a grid."""
-    from prefeval.demonstrations import RawDemonstrationSet, resolve_batch
-    from service.figures import RewardFigure
-    from service.models import DemonstrationSetRow, EvaluationRow, Participant
-    from service.records import evaluation_from_row
-    from service.studies import config_of, mdp_of
-
     with db.reading() as session:
         row = get_study(session, study)
         mdp = mdp_of(row.environment)
@@ -336,10 +333,6 @@ def write_report(db: Database, *, study: str, out: Path, by: Sequence[str] = (),
     """Write the study's report into ``out``: report.html (self-contained: figures embedded),
     each figure as PNG and SVG, participants.csv and participants.parquet, reward figures of the
     first participants. Files of an earlier report in ``out`` are replaced."""
-    from service.report_html import render_report
-    from service.schema import EvaluationFigures
-    from service.study_figures import figure_bytes, study_figures, write_study_figures
-
     out.mkdir(parents=True, exist_ok=True)
     document = study_report(db, study=study, by=by, seed=seed)
     definition = study_definition(db, study=study)
@@ -357,7 +350,7 @@ def write_report(db: Database, *, study: str, out: Path, by: Sequence[str] = (),
         path.write_bytes(png)
         files.append(path)
     rows = document["participants"]
-    columns = ["participant", "metadata", *EvaluationFigures.model_fields, "batch", "job"]
+    columns = list(ROW_KEYS)
     (out / PARTICIPANTS_CSV).write_text(results_csv(rows, columns=columns), newline="")
     participants_parquet(rows, out / PARTICIPANTS_PARQUET, columns=columns)
     files += [out / PARTICIPANTS_CSV, out / PARTICIPANTS_PARQUET]
@@ -371,7 +364,5 @@ def write_report(db: Database, *, study: str, out: Path, by: Sequence[str] = (),
 
 def _file_name(text: str) -> str:
     """A participant id as a file name: letters, digits, dot, dash and underscore kept."""
-    import re
-
     cleaned = re.sub(r"[^\w.\-]", "_", text)[:100].lstrip(".")
     return cleaned or "participant"
