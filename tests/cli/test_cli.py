@@ -112,10 +112,23 @@ def test_solve_human_readable():
 # -- evaluate -----------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def evaluated() -> dict[str, dict]:
+def evaluated_output() -> str:
     result = invoke("evaluate", "--env", THESIS_ENV, "--demos", THESIS_DEMOS, "--json")
     assert result.exit_code == 0, result.output
-    lines = result.stdout.splitlines()
+    return result.stdout
+
+
+def test_evaluate_json_of_the_thesis_sample_is_byte_for_byte_what_it_was(evaluated_output):
+    """expected/thesis-evaluate.jsonl is ``evaluate --json`` of the thesis sample at 5a07e72,
+    before service/ was split into rooms (issue 18): moving code changed no result. A change
+    that means to change a result regenerates the file and says why in its commit."""
+    expected = (Path(__file__).parent / "expected" / "thesis-evaluate.jsonl").read_text()
+    assert evaluated_output == expected
+
+
+@pytest.fixture(scope="module")
+def evaluated(evaluated_output) -> dict[str, dict]:
+    lines = evaluated_output.splitlines()
     assert len(lines) == 3
     summaries = [json.loads(line) for line in lines]  # one JSON object per line
     return {s["participant"]: s for s in summaries}
