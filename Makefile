@@ -31,13 +31,19 @@ install-runtime: $(VENV)/.installed-runtime
 install: $(VENV)/.installed
 
 # --durations=25: the slowest set-ups and tests, printed at every run, so a slow one shows.
+# -n $(TEST_PROCESSES): pytest-xdist, a test file to each process at a time (--dist loadfile:
+# a module's fixtures are made once); most of the suite waits on servers, workers and
+# subprocesses, so two processes on two cores take about half the time. TEST_PROCESSES=0
+# runs in one process. Each process has a Redis database of its own (tests/conftest.py).
+TEST_PROCESSES ?= 2
+XDIST = $(if $(filter 0,$(TEST_PROCESSES)),,-n $(TEST_PROCESSES) --dist loadfile)
 test: install
-	$(BIN)/python -m pytest --durations=25 $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(XDIST) --durations=25 $(PYTEST_ARGS)
 
 # The unit and service tiers only (tests/prefeval, tests/cli, tests/service): no real worker,
 # server or browser. The tiers are markers set by folder (tests/conftest.py).
 test-fast: install
-	$(BIN)/python -m pytest -m "unit or service" --durations=10 $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(XDIST) -m "unit or service" --durations=10 $(PYTEST_ARGS)
 
 # ruff over the whole tree, mypy over the packages pyproject.toml names ([tool.mypy] files:
 # strict on prefeval/, basic on service/, workers/, cli/). Both come with the 'lint' extra.

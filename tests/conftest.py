@@ -21,10 +21,22 @@ TIERS = {"prefeval": "unit", "cli": "unit", "service": "service", "e2e": "e2e", 
 """Each test folder's tier (a marker): ``make test-fast`` runs ``-m "unit or service"``."""
 
 
+SLOWEST_FIRST = ("reliability", "e2e", "browser", "service", "cli", "prefeval")
+"""The order the folders run in: those whose tests wait longest on servers and workers first,
+and before them any file with a test marked ``slow``, so that under pytest-xdist (``make
+test``: two processes, a file each at a time) no long file is left running alone at the end."""
+
+
+def _folder(item) -> str:
+    return Path(item.path).relative_to(Path(__file__).parent).parts[0]
+
+
 def pytest_collection_modifyitems(items):
     for item in items:
-        folder = Path(item.path).relative_to(Path(__file__).parent).parts[0]
-        item.add_marker(TIERS[folder])
+        item.add_marker(TIERS[_folder(item)])
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    # Stable, and by file: each file's tests stay together and in their order.
+    items.sort(key=lambda item: (item.path not in slow_files, SLOWEST_FIRST.index(_folder(item))))
 
 
 def _unavailable(what: str, exc: Exception):
@@ -63,12 +75,21 @@ def postgres_url(postgres_admin):
     _drop_postgres(postgres_admin, name)
 
 
+def _redis_database() -> int:
+    """Database 12 for a plain run; under pytest-xdist, 12 + the worker's number, so that
+    parallel workers never flush each other's queues."""
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw"))
+    if 12 + worker > 15:  # Redis has databases 0-15 by default
+        pytest.fail(f"the tests' Redis databases are 12-15: at most 4 pytest-xdist processes, not {worker + 1}")
+    return 12 + worker
+
+
 @pytest.fixture
 def redis_url():
     """A Redis database number of its own for the test, flushed before and after."""
     import redis
 
-    url = f"{REDIS}/12"
+    url = f"{REDIS}/{_redis_database()}"
     client = redis.Redis.from_url(url, socket_connect_timeout=3)
     try:
         client.ping()

@@ -133,6 +133,7 @@ def test_a_moved_study_folder_still_serves_its_figures(moved_demo, mlflow_ui):
             assert json.loads(answer.read())["participant"] == participant
 
 
+@pytest.mark.slow
 def test_the_runs_table_shows_alpha_beta_and_the_verdict(moved_demo, mlflow_ui, chromium):
     results = demo_results(moved_demo)
     (experiment_id,) = {r["experiment_id"] for r in results.values()}

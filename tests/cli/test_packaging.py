@@ -94,9 +94,16 @@ def test_every_runtime_dependency_is_imported():
     assert not unused, f"[project] dependencies that no module of {PACKAGES} imports: {sorted(unused)}"
 
 
+PLUGINS_BY_FLAG = {"pytest-xdist": "-n "}
+"""pytest plugins that no test imports, since a flag of the test command turns them on: the
+flag that must be in the Makefile's test target for the entry to be in use."""
+
+
 def test_every_test_dependency_is_imported():
     unused = declared("test") - declared() - imported_distributions(third_party_imports("tests"))
-    assert not unused, f"'test' extra entries that no test imports: {sorted(unused)}"
+    makefile = (ROOT / "Makefile").read_text()
+    used_by_flag = {name for name, flag in PLUGINS_BY_FLAG.items() if flag in makefile}
+    assert not unused - used_by_flag, f"'test' extra entries that no test imports: {sorted(unused - used_by_flag)}"
 
 
 # --------------------------------------------------------------------------- the lock files

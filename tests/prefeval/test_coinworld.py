@@ -198,6 +198,7 @@ def test_a_task_that_cannot_be_done_is_refused():
         build_environment({"kind": "coinworld", "grid": ["B#Q"], "coins": {"Q": 1}})
 
 
+@pytest.mark.slow
 def test_a_million_state_coin_world_fits():
     spec = CoinWorldSpec.from_dict({
         "kind": "coinworld", "name": "large",

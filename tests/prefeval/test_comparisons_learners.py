@@ -223,6 +223,7 @@ COINS_5X5 = {  # bench/comparisons.py's larger world: 294 states, optimal = a qu
 }
 
 
+@pytest.mark.slow
 def test_noiseless_comparers_asked_what_the_ensemble_suggests_teach_a_larger_coin_world():
     """Christiano et al.'s loop: 10 uniform pairs of the pool, then five times the 10 pairs the
     last ensemble disagrees on most (its members' and π̂'s rollouts among them); 60 answers by R."""
