@@ -254,8 +254,10 @@ def test_noiseless_comparers_asked_what_the_ensemble_suggests_teach_a_larger_coi
             answered[p] += [Comparison(a=a, b=b, preferred=label) for (a, b), label in zip(pairs, labels)]
         sets = [DemonstrationSet(participant=f"optimal-{p + 1}", trajectories=(), metadata=metadata[p],
                                  comparisons=tuple(answered[p])) for p in range(participants)]
+        # One seed: the learner's own seed comes first, so α, R̂ and the members are those of
+        # a three-seed run; the seeds' interval is not what this loop checks, and triples the work.
         evaluations = evaluate(mdp=mdp, demonstrations=sets, solution=solution,
-                               config=EvaluationConfig.from_dict({"learner": "comparisons"}))
+                               config=EvaluationConfig.from_dict({"learner": "comparisons", "seed_ensemble": 1}))
     assert all(len(a) == 60 for a in answered)
     alphas = [e.alpha for e in evaluations]
     assert np.mean(alphas) >= 0.95, alphas
