@@ -11,9 +11,9 @@ from urllib.parse import urlsplit
 
 import pytest
 
-from tests.conftest import POSTGRES
 from tests.pipeline import Pipeline
 from tests.reliability.servers import MlflowServer, RedisServer, TcpProxy
+from tests.samples import POSTGRES
 
 
 @pytest.fixture(scope="session")
