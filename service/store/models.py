@@ -2,7 +2,7 @@
 
 The database is the source of truth for a study: the broker only carries job ids, and
 MLflow is a view of what is here. Arrays (learned rewards and policies, the environment's
-policies) are stored as ``.npy`` bytes.
+policies) are stored as ``.npy`` bytes; a set's resolved indices in service.store.resolved's form.
 """
 
 from __future__ import annotations
@@ -209,6 +209,11 @@ class DemonstrationSetRow(Base):
     """The set as submitted: participant, metadata, trajectories, and comparisons when it has any."""
     n_trajectories: Mapped[int]
     n_comparisons: Mapped[int] = mapped_column(default=0, server_default="0")
+    resolved: Mapped[bytes | None] = mapped_column(LargeBinary)
+    """The set as state and action indices, as the submit's check resolved it (.npz bytes,
+    service.store.resolved); null on a row stored before migration 0007."""
+    resolved_for: Mapped[str | None] = mapped_column(String(HASH_LENGTH))
+    """What ``resolved`` was resolved for: its format, the environment's spec hash and the padding."""
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     participant: Mapped[Participant] = relationship()
