@@ -139,14 +139,15 @@ class LoggingPath:
         """This process's CPU time per evaluation: what the load of other processes changes least."""
 
 
-def now_path(name: str, uri: str, mdp, make_items) -> LoggingPath:
+def now_path(name: str, uri: str, mdp, make_items, demonstrations) -> LoggingPath:
     tracker = Tracker(tracking_uri=uri, timeout_seconds=30)
     experiment_id = tracker.experiment_id(study=STUDY, description="bench/mlflow_logging.py")
 
     def log_batch(tag: str) -> None:
         items = make_items(tag)
         run_ids = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items)
-        tracker.log_evaluation_runs(runs=list(zip(run_ids, with_figures(items, mdp))))  # drawn as sync does
+        drawn = with_figures(items, mdp, demonstrations)  # as sync draws them
+        tracker.log_evaluation_runs(runs=list(zip(run_ids, drawn)))
 
     return LoggingPath(name, tracker, log_batch, mdp)
 
@@ -240,6 +241,7 @@ def main(args) -> None:
             for i, (e, r) in enumerate(zip(evaluations, raw, strict=True))
         ]
 
+    drawn = [s.trajectories for s in sets]  # what sync draws: the resolved form stored on each set's row
     baseline = None if args.no_baseline else baseline_modules()
     figures = {"now": figure_time(RewardFigure, mdp, evaluations)}
     if baseline is not None:
@@ -255,13 +257,14 @@ def main(args) -> None:
         if baseline is not None:
             paths.append(baseline_path(f"sqlite:///{folder / 'baseline.db'}", mdp, evaluations, environment_hash,
                                        config.to_dict(), baseline[0]))
-        paths.append(now_path("now", f"sqlite:///{folder / 'now' / 'mlflow.db'}", mdp, make_items))
+        paths.append(now_path("now", f"sqlite:///{folder / 'now' / 'mlflow.db'}", mdp, make_items, drawn))
         no_grid = dataclasses.replace(mdp, cells=None, grid_shape=None)
-        paths.append(now_path("now, no figure", f"sqlite:///{folder / 'plain' / 'mlflow.db'}", no_grid, make_items))
+        plain = f"sqlite:///{folder / 'plain' / 'mlflow.db'}"
+        paths.append(now_path("now, no figure", plain, no_grid, make_items, drawn))
         if args.server:
             server, uri, startup = start_server(folder, args.server_start_timeout)
             out(f"  mlflow server answered after {startup:.1f} s")
-            paths.append(now_path("now, server (sqlite backend)", uri, mdp, make_items))
+            paths.append(now_path("now, server (sqlite backend)", uri, mdp, make_items, drawn))
         for path in paths:  # the first batch of each store pays its first writes: untimed
             path.log_batch("warm-up")
         for round_ in range(args.rounds):

@@ -37,6 +37,7 @@ from service.store.models import (
     utcnow,
 )
 from service.store.records import row_from_evaluation
+from service.store.resolved import StoredSet, encode_resolved
 from service.studies import SubmitContext, submit_context
 
 if TYPE_CHECKING:
@@ -74,13 +75,16 @@ def submit_batch(
         raise DemonstrationError([DemonstrationProblem("the batch has no demonstration sets")])
     hashes = [s.content_hash() for s in raw_sets]
     batch_hash = hashlib.sha256("".join(sorted(hashes)).encode()).hexdigest()
+    resolved: list[bytes] = []
     for attempt in range(3):  # a concurrent submit of the same sets wins a unique key: read its rows
         try:
             with db.transaction() as session:
                 context = submit_context(db, session, study)  # the environment built once per process
                 if attempt == 0:
-                    context.check(raw_sets)  # every set against the environment, duplicates within the batch included
-                return _write_batch(session, context, raw_sets, hashes, batch_hash, source)
+                    # Every set against the environment, duplicates within the batch included;
+                    # kept as indices on the set's row, so that nothing after resolves it again.
+                    resolved = [encode_resolved(s) for s in context.check(raw_sets)]
+                return _write_batch(session, context, raw_sets, hashes, batch_hash, source, resolved)
         except IntegrityError:
             if attempt == 2:
                 raise
@@ -95,7 +99,7 @@ _batches, _sets, _participants, _jobs = (
 _FIND_BATCH = select(_batches.c.id).where(
     _batches.c.study_id == bindparam("study"), _batches.c.content_hash == bindparam("hash")
 )
-_FIND_SETS = select(_sets.c.content_hash, _sets.c.id).where(
+_FIND_SETS = select(_sets.c.content_hash, _sets.c.id, _sets.c.resolved_for).where(
     _sets.c.study_id == bindparam("study"), _sets.c.content_hash.in_(bindparam("hashes", expanding=True))
 )
 _FIND_PARTICIPANTS = select(_participants.c.external_id, _participants.c.id, _participants.c["metadata"]).where(
@@ -111,16 +115,29 @@ _ADD_JOBS = insert(_jobs).returning(_jobs.c.id, sort_by_parameter_order=True)
 _SET_METADATA = update(_participants).where(_participants.c.id == bindparam("participant")).values(
     metadata=bindparam("merged")
 )
+_KEEP_RESOLVED = update(_sets).where(_sets.c.id == bindparam("set")).values(
+    resolved=bindparam("form"), resolved_for=bindparam("key")
+)
 _MARK_PUBLISHED = update(_jobs).where(_jobs.c.id.in_(bindparam("ids", expanding=True))).values(
     published_at=bindparam("published")
 )
 
 
-def _write_batch(session: Session, study: SubmitContext, raw_sets, hashes, batch_hash, source) -> SubmittedBatch:
-    """The batch's rows: new participants, sets and jobs, one statement each kind for the whole batch."""
+def _write_batch(
+    session: Session, study: SubmitContext, raw_sets, hashes, batch_hash, source, resolved: list[bytes]
+) -> SubmittedBatch:
+    """The batch's rows: new participants, sets and jobs, one statement each kind for the whole
+    batch. ``resolved``: each set's resolved form (encode_resolved), in the order of the sets."""
     sql = session.connection()
+    key = study.resolution_key
     batch_id = sql.execute(_FIND_BATCH, {"study": study.id, "hash": batch_hash}).scalar()
-    existing_sets = dict(sql.execute(_FIND_SETS, {"study": study.id, "hashes": hashes}).all())
+    stored_sets = sql.execute(_FIND_SETS, {"study": study.id, "hashes": hashes}).all()
+    existing_sets = {content_hash: set_id for content_hash, set_id, _ in stored_sets}
+    # A set stored before 0007 (or for another key) gets the form this check made.
+    stale = {content_hash for content_hash, _, resolved_for in stored_sets if resolved_for != key}
+    if stale:
+        forms = dict(zip(hashes, resolved))
+        sql.execute(_KEEP_RESOLVED, [{"set": existing_sets[h], "form": forms[h], "key": key} for h in stale])
     if batch_id is None:
         batch_id = str(uuid.uuid4())
         sql.execute(_ADD_BATCH, {
@@ -156,18 +173,18 @@ def _write_batch(session: Session, study: SubmitContext, raw_sets, hashes, batch
     if changed:
         sql.execute(_SET_METADATA, changed)
 
-    new_sets = [(raw, h) for raw, h in zip(raw_sets, hashes) if h not in existing_sets]
+    new_sets = [(raw, h, form) for raw, h, form in zip(raw_sets, hashes, resolved) if h not in existing_sets]
     set_ids = dict(existing_sets)
     if new_sets:
         rows = [
             {
                 "study_id": study.id, "participant_id": participant_ids[raw.participant], "content_hash": h,
                 "content": raw.to_json(), "n_trajectories": len(raw.trajectories),
-                "n_comparisons": len(raw.comparisons),
+                "n_comparisons": len(raw.comparisons), "resolved": form, "resolved_for": key,
             }
-            for raw, h in new_sets
+            for raw, h, form in new_sets
         ]
-        set_ids.update(zip([h for _, h in new_sets], sql.execute(_ADD_SETS, rows).scalars()))
+        set_ids.update(zip([h for _, h, _ in new_sets], sql.execute(_ADD_SETS, rows).scalars()))
     # Only a set stored before can have a job already.
     jobs = {}
     if existing_sets:
@@ -211,6 +228,8 @@ class ClaimedJob:
     participant_id: int
     batch_id: str
     raw: RawDemonstrationSet
+    stored: StoredSet
+    """The set's row: its JSON and the resolved form the submit kept (service.store.resolved)."""
 
 
 @dataclass(frozen=True)
@@ -279,6 +298,7 @@ def claim_jobs(
                 ClaimedJob(
                     job_id=job.id, demonstration_set_id=row.id, participant_id=row.participant_id,
                     batch_id=job.batch_id, raw=RawDemonstrationSet.from_json(row.content),
+                    stored=StoredSet.of_row(row),
                 )
             )
     return Claim(token=token, study_id=study_id or 0, jobs=jobs, failed=failed)
@@ -310,6 +330,14 @@ def _take(candidates, claimed: list, failed: list, study_id, token: str, worker:
         job.progress, job.started_at = 0.0, now
         claimed.append(job)
     return study_id
+
+
+def keep_resolved(db: Database, *, forms: dict[int, bytes], key: str) -> None:
+    """Store resolved forms on their sets' rows (set id → encode_resolved bytes, made for ``key``):
+    what a worker resolved of a set stored before migration 0007, so that it is resolved once."""
+    if forms:
+        with db.connection() as sql:
+            sql.execute(_KEEP_RESOLVED, [{"set": set_id, "form": form, "key": key} for set_id, form in forms.items()])
 
 
 def renew_lease(db: Database, *, claim: Claim, settings: Settings, progress: float) -> int:

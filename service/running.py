@@ -20,16 +20,25 @@ import logging
 import threading
 import time
 
-from prefeval.demonstrations import DemonstrationError, resolve_batch
+from prefeval.demonstrations import DemonstrationError
 from prefeval.errors import PrefevalError
 from prefeval.evaluation import evaluate
 from service.context import Context
 from service.dispatch import publish
-from service.jobs import Claim, claim_jobs, finish_jobs, mark_published, release_jobs, renew_lease
+from service.jobs import Claim, claim_jobs, finish_jobs, keep_resolved, mark_published, release_jobs, renew_lease
 from service.settings import Settings
 from service.store.db import Database
 from service.store.models import Study
-from service.studies import config_of, fail_study, mdp_of, prepare_study, solution_of, study_state_of_jobs
+from service.store.resolved import encode_resolved, sets_of
+from service.studies import (
+    config_of,
+    fail_study,
+    mdp_of,
+    prepare_study,
+    set_key_of,
+    solution_of,
+    study_state_of_jobs,
+)
 from service.sync import background_sync, sync_evaluations
 
 log = logging.getLogger("prefeval.worker")
@@ -109,9 +118,13 @@ def evaluate_jobs(
         # _held_back let only a ready study's jobs through, and a ready study has its solution.
         assert study.solution is not None
         mdp, solution, config = mdp_of(study.environment), solution_of(study.solution), config_of(study)
-        spec = study.environment.spec
+        spec, key = study.environment.spec, set_key_of(study)
     try:
-        sets = resolve_batch(mdp=mdp, raw_sets=[j.raw for j in claim.jobs], pad_with_stay=config.study.pad_with_stay)
+        # The indices the submit's check stored; a set stored before 0007 is resolved here, once.
+        stored = [j.stored for j in claim.jobs]
+        sets, fresh = sets_of(stored, mdp=mdp, key=key, pad_with_stay=config.study.pad_with_stay)
+        forms = {claim.jobs[i].demonstration_set_id: encode_resolved(sets[i]) for i in fresh}
+        keep_resolved(db, forms=forms, key=key)
         with Heartbeat(db, claim, settings, config.irl.iterations, started=started) as heartbeat:
             evaluations = evaluate(
                 mdp=mdp, demonstrations=sets, config=config, solution=solution, progress=heartbeat.update, spec=spec,

@@ -54,6 +54,7 @@ from service.queue import app, configure
 from service.settings import Settings
 from service.store.db import Database
 from service.store.models import Environment, EvaluationRow, Job, Solution, Study, utcnow
+from service.store.resolved import resolution_key
 from service.vocabulary import JOB_STATES, NAME_LENGTH
 
 if TYPE_CHECKING:
@@ -189,6 +190,13 @@ def config_of(study: Study) -> EvaluationConfig:
     from prefeval.evaluation import EvaluationConfig  # torch: lazy, so that reading studies never loads it
 
     return EvaluationConfig.from_dict(study.config)
+
+
+def set_key_of(study: Study) -> str:
+    """What the study's sets are resolved for: its environment and its padding rule."""
+    return resolution_key(
+        environment_hash=study.environment.spec_hash, pad_with_stay=study_options_of(study.config).pad_with_stay
+    )
 
 
 def study_options_of(config: dict[str, Any]) -> StudyOptions:
@@ -475,6 +483,11 @@ class SubmitContext:
     pad_with_stay: bool
     learner: str = "demonstrations"
     """What the study learns from: a set without it is refused at submit."""
+
+    @property
+    def resolution_key(self) -> str:
+        """What the sets ``check`` resolves are resolved for (``demonstration_sets.resolved_for``)."""
+        return resolution_key(environment_hash=self.environment_hash, pad_with_stay=self.pad_with_stay)
 
     def check(self, raw_sets: Sequence[RawDemonstrationSet]) -> list[DemonstrationSet]:
         """Every set resolved against the environment, each holding what the study's learner needs;

@@ -22,16 +22,19 @@ from typing import TYPE_CHECKING
 
 from sqlalchemy import func, select
 
+from prefeval.demonstrations import DemonstrationError
 from service.errors import TrackingUnavailable
 from service.render.figures import FIGURE_NAME, RewardFigure, draw_figure
 from service.settings import Settings
 from service.store.db import Database, database
 from service.store.models import DemonstrationSetRow, EvaluationRow, Participant, Study, utcnow
 from service.store.records import evaluation_from_row
-from service.studies import mdp_of
+from service.store.resolved import StoredSet, sets_of
+from service.studies import mdp_of, set_key_of, study_options_of
 from service.tracking import RunInput, Tracker
 
 if TYPE_CHECKING:
+    from prefeval.demonstrations import Trajectory
     from prefeval.mdp import TabularMDP
 
 log = logging.getLogger("prefeval.worker")
@@ -68,11 +71,16 @@ def _groups(rows):
     return groups
 
 
-def _inputs(session, study: Study, group) -> list[RunInput]:
-    """The runs of a group of (row, participant), with their sets, the environment, and which
-    evaluation is each participant's current one (its latest job's, as ``results`` reads it)."""
+def _set_rows(session, group) -> dict[int, DemonstrationSetRow]:
+    """The set rows of a group of (row, participant), by id."""
     set_ids = [row.demonstration_set_id for row, _ in group]
-    sets = {s.id: s for s in session.scalars(select(DemonstrationSetRow).where(DemonstrationSetRow.id.in_(set_ids)))}
+    return {s.id: s for s in session.scalars(select(DemonstrationSetRow).where(DemonstrationSetRow.id.in_(set_ids)))}
+
+
+def _inputs(session, study: Study, group, sets: dict[int, DemonstrationSetRow]) -> list[RunInput]:
+    """The runs of a group of (row, participant), with their sets (``sets``: ``_set_rows``), the
+    environment, and which evaluation is each participant's current one (its latest job's, as
+    ``results`` reads it)."""
     siblings: dict[int, list[tuple[int, str | None]]] = {}
     query = select(EvaluationRow.participant_id, EvaluationRow.job_id, EvaluationRow.mlflow_run_id).where(
         EvaluationRow.study_id == study.id, EvaluationRow.participant_id.in_({p.id for _, p in group})
@@ -94,18 +102,39 @@ def _inputs(session, study: Study, group) -> list[RunInput]:
     return inputs
 
 
-def with_figures(items: list[RunInput], mdp: TabularMDP) -> list[RunInput]:
+def with_figures(
+    items: list[RunInput], mdp: TabularMDP, demonstrations: Sequence[Sequence[Trajectory]] | None = None
+) -> list[RunInput]:
     """The items with their ``reward.png`` on grid worlds (the figure built once per MDP), or
-    with the reason it could not be drawn; unchanged elsewhere."""
+    with the reason it could not be drawn; unchanged elsewhere. ``demonstrations``: each item's
+    trajectories, resolved (``_drawn``), drawn as its paths; None draws none."""
     if not RewardFigure.applies_to(mdp):
         return items
     figure = RewardFigure.for_mdp(mdp)
     drawn = []
-    for item in items:
-        png, problem = draw_figure(figure, evaluation=item.evaluation, demonstrations=item.demonstrations)
+    for i, item in enumerate(items):
+        paths = None if demonstrations is None else demonstrations[i]
+        png, problem = draw_figure(figure, evaluation=item.evaluation, demonstrations=paths)
         files = {**item.files, FIGURE_NAME: png} if png is not None else item.files
         drawn.append(dataclasses.replace(item, files=files, figure_error=problem))
     return drawn
+
+
+def _drawn(study: Study, group, sets: dict[int, DemonstrationSetRow], mdp: TabularMDP) -> list[tuple[Trajectory, ...]]:
+    """Each evaluation's trajectories for its figure: the indices stored on its set's row (a set
+    stored before 0007 and not run since: resolved here; one that does not resolve: none)."""
+    key, pad = set_key_of(study), study_options_of(study.config).pad_with_stay
+    out: list[tuple[Trajectory, ...]] = []
+    for row, participant in group:
+        try:
+            stored = [StoredSet.of_row(sets[row.demonstration_set_id])]
+            (resolved,), _ = sets_of(stored, mdp=mdp, key=key, pad_with_stay=pad)
+        except DemonstrationError:  # checked when submitted: only a changed world gets here
+            log.warning("the demonstrations of %r are not drawn: they do not resolve", participant.external_id)
+            out.append(())
+            continue
+        out.append(resolved.trajectories)
+    return out
 
 
 def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequence[int] | None = None) -> SyncReport:
@@ -136,7 +165,7 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
                 if new:
                     study = session.get(Study, study_id)
                     assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
-                    items = _inputs(session, study, new)
+                    items = _inputs(session, study, new, _set_rows(session, new))
                     run_ids = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items)
                     for (row, _), run_id in zip(new, run_ids):
                         row.mlflow_run_id = run_id
@@ -152,7 +181,8 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
                     break
                 study = session.get(Study, study_id)
                 assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
-                inputs = with_figures(_inputs(session, study, group), mdp_of(study.environment))
+                sets, mdp = _set_rows(session, group), mdp_of(study.environment)
+                inputs = with_figures(_inputs(session, study, group, sets), mdp, _drawn(study, group, sets, mdp))
                 runs = [(row.mlflow_run_id, item) for (row, _), item in zip(group, inputs, strict=True)]
                 tracker.log_evaluation_runs(runs=runs)
                 now = utcnow()

@@ -21,12 +21,11 @@ import struct
 import threading
 import weakref
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet, resolve_batch
 from service.settings import hide_passwords
 
 if TYPE_CHECKING:
@@ -118,16 +117,14 @@ class RewardFigure:
         return mdp.cells is not None and mdp.grid_shape is not None
 
     # -- one participant ----------------------------------------------------------------------
-    def render(
-        self, evaluation: Evaluation, *, demonstrations: Sequence[Any] | Mapping[str, Any] | None = None
-    ) -> bytes:
+    def render(self, evaluation: Evaluation, *, demonstrations: Sequence[Any] | None = None) -> bytes:
         """PNG bytes of the figure for one participant. ``demonstrations``: the participant's
-        trajectories (``prefeval.demonstrations.Trajectory`` or state-index arrays), or the set
-        as submitted (a mapping with ``trajectories``), drawn as paths; None draws none."""
+        trajectories (``prefeval.demonstrations.Trajectory`` or state-index arrays), resolved
+        already (the form stored on the set's row), drawn as paths; None draws none."""
         with self._lock:
             return self._render(evaluation, demonstrations)
 
-    def _render(self, evaluation: Evaluation, demonstrations: Sequence[Any] | Mapping[str, Any] | None) -> bytes:
+    def _render(self, evaluation: Evaluation, demonstrations: Sequence[Any] | None) -> bytes:
         if self._figure is None:
             self._build()
         assert self._figure is not None
@@ -157,8 +154,6 @@ class RewardFigure:
                 (c, r + _LABEL_Y, _short(v), "black" if self._halo or (v - low) / span > 0.6 else "white")
                 for (r, c), v in np.ndenumerate(learned) if np.isfinite(v)  # viridis is light at the top
             ])
-        if isinstance(demonstrations, Mapping):  # a set as submitted: resolved against this MDP
-            demonstrations = _resolved(self.mdp, demonstrations)
         states = [_trajectory_states(t) for t in (demonstrations or [])]
         shown = states[:_MAX_DEMONSTRATIONS]
         self._set_path("demonstration", shown)
@@ -532,18 +527,6 @@ def _colour_range(values: np.ndarray) -> tuple[float, float]:
     return (low - 0.5, high + 0.5) if high - low < 1e-12 else (low, high)
 
 
-def _resolved(mdp: TabularMDP, raw: Mapping[str, Any]) -> tuple[Any, ...]:
-    """The trajectories of a set as submitted, as indices into ``mdp`` (none if it has none)."""
-    if not raw.get("trajectories"):
-        return ()
-    try:
-        (resolved,) = resolve_batch(mdp=mdp, raw_sets=[RawDemonstrationSet.from_json(dict(raw))], pad_with_stay=False)
-    except DemonstrationError:  # evaluated after padding, say: the figure goes without the paths
-        logger.warning("the demonstrations of %r are not drawn: they do not resolve unpadded", raw.get("participant"))
-        return ()
-    return resolved.trajectories
-
-
 def _trajectory_states(trajectory: Any) -> np.ndarray:
     return np.asarray(getattr(trajectory, "states", trajectory), dtype=np.int64)
 
@@ -719,7 +702,7 @@ def per_cell(
 
 
 def draw_figure(
-    figure: RewardFigure, *, evaluation: Evaluation, demonstrations: Sequence[Any] | Mapping[str, Any] | None = None,
+    figure: RewardFigure, *, evaluation: Evaluation, demonstrations: Sequence[Any] | None = None,
 ) -> tuple[bytes | None, str | None]:
     """(``reward.png`` of one participant, None); on failure (None, the reason, on one line with
     passwords hidden: the run is tagged with it)."""

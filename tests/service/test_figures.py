@@ -11,7 +11,12 @@ import sys
 import numpy as np
 import pytest
 
-from prefeval.demonstrations import parse_demonstration_sets, read_demonstration_file, resolve_batch
+from prefeval.demonstrations import (
+    RawDemonstrationSet,
+    parse_demonstration_sets,
+    read_demonstration_file,
+    resolve_batch,
+)
 from prefeval.environments import build_environment, load_environment, load_spec
 from prefeval.evaluation import EvaluationConfig, evaluate
 from prefeval.planning import policy_path
@@ -23,6 +28,7 @@ from service.render.figures import (
     draw_figure,
     per_cell,
 )
+from service.store.resolved import decode_resolved, encode_resolved
 from tests.samples import ROOT, THESIS
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -101,7 +107,11 @@ def test_the_paths_drawn_are_the_demonstration_and_both_policies(thesis):
         moved = sum(a != b for a, b in zip(paths["learned"][0], paths["learned"][0][1:]))
         assert len(pool["heads"].get_paths()) == moved  # an arrowhead per move
         assert len(pool["numbers"].items) == moved  # a number per move; stays are labelled apart
-    figure.render(evaluations[0], demonstrations=raw[0])  # the set as submitted, resolved by the figure
+    kept = decode_resolved(  # the form the submit stores on the set's row
+        encode_resolved(sets[0]), raw=RawDemonstrationSet.from_json(raw[0]), n_states=mdp.n_states,
+        n_actions=mdp.n_actions,
+    )
+    figure.render(evaluations[0], demonstrations=kept.trajectories)
     assert figure.drawn["paths"]["demonstration"] == [walk(raw[0]["trajectories"][0]["actions"])]
     figure.render(evaluations[1], demonstrations=sets[1].trajectories)  # P02 stays twice at the base
     stays = {text for *_, text in figure._path_artists["demonstration"][0]["stay_texts"].items}

@@ -73,7 +73,8 @@ def thesis():
         )
         for i, (e, r) in enumerate(zip(evaluations, raw, strict=True))
     ]
-    return mdp, with_figures(items, mdp)  # reward.png drawn as service.sync gives it to the tracker
+    # reward.png drawn as service.sync gives it to the tracker, with the resolved trajectories
+    return mdp, with_figures(items, mdp, [s.trajectories for s in sets])
 
 
 @pytest.fixture(scope="module")
