@@ -11,19 +11,19 @@ participant, so a study app can ask for a newcomer's first questions.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import select
 
-from prefeval.demonstrations import Comparison, RawDemonstrationSet, resolve_demonstrations
+from prefeval.demonstrations import Comparison
 from service.errors import Conflict, LimitExceeded
 from service.settings import Settings
 from service.store.db import Database
 from service.store.models import DemonstrationSetRow, EvaluationRow, Participant
-from service.studies import config_of, get_study, mdp_of, solution_of
+from service.store.resolved import StoredSet, sets_of
+from service.studies import config_of, get_study, mdp_of, set_key_of, solution_of
 
 
 def participant_suggestions(
@@ -42,7 +42,7 @@ def participant_suggestions(
         person = session.scalar(
             select(Participant).where(Participant.study_id == row.id, Participant.external_id == participant)
         )
-        current = contents = None
+        current, stored = None, None
         if person is not None:
             current = session.scalar(
                 select(EvaluationRow)
@@ -50,12 +50,15 @@ def participant_suggestions(
                 .order_by(EvaluationRow.job_id.desc())
                 .limit(1)
             )
-            contents = session.scalars(
-                select(DemonstrationSetRow.content)
-                .where(DemonstrationSetRow.participant_id == person.id, DemonstrationSetRow.n_comparisons > 0)
-                .order_by(DemonstrationSetRow.id)
-            ).all()
-    answered = _answered(mdp, contents or [], pad_with_stay=config.study.pad_with_stay)
+            stored = [
+                StoredSet.of_row(s) for s in session.scalars(
+                    select(DemonstrationSetRow)
+                    .where(DemonstrationSetRow.participant_id == person.id, DemonstrationSetRow.n_comparisons > 0)
+                    .order_by(DemonstrationSetRow.id)
+                )
+            ]
+        key = set_key_of(row)
+    answered = _answered(mdp, stored or [], key=key, pad_with_stay=config.study.pad_with_stay)
     members = None if current is None else current.member_rewards
     options = config.comparisons
     from prefeval.active_queries import suggest_pairs  # rollouts and planning: torch, loaded when asked
@@ -82,13 +85,11 @@ def participant_suggestions(
     }
 
 
-def _answered(mdp, contents: Sequence[dict[str, Any]], *, pad_with_stay: bool) -> list[Comparison]:
-    """The comparisons of every stored set (checked when submitted), resolved again."""
-    out: list[Comparison] = []
-    for content in contents:
-        raw = dataclasses.replace(RawDemonstrationSet.from_json(content), trajectories=())
-        out.extend(resolve_demonstrations(mdp=mdp, raw=raw, pad_with_stay=pad_with_stay).comparisons)
-    return out
+def _answered(mdp, stored: Sequence[StoredSet], *, key: str, pad_with_stay: bool) -> list[Comparison]:
+    """The comparisons of every stored set, from the indices the submit's check stored (a set
+    stored before 0007 and not run since: resolved here)."""
+    sets, _ = sets_of(stored, mdp=mdp, key=key, pad_with_stay=pad_with_stay)
+    return [comparison for s in sets for comparison in s.comparisons]
 
 
 def _seed(study_seed: int, participant: str) -> int:

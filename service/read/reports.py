@@ -20,7 +20,6 @@ from typing import Any, BinaryIO
 
 from sqlalchemy import func, select
 
-from prefeval.demonstrations import RawDemonstrationSet, resolve_batch
 from prefeval.verdict import VERDICTS
 from service.read.analysis import analyse_groupings
 from service.read.queries import ROW_KEYS, report_groupings, results_page, study_alphas
@@ -30,7 +29,8 @@ from service.render.study_figures import figure_bytes, study_figures, write_stud
 from service.store.db import Database
 from service.store.models import DemonstrationSetRow, EvaluationRow, Participant
 from service.store.records import evaluation_from_row
-from service.studies import config_of, describe_study, get_study, mdp_of
+from service.store.resolved import StoredSet, sets_of
+from service.studies import config_of, describe_study, get_study, mdp_of, set_key_of
 from service.vocabulary import flatten
 
 CSV_SKIP = ("learned_actions",)
@@ -312,13 +312,16 @@ def participant_figures(db: Database, *, study: str, limit: int = PARTICIPANT_FI
             .order_by(EvaluationRow.job_id)
             .limit(limit)
         ).all()
-        items = [(evaluation_from_row(e, p), RawDemonstrationSet.from_json(d.content)) for e, p, d in found]
+        evaluations = [evaluation_from_row(e, p) for e, p, _ in found]
+        stored = [StoredSet.of_row(d) for _, _, d in found]
+        key = set_key_of(row)
+    # The indices the submit stored (a set stored before 0007 and not run since: resolved here).
+    sets, _ = sets_of(stored, mdp=mdp, key=key, pad_with_stay=pad)
     figure = RewardFigure.for_mdp(mdp, optimal_policy=optimal_policy)
-    out = []
-    for evaluation, raw in items:
-        (resolved,) = resolve_batch(mdp=mdp, raw_sets=[raw], pad_with_stay=pad)
-        out.append((evaluation.participant, figure.render(evaluation, demonstrations=resolved.trajectories)))
-    return out
+    return [
+        (evaluation.participant, figure.render(evaluation, demonstrations=resolved.trajectories))
+        for evaluation, resolved in zip(evaluations, sets, strict=True)
+    ]
 
 
 @dataclass(frozen=True)

@@ -273,3 +273,31 @@ def test_results_are_one_row_per_participant_with_metadata_columns(thesis_study,
     )
     none = invoke(environ, "results", "thesis-sample", "--metadata", "condition=B")
     assert "no participant of study thesis-sample matches the filter" in none.output
+
+
+def test_each_set_is_resolved_once_from_submit_to_report(thesis_study, tmp_path, monkeypatch):
+    """submit → worker → MLflow figure → report: a set's names become indices once, at the
+    submit's check; the worker, the figures and the report read the form stored on its row."""
+    import prefeval.demonstrations
+
+    real = prefeval.demonstrations.resolve_demonstrations
+    resolved: list[str] = []
+
+    def counting(*, raw, **kwargs):
+        resolved.append(raw.participant)
+        return real(raw=raw, **kwargs)
+
+    # Every name bound to it (resolve_batch calls it through its module), loaded or loaded later.
+    for module in list(sys.modules.values()):
+        if getattr(module, "resolve_demonstrations", None) is real:
+            monkeypatch.setattr(module, "resolve_demonstrations", counting)
+    environ = thesis_study()
+    assert invoke(environ, "submit", "thesis-sample", str(THESIS / "participants.jsonl")).exit_code == 0
+    out = tmp_path / "report"
+    assert invoke(environ, "report", "thesis-sample", "--out", str(out)).exit_code == 0
+    assert len(list((out / "participants").iterdir())) == len(EXPECTED)  # a figure each, with its paths
+    client = mlflow.MlflowClient(tracking_uri=environ["MLFLOW_TRACKING_URI"])
+    runs = client.search_runs([client.get_experiment_by_name("thesis-sample").experiment_id])
+    logged = [r for r in runs if "prefeval.evaluation_id" in r.data.tags]
+    assert len(logged) == len(EXPECTED) and all("prefeval.figure_error" not in r.data.tags for r in logged)
+    assert sorted(resolved) == sorted(EXPECTED)

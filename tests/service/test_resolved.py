@@ -27,6 +27,7 @@ from service.store.resolved import (
     sets_of,
 )
 from service.studies import config_of, mdp_of, set_key_of, solution_of
+from service.suggestions import participant_suggestions
 from tests.samples import THESIS, THESIS_SETS
 
 ANSWERS = {  # P01's and P02's walks as a pairwise answer, beside P03's demonstration
@@ -106,6 +107,10 @@ def test_an_evaluation_from_the_stored_form_equals_one_resolved_again(study, mon
         same(row.learned_reward, expected.learned_reward, "learned_reward")
         same(row.learned_policy, expected.learned_policy, "learned_policy")
         assert (row.alpha, row.training_curve["loss"]) == (expected.alpha, expected.training_curve.loss)
+    # The next pairs to ask: the answers read from the rows too.
+    calls.clear()
+    asked = participant_suggestions(db, settings=settings, study=name, participant="P04-both", n=2)
+    assert asked["answered"] == 2 and calls == []
 
 
 def test_a_set_stored_before_0007_is_resolved_once_by_the_worker_and_kept(study, monkeypatch):
