@@ -8,8 +8,10 @@ shows the traceback.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
+import traceback
 from typing import Any
 
 import click
@@ -38,6 +40,7 @@ def cli(ctx: click.Context, debug: bool) -> None:
     """
     ctx.ensure_object(dict)
     ctx.obj["debug"] = debug
+    _mask_logs()
     # MLflow announces its own store migrations at INFO on stderr; prefeval says what matters.
     os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")
 
@@ -236,6 +239,32 @@ def _one_message(text: str) -> str:
     return terminal_text(hide_passwords(text), keep="\n")
 
 
+def _mask_logs() -> None:
+    """Every log record of the process masked (``service.settings.MaskSecrets``), the settings
+    module loaded at the first record rather than at the start of every command."""
+    previous = logging.getLogRecordFactory()
+    if getattr(previous, "masks_secrets", False):
+        return
+
+    def masked(*args: Any, **kwargs: Any) -> logging.LogRecord:
+        from service.settings import MaskSecrets  # lazy: pydantic-settings at the first record, not every start
+
+        record = previous(*args, **kwargs)
+        MaskSecrets().filter(record)
+        return record
+
+    masked.masks_secrets = True  # type: ignore[attr-defined]
+    logging.setLogRecordFactory(masked)
+
+
+def _debug_report(exc: BaseException) -> None:
+    """The traceback, passwords hidden, and an unavailable server's reason (its ``detail``)."""
+    click.echo(_one_message(traceback.format_exc()).rstrip("\n"), err=True)
+    detail = getattr(exc, "detail", None)
+    if detail:
+        click.echo(f"reason: {_one_message(detail)}", err=True)
+
+
 def main() -> None:
     """Entry point: user errors become one message and exit code 1."""
     debug = "--debug" in sys.argv[1:]
@@ -249,13 +278,17 @@ def main() -> None:
         sys.exit(exc.exit_code)
     except PrefevalError as exc:
         if debug:
-            raise
+            _debug_report(exc)
+            sys.exit(EXIT_CODES[exc.code])
         # A message may quote a participant's name or a server's answer: no terminal controls.
-        click.echo(f"error: {_one_message(str(exc))}", err=True)
+        # An unavailable server's host and database are left to --debug (its ``detail``).
+        more = " (run with --debug for the reason)" if getattr(exc, "detail", None) else ""
+        click.echo(f"error: {_one_message(str(exc))}{more}", err=True)
         sys.exit(EXIT_CODES[exc.code])
     except Exception as exc:  # anything else is a bug: say so, in one line unless --debug
         if debug:
-            raise
+            _debug_report(exc)
+            sys.exit(1)
         message = _one_message(f"{type(exc).__name__}: {exc}")
         click.echo(f"error: {message} (run with --debug for the traceback)", err=True)
         sys.exit(1)

@@ -8,7 +8,7 @@ from prefeval.errors import ErrorCode, LimitExceeded, PrefevalError
 
 __all__ = [
     "BrokerUnavailable", "Conflict", "Forbidden", "LimitExceeded", "NotFound", "ServiceError",
-    "StoreUnavailable", "StudyFileError", "TrackingUnavailable",
+    "StoreUnavailable", "StudyFileError", "TrackingUnavailable", "Unavailable", "reason",
 ]
 
 
@@ -16,22 +16,41 @@ class ServiceError(PrefevalError):
     """Base of the service layer's user-facing errors."""
 
 
-class StoreUnavailable(ServiceError):
+class Unavailable(ServiceError):
+    """A server that cannot be reached. The message says only which one (``service``), so that
+    no host, port, user, database or file reaches a caller; ``detail`` says why and where
+    (passwords hidden by whoever raises it), for the log."""
+
+    code: ClassVar[ErrorCode] = "unavailable"
+    service: ClassVar[str] = "a service"
+
+    def __init__(self, detail: str, *, hint: str | None = None):
+        super().__init__(f"the {self.service} is unavailable" + (f"; {hint}" if hint else ""))
+        self.detail = detail
+        """Why, naming the server (passwords hidden): for the log, never a caller."""
+
+
+def reason(exc: BaseException) -> str:
+    """What a log line says of an error: an ``Unavailable``'s detail, any other's message."""
+    return exc.detail if isinstance(exc, Unavailable) else str(exc)
+
+
+class StoreUnavailable(Unavailable):
     """The database cannot be reached, or its schema is not at head."""
 
-    code: ClassVar[ErrorCode] = "unavailable"
+    service = "database"
 
 
-class BrokerUnavailable(ServiceError):
+class BrokerUnavailable(Unavailable):
     """The Celery broker cannot be reached."""
 
-    code: ClassVar[ErrorCode] = "unavailable"
+    service = "broker"
 
 
-class TrackingUnavailable(ServiceError):
+class TrackingUnavailable(Unavailable):
     """The MLflow tracking server cannot be reached (results wait in SQL for ``prefeval sync``)."""
 
-    code: ClassVar[ErrorCode] = "unavailable"
+    service = "tracking server"
 
 
 class NotFound(ServiceError):

@@ -25,6 +25,7 @@ from prefeval.errors import PrefevalError
 from prefeval.evaluation import evaluate
 from service.context import Context
 from service.dispatch import publish
+from service.errors import reason
 from service.jobs import Claim, claim_jobs, finish_jobs, mark_published, release_jobs, renew_lease
 from service.settings import Settings
 from service.store.db import Database
@@ -68,7 +69,8 @@ class Heartbeat:
             try:
                 renew_lease(self.db, claim=self.claim, settings=self.settings, progress=self.progress)
             except Exception as exc:  # a missed beat is retried; the lease has slack for two
-                log.warning("could not renew the lease of jobs %s: %s", [j.job_id for j in self.claim.jobs], exc)
+                jobs = [j.job_id for j in self.claim.jobs]
+                log.warning("could not renew the lease of jobs %s: %s", jobs, reason(exc))
 
     def __enter__(self) -> Heartbeat:
         self._thread.start()

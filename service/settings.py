@@ -13,12 +13,14 @@ is the constructor: it reads a given mapping (tests) or ``os.environ``.
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 from collections.abc import Mapping
 from contextvars import ContextVar
 from pathlib import Path
 from typing import Any, ClassVar, Literal
+from urllib.parse import urlsplit
 
 from pydantic import Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import BaseSettings, EnvSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
@@ -278,16 +280,98 @@ def _explain(exc: ValidationError, environ: Mapping[str, str]) -> str:
     return "; ".join(lines)
 
 
-# scheme://user:password@ — the password runs to the last '@' of the URL, so '/', ':', '#',
-# '?', '@' and quotes inside it stay hidden; failing that (a raw space in it, which SQLAlchemy
-# renders as it is), to the next '@' on the line. ``host:port`` is not taken for a password.
-_CREDENTIALS = re.compile(
-    r"(?P<head>[A-Za-z][A-Za-z0-9+.\-]*://[^:/@\s]*):"
-    r"(?!\d+(?:[/?#\s]|$))"  # host:5432/..., not user:password@
-    r"(?:\S*@|[^@\n]*@)"
+_SCHEME = re.compile(r"[A-Za-z][A-Za-z0-9+.\-]*://")
+# ?password=…, &auth_token=…, libpq's password='…': the value, quoted or to the next '&' or space.
+_NAMED_SECRET = re.compile(
+    r"(?i)(?<![A-Za-z0-9])((?:[A-Za-z0-9]+[_.-])*(?:password|passwd|pwd|secret|token|api_?key)=)"
+    r"('(?:[^'\\]|\\.)*'?|[^&\s]*)"
 )
+MASK = "***"
 
 
 def hide_passwords(text: str) -> str:
-    """``scheme://user:secret@host`` becomes ``scheme://user:***@host``, wherever a URL is in the text."""
-    return _CREDENTIALS.sub(r"\g<head>:***@", text)
+    """Every URL in ``text`` with its password, and any ``password=`` value, shown as ``***``.
+
+    ``scheme://user:secret@host`` becomes ``scheme://user:***@host`` wherever a URL is in free
+    text (driver and broker errors quote them). Parsers disagree on a raw password: SQLAlchemy
+    reads ``postgresql://u:2024/x@h`` as the password ``2024/x``, urllib as the port 2024; so
+    the userinfo is taken to run to the last '@' before whitespace, the most any parser could
+    read as a password, and urllib decides only where there is no '@' (``host:port``).
+    """
+    out, done = [], 0
+    for found in _SCHEME.finditer(text):
+        start = found.end()
+        if start <= done:
+            continue  # inside a URL already masked (a password holding '://')
+        end = _token_end(text, start)
+        at = text.rfind("@", start, end)
+        if at >= 0:
+            colon = text.find(":", start, at)
+            if colon >= 0:
+                out.append(text[done:colon + 1] + MASK)
+                done = at
+            continue
+        cut = _bad_port(text[start:end])
+        if cut is not None:  # user:pass without its '@' here: a cut or whitespace-split URL
+            line_end = text.find("\n", end)
+            at = text.find("@", end, len(text) if line_end < 0 else line_end)
+            out.append(text[done:start + cut + 1] + MASK)
+            done = at if at >= 0 else end
+    out.append(text[done:])
+    return _NAMED_SECRET.sub(lambda m: m.group(1) + MASK, "".join(out))
+
+
+def _token_end(text: str, start: int) -> int:
+    match = re.compile(r"\s").search(text, start)
+    return match.start() if match else len(text)
+
+
+def _bad_port(token: str) -> int | None:
+    """Where the ':' of ``user:secret`` is in a URL's authority that urllib cannot read as
+    ``host:port``, or None for one it can (or one without a ':')."""
+    authority = re.split(r"[/?#]", token, maxsplit=1)[0]
+    try:
+        _ = urlsplit(f"//{authority}").port  # ValueError for a port that is not a number
+    except ValueError:
+        return authority.find(":") if ":" in authority else None
+    return None
+
+
+class MaskSecrets(logging.Filter):
+    """Masks URL passwords (``hide_passwords``) in a record's message, arguments and traceback."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            message = record.getMessage()
+        except Exception:  # a malformed record is logging's to report, unmasked parts left out
+            message = str(record.msg)
+        record.msg, record.args = hide_passwords(message), ()
+        if record.exc_info and not record.exc_text:
+            record.exc_text = logging.Formatter().formatException(record.exc_info)
+        if record.exc_text:
+            record.exc_text = hide_passwords(record.exc_text)
+        if record.stack_info:
+            record.stack_info = hide_passwords(record.stack_info)
+        return True
+
+
+_MASKING = MaskSecrets()
+
+
+def install_log_masking() -> None:
+    """Mask every log record of this process, whichever logger and handler it goes through.
+
+    Through the record factory: a handler's filter misses the handlers uvicorn and Celery add
+    later, a logger's filter the records its children propagate. Idempotent.
+    """
+    previous = logging.getLogRecordFactory()
+    if getattr(previous, "masks_secrets", False):
+        return
+
+    def masked(*args: Any, **kwargs: Any) -> logging.LogRecord:
+        record = previous(*args, **kwargs)
+        _MASKING.filter(record)
+        return record
+
+    masked.masks_secrets = True  # type: ignore[attr-defined]
+    logging.setLogRecordFactory(masked)

@@ -8,6 +8,7 @@ sweep publishes the jobs later. Both callers therefore give the same outcome.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -18,8 +19,9 @@ from service.dispatch import publish
 from service.errors import BrokerUnavailable
 from service.inputs import check_demonstration_sets, check_limits
 from service.jobs import SubmittedBatch, submit_batch
-from service.settings import hide_passwords
 from service.store.db import Database
+
+log = logging.getLogger("prefeval.submission")
 
 
 @dataclass(frozen=True)
@@ -69,8 +71,9 @@ def submit_and_publish(
                 publish(context, job_ids=todo, on_chunk_done=on_chunk_done, db=db)
             except BrokerUnavailable as exc:
                 published = False
-                warning = (
-                    f"{hide_passwords(str(exc))}; the batch is stored and its {len(todo)} job(s) wait: "
+                log.warning("batch %s stored, not published: %s", submitted.batch_id, exc.detail)
+                warning = (  # to the caller: which server, not where
+                    f"{exc}; the batch is stored and its {len(todo)} job(s) wait: "
                     "the workers' sweep publishes them once the broker is back"
                 )
     return Submission(

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 from sqlalchemy import func, select
 
-from service.errors import TrackingUnavailable
+from service.errors import TrackingUnavailable, reason
 from service.render.figures import FIGURE_NAME, RewardFigure, draw_figure
 from service.settings import Settings
 from service.store.db import Database, database
@@ -160,6 +160,7 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
                     row.in_mlflow, row.logged_at = True, now
                 logged += len(group)
     except TrackingUnavailable as exc:
+        log.warning("MLflow: %s", exc.detail)
         return SyncReport(logged=logged, pending=_count_pending(db, evaluation_ids), error=str(exc))
     return SyncReport(logged=logged, pending=_count_pending(db, evaluation_ids))
 
@@ -245,7 +246,7 @@ class BackgroundSync:
                 return
             except Exception as exc:  # the database away: try again, backing off, as a task would
                 delay = min(RETRY_BACKOFF_MAX_SECONDS, 2**attempt)
-                log.warning("could not log evaluations %s to MLflow (%s); again in %d s", ids, exc, delay)
+                log.warning("could not log evaluations %s to MLflow (%s); again in %d s", ids, reason(exc), delay)
                 time.sleep(delay)
         log.warning("gave up logging evaluations %s to MLflow; 'prefeval sync' logs them", ids)
 

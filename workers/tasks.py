@@ -18,7 +18,7 @@ from service.context import Context
 from service.errors import StoreUnavailable
 from service.queue import EVALUATE_TASK, app
 from service.running import evaluate_jobs, prepare_study_job
-from service.settings import Settings
+from service.settings import Settings, install_log_masking
 from service.studies import PREPARE_TASK
 from service.sync import RETRY_BACKOFF_MAX_SECONDS, drain_background_sync
 
@@ -35,6 +35,7 @@ def worker_context() -> Context:
     (``run_worker`` builds it before the pool starts)."""
     global _worker_context
     if _worker_context is None:
+        install_log_masking()  # before Celery's first record of the worker or a task
         _worker_context = Context.from_env()
     return _worker_context
 
@@ -86,7 +87,7 @@ def prepare_study_task(self, study_id: int, context: Context | None = None) -> d
         if self.request.is_eager:
             raise
         delay = min(RETRY_BACKOFF_MAX_SECONDS, 2 ** min(self.request.retries, 6))
-        log.warning("database unavailable (%s); preparing study %s again in %d s", exc, study_id, delay)
+        log.warning("database unavailable (%s); preparing study %s again in %d s", exc.detail, study_id, delay)
         raise self.retry(countdown=delay) from exc
 
 
@@ -107,5 +108,5 @@ def evaluate_jobs_task(self, job_ids: list[int], fill: bool = True, context: Con
         # Acked as failed, the message would be gone with its jobs still queued: send it
         # again later instead, backing off while the database is away.
         delay = min(RETRY_BACKOFF_MAX_SECONDS, 2 ** min(self.request.retries, 6))
-        log.warning("database unavailable (%s); jobs %s again in %d s", exc, job_ids, delay)
+        log.warning("database unavailable (%s); jobs %s again in %d s", exc.detail, job_ids, delay)
         raise self.retry(countdown=delay) from exc

@@ -17,7 +17,7 @@ from celery import signals
 
 from service.context import Context
 from service.dispatch import requeue_lost
-from service.errors import BrokerUnavailable
+from service.errors import BrokerUnavailable, reason
 from service.queue import check_broker
 from service.settings import Settings
 from workers.tasks import worker_context
@@ -47,7 +47,7 @@ class Sweep:
                 if count:
                     log.info("published %d job(s) again", count)
             except Exception as exc:  # the next sweep tries again
-                log.warning("lease sweep failed: %s", exc)
+                log.warning("lease sweep failed: %s", reason(exc))
 
 
 def _pin_threads(settings: Settings) -> None:
@@ -74,7 +74,8 @@ def run_worker(*, concurrency: int, loglevel: str = "INFO") -> None:
     settings = context.settings
     if settings.embedded:
         raise BrokerUnavailable(
-            "no broker is configured (PREFEVAL_BROKER_URL); in the embedded mode 'submit' runs the jobs itself"
+            "no broker is configured",
+            hint="no broker is configured (PREFEVAL_BROKER_URL); in the embedded mode 'submit' runs the jobs itself",
         )
     nice = lower_priority(settings.worker_nice)
     log.info("worker at niceness %d (PREFEVAL_WORKER_NICE)", nice)

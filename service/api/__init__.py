@@ -25,7 +25,7 @@ from service.api import batches, health, results, studies, suggestions, tokens
 from service.api.common import BodyLimit, install_error_handlers
 from service.context import Context
 from service.inputs import BatchIn, StudyIn
-from service.settings import Settings
+from service.settings import Settings, install_log_masking
 
 API_VERSION = "1"
 REQUEST_BODIES: dict[str, Any] = {"StudyIn": StudyIn, "Batch": BatchIn}
@@ -33,6 +33,7 @@ REQUEST_BODIES: dict[str, Any] = {"StudyIn": StudyIn, "Batch": BatchIn}
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
+    install_log_masking()
     settings = settings or Settings.from_env()
     app = FastAPI(
         title="prefeval",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from typing import Any
 
 from fastapi import Depends, FastAPI, Request
@@ -16,6 +17,7 @@ from prefeval.demonstrations import DemonstrationError
 from prefeval.errors import ErrorCode, PrefevalError
 from service.api.documents import ErrorDocument
 from service.context import Context
+from service.errors import Unavailable
 from service.inputs import BodyError, body_place, parse_json, validation_errors
 from service.settings import Settings
 from service.store.db import Database
@@ -27,6 +29,7 @@ HTTP_STATUS: dict[ErrorCode, int] = {
 }
 """What the API answers for each kind of user error (prefeval.errors.ErrorCode)."""
 """Ids are 64-bit in both databases; a larger one is refused (422), not passed to the driver."""
+log = logging.getLogger("prefeval.api")
 bearer = HTTPBearer(auto_error=False, description="An admin token, or a study's submit or read token.")
 
 ERRORS: dict[int | str, dict[str, Any]] = {
@@ -36,7 +39,10 @@ ERRORS: dict[int | str, dict[str, Any]] = {
         "description": "A token of another study or scope (the refusal names no other study).",
     },
     404: {"model": ErrorDocument, "description": "No such study, batch or job, or one this token may not see."},
-    503: {"model": ErrorDocument, "description": "The database or the broker cannot be reached."},
+    503: {
+        "model": ErrorDocument,
+        "description": "The database or the broker cannot be reached; the detail says which, and nothing of where.",
+    },
 }
 BODY_ERRORS: dict[int | str, dict[str, Any]] = {
     413: {"model": ErrorDocument, "description": "The body is over PREFEVAL_MAX_BODY_BYTES."},
@@ -122,6 +128,11 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(BodyError)
     async def bad_body(_request, exc: BodyError):  # the path, as a set's places where it points into one
         return document(HTTP_STATUS[exc.code], str(exc), [{"reason": str(exc), **body_place(exc.path)}])
+
+    @app.exception_handler(Unavailable)
+    async def unavailable(request: Request, exc: Unavailable):  # which server, to the caller; where, to the log
+        log.warning("%s %s: %s", request.method, request.url.path, exc.detail)
+        return document(HTTP_STATUS[exc.code], str(exc))
 
     @app.exception_handler(PrefevalError)
     async def user_error(_request, exc: PrefevalError):

@@ -1,11 +1,12 @@
 """Health: ok or degraded for anyone; each dependency's state for the admin only.
 
-The details can carry a server's address, so they are for the admin token alone, and pass
-through ``hide_passwords`` whatever the error said.
+Even the admin's details say only which dependency is down, never its host, user, database or
+file: why, with passwords hidden, goes to the log.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 
 from fastapi import APIRouter, Depends, Request
@@ -14,11 +15,13 @@ from fastapi.security import HTTPAuthorizationCredentials
 
 from service.api.common import bearer, context_of
 from service.api.documents import HealthDocument
+from service.errors import Unavailable
 from service.queue import check_broker
 from service.settings import hide_passwords
 from service.tokens import is_admin_token
 
 router = APIRouter(tags=["service"])
+log = logging.getLogger("prefeval.api")
 
 
 @router.get(
@@ -35,9 +38,9 @@ def health(request: Request, credentials: HTTPAuthorizationCredentials | None = 
     """
     context = context_of(request)
     settings = context.settings
-    checks = {"database": _check(lambda: context.database.check_schema())}
-    checks["broker"] = "embedded" if settings.embedded else _check(lambda: check_broker(settings))
-    checks["tracking"] = _check(lambda: context.tracker.check())
+    checks = {"database": _check("database", lambda: context.database.check_schema())}
+    checks["broker"] = "embedded" if settings.embedded else _check("broker", lambda: check_broker(settings))
+    checks["tracking"] = _check("tracking server", lambda: context.tracker.check())
     healthy = all(v in ("ok", "embedded") for v in checks.values())
     shown = HealthDocument(status="ok" if healthy else "degraded")
     if credentials is not None and is_admin_token(settings=settings, token=credentials.credentials):
@@ -45,9 +48,11 @@ def health(request: Request, credentials: HTTPAuthorizationCredentials | None = 
     return JSONResponse(shown.model_dump(exclude_none=True), status_code=200 if healthy else 503)
 
 
-def _check(probe: Callable[[], None]) -> str:
+def _check(service: str, probe: Callable[[], None]) -> str:
     try:
         probe()
     except Exception as exc:  # health reports what failed instead of failing itself
-        return hide_passwords(f"error: {(str(exc).splitlines() or [type(exc).__name__])[0][:300]}")
+        detail = exc.detail if isinstance(exc, Unavailable) else f"{type(exc).__name__}: {exc}"
+        log.warning("health: the %s is unavailable: %s", service, hide_passwords(detail))
+        return f"error: {exc}" if isinstance(exc, Unavailable) else f"error: the {service} is unavailable"
     return "ok"

@@ -110,7 +110,8 @@ class Database:
         if current != head:
             state = "is empty" if current is None else f"is at revision {current}, not {head}"
             raise StoreUnavailable(
-                f"the database {self.settings.describe_database()} {state}; run 'prefeval db upgrade'"
+                f"the database {self.settings.describe_database()} {state}; run 'prefeval db upgrade'",
+                hint=f"it {'is empty' if current is None else 'is at another revision'}; run 'prefeval db upgrade'",
             )
 
     def dispose(self) -> None:

@@ -56,24 +56,28 @@ def test_a_submit_while_postgres_refuses_fails_cleanly_and_writes_nothing(
         )
 
     def assert_refused(result, *, reason: str) -> None:
+        """A ``--debug`` run: the traceback names no server; its last line, the reason, does."""
         assert result.returncode == EXIT_CODES[StoreUnavailable.code] == 3, result.stdout + result.stderr
-        error = result.stderr.strip()
-        assert "\n" not in error and "Traceback" not in error, error
-        assert error.startswith(f"error: cannot reach the database {proxied}: "), error
+        *_, error = result.stderr.strip().splitlines()
+        assert "Traceback" in result.stderr and "StoreUnavailable: the database is unavailable" in result.stderr
+        assert error.startswith(f"reason: cannot reach the database {proxied}: "), error
         assert reason in error, error
 
     # 1. Refused: nothing listens.
     postgres_proxy.stop()
-    assert_refused(p.cli("submit", study, str(first_file), check=False), reason="Connection refused")
+    plain = p.cli("submit", study, str(first_file), check=False).stderr.strip()
+    assert plain == "error: the database is unavailable (run with --debug for the reason)", plain
+    assert_refused(p.cli("--debug", "submit", study, str(first_file), check=False), reason="Connection refused")
     for token in (ADMIN, submit_token):  # the admin token reaches the submit; a study token its check
         response = post(first, token)
         assert response.status_code == 503, response.text
-        assert response.json()["detail"].startswith(f"cannot reach the database {proxied}: ")
+        assert response.json()["detail"] == "the database is unavailable"  # not where: that is in the log
     assert row_counts(p.db) == before
 
     # 2. Dropped in the middle of the submit's transaction (batch, participant and set inserted).
     postgres_proxy.start(cut_before=b"INSERT INTO jobs")
-    assert_refused(p.cli("submit", study, str(first_file), check=False), reason="server closed the connection")
+    closed = "server closed the connection"
+    assert_refused(p.cli("--debug", "submit", study, str(first_file), check=False), reason=closed)
     assert postgres_proxy.tripped.is_set()
     assert row_counts(p.db) == before
     postgres_proxy.start(cut_before=b"INSERT INTO jobs")
@@ -87,7 +91,8 @@ def test_a_submit_while_postgres_refuses_fails_cleanly_and_writes_nothing(
     # moment before the connections are cut, and so this shows what the submit itself did.)
     os.killpg(worker.pid, signal.SIGSTOP)
     postgres_proxy.start(lose_reply=(b"INSERT INTO jobs", b"COMMIT"))
-    assert_refused(p.cli("submit", study, str(second_file), check=False), reason="server closed the connection")
+    closed = "server closed the connection"
+    assert_refused(p.cli("--debug", "submit", study, str(second_file), check=False), reason=closed)
     assert postgres_proxy.tripped.is_set()
     after = row_counts(p.db)
     grown = {table: after[table] - before[table] for table in after if after[table] != before[table]}

@@ -35,7 +35,8 @@ def test_health_is_503_degraded_and_masks_the_password(tmp_path):
         admin = client.get("/health", headers=bearer(ADMIN))
     assert anyone.status_code == 503 and anyone.json() == {"status": "degraded"}
     assert admin.status_code == 503 and admin.json()["status"] == "degraded"
-    assert admin.json()["database"].startswith("error: cannot reach the database")
+    assert admin.json()["database"] == "error: the database is unavailable"
+    assert "127.0.0.1" not in admin.text and "none" not in admin.text
     assert "s3cret-pw" not in admin.text and "s3cret-pw" not in anyone.text
 
 

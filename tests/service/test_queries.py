@@ -98,14 +98,16 @@ def test_a_refused_connection_is_store_unavailable(tmp_path):
     db = Database(settings)
     with pytest.raises(StoreUnavailable) as error, db.reading() as session:
         session.execute(text("SELECT 1"))
-    assert "cannot reach the database" in str(error.value) and "pa/ss" not in str(error.value)
+    assert str(error.value) == "the database is unavailable"
+    assert "cannot reach the database" in error.value.detail and "pa/ss" not in error.value.detail
     db.dispose()
 
 
 def test_an_unopenable_sqlite_file_is_store_unavailable(tmp_path):
     settings, _ = make_settings(tmp_path, PREFEVAL_DATABASE_URL=f"sqlite:///{tmp_path}/no/such/folder/x.db")
-    with pytest.raises(StoreUnavailable, match="cannot reach the database"), Database(settings).reading() as session:
+    with pytest.raises(StoreUnavailable) as error, Database(settings).reading() as session:
         session.execute(text("SELECT 1"))
+    assert "cannot reach the database" in error.value.detail
 
 
 def test_an_sql_error_is_not_connection_loss(store):
