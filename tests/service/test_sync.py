@@ -163,13 +163,15 @@ def test_a_run_made_before_a_crash_is_filled_not_made_again(stored):
     assert filled.info.status == "FINISHED" and "alpha" in filled.data.metrics
 
 
-def test_tracking_down_leaves_every_evaluation_pending_and_says_why(stored):
+def test_tracking_down_leaves_every_evaluation_pending_and_says_why(stored, caplog):
     settings, db, _ = stored
     down = settings.replace(tracking_uri="http://lab:hunter2@127.0.0.1:9", tracking_timeout_seconds=1.0)
     assert "hunter2" in down.tracking_uri
     report = sync_evaluations(db, settings=down)
     assert (report.logged, report.pending) == (0, 3)
-    assert "127.0.0.1:9" in report.error and "hunter2" not in report.error and "\n" not in report.error
+    assert report.error == "the tracking server is unavailable"  # which; where is in the log
+    logged = [r.getMessage() for r in caplog.records if r.getMessage().startswith("MLflow: ")]
+    assert logged and "127.0.0.1:9" in logged[0] and "hunter2" not in logged[0] and "\n" not in logged[0]
     assert not any(row.in_mlflow or row.mlflow_run_id for row, _ in rows(db))
     # Back up: the same evaluations go in, once.
     report = sync_evaluations(db, settings=settings)

@@ -412,8 +412,8 @@ def test_a_refused_request_is_tracking_unavailable(tracker, thesis):
     _, items = thesis
     with pytest.raises(TrackingUnavailable) as caught:
         tracker.log_evaluation_runs(runs=[("0" * 32, items[0])])
-    message = str(caught.value)
-    assert "\n" not in message and "sqlite:///" in message
+    message = caught.value.detail
+    assert "\n" not in message and "sqlite:///" in message and "sqlite" not in str(caught.value)
 
 
 # -- an unreachable server -----------------------------------------------------------------------
@@ -435,7 +435,7 @@ def test_a_closed_port_fails_fast(http_environment):
         with pytest.raises(TrackingUnavailable) as caught:
             call()
         assert time.monotonic() - begin < timeout + 3
-        message = str(caught.value)
+        message = caught.value.detail
         assert "127.0.0.1:9" in message and "\n" not in message
         assert "secret" not in message
 
