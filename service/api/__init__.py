@@ -18,11 +18,11 @@ from __future__ import annotations
 import gc
 from typing import Any
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 from pydantic import TypeAdapter
 
 from service.api import batches, health, results, studies, suggestions, tokens
-from service.api.common import BodyLimit, install_error_handlers
+from service.api.common import BodyLimit, check_parameters, install_error_handlers
 from service.context import Context
 from service.inputs import BatchIn, StudyIn
 from service.settings import Settings
@@ -42,6 +42,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             "of a study's participants; prefeval learns each reward with Deep MaxEnt IRL and gives "
             "α, β and a verdict (thesis eq. 3.1, 3.2)."
         ),
+        dependencies=[Depends(check_parameters)],  # every route's path and query parameters
     )
     app.state.context = Context.of(settings)
     install_error_handlers(app)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, BackgroundTasks, Depends, Path, Request
@@ -19,14 +18,12 @@ from service.api.common import (
     context_of,
     db_of,
     json_body,
-    may_see,
     principal,
     principal_of,
     request_body,
     settings_of,
 )
 from service.api.documents import BatchDocument, JobDocument, SubmittedDocument
-from service.errors import NotFound
 from service.read.queries import batch_detail, job_detail
 from service.submission import submit_and_publish
 from service.tokens import Principal
@@ -90,9 +87,7 @@ def get_batch(
     request: Request, batch_id: str = Path(max_length=36), who: Principal = Depends(principal)
 ) -> dict[str, Any]:
     """A batch's jobs and their states."""
-    return _visible(
-        who, NotFound(f"no batch with id {batch_id!r}"), lambda: batch_detail(db_of(request), batch_id=batch_id)
-    )
+    return batch_detail(db_of(request), batch_id=batch_id, study_id=_scope(who))
 
 
 @router.get("/jobs/{job_id}", response_model=JobDocument, responses=ERRORS)
@@ -100,16 +95,11 @@ def get_job(
     request: Request, job_id: int = Path(ge=1, le=MAX_ID), who: Principal = Depends(principal)
 ) -> dict[str, Any]:
     """A job: state, progress, attempts, error, and its evaluation once done."""
-    return _visible(who, NotFound(f"no job with id {job_id}"), lambda: job_detail(db_of(request), job_id=job_id))
+    return job_detail(db_of(request), job_id=job_id, study_id=_scope(who))
 
 
-def _visible(who: Principal, missing: NotFound, load: Callable[[], dict[str, Any]]) -> dict[str, Any]:
-    """What ``load`` reads, or ``missing`` both when it does not exist and when ``who`` may not
-    see its study: one answer, so a token cannot tell another study's ids from unused ones."""
-    try:
-        info = load()
-    except NotFound:
-        raise missing from None
-    if not may_see(who, info["study"]):
-        raise missing
-    return info
+def _scope(who: Principal) -> int | None:
+    """The study whose records ``who`` may see (None: the admin, every study). The lookup is
+    scoped to it in SQL, so another study's id is the same NotFound, after the same work, as
+    an unused one: neither the answer nor its time tells them apart."""
+    return None if who.admin else who.study_id

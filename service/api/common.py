@@ -16,17 +16,19 @@ from prefeval.demonstrations import DemonstrationError
 from prefeval.errors import ErrorCode, PrefevalError
 from service.api.documents import ErrorDocument
 from service.context import Context
-from service.inputs import BodyError, body_place, parse_json, validation_errors
+from service.inputs import BodyError, body_place, parse_json, string_problem, validation_errors
 from service.settings import Settings
 from service.store.db import Database
 from service.tokens import Principal, authenticate
+from service.vocabulary import NAME_LENGTH, PARAM_KEY_LENGTH
 
-MAX_ID = 2**63 - 1
+MAX_ID = 2**31 - 1
+"""Ids are INTEGER columns, 32-bit on PostgreSQL; a larger one (an id or a cursor) is refused
+(422), not passed to the driver, whose out-of-range error would be a 500."""
 HTTP_STATUS: dict[ErrorCode, int] = {
     "invalid": 422, "not_found": 404, "forbidden": 403, "conflict": 409, "unavailable": 503,
 }
 """What the API answers for each kind of user error (prefeval.errors.ErrorCode)."""
-"""Ids are 64-bit in both databases; a larger one is refused (422), not passed to the driver."""
 bearer = HTTPBearer(auto_error=False, description="An admin token, or a study's submit or read token.")
 
 ERRORS: dict[int | str, dict[str, Any]] = {
@@ -97,9 +99,34 @@ def allow(who: Principal, study: str, scopes: tuple[str, ...]) -> None:
         raise HTTPFailure(403, f"this needs a {' or '.join(scopes)} token of this study; this one is {who.scope}")
 
 
-def may_see(who: Principal, study: str) -> bool:
-    """Whether the token may read a record of ``study`` (a batch, a job): any scope of that study."""
-    return who.admin or who.study == study
+def check_parameters(request: Request) -> None:
+    """Refuse (422, naming the parameter) a path or query parameter no route could use: NUL or
+    another control character, or one over its length. Every route depends on this (create_app),
+    before its own parameters and the token: PostgreSQL refuses NUL in text, and a JSON path of
+    SQLite a control character, with a server error the caller would otherwise get."""
+    problems = [
+        problem
+        for where, name, value in (
+            *(("path", name, value) for name, value in request.path_params.items()),
+            *(("query", name, value) for name, value in request.query_params.multi_items()),
+        )
+        if (problem := _parameter_problem(where, name, value, settings=settings_of(request)))
+    ]
+    if problems:
+        raise HTTPFailure(422, "; ".join(problems), [{"reason": p} for p in problems])
+
+
+def _parameter_problem(where: str, name: str, value: str, *, settings: Settings) -> str | None:
+    shown = f"{where}.{ascii(name[:60]) if string_problem(name) or len(name) > 60 else name}"
+    if where == "query" and (string_problem(name) or len(name) > PARAM_KEY_LENGTH):
+        # A query name is a route's parameter or "metadata." and an MLflow param name (250 at most).
+        reason = string_problem(name) or f"is over {PARAM_KEY_LENGTH} characters"
+        return f"{shown}: the parameter's name {reason}"
+    # Path parameters are names and ids (NAME_LENGTH at most); a query value may be a metadata
+    # value, which is never longer than a participant's whole metadata.
+    limit = NAME_LENGTH if where == "path" else settings.max_metadata_bytes
+    problem = string_problem(value) or (f"is over the limit of {limit} characters" if len(value) > limit else None)
+    return f"{shown}: {problem}" if problem else None
 
 
 async def json_body(request: Request) -> Any:

@@ -424,10 +424,14 @@ def evaluation_figures(e: EvaluationRow, *, analysis: bool = False) -> dict[str,
 # --- jobs and batches ---------------------------------------------------------------------
 
 
-def job_detail(db: Database, *, job_id: int) -> dict[str, Any]:
-    """A job's state, progress and error, with its evaluation's figures once it succeeded."""
+def job_detail(db: Database, *, job_id: int, study_id: int | None = None) -> dict[str, Any]:
+    """A job's state, progress and error, with its evaluation's figures once it succeeded.
+
+    ``study_id``: only a job of that study is found (None: any study). The scope is in the
+    first query, so another study's job costs what a missing one does (one lookup, NotFound).
+    """
     with db.reading() as session:
-        job = session.get(Job, job_id)
+        job = session.scalar(select(Job).where(Job.id == job_id, *_of_study(Job, study_id)))
         if job is None:
             raise NotFound(f"no job with id {job_id}")
         participant = session.get(Participant, job.demonstration_set.participant_id)
@@ -445,9 +449,10 @@ def job_detail(db: Database, *, job_id: int) -> dict[str, Any]:
     return out
 
 
-def batch_detail(db: Database, *, batch_id: str) -> dict[str, Any]:
+def batch_detail(db: Database, *, batch_id: str, study_id: int | None = None) -> dict[str, Any]:
+    """A batch's jobs and their counts; ``study_id`` scopes the lookup as in ``job_detail``."""
     with db.reading() as session:
-        batch = session.get(Batch, batch_id)
+        batch = session.scalar(select(Batch).where(Batch.id == batch_id, *_of_study(Batch, study_id)))
         if batch is None:
             raise NotFound(f"no batch with id {batch_id!r}")
         study = session.get(Study, batch.study_id)
@@ -458,6 +463,10 @@ def batch_detail(db: Database, *, batch_id: str) -> dict[str, Any]:
         "n_sets": batch.n_sets, "created_at": batch.created_at.isoformat(), "job_ids": list(job_ids),
         "jobs": counts, "done": counts["succeeded"] + counts["failed"] == len(job_ids),
     }
+
+
+def _of_study(model: Any, study_id: int | None) -> tuple[ColumnElement[bool], ...]:
+    return () if study_id is None else (model.study_id == study_id,)
 
 
 def _iso(value: datetime | None) -> str | None:
