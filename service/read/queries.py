@@ -16,7 +16,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import ColumnElement, Select, Text, cast, false, func, null, or_, select
+from sqlalchemy import ColumnElement, Select, Text, and_, case, cast, exists, func, literal, or_, select
 from sqlalchemy.orm import Session
 
 from prefeval.record import figures
@@ -156,22 +156,34 @@ def _current(study_id: int) -> ColumnElement[bool]:
 def _metadata_matches(db: Database, key: str, value: str) -> Any:
     """The participant's metadata ``key``, as text, equals ``value``.
 
-    A string value compares as itself; a number, boolean or null as its JSON text (``3``,
-    ``2.5``, ``true``), as the query string writes it. PostgreSQL's ``->>`` gives that text
-    for every scalar; SQLite's ``json_extract`` gives the SQL value, so there the element's
-    JSON text (``->``) is compared for non-string filters.
+    A string value compares as itself; a number or boolean as its JSON text (``3``, ``2.5``,
+    ``true``), as the query string writes it: PostgreSQL's ``->>`` gives that text for every
+    scalar (and SQL null for null, which matches nothing). SQLite reads the key through
+    ``_sqlite_element`` and compares the same way.
     """
-    if '"' in key or "\\" in key:
-        return false()  # a JSON path cannot name such a key on SQLite; metadata keys never hold them
-    element = Participant.metadata_[key]
-    condition = element.as_string() == value
+    if db.dialect != "sqlite":
+        return Participant.metadata_[key].as_string() == value
+    element = _sqlite_element()
+    conditions = [and_(element.c.type == "text", element.c.value == value)]
     try:
         parsed = json.loads(value)
     except ValueError:
         parsed = value
-    if db.dialect == "sqlite" and not isinstance(parsed, str | dict | list):
-        condition = or_(condition, Participant.metadata_.op("->")(f'$."{key}"') == value)
-    return condition
+    if isinstance(parsed, bool):
+        conditions.append(element.c.type == value)  # the types true and false are their JSON text
+    elif isinstance(parsed, int):
+        conditions.append(and_(element.c.type == "integer", cast(element.c.value, Text) == value))
+    elif isinstance(parsed, float) and json.dumps(parsed) == value:
+        # Stored reals are Python's shortest text, so only that text of the number names it.
+        conditions.append(and_(element.c.type == "real", element.c.value == parsed))
+    return exists(select(literal(1)).select_from(element).where(element.c.key == key, or_(*conditions)))
+
+
+def _sqlite_element() -> Any:
+    """The participant's metadata members as SQLite's ``json_each`` rows (key, value, type),
+    for comparing ``key`` as decoded text: a JSON path (``$."key"``) compares the stored
+    label's raw text, so a non-ASCII key (stored escaped) or one with a quote never matched."""
+    return func.json_each(Participant.metadata_).table_valued("key", "value", "type")  # an alias of its own
 
 
 RESULT_FIELDS = (*EVALUATION_FIGURES, "batch_id", "job_id")
@@ -290,12 +302,19 @@ MEANS = ("optimal_return", "least_ideal_return", "learned_return", "evd")
 
 def _metadata_text(db: Database, key: str) -> ColumnElement[Any]:
     """The JSON text of the participant's metadata ``key`` (null where it has none): a value
-    SQL can group by on both databases (PostgreSQL's json has no equality)."""
-    if db.dialect == "sqlite":
-        if '"' in key or "\\" in key:
-            return null()  # a JSON path cannot name such a key; no metadata key holds them (_metadata_matches)
-        return Participant.metadata_.op("->", return_type=Text)(f'$."{key}"')
-    return cast(Participant.metadata_.op("->")(key), Text)
+    SQL can group by on both databases (PostgreSQL's json has no equality). On SQLite it is
+    made from the ``json_each`` row of the key; a real with 17 digits, which reads back as the
+    same number (a group is named by the value the text decodes to)."""
+    if db.dialect != "sqlite":
+        return cast(Participant.metadata_.op("->")(key), Text)
+    element = _sqlite_element()
+    text = case(
+        (element.c.type == "text", func.json_quote(element.c.value)),
+        (element.c.type == "real", func.printf("%!.17g", element.c.value)),
+        (element.c.type.in_(("true", "false", "null")), element.c.type),
+        else_=cast(element.c.value, Text),  # integers, and objects and arrays (JSON text already)
+    )
+    return select(text).select_from(element).where(element.c.key == key).limit(1).scalar_subquery()
 
 
 def _group_label(text: str | None) -> str:

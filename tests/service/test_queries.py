@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import socket
+from collections import Counter
 
 import pytest
 from sqlalchemy import event, text
@@ -11,7 +13,9 @@ from sqlalchemy.exc import OperationalError, ProgrammingError
 
 from service.errors import StoreUnavailable
 from service.jobs import claim_jobs, finish_jobs, submit_batch
+from service.read.analysis import label
 from service.read.queries import results_page, study_results
+from service.read.reports import study_report
 from service.store.db import Database, connection_lost
 from service.studies import create_study, load_study_file
 from tests.samples import STUDY_FILE, evaluations_for, make_settings, thesis_sets
@@ -115,3 +119,43 @@ def test_an_sql_error_is_not_connection_loss(store):
         session.execute(text('SELECT * FROM "no_connect_table"'))
     assert not isinstance(error.value, StoreUnavailable)
     assert not connection_lost(error.value)
+
+
+# Keys a JSON path of SQLite named wrongly or not at all (non-ASCII is stored escaped, a quote
+# ends a path's key), and the values a filter and a group name are made of.
+AWKWARD = [
+    {"条件": "甲", "two words": 1, 'quo"te': True, "back\\slash": 0.30000000000000004},
+    {"条件": "乙", "two words": "1", 'quo"te': False, "back\\slash": 2.5},
+    {"条件": "甲", "two words": 2, "back\\slash": "x\\y"},
+]
+
+
+@pytest.fixture
+def awkward(study):
+    """The ``study`` fixture's thesis study with three participants of the metadata above,
+    stored through the job store (the API would refuse the quote and the backslash as MLflow
+    names, but the read model takes any key)."""
+    settings, db, name = study
+    sets = [dataclasses.replace(s, metadata=m) for s, m in zip(thesis_sets(), AWKWARD)]
+    submitted = submit_batch(db, study=name, raw_sets=sets)
+    claim = claim_jobs(db, job_ids=submitted.job_ids, settings=settings)
+    finish_jobs(db, claim=claim, evaluations=evaluations_for(db, name, claim))
+    return db, name
+
+
+def as_text(value) -> str:
+    """A metadata value as the query string writes it (PostgreSQL's ->>)."""
+    return value if isinstance(value, str) else json.dumps(value)
+
+
+@pytest.mark.parametrize("key", ["条件", "two words", 'quo"te', "back\\slash"])
+def test_any_metadata_key_filters_and_groups_alike_on_both_databases(awkward, key):
+    db, name = awkward
+    ids = [r["participant"] for r in study_results(db, study=name)]
+    for value in {as_text(m[key]) for m in AWKWARD if key in m}:
+        expected = [ids[i] for i, m in enumerate(AWKWARD) if key in m and as_text(m[key]) == value]
+        total, rows = results_page(db, study=name, metadata={key: value})
+        assert (total, [r["participant"] for r in rows]) == (len(expected), expected), value
+    groups = {g["value"]: g["participants"] for g in study_report(db, study=name, by=[key])["groups"] if g["by"] == key}
+    expected_groups = Counter(label(m.get(key)) for m in AWKWARD)
+    assert groups == dict(expected_groups) and len(groups) > 1  # not everyone in "(none)"
