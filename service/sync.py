@@ -190,7 +190,8 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
                     row.in_mlflow, row.logged_at = True, now
                 logged += len(group)
     except TrackingUnavailable as exc:
-        log.warning("MLflow: %s", exc.detail)
+        # INFO: a worker logs it; a command line keeps its one-line error (which names no host).
+        log.info("MLflow: %s", exc.detail)
         return SyncReport(logged=logged, pending=_count_pending(db, evaluation_ids), error=str(exc))
     return SyncReport(logged=logged, pending=_count_pending(db, evaluation_ids))
 

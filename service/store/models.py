@@ -210,7 +210,7 @@ class DemonstrationSetRow(Base):
     n_trajectories: Mapped[int]
     n_comparisons: Mapped[int] = mapped_column(default=0, server_default="0")
     resolved: Mapped[bytes | None] = mapped_column(LargeBinary)
-    """The set as state and action indices, as the submit's check resolved it (.npz bytes,
+    """The set as state and action indices, as the submit's check resolved it (zlib-compressed int64,
     service.store.resolved); null on a row stored before migration 0007."""
     resolved_for: Mapped[str | None] = mapped_column(String(HASH_LENGTH))
     """What ``resolved`` was resolved for: its format, the environment's spec hash and the padding."""

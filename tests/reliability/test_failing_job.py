@@ -46,6 +46,7 @@ def test_one_failing_evaluation_fails_alone_and_the_rest_of_its_chunk_succeeds(p
         content = copy.deepcopy(row.content)
         content["trajectories"][0]["actions"][2] = "Jump"
         row.content = content
+        row.resolved = None  # as a set stored before migration 0007: the worker resolves its JSON
         victim_set = row.id
 
     p.start_worker()

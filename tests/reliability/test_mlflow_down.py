@@ -80,7 +80,7 @@ def _run(pipeline, tmp_path, server: MlflowServer) -> None:
     assert refused.returncode == 1
     assert "0 evaluation(s) logged to MLflow, 6 still pending" in refused.stdout
     error = refused.stderr.strip()
-    assert error.startswith(f"error: MLflow: MLflow tracking at {server.url} could not") and "\n" not in error
+    assert error == "error: MLflow: the tracking server is unavailable", error  # one line, no host
 
     # Back (the same store): one sync logs what the worker's own retries have not yet, a
     # second logs nothing; either way one run each.

@@ -55,7 +55,7 @@ def test_jobs_whose_messages_a_redis_restart_lost_are_published_again(own_redis,
     jobs = p.wait_all_finished(total, timeout=60)
     assert_once_each(p, jobs, total)
     assert [j.attempts for j in jobs] == [1] * total, p.job_states()
-    connected = f"Connected to redis://:**@127.0.0.1:{own_redis.port}/0"  # as Celery logs it
+    connected = f"Connected to redis://:***@127.0.0.1:{own_redis.port}/0"  # as Celery logs it, masked again
     for worker in workers:
         assert worker.poll() is None, p.log_of(worker)
         log = p.log_of(worker)
