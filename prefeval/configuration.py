@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import io
+import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+import numpy as np
 import yaml
 
 from prefeval.errors import ConfigError
@@ -29,15 +33,100 @@ REWARD_INPUTS = ("state", "state_action", "transition")
 on arrival, r(s, a), r(s, a, s′)."""
 
 
-def read_yaml(path: str | Path, *, what: str, error: type[Exception] = ConfigError) -> Any:
-    """A YAML file's content; an unreadable or malformed file is ``error`` naming the file."""
+MAX_FILE_BYTES = 10_000_000
+"""Largest YAML file read (a study, an environment, a configuration, a teachers file): the
+API's default largest body, and about what pure-Python YAML parses in under a minute on a
+loaded core (0.1 to 1 MB/s). Checked on the bytes read, so ``/dev/zero`` stops there too."""
+MAX_DEMONSTRATION_FILE_BYTES = 100_000_000
+"""Largest demonstration file read by the command line: ten API batches of the largest body;
+JSON decodes it in seconds, and its objects take about ten times its size in memory."""
+MAX_NESTING = 32
+"""Nesting of a YAML or JSON file: study files and demonstration sets need under ten levels,
+and the bound keeps every recursive walk over the content far from Python's recursion limit."""
+MAX_INTEGER_DIGITS = 20
+"""Longest integer literal: every count and index fits in 64 bits (Python refuses to convert
+more than 4300 digits, and the conversion is quadratic below that)."""
+
+
+def read_bytes(path: str | Path, *, what: str, error: Callable[[str], Exception] = ConfigError,
+               max_bytes: int = MAX_FILE_BYTES) -> bytes:
+    """A file's bytes, refused past ``max_bytes`` without reading more than one byte beyond."""
     path = Path(path)
     try:
-        return yaml.safe_load(path.read_text())
+        with path.open("rb") as stream:
+            # In pieces: read(max_bytes + 1) would allocate the whole limit for a small file.
+            chunks, size = [], 0
+            while chunk := stream.read(min(1 << 20, max_bytes + 1 - size)):
+                chunks.append(chunk)
+                size += len(chunk)
+                if size > max_bytes:
+                    raise error(f"{path}: the {what} is larger than the limit of {max_bytes:,} bytes")
     except OSError as exc:
         raise error(f"{path}: cannot read the {what} ({exc.strerror})") from None
+    return b"".join(chunks)
+
+
+class _LimitedLoader(yaml.SafeLoader):
+    """Safe YAML without aliases, past ``MAX_NESTING`` levels or with huge integers.
+
+    An alias shares a node, so a few lines of them (a "billion laughs") stand for a document
+    of billions of nodes that any walk over it (hashing, checking) expands; no prefeval file
+    needs one. Nesting is checked before the composer recurses into the next level.
+    """
+
+    _depth = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()  # type: ignore[no-untyped-call]
+            raise yaml.composer.ComposerError(
+                None, None, f"aliases (*{event.anchor}) are not allowed in prefeval files; write the value out",
+                event.start_mark,
+            )
+        if self._depth >= MAX_NESTING:
+            raise yaml.composer.ComposerError(
+                None, None, f"nested more than {MAX_NESTING} levels deep",
+                self.peek_event().start_mark,  # type: ignore[no-untyped-call]
+            )
+        self._depth += 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_yaml_int(self, node: Any) -> int:
+        digits = sum(c.isdigit() for c in str(node.value))
+        if digits > MAX_INTEGER_DIGITS:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"an integer of {digits} digits is outside the 64-bit range", node.start_mark
+            )
+        return super().construct_yaml_int(node)
+
+
+_LimitedLoader.add_constructor("tag:yaml.org,2002:int", _LimitedLoader.construct_yaml_int)
+
+
+def load_yaml(data: bytes, *, source: str, error: type[Exception] = ConfigError) -> Any:
+    """Parse YAML under the limits above; a problem is ``error`` naming ``source`` and the line."""
+    stream = io.BytesIO(data)
+    stream.name = source  # the marks of an error name the file
+    try:
+        return yaml.load(stream, Loader=_LimitedLoader)
     except yaml.YAMLError as exc:
-        raise error(f"{path}: not valid YAML ({exc})") from None
+        raise error(f"{source}: not valid YAML ({exc})") from None
+
+
+def json_depth(body: bytes) -> int:
+    """How deep the brackets of a JSON text nest, counted outside strings without recursion."""
+    structure = re.sub(rb'"[^"\\]*(?:\\.[^"\\]*)*"', b"", body)
+    codes = np.frombuffer(structure, dtype=np.uint8)
+    step = np.isin(codes, (ord("["), ord("{"))).astype(np.int64) - np.isin(codes, (ord("]"), ord("}")))
+    return int(np.cumsum(step).max(initial=0))
+
+
+def read_yaml(path: str | Path, *, what: str, error: type[Exception] = ConfigError) -> Any:
+    """A YAML file's content; an unreadable, over-size or malformed file is ``error`` naming the file."""
+    return load_yaml(read_bytes(path, what=what, error=error), source=str(path), error=error)
 
 
 def config_from_dict(cls: type[T], data: dict[str, Any] | None, *, section: str) -> T:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,13 @@ from typing import TYPE_CHECKING, Any, Protocol, overload
 
 import numpy as np
 
+from prefeval.configuration import (
+    MAX_DEMONSTRATION_FILE_BYTES,
+    MAX_INTEGER_DIGITS,
+    MAX_NESTING,
+    json_depth,
+    read_bytes,
+)
 from prefeval.errors import PrefevalError
 from prefeval.hashing import canonical_hash
 
@@ -191,43 +199,110 @@ def parse_demonstration_sets(data: Any, *, source: str | None = None) -> list[Ra
 
 
 def read_demonstration_file(path: str | Path) -> list[RawDemonstrationSet]:
-    """A JSON file (one set or a list) or a JSON Lines file (one set per line)."""
+    """A JSON file (one set or a list) or a JSON Lines file (one set per line).
+
+    Read under the limits of ``prefeval.configuration`` (bytes, nesting, integer digits); any
+    problem with the text is reported with the file and line."""
     path = Path(path)
+
+    def refuse(reason: str, where: str = str(path)) -> DemonstrationError:
+        return DemonstrationError([DemonstrationProblem(reason, source=where)])
+
+    data = read_bytes(
+        path, what="demonstration file", max_bytes=MAX_DEMONSTRATION_FILE_BYTES,
+        error=lambda message: refuse(message.removeprefix(f"{path}: ")),
+    )
     try:
-        text = path.read_text()
-    except OSError as exc:
-        unread = DemonstrationProblem(f"cannot read the file ({exc.strerror})", source=str(path))
-        raise DemonstrationError([unread]) from None
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise refuse(f"line {line}: not UTF-8 text (byte {data[exc.start]:#04x}: {exc.reason})") from None
     try:
-        return parse_demonstration_sets(json.loads(text), source=str(path))
-    except json.JSONDecodeError as whole:
+        return parse_demonstration_sets(_json(text), source=str(path))
+    except _TextProblem as whole:
+        if whole.decoding is None:
+            raise refuse(whole.reason) from None
         first = next((line for line in text.splitlines() if line.strip()), "")
         if not _is_json(first) or len(text.strip().splitlines()) == 1:
             # Not JSON Lines either: report the one real syntax error, with its place.
-            problem = f"not valid JSON ({whole.msg}, line {whole.lineno}, column {whole.colno})"
-            raise DemonstrationError([DemonstrationProblem(problem, source=str(path))]) from None
+            raise refuse(whole.reason) from None
     sets, problems = [], []
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
+    for number, row in enumerate(text.splitlines(), start=1):
+        if not row.strip():
             continue
         where = f"{path} line {number}"
         try:
-            sets.extend(parse_demonstration_sets(json.loads(line), source=where))
-        except json.JSONDecodeError as exc:
-            problems.append(DemonstrationProblem(f"not valid JSON ({exc.msg}, column {exc.colno})", source=where))
+            sets.extend(parse_demonstration_sets(_json(row), source=where))
+        except _TextProblem as exc:
+            syntax = exc.decoding
+            reason = exc.reason if syntax is None else f"not valid JSON ({syntax.msg}, column {syntax.colno})"
+            problems.append(DemonstrationProblem(reason.removeprefix("line 1: "), source=where))
         except DemonstrationError as exc:
             problems.extend(exc.problems)
     if problems:
         raise DemonstrationError(problems)
     if not sets:
-        raise DemonstrationError([DemonstrationProblem("no demonstration sets in the file", source=str(path))])
+        raise refuse("no demonstration sets in the file")
     return sets
+
+
+class _TextProblem(Exception):
+    """A JSON text that cannot be taken; ``decoding`` is set for a plain syntax error."""
+
+    def __init__(self, reason: str, decoding: json.JSONDecodeError | None = None):
+        super().__init__(reason)
+        self.reason, self.decoding = reason, decoding
+
+
+class _Unfit:
+    """Stands for a number literal that cannot be taken (too many digits, not finite)."""
+
+    def __init__(self, token: str, reason: str):
+        self.token, self.reason = token, reason
+
+
+def _int(token: str) -> int | _Unfit:
+    digits = len(token.lstrip("-"))
+    if digits > MAX_INTEGER_DIGITS:
+        return _Unfit(token, f"an integer of {digits} digits is outside the 64-bit range")
+    return int(token)
+
+
+def _float(token: str) -> float | _Unfit:
+    value = float(token)
+    return value if math.isfinite(value) else _Unfit(token, f"{token} is not allowed: numbers must be finite")
+
+
+def _json(text: str) -> Any:
+    """Decode JSON under the nesting and number limits; a problem says its line."""
+    depth = json_depth(text.encode("utf-8", "surrogatepass"))
+    if depth > MAX_NESTING:
+        raise _TextProblem(f"nested {depth} levels deep; the limit is {MAX_NESTING}")
+    try:
+        data = json.loads(
+            text, parse_int=_int, parse_float=_float,
+            parse_constant=lambda token: _Unfit(token, f"{token} is not allowed: numbers must be finite"),
+        )
+    except json.JSONDecodeError as exc:
+        raise _TextProblem(f"not valid JSON ({exc.msg}, line {exc.lineno}, column {exc.colno})", exc) from None
+    unfit = _first_unfit(data)
+    if unfit is not None:
+        line = text.count("\n", 0, max(text.find(unfit.token), 0)) + 1
+        raise _TextProblem(f"line {line}: {unfit.reason}")
+    return data
+
+
+def _first_unfit(value: Any) -> _Unfit | None:
+    if isinstance(value, _Unfit):
+        return value
+    items = value.values() if isinstance(value, dict) else value if isinstance(value, list) else ()
+    return next((found for item in items if (found := _first_unfit(item)) is not None), None)
 
 
 def _is_json(text: str) -> bool:
     try:
-        json.loads(text)
-    except json.JSONDecodeError:
+        _json(text)
+    except _TextProblem:
         return False
     return True
 

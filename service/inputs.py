@@ -18,7 +18,6 @@ from collections.abc import Sequence
 from enum import StrEnum
 from typing import Annotated, Any
 
-import numpy as np
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -30,7 +29,7 @@ from pydantic import (
     model_validator,
 )
 
-from prefeval.configuration import LEARNERS, MAX_SEED_ENSEMBLE, REWARD_INPUTS, SOLVERS
+from prefeval.configuration import LEARNERS, MAX_SEED_ENSEMBLE, REWARD_INPUTS, SOLVERS, json_depth
 from prefeval.demonstrations import PREFERENCES, DemonstrationError, DemonstrationProblem, RawDemonstrationSet
 from prefeval.errors import PrefevalError
 from prefeval.verdict import (
@@ -82,14 +81,6 @@ class _HugeInteger:
 
 def _parse_int(text: str) -> int | _HugeInteger:
     return _HugeInteger(len(text)) if len(text) > 20 else int(text)
-
-
-def json_depth(body: bytes) -> int:
-    """How deep the brackets of a JSON text nest, counted outside strings without recursion."""
-    structure = re.sub(rb'"[^"\\]*(?:\\.[^"\\]*)*"', b"", body)
-    codes = np.frombuffer(structure, dtype=np.uint8)
-    step = np.isin(codes, (ord("["), ord("{"))).astype(np.int64) - np.isin(codes, (ord("]"), ord("}")))
-    return int(np.cumsum(step).max(initial=0))
 
 
 def parse_json(body: bytes, *, max_depth: int = MAX_JSON_DEPTH) -> Any:

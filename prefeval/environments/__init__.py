@@ -11,8 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from prefeval.configuration import load_yaml, read_bytes
 from prefeval.environments.coinworld import CoinWorldSpec, build_coinworld
 from prefeval.errors import SpecError
 from prefeval.hashing import canonical_hash
@@ -76,14 +75,8 @@ def build_environment(spec: dict[str, Any], *, limits: ResourceLimits = NO_LIMIT
 def load_spec(path: str | Path) -> dict[str, Any]:
     """Read an environment file (YAML or JSON) into a mapping."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise SpecError(f"{path}: cannot read the environment file ({exc.strerror})") from None
-    try:
-        spec = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise SpecError(f"{path}: not valid YAML or JSON ({exc})") from None
+    data = read_bytes(path, what="environment file", error=SpecError)
+    spec = load_yaml(data, source=str(path), error=SpecError)
     if not isinstance(spec, dict):
         raise SpecError(f"{path}: an environment file must hold a mapping with a 'kind'")
     return spec
