@@ -113,7 +113,17 @@ def load_yaml(data: bytes, *, source: str, error: type[Exception] = ConfigError)
     try:
         return yaml.load(stream, Loader=_LimitedLoader)
     except yaml.YAMLError as exc:
-        raise error(f"{source}: not valid YAML ({exc})") from None
+        raise error(f"{source}: not valid YAML ({_one_line(exc)})") from None
+
+
+def _one_line(exc: yaml.YAMLError) -> str:
+    """"line L, column C: problem" (PyYAML's own text spans lines and quotes the source)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None)
+    if mark is None or problem is None:
+        return " ".join(str(exc).split())
+    context = getattr(exc, "context", None)
+    return f"line {mark.line + 1}, column {mark.column + 1}: " + (f"{context}: " if context else "") + str(problem)
 
 
 def json_depth(body: bytes) -> int:

@@ -24,7 +24,7 @@ def test_an_alias_bomb_is_refused_at_once_in_little_memory(tmp_path: Path) -> No
     path.write_text(BILLION_LAUGHS)  # 9**10 = 3.5e9 strings when expanded
     tracemalloc.start()
     started = time.perf_counter()
-    with pytest.raises(SpecError, match=r"(?s)aliases \(\*a0\) are not allowed.*line 3"):
+    with pytest.raises(SpecError, match=r"line 3, column 10: aliases \(\*a0\) are not allowed"):
         load_spec(path)
     seconds = time.perf_counter() - started
     _, peak = tracemalloc.get_traced_memory()
@@ -38,7 +38,8 @@ def test_deep_nesting_is_refused_with_its_line(tmp_path: Path) -> None:
     path = tmp_path / "study.yaml"
     path.write_text("name: x\nenvironment:\n  deep: " + "[" * 100_000 + "]" * 100_000 + "\n")
     started = time.perf_counter()
-    with pytest.raises(ConfigError, match=rf"(?s){path}: not valid YAML \(nested more than {MAX_NESTING} levels.*line 3"):
+    message = rf"{path}: not valid YAML \(line 3, column 39: nested more than {MAX_NESTING} levels deep\)"
+    with pytest.raises(ConfigError, match=message):
         read_yaml(path, what="study file")
     assert time.perf_counter() - started < 5
 
@@ -55,9 +56,9 @@ def test_an_over_size_file_is_refused_before_it_is_parsed(tmp_path: Path) -> Non
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        (b"iterations: " + b"9" * 5000 + b"\n", r"an integer of 5000 digits.*line 1"),
+        (b"iterations: " + b"9" * 5000 + b"\n", r"line 1, column 13: an integer of 5000 digits"),
         (b"name: \xff\n", r"invalid start byte"),
-        (b"a: [1\n", r"line 2"),
+        (b"a: [1\n", r"line 2, column 1: while parsing a flow sequence"),
     ],
 )
 def test_bad_yaml_text_names_the_file_and_what(tmp_path: Path, text: bytes, message: str) -> None:
