@@ -39,3 +39,8 @@ class DivergenceError(EvaluationError):
 
 class LimitExceeded(PrefevalError, ValueError):
     """Input over one of the resource limits; the message names the limit and its setting."""
+
+
+class NonFiniteError(EvaluationError):
+    """A figure derived from finite input came out infinite or NaN (an overflow): the message
+    names the figure and, where it can, the number of the input that overflowed."""

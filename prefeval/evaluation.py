@@ -47,8 +47,9 @@ from prefeval.demonstrations import (
     check_learner_input,
     true_return,
 )
-from prefeval.errors import ConfigError, EvaluationError
+from prefeval.errors import ConfigError, EvaluationError, NonFiniteError
 from prefeval.irl import IRLConfig, TrainingCurve, learn_rewards
+from prefeval.limits import largest_number
 from prefeval.mdp import TabularMDP
 from prefeval.planning import (
     TIE_TOLERANCE,
@@ -210,6 +211,33 @@ def thresholds(*, solution: EnvironmentSolution, options: StudyOptions) -> Scori
         worst_return=solution.worst_return,
         options=options,
     )
+
+
+def check_finite_solution(
+    *, solution: EnvironmentSolution, scored: Scoring, spec: dict[str, Any] | None = None
+) -> None:
+    """Refuse a solution whose returns or β are not finite: a study on it could store nothing.
+
+    Finite rewards can still overflow summed over a horizon (``stay_penalty: 1e308``); the
+    message names the figure and the largest number of ``spec``, the likely culprit.
+    """
+    figures = (
+        ("optimal_return", solution.optimal_return),
+        ("least_ideal_return", solution.least_ideal_return),
+        ("worst_return", solution.worst_return),
+        ("optimality_gap", solution.optimality_gap),
+        ("beta", scored.beta),
+    )
+    bad = [(name, value) for name, value in figures if not math.isfinite(value)]
+    if not bad:
+        return
+    name, value = bad[0]
+    culprit = largest_number(spec) if spec is not None else None
+    if culprit is not None and abs(culprit[1]) >= 1e100:
+        cause = f"{culprit[0]} {culprit[1]:g} overflows"
+    else:
+        cause = "the environment's rewards overflow summed over an episode"
+    raise NonFiniteError(f"{name} is {value}: {cause}; no study can be solved in finite numbers")
 
 
 def evaluate(

@@ -106,4 +106,25 @@ def check_irl_numbers(irl: Any) -> None:
         raise ConfigError(f"irl: 'weight_decay' must be finite, got {irl.weight_decay}")
 
 
+def largest_number(value: Any, path: str = "") -> tuple[str, float] | None:
+    """(where, number) of the largest magnitude in a parsed specification, or None: the
+    likely culprit when finite numbers overflow."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, str):  # YAML 1.1 reads 1e308 (no dot) as a string; the builders take it
+        try:
+            value = float(value)
+        except ValueError:
+            return None
+    if isinstance(value, (int, float)):
+        return (path or "the value", float(value)) if math.isfinite(float(value)) else None
+    items: Any = ()
+    if isinstance(value, dict):
+        items = ((f"{path}.{k}" if path else str(k), v) for k, v in value.items())
+    elif isinstance(value, list):
+        items = ((f"{path}[{i}]", v) for i, v in enumerate(value))
+    found = [f for where, item in items if (f := largest_number(item, where)) is not None]
+    return max(found, key=lambda f: abs(f[1]), default=None)
+
+
 NO_LIMITS = ResourceLimits()

@@ -25,9 +25,17 @@ import torch
 
 from prefeval.errors import PrefevalError
 
+MAX_RETURN = 1e300
+"""Largest |return| an MDP may reach (|reward| times the horizon, or 1/(1 − γ)): returns are
+summed, subtracted and divided (β, α, the normalized score), and float64 ends at 1.8e308."""
+
 
 class MDPError(PrefevalError, ValueError):
     """An MDP definition that is inconsistent (bad probabilities, indices out of range, ...)."""
+
+
+class ReturnOverflowError(MDPError):
+    """Finite rewards whose returns would overflow (``stay_penalty: 1e308`` over 4 steps)."""
 
 
 @dataclass(frozen=True)
@@ -214,6 +222,15 @@ class TabularMDP:
             **fields,
         )
 
+    def _check_returns_finite(self) -> None:
+        steps = self.horizon if self.horizon is not None else 1.0 / (1.0 - self.discount)
+        largest = float(np.abs(self.rewards).max(initial=0.0))
+        if largest * steps > MAX_RETURN:
+            raise ReturnOverflowError(
+                f"rewards up to {largest:g} over {steps:g} steps make returns past {MAX_RETURN:g}, "
+                "which float64 cannot sum, subtract and divide in finite numbers"
+            )
+
     def validate(self) -> TabularMDP:
         """Check shapes and probabilities; return self so calls can chain."""
         S, U = self.successors.shape
@@ -233,6 +250,7 @@ class TabularMDP:
             raise MDPError("a transition probability is negative")
         if not np.all(np.isfinite(self.rewards)):
             raise MDPError("a reward is not finite")
+        self._check_returns_finite()
         totals = self.probabilities.sum(axis=-1)
         live = ~self.terminal
         bad = np.argwhere(np.abs(totals[live] - 1.0) > 1e-6)

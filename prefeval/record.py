@@ -10,6 +10,7 @@ quick to start (the training curve's class, prefeval.irl's, is imported for type
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -213,3 +214,29 @@ def figures() -> tuple[tuple[dataclasses.Field[Any], Figure], ...]:
 def field_types() -> dict[str, Any]:
     """Each field's type, resolved; ``training_curve``'s as Any (its class imports torch)."""
     return typing.get_type_hints(Evaluation, localns={"TrainingCurve": Any})
+
+
+def non_finite_figures(evaluation: Evaluation) -> list[tuple[str, Any]]:
+    """(figure, a value of it) for each figure of ``evaluation`` holding an infinity or NaN:
+    stored, it would be refused by SQLite (NULL in a NOT NULL column) or poison averages."""
+    found = []
+    for f in dataclasses.fields(evaluation):
+        value = getattr(evaluation, f.name)
+        bad = None if f.name == "metadata" else _non_finite(value)
+        if bad is not None:
+            found.append((f.name, bad))
+    return found
+
+
+def _non_finite(value: Any) -> Any:
+    """The first infinity or NaN in ``value`` (numbers, arrays, lists, mappings), or None."""
+    if isinstance(value, (float, np.floating)):
+        return None if math.isfinite(value) else float(value)
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind != "f" or np.isfinite(value).all():
+            return None
+        return float(value[~np.isfinite(value)].flat[0])
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        value = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
+    items = value.values() if isinstance(value, dict) else value if isinstance(value, (list, tuple)) else ()
+    return next((bad for item in items if (bad := _non_finite(item)) is not None), None)

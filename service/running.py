@@ -21,8 +21,9 @@ import threading
 import time
 
 from prefeval.demonstrations import DemonstrationError, resolve_batch
-from prefeval.errors import PrefevalError
+from prefeval.errors import NonFiniteError, PrefevalError
 from prefeval.evaluation import evaluate
+from prefeval.record import Evaluation, non_finite_figures
 from service.context import Context
 from service.dispatch import publish
 from service.jobs import Claim, claim_jobs, finish_jobs, mark_published, release_jobs, renew_lease
@@ -117,6 +118,7 @@ def evaluate_jobs(
                 mdp=mdp, demonstrations=sets, config=config, solution=solution, progress=heartbeat.update, spec=spec,
                 auto_device=settings.device,
             )
+        check_finite(evaluations)
     except Exception as exc:
         if isinstance(exc, time_limit_errors):  # the caller's backstop: past the deadline outside the IRL
             exc = JobTimeLimit(time_limit_reason(settings))
@@ -139,14 +141,16 @@ def after_failure(context: Context, claim: Claim, exc: Exception) -> dict:
 
     A chunk of several jobs is split, each job published alone (one participant's failure must
     not fail the others); a job alone is released to be retried under the attempt cap, except
-    one alone over the time limit, which fails at once (another attempt would only take as
-    long again). Bad input and the time limit are reported as they are; anything else with its
-    type, since it is a bug.
+    one alone over the time limit or with a figure that is not finite, which fails at once
+    (another attempt would only take as long again, or overflow again). Bad input, the time
+    limit and a figure not finite are reported as they are; anything else with its type,
+    since it is a bug.
     """
     settings, db = context.settings, context.database
     held = [j.job_id for j in claim.jobs]
-    reason = str(exc) if isinstance(exc, (DemonstrationError, JobTimeLimit)) else f"{type(exc).__name__}: {exc}"
-    if isinstance(exc, JobTimeLimit) and len(held) == 1:
+    told = (DemonstrationError, JobTimeLimit, NonFiniteError)
+    reason = str(exc) if isinstance(exc, told) else f"{type(exc).__name__}: {exc}"
+    if isinstance(exc, (JobTimeLimit, NonFiniteError)) and len(held) == 1:
         requeued, failed = release_jobs(db, claim=claim, job_ids=held, error=reason, settings=_last_attempt(settings))
         log.warning("job %s failed: %s", held, reason)
         return {"claimed": 1, "requeued": requeued, "failed": failed}
@@ -160,6 +164,16 @@ def after_failure(context: Context, claim: Claim, exc: Exception) -> dict:
     if requeued:
         publish(context, job_ids=requeued, fill=False)
     return {"claimed": len(held), "requeued": requeued, "failed": failed}
+
+
+def check_finite(evaluations: list[Evaluation]) -> None:
+    """Refuse to store an infinity or NaN: SQLite would refuse the row (NULL in a NOT NULL
+    column) after the claim, and PostgreSQL would keep a figure nothing can average."""
+    for evaluation in evaluations:
+        bad = non_finite_figures(evaluation)
+        if bad:
+            figures = ", ".join(f"{name} is {value}" for name, value in bad)
+            raise NonFiniteError(f"participant {evaluation.participant}: {figures}: not stored, as it is not finite")
 
 
 def _last_attempt(settings: Settings) -> Settings:

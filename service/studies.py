@@ -222,7 +222,7 @@ def create_study(db: Database, definition: StudyDefinition) -> tuple[Study, bool
     right after the commit, in this process). Blocking: the API calls it in a thread.
     """
     from prefeval.environments import spec_hash  # torch: lazy, so that reading studies never loads it
-    from prefeval.evaluation import solve, thresholds
+    from prefeval.evaluation import check_finite_solution, solve, thresholds
 
     settings = db.settings
     with db.reading() as session:
@@ -253,8 +253,9 @@ def create_study(db: Database, definition: StudyDefinition) -> tuple[Study, bool
         solved = solution_of(solution)
     elif mdp.n_states <= settings.inline_solve_states:
         solved = solve(mdp=mdp, config=definition.config)  # outside any transaction: it can take a while
-    if solved is not None:
-        thresholds(solution=solved, options=definition.config.study)  # refuse ratio scoring when E[R(π*)] ≤ 0
+    if solved is not None:  # refuse ratio scoring when E[R(π*)] ≤ 0, and returns or β that overflow
+        scored = thresholds(solution=solved, options=definition.config.study)
+        check_finite_solution(solution=solved, scored=scored, spec=definition.environment_spec)
 
     try:
         with db.transaction() as session:
@@ -344,7 +345,11 @@ def prepare_study(db: Database, *, study_id: int) -> list[int]:
     E[R(π*)] ≤ 0, memory) fails the study with the reason, and its waiting jobs with it.
     Running it twice is harmless: a study no longer ``preparing`` is left as it is.
     """
-    from prefeval.evaluation import solve, thresholds  # torch: lazy, so that reading studies never loads it
+    from prefeval.evaluation import (  # torch: lazy, so that reading studies never loads it
+        check_finite_solution,
+        solve,
+        thresholds,
+    )
 
     with db.reading() as session:
         study = session.get(Study, study_id)
@@ -363,7 +368,7 @@ def prepare_study(db: Database, *, study_id: int) -> list[int]:
                 select(Solution).where(Solution.environment_id == environment.id, Solution.solver_hash == solver_hash)
             )
         solved = solution_of(stored) if stored is not None else solve(mdp=mdp, config=config)
-        thresholds(solution=solved, options=config.study)
+        check_finite_solution(solution=solved, scored=thresholds(solution=solved, options=config.study), spec=spec)
     except Exception as exc:  # the science failed, not the store: the study cannot be used
         reason = str(exc) if isinstance(exc, PrefevalError) else f"{type(exc).__name__}: {exc}"
         fail_study(db, study_id=study_id, reason=f"preparing the study failed: {reason}")

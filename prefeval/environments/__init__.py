@@ -15,8 +15,8 @@ from prefeval.configuration import load_yaml, read_bytes
 from prefeval.environments.coinworld import CoinWorldSpec, build_coinworld
 from prefeval.errors import SpecError
 from prefeval.hashing import canonical_hash
-from prefeval.limits import NO_LIMITS, ResourceLimits
-from prefeval.mdp import TabularMDP
+from prefeval.limits import NO_LIMITS, ResourceLimits, largest_number
+from prefeval.mdp import ReturnOverflowError, TabularMDP
 
 __all__ = ["KINDS", "SpecError", "build_environment", "load_environment", "load_spec", "spec_hash"]
 
@@ -69,7 +69,12 @@ def build_environment(spec: dict[str, Any], *, limits: ResourceLimits = NO_LIMIT
     kind = spec.get("kind")
     if kind not in KINDS:
         raise SpecError(f"unknown environment kind {kind!r}; known kinds: {', '.join(KINDS)}")
-    return KINDS[kind](spec, limits)
+    try:
+        return KINDS[kind](spec, limits)
+    except ReturnOverflowError as exc:
+        culprit = largest_number(spec)
+        cause = f"{culprit[0]} {culprit[1]:g} overflows: " if culprit is not None else ""
+        raise SpecError(f"{kind}: {cause}{exc}") from None
 
 
 def load_spec(path: str | Path) -> dict[str, Any]:

@@ -26,7 +26,7 @@ import numpy as np
 from prefeval.environments.gridworld import check_keys, horizon_and_discount, integer_key
 from prefeval.errors import SpecError
 from prefeval.limits import NO_LIMITS, ResourceLimits
-from prefeval.mdp import MDPError, TabularMDP
+from prefeval.mdp import MDPError, ReturnOverflowError, TabularMDP
 
 KIND = "tabular"
 KEYS = (
@@ -320,5 +320,7 @@ def build_tabular(spec: dict[str, Any], *, limits: ResourceLimits = NO_LIMITS) -
             feature_names=feature_names,
             name=str(spec.get("name", KIND)),
         ).validate()
+    except ReturnOverflowError:
+        raise  # build_environment names the number of the spec that overflows
     except MDPError as exc:  # the checks above should catch everything; keep the kind prefix
         raise _fail(str(exc)) from None
