@@ -33,6 +33,15 @@ class ResourceLimits:
     max_network_parameters: int | None = None
     max_irl_iterations: int | None = None
     max_q_learning_episodes: int | None = None
+    max_q_learning_steps: int | None = None
+    """``q_learning.max_steps``: steps of one episode."""
+    max_layers: int | None = None
+    """Hidden layers of the reward network (``len(irl.hidden_sizes)``)."""
+    max_layer_width: int | None = None
+    max_comparison_iterations: int | None = None
+    max_ensemble: int | None = None
+    """``comparisons.ensemble``: reward models per participant."""
+    max_seed_ensemble: int | None = None
     setting_prefix: str = ""
     """Prefix of the setting named in a refusal: "PREFEVAL_" names PREFEVAL_MAX_STATES."""
 
@@ -65,10 +74,14 @@ class ResourceLimits:
 
     # -- configurations ---------------------------------------------------------------------
     def check_network(self, hidden_sizes: Iterable[int], *, n_features: int, where: str = "irl") -> None:
+        hidden_sizes = list(hidden_sizes)
+        self.check("max_layers", len(hidden_sizes), where=where, what="hidden layers (hidden_sizes)", unit="layers")
+        widest = max(hidden_sizes, default=0)
+        self.check("max_layer_width", widest, where=where, what="hidden layer width", unit="units")
         parameters = network_parameters(n_features=n_features, hidden_sizes=hidden_sizes)
         self.check(
             "max_network_parameters", parameters, where=where,
-            what=f"hidden_sizes {list(hidden_sizes)} on {n_features} feature(s) make", unit="parameters",
+            what=f"hidden_sizes {hidden_sizes} on {n_features} feature(s) make", unit="parameters",
         )
 
     def check_config(self, config: Any, *, n_features: int | None = None) -> None:
@@ -83,6 +96,16 @@ class ResourceLimits:
         self.check(
             "max_q_learning_episodes", config.q_learning.episodes, where="q_learning", what="episodes", unit="episodes"
         )
+        self.check(
+            "max_q_learning_steps", config.q_learning.max_steps, where="q_learning", what="max_steps", unit="steps"
+        )
+        comparisons = config.comparisons
+        self.check(
+            "max_comparison_iterations", comparisons.iterations, where="comparisons", what="iterations",
+            unit="iterations",
+        )
+        self.check("max_ensemble", comparisons.ensemble, where="comparisons", what="ensemble", unit="reward models")
+        self.check("max_seed_ensemble", config.seed_ensemble, where="study", what="seed_ensemble", unit="seeds")
         self.check_network(irl.hidden_sizes, n_features=n_features or 1)
 
 

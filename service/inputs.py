@@ -412,7 +412,7 @@ def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings)
         )
     problems = []
 
-    def too_long(steps_of: Any, raw: RawDemonstrationSet, **where: Any) -> None:
+    def too_long(steps_of: Any, raw: RawDemonstrationSet, **where: Any) -> int:
         lists = steps_of.values() if isinstance(steps_of, dict) else ()  # a bad shape is the schema's to refuse
         steps = max((len(v) for v in lists if isinstance(v, list)), default=0)
         if steps > settings.max_trajectory_length:
@@ -420,6 +420,7 @@ def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings)
                 f"{steps} entries; the limit is {settings.max_trajectory_length} "
                 f"({settings.ENVIRONMENT['max_trajectory_length']})", raw.participant, source=raw.source, **where,
             ))
+        return steps
 
     for raw in raw_sets:
         for what, count, limit in (
@@ -431,10 +432,15 @@ def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings)
                     f"{count} {what}; the limit is {getattr(settings, limit)} ({settings.ENVIRONMENT[limit]})",
                     raw.participant, source=raw.source,
                 ))
-        for index, trajectory in enumerate(raw.trajectories, start=1):
-            too_long(trajectory, raw, trajectory=index)
+        steps = sum(too_long(trajectory, raw, trajectory=index) for index, trajectory in enumerate(raw.trajectories, 1))
         for index, comparison in enumerate(raw.comparisons, start=1):
             for side in ("a", "b"):
-                too_long(comparison.get(side), raw, comparison=index, side=side)
+                steps += too_long(comparison.get(side), raw, comparison=index, side=side)
+        if steps > settings.max_steps_per_set:  # comparisons × length: what one participant's learning walks
+            problems.append(DemonstrationProblem(
+                f"{steps} steps in all (trajectories and both sides of each comparison); the limit is "
+                f"{settings.max_steps_per_set} ({settings.ENVIRONMENT['max_steps_per_set']})",
+                raw.participant, source=raw.source,
+            ))
     if problems:
         raise DemonstrationError(problems)

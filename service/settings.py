@@ -24,6 +24,7 @@ from pydantic import Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import BaseSettings, EnvSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
 from pydantic_settings.sources.utils import parse_env_vars
 
+from prefeval.configuration import MAX_SEED_ENSEMBLE
 from prefeval.errors import ConfigError
 
 # The mapping and working directory of the ``from_env`` call in progress: the environment
@@ -144,6 +145,20 @@ class Settings(BaseSettings):
     """The largest ``irl.iterations`` a study may set."""
     max_q_learning_episodes: int = _env("PREFEVAL_MAX_Q_LEARNING_EPISODES", default=1_000_000, ge=1)
     """The largest ``q_learning.episodes`` a study may set."""
+    max_q_learning_steps: int = _env("PREFEVAL_MAX_Q_LEARNING_STEPS", default=10_000, ge=1)
+    """The largest ``q_learning.max_steps`` (steps of one episode) a study may set."""
+    max_layers: int = _env("PREFEVAL_MAX_LAYERS", default=16, ge=1)
+    """Hidden layers of the reward network (``irl.hidden_sizes``), checked before the list is walked."""
+    max_layer_width: int = _env("PREFEVAL_MAX_LAYER_WIDTH", default=4096, ge=1)
+    """Units of one hidden layer."""
+    max_comparison_iterations: int = _env("PREFEVAL_MAX_COMPARISON_ITERATIONS", default=5000, ge=1)
+    """The largest ``comparisons.iterations`` a study may set."""
+    max_ensemble: int = _env("PREFEVAL_MAX_ENSEMBLE", default=32, ge=1)
+    """The largest ``comparisons.ensemble`` (reward models per participant) a study may set."""
+    max_seed_ensemble: int = _env("PREFEVAL_MAX_SEED_ENSEMBLE", default=MAX_SEED_ENSEMBLE, ge=1, le=MAX_SEED_ENSEMBLE)
+    """The largest ``seed_ensemble`` a study may set (at most the science core's 32)."""
+    max_steps_per_set: int = _env("PREFEVAL_MAX_STEPS_PER_SET", default=1_000_000, ge=1)
+    """Steps of one participant's set: every trajectory's and both sides of every comparison."""
     job_time_limit_seconds: float = _env("PREFEVAL_JOB_TIME_LIMIT_SECONDS", default=3600.0, gt=0, allow_inf_nan=False)
     """Wall time one chunk of jobs may take; past it the job fails with that reason."""
     inline_solve_states: int = _env("PREFEVAL_INLINE_SOLVE_STATES", default=20_000, ge=1)

@@ -23,6 +23,7 @@ imported by the functions that build or solve, not here: ``prefeval status``, ``
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import logging
@@ -85,16 +86,9 @@ class StudyDefinition:
 
 def resource_limits(settings: Settings) -> ResourceLimits:
     """The science core's limits from the settings; refusals name the PREFEVAL_ variable."""
-    return ResourceLimits(
-        max_states=settings.max_states,
-        max_transitions=settings.max_transitions,
-        max_horizon=settings.max_horizon,
-        max_features=settings.max_features,
-        max_network_parameters=settings.max_network_parameters,
-        max_irl_iterations=settings.max_irl_iterations,
-        max_q_learning_episodes=settings.max_q_learning_episodes,
-        setting_prefix="PREFEVAL_",
-    )
+    # Each limit of the science core is the setting of the same name (PREFEVAL_ + its upper case).
+    names = [f.name for f in dataclasses.fields(ResourceLimits) if f.name.startswith("max_")]
+    return ResourceLimits(**{name: getattr(settings, name) for name in names}, setting_prefix="PREFEVAL_")
 
 
 def parse_study(

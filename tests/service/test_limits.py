@@ -47,3 +47,48 @@ def test_the_heartbeat_stops_a_chunk_past_its_deadline(tmp_path):
     with pytest.raises(JobTimeLimit, match=r"over the time limit of 0.2 s \(PREFEVAL_JOB_TIME_LIMIT_SECONDS\)"):
         heartbeat.update(2, 1)
     assert issubclass(JobTimeLimit, PrefevalError)
+
+
+@pytest.mark.parametrize(
+    ("knobs", "message"),
+    [
+        ({"learner": "comparisons", "comparisons": {"iterations": 10**9}},
+         r"comparisons: iterations 1000000000 is over the limit of 5,000 iterations "
+         r"\(PREFEVAL_MAX_COMPARISON_ITERATIONS\)"),
+        ({"learner": "comparisons", "comparisons": {"ensemble": 10**9}},
+         r"comparisons: ensemble 1000000000 is over the limit of 32 reward models \(PREFEVAL_MAX_ENSEMBLE\)"),
+        ({"irl": {"hidden_sizes": [1] * 200_000}},
+         r"irl: hidden layers \(hidden_sizes\) 200000 is over the limit of 16 layers \(PREFEVAL_MAX_LAYERS\)"),
+        ({"irl": {"hidden_sizes": [100_000]}},
+         r"irl: hidden layer width 100000 is over the limit of 4,096 units \(PREFEVAL_MAX_LAYER_WIDTH\)"),
+        ({"seed_ensemble": 20}, r"study: seed_ensemble 20 is over the limit of 8 seeds \(PREFEVAL_MAX_SEED_ENSEMBLE\)"),
+        ({"solver": "q_learning", "q_learning": {"max_steps": 10**9}},
+         r"q_learning: max_steps 1000000000 is over the limit of 10,000 steps \(PREFEVAL_MAX_Q_LEARNING_STEPS\)"),
+    ],
+)
+def test_every_knob_that_multiplies_work_has_a_limit_naming_its_setting(tmp_path, knobs, message):
+    from service.studies import parse_study, resource_limits
+    from tests.samples import THESIS
+
+    settings, _ = make_settings(tmp_path, PREFEVAL_MAX_SEED_ENSEMBLE="8")
+    environment = str(THESIS / "environment.yaml")
+    study = {"name": "knobs", "environment": environment, "reward_observability": "full", **knobs}
+    started = time.monotonic()
+    with pytest.raises(LimitExceeded, match=message):
+        parse_study(study, limits=resource_limits(settings))
+    assert time.monotonic() - started < 2  # refused before anything of that size is built
+
+
+def test_steps_of_a_set_are_limited_across_comparisons(tmp_path):
+    from prefeval.demonstrations import DemonstrationError, parse_demonstration_sets
+    from service.inputs import check_limits
+
+    settings, _ = make_settings(tmp_path, PREFEVAL_MAX_STEPS_PER_SET="100")
+    side = {"actions": ["Down"] * 10}
+    pair = {"a": side, "b": side, "preferred": "a"}
+    fine = parse_demonstration_sets({"participant": "P1", "comparisons": [pair] * 5})
+    check_limits(fine, settings=settings)  # 100 steps: at the limit
+    over = parse_demonstration_sets({"participant": "P1", "comparisons": [pair] * 6})
+    message = r"P1.*120 steps in all .*the limit is 100 \(PREFEVAL_MAX_STEPS_PER_SET\)"
+    with pytest.raises(DemonstrationError, match=message):
+        check_limits(over, settings=settings)
