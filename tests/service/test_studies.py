@@ -80,7 +80,8 @@ def test_parse_study_refuses_with_the_key(data, message, limits, tmp_path):
          "PREFEVAL_MAX_STATES"),
         ({"environment": {"kind": "objectworld", "size": 2000}}, "PREFEVAL_MAX_STATES"),
         ({"irl": {"iterations": 10**9}}, "PREFEVAL_MAX_IRL_ITERATIONS"),
-        ({"irl": {"hidden_sizes": [300000]}}, "PREFEVAL_MAX_NETWORK_PARAMETERS"),  # fits 1 feature, not the world's
+        # 991,713 parameters on 1 feature, 1,012,193 on the world's 6; each layer under PREFEVAL_MAX_LAYER_WIDTH
+        ({"irl": {"hidden_sizes": [4096, 240]}}, "PREFEVAL_MAX_NETWORK_PARAMETERS"),
         ({"solver": "q_learning", "q_learning": {"episodes": 10**9}}, "PREFEVAL_MAX_Q_LEARNING_EPISODES"),
     ],
 )
