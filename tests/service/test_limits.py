@@ -92,3 +92,14 @@ def test_steps_of_a_set_are_limited_across_comparisons(tmp_path):
     message = r"P1.*120 steps in all .*the limit is 100 \(PREFEVAL_MAX_STEPS_PER_SET\)"
     with pytest.raises(DemonstrationError, match=message):
         check_limits(over, settings=settings)
+
+
+def test_the_api_refuses_200000_layers_at_once_naming_the_setting(api):
+    from tests.samples import ADMIN, bearer, study_document
+
+    started = time.monotonic()
+    document = study_document("deep", irl={"hidden_sizes": [1] * 200_000})
+    response = api.post("/studies", json=document, headers=bearer(ADMIN))
+    assert time.monotonic() - started < 5
+    assert response.status_code == 422, response.text
+    assert "PREFEVAL_MAX_LAYERS" in response.json()["detail"]
