@@ -33,6 +33,15 @@ class ResourceLimits:
     max_network_parameters: int | None = None
     max_irl_iterations: int | None = None
     max_q_learning_episodes: int | None = None
+    max_q_learning_steps: int | None = None
+    """``q_learning.max_steps``: steps of one episode."""
+    max_layers: int | None = None
+    """Hidden layers of the reward network (``len(irl.hidden_sizes)``)."""
+    max_layer_width: int | None = None
+    max_comparison_iterations: int | None = None
+    max_ensemble: int | None = None
+    """``comparisons.ensemble``: reward models per participant."""
+    max_seed_ensemble: int | None = None
     setting_prefix: str = ""
     """Prefix of the setting named in a refusal: "PREFEVAL_" names PREFEVAL_MAX_STATES."""
 
@@ -65,10 +74,14 @@ class ResourceLimits:
 
     # -- configurations ---------------------------------------------------------------------
     def check_network(self, hidden_sizes: Iterable[int], *, n_features: int, where: str = "irl") -> None:
+        hidden_sizes = list(hidden_sizes)
+        self.check("max_layers", len(hidden_sizes), where=where, what="hidden layers (hidden_sizes)", unit="layers")
+        widest = max(hidden_sizes, default=0)
+        self.check("max_layer_width", widest, where=where, what="hidden layer width", unit="units")
         parameters = network_parameters(n_features=n_features, hidden_sizes=hidden_sizes)
         self.check(
             "max_network_parameters", parameters, where=where,
-            what=f"hidden_sizes {list(hidden_sizes)} on {n_features} feature(s) make", unit="parameters",
+            what=f"hidden_sizes {hidden_sizes} on {n_features} feature(s) make", unit="parameters",
         )
 
     def check_config(self, config: Any, *, n_features: int | None = None) -> None:
@@ -83,6 +96,16 @@ class ResourceLimits:
         self.check(
             "max_q_learning_episodes", config.q_learning.episodes, where="q_learning", what="episodes", unit="episodes"
         )
+        self.check(
+            "max_q_learning_steps", config.q_learning.max_steps, where="q_learning", what="max_steps", unit="steps"
+        )
+        comparisons = config.comparisons
+        self.check(
+            "max_comparison_iterations", comparisons.iterations, where="comparisons", what="iterations",
+            unit="iterations",
+        )
+        self.check("max_ensemble", comparisons.ensemble, where="comparisons", what="ensemble", unit="reward models")
+        self.check("max_seed_ensemble", config.seed_ensemble, where="study", what="seed_ensemble", unit="seeds")
         self.check_network(irl.hidden_sizes, n_features=n_features or 1)
 
 
@@ -104,6 +127,27 @@ def check_irl_numbers(irl: Any) -> None:
         raise ConfigError(f"irl: 'soft_tolerance' must be a finite number > 0, got {irl.soft_tolerance}")
     if not math.isfinite(irl.weight_decay):
         raise ConfigError(f"irl: 'weight_decay' must be finite, got {irl.weight_decay}")
+
+
+def largest_number(value: Any, path: str = "") -> tuple[str, float] | None:
+    """(where, number) of the largest magnitude in a parsed specification, or None: the
+    likely culprit when finite numbers overflow."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, str):  # YAML 1.1 reads 1e308 (no dot) as a string; the builders take it
+        try:
+            value = float(value)
+        except ValueError:
+            return None
+    if isinstance(value, (int, float)):
+        return (path or "the value", float(value)) if math.isfinite(float(value)) else None
+    items: Any = ()
+    if isinstance(value, dict):
+        items = ((f"{path}.{k}" if path else str(k), v) for k, v in value.items())
+    elif isinstance(value, list):
+        items = ((f"{path}[{i}]", v) for i, v in enumerate(value))
+    found = [f for where, item in items if (f := largest_number(item, where)) is not None]
+    return max(found, key=lambda f: abs(f[1]), default=None)
 
 
 NO_LIMITS = ResourceLimits()

@@ -11,13 +11,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from prefeval.configuration import load_yaml, read_bytes
 from prefeval.environments.coinworld import CoinWorldSpec, build_coinworld
 from prefeval.errors import SpecError
 from prefeval.hashing import canonical_hash
-from prefeval.limits import NO_LIMITS, ResourceLimits
-from prefeval.mdp import TabularMDP
+from prefeval.limits import NO_LIMITS, ResourceLimits, largest_number
+from prefeval.mdp import ReturnOverflowError, TabularMDP
 
 __all__ = ["KINDS", "SpecError", "build_environment", "load_environment", "load_spec", "spec_hash"]
 
@@ -70,20 +69,19 @@ def build_environment(spec: dict[str, Any], *, limits: ResourceLimits = NO_LIMIT
     kind = spec.get("kind")
     if kind not in KINDS:
         raise SpecError(f"unknown environment kind {kind!r}; known kinds: {', '.join(KINDS)}")
-    return KINDS[kind](spec, limits)
+    try:
+        return KINDS[kind](spec, limits)
+    except ReturnOverflowError as exc:
+        culprit = largest_number(spec)
+        cause = f"{culprit[0]} {culprit[1]:g} overflows: " if culprit is not None else ""
+        raise SpecError(f"{kind}: {cause}{exc}") from None
 
 
 def load_spec(path: str | Path) -> dict[str, Any]:
     """Read an environment file (YAML or JSON) into a mapping."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise SpecError(f"{path}: cannot read the environment file ({exc.strerror})") from None
-    try:
-        spec = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise SpecError(f"{path}: not valid YAML or JSON ({exc})") from None
+    data = read_bytes(path, what="environment file", error=SpecError)
+    spec = load_yaml(data, source=str(path), error=SpecError)
     if not isinstance(spec, dict):
         raise SpecError(f"{path}: an environment file must hold a mapping with a 'kind'")
     return spec
