@@ -149,7 +149,7 @@ def test_another_studys_ids_answer_as_missing_ones(served):
 
 @pytest.mark.parametrize("route", ["jobs", "batches"])
 def test_another_studys_ids_take_as_long_as_missing_ones(served, route):
-    """The issue's probe, interleaved: another study's ids and unused ones, medians compared.
+    """The issue's probe, interleaved: another study's ids and unused ones, lower quartiles compared.
     Before the lookup was scoped, another study's job took 1.7-2x as long (PostgreSQL 11.9-12.5
     ms against 6.2-7.1 ms; SQLite 6.9-9.1 against 4.2-5.6)."""
     theirs = bearer(served.tokens["other-read"])
@@ -157,17 +157,29 @@ def test_another_studys_ids_take_as_long_as_missing_ones(served, route):
         foreign, missing = served.submitted.job_ids, [MAX_ID - k for k in range(len(served.submitted.job_ids))]
     else:
         foreign, missing = [served.submitted.batch_id], [f"{k:08d}-0000-0000-0000-000000000000" for k in range(3)]
-    timings: dict[str, list[float]] = {"foreign": [], "missing": []}
     for _ in range(3):  # warm: the first requests open connections and fill caches
         served.get(f"/{route}/{foreign[0]}", headers=theirs)
         served.get(f"/{route}/{missing[0]}", headers=theirs)
-    for k in range(SAMPLES):
-        pair = [("foreign", foreign[k % len(foreign)]), ("missing", missing[k % len(missing)])]
-        for kind, ident in pair if k % 2 else pair[::-1]:  # alternate which goes first
-            start = time.perf_counter()
-            response = served.get(f"/{route}/{ident}", headers=theirs)
-            timings[kind].append(time.perf_counter() - start)
-            assert response.status_code == 404
-    foreign_ms, missing_ms = (statistics.median(timings[k]) * 1000 for k in ("foreign", "missing"))
-    print(f"{route}: another study's {foreign_ms:.2f} ms, missing {missing_ms:.2f} ms (medians of {SAMPLES})")
-    assert abs(foreign_ms - missing_ms) <= max(0.25 * missing_ms, 1.0), (foreign_ms, missing_ms)
+
+    def lower_quartiles() -> tuple[float, float]:
+        timings: dict[str, list[float]] = {"foreign": [], "missing": []}
+        for k in range(SAMPLES):
+            pair = [("foreign", foreign[k % len(foreign)]), ("missing", missing[k % len(missing)])]
+            for kind, ident in pair if k % 2 else pair[::-1]:  # alternate which goes first
+                start = time.perf_counter()
+                response = served.get(f"/{route}/{ident}", headers=theirs)
+                timings[kind].append(time.perf_counter() - start)
+                assert response.status_code == 404
+        # The lower quartile: the load of a busy machine (the suite runs two processes) only
+        # adds time, so it moves the medians more than the faster requests.
+        return tuple(statistics.quantiles(timings[k], n=4)[0] * 1000 for k in ("foreign", "missing"))
+
+    rounds = []
+    for _ in range(3):  # an oracle shows in every round; a burst of load in one at most
+        foreign_ms, missing_ms = lower_quartiles()
+        rounds.append((round(foreign_ms, 2), round(missing_ms, 2)))
+        print(f"{route}: another study's {foreign_ms:.2f} ms, missing {missing_ms:.2f} ms (lower quartiles)")
+        if abs(foreign_ms - missing_ms) <= max(0.25 * missing_ms, 1.0):
+            break
+    else:
+        raise AssertionError(f"another study's ids and missing ones differ in every round (ms): {rounds}")

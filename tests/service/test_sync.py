@@ -4,6 +4,7 @@ their rows, which ones are pending, one run per evaluation, and a tracking serve
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 
 import numpy as np
@@ -165,12 +166,13 @@ def test_a_run_made_before_a_crash_is_filled_not_made_again(stored):
 
 def test_tracking_down_leaves_every_evaluation_pending_and_says_why(stored, caplog):
     settings, db, _ = stored
+    caplog.set_level(logging.INFO, logger="prefeval.worker")  # where the detail goes
     down = settings.replace(tracking_uri="http://lab:hunter2@127.0.0.1:9", tracking_timeout_seconds=1.0)
     assert "hunter2" in down.tracking_uri
     report = sync_evaluations(db, settings=down)
     assert (report.logged, report.pending) == (0, 3)
     assert report.error == "the tracking server is unavailable"  # which; where is in the log
-    logged = [r.getMessage() for r in caplog.records if r.getMessage().startswith("MLflow: ")]
+    logged = [r.getMessage() for r in caplog.records if r.getMessage().startswith("MLflow: ")]  # at INFO
     assert logged and "127.0.0.1:9" in logged[0] and "hunter2" not in logged[0] and "\n" not in logged[0]
     assert not any(row.in_mlflow or row.mlflow_run_id for row, _ in rows(db))
     # Back up: the same evaluations go in, once.
