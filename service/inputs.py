@@ -14,7 +14,10 @@ import json
 import math
 import posixpath
 import re
-from collections.abc import Sequence
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from contextvars import ContextVar
 from enum import StrEnum
 from typing import Annotated, Any
 
@@ -59,6 +62,9 @@ _CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f]")
 """Control characters refused in any string (tab, newline and carriage return are text)."""
 _LAYOUT = re.compile(r"[\t\n\r]")
 _SURROGATE = re.compile(r"[\ud800-\udfff]")
+_STRING = re.compile(rb'"[^"\\]*+(?:\\.[^"\\]*+)*+"?', re.DOTALL)
+"""A JSON string, or an unterminated one to the end: possessive and never failing once begun,
+so each byte is read once (the backtracking form was quadratic: 80 KB of \\" took 36 s)."""
 
 
 class BodyError(PrefevalError):
@@ -85,11 +91,49 @@ def _parse_int(text: str) -> int | _HugeInteger:
 
 
 def json_depth(body: bytes) -> int:
-    """How deep the brackets of a JSON text nest, counted outside strings without recursion."""
-    structure = re.sub(rb'"[^"\\]*(?:\\.[^"\\]*)*"', b"", body)
-    codes = np.frombuffer(structure, dtype=np.uint8)
+    """How deep the brackets of a JSON text nest, counted outside strings without recursion,
+    in time linear in the body."""
+    codes = np.frombuffer(_STRING.sub(b"", body), dtype=np.uint8)
     step = np.isin(codes, (ord("["), ord("{"))).astype(np.int64) - np.isin(codes, (ord("]"), ord("}")))
     return int(np.cumsum(step).max(initial=0))
+
+
+class Budget:
+    """The CPU seconds one request's parse and checks may spend, summed over the threads that
+    run them (``PREFEVAL_MAX_REQUEST_SECONDS``); the checks call ``spend`` as they go."""
+
+    def __init__(self, seconds: float, setting: str = "PREFEVAL_MAX_REQUEST_SECONDS"):
+        self.seconds, self.setting, self.spent = seconds, setting, 0.0
+        self._since: float | None = None
+
+    @contextmanager
+    def running(self) -> Iterator[Budget]:
+        """Count this thread's CPU time against the budget while the block runs."""
+        self._since, token = time.thread_time(), _budget.set(self)
+        try:
+            yield self
+        finally:
+            self.spent += time.thread_time() - self._since
+            self._since = None
+            _budget.reset(token)
+
+    def check(self) -> None:
+        used = self.spent + (time.thread_time() - self._since if self._since is not None else 0.0)
+        if used > self.seconds:
+            raise LimitExceeded(
+                f"checking the request body took over {self.seconds:g} CPU seconds ({self.setting}); "
+                "send it in smaller parts"
+            )
+
+
+_budget: ContextVar[Budget | None] = ContextVar("prefeval_request_budget", default=None)
+
+
+def spend() -> None:
+    """Refuse the request if its budget (when one runs) is spent."""
+    budget = _budget.get()
+    if budget is not None:
+        budget.check()
 
 
 def parse_json(body: bytes, *, max_depth: int = MAX_JSON_DEPTH) -> Any:
@@ -99,6 +143,7 @@ def parse_json(body: bytes, *, max_depth: int = MAX_JSON_DEPTH) -> Any:
     depth = json_depth(body)
     if depth > max_depth:
         raise BodyError(f"the JSON body is nested {depth} levels deep; the limit is {max_depth}")
+    spend()
     try:
         # parse_constant/parse_int keep NaN and long integers as markers for check_json to name.
         data = json.loads(body, parse_int=_parse_int, parse_constant=float)
@@ -106,6 +151,7 @@ def parse_json(body: bytes, *, max_depth: int = MAX_JSON_DEPTH) -> Any:
         raise BodyError(f"the body is not valid JSON ({exc})") from None
     except RecursionError:  # the depth count above makes this unreachable; never a 500
         raise BodyError(f"the JSON body is nested deeper than {max_depth} levels") from None
+    spend()
     check_json(data)
     return data
 
@@ -150,7 +196,11 @@ def check_json(value: Any, path: tuple[str | int, ...] = ()) -> None:
             check_json(item, (*path, str(key)))
         return
     elif isinstance(value, (list, tuple)):
+        if len(path) < 3:  # per set and trajectory, and every 2¹⁶ items: a cheap enough clock
+            spend()
         for index, item in enumerate(value):
+            if index & 0xFFFF == 0xFFFF:
+                spend()
             check_json(item, (*path, index))
         return
     if problem:
@@ -369,6 +419,7 @@ def check_demonstration_sets(raw_sets: Sequence[RawDemonstrationSet], *, setting
     """Check every set against the schema and the metadata limits; raise listing every problem."""
     problems: list[DemonstrationProblem] = []
     for raw in raw_sets:
+        spend()
         document = raw.to_json()
         try:
             check_json(document)
@@ -412,13 +463,18 @@ def validation_errors(exc: ValidationError) -> list[dict[str, Any]]:
 # -- a batch's limits -----------------------------------------------------------------------------
 
 
-def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings) -> None:
-    """The API's input limits on a parsed batch (the horizon bounds finite worlds' trajectories)."""
-    if len(raw_sets) > settings.max_sets_per_batch:
+def check_batch_size(sets: int, *, settings: Settings) -> None:
+    """Refuse a batch of more sets than ``PREFEVAL_MAX_SETS_PER_BATCH`` (before any is read)."""
+    if sets > settings.max_sets_per_batch:
         raise LimitExceeded(
-            f"the batch has {len(raw_sets)} demonstration sets; the limit is {settings.max_sets_per_batch} "
+            f"the batch has {sets} demonstration sets; the limit is {settings.max_sets_per_batch} "
             f"({settings.ENVIRONMENT['max_sets_per_batch']})"
         )
+
+
+def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings) -> None:
+    """The API's input limits on a parsed batch (the horizon bounds finite worlds' trajectories)."""
+    check_batch_size(len(raw_sets), settings=settings)
     problems = []
 
     def too_long(steps_of: Any, raw: RawDemonstrationSet, **where: Any) -> None:
@@ -431,6 +487,7 @@ def check_limits(raw_sets: Sequence[RawDemonstrationSet], *, settings: Settings)
             ))
 
     for raw in raw_sets:
+        spend()
         for what, count, limit in (
             ("trajectories", len(raw.trajectories), "max_trajectories_per_set"),
             ("comparisons", len(raw.comparisons), "max_comparisons_per_set"),

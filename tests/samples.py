@@ -7,12 +7,14 @@ import runs its collection again under a second name).
 from __future__ import annotations
 
 import atexit
+import contextlib
 import dataclasses
 import json
 import os
 import shutil
 import tempfile
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import yaml
@@ -155,3 +157,24 @@ def analysis_row(verdict: str, alpha: float, *, condition: str, batch: str = "b1
 ANALYSIS_STUDY = [analysis_row("adaptable", 0.9, condition="A") for _ in range(5)] + [
     analysis_row("unadaptable", 8 / 150, condition="B") for _ in range(3)
 ] + [analysis_row("adaptable", 1.0, condition="B", batch="b2", case="tie_breaking") for _ in range(2)]
+
+
+@contextlib.contextmanager
+def serving(app) -> Iterator[str]:
+    """The app served by a real uvicorn on a free port, in a thread; yields its base URL."""
+    import threading
+    import time
+
+    import uvicorn
+
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 30
+        while not server.started and time.monotonic() < deadline:
+            time.sleep(0.05)
+        yield f"http://127.0.0.1:{server.servers[0].sockets[0].getsockname()[1]}"
+    finally:
+        server.should_exit = True
+        thread.join(10)

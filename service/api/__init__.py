@@ -24,11 +24,11 @@ from pydantic import TypeAdapter
 from service.api import batches, health, results, studies, suggestions, tokens
 from service.api.common import BodyLimit, install_error_handlers
 from service.context import Context
-from service.inputs import BatchIn, StudyIn
+from service.inputs import BatchIn, StudyIn, TokenRequest
 from service.settings import Settings
 
 API_VERSION = "1"
-REQUEST_BODIES: dict[str, Any] = {"StudyIn": StudyIn, "Batch": BatchIn}
+REQUEST_BODIES: dict[str, Any] = {"StudyIn": StudyIn, "Batch": BatchIn, "TokenRequest": TokenRequest}
 """Bodies the routes parse themselves (strictly), declared in the document under these names."""
 
 

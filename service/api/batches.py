@@ -16,6 +16,7 @@ from service.api.common import (
     MAX_ID,
     allow,
     bearer,
+    budget_of,
     context_of,
     db_of,
     json_body,
@@ -27,6 +28,7 @@ from service.api.common import (
 )
 from service.api.documents import BatchDocument, JobDocument, SubmittedDocument
 from service.errors import NotFound
+from service.inputs import check_batch_size
 from service.read.queries import batch_detail, job_detail
 from service.submission import submit_and_publish
 from service.tokens import Principal
@@ -67,7 +69,9 @@ def _submitter(request: Request, name: str, credentials: HTTPAuthorizationCreden
 
 
 def _submit(request: Request, name: str, data: Any, background: BackgroundTasks) -> SubmittedDocument:
-    with db_of(request).one_connection() as db:
+    with budget_of(request).running(), db_of(request).one_connection() as db:
+        if isinstance(data, list):  # before a problem is listed for each of millions of items
+            check_batch_size(len(data), settings=settings_of(request))
         submitted = submit_and_publish(
             context_of(request),
             db=db,

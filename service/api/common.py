@@ -11,12 +11,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 
 from prefeval.demonstrations import DemonstrationError
 from prefeval.errors import ErrorCode, PrefevalError
 from service.api.documents import ErrorDocument
 from service.context import Context
-from service.inputs import BodyError, body_place, parse_json, validation_errors
+from service.inputs import BodyError, Budget, body_place, parse_json, validation_errors
 from service.settings import Settings
 from service.store.db import Database
 from service.tokens import Principal, authenticate
@@ -102,9 +103,30 @@ def may_see(who: Principal, study: str) -> bool:
     return who.admin or who.study == study
 
 
+INLINE_BODY_BYTES = 65_536
+"""Bodies up to this size are parsed on the event loop (well under a millisecond); larger ones
+in the thread pool, so that no body holds every other route."""
+
+
+def budget_of(request: Request) -> Budget:
+    """The request's CPU budget for parsing and checking its body (PREFEVAL_MAX_REQUEST_SECONDS)."""
+    if not hasattr(request.state, "budget"):
+        request.state.budget = Budget(settings_of(request).max_request_seconds)
+    return request.state.budget
+
+
 async def json_body(request: Request) -> Any:
     """The body decoded by the strict parser of service.inputs (no NaN, no deep nesting, no huge integers)."""
-    return parse_json(await request.body())  # BodyLimit has bounded it already
+    body = await request.body()  # BodyLimit has bounded it already
+    budget = budget_of(request)
+    if len(body) <= INLINE_BODY_BYTES:
+        return _parse_counted(budget, body)
+    return await run_in_threadpool(_parse_counted, budget, body)
+
+
+def _parse_counted(budget: Budget, body: bytes) -> Any:
+    with budget.running():
+        return parse_json(body)
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -116,8 +138,10 @@ def install_error_handlers(app: FastAPI) -> None:
         return document(exc.status, exc.detail, exc.problems, exc.headers)
 
     @app.exception_handler(DemonstrationError)
-    async def demonstrations(_request, exc: DemonstrationError):
-        return document(422, str(exc), [dataclasses.asdict(p) for p in exc.problems])
+    async def demonstrations(_request, exc: DemonstrationError):  # can list a problem per set: a thread's work
+        return await run_in_threadpool(
+            lambda: document(422, str(exc), [dataclasses.asdict(p) for p in exc.problems])
+        )
 
     @app.exception_handler(BodyError)
     async def bad_body(_request, exc: BodyError):  # the path, as a set's places where it points into one

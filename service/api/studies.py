@@ -15,6 +15,7 @@ from service.api.common import (
     HTTPFailure,
     admin,
     allow,
+    budget_of,
     db_of,
     json_body,
     principal,
@@ -48,9 +49,10 @@ def post_study(request: Request, who: Principal = Depends(admin), data: Any = De
     """
     if isinstance(data, dict) and "environment" in data and not isinstance(data["environment"], dict):
         raise HTTPFailure(422, "'environment' must be an inline specification (a mapping with a 'kind')")
-    StudyIn.model_validate(data)  # raises ValidationError: 422 naming the field
     db = db_of(request)
-    definition = studies.parse_study(data, source="request", limits=studies.resource_limits(db.settings))
+    with budget_of(request).running():
+        StudyIn.model_validate(data)  # raises ValidationError: 422 naming the field
+        definition = studies.parse_study(data, source="request", limits=studies.resource_limits(db.settings))
     study, created = studies.create_study(db, definition)
     info = StudyDocument.model_validate(studies.describe_study(db, study.name))
     return JSONResponse(info.model_dump(mode="json"), status_code=201 if created else 200)

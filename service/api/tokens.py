@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, Path, Request
 
-from service.api.common import ERRORS, MAX_ID, admin, db_of
+from service.api.common import BODY_ERRORS, ERRORS, MAX_ID, admin, db_of, json_body, request_body
 from service.api.documents import NewTokenDocument, TokenDocument
 from service.inputs import TokenRequest
 from service.tokens import Principal, create_token, revoke_token
@@ -14,9 +14,18 @@ from service.tokens import Principal, create_token, revoke_token
 router = APIRouter(tags=["tokens"])
 
 
-@router.post("/studies/{name}/tokens", status_code=201, response_model=NewTokenDocument, responses=ERRORS)
-def post_token(name: str, body: TokenRequest, request: Request, who: Principal = Depends(admin)) -> dict[str, Any]:
+@router.post(
+    "/studies/{name}/tokens",
+    status_code=201,
+    response_model=NewTokenDocument,
+    openapi_extra=request_body("TokenRequest", "The token's scope and an optional label."),
+    responses={**ERRORS, **BODY_ERRORS},
+)
+def post_token(
+    name: str, request: Request, who: Principal = Depends(admin), data: Any = Depends(json_body)
+) -> dict[str, Any]:
     """A new submit or read token for the study (admin); the token is in this response only."""
+    body = TokenRequest.model_validate(data)  # the strict parser's and the schema's errors, as every route's
     token, info = create_token(db_of(request), study=name, scope=str(body.scope), label=body.label)
     return {**info, "token": token}
 

@@ -11,7 +11,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 
 import httpx
 import pytest
@@ -20,7 +19,7 @@ import yaml
 from service.api import create_app
 from service.inputs import MAX_JSON_DEPTH, json_depth, parse_json
 from service.store.db import upgrade
-from tests.samples import ADMIN, ROOT, THESIS, bearer, make_settings, row_counts
+from tests.samples import ADMIN, ROOT, THESIS, bearer, make_settings, row_counts, serving
 
 SET = json.loads((THESIS / "participants.jsonl").read_text().splitlines()[0])
 ENVIRONMENT = yaml.safe_load((THESIS / "environment.yaml").read_text())
@@ -238,8 +237,6 @@ def test_broker_down_the_cli_stores_warns_and_exits_0(api, tmp_path):
 
 
 def test_a_slow_study_creation_leaves_every_other_route_answering(tmp_path, monkeypatch):
-    import uvicorn
-
     import service.studies
 
     settings, _ = make_settings(tmp_path, PREFEVAL_ADMIN_TOKEN=ADMIN)
@@ -252,15 +249,7 @@ def test_a_slow_study_creation_leaves_every_other_route_answering(tmp_path, monk
         return real(spec, **options)
 
     monkeypatch.setattr(service.studies, "build_mdp", slow_build)
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=0, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    try:
-        deadline = time.monotonic() + 30
-        while not server.started and time.monotonic() < deadline:
-            time.sleep(0.05)
-        port = server.servers[0].sockets[0].getsockname()[1]
-        base = f"http://127.0.0.1:{port}"
+    with serving(create_app(settings)) as base:
         outcome = {}
 
         def create():
@@ -276,9 +265,6 @@ def test_a_slow_study_creation_leaves_every_other_route_answering(tmp_path, monk
         release.set()
         creator.join(60)
         assert outcome["response"].status_code == 201, outcome["response"].text
-    finally:
-        server.should_exit = True
-        thread.join(10)
 
 
 def test_an_objectworld_of_size_2000_is_refused_at_once_naming_the_limit(api):
