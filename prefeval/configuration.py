@@ -126,10 +126,15 @@ def _one_line(exc: yaml.YAMLError) -> str:
     return f"line {mark.line + 1}, column {mark.column + 1}: " + (f"{context}: " if context else "") + str(problem)
 
 
+_STRING = re.compile(rb'"[^"\\]*+(?:\\.[^"\\]*+)*+"?', re.DOTALL)
+"""A JSON string, or an unterminated one to the end: possessive and never failing once begun,
+so each byte is read once (the backtracking form was quadratic: 80 KB of \\" took 36 s)."""
+
+
 def json_depth(body: bytes) -> int:
-    """How deep the brackets of a JSON text nest, counted outside strings without recursion."""
-    structure = re.sub(rb'"[^"\\]*(?:\\.[^"\\]*)*"', b"", body)
-    codes = np.frombuffer(structure, dtype=np.uint8)
+    """How deep the brackets of a JSON text nest, counted outside strings without recursion,
+    in time linear in the body."""
+    codes = np.frombuffer(_STRING.sub(b"", body), dtype=np.uint8)
     step = np.isin(codes, (ord("["), ord("{"))).astype(np.int64) - np.isin(codes, (ord("]"), ord("}")))
     return int(np.cumsum(step).max(initial=0))
 
