@@ -16,7 +16,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -182,15 +182,18 @@ class Process:
 
 
 class Worker(Process):
-    """One ``prefeval worker --concurrency N`` process."""
+    """One ``prefeval worker --concurrency N`` process, run through ``prefix`` (``ip netns exec NS``) if given."""
 
-    def __init__(self, *, env: Mapping[str, str], cwd: Path, log: Path, concurrency: int = 1) -> None:
+    def __init__(
+        self, *, env: Mapping[str, str], cwd: Path, log: Path, concurrency: int = 1, prefix: Sequence[str] = ()
+    ) -> None:
         super().__init__(log=log, env=env, cwd=cwd)
-        self.concurrency = concurrency
+        self.concurrency, self.prefix = concurrency, list(prefix)
 
     def start(self) -> Worker:
         self.spawn([
-            sys.executable, "-m", "cli.main", "worker", "--concurrency", str(self.concurrency), "--loglevel", "INFO",
+            *self.prefix, sys.executable, "-m", "cli.main", "worker",
+            "--concurrency", str(self.concurrency), "--loglevel", "INFO",
         ])
         return self
 

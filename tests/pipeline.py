@@ -14,6 +14,7 @@ import os
 import signal
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from sqlalchemy import func, select
@@ -76,8 +77,11 @@ class Pipeline:
             assert result.exit_code == 0, result.stdout + result.stderr
         return subprocess.CompletedProcess(["prefeval", *args], result.exit_code, result.stdout, result.stderr)
 
-    def start_worker(self) -> Worker:
-        worker = Worker(env=self.env, cwd=self.tmp_path, log=self.tmp_path / f"worker-{len(self.workers)}.log")
+    def start_worker(self, prefix: Sequence[str] = (), **overrides) -> Worker:
+        """A worker with this pipeline's environment plus ``overrides``, its command after ``prefix``."""
+        env = {**self.env, **{k: str(v) for k, v in overrides.items()}}
+        log = self.tmp_path / f"worker-{len(self.workers)}.log"
+        worker = Worker(env=env, cwd=self.tmp_path, log=log, prefix=prefix)
         self.workers.append(worker.start())
         return worker
 

@@ -11,12 +11,12 @@ from tests.samples import THESIS
 
 
 def through(proxy: TcpProxy, url: str) -> str:
-    """The same URL with its host and port replaced by the proxy's."""
+    """The same URL with its host and port replaced by the proxy's (its address and port)."""
     parts = urlsplit(url)
     user = f"{parts.username}@" if parts.username else ""
     if parts.password:
         user = f"{parts.username}:{parts.password}@"
-    return parts._replace(netloc=f"{user}127.0.0.1:{proxy.port}").geturl()
+    return parts._replace(netloc=f"{user}{proxy.host}:{proxy.port}").geturl()
 
 
 def study_file(folder: Path, name: str, irl: dict | None = None) -> Path:

@@ -15,6 +15,7 @@ import socket
 import sys
 import threading
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 
 from tests.harness import Process, free_port, wait_for
@@ -112,7 +113,7 @@ def _mlflow_environment() -> dict[str, str]:
 
 
 class TcpProxy:
-    """Forwards 127.0.0.1:``port`` to ``target``, from a thread of the test process.
+    """Forwards ``host``:``port`` (127.0.0.1 unless named) to ``target``, from a thread of the test process.
 
     ``stop()`` closes the listening socket (new connections are refused) and cuts every open
     connection. ``start()`` may arm one fault on the client-to-server stream:
@@ -123,11 +124,13 @@ class TcpProxy:
       holding the second bytes is forwarded, the server's replies are dropped, and every
       connection is cut once the server has had time to act on it (a COMMIT whose answer is lost).
 
-    Either leaves the proxy stopped, with ``tripped`` set.
+    Either leaves the proxy stopped, with ``tripped`` set. ``call_before=(arm, trigger, fn)``:
+    on a connection that sent ``arm``, ``fn()`` is called once before the first message holding
+    ``trigger`` is forwarded (a partition made at that moment: the proxy keeps forwarding).
     """
 
-    def __init__(self, target: tuple[str, int], port: int | None = None):
-        self.target = target
+    def __init__(self, target: tuple[str, int], port: int | None = None, host: str = "127.0.0.1"):
+        self.target, self.host = target, host
         self.port = port or free_port()
         self.tripped = threading.Event()
         self._lock = threading.Lock()
@@ -138,13 +141,15 @@ class TcpProxy:
         self._cut_after_seen = 0
         self._seen = 0
         self._lose_reply: tuple[bytes, bytes] | None = None
+        self._call_before: tuple[bytes, bytes, Callable[[], None]] | None = None
 
     @property
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
     def start(
-        self, *, cut_before: bytes | tuple[bytes, int] | None = None, lose_reply: tuple[bytes, bytes] | None = None
+        self, *, cut_before: bytes | tuple[bytes, int] | None = None, lose_reply: tuple[bytes, bytes] | None = None,
+        call_before: tuple[bytes, bytes, Callable[[], None]] | None = None,
     ) -> TcpProxy:
         assert not self.running
         if isinstance(cut_before, bytes):
@@ -152,11 +157,12 @@ class TcpProxy:
         self._cut_before, self._cut_after_seen = cut_before if cut_before else (None, 0)
         self._seen = 0
         self._lose_reply = lose_reply
+        self._call_before = call_before
         self.tripped.clear()
         self._stopping.clear()
         listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        listener.bind(("127.0.0.1", self.port))
+        listener.bind((self.host, self.port))
         listener.listen(64)
         listener.settimeout(0.1)
         self._thread = threading.Thread(target=self._serve, args=(listener,), name=f"proxy-{self.port}", daemon=True)
@@ -223,6 +229,15 @@ class TcpProxy:
                         sink.sendall(data)
                     threading.Timer(0.5, self.stop).start()  # the server acts; its answer never arrives
                     continue
+            if upstream and self._call_before and not self.tripped.is_set():
+                arm, trigger, call = self._call_before
+                state["seen_arm"] = state.get("seen_arm") or arm in data
+                if state["seen_arm"] and trigger in data:
+                    with self._lock:
+                        first = not self.tripped.is_set()
+                        self.tripped.set()
+                    if first:
+                        call()
             if not upstream and state["deaf"]:
                 continue
             try:
