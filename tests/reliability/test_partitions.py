@@ -1,28 +1,34 @@
-"""Fault 6: a worker on a host of its own, partitioned from the database or the broker.
+"""Fault 6: a worker (or the API) on a host of its own, partitioned from the database or the broker.
 
 The other fault tests run every process on one loopback, where a fault is a process killed
 or a server stopped. Here the worker runs in a network namespace (tests/reliability/netns.py)
 reaching PostgreSQL, MLflow and Redis only through proxies on its links, and a cut stalls its
-connections as a pulled cable does: nothing is reset, the worker does not know.
+connections as a pulled cable does: nothing is reset, the worker does not know. The table of
+cuts and outcomes is in docs/reliability.md (Partitions).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
+import sys
 import time
+import urllib.error
+import urllib.request
 
 import pytest
 
-from tests.harness import Worker
+from tests.harness import Process, Worker, free_port
 from tests.pipeline import Pipeline, write_sets
 from tests.reliability import netns
 from tests.reliability.helpers import SLOW_IRL, assert_once_each, assert_one_run_each, study_file
-from tests.samples import thesis_sets
+from tests.samples import row_counts, thesis_sets
 
 pytestmark = pytest.mark.slow
 
 LEASE = 4
+ADMIN = "admin-token-of-the-partition-test"
 
 
 @pytest.fixture
@@ -177,3 +183,62 @@ def test_a_worker_cut_from_postgres_while_it_stores_stores_once_when_back(
     p.wait_in_mlflow(len(sets))
     assert_one_run_each(mlflow_server, study, p.stored_results(study))
     assert other.poll() is None
+
+
+def test_the_api_cut_from_postgres_mid_submit_writes_the_batch_whole_or_not_at_all(
+    hosts, pipeline, mlflow_server, tmp_path
+):
+    import httpx
+
+    p = pipeline(PREFEVAL_ADMIN_TOKEN=ADMIN)
+    study = "partition-api"
+    p.invoke("study", "create", str(study_file(tmp_path, study)))
+    host = hosts()
+    env = {
+        **p.env,
+        "PREFEVAL_DATABASE_URL": host.url_to(
+            "db", p.environ["PREFEVAL_DATABASE_URL"], call_before=(b"", b"INSERT INTO jobs", lambda: host.cut("db"))
+        ),
+        "PREFEVAL_BROKER_URL": host.url_to("broker", p.environ["PREFEVAL_BROKER_URL"]),
+    }
+    port = free_port()
+    api = Process(log=tmp_path / "api.log", env=env, cwd=tmp_path)
+    serve = ["serve", "--host", host.there("db"), "--port", str(port)]
+    api.spawn([*host.prefix(), sys.executable, "-m", "cli.main", *serve])
+    url = f"http://{host.there('db')}:{port}"  # this machine reaches the namespace's address over the veth
+    try:
+        p.wait_for(lambda: _answers(f"{url}/health"), 60, "the API in the namespace")
+        sets = thesis_sets()
+        body = json.dumps([s.to_json() for s in sets])
+        headers = {"Authorization": f"Bearer {ADMIN}", "Content-Type": "application/json"}
+        before = row_counts(p.db)
+        with pytest.raises(httpx.ReadTimeout):  # the API's transaction stalls at its INSERT INTO jobs
+            httpx.post(f"{url}/studies/{study}/batches", content=body, headers=headers, timeout=5)
+        assert host.proxies[0].tripped.is_set()
+        assert row_counts(p.db) == before, "nothing of the open transaction is visible"
+
+        host.restore("db")
+        time.sleep(3)  # the stalled transaction goes on (its request's client gone), or is dropped
+        after = row_counts(p.db)
+        grown = {table: after[table] - before[table] for table in after if after[table] != before[table]}
+        assert grown in ({}, {"batches": 1, "participants": 3, "demonstration_sets": 3, "jobs": 3}), grown
+        p.start_worker()
+        again = httpx.post(f"{url}/studies/{study}/batches", content=body, headers=headers, timeout=30)
+        assert again.status_code == 202, again.text
+        assert len(again.json()["new_job_ids"]) == (3 if grown == {} else 0), (grown, again.text)
+        jobs = p.wait_all_finished(len(sets), timeout=120)
+        assert_once_each(p, jobs, len(sets))
+        p.wait_in_mlflow(len(sets))
+        assert_one_run_each(mlflow_server, study, p.stored_results(study))
+    finally:
+        api.kill()
+
+
+def _answers(url: str) -> bool:
+    try:
+        urllib.request.urlopen(url, timeout=2).close()
+    except urllib.error.HTTPError:
+        return True  # it answers, whatever it says
+    except OSError:
+        return False
+    return True
