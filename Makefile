@@ -32,10 +32,11 @@ install: $(VENV)/.installed
 
 # --durations=25: the slowest set-ups and tests, printed at every run, so a slow one shows.
 # -n $(TEST_PROCESSES): pytest-xdist, a test file to each process at a time (--dist loadfile:
-# a module's fixtures are made once); most of the suite waits on servers, workers and
-# subprocesses, so two processes on two cores take about half the time. TEST_PROCESSES=0
-# runs in one process. Each process has a Redis database of its own (tests/conftest.py).
-TEST_PROCESSES ?= 2
+# a module's fixtures are made once). Most of the suite waits on servers, workers and
+# subprocesses, so even on two cores three processes beat two (on a quiet 2-core machine:
+# 4 min 18 s to 4 min 38 s, against 5 min 20 s with two). TEST_PROCESSES=0 runs in one
+# process. Each process has a Redis database of its own (tests/conftest.py), at most 4.
+TEST_PROCESSES ?= 3
 XDIST = $(if $(filter 0,$(TEST_PROCESSES)),,-n $(TEST_PROCESSES) --dist loadfile)
 test: install
 	$(BIN)/python -m pytest $(XDIST) --durations=25 $(PYTEST_ARGS)

@@ -24,7 +24,7 @@ TIERS = {"prefeval": "unit", "cli": "unit", "service": "service", "e2e": "e2e", 
 SLOWEST_FIRST = ("reliability", "e2e", "browser", "service", "cli", "prefeval")
 """The order the folders run in: those whose tests wait longest on servers and workers first,
 and before them any file with a test marked ``slow``, so that under pytest-xdist (``make
-test``: two processes, a file each at a time) no long file is left running alone at the end."""
+test``: three processes, a file each at a time) no long file is left running alone at the end."""
 
 
 def _folder(item) -> str:
