@@ -170,7 +170,7 @@ def test_another_studys_ids_take_as_long_as_missing_ones(served, route):
                 response = served.get(f"/{route}/{ident}", headers=theirs)
                 timings[kind].append(time.perf_counter() - start)
                 assert response.status_code == 404
-        # The lower quartile: the load of a busy machine (the suite runs two processes) only
+        # The lower quartile: the load of a busy machine (the suite runs three processes) only
         # adds time, so it moves the medians more than the faster requests.
         return tuple(statistics.quantiles(timings[k], n=4)[0] * 1000 for k in ("foreign", "missing"))
 
