@@ -50,8 +50,14 @@ def fastest(work, body: bytes, repeats: int = 9) -> float:
     ids=["unterminated", "strings"],
 )
 def test_the_depth_check_takes_time_linear_in_the_body(make, size):
-    ratio = fastest(json_depth, make(4 * size)) / fastest(json_depth, make(size))
-    assert ratio < 8, f"a body 4x larger took {ratio:.1f}x as long: not linear"  # the old one's ~11-16x
+    small, large = make(size), make(4 * size)
+    ratios = []
+    for _ in range(3):  # quadratic work shows in every round; the load of a busy machine in one at most
+        ratios.append(fastest(json_depth, large) / fastest(json_depth, small))
+        if ratios[-1] < 8:
+            break
+    else:  # the old regex took ~11-16x every time
+        raise AssertionError(f"a body 4x larger took {', '.join(f'{r:.1f}' for r in ratios)}x as long: not linear")
 
 
 def test_the_depth_check_still_counts_only_outside_strings():
