@@ -178,3 +178,15 @@ def serving(app) -> Iterator[str]:
     finally:
         server.should_exit = True
         thread.join(10)
+
+
+def holds_in_a_round(measure, holds, *, what: str, rounds: int = 3):
+    """The first of up to ``rounds`` measurements for which ``holds`` is true, for checks of
+    time on a shared machine: what the check is after (quadratic work, a timing oracle) shows
+    in every round, a burst of load in one at most. Fails naming every round's measurement."""
+    seen = []
+    for _ in range(rounds):
+        seen.append(measure())
+        if holds(seen[-1]):
+            return seen[-1]
+    raise AssertionError(f"{what} in every round: {seen}")

@@ -16,7 +16,7 @@ from service.api.common import MAX_ID
 from service.jobs import submit_batch
 from service.studies import create_study, parse_study
 from service.tokens import create_token
-from tests.samples import ADMIN, bearer, make_settings, study_document, thesis_sets
+from tests.samples import ADMIN, bearer, holds_in_a_round, make_settings, study_document, thesis_sets
 
 SAMPLES = 48
 """Interleaved requests of each kind in the timing test (the issue's probe used 20)."""
@@ -172,14 +172,11 @@ def test_another_studys_ids_take_as_long_as_missing_ones(served, route):
                 assert response.status_code == 404
         # The lower quartile: the load of a busy machine (the suite runs three processes) only
         # adds time, so it moves the medians more than the faster requests.
-        return tuple(statistics.quantiles(timings[k], n=4)[0] * 1000 for k in ("foreign", "missing"))
-
-    rounds = []
-    for _ in range(3):  # an oracle shows in every round; a burst of load in one at most
-        foreign_ms, missing_ms = lower_quartiles()
-        rounds.append((round(foreign_ms, 2), round(missing_ms, 2)))
+        foreign_ms, missing_ms = (statistics.quantiles(timings[k], n=4)[0] * 1000 for k in timings)
         print(f"{route}: another study's {foreign_ms:.2f} ms, missing {missing_ms:.2f} ms (lower quartiles)")
-        if abs(foreign_ms - missing_ms) <= max(0.25 * missing_ms, 1.0):
-            break
-    else:
-        raise AssertionError(f"another study's ids and missing ones differ in every round (ms): {rounds}")
+        return foreign_ms, missing_ms
+
+    holds_in_a_round(
+        lower_quartiles, lambda ms: abs(ms[0] - ms[1]) <= max(0.25 * ms[1], 1.0),
+        what="another study's ids and missing ones differ (ms)",
+    )

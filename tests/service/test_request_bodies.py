@@ -18,7 +18,7 @@ from service.api import create_app
 from service.errors import LimitExceeded
 from service.inputs import Budget, json_depth, parse_json
 from service.store.db import upgrade
-from tests.samples import ADMIN, THESIS, bearer, make_settings, serving
+from tests.samples import ADMIN, THESIS, bearer, holds_in_a_round, make_settings, serving
 
 ENVIRONMENT = yaml.safe_load((THESIS / "environment.yaml").read_text())
 ACTIONS = ["Down", "Up", "Right", "Left"]
@@ -51,13 +51,10 @@ def fastest(work, body: bytes, repeats: int = 9) -> float:
 )
 def test_the_depth_check_takes_time_linear_in_the_body(make, size):
     small, large = make(size), make(4 * size)
-    ratios = []
-    for _ in range(3):  # quadratic work shows in every round; the load of a busy machine in one at most
-        ratios.append(fastest(json_depth, large) / fastest(json_depth, small))
-        if ratios[-1] < 8:
-            break
-    else:  # the old regex took ~11-16x every time
-        raise AssertionError(f"a body 4x larger took {', '.join(f'{r:.1f}' for r in ratios)}x as long: not linear")
+    holds_in_a_round(  # the old regex took ~11-16x every time
+        lambda: fastest(json_depth, large) / fastest(json_depth, small), lambda ratio: ratio < 8,
+        what="a body 4x larger took this many times as long, not linear",
+    )
 
 
 def test_the_depth_check_still_counts_only_outside_strings():
