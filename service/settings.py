@@ -297,6 +297,7 @@ def _explain(exc: ValidationError, environ: Mapping[str, str]) -> str:
     return "; ".join(lines)
 
 
+_WHITESPACE = re.compile(r"\s")
 _SCHEME = re.compile(r"[A-Za-z][A-Za-z0-9+.\-]*://")
 # ?password=…, &auth_token=…, libpq's password='…': the value, quoted or to the next '&' or space.
 _NAMED_SECRET = re.compile(
@@ -339,7 +340,7 @@ def hide_passwords(text: str) -> str:
 
 
 def _token_end(text: str, start: int) -> int:
-    match = re.compile(r"\s").search(text, start)
+    match = _WHITESPACE.search(text, start)
     return match.start() if match else len(text)
 
 
