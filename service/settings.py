@@ -363,7 +363,17 @@ class MaskSecrets(logging.Filter):
             message = record.getMessage()
         except Exception:  # a malformed record is logging's to report, unmasked parts left out
             message = str(record.msg)
-        record.msg, record.args = hide_passwords(message), ()
+        masked = hide_passwords(message)
+        if masked != message:
+            # Keep the arguments where masking them one by one is enough: some formatters read
+            # them (uvicorn's access log unpacks five); else the masked message alone.
+            record.msg, record.args = _masked_arguments(record.msg), _masked_arguments(record.args)
+            try:
+                rest = record.getMessage() != masked
+            except Exception:
+                rest = True
+            if rest:
+                record.msg, record.args = masked, ()
         if record.exc_info and not record.exc_text:
             record.exc_text = logging.Formatter().formatException(record.exc_info)
         if record.exc_text:
@@ -371,6 +381,18 @@ class MaskSecrets(logging.Filter):
         if record.stack_info:
             record.stack_info = hide_passwords(record.stack_info)
         return True
+
+
+def _masked_arguments(value: Any) -> Any:
+    """A record's message or arguments with each string that holds a password masked; other
+    values kept as they are (a ``%d`` still gets its number)."""
+    if isinstance(value, tuple):
+        return tuple(_masked_arguments(item) for item in value)
+    if isinstance(value, dict):
+        return {key: _masked_arguments(item) for key, item in value.items()}
+    text = value if isinstance(value, str) else str(value)
+    masked = hide_passwords(text)
+    return value if masked == text else masked
 
 
 _MASKING = MaskSecrets()

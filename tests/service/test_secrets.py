@@ -207,6 +207,21 @@ def test_the_log_filter_masks_message_arguments_and_traceback():
     assert "S3cr" not in text and text.count("postgresql://lab:***@db/p") == 3, text
 
 
+
+def test_the_log_filter_keeps_the_arguments_formatters_read():
+    """uvicorn's access formatter unpacks a record's five arguments: a record with no password
+    keeps them, and one whose password is in an argument keeps its shape, masked."""
+    plain = logging.LogRecord("uvicorn.access", logging.INFO, __file__, 1, '%s - "%s %s HTTP/%s" %d',
+                              ("127.0.0.1:5", "GET", "/health", "1.1", 200), None)
+    assert MaskSecrets().filter(plain) and plain.args == ("127.0.0.1:5", "GET", "/health", "1.1", 200)
+    url = "redis://:2024/S3cr@broker:6379/0"
+    secret = logging.LogRecord("t", logging.INFO, __file__, 1, "%s took %d ms", (url, 12), None)
+    assert MaskSecrets().filter(secret)
+    assert secret.args == ("redis://:***@broker:6379/0", 12)
+    assert secret.getMessage() == "redis://:***@broker:6379/0 took 12 ms"
+    split = logging.LogRecord("t", logging.INFO, __file__, 1, "postgresql://lab:%s@db/p", ("2024/S3cr",), None)
+    assert MaskSecrets().filter(split) and "S3cr" not in split.getMessage()
+
 # -- a fault run: nothing of the password, the host or the database reaches a caller -----------
 DB_PASSWORD, BROKER_PASSWORD = "2024/S3cr#t@x", "2024/Br0k#r@y"
 DB_HOST, BROKER_HOST, DB_USER, DB_NAME = "db-internal.example", "broker-internal.example", "fault_user", "fault_db"
