@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
-import numpy as np
 import yaml
 
 from prefeval.errors import ConfigError
+from prefeval.json_text import scan
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
@@ -126,17 +125,10 @@ def _one_line(exc: yaml.YAMLError) -> str:
     return f"line {mark.line + 1}, column {mark.column + 1}: " + (f"{context}: " if context else "") + str(problem)
 
 
-_STRING = re.compile(rb'"[^"\\]*+(?:\\.[^"\\]*+)*+"?', re.DOTALL)
-"""A JSON string, or an unterminated one to the end: possessive and never failing once begun,
-so each byte is read once (the backtracking form was quadratic: 80 KB of \\" took 36 s)."""
-
-
 def json_depth(body: bytes) -> int:
     """How deep the brackets of a JSON text nest, counted outside strings without recursion,
-    in time linear in the body."""
-    codes = np.frombuffer(_STRING.sub(b"", body), dtype=np.uint8)
-    step = np.isin(codes, (ord("["), ord("{"))).astype(np.int64) - np.isin(codes, (ord("]"), ord("}")))
-    return int(np.cumsum(step).max(initial=0))
+    in time linear in the body (``prefeval.json_text.scan``)."""
+    return scan(body).max_depth
 
 
 def read_yaml(path: str | Path, *, what: str, error: type[Exception] = ConfigError) -> Any:

@@ -32,7 +32,8 @@ from pydantic import (
     model_validator,
 )
 
-from prefeval.configuration import LEARNERS, MAX_SEED_ENSEMBLE, REWARD_INPUTS, SOLVERS, json_depth
+from prefeval import json_text
+from prefeval.configuration import LEARNERS, MAX_SEED_ENSEMBLE, REWARD_INPUTS, SOLVERS
 from prefeval.demonstrations import PREFERENCES, DemonstrationError, DemonstrationProblem, RawDemonstrationSet
 from prefeval.errors import PrefevalError
 from prefeval.verdict import (
@@ -128,13 +129,18 @@ def parse_json(body: bytes, *, max_depth: int = MAX_JSON_DEPTH) -> Any:
     """Decode a request body; refuse deep nesting, NaN, infinities, huge integers and bad strings."""
     if not body.strip():
         raise BodyError("the request needs a JSON body")
-    depth = json_depth(body)
-    if depth > max_depth:
-        raise BodyError(f"the JSON body is nested {depth} levels deep; the limit is {max_depth}")
+    if (nul := body.find(b"\x00")) >= 0:  # never in UTF-8 JSON; UTF-16 and 32 hold them
+        raise BodyError(f"the body is not UTF-8 JSON text (a NUL byte at byte {nul}); send UTF-8 (RFC 8259)")
+    structure = json_text.scan(body)
+    if structure.max_depth > max_depth:
+        raise BodyError(f"the JSON body is nested {structure.max_depth} levels deep; the limit is {max_depth}")
     spend()
     try:
-        # parse_constant/parse_int keep NaN and long integers as markers for check_json to name.
-        data = json.loads(body, parse_int=_parse_int, parse_constant=float)
+        # parse_constant/parse_int keep NaN and long integers as markers for check_json to name;
+        # in pieces, so that no one call holds the interpreter (every route waits on it).
+        data = json_text.loads(
+            body, structure=structure, between=spend, parse_int=_parse_int, parse_constant=float
+        )
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise BodyError(f"the body is not valid JSON ({exc})") from None
     except RecursionError:  # the depth count above makes this unreachable; never a 500

@@ -16,8 +16,9 @@ import httpx
 import pytest
 import yaml
 
+from prefeval.configuration import json_depth
 from service.api import create_app
-from service.inputs import MAX_JSON_DEPTH, json_depth, parse_json
+from service.inputs import MAX_JSON_DEPTH, parse_json
 from service.store.db import upgrade
 from tests.samples import ADMIN, ROOT, THESIS, bearer, make_settings, row_counts, serving
 
@@ -84,6 +85,13 @@ def test_a_5000_digit_integer_is_422_not_500(api):
     refused(post_raw(api, body), 422, "metadata.n", "64-bit")
     over = json.dumps({"participant": "P", "trajectories": [{"states": [2**63]}]})
     refused(post_raw(api, over), 422, "64-bit")
+
+
+def test_a_body_that_is_not_utf8_json_is_422_naming_the_byte(api):
+    before = row_counts(api.db)
+    refused(post_raw(api, json.dumps(SET).encode("utf-16")), 422, "not UTF-8 JSON text", "NUL byte at byte")
+    refused(post_raw(api, json.dumps(SET).encode()[:20] + b"\x00" + json.dumps(SET).encode()[20:]), 422, "byte 20")
+    assert row_counts(api.db) == before
 
 
 def test_nesting_100000_deep_is_refused_before_the_decoder_recurses(api):
