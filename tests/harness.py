@@ -212,3 +212,75 @@ class Worker(Process):
             line.strip() for line in self.text().splitlines()
             if re.search(r"(WARNING|ERROR|CRITICAL)/", line) or line.startswith("Traceback")
         ]
+
+
+class ApiServer(Process):
+    """One ``prefeval serve`` process on a free port of this machine."""
+
+    def __init__(self, *, env: Mapping[str, str], cwd: Path, log: Path) -> None:
+        super().__init__(log=log, env=env, cwd=cwd)
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout: float = 60) -> ApiServer:
+        import urllib.error
+        import urllib.request
+
+        self.spawn([sys.executable, "-m", "cli.main", "serve", "--port", str(self.port)])
+
+        def answers() -> bool:
+            assert self.running, f"prefeval serve exited:\n{self.tail()}"
+            try:
+                with urllib.request.urlopen(f"{self.url}/health", timeout=2):
+                    return True
+            except urllib.error.HTTPError:
+                return True  # degraded is an answer
+            except OSError:
+                return False
+
+        wait_for(answers, timeout=timeout, what="prefeval serve to answer", describe=self.tail, interval=0.1)
+        return self
+
+
+def _poll(url: str, interval: float, ready, stop, out) -> None:
+    import httpx
+
+    latencies = []
+    with httpx.Client(timeout=60) as client:
+        client.get(url)
+        ready.set()
+        while not stop.is_set():
+            started = time.perf_counter()
+            client.get(url)
+            latencies.append(time.perf_counter() - started)
+            time.sleep(interval)
+    out.put(latencies)
+
+
+def latencies_while(
+    url: str, work: Callable[[], T], *, interval: float = 0.01, settle: float = 0.2
+) -> tuple[T, list[float]]:
+    """``work()``'s result, and the latency of each GET of ``url`` that another process made
+    meanwhile (every ``interval`` seconds, from ``settle`` seconds before to after): what any
+    caller of the server saw while ``work`` ran, with no share of this process's interpreter."""
+    import multiprocessing
+
+    spawn = multiprocessing.get_context("spawn")  # no fork of a process with threads
+    ready, stop, out = spawn.Event(), spawn.Event(), spawn.Queue()
+    poller = spawn.Process(target=_poll, args=(url, interval, ready, stop, out))
+    poller.start()
+    try:
+        assert ready.wait(60), "the poller never reached the server"
+        time.sleep(settle)
+        result = work()
+        time.sleep(settle)
+    finally:
+        stop.set()
+    latencies = out.get(timeout=60)
+    poller.join(30)
+    return result, sorted(latencies)
+
+
+def quantile(sorted_values: Sequence[float], q: float) -> float:
+    """The ``q`` quantile of already sorted values (the nearest rank below)."""
+    return sorted_values[int(q * (len(sorted_values) - 1))]

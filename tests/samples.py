@@ -31,6 +31,18 @@ REDIS = os.environ.get("PREFEVAL_TEST_REDIS", "redis://127.0.0.1:6379")
 ADMIN = "admin-secret-for-tests"
 
 
+def unterminated_escapes(pairs: int) -> bytes:
+    """Issue 19's hostile body: an unterminated string of escaped quotes (each ``"`` was a new
+    start for the old nesting regex, quadratic)."""
+    return b'{"participant": "' + b'\\"' * pairs
+
+
+def thesis_batch(count: int) -> bytes:
+    """A legal batch body: ``count`` participants of 100 thesis-map trajectories each."""
+    one = [{"actions": ["Down", "Up", "Right", "Left"]}] * 100
+    return json.dumps([{"participant": f"p{i}", "trajectories": one} for i in range(count)]).encode()
+
+
 def make_settings(tmp_path: Path, **overrides):
     """Settings for a test: everything under tmp_path unless overridden (environment variable
     names). The MLflow store there starts as a copy of an initialised one (``mlflow_store``)."""

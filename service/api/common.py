@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import logging
 from typing import Any
@@ -200,11 +201,39 @@ def install_error_handlers(app: FastAPI) -> None:
         return document(422, "; ".join(p["reason"] for p in problems) or "invalid request", problems)
 
 
+class CollectionPause:
+    """The garbage collector's automatic passes held off while large bodies are handled.
+
+    A full pass walks every live object and holds the interpreter meanwhile: with a 4.6 MB
+    batch's parsed objects alive, passes of 100-230 ms came every second or so, and no route
+    answered during one (``/health`` p99 320 ms). Parsed JSON holds no reference cycles, so
+    nothing waits on the collector; it resumes when the last large request has answered.
+    Counted, for large requests that overlap; one event loop runs them all, hence no lock."""
+
+    def __init__(self) -> None:
+        self.holders = 0
+        self._resume = False
+
+    def hold(self) -> None:
+        if self.holders == 0:
+            self._resume = gc.isenabled()
+            gc.disable()
+        self.holders += 1
+
+    def release(self) -> None:
+        self.holders -= 1
+        if self.holders == 0 and self._resume:
+            gc.enable()
+
+
 class BodyLimit:
-    """Refuse bodies over ``max_bytes`` with 413, by Content-Length or while streaming."""
+    """Refuse bodies over ``max_bytes`` with 413, by Content-Length or while streaming; hold
+    the collector off (``CollectionPause``) from a body over INLINE_BODY_BYTES until the answer
+    starts (not through the embedded mode's jobs, which run after it)."""
 
     def __init__(self, app, max_bytes: int):
         self.app, self.max_bytes = app, max_bytes
+        self.pause = CollectionPause()
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -213,7 +242,19 @@ class BodyLimit:
         length = headers.get(b"content-length")
         if length is not None and (not length.isdigit() or int(length) > self.max_bytes):
             return await self._refuse(send)
-        seen = 0
+        seen, holding = 0, False
+
+        def hold() -> None:
+            nonlocal holding
+            if not holding:
+                holding = True
+                self.pause.hold()
+
+        def release() -> None:
+            nonlocal holding
+            if holding:
+                holding = False
+                self.pause.release()
 
         async def limited_receive():
             nonlocal seen
@@ -222,12 +263,22 @@ class BodyLimit:
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
                     raise _TooLarge()
+                if seen > INLINE_BODY_BYTES:
+                    hold()
             return message
 
+        async def answering_send(message):
+            if message["type"] == "http.response.start":
+                release()
+            await send(message)
+
         try:
-            await self.app(scope, limited_receive, send)
+            await self.app(scope, limited_receive, answering_send)
         except _TooLarge:
+            release()
             await self._refuse(send)
+        finally:
+            release()
 
     async def _refuse(self, send):
         body = json.dumps(

@@ -6,33 +6,29 @@ the nesting check's regular expression backtracked quadratically on the event lo
 
 from __future__ import annotations
 
-import json
-import threading
 import time
 
 import httpx
 import pytest
 import yaml
 
+from prefeval.configuration import json_depth
 from service.api import create_app
 from service.errors import LimitExceeded
-from service.inputs import Budget, json_depth, parse_json
+from service.inputs import Budget, parse_json
 from service.store.db import upgrade
-from tests.samples import ADMIN, THESIS, bearer, holds_in_a_round, make_settings, serving
+from tests.harness import ApiServer, command_environment, latencies_while, quantile
+from tests.samples import (
+    ADMIN,
+    THESIS,
+    bearer,
+    holds_in_a_round,
+    make_settings,
+    thesis_batch,
+    unterminated_escapes,
+)
 
 ENVIRONMENT = yaml.safe_load((THESIS / "environment.yaml").read_text())
-ACTIONS = ["Down", "Up", "Right", "Left"]
-
-
-def escapes(pairs: int) -> bytes:
-    """An unterminated string of escaped quotes: each ``"`` was a new start for the old regex."""
-    return b'{"participant": "' + b'\\"' * pairs
-
-
-def sets(count: int) -> bytes:
-    """A legal batch: ``count`` participants of 100 trajectories each."""
-    one = [{"actions": ACTIONS}] * 100
-    return json.dumps([{"participant": f"p{i}", "trajectories": one} for i in range(count)]).encode()
 
 
 def fastest(work, body: bytes, repeats: int = 9) -> float:
@@ -46,7 +42,8 @@ def fastest(work, body: bytes, repeats: int = 9) -> float:
 
 @pytest.mark.parametrize(
     ("make", "size"),
-    [(escapes, 2000), (lambda n: b"[" + b'"\\\\", ' * n + b"1]", 100_000)],  # the old regex: 0.1 s, then 1.3 s
+    # The old regex: 0.1 s, then 1.3 s.
+    [(unterminated_escapes, 2000), (lambda n: b"[" + b'"\\\\", ' * n + b"1]", 100_000)],
     ids=["unterminated", "strings"],
 )
 def test_the_depth_check_takes_time_linear_in_the_body(make, size):
@@ -58,7 +55,7 @@ def test_the_depth_check_takes_time_linear_in_the_body(make, size):
 
 
 def test_the_depth_check_still_counts_only_outside_strings():
-    assert json_depth(escapes(1000)) == 1  # everything after the open quote is the string
+    assert json_depth(unterminated_escapes(1000)) == 1  # everything after the open quote is the string
     assert json_depth(b'[["\\\\"], ["\\"]]"]]') == 2
     assert json_depth(b'["\\\\\\"[[[", [[]]]') == 3
 
@@ -66,10 +63,10 @@ def test_the_depth_check_still_counts_only_outside_strings():
 def test_a_spent_budget_refuses_naming_its_setting():
     budget = Budget(1e-9)
     with pytest.raises(LimitExceeded, match="PREFEVAL_MAX_REQUEST_SECONDS"), budget.running():
-        parse_json(sets(20))
+        parse_json(thesis_batch(20))
     assert budget.spent > 0
     with Budget(60).running():
-        assert len(parse_json(sets(20))) == 20
+        assert len(parse_json(thesis_batch(20))) == 20
 
 
 def test_the_api_refuses_a_body_over_its_cpu_budget_and_writes_nothing(tmp_path):
@@ -111,41 +108,39 @@ def test_the_token_route_answers_body_errors_like_every_other_route(tmp_path):
 
 
 def test_health_answers_while_hostile_and_large_bodies_are_checked(tmp_path, redis_url):
-    """/health polled while the issue's bodies are posted: its p99 stays far under the seconds
-    each one held the loop (80 KB: 35-40 s; 2 MB would have been hours; 1000 sets: 5-7 s)."""
-    settings, _ = make_settings(tmp_path, PREFEVAL_ADMIN_TOKEN=ADMIN, PREFEVAL_BROKER_URL=redis_url)
+    """``prefeval serve`` in a process of its own, /health polled from another while the issue's
+    bodies are posted. Before: 80 KB froze every route 35-40 s, 9.8 MB for hours; the legal
+    bodies gave p99 320-600 ms (single parser calls, full collections, /health's own probes)."""
+    settings, environ = make_settings(tmp_path, PREFEVAL_ADMIN_TOKEN=ADMIN, PREFEVAL_BROKER_URL=redis_url)
     upgrade(settings)
-    with serving(create_app(settings)) as base:
+    server = ApiServer(env=command_environment(environ), cwd=tmp_path, log=tmp_path / "api.log").start()
+    try:
+        base = server.url
         study = {"name": "a", "environment": ENVIRONMENT, "reward_observability": "full"}
         assert httpx.post(f"{base}/studies", json=study, headers=bearer(ADMIN), timeout=60).status_code == 201
         token = httpx.post(f"{base}/studies/a/tokens", json={"scope": "submit"}, headers=bearer(ADMIN)).json()["token"]
         headers = {**bearer(token), "Content-Type": "application/json"}
-        report = {}
-        for name, body, status in (
-            ("80 KB of \\\"", escapes(40_000), 422),
-            ("2 MB of \\\"", escapes(1_000_000), 422),
-            ("300 sets x 100 trajectories", sets(300), 202),
-        ):
-            latencies, stop = [], threading.Event()
+        cases = (
+            ("80 KB of \\\"", unterminated_escapes(40_000), 422),
+            ("2 MB of \\\"", unterminated_escapes(1_000_000), 422),
+            ("2 MB list of integers", b"[" + b"1," * 1_000_000 + b"1]", 422),
+            ("300 sets x 100 trajectories", thesis_batch(300), 202),
+        )
 
-            def poll(latencies=latencies, stop=stop):
-                with httpx.Client(timeout=60) as client:
-                    while not stop.is_set():
-                        started = time.perf_counter()
-                        assert client.get(f"{base}/health").status_code == 200
-                        latencies.append(time.perf_counter() - started)
-                        time.sleep(0.01)
+        def measure() -> dict[str, float]:
+            p99s = {}
+            for name, body, status in cases:
+                def post(body=body):
+                    return httpx.post(f"{base}/studies/a/batches", content=body, headers=headers, timeout=120)
 
-            poller = threading.Thread(target=poll)
-            poller.start()
-            time.sleep(0.2)
-            answer = httpx.post(f"{base}/studies/a/batches", content=body, headers=headers, timeout=120)
-            time.sleep(0.2)
-            stop.set()
-            poller.join(60)
-            assert answer.status_code == status, (name, answer.text[:300])
-            latencies.sort()
-            report[name] = (latencies[len(latencies) // 2], latencies[int(0.99 * (len(latencies) - 1))])
-        print({name: f"p50 {p50 * 1000:.0f} ms, p99 {p99 * 1000:.0f} ms" for name, (p50, p99) in report.items()})
-        # The issue's target is p99 < 100 ms; this 2-core machine is shared, hence the margin.
-        assert all(p99 < 1.5 for _, p99 in report.values()), report
+                answer, latencies = latencies_while(f"{base}/health", post)
+                assert answer.status_code == status, (name, answer.text[:300])
+                p99s[name] = quantile(latencies, 0.99)
+            print({name: f"p99 {p99 * 1000:.0f} ms" for name, p99 in p99s.items()})
+            return p99s
+
+        # The issue's target is p99 < 100 ms, met on a quiet machine (bench/health_under_load.py);
+        # this suite shares two cores among three processes, hence the margin.
+        holds_in_a_round(measure, lambda p99s: max(p99s.values()) < 0.25, what="/health's p99 was over 250 ms")
+    finally:
+        server.stop()
