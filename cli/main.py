@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import sys
 import traceback
@@ -175,17 +176,19 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
     if as_json:
         evaluations = evaluate_sets(mdp=mdp, demonstrations=sets, config=config, spec=spec)
     else:
-        with click.progressbar(
-            length=config.irl.iterations, label=f"IRL, {len(sets)} participant(s)", file=sys.stderr
-        ) as bar:
+        # By participant, as they converge: the iteration cap is a bound, not an estimate (a 5 s
+        # run showed 1 % and 4 min 35 s left). Deep MaxEnt learns every seed of each in one batch.
+        seeds = config.seed_ensemble if config.learner == "demonstrations" else 1
+        with click.progressbar(length=len(sets), label="IRL, participants converged", file=sys.stderr) as bar:
             done = [0]
 
             def progress(iteration: int, active: int) -> None:
-                bar.update(iteration - done[0])
-                done[0] = iteration
+                converged = min(len(sets), max(done[0], len(sets) - math.ceil(active / seeds)))
+                bar.update(converged - done[0])
+                done[0] = converged
 
             evaluations = evaluate_sets(mdp=mdp, demonstrations=sets, config=config, progress=progress, spec=spec)
-            bar.update(config.irl.iterations - done[0])
+            bar.update(len(sets) - done[0])
 
     if as_json:
         for e in evaluations:

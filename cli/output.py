@@ -53,6 +53,15 @@ def interval(low: float | None, high: float | None, digits: int = 6) -> str:
     return low_text if low_text == high_text else f"{low_text}..{high_text}"
 
 
+def duration_text(seconds: float) -> str:
+    """``45 s``, ``12 min``, ``3 h 20 min``: a time left, as a person reads it."""
+    seconds = round(seconds)
+    if seconds < 90:
+        return f"{seconds} s"
+    minutes = round(seconds / 60)
+    return f"{minutes} min" if minutes < 90 else f"{minutes // 60} h {minutes % 60} min"
+
+
 def print_table(rows: list[dict], columns: list[str]) -> None:
     """Columns aligned to their widest cell; every cell on one line, cleaned of controls."""
     cells = [{c: terminal_text(r[c]) for c in columns} for r in rows]

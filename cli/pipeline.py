@@ -18,7 +18,7 @@ from pathlib import Path
 
 import click
 
-from cli.output import interval, number, print_agreement, print_table
+from cli.output import duration_text, interval, number, print_agreement, print_table
 from prefeval.verdict import VERDICTS
 from service.errors import ServiceError, TrackingUnavailable
 
@@ -547,6 +547,12 @@ def status(name: str, as_json: bool) -> None:
         click.echo(json.dumps(info))
         return
     click.echo(f"study {info['study']}: " + ", ".join(f"{k} {v}" for k, v in info["jobs"].items()))
+    pace = ""
+    if info["seconds_left"]:
+        pace = f"; about {duration_text(info['seconds_left'])} left at {info['jobs_per_minute']:g} jobs a minute"
+    elif info["done"] < info["total"]:
+        pace = "; no job finished in the last 10 minutes, so no time left to give"
+    click.echo(f"  {info['done']} of {info['total']} done{pace}")
     for job in info["running"]:
         click.echo(
             f"  running  job {job['job']} {job['participant']}: {job['progress']:.0%} "
@@ -554,8 +560,12 @@ def status(name: str, as_json: bool) -> None:
         )
     for job in info["failed"]:
         click.echo(f"  failed   job {job['job']} {job['participant']}: {job['error']}")
-    if info["not_in_mlflow"]:
-        click.echo(f"  {info['not_in_mlflow']} evaluation(s) not yet in MLflow; 'prefeval sync' logs them")
+    if info["being_logged"]:
+        click.echo(
+            f"  {info['being_logged']} evaluation(s) of the last 2 minutes not yet in MLflow: their workers log them"
+        )
+    if left := info["not_in_mlflow"] - info["being_logged"]:
+        click.echo(f"  {left} evaluation(s) not yet in MLflow after 2 minutes; 'prefeval sync' logs them")
 
 
 @click.command()

@@ -12,7 +12,7 @@ import json
 import math
 from collections import Counter
 from collections.abc import Iterator, Sequence
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
@@ -30,6 +30,7 @@ from service.store.models import (
     Job,
     Participant,
     Study,
+    utcnow,
 )
 from service.studies import get_study, job_counts
 from service.vocabulary import JOB_STATES
@@ -64,19 +65,46 @@ TIE_ANALYSIS = ("tie_preferences", "new_ties")
 """What a job's evaluation carries besides (the API's JobEvaluation)."""
 
 
-def study_status(db: Database, *, study: str) -> dict[str, Any]:
+RATE_WINDOW_SECONDS = 600
+"""How far back ``study_status`` looks for the finishing rate that its time left comes from."""
+LOGGING_GRACE_SECONDS = 120
+"""How long an evaluation not yet in MLflow is taken as its worker's logger's to log (it logs
+right after the commit and retries while MLflow is away); older ones are ``prefeval sync``'s."""
+
+
+def study_status(db: Database, *, study: str, now: datetime | None = None) -> dict[str, Any]:
+    """Jobs by state, done of total, the time left at the recent rate, running and failed jobs,
+    and the evaluations not yet in MLflow: being logged (recent) or left for ``sync``."""
+    now = now or utcnow()
+    since = now - timedelta(seconds=RATE_WINDOW_SECONDS)
+    grace = now - timedelta(seconds=LOGGING_GRACE_SECONDS)
     with db.reading() as session:
         row = get_study(session, study)
         counts = job_counts(session, Job.study_id == row.id)
         running = _jobs_of(session, row.id, "running", Job.progress, Job.attempts, Job.worker, Job.lease_expires_at)
         failed = _jobs_of(session, row.id, "failed", Job.attempts, Job.error)
-        pending_mlflow = session.scalar(
-            select(func.count()).select_from(EvaluationRow)
-            .where(EvaluationRow.study_id == row.id, EvaluationRow.in_mlflow.is_(False))
+        recent, first = session.execute(
+            select(func.count(), func.min(Job.finished_at))
+            .where(Job.study_id == row.id, Job.state.in_(("succeeded", "failed")), Job.finished_at >= since)
+        ).one()
+        unlogged = EvaluationRow.study_id == row.id, EvaluationRow.in_mlflow.is_(False)
+        pending_mlflow = session.scalar(select(func.count()).select_from(EvaluationRow).where(*unlogged))
+        being_logged = session.scalar(
+            select(func.count()).select_from(EvaluationRow).where(*unlogged, EvaluationRow.created_at >= grace)
         )
+    done = counts["succeeded"] + counts["failed"]
+    left = counts["queued"] + counts["running"]
+    # Jobs per second over the window, from its first finish until now (one finish: no rate yet).
+    # SQLite gives back naive times (in UTC, as stored); PostgreSQL aware ones.
+    elapsed = (now - first.replace(tzinfo=now.tzinfo)).total_seconds() if first is not None else 0.0
+    rate = (recent - 1) / elapsed if recent >= 2 and elapsed > 0 else None
     return {
         "study": row.name,
         "jobs": counts,
+        "done": done,
+        "total": done + left,
+        "jobs_per_minute": round(60 * rate, 2) if rate else None,
+        "seconds_left": round(left / rate) if rate and left else (0 if not left else None),
         "running": [
             {"job": j, "participant": p, "progress": progress, "attempts": a, "worker": w,
              "lease_expires_at": lease.isoformat() if lease else None}
@@ -84,6 +112,7 @@ def study_status(db: Database, *, study: str) -> dict[str, Any]:
         ],
         "failed": [{"job": j, "participant": p, "attempts": a, "error": e} for j, p, a, e in failed],
         "not_in_mlflow": pending_mlflow,
+        "being_logged": being_logged,
     }
 
 

@@ -73,7 +73,9 @@ def _run(pipeline, tmp_path, server: MlflowServer) -> None:
         assert rows[participant]["in_mlflow"] is False and rows[participant]["mlflow_run_id"] is None
     status = p.invoke("status", study).stdout
     assert "succeeded 9, failed 0" in status
-    assert "6 evaluation(s) not yet in MLflow; 'prefeval sync' logs them" in status
+    assert "9 of 9 done" in status
+    # Just made: their worker's logger is still at them (it retries while MLflow is away).
+    assert "6 evaluation(s) of the last 2 minutes not yet in MLflow: their workers log them" in status
 
     # A sync while it is still down logs nothing and says why, in one line.
     refused = p.cli("sync", check=False)
