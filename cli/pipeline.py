@@ -714,9 +714,7 @@ def demo() -> None:
     click.echo("")
     _print_results(_results(db, created_study.name, job_ids=submitted.job_ids), "table")
     click.echo("")
-    click.echo("Open what was logged in the MLflow UI with:")
-    for line in _mlflow_ui_command(settings, experiment_id=_experiment_of(db, created_study.name)):
-        click.echo(f"  {line}")
+    _echo_where_to_look(settings, db, created_study.name)
     click.echo("")
     # The study as a whole, last: the figures and tables of every participant, by condition.
     _write_report(db, created_study.name, out=Path.cwd() / DEMO_REPORT, by=("condition",), seed=0)
@@ -729,30 +727,99 @@ def _experiment_of(db, study: str) -> str | None:
         return get_study(session, study).mlflow_experiment_id
 
 
-MLFLOW_UI_PORT = 5000
+MLFLOW_UI_START_SECONDS = 240
+"""How long ``prefeval ui`` waits for the MLflow UI to answer (35 s with one worker on 2 cores)."""
 
 
-def _mlflow_ui_command(settings, *, experiment_id: str | None) -> list[str]:
-    """How to open the study's runs table: the classic (machine-learning) view, with the saved
-    view of α, β and the verdict (service.tracking); on a local store, the ``mlflow ui`` to start
-    first, serving the artifacts from ``mlruns/`` beside the store."""
-    # Lazy: `prefeval --help` stays fast.
-    from service.tracking import LOCAL_ARTIFACTS, local_artifact_root, runs_table_url
+def _study_page(settings, *, experiment_id: str | None, base: str) -> str:
+    """The study's runs table (the classic view, on the saved view of α, β and the verdict), or
+    the experiments' list where nothing is logged yet."""
+    from service.tracking import WORKFLOW_TYPE, runs_table_url  # lazy: `prefeval --help` stays fast
 
+    if experiment_id is None:
+        return f"{base.rstrip('/')}/#/experiments?workflowType={WORKFLOW_TYPE}"
+    return runs_table_url(experiment_id=experiment_id, base=base)
+
+
+def _echo_where_to_look(settings, db, name: str) -> None:
+    """One line: where the study's runs are in the MLflow UI."""
     uri = settings.tracking_uri
-    remote = uri.startswith(("http://", "https://"))
-    base = uri.rstrip("/") if remote else f"http://127.0.0.1:{MLFLOW_UI_PORT}"
-    page = base if experiment_id is None else runs_table_url(experiment_id=experiment_id, base=base)
-    if remote:
-        return [f"open {page}"]
-    mlflow = shutil.which("mlflow") or str(Path(sys.executable).with_name("mlflow"))
+    if uri.startswith(("http://", "https://")):
+        click.echo(f"MLflow: {_study_page(settings, experiment_id=_experiment_of(db, name), base=uri)}")
+    else:
+        click.echo(f"MLflow: 'prefeval ui {name}' opens the study's runs")
+
+
+@click.command()
+@click.argument("name", required=False)
+@click.option("--port", default=0, type=click.IntRange(0, 65535), help="Port of the MLflow UI  [default: a free one]")
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to listen on.")
+@click.option("--no-browser", is_flag=True, help="Print the address; open no browser.")
+def ui(name: str | None, port: int, host: str, no_browser: bool) -> None:
+    """The MLflow UI on this project's store, opened on a study's runs.
+
+    A local store (the default sqlite:///mlflow.db): starts ``mlflow ui`` with one worker (MLflow's
+    default of 16 took about 4 GiB and 90 s to answer on 2 cores) on a free port, serving the
+    artifacts in mlruns/ beside the store, and stops it on Ctrl-C. A tracking server: opens it.
+
+    \b
+    Example:
+      prefeval ui thesis-sample
+    """
+    import socket  # lazy: `prefeval --help` stays fast
+    import subprocess
+    import urllib.request
+    import webbrowser
+
+    from service.tracking import LOCAL_ARTIFACTS, local_artifact_root
+
+    settings = _settings()
+    experiment_id = _experiment_of(_database(), name) if name else None
+    uri = settings.tracking_uri
+    if uri.startswith(("http://", "https://")):
+        page = _study_page(settings, experiment_id=experiment_id, base=uri)
+        click.echo(page)
+        if not no_browser:
+            webbrowser.open(page)
+        return
     root = local_artifact_root(uri)
     folder = root.parent if root is not None else Path.cwd()
-    return [
-        f"cd {folder} && {mlflow} ui --backend-store-uri {uri} --artifacts-destination {LOCAL_ARTIFACTS}"
-        f" --port {MLFLOW_UI_PORT}",
-        f"then open {page}",
-    ]
+    if port == 0:
+        with socket.socket() as probe:  # a free port now; MLflow binds it a moment later
+            probe.bind((host, 0))
+            port = probe.getsockname()[1]
+    mlflow = shutil.which("mlflow") or str(Path(sys.executable).with_name("mlflow"))
+    command = [mlflow, "ui", "--backend-store-uri", uri, "--artifacts-destination", LOCAL_ARTIFACTS,
+               "--host", host, "--port", str(port), "--workers", "1"]
+    click.echo(f"starting the MLflow UI on {uri} (a minute or so on a small machine)", err=True)
+    server = subprocess.Popen(command, cwd=folder)
+    base = f"http://{host}:{port}"
+    try:
+        deadline = time.monotonic() + MLFLOW_UI_START_SECONDS
+        while True:
+            try:
+                with urllib.request.urlopen(f"{base}/health", timeout=5):
+                    break
+            except OSError:
+                if server.poll() is not None:
+                    raise TrackingUnavailable(
+                        f"the MLflow UI exited ({server.returncode})", hint="see its output above"
+                    ) from None
+                if time.monotonic() > deadline:
+                    waited = f"the MLflow UI did not answer within {MLFLOW_UI_START_SECONDS} s"
+                    raise TrackingUnavailable(waited) from None
+                time.sleep(0.25)
+        page = _study_page(settings, experiment_id=experiment_id, base=base)
+        click.echo(page)
+        if not no_browser:
+            webbrowser.open(page)
+        server.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if server.poll() is None:
+            server.terminate()
+            server.wait(15)
 
 
 # --- the HTTP API and its tokens --------------------------------------------------------------
@@ -866,4 +933,5 @@ def token_revoke(token_id: int) -> None:
 
 COMMANDS = (
     db, config, study, submit, status, results, report, suggest, worker, requeue, sync, demo, serve, openapi, token,
+    ui,
 )

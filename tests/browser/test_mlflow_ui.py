@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.harness import Process, command_environment, free_port
+from tests.harness import Process, command_environment
 
 ROOT = Path(__file__).resolve().parents[2]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -42,7 +42,7 @@ def moved_demo(tmp_path_factory) -> Path:
         capture_output=True, text=True, timeout=600,
     )
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "workflowType=machine_learning" in done.stdout and "--artifacts-destination mlruns" in done.stdout
+    assert "'prefeval ui thesis-sample' opens the study's runs" in done.stdout
     moved = tmp_path_factory.mktemp("demo-moved") / "study"
     shutil.move(str(made), moved)
     return moved
@@ -50,27 +50,19 @@ def moved_demo(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def mlflow_ui(moved_demo):
-    """``mlflow ui`` in the moved folder on a free loopback port; its base URL."""
-    port = free_port()
+    """``prefeval ui thesis-sample`` in the moved folder, as the demo says: the runs table's
+    address it prints (its MLflow UI on a free loopback port, one worker)."""
     server = Process(log=moved_demo / "mlflow-ui.log", cwd=moved_demo, env=command_environment({}))
-    server.spawn([
-        str(Path(sys.executable).with_name("mlflow")), "ui", "--backend-store-uri", "sqlite:///mlflow.db",
-        "--artifacts-destination", "mlruns", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
-    ])
-    base = f"http://127.0.0.1:{port}"
+    server.spawn([str(Path(sys.executable).with_name("prefeval")), "ui", "thesis-sample", "--no-browser"])
     deadline = time.monotonic() + SERVER_START_SECONDS
     try:
-        while True:
-            try:
-                with urllib.request.urlopen(f"{base}/health", timeout=5) as answer:
-                    if answer.status == 200:
-                        break
-            except OSError:
-                pass
+        while not (printed := [line for line in server.text().splitlines() if line.startswith("http://127.0.0.1:")]):
             if server.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"mlflow ui did not start:\n{server.tail()}")
+                raise AssertionError(f"prefeval ui printed no address:\n{server.tail()}")
             time.sleep(0.2)
-        yield base
+        page = printed[0]
+        assert "workflowType=machine_learning" in page and "/runs?" in page, page
+        yield page.split("/#/", 1)[0]
     finally:
         server.stop(timeout=15)
 

@@ -59,7 +59,7 @@ def test_demo_prints_the_thesis_verdicts(demo):
         assert row.split()[1:2] == [alpha]
         assert f" {verdict} " in row and f" {case} " in row
         assert re.search(r"\b[0-9a-f]{32}\b", row), "each row names its MLflow run"
-    assert re.search(r"mlflow ui --backend-store-uri sqlite:///\S+/mlflow\.db", out)
+    assert "MLflow: 'prefeval ui thesis-sample' opens the study's runs" in out
 
 
 def test_demo_ends_by_writing_the_report(demo):
