@@ -462,6 +462,7 @@ def run_tags(item: RunInput) -> dict[str, str]:
         EVALUATION_TAG: str(item.evaluation_id),
         BATCH_TAG: item.batch_id,
         CURRENT_TAG: str(item.current).lower(),
+        DESCRIPTION_TAG: run_description(evaluation),
     }
     for key in TAG_FIGURES:  # a None or empty figure (no reason, no robust verdict) is no tag
         value = getattr(evaluation, key)
@@ -471,6 +472,14 @@ def run_tags(item: RunInput) -> dict[str, str]:
     for key, value in metadata_tags(evaluation.metadata).items():
         tags.setdefault(key, value)
     return tags
+
+
+def run_description(evaluation) -> str:
+    """The run page's description, one line: who, the verdict, α, β and the learner."""
+    return (
+        f"{evaluation.participant}: {evaluation.verdict}, α {evaluation.alpha:.4g}, β {evaluation.beta:.4g}, "
+        f"learner {evaluation.learner}"
+    )[:MAX_TAG_LENGTH]
 
 
 def metadata_tags(metadata: dict[str, Any]) -> dict[str, str]:

@@ -175,6 +175,10 @@ def test_one_top_level_run_per_participant(tracker, thesis, logged):
         assert tags["prefeval.kind"] == "evaluation"
         assert tags[CURRENT_TAG] == "true"
         assert tags["participant"] == item.evaluation.participant
+        e = item.evaluation  # the run page's description: one line
+        assert tags["mlflow.note.content"] == (
+            f"{e.participant}: {e.verdict}, α {e.alpha:.4g}, β {e.beta:.4g}, learner {e.learner}"
+        )
         for key, value in item.evaluation.metadata.items():
             assert tags[f"metadata.{key}"] == value
 
