@@ -385,11 +385,13 @@ def _metadata_filters(pairs: tuple[str, ...]) -> dict[str, str]:
 
 
 REPORT_COLUMNS = (
-    "by", "value", "participants", "adaptable", "unadaptable", "depends", "undefined", "share_adaptable", "alpha_mean",
-    "alpha_median", "alpha_ci",
+    "by", "value", "participants", "adaptable", "unadaptable", "depends", "undefined", "share_adaptable",
+    "share_adaptable_ci", "alpha_mean", "alpha_median", "alpha_ci",
 )
-COMPARISON_COLUMNS = ("by", "a", "b", "share_difference", "share_difference_ci", "fisher_p", "alpha_difference",
-                      "mannwhitney_p")
+COMPARISON_COLUMNS = (
+    "by", "a", "b", "share_difference", "share_difference_ci", "fisher_p", "fisher_p_holm", "alpha_difference",
+    "alpha_effect", "mannwhitney_p", "mannwhitney_p_holm", "small_n",
+)
 
 
 def _cell(value) -> str:

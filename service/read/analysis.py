@@ -16,6 +16,7 @@ table, and the difference in α's mean with the Mann–Whitney U test (two-sided
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import math
@@ -83,6 +84,32 @@ class GroupComparison:
     alpha_difference: float | None
     """mean α(a) − mean α(b)."""
     mannwhitney_p: float | None
+    alpha_effect: float | None = None
+    """The rank-biserial correlation of α, 2·U/(n_a·n_b) − 1 in [−1, 1]: above 0 where a's α tend
+    to be higher (Mann–Whitney's U of a)."""
+    fisher_p_holm: float | None = None
+    """``fisher_p`` adjusted by Holm's method over the comparisons of the same key."""
+    mannwhitney_p_holm: float | None = None
+    """``mannwhitney_p`` adjusted by Holm's method over the comparisons of the same key."""
+    small_n: bool = False
+    """A group of fewer than SMALL_GROUP participants: tests and intervals say little."""
+
+
+SMALL_GROUP = 5
+"""Below this many participants a group's comparisons carry the small-n note."""
+
+
+def holm(p_values: Sequence[float | None]) -> list[float | None]:
+    """Holm's step-down adjustment of a family of p-values (None: no test, left out of the
+    family). By hand: scipy has only Benjamini-Hochberg, and statsmodels is a whole dependency
+    for these lines."""
+    tested = sorted((p, i) for i, p in enumerate(p_values) if p is not None)
+    adjusted: list[float | None] = [None] * len(p_values)
+    running = 0.0
+    for rank, (p, i) in enumerate(tested):
+        running = max(running, min(1.0, (len(tested) - rank) * p))
+        adjusted[i] = running
+    return adjusted
 
 
 @functools.lru_cache(maxsize=4096)
@@ -226,13 +253,16 @@ def compare_groups(
         ci = list(newcombe_interval(a.adaptable, decided_a, b.adaptable, decided_b))
         table = np.array([[a.adaptable, a.unadaptable], [b.adaptable, b.unadaptable]])
         fisher_p = float(stats.fisher_exact(table).pvalue)
-    mannwhitney_p = alpha_difference = None
+    mannwhitney_p = alpha_difference = alpha_effect = None
     if len(alphas_a) and len(alphas_b):
         alpha_difference = statistics.fmean(alphas_a) - statistics.fmean(alphas_b)
-        mannwhitney_p = float(stats.mannwhitneyu(alphas_a, alphas_b, alternative="two-sided").pvalue)
+        test = stats.mannwhitneyu(alphas_a, alphas_b, alternative="two-sided")
+        mannwhitney_p = float(test.pvalue)
+        alpha_effect = 2 * float(test.statistic) / (len(alphas_a) * len(alphas_b)) - 1
     return GroupComparison(
         by=by, a=a.value, b=b.value, share_difference=share_difference, share_difference_ci=ci,
-        fisher_p=fisher_p, alpha_difference=alpha_difference, mannwhitney_p=mannwhitney_p,
+        fisher_p=fisher_p, alpha_difference=alpha_difference, mannwhitney_p=mannwhitney_p, alpha_effect=alpha_effect,
+        small_n=min(a.participants, b.participants) < SMALL_GROUP,
     )
 
 
@@ -264,11 +294,19 @@ def analyse_groupings(groupings: Sequence[Grouping], *, seed: int = 0) -> dict[s
         groups += described.values()
         if grouping.by in ("study", "batch"):
             continue
-        for a, b in itertools.combinations(sorted(described), 2):
-            comparisons.append(compare_groups(
+        family = [
+            compare_groups(
                 by=grouping.by, a=described[a], b=described[b],
                 alphas_a=grouping.alphas[a], alphas_b=grouping.alphas[b],
-            ))
+            )
+            for a, b in itertools.combinations(sorted(described), 2)
+        ]
+        fisher = holm([c.fisher_p for c in family])
+        ranks = holm([c.mannwhitney_p for c in family])
+        comparisons += [
+            dataclasses.replace(c, fisher_p_holm=f, mannwhitney_p_holm=m)
+            for c, f, m in zip(family, fisher, ranks, strict=True)
+        ]
     return {"groups": [_plain(g) for g in groups], "comparisons": [_plain(c) for c in comparisons]}
 
 

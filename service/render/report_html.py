@@ -40,7 +40,9 @@ GROUP_COLUMNS = (
 COMPARISON_COLUMNS = (
     ("by", "by"), ("a", "a"), ("b", "b"), ("share_difference", "share adaptable a − b"),
     ("share_difference_ci", "95% CI (Newcombe)"), ("fisher_p", "Fisher's exact p"),
-    ("alpha_difference", "mean α a − b"), ("mannwhitney_p", "Mann–Whitney U p"),
+    ("fisher_p_holm", "Fisher p, Holm"), ("alpha_difference", "mean α a − b"),
+    ("alpha_effect", "α rank-biserial r"), ("mannwhitney_p", "Mann–Whitney U p"),
+    ("mannwhitney_p_holm", "Mann–Whitney p, Holm"), ("small_n", "a group under 5"),
 )
 PARTICIPANT_COLUMNS = (
     "participant", "batch", "metadata", "alpha", "alpha_min", "alpha_max", "relative_alpha", "beta", "verdict",
@@ -169,7 +171,10 @@ def render_report(
             "<h2>Comparisons between groups</h2>",
             "<p>For each pair of values of a grouping key: the difference in share adaptable with Newcombe's "
             "interval and Fisher's exact test, and the difference in mean α with the two-sided Mann–Whitney "
-            "U test.</p>",
+            "U test and its effect size, the rank-biserial correlation. The Holm columns adjust each test's "
+            "p-values for the number of pairs of the same key (Holm's step-down method: read those when "
+            "several pairs are compared). Where a group has fewer than 5 participants, neither the tests "
+            "nor the intervals say much.</p>",
             _table(document["comparisons"], COMPARISON_COLUMNS, table_id="comparisons"),
         ]
     shown = participants[:MAX_PARTICIPANT_ROWS]

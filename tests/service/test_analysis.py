@@ -7,7 +7,7 @@ import math
 import pytest
 from scipy import stats
 
-from service.read.analysis import analyse, bootstrap_mean_interval, newcombe_interval, wilson_interval
+from service.read.analysis import analyse, bootstrap_mean_interval, holm, newcombe_interval, wilson_interval
 from tests.samples import ANALYSIS_STUDY, analysis_row
 
 Z = stats.norm.ppf(0.975)
@@ -80,3 +80,32 @@ def test_the_bootstrap_in_chunks_draws_what_one_batch_draws():
     whole = stats.bootstrap((values,), np.mean, confidence_level=0.95, n_resamples=BOOTSTRAP_RESAMPLES,
                             method="percentile", rng=np.random.default_rng(7)).confidence_interval
     assert bootstrap_mean_interval(values, seed=7) == (whole.low, whole.high)
+
+
+def holm_by_brute_force(p_values):
+    """Holm's adjusted p of each test: the largest, over the first k sorted p's, of (m − j) p_(j)."""
+    order = sorted(range(len(p_values)), key=lambda i: p_values[i])
+    m = len(p_values)
+    out = [0.0] * m
+    for k, i in enumerate(order):
+        out[i] = min(1.0, max((m - j) * p_values[order[j]] for j in range(k + 1)))
+    return out
+
+
+def test_holm_adjusts_each_keys_family_and_marks_small_groups():
+    rows = (
+        [analysis_row("adaptable", 1.0, condition="A") for _ in range(6)]
+        + [analysis_row("unadaptable", 0.1, condition="B") for _ in range(6)]
+        + [analysis_row("adaptable", 0.9, condition="C"), analysis_row("unadaptable", 0.2, condition="C")]
+        + [analysis_row("adaptable", 0.95, condition="D") for _ in range(5)]
+    )
+    comparisons = analyse(rows=rows, by=["condition"])["comparisons"]
+    assert len(comparisons) == 6  # every pair of A, B, C, D
+    for test in ("fisher_p", "mannwhitney_p"):
+        raw = [c[test] for c in comparisons]
+        assert [c[f"{test}_holm"] for c in comparisons] == pytest.approx(holm_by_brute_force(raw))
+        assert all(c[f"{test}_holm"] >= c[test] for c in comparisons)
+    assert {(c["a"], c["b"]) for c in comparisons if c["small_n"]} == {("A", "C"), ("B", "C"), ("C", "D")}
+    a_b = next(c for c in comparisons if (c["a"], c["b"]) == ("A", "B"))
+    assert a_b["alpha_effect"] == 1.0  # every α of A above every α of B
+    assert holm([0.01, None, 0.04, 0.03]) == pytest.approx([0.03, None, 0.06, 0.06])
