@@ -89,7 +89,7 @@ def _shown(groups: StripGroups) -> tuple[list[str], list[list[Mapping[str, Any]]
 
 
 def alpha_strip(groups: StripGroups, *, beta: float | None, seed: int = 0) -> Figure:
-    """α of every participant as a strip per group, β as a line, α ≥ β (adaptable) shaded.
+    """α of every participant as a strip per group, β as a line, β ≤ α ≤ 1 (adaptable) shaded.
 
     Points are jittered sideways, seeded, so that participants with equal α stay visible;
     each point's marker and colour is its verdict.
@@ -103,7 +103,8 @@ def alpha_strip(groups: StripGroups, *, beta: float | None, seed: int = 0) -> Fi
     high = max(1.0, float(alphas.max()) if alphas.size else 1.0)
     pad = 0.05 * (high - low)
     if beta is not None:
-        ax.axhspan(beta, high + pad, color=ADAPTABLE_FILL, zorder=0, label="adaptable region (α ≥ β)")
+        # The verdict's band, β ≤ α ≤ 1: an α over 1 is undefined, not adaptable.
+        ax.axhspan(beta, 1.0, color=ADAPTABLE_FILL, zorder=0, label="adaptable region (β ≤ α ≤ 1)")
         ax.axhline(beta, color="black", linewidth=1.2, linestyle="--", zorder=1, label=f"β = {beta:.3f}")
     for verdict, (colour, marker) in VERDICT_STYLE.items():
         xs, ys = [], []

@@ -254,3 +254,18 @@ def test_a_reward_on_actions_is_drawn_as_each_states_mean_over_actions(thesis, r
     expected[np.isinf(expected)] = np.nan
     assert np.allclose(figure.drawn["learned_cells"], expected, equal_nan=True)
     assert any("mean over actions" in text for *_, text in figure._note.items)
+
+
+def test_the_alpha_strip_shades_only_the_adaptable_band():
+    """β ≤ α ≤ 1 is adaptable; an α over 1 (undefined) lies outside the shading."""
+    from service.render.study_figures import alpha_strip, strip_groups
+
+    participants = [
+        {"participant": "a", "alpha": 1.3, "verdict": "undefined", "batch": "b"},
+        {"participant": "b", "alpha": 0.9, "verdict": "adaptable", "batch": "b"},
+        {"participant": "c", "alpha": 0.1, "verdict": "unadaptable", "batch": "b"},
+    ]
+    figure = alpha_strip(strip_groups(participants), beta=0.6)
+    (band,) = [p for p in figure.axes[0].patches if p.get_label().startswith("adaptable region")]
+    low, high = sorted({round(float(y), 9) for _, y in band.get_path().transformed(band.get_patch_transform()).vertices})
+    assert (low, high) == (0.6, 1.0)
