@@ -267,5 +267,6 @@ def test_the_alpha_strip_shades_only_the_adaptable_band():
     ]
     figure = alpha_strip(strip_groups(participants), beta=0.6)
     (band,) = [p for p in figure.axes[0].patches if p.get_label().startswith("adaptable region")]
-    low, high = sorted({round(float(y), 9) for _, y in band.get_path().transformed(band.get_patch_transform()).vertices})
+    corners = band.get_path().transformed(band.get_patch_transform()).vertices
+    low, high = sorted({round(float(y), 9) for _, y in corners})
     assert (low, high) == (0.6, 1.0)
