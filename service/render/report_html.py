@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import re
 from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from html import escape
@@ -59,6 +60,7 @@ h1 { font-size: 1.6rem; margin-bottom: 0.2rem; } h2 { font-size: 1.25rem; margin
      border-bottom: 1px solid #ddd; padding-bottom: 0.2rem; }
 .meta { color: #555; font-size: 0.9rem; }
 table { border-collapse: collapse; margin: 0.6rem 0; font-size: 0.86rem; }
+div.table { max-width: 100%; overflow-x: auto; }
 th, td { border: 1px solid #d4d4d4; padding: 0.25rem 0.5rem; text-align: left; vertical-align: top; }
 th { background: #f3f3f3; } td.number { text-align: right; font-variant-numeric: tabular-nums; }
 figure { margin: 1rem 0; } figcaption { color: #444; font-size: 0.88rem; max-width: 60rem; }
@@ -84,7 +86,14 @@ def _number(value: Any, digits: int = 4) -> str:
     return "–" if value is None else str(value)
 
 
+_LONG_ID = re.compile(r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}|[0-9a-f]{32}")
+"""A batch's UUID or an MLflow run id: shown by their first 8 characters, whole on hover (a
+batch id wrapped on 4 lines and pushed the table past the page)."""
+
+
 def _cell(key: str, value: Any) -> str:
+    if isinstance(value, str) and _LONG_ID.fullmatch(value):
+        return f'<td><code title="{escape(value)}">{escape(value[:8])}…</code></td>'
     if key == "verdict" and isinstance(value, str):
         return f'<td class="verdict-{escape(value)}">{escape(value)}</td>'
     if isinstance(value, list) and all(isinstance(v, int | float) for v in value):
@@ -100,7 +109,11 @@ def _cell(key: str, value: Any) -> str:
 def _table(rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str, str]], *, table_id: str) -> str:
     head = "".join(f"<th>{escape(title)}</th>" for _, title in columns)
     body = "".join("<tr>" + "".join(_cell(key, row.get(key)) for key, _ in columns) + "</tr>" for row in rows)
-    return f'<table id="{table_id}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+    # In a box of its own that scrolls sideways: a wide table never widens the page.
+    return (
+        f'<div class="table"><table id="{table_id}"><thead><tr>{head}</tr></thead>'
+        f"<tbody>{body}</tbody></table></div>"
+    )
 
 
 def _definition_list(items: Sequence[tuple[str, Any]]) -> str:

@@ -20,6 +20,8 @@ window.addEventListener("load", () => {
     images: images.length, broken: broken,
     alpha_width: alpha ? alpha.naturalWidth : 0, alpha_shown_width: alpha ? alpha.getBoundingClientRect().width : 0,
     verdict_rows: document.querySelectorAll("#groups tbody tr").length,
+    page_overflow: document.documentElement.scrollWidth - window.innerWidth,
+    short_ids: [...document.querySelectorAll("#participants code[title]")].map(c => [c.textContent, c.title]),
   });
   document.body.appendChild(out);
 });
@@ -42,6 +44,9 @@ def test_the_html_report_renders_in_chromium(chromium, thesis_study, tmp_path):
     assert check["broken"] == [] and check["images"] >= 3 + 10  # three study figures, a figure per participant
     assert check["alpha_width"] > 300 and check["alpha_shown_width"] > 300  # decoded and laid out, not a sliver
     assert check["verdict_rows"] == 4  # study, one batch, conditions A and B
+    assert check["page_overflow"] <= 0, "a table wider than the page at 1280 px"
+    # Batch and run ids shown by their first 8 characters, the whole id on hover.
+    assert check["short_ids"] and all(t == title[:8] + "…" for t, title in check["short_ids"])
     text = re.sub(r"<[^>]+>", " ", dom)
     assert "Study thesis-sample" in text and "adaptable" in text and "Fisher" in text
 
