@@ -68,8 +68,9 @@ def simulate(env: str, teachers_path: str, seed: int, out: str, config_path: str
     it; 'rationality': Bradley–Terry noise); 'demonstrations: 0' for comparisons only. Every set's metadata
     carries teacher, its options, expected_alpha and expected_verdict (exact, of the policy
     optimal under the teacher's own reward: R for optimal, boltzmann and noisy, so α 1) and
-    behaviour_alpha (exact, of the teacher's own, possibly noisy, policy). The file is ready
-    for 'prefeval evaluate' or 'prefeval submit'.
+    behaviour_alpha (exact, of the teacher's own, possibly noisy, policy). Participant ids are
+    s{SEED}-{name}-{NN}: another seed makes other participants, never a later set of the same
+    ones. The file is ready for 'prefeval evaluate' or 'prefeval submit'.
 
     \b
     Example:

@@ -57,7 +57,9 @@ teacher has no reward to compare by and takes none.
 Every expectation is exact (``evaluate_policy`` over the teacher's policy, stochastic ones
 included; π*'s return from ``solve_environment``); only the demonstrations and comparisons
 are sampled, from the teacher's policy and the MDP's transitions, seeded per (seed, teacher
-entry, participant).
+entry, participant). A participant's id carries the seed (``participant_id``), so that the sets
+of two seeds submitted to one study are two sets of participants, never one participant's
+resubmission.
 """
 
 from __future__ import annotations
@@ -122,7 +124,7 @@ class Teacher:
     demonstrations: int
     """Trajectories per demonstration set (before ``skip_rate`` drops any)."""
     prefix: str
-    """Participant ids are ``{prefix}-{number}``."""
+    """Participant ids are ``s{seed}-{prefix}-{number}`` (``participant_id``)."""
     entry: int
     """1-based position of the entry in the file (for messages)."""
     options: dict[str, Any] = field(default_factory=dict)
@@ -611,6 +613,12 @@ def answer_pairs(
 
 
 # -- the whole simulation -----------------------------------------------------------------------
+def participant_id(seed: int, prefix: str, number: int, width: int = 2) -> str:
+    """``s{seed}-{prefix}-{number}``: the seed in the id, since the same teachers file with
+    another seed makes other participants (a study keeps one current set per id)."""
+    return f"s{seed}-{prefix}-{number:0{width}d}"
+
+
 @dataclass(frozen=True)
 class Simulation:
     """Simulated demonstration sets and the world they were made on."""
@@ -690,7 +698,7 @@ def simulate(
                     )
                 sets.append(
                     RawDemonstrationSet(
-                        participant=f"{teacher.prefix}-{p + 1:0{width}d}",
+                        participant=participant_id(seed, teacher.prefix, p + 1, width),
                         trajectories=tuple(trajectory_json(mdp=mdp, trajectory=t) for t in trajectories),
                         metadata=metadata,
                         comparisons=tuple(comparisons),

@@ -50,7 +50,7 @@ def test_simulate_then_evaluate(tmp_path, teachers, fast_config):
     sets = [json.loads(line) for line in lines]
     expected = ["thesis", "thesis", "optimal", "optimal", "quits", "boltzmann", "noisy"]
     assert [s["metadata"]["teacher"] for s in sets] == expected
-    assert sets[0]["participant"] == "P-thesis-01"
+    assert sets[0]["participant"] == "s3-P-thesis-01"  # the seed, then the entry's name
 
     result = invoke("evaluate", "--env", THESIS_ENV, "--demos", str(out), "--config", fast_config, "--json")
     assert result.exit_code == 0, result.output

@@ -400,7 +400,15 @@ def test_teachers_that_do_not_fit_the_world(spec, entry, message):
 
 def test_repeated_kinds_get_numbered_ids():
     sim = run(THESIS, teacher("optimal", participants=2), teacher("optimal"), teacher("quits", coins=1))
-    assert [raw.participant for raw in sim.sets] == ["optimal1-01", "optimal1-02", "optimal2-01", "quits-01"]
+    ids = [raw.participant for raw in sim.sets]
+    assert ids == ["s0-optimal1-01", "s0-optimal1-02", "s0-optimal2-01", "s0-quits-01"]
+
+
+def test_ids_carry_the_seed_so_that_two_seeds_never_share_a_participant():
+    entries = (teacher("optimal", participants=2), teacher("quits", coins=1))
+    one, other = (run(THESIS, *entries, seed=seed) for seed in (7, 70))
+    assert [raw.participant for raw in one.sets] == ["s7-optimal-01", "s7-optimal-02", "s7-quits-01"]
+    assert not {raw.participant for raw in one.sets} & {raw.participant for raw in other.sets}
 
 
 def test_verdict_agreement_counts_only_sets_with_an_expected_verdict():
