@@ -29,6 +29,9 @@ TABLE_COLUMNS = (
     "participant", "alpha", "alpha_interval", "beta", "learned_return", "optimal_return", "least_ideal_return",
     "verdict", "preference_case", "mlflow_run_id",
 )
+SET_COLUMNS = ("submitted_at", "current")
+"""Which set a row evaluates, in a table that may hold more than the current ones (``results
+--all-sets``, a submit that sent sets again)."""
 
 
 def _context():
@@ -271,7 +274,7 @@ def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
     if (wait and submitted.published) or settings.embedded:
         if not settings.embedded:
             _wait(db, submitted.job_ids)
-        _print_results(_results(db, name, job_ids=submitted.job_ids), "table")
+        _print_results(_results(db, name, job_ids=submitted.job_ids), "table", sets=bool(submitted.resubmitted))
 
 
 def _echo_batch(submitted) -> None:
@@ -280,6 +283,8 @@ def _echo_batch(submitted) -> None:
         f"batch {submitted.batch_id}: {len(submitted.job_ids)} job(s), {len(new)} new"
         + (f", {len(submitted.job_ids) - len(new)} already submitted" if len(new) < len(submitted.job_ids) else "")
     )
+    for known in submitted.resubmitted:
+        click.echo(f"  {known['note']}")
 
 
 def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
@@ -308,14 +313,20 @@ def _results(db, name, **filters):
     return study_results(db, study=name, **filters)
 
 
-def _print_results(rows: list[dict], fmt: str = "table", *, why_empty: str = "no results yet") -> None:
-    """Rows as a table (``_export_results`` writes the file formats)."""
+def _print_results(
+    rows: list[dict], fmt: str = "table", *, why_empty: str = "no results yet", sets: bool = False
+) -> None:
+    """Rows as a table (``_export_results`` writes the file formats); ``sets``: with the columns
+    that say which set each row evaluates and whether it is the current one."""
     if not rows:
         click.echo(why_empty)
         return
+    columns = [*TABLE_COLUMNS, *(SET_COLUMNS if sets else ())]
     table = [
         {
-            **{c: row[c] for c in TABLE_COLUMNS if c in row},
+            **{c: row[c] for c in columns if c in row},
+            "current": "yes" if row["current"] else "no",
+            "submitted_at": row["submitted_at"][:19].replace("T", " "),  # UTC, to the second
             "alpha_interval": interval(row["alpha_min"], row["alpha_max"]),
             **{
                 c: number(row[c], 6)
@@ -325,7 +336,7 @@ def _print_results(rows: list[dict], fmt: str = "table", *, why_empty: str = "no
         }
         for row in rows
     ]
-    print_table(table, list(TABLE_COLUMNS))
+    print_table(table, columns)
     print_agreement(rows)
 
 
@@ -513,7 +524,7 @@ def results(
         rows = _results(db, name, **selection)
         if not rows and (verdict or batch or filters) and _any_results(db, name):
             why = f"no participant of study {name} matches the filter"
-        _print_results(rows, fmt, why_empty=why)
+        _print_results(rows, fmt, why_empty=why, sets=all_sets)
         return
     written = _export_results(db, name, fmt, output=output, filters=selection)
     if output is not None:

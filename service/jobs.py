@@ -56,6 +56,9 @@ class SubmittedBatch:
     """Jobs this submit created; the others were already there."""
     to_publish: list[int]
     """The new jobs, and stored ones never published (an earlier submit died after its commit)."""
+    resubmitted: tuple[dict[str, Any], ...] = ()
+    """The sets the study had before, with whose evaluation is current (service.submission fills it
+    in from the read model's ``resubmitted_sets``)."""
 
 
 def worker_name() -> str:

@@ -8,6 +8,7 @@ sweep publishes the jobs later. Both callers therefore give the same outcome.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ from service.dispatch import publish
 from service.errors import BrokerUnavailable
 from service.inputs import check_demonstration_sets, check_limits
 from service.jobs import SubmittedBatch, submit_batch
+from service.read.queries import resubmitted_sets
 from service.store.db import Database
 
 log = logging.getLogger("prefeval.submission")
@@ -35,6 +37,9 @@ class Submission:
     """False when the broker could not be reached; the jobs are stored all the same."""
     warning: str | None = None
     """Why ``published`` is False, for the caller to show."""
+    resubmitted: tuple[dict[str, Any], ...] = ()
+    """Each set the study had before: its participant, when it came and whose evaluation is
+    current (``resubmitted_sets``), with a ``note`` saying so."""
 
 
 def submit_and_publish(
@@ -60,6 +65,12 @@ def submit_and_publish(
     check_limits(raw_sets, settings=settings)
     check_demonstration_sets(raw_sets, settings=settings)
     submitted = submit_batch(db, study=study, raw_sets=raw_sets, source=source)
+    new = set(submitted.new_job_ids)
+    known = [job for job in submitted.job_ids if job not in new]
+    if known:  # said before any job runs: which evaluation is current when the batch came
+        submitted = dataclasses.replace(
+            submitted, resubmitted=tuple(resubmitted_sets(db, study=study, job_ids=known))
+        )
     on_chunk_done = on_stored(submitted) if on_stored else None
     published, warning = True, None
     todo = submitted.to_publish
@@ -84,4 +95,5 @@ def submit_and_publish(
         to_publish=todo,
         published=published,
         warning=warning,
+        resubmitted=submitted.resubmitted,
     )

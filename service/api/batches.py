@@ -24,7 +24,7 @@ from service.api.common import (
     request_body,
     settings_of,
 )
-from service.api.documents import BatchDocument, JobDocument, SubmittedDocument
+from service.api.documents import BatchDocument, JobDocument, ResubmittedSet, SubmittedDocument
 from service.inputs import check_batch_size
 from service.read.queries import batch_detail, job_detail
 from service.submission import submit_and_publish
@@ -83,6 +83,7 @@ def _submit(request: Request, name: str, data: Any, background: BackgroundTasks)
         job_ids=submitted.job_ids,
         new_job_ids=submitted.new_job_ids,
         published=submitted.published,
+        resubmitted=[ResubmittedSet(**r) for r in submitted.resubmitted],
     )
 
 

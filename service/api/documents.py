@@ -117,6 +117,20 @@ class NewTokenDocument(TokenDocument):
     token: str = Field(description="The token itself, shown in this response only.")
 
 
+class ResubmittedSet(BaseModel):
+    """A set of the batch that the study had before: whose evaluation is the participant's current one."""
+
+    participant: str
+    job: int = Field(description="The set's job, the one it got when it was first submitted.")
+    submitted_at: str = Field(description="When the set was first submitted.")
+    current: bool = Field(
+        description="This set's evaluation is the participant's current one (its latest evaluated set)."
+    )
+    current_job: int | None = Field(description="The job of the participant's current evaluation; null: none yet.")
+    current_submitted_at: str | None = Field(description="When the set of the current evaluation was submitted.")
+    note: str = Field(description="The same in a sentence, as `prefeval submit` prints it.")
+
+
 class SubmittedDocument(BaseModel):
     batch_id: str
     study: str
@@ -126,6 +140,10 @@ class SubmittedDocument(BaseModel):
         description=(
             "False when the broker could not be reached: the jobs are stored and the workers' sweep publishes them."
         )
+    )
+    resubmitted: list[ResubmittedSet] = Field(
+        default_factory=list,
+        description="The sets the study had before (one each), and whose evaluation is current; empty when none.",
     )
 
 
@@ -181,9 +199,32 @@ else:
     )
 
 
+class TiePreference(_Open):
+    """A tie of R the participant reached, and R̂'s ranking of the tied actions (docs/results.md)."""
+
+    step: int
+    state: int
+    cell: list[int] | None = Field(default=None, description="The state's grid cell, in worlds with a grid.")
+    tied: list[str] = Field(description="The actions optimal under R there.")
+    taken: list[str] = Field(description="The action(s) the participant took there.")
+    learned_values: dict[str, float] = Field(description="R̂'s Q-value of each tied action.")
+    learned_first: str = Field(description="The tied action R̂ ranks first: the preference, as the tie-breaker.")
+
+
+class NewTie(_Open):
+    """Where the participant's action is not optimal under R (docs/results.md)."""
+
+    step: int
+    state: int
+    cell: list[int] | None = Field(default=None, description="The state's grid cell, in worlds with a grid.")
+    taken: str
+    optimal: list[str] = Field(description="The actions optimal under R there.")
+    return_lost: float = Field(description="V*ₜ(s) − Q*ₜ(s, taken).")
+
+
 class JobEvaluation(EvaluationFigures):
-    tie_preferences: list[dict[str, Any]] = Field(default_factory=list)
-    new_ties: list[dict[str, Any]] = Field(default_factory=list)
+    tie_preferences: list[TiePreference] = Field(default_factory=list)
+    new_ties: list[NewTie] = Field(default_factory=list)
 
 
 class ResultRow(EvaluationFigures):
@@ -191,6 +232,12 @@ class ResultRow(EvaluationFigures):
     metadata: dict[str, Any]
     batch: str
     job: int
+    submitted_at: str = Field(description="When the evaluated set was submitted.")
+    current: bool = Field(
+        description="The set is the participant's current one: its latest evaluated set, the one the report counts."
+    )
+    tie_preferences: list[TiePreference]
+    new_ties: list[NewTie]
 
 
 class JobDocument(_Open):

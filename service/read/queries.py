@@ -12,11 +12,25 @@ import json
 import math
 from collections import Counter
 from collections.abc import Iterator, Sequence
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import ColumnElement, Select, Text, and_, case, cast, exists, func, literal, or_, select
+from sqlalchemy import (
+    Boolean,
+    ColumnElement,
+    Select,
+    Text,
+    and_,
+    case,
+    cast,
+    exists,
+    func,
+    literal,
+    or_,
+    select,
+    type_coerce,
+)
 from sqlalchemy.orm import Session
 
 from prefeval.record import figures
@@ -61,7 +75,8 @@ EVALUATION_FIGURES = (*SERVED_FIGURES, "mlflow_run_id", "in_mlflow")
 """The figures of one evaluation, then the row's own MLflow state: what results, jobs, the CLI
 and the CSV export carry, in this order (the API's EvaluationFigures has these fields)."""
 TIE_ANALYSIS = ("tie_preferences", "new_ties")
-"""What a job's evaluation carries besides (the API's JobEvaluation)."""
+"""The preference itself, which a job's evaluation (the API's JobEvaluation) and a result row
+carry besides."""
 
 
 def study_status(db: Database, *, study: str) -> dict[str, Any]:
@@ -111,6 +126,64 @@ def batch_progress(db: Database, *, job_ids: Sequence[int]) -> dict[str, Any]:
     return {"jobs": counts, "done": done, "total": len(rows), "finished": finished}
 
 
+def resubmitted_sets(db: Database, *, study: str, job_ids: Sequence[int]) -> list[dict[str, Any]]:
+    """For the sets of ``job_ids`` (sets the study had before this submit), one each, in that
+    order: its participant, when it came, and which set's evaluation is the participant's
+    current one (``_current``: its latest evaluated set), with a ``note`` that says so."""
+    wanted = list(dict.fromkeys(job_ids))
+    if not wanted:
+        return []
+    with db.reading() as session:
+        row = get_study(session, study)
+        participants = select(DemonstrationSetRow.participant_id).join(
+            Job, Job.demonstration_set_id == DemonstrationSetRow.id
+        ).where(Job.id.in_(wanted))
+        # Every job of those participants in the study: the current one is among them.
+        found = session.execute(
+            select(Participant.external_id, Job.id, Job.state, DemonstrationSetRow.created_at,
+                   EvaluationRow.id.is_not(None))
+            .join(DemonstrationSetRow, DemonstrationSetRow.id == Job.demonstration_set_id)
+            .join(Participant, Participant.id == DemonstrationSetRow.participant_id)
+            .outerjoin(EvaluationRow, EvaluationRow.job_id == Job.id)
+            .where(Job.study_id == row.id, DemonstrationSetRow.participant_id.in_(participants))
+        ).all()
+    jobs = {job: (participant, state, at, bool(evaluated)) for participant, job, state, at, evaluated in found}
+    return [_resubmitted(job, jobs) for job in wanted if job in jobs]
+
+
+def _resubmitted(job: int, jobs: dict[int, tuple[str, str, datetime, bool]]) -> dict[str, Any]:
+    """The entry of ``resubmitted_sets`` for ``job``; ``jobs``: job → (participant, state, when its
+    set came, evaluated) for every job of the participant."""
+    participant, state, at, _ = jobs[job]
+    own = {j: (s, a, e) for j, (p, s, a, e) in jobs.items() if p == participant}
+    current = max((j for j, (_, _, evaluated) in own.items() if evaluated), default=None)
+
+    def of(other: int) -> str:
+        return f"submitted {_when(own[other][1])} (job {other}"
+
+    note = f"{participant}: this set was submitted before ({_when(at)}); "
+    if current == job:
+        note += f"its evaluation (job {job}) is the current one"
+        pending = [j for j, (s, _, e) in own.items() if j > job and not e and s in ("queued", "running")]
+        if pending:  # current only until that later set is evaluated
+            note += f", until a later set {of(max(pending))}, {own[max(pending)][0]}) is evaluated"
+    elif current is not None and current > job:
+        note += f"the current evaluation is of a later set, {of(current)})"
+    else:
+        note += f"it has no evaluation (job {job} is {state}); "
+        note += (f"the current evaluation is of an earlier set, {of(current)})" if current is not None
+                 else f"{participant} has no current evaluation yet")
+    return {
+        "participant": participant, "job": job, "submitted_at": at.isoformat(), "current": current == job,
+        "current_job": current, "current_submitted_at": None if current is None else own[current][1].isoformat(),
+        "note": note,
+    }
+
+
+def _when(at: datetime) -> str:
+    return at.astimezone(UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
 # --- results ------------------------------------------------------------------------------
 
 
@@ -144,13 +217,20 @@ def _results_query(
 
 
 def _current(study_id: int) -> ColumnElement[bool]:
-    """Each participant's latest set: the evaluation of its last job."""
+    """Each participant's latest set: the evaluation of its last job (the rule of "current"
+    everywhere: results, the summary, the report, MLflow's ``prefeval.current``)."""
     latest = (
         select(func.max(EvaluationRow.job_id))
         .where(EvaluationRow.study_id == study_id)
         .group_by(EvaluationRow.participant_id)
     )
     return EvaluationRow.job_id.in_(latest)
+
+
+def _is_current(study_id: int, *, only_current: bool) -> ColumnElement[bool]:
+    """A row's ``current`` column: ``_current`` as a boolean (SQLite's 0 and 1 read as one);
+    true itself where the rows are the current ones already."""
+    return literal(True, Boolean) if only_current else type_coerce(_current(study_id), Boolean)
 
 
 def _metadata_matches(db: Database, key: str, value: str) -> Any:
@@ -188,8 +268,11 @@ def _sqlite_element() -> Any:
 
 RESULT_FIELDS = (*EVALUATION_FIGURES, "batch_id", "job_id")
 RESULT_COLUMNS = tuple(getattr(EvaluationRow, name) for name in RESULT_FIELDS)
-ROW_KEYS = ("participant", "metadata", *EVALUATION_FIGURES, "batch", "job")
-"""A result row's keys, in its order."""
+SET_KEYS = ("submitted_at", "current")
+"""Which set a row is the evaluation of: when the set came, and whether it is the participant's
+current one (``_current``: its latest evaluated set)."""
+ROW_KEYS = ("participant", "metadata", *EVALUATION_FIGURES, "batch", "job", *SET_KEYS, *TIE_ANALYSIS)
+"""A result row's keys, in its order: new keys go last, so that a CSV's columns do not move."""
 PAGE_SIZE = 1000
 """Rows per page when a whole study is read page by page (``iter_results``)."""
 
@@ -197,13 +280,29 @@ PAGE_SIZE = 1000
 def _row_query(db: Database, study_id: int, **filters: Any) -> Select[Any]:
     """The result rows as plain columns (no ORM objects: a tenth of the time at 10,000 rows),
     only those a row shows, not the learned reward, policy and curve (kilobytes each)."""
-    return _results_query(db, study_id, **filters).with_only_columns(
-        Participant.external_id, Participant.metadata_, *RESULT_COLUMNS
+    columns = (
+        Participant.external_id, Participant.metadata_, *RESULT_COLUMNS,
+        DemonstrationSetRow.created_at, _is_current(study_id, only_current=bool(filters.get("current"))),
+        *(getattr(EvaluationRow, name) for name in TIE_ANALYSIS),
+    )
+    return (
+        _results_query(db, study_id, **filters)
+        .join(DemonstrationSetRow, DemonstrationSetRow.id == EvaluationRow.demonstration_set_id)
+        .with_only_columns(*columns)
     )
 
 
 def _result_row(values: Sequence[Any]) -> dict[str, Any]:
-    return dict(zip(ROW_KEYS, values))
+    row = _with_tie_analysis(dict(zip(ROW_KEYS, values)))
+    row["submitted_at"] = row["submitted_at"].isoformat()
+    return row
+
+
+def _with_tie_analysis(values: dict[str, Any]) -> dict[str, Any]:
+    """``values`` with empty lists for the tie analysis a row from before migration 0003 lacks."""
+    for name in TIE_ANALYSIS:
+        values[name] = values[name] or []
+    return values
 
 
 def study_results(
@@ -434,10 +533,7 @@ def evaluation_figures(e: EvaluationRow, *, analysis: bool = False) -> dict[str,
     ``analysis``: the tie analysis too)."""
     names = (*EVALUATION_FIGURES, *TIE_ANALYSIS) if analysis else EVALUATION_FIGURES
     out = {name: getattr(e, name) for name in names}
-    if analysis:  # rows from before migration 0003 have none
-        out["tie_preferences"] = out["tie_preferences"] or []
-        out["new_ties"] = out["new_ties"] or []
-    return out
+    return _with_tie_analysis(out) if analysis else out
 
 
 # --- jobs and batches ---------------------------------------------------------------------

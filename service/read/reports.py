@@ -22,7 +22,7 @@ from sqlalchemy import func, select
 
 from prefeval.verdict import VERDICTS
 from service.read.analysis import analyse_groupings
-from service.read.queries import ROW_KEYS, report_groupings, results_page, study_alphas
+from service.read.queries import ROW_KEYS, TIE_ANALYSIS, report_groupings, results_page, study_alphas
 from service.render.figures import RewardFigure
 from service.render.report_html import render_report
 from service.render.study_figures import figure_bytes, study_figures, write_study_figures
@@ -34,6 +34,24 @@ from service.studies import config_of, describe_study, get_study, mdp_of, set_ke
 from service.vocabulary import flatten
 
 CSV_SKIP = ("learned_actions",)
+CSV_COUNTED = TIE_ANALYSIS
+"""Lists a CSV gives as ``<name>_count`` (their length: what a spreadsheet sums) before the
+list itself as JSON in one cell."""
+
+
+def _csv_fieldnames(columns: Sequence[str]) -> list[str]:
+    out = []
+    for column in columns:
+        if column in CSV_SKIP or column == "metadata":
+            continue
+        if column in CSV_COUNTED:
+            out.append(f"{column}_count")
+        out.append(column)
+    return out
+
+
+def _csv_counts(row: dict[str, Any]) -> dict[str, int]:
+    return {f"{name}_count": len(row[name]) for name in CSV_COUNTED if isinstance(row.get(name), list)}
 
 
 def results_csv(rows: Sequence[dict[str, Any]], *, columns: Sequence[str] | None = None) -> str:
@@ -56,7 +74,7 @@ def csv_chunks(
 ) -> Iterator[str]:
     """The CSV of ``results_csv``, one piece per page: the header (``columns`` and the
     ``metadata_columns`` every row of every page is written with), then each page's lines."""
-    fieldnames = [c for c in columns if c not in CSV_SKIP and c != "metadata"] + list(metadata_columns)
+    fieldnames = _csv_fieldnames(columns) + list(metadata_columns)
     if not fieldnames:
         return
     buffer = io.StringIO()
@@ -66,7 +84,7 @@ def csv_chunks(
     for page in pages:
         for row in page:  # nested values (ranges, lists) as JSON in one cell
             metadata = flatten(row.get("metadata") or {}, prefix="metadata.")
-            writer.writerow({k: csv_cell(v) for k, v in {**row, **metadata}.items()})
+            writer.writerow({k: csv_cell(v) for k, v in {**row, **_csv_counts(row), **metadata}.items()})
         yield buffer.getvalue()
         buffer.seek(0)
         buffer.truncate()
@@ -207,6 +225,24 @@ class _ColumnKind:
         return pa.string(), "json"
 
 
+def tie_analysis_types() -> dict[str, Any]:
+    """The Arrow types of the tie analysis's columns, whatever rows there are: a list of records
+    each (docs/results.md), ``learned_values`` a map of action → R̂'s Q-value."""
+    import pyarrow as pa  # lazy: a large library that only the Parquet export needs
+
+    where = [("step", pa.int64()), ("state", pa.int64()), ("cell", pa.list_(pa.int64()))]
+    actions = pa.list_(pa.string())
+    return {
+        "tie_preferences": pa.list_(pa.struct([
+            *where, ("tied", actions), ("taken", actions),
+            ("learned_values", pa.map_(pa.string(), pa.float64())), ("learned_first", pa.string()),
+        ])),
+        "new_ties": pa.list_(pa.struct([
+            *where, ("taken", pa.string()), ("optimal", actions), ("return_lost", pa.float64()),
+        ])),
+    }
+
+
 def _written(values: list[Any], how: str) -> list[Any]:
     if how == "float":
         return [None if v is None else float(v) for v in values]
@@ -248,7 +284,9 @@ def parquet_pages(
                        str(path) if isinstance(path, Path) else path)
         return 0
     metadata_keys = sorted(keys)
-    types = {name: kinds[name].arrow() for name in [*names, *metadata_keys]}
+    nested = tie_analysis_types()
+    types = {name: (nested[name], "keep") if name in nested else kinds[name].arrow()
+             for name in [*names, *metadata_keys]}
     schema = pa.schema([(name, arrow) for name, (arrow, _) in types.items()])
     written = 0
     with pq.ParquetWriter(str(path) if isinstance(path, Path) else path, schema) as writer:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 
 import pytest
 
@@ -47,3 +48,20 @@ def test_metadata_becomes_columns_and_an_empty_export_keeps_its_header():
     assert rows[0]["metadata.survey.age"] == "30" and rows[0]["metadata.notes"] == ""
     assert rows[1]["metadata.notes"] == '["x"]'
     assert results_csv([], columns=["participant", "metadata", "alpha"]).splitlines() == ["participant,alpha"]
+
+
+@pytest.mark.parametrize("action", ATTACKS)
+def test_the_tie_analysis_is_counts_and_a_json_cell_that_no_action_name_makes_a_formula(action):
+    tie = {"step": 0, "state": 0, "tied": [action, "Up"], "taken": [action], "learned_values": {action: 1.5, "Up": -2},
+           "learned_first": action}
+    new = {"step": 1, "state": 3, "taken": action, "optimal": ["Up"], "return_lost": 15.0}
+    row = {"participant": "P1", "tie_preferences": [tie, tie], "new_ties": [new], "submitted_at": action}
+    (cells,) = parse(results_csv([row]))
+    assert list(cells) == ["participant", "tie_preferences_count", "tie_preferences", "new_ties_count", "new_ties",
+                           "submitted_at"]
+    assert (cells["tie_preferences_count"], cells["new_ties_count"]) == ("2", "1")
+    assert cells["tie_preferences"].startswith("[{") and cells["new_ties"].startswith("[{")  # never a formula
+    assert json.loads(cells["tie_preferences"]) == [tie, tie] and json.loads(cells["new_ties"]) == [new]
+    assert cells["submitted_at"] == "'" + action  # the set's other text cells are neutralised as any
+    empty = parse(results_csv([{"participant": "P2", "tie_preferences": [], "new_ties": []}]))[0]
+    assert (empty["tie_preferences_count"], empty["tie_preferences"], empty["new_ties_count"]) == ("0", "[]", "0")
