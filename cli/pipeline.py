@@ -222,6 +222,165 @@ def _comparison_settings(config: dict) -> list[str]:
     """The comparison learner's settings as JSON, when the study learns from comparisons."""
     return [json.dumps(config["comparisons"])] if "comparisons" in config else []
 
+@study.command("archive")
+@click.argument("name")
+@click.option("--undo", is_flag=True, help="Take the study out of the archive: ready for submits again.")
+def study_archive(name: str, undo: bool) -> None:
+    """Archive study NAME: read-only, submits to it are refused (its results stay readable).
+
+    \b
+    Example:
+      prefeval study archive thesis-sample
+    """
+    from service.stewardship import archive_study  # lazy: `prefeval --help` stays fast
+
+    outcome = archive_study(_database(), study=name, operator=_operator(), archived=not undo)
+    state = "archived" if not undo else "ready"
+    click.echo(f"study {name} {'was already' if outcome.again else 'is now'} {state}")
+
+
+@study.command("delete")
+@click.argument("name")
+@click.option("--yes", is_flag=True, help="Delete without asking to type the study's name.")
+@click.option("--reason", help="Why (kept in the audit log).")
+def study_delete(name: str, yes: bool, reason: str | None) -> None:
+    """Delete study NAME with everything in it: participants, sets, jobs, evaluations, tokens,
+    and its MLflow experiment's runs (the experiment is marked deleted). Asks for the name first.
+
+    \b
+    Example:
+      prefeval study delete pilot-by-mistake --yes
+    """
+    from service.stewardship import delete_study, study_contents  # lazy: `prefeval --help` stays fast
+
+    db = _database()
+    counts = study_contents(db, study=name)
+    click.echo(
+        f"deleting study {name} deletes {counts['participants']} participant(s), {counts['sets']} set(s), "
+        f"{counts['evaluations']} evaluation(s), {counts['jobs']} job(s), {counts['tokens']} token(s) and "
+        f"{counts['mlflow_runs']} MLflow run(s) with its experiment; this cannot be undone"
+    )
+    if not yes:
+        typed = click.prompt("type the study's name to delete it", default="", show_default=False)
+        if typed != name:
+            raise ServiceError(f"{typed!r} is not {name!r}: nothing deleted")
+    outcome = delete_study(_context(), study=name, operator=_operator(), reason=reason)
+    _echo_outcome(f"study {name}", "deleted", outcome)
+
+
+def _operator() -> str:
+    """Who the audit log records for a command: the user running it."""
+    import getpass  # lazy: `prefeval --help` stays fast
+
+    try:
+        return f"{getpass.getuser()} (command line)"
+    except (KeyError, OSError):  # no user name for this uid (a container)
+        return "command line"
+
+
+def _echo_outcome(what: str, verb: str, outcome) -> None:
+    """One line for an action of service.stewardship, and the MLflow warning on stderr."""
+    removed = outcome.entry["removed"]
+    counts = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in removed.items() if isinstance(v, int))
+    state = {"pending": "; MLflow deletion pending", "done": "; deleted in MLflow too"}.get(
+        outcome.entry["mlflow_state"], ""
+    )
+    if outcome.again:
+        click.echo(f"{what} was already {verb} (audit entry {outcome.entry['id']}){state}")
+    else:
+        done = f"{what} {verb}" + (f": {counts}" if counts else "")
+        click.echo(f"{done}{state} (audit entry {outcome.entry['id']})")
+    if outcome.warning:
+        click.echo(f"warning: {outcome.warning}", err=True)
+
+
+# --- participants: withdrawal and exclusion -------------------------------------------------------
+
+
+@click.group()
+def participant() -> None:
+    """Withdraw participants, or exclude them (or a batch) from the analysis.
+
+    \b
+    Example:
+      prefeval participant withdraw thesis-sample P02 --reason "consent withdrawn"
+      prefeval participant exclude thesis-sample P03 --reason "did not follow the instructions"
+      prefeval participant exclude thesis-sample --batch 1f0c --reason "test submission"
+      prefeval participant include thesis-sample P03
+    """
+
+
+@participant.command("withdraw")
+@click.argument("name")
+@click.argument("participant_id", metavar="PARTICIPANT")
+@click.option("--reason", required=True, help="Why (kept in the audit log; no personal data, please).")
+def participant_withdraw(name: str, participant_id: str, reason: str) -> None:
+    """Delete everything of PARTICIPANT in study NAME: sets, jobs, evaluations and MLflow runs.
+
+    The audit log keeps who, when, why and an opaque hash of the id. If MLflow cannot be
+    reached, the SQL side is done and the runs are deleted by the same command again or by
+    'prefeval sync'.
+
+    \b
+    Example:
+      prefeval participant withdraw thesis-sample P02 --reason "consent withdrawn"
+    """
+    from service.stewardship import withdraw_participant  # lazy: `prefeval --help` stays fast
+
+    _database()  # refuse a database that is not at head
+    outcome = withdraw_participant(
+        _context(), study=name, participant=participant_id, reason=reason, operator=_operator()
+    )
+    _echo_outcome(f"participant {participant_id} of study {name}", "withdrawn", outcome)
+
+
+@participant.command("exclude")
+@click.argument("name")
+@click.argument("participant_id", metavar="[PARTICIPANT]", required=False)
+@click.option("--batch", help="Exclude this batch instead (its id, or the start of only one).")
+@click.option("--reason", required=True, help="Why: shown in 'results' and kept in the audit log.")
+def participant_exclude(name: str, participant_id: str | None, batch: str | None, reason: str) -> None:
+    """Leave PARTICIPANT (or --batch) of study NAME out of the report's groups and statistics and
+    the summary; nothing is deleted, and 'results' shows the reason in its excluded column.
+
+    \b
+    Example:
+      prefeval participant exclude thesis-sample P03 --reason "did not follow the instructions"
+    """
+    _exclusion(name, participant_id, batch, reason, excluded=True)
+
+
+@participant.command("include")
+@click.argument("name")
+@click.argument("participant_id", metavar="[PARTICIPANT]", required=False)
+@click.option("--batch", help="Include this batch instead (its id, or the start of only one).")
+def participant_include(name: str, participant_id: str | None, batch: str | None) -> None:
+    """Take an excluded PARTICIPANT (or --batch) of study NAME back into the analysis.
+
+    \b
+    Example:
+      prefeval participant include thesis-sample P03
+    """
+    _exclusion(name, participant_id, batch, None, excluded=False)
+
+
+def _exclusion(name: str, participant_id: str | None, batch: str | None, reason: str | None, *, excluded: bool) -> None:
+    from service.stewardship import exclude  # lazy: `prefeval --help` stays fast
+
+    if (participant_id is None) == (batch is None):
+        raise click.UsageError("give a PARTICIPANT or --batch BATCH_ID, not both")
+    outcome = exclude(
+        _database(), study=name, participant=participant_id, batch=batch, reason=reason, operator=_operator(),
+        excluded=excluded,
+    )
+    what = f"participant {participant_id}" if participant_id is not None else f"batch {outcome.entry['batch'] or batch}"
+    verb = "excluded" if excluded else "included"
+    if outcome.again:
+        click.echo(f"{what} of study {name} was already {verb}; nothing changed")
+    else:
+        click.echo(f"{what} of study {name} {verb} (audit entry {outcome.entry['id']})")
+
+
 
 # --- submit, status, results ---------------------------------------------------------------
 
@@ -322,10 +481,13 @@ def _print_results(rows: list[dict], fmt: str = "table", *, why_empty: str = "no
                 for c in ("alpha", "beta", "learned_return", "optimal_return", "least_ideal_return")
             },
             "mlflow_run_id": row["mlflow_run_id"] or "- (not in MLflow yet)",
+            "excluded": row.get("excluded") or "-",
         }
         for row in rows
     ]
-    print_table(table, list(TABLE_COLUMNS))
+    # The column only where a row is excluded (prefeval participant exclude): else it says nothing.
+    excluded = ("excluded",) if any(row.get("excluded") for row in rows) else ()
+    print_table(table, [*TABLE_COLUMNS, *excluded])
     print_agreement(rows)
 
 
@@ -441,6 +603,8 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path |
             rows = [{c: _cell(x[c]) for c in COMPARISON_COLUMNS} for x in document["comparisons"]]
             print_table(rows, list(COMPARISON_COLUMNS))
         print_agreement(document["participants"])
+    if document["excluded"] and not as_json:
+        click.echo(f"{document['excluded']} participant(s) excluded from the analysis")
     if out is not None:  # last: where the report is ends the output
         if not as_json:
             click.echo("")
@@ -652,6 +816,7 @@ def sync() -> None:
     Example:
       MLFLOW_TRACKING_URI=http://localhost:5000 prefeval sync
     """
+    from service.stewardship import finish_pending  # lazy: `prefeval --help` stays fast
     from service.sync import sync_evaluations  # lazy: `prefeval --help` stays fast
 
     settings = _settings()
@@ -659,6 +824,9 @@ def sync() -> None:
     click.echo(f"{report.logged} evaluation(s) logged to MLflow, {report.pending} still pending")
     if report.error:
         raise ServiceError(f"MLflow: {report.error}")
+    finished = finish_pending(_context())  # withdrawals and deletions whose MLflow side was cut short
+    if finished:
+        click.echo(f"{finished} withdrawal(s) or deletion(s) finished in MLflow")
 
 
 # --- demo ------------------------------------------------------------------------------------
@@ -855,5 +1023,6 @@ def token_revoke(token_id: int) -> None:
 
 
 COMMANDS = (
-    db, config, study, submit, status, results, report, suggest, worker, requeue, sync, demo, serve, openapi, token,
+    db, config, study, participant, submit, status, results, report, suggest, worker, requeue, sync, demo, serve,
+    openapi, token,
 )

@@ -323,6 +323,31 @@ class TokenRequest(_Closed):
     label: Name | None = None
 
 
+Reason = Annotated[str, Field(min_length=1, max_length=2000, description="Why: kept in the audit log.")]
+
+
+class WithdrawalRequest(_Closed):
+    """A participant who withdraws: everything of theirs is deleted, an audit row kept."""
+
+    participant: Name
+    reason: Reason
+
+
+class ExclusionRequest(_Closed):
+    """A participant or a batch left out of the analysis (nothing deleted); one of the two."""
+
+    participant: Name | None = None
+    batch: Name | None = Field(None, description="A batch id, or the start of only one.")
+    reason: Reason
+
+
+class InclusionRequest(_Closed):
+    """An excluded participant or batch taken back into the analysis; one of the two."""
+
+    participant: Name | None = None
+    batch: Name | None = Field(None, description="A batch id, or the start of only one.")
+
+
 # -- checks on demonstration sets ------------------------------------------------------------------
 
 

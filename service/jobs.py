@@ -362,13 +362,15 @@ def finish_jobs(db: Database, *, claim: Claim, evaluations: Sequence[Evaluation]
     ids = []
     with db.transaction() as session:
         study = session.get(Study, study_id)
-        assert study is not None  # the study of the claimed jobs (a foreign key; nothing deletes studies)
+        if study is None:  # deleted while the jobs ran (prefeval study delete)
+            return []
         for job_ref, evaluation in zip(claim.jobs, evaluations):
             query = select(Job).where(Job.id == job_ref.job_id)
             if db.dialect == "postgresql":
                 query = query.with_for_update()
             job = session.scalar(query)
-            assert job is not None  # a job this claim took (nothing deletes jobs)
+            if job is None:  # its participant withdrew while it ran: nothing to store
+                continue
             if job.state != "running" or job.lease_token != claim.token:
                 continue
             row = evaluation_row(evaluation, job=job, job_ref=job_ref, study=study)

@@ -117,7 +117,8 @@ def evaluate_jobs(
     held = [j.job_id for j in claim.jobs]
     with db.reading() as session:
         study = session.get(Study, claim.study_id)
-        assert study is not None  # the claimed jobs' study (a foreign key; nothing deletes studies)
+        if study is None:  # deleted since the claim (prefeval study delete): its jobs went with it
+            return {"claimed": 0, "deleted": held}
         # _held_back let only a ready study's jobs through, and a ready study has its solution.
         assert study.solution is not None
         mdp, solution, config = mdp_of(study.environment), solution_of(study.solution), config_of(study)
@@ -203,7 +204,7 @@ def _held_back(db: Database, job_ids: list[int]) -> dict | None:
     the solution is stored); jobs of a study that ``failed`` to prepare fail with its reason.
     """
     found = study_state_of_jobs(db, job_ids=job_ids)
-    if found is None or found[1] == "ready":
+    if found is None or found[1] in ("ready", "archived"):  # an archived study was ready: its stored jobs run
         return None
     study_id, state, reason = found
     if state == "preparing":

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from sqlalchemy import bindparam, func, select
+from sqlalchemy import ColumnElement, and_, bindparam, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -54,7 +54,7 @@ from service.errors import Conflict, NotFound, StudyFileError
 from service.queue import app, configure
 from service.settings import Settings
 from service.store.db import Database
-from service.store.models import Environment, EvaluationRow, Job, Solution, Study, utcnow
+from service.store.models import Batch, Environment, EvaluationRow, Job, Participant, Solution, Study, utcnow
 from service.store.resolved import resolution_key
 from service.vocabulary import JOB_STATES, NAME_LENGTH
 
@@ -315,7 +315,7 @@ def _start_preparing(db: Database, study: Study) -> Study:
         prepare_study(db, study_id=study.id)  # no jobs can be waiting on a study created just now
         with db.reading() as session:
             prepared = session.get(Study, study.id)
-            assert prepared is not None  # created just now, and nothing deletes studies
+            assert prepared is not None  # created just now; deleting it needs its name, which no one has had yet
             return prepared
     publish_prepare(db.settings, study_id=study.id)
     return study
@@ -507,7 +507,7 @@ class SubmitContext:
 
 _studies, _environments = Study.__table__, Environment.__table__
 _SUBMIT_STUDY = (  # built once: a submit runs it with its name
-    select(_studies.c.id, _studies.c.name, _studies.c.config_hash, _environments.c.spec_hash)
+    select(_studies.c.id, _studies.c.name, _studies.c.config_hash, _studies.c.state, _environments.c.spec_hash)
     .join(_environments, _environments.c.id == _studies.c.environment_id)
     .where(_studies.c.name == bindparam("name"))
 )
@@ -525,6 +525,8 @@ def submit_context(db: Database, session: Session, name: str) -> SubmitContext:
     if row is None:
         get_study(session, name)  # raises NotFound with the hint
         raise AssertionError("unreachable")
+    if row.state == "archived":
+        raise Conflict(f"study {name!r} is archived: it takes no more submits")
     # The root database: one cache entry per engine, and a miss reads on a connection of its own.
     mdp, pad, learner = _checker(db.root, row.id, row.spec_hash, row.config_hash)
     return SubmitContext(
@@ -590,8 +592,25 @@ def describe_study(db: Database, name: str) -> dict[str, Any]:
         return _describe(session, get_study(session, name))
 
 
+def included(study_id: int) -> ColumnElement[bool]:
+    """Evaluations in the analysis: neither their participant nor their batch is excluded."""
+    participants = select(Participant.id).where(
+        Participant.study_id == study_id, Participant.excluded_reason.is_not(None)
+    )
+    batches = select(Batch.id).where(Batch.study_id == study_id, Batch.excluded_reason.is_not(None))
+    return and_(EvaluationRow.participant_id.not_in(participants), EvaluationRow.batch_id.not_in(batches))
+
+
+def excluded_reason() -> ColumnElement[Any]:
+    """Why an evaluation is out of the analysis: its participant's reason, else its batch's; null
+    when it is in it."""
+    batch = select(Batch.excluded_reason).where(Batch.id == EvaluationRow.batch_id).scalar_subquery()
+    return func.coalesce(Participant.excluded_reason, batch)
+
+
 def _describe(session: Session, study: Study) -> dict[str, Any]:
-    # Each participant once: the evaluation of its latest set (as the summary and the report).
+    # Each participant once: the evaluation of its latest set (as the summary and the report),
+    # the excluded left out.
     latest = (
         select(func.max(EvaluationRow.job_id))
         .where(EvaluationRow.study_id == study.id)
@@ -600,7 +619,7 @@ def _describe(session: Session, study: Study) -> dict[str, Any]:
     verdicts = dict(
         session.execute(
             select(EvaluationRow.verdict, func.count())
-            .where(EvaluationRow.study_id == study.id, EvaluationRow.job_id.in_(latest))
+            .where(EvaluationRow.study_id == study.id, EvaluationRow.job_id.in_(latest), included(study.id))
             .group_by(EvaluationRow.verdict)
         ).all()
     )

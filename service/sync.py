@@ -156,7 +156,8 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
             lock = db.dialect == "postgresql"
             with db.transaction() as session:
                 study = session.get(Study, study_id, with_for_update=lock)
-                assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
+                if study is None:  # deleted since it was read (prefeval study delete): its rows went with it
+                    continue
                 if study.mlflow_experiment_id is None:
                     study.mlflow_experiment_id = tracker.experiment_id(study=study.name, description=study.description)
                 experiment_id = study.mlflow_experiment_id
@@ -164,7 +165,7 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
                 new = [(row, p) for row, p in _pending(session, db, ids, locked=True) if row.mlflow_run_id is None]
                 if new:
                     study = session.get(Study, study_id)
-                    assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
+                    assert study is not None  # its rows were found just now, in this transaction
                     items = _inputs(session, study, new, _set_rows(session, new))
                     run_ids = tracker.create_evaluation_runs(experiment_id=experiment_id, items=items)
                     for (row, _), run_id in zip(new, run_ids):
@@ -180,7 +181,7 @@ def sync_evaluations(db: Database, *, settings: Settings, evaluation_ids: Sequen
                 if not group:
                     break
                 study = session.get(Study, study_id)
-                assert study is not None  # an evaluation row's study (a foreign key; nothing deletes studies)
+                assert study is not None  # its rows were found just now, in this transaction
                 sets, mdp = _set_rows(session, group), mdp_of(study.environment)
                 inputs = with_figures(_inputs(session, study, group, sets), mdp, _drawn(study, group, sets, mdp))
                 runs = [(row.mlflow_run_id, item) for (row, _), item in zip(group, inputs, strict=True)]

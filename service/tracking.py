@@ -51,7 +51,7 @@ import shutil
 import subprocess
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
@@ -280,6 +280,88 @@ class Tracker:
             self._store_artifacts(run_id, artifact_uri, folder)
             self._client.set_terminated(run_id, status="FINISHED")
             return run_id
+
+    def delete_runs(
+        self, *, experiment_id: str, run_ids: Sequence[str], evaluation_ids: Sequence[int] = (), report: bool = False
+    ) -> int:
+        """Delete the runs (a run already gone counts as deleted), the live runs of the experiment
+        tagged with one of ``evaluation_ids`` (made by a sync that crashed before SQL kept their
+        ids), and with ``report`` the study's report run (it lists every participant). Returns
+        how many were deleted. Repeating it deletes nothing twice.
+
+        On a local store the runs are purged at once, with their artifacts (what ``mlflow gc``
+        does); a server marks them deleted, and its ``mlflow gc`` purges them.
+        """
+        wanted = list(dict.fromkeys(run_ids))
+        with self._guard(f"find the runs to delete in experiment {experiment_id}"):
+            filters = [f"tags.`{EVALUATION_TAG}` = '{int(i)}'" for i in evaluation_ids]
+            if report:
+                filters.append(f"tags.`{KIND_TAG}` = '{REPORT_KIND}'")
+            for filter_string in filters:
+                for run in self._client.search_runs([experiment_id], filter_string=filter_string, max_results=100):
+                    wanted.append(run.info.run_id)
+        deleted = 0
+        for run_id in dict.fromkeys(wanted):
+            with self._guard(f"delete run {run_id}"):
+                deleted += self._delete_run(run_id)
+        return deleted
+
+    def delete_experiment(self, experiment_id: str) -> None:
+        """Mark the experiment deleted (purged on a local store, as ``mlflow gc`` would); its
+        runs go first (``delete_runs``). One already gone is left as it is."""
+        from mlflow.exceptions import MlflowException  # mlflow: seconds to import, loaded on first use
+
+        with self._guard(f"delete experiment {experiment_id}"):
+            try:
+                experiment = self._client.get_experiment(experiment_id)
+            except MlflowException as exc:
+                if exc.error_code == "RESOURCE_DOES_NOT_EXIST":
+                    return
+                raise
+            if experiment.lifecycle_stage != "deleted":
+                self._client.delete_experiment(experiment_id)
+            store = self._local_store()
+            if store is not None:
+                store._hard_delete_experiment(experiment_id)
+
+    def experiment_runs(self, experiment_id: str) -> list[str]:
+        """Every live run of the experiment (for deleting a study)."""
+        runs: list[str] = []
+        token = None
+        with self._guard(f"list the runs of experiment {experiment_id}"):
+            while True:
+                page = self._client.search_runs([experiment_id], max_results=_SEARCH_PAGE, page_token=token)
+                runs += [run.info.run_id for run in page]
+                token = page.token
+                if not token:
+                    return runs
+
+    def _delete_run(self, run_id: str) -> int:
+        """1 when the run was there to delete, 0 when it was gone already."""
+        from mlflow.exceptions import MlflowException  # mlflow: seconds to import, loaded on first use
+
+        try:
+            run = self._client.get_run(run_id)
+        except MlflowException as exc:
+            if exc.error_code == "RESOURCE_DOES_NOT_EXIST":
+                return 0
+            raise
+        if run.info.lifecycle_stage != "deleted":
+            self._client.delete_run(run_id)
+        store = self._local_store()
+        if store is not None:
+            local = self._local_path(run.info.artifact_uri)
+            if local is not None:
+                shutil.rmtree(local.parent if local.name == "artifacts" else local, ignore_errors=True)
+            store._hard_delete_run(run_id)
+        return 1
+
+    def _local_store(self):
+        """MLflow's own store object on a local SQLite store (where runs can be purged), else None."""
+        if self.artifact_root is None:
+            return None
+        store = getattr(getattr(self._client, "_tracking_client", None), "store", None)
+        return store if hasattr(store, "_hard_delete_run") else None
 
     # -- internals ------------------------------------------------------------------------------
     def _log_run(self, run_id: str, item: RunInput) -> str | None:

@@ -11,8 +11,10 @@ import re
 from typing import Any
 
 JOB_STATES = ("queued", "running", "succeeded", "failed")
-STUDY_STATES = ("preparing", "ready", "failed")
-"""preparing: its environment is being solved by a job of its own; jobs submitted meanwhile wait."""
+STUDY_STATES = ("preparing", "ready", "failed", "archived")
+"""preparing: its environment is being solved by a job of its own; jobs submitted meanwhile wait.
+archived: read-only, it takes no more submits."""
+AUDIT_ACTIONS = ("withdraw", "exclude", "include", "archive", "delete")
 SCOPES = ("submit", "read")
 """What a study's token allows: posting sets, or reading results."""
 NAME_LENGTH = 200

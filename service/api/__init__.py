@@ -21,14 +21,17 @@ from typing import Any
 from fastapi import Depends, FastAPI
 from pydantic import TypeAdapter
 
-from service.api import batches, health, results, studies, suggestions, tokens
+from service.api import batches, health, results, stewardship, studies, suggestions, tokens
 from service.api.common import BodyLimit, check_parameters, install_error_handlers
 from service.context import Context
-from service.inputs import BatchIn, StudyIn, TokenRequest
+from service.inputs import BatchIn, ExclusionRequest, InclusionRequest, StudyIn, TokenRequest, WithdrawalRequest
 from service.settings import Settings, install_log_masking
 
 API_VERSION = "1"
-REQUEST_BODIES: dict[str, Any] = {"StudyIn": StudyIn, "Batch": BatchIn, "TokenRequest": TokenRequest}
+REQUEST_BODIES: dict[str, Any] = {
+    "StudyIn": StudyIn, "Batch": BatchIn, "TokenRequest": TokenRequest, "WithdrawalRequest": WithdrawalRequest,
+    "ExclusionRequest": ExclusionRequest, "InclusionRequest": InclusionRequest,
+}
 """Bodies the routes parse themselves (strictly), declared in the document under these names."""
 
 
@@ -48,7 +51,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.context = Context.of(settings)
     install_error_handlers(app)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
-    for module in (health, studies, tokens, batches, results, suggestions):
+    for module in (health, studies, tokens, batches, results, suggestions, stewardship):
         app.include_router(module.router)
     _declare_bodies(app)
     return app

@@ -191,6 +191,9 @@ class ResultRow(EvaluationFigures):
     metadata: dict[str, Any]
     batch: str
     job: int
+    excluded: str | None = Field(
+        None, description="Why the participant or its batch is left out of the analysis; null when it is in it."
+    )
 
 
 class JobDocument(_Open):
@@ -258,6 +261,7 @@ class AlphaStatistics(BaseModel):
 class SummaryDocument(_Open):
     study: str
     participants: int
+    excluded: int = Field(0, description="Participants left out of these counts (excluded, with a reason).")
     evaluations: int
     verdicts: dict[Verdict, int]
     preference_cases: dict[PreferenceCase, int]
@@ -280,6 +284,30 @@ class ReportDocument(_Open):
     seed: int
     prefeval_version: str
     participants: list[ResultRow]
-    """One row per participant: its current evaluation (the latest set's)."""
+    """One row per participant: its current evaluation (the latest set's); the excluded left out."""
+    excluded: int = Field(0, description="Participants left out of the groups and statistics (excluded).")
     groups: list[Group]
     comparisons: list[GroupComparison]
+
+
+class AuditDocument(BaseModel):
+    """One entry of the audit log: a withdrawal, exclusion, inclusion, archiving or deletion.
+    It holds no personal data: the participant is an opaque hash of its id."""
+
+    id: int | None = None
+    """None where nothing was changed, so nothing was recorded (including what was not excluded)."""
+    action: str
+    study: str
+    participant_hash: str | None = None
+    batch: str | None = None
+    operator: str | None = None
+    reason: str | None = None
+    removed: dict[str, Any] = Field(default_factory=dict)
+    """What went: counts of sets, jobs, evaluations, MLflow runs (and participants, for a study)."""
+    mlflow_state: str
+    """none | pending (MLflow still has runs to delete: 'prefeval sync' finishes it) | done."""
+    created_at: str | None = None
+    finished_at: str | None = None
+    again: bool = False
+    """The same action had been done already (a retry): nothing more changed in SQL."""
+    warning: str | None = None

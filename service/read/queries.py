@@ -31,7 +31,7 @@ from service.store.models import (
     Participant,
     Study,
 )
-from service.studies import get_study, job_counts
+from service.studies import excluded_reason, get_study, included, job_counts
 from service.vocabulary import JOB_STATES
 
 API_ORDER = (
@@ -123,6 +123,7 @@ def _results_query(
     metadata: dict[str, str] | None = None,
     job_ids: Sequence[int] | None = None,
     current: bool = False,
+    analysed: bool = False,
 ) -> Select[EvaluationRow, Participant]:
     query = (
         select(EvaluationRow, Participant)
@@ -138,6 +139,8 @@ def _results_query(
         query = query.where(EvaluationRow.job_id.in_(list(job_ids)))
     if current:
         query = query.where(_current(study_id))
+    if analysed:  # neither the participant nor the batch excluded
+        query = query.where(included(study_id))
     for key, value in (metadata or {}).items():
         query = query.where(_metadata_matches(db, key, value))
     return query
@@ -188,7 +191,7 @@ def _sqlite_element() -> Any:
 
 RESULT_FIELDS = (*EVALUATION_FIGURES, "batch_id", "job_id")
 RESULT_COLUMNS = tuple(getattr(EvaluationRow, name) for name in RESULT_FIELDS)
-ROW_KEYS = ("participant", "metadata", *EVALUATION_FIGURES, "batch", "job")
+ROW_KEYS = ("participant", "metadata", *EVALUATION_FIGURES, "batch", "job", "excluded")
 """A result row's keys, in its order."""
 PAGE_SIZE = 1000
 """Rows per page when a whole study is read page by page (``iter_results``)."""
@@ -197,9 +200,8 @@ PAGE_SIZE = 1000
 def _row_query(db: Database, study_id: int, **filters: Any) -> Select[Any]:
     """The result rows as plain columns (no ORM objects: a tenth of the time at 10,000 rows),
     only those a row shows, not the learned reward, policy and curve (kilobytes each)."""
-    return _results_query(db, study_id, **filters).with_only_columns(
-        Participant.external_id, Participant.metadata_, *RESULT_COLUMNS
-    )
+    columns: list[Any] = [Participant.external_id, Participant.metadata_, *RESULT_COLUMNS, excluded_reason()]
+    return _results_query(db, study_id, **filters).with_only_columns(*columns)
 
 
 def _result_row(values: Sequence[Any]) -> dict[str, Any]:
@@ -231,6 +233,7 @@ def results_page(
     current: bool = False,
     count: bool = True,
     metadata_only: bool = False,
+    analysed: bool = False,
 ) -> tuple[int, list[dict[str, Any]]]:
     """(matching rows in all, the page of them), counted and paged in SQL, in submission order.
 
@@ -245,6 +248,7 @@ def results_page(
         row = get_study(session, study)
         filters: dict[str, Any] = {
             "verdict": verdict, "batch": batch, "metadata": metadata, "job_ids": job_ids, "current": current,
+            "analysed": analysed,
         }
         total = -1
         if count:
@@ -338,7 +342,7 @@ def report_groupings(
         base = (
             select().select_from(EvaluationRow)
             .join(Participant, Participant.id == EvaluationRow.participant_id)
-            .where(EvaluationRow.study_id == row.id, _current(row.id))
+            .where(EvaluationRow.study_id == row.id, _current(row.id), included(row.id))
         )
         keys = {"batch": EvaluationRow.batch_id, **{key: _metadata_text(db, key) for key in by}}
         per_row = session.execute(
@@ -353,7 +357,7 @@ def report_groupings(
                 members = dict(sorted(members.items()))
             counts = _group_counts(session, base, key, to_label)
             groupings.append(Grouping(by=name, counts={v: counts[v] for v in members}, alphas=members))
-        found = _page(session, db, row.id, {"current": True}) if rows else []
+        found = _page(session, db, row.id, {"current": True, "analysed": True}) if rows else []
     if not per_row:  # no participant: the study's group still is there, empty
         groupings[0] = Grouping(by="study", counts={"all": GroupCounts({}, {}, [], None, None, None, None)},
                                 alphas={"all": alphas})
@@ -421,12 +425,23 @@ def study_alphas(db: Database, *, study: str) -> tuple[np.ndarray, dict[str, int
     for the summary."""
     with db.reading() as session:
         row = get_study(session, study)
-        where = (EvaluationRow.study_id == row.id, _current(row.id))
+        where = (EvaluationRow.study_id == row.id, _current(row.id), included(row.id))
         alphas = session.scalars(select(EvaluationRow.alpha).where(*where).order_by(EvaluationRow.job_id)).all()
         cases = session.execute(
             select(EvaluationRow.preference_case, func.count()).where(*where).group_by(EvaluationRow.preference_case)
         ).all()
     return np.array(alphas, dtype=np.float64), dict(cases)
+
+
+def excluded_participants(db: Database, *, study: str) -> int:
+    """Participants left out of the analysis: their current evaluation is excluded (its
+    participant's or its batch's reason)."""
+    with db.reading() as session:
+        row = get_study(session, study)
+        return session.scalar(
+            select(func.count()).select_from(EvaluationRow)
+            .where(EvaluationRow.study_id == row.id, _current(row.id), ~included(row.id))
+        ) or 0
 
 
 def evaluation_figures(e: EvaluationRow, *, analysis: bool = False) -> dict[str, Any]:

@@ -22,7 +22,7 @@ from sqlalchemy import func, select
 
 from prefeval.verdict import VERDICTS
 from service.read.analysis import analyse_groupings
-from service.read.queries import ROW_KEYS, report_groupings, results_page, study_alphas
+from service.read.queries import ROW_KEYS, excluded_participants, report_groupings, results_page, study_alphas
 from service.render.figures import RewardFigure
 from service.render.report_html import render_report
 from service.render.study_figures import figure_bytes, study_figures, write_study_figures
@@ -30,7 +30,7 @@ from service.store.db import Database
 from service.store.models import DemonstrationSetRow, EvaluationRow, Participant
 from service.store.records import evaluation_from_row
 from service.store.resolved import StoredSet, sets_of
-from service.studies import config_of, describe_study, get_study, mdp_of, set_key_of
+from service.studies import config_of, describe_study, get_study, included, mdp_of, set_key_of
 from service.vocabulary import flatten
 
 CSV_SKIP = ("learned_actions",)
@@ -106,7 +106,8 @@ def study_summary(db: Database, *, study: str) -> dict[str, Any]:
     return {
         "study": info["name"],
         "participants": len(values),
-        "evaluations": results_page(db, study=study, limit=0)[0],  # counted in SQL, no row read
+        "excluded": excluded_participants(db, study=study),
+        "evaluations": results_page(db, study=study, limit=0, analysed=True)[0],  # counted in SQL, no row read
         "verdicts": {v: info["verdicts"][v] for v in VERDICTS if info["verdicts"].get(v)},
         "preference_cases": dict(sorted(cases.items())),
         "alpha": alpha,
@@ -137,6 +138,7 @@ def study_report(
         "seed": seed,
         "prefeval_version": _version(),
         "participants": rows,
+        "excluded": excluded_participants(db, study=study),
         **analyse_groupings(groupings, seed=seed),
     }
 
@@ -285,7 +287,7 @@ def training_curves(db: Database, *, study: str) -> dict[str, dict[str, list[flo
         found = session.execute(
             select(Participant.external_id, EvaluationRow.training_curve)
             .join(Participant, Participant.id == EvaluationRow.participant_id)
-            .where(EvaluationRow.study_id == row.id, EvaluationRow.job_id.in_(latest))
+            .where(EvaluationRow.study_id == row.id, EvaluationRow.job_id.in_(latest), included(row.id))
         ).all()
     return {participant: dict(curve or {}) for participant, curve in found}
 
@@ -308,7 +310,7 @@ def participant_figures(db: Database, *, study: str, limit: int = PARTICIPANT_FI
             select(EvaluationRow, Participant, DemonstrationSetRow)
             .join(Participant, Participant.id == EvaluationRow.participant_id)
             .join(DemonstrationSetRow, DemonstrationSetRow.id == EvaluationRow.demonstration_set_id)
-            .where(EvaluationRow.study_id == row.id, EvaluationRow.job_id.in_(latest))
+            .where(EvaluationRow.study_id == row.id, EvaluationRow.job_id.in_(latest), included(row.id))
             .order_by(EvaluationRow.job_id)
             .limit(limit)
         ).all()

@@ -129,6 +129,8 @@ def render_report(
             f"unadaptable, {whole['depends']} depends, {whole['undefined']} undefined"
             + (f"; share adaptable {share:.1%}" if share is not None else "")
         )
+    if document.get("excluded"):
+        summary += f"; {document['excluded']} excluded from the analysis (prefeval participant exclude)"
     settings = [
         ("environment", f"{environment['name']} ({environment['kind']}, {environment['n_states']:,} states, "
                         f"horizon {environment['horizon']}, spec {environment['spec_hash'][:12]})"),

@@ -148,7 +148,7 @@ class Study(Base):
     solution_id: Mapped[int | None] = mapped_column(ForeignKey("solutions.id"))
     """None while the study is ``preparing`` (or ``failed`` to prepare)."""
     state: Mapped[str] = mapped_column(String(20), default="ready", server_default="ready")
-    """preparing | ready | failed (STUDY_STATES)."""
+    """preparing | ready | failed | archived (STUDY_STATES)."""
     state_reason: Mapped[str | None] = mapped_column(Text)
     """Why preparing failed; None otherwise."""
     reward_observability: Mapped[str] = mapped_column(String(20))
@@ -176,6 +176,9 @@ class Participant(Base):
     external_id: Mapped[str] = mapped_column(String(200))
     metadata_: Mapped[dict[str, Any]] = mapped_column("metadata", default=dict)
     """What the study records about the participant, such as the condition."""
+    excluded_reason: Mapped[str | None] = mapped_column(Text)
+    """Why the participant is left out of the analysis (``prefeval participant exclude``); None: in it."""
+    excluded_at: Mapped[datetime | None]
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
@@ -192,6 +195,9 @@ class Batch(Base):
     n_sets: Mapped[int]
     source: Mapped[str | None] = mapped_column(String(500))
     mlflow_run_id: Mapped[str | None] = mapped_column(String(64))
+    excluded_reason: Mapped[str | None] = mapped_column(Text)
+    """Why the batch's evaluations are left out of the analysis (a test submission, say); None: in it."""
+    excluded_at: Mapped[datetime | None]
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
@@ -348,3 +354,33 @@ class Token(Base):
     label: Mapped[str | None] = mapped_column(String(200))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     revoked_at: Mapped[datetime | None]
+
+
+class AuditEntry(Base):
+    """One withdrawal, exclusion, inclusion, archiving or deletion: who, when, why, and what went.
+
+    No personal data: the participant is an opaque hash (``service.stewardship.participant_hash``),
+    never its id or metadata; the study is its name, which outlives a deleted study. Where MLflow
+    runs go with it, their ids are written here in the same transaction as the SQL deletion
+    (``mlflow_state`` pending), and the entry is marked done once MLflow has deleted them.
+    """
+
+    __tablename__ = "audit_log"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    action: Mapped[str] = mapped_column(String(20))
+    """withdraw | exclude | include | archive | delete (AUDIT_ACTIONS)."""
+    study: Mapped[str] = mapped_column(String(200), index=True)
+    participant_hash: Mapped[str | None] = mapped_column(String(HASH_LENGTH))
+    batch_id: Mapped[str | None] = mapped_column(String(36))
+    operator: Mapped[str] = mapped_column(String(200))
+    """The command line's user, or "admin token" for the API."""
+    reason: Mapped[str | None] = mapped_column(Text)
+    removed: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    """What went: counts of sets, evaluations, jobs and MLflow runs (and participants for a study)."""
+    mlflow_state: Mapped[str] = mapped_column(String(10), default="none", index=True)
+    """none (nothing in MLflow) | pending (runs to delete) | done."""
+    mlflow_pending: Mapped[dict[str, Any] | None]
+    """What MLflow still has to delete: experiment id, run ids, evaluation ids, the experiment itself."""
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    finished_at: Mapped[datetime | None]
