@@ -573,6 +573,11 @@ def _cell(value) -> str:
     return number(value) if isinstance(value, float) else "-" if value is None else str(value)
 
 
+PARTICIPANT_FIGURES = 12
+"""Participant figures in a report by default (service.read.reports.PARTICIPANT_FIGURES: loaded
+late, for `prefeval --help`)."""
+
+
 @click.command()
 @click.argument("name")
 @click.option("--by", "by", multiple=True, metavar="KEY", help="Group by this metadata key too (repeatable).")
@@ -583,7 +588,14 @@ def _cell(value) -> str:
     help="Also write report.html, the figures (PNG, SVG), participants.csv and .parquet into DIR, "
     "and log them to the study in MLflow.",
 )
-def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path | None) -> None:
+@click.option(
+    "--figures", "figures_of", default=str(PARTICIPANT_FIGURES), show_default=True, metavar="N|all",
+    callback=lambda _ctx, _param, value: _figure_count(value),
+    help="Participant figures in --out's report: N, chosen to show each verdict and group first, or all.",
+)
+def report(
+    name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path | None, figures_of: int | None
+) -> None:
     """The study as a whole: each participant once (its current evaluation), groups by study,
     batch and each --by key, and comparisons between the groups of a key.
 
@@ -621,15 +633,26 @@ def report(name: str, by: tuple[str, ...], seed: int, as_json: bool, out: Path |
     if out is not None:  # last: where the report is ends the output
         if not as_json:
             click.echo("")
-        _write_report(db, name, out=out, by=by, seed=seed, err=as_json)
+        _write_report(db, name, out=out, by=by, seed=seed, err=as_json, figures_of=figures_of)
 
 
-def _write_report(db, name: str, *, out: Path, by: tuple[str, ...], seed: int, err: bool = False) -> None:
+def _figure_count(value: str) -> int | None:
+    if value == "all":
+        return None
+    if not value.isdigit():
+        raise click.BadParameter(f"{value!r} is neither a count nor 'all'", param_hint="--figures")
+    return int(value)
+
+
+def _write_report(
+    db, name: str, *, out: Path, by: tuple[str, ...], seed: int, err: bool = False,
+    figures_of: int | None = PARTICIPANT_FIGURES,
+) -> None:
     """Write the report folder, log it to MLflow (a warning if MLflow cannot be reached: the
     files are the report, MLflow a copy), then say where it is."""
     from service.read.reports import write_report  # lazy: `prefeval --help` stays fast
 
-    written = write_report(db, study=name, out=out, by=by, seed=seed)
+    written = write_report(db, study=name, out=out, by=by, seed=seed, figures_of=figures_of)
     try:
         tracker = _context().tracker  # opened here: a tracking server that is down is a warning
         run_id = tracker.log_study_report(study=name, folder=written.folder, description=_description(db, name))

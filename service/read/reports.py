@@ -21,7 +21,7 @@ from typing import Any, BinaryIO
 from sqlalchemy import func, select
 
 from prefeval.verdict import VERDICTS
-from service.read.analysis import analyse_groupings
+from service.read.analysis import analyse_groupings, label
 from service.read.queries import (
     ROW_KEYS,
     TIE_ANALYSIS,
@@ -337,9 +337,35 @@ def training_curves(db: Database, *, study: str) -> dict[str, dict[str, list[flo
     return {participant: dict(curve or {}) for participant, curve in found}
 
 
-def participant_figures(db: Database, *, study: str, limit: int = PARTICIPANT_FIGURES) -> list[tuple[str, bytes]]:
-    """(participant, reward.png) of the first ``limit`` participants' current evaluations, each
-    with its demonstrations and π*; none for worlds without a grid."""
+def chosen_for_figures(
+    candidates: Sequence[tuple[int, str, dict[str, Any]]], *, by: Sequence[str] = (), limit: int | None
+) -> list[int]:
+    """Which evaluations get a figure, as (job id, verdict, metadata) in submission order come:
+    the first of each verdict, then the first of each value of every ``by`` key, then the rest
+    in order, ``limit`` in all (None: every one). The first 12 submitted were often one teacher
+    kind, with no unadaptable example."""
+    chosen: list[int] = []
+    seen: set[tuple[str, str]] = set()
+    rules = [("verdict", lambda verdict, _metadata: verdict)] + [
+        (key, lambda _verdict, metadata, key=key: label(metadata.get(key))) for key in by
+    ]
+    for rule, value_of in rules:
+        for job, verdict, metadata in candidates:
+            value = (rule, value_of(verdict, metadata or {}))
+            if value not in seen:
+                seen.add(value)
+                if job not in chosen:
+                    chosen.append(job)
+    chosen += [job for job, _, _ in candidates if job not in chosen]
+    return sorted(chosen[:limit], key=[job for job, _, _ in candidates].index)
+
+
+def participant_figures(
+    db: Database, *, study: str, limit: int | None = PARTICIPANT_FIGURES, by: Sequence[str] = ()
+) -> list[tuple[str, bytes]]:
+    """(participant, reward.png) of ``limit`` participants' current evaluations (None: all),
+    chosen to show each verdict and each group (``chosen_for_figures``), each with its
+    demonstrations and π*; none for worlds without a grid."""
     with db.reading() as session:
         row = get_study(session, study)
         mdp = mdp_of(row.environment)
@@ -351,13 +377,20 @@ def participant_figures(db: Database, *, study: str, limit: int = PARTICIPANT_FI
             select(func.max(EvaluationRow.job_id)).where(EvaluationRow.study_id == row.id)
             .group_by(EvaluationRow.participant_id)
         )
+        current = (EvaluationRow.study_id == row.id, EvaluationRow.job_id.in_(latest), included(row.id))
+        candidates = session.execute(
+            select(EvaluationRow.job_id, EvaluationRow.verdict, Participant.metadata_)
+            .join(Participant, Participant.id == EvaluationRow.participant_id)
+            .where(*current)
+            .order_by(EvaluationRow.job_id)
+        ).all()
+        jobs = chosen_for_figures([tuple(c) for c in candidates], by=by, limit=limit)
         found = session.execute(
             select(EvaluationRow, Participant, DemonstrationSetRow)
             .join(Participant, Participant.id == EvaluationRow.participant_id)
             .join(DemonstrationSetRow, DemonstrationSetRow.id == EvaluationRow.demonstration_set_id)
-            .where(EvaluationRow.study_id == row.id, EvaluationRow.job_id.in_(latest), included(row.id))
+            .where(*current, EvaluationRow.job_id.in_(jobs))
             .order_by(EvaluationRow.job_id)
-            .limit(limit)
         ).all()
         evaluations = [evaluation_from_row(e, p) for e, p, _ in found]
         stored = [StoredSet.of_row(d) for _, _, d in found]
@@ -379,7 +412,10 @@ class ReportFiles:
     """Every file written, report.html included."""
 
 
-def write_report(db: Database, *, study: str, out: Path, by: Sequence[str] = (), seed: int = 0) -> ReportFiles:
+def write_report(
+    db: Database, *, study: str, out: Path, by: Sequence[str] = (), seed: int = 0,
+    figures_of: int | None = PARTICIPANT_FIGURES,
+) -> ReportFiles:
     """Write the study's report into ``out``: report.html (self-contained: figures embedded),
     each figure as PNG and SVG, participants.csv and participants.parquet, reward figures of the
     first participants. Files of an earlier report in ``out`` are replaced."""
@@ -391,8 +427,10 @@ def write_report(db: Database, *, study: str, out: Path, by: Sequence[str] = (),
     written = write_study_figures(out, figures)
     files = [path for formats in written.values() for path in formats.values()]
     pngs = {name: figure_bytes(figure, "png") for name, figure in figures.items()}
-    participant_pngs = participant_figures(db, study=study)
+    participant_pngs = participant_figures(db, study=study, limit=figures_of, by=by)
     folder = out / "participants"
+    for stale in folder.glob("*.png"):  # an earlier report's, which may have shown others
+        stale.unlink()
     if participant_pngs:
         folder.mkdir(exist_ok=True)
     for i, (participant, png) in enumerate(participant_pngs, start=1):

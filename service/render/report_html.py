@@ -207,7 +207,8 @@ def render_report(
             "<h2>Participant figures</h2>",
             "<p>Left, the task: R as it pays (coin values, the terminal reward on the base), with π* "
             f"(green) and the participant's demonstration (blue). Right, R̂ as learned, with π̂ (red). "
-            f"The first {len(participant_figures)} participants; every participant's is reward.png in its "
+            f"{len(participant_figures)} participants, chosen to show each verdict and each group first "
+            "(prefeval report --figures N or all for more); every participant's is reward.png in its "
             "MLflow run.</p>",
             '<div class="participants">',
         ]

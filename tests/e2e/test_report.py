@@ -45,9 +45,15 @@ def test_report_out_writes_the_html_figures_and_exports_and_logs_them(conditions
     (experiment,) = [e for e in client.search_experiments() if e.name == "thesis-sample"]
     runs = client.search_runs([experiment.experiment_id], filter_string="tags.`prefeval.kind` = 'study-report'")
     assert len(runs) == 1
-    again = invoke(conditions_study, "report", "thesis-sample", "--by", "condition", "--out", str(out), "--json")
+    again = invoke(
+        conditions_study, "report", "thesis-sample", "--by", "condition", "--out", str(out), "--json", "--figures", "2"
+    )
     assert again.exit_code == 0
     assert json.loads(again.stdout)["study"] == "thesis-sample"  # stdout stays one JSON object
+    # Two figures: one per verdict (the first adaptable and the first unadaptable), A and B among them.
+    assert len(list((out / "participants").glob("*.png"))) == 2
+    refused = invoke(conditions_study, "report", "thesis-sample", "--out", str(out), "--figures", "some")
+    assert refused.exit_code == 2 and "neither a count nor 'all'" in refused.output
     assert len(client.search_runs([experiment.experiment_id],
                                   filter_string="tags.`prefeval.kind` = 'study-report'")) == 1
 

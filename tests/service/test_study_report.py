@@ -143,3 +143,23 @@ def test_a_parquet_column_of_mixed_types_becomes_text_and_an_empty_export_keeps_
     assert [r["alpha"] for r in data] == [1.0, 0.5]  # ints among floats are floats
     participants_parquet([], path, columns=["participant", "metadata", "alpha"])
     assert pq.read_table(path).column_names == ["participant", "alpha"]
+
+
+def test_figures_are_chosen_to_show_each_verdict_and_each_group_first():
+    from service.read.reports import chosen_for_figures
+
+    # Ten adaptable participants of condition A first, then one unadaptable of B, one of C.
+    candidates = [(job, "adaptable", {"condition": "A"}) for job in range(1, 11)]
+    candidates += [(11, "unadaptable", {"condition": "B"}), (12, "adaptable", {"condition": "C"})]
+    chosen = chosen_for_figures(candidates, by=["condition"], limit=3)
+    assert chosen == [1, 11, 12]  # a figure per verdict and per group, in submission order
+    assert chosen_for_figures(candidates, by=[], limit=3) == [1, 2, 11]
+    assert chosen_for_figures(candidates, by=["condition"], limit=None) == list(range(1, 13))
+    assert chosen_for_figures(candidates[:2], by=["condition"], limit=12) == [1, 2]
+
+
+def test_the_command_lines_default_figure_count_is_the_services():
+    from cli.pipeline import PARTICIPANT_FIGURES as shown
+    from service.read.reports import PARTICIPANT_FIGURES
+
+    assert shown == PARTICIPANT_FIGURES
