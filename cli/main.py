@@ -164,13 +164,15 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
           --demos examples/thesis/participants.jsonl --json
     """
     # Lazy: numpy and torch (see _load).
-    from prefeval.demonstrations import read_demonstration_file, resolve_batch
+    from prefeval.demonstrations import read_demonstration_files, resolve_batch
     from prefeval.evaluation import evaluate as evaluate_sets
 
     spec, mdp, config = _load(env, config_path)
 
-    raw_sets = [s for path in demos for s in read_demonstration_file(path)]
-    sets = resolve_batch(mdp=mdp, raw_sets=raw_sets, pad_with_stay=config.study.pad_with_stay)
+    def resolve(raw_sets):
+        return resolve_batch(mdp=mdp, raw_sets=raw_sets, pad_with_stay=config.study.pad_with_stay)
+
+    sets = resolve(read_demonstration_files(demos, check=resolve))
 
     if as_json:
         evaluations = evaluate_sets(mdp=mdp, demonstrations=sets, config=config, spec=spec)

@@ -241,12 +241,19 @@ def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
     Example:
       prefeval submit thesis-sample examples/thesis/participants.jsonl --wait
     """
-    from prefeval.demonstrations import read_demonstration_file  # lazy: `prefeval --help` stays fast
+    # Lazy: `prefeval --help` stays fast.
+    from prefeval.demonstrations import read_demonstration_files
+    from service.studies import submit_context
     from service.submission import submit_and_publish
 
     settings = _settings()
     db = _database()
-    raw_sets = [s for path in files for s in read_demonstration_file(path)]
+
+    def check(raw_sets):  # against the study's environment, where a file has problems of its own
+        with db.reading() as session:
+            submit_context(db, session, name).check(raw_sets)
+
+    raw_sets = read_demonstration_files(files, check=check)
     bar = None
 
     def stored(submitted):  # the batch is committed: say so before any job runs

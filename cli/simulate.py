@@ -12,9 +12,6 @@ from cli.output import number, print_table
 from prefeval.errors import ConfigError
 from prefeval.verdict import StudyOptions
 
-STUDY_FILE_KEYS = ("name", "description", "environment")
-"""Keys of a study file that are not evaluation settings (service.studies reads the same)."""
-
 
 def _study_options(config_path: str | None):
     """The score mode and verdict options of an evaluation config or a study file (None: defaults)."""
@@ -28,9 +25,8 @@ def _study_options(config_path: str | None):
     if not isinstance(data, dict):
         raise ConfigError(f"{config_path}: a configuration must be a mapping")
     study_environment = data.get("environment")
-    settings = {k: v for k, v in data.items() if k not in STUDY_FILE_KEYS}
     try:
-        config = EvaluationConfig.from_dict(settings)
+        config = EvaluationConfig.from_dict(data, study_file=True)
     except ConfigError as exc:
         raise ConfigError(f"{config_path}: {exc}") from None
     study = config.study

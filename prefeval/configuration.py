@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import yaml
 
-from prefeval.errors import ConfigError
+from prefeval.errors import ConfigError, unknown_keys
 from prefeval.json_text import scan
 
 if TYPE_CHECKING:
@@ -30,6 +30,11 @@ MAX_SEED_ENSEMBLE = 32
 REWARD_INPUTS = ("state", "state_action", "transition")
 """What the learned reward reads (``EvaluationConfig.reward_inputs``, prefeval.rewards): r(s′) paid
 on arrival, r(s, a), r(s, a, s′)."""
+
+
+STUDY_FILE_KEYS = ("name", "description", "environment")
+"""Keys of a study file that are not evaluation settings: a study file is also an evaluation
+configuration (``prefeval evaluate --config``, ``simulate --config``), these keys aside."""
 
 
 MAX_FILE_BYTES = 10_000_000
@@ -144,7 +149,7 @@ def config_from_dict(cls: type[T], data: dict[str, Any] | None, *, section: str)
     known = {f.name: f for f in dataclasses.fields(cls) if not f.name.startswith("_")}
     unknown = sorted(set(data) - set(known))
     if unknown:
-        raise ConfigError(f"{section}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(known))}")
+        raise ConfigError(f"{section}: {unknown_keys(unknown, known)}; allowed: {', '.join(sorted(known))}")
     values = {}
     for name, value in data.items():
         default = known[name].default

@@ -20,6 +20,7 @@ the reason; a batch with any problem is refused whole.
 
 from __future__ import annotations
 
+import codecs
 import itertools
 import json
 import math
@@ -37,7 +38,7 @@ from prefeval.configuration import (
     json_depth,
     read_bytes,
 )
-from prefeval.errors import PrefevalError
+from prefeval.errors import PrefevalError, unknown_keys
 from prefeval.hashing import canonical_hash
 
 if TYPE_CHECKING:  # only annotations: reading and checking sets needs no torch
@@ -78,17 +79,29 @@ class DemonstrationProblem:
         return f"{', '.join(where)}: {self.reason}" if where else self.reason
 
 
+MAX_PROBLEMS_SHOWN = 100
+"""Problems a refusal's message lists (``problems`` keeps every one): enough to fix a file by."""
+
+
 class DemonstrationError(PrefevalError, ValueError):
     """Demonstrations that cannot be used; ``problems`` lists every one found."""
 
     def __init__(self, problems: Iterable[DemonstrationProblem]):
-        self.problems = list(problems)
-        lines = [str(p) for p in self.problems]
-        head = f"{len(lines)} problem(s) in the demonstrations" if len(lines) > 1 else "bad demonstration"
+        # Once each: a set read with problems is checked too, and may meet one of them again.
+        self.problems = list(dict.fromkeys(problems))
+        lines = [str(p) for p in self.problems[:MAX_PROBLEMS_SHOWN]]
+        if len(self.problems) > MAX_PROBLEMS_SHOWN:
+            lines.append(f"... and {len(self.problems) - MAX_PROBLEMS_SHOWN} more")
+        head = f"{len(self.problems)} problem(s) in the demonstrations" if len(lines) > 1 else "bad demonstration"
         super().__init__(head + ":\n  " + "\n  ".join(lines) if len(lines) > 1 else f"{head}: {lines[0]}")
 
 
 PREFERENCES = ("a", "b", "equal")
+SET_KEYS = ("participant", "metadata", "trajectories", "comparisons")
+"""The keys of a demonstration set."""
+TRAJECTORY_KEYS = ("actions", "cells", "states", "start")
+"""The keys of a trajectory."""
+NO_STEPS = "a trajectory needs 'actions', 'cells' or 'states'"
 LABELS = {"a": 1.0, "b": 0.0, "equal": 0.5}
 """P[a ≻ b] that each answer means; ``equal`` is a tie (thesis 3.1: a tie is an answer too)."""
 
@@ -185,17 +198,23 @@ def true_return(mdp: TabularMDP, trajectory: Trajectory) -> float:
 
 def parse_demonstration_sets(data: Any, *, source: str | None = None) -> list[RawDemonstrationSet]:
     """One set (a mapping) or a list of sets, already decoded from JSON."""
+    sets, problems = _parse_sets(data, source)
+    if problems:
+        raise DemonstrationError(problems)
+    return sets
+
+
+def _parse_sets(data: Any, source: str | None) -> tuple[list[RawDemonstrationSet], list[DemonstrationProblem]]:
+    """(the sets that name a participant, problems with or without) of one decoded JSON value:
+    a set with problems is kept, as far as it reads, for ``read_demonstration_files`` to check."""
     items = data if isinstance(data, list) else [data]
     sets, problems = [], []
     for i, item in enumerate(items, start=1):
         where = source if not isinstance(data, list) else f"{source or 'input'} item {i}"
-        try:
-            sets.append(_raw_set(item, where))
-        except DemonstrationError as exc:
-            problems.extend(exc.problems)
-    if problems:
-        raise DemonstrationError(problems)
-    return sets
+        found, wrong = _raw_set(item, where)
+        sets.extend([found] if found is not None else [])
+        problems.extend(wrong)
+    return sets, problems
 
 
 def read_demonstration_file(path: str | Path) -> list[RawDemonstrationSet]:
@@ -203,22 +222,59 @@ def read_demonstration_file(path: str | Path) -> list[RawDemonstrationSet]:
 
     Read under the limits of ``prefeval.configuration`` (bytes, nesting, integer digits); any
     problem with the text is reported with the file and line."""
-    path = Path(path)
+    sets, problems = _read_file(Path(path))
+    if problems:
+        raise DemonstrationError(problems)
+    return sets
+
+
+def read_demonstration_files(
+    paths: Sequence[str | Path], *, check: Callable[[list[RawDemonstrationSet]], object]
+) -> list[RawDemonstrationSet]:
+    """The sets of every file, in one pass: where any text or shape is wrong, the sets that
+    could be read are ``check``ed too (resolved against the environment), and every problem
+    of both kinds is refused at once, so that one run lists them all."""
+    sets, problems = [], []
+    for path in paths:
+        found, wrong = _read_file(Path(path))
+        sets.extend(found)
+        problems.extend(wrong)
+    if problems:
+        try:
+            check(sets)
+        except DemonstrationError as exc:
+            problems.extend(exc.problems)
+        raise DemonstrationError(problems)
+    return sets
+
+
+def _read_file(path: Path) -> tuple[list[RawDemonstrationSet], list[DemonstrationProblem]]:
+    """(the sets read, the problems found) of one demonstration file."""
 
     def refuse(reason: str, where: str = str(path)) -> DemonstrationError:
         return DemonstrationError([DemonstrationProblem(reason, source=where)])
 
+    try:
+        return _read_sets(path, refuse)
+    except DemonstrationError as exc:
+        return [], exc.problems
+
+
+def _read_sets(
+    path: Path, refuse: Callable[[str], DemonstrationError]
+) -> tuple[list[RawDemonstrationSet], list[DemonstrationProblem]]:
     data = read_bytes(
         path, what="demonstration file", max_bytes=MAX_DEMONSTRATION_FILE_BYTES,
         error=lambda message: refuse(message.removeprefix(f"{path}: ")),
     )
     try:
-        text = data.decode("utf-8")
+        # A byte-order mark (spreadsheets write one) is no part of the JSON.
+        text = data.removeprefix(codecs.BOM_UTF8).decode("utf-8")
     except UnicodeDecodeError as exc:
         line = data.count(b"\n", 0, exc.start) + 1
         raise refuse(f"line {line}: not UTF-8 text (byte {data[exc.start]:#04x}: {exc.reason})") from None
     try:
-        return parse_demonstration_sets(_json(text), source=str(path))
+        sets, problems = _parse_sets(_json(text), str(path))
     except _TextProblem as whole:
         if whole.decoding is None:
             raise refuse(whole.reason) from None
@@ -226,24 +282,29 @@ def read_demonstration_file(path: str | Path) -> list[RawDemonstrationSet]:
         if not _is_json(first) or len(text.strip().splitlines()) == 1:
             # Not JSON Lines either: report the one real syntax error, with its place.
             raise refuse(whole.reason) from None
+        sets, problems = _read_lines(path, text)
+    if not sets and not problems:
+        raise refuse("no demonstration sets in the file")
+    return sets, problems
+
+
+def _read_lines(path: Path, text: str) -> tuple[list[RawDemonstrationSet], list[DemonstrationProblem]]:
+    """The sets of a JSON Lines text, one a line, and the problems of every line."""
     sets, problems = [], []
     for number, row in enumerate(text.splitlines(), start=1):
         if not row.strip():
             continue
         where = f"{path} line {number}"
         try:
-            sets.extend(parse_demonstration_sets(_json(row), source=where))
+            found, wrong = _parse_sets(_json(row), where)
         except _TextProblem as exc:
             syntax = exc.decoding
             reason = exc.reason if syntax is None else f"not valid JSON ({syntax.msg}, column {syntax.colno})"
             problems.append(DemonstrationProblem(reason.removeprefix("line 1: "), source=where))
-        except DemonstrationError as exc:
-            problems.extend(exc.problems)
-    if problems:
-        raise DemonstrationError(problems)
-    if not sets:
-        raise refuse("no demonstration sets in the file")
-    return sets
+            continue
+        sets.extend(found)
+        problems.extend(wrong)
+    return sets, problems
 
 
 class _TextProblem(Exception):
@@ -307,22 +368,23 @@ def _is_json(text: str) -> bool:
     return True
 
 
-def _raw_set(item: Any, source: str | None) -> RawDemonstrationSet:
+def _raw_set(item: Any, source: str | None) -> tuple[RawDemonstrationSet | None, list[DemonstrationProblem]]:
+    """(the set as far as it reads, None without a participant; its problems). A set with
+    problems keeps its well-formed parts for checking (``read_demonstration_files``)."""
     if not isinstance(item, dict):
-        raise DemonstrationError([DemonstrationProblem("a demonstration set must be an object", source=source)])
+        return None, [DemonstrationProblem("a demonstration set must be an object", source=source)]
     participant = item.get("participant")
     if not isinstance(participant, (str, int)) or str(participant).strip() == "":
-        raise DemonstrationError([DemonstrationProblem("'participant' (a non-empty id) is missing", source=source)])
+        return None, [DemonstrationProblem("'participant' (a non-empty id) is missing", source=source)]
     participant = str(participant)
-    unknown = sorted(set(item) - {"participant", "metadata", "trajectories", "comparisons"}, key=str)
+    unknown = set(item) - set(SET_KEYS)
     problems = []
     if unknown:
-        problems.append(
-            DemonstrationProblem(f"unknown key(s) {', '.join(map(str, unknown))}", participant, source=source)
-        )
+        problems.append(DemonstrationProblem(unknown_keys(unknown, SET_KEYS), participant, source=source))
     metadata = item.get("metadata") or {}
     if not isinstance(metadata, dict):
         problems.append(DemonstrationProblem("'metadata' must be an object", participant, source=source))
+        metadata = {}
     trajectories = item.get("trajectories", [])
     comparisons = item.get("comparisons", [])
     if not isinstance(trajectories, list):
@@ -337,14 +399,10 @@ def _raw_set(item: Any, source: str | None) -> RawDemonstrationSet:
         )
     for i, trajectory in enumerate(trajectories, start=1):
         if not _has_steps(trajectory):
-            problems.append(
-                DemonstrationProblem("a trajectory needs 'actions', 'cells' or 'states'", participant, i, source=source)
-            )
+            problems.append(DemonstrationProblem(NO_STEPS, participant, i, source=source))
     for i, comparison in enumerate(comparisons, start=1):
         problems.extend(_comparison_problems(comparison, participant, i, source))
-    if problems:
-        raise DemonstrationError(problems)
-    return RawDemonstrationSet(participant, tuple(trajectories), dict(metadata), source, tuple(comparisons))
+    return RawDemonstrationSet(participant, tuple(trajectories), dict(metadata), source, tuple(comparisons)), problems
 
 
 def _has_steps(trajectory: Any) -> bool:
@@ -362,14 +420,14 @@ def _comparison_problems(
     if not isinstance(comparison, dict):
         return [problem("a comparison must be an object with 'a', 'b' and 'preferred'")]
     problems = []
-    unknown = sorted(set(comparison) - {"a", "b", "preferred"}, key=str)
+    unknown = set(comparison) - {"a", "b", "preferred"}
     if unknown:
-        problems.append(problem(f"unknown key(s) {', '.join(map(str, unknown))}"))
+        problems.append(problem(unknown_keys(unknown, ("a", "b", "preferred"))))
     for side in ("a", "b"):
         if side not in comparison:
             problems.append(problem(f"'{side}' (a trajectory) is missing", side))
         elif not _has_steps(comparison[side]):
-            problems.append(problem("a trajectory needs 'actions', 'cells' or 'states'", side))
+            problems.append(problem(NO_STEPS, side))
     preferred = comparison.get("preferred")
     if preferred not in PREFERENCES:
         problems.append(problem(f"'preferred' must be one of {', '.join(PREFERENCES)}, got {preferred!r}"))
@@ -403,11 +461,14 @@ def resolve_demonstrations(
             trajectories.append(resolved)
     comparisons = []
     for i, comparison in enumerate(raw.comparisons, start=1):
+        if not isinstance(comparison, dict):
+            continue  # a set read with problems (read_demonstration_files): its reader named this one
         a, b = (
             _resolve_trajectory(mdp, comparison[side], pad_with_stay, failing(comparison=i, side=side))
+            if side in comparison else None
             for side in ("a", "b")
         )
-        if a is not None and b is not None:
+        if a is not None and b is not None and comparison.get("preferred") in PREFERENCES:
             comparisons.append(Comparison(a=a, b=b, preferred=comparison["preferred"]))
     if problems:
         raise DemonstrationError(problems)
@@ -445,9 +506,12 @@ def _resolve_trajectory(
     fail: _Fail,
 ) -> Trajectory | None:
     """One trajectory as indices, or None after ``fail(reason, step)`` (step None: the whole)."""
-    unknown = sorted(set(trajectory) - {"actions", "cells", "states", "start"})
+    if not _has_steps(trajectory):
+        fail(NO_STEPS)
+        return None
+    unknown = set(trajectory) - set(TRAJECTORY_KEYS)
     if unknown:
-        fail(f"unknown key(s) {', '.join(unknown)}")
+        fail(unknown_keys(unknown, TRAJECTORY_KEYS))
         return None
     state = _start_state(mdp, trajectory, fail)
     if state is None:
@@ -546,13 +610,13 @@ def _resolve_trajectory(
             if not pad_with_stay:
                 fail(
                     f"stops after {len(actions)} steps, before the horizon ({mdp.horizon}), without finishing "
-                    "the task (ask for padding with Stay to accept it)",
+                    "the task (to accept it, set 'pad_with_stay: true' in the study file or --config)",
                     len(actions) + 1,
                 )
                 return None
             stay = _action(mdp, "Stay")
             if stay is None:
-                fail("padding with Stay was asked for, but this environment has no Stay action")
+                fail("'pad_with_stay: true' is set, but this environment has no Stay action")
                 return None
             while len(actions) < mdp.horizon:
                 actions.append(stay)
@@ -621,12 +685,16 @@ def check_learner_input(*, learner: str, sets: Sequence[DemonstrationSet | RawDe
     for s in sets:
         if learner in ("comparisons", "both") and not s.comparisons:
             problems.append(
-                DemonstrationProblem(f"learner {learner} needs comparisons; this set has none", s.participant)
+                DemonstrationProblem(
+                    f"learner {learner} needs comparisons; this set has none (give it 'comparisons', "
+                    "or set 'learner: demonstrations' in the study file)", s.participant,
+                )
             )
         if learner in ("demonstrations", "both") and not s.trajectories:
             problems.append(
                 DemonstrationProblem(
-                    f"learner {learner} needs demonstrations ('trajectories'); this set has none", s.participant
+                    f"learner {learner} needs demonstrations ('trajectories'); this set has none (give it "
+                    "'trajectories', or set 'learner: comparisons' in the study file)", s.participant
                 )
             )
     if problems:

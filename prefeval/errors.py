@@ -7,6 +7,8 @@ the exit code in ``cli.main``.
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Iterable
 from typing import ClassVar, Literal
 
 ErrorCode = Literal["invalid", "not_found", "forbidden", "conflict", "unavailable"]
@@ -44,3 +46,16 @@ class LimitExceeded(PrefevalError, ValueError):
 class NonFiniteError(EvaluationError):
     """A figure derived from finite input came out infinite or NaN (an overflow): the message
     names the figure and, where it can, the number of the input that overflowed."""
+
+
+def did_you_mean(word: object, choices: Iterable[object]) -> str:
+    """" (did you mean 'x'?)" for the choice closest to a misspelled ``word`` (difflib), or ""."""
+    close = difflib.get_close_matches(str(word), [str(c) for c in choices], n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def unknown_keys(unknown: Iterable[object], allowed: Iterable[object]) -> str:
+    """"unknown key 'x' (did you mean 'y'?)": each unknown key, with the allowed one it is closest to."""
+    allowed = list(allowed)
+    named = [repr(key) + did_you_mean(key, allowed) for key in sorted(unknown, key=str)]
+    return f"unknown key{'s' if len(named) > 1 else ''} {', '.join(named)}"

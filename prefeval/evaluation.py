@@ -38,6 +38,7 @@ from prefeval.configuration import (
     LEARNERS,
     MAX_SEED_ENSEMBLE,
     SOLVERS,
+    STUDY_FILE_KEYS,
     config_to_dict,
     read_yaml,
 )
@@ -47,7 +48,7 @@ from prefeval.demonstrations import (
     check_learner_input,
     true_return,
 )
-from prefeval.errors import ConfigError, EvaluationError, NonFiniteError
+from prefeval.errors import ConfigError, EvaluationError, NonFiniteError, unknown_keys
 from prefeval.irl import IRLConfig, TrainingCurve, learn_rewards
 from prefeval.limits import largest_number
 from prefeval.mdp import TabularMDP
@@ -92,20 +93,20 @@ class EvaluationConfig:
     r(s, a) | transition r(s, a, s′); the same for every learner."""
 
     STUDY_KEYS = StudyOptions.KEYS
+    KEYS = ("irl", "solver", "q_learning", "learner", "comparisons", "reward_inputs", "seed_ensemble", *STUDY_KEYS)
+    """The keys of a configuration mapping (a study file has ``STUDY_FILE_KEYS`` besides)."""
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> EvaluationConfig:
+    def from_dict(cls, data: dict[str, Any] | None, *, study_file: bool = False) -> EvaluationConfig:
         """Keys: ``irl``, ``solver``, ``q_learning``, ``learner``, ``comparisons``,
-        ``reward_inputs`` and the study options at the top level."""
+        ``reward_inputs`` and the study options at the top level; ``study_file``: the study
+        file's own keys (``STUDY_FILE_KEYS``) are allowed too, and left to the study's reader."""
         data = dict(data or {})
-        allowed = {
-            "irl", "solver", "q_learning", "learner", "comparisons", "reward_inputs", "seed_ensemble", *cls.STUDY_KEYS
-        }
-        unknown = sorted(set(data) - allowed)
+        allowed = {*cls.KEYS, *(STUDY_FILE_KEYS if study_file else ())}
+        unknown = sorted(set(data) - allowed, key=str)
         if unknown:
-            raise ConfigError(
-                f"unknown configuration key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(allowed))}"
-            )
+            raise ConfigError(f"{unknown_keys(unknown, allowed)}; allowed: {', '.join(sorted(allowed))}")
+        data = {k: v for k, v in data.items() if k not in STUDY_FILE_KEYS}
         solver = data.get("solver", "value_iteration")
         if solver not in SOLVERS:
             raise ConfigError(f"'solver' must be one of {', '.join(SOLVERS)}, got {solver!r}")
@@ -157,9 +158,13 @@ class EvaluationConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> EvaluationConfig:
+        """An evaluation configuration file, or a study file (its name, description and
+        environment aside: the same file ``prefeval simulate --config`` and ``study create`` read)."""
         data = read_yaml(path, what="configuration")
+        if data is not None and not isinstance(data, dict):
+            raise ConfigError(f"{path}: a configuration must be a mapping")
         try:
-            return cls.from_dict(data)
+            return cls.from_dict(data, study_file=True)
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from None
 

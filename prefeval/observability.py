@@ -93,7 +93,7 @@ from scipy.optimize import linprog
 
 from prefeval.environments import build_environment
 from prefeval.environments.coinworld import CoinWorldSpec
-from prefeval.errors import ConfigError, EvaluationError
+from prefeval.errors import ConfigError, EvaluationError, unknown_keys
 from prefeval.mdp import TabularMDP
 from prefeval.planning import evaluate_policy, value_iteration
 from prefeval.solution import solve_environment
@@ -229,7 +229,8 @@ def _parse_term(*, key: str, value: Any, term: str, letter: str | None, true_val
     extra = sorted(str(k) for k in set(value) - {"known", "range"})
     if extra:
         raise ConfigError(
-            f"known.{key}: unknown key(s) {', '.join(extra)}; give {{known: true|false}} or {{range: [low, high]}}"
+            f"known.{key}: {unknown_keys(extra, ('known', 'range'))}; "
+            "give {known: true|false} or {range: [low, high]}"
         )
     if len(value) != 1:
         raise ConfigError(f"known.{key}: give either 'known' or 'range', not both (a range is partial knowledge)")

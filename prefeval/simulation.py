@@ -80,7 +80,7 @@ from prefeval.environments.coinworld import (
     build_coinworld,
     coinworld_states,
 )
-from prefeval.errors import ConfigError, SpecError
+from prefeval.errors import ConfigError, SpecError, unknown_keys
 from prefeval.mdp import TabularMDP
 from prefeval.planning import TIE_TOLERANCE, completion_probabilities, evaluate_policy, value_iteration
 from prefeval.rewards import expected_reward
@@ -180,7 +180,7 @@ def _teacher(entry: Any, index: int, kinds: list[Any]) -> Teacher:
     unknown = sorted(set(entry) - set(allowed), key=str)
     if unknown:
         raise ConfigError(
-            f"{where}: unknown key(s) {', '.join(map(repr, unknown))}; a {kind} teacher takes {', '.join(allowed)}"
+            f"{where}: {unknown_keys(unknown, allowed)}; a {kind} teacher takes {', '.join(allowed)}"
         )
     missing = [k for k in ("participants", "demonstrations", *REQUIRED_KEYS.get(kind, ())) if k not in entry]
     if missing:

@@ -7,8 +7,8 @@ from typing import ClassVar
 from prefeval.errors import ErrorCode, LimitExceeded, PrefevalError
 
 __all__ = [
-    "BrokerUnavailable", "Conflict", "Forbidden", "LimitExceeded", "NotFound", "ServiceError",
-    "StoreUnavailable", "StudyFileError", "TrackingUnavailable", "Unavailable", "reason",
+    "BrokerUnavailable", "Conflict", "Forbidden", "LimitExceeded", "NotFound", "SchemaNotReady", "ServiceError",
+    "StoreUnavailable", "StudyFileError", "TrackingUnavailable", "Unavailable", "UnknownMetadataKey", "reason",
 ]
 
 
@@ -41,6 +41,17 @@ class StoreUnavailable(Unavailable):
     service = "database"
 
 
+class SchemaNotReady(StoreUnavailable):
+    """A database that ``prefeval db upgrade`` has not brought to head (or a SQLite file not
+    made yet): a step for a person to take, not a server to retry, so its code is ``invalid``."""
+
+    code: ClassVar[ErrorCode] = "invalid"
+
+    def __init__(self, detail: str, *, hint: str):
+        ServiceError.__init__(self, f"the database is not ready: {hint}")
+        self.detail = detail
+
+
 class BrokerUnavailable(Unavailable):
     """The Celery broker cannot be reached."""
 
@@ -69,6 +80,10 @@ class Conflict(ServiceError):
     """The request contradicts what is stored (a study name taken by another definition)."""
 
     code: ClassVar[ErrorCode] = "conflict"
+
+
+class UnknownMetadataKey(ServiceError):
+    """A metadata key that no participant of the study has (a typo would answer nothing)."""
 
 
 class StudyFileError(ServiceError):

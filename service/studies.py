@@ -38,7 +38,7 @@ from sqlalchemy import bindparam, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from prefeval.configuration import read_yaml
+from prefeval.configuration import STUDY_FILE_KEYS, read_yaml
 from prefeval.demonstrations import (
     DemonstrationError,
     DemonstrationSet,
@@ -46,7 +46,7 @@ from prefeval.demonstrations import (
     check_learner_input,
     resolve_batch,
 )
-from prefeval.errors import ConfigError, LimitExceeded, PrefevalError, SpecError
+from prefeval.errors import ConfigError, LimitExceeded, PrefevalError, SpecError, unknown_keys
 from prefeval.hashing import canonical_hash
 from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.verdict import StudyOptions, scoring
@@ -68,7 +68,8 @@ log = logging.getLogger("prefeval.studies")
 PREPARE_TASK = "prefeval.prepare_study"
 """Solve a ``preparing`` study's environment and publish its waiting jobs: args [study_id]."""
 
-STUDY_KEYS = {"name", "description", "environment"}
+REQUIRED_KEYS = ("name", "environment", "reward_observability")
+"""What a study file must give; the rest has defaults."""
 
 
 @dataclass(frozen=True)
@@ -109,9 +110,7 @@ def parse_study(
         raise StudyFileError(
             f"{source}: a study must be a mapping with 'name', 'environment' and 'reward_observability'"
         )
-    missing = [k for k in ("name", "environment", "reward_observability") if k not in data]
-    if missing:
-        raise StudyFileError(f"{source}: missing {', '.join(repr(k) for k in missing)}")
+    check_study_keys(data, source=source)
     name = data["name"]
     if not isinstance(name, str) or not name.strip() or len(name) > NAME_LENGTH or name != name.strip():
         raise StudyFileError(
@@ -132,7 +131,7 @@ def parse_study(
             spec = environment
         else:
             raise StudyFileError(f"{source}: 'environment' must be a path or an inline specification")
-        config = EvaluationConfig.from_dict({k: v for k, v in data.items() if k not in STUDY_KEYS})
+        config = EvaluationConfig.from_dict(data, study_file=True)
         limits.check_config(config)  # iterations, episodes, a network too big on any input
         mdp = build_mdp(spec, limits=limits)  # refuse a bad environment before anything is stored
         limits.check_network(config.irl.hidden_sizes, n_features=mdp.n_features)
@@ -142,6 +141,21 @@ def parse_study(
     except (SpecError, ConfigError) as exc:
         raise StudyFileError(f"{source}: {exc}") from None
     return StudyDefinition(name=name, environment_spec=spec, config=config, description=description)
+
+
+def check_study_keys(data: dict[str, Any], *, source: str) -> None:
+    """Refuse unknown keys (each with the allowed key it is closest to) and missing ones, both
+    at once: a misspelled required key is one unknown key and one missing."""
+    from prefeval.evaluation import EvaluationConfig  # torch: lazy, so that reading studies never loads it
+
+    allowed = (*STUDY_FILE_KEYS, *EvaluationConfig.KEYS)
+    unknown = set(data) - set(allowed)
+    missing = [k for k in REQUIRED_KEYS if k not in data]
+    if unknown or missing:
+        problems = [unknown_keys(unknown, allowed)] if unknown else []
+        problems += [f"missing {', '.join(repr(k) for k in missing)}"] if missing else []
+        listed = f"; a study file takes {', '.join(sorted(allowed))}" if unknown else ""
+        raise StudyFileError(f"{source}: {'; '.join(problems)}{listed}")
 
 
 def load_study_file(path: str | Path, *, limits: ResourceLimits | None = None) -> StudyDefinition:

@@ -20,7 +20,7 @@ from typing import Any, TypeAlias
 
 import numpy as np
 
-from prefeval.errors import SpecError
+from prefeval.errors import SpecError, unknown_keys
 from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.mdp import TabularMDP
 
@@ -66,7 +66,7 @@ class CoinWorldSpec:
     def from_dict(cls, spec: dict[str, Any]) -> CoinWorldSpec:
         unknown = sorted(set(spec) - set(cls.KEYS))
         if unknown:
-            raise SpecError(f"coinworld: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(cls.KEYS)}")
+            raise SpecError(f"coinworld: {unknown_keys(unknown, cls.KEYS)}; allowed: {', '.join(cls.KEYS)}")
         grid = spec.get("grid")
         if not isinstance(grid, (list, tuple)) or not grid or not all(isinstance(r, str) for r in grid):
             raise SpecError("coinworld: 'grid' must be a non-empty list of strings, one per row")

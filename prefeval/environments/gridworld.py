@@ -23,7 +23,7 @@ from typing import Any, overload
 
 import numpy as np
 
-from prefeval.errors import SpecError
+from prefeval.errors import SpecError, unknown_keys
 from prefeval.limits import NO_LIMITS, ResourceLimits
 from prefeval.mdp import ExecutedActions, TabularMDP
 
@@ -40,7 +40,7 @@ def check_keys(kind: str, spec: dict[str, Any], allowed: Sequence[str]) -> None:
     """Refuse keys a world does not know: a typo must not silently fall back to a default."""
     unknown = sorted(str(k) for k in set(spec) - set(allowed))
     if unknown:
-        raise SpecError(f"{kind}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(allowed)}")
+        raise SpecError(f"{kind}: {unknown_keys(unknown, allowed)}; allowed: {', '.join(allowed)}")
 
 
 @overload

@@ -15,11 +15,12 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
+from prefeval.configuration import load_yaml
 from prefeval.demonstrations import DemonstrationError
 from prefeval.errors import ErrorCode, PrefevalError
 from service.api.documents import ErrorDocument
 from service.context import Context
-from service.errors import Unavailable
+from service.errors import StudyFileError, Unavailable
 from service.inputs import BodyError, Budget, body_place, parse_json, string_problem, validation_errors
 from service.settings import Settings
 from service.store.db import Database
@@ -156,6 +157,25 @@ async def json_body(request: Request) -> Any:
     if len(body) <= INLINE_BODY_BYTES:
         return _parse_counted(budget, body)
     return await run_in_threadpool(_parse_counted, budget, body)
+
+
+YAML_TYPES = ("application/yaml", "application/x-yaml", "text/yaml")
+"""Content types of a body read as YAML (a study file as written)."""
+
+
+async def json_or_yaml_body(request: Request) -> Any:
+    """The body as YAML where its content type says so, under the command line's limits (no
+    aliases, nesting, integer digits: prefeval.configuration.load_yaml); else as ``json_body``."""
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if content_type not in YAML_TYPES:
+        return await json_body(request)
+    body = await request.body()  # BodyLimit has bounded it already
+    return await run_in_threadpool(_parse_yaml_counted, budget_of(request), body)
+
+
+def _parse_yaml_counted(budget: Budget, body: bytes) -> Any:
+    with budget.running():
+        return load_yaml(body, source="request", error=StudyFileError)
 
 
 def _parse_counted(budget: Budget, body: bytes) -> Any:
@@ -301,18 +321,9 @@ class _TooLarge(Exception):
     pass
 
 
-def request_body(model: Any, description: str) -> dict[str, Any]:
-    """``openapi_extra`` declaring a body the route reads itself (through ``json_body``)."""
-    return {
-        "requestBody": {
-            "required": True,
-            "content": {
-                "application/json": {
-                    "schema": {
-                        "$ref": f"#/components/schemas/{model}",
-                        "description": description,
-                    }
-                }
-            },
-        }
-    }
+def request_body(model: Any, description: str, *, yaml: bool = False) -> dict[str, Any]:
+    """``openapi_extra`` declaring a body the route reads itself (through ``json_body``, or
+    ``json_or_yaml_body`` with ``yaml``)."""
+    schema = {"schema": {"$ref": f"#/components/schemas/{model}", "description": description}}
+    types = ("application/json", *(YAML_TYPES if yaml else ()))
+    return {"requestBody": {"required": True, "content": {t: schema for t in types}}}

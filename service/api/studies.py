@@ -17,7 +17,7 @@ from service.api.common import (
     allow,
     budget_of,
     db_of,
-    json_body,
+    json_or_yaml_body,
     principal,
     request_body,
 )
@@ -33,7 +33,10 @@ router = APIRouter(tags=["studies"])
     "/studies",
     status_code=201,
     response_model=StudyDocument,
-    openapi_extra=request_body("StudyIn", "A study file's content; the environment is given inline."),
+    openapi_extra=request_body(
+        "StudyIn", "A study file's content, as JSON or as the YAML file (application/yaml); the environment "
+        "is given inline.", yaml=True,
+    ),
     responses={
         **ERRORS,
         **BODY_ERRORS,
@@ -41,7 +44,9 @@ router = APIRouter(tags=["studies"])
         409: {"model": ErrorDocument, "description": "The name is taken by another definition."},
     },
 )
-def post_study(request: Request, who: Principal = Depends(admin), data: Any = Depends(json_body)) -> JSONResponse:
+def post_study(
+    request: Request, who: Principal = Depends(admin), data: Any = Depends(json_or_yaml_body)
+) -> JSONResponse:
     """Create a study (admin). Creating the same definition again returns it unchanged.
 
     A plain ``def``: FastAPI runs it in its thread pool, so building and solving the
@@ -51,6 +56,8 @@ def post_study(request: Request, who: Principal = Depends(admin), data: Any = De
         raise HTTPFailure(422, "'environment' must be an inline specification (a mapping with a 'kind')")
     db = db_of(request)
     with budget_of(request).running():
+        if isinstance(data, dict):
+            studies.check_study_keys(data, source="request")  # a misspelled key: "did you mean"
         StudyIn.model_validate(data)  # raises ValidationError: 422 naming the field
         definition = studies.parse_study(data, source="request", limits=studies.resource_limits(db.settings))
     study, created = studies.create_study(db, definition)

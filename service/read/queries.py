@@ -16,11 +16,12 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import ColumnElement, Select, Text, and_, case, cast, exists, func, literal, or_, select
+from sqlalchemy import ColumnElement, Select, Text, and_, case, cast, exists, func, literal, or_, select, true
 from sqlalchemy.orm import Session
 
+from prefeval.errors import did_you_mean
 from prefeval.record import figures
-from service.errors import NotFound
+from service.errors import NotFound, UnknownMetadataKey
 from service.read.analysis import GroupCounts, Grouping, label
 from service.store.db import Database
 from service.store.models import (
@@ -179,6 +180,40 @@ def _metadata_matches(db: Database, key: str, value: str) -> Any:
     return exists(select(literal(1)).select_from(element).where(element.c.key == key, or_(*conditions)))
 
 
+def check_metadata_keys(db: Database, session: Session, study: Study, keys: Sequence[str], *, what: str) -> None:
+    """Refuse ``keys`` that no participant of the study has, naming those there are (and the
+    closest one): a misspelled key would otherwise group everyone as "(none)", or match no one.
+    A study without participants yet has no keys to check against, and refuses none."""
+    if not keys:
+        return
+    if db.dialect == "sqlite":
+        element = _sqlite_element()
+        found = (
+            select(element.c.key).select_from(Participant).join(element, true())  # json_each of each row
+            .where(Participant.study_id == study.id).distinct()
+        )
+    else:
+        found = (
+            select(func.json_object_keys(Participant.metadata_))
+            .where(Participant.study_id == study.id, func.json_typeof(Participant.metadata_) == "object")
+            .distinct()
+        )
+    existing = sorted(str(key) for key in session.scalars(found))
+    unknown = [key for key in keys if key not in existing]
+    if not unknown or not (existing or _has_participants(session, study)):
+        return
+    named = ", ".join(repr(key) + did_you_mean(key, existing) for key in unknown)
+    there = f"the keys there are: {', '.join(existing)}" if existing else "no participant has any metadata"
+    raise UnknownMetadataKey(
+        f"{what}: no participant of study {study.name!r} has the metadata key{'s' if len(unknown) > 1 else ''} "
+        f"{named}; {there}"
+    )
+
+
+def _has_participants(session: Session, study: Study) -> bool:
+    return session.scalar(select(exists().where(Participant.study_id == study.id))) or False
+
+
 def _sqlite_element() -> Any:
     """The participant's metadata members as SQLite's ``json_each`` rows (key, value, type),
     for comparing ``key`` as decoded text: a JSON path (``$."key"``) compares the stored
@@ -243,6 +278,8 @@ def results_page(
         raise ValueError(f"limit and offset must be >= 0, got limit={limit}, offset={offset}")
     with db.reading() as session:
         row = get_study(session, study)
+        if after is None:  # the first page: a later one's keys were checked with it
+            check_metadata_keys(db, session, row, list(metadata or {}), what="metadata filter")
         filters: dict[str, Any] = {
             "verdict": verdict, "batch": batch, "metadata": metadata, "job_ids": job_ids, "current": current,
         }
@@ -335,6 +372,7 @@ def report_groupings(
     with db.reading() as session:
         _snapshot(db, session)
         row = get_study(session, study)
+        check_metadata_keys(db, session, row, by, what="group by")
         base = (
             select().select_from(EvaluationRow)
             .join(Participant, Participant.id == EvaluationRow.participant_id)

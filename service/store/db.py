@@ -24,7 +24,7 @@ from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import DBAPIError, DisconnectionError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.errors import StoreUnavailable
+from service.errors import SchemaNotReady, StoreUnavailable
 from service.settings import Settings, hide_passwords
 from service.store.models import Base
 
@@ -99,7 +99,15 @@ class Database:
             yield _OnOneConnection(self, connection)
 
     def check_schema(self) -> None:
-        """Refuse to work on a database that ``prefeval db upgrade`` has not brought to head."""
+        """Refuse to work on a database that ``prefeval db upgrade`` has not brought to head;
+        a SQLite file that does not exist is refused before connecting, which would create it."""
+        upgrade_hint = "run 'prefeval db upgrade'"
+        path = self.engine.url.database if self.dialect == "sqlite" else None
+        if path and path != ":memory:" and not path.startswith("file:") and not Path(path).exists():
+            raise SchemaNotReady(
+                f"the database {self.settings.describe_database()} does not exist; {upgrade_hint}",
+                hint=f"its file does not exist; {upgrade_hint} to create it",
+            )
         with _unavailable_as_error(self.settings):
             head = migration_head()
             with self.engine.connect() as connection:
@@ -109,9 +117,9 @@ class Database:
                     current = connection.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
         if current != head:
             state = "is empty" if current is None else f"is at revision {current}, not {head}"
-            raise StoreUnavailable(
-                f"the database {self.settings.describe_database()} {state}; run 'prefeval db upgrade'",
-                hint=f"it {'is empty' if current is None else 'is at another revision'}; run 'prefeval db upgrade'",
+            raise SchemaNotReady(
+                f"the database {self.settings.describe_database()} {state}; {upgrade_hint}",
+                hint=f"it {'is empty' if current is None else 'is at another revision'}; {upgrade_hint}",
             )
 
     def dispose(self) -> None:

@@ -213,8 +213,7 @@ def test_config_with_unknown_key_fails(tmp_path, monkeypatch, capsys):
     assert code == 1
     assert out == ""
     assert err.startswith("error: ")
-    assert "reward_observabilty" in err
-    assert "unknown configuration key" in err
+    assert "unknown key 'reward_observabilty' (did you mean 'reward_observability'?)" in err
 
 
 def test_demos_with_unknown_action_fail(bad_action_demos, monkeypatch, capsys):

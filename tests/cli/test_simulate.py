@@ -133,7 +133,7 @@ def test_the_example_teachers_file(tmp_path):
         (
             "- {kind: optimal, participants: 1, demonstrations: 1}\n"
             "- {kind: optimal, participants: 1, demonstrations: 1, colour: red}\n",
-            "teachers entry 2 (optimal): unknown key(s) 'colour'",
+            "teachers entry 2 (optimal): unknown key 'colour'",
         ),
         (
             "- {kind: thesis, participants: 1, demonstrations: 1, prefer: [penny]}\n",
@@ -147,7 +147,7 @@ def test_the_example_teachers_file(tmp_path):
         ("- {kind: optimal, participants: 1, demonstrations: 1, comparisons: 2, tie_margin: -1}\n",
          "teachers entry 1 (optimal): 'tie_margin' must be a number >= 0, got -1"),
         ("- {kind: optimal, participants: 1, demonstrations: 1, rationality: 2}\n",
-         "teachers entry 1 (optimal): unknown key(s) 'rationality'"),
+         "teachers entry 1 (optimal): unknown key 'rationality'"),
         ("- [unclosed\n", "not valid YAML"),
     ],
 )

@@ -84,7 +84,7 @@ def test_json_round_trip_keeps_the_hash_of_sets_without_comparisons(tmp_path):
         ({"participant": "P1", "comparisons": [{"a": {"actions": ADAPTABLE}, "preferred": "a"}]},
          "participant P1, comparison 1, side b: 'b' (a trajectory) is missing"),
         ({"participant": "P1", "comparisons": [{**comparison(), "b": {"moves": []}, "why": 1}]},
-         "participant P1, comparison 1: unknown key(s) why"),
+         "participant P1, comparison 1: unknown key 'why'"),
     ],
 )
 def test_shape_problems_name_the_comparison_and_side(item, expected):
@@ -104,7 +104,7 @@ def test_every_problem_names_participant_comparison_side_and_step(thesis):
         "input item 1, participant P1, comparison 2, side b, step 2: "
         "unknown action 'Fly' (actions are Up, Down, Left, Right, Stay)",
         "input item 2, participant P2, comparison 1, side a, step 3: stops after 2 steps, before the horizon (4), "
-        "without finishing the task (ask for padding with Stay to accept it)",
+        "without finishing the task (to accept it, set 'pad_with_stay: true' in the study file or --config)",
     ]
     assert (problems[0].participant, problems[0].comparison, problems[0].side, problems[0].step) == ("P1", 2, "b", 2)
     assert problems[0].trajectory is None

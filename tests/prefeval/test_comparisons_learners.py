@@ -62,7 +62,7 @@ def resolved(mdp, *sets):
         ({"learner": "comparisons", "comparisons": {"ensemble": 0}}, "comparisons: 'ensemble' must be at least 1"),
         ({"learner": "both", "comparisons": {"comparison_weight": -1}}, "'comparison_weight' must be a finite number"),
         ({"learner": "both", "comparisons": {"query_ties_first": "yes"}}, "'query_ties_first' must be true or false"),
-        ({"learner": "comparisons", "comparisons": {"members": 3}}, "comparisons: unknown key(s) members"),
+        ({"learner": "comparisons", "comparisons": {"members": 3}}, "comparisons: unknown key 'members'"),
     ],
 )
 def test_learner_settings_are_checked(data, message):
@@ -87,7 +87,8 @@ def test_a_set_without_what_the_learner_needs_is_refused_naming_every_participan
     with pytest.raises(DemonstrationError) as info:
         evaluate(mdp=mdp, demonstrations=sets, config=EvaluationConfig.from_dict({"learner": "comparisons"}))
     assert [str(p) for p in info.value.problems] == [
-        "participant P2: learner comparisons needs comparisons; this set has none"
+        "participant P2: learner comparisons needs comparisons; this set has none (give it 'comparisons', "
+        "or set 'learner: demonstrations' in the study file)"
     ]
     with pytest.raises(DemonstrationError, match="participant P1: learner both needs demonstrations"):
         evaluate(mdp=mdp, demonstrations=sets, config=EvaluationConfig.from_dict({"learner": "both"}))

@@ -232,7 +232,7 @@ def test_stopping_early_without_finishing_is_refused(thesis):
     error, problem = refusal(thesis, {"actions": ["Down", "Up"]})
     assert (problem.participant, problem.trajectory) == ("P01", 1)
     assert "stops after 2 steps, before the horizon (4), without finishing the task" in problem.reason
-    assert "padding with Stay" in problem.reason  # says how to get it accepted
+    assert "set 'pad_with_stay: true' in the study file" in problem.reason  # says how to get it accepted
     assert "participant P01, trajectory 1" in str(error)
 
 

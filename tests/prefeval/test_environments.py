@@ -305,7 +305,7 @@ def test_tabular_options():
             },
             r"state 0, action 'right' \(rows 1, 2\): probabilities sum to 0\.9, not 1",
         ),
-        ({"colour": "red"}, r"unknown key\(s\) colour"),
+        ({"colour": "red"}, r"unknown key 'colour'"),
         ({"transitions": CHAIN["transitions"] + [[2, 0, 2, 1.0, 0.0]]}, r"transitions row 5: state 2 is terminal"),
         ({"transitions": CHAIN["transitions"][:-1]}, r"state 1, action 'right' has no rows"),
         (

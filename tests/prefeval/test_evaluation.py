@@ -139,7 +139,7 @@ def test_q_learning_keeps_only_visited_states():
 
 def test_padding_with_stay_is_a_study_option():
     mdp = build_environment(THESIS)
-    with pytest.raises(Exception, match="padding with Stay"):
+    with pytest.raises(Exception, match=r"set 'pad_with_stay: true' in the study file"):
         sets_for(mdp, ["Down", "Up"])
     (e,) = evaluate(mdp=mdp, demonstrations=sets_for(mdp, ["Down", "Up"], pad=True))
     assert e.learned_actions == UNADAPTABLE

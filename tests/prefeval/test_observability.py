@@ -230,7 +230,7 @@ def test_a_bad_range_is_refused(bad):
     "known, message",
     [
         ({**knowing(), "penny": True}, r"known\.penny: not a reward term of this coin world; allowed: dime \(D\)"),
-        ({**knowing(), "dime": {"rnge": [5, 15]}}, r"known\.dime: unknown key\(s\) rnge"),
+        ({**knowing(), "dime": {"rnge": [5, 15]}}, r"known\.dime: unknown key 'rnge' \(did you mean 'range'\?\)"),
         ({**knowing(), "dime": {"known": True, "range": [5, 15]}}, r"known\.dime: give either 'known' or 'range'"),
         ({**knowing(), "dime": {"known": "yes"}}, r"known\.dime\.known: must be true or false"),
         ({**knowing(), "dime": 10}, r"known\.dime: must be true, false"),

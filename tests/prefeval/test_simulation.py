@@ -351,7 +351,7 @@ def test_every_simulated_file_round_trips(tmp_path, spec):
         ({"kind": "optimal"}, "a non-empty list"),
         ([teacher("optimal"), "optimal"], "teachers entry 2: must be a mapping"),
         ([teacher("robot")], "teachers entry 1: 'kind' must be one of"),
-        ([teacher("optimal"), teacher("noisy", mistake=0.1)], "teachers entry 2 (noisy): unknown key(s) 'mistake'"),
+        ([teacher("optimal"), teacher("noisy", mistake=0.1)], "teachers entry 2 (noisy): unknown key 'mistake'"),
         ([teacher("optimal", participants=0)], "teachers entry 1 (optimal): 'participants' must be an integer >= 1"),
         ([teacher("optimal", demonstrations="3")], "'demonstrations' must be an integer >= 0, got '3'"),
         ([{"kind": "optimal", "participants": 2}], "teachers entry 1 (optimal): missing 'demonstrations'"),

@@ -178,6 +178,13 @@ def test_results_filter_paginate_and_summarise(api, tokens):
         "/studies/thesis-sample/results", params={"metadata.condition": "B", "verdict": "adaptable"}, headers=read
     ).json()
     assert sorted(r["participant"] for r in b["results"]) == ["B-P01-adaptable", "B-P03-optimal"]
+    for route, params in (("results", {"metadata.conditon": "B"}), ("report", {"by": ["condition", "conditon"]})):
+        typo = api.get(f"/studies/thesis-sample/{route}", params=params, headers=read)
+        assert typo.status_code == 422, typo.text
+        assert typo.json()["detail"].endswith(
+            "no participant of study 'thesis-sample' has the metadata key 'conditon' (did you mean 'condition'?); "
+            "the keys there are: condition"
+        )
     csv_text = api.get("/studies/thesis-sample/results", params={"format": "csv"}, headers=read)
     assert csv_text.headers["content-type"].startswith("text/csv") and len(csv_text.text.splitlines()) == 7
     summary = api.get("/studies/thesis-sample/summary", headers=read).json()

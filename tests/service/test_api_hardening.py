@@ -168,7 +168,7 @@ def test_actions_that_are_not_a_list_are_422(api):
 
 def test_the_study_route_uses_the_schema(api):
     base = {"name": "e", "environment": ENVIRONMENT, "reward_observability": "full"}
-    refused(api.post("/studies", json={**base, "colour": "red"}, headers=bearer(ADMIN)), 422, "colour", "Extra inputs")
+    refused(api.post("/studies", json={**base, "colour": "red"}, headers=bearer(ADMIN)), 422, "unknown key 'colour'")
     refused(
         api.post("/studies", json={**base, "reward_observability": "some"}, headers=bearer(ADMIN)),
         422,

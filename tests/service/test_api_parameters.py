@@ -124,10 +124,10 @@ def test_a_nul_in_a_path_is_refused_before_any_lookup(served, path):
 
 
 def test_what_a_metadata_value_may_hold_is_still_a_filter(served):
-    # Tabs, line breaks and non-ASCII text are metadata text; a filter on them is an answer.
+    # Tabs, line breaks and non-ASCII text are metadata text; a filter on them is an answer (on
+    # a study without participants yet, which has no keys to refuse one by).
     response = served.get(
-        f"/studies/{served.study}/results", params={"metadata.条件 x": "a\tb\nc"},
-        headers=bearer(served.tokens[f"{served.study}-read"]),
+        "/studies/other/results", params={"metadata.条件 x": "a\tb\nc"}, headers=bearer(served.tokens["other-read"]),
     )
     assert response.status_code == 200, response.text
     assert response.json()["total"] == 0

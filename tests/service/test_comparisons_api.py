@@ -257,11 +257,13 @@ def test_a_set_without_what_the_learner_needs_is_refused_whole(api):
     assert refused.status_code == 422
     problems = [(p["participant"], p["comparison"], p["reason"]) for p in refused.json()["problems"]]
     assert problems == [  # every problem of the batch: what the learner needs, then what the world refuses
-        ("P01-adaptable", None, "learner comparisons needs comparisons; this set has none"),
+        ("P01-adaptable", None, "learner comparisons needs comparisons; this set has none (give it "
+                                "'comparisons', or set 'learner: demonstrations' in the study file)"),
         ("C2", 1, "unknown action 'Hop' (actions are Up, Down, Left, Right, Stay)"),
     ]
     refused = api.post("/studies/thesis-sample/batches", json=COMPARING, headers=bearer(ADMIN))
     assert refused.status_code == 422 and refused.json()["problems"][0]["reason"] == (
-        "learner demonstrations needs demonstrations ('trajectories'); this set has none"
+        "learner demonstrations needs demonstrations ('trajectories'); this set has none (give it "
+        "'trajectories', or set 'learner: comparisons' in the study file)"
     )
     assert row_counts(api.db) == before

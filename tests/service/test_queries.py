@@ -72,7 +72,6 @@ def test_a_page_is_counted_and_cut_in_sql(evaluated):
         ({"note": "50%_off"}, [2]),
         ({"note": "50%"}, []),  # equality, not a pattern
         ({"condition": "C"}, []),
-        ({"missing": "A"}, []),
     ],
 )
 def test_metadata_is_filtered_in_sql_alike_on_both_databases(evaluated, filters, participants):

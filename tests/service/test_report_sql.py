@@ -6,6 +6,7 @@ import dataclasses
 
 import pytest
 
+from service.errors import UnknownMetadataKey
 from service.jobs import claim_jobs, finish_jobs, submit_batch
 from service.read.analysis import analyse
 from service.read.queries import iter_results, results_page, study_results
@@ -42,7 +43,7 @@ def study_of_batches(store):
 
 def test_the_report_in_sql_agrees_with_the_computation_from_rows(study_of_batches):
     db, name = study_of_batches
-    by = ["condition", "dose", "pilot", "missing", 'no "such" key']
+    by = ["condition", "dose", "pilot"]
     report = study_report(db, study=name, by=by, seed=3)
     rows = study_results(db, study=name, current=True)
     assert report["participants"] == rows and len(rows) == 10  # 12 sets, two of them replaced
@@ -59,7 +60,7 @@ def test_the_report_in_sql_agrees_with_the_computation_from_rows(study_of_batche
         assert [sql[k] for k in MEANS] == pytest.approx([from_rows[k] for k in MEANS], rel=1e-12)
     assert report["comparisons"] == direct["comparisons"]
     sizes = [len([g for g in report["groups"] if g["by"] == key]) for key in by]
-    assert sizes[0] == 3 and sizes[3] == sizes[4] == 1  # A, B, C; "(none)" only
+    assert sizes[0] == 3 and ("pilot", "(none)") in [(g["by"], g["value"]) for g in report["groups"]]
     assert len(report["comparisons"]) == sum(n * (n - 1) // 2 for n in sizes)
     assert study_report(db, study=name, by=["condition"], participants=False)["participants"] == []
 
@@ -87,3 +88,23 @@ def test_keyset_pages_are_the_offset_pages(study_of_batches):
     assert list(iter_results(db, study=name, page_size=6)) == [everything[:6], everything[6:]]
     current = [r for p in iter_results(db, study=name, page_size=4, current=True, verdict="adaptable") for r in p]
     assert current == study_results(db, study=name, current=True, verdict="adaptable")
+
+
+def test_a_key_no_participant_has_is_refused_naming_the_keys(study_of_batches):
+    """A typo would group everyone as "(none)", or filter everyone out, and look like an answer."""
+    db, name = study_of_batches
+    with pytest.raises(UnknownMetadataKey) as refused:
+        study_report(db, study=name, by=["condition", "conditon", 'no "such" key'])
+    message = str(refused.value)
+    assert "'conditon' (did you mean 'condition'?)" in message and """'no "such" key'""" in message
+    assert message.endswith("the keys there are: condition, dose, pilot")
+    with pytest.raises(UnknownMetadataKey, match=r"'conditon' \(did you mean 'condition'\?\); the keys there"):
+        results_page(db, study=name, metadata={"conditon": "A"})
+    assert results_page(db, study=name, metadata={"pilot": "true"})[0] == 1  # a key some have is fine
+
+
+def test_a_study_without_participants_refuses_no_key(store):
+    _settings, db = store
+    study, _ = create_study(db, load_study_file(STUDY_FILE))
+    assert results_page(db, study=study.name, metadata={"condition": "A"}) == (0, [])
+    assert [g["by"] for g in study_report(db, study=study.name, by=["condition"])["groups"]] == ["study"]
