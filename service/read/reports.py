@@ -384,7 +384,8 @@ def participant_figures(
             .where(*current)
             .order_by(EvaluationRow.job_id)
         ).all()
-        jobs = chosen_for_figures([tuple(c) for c in candidates], by=by, limit=limit)
+        choices = [(job, verdict, metadata) for job, verdict, metadata in candidates]
+        jobs = chosen_for_figures(choices, by=by, limit=limit)
         found = session.execute(
             select(EvaluationRow, Participant, DemonstrationSetRow)
             .join(Participant, Participant.id == EvaluationRow.participant_id)
