@@ -63,7 +63,13 @@ def test_a_comparisons_study_through_the_queue_sql_mlflow_and_suggestions(pipeli
     raw_sets = read_demonstration_file(tmp_path / "sets.jsonl")
     mdp = build_mdp(load_spec(THESIS / "environment.yaml"))
     config = EvaluationConfig.from_dict({"learner": "comparisons", "comparisons": COMPARISONS})
-    in_process = evaluate(mdp=mdp, demonstrations=resolve_batch(mdp=mdp, raw_sets=raw_sets), config=config)
+    # In the chunks the worker learned them in (2 by 2, in job order): the comparison learner's
+    # members come out of a batch of 2 a little apart from a batch of 4 (s0-thesis-15-01's
+    # ensemble disagreement 0.0015886 against 0.0015670, its α the same).
+    resolved = resolve_batch(mdp=mdp, raw_sets=raw_sets)
+    in_process = [
+        e for chunk in (resolved[:2], resolved[2:]) for e in evaluate(mdp=mdp, demonstrations=chunk, config=config)
+    ]
     expected = {e.participant: e for e in in_process}
     with p.db.reading() as session:
         stored = session.scalars(select(EvaluationRow).order_by(EvaluationRow.job_id)).all()
