@@ -137,8 +137,10 @@ def study_create(study_file: str) -> None:
     from service.studies import create_study, load_study_file, resource_limits  # lazy: `prefeval --help` stays fast
 
     definition = load_study_file(study_file, limits=resource_limits(_settings()))
-    created_study, created = create_study(_database(), definition)
+    db = _database()
+    created_study, created = create_study(db, definition)
     _echo_study_created(created_study.name, created)
+    _echo_where_to_look(_settings(), db, created_study.name)
 
 
 def _echo_study_created(name: str, created: bool) -> None:
@@ -441,6 +443,7 @@ def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
         if not settings.embedded:
             _wait(db, submitted.job_ids)
         _print_results(_results(db, name, job_ids=submitted.job_ids), "table", sets=bool(submitted.resubmitted))
+        _echo_where_to_look(settings, db, name)
 
 
 def _echo_batch(submitted) -> None:
