@@ -48,3 +48,20 @@ def test_a_misspelled_key_is_named_with_the_key_meant(api):
     for refused in (post_yaml(api, yaml.safe_dump(body)), api.post("/studies", json=body, headers=bearer(ADMIN))):
         assert refused.status_code == 422
         assert "request: unknown key 'pad_wth_stay' (did you mean 'pad_with_stay'?)" in refused.json()["detail"]
+
+
+def test_yaml_values_are_json_values(api):
+    """A date stays the text written (a date object reached the study's hash: a 500); YAML tags
+    with no JSON form are refused naming the tag."""
+    document = study_document("dated")
+    document["description"] = "DATE"
+    document["environment"] = {**document["environment"], "note": "DATE"}
+    text = yaml.safe_dump(document).replace("'DATE'", "2024-01-01").replace("DATE", "2024-01-01")
+    unknown = post_yaml(api, text)
+    assert unknown.status_code == 422 and "unknown key 'note'" in unknown.json()["detail"]
+    del document["environment"]["note"]
+    made = post_yaml(api, yaml.safe_dump(document).replace("'DATE'", "2024-01-01").replace("DATE", "2024-01-01"))
+    assert made.status_code == 201 and made.json()["description"] == "2024-01-01"
+    for tag in ("!!binary aGVsbG8=", "!!set {a: null}"):
+        refused = post_yaml(api, yaml.safe_dump(study_document("tagged")) + f"irl: {tag}\n")
+        assert refused.status_code == 422 and "have no JSON form" in refused.json()["detail"], refused.text
