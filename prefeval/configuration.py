@@ -111,10 +111,14 @@ _LimitedLoader.add_constructor("tag:yaml.org,2002:int", _LimitedLoader.construct
 # Every value a JSON value, as hashing, the database and the API take them: a date stays the
 # text it was written as (a date object reached the study's hash as a 500), and the tags with
 # no JSON form are refused.
-_LimitedLoader.add_constructor("tag:yaml.org,2002:timestamp", yaml.SafeLoader.construct_yaml_str)
+def _as_text(loader: _LimitedLoader, node: Any) -> str:
+    return str(loader.construct_scalar(node))
 
 
-def _no_json_form(loader: yaml.SafeLoader, node: Any) -> Any:
+_LimitedLoader.add_constructor("tag:yaml.org,2002:timestamp", _as_text)
+
+
+def _no_json_form(loader: _LimitedLoader, node: Any) -> Any:
     raise yaml.constructor.ConstructorError(
         None, None, f"{node.tag.rsplit(':', 1)[-1]} values (!!{node.tag.rsplit(':', 1)[-1]}) have no JSON form; "
         "write a list, a mapping or text", node.start_mark,
