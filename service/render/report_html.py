@@ -121,6 +121,39 @@ def _definition_list(items: Sequence[tuple[str, Any]]) -> str:
     return f'<table id="settings"><tbody>{rows}</tbody></table>'
 
 
+PROBLEMS_SHOWN = 20
+"""Participants named in each line of the report's problems; the table and exports have all."""
+
+
+def _counts_and_problems(participants: Sequence[Mapping[str, Any]], *, excluded: int) -> str:
+    """The study's counts, then what needs a look first: participants whose IRL did not converge
+    and verdicts that are undefined, by name (at 200 participants they were only in a column)."""
+    converged = sum(bool(p.get("converged")) for p in participants)
+    counts = [
+        ("participants", f"{len(participants):,}"),
+        ("converged", f"{converged:,} of {len(participants):,}"),
+        ("excluded from the analysis", f"{excluded:,}"),
+    ]
+    simulated = [p for p in participants if (p.get("metadata") or {}).get("expected_verdict") is not None]
+    if simulated:  # the simulation knows each participant's truth (prefeval simulate)
+        met = sum(p["verdict"] == p["metadata"]["expected_verdict"] for p in simulated)
+        counts.append(("verdicts as expected (simulated participants)", f"{met:,} of {len(simulated):,}"))
+    problems = []
+    for what, chosen in (
+        ("did not converge within the IRL's iterations", [p for p in participants if not p.get("converged")]),
+        ("have an undefined verdict", [p for p in participants if p.get("verdict") == "undefined"]),
+    ):
+        if chosen:
+            names = ", ".join(str(p["participant"]) for p in chosen[:PROBLEMS_SHOWN])
+            more = f" and {len(chosen) - PROBLEMS_SHOWN:,} more" if len(chosen) > PROBLEMS_SHOWN else ""
+            problems.append(f"<li>{len(chosen):,} {escape(what)}: {escape(names)}{more}</li>")
+    rows = "".join(f"<tr><th>{escape(k)}</th><td class=\"number\">{escape(v)}</td></tr>" for k, v in counts)
+    shown = f'<table id="counts"><tbody>{rows}</tbody></table>'
+    if problems:
+        shown += '<div id="problems"><h2>Needs a look first</h2><ul>' + "".join(problems) + "</ul></div>"
+    return shown
+
+
 def render_report(
     document: Mapping[str, Any],
     *,
@@ -166,6 +199,7 @@ def render_report(
         f'<p id="description">{escape(document.get("description") or "(no description)")}</p>',
         f'<p class="meta">prefeval {escape(str(document["prefeval_version"]))} · generated {generated} · '
         f'<span id="summary">{escape(summary)}</span></p>',
+        _counts_and_problems(participants, excluded=int(document.get("excluded") or 0)),
         "<h2>Figures</h2>",
     ]
     for name, png in figures.items():

@@ -163,3 +163,25 @@ def test_the_command_lines_default_figure_count_is_the_services():
     from service.read.reports import PARTICIPANT_FIGURES
 
     assert shown == PARTICIPANT_FIGURES
+
+
+def test_the_report_opens_with_its_counts_and_what_needs_a_look():
+    document = report_document()
+    rows = document["participants"]
+    for i, row in enumerate(rows):
+        row["converged"] = i != 3
+        row["metadata"] = {**row["metadata"], "expected_verdict": "adaptable"}
+    rows[4]["verdict"] = "undefined"
+    document["excluded"] = 2
+    html = render_report(document, definition={"config": {}, "environment_spec": {}}, figures={})
+    counts = dict(re.findall(r"<tr><th>([^<]+)</th><td class=\"number\">([^<]+)</td></tr>",
+                             html.split('<table id="counts">')[1].split("</table>")[0]))
+    expected = sum(r["verdict"] == "adaptable" for r in rows)
+    assert counts == {
+        "participants": "10", "converged": "9 of 10", "excluded from the analysis": "2",
+        "verdicts as expected (simulated participants)": f"{expected} of 10",
+    }
+    problems = html.split('<div id="problems">')[1].split("</div>")[0]
+    assert f"1 did not converge within the IRL&#x27;s iterations: {rows[3]['participant']}" in problems
+    assert f"1 have an undefined verdict: {rows[4]['participant']}" in problems
+    assert html.index('id="problems"') < html.index("<h2>Figures</h2>")  # the problems first
