@@ -752,7 +752,7 @@ def status(name: str, as_json: bool) -> None:
     """
     from service.read.queries import study_status  # lazy: `prefeval --help` stays fast
 
-    info = study_status(_database(), study=name)
+    info = study_status(_database(), study=name, workers_log=not _settings().embedded)
     if as_json:
         click.echo(json.dumps(info))
         return
@@ -770,8 +770,6 @@ def status(name: str, as_json: bool) -> None:
         )
     for job in info["failed"]:
         click.echo(f"  failed   job {job['job']} {job['participant']}: {job['error']}")
-    if _settings().embedded:  # no worker, no logger: whatever is not in MLflow is sync's
-        info["being_logged"] = 0
     if info["being_logged"]:
         click.echo(
             f"  {info['being_logged']} evaluation(s) of the last 2 minutes not yet in MLflow: their workers log them"

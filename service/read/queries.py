@@ -89,9 +89,12 @@ LOGGING_GRACE_SECONDS = 120
 right after the commit and retries while MLflow is away); older ones are ``prefeval sync``'s."""
 
 
-def study_status(db: Database, *, study: str, now: datetime | None = None) -> dict[str, Any]:
+def study_status(
+    db: Database, *, study: str, now: datetime | None = None, workers_log: bool = True
+) -> dict[str, Any]:
     """Jobs by state, done of total, the time left at the recent rate, running and failed jobs,
-    and the evaluations not yet in MLflow: being logged (recent) or left for ``sync``."""
+    and the evaluations not yet in MLflow: being logged (recent) or left for ``sync``.
+    ``workers_log`` false (the embedded mode: no worker, no logger): every one is ``sync``'s."""
     now = now or utcnow()
     since = now - timedelta(seconds=RATE_WINDOW_SECONDS)
     grace = now - timedelta(seconds=LOGGING_GRACE_SECONDS)
@@ -104,11 +107,10 @@ def study_status(db: Database, *, study: str, now: datetime | None = None) -> di
             select(func.count(), func.min(Job.finished_at))
             .where(Job.study_id == row.id, Job.state.in_(("succeeded", "failed")), Job.finished_at >= since)
         ).one()
-        unlogged = EvaluationRow.study_id == row.id, EvaluationRow.in_mlflow.is_(False)
-        pending_mlflow = session.scalar(select(func.count()).select_from(EvaluationRow).where(*unlogged))
-        being_logged = session.scalar(
-            select(func.count()).select_from(EvaluationRow).where(*unlogged, EvaluationRow.created_at >= grace)
-        )
+        pending_mlflow, being_logged = session.execute(
+            select(func.count(), func.count(case((EvaluationRow.created_at >= grace, 1))))
+            .where(EvaluationRow.study_id == row.id, EvaluationRow.in_mlflow.is_(False))
+        ).one()
     done = counts["succeeded"] + counts["failed"]
     left = counts["queued"] + counts["running"]
     # Jobs per second over the window, from its first finish until now (one finish: no rate yet).
@@ -129,7 +131,7 @@ def study_status(db: Database, *, study: str, now: datetime | None = None) -> di
         ],
         "failed": [{"job": j, "participant": p, "attempts": a, "error": e} for j, p, a, e in failed],
         "not_in_mlflow": pending_mlflow,
-        "being_logged": being_logged,
+        "being_logged": being_logged if workers_log else 0,
     }
 
 

@@ -34,3 +34,13 @@ def test_status_gives_the_rate_the_time_left_and_who_logs_what(study):
     later = study_status(db, study=name, now=now + timedelta(seconds=RATE_WINDOW_SECONDS))
     assert later["jobs_per_minute"] is None and later["seconds_left"] is None
     assert later["being_logged"] == 0
+
+
+def test_in_the_embedded_mode_every_evaluation_not_in_mlflow_is_syncs(study):
+    settings, db, name = study
+    submitted = submit_batch(db, study=name, raw_sets=thesis_sets())
+    claim = claim_jobs(db, job_ids=submitted.job_ids, settings=settings, worker="w:1")
+    finish_jobs(db, claim=claim, evaluations=evaluations_for(db, name, claim))
+    assert study_status(db, study=name)["being_logged"] == 3
+    info = study_status(db, study=name, workers_log=False)
+    assert (info["not_in_mlflow"], info["being_logged"]) == (3, 0)
