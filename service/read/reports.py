@@ -344,7 +344,8 @@ def chosen_for_figures(
     the first of each verdict, then the first of each value of every ``by`` key, then the rest
     in order, ``limit`` in all (None: every one). The first 12 submitted were often one teacher
     kind, with no unadaptable example."""
-    chosen: list[int] = []
+    order = {job: position for position, (job, _, _) in enumerate(candidates)}
+    first: dict[int, None] = {}  # the shown first, in the order the rules find them
     seen: set[tuple[str, str]] = set()
     rules = [("verdict", lambda verdict, _metadata: verdict)] + [
         (key, lambda _verdict, metadata, key=key: label(metadata.get(key))) for key in by
@@ -354,10 +355,9 @@ def chosen_for_figures(
             value = (rule, value_of(verdict, metadata or {}))
             if value not in seen:
                 seen.add(value)
-                if job not in chosen:
-                    chosen.append(job)
-    chosen += [job for job, _, _ in candidates if job not in chosen]
-    return sorted(chosen[:limit], key=[job for job, _, _ in candidates].index)
+                first.setdefault(job)
+    chosen = [*first, *(job for job in order if job not in first)][:limit]
+    return sorted(chosen, key=order.__getitem__)
 
 
 def participant_figures(
