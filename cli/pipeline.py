@@ -945,7 +945,7 @@ MLFLOW_UI_START_SECONDS = 240
 """How long ``prefeval ui`` waits for the MLflow UI to answer (35 s with one worker on 2 cores)."""
 
 
-def _study_page(settings, *, experiment_id: str | None, base: str) -> str:
+def _study_page(*, experiment_id: str | None, base: str) -> str:
     """The study's runs table (the classic view, on the saved view of α, β and the verdict), or
     the experiments' list where nothing is logged yet."""
     from service.tracking import WORKFLOW_TYPE, runs_table_url  # lazy: `prefeval --help` stays fast
@@ -955,11 +955,24 @@ def _study_page(settings, *, experiment_id: str | None, base: str) -> str:
     return runs_table_url(experiment_id=experiment_id, base=base)
 
 
+def _is_server(tracking_uri: str) -> bool:
+    """A tracking server (opened as it is), not a local store (served by ``prefeval ui``)."""
+    return tracking_uri.startswith(("http://", "https://"))
+
+
+def _show_page(page: str, *, browser: bool) -> None:
+    click.echo(page)
+    if browser:
+        import webbrowser  # lazy: `prefeval --help` stays fast
+
+        webbrowser.open(page)
+
+
 def _echo_where_to_look(settings, db, name: str) -> None:
     """One line: where the study's runs are in the MLflow UI."""
     uri = settings.tracking_uri
-    if uri.startswith(("http://", "https://")):
-        click.echo(f"MLflow: {_study_page(settings, experiment_id=_experiment_of(db, name), base=uri)}")
+    if _is_server(uri):
+        click.echo(f"MLflow: {_study_page(experiment_id=_experiment_of(db, name), base=uri)}")
     else:
         click.echo(f"MLflow: 'prefeval ui {name}' opens the study's runs")
 
@@ -983,18 +996,14 @@ def ui(name: str | None, port: int, host: str, no_browser: bool) -> None:
     import socket  # lazy: `prefeval --help` stays fast
     import subprocess
     import urllib.request
-    import webbrowser
 
     from service.tracking import LOCAL_ARTIFACTS, local_artifact_root
 
     settings = _settings()
     experiment_id = _experiment_of(_database(), name) if name else None
     uri = settings.tracking_uri
-    if uri.startswith(("http://", "https://")):
-        page = _study_page(settings, experiment_id=experiment_id, base=uri)
-        click.echo(page)
-        if not no_browser:
-            webbrowser.open(page)
+    if _is_server(uri):
+        _show_page(_study_page(experiment_id=experiment_id, base=uri), browser=not no_browser)
         return
     root = local_artifact_root(uri)
     folder = root.parent if root is not None else Path.cwd()
@@ -1023,10 +1032,7 @@ def ui(name: str | None, port: int, host: str, no_browser: bool) -> None:
                     waited = f"the MLflow UI did not answer within {MLFLOW_UI_START_SECONDS} s"
                     raise TrackingUnavailable(waited) from None
                 time.sleep(0.25)
-        page = _study_page(settings, experiment_id=experiment_id, base=base)
-        click.echo(page)
-        if not no_browser:
-            webbrowser.open(page)
+        _show_page(_study_page(experiment_id=experiment_id, base=base), browser=not no_browser)
         server.wait()
     except KeyboardInterrupt:
         pass
