@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH := torch==2.13.0
 
-.PHONY: install install-runtime lock test test-fast lint demo bench bench-pipeline clean
+.PHONY: install install-runtime lock test test-fast lint demo docs bench bench-pipeline clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -62,6 +62,13 @@ DEMO_DIR ?= demo
 demo: install-runtime
 	mkdir -p $(DEMO_DIR)
 	cd $(DEMO_DIR) && env -u PREFEVAL_DATABASE_URL -u PREFEVAL_BROKER_URL -u MLFLOW_TRACKING_URI $(CURDIR)/$(BIN)/prefeval demo
+
+# The "real output" blocks of README.md and docs/*.md (between <!-- output: NAME --> and
+# <!-- /output -->), printed again by the code: tools/docs_blocks.py runs each command, in the
+# embedded mode in a temporary folder, and writes a block where it differs beyond ids, times
+# and versions. tests/cli/test_docs_blocks.py fails until this has run.
+docs: install-runtime
+	$(BIN)/python -m tools.docs_blocks
 
 # make bench: the benchmarks in their own venv, so that imitation (the 'bench' extra) and its
 # dependencies never enter .venv. torch first, pinned, then requirements/bench.txt, as above.
