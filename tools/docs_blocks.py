@@ -496,13 +496,17 @@ NORMAL_FORMS = (
     (re.compile(r"\bprefeval \d+\.\d+[\w.+-]*"), "prefeval <version>"),
 )
 """What may differ between two runs of the same code: ids (batches, MLflow runs), times and
-dates, durations, prefeval's version. Nothing else is normalised."""
+dates, durations, prefeval's version. Nothing else is normalised but full-precision floats."""
+
+FULL_PRECISION = re.compile(r"(?<![\w.])-?\d+\.\d{9,}(e-?\d+)?\b")
+"""A float printed with every digit (a learned value in a CSV cell): compared to 6 significant
+digits, since another CPU's BLAS may change the last few; the tables' 3-decimal α are exact."""
 
 
 def normalise(text: str) -> str:
     for pattern, replacement in NORMAL_FORMS:
         text = pattern.sub(replacement, text)
-    return text
+    return FULL_PRECISION.sub(lambda m: f"{float(m[0]):.6g}", text)
 
 
 def blocks_in(text: str) -> dict[str, str]:
