@@ -61,6 +61,7 @@ import sys
 
 WORLDS = ("thesis", "coins-9x9", "slip-5x5", "corridor")
 REWARD_INPUTS = ("state", "state_action", "transition")
+TEACHER_KINDS = ("optimal", "thesis", "boltzmann", "noisy", "quits")
 
 
 def parse_args(argv=None):
@@ -77,6 +78,8 @@ def parse_args(argv=None):
     p.add_argument("--seed-ensemble", type=int, default=3,
                    help="seeds R̂ is learned from per participant (the evaluation key seed_ensemble)")
     p.add_argument("--iterations", type=int, default=None, help="IRL iteration cap (default IRLConfig's, quick 20)")
+    p.add_argument("--teachers", nargs="+", choices=TEACHER_KINDS, default=list(TEACHER_KINDS),
+                   help="teacher kinds to simulate (default all)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0, help="the simulation's seed")
     p.add_argument("--out", default=None, help="text output path (under bench/results/)")
@@ -174,15 +177,15 @@ def spec_of(world: str) -> dict:
     return {"coins-9x9": COIN_WORLD, "slip-5x5": SLIP_WORLD, "corridor": CORRIDOR}[world]
 
 
-def teachers_of(world: str, participants: int, demonstrations: int) -> list[dict]:
+def teachers_of(world: str, participants: int, demonstrations: int, kinds=TEACHER_KINDS) -> list[dict]:
     common = {"participants": participants, "demonstrations": demonstrations}
-    return [
+    return [entry for entry in [
         {"kind": "optimal", **common},
         {"kind": "thesis", **common, "threshold": 15, "prefer": THESIS_PREFERENCE[world]},
         {"kind": "boltzmann", **common, "rationality": 0.1},
         {"kind": "noisy", **common, "mistake_rate": 0.1, "skip_rate": 0.25},
         {"kind": "quits", **common, "coins": 1},
-    ]
+    ] if entry["kind"] in kinds]
 
 
 def describe(entry: dict) -> str:
@@ -212,6 +215,12 @@ def cell_of(evaluations: list, entry: dict, beta: float) -> dict:
     expected = np.array([e.metadata["expected_alpha"] for e in evaluations])
     alphas = np.array([e.alpha for e in evaluations])  # the point α: the learner's seed, ties to the lowest index
     seed_alphas = np.array([e.seed_alphas for e in evaluations])  # [participants, seeds]
+    # How far π̂ falls short of the completion the verdict requires (0 where it completes as required)
+    gaps = np.array([
+        0.0 if e.required_completion is None or e.learned_completion is None
+        else max(0.0, e.required_completion - e.learned_completion)
+        for e in evaluations
+    ])
     return {
         "teacher": entry["kind"],
         "teacher_entry": describe(entry),
@@ -227,6 +236,8 @@ def cell_of(evaluations: list, entry: dict, beta: float) -> dict:
         "depends": sum(e.verdict == "depends" for e in evaluations),
         "mean_abs_alpha_error": float(np.abs(alphas - expected).mean()),
         "seed_spread": float((seed_alphas.max(axis=1) - seed_alphas.min(axis=1)).mean()),
+        "completion_gap_median": float(np.median(gaps)),
+        "completion_gaps": gaps.tolist(),
         "at_beta": int(np.sum(np.abs(alphas - beta) <= DEFAULT_VERDICT_TOLERANCE)),
         "alphas": alphas.tolist(),
         "alpha_interval": [[e.alpha_min, e.alpha_max] for e in evaluations],
@@ -254,7 +265,7 @@ def run_world(world: str, args, out) -> tuple[dict, list[dict]]:
         f"E[R(π̃)] {solution.least_ideal_return:g}, β {beta:.3f}")
     cells = []
     for n_demos in args.demos:
-        entries = teachers_of(world, args.participants, n_demos)
+        entries = teachers_of(world, args.participants, n_demos, args.teachers)
         simulation = simulate(
             spec=spec, teachers=parse_teachers(data=entries), seed=args.seed, mdp=mdp, solution=solution,
             options=StudyOptions(completion_probability=args.completion_probability),
@@ -272,6 +283,10 @@ def run_world(world: str, args, out) -> tuple[dict, list[dict]]:
                 for k, entry in enumerate(entries):
                     part = slice(k * args.participants, (k + 1) * args.participants)
                     cell = cell_of(evaluations[part], entry, beta)
+                    if cell["completion_gap_median"] > 0:
+                        out(f"    {entry['kind']}: π̂'s completion short of the required by "
+                            f"{cell['completion_gap_median']:.2g} (median), α {min(cell['alphas']):.3f}–"
+                            f"{max(cell['alphas']):.3f}")
                     cells.append({
                         "world": world, "learner": learner, "reward_inputs": inputs, "demonstrations": n_demos,
                         "trajectories": sum(len(s.trajectories) for s in sets[part]),
