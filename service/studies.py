@@ -237,19 +237,49 @@ def create_study(db: Database, definition: StudyDefinition) -> tuple[Study, bool
     ``preparing`` and solved by ``prepare_study`` (a job of its own; in the embedded mode run
     right after the commit, in this process). Blocking: the API calls it in a thread.
     """
-    from prefeval.environments import spec_hash  # torch: lazy, so that reading studies never loads it
-    from prefeval.evaluation import check_finite_solution, solve, thresholds
-
-    settings = db.settings
     with db.reading() as session:
         existing = session.scalar(select(Study).where(Study.name == definition.name))
         if existing is not None:
             study = _same_or_conflict(session, existing, definition)
     if existing is not None:
         if study.state == "preparing":  # its prepare job may have been lost: ask again (idempotent)
-            return _start_preparing(db, study), False
+            return start_preparing(db, study), False
         return study, False
 
+    solved = solve_definition(db, definition)
+    try:
+        with db.transaction() as session:
+            study = insert_study(session, definition, solved)
+    except IntegrityError:  # created at the same moment by someone else
+        with db.reading() as session:
+            existing = session.scalar(select(Study).where(Study.name == definition.name))
+            if existing is None:
+                raise
+            return _same_or_conflict(session, existing, definition), False
+    if study.state == "preparing":
+        study = start_preparing(db, study)
+    return study, True
+
+
+@dataclass(frozen=True)
+class SolvedDefinition:
+    """What storing a study needs besides its definition: its world and, where one of up to
+    ``inline_solve_states`` states or one stored already, its solution (None: solved later)."""
+
+    mdp: TabularMDP
+    environment_hash: str
+    solver: dict[str, Any]
+    solver_hash: str
+    solution: EnvironmentSolution | None
+
+
+def solve_definition(db: Database, definition: StudyDefinition) -> SolvedDefinition:
+    """The definition under the settings' limits, its environment built and solved (or the stored
+    solution of the same world and solver); outside any transaction: solving can take a while."""
+    from prefeval.environments import spec_hash  # torch: lazy, so that reading studies never loads it
+    from prefeval.evaluation import check_finite_solution, solve, thresholds
+
+    settings = db.settings
     limits = resource_limits(settings)
     limits.check_config(definition.config)  # the definition may come from elsewhere than parse_study
     mdp = build_mdp(definition.environment_spec, limits=limits)
@@ -268,36 +298,37 @@ def create_study(db: Database, definition: StudyDefinition) -> tuple[Study, bool
     if solution is not None:
         solved = solution_of(solution)
     elif mdp.n_states <= settings.inline_solve_states:
-        solved = solve(mdp=mdp, config=definition.config)  # outside any transaction: it can take a while
+        solved = solve(mdp=mdp, config=definition.config)
     if solved is not None:  # refuse ratio scoring when E[R(π*)] ≤ 0, and returns or β that overflow
         scored = thresholds(solution=solved, options=definition.config.study)
         check_finite_solution(solution=solved, scored=scored, spec=definition.environment_spec)
+    return SolvedDefinition(
+        mdp=mdp, environment_hash=env_hash, solver=solver, solver_hash=solver_hash, solution=solved
+    )
 
-    try:
-        with db.transaction() as session:
-            environment = _environment_row(session, definition.environment_spec, env_hash, mdp)
-            solution = None
-            if solved is not None:
-                solution = _stored_solution(session, environment, mdp, solved, solver, solver_hash)
-            config = definition.config
-            study = Study(
-                name=definition.name, description=definition.description, environment_id=environment.id,
-                solution_id=None if solution is None else solution.id,
-                state="ready" if solution is not None else "preparing",
-                reward_observability=config.study.reward_observability,
-                beta=config.study.beta, score=config.study.score, config=config.to_dict(),
-                config_hash=definition.config_hash,
-            )
-            session.add(study)
-    except IntegrityError:  # created at the same moment by someone else
-        with db.reading() as session:
-            existing = session.scalar(select(Study).where(Study.name == definition.name))
-            if existing is None:
-                raise
-            return _same_or_conflict(session, existing, definition), False
-    if study.state == "preparing":
-        study = _start_preparing(db, study)
-    return study, True
+
+def insert_study(session: Session, definition: StudyDefinition, solved: SolvedDefinition, **columns: Any) -> Study:
+    """The study's row (and its environment's and solution's, once) in ``session``'s transaction:
+    ``ready`` with a solution, else ``preparing``; ``columns`` set more of the row."""
+    environment = _environment_row(session, definition.environment_spec, solved.environment_hash, solved.mdp)
+    solution = None
+    if solved.solution is not None:
+        solution = _stored_solution(
+            session, environment, solved.mdp, solved.solution, solved.solver, solved.solver_hash
+        )
+    config = definition.config
+    values: dict[str, Any] = {
+        "name": definition.name, "description": definition.description, "environment_id": environment.id,
+        "solution_id": None if solution is None else solution.id,
+        "state": "ready" if solution is not None else "preparing",
+        "reward_observability": config.study.reward_observability,
+        "beta": config.study.beta, "score": config.study.score, "config": config.to_dict(),
+        "config_hash": definition.config_hash,
+    }
+    study = Study(**(values | columns))
+    session.add(study)
+    session.flush()
+    return study
 
 
 def _environment_row(session: Session, spec: dict[str, Any], env_hash: str, mdp: TabularMDP) -> Environment:
@@ -323,7 +354,7 @@ def _stored_solution(session: Session, environment: Environment, mdp, solved, so
     return solution
 
 
-def _start_preparing(db: Database, study: Study) -> Study:
+def start_preparing(db: Database, study: Study) -> Study:
     """Hand a ``preparing`` study to its job: in this process in the embedded mode, else the queue."""
     if db.settings.embedded:
         prepare_study(db, study_id=study.id)  # no jobs can be waiting on a study created just now
