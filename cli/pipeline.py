@@ -829,6 +829,58 @@ def _steps(trajectory: dict) -> str:
     return f"{text} (states {' '.join(str(s) for s in trajectory['states'])})" if "states" in trajectory else text
 
 
+# --- moving a study: export and import ---------------------------------------------------------
+
+
+@click.command("export")
+@click.argument("name")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False),
+              help="A new (or empty) folder to write the study's files into.")
+def export(name: str, out: str) -> None:
+    """Write study NAME, everything it holds, as JSON files with a manifest, to import elsewhere.
+
+    The study file and environment, every participant, batch, demonstration set, job and
+    evaluation, exclusions and the study's audit log; not its tokens, nor its MLflow runs.
+
+    \b
+    Example:
+      prefeval export thesis-sample --out thesis-sample-export
+    """
+    from service.portable import export_study  # lazy: `prefeval --help` stays fast
+
+    manifest = export_study(_database(), study=name, out=Path(out))
+    click.echo(f"study {name} exported to {out}: {_counts_text(manifest['counts'])}")
+
+
+@click.command("import")
+@click.argument("folder", type=click.Path(exists=True, file_okay=False))
+@click.option("--as", "new_name", metavar="NEW_NAME", help="Import under this name instead of the exported one.")
+def import_(folder: str, new_name: str | None) -> None:
+    """Store the study that 'prefeval export' wrote to FOLDER, with the same results.
+
+    Every file is checked against the manifest and every record validated first; then one
+    transaction: nothing is stored unless all of it is. Nothing is learned again; the
+    evaluations reach MLflow with 'prefeval sync' (or the next worker's sweep).
+
+    \b
+    Example:
+      prefeval import thesis-sample-export
+      prefeval import thesis-sample-export --as thesis-sample-copy
+    """
+    from service.portable import import_study  # lazy: `prefeval --help` stays fast
+
+    imported = import_study(_database(), folder=Path(folder), name=new_name)
+    click.echo(f"study {imported['study']} imported from {folder}: {_counts_text(imported['counts'])}")
+    if imported["new_batch_ids"]:
+        click.echo("its batches have new ids: theirs are taken in this database (the same export imported before)")
+    click.echo("its evaluations are not in MLflow yet: 'prefeval sync' logs them")
+
+
+def _counts_text(counts: dict[str, int]) -> str:
+    return (f"{counts['participants']} participant(s), {counts['batches']} batch(es), {counts['sets']} set(s), "
+            f"{counts['jobs']} job(s), {counts['evaluations']} evaluation(s), {counts['audit']} audit entr(ies)")
+
+
 # --- workers, requeue, sync ----------------------------------------------------------------
 
 
@@ -1152,6 +1204,6 @@ def token_revoke(token_id: int) -> None:
 
 
 COMMANDS = (
-    db, config, study, participant, submit, status, results, report, suggest, worker, requeue, sync, demo, serve,
-    openapi, token, ui,
+    db, config, study, participant, submit, status, results, report, suggest, export, import_, worker, requeue, sync,
+    demo, serve, openapi, token, ui,
 )

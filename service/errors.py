@@ -7,8 +7,9 @@ from typing import ClassVar
 from prefeval.errors import ErrorCode, LimitExceeded, PrefevalError
 
 __all__ = [
-    "BrokerUnavailable", "Conflict", "Forbidden", "LimitExceeded", "NotFound", "SchemaNotReady", "ServiceError",
-    "StoreUnavailable", "StudyFileError", "TrackingUnavailable", "Unavailable", "UnknownMetadataKey", "reason",
+    "BrokerUnavailable", "Conflict", "ExportError", "Forbidden", "LimitExceeded", "NotFound", "SchemaNotReady",
+    "ServiceError", "StoreUnavailable", "StudyFileError", "TrackingUnavailable", "Unavailable", "UnknownMetadataKey",
+    "reason",
 ]
 
 
@@ -88,3 +89,8 @@ class UnknownMetadataKey(ServiceError):
 
 class StudyFileError(ServiceError):
     """A study file that cannot be used."""
+
+
+class ExportError(ServiceError):
+    """A study export that cannot be written, or a folder that cannot be imported: the message
+    names the file and line (service.portable)."""

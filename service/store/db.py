@@ -19,6 +19,8 @@ from alembic.autogenerate import compare_metadata
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
+from alembic.script.revision import RevisionError
+from alembic.util import CommandError
 from sqlalchemy import create_engine, event, inspect
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import DBAPIError, DisconnectionError, InterfaceError, OperationalError
@@ -239,9 +241,22 @@ def upgrade(settings: Settings, revision: str = "head") -> tuple[str | None, str
 
 def migration_head() -> str | None:
     """The newest revision in service/store/migrations/ (None only were there no revisions at all)."""
+    return _migrations().get_current_head()
+
+
+def _migrations() -> ScriptDirectory:
     config = Config()
     config.set_main_option("script_location", str(MIGRATIONS))
-    return ScriptDirectory.from_config(config).get_current_head()
+    return ScriptDirectory.from_config(config)
+
+
+def known_revision(revision: str) -> bool:
+    """Whether ``revision`` is one of service/store/migrations/ (an export's, say)."""
+    try:
+        script = _migrations().get_revision(revision)
+    except (CommandError, RevisionError):
+        return False
+    return script is not None and script.revision == revision  # not a prefix, nor "head"
 
 
 def schema_differences(settings: Settings) -> list:
