@@ -181,10 +181,17 @@ def study_list(as_json: bool) -> None:
     print_table(rows, ["name", "environment", "reward_observability", "beta", "jobs", "succeeded", "created_at"])
 
 
+BASE_URL = click.option(
+    "--base-url", envvar="PREFEVAL_PUBLIC_URL", default="http://127.0.0.1:8000", show_default=True,
+    help="Where participants reach 'prefeval serve' (or PREFEVAL_PUBLIC_URL): the links start with it.",
+)
+
+
 @study.command("show")
 @click.argument("name")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def study_show(name: str, as_json: bool) -> None:
+@BASE_URL
+def study_show(name: str, as_json: bool, base_url: str) -> None:
     """Show a study: environment, solution, configuration, job and verdict counts.
 
     \b
@@ -218,6 +225,11 @@ def study_show(name: str, as_json: bool) -> None:
         ("verdicts", ", ".join(f"{k} {v}" for k, v in sorted(info["verdicts"].items())) or "-"),
         ("mlflow_experiment_id", info["mlflow_experiment_id"] or "- (nothing logged yet)"),
     ]
+    if info["participation"]:
+        from service.participation import participation_link
+
+        link = participation_link(info["participation"], study=info["name"], base_url=base_url)
+        lines.append(("participation", f"{info['participation']['mode']}: {link}"))
     width = max(len(k) for k, _ in lines)
     for key, value in lines:
         click.echo(f"{key.ljust(width)}  {value}")
@@ -776,6 +788,8 @@ def status(name: str, as_json: bool) -> None:
         )
     if left := info["not_in_mlflow"] - info["being_logged"]:
         click.echo(f"  {left} evaluation(s) not yet in MLflow after 2 minutes; 'prefeval sync' logs them")
+    if sessions := info.get("sessions"):
+        click.echo("  app sessions: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in sessions.items()))
 
 
 @click.command()
@@ -1151,7 +1165,38 @@ def token_revoke(token_id: int) -> None:
     click.echo(f"token {token_id} ({info['scope']}) of study {info['study']} revoked at {info['revoked_at']}")
 
 
+@click.command()
+@click.argument("name")
+@click.option("--n", "count", type=click.IntRange(1, 100_000), required=True, help="How many links.")
+@click.option("--out", "out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The CSV to write.")
+@BASE_URL
+def invite(name: str, count: int, out: Path, base_url: str) -> None:
+    """Write single-use invitation links for an invited study's app (a CSV: label, link).
+
+    Each link opens one participant's session once; only a hash of each is stored, so the CSV
+    is the one copy: keep it as you would the participants' contact list.
+
+    \b
+    Example:
+      prefeval invite pilot --n 200 --out links.csv
+    """
+    import csv
+    from urllib.parse import quote
+
+    from service.participation import create_invites
+
+    if out.exists():
+        raise click.UsageError(f"{out} exists: the links it holds would be lost; name another file")
+    made = create_invites(_database(), study=name, n=count)
+    base = f"{base_url.rstrip('/')}/participate/{quote(name, safe='')}?invite="
+    with out.open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["label", "link"])
+        writer.writerows((label, base + secret) for label, secret in made)
+    click.echo(f"wrote {len(made)} invitation link(s) for {name} to {out}")
+
+
 COMMANDS = (
-    db, config, study, participant, submit, status, results, report, suggest, worker, requeue, sync, demo, serve,
-    openapi, token, ui,
+    db, config, study, participant, submit, status, invite, results, report, suggest, worker, requeue, sync, demo,
+    serve, openapi, token, ui,
 )

@@ -32,7 +32,7 @@ REWARD_INPUTS = ("state", "state_action", "transition")
 on arrival, r(s, a), r(s, a, s′)."""
 
 
-STUDY_FILE_KEYS = ("name", "description", "environment")
+STUDY_FILE_KEYS = ("name", "description", "environment", "participation")
 """Keys of a study file that are not evaluation settings: a study file is also an evaluation
 configuration (``prefeval evaluate --config``, ``simulate --config``), these keys aside."""
 

@@ -80,6 +80,8 @@ class StudyDefinition:
     environment_spec: dict[str, Any]
     config: EvaluationConfig
     description: str | None = None
+    participation: dict[str, Any] | None = None
+    """The ``participation:`` section, checked (service.participation): the study's app; None: none."""
 
     @property
     def config_hash(self) -> str:
@@ -136,11 +138,19 @@ def parse_study(
         mdp = build_mdp(spec, limits=limits)  # refuse a bad environment before anything is stored
         limits.check_network(config.irl.hidden_sizes, n_features=mdp.n_features)
         config.check_environment(spec)
+        participation = None
+        if "participation" in data:
+            from service.participation import check_playable, parse_participation
+
+            participation = parse_participation(data["participation"]).to_dict()
+            check_playable(mdp, learner=config.learner)
     except LimitExceeded as exc:
         raise LimitExceeded(f"{source}: {exc}") from None
     except (SpecError, ConfigError) as exc:
         raise StudyFileError(f"{source}: {exc}") from None
-    return StudyDefinition(name=name, environment_spec=spec, config=config, description=description)
+    return StudyDefinition(
+        name=name, environment_spec=spec, config=config, description=description, participation=participation
+    )
 
 
 def check_study_keys(data: dict[str, Any], *, source: str) -> None:
@@ -286,7 +296,7 @@ def create_study(db: Database, definition: StudyDefinition) -> tuple[Study, bool
                 state="ready" if solution is not None else "preparing",
                 reward_observability=config.study.reward_observability,
                 beta=config.study.beta, score=config.study.score, config=config.to_dict(),
-                config_hash=definition.config_hash,
+                config_hash=definition.config_hash, participation=definition.participation,
             )
             session.add(study)
     except IntegrityError:  # created at the same moment by someone else
@@ -438,7 +448,10 @@ def _same_or_conflict(session: Session, study: Study, definition: StudyDefinitio
 
     environment = session.get(Environment, study.environment_id)
     assert environment is not None  # the study's environment (a foreign key; nothing deletes them)
-    if environment.spec_hash != spec_hash(definition.environment_spec) or study.config_hash != definition.config_hash:
+    if (
+        environment.spec_hash != spec_hash(definition.environment_spec) or study.config_hash != definition.config_hash
+        or study.participation != definition.participation
+    ):
         raise Conflict(
             f"a study named {definition.name!r} already exists with another environment or configuration; "
             "choose another name"
@@ -659,6 +672,7 @@ def _describe(session: Session, study: Study) -> dict[str, Any]:
         "ties": None if solution is None else solution.ties,
         "config": study.config,
         "mlflow_experiment_id": study.mlflow_experiment_id,
+        "participation": study.participation,
         "jobs": job_counts(session, Job.study_id == study.id),
         "verdicts": verdicts,
         "created_at": study.created_at.isoformat(),

@@ -246,15 +246,29 @@ class CoinWorldStates:
     """[S] bool: a coin is in hand (collected, not yet brought back to base)."""
     done: np.ndarray
     """[S] bool: the episode is over (the task was completed)."""
+    coin_cells: np.ndarray
+    """[C, 2] int64: (row, col) of each coin of the map, in the order of ``remaining``'s columns."""
+    coin_letters: tuple[str, ...]
+    """[C] the letter of each coin of the map."""
+    remaining: np.ndarray
+    """[S, C] bool: which coins are still on the map (what a view of the state draws)."""
 
 
 def coinworld_states(
     spec: CoinWorldSpec, *, max_states: int = DEFAULT_MAX_STATES, limits: ResourceLimits = NO_LIMITS
 ) -> CoinWorldStates:
     """The collected count, coin in hand and done flag of each state of ``build_coinworld(spec)``."""
-    _, codes_, _, states, _ = _enumerate(spec, max_states, limits)
+    layout, codes_, _, states, _ = _enumerate(spec, max_states, limits)
     _, mask, hand, done = codes_.decode(states)
-    return CoinWorldStates(collected=np.bitwise_count(mask).astype(np.int64), in_hand=hand == 1, done=done == 1)
+    positions = np.flatnonzero(layout.coin_at >= 0)
+    coin_cells = np.empty((len(layout.coin_value), 2), dtype=np.int64)
+    coin_cells[layout.coin_at[positions]] = layout.cells[positions]
+    bits = np.left_shift(np.int64(1), np.arange(len(layout.coin_value), dtype=np.int64))
+    return CoinWorldStates(
+        collected=np.bitwise_count(mask).astype(np.int64), in_hand=hand == 1, done=done == 1,
+        coin_cells=coin_cells, coin_letters=tuple(spec.coin_types[t].letter for t in layout.coin_type),
+        remaining=(mask[:, None] & bits[None, :]) == 0,
+    )
 
 
 def _enumerate(

@@ -37,6 +37,7 @@ from sqlalchemy.orm import Session
 from prefeval.errors import did_you_mean
 from prefeval.record import figures
 from service.errors import NotFound, UnknownMetadataKey
+from service.participation import session_counts
 from service.read.analysis import GroupCounts, Grouping, label
 from service.store.db import Database
 from service.store.models import (
@@ -111,6 +112,8 @@ def study_status(
             select(func.count(), func.count(case((EvaluationRow.created_at >= grace, 1))))
             .where(EvaluationRow.study_id == row.id, EvaluationRow.in_mlflow.is_(False))
         ).one()
+        # The study app's sessions (service.participation), for a study that has one.
+        sessions = session_counts(session, row.id) if row.participation is not None else None
     done = counts["succeeded"] + counts["failed"]
     left = counts["queued"] + counts["running"]
     # Jobs per second over the window, from its first finish until now (one finish: no rate yet).
@@ -132,6 +135,7 @@ def study_status(
         "failed": [{"job": j, "participant": p, "attempts": a, "error": e} for j, p, a, e in failed],
         "not_in_mlflow": pending_mlflow,
         "being_logged": being_logged if workers_log else 0,
+        "sessions": sessions,
     }
 
 

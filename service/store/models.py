@@ -159,6 +159,8 @@ class Study(Base):
     """EvaluationConfig.to_dict(): IRL settings, solver and the study options."""
     config_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
     mlflow_experiment_id: Mapped[str | None] = mapped_column(String(64))
+    participation: Mapped[dict[str, Any] | None]
+    """The study file's ``participation:`` section, checked (service.participation); None: no app."""
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     environment: Mapped[Environment] = relationship()
@@ -383,4 +385,51 @@ class AuditEntry(Base):
     mlflow_pending: Mapped[dict[str, Any] | None]
     """What MLflow still has to delete: experiment id, run ids, evaluation ids, the experiment itself."""
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    finished_at: Mapped[datetime | None]
+
+
+class Invite(Base):
+    """One invited-mode link (``prefeval invite``): only the SHA-256 of its secret is kept."""
+
+    __tablename__ = "invites"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    secret_hash: Mapped[str] = mapped_column(String(HASH_LENGTH), unique=True)
+    label: Mapped[str] = mapped_column(String(200))
+    """What the participant is called in the study's results (``invite-0001``)."""
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    used_at: Mapped[datetime | None]
+    """When the link opened its session: each link opens one."""
+
+
+class ParticipationSession(Base):
+    """One participant's visit to a study's app (service.participation), from the link to the code.
+
+    The browser holds the session's secret in a cookie; only its SHA-256 is kept. ``episodes``
+    are the demonstration episodes as they were posted (actions and step times), kept when the
+    session is abandoned; the set is submitted (``batch_id``) once the last one has come.
+    """
+
+    __tablename__ = "participation_sessions"
+    __table_args__ = (UniqueConstraint("study_id", "external_id"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    secret_hash: Mapped[str] = mapped_column(String(HASH_LENGTH), unique=True)
+    external_id: Mapped[str] = mapped_column(String(200))
+    """The recruitment platform's id (open mode) or the invite's label (invited mode)."""
+    invite_id: Mapped[int | None] = mapped_column(ForeignKey("invites.id", ondelete="CASCADE"), unique=True)
+    condition: Mapped[str | None] = mapped_column(String(200))
+    stage: Mapped[str] = mapped_column(String(20))
+    """consent | instructions | practice | demonstrations | completion (PARTICIPATION_STAGES)."""
+    episodes: Mapped[list[Any]] = mapped_column(default=list)
+    batch_id: Mapped[str | None] = mapped_column(String(36))
+    """The batch the participant's set went in with, once every demonstration came."""
+    completion_code: Mapped[str] = mapped_column(String(32))
+    abandoned: Mapped[bool] = mapped_column(Boolean, default=False, server_default="0")
+    """Expired before it finished; its episodes are kept."""
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+    expires_at: Mapped[datetime]
     finished_at: Mapped[datetime | None]

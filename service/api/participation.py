@@ -1,0 +1,215 @@
+"""The study app's routes: the participant's page and its JSON calls (service.participation).
+
+``GET /participate/{study}`` serves the page (plain HTML, CSS and one script, shipped in
+service/app/static) and opens the participant's session from the link; the browser keeps the
+session's secret in a cookie that is HttpOnly, SameSite=Strict, Secure over https, scoped to
+``/participate/{study}`` and expiring with the session. No token of the researcher's ever
+reaches a browser. The page's calls are under ``/participate/{study}/api/``: ``state``,
+``consent``, ``advance``, ``episodes``, ``finish``. A study without a ``participation:``
+section has no app: its routes are 404. The routes stay out of the OpenAPI document: they are
+the participant's, not a client's.
+
+Every answer carries a strict Content-Security-Policy (scripts and styles from this server
+only, none inline) and no-store. Requests are rate-limited per session and per address, and new
+sessions per address (``RateLimits``): in memory, so per API process.
+"""
+
+from __future__ import annotations
+
+import html
+import time
+from collections import deque
+from importlib import resources
+from typing import Any
+from urllib.parse import quote
+
+from fastapi import APIRouter, BackgroundTasks, Request
+from fastapi.responses import HTMLResponse, JSONResponse, Response
+from starlette.concurrency import run_in_threadpool
+
+from service.api.common import HTTPFailure, context_of, db_of, json_body
+from service.participation import (
+    EpisodeError,
+    Unauthenticated,
+    advance,
+    app_study,
+    finish,
+    open_session,
+    post_episode,
+    session_state,
+)
+
+router = APIRouter(include_in_schema=False)
+COOKIE = "prefeval_session"
+MAX_APP_BODY = 65_536
+"""A participant's post is one episode: far below the API's batch limit."""
+CSP = (
+    "default-src 'none'; script-src 'self'; style-src 'self'; connect-src 'self'; img-src 'self'; "
+    "base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+)
+HEADERS = {
+    "Content-Security-Policy": CSP, "Cache-Control": "no-store", "X-Content-Type-Options": "nosniff",
+    # The link may carry an invitation's secret: never in a Referer.
+    "Referrer-Policy": "no-referrer",
+}
+STATIC = {"app.js": "text/javascript", "app.css": "text/css"}
+
+
+class RateLimits:
+    """Sliding windows of request times per key: (limit, seconds) for each kind of key."""
+
+    SESSION = (300, 600.0)
+    """Calls of one session in 10 minutes: a page makes a few per episode."""
+    ADDRESS = (3000, 600.0)
+    """Calls from one address in 10 minutes: a lab's participants may share one."""
+    NEW_SESSIONS = (100, 3600.0)
+    """Sessions opened from one address in an hour."""
+
+    def __init__(self) -> None:
+        self.seen: dict[tuple[str, str], deque[float]] = {}
+
+    def hit(self, kind: str, key: str) -> None:
+        limit, window = getattr(self, kind)
+        now = time.monotonic()
+        times = self.seen.setdefault((kind, key), deque())
+        while times and times[0] <= now - window:
+            times.popleft()
+        if len(times) >= limit:
+            retry = int(times[0] + window - now) + 1
+            raise HTTPFailure(429, "too many requests: wait a little", headers={"Retry-After": str(retry), **HEADERS})
+        times.append(now)
+        if len(self.seen) > 100_000:  # forget idle keys, so that many addresses cannot fill memory
+            for k in [k for k, v in self.seen.items() if not v or v[-1] <= now - window]:
+                del self.seen[k]
+
+
+def limits_of(request: Request) -> RateLimits:
+    state = request.app.state
+    if not hasattr(state, "participation_limits"):
+        state.participation_limits = RateLimits()
+    return state.participation_limits
+
+
+def _address(request: Request) -> str:
+    return request.client.host if request.client else "unknown"
+
+
+def _secret(request: Request) -> str | None:
+    return request.cookies.get(COOKIE)
+
+
+def _limit(request: Request) -> None:
+    limits = limits_of(request)
+    limits.hit("ADDRESS", _address(request))
+    secret = _secret(request)
+    if secret:
+        limits.hit("SESSION", secret)
+
+
+def _answer(call, *args, **kwargs) -> Any:
+    """Run a service call, turning its refusals into the app's status codes."""
+    try:
+        return call(*args, **kwargs)
+    except Unauthenticated as exc:
+        raise HTTPFailure(401, str(exc), headers=HEADERS) from None
+    except EpisodeError as exc:
+        raise HTTPFailure(
+            422, str(exc), [{"reason": str(exc), "episode": exc.episode, "step": exc.step}], headers=HEADERS
+        ) from None
+
+
+def _json(data: Any, status: int = 200) -> JSONResponse:
+    return JSONResponse(data, status_code=status, headers=HEADERS)
+
+
+@router.get("/participate/{study}")
+def page(study: str, request: Request) -> Response:
+    """The app's page; opens the participant's session where the link is new."""
+    _limit(request)
+    db = db_of(request)
+    with db.reading() as session:
+        found = app_study(session, study)  # 404 before anything else for a study without an app
+    params, config = request.query_params, found.config
+    external_id = params.get(config.id_parameter) if config.id_parameter else None
+    secret = None
+    if external_id or params.get("invite"):  # a link: open its session (None: it is open already)
+        limits_of(request).hit("NEW_SESSIONS", _address(request))
+        secret = _answer(open_session, db, study=study, external_id=external_id, invite=params.get("invite"))
+    base = f"/participate/{quote(study, safe='')}"
+    text = resources.files("service.app").joinpath("static", "participate.html").read_text("utf-8")
+    body = text.replace("{{base}}", html.escape(base, quote=True)).replace("{{study}}", html.escape(study))
+    response = HTMLResponse(body, headers=HEADERS)
+    if secret is not None:
+        response.set_cookie(
+            COOKIE, secret, max_age=int(config.session_hours * 3600), path=base, httponly=True,
+            samesite="strict", secure=request.url.scheme == "https",
+        )
+    return response
+
+
+@router.get("/participate/{study}/static/{name}")
+def static(study: str, name: str, request: Request) -> Response:
+    if name not in STATIC:
+        raise HTTPFailure(404, f"no file {name!r}", headers=HEADERS)
+    with db_of(request).reading() as session:
+        app_study(session, study)
+    content = resources.files("service.app").joinpath("static", name).read_bytes()
+    return Response(content, media_type=STATIC[name], headers=HEADERS)
+
+
+@router.get("/participate/{study}/api/state")
+def state(study: str, request: Request) -> JSONResponse:
+    _limit(request)
+    return _json(_answer(session_state, db_of(request), study=study, secret=_secret(request)))
+
+
+async def _body(request: Request) -> Any:
+    if request.headers.get("content-type", "").split(";")[0].strip().lower() != "application/json":
+        raise HTTPFailure(415, "the body must be JSON (Content-Type: application/json)", headers=HEADERS)
+    body = await request.body()
+    if len(body) > MAX_APP_BODY:
+        raise HTTPFailure(413, f"the body is over the app's limit of {MAX_APP_BODY} bytes", headers=HEADERS)
+    return await json_body(request)
+
+
+@router.post("/participate/{study}/api/consent")
+async def consent(study: str, request: Request) -> JSONResponse:
+    _limit(request)
+    body = await _body(request)
+    if body != {"accept": True}:
+        raise HTTPFailure(422, "consent is given by posting {\"accept\": true}", headers=HEADERS)
+    stage = await run_in_threadpool(
+        _answer, advance, db_of(request), study=study, secret=_secret(request), done="consent"
+    )
+    return _json({"stage": stage})
+
+
+@router.post("/participate/{study}/api/advance")
+async def advance_stage(study: str, request: Request) -> JSONResponse:
+    """Leave the instructions or the practice: {"done": "instructions" | "practice"}."""
+    _limit(request)
+    body = await _body(request)
+    if not isinstance(body, dict) or set(body) != {"done"} or body["done"] not in ("instructions", "practice"):
+        raise HTTPFailure(422, "post {\"done\": \"instructions\"} or {\"done\": \"practice\"}", headers=HEADERS)
+    stage = await run_in_threadpool(
+        _answer, advance, db_of(request), study=study, secret=_secret(request), done=body["done"]
+    )
+    return _json({"stage": stage})
+
+
+@router.post("/participate/{study}/api/episodes")
+async def episodes(study: str, request: Request, background: BackgroundTasks) -> JSONResponse:
+    """One finished demonstration episode: {"episode": n, "actions": [...], "step_times_ms": [...]}."""
+    _limit(request)
+    body = await _body(request)
+    done = await run_in_threadpool(
+        _answer, post_episode, context_of(request), study=study, secret=_secret(request), body=body,
+        run_later=background.add_task,
+    )
+    return _json(done)
+
+
+@router.post("/participate/{study}/api/finish")
+def finish_session(study: str, request: Request) -> JSONResponse:
+    _limit(request)
+    return _json(_answer(finish, db_of(request), study=study, secret=_secret(request)))

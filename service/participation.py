@@ -1,0 +1,621 @@
+"""The study app's sessions: a participant from the recruitment link to the completion code.
+
+A study file's ``participation:`` section (``parse_participation``) gives the study an app,
+served by ``prefeval serve`` under ``/participate/{study}`` (service.api.participation). Each
+participant has one session: opened by the link (``open`` mode: the recruitment platform's id
+in the URL, one session per id; ``invited`` mode: a single-use link of ``create_invites``),
+held by the browser as an opaque secret of which only the SHA-256 is stored. The stages are
+consent, instructions, an optional practice episode (never stored), the demonstrations, and
+the completion code. Each demonstration episode is checked by the submit's own contract
+(``service.inputs``, the study's ``SubmitContext``) and stored as it comes; with the last one
+the participant's set goes through ``submit_and_publish``, as ``POST /studies/{name}/batches``.
+
+Not built yet: the comparison stage (a study file with ``comparisons`` above 0 is refused).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import secrets
+from dataclasses import asdict, dataclass
+from datetime import timedelta
+from functools import lru_cache
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet
+from prefeval.errors import ConfigError, unknown_keys
+from service.errors import Conflict, Forbidden, NotFound, ServiceError
+from service.store.db import Database
+from service.store.models import Environment, Invite, ParticipationSession, Study, utcnow
+from service.vocabulary import NAME_LENGTH
+
+if TYPE_CHECKING:
+    from prefeval.mdp import TabularMDP
+    from service.context import Context
+
+PARTICIPATION_KEYS = (
+    "mode", "id_parameter", "consent", "instructions", "practice", "demonstrations", "comparisons", "conditions",
+    "completion_url", "session_hours",
+)
+MODES = ("open", "invited")
+STAGES = ("consent", "instructions", "practice", "demonstrations", "completion")
+"""A session's stages in order; ``practice`` only where the study has it."""
+MAX_APP_STATES = 5000
+"""The page checks every move against the whole transition table it is sent: worlds up to this size."""
+MAX_TEXT = 20_000
+"""Longest consent or instructions text, in characters."""
+MAX_DEMONSTRATIONS = 100
+MAX_CONDITIONS = 100
+MAX_SESSION_HOURS = 24 * 30
+MAX_STEP_MS = 86_400_000
+"""A step's time is at most a day: more is a clock gone wrong, not a participant thinking."""
+URL_PARAMETER = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+NOT_BUILT = "comparisons in the app are not built yet"
+
+
+class Unauthenticated(ServiceError):
+    """No session credential, or a wrong or expired one: 401 (service.api.participation)."""
+
+
+@dataclass(frozen=True)
+class ParticipationConfig:
+    """A study's ``participation:`` section, checked."""
+
+    mode: str
+    consent: str
+    instructions: str
+    id_parameter: str | None = None
+    practice: bool = False
+    demonstrations: int = 1
+    comparisons: int = 0
+    conditions: tuple[str, ...] = ()
+    completion_url: str | None = None
+    session_hours: float = 24.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "conditions": list(self.conditions)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ParticipationConfig:
+        """Back from ``to_dict`` (a stored, checked section)."""
+        return cls(**{**data, "conditions": tuple(data.get("conditions") or ())})
+
+    @property
+    def stages(self) -> tuple[str, ...]:
+        return tuple(s for s in STAGES if s != "practice" or self.practice)
+
+
+def parse_participation(data: Any) -> ParticipationConfig:
+    """Check a study file's ``participation:`` mapping; a ConfigError names the key."""
+    if not isinstance(data, dict):
+        raise ConfigError("'participation' must be a mapping (mode, id_parameter, consent, instructions, ...)")
+    unknown = set(data) - set(PARTICIPATION_KEYS)
+    if unknown:
+        raise ConfigError(
+            f"participation: {unknown_keys(unknown, PARTICIPATION_KEYS)}; it takes {', '.join(PARTICIPATION_KEYS)}"
+        )
+    mode = data.get("mode", "open")
+    if mode not in MODES:
+        raise ConfigError(f"participation.mode: must be one of {', '.join(MODES)}, got {mode!r}")
+    id_parameter = data.get("id_parameter")
+    if id_parameter is not None and (not isinstance(id_parameter, str) or not URL_PARAMETER.fullmatch(id_parameter)):
+        raise ConfigError(
+            "participation.id_parameter: must be a URL parameter's name (letters, digits, _ . -), such as "
+            f"PROLIFIC_PID or workerId, got {id_parameter!r}"
+        )
+    if mode == "open" and id_parameter is None:
+        raise ConfigError(
+            "participation.id_parameter: an open study takes each participant's id from the link; name its URL "
+            "parameter (PROLIFIC_PID for Prolific, workerId for MTurk), or use 'mode: invited'"
+        )
+    texts: dict[str, str] = {}
+    for key in ("consent", "instructions"):
+        text = data.get(key)
+        if not isinstance(text, str) or not text.strip() or len(text) > MAX_TEXT:
+            raise ConfigError(f"participation.{key}: must be a non-empty text of at most {MAX_TEXT:,} characters")
+        texts[key] = text
+    practice = data.get("practice", False)
+    if not isinstance(practice, bool):
+        raise ConfigError(f"participation.practice: must be true or false, got {practice!r}")
+    demonstrations = _count(data, "demonstrations", 1, low=1, high=MAX_DEMONSTRATIONS)
+    comparisons = _count(data, "comparisons", 0, low=0, high=MAX_DEMONSTRATIONS)
+    if comparisons > 0:
+        raise ConfigError(f"participation.comparisons: {NOT_BUILT}; set 'comparisons: 0' (or leave it out)")
+    conditions = data.get("conditions", [])
+    if (
+        not isinstance(conditions, list) or len(conditions) > MAX_CONDITIONS
+        or not all(isinstance(c, str) and c.strip() and len(c) <= NAME_LENGTH for c in conditions)
+        or len(set(conditions)) != len(conditions)
+    ):
+        raise ConfigError(
+            f"participation.conditions: must be a list of up to {MAX_CONDITIONS} different, non-empty names "
+            f"of at most {NAME_LENGTH} characters"
+        )
+    url = data.get("completion_url")
+    if url is not None and (not isinstance(url, str) or not re.fullmatch(r"https?://\S{1,2000}", url)):
+        raise ConfigError(
+            "participation.completion_url: must be an http(s) URL, '{code}' where the completion code goes, "
+            f"got {url!r}"
+        )
+    hours = data.get("session_hours", 24.0)
+    if isinstance(hours, bool) or not isinstance(hours, (int, float)) or not 0 < hours <= MAX_SESSION_HOURS:
+        raise ConfigError(f"participation.session_hours: must be a number of hours in (0, {MAX_SESSION_HOURS}]")
+    return ParticipationConfig(
+        mode=mode, consent=texts["consent"], instructions=texts["instructions"], id_parameter=id_parameter,
+        practice=practice, demonstrations=demonstrations, comparisons=comparisons, conditions=tuple(conditions),
+        completion_url=url, session_hours=float(hours),
+    )
+
+
+def _count(data: dict[str, Any], key: str, default: int, *, low: int, high: int) -> int:
+    value = data.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ConfigError(f"participation.{key}: must be a whole number from {low} to {high}, got {value!r}")
+    return value
+
+
+def check_playable(mdp: TabularMDP, *, learner: str) -> None:
+    """Refuse a world the app cannot play, or a learner it cannot feed, naming why."""
+    if learner != "demonstrations":
+        raise ConfigError(f"participation: the study's learner is {learner}, and {NOT_BUILT}")
+    if mdp.n_states > MAX_APP_STATES:
+        raise ConfigError(
+            f"participation: the world has {mdp.n_states:,} states; the app plays worlds of up to {MAX_APP_STATES:,}"
+        )
+    if mdp.horizon is None:
+        raise ConfigError("participation: the app needs a finite horizon (each episode ends after it)")
+    if not mdp.deterministic:
+        raise ConfigError("participation: the app plays deterministic worlds only (this one slips)")
+    if int((mdp.start > 0).sum()) != 1:
+        raise ConfigError("participation: the app needs a world with one start state")
+
+
+# --- what the page is sent of the world ------------------------------------------------------------
+
+def world_view(spec: dict[str, Any], mdp: TabularMDP, *, observability: str, known: dict[str, Any] | None) -> dict:
+    """The world as the page draws and checks it: each state's successor under each action (-1: a
+    move that cannot be made), the grid and its coins, and what participants know of the reward."""
+    return json.loads(_world_view(json.dumps(spec, sort_keys=True), observability, json.dumps(known, sort_keys=True)))
+
+
+@lru_cache(maxsize=16)
+def _world_view(spec_json: str, observability: str, known_json: str) -> str:
+    from service.studies import build_mdp  # torch: lazy
+
+    spec = json.loads(spec_json)
+    mdp = build_mdp(spec)
+    successor = mdp.successors[np.arange(mdp.n_states)[:, None], np.argmax(mdp.probabilities, axis=-1)]
+    possible = mdp.probabilities.sum(axis=-1) > 0
+    if mdp.cells is not None:  # a grid move that leaves the agent on its cell runs into a wall or the edge
+        still = np.all(mdp.cells[successor] == mdp.cells[:, None, :], axis=-1)
+        moves = np.array([name != "Stay" for name in mdp.action_names])
+        possible &= ~(still & moves[None, :])
+    view: dict[str, Any] = {
+        "actions": list(mdp.action_names),
+        "horizon": mdp.horizon,
+        "start": int(np.flatnonzero(mdp.start > 0)[0]),
+        "terminal": [int(s) for s in np.flatnonzero(mdp.terminal)],
+        "next": np.where(possible, successor, -1).tolist(),
+        "grid": None,
+        "reward": {"observability": observability, "terms": _reward_terms(spec, observability, json.loads(known_json))},
+    }
+    if spec.get("kind") == "coinworld":
+        from prefeval.environments.coinworld import CoinWorldSpec, coinworld_states
+
+        world = CoinWorldSpec.from_dict(spec)
+        states = coinworld_states(world)
+        letters = {c.letter: c.name for c in world.coin_types}
+        view["grid"] = {
+            "rows": mdp.grid_shape[0] if mdp.grid_shape else len(world.grid),
+            "cols": mdp.grid_shape[1] if mdp.grid_shape else max(len(r) for r in world.grid),
+            "map": list(world.grid),
+            "cells": mdp.cells.tolist() if mdp.cells is not None else [],
+            "coins": [
+                {"cell": cell, "letter": letter, "name": letters[letter]}
+                for cell, letter in zip(states.coin_cells.tolist(), states.coin_letters)
+            ],
+            "remaining": states.remaining.astype(int).tolist(),
+            "in_hand": [int(s) for s in np.flatnonzero(states.in_hand)],
+        }
+    return json.dumps(view)
+
+
+def _reward_terms(spec: dict[str, Any], observability: str, known: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """Each reward term as the participant knows it: its value, a range, or nothing (hidden)."""
+    if spec.get("kind") != "coinworld" or observability == "unknown":
+        return []
+    if observability == "partial":
+        from prefeval.observability import parse_knowledge
+
+        return [
+            {
+                "term": t.term, "letter": t.letter,
+                "value": t.true_value if t.known and not t.ranged else None,
+                "range": list(t.range) if t.ranged and t.range else None,
+            }
+            for t in parse_knowledge(known=known, spec=spec).terms
+        ]
+    from prefeval.environments.coinworld import CoinWorldSpec
+
+    world = CoinWorldSpec.from_dict(spec)
+    entries: list[tuple[str, str | None, float]] = [(c.name, c.letter, c.value) for c in world.coin_types]
+    entries += [("stay_penalty", None, world.stay_penalty), ("terminal_reward", None, world.terminal_reward)]
+    return [{"term": term, "letter": letter, "value": value, "range": None} for term, letter, value in entries]
+
+
+# --- sessions ---------------------------------------------------------------------------------------
+
+def _hash(secret: str) -> str:
+    return hashlib.sha256(secret.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class AppStudy:
+    """A study that has an app: its row's id and name, and its participation section."""
+
+    id: int
+    name: str
+    config: ParticipationConfig
+
+
+def app_study(session: Session, name: str) -> AppStudy:
+    """The study ``name`` with its app; NotFound (404) for no study and for a study without one."""
+    row = session.execute(select(Study.id, Study.name, Study.participation).where(Study.name == name)).first()
+    if row is None or row.participation is None:
+        raise NotFound(f"no study app named {name!r}")
+    return AppStudy(id=row.id, name=row.name, config=ParticipationConfig.from_dict(row.participation))
+
+
+def open_session(
+    db: Database, *, study: str, external_id: str | None = None, invite: str | None = None
+) -> str | None:
+    """Open a participant's session; returns its secret, for the browser's cookie, or None where
+    the link's participant has one already (the browser that opened it holds it: a reload).
+
+    ``open`` mode takes ``external_id`` (from the link's ``id_parameter``), ``invited`` mode the
+    link's ``invite`` secret, each used once. A wrong invite is Forbidden; a missing one or a
+    missing id is a refusal naming the parameter.
+    """
+    with db.transaction() as session:
+        found = app_study(session, study)
+        config = found.config
+        invite_row = None
+        if config.mode == "invited":
+            if not invite:
+                raise Forbidden("this study is by invitation: open it with your personal link")
+            invite_row = session.scalar(
+                select(Invite).where(Invite.study_id == found.id, Invite.secret_hash == _hash(invite))
+            )
+            if invite_row is None:
+                raise Forbidden("this invitation link is not valid for this study")
+            if invite_row.used_at is not None:
+                return None
+            external_id = invite_row.label
+        elif not external_id:
+            raise Unauthenticated(
+                f"this link lacks the participant's id: the study expects it in the URL parameter "
+                f"{config.id_parameter!r}"
+            )
+        assert external_id is not None
+        if len(external_id) > NAME_LENGTH or not external_id.strip():
+            raise Unauthenticated(f"the participant's id must be 1 to {NAME_LENGTH} characters")
+        existing = session.scalar(
+            select(ParticipationSession.id).where(
+                ParticipationSession.study_id == found.id, ParticipationSession.external_id == external_id
+            )
+        )
+        if existing is not None:
+            return None
+        secret = secrets.token_urlsafe(32)
+        now = utcnow()
+        if invite_row is not None:
+            invite_row.used_at = now
+        session.add(
+            ParticipationSession(
+                study_id=found.id, secret_hash=_hash(secret), external_id=external_id,
+                invite_id=None if invite_row is None else invite_row.id,
+                condition=_next_condition(session, found), stage=config.stages[0], episodes=[],
+                completion_code=secrets.token_hex(4).upper(), created_at=now, updated_at=now,
+                expires_at=now + timedelta(hours=config.session_hours),
+            )
+        )
+        try:
+            session.flush()
+        except IntegrityError:  # the same participant's link opened twice at once: the first holds it
+            return None
+    return secret
+
+
+def _next_condition(session: Session, study: AppStudy) -> str | None:
+    """Balanced random assignment: one of the least-assigned conditions, chosen at random."""
+    conditions = study.config.conditions
+    if not conditions:
+        return None
+    counts = dict(
+        session.execute(
+            select(ParticipationSession.condition, func.count())
+            .where(ParticipationSession.study_id == study.id)
+            .group_by(ParticipationSession.condition)
+        ).all()
+    )
+    fewest = min(counts.get(c, 0) for c in conditions)
+    return secrets.choice([c for c in conditions if counts.get(c, 0) == fewest])
+
+
+def _authenticated(session: Session, study: str, secret: str | None) -> tuple[AppStudy, ParticipationSession]:
+    """The session the credential stands for, locked for update where the database can."""
+    found = app_study(session, study)
+    if not secret:
+        raise Unauthenticated("no session in this browser: open the study's link again")
+    row = session.scalar(
+        select(ParticipationSession).where(ParticipationSession.secret_hash == _hash(secret)).with_for_update()
+    )
+    if row is None:
+        raise Unauthenticated("this session is not known: open the study's link again")
+    if row.study_id != found.id:
+        raise Forbidden("this session belongs to another study")
+    if row.finished_at is None and row.expires_at <= utcnow():  # counted abandoned (session_counts)
+        raise Unauthenticated("this session has expired")
+    return found, row
+
+
+def session_state(db: Database, *, study: str, secret: str | None) -> dict[str, Any]:
+    """What the page shows: the stage, the texts, the episodes so far, the world, the code at the end."""
+    with db.transaction() as session:  # a transaction: an expired session is marked abandoned
+        found, row = _authenticated(session, study, secret)
+        spec, config, observability = _study_world(session, found.id)
+        return _state(found, row, spec=spec, config=config, observability=observability)
+
+
+def _state(found: AppStudy, row: ParticipationSession, *, spec, config, observability) -> dict[str, Any]:
+    from service.studies import build_mdp
+
+    app = found.config
+    state: dict[str, Any] = {
+        "study": found.name,
+        "stage": row.stage,
+        "stages": list(app.stages),
+        "finished": row.finished_at is not None,
+        "consent": app.consent,
+        "instructions": app.instructions,
+        "demonstrations": app.demonstrations,
+        "episodes_done": len(row.episodes),
+        "condition": row.condition,
+        "expires_at": row.expires_at.isoformat(timespec="seconds"),
+        "world": world_view(spec, build_mdp(spec), observability=observability, known=config.get("known")),
+    }
+    if row.stage == "completion":
+        state["completion"] = {"code": row.completion_code, "url": completion_url(app, row.completion_code)}
+    return state
+
+
+def completion_url(config: ParticipationConfig, code: str) -> str | None:
+    return None if config.completion_url is None else config.completion_url.replace("{code}", code)
+
+
+def advance(db: Database, *, study: str, secret: str | None, done: str) -> str:
+    """Leave the stage ``done`` (consent accepted, instructions read, practice played); returns the
+    next stage. Only the current stage can be left, and never the demonstrations (they end
+    with their last episode) or a finished session (Conflict)."""
+    with db.transaction() as session:
+        found, row = _authenticated(session, study, secret)
+        stages = found.config.stages
+        _refuse_finished(row)
+        if done not in ("consent", "instructions", "practice") or done not in stages:
+            raise Conflict(f"{done!r} is not a stage this study's participants leave by a click")
+        if row.stage != done:
+            if stages.index(row.stage) > stages.index(done):
+                return row.stage  # sent again (a retry after a lost answer): already left
+            raise Conflict(f"the session is at the {row.stage} stage, not {done}")
+        row.stage = stages[stages.index(done) + 1]
+        return row.stage
+
+
+def _refuse_finished(row: ParticipationSession) -> None:
+    if row.finished_at is not None or row.stage == "completion":
+        raise Conflict("this session is finished: it takes nothing more")
+
+
+def check_episode(body: Any) -> tuple[int, list[Any], list[int]]:
+    """(episode number, actions, step times in ms) of a posted episode; BodyProblem naming the field."""
+    if not isinstance(body, dict):
+        raise EpisodeError("the body must be a JSON object with 'episode', 'actions' and 'step_times_ms'")
+    unknown = set(body) - {"episode", "actions", "step_times_ms"}
+    if unknown:
+        raise EpisodeError(unknown_keys(unknown, ("episode", "actions", "step_times_ms")))
+    episode, actions, times = body.get("episode"), body.get("actions"), body.get("step_times_ms")
+    if isinstance(episode, bool) or not isinstance(episode, int) or not 1 <= episode <= MAX_DEMONSTRATIONS:
+        raise EpisodeError(f"'episode' must be the episode's number, from 1, got {episode!r}")
+    if not isinstance(actions, list) or not isinstance(times, list):
+        raise EpisodeError(f"episode {episode}: 'actions' and 'step_times_ms' must be lists", episode=episode)
+    if len(times) != len(actions):
+        raise EpisodeError(
+            f"episode {episode}: {len(actions)} actions need {len(actions)} step times, got {len(times)}",
+            episode=episode,
+        )
+    for step, ms in enumerate(times, start=1):
+        if isinstance(ms, bool) or not isinstance(ms, int) or not 0 <= ms <= MAX_STEP_MS:
+            raise EpisodeError(
+                f"episode {episode}, step {step}: a step time must be whole milliseconds from 0 to {MAX_STEP_MS}",
+                episode=episode, step=step,
+            )
+    return episode, actions, times
+
+
+class EpisodeError(ServiceError):
+    """A posted episode that cannot be used (422), naming the episode and the step."""
+
+    def __init__(self, message: str, *, episode: int | None = None, step: int | None = None):
+        super().__init__(message)
+        self.episode, self.step = episode, step
+
+
+def post_episode(
+    context: Context, *, study: str, secret: str | None, body: Any, run_later=None
+) -> dict[str, Any]:
+    """Store one finished demonstration episode; with the last, submit the participant's set.
+
+    Checked by the submit's contract (schema, metadata limits, the study's environment) before
+    anything is stored; the same episode sent again (a retry) changes nothing; another one under
+    a number already taken is a Conflict, as is any episode of a finished session.
+    """
+    from service.submission import submit_and_publish
+
+    episode, actions, times = check_episode(body)
+    db = context.database
+    with db.transaction() as session:
+        found, row = _authenticated(session, study, secret)
+        if row.stage == "completion" and episode <= len(row.episodes) and row.episodes[episode - 1] == body:
+            return {"stage": row.stage, "episodes_done": len(row.episodes)}  # a retry of the last one
+        _refuse_finished(row)
+        if row.stage != "demonstrations":
+            raise Conflict(f"the session is at the {row.stage} stage: episodes come at the demonstrations stage")
+        done = len(row.episodes)
+        if episode <= done:
+            if row.episodes[episode - 1] == body:
+                return {"stage": row.stage, "episodes_done": done}
+            raise Conflict(f"episode {episode} is stored already, with other moves")
+        if episode != done + 1:
+            raise Conflict(f"episode {episode} came before episode {done + 1}")
+        episodes = [*row.episodes, {"episode": episode, "actions": actions, "step_times_ms": times}]
+        raw = participant_set(row, episodes)
+        single = RawDemonstrationSet(
+            participant=raw.participant, trajectories=({"actions": actions},), metadata=raw.metadata
+        )
+        _check(context, session, study, single, episode)
+        _check_moves(session, found, actions, episode)
+        row.episodes = episodes
+        last = len(episodes) == found.config.demonstrations
+        if not last:
+            return {"stage": row.stage, "episodes_done": len(episodes)}
+    # The last episode is stored; the set goes in as the API's batches do. Should that fail, the
+    # episodes stay, the stage stays demonstrations, and the last post may be sent again.
+    submitted = submit_and_publish(context, study=study, raw_sets=[raw], source="app", run_later=run_later)
+    with db.transaction() as session:
+        found, row = _authenticated(session, study, secret)
+        row.batch_id, row.stage = submitted.batch_id, "completion"
+        return {"stage": row.stage, "episodes_done": len(row.episodes)}
+
+
+def _check(context: Context, session: Session, study: str, raw: RawDemonstrationSet, episode: int) -> None:
+    from service.inputs import check_demonstration_sets, check_limits
+    from service.studies import submit_context
+
+    try:
+        check_limits([raw], settings=context.settings)
+        check_demonstration_sets([raw], settings=context.settings)
+        submit_context(context.database, session, study).check([raw])
+    except DemonstrationError as exc:
+        first = exc.problems[0]
+        where = f"episode {episode}" + (f", step {first.step}" if first.step is not None else "")
+        raise EpisodeError(f"{where}: {first.reason}", episode=episode, step=first.step) from None
+
+
+def _check_moves(session: Session, found: AppStudy, actions: list[Any], episode: int) -> None:
+    """Refuse a move the page does not offer (a grid move into a wall or the edge): the same
+    table the page checks with (``world_view``), after the submit's contract has passed."""
+    from service.studies import build_mdp
+
+    spec, config, observability = _study_world(session, found.id)
+    view = world_view(spec, build_mdp(spec), observability=observability, known=config.get("known"))
+    s = view["start"]
+    for step, name in enumerate(actions, start=1):
+        target = view["next"][s][view["actions"].index(name)]
+        if target < 0:
+            raise EpisodeError(
+                f"episode {episode}, step {step}: {name} is not a possible move here (a wall or the edge)",
+                episode=episode, step=step,
+            )
+        s = target
+
+
+def _study_world(session: Session, study_id: int) -> tuple[dict[str, Any], dict[str, Any], str]:
+    """(environment spec, configuration, reward observability) of a study."""
+    spec, config, observability = session.execute(
+        select(Environment.spec, Study.config, Study.reward_observability)
+        .join(Environment, Environment.id == Study.environment_id)
+        .where(Study.id == study_id)
+    ).one()
+    return spec, config, observability
+
+
+def participant_set(row: ParticipationSession, episodes: list[dict[str, Any]]) -> RawDemonstrationSet:
+    """The participant's demonstration set: one trajectory per episode, the condition, the
+    completion code and each step's time (ms) in the metadata."""
+    metadata: dict[str, Any] = {"completion_code": row.completion_code, "source": "app"}
+    if row.condition is not None:
+        metadata["condition"] = row.condition
+    metadata["step_times_ms"] = [e["step_times_ms"] for e in episodes]
+    return RawDemonstrationSet(
+        participant=row.external_id, trajectories=tuple({"actions": e["actions"]} for e in episodes),
+        metadata=metadata,
+    )
+
+
+def finish(db: Database, *, study: str, secret: str | None) -> dict[str, Any]:
+    """Close the session once every stage is done: the completion code and the redirect URL.
+    Sent again, the same answer; before the last episode, a Conflict."""
+    with db.transaction() as session:
+        found, row = _authenticated(session, study, secret)
+        if row.stage != "completion":
+            raise Conflict(f"the session is at the {row.stage} stage: it finishes after the last stage")
+        if row.finished_at is None:
+            row.finished_at = utcnow()
+        return {"code": row.completion_code, "url": completion_url(found.config, row.completion_code)}
+
+
+# --- the researcher's side -----------------------------------------------------------------------
+
+def create_invites(db: Database, *, study: str, n: int) -> list[tuple[str, str]]:
+    """``n`` single-use invitations for an ``invited`` study: (label, secret) each; only the
+    secrets' hashes are stored, so the secrets exist only in what is returned."""
+    if not 1 <= n <= 100_000:
+        raise ConfigError(f"--n must be from 1 to 100,000, got {n}")
+    with db.transaction() as session:
+        found = app_study(session, study)
+        if found.config.mode != "invited":
+            raise Conflict(f"study {study!r} is open to anyone with its link (mode: open): it takes no invitations")
+        start = session.scalar(select(func.count()).where(Invite.study_id == found.id)) or 0
+        made = [(f"invite-{start + i + 1:04d}", secrets.token_urlsafe(24)) for i in range(n)]
+        session.add_all(Invite(study_id=found.id, secret_hash=_hash(s), label=label) for label, s in made)
+    return made
+
+
+def participation_link(config: dict[str, Any] | ParticipationConfig, *, study: str, base_url: str) -> str:
+    """The link to give the recruitment platform (open mode: its id placeholder; invited: per invite)."""
+    from urllib.parse import quote
+
+    app = config if isinstance(config, ParticipationConfig) else ParticipationConfig.from_dict(config)
+    link = f"{base_url.rstrip('/')}/participate/{quote(study, safe='')}"
+    if app.mode == "open":
+        return f"{link}?{app.id_parameter}={{{{%{app.id_parameter}%}}}}"
+    return f"{link}?invite=..."
+
+
+def session_counts(session: Session, study_id: int) -> dict[str, int]:
+    """Sessions started, in progress, finished and abandoned (expired unfinished, flagged or not)."""
+    now = utcnow()
+    rows = session.execute(
+        select(ParticipationSession.finished_at, ParticipationSession.abandoned, ParticipationSession.expires_at)
+        .where(ParticipationSession.study_id == study_id)
+    ).all()
+    finished = sum(1 for f, _, _ in rows if f is not None)
+    abandoned = sum(1 for f, a, e in rows if f is None and (a or e <= now))
+    return {
+        "started": len(rows), "in_progress": len(rows) - finished - abandoned, "finished": finished,
+        "abandoned": abandoned,
+    }
+
+
+__all__ = [
+    "MODES", "STAGES", "ParticipationConfig", "advance", "check_playable", "create_invites", "finish",
+    "open_session", "parse_participation", "participation_link", "post_episode", "session_counts",
+    "session_state", "world_view",
+]
