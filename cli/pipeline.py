@@ -226,7 +226,7 @@ def study_show(name: str, as_json: bool, base_url: str) -> None:
         ("mlflow_experiment_id", info["mlflow_experiment_id"] or "- (nothing logged yet)"),
     ]
     if info["participation"]:
-        from service.participation import participation_link
+        from service.participation import participation_link  # lazy: `prefeval --help` stays fast
 
         link = participation_link(info["participation"], study=info["name"], base_url=base_url)
         lines.append(("participation", f"{info['participation']['mode']}: {link}"))
@@ -1180,10 +1180,10 @@ def invite(name: str, count: int, out: Path, base_url: str) -> None:
     Example:
       prefeval invite pilot --n 200 --out links.csv
     """
-    import csv
-    from urllib.parse import quote
+    import csv  # lazy: `prefeval --help` stays fast
+    from urllib.parse import quote  # lazy: as above
 
-    from service.participation import create_invites
+    from service.participation import create_invites  # lazy: as above
 
     if out.exists():
         raise click.UsageError(f"{out} exists: the links it holds would be lost; name another file")

@@ -17,9 +17,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import secrets
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from datetime import timedelta
 from functools import lru_cache
 from typing import TYPE_CHECKING, Any
@@ -31,6 +30,7 @@ from sqlalchemy.orm import Session
 
 from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet
 from prefeval.errors import ConfigError, unknown_keys
+from prefeval.participation import MAX_DEMONSTRATIONS, MAX_STEP_MS, ParticipationConfig
 from service.errors import Conflict, Forbidden, NotFound, ServiceError
 from service.store.db import Database
 from service.store.models import Environment, Invite, ParticipationSession, Study, utcnow
@@ -40,141 +40,8 @@ if TYPE_CHECKING:
     from prefeval.mdp import TabularMDP
     from service.context import Context
 
-PARTICIPATION_KEYS = (
-    "mode", "id_parameter", "consent", "instructions", "practice", "demonstrations", "comparisons", "conditions",
-    "completion_url", "session_hours",
-)
-MODES = ("open", "invited")
-STAGES = ("consent", "instructions", "practice", "demonstrations", "completion")
-"""A session's stages in order; ``practice`` only where the study has it."""
-MAX_APP_STATES = 5000
-"""The page checks every move against the whole transition table it is sent: worlds up to this size."""
-MAX_TEXT = 20_000
-"""Longest consent or instructions text, in characters."""
-MAX_DEMONSTRATIONS = 100
-MAX_CONDITIONS = 100
-MAX_SESSION_HOURS = 24 * 30
-MAX_STEP_MS = 86_400_000
-"""A step's time is at most a day: more is a clock gone wrong, not a participant thinking."""
-URL_PARAMETER = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
-NOT_BUILT = "comparisons in the app are not built yet"
-
-
 class Unauthenticated(ServiceError):
     """No session credential, or a wrong or expired one: 401 (service.api.participation)."""
-
-
-@dataclass(frozen=True)
-class ParticipationConfig:
-    """A study's ``participation:`` section, checked."""
-
-    mode: str
-    consent: str
-    instructions: str
-    id_parameter: str | None = None
-    practice: bool = False
-    demonstrations: int = 1
-    comparisons: int = 0
-    conditions: tuple[str, ...] = ()
-    completion_url: str | None = None
-    session_hours: float = 24.0
-
-    def to_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "conditions": list(self.conditions)}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ParticipationConfig:
-        """Back from ``to_dict`` (a stored, checked section)."""
-        return cls(**{**data, "conditions": tuple(data.get("conditions") or ())})
-
-    @property
-    def stages(self) -> tuple[str, ...]:
-        return tuple(s for s in STAGES if s != "practice" or self.practice)
-
-
-def parse_participation(data: Any) -> ParticipationConfig:
-    """Check a study file's ``participation:`` mapping; a ConfigError names the key."""
-    if not isinstance(data, dict):
-        raise ConfigError("'participation' must be a mapping (mode, id_parameter, consent, instructions, ...)")
-    unknown = set(data) - set(PARTICIPATION_KEYS)
-    if unknown:
-        raise ConfigError(
-            f"participation: {unknown_keys(unknown, PARTICIPATION_KEYS)}; it takes {', '.join(PARTICIPATION_KEYS)}"
-        )
-    mode = data.get("mode", "open")
-    if mode not in MODES:
-        raise ConfigError(f"participation.mode: must be one of {', '.join(MODES)}, got {mode!r}")
-    id_parameter = data.get("id_parameter")
-    if id_parameter is not None and (not isinstance(id_parameter, str) or not URL_PARAMETER.fullmatch(id_parameter)):
-        raise ConfigError(
-            "participation.id_parameter: must be a URL parameter's name (letters, digits, _ . -), such as "
-            f"PROLIFIC_PID or workerId, got {id_parameter!r}"
-        )
-    if mode == "open" and id_parameter is None:
-        raise ConfigError(
-            "participation.id_parameter: an open study takes each participant's id from the link; name its URL "
-            "parameter (PROLIFIC_PID for Prolific, workerId for MTurk), or use 'mode: invited'"
-        )
-    texts: dict[str, str] = {}
-    for key in ("consent", "instructions"):
-        text = data.get(key)
-        if not isinstance(text, str) or not text.strip() or len(text) > MAX_TEXT:
-            raise ConfigError(f"participation.{key}: must be a non-empty text of at most {MAX_TEXT:,} characters")
-        texts[key] = text
-    practice = data.get("practice", False)
-    if not isinstance(practice, bool):
-        raise ConfigError(f"participation.practice: must be true or false, got {practice!r}")
-    demonstrations = _count(data, "demonstrations", 1, low=1, high=MAX_DEMONSTRATIONS)
-    comparisons = _count(data, "comparisons", 0, low=0, high=MAX_DEMONSTRATIONS)
-    if comparisons > 0:
-        raise ConfigError(f"participation.comparisons: {NOT_BUILT}; set 'comparisons: 0' (or leave it out)")
-    conditions = data.get("conditions", [])
-    if (
-        not isinstance(conditions, list) or len(conditions) > MAX_CONDITIONS
-        or not all(isinstance(c, str) and c.strip() and len(c) <= NAME_LENGTH for c in conditions)
-        or len(set(conditions)) != len(conditions)
-    ):
-        raise ConfigError(
-            f"participation.conditions: must be a list of up to {MAX_CONDITIONS} different, non-empty names "
-            f"of at most {NAME_LENGTH} characters"
-        )
-    url = data.get("completion_url")
-    if url is not None and (not isinstance(url, str) or not re.fullmatch(r"https?://\S{1,2000}", url)):
-        raise ConfigError(
-            "participation.completion_url: must be an http(s) URL, '{code}' where the completion code goes, "
-            f"got {url!r}"
-        )
-    hours = data.get("session_hours", 24.0)
-    if isinstance(hours, bool) or not isinstance(hours, (int, float)) or not 0 < hours <= MAX_SESSION_HOURS:
-        raise ConfigError(f"participation.session_hours: must be a number of hours in (0, {MAX_SESSION_HOURS}]")
-    return ParticipationConfig(
-        mode=mode, consent=texts["consent"], instructions=texts["instructions"], id_parameter=id_parameter,
-        practice=practice, demonstrations=demonstrations, comparisons=comparisons, conditions=tuple(conditions),
-        completion_url=url, session_hours=float(hours),
-    )
-
-
-def _count(data: dict[str, Any], key: str, default: int, *, low: int, high: int) -> int:
-    value = data.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise ConfigError(f"participation.{key}: must be a whole number from {low} to {high}, got {value!r}")
-    return value
-
-
-def check_playable(mdp: TabularMDP, *, learner: str) -> None:
-    """Refuse a world the app cannot play, or a learner it cannot feed, naming why."""
-    if learner != "demonstrations":
-        raise ConfigError(f"participation: the study's learner is {learner}, and {NOT_BUILT}")
-    if mdp.n_states > MAX_APP_STATES:
-        raise ConfigError(
-            f"participation: the world has {mdp.n_states:,} states; the app plays worlds of up to {MAX_APP_STATES:,}"
-        )
-    if mdp.horizon is None:
-        raise ConfigError("participation: the app needs a finite horizon (each episode ends after it)")
-    if not mdp.deterministic:
-        raise ConfigError("participation: the app plays deterministic worlds only (this one slips)")
-    if int((mdp.start > 0).sum()) != 1:
-        raise ConfigError("participation: the app needs a world with one start state")
 
 
 # --- what the page is sent of the world ------------------------------------------------------------
@@ -187,7 +54,7 @@ def world_view(spec: dict[str, Any], mdp: TabularMDP, *, observability: str, kno
 
 @lru_cache(maxsize=16)
 def _world_view(spec_json: str, observability: str, known_json: str) -> str:
-    from service.studies import build_mdp  # torch: lazy
+    from service.studies import build_mdp  # torch: lazy, so that reading sessions never loads it
 
     spec = json.loads(spec_json)
     mdp = build_mdp(spec)
@@ -207,7 +74,7 @@ def _world_view(spec_json: str, observability: str, known_json: str) -> str:
         "reward": {"observability": observability, "terms": _reward_terms(spec, observability, json.loads(known_json))},
     }
     if spec.get("kind") == "coinworld":
-        from prefeval.environments.coinworld import CoinWorldSpec, coinworld_states
+        from prefeval.environments.coinworld import CoinWorldSpec, coinworld_states  # torch: lazy
 
         world = CoinWorldSpec.from_dict(spec)
         states = coinworld_states(world)
@@ -232,7 +99,7 @@ def _reward_terms(spec: dict[str, Any], observability: str, known: dict[str, Any
     if spec.get("kind") != "coinworld" or observability == "unknown":
         return []
     if observability == "partial":
-        from prefeval.observability import parse_knowledge
+        from prefeval.observability import parse_knowledge  # torch: lazy
 
         return [
             {
@@ -242,7 +109,7 @@ def _reward_terms(spec: dict[str, Any], observability: str, known: dict[str, Any
             }
             for t in parse_knowledge(known=known, spec=spec).terms
         ]
-    from prefeval.environments.coinworld import CoinWorldSpec
+    from prefeval.environments.coinworld import CoinWorldSpec  # torch: lazy
 
     world = CoinWorldSpec.from_dict(spec)
     entries: list[tuple[str, str | None, float]] = [(c.name, c.letter, c.value) for c in world.coin_types]
@@ -375,7 +242,7 @@ def session_state(db: Database, *, study: str, secret: str | None) -> dict[str, 
 
 
 def _state(found: AppStudy, row: ParticipationSession, *, spec, config, observability) -> dict[str, Any]:
-    from service.studies import build_mdp
+    from service.studies import build_mdp  # torch: lazy, so that reading sessions never loads it
 
     app = found.config
     state: dict[str, Any] = {
@@ -466,7 +333,7 @@ def post_episode(
     anything is stored; the same episode sent again (a retry) changes nothing; another one under
     a number already taken is a Conflict, as is any episode of a finished session.
     """
-    from service.submission import submit_and_publish
+    from service.submission import submit_and_publish  # the queue's client: only a submit needs it
 
     episode, actions, times = check_episode(body)
     db = context.database
@@ -505,8 +372,8 @@ def post_episode(
 
 
 def _check(context: Context, session: Session, study: str, raw: RawDemonstrationSet, episode: int) -> None:
-    from service.inputs import check_demonstration_sets, check_limits
-    from service.studies import submit_context
+    from service.inputs import check_demonstration_sets, check_limits  # as the submit: loaded with it
+    from service.studies import submit_context  # torch: lazy
 
     try:
         check_limits([raw], settings=context.settings)
@@ -521,7 +388,7 @@ def _check(context: Context, session: Session, study: str, raw: RawDemonstration
 def _check_moves(session: Session, found: AppStudy, actions: list[Any], episode: int) -> None:
     """Refuse a move the page does not offer (a grid move into a wall or the edge): the same
     table the page checks with (``world_view``), after the submit's contract has passed."""
-    from service.studies import build_mdp
+    from service.studies import build_mdp  # torch: lazy, so that reading sessions never loads it
 
     spec, config, observability = _study_world(session, found.id)
     view = world_view(spec, build_mdp(spec), observability=observability, known=config.get("known"))
@@ -590,7 +457,7 @@ def create_invites(db: Database, *, study: str, n: int) -> list[tuple[str, str]]
 
 def participation_link(config: dict[str, Any] | ParticipationConfig, *, study: str, base_url: str) -> str:
     """The link to give the recruitment platform (open mode: its id placeholder; invited: per invite)."""
-    from urllib.parse import quote
+    from urllib.parse import quote  # only study show prints a link
 
     app = config if isinstance(config, ParticipationConfig) else ParticipationConfig.from_dict(config)
     link = f"{base_url.rstrip('/')}/participate/{quote(study, safe='')}"
@@ -599,23 +466,7 @@ def participation_link(config: dict[str, Any] | ParticipationConfig, *, study: s
     return f"{link}?invite=..."
 
 
-def session_counts(session: Session, study_id: int) -> dict[str, int]:
-    """Sessions started, in progress, finished and abandoned (expired unfinished, flagged or not)."""
-    now = utcnow()
-    rows = session.execute(
-        select(ParticipationSession.finished_at, ParticipationSession.abandoned, ParticipationSession.expires_at)
-        .where(ParticipationSession.study_id == study_id)
-    ).all()
-    finished = sum(1 for f, _, _ in rows if f is not None)
-    abandoned = sum(1 for f, a, e in rows if f is None and (a or e <= now))
-    return {
-        "started": len(rows), "in_progress": len(rows) - finished - abandoned, "finished": finished,
-        "abandoned": abandoned,
-    }
-
-
 __all__ = [
-    "MODES", "STAGES", "ParticipationConfig", "advance", "check_playable", "create_invites", "finish",
-    "open_session", "parse_participation", "participation_link", "post_episode", "session_counts",
-    "session_state", "world_view",
+    "ParticipationConfig", "advance", "create_invites", "finish", "open_session", "participation_link",
+    "post_episode", "session_state", "world_view",
 ]

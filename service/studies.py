@@ -49,6 +49,7 @@ from prefeval.demonstrations import (
 from prefeval.errors import ConfigError, LimitExceeded, PrefevalError, SpecError, unknown_keys
 from prefeval.hashing import canonical_hash
 from prefeval.limits import NO_LIMITS, ResourceLimits
+from prefeval.participation import check_playable, parse_participation
 from prefeval.verdict import StudyOptions, scoring
 from service.errors import Conflict, NotFound, StudyFileError
 from service.queue import app, configure
@@ -140,8 +141,6 @@ def parse_study(
         config.check_environment(spec)
         participation = None
         if "participation" in data:
-            from service.participation import check_playable, parse_participation
-
             participation = parse_participation(data["participation"]).to_dict()
             check_playable(mdp, learner=config.learner)
     except LimitExceeded as exc:

@@ -37,7 +37,6 @@ from sqlalchemy.orm import Session
 from prefeval.errors import did_you_mean
 from prefeval.record import figures
 from service.errors import NotFound, UnknownMetadataKey
-from service.participation import session_counts
 from service.read.analysis import GroupCounts, Grouping, label
 from service.store.db import Database
 from service.store.models import (
@@ -46,6 +45,7 @@ from service.store.models import (
     EvaluationRow,
     Job,
     Participant,
+    ParticipationSession,
     Study,
     utcnow,
 )
@@ -676,3 +676,18 @@ def _of_study(model: Any, study_id: int | None) -> tuple[ColumnElement[bool], ..
 
 def _iso(value: datetime | None) -> str | None:
     return value.isoformat() if value else None
+
+
+def session_counts(session: Session, study_id: int) -> dict[str, int]:
+    """Sessions started, in progress, finished and abandoned (expired unfinished, flagged or not)."""
+    now = utcnow()
+    rows = session.execute(
+        select(ParticipationSession.finished_at, ParticipationSession.abandoned, ParticipationSession.expires_at)
+        .where(ParticipationSession.study_id == study_id)
+    ).all()
+    finished = sum(1 for f, _, _ in rows if f is not None)
+    abandoned = sum(1 for f, a, e in rows if f is None and (a or e <= now))
+    return {
+        "started": len(rows), "in_progress": len(rows) - finished - abandoned, "finished": finished,
+        "abandoned": abandoned,
+    }

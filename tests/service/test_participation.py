@@ -8,8 +8,9 @@ import pytest
 import yaml
 from sqlalchemy import func, select
 
+from prefeval.participation import parse_participation
 from service.errors import Conflict, StudyFileError
-from service.participation import parse_participation, session_counts
+from service.read.queries import session_counts
 from service.store.models import DemonstrationSetRow, Invite, ParticipationSession
 from service.studies import create_study, parse_study
 from tests.samples import STUDY_FILE, THESIS, THESIS_SETS
