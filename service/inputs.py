@@ -258,6 +258,9 @@ class StudyIn(_Closed):
         default=None,
         description="The comparison learner's settings (ensemble, random_answer_rate, ...; configuration.md).",
     )
+    participation: dict[Name, Any] | None = Field(
+        default=None, description="The study's app for participants (participation.md); absent: no app."
+    )
     reward_inputs: RewardInputs | None = Field(
         default=None, description="What the learned reward reads: state r(s′), state_action r(s, a), transition."
     )

@@ -357,7 +357,7 @@ def _study_record(study: Study) -> dict[str, Any]:
     solution = study.solution
     assert solution is not None  # checked by the caller: a ready study has one
     definition = {"name": study.name, "description": study.description, "environment": study.environment.spec,
-                  **study.config}
+                  **study.config, "participation": study.participation}
     return {
         "definition": {key: value for key, value in definition.items() if value is not None},
         "state": study.state, "config_hash": study.config_hash, "environment_hash": study.environment.spec_hash,

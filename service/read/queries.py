@@ -45,6 +45,7 @@ from service.store.models import (
     EvaluationRow,
     Job,
     Participant,
+    ParticipationSession,
     Study,
     utcnow,
 )
@@ -111,6 +112,8 @@ def study_status(
             select(func.count(), func.count(case((EvaluationRow.created_at >= grace, 1))))
             .where(EvaluationRow.study_id == row.id, EvaluationRow.in_mlflow.is_(False))
         ).one()
+        # The study app's sessions (service.participation), for a study that has one.
+        sessions = session_counts(session, row.id) if row.participation is not None else None
     done = counts["succeeded"] + counts["failed"]
     left = counts["queued"] + counts["running"]
     # Jobs per second over the window, from its first finish until now (one finish: no rate yet).
@@ -132,6 +135,7 @@ def study_status(
         "failed": [{"job": j, "participant": p, "attempts": a, "error": e} for j, p, a, e in failed],
         "not_in_mlflow": pending_mlflow,
         "being_logged": being_logged if workers_log else 0,
+        "sessions": sessions,
     }
 
 
@@ -672,3 +676,18 @@ def _of_study(model: Any, study_id: int | None) -> tuple[ColumnElement[bool], ..
 
 def _iso(value: datetime | None) -> str | None:
     return value.isoformat() if value else None
+
+
+def session_counts(session: Session, study_id: int) -> dict[str, int]:
+    """Sessions started, in progress, finished and abandoned (expired unfinished, flagged or not)."""
+    now = utcnow()
+    rows = session.execute(
+        select(ParticipationSession.finished_at, ParticipationSession.abandoned, ParticipationSession.expires_at)
+        .where(ParticipationSession.study_id == study_id)
+    ).all()
+    finished = sum(1 for f, _, _ in rows if f is not None)
+    abandoned = sum(1 for f, a, e in rows if f is None and (a or e <= now))
+    return {
+        "started": len(rows), "in_progress": len(rows) - finished - abandoned, "finished": finished,
+        "abandoned": abandoned,
+    }
