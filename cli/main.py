@@ -17,7 +17,7 @@ from typing import Any
 
 import click
 
-from cli.output import horizon_text, interval, number, print_agreement, print_table, terminal_text
+from cli.output import horizon_text, interval, number, print_agreement, print_table, progress_bar, terminal_text
 from prefeval.errors import ConfigError, ErrorCode, EvaluationError, PrefevalError, SpecError
 
 EXIT_CODES: dict[ErrorCode, int] = {"invalid": 1, "not_found": 1, "forbidden": 1, "conflict": 1, "unavailable": 3}
@@ -181,7 +181,7 @@ def evaluate(env: str, demos: tuple[str, ...], config_path: str | None, as_json:
         # By participant, as they converge: the iteration cap is a bound, not an estimate (a 5 s
         # run showed 1 % and 4 min 35 s left). Deep MaxEnt learns every seed of each in one batch.
         seeds = config.seed_ensemble if config.learner == "demonstrations" else 1
-        with click.progressbar(length=len(sets), label="IRL, participants converged", file=sys.stderr) as bar:
+        with progress_bar(len(sets), "IRL, participants converged") as bar:
             done = [0]
 
             def progress(iteration: int, active: int) -> None:

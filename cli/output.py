@@ -8,6 +8,7 @@ participant's name would otherwise recolour, retitle or rewrite the researcher's
 from __future__ import annotations
 
 import re
+import sys
 
 import click
 
@@ -22,6 +23,12 @@ _ESCAPES = re.compile(
 )
 # C0 controls, DEL, C1 controls, and the bidirectional overrides that reorder what is shown.
 _CONTROLS = re.compile(r"[\x00-\x1f\x7f-\x9f\u202a-\u202e\u2066-\u2069]")
+
+
+def progress_bar(length: int, label: str):
+    """The bar of every command that works through participants (evaluate, simulate, submit):
+    on stderr, so that stdout stays the data (``--json``, ``--out -``)."""
+    return click.progressbar(length=length, label=label, file=sys.stderr)
 
 
 def terminal_text(value: object, *, keep: str = "") -> str:

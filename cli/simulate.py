@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import click
 
-from cli.output import number, print_table
+from cli.output import number, print_table, progress_bar
 from prefeval.errors import ConfigError
 from prefeval.verdict import StudyOptions
 
@@ -92,8 +94,21 @@ def simulate(env: str, teachers_path: str, seed: int, out: str, config_path: str
         teachers = parse_teachers(data=read_yaml(teachers_path, what="teachers file"))
     except ConfigError as exc:
         raise ConfigError(f"{teachers_path}: {exc}") from None
+    mdp = load_environment(env)
     try:
-        simulation = simulate_sets(spec=spec, teachers=teachers, seed=seed, options=options, mdp=load_environment(env))
+        # By participant; the bar starts with the first one, so that a bad teachers file's
+        # error (checked before any is drawn) is the only thing printed.
+        with contextlib.ExitStack() as stack:
+            bars: list[Any] = []
+
+            def progress(done: int) -> None:
+                if not bars:
+                    bars.append(stack.enter_context(progress_bar(sum(t.participants for t in teachers),
+                                                                 "simulating participants")))
+                bars[0].update(done - bars[0].pos)
+
+            simulation = simulate_sets(spec=spec, teachers=teachers, seed=seed, options=options, mdp=mdp,
+                                       progress=progress)
     except ConfigError as exc:
         raise ConfigError(f"{teachers_path}: {exc}") from None
 

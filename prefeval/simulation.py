@@ -66,7 +66,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -639,11 +639,13 @@ def simulate(
     options: StudyOptions = StudyOptions(),
     mdp: TabularMDP | None = None,
     solution: EnvironmentSolution | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> Simulation:
     """Simulate every teacher entry's participants on the environment ``spec``.
 
     ``mdp`` and ``solution`` may be given when already built from ``spec``. ``options`` sets
-    the score mode, a fixed β and the verdict's tolerance (``prefeval.verdict``).
+    the score mode, a fixed β and the verdict's tolerance (``prefeval.verdict``). ``progress``
+    is called with the number of participants simulated so far, after each one.
     """
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ConfigError(f"the seed must be an integer >= 0, got {seed!r}")
@@ -704,4 +706,6 @@ def simulate(
                         comparisons=tuple(comparisons),
                     )
                 )
+                if progress is not None:
+                    progress(len(sets))
     return Simulation(mdp=mdp, solution=solution, sets=tuple(sets))

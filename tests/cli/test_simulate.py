@@ -89,6 +89,21 @@ def test_out_dash_writes_the_sets_to_stdout(monkeypatch, capsys, teachers):
     assert code == 0, err
     assert len([json.loads(line) for line in out.splitlines()]) == 7
     assert "written to stdout" in err
+    assert "simulating participants" in err  # the progress bar, on stderr: stdout is the sets only
+
+
+def test_progress_is_by_participant(teachers):
+    from prefeval.configuration import read_yaml
+    from prefeval.environments import load_spec
+    from prefeval.simulation import parse_teachers
+    from prefeval.simulation import simulate as simulate_sets
+
+    seen: list[int] = []
+    simulation = simulate_sets(
+        spec=load_spec(THESIS_ENV), teachers=parse_teachers(data=read_yaml(teachers, what="teachers")), seed=0,
+        progress=seen.append,
+    )
+    assert seen == list(range(1, len(simulation.sets) + 1))
 
 
 def test_config_sets_the_score_and_beta(tmp_path, teachers):
