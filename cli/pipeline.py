@@ -18,7 +18,7 @@ from pathlib import Path
 
 import click
 
-from cli.output import duration_text, interval, number, print_agreement, print_table
+from cli.output import duration_text, interval, number, print_agreement, print_table, progress_bar
 from prefeval.verdict import VERDICTS
 from service.errors import ServiceError, TrackingUnavailable
 
@@ -424,7 +424,7 @@ def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
         nonlocal bar
         _echo_batch(submitted)
         if settings.embedded and submitted.to_publish:
-            bar = click.progressbar(length=len(submitted.to_publish), label="evaluating (embedded)", file=sys.stderr)
+            bar = progress_bar(len(submitted.to_publish), "evaluating (embedded)")
             return lambda part: bar.update(len(part))
         return None
 
@@ -460,7 +460,7 @@ def _wait(db, job_ids: list[int], poll_seconds: float = 0.5) -> None:
     from service.read.queries import batch_progress  # lazy: `prefeval --help` stays fast
 
     state = batch_progress(db, job_ids=job_ids)
-    with click.progressbar(length=len(job_ids), label="evaluating", file=sys.stderr) as bar:
+    with progress_bar(len(job_ids), "evaluating") as bar:
         shown = 0.0
         while True:
             step = state["done"] - shown
@@ -573,7 +573,7 @@ REPORT_COLUMNS = (
 )
 COMPARISON_COLUMNS = (
     "by", "a", "b", "share_difference", "share_difference_ci", "fisher_p", "fisher_p_holm", "alpha_difference",
-    "alpha_effect", "mannwhitney_p", "mannwhitney_p_holm", "small_n",
+    "alpha_effect", "alpha_effect_ci", "mannwhitney_p", "mannwhitney_p_holm", "small_n",
 )
 
 
@@ -744,7 +744,8 @@ def _any_results(db, name: str) -> bool:
 @click.argument("name")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def status(name: str, as_json: bool) -> None:
-    """Job counts by state, running jobs with their progress, failures with their reasons.
+    """Job counts by state; done of total with how many failed, run and wait, and the time left at
+    the last 10 minutes' rate; running jobs with their progress, failures with their reasons.
 
     \b
     Example:
@@ -758,17 +759,20 @@ def status(name: str, as_json: bool) -> None:
         return
     click.echo(f"study {info['study']}: " + ", ".join(f"{k} {v}" for k, v in info["jobs"].items()))
     pace = ""
-    if info["seconds_left"]:
-        pace = f"; about {duration_text(info['seconds_left'])} left at {info['jobs_per_minute']:g} jobs a minute"
+    if info["eta_seconds"]:
+        pace = f"; about {duration_text(info['eta_seconds'])} left at {info['jobs_per_minute']:g} jobs a minute"
     elif info["done"] < info["total"]:
         pace = "; no job finished in the last 10 minutes, so no time left to give"
-    click.echo(f"  {info['done']} of {info['total']} done{pace}")
-    for job in info["running"]:
+    click.echo(
+        f"  {info['done']} of {info['total']} done ({info['failed']} failed), {info['running']} running, "
+        f"{info['queued']} queued{pace}"
+    )
+    for job in info["running_jobs"]:
         click.echo(
             f"  running  job {job['job']} {job['participant']}: {job['progress']:.0%} "
             f"(attempt {job['attempts']}, {job['worker']}, lease until {job['lease_expires_at']})"
         )
-    for job in info["failed"]:
+    for job in info["failed_jobs"]:
         click.echo(f"  failed   job {job['job']} {job['participant']}: {job['error']}")
     if info["being_logged"]:
         click.echo(

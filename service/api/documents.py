@@ -92,6 +92,46 @@ class StudyDocument(_Open):
     created_at: str
 
 
+class RunningJob(BaseModel):
+    job: int
+    participant: str
+    progress: float = Field(description="The share of its IRL iterations done, 0 to 1.")
+    attempts: int
+    worker: str | None = None
+    lease_expires_at: str | None = None
+
+
+class FailedJob(BaseModel):
+    job: int
+    participant: str
+    attempts: int
+    error: str | None = None
+
+
+class StatusDocument(_Open):
+    """How far a study's jobs are, as ``prefeval status --json`` prints it."""
+
+    study: str
+    jobs: JobCounts  # type: ignore[valid-type]
+    done: int = Field(ge=0, description="Jobs finished: succeeded or failed.")
+    failed: int = Field(ge=0)
+    running: int = Field(ge=0)
+    queued: int = Field(ge=0)
+    total: int = Field(ge=0)
+    jobs_per_minute: float | None = Field(
+        description="Jobs finished a minute over the last 10 minutes; null: fewer than two finished in them."
+    )
+    eta_seconds: int | None = Field(
+        description="Seconds until the running and queued jobs are done at that rate; 0: none left; null: no rate."
+    )
+    running_jobs: list[RunningJob]
+    failed_jobs: list[FailedJob]
+    not_in_mlflow: int = Field(ge=0, description="Evaluations not yet logged to MLflow.")
+    being_logged: int = Field(
+        ge=0, description="Of those, the ones of the last 2 minutes that their workers are still logging."
+    )
+
+
 class StudyListItem(_Open):
     name: str
     environment: str

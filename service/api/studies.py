@@ -1,4 +1,4 @@
-"""Studies: create (admin), list, describe."""
+"""Studies: create (admin), list, describe, and how far their jobs are."""
 
 from __future__ import annotations
 
@@ -21,8 +21,9 @@ from service.api.common import (
     principal,
     request_body,
 )
-from service.api.documents import StudyDocument, StudyListItem
+from service.api.documents import StatusDocument, StudyDocument, StudyListItem
 from service.inputs import StudyIn
+from service.read.queries import study_status
 from service.tokens import Principal
 from service.vocabulary import SCOPES
 
@@ -78,3 +79,12 @@ def get_study_document(name: str, request: Request, who: Principal = Depends(pri
     """A study: environment, solution, configuration, job and verdict counts."""
     allow(who, name, SCOPES)
     return studies.describe_study(db_of(request), name)
+
+
+@router.get("/studies/{name}/status", response_model=StatusDocument, responses=ERRORS)
+def get_study_status(name: str, request: Request, who: Principal = Depends(principal)) -> dict[str, Any]:
+    """Done of total, how many failed, run and wait, the time left at the last 10 minutes' rate
+    (``eta_seconds``), the running and failed jobs: what ``prefeval status`` prints."""
+    allow(who, name, SCOPES)
+    db = db_of(request)
+    return study_status(db, study=name, workers_log=not db.settings.embedded)

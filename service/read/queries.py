@@ -92,8 +92,10 @@ right after the commit and retries while MLflow is away); older ones are ``prefe
 def study_status(
     db: Database, *, study: str, now: datetime | None = None, workers_log: bool = True
 ) -> dict[str, Any]:
-    """Jobs by state, done of total, the time left at the recent rate, running and failed jobs,
-    and the evaluations not yet in MLflow: being logged (recent) or left for ``sync``.
+    """Jobs by state; done (succeeded or failed) of total, how many failed, run and wait; the time
+    left at the recent rate (``eta_seconds``); the running and failed jobs; and the evaluations
+    not yet in MLflow: being logged (recent) or left for ``sync``. ``prefeval status --json`` and
+    ``GET /studies/{name}/status`` give this document as it is.
     ``workers_log`` false (the embedded mode: no worker, no logger): every one is ``sync``'s."""
     now = now or utcnow()
     since = now - timedelta(seconds=RATE_WINDOW_SECONDS)
@@ -121,15 +123,18 @@ def study_status(
         "study": row.name,
         "jobs": counts,
         "done": done,
+        "failed": counts["failed"],
+        "running": counts["running"],
+        "queued": counts["queued"],
         "total": done + left,
         "jobs_per_minute": round(60 * rate, 2) if rate else None,
-        "seconds_left": round(left / rate) if rate and left else (0 if not left else None),
-        "running": [
+        "eta_seconds": round(left / rate) if rate and left else (0 if not left else None),
+        "running_jobs": [
             {"job": j, "participant": p, "progress": progress, "attempts": a, "worker": w,
              "lease_expires_at": lease.isoformat() if lease else None}
             for j, p, progress, a, w, lease in running
         ],
-        "failed": [{"job": j, "participant": p, "attempts": a, "error": e} for j, p, a, e in failed],
+        "failed_jobs": [{"job": j, "participant": p, "attempts": a, "error": e} for j, p, a, e in failed],
         "not_in_mlflow": pending_mlflow,
         "being_logged": being_logged if workers_log else 0,
     }

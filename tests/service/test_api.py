@@ -200,6 +200,12 @@ def test_results_filter_paginate_and_summarise(api, tokens):
     assert (comparison["a"], comparison["b"], comparison["share_difference"]) == ("A", "B", 0.0)
     assert comparison["fisher_p"] == pytest.approx(1.0)
     assert api.get("/studies/thesis-sample/report", headers=bearer(tokens["submit"])).status_code == 403
+    status = api.get("/studies/thesis-sample/status", headers=bearer(tokens["submit"])).json()
+    assert {k: status[k] for k in ("done", "failed", "running", "queued", "total", "eta_seconds")} == {
+        "done": 6, "failed": 0, "running": 0, "queued": 0, "total": 6, "eta_seconds": 0
+    }
+    assert status["jobs"]["succeeded"] == 6 and status["running_jobs"] == status["failed_jobs"] == []
+    assert api.get("/studies/nope/status", headers=bearer(ADMIN)).status_code == 404
 
 
 def test_a_resubmitted_participant_counts_once_with_its_latest_set(api, tokens):

@@ -25,14 +25,16 @@ def test_status_gives_the_rate_the_time_left_and_who_logs_what(study):
             session.execute(update(Job).where(Job.id == job_id).values(finished_at=now - timedelta(seconds=ago)))
         old = now - timedelta(seconds=LOGGING_GRACE_SECONDS + 1)
         session.execute(update(EvaluationRow).where(EvaluationRow.id == finished[0]).values(created_at=old))
+    claim_jobs(db, job_ids=submitted.job_ids[2:], settings=settings, worker="w:2")  # the third one runs
     info = study_status(db, study=name, now=now)
-    assert (info["done"], info["total"]) == (2, 3)
+    assert (info["done"], info["failed"], info["running"], info["queued"], info["total"]) == (2, 0, 1, 0, 3)
+    assert [j["job"] for j in info["running_jobs"]] == submitted.job_ids[2:] and info["failed_jobs"] == []
     # One job in the 90 s since the first finish: 2/3 of a job a minute, 90 s for the one left.
-    assert info["jobs_per_minute"] == round(60 / 90, 2) and info["seconds_left"] == 90
+    assert info["jobs_per_minute"] == round(60 / 90, 2) and info["eta_seconds"] == 90
     assert (info["not_in_mlflow"], info["being_logged"]) == (2, 1)
     # Past the window, no rate and no time left to give.
     later = study_status(db, study=name, now=now + timedelta(seconds=RATE_WINDOW_SECONDS))
-    assert later["jobs_per_minute"] is None and later["seconds_left"] is None
+    assert later["jobs_per_minute"] is None and later["eta_seconds"] is None
     assert later["being_logged"] == 0
 
 
