@@ -90,6 +90,9 @@ class Settings(BaseSettings):
     """Celery broker (``redis://host:6379/0``); unset means the embedded mode."""
     tracking_uri: str = _env("MLFLOW_TRACKING_URI", default_factory=_default_tracking)
     """MLflow tracking URI: a server (``http://host:5000``) or a local store."""
+    mlflow_ui_url: str | None = _env("PREFEVAL_MLFLOW_UI_URL", default=None)
+    """The MLflow UI's address as a reader's browser reaches it (``https://mlflow.lab.org``), for
+    the links of a report; unset: the tracking URI when it is a server, else no links."""
     queue: str = _env("PREFEVAL_QUEUE", default="prefeval", min_length=1)
     """Celery queue the jobs go on."""
     chunk_size: int = _env("PREFEVAL_CHUNK_SIZE", default=16, ge=1)
@@ -204,6 +207,13 @@ class Settings(BaseSettings):
         except ValidationError as exc:
             raise ConfigError(_explain(exc, {})) from None
 
+    @field_validator("mlflow_ui_url")
+    @classmethod
+    def _a_web_address(cls, value: str | None) -> str | None:
+        if value is not None and (not value.startswith(("http://", "https://")) or any(c.isspace() for c in value)):
+            raise ValueError("must be the http:// or https:// address of the MLflow UI, such as https://mlflow.lab.org")
+        return value
+
     @field_validator("database_url", "broker_url", "tracking_uri")
     @classmethod
     def _a_url(cls, value: str | None, info: Any) -> str | None:
@@ -226,6 +236,17 @@ class Settings(BaseSettings):
         # repr() and str() end up in logs and tracebacks: URLs there with their passwords hidden.
         for name, value in super().__repr_args__():
             yield name, hide_passwords(value) if isinstance(value, str) else value
+
+    @property
+    def mlflow_ui(self) -> str | None:
+        """Where a browser opens the MLflow UI: ``mlflow_ui_url``, else the tracking URI when it is
+        a server (a tracking server serves its UI at the same address), else None (a local store:
+        ``prefeval ui`` serves one). Without a user and password: a report is shared."""
+        address = self.mlflow_ui_url or self.tracking_uri
+        if not address.startswith(("http://", "https://")):
+            return None
+        parts = urlsplit(address)
+        return parts._replace(netloc=parts.netloc.rpartition("@")[2]).geturl().rstrip("/")
 
     @property
     def embedded(self) -> bool:
@@ -256,6 +277,8 @@ class Settings(BaseSettings):
             value = getattr(self, name)
             if name == "admin_token":
                 shown = "(set, not shown)" if value is not None else "(unset: no administrator)"
+            elif value is None and name == "mlflow_ui_url":
+                shown = "(unset: the tracking URI where it is a server)"
             elif value is None:
                 shown = "(unset: embedded mode, jobs run in-process)"
             else:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 from typing import Any
+from urllib.parse import quote
 
 JOB_STATES = ("queued", "running", "succeeded", "failed")
 STUDY_STATES = ("preparing", "ready", "failed", "archived")
@@ -25,6 +26,11 @@ HASH_LENGTH = 64
 PARAM_KEY = re.compile(r"[/\w.\- :]*")
 """The characters MLflow accepts in a param or tag name (the API refuses metadata keys outside it)."""
 PARAM_KEY_LENGTH = 250
+
+
+def run_url(*, experiment_id: str, run_id: str, base: str) -> str:
+    """One run's page in the MLflow UI at ``base`` (the report links its run ids there)."""
+    return f"{base.rstrip('/')}/#/experiments/{quote(experiment_id)}/runs/{quote(run_id)}"
 
 
 def flatten(data: dict[str, Any], *, prefix: str = "") -> dict[str, Any]:

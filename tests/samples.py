@@ -155,6 +155,40 @@ def submit_conditions(environ: dict[str, str], folder: Path) -> None:
     assert invoke(environ, "submit", "thesis-sample", str(path)).exit_code == 0
 
 
+SIMULATED_TEACHERS = [
+    {"kind": "optimal", "participants": 80, "demonstrations": 1},
+    {"kind": "thesis", "name": "thesis-15", "participants": 40, "demonstrations": 1, "threshold": 15,
+     "prefer": ["dime", "quarter", "nickel"]},
+    {"kind": "quits", "participants": 40, "demonstrations": 1, "coins": 1},
+    {"kind": "noisy", "participants": 40, "demonstrations": 2, "mistake_rate": 0.1},
+]
+"""200 simulated participants of the thesis study: adaptable (α 1 and 0.9) and unadaptable ones."""
+
+
+def simulated_study(environ: dict[str, str], *, teachers=SIMULATED_TEACHERS, seed: int = 1) -> list:
+    """The thesis study of ``environ`` (``thesis_study``'s) with ``prefeval simulate``'s
+    participants, evaluated here and stored without MLflow (logging 200 runs takes longer than
+    learning them); returns the simulated sets."""
+    from prefeval.environments import load_spec
+    from prefeval.simulation import parse_teachers, simulate
+    from service.jobs import claim_jobs, finish_jobs, submit_batch
+    from service.settings import Settings
+    from service.store.db import Database
+
+    simulation = simulate(spec=load_spec(THESIS / "environment.yaml"), teachers=parse_teachers(data=teachers),
+                          seed=seed)
+    sets = list(simulation.sets)
+    settings = Settings.from_env(environ)
+    db = Database(settings)
+    try:
+        submitted = submit_batch(db, study="thesis-sample", raw_sets=sets)
+        claim = claim_jobs(db, job_ids=submitted.job_ids, settings=settings, worker="test:1")
+        finish_jobs(db, claim=claim, evaluations=evaluations_for(db, "thesis-sample", claim))
+    finally:
+        db.dispose()
+    return list(simulation.sets)
+
+
 def analysis_row(verdict: str, alpha: float, *, condition: str, batch: str = "b1", case: str = "new_ties") -> dict:
     """One evaluation as the study statistics read it, on the thesis world (β 115/150)."""
     return {

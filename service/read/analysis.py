@@ -11,7 +11,8 @@ current evaluation. For the whole study, each batch and each value of a metadata
 
 Between two groups of one key: the difference in share adaptable with Newcombe's interval
 (method 10 of Newcombe 1998, from the two Wilson intervals), Fisher's exact test on the 2×2
-table, and the difference in α's mean with the Mann–Whitney U test (two-sided).
+table, and the difference in α's mean with the Mann–Whitney U test (two-sided) and its effect
+size, the rank-biserial correlation, with Newcombe's (2006) score-type interval.
 """
 
 from __future__ import annotations
@@ -87,6 +88,8 @@ class GroupComparison:
     alpha_effect: float | None = None
     """The rank-biserial correlation of α, 2·U/(n_a·n_b) − 1 in [−1, 1]: above 0 where a's α tend
     to be higher (Mann–Whitney's U of a)."""
+    alpha_effect_ci: list[float] | None = None
+    """95% interval of ``alpha_effect``: ``rank_biserial_interval``."""
     fisher_p_holm: float | None = None
     """``fisher_p`` adjusted by Holm's method over the comparisons of the same key."""
     mannwhitney_p_holm: float | None = None
@@ -134,6 +137,33 @@ def newcombe_interval(
         difference - math.sqrt((p_a - low_a) ** 2 + (high_b - p_b) ** 2),
         difference + math.sqrt((high_a - p_a) ** 2 + (p_b - low_b) ** 2),
     )
+
+
+def rank_biserial_interval(
+    effect: float, n_a: int, n_b: int, *, confidence: float = CONFIDENCE
+) -> tuple[float, float]:
+    """Interval of the rank-biserial r = 2θ − 1, θ = U/(n_a·n_b) (the probability that a's α beats
+    b's, ties half): Newcombe's (2006) score-type interval of θ (his method 5), the θ with
+    (θ − θ̂)² = z²·V(θ), V Hanley and McNeil's variance with both sizes set to their mean.
+    Analytic, not a bootstrap: cheap for every pair of a key, and not collapsed to a point
+    where the groups do not overlap (r = ±1), as percentile bootstrap and Wald intervals are."""
+    from scipy import optimize, stats  # lazy: as in wilson_interval
+
+    z = float(stats.norm.ppf(0.5 + confidence / 2))
+    observed = min(1.0, max(0.0, (effect + 1) / 2))
+    size = (n_a + n_b) / 2
+
+    def gap(theta: float) -> float:
+        variance = theta * (1 - theta) / (n_a * n_b) * (
+            1 + (size - 1) * ((1 - theta) / (2 - theta) + theta / (1 + theta))
+        )
+        return (theta - observed) ** 2 - z * z * variance
+
+    # gap ≥ 0 at θ = 0 and 1, < 0 just inside θ̂: one root on each side.
+    inside = min(max(observed, 1e-12), 1 - 1e-12)
+    low = 0.0 if observed <= 0 else optimize.brentq(gap, 0.0, inside)
+    high = 1.0 if observed >= 1 else optimize.brentq(gap, inside, 1.0)
+    return 2 * low - 1, 2 * high - 1
 
 
 BOOTSTRAP_RESAMPLES = 9999
@@ -253,15 +283,17 @@ def compare_groups(
         ci = list(newcombe_interval(a.adaptable, decided_a, b.adaptable, decided_b))
         table = np.array([[a.adaptable, a.unadaptable], [b.adaptable, b.unadaptable]])
         fisher_p = float(stats.fisher_exact(table).pvalue)
-    mannwhitney_p = alpha_difference = alpha_effect = None
+    mannwhitney_p = alpha_difference = alpha_effect = effect_ci = None
     if len(alphas_a) and len(alphas_b):
         alpha_difference = statistics.fmean(alphas_a) - statistics.fmean(alphas_b)
         test = stats.mannwhitneyu(alphas_a, alphas_b, alternative="two-sided")
         mannwhitney_p = float(test.pvalue)
         alpha_effect = 2 * float(test.statistic) / (len(alphas_a) * len(alphas_b)) - 1
+        effect_ci = list(rank_biserial_interval(alpha_effect, len(alphas_a), len(alphas_b)))
     return GroupComparison(
         by=by, a=a.value, b=b.value, share_difference=share_difference, share_difference_ci=ci,
         fisher_p=fisher_p, alpha_difference=alpha_difference, mannwhitney_p=mannwhitney_p, alpha_effect=alpha_effect,
+        alpha_effect_ci=effect_ci,
         small_n=min(a.participants, b.participants) < SMALL_GROUP,
     )
 

@@ -31,14 +31,14 @@ from service.read.queries import (
     study_alphas,
 )
 from service.render.figures import RewardFigure
-from service.render.report_html import render_report
+from service.render.report_html import RunLink, render_report
 from service.render.study_figures import figure_bytes, study_figures, write_study_figures
 from service.store.db import Database
 from service.store.models import DemonstrationSetRow, EvaluationRow, Participant
 from service.store.records import evaluation_from_row
 from service.store.resolved import StoredSet, sets_of
 from service.studies import config_of, describe_study, get_study, included, mdp_of, set_key_of
-from service.vocabulary import flatten
+from service.vocabulary import flatten, run_url
 
 CSV_SKIP = ("learned_actions",)
 CSV_COUNTED = TIE_ANALYSIS
@@ -445,10 +445,22 @@ def write_report(
     files += [out / PARTICIPANTS_CSV, out / PARTICIPANTS_PARQUET]
     html = out / REPORT_HTML
     html.write_text(
-        render_report(document, definition=definition, figures=pngs, participant_figures=participant_pngs),
+        render_report(document, definition=definition, figures=pngs, participant_figures=participant_pngs,
+                      run_link=run_links(db, study=study)),
         encoding="utf-8",
     )
     return ReportFiles(folder=out, html=html, files=[html, *files])
+
+
+def run_links(db: Database, *, study: str) -> RunLink | None:
+    """A run id → its page in the MLflow UI (``Settings.mlflow_ui``), or None where no UI address
+    is known or the study has no experiment yet."""
+    base = db.settings.mlflow_ui
+    with db.reading() as session:
+        experiment = get_study(session, study).mlflow_experiment_id
+    if base is None or experiment is None:
+        return None
+    return lambda run_id: run_url(experiment_id=experiment, run_id=run_id, base=base)
 
 
 def _file_name(text: str) -> str:

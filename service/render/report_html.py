@@ -3,7 +3,8 @@ style inline, no script and no reference to anything outside the file, so that i
 same from a laptop, an e-mail attachment or MLflow's artifact view.
 
 Every value that came from a participant or a study file (ids, metadata, descriptions) is
-escaped: a report is opened in a browser, and a participant id is hostile input.
+escaped: a report is opened in a browser, and a participant id is hostile input. The one kind
+of link out is to the MLflow UI (a run id to its run), where the report is given its address.
 """
 
 from __future__ import annotations
@@ -12,17 +13,19 @@ import base64
 import json
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from datetime import UTC, datetime
 from html import escape
 from typing import Any
 
-from service.render.study_figures import VERDICT_STYLE
+from service.render.study_figures import VERDICT_STYLE, key_suffixes
 
 FIGURE_CAPTIONS = {
     "alpha_by_group": (
-        "α of each participant: one point per participant, its marker its verdict; the dashed line is β and "
-        "the shaded band α ≥ β, where a preference is safe to adopt (adaptable); the blue bar is the group's mean α."
+        "α of each participant: one point per participant, its marker its verdict, equal α laid side by side "
+        "(a beeswarm; where one row is full, the next rows sit a point's height further into the band); the "
+        "dashed line is β and the shaded band β ≤ α ≤ 1, where a preference is safe to adopt (adaptable); the "
+        "blue bar is the group's mean α."
     ),
     "verdict_counts": "Participants by verdict in each group.",
     "training_curves": (
@@ -42,7 +45,8 @@ COMPARISON_COLUMNS = (
     ("by", "by"), ("a", "a"), ("b", "b"), ("share_difference", "share adaptable a − b"),
     ("share_difference_ci", "95% CI (Newcombe)"), ("fisher_p", "Fisher's exact p"),
     ("fisher_p_holm", "Fisher p, Holm"), ("alpha_difference", "mean α a − b"),
-    ("alpha_effect", "α rank-biserial r"), ("mannwhitney_p", "Mann–Whitney U p"),
+    ("alpha_effect", "α rank-biserial r"), ("alpha_effect_ci", "95% CI (Newcombe 2006)"),
+    ("mannwhitney_p", "Mann–Whitney U p"),
     ("mannwhitney_p_holm", "Mann–Whitney p, Holm"), ("small_n", "a group under 5"),
 )
 PARTICIPANT_COLUMNS = (
@@ -91,9 +95,16 @@ _LONG_ID = re.compile(r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]
 batch id wrapped on 4 lines and pushed the table past the page)."""
 
 
-def _cell(key: str, value: Any) -> str:
+RunLink = Callable[[str], str]
+"""An MLflow run id → its page in the MLflow UI."""
+
+
+def _cell(key: str, value: Any, run_link: RunLink | None = None) -> str:
     if isinstance(value, str) and _LONG_ID.fullmatch(value):
-        return f'<td><code title="{escape(value)}">{escape(value[:8])}…</code></td>'
+        short = f'<code title="{escape(value)}">{escape(value[:8])}…</code>'
+        if key == "mlflow_run_id" and run_link is not None:
+            short = f'<a href="{escape(run_link(value))}">{short}</a>'
+        return f"<td>{short}</td>"
     if key == "verdict" and isinstance(value, str):
         return f'<td class="verdict-{escape(value)}">{escape(value)}</td>'
     if isinstance(value, list) and all(isinstance(v, int | float) for v in value):
@@ -106,9 +117,14 @@ def _cell(key: str, value: Any) -> str:
     return f"<td>{escape(_number(value))}</td>"
 
 
-def _table(rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str, str]], *, table_id: str) -> str:
+def _table(
+    rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str, str]], *, table_id: str,
+    run_link: RunLink | None = None,
+) -> str:
     head = "".join(f"<th>{escape(title)}</th>" for _, title in columns)
-    body = "".join("<tr>" + "".join(_cell(key, row.get(key)) for key, _ in columns) + "</tr>" for row in rows)
+    body = "".join(
+        "<tr>" + "".join(_cell(key, row.get(key), run_link) for key, _ in columns) + "</tr>" for row in rows
+    )
     # In a box of its own that scrolls sideways: a wide table never widens the page.
     return (
         f'<div class="table"><table id="{table_id}"><thead><tr>{head}</tr></thead>'
@@ -161,9 +177,11 @@ def render_report(
     figures: Mapping[str, bytes],
     participant_figures: Sequence[tuple[str, bytes]] = (),
     generated_at: datetime | None = None,
+    run_link: RunLink | None = None,
 ) -> str:
     """The HTML of a study report. ``document``: ``service.read.reports.study_report``'s;
-    ``definition``: the environment spec and configuration; ``figures``: name → PNG bytes."""
+    ``definition``: the environment spec and configuration; ``figures``: name → PNG bytes;
+    ``run_link``: where the MLflow UI shows a run (None: no UI known, ids without links)."""
     generated = (generated_at or datetime.now(UTC)).strftime("%Y-%m-%d %H:%M UTC")
     study = str(document["study"])
     participants = list(document["participants"])
@@ -202,8 +220,10 @@ def render_report(
         _counts_and_problems(participants, excluded=int(document.get("excluded") or 0)),
         "<h2>Figures</h2>",
     ]
+    key_of = {suffix: key for key, suffix in key_suffixes(document["by"]).items() if suffix}
     for name, png in figures.items():
-        caption = FIGURE_CAPTIONS.get(name, name)
+        base, dash, suffix = name.partition("-")  # a further --by key's figures: NAME-KEY
+        caption = FIGURE_CAPTIONS.get(base, name) + (f" By {key_of.get(dash + suffix, suffix)}." if dash else "")
         parts.append(
             f'<figure id="figure-{escape(name)}"><img src="{data_uri(png)}" alt="{escape(caption)}">'
             f"<figcaption>{escape(caption)} Also in {escape(name)}.png and {escape(name)}.svg.</figcaption></figure>"
@@ -220,7 +240,8 @@ def render_report(
             "<h2>Comparisons between groups</h2>",
             "<p>For each pair of values of a grouping key: the difference in share adaptable with Newcombe's "
             "interval and Fisher's exact test, and the difference in mean α with the two-sided Mann–Whitney "
-            "U test and its effect size, the rank-biserial correlation. The Holm columns adjust each test's "
+            "U test and its effect size, the rank-biserial correlation r (2·P(a's α > b's) − 1, ties counted "
+            "half) with Newcombe's 2006 score-type interval. The Holm columns adjust each test's "
             "p-values for the number of pairs of the same key (Holm's step-down method: read those when "
             "several pairs are compared). Where a group has fewer than 5 participants, neither the tests "
             "nor the intervals say much.</p>",
@@ -234,7 +255,15 @@ def render_report(
         + (f"; the first {len(shown)} shown, all of them in participants.csv and participants.parquet" if more else
            "; also in participants.csv and participants.parquet")
         + ".</p>",
-        _table(shown, [(c, c.replace("_", " ")) for c in PARTICIPANT_COLUMNS], table_id="participants"),
+        _table(shown, [(c, c.replace("_", " ")) for c in PARTICIPANT_COLUMNS], table_id="participants",
+               run_link=run_link),
+        '<p class="meta" id="run-links">'
+        + ("Each MLflow run id links to its run in the MLflow UI." if run_link is not None else
+           "MLflow run ids are not links: no MLflow UI address is known (a local MLflow store). "
+           f"<code>prefeval ui {escape(study)}</code> serves the UI on it and opens the study's runs; "
+           "with PREFEVAL_MLFLOW_UI_URL set, or a tracking server as MLFLOW_TRACKING_URI, the report "
+           "links each run.")
+        + "</p>",
     ]
     if participant_figures:
         parts += [
@@ -246,10 +275,14 @@ def render_report(
             "MLflow run.</p>",
             '<div class="participants">',
         ]
+        runs = {str(p["participant"]): p.get("mlflow_run_id") for p in participants}
         for participant, png in participant_figures:
+            name = escape(participant)
+            if run_link is not None and runs.get(participant):
+                name = f'<a href="{escape(run_link(runs[participant]))}">{name}</a>'
             parts.append(
                 f'<figure><img src="{data_uri(png)}" alt="reward figure of participant {escape(participant)}">'
-                f"<figcaption>{escape(participant)}</figcaption></figure>"
+                f"<figcaption>{name}</figcaption></figure>"
             )
         parts.append("</div>")
     legend = ", ".join(f"{verdict}: {style[1]} {style[0].removeprefix('tab:')}" for verdict, style in

@@ -8,6 +8,7 @@ matplotlib Figure on the Agg canvas, outside pyplot, so nothing global is touche
 from __future__ import annotations
 
 import io
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,16 +89,78 @@ def _shown(groups: StripGroups) -> tuple[list[str], list[list[Mapping[str, Any]]
     return groups.labels[:MAX_STRIP_GROUPS], groups.members[:MAX_STRIP_GROUPS], f" ({left} more groups not drawn)"
 
 
-def alpha_strip(groups: StripGroups, *, beta: float | None, seed: int = 0) -> Figure:
+MARKER_AREA = 46.0
+"""A point's area (points²) in the α strip, shrunk for large groups (``_marker_area``)."""
+SWARM_ROWS = 9
+"""Rows a beeswarm stacks equal α in (4 above the value, 4 below); past them points overlap."""
+
+
+def _marker_area(largest_group: int) -> float:
+    """Smaller points for larger groups, so that 80 equal α fit in a few rows of one strip."""
+    return float(np.clip(MARKER_AREA * 30 / max(largest_group, 1), 14.0, MARKER_AREA))
+
+
+def swarm_offsets(
+    values: np.ndarray, *, diameter: float, half_width: float, directions: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """A beeswarm's (sideways, upwards) offset of each point of one strip, in the units of
+    ``values`` (display pixels): points closer than ``diameter`` in value are laid side by side,
+    alternately right and left of the strip's centre, up to ``half_width``; where a row is full
+    (many equal α) the next rows go a point's height further, upwards or downwards as the
+    ``directions`` (+1, −1) of the row's first point say (0 or none: alternately), at most
+    SWARM_ROWS. Linear in the points: they are put in bins of one diameter, each filled in
+    value order."""
+    values = np.asarray(values, dtype=float)
+    directions = np.zeros(len(values)) if directions is None else np.asarray(directions, dtype=float)
+    dx, dy = np.zeros(len(values)), np.zeros(len(values))
+    # A row's places, in the order they fill: 0, +1, −1, +2, … and, in the rows between
+    # (hexagonal packing), +½, −½, +1½, …; none past half_width.
+    reach = int(half_width // diameter)
+    centred = np.array([0.0] + [sign * k for k in range(1, reach + 1) for sign in (1, -1)])
+    halves = np.array([sign * (k - 0.5) for k in range(1, int(half_width / diameter + 0.5) + 1) for sign in (1, -1)])
+    order = np.argsort(values, kind="stable")
+    bins = np.floor(values[order] / diameter)
+    starts = np.flatnonzero(np.r_[True, bins[1:] != bins[:-1]])
+    for start, end in zip(starts, np.r_[starts[1:], len(order)]):
+        chosen, direction, row = order[start:end], directions[order[start]], 0
+        while len(chosen):
+            r = row % SWARM_ROWS  # past the last row, points overlap the first ones again
+            level = r * direction if direction else (1 if r % 2 else -1) * ((r + 1) // 2)
+            places = halves if level % 2 and len(halves) else centred
+            taken, chosen = chosen[: len(places)], chosen[len(places):]
+            dx[taken] = places[: len(taken)] * diameter
+            dy[taken] = level * diameter * 0.87
+            row += 1
+    return dx, dy
+
+
+def _inward(alphas: np.ndarray, beta: float | None) -> np.ndarray:
+    """Which way a row of equal α stacks (+1 up, −1 down): away from the lines a verdict turns on
+    (β and 1), into the band the α is in, so that a stack never seems to cross one."""
+    if beta is None or beta >= 1:
+        return np.where(alphas > 1, 1.0, -1.0)
+    middle = (beta + 1) / 2
+    return np.where(alphas > 1, 1.0, np.where(alphas < beta, -1.0, np.where(alphas >= middle, -1.0, 1.0)))
+
+
+def _slot_inches(groups: int, largest: int) -> float:
+    """The width of one group's strip: wider for large groups (room for 80 equal α in 3 rows),
+    the figure at most 12 inches wide unless its groups need 1.1 each."""
+    slot = min(max(1.1, 1.1 * largest / 40), 3.0)
+    return max(1.1, min(slot, (12 - 2.5) / max(groups, 1)))
+
+
+def alpha_strip(groups: StripGroups, *, beta: float | None) -> Figure:
     """α of every participant as a strip per group, β as a line, β ≤ α ≤ 1 (adaptable) shaded.
 
-    Points are jittered sideways, seeded, so that participants with equal α stay visible;
+    The points of a strip are a beeswarm (``swarm_offsets``): participants with equal α are
+    laid side by side, and at 200 participants a group's equal α do not merge into one bar;
     each point's marker and colour is its verdict.
     """
     labels, members, note = _shown(groups)
-    figure = _figure(max(5.0, 1.1 * len(labels) + 2.5), 4.2)
+    largest = max((len(m) for m in members), default=1)
+    figure = _figure(max(5.0, _slot_inches(len(labels), largest) * len(labels) + 2.5), 4.2)
     ax = figure.add_subplot()
-    rng = np.random.default_rng(seed)
     alphas = np.array([float(p["alpha"]) for m in members for p in m]) if members else np.zeros(0)
     low = min(0.0, float(alphas.min()) if alphas.size else 0.0)
     high = max(1.0, float(alphas.max()) if alphas.size else 1.0)
@@ -106,21 +169,18 @@ def alpha_strip(groups: StripGroups, *, beta: float | None, seed: int = 0) -> Fi
         # The verdict's band, β ≤ α ≤ 1: an α over 1 is undefined, not adaptable.
         ax.axhspan(beta, 1.0, color=ADAPTABLE_FILL, zorder=0, label="adaptable region (β ≤ α ≤ 1)")
         ax.axhline(beta, color="black", linewidth=1.2, linestyle="--", zorder=1, label=f"β = {beta:.3f}")
+    area = _marker_area(largest)
+    drawn = {}
     for verdict, (colour, marker) in VERDICT_STYLE.items():
-        xs, ys = [], []
-        for i, m in enumerate(members):
-            chosen = [float(p["alpha"]) for p in m if p["verdict"] == verdict]
-            xs += list(i + rng.uniform(-0.18, 0.18, len(chosen)))
-            ys += chosen
-        count = len(ys)
-        ax.scatter(
-            xs, ys, s=46, c=colour, marker=marker, edgecolors="black", linewidths=0.5, zorder=3,
-            label=f"{verdict} ({count})",
+        count = sum(p["verdict"] == verdict for m in members for p in m)
+        drawn[verdict] = ax.scatter(
+            np.zeros(0), np.zeros(0), s=area, c=colour, marker=marker, edgecolors="black",
+            linewidths=0.5 if area > 20 else 0.3, zorder=3, label=f"{verdict} ({count})",
         )
     for i, m in enumerate(members):  # each group's mean α as a short bar
         if m:
             mean = float(np.mean([float(p["alpha"]) for p in m]))
-            ax.plot([i - 0.3, i + 0.3], [mean, mean], color="tab:blue", linewidth=2, zorder=2)
+            ax.plot([i - 0.42, i + 0.42], [mean, mean], color="tab:blue", linewidth=2, zorder=2)
     ax.plot([], [], color="tab:blue", linewidth=2, label="group mean α")
     ax.set_xticks(range(len(labels)), [f"{label}\n(n = {len(m)})" for label, m in zip(labels, members)])
     ax.set_xlim(-0.6, max(len(labels), 1) - 0.4)
@@ -130,6 +190,22 @@ def alpha_strip(groups: StripGroups, *, beta: float | None, seed: int = 0) -> Fi
     ax.set_title(f"α of each participant by {groups.by}{note}", fontsize=11)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    # The swarm is laid out in pixels, so the layout (legend, labels) comes first.
+    figure.draw_without_rendering()
+    box = ax.get_window_extent()
+    x_pixels = box.width / np.ptp(ax.get_xlim())
+    y_pixels = box.height / np.ptp(ax.get_ylim())
+    diameter = np.sqrt(area) * figure.dpi / 72 * 1.05  # a marker's width and a little air
+    points: dict[str, list[tuple[float, float]]] = {verdict: [] for verdict in VERDICT_STYLE}
+    for i, m in enumerate(members):
+        values = np.array([float(p["alpha"]) for p in m])
+        dx, dy = swarm_offsets(
+            values * y_pixels, diameter=diameter, half_width=0.4 * x_pixels, directions=_inward(values, beta)
+        )
+        for p, x, y in zip(m, dx, dy):
+            points[p["verdict"]].append((i + x / x_pixels, float(p["alpha"]) + y / y_pixels))
+    for verdict, collection in drawn.items():
+        collection.set_offsets(np.array(points[verdict]).reshape(-1, 2))
     return figure
 
 
@@ -211,16 +287,38 @@ def figure_bytes(figure: Figure, fmt: str) -> bytes:
     return buffer.getvalue()
 
 
+def key_suffixes(by: Sequence[str]) -> dict[str, str]:
+    """Each ``by`` key's figure-name suffix: none for the first (its figures are FIGURE_NAMES),
+    ``-KEY`` cleaned to a file name's characters for the others, numbered where two clean alike."""
+    suffixes: dict[str, str] = {}
+    for k, key in enumerate(by):
+        cleaned = re.sub(r"[^\w.\-]", "_", str(key))[:60]
+        found, n = cleaned, 1
+        while k and f"-{found}" in suffixes.values():
+            n += 1
+            found = f"{cleaned}-{n}"
+        suffixes[key] = "" if k == 0 else f"-{found}"
+    return suffixes
+
+
 def study_figures(
     report: Mapping[str, Any], *, curves: Mapping[str, Mapping[str, Sequence[float]]]
 ) -> dict[str, Figure]:
-    """The report's figures by name (FIGURE_NAMES), grouped as ``strip_groups`` says."""
-    groups = strip_groups(report["participants"], by=report.get("by") or ())
-    return {
-        "alpha_by_group": alpha_strip(groups, beta=report.get("beta"), seed=int(report.get("seed") or 0)),
-        "verdict_counts": verdict_counts(groups),
-        "training_curves": training_curves(groups, curves),
-    }
+    """The report's figures by name: α and the verdict counts by each ``by`` key (named as
+    ``key_suffixes`` says; no key: by batch, else one group), then the training curves,
+    coloured by the first key's groups."""
+    participants = report["participants"]
+    figures: dict[str, Figure] = {}
+    by = list(report.get("by") or ())
+    first = None
+    keys: list[tuple[str | None, str]] = list(key_suffixes(by).items()) or [(None, "")]
+    for key, suffix in keys:
+        groups = strip_groups(participants, by=[key] if key is not None else ())
+        first = first or groups
+        figures[f"alpha_by_group{suffix}"] = alpha_strip(groups, beta=report.get("beta"))
+        figures[f"verdict_counts{suffix}"] = verdict_counts(groups)
+    figures["training_curves"] = training_curves(first or strip_groups(participants), curves)
+    return figures
 
 
 def write_study_figures(folder: Path, figures: Mapping[str, Figure]) -> dict[str, dict[str, Path]]:

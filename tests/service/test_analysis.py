@@ -4,10 +4,18 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from scipy import stats
 
-from service.read.analysis import analyse, bootstrap_mean_interval, holm, newcombe_interval, wilson_interval
+from service.read.analysis import (
+    analyse,
+    bootstrap_mean_interval,
+    holm,
+    newcombe_interval,
+    rank_biserial_interval,
+    wilson_interval,
+)
 from tests.samples import ANALYSIS_STUDY, analysis_row
 
 Z = stats.norm.ppf(0.975)
@@ -108,4 +116,23 @@ def test_holm_adjusts_each_keys_family_and_marks_small_groups():
     assert {(c["a"], c["b"]) for c in comparisons if c["small_n"]} == {("A", "C"), ("B", "C"), ("C", "D")}
     a_b = next(c for c in comparisons if (c["a"], c["b"]) == ("A", "B"))
     assert a_b["alpha_effect"] == 1.0  # every α of A above every α of B
+    low, high = a_b["alpha_effect_ci"]
+    assert 0 < low < 1 and high == 1.0  # complete separation: an interval, not the point 1
     assert holm([0.01, None, 0.04, 0.03]) == pytest.approx([0.03, None, 0.06, 0.06])
+
+
+def test_the_rank_biserial_interval_covers_the_truth_about_95_percent_of_the_time():
+    """Normal samples shifted by 1 (r = 2·Φ(1/√2) − 1 = 0.52), 10 against 10: the interval holds
+    the true r in 94–97 % of 400 draws, and narrows with more participants."""
+    rng = np.random.default_rng(3)
+    truth = 2 * stats.norm.cdf(1 / np.sqrt(2)) - 1
+    held = 0
+    for _ in range(400):
+        a, b = rng.normal(1, 1, 10), rng.normal(0, 1, 10)
+        r = 2 * stats.mannwhitneyu(a, b).statistic / 100 - 1
+        low, high = rank_biserial_interval(r, 10, 10)
+        assert -1 <= low <= r <= high <= 1
+        held += low <= truth <= high
+    assert 0.92 <= held / 400 <= 0.98
+    narrow, wide = rank_biserial_interval(0.5, 100, 100), rank_biserial_interval(0.5, 10, 10)
+    assert narrow[1] - narrow[0] < (wide[1] - wide[0]) / 2

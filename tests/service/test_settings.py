@@ -36,6 +36,16 @@ def test_numbers_are_parsed_and_checked():
         Settings.from_env({"PREFEVAL_DATABASE_URL": "prefeval.db"})
 
 
+def test_the_mlflow_ui_is_the_setting_else_a_tracking_server_else_none(tmp_path):
+    assert Settings.from_env({}, cwd=tmp_path).mlflow_ui is None  # a local store: prefeval ui serves one
+    server = Settings.from_env({"MLFLOW_TRACKING_URI": "https://lab:s3cret@mlflow.lab.org:5000/"})
+    assert server.mlflow_ui == "https://mlflow.lab.org:5000"  # a report is shared: no password in its links
+    both = {"MLFLOW_TRACKING_URI": "http://mlflow:5000", "PREFEVAL_MLFLOW_UI_URL": "https://ui.lab.org/mlflow"}
+    assert Settings.from_env(both).mlflow_ui == "https://ui.lab.org/mlflow"
+    with pytest.raises(ConfigError, match="PREFEVAL_MLFLOW_UI_URL must be the http:// or https:// address"):
+        Settings.from_env({"PREFEVAL_MLFLOW_UI_URL": "mlflow.lab.org"})
+
+
 def test_describe_hides_passwords_and_names_the_source():
     environ = {"PREFEVAL_DATABASE_URL": "postgresql://lab:s3cret@db/prefeval"}
     rows = {variable: (value, source) for variable, value, source in Settings.from_env(environ).describe(environ)}

@@ -14,6 +14,7 @@ from service.render.report_html import render_report
 from service.render.study_figures import (
     FIGURE_NAMES,
     VERDICT_STYLE,
+    alpha_strip,
     figure_bytes,
     strip_groups,
     study_figures,
@@ -185,3 +186,40 @@ def test_the_report_opens_with_its_counts_and_what_needs_a_look():
     assert f"1 did not converge within the IRL&#x27;s iterations: {rows[3]['participant']}" in problems
     assert f"1 have an undefined verdict: {rows[4]['participant']}" in problems
     assert html.index('id="problems"') < html.index("<h2>Figures</h2>")  # the problems first
+
+
+def test_equal_alphas_of_200_participants_are_a_swarm_not_a_line():
+    """120 participants at α 1 and 80 at 0.9: each point apart from the others (no bar of
+    overlapping markers), none drawn past 1 or below β, each within a marker of its α."""
+    rows = [{"participant": f"p{i}", "alpha": 1.0 if i < 120 else 0.9, "verdict": "adaptable", "batch": "b"}
+            for i in range(200)]
+    figure = alpha_strip(strip_groups(rows), beta=BETA)
+    ax = figure.axes[0]
+    (points,) = [c for c in ax.collections if c.get_label() == "adaptable (200)"]
+    drawn = np.asarray(points.get_offsets())
+    assert len(drawn) == 200
+    pixels = ax.transData.transform(drawn)
+    gaps = np.sqrt(((pixels[:, None, :] - pixels[None, :, :]) ** 2).sum(-1)) + np.eye(200) * 1e9
+    diameter = np.sqrt(points.get_sizes()[0]) * figure.dpi / 72
+    assert gaps.min() > 0.9 * diameter  # no two markers on top of each other
+    assert drawn[:, 1].max() <= 1.0 and drawn[:, 1].min() > BETA  # stacked into the band, never across its edges
+    assert np.all(np.abs(drawn[:120, 1] - 1.0) < 0.05) and np.all(np.abs(drawn[120:, 1] - 0.9) < 0.05)
+
+
+def test_every_by_key_has_its_figures_and_run_ids_link_where_a_ui_is_known():
+    document = report_document(by=("condition", "batch note"))
+    figures = study_figures(document, curves=CURVES)
+    assert list(figures) == ["alpha_by_group", "verdict_counts", "alpha_by_group-batch_note",
+                             "verdict_counts-batch_note", "training_curves"]
+    document["participants"][0]["mlflow_run_id"] = "ab" * 16
+    pngs = {name: b"png" for name in figures}
+
+    def link(run: str) -> str:
+        return f"https://mlflow.lab.org/#/experiments/7/runs/{run}"
+
+    html = render_report(document, definition={}, figures=pngs, run_link=link,
+                         participant_figures=[(document["participants"][0]["participant"], b"png")])
+    assert html.count(f'href="https://mlflow.lab.org/#/experiments/7/runs/{"ab" * 16}"') == 2  # table, figure
+    assert 'id="figure-alpha_by_group-batch_note"' in html and "By batch note." in html
+    plain = render_report(document, definition={}, figures=pngs)
+    assert "href=" not in plain and "prefeval ui" in plain
