@@ -72,7 +72,7 @@ img { max-width: 100%; height: auto; border: 1px solid #eee; }
 pre { background: #f7f7f7; padding: 0.6rem; overflow-x: auto; font-size: 0.8rem; }
 .verdict-adaptable { color: #1a7a1a; font-weight: 600; } .verdict-unadaptable { color: #b3261e; font-weight: 600; }
 .verdict-undefined { color: #666; font-weight: 600; }
-.participants { display: grid; grid-template-columns: repeat(auto-fill, minmax(30rem, 1fr)); gap: 1rem; }
+.participants { display: grid; grid-template-columns: repeat(auto-fill, minmax(min(100%, 900px), 1fr)); gap: 1rem; }
 """
 
 

@@ -34,6 +34,8 @@ window.addEventListener("load", () => {
       r => [r.querySelector("th").textContent, r.querySelector("td").textContent])),
     figures: [...document.querySelectorAll("figure[id^=figure-]")].map(f => f.id),
     participant_figures: [...document.querySelectorAll(".participants figcaption")].map(c => c.textContent),
+    participant_scales: [...document.querySelectorAll(".participants img")].map(
+      i => i.getBoundingClientRect().width / i.naturalWidth),
     run_links: (document.querySelector("#run-links") || {}).textContent,
   });
   document.body.appendChild(out);
@@ -61,6 +63,8 @@ def test_the_html_report_renders_in_chromium(chromium, thesis_study, tmp_path):
     assert check["alpha_width"] > 300 and check["alpha_shown_width"] > 300  # decoded and laid out, not a sliver
     assert check["verdict_rows"] == 4  # study, one batch, conditions A and B
     assert check["page_overflow"] <= 0, "a table wider than the page at 1280 px"
+    # Participant figures at their own resolution at 1,280 px: their 8-9 px text stays readable.
+    assert check["participant_scales"] and min(check["participant_scales"]) > 0.99, check["participant_scales"]
     # Batch and run ids shown by their first 8 characters, the whole id on hover.
     assert check["short_ids"] and all(t == title[:8] + "…" for t, title in check["short_ids"])
     text = re.sub(r"<[^>]+>", " ", dom)
