@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from typing import ClassVar
 
 from prefeval.errors import ErrorCode, LimitExceeded, PrefevalError
@@ -92,5 +93,14 @@ class StudyFileError(ServiceError):
 
 
 class ExportError(ServiceError):
-    """A study export that cannot be written, or a folder that cannot be imported: the message
-    names the file and line (service.portable)."""
+    """A study export that cannot be written, or a folder (or archive) that cannot be imported:
+    the message names the file and line (service.portable), or the member (service.portable_zip)."""
+
+    @property
+    def source(self) -> str | None:
+        """The file, and line, the message starts with (``evaluations.jsonl line 3``), or None."""
+        found = _EXPORT_FILE.match(str(self))
+        return found[0] if found else None
+
+
+_EXPORT_FILE = re.compile(r"[a-z_]+\.jsonl?(?: line \d+)?(?=:| )")

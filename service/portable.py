@@ -625,7 +625,8 @@ def _study_exists(db: Database, name: str) -> bool:
 
 
 def _taken(name: str) -> str:
-    return f"a study named {name!r} already exists in this database: import under another name with --as NEW_NAME"
+    return (f"a study named {name!r} already exists in this database: import under another name with --as NEW_NAME "
+            "(?as=NEW_NAME in the API)")
 
 
 def _name_free(db: Database, name: str) -> None:

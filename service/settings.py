@@ -119,6 +119,8 @@ class Settings(BaseSettings):
     """Bearer token of the API's administrator (creates studies and tokens); unset: no admin."""
     max_body_bytes: int = _env("PREFEVAL_MAX_BODY_BYTES", default=10_000_000, ge=1)
     """Largest API request body."""
+    max_import_bytes: int = _env("PREFEVAL_MAX_IMPORT_BYTES", default=100_000_000, ge=1)
+    """Largest archive ``POST /studies/import`` takes (its files unpacked: at most 20 times this)."""
     max_request_seconds: float = _env("PREFEVAL_MAX_REQUEST_SECONDS", default=30.0, gt=0, allow_inf_nan=False)
     """CPU seconds the API may spend parsing and checking one request body (422 past it)."""
     max_sets_per_batch: int = _env("PREFEVAL_MAX_SETS_PER_BATCH", default=1000, ge=1)

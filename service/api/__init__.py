@@ -21,7 +21,7 @@ from typing import Any
 from fastapi import Depends, FastAPI
 from pydantic import TypeAdapter
 
-from service.api import batches, health, results, stewardship, studies, suggestions, tokens
+from service.api import batches, health, portable, results, stewardship, studies, suggestions, tokens
 from service.api.common import BodyLimit, check_parameters, install_error_handlers
 from service.context import Context
 from service.inputs import BatchIn, ExclusionRequest, InclusionRequest, StudyIn, TokenRequest, WithdrawalRequest
@@ -50,8 +50,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.context = Context.of(settings)
     install_error_handlers(app)
-    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
-    for module in (health, studies, tokens, batches, results, suggestions, stewardship):
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes, routes=portable.body_caps(settings))
+    for module in (health, studies, tokens, batches, results, suggestions, stewardship, portable):
         app.include_router(module.router)
     _declare_bodies(app)
     return app

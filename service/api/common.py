@@ -20,7 +20,7 @@ from prefeval.demonstrations import DemonstrationError
 from prefeval.errors import ErrorCode, PrefevalError
 from service.api.documents import ErrorDocument
 from service.context import Context
-from service.errors import StudyFileError, Unavailable
+from service.errors import ExportError, StudyFileError, Unavailable
 from service.inputs import BodyError, Budget, body_place, parse_json, string_problem, validation_errors
 from service.settings import Settings
 from service.store.db import Database
@@ -206,6 +206,10 @@ def install_error_handlers(app: FastAPI) -> None:
         log.warning("%s %s: %s", request.method, request.url.path, exc.detail)
         return document(HTTP_STATUS[exc.code], str(exc))
 
+    @app.exception_handler(ExportError)
+    async def bad_export(_request, exc: ExportError):  # the file and line it names, as the problem's source
+        return document(HTTP_STATUS[exc.code], str(exc), [{"reason": str(exc), "source": exc.source}])
+
     @app.exception_handler(PrefevalError)
     async def user_error(_request, exc: PrefevalError):
         return document(HTTP_STATUS[exc.code], str(exc))
@@ -246,27 +250,41 @@ class CollectionPause:
             gc.enable()
 
 
+@dataclasses.dataclass(frozen=True)
+class Cap:
+    """A route's own body limit: its bytes and the setting that names them."""
+
+    max_bytes: int
+    setting: str
+
+
 class BodyLimit:
     """Refuse bodies over ``max_bytes`` with 413, by Content-Length or while streaming; hold
     the collector off (``CollectionPause``) from a body over INLINE_BODY_BYTES until the answer
-    starts (not through the embedded mode's jobs, which run after it)."""
+    starts (not through the embedded mode's jobs, which run after it).
 
-    def __init__(self, app, max_bytes: int):
-        self.app, self.max_bytes = app, max_bytes
+    ``routes``: (method, path) → the ``Cap`` of a route whose body is an archive streamed to a
+    file, not JSON to parse: its own limit, and no pause (its objects are not the body's)."""
+
+    def __init__(self, app, max_bytes: int, routes: dict[tuple[str, str], Cap] | None = None):
+        self.app, self.routes = app, routes or {}
+        self.cap = Cap(max_bytes, "PREFEVAL_MAX_BODY_BYTES")
         self.pause = CollectionPause()
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+        own = self.routes.get((scope.get("method", ""), scope.get("path", "")))
+        cap = own or self.cap
         headers = dict(scope.get("headers") or [])
         length = headers.get(b"content-length")
-        if length is not None and (not length.isdigit() or int(length) > self.max_bytes):
-            return await self._refuse(send)
+        if length is not None and (not length.isdigit() or int(length) > cap.max_bytes):
+            return await self._refuse(send, cap)
         seen, holding = 0, False
 
         def hold() -> None:
             nonlocal holding
-            if not holding:
+            if not holding and own is None:
                 holding = True
                 self.pause.hold()
 
@@ -281,7 +299,7 @@ class BodyLimit:
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
-                if seen > self.max_bytes:
+                if seen > cap.max_bytes:
                     raise _TooLarge()
                 if seen > INLINE_BODY_BYTES:
                     hold()
@@ -296,14 +314,15 @@ class BodyLimit:
             await self.app(scope, limited_receive, answering_send)
         except _TooLarge:
             release()
-            await self._refuse(send)
+            await self._refuse(send, cap)
         finally:
             release()
 
-    async def _refuse(self, send):
+    @staticmethod
+    async def _refuse(send, cap: Cap):
         body = json.dumps(
             {
-                "detail": f"the request body is over the limit of {self.max_bytes} bytes (PREFEVAL_MAX_BODY_BYTES)",
+                "detail": f"the request body is over the limit of {cap.max_bytes} bytes ({cap.setting})",
                 "problems": [],
             }
         ).encode()

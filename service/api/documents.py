@@ -358,3 +358,32 @@ class AuditDocument(BaseModel):
     again: bool = False
     """The same action had been done already (a retry): nothing more changed in SQL."""
     warning: str | None = None
+
+
+class ExportCounts(BaseModel):
+    """Rows of each file of an export."""
+
+    participants: int
+    batches: int
+    sets: int
+    jobs: int
+    evaluations: int
+    audit: int
+
+
+class ImportDocument(BaseModel):
+    """An imported study: what came, under which name, and from which study and prefeval."""
+
+    model_config = ConfigDict(populate_by_name=True)
+
+    study: str
+    exported_study: str = Field(alias="from")
+    """The name it was exported under."""
+    prefeval_version: str
+    """The prefeval that exported it."""
+    counts: ExportCounts
+    new_batch_ids: bool
+    """Its batches got new ids: theirs were taken in this database (the same export imported before)."""
+    state: StudyState
+    in_mlflow: bool = False
+    """Never, yet: ``prefeval sync`` (or a worker's sweep) logs the evaluations."""

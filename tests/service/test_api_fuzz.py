@@ -54,6 +54,10 @@ TOKENS = {"admin": ADMIN, **{scope: create_token(_db, study="fuzz", scope=scope)
 _db.dispose()
 
 _app = create_app(_settings)
+# POST /studies/import takes a zip archive: random bytes, and random bytes after a zip's signature.
+schemathesis.openapi.media_type(
+    "application/zip", st.binary(max_size=4096) | st.binary(max_size=4096).map(lambda data: b"PK\x03\x04" + data)
+)
 schema = schemathesis.openapi.from_asgi("/openapi.json", _app)
 
 
