@@ -872,7 +872,8 @@ def import_(folder: str, new_name: str | None) -> None:
     imported = import_study(_database(), folder=Path(folder), name=new_name)
     click.echo(f"study {imported['study']} imported from {folder}: {_counts_text(imported['counts'])}")
     if imported["new_batch_ids"]:
-        click.echo("its batches have new ids: theirs are taken in this database (the same export imported before)")
+        click.echo("its batches have new ids: theirs are taken in this database (by the exported study, or an "
+                   "earlier import of it)")
     click.echo("its evaluations are not in MLflow yet: 'prefeval sync' logs them")
 
 

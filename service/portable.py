@@ -639,7 +639,7 @@ def _store(
     raw_sets: dict[Any, RawDemonstrationSet],
 ) -> bool:
     """Every row, with new ids in the export's order; returns whether the batches got new ids
-    (theirs were taken: the same export imported before, under another name)."""
+    (theirs were taken: by the exported study itself, or an earlier import of it)."""
     exported_batches = [r.values["id"] for r in records["batches.jsonl"]]
     taken = bool(exported_batches) and session.scalar(
         select(Batch.id).where(Batch.id.in_(exported_batches)).limit(1)

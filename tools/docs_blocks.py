@@ -194,6 +194,10 @@ SESSIONS: tuple[Session, ...] = (
         Cmd("prefeval study archive pilot", blocks=("cli-withdrawal",)),
         Cmd("prefeval submit pilot second.jsonl", blocks=("cli-withdrawal",), status=1),
         Cmd("prefeval study archive pilot --undo", blocks=("cli-withdrawal",)),
+        # The study as files, and back: into this database again, so under another name.
+        Cmd("prefeval export pilot --out pilot-export", blocks=("cli-export",)),
+        Cmd("prefeval import pilot-export", blocks=("cli-export",), status=1),
+        Cmd("prefeval import pilot-export --as pilot-copy", blocks=("cli-export",)),
         Cmd("prefeval study delete pilot", blocks=("cli-withdrawal",), input="pilot\n"),
     )),
     Session("science", copy=("examples",), steps=(

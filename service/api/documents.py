@@ -383,7 +383,8 @@ class ImportDocument(BaseModel):
     """The prefeval that exported it."""
     counts: ExportCounts
     new_batch_ids: bool
-    """Its batches got new ids: theirs were taken in this database (the same export imported before)."""
+    """Its batches got new ids: theirs were taken in this database (by the exported study, or an
+    earlier import of it)."""
     state: StudyState
     in_mlflow: bool = False
     """Never, yet: ``prefeval sync`` (or a worker's sweep) logs the evaluations."""
