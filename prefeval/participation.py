@@ -19,8 +19,13 @@ PARTICIPATION_KEYS = (
     "completion_url", "session_hours",
 )
 MODES = ("open", "invited")
-STAGES = ("consent", "instructions", "practice", "demonstrations", "completion")
-"""A session's stages in order; ``practice`` only where the study has it."""
+STAGES = ("consent", "instructions", "practice", "demonstrations", "comparisons", "completion")
+"""A session's stages in order; ``practice``, ``demonstrations`` and ``comparisons`` only where
+the study has them."""
+CHOICES = ("left", "right", "equal")
+"""A comparison question's answers: the trajectory shown on the left, on the right, or neither."""
+MAX_COMPARISONS = 100
+"""Comparison questions per participant: each is a pair of trajectories the page animates."""
 MAX_APP_STATES = 5000
 """The page checks every move against the whole transition table it is sent: worlds up to this size."""
 MAX_TEXT = 20_000
@@ -33,9 +38,6 @@ MAX_STEP_MS = 86_400_000
 URL_PARAMETER = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 NAME_LENGTH = 200
 """The most characters of a condition's name (service.vocabulary.NAME_LENGTH, a participant id's)."""
-NOT_BUILT = "comparisons in the app are not built yet"
-
-
 
 @dataclass(frozen=True)
 class ParticipationConfig:
@@ -62,7 +64,10 @@ class ParticipationConfig:
 
     @property
     def stages(self) -> tuple[str, ...]:
-        return tuple(s for s in STAGES if s != "practice" or self.practice)
+        wanted = {
+            "practice": self.practice, "demonstrations": self.demonstrations > 0, "comparisons": self.comparisons > 0
+        }
+        return tuple(s for s in STAGES if wanted.get(s, True))
 
 
 def parse_participation(data: Any) -> ParticipationConfig:
@@ -97,10 +102,12 @@ def parse_participation(data: Any) -> ParticipationConfig:
     practice = data.get("practice", False)
     if not isinstance(practice, bool):
         raise ConfigError(f"participation.practice: must be true or false, got {practice!r}")
-    demonstrations = _count(data, "demonstrations", 1, low=1, high=MAX_DEMONSTRATIONS)
-    comparisons = _count(data, "comparisons", 0, low=0, high=MAX_DEMONSTRATIONS)
-    if comparisons > 0:
-        raise ConfigError(f"participation.comparisons: {NOT_BUILT}; set 'comparisons: 0' (or leave it out)")
+    demonstrations = _count(data, "demonstrations", 1, low=0, high=MAX_DEMONSTRATIONS)
+    comparisons = _count(data, "comparisons", 0, low=0, high=MAX_COMPARISONS)
+    if demonstrations == 0 and comparisons == 0:
+        raise ConfigError(
+            "participation: 'demonstrations' and 'comparisons' are both 0: participants would give nothing"
+        )
     conditions = data.get("conditions", [])
     if (
         not isinstance(conditions, list) or len(conditions) > MAX_CONDITIONS
@@ -134,10 +141,28 @@ def _count(data: dict[str, Any], key: str, default: int, *, low: int, high: int)
     return value
 
 
-def check_playable(mdp: TabularMDP, *, learner: str) -> None:
-    """Refuse a world the app cannot play, or a learner it cannot feed, naming why."""
-    if learner != "demonstrations":
-        raise ConfigError(f"participation: the study's learner is {learner}, and {NOT_BUILT}")
+def check_playable(mdp: TabularMDP, *, learner: str, config: ParticipationConfig) -> None:
+    """Refuse a world the app cannot play, or a learner it cannot feed, naming why.
+
+    Comparison questions go with a learner that reads them (comparisons, both): for learner
+    demonstrations they would be asked and never used, so ``comparisons`` above 0 is refused
+    there; learners comparisons and both need at least one, both and demonstrations an episode.
+    """
+    if config.comparisons > 0 and learner == "demonstrations":
+        raise ConfigError(
+            f"participation.comparisons: {config.comparisons} questions, but the study's learner is demonstrations, "
+            "which never reads them; set 'learner: both' (or comparisons) in the study file, or 'comparisons: 0'"
+        )
+    if config.comparisons == 0 and learner in ("comparisons", "both"):
+        raise ConfigError(
+            f"participation.comparisons: the study's learner is {learner}, which learns from comparisons; "
+            "set 'comparisons' to the questions each participant answers"
+        )
+    if config.demonstrations == 0 and learner in ("demonstrations", "both"):
+        raise ConfigError(
+            f"participation.demonstrations: the study's learner is {learner}, which learns from demonstrations; "
+            "set 'demonstrations' to at least 1"
+        )
     if mdp.n_states > MAX_APP_STATES:
         raise ConfigError(
             f"participation: the world has {mdp.n_states:,} states; the app plays worlds of up to {MAX_APP_STATES:,}"

@@ -5,12 +5,16 @@ served by ``prefeval serve`` under ``/participate/{study}`` (service.api.partici
 participant has one session: opened by the link (``open`` mode: the recruitment platform's id
 in the URL, one session per id; ``invited`` mode: a single-use link of ``create_invites``),
 held by the browser as an opaque secret of which only the SHA-256 is stored. The stages are
-consent, instructions, an optional practice episode (never stored), the demonstrations, and
-the completion code. Each demonstration episode is checked by the submit's own contract
+consent, instructions, an optional practice episode (never stored), the demonstrations, the
+comparison questions (where the study's learner reads comparisons), and the completion code.
+Each demonstration episode and each answer is checked by the submit's own contract
 (``service.inputs``, the study's ``SubmitContext``) and stored as it comes; with the last one
 the participant's set goes through ``submit_and_publish``, as ``POST /studies/{name}/batches``.
 
-Not built yet: the comparison stage (a study file with ``comparisons`` above 0 is refused).
+The comparison questions are the study's suggestions for the participant
+(``service.suggestions.ranked_pairs``: ranked by the disagreement of the ensemble of its current
+evaluation where it has one, else the cold start's seeded order), chosen once when the stage
+begins and kept in the session, each pair's sides in a seeded random order.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from sqlalchemy.orm import Session
 
 from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet
 from prefeval.errors import ConfigError, unknown_keys
-from prefeval.participation import MAX_DEMONSTRATIONS, MAX_STEP_MS, ParticipationConfig
+from prefeval.participation import CHOICES, MAX_COMPARISONS, MAX_DEMONSTRATIONS, MAX_STEP_MS, ParticipationConfig
 from service.errors import Conflict, Forbidden, NotFound, ServiceError
 from service.store.db import Database
 from service.store.models import Environment, Invite, ParticipationSession, Study, utcnow
@@ -254,6 +258,8 @@ def _state(found: AppStudy, row: ParticipationSession, *, spec, config, observab
         "instructions": app.instructions,
         "demonstrations": app.demonstrations,
         "episodes_done": len(row.episodes),
+        "comparisons": app.comparisons,
+        "comparisons_done": _answered(row),
         "condition": row.condition,
         "expires_at": row.expires_at.isoformat(timespec="seconds"),
         "world": world_view(spec, build_mdp(spec), observability=observability, known=config.get("known")),
@@ -333,21 +339,17 @@ def post_episode(
     anything is stored; the same episode sent again (a retry) changes nothing; another one under
     a number already taken is a Conflict, as is any episode of a finished session.
     """
-    from service.submission import submit_and_publish  # the queue's client: only a submit needs it
-
     episode, actions, times = check_episode(body)
     db = context.database
     with db.transaction() as session:
         found, row = _authenticated(session, study, secret)
-        if row.stage == "completion" and episode <= len(row.episodes) and row.episodes[episode - 1] == body:
-            return {"stage": row.stage, "episodes_done": len(row.episodes)}  # a retry of the last one
+        done = len(row.episodes)
+        if episode <= done and row.episodes[episode - 1] == body:
+            return {"stage": row.stage, "episodes_done": done}  # a retry (its answer was lost): nothing changes
         _refuse_finished(row)
         if row.stage != "demonstrations":
             raise Conflict(f"the session is at the {row.stage} stage: episodes come at the demonstrations stage")
-        done = len(row.episodes)
         if episode <= done:
-            if row.episodes[episode - 1] == body:
-                return {"stage": row.stage, "episodes_done": done}
             raise Conflict(f"episode {episode} is stored already, with other moves")
         if episode != done + 1:
             raise Conflict(f"episode {episode} came before episode {done + 1}")
@@ -359,28 +361,47 @@ def post_episode(
         _check(context, session, study, single, episode)
         _check_moves(session, found, actions, episode)
         row.episodes = episodes
-        last = len(episodes) == found.config.demonstrations
-        if not last:
+        if len(episodes) < found.config.demonstrations:
             return {"stage": row.stage, "episodes_done": len(episodes)}
-    # The last episode is stored; the set goes in as the API's batches do. Should that fail, the
-    # episodes stay, the stage stays demonstrations, and the last post may be sent again.
+        if found.config.comparisons:  # the questions come next; the set goes in with their last answer
+            row.stage = "comparisons"
+            return {"stage": row.stage, "episodes_done": len(episodes)}
+    stage = _submit(context, study=study, secret=secret, raw=raw, run_later=run_later)
+    return {"stage": stage, "episodes_done": episode}
+
+
+def _submit(context: Context, *, study: str, secret: str | None, raw: RawDemonstrationSet, run_later) -> str:
+    """The participant's whole set, its last part stored: in as the API's batches go. Should the
+    submit fail, what was stored stays, the stage stays, and the last post may be sent again."""
+    from service.submission import submit_and_publish  # the queue's client: only a submit needs it
+
     submitted = submit_and_publish(context, study=study, raw_sets=[raw], source="app", run_later=run_later)
-    with db.transaction() as session:
-        found, row = _authenticated(session, study, secret)
+    with context.database.transaction() as session:
+        _, row = _authenticated(session, study, secret)
         row.batch_id, row.stage = submitted.batch_id, "completion"
-        return {"stage": row.stage, "episodes_done": len(row.episodes)}
+        return row.stage
 
 
-def _check(context: Context, session: Session, study: str, raw: RawDemonstrationSet, episode: int) -> None:
+def _check(
+    context: Context, session: Session, study: str, raw: RawDemonstrationSet, episode: int = 0, query: int = 0
+) -> None:
+    """One episode's or one answer's part of the set, by the submit's contract: the schema, the
+    limits, the environment, with the learner that reads that part (the whole set meets the
+    study's learner when it is submitted)."""
+    from dataclasses import replace
+
     from service.inputs import check_demonstration_sets, check_limits  # as the submit: loaded with it
     from service.studies import submit_context  # torch: lazy
 
     try:
         check_limits([raw], settings=context.settings)
         check_demonstration_sets([raw], settings=context.settings)
-        submit_context(context.database, session, study).check([raw])
+        checker = submit_context(context.database, session, study)
+        replace(checker, learner="comparisons" if query else "demonstrations").check([raw])
     except DemonstrationError as exc:
         first = exc.problems[0]
+        if query:
+            raise ComparisonError(f"question {query}: {first.reason}", query=query) from None
         where = f"episode {episode}" + (f", step {first.step}" if first.step is not None else "")
         raise EpisodeError(f"{where}: {first.reason}", episode=episode, step=first.step) from None
 
@@ -413,17 +434,173 @@ def _study_world(session: Session, study_id: int) -> tuple[dict[str, Any], dict[
     return spec, config, observability
 
 
-def participant_set(row: ParticipationSession, episodes: list[dict[str, Any]]) -> RawDemonstrationSet:
-    """The participant's demonstration set: one trajectory per episode, the condition, the
-    completion code and each step's time (ms) in the metadata."""
+def participant_set(
+    row: ParticipationSession, episodes: list[dict[str, Any]], questions: list[dict[str, Any]] | None = None
+) -> RawDemonstrationSet:
+    """The participant's set: one trajectory per episode, one comparison per answered question
+    (``a`` the left trajectory, ``b`` the right), the condition, the completion code, each
+    step's time and each answer's time (ms) in the metadata."""
     metadata: dict[str, Any] = {"completion_code": row.completion_code, "source": "app"}
     if row.condition is not None:
         metadata["condition"] = row.condition
-    metadata["step_times_ms"] = [e["step_times_ms"] for e in episodes]
+    if episodes:
+        metadata["step_times_ms"] = [e["step_times_ms"] for e in episodes]
+    answered = [q for q in (row.comparisons if questions is None else questions) if q["choice"] is not None]
+    if answered:
+        metadata["comparison_times_ms"] = [q["time_ms"] for q in answered]
     return RawDemonstrationSet(
         participant=row.external_id, trajectories=tuple({"actions": e["actions"]} for e in episodes),
-        metadata=metadata,
+        comparisons=tuple(_comparison(q) for q in answered), metadata=metadata,
     )
+
+
+# --- the comparison stage ----------------------------------------------------------------------
+
+PREFERRED = {"left": "a", "right": "b", "equal": "equal"}
+"""A choice on the page as the set's comparison says it (``a`` is the left trajectory)."""
+
+
+class ComparisonError(ServiceError):
+    """A posted answer that cannot be used (422), naming the question."""
+
+    def __init__(self, message: str, *, query: int | None = None):
+        super().__init__(message)
+        self.query = query
+
+
+def _answered(row: ParticipationSession) -> int:
+    return sum(q["choice"] is not None for q in row.comparisons or [])
+
+
+def _comparison(question: dict[str, Any]) -> dict[str, Any]:
+    return {"a": question["left"], "b": question["right"], "preferred": PREFERRED[question["choice"]]}
+
+
+def next_comparison(context: Context, *, study: str, secret: str | None) -> dict[str, Any]:
+    """The next question of a session at the comparisons stage: its number, how many there are,
+    and the two trajectories (actions, and the states they go through from the start, for the
+    page to animate). The questions are chosen on the first call and kept: a reload, or another
+    call, gets the same ones."""
+    db = context.database
+    with db.reading() as session:
+        found, row = _authenticated(session, study, secret)
+        _at_comparisons(row)
+        questions, participant = list(row.comparisons), row.external_id
+        spec = _study_world(session, found.id)[0] if not questions else None
+    if not questions:  # chosen outside a transaction: ranking the pairs plans, and may take a second
+        chosen = choose_questions(context, study=study, participant=participant, spec=spec, n=found.config.comparisons)
+        with db.transaction() as session:
+            found, row = _authenticated(session, study, secret)
+            _at_comparisons(row)
+            if not row.comparisons:  # another call may have chosen them meanwhile: the same ones
+                row.comparisons = chosen
+            questions = list(row.comparisons)
+    done = sum(q["choice"] is not None for q in questions)
+    question = questions[done]
+    return {
+        "query": done + 1, "of": len(questions),
+        **{side: {**question[side], "states": question["states"][i]} for i, side in enumerate(("left", "right"))},
+    }
+
+
+def _at_comparisons(row: ParticipationSession) -> None:
+    _refuse_finished(row)
+    if row.stage != "comparisons":
+        raise Conflict(f"the session is at the {row.stage} stage: questions come at the comparisons stage")
+
+
+def choose_questions(
+    context: Context, *, study: str, participant: str, spec: dict[str, Any] | None, n: int
+) -> list[dict[str, Any]]:
+    """The study's ``n`` suggestions for ``participant`` (``ranked_pairs``), as the session keeps
+    them: each side's trajectory and states, the sides in a seeded order (the ranking puts the
+    rollouts of some policies first in a pair: never always on the same side)."""
+    from service.studies import build_mdp  # torch: lazy, so that reading sessions never loads it
+    from service.suggestions import ranked_pairs
+
+    assert spec is not None
+    mdp = build_mdp(spec)
+    pairs = ranked_pairs(context.database, study=study, participant=participant, n=n)["suggestions"]
+    if not pairs:
+        raise Conflict("the study's world has no two different trajectories to compare")
+    questions = []
+    for i, pair in enumerate(pairs):
+        flip = hashlib.sha256(f"{study}:{participant}:{i}".encode()).digest()[0] & 1
+        left, right = (pair["b"], pair["a"]) if flip else (pair["a"], pair["b"])
+        questions.append({
+            "left": left, "right": right, "states": [_walk(mdp, t) for t in (left, right)],
+            "choice": None, "time_ms": None,
+        })
+    return questions
+
+
+def _walk(mdp: TabularMDP, trajectory: dict[str, Any]) -> list[int]:
+    """The states a trajectory of a deterministic world (check_playable) goes through, from its
+    start; a move into a wall stays, as the world has it (the page only shows it)."""
+    s = int(np.flatnonzero(mdp.start > 0)[0])
+    states = [s]
+    for name in trajectory["actions"]:
+        a = mdp.action_names.index(name)
+        s = int(mdp.successors[s, int(np.argmax(mdp.probabilities[s, a]))])
+        states.append(s)
+    return states
+
+
+def check_answer(body: Any) -> tuple[int, str, int]:
+    """(question number, choice, time in ms) of a posted answer; ComparisonError naming the field."""
+    keys = ("query", "choice", "time_ms")
+    if not isinstance(body, dict):
+        raise ComparisonError("the body must be a JSON object with 'query', 'choice' and 'time_ms'")
+    if set(body) != set(keys):
+        unknown = set(body) - set(keys)
+        raise ComparisonError(
+            unknown_keys(unknown, keys) if unknown else f"the answer needs {', '.join(repr(k) for k in keys)}"
+        )
+    query, choice, ms = body["query"], body["choice"], body["time_ms"]
+    if isinstance(query, bool) or not isinstance(query, int) or not 1 <= query <= MAX_COMPARISONS:
+        raise ComparisonError(f"'query' must be the question's number, from 1, got {query!r}")
+    if choice not in CHOICES:
+        raise ComparisonError(f"question {query}: 'choice' must be one of {', '.join(CHOICES)}", query=query)
+    if isinstance(ms, bool) or not isinstance(ms, int) or not 0 <= ms <= MAX_STEP_MS:
+        raise ComparisonError(
+            f"question {query}: 'time_ms' must be whole milliseconds from 0 to {MAX_STEP_MS}", query=query
+        )
+    return query, choice, ms
+
+
+def answer_comparison(
+    context: Context, *, study: str, secret: str | None, body: Any, run_later=None
+) -> dict[str, Any]:
+    """Store one answer; with the last, submit the participant's set (demonstrations and
+    comparisons). Only the next question can be answered; the same answer sent again (a retry)
+    changes nothing, another answer to an answered question is a Conflict, as is any answer of
+    a finished session."""
+    query, choice, ms = check_answer(body)
+    with context.database.transaction() as session:
+        _, row = _authenticated(session, study, secret)
+        questions = [dict(q) for q in row.comparisons or []]
+        done = sum(q["choice"] is not None for q in questions)
+        if query <= done:
+            if questions[query - 1]["choice"] == choice:
+                return {"stage": row.stage, "comparisons_done": done}  # a retry: nothing changes
+            raise Conflict(f"question {query} is answered already, with another choice")
+        _at_comparisons(row)
+        if not questions:
+            raise Conflict("no question has been shown yet: ask for it first (GET .../api/comparison)")
+        if query != done + 1:
+            raise Conflict(f"question {query} came before question {done + 1}")
+        questions[query - 1].update(choice=choice, time_ms=ms)
+        raw = participant_set(row, row.episodes, questions)
+        single = RawDemonstrationSet(
+            participant=raw.participant, trajectories=(), comparisons=(_comparison(questions[query - 1]),),
+            metadata=raw.metadata,
+        )
+        _check(context, session, study, single, query=query)
+        row.comparisons = questions
+        if query < len(questions):
+            return {"stage": row.stage, "comparisons_done": query}
+    stage = _submit(context, study=study, secret=secret, raw=raw, run_later=run_later)
+    return {"stage": stage, "comparisons_done": query}
 
 
 def finish(db: Database, *, study: str, secret: str | None) -> dict[str, Any]:
@@ -467,6 +644,6 @@ def participation_link(config: dict[str, Any] | ParticipationConfig, *, study: s
 
 
 __all__ = [
-    "ParticipationConfig", "advance", "create_invites", "finish", "open_session", "participation_link",
-    "post_episode", "session_state", "world_view",
+    "ParticipationConfig", "advance", "answer_comparison", "create_invites", "finish", "next_comparison",
+    "open_session", "participation_link", "post_episode", "session_state", "world_view",
 ]

@@ -141,8 +141,9 @@ def parse_study(
         config.check_environment(spec)
         participation = None
         if "participation" in data:
-            participation = parse_participation(data["participation"]).to_dict()
-            check_playable(mdp, learner=config.learner)
+            section = parse_participation(data["participation"])
+            check_playable(mdp, learner=config.learner, config=section)
+            participation = section.to_dict()
     except LimitExceeded as exc:
         raise LimitExceeded(f"{source}: {exc}") from None
     except (SpecError, ConfigError) as exc:

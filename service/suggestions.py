@@ -34,6 +34,12 @@ def participant_suggestions(
         raise LimitExceeded(
             f"n must lie between 1 and {settings.max_suggestions} ({settings.ENVIRONMENT['max_suggestions']}), got {n}"
         )
+    return ranked_pairs(db, study=study, participant=participant, n=n)
+
+
+def ranked_pairs(db: Database, *, study: str, participant: str, n: int) -> dict[str, Any]:
+    """``participant_suggestions`` without the API's limit on ``n``: the study app asks for its
+    study file's ``comparisons`` at once."""
     with db.reading() as session:
         row = get_study(session, study)
         if row.solution is None:

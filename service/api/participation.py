@@ -5,7 +5,8 @@ service/app/static) and opens the participant's session from the link; the brows
 session's secret in a cookie that is HttpOnly, SameSite=Strict, Secure over https, scoped to
 ``/participate/{study}`` and expiring with the session. No token of the researcher's ever
 reaches a browser. The page's calls are under ``/participate/{study}/api/``: ``state``,
-``consent``, ``advance``, ``episodes``, ``finish``. A study without a ``participation:``
+``consent``, ``advance``, ``episodes``, ``comparison`` (the next question), ``comparisons``
+(an answer), ``finish``. A study without a ``participation:``
 section has no app: its routes are 404. The routes stay out of the OpenAPI document: they are
 the participant's, not a client's.
 
@@ -29,11 +30,14 @@ from starlette.concurrency import run_in_threadpool
 
 from service.api.common import HTTPFailure, context_of, db_of, json_body
 from service.participation import (
+    ComparisonError,
     EpisodeError,
     Unauthenticated,
     advance,
+    answer_comparison,
     app_study,
     finish,
+    next_comparison,
     open_session,
     post_episode,
     session_state,
@@ -116,6 +120,8 @@ def _answer(call, *args, **kwargs) -> Any:
         raise HTTPFailure(
             422, str(exc), [{"reason": str(exc), "episode": exc.episode, "step": exc.step}], headers=HEADERS
         ) from None
+    except ComparisonError as exc:
+        raise HTTPFailure(422, str(exc), [{"reason": str(exc), "query": exc.query}], headers=HEADERS) from None
 
 
 def _json(data: Any, status: int = 200) -> JSONResponse:
@@ -200,13 +206,35 @@ async def advance_stage(study: str, request: Request) -> JSONResponse:
 @router.post("/participate/{study}/api/episodes")
 async def episodes(study: str, request: Request, background: BackgroundTasks) -> JSONResponse:
     """One finished demonstration episode: {"episode": n, "actions": [...], "step_times_ms": [...]}."""
+    return await _post_part(post_episode, study, request, background)
+
+
+async def _post_part(call, study: str, request: Request, background: BackgroundTasks) -> JSONResponse:
+    """A part of the participant's set (an episode, an answer): with the last, the set is
+    submitted, its jobs run after the response where they run in this process."""
     _limit(request)
     body = await _body(request)
     done = await run_in_threadpool(
-        _answer, post_episode, context_of(request), study=study, secret=_secret(request), body=body,
+        _answer, call, context_of(request), study=study, secret=_secret(request), body=body,
         run_later=background.add_task,
     )
     return _json(done)
+
+
+@router.get("/participate/{study}/api/comparison")
+def comparison(study: str, request: Request) -> JSONResponse:
+    """The next comparison question: {"query": n, "of": K, "left": {...}, "right": {...}}, each side
+    a trajectory's actions and the states it goes through. A plain ``def``: choosing the
+    questions plans (the thread pool, off the event loop)."""
+    _limit(request)
+    return _json(_answer(next_comparison, context_of(request), study=study, secret=_secret(request)))
+
+
+@router.post("/participate/{study}/api/comparisons")
+async def comparisons(study: str, request: Request, background: BackgroundTasks) -> JSONResponse:
+    """One answer: {"query": n, "choice": "left" | "right" | "equal", "time_ms": ms}; with the last,
+    the set is submitted."""
+    return await _post_part(answer_comparison, study, request, background)
 
 
 @router.post("/participate/{study}/api/finish")

@@ -422,10 +422,13 @@ class ParticipationSession(Base):
     invite_id: Mapped[int | None] = mapped_column(ForeignKey("invites.id", ondelete="CASCADE"), unique=True)
     condition: Mapped[str | None] = mapped_column(String(200))
     stage: Mapped[str] = mapped_column(String(20))
-    """consent | instructions | practice | demonstrations | completion (PARTICIPATION_STAGES)."""
+    """consent | instructions | practice | demonstrations | comparisons | completion (participation.STAGES)."""
     episodes: Mapped[list[Any]] = mapped_column(default=list)
+    comparisons: Mapped[list[Any]] = mapped_column(default=list, server_default="[]")
+    """The comparison questions, chosen when the stage begins (``left``, ``right``: trajectories,
+    ``states``: each one's states for the page), each with its ``choice`` and ``time_ms`` once answered."""
     batch_id: Mapped[str | None] = mapped_column(String(36))
-    """The batch the participant's set went in with, once every demonstration came."""
+    """The batch the participant's set went in with, once every demonstration and answer came."""
     completion_code: Mapped[str] = mapped_column(String(32))
     abandoned: Mapped[bool] = mapped_column(Boolean, default=False, server_default="0")
     """Expired before it finished; its episodes are kept."""

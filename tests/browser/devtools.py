@@ -13,7 +13,7 @@ import tempfile
 import time
 from typing import Any
 
-KEY_CODES = {"ArrowUp": 38, "ArrowDown": 40, "ArrowLeft": 37, "ArrowRight": 39, ".": 190}
+KEY_CODES = {"ArrowUp": 38, "ArrowDown": 40, "ArrowLeft": 37, "ArrowRight": 39, ".": 190, "=": 187}
 
 
 class DevTools:

@@ -66,7 +66,7 @@ def stored(api) -> dict[str, int]:
 def test_the_section_is_checked_with_the_key_it_is_closest_to():
     with pytest.raises(StudyFileError, match="'demonstration' \\(did you mean 'demonstrations'\\?\\)"):
         parse_study({**study_data(), "participation": {**APP, "demonstration": 2}}, base_dir=THESIS)
-    with pytest.raises(StudyFileError, match="comparisons in the app are not built yet"):
+    with pytest.raises(StudyFileError, match="learner is demonstrations, which never reads them"):
         parse_study(study_data(comparisons=3), base_dir=THESIS)
     with pytest.raises(StudyFileError, match="id_parameter"):
         parse_study(study_data(id_parameter=None), base_dir=THESIS)
@@ -251,3 +251,85 @@ def test_the_researcher_sees_the_link_the_sessions_and_writes_invitations(api, t
     secret = rows[2].split("?invite=")[1]
     api.cookies.clear()
     assert "set-cookie" in api.get("/participate/by-invitation", params={"invite": secret}).headers
+
+
+def comparison_study(api, name: str = "cmp-study", learner: str = "both", **participation) -> None:
+    data = study_data(name, **{"practice": False, "demonstrations": 1, "comparisons": 3, **participation})
+    data.update(learner=learner, seed_ensemble=1, comparisons={"ensemble": 2, "iterations": 20})  # a quick verdict
+    create_study(api.db, parse_study(data, base_dir=THESIS))
+
+
+def test_the_comparison_stage_goes_with_a_learner_that_reads_comparisons():
+    both = {**study_data(comparisons=0), "learner": "both"}
+    with pytest.raises(StudyFileError, match="learner is both, which learns from comparisons"):
+        parse_study(both, base_dir=THESIS)
+    with pytest.raises(StudyFileError, match="learner is both, which learns from demonstrations"):
+        parse_study({**study_data(comparisons=2, demonstrations=0), "learner": "both"}, base_dir=THESIS)
+    with pytest.raises(StudyFileError, match="both 0"):
+        parse_study(study_data(demonstrations=0), base_dir=THESIS)
+    only = parse_study({**study_data(comparisons=2, demonstrations=0), "learner": "comparisons"}, base_dir=THESIS)
+    assert parse_participation(only.participation).stages == (
+        "consent", "instructions", "practice", "comparisons", "completion"
+    )
+
+
+def test_a_participant_answers_the_suggested_questions_and_the_set_carries_them(api):
+    from service.suggestions import ranked_pairs
+
+    comparison_study(api)
+    opened(api, "cmp-study")
+    assert post(api, "consent", {"accept": True}, "cmp-study").json() == {"stage": "instructions"}
+    assert post(api, "advance", {"done": "instructions"}, "cmp-study").json() == {"stage": "demonstrations"}
+    assert api.get("/participate/cmp-study/api/comparison").status_code == 409  # not yet
+    assert post(api, "episodes", episode(1), "cmp-study").json() == {"stage": "comparisons", "episodes_done": 1}
+    assert stored(api)["sets"] == 0  # the set waits for the answers
+    assert post(api, "comparisons", {"query": 1, "choice": "left", "time_ms": 5}, "cmp-study").status_code == 409
+    first = api.get("/participate/cmp-study/api/comparison").json()
+    assert api.get("/participate/cmp-study/api/comparison").json() == first  # kept: a reload sees the same
+    world = api.get("/participate/cmp-study/api/state").json()["world"]
+    assert first["query"] == 1 and first["of"] == 3
+    for side in ("left", "right"):  # each side's states follow its actions through the page's world
+        states, actions = first[side]["states"], first[side]["actions"]
+        assert states[0] == world["start"] and len(states) == len(actions) + 1
+        for s, name, t in zip(states, actions, states[1:]):
+            assert world["next"][s][world["actions"].index(name)] in (t, -1)
+    suggested = ranked_pairs(api.db, study="cmp-study", participant="p1", n=3)["suggestions"]
+    pair = {tuple(first[side]["actions"]) for side in ("left", "right")}
+    assert pair == {tuple(suggested[0][k]["actions"]) for k in ("a", "b")}
+
+    for body in (
+        {"query": 1, "choice": "up", "time_ms": 5},
+        {"query": 1, "choice": "left"},
+        {"query": 1, "choice": "left", "time_ms": -1},
+        {"query": 1, "choice": "left", "time_ms": 5, "preferred": "a"},
+        {"query": "1", "choice": "left", "time_ms": 5},
+    ):
+        assert post(api, "comparisons", body, "cmp-study").status_code == 422, body
+    assert post(api, "comparisons", {"query": 2, "choice": "left", "time_ms": 5}, "cmp-study").status_code == 409
+    answers = ["left", "equal", "right"]
+    shown = []
+    for n, choice in enumerate(answers, start=1):
+        question = api.get("/participate/cmp-study/api/comparison").json()
+        assert question["query"] == n
+        shown.append((question["left"]["actions"], question["right"]["actions"]))
+        body = {"query": n, "choice": choice, "time_ms": 100 * n}
+        assert post(api, "comparisons", body, "cmp-study").json()["comparisons_done"] == n
+        if n == 1:
+            assert post(api, "comparisons", body, "cmp-study").status_code == 200  # a retry
+            other = {**body, "choice": "right"}
+            assert post(api, "comparisons", other, "cmp-study").status_code == 409
+            assert api.get("/participate/cmp-study/api/state").json()["comparisons_done"] == 1
+    assert api.get("/participate/cmp-study/api/state").json()["stage"] == "completion"
+    with api.db.reading() as session:
+        content = session.scalar(select(DemonstrationSetRow.content))
+    assert content["trajectories"] == [{"actions": P01}]
+    assert content["comparisons"] == [
+        {"a": {"actions": left}, "b": {"actions": right}, "preferred": {"left": "a", "right": "b", "equal": "equal"}[c]}
+        for (left, right), c in zip(shown, answers)
+    ]
+    assert content["metadata"]["comparison_times_ms"] == [100, 200, 300]
+    # Finished: no question, no other answer, one set.
+    assert api.get("/participate/cmp-study/api/comparison").status_code == 409
+    assert post(api, "comparisons", {"query": 3, "choice": "left", "time_ms": 1}, "cmp-study").status_code == 409
+    assert post(api, "comparisons", {"query": 4, "choice": "left", "time_ms": 1}, "cmp-study").status_code == 409
+    assert stored(api)["sets"] == 1

@@ -53,6 +53,8 @@
       start(true);
     } else if (stage === "demonstrations") {
       start(false);
+    } else if (stage === "comparisons") {
+      compare();
     } else if (stage === "completion") {
       completion();
     }
@@ -117,10 +119,19 @@
       return;
     }
     const here = grid.cells[s];
+    const box = $("grid");
+    paintGrid(box, grid, s);
+    const carrying = grid.in_hand.includes(s) ? ", carrying a coin" : "";
+    box.setAttribute("aria-label", "the map; you are at row " + (here[0] + 1) + ", column " + (here[1] + 1) + carrying);
+    $("where").textContent = "Row " + (here[0] + 1) + ", column " + (here[1] + 1) + carrying + ".";
+  }
+
+  // The map in state s, drawn into box: walls, base, the coins still there, the agent.
+  function paintGrid(box, grid, s) {
+    const here = grid.cells[s];
     const remaining = grid.remaining[s];
     const coins = new Map();
     grid.coins.forEach((coin, i) => { if (remaining[i]) coins.set(coin.cell[0] + "," + coin.cell[1], coin); });
-    const box = $("grid");
     box.style.gridTemplateColumns = "repeat(" + grid.cols + ", minmax(2.5rem, 4rem))";
     box.replaceChildren();
     for (let r = 0; r < grid.rows; r++) {
@@ -136,9 +147,87 @@
         box.append(cell);
       }
     }
-    const carrying = grid.in_hand.includes(s) ? ", carrying a coin" : "";
-    box.setAttribute("aria-label", "the map; you are at row " + (here[0] + 1) + ", column " + (here[1] + 1) + carrying);
-    $("where").textContent = "Row " + (here[0] + 1) + ", column " + (here[1] + 1) + carrying + ".";
+  }
+
+  // --- the comparison stage: two trajectories animated side by side, left / right / equal ---
+  const CHOICE_KEYS = { ArrowLeft: "left", ArrowRight: "right", "=": "equal" };
+  const STEP_MS = 700;
+  let question = null; // {query, of, left, right, shown, t, timer, busy}
+
+  async function compare() {
+    let next;
+    try {
+      next = await call("comparison");
+    } catch (error) {
+      say(error.message);
+      return;
+    }
+    if (question && question.timer) clearInterval(question.timer);
+    question = { ...next, shown: performance.now(), t: 0, timer: null, busy: false };
+    document.body.dataset.query = String(next.query);
+    $("compare-title").textContent = "Question " + next.query + " of " + next.of;
+    for (const side of ["left", "right"]) {
+      $("moves-" + side).textContent = "Moves: " + (question[side].actions.join(", ") || "none") + ".";
+      $("moves-" + side).dataset.actions = question[side].actions.join(",");
+    }
+    for (const button of document.querySelectorAll("#choices button")) button.disabled = false;
+    show("compare");
+    replay();
+  }
+
+  function replay() {
+    if (!question) return;
+    if (question.timer) clearInterval(question.timer);
+    question.t = 0;
+    paintPair();
+    const steps = Math.max(question.left.states.length, question.right.states.length);
+    question.timer = setInterval(() => {
+      question.t = question.t + 1 >= steps + 2 ? 0 : question.t + 1; // hold the end two beats, then again
+      paintPair();
+    }, STEP_MS);
+  }
+
+  function paintPair() {
+    const grid = state.world.grid;
+    for (const side of ["left", "right"]) {
+      const states = question[side].states;
+      const s = states[Math.min(question.t, states.length - 1)];
+      const box = $("board-" + side);
+      if (grid) {
+        paintGrid(box, grid, s);
+        const here = grid.cells[s];
+        box.setAttribute("aria-label", "the " + side + " map, at row " + (here[0] + 1) + ", column " + (here[1] + 1));
+      } else {
+        box.textContent = "State " + s;
+      }
+    }
+    const shown = Math.min(question.t, Math.max(question.left.states.length, question.right.states.length) - 1);
+    $("compare-step").textContent = "Step " + shown;
+  }
+
+  async function choose(choice) {
+    if (!question || question.busy) return;
+    question.busy = true;
+    for (const button of document.querySelectorAll("#choices button")) button.disabled = true;
+    const body = { query: question.query, choice, time_ms: Math.max(0, Math.round(performance.now() - question.shown)) };
+    try {
+      const done = await call("comparisons", body);
+      clearInterval(question.timer);
+      say("Answer " + body.query + " saved.");
+      if (done.stage === "comparisons") { await compare(); } else { question = null; await load(); }
+    } catch (error) {
+      question.busy = false;
+      for (const button of document.querySelectorAll("#choices button")) button.disabled = false;
+      say("Answer " + body.query + " was not saved: " + error.message);
+    }
+  }
+
+  function compareKeys(event) {
+    if ($("compare").hidden || !question) return;
+    const choice = CHOICE_KEYS[event.key];
+    if (choice === undefined) return;
+    event.preventDefault();
+    choose(choice);
   }
 
   function act(a) {
@@ -199,6 +288,11 @@
     event.preventDefault();
     act(a);
   });
+  document.addEventListener("keydown", compareKeys);
+  for (const button of document.querySelectorAll("#choices button[data-choice]")) {
+    button.addEventListener("click", () => choose(button.dataset.choice));
+  }
+  $("replay").addEventListener("click", replay);
   $("accept").addEventListener("click", () => step("consent", { accept: true }));
   $("instructions-done").addEventListener("click", () => step("advance", { done: "instructions" }));
   load();
