@@ -73,3 +73,13 @@ def chromium() -> Chromium:
             pytest.fail(message + " (CI must install it: see .ci/run)")
         pytest.skip(message)
     return Chromium(binary)
+
+
+@pytest.fixture
+def browser(chromium):
+    """A headless chromium driven over the DevTools pipe (tests/browser/devtools.py)."""
+    from tests.browser.devtools import DevTools
+
+    tools = DevTools(chromium.binary)
+    yield tools
+    tools.close()

@@ -12,18 +12,10 @@ from sqlalchemy import select
 
 from service.store.models import EvaluationRow, ParticipationSession
 from service.studies import create_study, parse_study
-from tests.browser.devtools import DevTools
 from tests.samples import ROOT, STUDY_FILE, THESIS, THESIS_SETS, make_settings, serving
 
 P01 = THESIS_SETS[0]["trajectories"][0]["actions"]
 KEYS = {"Up": "ArrowUp", "Down": "ArrowDown", "Left": "ArrowLeft", "Right": "ArrowRight", "Stay": "."}
-
-
-@pytest.fixture
-def browser(chromium):
-    tools = DevTools(chromium.binary)
-    yield tools
-    tools.close()
 
 
 def test_p01_plays_through_the_page_with_a_reload(browser, tmp_path, templates):
