@@ -351,6 +351,38 @@ def participant_withdraw(name: str, participant_id: str, reason: str) -> None:
     _echo_outcome(f"participant {participant_id} of study {name}", "withdrawn", outcome)
 
 
+@participant.command("sessions")
+@click.argument("name")
+@click.option("--json", "as_json", is_flag=True, help="One JSON object a line, with each session's episodes as posted.")
+def participant_sessions(name: str, as_json: bool) -> None:
+    """The study app's sessions of study NAME: each participant, where they stand (in progress,
+    finished, abandoned), their episodes and their completion code once their set is in.
+
+    An abandoned session (past its expiry, unfinished) never submitted a set: its episodes are
+    kept here (--json shows them), not in 'results'.
+
+    \b
+    Example:
+      prefeval participant sessions pilot
+    """
+    from service.participation import mark_abandoned, session_rows  # lazy: `prefeval --help` stays fast
+
+    db = _database()
+    mark_abandoned(db, study=name)
+    rows = session_rows(db, study=name)
+    if as_json:
+        for row in rows:
+            click.echo(json.dumps(row))
+        return
+    if not rows:
+        click.echo(f"study {name}: no app session yet", err=True)
+        return
+    shown = [{**row, "condition": row["condition"] or "-", "batch": row["batch"] or "-",
+              "completion_code": row["completion_code"] or "-"} for row in rows]
+    print_table(shown, ["participant", "state", "stage", "episodes_done", "condition", "completion_code",
+                        "started_at", "expires_at", "batch"])
+
+
 @participant.command("exclude")
 @click.argument("name")
 @click.argument("participant_id", metavar="[PARTICIPANT]", required=False)
@@ -762,9 +794,12 @@ def status(name: str, as_json: bool) -> None:
     Example:
       prefeval status thesis-sample
     """
-    from service.read.queries import study_status  # lazy: `prefeval --help` stays fast
+    from service.participation import mark_abandoned  # lazy: `prefeval --help` stays fast
+    from service.read.queries import study_status  # lazy: as above
 
-    info = study_status(_database(), study=name, workers_log=not _settings().embedded)
+    db = _database()
+    mark_abandoned(db, study=name)  # the study app's expired sessions, flagged as the workers' sweep does
+    info = study_status(db, study=name, workers_log=not _settings().embedded)
     if as_json:
         click.echo(json.dumps(info))
         return

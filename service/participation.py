@@ -18,13 +18,14 @@ from __future__ import annotations
 import hashlib
 import json
 import secrets
+from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import timedelta
 from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import CursorResult, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -42,6 +43,10 @@ if TYPE_CHECKING:
 
 class Unauthenticated(ServiceError):
     """No session credential, or a wrong or expired one: 401 (service.api.participation)."""
+
+
+class Expired(Unauthenticated):
+    """The session's time ran out before it finished: it is abandoned (``mark_abandoned``)."""
 
 
 # --- what the page is sent of the world ------------------------------------------------------------
@@ -228,8 +233,8 @@ def _authenticated(session: Session, study: str, secret: str | None) -> tuple[Ap
         raise Unauthenticated("this session is not known: open the study's link again")
     if row.study_id != found.id:
         raise Forbidden("this session belongs to another study")
-    if row.finished_at is None and row.expires_at <= utcnow():  # counted abandoned (session_counts)
-        raise Unauthenticated("this session has expired")
+    if not _done(row) and row.expires_at <= utcnow():  # abandoned (mark_abandoned, session_counts)
+        raise Expired("this session has expired")
     return found, row
 
 
@@ -285,8 +290,13 @@ def advance(db: Database, *, study: str, secret: str | None, done: str) -> str:
         return row.stage
 
 
+def _done(row: ParticipationSession) -> bool:
+    """The set is in (the completion stage) or the session closed: never abandoned."""
+    return row.finished_at is not None or row.stage == "completion"
+
+
 def _refuse_finished(row: ParticipationSession) -> None:
-    if row.finished_at is not None or row.stage == "completion":
+    if _done(row):
         raise Conflict("this session is finished: it takes nothing more")
 
 
@@ -438,6 +448,144 @@ def finish(db: Database, *, study: str, secret: str | None) -> dict[str, Any]:
         return {"code": row.completion_code, "url": completion_url(found.config, row.completion_code)}
 
 
+# --- the link: what opening the page does ------------------------------------------------------
+
+class RefusedLink(ServiceError):
+    """A link that opens nothing here; the page says why in words (service.api.participation)."""
+
+    def __init__(self, status: int, title: str, message: str):
+        super().__init__(message)
+        self.status, self.title = status, title
+
+
+USED_LINK = (
+    "This link has opened its session already, in another browser, and each link opens one session. "
+    "If you finished the study there, your completion code was shown on its last page. "
+    "If you think this is a mistake, contact the researcher."
+)
+
+
+def enter(
+    db: Database, *, study: str, params: Mapping[str, str], secret: str | None
+) -> tuple[AppStudy, str | None]:
+    """What opening the page's link does: (the study, the new session's secret for the cookie),
+    or (the study, None) where this browser holds the link's session already (a reload).
+
+    Everything else is a RefusedLink: no study app here (404), a link without the participant's
+    id or invitation and no session in this browser (400), a forged invitation (403), a link
+    whose session another browser holds or finished (409), a session past its expiry (410:
+    marked abandoned). A session credential never stands for another participant than its
+    link's: a browser holding p1's session that opens p2's used link is refused, not shown p1's.
+    """
+    try:
+        with db.reading() as session:
+            found = app_study(session, study)
+    except NotFound:
+        raise RefusedLink(
+            404, "No study here", f"There is no study {study!r} to take part in at this address: check the link."
+        ) from None
+    config = found.config
+    external_id = params.get(config.id_parameter) if config.id_parameter else None
+    invite = params.get("invite") if config.mode == "invited" else None
+    link = bool(external_id or invite)
+    if link:
+        try:
+            new = open_session(db, study=study, external_id=external_id, invite=invite)
+        except (Forbidden, Unauthenticated) as exc:
+            raise RefusedLink(403, "This link is not valid", f"{str(exc).capitalize()}.") from None
+        if new is not None:
+            return found, new
+    elif not secret:
+        wanted = (
+            "your personal invitation link" if config.mode == "invited"
+            else f"the link with your participant id (the URL parameter {config.id_parameter})"
+        )
+        raise RefusedLink(
+            400, "This link is incomplete",
+            f"This study is opened with {wanted}: open the link the recruitment site gave you.",
+        )
+    holder = _holder(db, found, secret)
+    if holder is None and not link:
+        raise RefusedLink(400, "No session in this browser", "Open the link the recruitment site gave you again.")
+    if link and holder != _link_participant(db, found, external_id, invite):
+        raise RefusedLink(409, "This link was used already", USED_LINK)
+    return found, None
+
+
+def _holder(db: Database, found: AppStudy, secret: str | None) -> str | None:
+    """The participant whose session this browser's credential is (None: none, or unknown)."""
+    if not secret:
+        return None
+    try:
+        with db.transaction() as session:
+            return _authenticated(session, found.name, secret)[1].external_id
+    except Expired:
+        mark_abandoned(db, study=found.name)
+        raise RefusedLink(
+            410, "This session has expired",
+            "The time for this study ran out before it was finished. The episodes you played are kept; "
+            "contact the researcher if you want to go on.",
+        ) from None
+    except Forbidden:
+        raise RefusedLink(403, "This link is not valid", "This browser's session belongs to another study.") from None
+    except Unauthenticated:
+        return None
+
+
+def _link_participant(db: Database, found: AppStudy, external_id: str | None, invite: str | None) -> str | None:
+    """The participant a link names: its id (open mode) or its invitation's label."""
+    if found.config.mode == "open":
+        return external_id
+    with db.reading() as session:
+        return session.scalar(
+            select(Invite.label).where(Invite.study_id == found.id, Invite.secret_hash == _hash(invite or ""))
+        )
+
+
+def mark_abandoned(db: Database, *, study: str | None = None) -> int:
+    """Flag the sessions past their expiry that never finished (of one study, or all); returns
+    how many were flagged now. Their episodes stay. Called by each worker's sweep, by ``prefeval
+    status`` and ``prefeval participant sessions``, and when an expired session comes back."""
+    query = (
+        update(ParticipationSession)
+        .where(
+            ParticipationSession.abandoned.is_(False), ParticipationSession.finished_at.is_(None),
+            ParticipationSession.stage != "completion", ParticipationSession.expires_at <= utcnow(),
+        )
+        .values(abandoned=True)
+        .execution_options(synchronize_session=False)
+    )
+    if study is not None:
+        of_study = select(Study.id).where(Study.name == study).scalar_subquery()
+        query = query.where(ParticipationSession.study_id == of_study)
+    with db.transaction() as session:
+        result: CursorResult = session.execute(query)  # type: ignore[assignment]
+        return result.rowcount or 0
+
+
+def session_rows(db: Database, *, study: str) -> list[dict[str, Any]]:
+    """Each app session of a study, oldest first: the participant, where it stands (in progress,
+    finished, abandoned), its episodes as posted, and its completion code once its set is in."""
+    with db.reading() as session:
+        found = app_study(session, study)
+        rows = session.scalars(
+            select(ParticipationSession).where(ParticipationSession.study_id == found.id)
+            .order_by(ParticipationSession.id)
+        ).all()
+        return [
+            {
+                "participant": row.external_id,
+                "state": "finished" if _done(row) else "abandoned" if row.abandoned else "in progress",
+                "stage": row.stage, "condition": row.condition, "episodes_done": len(row.episodes),
+                "batch": row.batch_id, "completion_code": row.completion_code if _done(row) else None,
+                "started_at": row.created_at.isoformat(timespec="seconds"),
+                "expires_at": row.expires_at.isoformat(timespec="seconds"),
+                "episodes": list(row.episodes),
+            }
+            for row in rows
+        ]
+
+
 # --- the researcher's side -----------------------------------------------------------------------
 
 def create_invites(db: Database, *, study: str, n: int) -> list[tuple[str, str]]:
@@ -467,6 +615,6 @@ def participation_link(config: dict[str, Any] | ParticipationConfig, *, study: s
 
 
 __all__ = [
-    "ParticipationConfig", "advance", "create_invites", "finish", "open_session", "participation_link",
-    "post_episode", "session_state", "world_view",
+    "ParticipationConfig", "RefusedLink", "advance", "create_invites", "enter", "finish", "mark_abandoned",
+    "open_session", "participation_link", "post_episode", "session_rows", "session_state", "world_view",
 ]

@@ -163,6 +163,13 @@ class Settings(BaseSettings):
     """The largest ``seed_ensemble`` a study may set (at most the science core's 32)."""
     max_steps_per_set: int = _env("PREFEVAL_MAX_STEPS_PER_SET", default=1_000_000, ge=1)
     """Steps of one participant's set: every trajectory's and both sides of every comparison."""
+    app_session_calls: int = _env("PREFEVAL_APP_SESSION_CALLS", default=300, ge=1)
+    """Calls one participant's session of the study app may make in 10 minutes (a page makes a
+    few per episode); past it 429 with ``Retry-After``. Counted in each API process."""
+    app_address_calls: int = _env("PREFEVAL_APP_ADDRESS_CALLS", default=3000, ge=1)
+    """Study-app calls from one address in 10 minutes (a lab's participants may share one)."""
+    app_new_sessions: int = _env("PREFEVAL_APP_NEW_SESSIONS", default=100, ge=1)
+    """Study-app links opened from one address in an hour (each may open a session)."""
     job_time_limit_seconds: float = _env("PREFEVAL_JOB_TIME_LIMIT_SECONDS", default=3600.0, gt=0, allow_inf_nan=False)
     """Wall time one chunk of jobs may take; past it the job fails with that reason."""
     inline_solve_states: int = _env("PREFEVAL_INLINE_SOLVE_STATES", default=20_000, ge=1)

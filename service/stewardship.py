@@ -1,9 +1,10 @@
 """Removing and setting aside a study's data: withdrawal, exclusion, archiving, deletion.
 
-- ``withdraw_participant``: a participant who withdraws consent. Their sets, jobs and
-  evaluations are deleted from SQL, their MLflow runs (and the study's report run, which lists
-  every participant) from MLflow, and an audit row keeps who, when, why, the study and an
-  opaque hash of the participant id: no id, no metadata.
+- ``withdraw_participant``: a participant who withdraws consent. Their sets, jobs,
+  evaluations and study-app session (with its episodes) are deleted from SQL, their MLflow
+  runs (and the study's report run, which lists every participant) from MLflow, and an audit
+  row keeps who, when, why, the study and an opaque hash of the participant id: no id, no
+  metadata.
 - ``exclude`` / ``include``: a participant or a batch left out of the analysis (the report's
   groups and statistics, the summary) without deleting anything; ``results`` shows the reason.
 - ``archive_study``: read-only, no more submits (409 naming the state).
@@ -37,6 +38,7 @@ from service.store.models import (
     EvaluationRow,
     Job,
     Participant,
+    ParticipationSession,
     Study,
     Token,
     utcnow,
@@ -100,13 +102,25 @@ def withdraw_participant(context: Context, *, study: str, participant: str, reas
         found = session.scalar(
             select(Participant).where(Participant.study_id == row.id, Participant.external_id == participant)
         )
-        if found is None:
+        in_app = _app_session_ids(session, row.id, participant)
+        if found is None and not in_app:
             entry_id = _last_withdrawal(session, study, hashed)
             if entry_id is None:
                 raise NotFound(f"study {study!r} has no participant {participant!r}")
         else:
-            entry_id = _withdraw_rows(db, session, row, found, reason=reason, operator=operator, hashed=hashed).id
-    return _finished(context, entry_id, again=found is None)
+            entry_id = _withdraw_rows(
+                db, session, row, found, in_app, reason=reason, operator=operator, hashed=hashed
+            ).id
+    return _finished(context, entry_id, again=found is None and not in_app)
+
+
+def _app_session_ids(session: Session, study_id: int, participant: str) -> list[int]:
+    """The participant's study-app session (service.participation), by the external id: one at most."""
+    return list(session.scalars(
+        select(ParticipationSession.id).where(
+            ParticipationSession.study_id == study_id, ParticipationSession.external_id == participant
+        )
+    ))
 
 
 def _last_withdrawal(session: Session, study: str, hashed: str) -> int | None:
@@ -118,27 +132,37 @@ def _last_withdrawal(session: Session, study: str, hashed: str) -> int | None:
 
 
 def _withdraw_rows(
-    db: Database, session: Session, study: Study, participant: Participant, *, reason: str, operator: str, hashed: str
+    db: Database, session: Session, study: Study, participant: Participant | None, app_sessions: list[int], *,
+    reason: str, operator: str, hashed: str,
 ) -> AuditEntry:
+    """Delete the participant's sets, jobs, evaluations and study-app session (its episodes: a
+    session abandoned before its set went in has only those); ``participant`` None: no set."""
+    participant_id = participant.id if participant is not None else -1  # -1: no row matches
     evaluations = select(EvaluationRow.id, EvaluationRow.mlflow_run_id).where(
-        EvaluationRow.participant_id == participant.id
+        EvaluationRow.participant_id == participant_id
     )
     if db.dialect == "postgresql":  # wait for a sync logging them: its run ids are committed before we read
         evaluations = evaluations.with_for_update()
     found = session.execute(evaluations).all()
     set_ids = list(session.scalars(
-        select(DemonstrationSetRow.id).where(DemonstrationSetRow.participant_id == participant.id)
+        select(DemonstrationSetRow.id).where(DemonstrationSetRow.participant_id == participant_id)
     ))
     jobs = session.execute(select(Job.id, Job.batch_id).where(Job.demonstration_set_id.in_(set_ids))).all()
     batches = {batch_id for _, batch_id in jobs}
-    session.execute(delete(EvaluationRow).where(EvaluationRow.participant_id == participant.id))
+    episodes = sum(len(e) for e in session.scalars(
+        select(ParticipationSession.episodes).where(ParticipationSession.id.in_(app_sessions))
+    ))
+    session.execute(delete(EvaluationRow).where(EvaluationRow.participant_id == participant_id))
     session.execute(delete(Job).where(Job.demonstration_set_id.in_(set_ids)))
-    session.execute(delete(DemonstrationSetRow).where(DemonstrationSetRow.participant_id == participant.id))
-    session.execute(delete(Participant).where(Participant.id == participant.id))
+    session.execute(delete(DemonstrationSetRow).where(DemonstrationSetRow.participant_id == participant_id))
+    session.execute(delete(Participant).where(Participant.id == participant_id))
+    session.execute(delete(ParticipationSession).where(ParticipationSession.id.in_(app_sessions)))
     emptied = _drop_empty_batches(session, batches)
     run_ids = [run_id for _, run_id in found if run_id]
     removed = {"sets": len(set_ids), "jobs": len(jobs), "evaluations": len(found), "mlflow_runs": len(run_ids),
                "batches": emptied}
+    if study.participation is not None:  # a study with an app: what of it went too
+        removed |= {"app_sessions": len(app_sessions), "app_episodes": episodes}
     pending = None
     if study.mlflow_experiment_id is not None:
         pending = {"experiment_id": study.mlflow_experiment_id, "run_ids": run_ids,

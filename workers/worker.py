@@ -18,6 +18,7 @@ from celery import signals
 from service.context import Context
 from service.dispatch import requeue_lost
 from service.errors import BrokerUnavailable, reason
+from service.participation import mark_abandoned
 from service.queue import check_broker
 from service.settings import Settings
 from workers.tasks import worker_context
@@ -26,7 +27,8 @@ log = logging.getLogger("prefeval.worker")
 
 
 class Sweep:
-    """Publishes again, every ``sweep_seconds``, the jobs whose lease ran out or whose message was lost."""
+    """Publishes again, every ``sweep_seconds``, the jobs whose lease ran out or whose message was
+    lost, and flags the study app's sessions that expired unfinished (``mark_abandoned``)."""
 
     def __init__(self, context: Context):
         self.context, self.settings = context, context.settings
@@ -46,6 +48,8 @@ class Sweep:
                 count = requeue_lost(self.context)
                 if count:
                     log.info("published %d job(s) again", count)
+                if abandoned := mark_abandoned(self.context.database):
+                    log.info("%d study-app session(s) expired unfinished: marked abandoned", abandoned)
             except Exception as exc:  # the next sweep tries again
                 log.warning("lease sweep failed: %s", reason(exc))
 

@@ -17,27 +17,29 @@ sessions per address (``RateLimits``): in memory, so per API process.
 from __future__ import annotations
 
 import html
+import threading
 import time
 from collections import deque
 from importlib import resources
-from typing import Any
+from typing import Any, ClassVar
 from urllib.parse import quote
 
 from fastapi import APIRouter, BackgroundTasks, Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.common import HTTPFailure, context_of, db_of, json_body
+from service.api.common import HTTPFailure, context_of, db_of, json_body, settings_of
 from service.participation import (
     EpisodeError,
+    RefusedLink,
     Unauthenticated,
     advance,
-    app_study,
+    enter,
     finish,
-    open_session,
     post_episode,
     session_state,
 )
+from service.settings import Settings
 
 router = APIRouter(include_in_schema=False)
 COOKIE = "prefeval_session"
@@ -56,37 +58,42 @@ STATIC = {"app.js": "text/javascript", "app.css": "text/css"}
 
 
 class RateLimits:
-    """Sliding windows of request times per key: (limit, seconds) for each kind of key."""
+    """Sliding windows of request times per key: (limit, seconds) for each kind of key, the
+    limits from the settings (``PREFEVAL_APP_*``), the windows fixed. In memory: per process."""
 
-    SESSION = (300, 600.0)
-    """Calls of one session in 10 minutes: a page makes a few per episode."""
-    ADDRESS = (3000, 600.0)
-    """Calls from one address in 10 minutes: a lab's participants may share one."""
-    NEW_SESSIONS = (100, 3600.0)
-    """Sessions opened from one address in an hour."""
+    WINDOWS: ClassVar[dict[str, float]] = {"SESSION": 600.0, "ADDRESS": 600.0, "NEW_SESSIONS": 3600.0}
 
-    def __init__(self) -> None:
+    def __init__(self, settings: Settings) -> None:
+        self.limits = {
+            "SESSION": (settings.app_session_calls, self.WINDOWS["SESSION"]),
+            "ADDRESS": (settings.app_address_calls, self.WINDOWS["ADDRESS"]),
+            "NEW_SESSIONS": (settings.app_new_sessions, self.WINDOWS["NEW_SESSIONS"]),
+        }
         self.seen: dict[tuple[str, str], deque[float]] = {}
+        self.lock = threading.Lock()  # the page's route runs in a thread pool: check and count as one
 
     def hit(self, kind: str, key: str) -> None:
-        limit, window = getattr(self, kind)
-        now = time.monotonic()
-        times = self.seen.setdefault((kind, key), deque())
-        while times and times[0] <= now - window:
-            times.popleft()
-        if len(times) >= limit:
-            retry = int(times[0] + window - now) + 1
-            raise HTTPFailure(429, "too many requests: wait a little", headers={"Retry-After": str(retry), **HEADERS})
-        times.append(now)
-        if len(self.seen) > 100_000:  # forget idle keys, so that many addresses cannot fill memory
-            for k in [k for k, v in self.seen.items() if not v or v[-1] <= now - window]:
-                del self.seen[k]
+        limit, window = self.limits[kind]
+        with self.lock:
+            now = time.monotonic()
+            times = self.seen.setdefault((kind, key), deque())
+            while times and times[0] <= now - window:
+                times.popleft()
+            if len(times) >= limit:
+                retry = int(times[0] + window - now) + 1
+                raise HTTPFailure(
+                    429, "too many requests: wait a little", headers={"Retry-After": str(retry), **HEADERS}
+                )
+            times.append(now)
+            if len(self.seen) > 100_000:  # forget idle keys, so that many addresses cannot fill memory
+                for k in [k for k, v in self.seen.items() if not v or v[-1] <= now - window]:
+                    del self.seen[k]
 
 
 def limits_of(request: Request) -> RateLimits:
     state = request.app.state
     if not hasattr(state, "participation_limits"):
-        state.participation_limits = RateLimits()
+        state.participation_limits = RateLimits(settings_of(request))
     return state.participation_limits
 
 
@@ -124,35 +131,49 @@ def _json(data: Any, status: int = 200) -> JSONResponse:
 
 @router.get("/participate/{study}")
 def page(study: str, request: Request) -> Response:
-    """The app's page; opens the participant's session where the link is new."""
-    _limit(request)
+    """The app's page; opens the participant's session where the link is new. A link that opens
+    nothing (``enter``'s refusals, a rate limit) gets a page saying why: HTML, not JSON."""
     db = db_of(request)
-    with db.reading() as session:
-        found = app_study(session, study)  # 404 before anything else for a study without an app
-    params, config = request.query_params, found.config
-    external_id = params.get(config.id_parameter) if config.id_parameter else None
-    secret = None
-    if external_id or params.get("invite"):  # a link: open its session (None: it is open already)
-        limits_of(request).hit("NEW_SESSIONS", _address(request))
-        secret = _answer(open_session, db, study=study, external_id=external_id, invite=params.get("invite"))
     base = f"/participate/{quote(study, safe='')}"
-    text = resources.files("service.app").joinpath("static", "participate.html").read_text("utf-8")
-    body = text.replace("{{base}}", html.escape(base, quote=True)).replace("{{study}}", html.escape(study))
-    response = HTMLResponse(body, headers=HEADERS)
+    try:
+        _limit(request)
+        params = request.query_params
+        if params:  # a link (a reload carries it too): counted against the new sessions' limit
+            limits_of(request).hit("NEW_SESSIONS", _address(request))
+        found, secret = enter(db, study=study, params=params, secret=_secret(request))
+    except RefusedLink as exc:
+        return _refused(base, exc.status, exc.title, str(exc))
+    except HTTPFailure as exc:  # 429: too many
+        return _refused(base, exc.status, "Please wait a little", "Too many requests came from here: "
+                        "try again in a few minutes.", exc.headers)
+    response = HTMLResponse(_template("participate.html", base=base, study=study), headers=HEADERS)
     if secret is not None:
         response.set_cookie(
-            COOKIE, secret, max_age=int(config.session_hours * 3600), path=base, httponly=True,
+            COOKIE, secret, max_age=int(found.config.session_hours * 3600), path=base, httponly=True,
             samesite="strict", secure=request.url.scheme == "https",
         )
     return response
 
 
+def _template(name: str, **values: str) -> str:
+    text = resources.files("service.app").joinpath("static", name).read_text("utf-8")
+    for key, value in values.items():
+        text = text.replace("{{" + key + "}}", html.escape(value, quote=True))
+    return text
+
+
+def _refused(base: str, status: int, title: str, message: str, headers: dict | None = None) -> HTMLResponse:
+    """The page of a link that opens nothing: the app's stylesheet, no script."""
+    body = _template("refused.html", base=base, title=title, message=message)
+    return HTMLResponse(body, status_code=status, headers={**HEADERS, **(headers or {})})
+
+
 @router.get("/participate/{study}/static/{name}")
-def static(study: str, name: str, request: Request) -> Response:
+def static(study: str, name: str) -> Response:
+    """The page's stylesheet and script: the same for every study (a refused link's page of a
+    study that has no app uses the stylesheet too)."""
     if name not in STATIC:
         raise HTTPFailure(404, f"no file {name!r}", headers=HEADERS)
-    with db_of(request).reading() as session:
-        app_study(session, study)
     content = resources.files("service.app").joinpath("static", name).read_bytes()
     return Response(content, media_type=STATIC[name], headers=HEADERS)
 

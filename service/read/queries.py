@@ -679,14 +679,17 @@ def _iso(value: datetime | None) -> str | None:
 
 
 def session_counts(session: Session, study_id: int) -> dict[str, int]:
-    """Sessions started, in progress, finished and abandoned (expired unfinished, flagged or not)."""
+    """Sessions started, in progress, finished (the set is in, whether or not the last page
+    answered) and abandoned (expired before that, flagged by ``mark_abandoned`` or not yet)."""
     now = utcnow()
     rows = session.execute(
-        select(ParticipationSession.finished_at, ParticipationSession.abandoned, ParticipationSession.expires_at)
-        .where(ParticipationSession.study_id == study_id)
+        select(
+            ParticipationSession.finished_at.is_not(None) | (ParticipationSession.stage == "completion"),
+            ParticipationSession.abandoned, ParticipationSession.expires_at,
+        ).where(ParticipationSession.study_id == study_id)
     ).all()
-    finished = sum(1 for f, _, _ in rows if f is not None)
-    abandoned = sum(1 for f, a, e in rows if f is None and (a or e <= now))
+    finished = sum(1 for done, _, _ in rows if done)
+    abandoned = sum(1 for done, a, e in rows if not done and (a or e <= now))
     return {
         "started": len(rows), "in_progress": len(rows) - finished - abandoned, "finished": finished,
         "abandoned": abandoned,

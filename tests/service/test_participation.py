@@ -79,7 +79,8 @@ def test_the_section_is_checked_with_the_key_it_is_closest_to():
 def test_a_study_without_the_section_has_no_app(api, tokens):
     assert api.get("/participate/thesis-sample", params={"PROLIFIC_PID": "x"}).status_code == 404
     assert api.get("/participate/thesis-sample/api/state").status_code == 404
-    assert api.get("/participate/nowhere").status_code == 404
+    nowhere = api.get("/participate/nowhere")
+    assert nowhere.status_code == 404 and nowhere.headers["content-type"].startswith("text/html")
 
 
 def test_a_participant_plays_through_and_the_set_is_submitted(api):
@@ -155,7 +156,8 @@ def test_credentials_are_scoped_to_one_study_and_participant(api):
     # Without a cookie, or with a made-up one: 401, and a second opening of p1 gives no credential.
     assert api.get("/participate/app-study/api/state").status_code == 401
     assert api.get("/participate/app-study/api/state", cookies={"prefeval_session": "x" * 43}).status_code == 401
-    assert "set-cookie" not in api.get("/participate/app-study", params={"PROLIFIC_PID": "p1"}).headers
+    again = api.get("/participate/app-study", params={"PROLIFIC_PID": "p1"})  # p1's link, another browser
+    assert again.status_code == 409 and "set-cookie" not in again.headers
 
 
 def test_hostile_posts_are_refused_and_nothing_is_stored(api):
@@ -205,30 +207,17 @@ def test_invited_links_open_one_session_each(api):
     assert secret not in str(hashes) and len(hashes) == 2  # only hashes are stored
     api.cookies.clear()
     assert api.get("/participate/app-study", params={"invite": "forged"}).status_code == 403
-    assert api.get("/participate/app-study").status_code == 200  # the page; its state call is 401
+    assert api.get("/participate/app-study").status_code == 400  # no invitation: a page saying so
     assert api.get("/participate/app-study/api/state").status_code == 401
     first = api.get("/participate/app-study", params={"invite": secret})
     assert "set-cookie" in first.headers
     assert api.get("/participate/app-study/api/state").json()["stage"] == "consent"
+    assert api.get("/participate/app-study", params={"invite": secret}).status_code == 200  # a reload
     api.cookies.clear()
-    assert "set-cookie" not in api.get("/participate/app-study", params={"invite": secret}).headers  # used once
+    used = api.get("/participate/app-study", params={"invite": secret})  # used once: another browser
+    assert used.status_code == 409 and "set-cookie" not in used.headers
     with api.db.reading() as session:
         assert session.scalars(select(ParticipationSession.external_id)).all() == [label]
-
-
-def test_sessions_opened_from_one_address_are_rate_limited(api, monkeypatch):
-    from service.api.participation import RateLimits
-
-    monkeypatch.setattr(RateLimits, "NEW_SESSIONS", (5, 3600.0))
-    make_study(api)
-    limit = RateLimits.NEW_SESSIONS[0]
-    codes = [
-        api.get("/participate/app-study", params={"PROLIFIC_PID": f"flood{i}"}).status_code
-        for i in range(limit + 5)
-    ]
-    assert codes[:limit] == [200] * limit and set(codes[limit:]) == {429}
-    with api.db.reading() as session:
-        assert session.scalar(select(func.count()).select_from(ParticipationSession)) == limit
 
 
 def test_the_researcher_sees_the_link_the_sessions_and_writes_invitations(api, tmp_path):

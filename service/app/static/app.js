@@ -121,7 +121,7 @@
     const coins = new Map();
     grid.coins.forEach((coin, i) => { if (remaining[i]) coins.set(coin.cell[0] + "," + coin.cell[1], coin); });
     const box = $("grid");
-    box.style.gridTemplateColumns = "repeat(" + grid.cols + ", minmax(2.5rem, 4rem))";
+    box.style.gridTemplateColumns = "repeat(" + grid.cols + ", minmax(0, 4rem))";
     box.replaceChildren();
     for (let r = 0; r < grid.rows; r++) {
       for (let c = 0; c < grid.cols; c++) {
