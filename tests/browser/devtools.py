@@ -13,7 +13,9 @@ import tempfile
 import time
 from typing import Any
 
-KEY_CODES = {"ArrowUp": 38, "ArrowDown": 40, "ArrowLeft": 37, "ArrowRight": 39, ".": 190}
+KEY_CODES = {"ArrowUp": 38, "ArrowDown": 40, "ArrowLeft": 37, "ArrowRight": 39, ".": 190, "Tab": 9, "Enter": 13}
+TEXT = {"Enter": "\r"}
+"""The text a key types: a keyDown with text is also a keypress (Enter on a button clicks it)."""
 
 
 class DevTools:
@@ -83,11 +85,24 @@ class DevTools:
             time.sleep(0.05)
         raise AssertionError(f"timed out waiting for {what} ({expression})")
 
-    def press(self, key: str) -> None:
+    def press(self, key: str, *, shift: bool = False) -> None:
         code = KEY_CODES[key]
+        extra = {"modifiers": 8} if shift else {}
         for kind in ("keyDown", "keyUp"):
+            typed = {"text": TEXT[key]} if kind == "keyDown" and key in TEXT else {}
             self.send("Input.dispatchKeyEvent", page=True, type=kind, key=key, code=key,
-                      windowsVirtualKeyCode=code, nativeVirtualKeyCode=code)
+                      windowsVirtualKeyCode=code, nativeVirtualKeyCode=code, **typed, **extra)
+
+    def viewport(self, width: int, height: int, *, scale: float = 1.0, mobile: bool = False) -> None:
+        """The page's window in CSS pixels; ``scale`` device pixels each (2: a 200 % zoom's
+        rendering of a window twice as wide)."""
+        self.send("Emulation.setDeviceMetricsOverride", page=True, width=width, height=height,
+                  deviceScaleFactor=scale, mobile=mobile)
+
+    def screenshot(self) -> bytes:
+        import base64
+
+        return base64.b64decode(self.send("Page.captureScreenshot", page=True, format="png")["data"])
 
     def click(self, selector: str) -> None:
         self.evaluate(f"document.querySelector({json.dumps(selector)}).click()")
