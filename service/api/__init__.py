@@ -21,9 +21,7 @@ from typing import Any
 from fastapi import Depends, FastAPI
 from pydantic import TypeAdapter
 
-from service.api import (
-    batches, health, participation, portable, results, stewardship, studies, suggestions, tokens,
-)
+from service.api import batches, health, participation, portable, results, stewardship, studies, suggestions, tokens
 from service.api.common import BodyLimit, check_parameters, install_error_handlers
 from service.context import Context
 from service.inputs import BatchIn, ExclusionRequest, InclusionRequest, StudyIn, TokenRequest, WithdrawalRequest
