@@ -18,6 +18,7 @@ from prefeval.evaluation import EvaluationConfig, evaluate
 from service.api import create_app
 from service.store.models import DemonstrationSetRow, EvaluationRow
 from service.studies import build_mdp
+from service.tracking import shown
 from tests.samples import THESIS
 
 pytestmark = pytest.mark.slow
@@ -93,14 +94,14 @@ def test_a_comparisons_study_through_the_queue_sql_mlflow_and_suggestions(pipeli
     # MLflow: the learner, the comparison figures and the comparison learning curve.
     client = mlflow.MlflowClient(tracking_uri=p.settings.tracking_uri)
     runs = client.search_runs([client.get_experiment_by_name("pairs").experiment_id])
-    runs = {r.data.tags["participant"]: r for r in runs if r.data.tags.get("participant")}
+    runs = {r.info.run_name: r for r in runs}
     assert set(runs) == set(expected)
     for participant, run in runs.items():
         assert run.data.tags["learner"] == "comparisons" and run.data.params["learner"] == "comparisons"
         assert run.data.params["comparisons.ensemble"] == "3"
         metrics = run.data.metrics
-        assert metrics["comparison_accuracy"] == pytest.approx(expected[participant].comparison_accuracy, abs=1e-9)
-        assert "ensemble_disagreement" in metrics and metrics["alpha"] == pytest.approx(expected[participant].alpha)
+        assert metrics["comparison_accuracy"] == shown(expected[participant].comparison_accuracy)  # to 6 digits
+        assert "ensemble_disagreement" in metrics and metrics["alpha"] == shown(expected[participant].alpha)
         curve = client.get_metric_history(run.info.run_id, "comparison_loss")
         assert [m.step for m in curve] == list(range(1, COMPARISONS["iterations"] + 1))
         assert curve[-1].value < curve[0].value  # it learned

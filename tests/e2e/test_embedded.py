@@ -92,10 +92,10 @@ def test_demo_logs_one_run_per_participant(demo):
     workdir, out = demo
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
     experiment = client.get_experiment_by_name("thesis-sample")
-    runs = client.search_runs([experiment.experiment_id], filter_string="tags.`prefeval.kind` = 'evaluation'")
+    runs = client.search_runs([experiment.experiment_id])  # the report is in an experiment of its own
     assert len(runs) == 3 and not any("mlflow.parentRunId" in r.data.tags for r in runs)  # in the experiment itself
     assert len({r.data.tags["prefeval.batch_id"] for r in runs}) == 1
-    by_participant = {r.data.tags["participant"]: r for r in runs}
+    by_participant = {r.info.run_name: r for r in runs}
     assert set(by_participant) == set(EXPECTED)
     for participant, (alpha, verdict, case) in EXPECTED.items():
         run = by_participant[participant]

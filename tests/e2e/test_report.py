@@ -42,9 +42,9 @@ def test_report_out_writes_the_html_figures_and_exports_and_logs_them(conditions
     from mlflow import MlflowClient
 
     client = MlflowClient(tracking_uri=conditions_study["MLFLOW_TRACKING_URI"])
-    (experiment,) = [e for e in client.search_experiments() if e.name == "thesis-sample"]
+    (experiment,) = [e for e in client.search_experiments() if e.name == "thesis-sample · report"]
     runs = client.search_runs([experiment.experiment_id], filter_string="tags.`prefeval.kind` = 'study-report'")
-    assert len(runs) == 1
+    assert len(runs) == 1 and "of experiment thesis-sample · report" in result.output
     again = invoke(
         conditions_study, "report", "thesis-sample", "--by", "condition", "--out", str(out), "--json", "--figures", "2"
     )

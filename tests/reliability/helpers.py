@@ -44,7 +44,7 @@ def assert_once_each(p, jobs, n_sets: int) -> None:
 def assert_one_run_each(server: MlflowServer, study: str, results: list[dict]) -> None:
     """One finished MLflow run per evaluation, the one whose id SQL holds."""
     runs = server.evaluation_runs(study)
-    per_participant = Counter(r.data.tags.get("participant") for r in runs)
+    per_participant = Counter(r.data.tags.get("mlflow.runName") for r in runs)  # the run is named after it
     assert per_participant == Counter(r["participant"] for r in results), per_participant
     assert {r.info.run_id for r in runs} == {r["mlflow_run_id"] for r in results}
     assert all(r["in_mlflow"] for r in results)

@@ -118,6 +118,6 @@ def test_mlflow_going_down_in_the_middle_of_logging_makes_no_second_run(pipeline
         assert "still pending" in p.invoke("sync").stdout
         p.wait_in_mlflow(3)
         runs = mlflow_server.evaluation_runs(study)
-        assert Counter(r.data.tags["participant"] for r in runs) == Counter(s.participant for s in thesis_sets())
+        assert Counter(r.data.tags["mlflow.runName"] for r in runs) == Counter(s.participant for s in thesis_sets())
     finally:
         proxy.stop()

@@ -96,4 +96,4 @@ def test_mlflow_figures_are_numbers_or_text():
             assert base(TYPES[name]) is list, name
         elif figure.mlflow == "tag":
             assert base(TYPES[name]) in (str, bool), name
-    assert SCALAR_METRICS[-1] == "alpha" and "verdict" in TAG_FIGURES
+    assert SCALAR_METRICS[:2] == ("alpha", "beta") and "verdict" in TAG_FIGURES

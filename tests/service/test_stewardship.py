@@ -58,7 +58,7 @@ def _runs(settings, participant: str | None = None) -> list:
 
     client = Tracker(tracking_uri=settings.tracking_uri)._client
     experiments = [e.experiment_id for e in client.search_experiments(view_type=ViewType.ALL)]
-    where = f"tags.`participant` = '{participant}'" if participant else ""
+    where = f"attributes.run_name = '{participant}'" if participant else ""
     return client.search_runs(experiments, filter_string=where, run_view_type=ViewType.ALL)
 
 

@@ -82,10 +82,11 @@ def assert_same_evaluation(read: Evaluation, original: Evaluation) -> None:
 def mlflow_children(settings) -> list:
     """The per-evaluation runs of the local store, read with MLflow's own client."""
     from mlflow import MlflowClient
+    from mlflow.entities import ViewType
 
     client = MlflowClient(tracking_uri=settings.tracking_uri)
     experiment = client.get_experiment_by_name("thesis-sample")
-    runs = client.search_runs([experiment.experiment_id], max_results=1000)
+    runs = client.search_runs([experiment.experiment_id], max_results=1000, run_view_type=ViewType.ALL)
     assert not any(PARENT_TAG in r.data.tags for r in runs)  # every run is in the experiment itself
     return [r for r in runs if EVALUATION_TAG in r.data.tags]
 
@@ -186,7 +187,7 @@ def test_a_resubmitted_participant_turns_its_earlier_run_not_current(stored):
     current one and its earlier run no longer current, as ``results`` reads it."""
     settings, db, _ = stored
     assert sync_evaluations(db, settings=settings).logged == 3
-    first = {r.data.tags["participant"]: r for r in mlflow_children(settings)}
+    first = {r.info.run_name: r for r in mlflow_children(settings)}
     raw = thesis_sets()[0]
     again = dataclasses.replace(raw, trajectories=raw.trajectories[:1] * 2)  # new content: a new set
     job_ids = submit_batch(db, study="thesis-sample", raw_sets=[again]).job_ids
@@ -201,11 +202,13 @@ def test_a_resubmitted_participant_turns_its_earlier_run_not_current(stored):
     current = {r.info.run_id for r in runs if r.data.tags[CURRENT_TAG] == "true"}
     assert len(runs) == 4 and len(current) == 3
     assert first[raw.participant].info.run_id not in current
-    assert {r.data.tags["participant"] for r in runs if r.info.run_id in current} == set(first)
+    assert {r.info.run_name for r in runs if r.info.run_id in current} == set(first)
+    # The replaced run is deleted in MLflow's sense: the table MLflow opens lists the current ones.
+    assert {r.info.run_id for r in runs if r.info.lifecycle_stage == "active"} == current
     from mlflow import MlflowClient
 
     experiment = MlflowClient(tracking_uri=settings.tracking_uri).get_experiment_by_name("thesis-sample")
-    assert description and experiment.tags["mlflow.note.content"] == description
+    assert description and experiment.tags["mlflow.note.content"].startswith(description + "\n\n")
 
 
 def test_the_worker_logger_logs_what_was_left_pending_then_what_it_is_handed(stored):

@@ -30,6 +30,7 @@ from service.tracking import (
     CURVE_METRICS,
     EVALUATION_TAG,
     SCALAR_METRICS,
+    VIEW_NAME,
     VIEW_TAG,
     RunInput,
     Tracker,
@@ -140,10 +141,18 @@ def test_one_experiment_per_study(tracker, logged):
 def test_the_experiment_is_classic_with_the_study_description_and_a_view(tracker, logged, thesis):
     experiment_id, _ = logged
     tags = client(tracker).get_experiment(experiment_id).tags
-    assert tags["mlflow.note.content"] == DESCRIPTION
+    path = f"#/experiments/{experiment_id}/runs?workflowType=machine_learning&viewStateShareKey=prefeval"
+    # The description, then the link to the saved view (MLflow opens it on no page by itself).
+    assert tags["mlflow.note.content"].startswith(DESCRIPTION + "\n\n[")
+    assert f"]({path})" in tags["mlflow.note.content"]
     assert tags["mlflow.experimentKind"] == "custom_model_development"
-    view = json.loads(tags[VIEW_TAG])
+    envelope = json.loads(tags[VIEW_TAG])  # MLflow's saved view: named, so its Views menu lists it
+    assert envelope["name"] == VIEW_NAME and isinstance(envelope["createdAt"], int)
+    view = json.loads(envelope["state"])
     assert {"metrics.`alpha`", "metrics.`beta`", "tags.`verdict`"} <= set(view["selectedColumns"])
+    (chart,) = view["compareRunCharts"]  # α against β, in the UI's own chart configuration
+    assert chart["type"] == "SCATTER" and (chart["xaxis"]["key"], chart["yaxis"]["key"]) == ("beta", "alpha")
+    assert chart["metricSectionId"] in {section["uuid"] for section in view["compareRunSections"]}
     assert view["searchFilter"] == "tags.`prefeval.current` = 'true'"
     # The view lists exactly the current evaluations: MLflow's own search with its filter.
     shown = client(tracker).search_runs([experiment_id], filter_string=view["searchFilter"])
@@ -153,9 +162,23 @@ def test_the_experiment_is_classic_with_the_study_description_and_a_view(tracker
     for key in {k for item in items for k in item.evaluation.metadata}:
         assert f"tags.`metadata.{key}`" in view["selectedColumns"]
     url = runs_table_url(experiment_id=experiment_id, base="http://127.0.0.1:5000/")
-    assert url == (
-        f"http://127.0.0.1:5000/#/experiments/{experiment_id}/runs?workflowType=machine_learning&viewStateShareKey=prefeval"
-    )
+    assert url == f"http://127.0.0.1:5000/{path}"
+
+
+def test_a_view_an_older_prefeval_saved_is_rewritten_with_its_columns(tracker):
+    experiment_id = tracker.experiment_id(study="older view")
+    older = {"selectedColumns": ["metrics.`alpha`", "tags.`metadata.condition`"], "searchFilter": ""}
+    client(tracker).set_experiment_tag(experiment_id, VIEW_TAG, json.dumps(older))
+    tracker.experiment_id(study="older view")
+    state = json.loads(json.loads(client(tracker).get_experiment(experiment_id).tags[VIEW_TAG])["state"])
+    assert state["selectedColumns"][-1] == "tags.`metadata.condition`" and state["compareRunCharts"]
+
+
+def test_a_study_named_like_another_studys_report_is_refused(tracker, tmp_path):
+    (tmp_path / "report.html").write_text("<html></html>")
+    tracker.log_study_report(study="clash", folder=tmp_path)
+    with pytest.raises(TrackingUnavailable, match="'clash · report' is study 'clash''s report"):
+        tracker.experiment_id(study="clash · report")
 
 
 def test_one_top_level_run_per_participant(tracker, thesis, logged):
@@ -172,9 +195,13 @@ def test_one_top_level_run_per_participant(tracker, thesis, logged):
         assert "mlflow.parentRunId" not in tags
         assert tags[EVALUATION_TAG] == str(item.evaluation_id)
         assert tags["prefeval.batch_id"] == BATCH_ID
-        assert tags["prefeval.kind"] == "evaluation"
         assert tags[CURRENT_TAG] == "true"
-        assert tags["participant"] == item.evaluation.participant
+        # The run page lists tags as set: the verdict first; nothing the run already says
+        # (its name is the participant, MLflow's source tags the software).
+        shown = [k for k in tags if not k.startswith("mlflow.")]
+        assert shown[0] == "verdict" and tags["verdict"] == item.evaluation.verdict
+        assert {"participant", "prefeval.kind", "prefeval.version", "prefeval.commit"}.isdisjoint(tags)
+        assert tags["mlflow.runColor"] == tracking.VERDICT_COLOURS[item.evaluation.verdict]
         e = item.evaluation  # the run page's description: one line
         assert tags["mlflow.note.content"] == (
             f"{e.participant}: {e.verdict}, α {e.alpha:.4g}, β {e.beta:.4g}, learner {e.learner}"
@@ -189,10 +216,9 @@ def test_version_and_commit_on_each_run(tracker, logged):
     _, run_ids = logged
     for run_id in run_ids:
         tags = client(tracker).get_run(run_id).data.tags
-        assert tags["prefeval.version"] == importlib.metadata.version("prefeval")
+        assert tags["mlflow.source.name"] == f"prefeval {importlib.metadata.version('prefeval')}"
         if (ROOT / ".git").exists():
-            commit = tags["prefeval.commit"]
-            assert commit == tags["mlflow.source.git.commit"]
+            commit = tags["mlflow.source.git.commit"]
             ancestor = subprocess.run(["git", "merge-base", "--is-ancestor", commit, "HEAD"], cwd=ROOT)
             assert ancestor.returncode == 0, commit
 
@@ -202,11 +228,11 @@ def test_the_commit_without_git_comes_from_the_environment(monkeypatch):
     software_tags.cache_clear()
     try:
         monkeypatch.setenv("PREFEVAL_COMMIT", "abc123")
-        assert software_tags()["prefeval.commit"] == "abc123"
+        assert software_tags()["mlflow.source.git.commit"] == "abc123"
         software_tags.cache_clear()
         monkeypatch.delenv("PREFEVAL_COMMIT")
         tags = software_tags()
-        assert tags["prefeval.commit"] == "unknown" and "mlflow.source.git.commit" not in tags
+        assert "mlflow.source.git.commit" not in tags and tags["mlflow.source.name"].startswith("prefeval ")
     finally:
         software_tags.cache_clear()
 
@@ -220,9 +246,12 @@ def test_metrics_are_the_evaluation_figures(tracker, thesis, logged):
     for run_id, item in zip(run_ids, items):
         e = item.evaluation
         metrics = client(tracker).get_run(run_id).data.metrics
+        # α and β first (the run page lists them as logged), each to 6 significant digits
+        assert list(metrics)[:2] == ["alpha", "beta"]
         for key in SCALAR_METRICS:
-            assert metrics[key] == pytest.approx(float(getattr(e, key)), rel=1e-12), key
-        assert metrics["alpha"] == pytest.approx(e.alpha)
+            assert metrics[key] == float(f"{getattr(e, key):.6g}"), key
+            assert metrics[key] == pytest.approx(float(getattr(e, key)), rel=1e-5), key
+        assert metrics["beta"] == 0.766667  # 115 / 150, as prefeval results prints it
         assert metrics["iterations"] == e.iterations
 
 
@@ -331,6 +360,28 @@ def test_a_resubmitted_participant_has_one_current_run(tracker, thesis):
     assert client(tracker).get_run(new).data.tags[CURRENT_TAG] == "true"
     current = client(tracker).search_runs([experiment_id], filter_string=f"tags.`{CURRENT_TAG}` = 'true'")
     assert [r.info.run_id for r in current] == [new]
+    # Deleted in MLflow's sense: the table it opens lists the current run only, and the old
+    # one is still there (State: Deleted), complete.
+    assert [r.info.run_id for r in client(tracker).search_runs([experiment_id])] == [new]
+    retired = client(tracker).get_run(old)
+    assert retired.info.lifecycle_stage == "deleted" and "alpha" in retired.data.metrics
+
+
+def test_a_run_retired_before_it_was_logged_is_logged_then_retired(tracker, thesis):
+    """Two batches of one participant logged newest first: the older run, made but not yet
+    logged, is retired by the newer one, then logged all the same."""
+    _, items = thesis
+    experiment_id = tracker.experiment_id(study="out of order")
+    first = dataclasses.replace(items[0], evaluation_id=1, batch_id="first", current=False)
+    (old,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=[first])
+    second = dataclasses.replace(items[0], evaluation_id=2, batch_id="second", superseded=(old,))
+    (new,) = tracker.create_evaluation_runs(experiment_id=experiment_id, items=[second])
+    tracker.log_evaluation_runs(runs=[(new, second)])
+    tracker.log_evaluation_runs(runs=[(old, first)])
+    retired = client(tracker).get_run(old)
+    assert retired.info.lifecycle_stage == "deleted" and retired.info.status == "FINISHED"
+    assert "alpha" in retired.data.metrics and retired.data.tags[CURRENT_TAG] == "false"
+    assert [r.info.run_id for r in client(tracker).search_runs([experiment_id])] == [new]
 
 
 def test_the_study_report_is_one_run_whatever_the_number_of_calls(tracker, tmp_path):
@@ -344,16 +395,22 @@ def test_the_study_report_is_one_run_whatever_the_number_of_calls(tracker, tmp_p
     again = tracker.log_study_report(study="reported", folder=report)
     assert again == first
     experiment_id = tracker.experiment_id(study="reported")
-    runs = client(tracker).search_runs([experiment_id])
+    assert client(tracker).search_runs([experiment_id]) == []  # not a row among the participants
+    report_experiment = client(tracker).get_experiment_by_name("reported · report")
+    assert tracker.report_experiment(experiment_id) == report_experiment.experiment_id
+    runs = client(tracker).search_runs([report_experiment.experiment_id])
     assert [r.info.run_id for r in runs] == [first]
     run = runs[0]
     assert run.info.run_name == "study report" and run.info.status == "FINISHED"
-    assert run.data.tags["prefeval.kind"] == "study-report" and run.data.tags[CURRENT_TAG] == "true"
+    assert run.data.tags["prefeval.kind"] == "study-report"
+    note = report_experiment.tags["mlflow.note.content"]
+    assert "prefeval report reported" in note and f"#/experiments/{experiment_id}/runs?" in note
     folder = artifacts(tracker, first)
     assert (folder / "report.html").read_text() == "<html><body>β</body></html>"
     assert (folder / "figures" / "alpha.png").read_bytes().startswith(PNG_SIGNATURE)
     assert (folder / "participants.csv").exists()
-    assert client(tracker).get_experiment(experiment_id).tags["mlflow.note.content"] == "a study with a report"
+    note = client(tracker).get_experiment(experiment_id).tags["mlflow.note.content"]
+    assert note.startswith("a study with a report\n\n")
     with pytest.raises(ValueError, match="does not exist"):
         tracker.log_study_report(study="reported", folder=tmp_path / "nothing")
 
@@ -375,9 +432,9 @@ def test_relogging_a_finished_run_changes_nothing(tracker, thesis, retry_study):
 
 
 def test_retry_after_a_partial_failure_logs_each_metric_once(tracker, thesis, retry_study):
-    """Two runs left unfinished by a failed attempt: one with every metric in (the artifacts
-    failed), one with only the first steps of its curve. The retry, from another Tracker (a
-    new process), completes both."""
+    """Two runs left unfinished by a failed attempt: one with its one-value metrics and no
+    curve (MLflow split the batch, the second part failed), one with only the first steps of
+    its curve. The retry, from another Tracker (a new process), completes both."""
     from mlflow.entities import Metric
 
     _, items = thesis
@@ -397,10 +454,10 @@ def test_retry_after_a_partial_failure_logs_each_metric_once(tracker, thesis, re
         assert "reward.png" in names(tracker, run_id)
         assert len(history(tracker, run_id, "alpha")) == 1
         assert run.data.metrics["alpha"] == pytest.approx(item.evaluation.alpha)
-    # The run that had every metric got none again, not even its curve.
-    assert history(tracker, done, "loss") == []
-    steps = sorted(m.step for m in history(tracker, partial, "loss"))
-    assert steps == list(range(1, batch[1].evaluation.iterations + 1))
+    # Each curve whole, each step once.
+    for run_id, item in ((done, batch[0]), (partial, batch[1])):
+        steps = sorted(m.step for m in history(tracker, run_id, "loss"))
+        assert steps == list(range(1, item.evaluation.iterations + 1))
 
 
 def test_creating_runs_again_reuses_them(tracker, thesis):
