@@ -443,6 +443,7 @@ def submit(name: str, files: tuple[str, ...], wait: bool) -> None:
         if not settings.embedded:
             _wait(db, submitted.job_ids)
         _print_results(_results(db, name, job_ids=submitted.job_ids), "table", sets=bool(submitted.resubmitted))
+    if not submitted.warning:
         _echo_where_to_look(settings, db, name)
 
 
@@ -640,6 +641,8 @@ def report(
         print_agreement(document["participants"])
     if document["excluded"] and not as_json:
         click.echo(f"{document['excluded']} participant(s) excluded from the analysis")
+    if document["participants"] and not as_json:
+        _echo_where_to_look(_settings(), db, name)
     if out is not None:  # last: where the report is ends the output
         if not as_json:
             click.echo("")
@@ -661,12 +664,14 @@ def _write_report(
     """Write the report folder, log it to MLflow (a warning if MLflow cannot be reached: the
     files are the report, MLflow a copy), then say where it is."""
     from service.read.reports import write_report  # lazy: `prefeval --help` stays fast
+    from service.tracking import report_experiment_name
 
     written = write_report(db, study=name, out=out, by=by, seed=seed, figures_of=figures_of)
     try:
         tracker = _context().tracker  # opened here: a tracking server that is down is a warning
         run_id = tracker.log_study_report(study=name, folder=written.folder, description=_description(db, name))
-        click.echo(f"logged to MLflow as run {run_id} (\"study report\") of experiment {name}", err=err)
+        where = report_experiment_name(name)
+        click.echo(f"logged to MLflow as run {run_id} (\"study report\") of experiment {where}", err=err)
     except TrackingUnavailable as exc:
         click.echo(f"warning: the report is not in MLflow: {exc}", err=True)
     # Last, so that it is the line a reader looks for.
@@ -968,13 +973,13 @@ def _show_page(page: str, *, browser: bool) -> None:
         webbrowser.open(page)
 
 
-def _echo_where_to_look(settings, db, name: str) -> None:
-    """One line: where the study's runs are in the MLflow UI."""
+def _echo_where_to_look(settings, db, name: str, *, err: bool = False) -> None:
+    """One line: where the study's runs are in the MLflow UI (on stderr with ``err``: beside JSON)."""
     uri = settings.tracking_uri
     if _is_server(uri):
-        click.echo(f"MLflow: {_study_page(experiment_id=_experiment_of(db, name), base=uri)}")
+        click.echo(f"MLflow: {_study_page(experiment_id=_experiment_of(db, name), base=uri)}", err=err)
     else:
-        click.echo(f"MLflow: 'prefeval ui {name}' opens the study's runs")
+        click.echo(f"MLflow: 'prefeval ui {name}' opens the study's runs", err=err)
 
 
 @click.command()
