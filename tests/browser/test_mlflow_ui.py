@@ -1,9 +1,10 @@
-"""The MLflow UI over the demo study, as a researcher opens it: headless Chromium on the runs
-table that ``prefeval demo`` prints, after the study folder was moved.
+"""The MLflow UI over the demo study, as a researcher opens it: headless Chromium, each page
+with a fresh profile (nothing in the browser's storage), after the study folder was moved.
 
-``prefeval demo`` runs in one folder, the folder is moved, and ``mlflow ui`` is started in the
-new place the way docs/deployment.md says (relative store and artifact paths). Expected values
-are read from the demo's own SQL results, never typed in.
+``prefeval demo`` runs in one folder, one participant sends a new set (so one run is
+superseded), the folder is moved, and ``prefeval ui`` is started in the new place the way
+docs/deployment.md says (relative store and artifact paths). Expected values are read from the
+demo's own SQL results, never typed in.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import html
 import json
 import os
+import re
 import shutil
 import sqlite3
 import subprocess
@@ -22,6 +24,7 @@ from pathlib import Path
 
 import pytest
 
+from service.tracking import VERDICT_COLOURS, VIEW_LINK_TEXT, VIEW_TAG
 from tests.harness import Process, command_environment
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -43,6 +46,15 @@ def moved_demo(tmp_path_factory) -> Path:
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert "'prefeval ui thesis-sample' opens the study's runs" in done.stdout
+    # P02 sends P03's demonstration: a new current evaluation, its first one superseded.
+    sets = [json.loads(line) for line in (ROOT / "examples" / "thesis" / "participants.jsonl").read_text().splitlines()]
+    (made / "again.json").write_text(json.dumps({**sets[1], "trajectories": sets[2]["trajectories"]}))
+    again = subprocess.run(
+        [str(Path(sys.executable).with_name("prefeval")), "submit", "thesis-sample", "again.json"], cwd=made, env=env,
+        capture_output=True, text=True, timeout=600,
+    )
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "'prefeval ui thesis-sample' opens the study's runs" in again.stdout
     moved = tmp_path_factory.mktemp("demo-moved") / "study"
     shutil.move(str(made), moved)
     return moved
@@ -67,17 +79,40 @@ def mlflow_ui(moved_demo):
         server.stop(timeout=15)
 
 
-def demo_results(folder: Path) -> dict[str, dict]:
-    """{participant: alpha, beta, verdict, run id} from the demo's SQL store."""
+def demo_results(folder: Path, *, current: bool = True) -> dict[str, dict]:
+    """{participant: alpha, beta, verdict, run id} of each participant's current evaluation (its
+    latest job's) from the demo's SQL store; with ``current`` False, of the superseded ones."""
     with sqlite3.connect(folder / "prefeval.db") as c:
         rows = c.execute(
-            "SELECT p.external_id, e.alpha, e.beta, e.verdict, e.mlflow_run_id, s.mlflow_experiment_id"
+            "SELECT p.external_id, e.alpha, e.beta, e.verdict, e.mlflow_run_id, s.mlflow_experiment_id,"
+            " e.job_id = (SELECT MAX(o.job_id) FROM evaluations o WHERE o.participant_id = e.participant_id)"
             " FROM evaluations e JOIN participants p ON p.id = e.participant_id JOIN studies s ON s.id = e.study_id"
         ).fetchall()
     assert rows, "the demo stored no evaluations"
     return {
-        r[0]: {"alpha": r[1], "beta": r[2], "verdict": r[3], "run_id": r[4], "experiment_id": r[5]} for r in rows
+        r[0]: {"alpha": r[1], "beta": r[2], "verdict": r[3], "run_id": r[4], "experiment_id": r[5]}
+        for r in rows if bool(r[6]) == current
     }
+
+
+def shown_rows(dom: str, participants) -> dict[str, dict[str, str]]:
+    """The runs table's rows of ``dom`` by participant (the run's name, after its colour chip);
+    a row of no participant under its own name."""
+    parser = GridCells()
+    parser.feed(dom)
+    rows: dict[str, dict[str, str]] = {}
+    for cells in parser.rows.values():
+        name = cells.get("attributes.`Run Name`", "")
+        if not name:
+            continue
+        rows[next((p for p in participants if name.endswith(p)), name)] = cells
+    return rows
+
+
+def links(dom: str) -> list[tuple[str, str]]:
+    """(href, text) of every link in ``dom``."""
+    return [(html.unescape(href), html.unescape(re.sub(r"<[^>]+>", "", text)).strip())
+            for href, text in re.findall(r'<a\b[^>]*?href="([^"]*)"[^>]*>(.*?)</a>', dom, flags=re.S)]
 
 
 class GridCells(HTMLParser):
@@ -138,20 +173,65 @@ def test_the_runs_table_shows_alpha_beta_and_the_verdict(moved_demo, mlflow_ui, 
         )
         print(f"screenshot of the runs table: {shot}")
     assert "Send your first trace" not in dom  # the GenAI view of an experiment without traces
-    parser = GridCells()
-    parser.feed(dom)
-    shown: dict[str, dict[str, str]] = {}
-    for cells in parser.rows.values():
-        name = cells.get("attributes.`Run Name`", "")
-        participant = next((p for p in results if name.endswith(p)), None)  # after the run's colour chip
-        if participant is not None:
-            shown[participant] = cells
+    shown = shown_rows(dom, results)
+    # One row per participant, its current evaluation; no report row, no superseded run.
     assert sorted(shown) == sorted(results), f"runs in the table: {sorted(shown)}; DOM {len(dom)} characters"
     for participant, result in results.items():
         cells = shown[participant]
-        assert float(cells["metrics.`alpha`"]) == pytest.approx(result["alpha"], rel=1e-9), participant
-        assert float(cells["metrics.`beta`"]) == pytest.approx(result["beta"], rel=1e-9), participant
+        # Rounded for display, to the digits `prefeval results` prints.
+        assert cells["metrics.`alpha`"] == f"{result['alpha']:.6g}", participant
+        assert cells["metrics.`beta`"] == f"{result['beta']:.6g}", participant
         assert cells["tags.`verdict`"] == result["verdict"], participant
     with sqlite3.connect(moved_demo / "prefeval.db") as c:
         (description,) = c.execute("SELECT description FROM studies").fetchone()
     assert description and html.escape(description, quote=False) in dom, "the study's description is the experiment's"
+
+
+@pytest.mark.slow
+def test_a_researcher_who_clicks_the_experiment_reaches_alpha_beta_and_the_verdict(moved_demo, mlflow_ui, chromium):
+    """From MLflow's experiment list, as a fresh browser gets it: the experiment's link, then
+    on the page it opens (GenAI mode, MLflow's default for a new browser) the description's
+    link to the saved view. MLflow 3.18 takes columns from the browser or the address only,
+    so that link is the way; the table MLflow opens by itself already holds the current runs."""
+    results, superseded = demo_results(moved_demo), demo_results(moved_demo, current=False)
+    assert superseded, "the fixture superseded no run"
+    (experiment_id,) = {r["experiment_id"] for r in results.values()}
+    experiments = chromium.dump_dom(f"{mlflow_ui}/#/experiments", budget_ms=6_000)
+    names = {text: href for href, text in links(experiments) if href.startswith("#/experiments/")}
+    assert names["thesis-sample"] == f"#/experiments/{experiment_id}"
+    assert "thesis-sample · report" in names  # the report: an experiment of its own
+    landing = chromium.dump_dom(f"{mlflow_ui}/{names['thesis-sample']}", budget_ms=8_000)
+    (view,) = [href for href, text in links(landing) if text == VIEW_LINK_TEXT]
+    dom = chromium.dump_dom(f"{mlflow_ui}/{view}", budget_ms=UI_BUDGET_MS, window=(1600, 1000))
+    headers = set(re.findall(r'role="columnheader"[^>]*col-id="([^"]+)"', dom))
+    assert {"metrics.`alpha`", "metrics.`beta`", "tags.`verdict`", "tags.`metadata.condition`"} <= headers, headers
+    assert sorted(shown_rows(dom, results)) == sorted(results)
+    assert "prefeval: α, β and the verdict" in dom  # the saved view, named in the Views menu
+
+    # The table MLflow opens without the view: its default columns, but the current runs only.
+    plain = chromium.dump_dom(
+        f"{mlflow_ui}/#/experiments/{experiment_id}/runs?workflowType=machine_learning", budget_ms=UI_BUDGET_MS
+    )
+    rows = shown_rows(plain, results)
+    assert sorted(rows) == sorted(results), f"rows without the saved view: {sorted(rows)}"
+    for participant, result in results.items():  # each run's colour chip: its verdict's
+        assert rows[participant]["attributes.`Run Name`"].startswith(VERDICT_COLOURS[result["verdict"]])
+
+
+@pytest.mark.slow
+def test_the_saved_view_charts_alpha_against_beta_by_verdict(moved_demo, mlflow_ui, chromium):
+    results = demo_results(moved_demo)
+    (experiment_id,) = {r["experiment_id"] for r in results.values()}
+    with sqlite3.connect(moved_demo / "mlflow.db") as c:
+        (tag,) = c.execute(
+            "SELECT value FROM experiment_tags WHERE experiment_id = ? AND key = ?", (int(experiment_id), VIEW_TAG)
+        ).fetchone()
+    (chart,) = json.loads(json.loads(tag)["state"])["compareRunCharts"]
+    assert chart["type"] == "SCATTER" and (chart["xaxis"]["key"], chart["yaxis"]["key"]) == ("beta", "alpha")
+    url = f"{mlflow_ui}/#/experiments/{experiment_id}/runs?workflowType=machine_learning&viewStateShareKey=prefeval"
+    dom = chromium.dump_dom(url + "&compareRunsMode=CHART", budget_ms=UI_BUDGET_MS, window=(1600, 1000))
+    assert "beta vs. alpha" in dom  # MLflow's own title of a scatter card
+    # Plotly's points: one per current participant, filled with its verdict's colour.
+    fills = re.findall(r'<path class="point[^"]*"[^>]*fill: rgb\((\d+), (\d+), (\d+)\)', dom)
+    expected = sorted(VERDICT_COLOURS[r["verdict"]] for r in results.values())
+    assert sorted("#" + "".join(f"{int(v):02x}" for v in rgb) for rgb in fills) == expected, fills
