@@ -9,6 +9,8 @@ import re
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from prefeval.errors import ConfigError, unknown_keys
 
 if TYPE_CHECKING:
@@ -169,7 +171,22 @@ def check_playable(mdp: TabularMDP, *, learner: str, config: ParticipationConfig
         )
     if mdp.horizon is None:
         raise ConfigError("participation: the app needs a finite horizon (each episode ends after it)")
-    if not mdp.deterministic:
-        raise ConfigError("participation: the app plays deterministic worlds only (this one slips)")
-    if int((mdp.start > 0).sum()) != 1:
-        raise ConfigError("participation: the app needs a world with one start state")
+
+
+def server_steps(mdp: TabularMDP) -> bool:
+    """Whether the server takes each step (a world that slips, or has several start states): the
+    page cannot know where a move lands, so it asks; a deterministic world is played on the page."""
+    return not mdp.deterministic or int((mdp.start > 0).sum()) != 1
+
+
+def draw_step(mdp: TabularMDP, seed: int, episode: int, step: int, state: int | None, action: int | None) -> int:
+    """The state an episode's ``step`` lands in: the start state for step 0, else the successor
+    of ``state`` under ``action``, drawn from the MDP's probabilities. The generator is seeded by
+    (seed, episode, step), so one session's draw for a step is always the same one."""
+    rng = np.random.default_rng([seed, episode, step])
+    if step == 0:
+        return int(rng.choice(mdp.n_states, p=mdp.start / mdp.start.sum()))
+    assert state is not None and action is not None
+    probabilities = mdp.probabilities[state, action]
+    slot = int(rng.choice(len(probabilities), p=probabilities / probabilities.sum()))
+    return int(mdp.successors[state, slot])

@@ -35,7 +35,15 @@ from sqlalchemy.orm import Session
 
 from prefeval.demonstrations import DemonstrationError, RawDemonstrationSet
 from prefeval.errors import ConfigError, unknown_keys
-from prefeval.participation import CHOICES, MAX_COMPARISONS, MAX_DEMONSTRATIONS, MAX_STEP_MS, ParticipationConfig
+from prefeval.participation import (
+    CHOICES,
+    MAX_COMPARISONS,
+    MAX_DEMONSTRATIONS,
+    MAX_STEP_MS,
+    ParticipationConfig,
+    draw_step,
+    server_steps,
+)
 from service.errors import Conflict, Forbidden, NotFound, ServiceError
 from service.store.db import Database
 from service.store.models import Environment, Invite, ParticipationSession, Study, utcnow
@@ -74,6 +82,7 @@ def _world_view(spec_json: str, observability: str, known_json: str) -> str:
         moves = np.array([name != "Stay" for name in mdp.action_names])
         possible &= ~(still & moves[None, :])
     view: dict[str, Any] = {
+        "server_steps": server_steps(mdp),
         "actions": list(mdp.action_names),
         "horizon": mdp.horizon,
         "start": int(np.flatnonzero(mdp.start > 0)[0]),
@@ -254,6 +263,7 @@ def _state(found: AppStudy, row: ParticipationSession, *, spec, config, observab
     from service.studies import build_mdp  # torch: lazy, so that reading sessions never loads it
 
     app = found.config
+    mdp = build_mdp(spec)
     state: dict[str, Any] = {
         "study": found.name,
         "stage": row.stage,
@@ -267,8 +277,11 @@ def _state(found: AppStudy, row: ParticipationSession, *, spec, config, observab
         "comparisons_done": _answered(row),
         "condition": row.condition,
         "expires_at": row.expires_at.isoformat(timespec="seconds"),
-        "world": world_view(spec, build_mdp(spec), observability=observability, known=config.get("known")),
+        "world": world_view(spec, mdp, observability=observability, known=config.get("known")),
     }
+    if server_steps(mdp) and row.stage in ("practice", "demonstrations"):
+        play = _playing(row, mdp)
+        state["play"] = {k: play[k] for k in ("episode", "states", "actions")}
     if row.stage == "completion":
         state["completion"] = {"code": row.completion_code, "url": completion_url(app, row.completion_code)}
     return state
@@ -363,21 +376,168 @@ def post_episode(
             raise Conflict(f"episode {episode} is stored already, with other moves")
         if episode != done + 1:
             raise Conflict(f"episode {episode} came before episode {done + 1}")
-        episodes = [*row.episodes, {"episode": episode, "actions": actions, "step_times_ms": times}]
-        raw = participant_set(row, episodes)
-        single = RawDemonstrationSet(
-            participant=raw.participant, trajectories=({"actions": actions},), metadata=raw.metadata
-        )
-        _check(context, session, study, single, episode)
-        _check_moves(session, found, actions, episode)
-        row.episodes = episodes
-        if len(episodes) < found.config.demonstrations:
-            return {"stage": row.stage, "episodes_done": len(episodes)}
-        if found.config.comparisons:  # the questions come next; the set goes in with their last answer
-            row.stage = "comparisons"
-            return {"stage": row.stage, "episodes_done": len(episodes)}
+        if _server_world(session, found):
+            raise EpisodeError(
+                f"episode {episode}: in this world the server draws where each move lands; play it step by step "
+                "(POST .../api/step): a whole episode is taken only as the server drew it",
+                episode=episode,
+            )
+        entry = {"episode": episode, "actions": actions, "step_times_ms": times}
+        answer, raw = _store_episode(context, session, found, row, entry)
+    if raw is None:
+        return answer
     stage = _submit(context, study=study, secret=secret, raw=raw, run_later=run_later)
     return {"stage": stage, "episodes_done": episode}
+
+
+def _store_episode(
+    context: Context, session: Session, found: AppStudy, row: ParticipationSession, entry: dict[str, Any]
+) -> tuple[dict[str, Any], RawDemonstrationSet | None]:
+    """Check a finished episode by the submit's contract and the page's move rule, and store it:
+    (the answer, the participant's whole set where it is the last part, to submit)."""
+    episode = entry["episode"]
+    episodes = [*row.episodes, entry]
+    raw = participant_set(row, episodes)
+    single = RawDemonstrationSet(
+        participant=raw.participant, trajectories=(_trajectory(entry),), metadata=raw.metadata
+    )
+    _check(context, session, found.name, single, episode)
+    _check_moves(session, found, entry, episode)
+    row.episodes = episodes
+    answer = {"stage": row.stage, "episodes_done": len(episodes)}
+    if len(episodes) < found.config.demonstrations:
+        return answer, None
+    if found.config.comparisons:  # the questions come next; the set goes in with their last answer
+        row.stage = "comparisons"
+        return {**answer, "stage": row.stage}, None
+    return answer, raw
+
+
+def _trajectory(entry: dict[str, Any]) -> dict[str, Any]:
+    """A stored episode as the set's trajectory: its actions, and its states where the server drew them."""
+    return {"actions": entry["actions"], **({"states": entry["states"]} if "states" in entry else {})}
+
+
+def _server_world(session: Session, found: AppStudy) -> bool:
+    from service.studies import build_mdp  # torch: lazy, so that reading sessions never loads it
+
+    return server_steps(build_mdp(_study_world(session, found.id)[0]))
+
+
+# --- a world the server steps: each move drawn as it is taken ---------------------------------
+
+STEP_KEYS = ("episode", "step", "action", "time_ms")
+
+
+def _playing(row: ParticipationSession, mdp: TabularMDP) -> dict[str, Any]:
+    """The episode the session is at (0: the practice), its start drawn and stored on first sight;
+    the session's seed is drawn once and kept, so no draw can be taken again."""
+    episode = 0 if row.stage == "practice" else len(row.episodes) + 1
+    play = row.playing
+    if play is None or play["episode"] != episode:
+        seed = secrets.randbits(63) if play is None else play["seed"]
+        start = draw_step(mdp, seed, episode, 0, None, None)
+        play = {"seed": seed, "episode": episode, "states": [start], "actions": [], "step_times_ms": []}
+        row.playing = play
+    return dict(play)
+
+
+def check_step(body: Any) -> tuple[int, int, Any, int]:
+    """(episode, step, action, time in ms) of a posted step; EpisodeError naming the field."""
+    if not isinstance(body, dict) or set(body) != set(STEP_KEYS):
+        unknown = set(body) - set(STEP_KEYS) if isinstance(body, dict) else set()
+        raise EpisodeError(
+            unknown_keys(unknown, STEP_KEYS) if unknown
+            else "the body must be a JSON object with 'episode', 'step', 'action' and 'time_ms'"
+        )
+    episode, step, action, ms = (body[k] for k in STEP_KEYS)
+    if isinstance(episode, bool) or not isinstance(episode, int) or not 0 <= episode <= MAX_DEMONSTRATIONS:
+        raise EpisodeError(f"'episode' must be the episode's number (0: the practice), got {episode!r}")
+    if isinstance(step, bool) or not isinstance(step, int) or step < 1:
+        raise EpisodeError(
+            f"episode {episode}: 'step' must be the move's number, from 1, got {step!r}", episode=episode
+        )
+    if isinstance(ms, bool) or not isinstance(ms, int) or not 0 <= ms <= MAX_STEP_MS:
+        raise EpisodeError(
+            f"episode {episode}, step {step}: 'time_ms' must be whole milliseconds from 0 to {MAX_STEP_MS}",
+            episode=episode, step=step,
+        )
+    return episode, step, action, ms
+
+
+def take_step(context: Context, *, study: str, secret: str | None, body: Any, run_later=None) -> dict[str, Any]:
+    """One move in a world the server steps: the state it lands in, drawn from the MDP's
+    probabilities with the session's seed and stored before the answer goes. The same step sent
+    again (a retry) gets the same answer; another action for a step taken, or a step out of
+    order, is a Conflict. With the episode's last step the episode is stored as a posted one is
+    (the same contract, its states as they were drawn); with the last episode the set goes in."""
+    from service.studies import build_mdp  # torch: lazy, so that reading sessions never loads it
+
+    episode, step, action, ms = check_step(body)
+    with context.database.transaction() as session:
+        found, row = _authenticated(session, study, secret)
+        spec, config, observability = _study_world(session, found.id)
+        mdp = build_mdp(spec)
+        if episode and episode <= len(row.episodes):
+            stored = row.episodes[episode - 1]
+            if step <= len(stored["actions"]) and stored["actions"][step - 1] == action:  # a retry
+                return _step_answer(row, stored, step, len(row.episodes))
+            raise Conflict(f"episode {episode} is stored already, with other moves")
+        _refuse_finished(row)
+        if not server_steps(mdp):
+            raise Conflict("this world is played on the page: post each finished episode (.../api/episodes)")
+        if row.stage not in ("practice", "demonstrations"):
+            raise Conflict(f"the session is at the {row.stage} stage: moves come in the practice or the demonstrations")
+        play = _playing(row, mdp)
+        if episode != play["episode"]:
+            raise Conflict(f"the session is at episode {play['episode']}, not {episode}")
+        taken = len(play["actions"])
+        if step <= taken:
+            if play["actions"][step - 1] != action:
+                raise Conflict(f"episode {episode}, step {step} was taken already, with another action")
+            return _step_answer(row, play, step, len(row.episodes))
+        if step != taken + 1:
+            raise Conflict(f"episode {episode}: step {step} came before step {taken + 1}")
+        view = world_view(spec, mdp, observability=observability, known=config.get("known"))
+        s = play["states"][-1]
+        if action not in view["actions"]:
+            raise EpisodeError(
+                f"episode {episode}, step {step}: unknown action {action!r}; this world has "
+                f"{', '.join(view['actions'])}", episode=episode, step=step,
+            )
+        a = view["actions"].index(action)
+        if view["next"][s][a] < 0:
+            raise EpisodeError(
+                f"episode {episode}, step {step}: {action} is not a possible move here (a wall or the edge)",
+                episode=episode, step=step,
+            )
+        if _ended(mdp, play):
+            raise Conflict(f"episode {episode} is over: it has no step {step}")
+        play = {
+            **play, "states": [*play["states"], draw_step(mdp, play["seed"], episode, step, s, a)],
+            "actions": [*play["actions"], action], "step_times_ms": [*play["step_times_ms"], ms],
+        }
+        row.playing = play
+        if not _ended(mdp, play) or episode == 0:
+            return _step_answer(row, play, step, len(row.episodes))
+        entry = {k: play[k] for k in ("episode", "actions", "step_times_ms", "states")}
+        _, raw = _store_episode(context, session, found, row, entry)
+        answer = _step_answer(row, play, step, len(row.episodes))
+    if raw is not None:
+        answer["stage"] = _submit(context, study=study, secret=secret, raw=raw, run_later=run_later)
+    return answer
+
+
+def _ended(mdp: TabularMDP, play: dict[str, Any]) -> bool:
+    return bool(mdp.terminal[play["states"][-1]]) or len(play["actions"]) >= (mdp.horizon or 0)
+
+
+def _step_answer(row: ParticipationSession, play: dict[str, Any], step: int, done: int) -> dict[str, Any]:
+    """A step's answer: the state it landed in, the episode's states up to it, and the stage."""
+    return {
+        "episode": play["episode"], "step": step, "state": play["states"][step], "states": play["states"][: step + 1],
+        "stage": row.stage, "episodes_done": done,
+    }
 
 
 def _submit(context: Context, *, study: str, secret: str | None, raw: RawDemonstrationSet, run_later) -> str:
@@ -416,15 +576,18 @@ def _check(
         raise EpisodeError(f"{where}: {first.reason}", episode=episode, step=first.step) from None
 
 
-def _check_moves(session: Session, found: AppStudy, actions: list[Any], episode: int) -> None:
+def _check_moves(session: Session, found: AppStudy, entry: dict[str, Any], episode: int) -> None:
     """Refuse a move the page does not offer (a grid move into a wall or the edge): the same
-    table the page checks with (``world_view``), after the submit's contract has passed."""
+    table the page checks with (``world_view``), after the submit's contract has passed. Where
+    the server drew the states, each move is checked from the state it was taken in."""
     from service.studies import build_mdp  # torch: lazy, so that reading sessions never loads it
 
     spec, config, observability = _study_world(session, found.id)
     view = world_view(spec, build_mdp(spec), observability=observability, known=config.get("known"))
+    drawn = entry.get("states")
     s = view["start"]
-    for step, name in enumerate(actions, start=1):
+    for step, name in enumerate(entry["actions"], start=1):
+        s = drawn[step - 1] if drawn else s
         target = view["next"][s][view["actions"].index(name)]
         if target < 0:
             raise EpisodeError(
@@ -459,7 +622,7 @@ def participant_set(
     if answered:
         metadata["comparison_times_ms"] = [q["time_ms"] for q in answered]
     return RawDemonstrationSet(
-        participant=row.external_id, trajectories=tuple({"actions": e["actions"]} for e in episodes),
+        participant=row.external_id, trajectories=tuple(_trajectory(e) for e in episodes),
         comparisons=tuple(_comparison(q) for q in answered), metadata=metadata,
     )
 
@@ -545,8 +708,11 @@ def choose_questions(
 
 
 def _walk(mdp: TabularMDP, trajectory: dict[str, Any]) -> list[int]:
-    """The states a trajectory of a deterministic world (check_playable) goes through, from its
-    start; a move into a wall stays, as the world has it (the page only shows it)."""
+    """The states a trajectory goes through, from its start: its own where it has them (a world
+    that slips), else walked in the deterministic world; a move into a wall stays, as the world
+    has it (the page only shows it)."""
+    if "states" in trajectory:
+        return [int(s) for s in trajectory["states"]]
     s = int(np.flatnonzero(mdp.start > 0)[0])
     states = [s]
     for name in trajectory["actions"]:
@@ -794,5 +960,5 @@ def participation_link(config: dict[str, Any] | ParticipationConfig, *, study: s
 __all__ = [
     "ParticipationConfig", "RefusedLink", "advance", "answer_comparison", "create_invites", "enter", "finish",
     "mark_abandoned", "next_comparison", "open_session", "participation_link", "post_episode", "session_rows",
-    "session_state", "world_view",
+    "session_state", "take_step", "world_view",
 ]

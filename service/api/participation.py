@@ -5,7 +5,8 @@ service/app/static) and opens the participant's session from the link; the brows
 session's secret in a cookie that is HttpOnly, SameSite=Strict, Secure over https, scoped to
 ``/participate/{study}`` and expiring with the session. No token of the researcher's ever
 reaches a browser. The page's calls are under ``/participate/{study}/api/``: ``state``,
-``consent``, ``advance``, ``episodes``, ``comparison`` (the next question), ``comparisons``
+``consent``, ``advance``, ``episodes``, ``step`` (a move, where the server draws where it
+lands), ``comparison`` (the next question), ``comparisons``
 (an answer), ``finish``. A study without a ``participation:``
 section has no app: its routes are 404. The routes stay out of the OpenAPI document: they are
 the participant's, not a client's.
@@ -42,6 +43,7 @@ from service.participation import (
     next_comparison,
     post_episode,
     session_state,
+    take_step,
 )
 from service.settings import Settings
 
@@ -228,6 +230,13 @@ async def advance_stage(study: str, request: Request) -> JSONResponse:
 async def episodes(study: str, request: Request, background: BackgroundTasks) -> JSONResponse:
     """One finished demonstration episode: {"episode": n, "actions": [...], "step_times_ms": [...]}."""
     return await _post_part(post_episode, study, request, background)
+
+
+@router.post("/participate/{study}/api/step")
+async def take_a_step(study: str, request: Request, background: BackgroundTasks) -> JSONResponse:
+    """One move where the server takes each step (a world that slips, or has several start
+    states): {"episode": n, "step": k, "action": name, "time_ms": ms} -> the state it lands in."""
+    return await _post_part(take_step, study, request, background)
 
 
 async def _post_part(call, study: str, request: Request, background: BackgroundTasks) -> JSONResponse:

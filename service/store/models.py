@@ -427,6 +427,10 @@ class ParticipationSession(Base):
     comparisons: Mapped[list[Any]] = mapped_column(default=list, server_default="[]")
     """The comparison questions, chosen when the stage begins (``left``, ``right``: trajectories,
     ``states``: each one's states for the page), each with its ``choice`` and ``time_ms`` once answered."""
+    playing: Mapped[dict[str, Any] | None]
+    """In a world the server steps (slip, several start states): the episode in progress, its
+    ``episode`` number (0: the practice), ``states`` drawn so far, ``actions``, ``step_times_ms``
+    and the session's ``seed``; None where the page moves the participant itself."""
     batch_id: Mapped[str | None] = mapped_column(String(36))
     """The batch the participant's set went in with, once every demonstration and answer came."""
     completion_code: Mapped[str] = mapped_column(String(32))
