@@ -1,13 +1,15 @@
 // The study app's page (service/api/participation.py): one participant's session, stage by stage.
 // Every move is checked against the world's transition table before it is taken; the server
-// checks each finished episode again. No token: the session is an HttpOnly cookie.
+// checks each finished episode again. In a world that slips (world.server_steps) the server
+// draws where each move lands: the page asks it for every step. No token: the session is an
+// HttpOnly cookie.
 "use strict";
 (function () {
   const base = document.body.dataset.base;
   const $ = (id) => document.getElementById(id);
   const KEYS = { ArrowUp: "Up", ArrowDown: "Down", ArrowLeft: "Left", ArrowRight: "Right", ".": "Stay", s: "Stay" };
   let state = null;
-  let episode = null; // {practice, s, actions, times, last}
+  let episode = null; // {practice, server, number, s, actions, times, last, busy}
 
   function say(text) { $("status").textContent = text; }
 
@@ -72,7 +74,12 @@
 
   function start(practice) {
     const world = state.world;
-    episode = { practice, s: world.start, actions: [], times: [], last: performance.now(), busy: false };
+    const play = state.play; // the server's episode in progress: resumed where it was
+    episode = {
+      practice, server: world.server_steps, number: play ? play.episode : state.episodes_done + 1,
+      s: play ? play.states[play.states.length - 1] : world.start, actions: play ? play.actions.slice() : [],
+      times: [], last: performance.now(), busy: false,
+    };
     $("play-title").textContent = practice
       ? "Practice (not recorded)"
       : "Episode " + (state.episodes_done + 1) + " of " + state.demonstrations;
@@ -236,13 +243,36 @@
     const target = world.next[episode.s][a];
     if (target < 0) { say(world.actions[a] + " is not possible here."); return; }
     const now = performance.now();
-    episode.times.push(Math.max(0, Math.round(now - episode.last)));
+    const ms = Math.max(0, Math.round(now - episode.last));
     episode.last = now;
+    if (episode.server) { serverStep(a, ms); return; }
+    episode.times.push(ms);
+    moved(a, target);
+  }
+
+  function moved(a, target) {
+    const world = state.world;
     episode.actions.push(world.actions[a]);
     episode.s = target;
     const left = world.horizon - episode.actions.length;
     say(world.actions[a] + ". " + left + (left === 1 ? " step left." : " steps left."));
     if (left <= 0 || world.terminal.includes(target)) { finishEpisode(); } else { draw(); }
+  }
+
+  // A world that slips: the server draws where the move lands (the same answer if sent again).
+  async function serverStep(a, ms) {
+    episode.busy = true;
+    draw();
+    const body = { episode: episode.number, step: episode.actions.length + 1, action: state.world.actions[a], time_ms: ms };
+    try {
+      const done = await call("step", body);
+      episode.busy = false;
+      moved(a, done.state);
+    } catch (error) {
+      say("That move was not taken: " + error.message);
+      try { state = await call("state"); } catch (ignored) { /* keep what the page has */ }
+      render(); // back in step with the server's episode
+    }
   }
 
   async function finishEpisode() {
@@ -254,6 +284,11 @@
       return;
     }
     const number = state.episodes_done + 1;
+    if (episode.server) { // stored by the server with its last step
+      say("Episode " + number + " saved.");
+      await load();
+      return;
+    }
     const body = { episode: number, actions: episode.actions, step_times_ms: episode.times };
     try {
       await call("episodes", body);
