@@ -1,8 +1,9 @@
 """The study app by keyboard alone, on a phone and at 200 % zoom, in a real browser: every stage
-(consent, instructions, practice, the episode, completion) is done with Tab, Enter and the arrow
-keys; at each, at 390 CSS px wide (a phone) and at 640 px with 2 device pixels each (a 1280 px
-window at 200 % zoom), nothing is wider than the window, the grid and every control are on
-screen, Tab reaches every control with a visible focus ring, and each control has a name.
+(consent, instructions, practice, the episode, a comparison question, completion) is done with
+Tab, Enter, the arrow keys and the choice keys; at each, at 390 CSS px wide (a phone) and at
+640 px with 2 device pixels each (a 1280 px window at 200 % zoom), nothing is wider than the
+window, the grid and every control are on screen, Tab reaches every control with a visible
+focus ring, and each control has a name.
 
 Screenshots of each page are made on the way (docs/participation.md shows them):
 ``PREFEVAL_TEST_SCREENSHOTS=docs/images`` writes them there as participation-*.png."""
@@ -106,14 +107,16 @@ def test_every_stage_by_keyboard_on_a_phone_and_at_200_percent(browser, tmp_path
 
     settings, _ = make_settings(tmp_path, PREFEVAL_DATABASE_URL=templates.sqlite(tmp_path / "prefeval.db"))
     db = Database(settings)
-    data = {**yaml.safe_load(STUDY_FILE.read_text()), "participation": {
+    data = {**yaml.safe_load(STUDY_FILE.read_text()), "learner": "both", "seed_ensemble": 1,
+            "comparisons": {"ensemble": 3, "iterations": 100}, "participation": {
         "mode": "open", "id_parameter": "PROLIFIC_PID",
         "consent": "You are invited to take part in a study of how people collect coins. It takes about "
                    "five minutes. Your moves and their timing are recorded under your Prolific id; you may "
                    "stop at any time.",
         "instructions": "Collect coins and bring them back to the base B. Move with the arrow keys or the "
                         "buttons; '.' or Stay waits a step. You have 4 steps.",
-        "practice": True, "demonstrations": 1, "completion_url": "https://example.org/done?cc={code}",
+        "practice": True, "demonstrations": 1, "comparisons": 1,
+        "completion_url": "https://example.org/done?cc={code}",
     }}
     create_study(db, parse_study(data, base_dir=THESIS))
     shots = Path(os.environ.get("PREFEVAL_TEST_SCREENSHOTS") or tmp_path)
@@ -155,6 +158,15 @@ def test_every_stage_by_keyboard_on_a_phone_and_at_200_percent(browser, tmp_path
         check_layout(browser, "demonstrations", grid=True)
         for action in P01:
             browser.press(KEYS[action])
+
+        browser.wait("document.body.dataset.stage === 'comparisons' && document.body.dataset.query === '1'",
+                     what="the comparison question")
+        check_layout(browser, "comparison", grid=False)
+        check_tab_order(browser, "comparison")
+        browser.evaluate("document.activeElement.blur(); document.getElementById('replay').click()")  # from the start
+        browser.wait("document.getElementById('compare-step').textContent === 'Step 2'", what="two steps shown")
+        screenshot("comparison")
+        browser.press("ArrowLeft")  # left is better
 
         browser.wait("document.body.dataset.stage === 'finished'", what="the completion page")
         check_layout(browser, "completion", grid=False)
