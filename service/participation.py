@@ -23,7 +23,7 @@ import hashlib
 import json
 import secrets
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import timedelta
 from functools import lru_cache
 from typing import TYPE_CHECKING, Any
@@ -398,8 +398,6 @@ def _check(
     """One episode's or one answer's part of the set, by the submit's contract: the schema, the
     limits, the environment, with the learner that reads that part (the whole set meets the
     study's learner when it is submitted)."""
-    from dataclasses import replace
-
     from service.inputs import check_demonstration_sets, check_limits  # as the submit: loaded with it
     from service.studies import submit_context  # torch: lazy
 

@@ -21,7 +21,7 @@ from packaging.requirements import Requirement
 
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("prefeval", "service", "workers", "cli")
-FIRST_PARTY = {*PACKAGES, "tests"}
+FIRST_PARTY = {*PACKAGES, "tests", "tools"}  # tools: the repository's own scripts (make docs), not installed
 # Typing-only modules (under TYPE_CHECKING) that no distribution provides at run time.
 TYPING_ONLY = {"_typeshed"}
 
