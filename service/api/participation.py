@@ -67,11 +67,17 @@ class RateLimits:
     """Sliding windows of request times per key: (limit, seconds) for each kind of key, the
     limits from the settings (``PREFEVAL_APP_*``), the windows fixed. In memory: per process."""
 
-    WINDOWS: ClassVar[dict[str, float]] = {"SESSION": 600.0, "ADDRESS": 600.0, "NEW_SESSIONS": 3600.0}
+    WINDOWS: ClassVar[dict[str, float]] = {
+        "SESSION": 600.0, "STEPS": 600.0, "ADDRESS": 600.0, "NEW_SESSIONS": 3600.0
+    }
+    STEPS_PER_CALL = 10
+    """A session's moves in a world the server steps are counted apart: ten for each other call
+    it may make, as many as a participant pressing keys can send."""
 
     def __init__(self, settings: Settings) -> None:
         self.limits = {
             "SESSION": (settings.app_session_calls, self.WINDOWS["SESSION"]),
+            "STEPS": (settings.app_session_calls * self.STEPS_PER_CALL, self.WINDOWS["STEPS"]),
             "ADDRESS": (settings.app_address_calls, self.WINDOWS["ADDRESS"]),
             "NEW_SESSIONS": (settings.app_new_sessions, self.WINDOWS["NEW_SESSIONS"]),
         }
@@ -111,12 +117,12 @@ def _secret(request: Request) -> str | None:
     return request.cookies.get(COOKIE)
 
 
-def _limit(request: Request) -> None:
+def _limit(request: Request, kind: str = "SESSION") -> None:
     limits = limits_of(request)
     limits.hit("ADDRESS", _address(request))
     secret = _secret(request)
     if secret:
-        limits.hit("SESSION", secret)
+        limits.hit(kind, secret)
 
 
 def _answer(call, *args, **kwargs) -> Any:
@@ -236,13 +242,15 @@ async def episodes(study: str, request: Request, background: BackgroundTasks) ->
 async def take_a_step(study: str, request: Request, background: BackgroundTasks) -> JSONResponse:
     """One move where the server takes each step (a world that slips, or has several start
     states): {"episode": n, "step": k, "action": name, "time_ms": ms} -> the state it lands in."""
-    return await _post_part(take_step, study, request, background)
+    return await _post_part(take_step, study, request, background, limit="STEPS")
 
 
-async def _post_part(call, study: str, request: Request, background: BackgroundTasks) -> JSONResponse:
-    """A part of the participant's set (an episode, an answer): with the last, the set is
-    submitted, its jobs run after the response where they run in this process."""
-    _limit(request)
+async def _post_part(
+    call, study: str, request: Request, background: BackgroundTasks, limit: str = "SESSION"
+) -> JSONResponse:
+    """A part of the participant's set (an episode, an answer, a move): with the last, the set
+    is submitted, its jobs run after the response where they run in this process."""
+    _limit(request, limit)
     body = await _body(request)
     done = await run_in_threadpool(
         _answer, call, context_of(request), study=study, secret=_secret(request), body=body,

@@ -21,6 +21,9 @@ WORLD = {
     "coins": {"Q": {"name": "quarter", "value": 25}}, "n_coins": 1, "slip": SLIP, "horizon": 12,
 }
 EPISODES = 6
+SESSION_CALLS = 30
+API_SETTINGS = {"PREFEVAL_APP_SESSION_CALLS": str(SESSION_CALLS)}
+"""Moves are counted apart from a session's other calls: more of them than this come through."""
 
 
 def make_study(api, **participation) -> None:
@@ -80,7 +83,7 @@ def test_a_slip_world_is_played_step_by_step_by_the_server(api):
             assert step(api, episode, n, names[a]).json()["state"] == answer["state"]  # a retry of a stored step
     assert answer["stage"] == "completion" and stored(api) == {"sets": 1, "episodes": EPISODES}
     # A move is the intended one unless it slips, and a slip always lands elsewhere: near the world's rate.
-    assert moves >= 50 and abs(slipped / moves - SLIP) < 0.25, (slipped, moves)
+    assert moves >= 50 > SESSION_CALLS and abs(slipped / moves - SLIP) < 0.25, (slipped, moves)
 
     with api.db.reading() as session:
         content = session.scalar(select(DemonstrationSetRow.content))

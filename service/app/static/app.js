@@ -109,6 +109,8 @@
     });
     show("play");
     draw();
+    const over = episode.actions.length >= world.horizon || world.terminal.includes(episode.s);
+    if (play && over) finishEpisode(); // the server's episode ended before a reload
   }
 
   function draw() {
