@@ -367,27 +367,51 @@ def post_episode(
     with db.transaction() as session:
         found, row = _authenticated(session, study, secret)
         done = len(row.episodes)
-        if episode <= done and row.episodes[episode - 1] == body:
-            return {"stage": row.stage, "episodes_done": done}  # a retry (its answer was lost): nothing changes
-        _refuse_finished(row)
-        if row.stage != "demonstrations":
-            raise Conflict(f"the session is at the {row.stage} stage: episodes come at the demonstrations stage")
-        if episode <= done:
-            raise Conflict(f"episode {episode} is stored already, with other moves")
-        if episode != done + 1:
-            raise Conflict(f"episode {episode} came before episode {done + 1}")
-        if _server_world(session, found):
-            raise EpisodeError(
-                f"episode {episode}: in this world the server draws where each move lands; play it step by step "
-                "(POST .../api/step): a whole episode is taken only as the server drew it",
-                episode=episode,
-            )
-        entry = {"episode": episode, "actions": actions, "step_times_ms": times}
-        answer, raw = _store_episode(context, session, found, row, entry)
+        if episode <= done and row.episodes[episode - 1] == body:  # a retry (its answer was lost)
+            answer, raw = {"stage": row.stage, "episodes_done": done}, _unsubmitted(found, row)
+        else:
+            answer, raw = _new_episode(context, session, found, row, episode, actions, times)
     if raw is None:
         return answer
     stage = _submit(context, study=study, secret=secret, raw=raw, run_later=run_later)
     return {"stage": stage, "episodes_done": episode}
+
+
+def _new_episode(
+    context: Context, session: Session, found: AppStudy, row: ParticipationSession,
+    episode: int, actions: list[str], times: list[int],
+) -> tuple[dict[str, Any], RawDemonstrationSet | None]:
+    """A new demonstration episode, checked and stored: (the answer, the set where it is the last part)."""
+    done = len(row.episodes)
+    _refuse_finished(row)
+    if row.stage != "demonstrations":
+        raise Conflict(f"the session is at the {row.stage} stage: episodes come at the demonstrations stage")
+    if episode <= done:
+        raise Conflict(f"episode {episode} is stored already, with other moves")
+    if episode != done + 1:
+        raise Conflict(f"episode {episode} came before episode {done + 1}")
+    if _server_world(session, found):
+        raise EpisodeError(
+            f"episode {episode}: in this world the server draws where each move lands; play it step by step "
+            "(POST .../api/step): a whole episode is taken only as the server drew it",
+            episode=episode,
+        )
+    entry = {"episode": episode, "actions": actions, "step_times_ms": times}
+    return _store_episode(context, session, found, row, entry)
+
+
+def _unsubmitted(found: AppStudy, row: ParticipationSession) -> RawDemonstrationSet | None:
+    """The participant's whole set where every part is stored but its submit did not go through
+    (it failed after the last part was stored): the retry of the last part submits it again; the
+    submit's dedup makes a second try of one that did go through change nothing."""
+    if row.batch_id is not None or len(row.episodes) < found.config.demonstrations:
+        return None
+    questions = row.comparisons or []
+    if found.config.comparisons and (
+        len(questions) < found.config.comparisons or any(q["choice"] is None for q in questions)
+    ):
+        return None
+    return participant_set(row, row.episodes)
 
 
 def _store_episode(
@@ -480,52 +504,65 @@ def take_step(context: Context, *, study: str, secret: str | None, body: Any, ru
         mdp = build_mdp(spec)
         if episode and episode <= len(row.episodes):
             stored = row.episodes[episode - 1]
-            if step <= len(stored["actions"]) and stored["actions"][step - 1] == action:  # a retry
-                return _step_answer(row, stored, step, len(row.episodes))
-            raise Conflict(f"episode {episode} is stored already, with other moves")
-        _refuse_finished(row)
-        if not server_steps(mdp):
-            raise Conflict("this world is played on the page: post each finished episode (.../api/episodes)")
-        if row.stage not in ("practice", "demonstrations"):
-            raise Conflict(f"the session is at the {row.stage} stage: moves come in the practice or the demonstrations")
-        play = _playing(row, mdp)
-        if episode != play["episode"]:
-            raise Conflict(f"the session is at episode {play['episode']}, not {episode}")
-        taken = len(play["actions"])
-        if step <= taken:
-            if play["actions"][step - 1] != action:
-                raise Conflict(f"episode {episode}, step {step} was taken already, with another action")
-            return _step_answer(row, play, step, len(row.episodes))
-        if step != taken + 1:
-            raise Conflict(f"episode {episode}: step {step} came before step {taken + 1}")
-        view = world_view(spec, mdp, observability=observability, known=config.get("known"))
-        s = play["states"][-1]
-        if action not in view["actions"]:
-            raise EpisodeError(
-                f"episode {episode}, step {step}: unknown action {action!r}; this world has "
-                f"{', '.join(view['actions'])}", episode=episode, step=step,
+            if not (step <= len(stored["actions"]) and stored["actions"][step - 1] == action):
+                raise Conflict(f"episode {episode} is stored already, with other moves")
+            answer = _step_answer(row, stored, step, len(row.episodes))  # a retry: a failed submit is tried again
+            raw = _unsubmitted(found, row) if step == len(stored["actions"]) else None
+        else:
+            answer, raw = _new_step(
+                context, session, found, row, mdp, (spec, config, observability), episode, step, action, ms
             )
-        a = view["actions"].index(action)
-        if view["next"][s][a] < 0:
-            raise EpisodeError(
-                f"episode {episode}, step {step}: {action} is not a possible move here (a wall or the edge)",
-                episode=episode, step=step,
-            )
-        if _ended(mdp, play):
-            raise Conflict(f"episode {episode} is over: it has no step {step}")
-        play = {
-            **play, "states": [*play["states"], draw_step(mdp, play["seed"], episode, step, s, a)],
-            "actions": [*play["actions"], action], "step_times_ms": [*play["step_times_ms"], ms],
-        }
-        row.playing = play
-        if not _ended(mdp, play) or episode == 0:
-            return _step_answer(row, play, step, len(row.episodes))
-        entry = {k: play[k] for k in ("episode", "actions", "step_times_ms", "states")}
-        _, raw = _store_episode(context, session, found, row, entry)
-        answer = _step_answer(row, play, step, len(row.episodes))
     if raw is not None:
         answer["stage"] = _submit(context, study=study, secret=secret, raw=raw, run_later=run_later)
     return answer
+
+
+def _new_step(
+    context: Context, session: Session, found: AppStudy, row: ParticipationSession, mdp: TabularMDP,
+    world: tuple[dict[str, Any], dict[str, Any], str], episode: int, step: int, action: str, ms: int,
+) -> tuple[dict[str, Any], RawDemonstrationSet | None]:
+    """A move not taken before, drawn and stored: (the answer, the set where it ends the last episode)."""
+    spec, config, observability = world
+    _refuse_finished(row)
+    if not server_steps(mdp):
+        raise Conflict("this world is played on the page: post each finished episode (.../api/episodes)")
+    if row.stage not in ("practice", "demonstrations"):
+        raise Conflict(f"the session is at the {row.stage} stage: moves come in the practice or the demonstrations")
+    play = _playing(row, mdp)
+    if episode != play["episode"]:
+        raise Conflict(f"the session is at episode {play['episode']}, not {episode}")
+    taken = len(play["actions"])
+    if step <= taken:
+        if play["actions"][step - 1] != action:
+            raise Conflict(f"episode {episode}, step {step} was taken already, with another action")
+        return _step_answer(row, play, step, len(row.episodes)), None
+    if step != taken + 1:
+        raise Conflict(f"episode {episode}: step {step} came before step {taken + 1}")
+    view = world_view(spec, mdp, observability=observability, known=config.get("known"))
+    s = play["states"][-1]
+    if action not in view["actions"]:
+        raise EpisodeError(
+            f"episode {episode}, step {step}: unknown action {action!r}; this world has "
+            f"{', '.join(view['actions'])}", episode=episode, step=step,
+        )
+    a = view["actions"].index(action)
+    if view["next"][s][a] < 0:
+        raise EpisodeError(
+            f"episode {episode}, step {step}: {action} is not a possible move here (a wall or the edge)",
+            episode=episode, step=step,
+        )
+    if _ended(mdp, play):
+        raise Conflict(f"episode {episode} is over: it has no step {step}")
+    play = {
+        **play, "states": [*play["states"], draw_step(mdp, play["seed"], episode, step, s, a)],
+        "actions": [*play["actions"], action], "step_times_ms": [*play["step_times_ms"], ms],
+    }
+    row.playing = play
+    if not _ended(mdp, play) or episode == 0:
+        return _step_answer(row, play, step, len(row.episodes)), None
+    entry = {k: play[k] for k in ("episode", "actions", "step_times_ms", "states")}
+    _, raw = _store_episode(context, session, found, row, entry)
+    return _step_answer(row, play, step, len(row.episodes)), raw
 
 
 def _ended(mdp: TabularMDP, play: dict[str, Any]) -> bool:
@@ -751,28 +788,32 @@ def answer_comparison(
     a finished session."""
     query, choice, ms = check_answer(body)
     with context.database.transaction() as session:
-        _, row = _authenticated(session, study, secret)
+        found, row = _authenticated(session, study, secret)
         questions = [dict(q) for q in row.comparisons or []]
         done = sum(q["choice"] is not None for q in questions)
         if query <= done:
-            if questions[query - 1]["choice"] == choice:
-                return {"stage": row.stage, "comparisons_done": done}  # a retry: nothing changes
-            raise Conflict(f"question {query} is answered already, with another choice")
-        _at_comparisons(row)
-        if not questions:
-            raise Conflict("no question has been shown yet: ask for it first (GET .../api/comparison)")
-        if query != done + 1:
-            raise Conflict(f"question {query} came before question {done + 1}")
-        questions[query - 1].update(choice=choice, time_ms=ms)
-        raw = participant_set(row, row.episodes, questions)
-        single = RawDemonstrationSet(
-            participant=raw.participant, trajectories=(), comparisons=(_comparison(questions[query - 1]),),
-            metadata=raw.metadata,
-        )
-        _check(context, session, study, single, query=query)
-        row.comparisons = questions
-        if query < len(questions):
-            return {"stage": row.stage, "comparisons_done": query}
+            if questions[query - 1]["choice"] != choice:
+                raise Conflict(f"question {query} is answered already, with another choice")
+            pending = _unsubmitted(found, row)  # a retry: nothing changes, but a failed submit is tried again
+            if pending is None:
+                return {"stage": row.stage, "comparisons_done": done}
+            raw = pending
+        else:
+            _at_comparisons(row)
+            if not questions:
+                raise Conflict("no question has been shown yet: ask for it first (GET .../api/comparison)")
+            if query != done + 1:
+                raise Conflict(f"question {query} came before question {done + 1}")
+            questions[query - 1].update(choice=choice, time_ms=ms)
+            raw = participant_set(row, row.episodes, questions)
+            single = RawDemonstrationSet(
+                participant=raw.participant, trajectories=(), comparisons=(_comparison(questions[query - 1]),),
+                metadata=raw.metadata,
+            )
+            _check(context, session, study, single, query=query)
+            row.comparisons = questions
+            if query < len(questions):
+                return {"stage": row.stage, "comparisons_done": query}
     stage = _submit(context, study=study, secret=secret, raw=raw, run_later=run_later)
     return {"stage": stage, "comparisons_done": query}
 

@@ -322,3 +322,30 @@ def test_a_participant_answers_the_suggested_questions_and_the_set_carries_them(
     assert post(api, "comparisons", {"query": 3, "choice": "left", "time_ms": 1}, "cmp-study").status_code == 409
     assert post(api, "comparisons", {"query": 4, "choice": "left", "time_ms": 1}, "cmp-study").status_code == 409
     assert stored(api)["sets"] == 1
+
+
+def test_a_submit_that_fails_after_the_last_episode_goes_in_with_the_retry(api, monkeypatch):
+    """The last episode is stored before its set's submit; a submit that fails there (the store
+    or the queue away for a moment) leaves the session at its stage, and the page's retry of the
+    same episode submits the set, once."""
+    import service.submission
+    from service.errors import StoreUnavailable
+
+    make_study(api, name="retry-study")
+    opened(api, "retry-study")
+    through_practice(api, "retry-study")
+    assert post(api, "episodes", episode(1), "retry-study").status_code == 200
+    real = service.submission.submit_and_publish
+
+    def away(*args, **kwargs):
+        raise StoreUnavailable("the database went away for a moment")
+
+    monkeypatch.setattr(service.submission, "submit_and_publish", away)
+    assert post(api, "episodes", episode(2), "retry-study").status_code == 503
+    assert stored(api) == {"sets": 0, "episodes": 2}
+    assert api.get("/participate/retry-study/api/state").json()["stage"] == "demonstrations"
+    monkeypatch.setattr(service.submission, "submit_and_publish", real)
+    assert post(api, "episodes", episode(2), "retry-study").json() == {"stage": "completion", "episodes_done": 2}
+    assert post(api, "episodes", episode(2), "retry-study").json()["stage"] == "completion"  # once more: no second set
+    assert stored(api) == {"sets": 1, "episodes": 2}
+    assert post(api, "finish", {}, "retry-study").status_code == 200
