@@ -12,6 +12,7 @@ taken over, therefore finds nothing to do, and a set gets exactly one evaluation
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import socket
 import uuid
@@ -20,7 +21,22 @@ from dataclasses import dataclass
 from datetime import timedelta
 from typing import TYPE_CHECKING, Any, cast
 
-from sqlalchemy import CursorResult, Table, and_, bindparam, insert, or_, select, update
+from sqlalchemy import (
+    CursorResult,
+    Integer,
+    Table,
+    Text,
+    and_,
+    bindparam,
+    insert,
+    literal,
+    null,
+    or_,
+    select,
+    union_all,
+    update,
+)
+from sqlalchemy import cast as sql_cast
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -99,14 +115,22 @@ def submit_batch(
 _batches, _sets, _participants, _jobs = (
     cast(Table, model.__table__) for model in (Batch, DemonstrationSetRow, Participant, Job)
 )
-_FIND_BATCH = select(_batches.c.id).where(
-    _batches.c.study_id == bindparam("study"), _batches.c.content_hash == bindparam("hash")
-)
-_FIND_SETS = select(_sets.c.content_hash, _sets.c.id, _sets.c.resolved_for).where(
-    _sets.c.study_id == bindparam("study"), _sets.c.content_hash.in_(bindparam("hashes", expanding=True))
-)
-_FIND_PARTICIPANTS = select(_participants.c.external_id, _participants.c.id, _participants.c["metadata"]).where(
-    _participants.c.study_id == bindparam("study"), _participants.c.external_id.in_(bindparam("ids", expanding=True))
+# What the batch finds stored, in one round trip: the batch ("b", its id), its sets ("s", content
+# hash, id, resolved_for) and its participants ("p", external id, id, metadata as JSON text).
+_FIND_STORED = union_all(
+    select(literal("b").label("kind"), _batches.c.id.label("key"), sql_cast(null(), Integer).label("id"),
+           sql_cast(null(), Text).label("extra")).where(
+        _batches.c.study_id == bindparam("study"), _batches.c.content_hash == bindparam("hash")
+    ),
+    select(literal("s"), _sets.c.content_hash, _sets.c.id, _sets.c.resolved_for).where(
+        _sets.c.study_id == bindparam("study"), _sets.c.content_hash.in_(bindparam("hashes", expanding=True))
+    ),
+    select(
+        literal("p"), _participants.c.external_id, _participants.c.id, sql_cast(_participants.c["metadata"], Text)
+    ).where(
+        _participants.c.study_id == bindparam("study"),
+        _participants.c.external_id.in_(bindparam("ids", expanding=True)),
+    ),
 )
 _FIND_JOBS = select(_jobs.c.demonstration_set_id, _jobs.c.id, _jobs.c.state, _jobs.c.published_at).where(
     _jobs.c.demonstration_set_id.in_(bindparam("sets", expanding=True)), _jobs.c.config_hash == bindparam("config")
@@ -133,8 +157,11 @@ def _write_batch(
     batch. ``resolved``: each set's resolved form (encode_resolved), in the order of the sets."""
     sql = session.connection()
     key = study.resolution_key
-    batch_id = sql.execute(_FIND_BATCH, {"study": study.id, "hash": batch_hash}).scalar()
-    stored_sets = sql.execute(_FIND_SETS, {"study": study.id, "hashes": hashes}).all()
+    found_stored = sql.execute(_FIND_STORED, {
+        "study": study.id, "hash": batch_hash, "hashes": hashes, "ids": list({raw.participant for raw in raw_sets}),
+    }).all()
+    batch_id = next((key for kind, key, _, _ in found_stored if kind == "b"), None)
+    stored_sets = [(key, row_id, extra) for kind, key, row_id, extra in found_stored if kind == "s"]
     existing_sets = {content_hash: set_id for content_hash, set_id, _ in stored_sets}
     # A set stored before 0007 (or for another key) gets the form this check made.
     stale = {content_hash for content_hash, _, resolved_for in stored_sets if resolved_for != key}
@@ -146,12 +173,7 @@ def _write_batch(
         sql.execute(_ADD_BATCH, {
             "id": batch_id, "study_id": study.id, "content_hash": batch_hash, "n_sets": len(raw_sets), "source": source,
         })
-    stored = {
-        external_id: (participant_id, metadata)
-        for external_id, participant_id, metadata in sql.execute(
-            _FIND_PARTICIPANTS, {"study": study.id, "ids": list({raw.participant for raw in raw_sets})}
-        )
-    }
+    stored = {key: (row_id, json.loads(extra)) for kind, key, row_id, extra in found_stored if kind == "p"}
     # A participant's metadata: what is stored (a new one: its first set's), updated by each set with other values.
     metadata: dict[str, dict[str, Any]] = {}
     for raw in raw_sets:

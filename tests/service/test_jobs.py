@@ -17,7 +17,7 @@ from service.jobs import (
     submit_batch,
 )
 from service.read.queries import study_results
-from service.store.models import EvaluationRow, Job
+from service.store.models import EvaluationRow, Job, Participant
 from service.studies import create_study, load_study_file, mdp_of, parse_study, solution_of
 from tests.samples import STUDY_FILE, THESIS, evaluations_for, row_counts, thesis_sets
 
@@ -81,6 +81,31 @@ def test_same_batch_sent_again_is_the_same_jobs(study):
     assert overlap.batch_id != first.batch_id and len(overlap.new_job_ids) == 1
     assert overlap.job_ids[:2] == first.job_ids[:2]
 
+
+
+def test_a_participants_next_set_merges_into_its_stored_metadata(study):
+    """The submit reads the participants it finds in the same round trip as the batch and its
+    sets (metadata as JSON text there): a later set of the same participant updates the stored
+    metadata key by key, and a set with the same values writes nothing."""
+    _settings, db, name = study
+    first, second, third = (
+        dataclasses.replace(s, participant="M1", metadata=m)
+        for s, m in zip(thesis_sets(), ({"group": "a", "note": "é \u2603", "n": [1, 2]}, {"age": 31}, {"group": "b"}))
+    )
+    submit_batch(db, study=name, raw_sets=[first])
+    submit_batch(db, study=name, raw_sets=[second])
+    assert _metadata(db) == {"group": "a", "note": "é \u2603", "n": [1, 2], "age": 31}
+    submit_batch(db, study=name, raw_sets=[third])
+    merged = {"group": "b", "note": "é \u2603", "n": [1, 2], "age": 31}
+    assert _metadata(db) == merged
+    again = submit_batch(db, study=name, raw_sets=[second])  # stored: the same job, nothing merged back
+    assert again.new_job_ids == [] and _metadata(db) == merged
+    assert row_counts(db)["participants"] == 1
+
+
+def _metadata(db) -> dict:
+    with db.reading() as session:
+        return session.scalars(select(Participant.metadata_)).one()
 
 def test_a_bad_batch_is_refused_whole_and_writes_nothing(study):
     _settings, db, name = study
