@@ -1081,9 +1081,8 @@ def _show_page(page: str, *, browser: bool) -> None:
 
 def _echo_where_to_look(settings, db, name: str, *, err: bool = False) -> None:
     """One line: where the study's runs are in the MLflow UI (on stderr with ``err``: beside JSON)."""
-    uri = settings.tracking_uri
-    if _is_server(uri):
-        click.echo(f"MLflow: {_study_page(experiment_id=_experiment_of(db, name), base=uri)}", err=err)
+    if _is_server(settings.tracking_uri):  # its UI's address, as the report links it: no password printed
+        click.echo(f"MLflow: {_study_page(experiment_id=_experiment_of(db, name), base=settings.mlflow_ui)}", err=err)
     else:
         click.echo(f"MLflow: 'prefeval ui {name}' opens the study's runs", err=err)
 
@@ -1114,7 +1113,7 @@ def ui(name: str | None, port: int, host: str, no_browser: bool) -> None:
     experiment_id = _experiment_of(_database(), name) if name else None
     uri = settings.tracking_uri
     if _is_server(uri):
-        _show_page(_study_page(experiment_id=experiment_id, base=uri), browser=not no_browser)
+        _show_page(_study_page(experiment_id=experiment_id, base=settings.mlflow_ui), browser=not no_browser)
         return
     root = local_artifact_root(uri)
     folder = root.parent if root is not None else Path.cwd()

@@ -159,3 +159,14 @@ def test_evaluate_config_takes_the_study_file_simulate_takes(tmp_path, invoke):
     typo = write_study(tmp_path, reward_observability="full", pad_wth_stay=True)
     refused = invoke(None, "evaluate", "--env", THESIS_ENV, "--demos", demos, "--config", str(typo))
     assert refused.exit_code == 1 and "unknown key 'pad_wth_stay' (did you mean 'pad_with_stay'?)" in refused.output
+
+
+def test_prefeval_ui_on_a_tracking_server_prints_its_page_without_the_password(tmp_path, monkeypatch, capsys):
+    """The page printed (and opened) is the UI's address as the report links it: the tracking
+    URI's user and password are not printed."""
+    monkeypatch.setenv("PREFEVAL_DATABASE_URL", f"sqlite:///{tmp_path / 'prefeval.db'}")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://ann:s3cret@mlflow.lab.example:5000")
+    code, out, err = run_main(monkeypatch, capsys, "ui", "--no-browser")
+    assert code == 0, err
+    assert "s3cret" not in out + err and "ann@" not in out + err
+    assert out.strip().startswith("http://mlflow.lab.example:5000/#/experiments")
