@@ -25,12 +25,14 @@ from pathlib import Path
 import pytest
 
 from service.tracking import VERDICT_COLOURS, VIEW_LINK_TEXT, VIEW_TAG
+from tests.browser.devtools import DevTools
 from tests.harness import Process, command_environment
 
 ROOT = Path(__file__).resolve().parents[2]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SERVER_START_SECONDS = 240  # MLflow's server imports a lot; a loaded CI machine is slow
-UI_BUDGET_MS = 30_000  # virtual time for the JS app to fetch the runs and render the table
+UI_BUDGET_MS = 30_000  # virtual time for a screenshot's JS app to fetch the runs and render
+UI_WAIT_SECONDS = 120  # real time for a page to show what a test waits for, on a loaded CI machine
 SCREENSHOT_VARIABLE = "PREFEVAL_TEST_SCREENSHOTS"
 """A folder: the runs table is also saved there as mlflow-runs.png (a second browser run)."""
 
@@ -77,6 +79,29 @@ def mlflow_ui(moved_demo):
         yield page.split("/#/", 1)[0]
     finally:
         server.stop(timeout=15)
+
+
+def rendered(chromium, url: str, ready: str, *, what: str, window: tuple[int, int] = (1600, 1000)) -> str:
+    """The DOM of ``url`` in a fresh profile once the JavaScript expression ``ready`` holds.
+    Polled in real time: a virtual-time budget ends early when MLflow's fetches are slow."""
+    tools = DevTools(chromium.binary, timeout=UI_WAIT_SECONDS)
+    try:
+        tools.viewport(*window)
+        tools.navigate(url)
+        tools.wait(ready, what=what)
+        return tools.evaluate("document.documentElement.outerHTML")
+    finally:
+        tools.close()
+
+
+def has_text(text: str) -> str:
+    """A ``ready`` expression: the page's DOM holds ``text``."""
+    return f"document.documentElement.innerHTML.includes({json.dumps(text)})"
+
+
+def grid_rows(count: int) -> str:
+    """A ``ready`` expression: the runs table shows ``count`` run names."""
+    return f"document.querySelectorAll('[role=gridcell][col-id=\"attributes.`Run Name`\"]').length >= {count}"
 
 
 def demo_results(folder: Path, *, current: bool = True) -> dict[str, dict]:
@@ -166,7 +191,7 @@ def test_the_runs_table_shows_alpha_beta_and_the_verdict(moved_demo, mlflow_ui, 
     (experiment_id,) = {r["experiment_id"] for r in results.values()}
     # The page `prefeval demo` told the researcher to open, on this server.
     url = f"{mlflow_ui}/#/experiments/{experiment_id}/runs?workflowType=machine_learning&viewStateShareKey=prefeval"
-    dom = chromium.dump_dom(url, budget_ms=UI_BUDGET_MS, window=(1600, 1000))
+    dom = rendered(chromium, url, grid_rows(len(results)), what="a row per participant")
     if os.environ.get(SCREENSHOT_VARIABLE):  # for a person to look at; a second browser run
         shot = chromium.screenshot(
             url, Path(os.environ[SCREENSHOT_VARIABLE]) / "mlflow-runs.png", budget_ms=UI_BUDGET_MS, window=(1600, 1000)
@@ -196,21 +221,22 @@ def test_a_researcher_who_clicks_the_experiment_reaches_alpha_beta_and_the_verdi
     results, superseded = demo_results(moved_demo), demo_results(moved_demo, current=False)
     assert superseded, "the fixture superseded no run"
     (experiment_id,) = {r["experiment_id"] for r in results.values()}
-    experiments = chromium.dump_dom(f"{mlflow_ui}/#/experiments", budget_ms=6_000)
+    experiments = rendered(chromium, f"{mlflow_ui}/#/experiments", has_text("thesis-sample · report"), what="the list")
     names = {text: href for href, text in links(experiments) if href.startswith("#/experiments/")}
     assert names["thesis-sample"] == f"#/experiments/{experiment_id}"
     assert "thesis-sample · report" in names  # the report: an experiment of its own
-    landing = chromium.dump_dom(f"{mlflow_ui}/{names['thesis-sample']}", budget_ms=8_000)
+    landing = rendered(chromium, f"{mlflow_ui}/{names['thesis-sample']}", has_text(VIEW_LINK_TEXT), what="the link")
     (view,) = [href for href, text in links(landing) if text == VIEW_LINK_TEXT]
-    dom = chromium.dump_dom(f"{mlflow_ui}/{view}", budget_ms=UI_BUDGET_MS, window=(1600, 1000))
+    dom = rendered(chromium, f"{mlflow_ui}/{view}", grid_rows(len(results)), what="the saved view's rows")
     headers = set(re.findall(r'role="columnheader"[^>]*col-id="([^"]+)"', dom))
     assert {"metrics.`alpha`", "metrics.`beta`", "tags.`verdict`", "tags.`metadata.condition`"} <= headers, headers
     assert sorted(shown_rows(dom, results)) == sorted(results)
     assert "prefeval: α, β and the verdict" in dom  # the saved view, named in the Views menu
 
     # The table MLflow opens without the view: its default columns, but the current runs only.
-    plain = chromium.dump_dom(
-        f"{mlflow_ui}/#/experiments/{experiment_id}/runs?workflowType=machine_learning", budget_ms=UI_BUDGET_MS
+    plain = rendered(
+        chromium, f"{mlflow_ui}/#/experiments/{experiment_id}/runs?workflowType=machine_learning",
+        grid_rows(len(results)), what="the plain table's rows",
     )
     rows = shown_rows(plain, results)
     assert sorted(rows) == sorted(results), f"rows without the saved view: {sorted(rows)}"
@@ -229,7 +255,8 @@ def test_the_saved_view_charts_alpha_against_beta_by_verdict(moved_demo, mlflow_
     (chart,) = json.loads(json.loads(tag)["state"])["compareRunCharts"]
     assert chart["type"] == "SCATTER" and (chart["xaxis"]["key"], chart["yaxis"]["key"]) == ("beta", "alpha")
     url = f"{mlflow_ui}/#/experiments/{experiment_id}/runs?workflowType=machine_learning&viewStateShareKey=prefeval"
-    dom = chromium.dump_dom(url + "&compareRunsMode=CHART", budget_ms=UI_BUDGET_MS, window=(1600, 1000))
+    ready = f"{has_text('beta vs. alpha')} && document.querySelectorAll('path.point').length >= {len(results)}"
+    dom = rendered(chromium, url + "&compareRunsMode=CHART", ready, what="the scatter card's points")
     assert "beta vs. alpha" in dom  # MLflow's own title of a scatter card
     # Plotly's points: one per current participant, filled with its verdict's colour.
     fills = re.findall(r'<path class="point[^"]*"[^>]*fill: rgb\((\d+), (\d+), (\d+)\)', dom)
