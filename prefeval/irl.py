@@ -6,17 +6,28 @@ arrival in s. Each iteration, for every participant at once:
     r^n      = nn_forward(f, θ^n)                          Algorithm 2, line 3
     π^n      = soft value iteration under r^n               line 4 (MaxEnt policy)
     E[μ^n]   = propagate_policy(π^n)                        line 5, Algorithm 3
-    ∂L/∂r^n  = μ_D − E[μ^n]      (finite horizon)           line 7
+    ∂L/∂r^n  = μ_D − E[μ^n]      (finite horizon)           line 7 (with slip: see below)
              = Σ_t w_t T(·|s_t, a_t) + D^n(ρ)   (discounted infinite horizon, see below)
     θ^{n+1}  = Adam step on nn_backprop(∂L/∂r^n)            lines 8-9
 
 L = Σ_t w_t log π(a_t | s_t) is the log-likelihood of the demonstrated steps (w_t = 1 / the
 participant's number of trajectories); what is logged is −L, and the step descends on it.
 
-With a finite horizon the step is the thesis' μ_D − E[μ], E[μ] propagated over the horizon.
-That is the exact ∂L/∂r when γ = 1 and the world is deterministic (the coin world; the tests
-check it by finite differences); with slip it equals ∂L/∂r only in expectation over the
-demonstrated transitions, and a discount below 1 it ignores (kept as the thesis has it).
+With a finite horizon the step is the thesis' μ_D − E[μ], E[μ] propagated over the horizon:
+the exact ∂L/∂r when γ = 1 and every demonstrated step is deterministic (the tests check it by
+finite differences). Where a step slips, μ_D − E[μ] equals ∂L/∂r only in expectation over the
+outcomes, and following it raised the logged loss (bench/'s slip map, 10 optimal teachers: a
+mean of 2.6 after 20 iterations, 104 after 100, 1,175 after 200) while π̂ drifted from π*.
+From log π_t(a|s) = Q_t(s, a) − V_t(s), Q_t(s, a) = E_{s'}[r(s') + V_{t+1}(s')] and
+∂V_t(s)/∂r = D_t(e_s), the arrival visitation of mass at s from step t on, the exact step is
+
+    ∂L/∂r = Σ_t w_t T(·|s_t, a_t) − D_0(start) − Σ_{t≥1} D_t(ρ_t),
+    ρ_t = Σ_{steps at t−1} w (T(·|s_{t−1}, a_{t−1}) − e_{s_t}),
+
+one propagation of E[μ]'s start mass with −ρ_t added before step t (planning.Injections),
+built once from the slipped steps; a deterministic step adds exactly nothing, so the coin
+world without slip takes the thesis's step bit for bit. γ < 1 with a horizon is left out of it
+(soft value iteration discounts, the step does not), as the thesis has it.
 
 With no horizon and γ < 1, μ_D − E[μ] (E[μ] undiscounted over the demonstration length) is not
 the gradient of L: its cosine with it is 0.5 to 0.96 on the small worlds of the tests. There,
@@ -43,8 +54,9 @@ from s counted from k = 0, so the same steps give
                  = μ_D(s, a) + π(a | s) (ρ + γ D(ρ))(s)          (discounted, live s)
 
 with μ_D(s, a) = Σ_t w_t e_{(s_t, a_t)}, ρ and D as above (ρ + γ D(ρ) = Σ_{k≥0} γ^k ρ P_π^k),
-and ∂L/∂r(s, a, u) = T(s, a, u) ∂L/∂r̄(s, a). The finite-horizon step is exact under the same
-conditions as for states (γ = 1, deterministic); the tests check both by finite differences.
+and ∂L/∂r(s, a, u) = T(s, a, u) ∂L/∂r̄(s, a). With slip, the finite-horizon E[μ(s, a)] takes
+the same −ρ_t before each step (the paid action's own term is exact); the tests check every
+case by finite differences.
 These run as torch ops (the compiled kernels take state rewards only).
 
 Linear MaxEnt (Ziebart et al. 2008) is the same code with no hidden layer. The SVF losses of
@@ -72,6 +84,7 @@ from prefeval.demonstrations import DemonstrationSet
 from prefeval.errors import ConfigError, DivergenceError
 from prefeval.mdp import TabularMDP
 from prefeval.planning import (
+    Injections,
     SoftSolution,
     ValuePolicies,
     expected_action_visitation,
@@ -287,6 +300,11 @@ class _Demos:
     signed_start: torch.Tensor | None = None  # [S, P] ρ = Σ_t w_t (γ T(·|s_t, a_t) − e_{s_t})
     propagation_steps: int = 0  # terms of D(ρ) kept
     action_visitation: torch.Tensor | None = None  # [S, A, P] μ_D(s, a) = Σ_t w_t e_{(s_t, a_t)}; action rewards
+    # Finite horizon in a world that slips (None where every demonstrated step is deterministic):
+    # the signed mass added to E[μ]'s propagation before step t (``Injections``), and the
+    # arrival term's correction Σ_t w_t (T(·|s_t, a_t) − e_{s_{t+1}}) [S, P] (module docstring).
+    injections: Injections | None = None
+    expected_arrival_correction: torch.Tensor | None = None
 
 
 def _propagation_steps(discount: float, mass: float, tolerance: float) -> int:
@@ -313,6 +331,7 @@ def _demos_as_tensors(
     a_: list[np.ndarray] = []
     p_: list[np.ndarray] = []
     w_: list[np.ndarray] = []
+    n_: list[np.ndarray] = []  # the state each step arrived in
     for participant, demo in enumerate(sets):
         weight = 1.0 / len(demo.trajectories)
         for traj in demo.trajectories:
@@ -322,6 +341,7 @@ def _demos_as_tensors(
             start[traj.states[0]] += weight
             t_.append(np.arange(len(traj)))
             s_.append(traj.states[:-1])
+            n_.append(traj.states[1:])
             a_.append(traj.actions)
             p_.append(np.full(len(traj), participant))
             w_.append(np.full(len(traj), weight))
@@ -349,6 +369,13 @@ def _demos_as_tensors(
         propagation_steps = _propagation_steps(mdp.discount, mass, propagation_tolerance)
         arrival = torch.as_tensor(arrival_mass, dtype=dtype, device=device)
         signed_start = torch.as_tensor(signed_mass, dtype=dtype, device=device)
+
+    injections: Injections | None = None
+    correction: torch.Tensor | None = None
+    if mdp.finite_horizon:
+        injections, correction = _slip_injections(
+            mdp, tuple(np.concatenate(x) for x in (t_, s_, a_, n_, p_, w_)), len(sets), dtype, device
+        )
 
     def as_long(parts: list[np.ndarray]) -> torch.Tensor:
         return torch.as_tensor(np.concatenate(parts), dtype=torch.long, device=device)
@@ -378,7 +405,47 @@ def _demos_as_tensors(
         signed_start=signed_start,
         propagation_steps=propagation_steps,
         action_visitation=action_visitation,
+        injections=injections,
+        expected_arrival_correction=correction,
     )
+
+
+def _slip_injections(
+    mdp: TabularMDP, steps: tuple[np.ndarray, ...], n_participants: int, dtype: torch.dtype,
+    device: torch.device | str,
+) -> tuple[Injections | None, torch.Tensor | None]:
+    """Finite horizon: for every demonstrated step (t, s_t, a_t → s_{t+1}) with steps left after
+    it, the mass w (e_{s_{t+1}} − T(·|s_t, a_t)) to add before step t + 1 of E[μ]'s propagation,
+    summed per (step, state, participant); and the arrival term's correction Σ w (T − e) over
+    every step. Both are 0 where every demonstrated step is deterministic (T(s_{t+1}|s_t, a_t) =
+    1): then (None, None), and the step is the thesis's μ_D − E[μ] bit for bit."""
+    t, s, a, nxt, p, w = steps
+    assert mdp.horizon is not None  # finite horizon only
+    n_states = mdp.n_states
+    slipped = mdp.probabilities[s, a].max(axis=1) < 1.0  # a deterministic step adds nothing
+    if not slipped.any():
+        return None, None
+    t, s, a, nxt, p, w = (x[slipped] for x in (t, s, a, nxt, p, w))
+    # Each step's row: +w at s_{t+1}, −w T(u | s_t, a_t) at every successor u.
+    states = np.concatenate([nxt[:, None], mdp.successors[s]], axis=1)  # [N, 1 + U]
+    mass = np.concatenate([w[:, None], -w[:, None] * mdp.probabilities[s, a]], axis=1)
+    flat = states * n_participants + p[:, None]
+    total = np.bincount(flat.reshape(-1), weights=mass.reshape(-1), minlength=n_states * n_participants)
+    correction = torch.as_tensor(-total.reshape(n_states, n_participants), dtype=dtype, device=device)
+    later = t + 1 < mdp.horizon  # a step at the horizon leaves nothing to propagate
+    keys = ((t[later, None] + 1) * (n_states * n_participants) + flat[later]).reshape(-1)
+    unique, inverse = np.unique(keys, return_inverse=True)
+    summed = np.bincount(inverse, weights=mass[later].reshape(-1), minlength=len(unique))
+    kept = summed != 0.0
+    unique, summed = unique[kept], summed[kept]
+    at_step, index = np.divmod(unique, n_states * n_participants)
+    bounds = np.searchsorted(at_step, np.arange(mdp.horizon + 1))
+    injections = Injections(
+        index=torch.as_tensor(index, dtype=torch.long, device=device),
+        mass=torch.as_tensor(summed, dtype=dtype, device=device),
+        bounds=tuple(int(b) for b in bounds),
+    )
+    return injections, correction
 
 
 def standardize(features: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
@@ -389,10 +456,13 @@ def standardize(features: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
 
 
 def _visitation(
-    mdp: TabularMDP, policies: Sequence[torch.Tensor], demos: _Demos, n_participants: int, actions: bool = False
+    mdp: TabularMDP, policies: Sequence[torch.Tensor], demos: _Demos, n_participants: int, actions: bool = False,
+    injections: Injections | None = None,
 ) -> torch.Tensor:
     """E[μ] [S, P]: propagate each (participant, length) row, then sum rows per participant.
-    ``actions``: the state-action visitation E[μ(s, a)] [S, A, P] instead."""
+    ``actions``: the state-action visitation E[μ(s, a)] [S, A, P] instead. ``injections``
+    (columns = participants; finite horizon, where rows are participants): signed mass added
+    before the steps."""
     identity = len(demos.row_participant) == n_participants and bool(
         (demos.row_participant == torch.arange(n_participants, device=demos.row_participant.device)).all()
     )
@@ -404,8 +474,12 @@ def _visitation(
         else:
             policies = [p.index_select(2, demos.row_participant) for p in policies]
         active = demos.row_steps
+    assert injections is None or identity
     propagation = expected_action_visitation if actions else expected_visitation
-    rows = propagation(mdp=mdp, policies=policies, start=demos.starts, n_steps=demos.n_steps, active_steps=active)
+    rows = propagation(
+        mdp=mdp, policies=policies, start=demos.starts, n_steps=demos.n_steps, active_steps=active,
+        injections=injections,
+    )
     if identity:
         return rows
     out = torch.zeros(*rows.shape[:-1], n_participants, dtype=rows.dtype, device=rows.device)
@@ -464,7 +538,10 @@ def _likelihood_gradient(mdp: TabularMDP, soft: SoftSolution, demos: _Demos, n_p
     Σ_t w_t T(·|s_t, a_t) + D(ρ) (module docstring).
     """
     if mdp.finite_horizon:
-        return demos.visitation - _visitation(mdp, soft.policies, demos, n_participants)
+        expected = _visitation(mdp, soft.policies, demos, n_participants, injections=demos.injections)
+        if demos.expected_arrival_correction is None:  # deterministic steps: the thesis's line 7
+            return demos.visitation - expected
+        return demos.visitation + demos.expected_arrival_correction - expected
     # _demos_as_tensors sets both for every infinite-horizon MDP.
     assert demos.arrival is not None and demos.signed_start is not None
     return demos.arrival + _discounted_propagation(mdp, soft.policies[0], demos.signed_start, demos.propagation_steps)
@@ -480,7 +557,9 @@ def _action_likelihood_gradient(
     """
     assert demos.action_visitation is not None  # built for every reward_inputs but state
     if mdp.finite_horizon:
-        return demos.action_visitation - _visitation(mdp, soft.policies, demos, n_participants, actions=True)
+        return demos.action_visitation - _visitation(
+            mdp, soft.policies, demos, n_participants, actions=True, injections=demos.injections
+        )
     assert demos.signed_start is not None  # _demos_as_tensors sets it for every infinite-horizon MDP
     policy = soft.policies[0]
     propagated = _discounted_propagation(mdp, policy, demos.signed_start, demos.propagation_steps)

@@ -764,6 +764,24 @@ def log_likelihood_terms(
     return q - solution.step_values[now, states, columns]
 
 
+@dataclass(frozen=True)
+class Injections:
+    """Signed mass added to a propagation before its steps: entries ``bounds[t]:bounds[t + 1]``
+    of ``index`` (flat state · B + column) and ``mass`` go in before step t."""
+
+    index: torch.Tensor
+    mass: torch.Tensor
+    bounds: tuple[int, ...]
+
+    def add(self, distribution: torch.Tensor, t: int) -> torch.Tensor:
+        """``distribution`` [S, B] with step t's mass added (a new tensor; the same one if none)."""
+        begin, end = self.bounds[t], self.bounds[t + 1]
+        if begin == end:
+            return distribution
+        flat = distribution.reshape(-1).index_add(0, self.index[begin:end], self.mass[begin:end])
+        return flat.view(distribution.shape)
+
+
 def expected_visitation(
     *,
     mdp: TabularMDP,
@@ -771,12 +789,14 @@ def expected_visitation(
     start: torch.Tensor,
     n_steps: int,
     active_steps: torch.Tensor | None = None,
+    injections: Injections | None = None,
 ) -> torch.Tensor:
     """Expected arrival-state visitation E[μ] [S, B] by policy propagation (thesis Algorithm 3).
 
     ``start`` is [S, B]. Mass that reaches a terminal state is counted on arrival and then
     leaves (line 3 of Algorithm 3). ``active_steps`` ([B] int) stops a column after that many
     steps, for demonstration sets whose trajectories are shorter than ``n_steps``.
+    ``injections``: signed mass added before each step (the IRL's exact gradient with slip).
     """
     tensors = mdp.tensors(start.dtype, start.device)
     compiled = _kernels(start, tensors, mdp)
@@ -794,6 +814,8 @@ def expected_visitation(
     target = None if from_values is None else torch.empty_like(from_values.reward_rows)
     for t in range(n_steps):
         k = min(t, len(policies) - 1)
+        if injections is not None:
+            distribution = injections.add(distribution, t)
         if compiled is not None:
             assert tensors.mix is not None  # _kernels checked
             if from_values is not None:
@@ -820,6 +842,7 @@ def expected_action_visitation(
     start: torch.Tensor,
     n_steps: int,
     active_steps: torch.Tensor | None = None,
+    injections: Injections | None = None,
 ) -> torch.Tensor:
     """Expected state-action visitation E[μ(s, a)] [S, A, B] = Σ_t P(s_t = s) π_t(a | s) over
     the steps t < ``n_steps`` taken from live states (terminal states do not act): the
@@ -830,6 +853,8 @@ def expected_action_visitation(
     distribution = start
     visitation = torch.zeros(start.shape[0], mdp.n_actions, start.shape[1], dtype=start.dtype, device=start.device)
     for t in range(n_steps):
+        if injections is not None:
+            distribution = injections.add(distribution, t)
         if active_steps is not None and bool((active_steps <= t).any()):
             distribution = distribution * (active_steps > t).to(start.dtype)
         flow = distribution[:, None, :] * policies[min(t, len(policies) - 1)]

@@ -5,6 +5,7 @@ returns, and comparisons whose episodes have different lengths."""
 from __future__ import annotations
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -76,8 +77,8 @@ def random_reward(mdp, kind, seed, columns=1):
 @pytest.mark.parametrize("horizon", [3, None])
 def test_gradient_matches_finite_differences(kind, horizon):
     """The step IRL takes is the gradient of the demonstrations' log-likelihood, on a stochastic
-    world: exactly with a discount; with a finite horizon for a set that lists every outcome of
-    the demonstrator's plan as often as it happens (μ_D − E[μ] is the gradient in expectation)."""
+    world, with a discount and with a finite horizon for a set that lists every outcome of the
+    demonstrator's plan as often as it happens (where the thesis's μ_D − E[μ] is it too)."""
     mdp = halves(horizon)
     plan = {0: 1, 1: 1, 2: 0}
     if horizon is None:
@@ -106,6 +107,50 @@ def test_gradient_matches_finite_differences(kind, horizon):
         numeric[index] = (nll(reward + bump)[0] - nll(reward - bump)[0]) / (2 * eps)
     assert torch.allclose(gradient, numeric, atol=1e-7), (gradient - numeric).abs().max()
     assert numeric.abs().max() > 1e-2  # not vacuous
+
+
+@pytest.mark.parametrize("kind", REWARD_INPUTS)
+def test_finite_horizon_gradient_is_exact_for_an_unlucky_set(kind):
+    """Three trajectories whose slips are not the world's odds (two of three "go"s from 1 and 2
+    fall back to 0): the step is still the gradient of the log-likelihood, by finite differences.
+    The thesis's μ_D − E[μ] is the gradient only in expectation over the outcomes: not here."""
+    mdp = halves(3)
+    demo = DemonstrationSet("p", (
+        Trajectory(np.array([0, 1, 0, 2]), np.array([1, 1, 1])),
+        Trajectory(np.array([0, 2, 0, 1]), np.array([1, 1, 1])),
+        Trajectory(np.array([0, 1, 3]), np.array([1, 1])),
+    ))
+    tolerance = 1e-13
+    demos = irl._demos_as_tensors(mdp, [demo], torch.float64, propagation_tolerance=tolerance, reward_inputs=kind)
+    assert demos.injections is not None
+
+    def nll(reward):
+        state, acting = irl._planning_rewards(mdp, reward, kind)
+        soft = soft_value_iteration(mdp=mdp, state_reward=state, action_reward=acting, tolerance=tolerance)
+        return irl._negative_log_likelihood(mdp, soft, state, demos, 1, acting=acting), soft
+
+    reward = random_reward(mdp, kind, seed=5)
+    _, soft = nll(reward)
+    gradient = -irl._reward_gradient(mdp, soft, demos, 1, kind)
+    numeric = torch.zeros_like(reward)
+    eps = 1e-6
+    for index in itertools.product(*(range(n) for n in reward.shape)):
+        bump = torch.zeros_like(reward)
+        bump[index] = eps
+        numeric[index] = (nll(reward + bump)[0] - nll(reward - bump)[0]) / (2 * eps)
+    assert torch.allclose(gradient, numeric, atol=1e-7), (gradient - numeric).abs().max()
+    # Without the slips' correction: the thesis's step, off by more than the tolerance.
+    thesis = replace(demos, injections=None, expected_arrival_correction=None)
+    old = -irl._reward_gradient(mdp, soft, thesis, 1, kind)
+    assert (old - numeric).abs().max() > 1e-2
+
+
+def test_a_deterministic_world_keeps_the_thesis_step():
+    """No slip: nothing is added, so the step is μ_D − E[μ] bit for bit (the thesis's line 7)."""
+    mdp = build_environment({"kind": "gridworld", "size": 4, "slip": 0.0, "seed": 3, "horizon": 4})
+    demo = DemonstrationSet("p", (Trajectory(np.array([0, 1, 5, 6, 10]), np.array([3, 1, 3, 1])),))
+    demos = irl._demos_as_tensors(mdp, [demo], torch.float64)
+    assert demos.injections is None and demos.expected_arrival_correction is None
 
 
 def paid(kind, reward, s, a, u, s2):
