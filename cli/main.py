@@ -104,6 +104,9 @@ def solve(env: str, config_path: str | None, as_json: bool) -> None:
         "least_ideal_return": solution.least_ideal_return,
         "worst_return": solution.worst_return,
         "completion_probability": solution.completion_probability,
+        "optimal_completion": solution.optimal_completion,
+        "required_completion": solution.required_completion,
+        "least_ideal_completion": solution.least_ideal_completion,
         "beta": beta,
         "optimality_gap": solution.optimality_gap,
         "has_ties": solution.has_ties,
@@ -122,6 +125,14 @@ def solve(env: str, config_path: str | None, as_json: bool) -> None:
         ("beta", f"{number(beta)} (horizon {horizon})" if beta is not None else f"- ({beta_note})"),
         ("has_ties", f"yes, {len(ties)} tie(s)" if ties else "no"),
     ]
+    required = solution.required_completion
+    if required is not None and required < 1.0:  # a world that slips: the bar π̂ must reach
+        whose = (
+            "the study's completion_probability" if config.study.completion_probability is not None
+            else "π*'s own; completion_probability sets what the task requires"
+        )
+        lines.insert(3, ("completion", f"π̂ must reach the goal with probability ≥ {number(required, 6)} ({whose}; "
+                                       f"the best policy reaches {number(solution.completion_probability, 6)})"))
     if config.solver != "value_iteration":
         lines.insert(
             2, ("optimality_gap", f"{number(solution.optimality_gap, 6)} ({config.solver} against the exact optimum)")

@@ -180,7 +180,10 @@ def verdict_of(
             "does not complete the task with the required probability" if completion is None
             else f"completes the task with probability {completion[0]:.6g} < the required {completion[1]:.6g}"
         )
-        return "unadaptable", f"π̂ {how} (thesis 6.3: β exists to make π̂ complete the task)"
+        hint = ""
+        if completion is not None and completion[1] < 1.0 and completion[0] > 0.0:  # a world that slips
+            hint = "; completion_probability sets what completing means in a world that slips"
+        return "unadaptable", f"π̂ {how} (thesis 6.3: β exists to make π̂ complete the task{hint})"
     return ("adaptable" if alpha >= beta - tolerance else "unadaptable"), None
 
 

@@ -8,12 +8,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from cli.main import cli, main
 from prefeval.demonstrations import parse_demonstration_sets, resolve_demonstrations
 from prefeval.environments import load_environment
+from prefeval.evaluation import solve as solve_env
 
 ROOT = Path(__file__).resolve().parents[2]
 THESIS_ENV = str(ROOT / "examples" / "thesis" / "environment.yaml")
@@ -107,6 +109,45 @@ def test_solve_human_readable():
     assert fields["has_ties"].startswith("yes")
     assert fields["optimal_actions"].split() in OPTIMAL_SEQUENCES
     assert "thesis-sample" in fields["environment"]
+
+    assert "completion" not in fields  # deterministic: π̂ completes with 1 or 0, no bar to print
+
+
+SLIP_CORRIDOR = """kind: coinworld
+name: slip-corridor
+grid: ["Q..B..D"]
+coins: {Q: {name: quarter, value: 25}, D: {name: dime, value: 10}}
+n_coins: 1
+horizon: 6
+slip: 0.1
+"""
+
+
+def test_solve_prints_the_completion_a_world_that_slips_requires(tmp_path):
+    """The bar π̂ must reach is π*'s own probability of completing, by an exact recursion over the
+    horizon written here; a study's completion_probability replaces it."""
+    env = tmp_path / "slip.yaml"
+    env.write_text(SLIP_CORRIDOR)
+    solved = json.loads(invoke("solve", "--env", str(env), "--json").stdout)
+    mdp = load_environment(str(env))
+    policy = solve_env(mdp=mdp).optimal.actions.numpy()[..., 0]  # [T, S]
+    states = np.arange(mdp.n_states)
+    reach = np.zeros(mdp.n_states)  # P(a goal within the steps left), from the last step back
+    for t in reversed(range(mdp.horizon)):
+        arrive = mdp.goal[mdp.successors] + ~mdp.terminal[mdp.successors] * reach[mdp.successors]  # [S, U]
+        reach = np.where(mdp.terminal, 0.0, (mdp.probabilities[states, policy[t]] * arrive).sum(-1))
+    expected = float(mdp.start @ reach)
+    assert 0.5 < expected < 1.0  # the slip costs some completions within the horizon
+    assert solved["optimal_completion"] == pytest.approx(expected, abs=1e-12)
+    assert solved["required_completion"] == pytest.approx(expected, abs=1e-12)
+    text = invoke("solve", "--env", str(env)).stdout
+    (line,) = [line for line in text.splitlines() if line.startswith("completion")]
+    assert f"≥ {expected:.6g} (π*'s own" in line, line
+    config = tmp_path / "config.yaml"
+    config.write_text("completion_probability: 0.5\n")
+    text = invoke("solve", "--env", str(env), "--config", str(config)).stdout
+    (line,) = [line for line in text.splitlines() if line.startswith("completion")]
+    assert "≥ 0.5 (the study's completion_probability" in line, line
 
 
 # -- evaluate -----------------------------------------------------------------------------------

@@ -133,3 +133,16 @@ def test_preference_case_uses_the_ties_the_participant_reached():
     assert lucky.has_ties and lucky.tie_preferences == [] and lucky.preference_case == "no_preference"
     assert tied.preference_case == "tie_breaking"
     assert tied.tie_preferences[0]["state"] == 2 and tied.tie_preferences[0]["taken"] == ["y"]
+
+
+def test_a_near_miss_in_a_world_that_slips_says_what_sets_the_bar():
+    """π̂ that completes nearly as surely as π* is unadaptable by the default rule; the reason
+    names completion_probability. One that never completes gets no such hint."""
+    options = StudyOptions()
+    verdict, reason = verdict_of(alpha=0.99, beta=0.78, options=options, completes=False, completion=(0.8351, 0.8357))
+    assert verdict == "unadaptable"
+    assert "0.8351 < the required 0.8357" in reason and "completion_probability sets" in reason
+    verdict, reason = verdict_of(alpha=0.0, beta=0.78, options=options, completes=False, completion=(0.0, 0.8357))
+    assert verdict == "unadaptable" and "completion_probability" not in reason
+    _, reason = verdict_of(alpha=0.5, beta=0.78, options=options, completes=False, completion=(0.5, 1.0))
+    assert "completion_probability" not in reason  # a deterministic world's bar is 1
