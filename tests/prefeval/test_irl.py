@@ -306,3 +306,38 @@ def test_divergence_is_reported_with_the_participant(thesis):
 def test_bad_irl_configuration_is_refused(data, message):
     with pytest.raises(ConfigError, match=message):
         IRLConfig.from_dict(data)
+
+
+SLIP_MAP = {  # bench/verdict_recovery.py's slip-5x5
+    "kind": "coinworld", "name": "slip-5x5", "grid": [".....", ".D#Q.", "..B..", ".Q#D.", "....."],
+    "coins": {"Q": {"name": "quarter", "value": 25}, "D": {"name": "dime", "value": 10}},
+    "n_coins": 2, "horizon": 10, "slip": 0.1,
+}
+# An optimal teacher's four episodes there, two of them slipped out of time (as the bench drew them).
+SLIPPED_EPISODES = [
+    ([0, 1, 7, 19, 41, 66, 100, 153, 223], ["Left", "Down", "Up", "Right", "Right", "Up", "Down", "Left"]),
+    ([0, 0, 1, 7, 19, 41, 66, 41, 66, 100, 151],
+     ["Left", "Left", "Down", "Up", "Right", "Right", "Up", "Right", "Up", "Right"]),
+    ([0, 1, 7, 19, 41, 66, 100, 153, 223], ["Left", "Down", "Up", "Right", "Right", "Up", "Down", "Left"]),
+    ([0, 0, 1, 7, 19, 41, 66, 100, 150, 100, 151],
+     ["Left", "Left", "Down", "Up", "Right", "Right", "Up", "Down", "Down", "Right"]),
+]
+
+
+def test_training_on_slipped_episodes_lowers_the_loss_it_logs(monkeypatch):
+    """With slip the step is the likelihood's gradient, so 100 iterations bring the logged loss
+    down; the thesis's μ_D − E[μ] (the slips' correction left out) drove it back up."""
+    mdp = build_environment(SLIP_MAP)
+    demo = DemonstrationSet("p", tuple(
+        Trajectory(np.array(states), np.array([mdp.action_names.index(a) for a in actions]))
+        for states, actions in SLIPPED_EPISODES
+    ))
+    assert mdp.probabilities[demo.trajectories[1].states[0], demo.trajectories[1].actions[0]].max() < 1  # it slips
+    config = IRLConfig(iterations=100, tolerance=0.0)
+    (exact,) = learn_rewards(mdp=mdp, demonstrations=[demo], config=config)
+    loss = exact.curve.loss
+    assert loss[-1] < 0.1 * loss[19] and loss[-1] == pytest.approx(min(loss), rel=0.05)
+    monkeypatch.setattr(irl, "_slip_injections", lambda *args, **kwargs: (None, None))
+    (thesis,) = learn_rewards(mdp=mdp, demonstrations=[demo], config=config)
+    assert thesis.curve.loss[0] == loss[0]  # the same start
+    assert thesis.curve.loss[-1] > 3 * thesis.curve.loss[19]
