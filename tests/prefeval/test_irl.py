@@ -341,3 +341,19 @@ def test_training_on_slipped_episodes_lowers_the_loss_it_logs(monkeypatch):
     (thesis,) = learn_rewards(mdp=mdp, demonstrations=[demo], config=config)
     assert thesis.curve.loss[0] == loss[0]  # the same start
     assert thesis.curve.loss[-1] > 3 * thesis.curve.loss[19]
+
+
+def test_a_slipping_participant_learns_the_same_reward_alone_and_in_a_batch():
+    """The slips' correction is built per participant: batching changes no bit of R̂ or its loss."""
+    mdp = build_environment(SLIP_MAP)
+    episodes = [
+        Trajectory(np.array(states), np.array([mdp.action_names.index(a) for a in actions]))
+        for states, actions in SLIPPED_EPISODES
+    ]
+    target = DemonstrationSet("p", tuple(episodes))
+    others = [DemonstrationSet("q", tuple(episodes[1:2])), DemonstrationSet("r", tuple(episodes[::-1][:3]))]
+    config = IRLConfig(iterations=30, tolerance=0.0)
+    (alone,) = learn_rewards(mdp=mdp, demonstrations=[target], config=config)
+    batched = learn_rewards(mdp=mdp, demonstrations=[others[0], target, others[1]], config=config)[1]
+    assert np.array_equal(alone.learned_reward, batched.learned_reward)
+    assert alone.curve.loss == batched.curve.loss
