@@ -306,49 +306,78 @@ def _max_backup(
     allowed [S, A] bool, read when ``restricted``. Writes values [B, S] = the best Q (sign
     = -1: the least), actions [B, S] int8 = the lowest best action and best [S, A, B] bool
     (the caller's layout) = every action within ``tie_tolerance`` of it. A terminal state's
-    Q is its reward."""
+    Q is its reward.
+
+    State by state, all of a state's actions at once: best and allowed are [S, A], so a state's
+    A entries are adjacent (a loop over a block of states per action strode through them and
+    did not vectorise; it took 3.6 times as long at 10^6 states). The sums keep the torch
+    path's order of operations, for the same ties."""
     n_exec, n_states = successors.shape
     n_actions = mix.shape[0]
     n_batch = values_next.shape[0]
     zero = values_next.dtype.type(0)
-    q = np.empty((n_actions, _BLOCK), dtype=values_next.dtype)
-    g = np.empty(_BLOCK, dtype=values_next.dtype)
-    peak = np.empty(_BLOCK, dtype=values_next.dtype)
+    g = np.empty(n_exec, dtype=values_next.dtype)
+    q = np.empty(n_actions, dtype=values_next.dtype)
     for b in range(n_batch):
         source = values_next[b]
-        for s0 in range(0, n_states, _BLOCK):
-            n = min(_BLOCK, n_states - s0)
+        for s in range(n_states):
+            alive = live[s]
+            if alive:
+                for e in range(n_exec):
+                    g[e] = source[successors[e, s]]
             for a in range(n_actions):
-                for j in range(n):
-                    q[a, j] = zero
-            for e in range(n_exec):
-                row = successors[e]
-                for j in range(n):
-                    g[j] = source[row[s0 + j]]
-                for a in range(n_actions):
-                    w = mix[a, e]
-                    if w != zero:
-                        for j in range(n):
-                            q[a, j] += w * g[j]
-            for a in range(n_actions):  # in the torch path's order of operations, for the same ties
-                ra = reward[a, b]
-                for j in range(n):
-                    x = sign * (ra[s0 + j] + discount * (q[a, j] if live[s0 + j] else zero))
-                    q[a, j] = x if not restricted or allowed[s0 + j, a] else -np.inf
-            for j in range(n):
-                peak[j] = q[0, j]
+                acc = zero
+                if alive:
+                    for e in range(n_exec):
+                        w = mix[a, e]
+                        if w != zero:
+                            acc += w * g[e]
+                x = sign * (reward[a, b, s] + discount * acc)
+                q[a] = x if not restricted or allowed[s, a] else -np.inf
+            peak = q[0]
             for a in range(1, n_actions):
-                for j in range(n):
-                    peak[j] = max(peak[j], q[a, j])
-            for j in range(n):
-                values[b, s0 + j] = sign * peak[j]
-                actions[b, s0 + j] = n_actions
-            for a in range(n_actions - 1, -1, -1):  # downwards: the lowest best action is written last
-                for j in range(n):
-                    on = q[a, j] >= peak[j] - tie_tolerance
-                    best[s0 + j, a, b] = on
-                    if on:
-                        actions[b, s0 + j] = a
+                peak = max(peak, q[a])
+            values[b, s] = sign * peak
+            chosen = n_actions
+            for a in range(n_actions - 1, -1, -1):  # downwards: the lowest best action is kept
+                on = q[a] >= peak - tie_tolerance
+                best[s, a, b] = on
+                if on:
+                    chosen = a
+            actions[b, s] = chosen
+
+
+@_jit
+def _max_backup_direct(
+    reward: Any, values_next: Any, discount: float, successors: Any, live: Any, restricted: bool,
+    allowed: Any, sign: float, tie_tolerance: float, values: Any, actions: Any, best: Any,
+) -> None:
+    """``_max_backup`` where action a executes row a alone (mix the identity: no slip), with the
+    same result bit for bit (1·g + 0 is g): a state's Q is its successor's value, read directly.
+    3 to 4 times faster than the general loop over the mix's weights."""
+    n_actions, n_states = successors.shape
+    n_batch = values_next.shape[0]
+    zero = values_next.dtype.type(0)
+    q = np.empty(n_actions, dtype=values_next.dtype)
+    for b in range(n_batch):
+        source = values_next[b]
+        for s in range(n_states):
+            alive = live[s]
+            for a in range(n_actions):
+                later = source[successors[a, s]] if alive else zero
+                x = sign * (reward[a, b, s] + discount * later)
+                q[a] = x if not restricted or allowed[s, a] else -np.inf
+            peak = q[0]
+            for a in range(1, n_actions):
+                peak = max(peak, q[a])
+            values[b, s] = sign * peak
+            chosen = n_actions
+            for a in range(n_actions - 1, -1, -1):
+                on = q[a] >= peak - tie_tolerance
+                best[s, a, b] = on
+                if on:
+                    chosen = a
+            actions[b, s] = chosen
 
 
 @_jit
@@ -380,25 +409,41 @@ def _follow_actions(
         earned[b] += total
 
 
+def is_identity(mix: torch.Tensor) -> bool:
+    """Action a executes row a with weight 1 and nothing else (no slip)."""
+    n_actions, n_exec = mix.shape
+    return n_actions == n_exec and bool(torch.equal(mix, torch.eye(n_actions, dtype=mix.dtype)))
+
+
 def max_backup(
     reward: torch.Tensor, values_next: torch.Tensor, discount: float, successors: torch.Tensor, mix: torch.Tensor,
     live: torch.Tensor, allowed: torch.Tensor | None, sign: float, tie_tolerance: float,
-    best: torch.Tensor | None = None,
+    best: torch.Tensor | None = None, values: torch.Tensor | None = None, actions: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(values [S, B] and actions [S, B] int8, views of batch-major arrays; best [S, A, B]
     bool, written into ``best`` when given) of one optimality backup; reward [A, B, S],
-    allowed [S, A] or None."""
+    allowed [S, A] or None. ``values`` and ``actions`` ([B, S], not ``values_next``'s memory):
+    written into when given (a caller's buffers, reused over the steps: a fresh 10 MB array
+    each step costs its page faults)."""
     n_states, n_batch = values_next.shape
-    values = torch.empty((n_batch, n_states), dtype=values_next.dtype)
-    actions = torch.empty((n_batch, n_states), dtype=torch.int8)
+    if values is None:
+        values = torch.empty((n_batch, n_states), dtype=values_next.dtype)
+    if actions is None:
+        actions = torch.empty((n_batch, n_states), dtype=torch.int8)
     if best is None:
         best = torch.empty((n_states, mix.shape[0], n_batch), dtype=torch.bool)
     restricted = allowed is not None
-    _max_backup(
-        reward.numpy(), values_next.T.contiguous().numpy(), discount, successors.numpy(), mix.numpy(), live.numpy(),
-        restricted, (allowed if allowed is not None else live[:, None]).contiguous().numpy(), sign, tie_tolerance,
-        values.numpy(), actions.numpy(), best.numpy(),
-    )
+    mask = (allowed if allowed is not None else live[:, None]).contiguous().numpy()
+    if is_identity(mix):
+        _max_backup_direct(
+            reward.numpy(), values_next.T.contiguous().numpy(), discount, successors.numpy(), live.numpy(),
+            restricted, mask, sign, tie_tolerance, values.numpy(), actions.numpy(), best.numpy(),
+        )
+    else:
+        _max_backup(
+            reward.numpy(), values_next.T.contiguous().numpy(), discount, successors.numpy(), mix.numpy(),
+            live.numpy(), restricted, mask, sign, tie_tolerance, values.numpy(), actions.numpy(), best.numpy(),
+        )
     return values.T, actions.T, best
 
 
@@ -457,6 +502,32 @@ def tie_step(
         out.numpy(), tied.numpy(),
     )
     return out, tied
+
+
+@_exact_jit
+def _distinct_actions(probabilities: Any, rewards: Any, first: Any) -> None:
+    """first [S, A] = no lower action of the state has the same T(s, a, ·) and R(s, a, ·)
+    (planning.distinct_actions), one pass over each state's [A, U] block."""
+    n_states, n_actions, n_slots = probabilities.shape
+    for s in range(n_states):
+        for a in range(n_actions):
+            unique = True
+            for b in range(a):
+                same = True
+                for u in range(n_slots):
+                    if probabilities[s, a, u] != probabilities[s, b, u] or rewards[s, a, u] != rewards[s, b, u]:
+                        same = False
+                        break
+                if same:
+                    unique = False
+                    break
+            first[s, a] = unique
+
+
+def distinct_actions(probabilities: np.ndarray, rewards: np.ndarray) -> np.ndarray:
+    first = np.empty(probabilities.shape[:2], dtype=bool)
+    _distinct_actions(np.ascontiguousarray(probabilities), np.ascontiguousarray(rewards), first)
+    return first
 
 
 @_exact_jit

@@ -122,16 +122,27 @@ def value_iteration(
         by_action = expected_reward.permute(1, 2, 0).contiguous()
         successors = tensors.executed_rows
     best_out: torch.Tensor | None = None  # where the kernel writes step t's best actions
+    if compiled is not None:  # the kernel's outputs, reused step after step: two values in turn
+        buffers = [torch.empty((n_batch, n_states), dtype=expected_reward.dtype) for _ in range(2)]
+        greedy_out = torch.empty((n_batch, n_states), dtype=torch.int8)
+        best_scratch = torch.empty((n_states, n_actions, n_batch), dtype=torch.bool)
 
     def backup(
-        values_next: torch.Tensor, t: int, record: bool = False
+        values_next: torch.Tensor, t: int, record: bool = False, actions_out: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        if compiled is not None:  # one fused pass per block of states
+        """``actions_out``: step t's [S, B] slot of the actions, which the kernel writes straight
+        into where it has the kernel's layout (one column); what is returned is then that slot."""
+        if compiled is not None:  # one fused pass over the states
+            # The buffer values_next is not in (it is a view of one of them, or neither).
+            out = buffers[1] if values_next.data_ptr() == buffers[0].data_ptr() else buffers[0]
+            direct = actions_out is not None and n_batch == 1  # [S, 1] is [1, S] in memory
             return cast(
                 tuple[torch.Tensor, torch.Tensor, torch.Tensor],
                 compiled.max_backup(
                     by_action, values_next, gamma, successors, tensors.mix, tensors.live,
-                    None if allowed is None else allowed[min(t, allowed.shape[0] - 1)], sign, tie_tol, best_out,
+                    None if allowed is None else allowed[min(t, allowed.shape[0] - 1)], sign, tie_tol,
+                    best_scratch if best_out is None else best_out, values=out,
+                    actions=actions_out.view(1, n_states) if direct and actions_out is not None else greedy_out,
                 ),
             )
         q = sign * (expected_reward + gamma * tensors.expected_next(values_next))
@@ -155,7 +166,9 @@ def value_iteration(
         )
         for t in reversed(range(mdp.horizon)):  # backward induction over the horizon
             best_out = best[t] if best is not None and compiled is not None else None
-            values, actions[t], is_best = backup(values, t, record=queried is not None)
+            values, greedy, is_best = backup(values, t, record=queried is not None, actions_out=actions[t])
+            if greedy.data_ptr() != actions[t].data_ptr():  # not written in place (a copy of 1 MB is 5 ms)
+                actions[t] = greedy
             if best is not None and best_out is None:  # keep_best (the kernel wrote it in place)
                 best[t] = is_best
         return PlanningResult(values=values, actions=actions, best=best, queried=queried)
@@ -435,6 +448,10 @@ def distinct_actions(mdp: TabularMDP) -> np.ndarray:
     choice, not a tie.
     """
     n_actions = mdp.n_actions
+    if mdp.n_states * n_actions >= KERNEL_MIN_WORK:  # a compiled pass over each state's block
+        from prefeval import kernels
+
+        return kernels.distinct_actions(mdp.probabilities, mdp.rewards)
     first = np.ones((mdp.n_states, n_actions), dtype=bool)
     for a in range(1, n_actions):
         for b in range(a):
