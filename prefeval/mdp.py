@@ -224,7 +224,8 @@ class TabularMDP:
 
     def _check_returns_finite(self) -> None:
         steps = self.horizon if self.horizon is not None else 1.0 / (1.0 - self.discount)
-        largest = float(np.abs(self.rewards).max(initial=0.0))
+        # Two reductions, no |R| temporary (240 MB at 10^6 states).
+        largest = max(abs(float(self.rewards.max(initial=0.0))), abs(float(self.rewards.min(initial=0.0))))
         if largest * steps > MAX_RETURN:
             raise ReturnOverflowError(
                 f"rewards up to {largest:g} over {steps:g} steps make returns past {MAX_RETURN:g}, "
@@ -296,7 +297,6 @@ class TabularMDP:
             self._tensor_cache[key] = MDPTensors(
                 successors=torch.as_tensor(self.successors, device=device),
                 probabilities=probabilities,
-                probabilities_to=probabilities.transpose(1, 2).contiguous(),
                 expected_reward=(probabilities * rewards).sum(-1),
                 start=torch.as_tensor(self.start, dtype=dtype, device=device),
                 live=torch.as_tensor(~self.terminal, device=device),
@@ -316,8 +316,6 @@ class MDPTensors:
     """[S, U] int64."""
     probabilities: torch.Tensor
     """[S, A, U]."""
-    probabilities_to: torch.Tensor
-    """[S, U, A]: the same, laid out for propagation."""
     expected_reward: torch.Tensor
     """[S, A]: Σ_s' T(s, a, s') R(s, a, s')."""
     start: torch.Tensor
@@ -332,6 +330,12 @@ class MDPTensors:
     mix: torch.Tensor | None = None
     """[A, E]."""
     any_terminal: bool = True
+
+    @cached_property
+    def probabilities_to(self) -> torch.Tensor:
+        """[S, U, A]: ``probabilities`` laid out for propagation; made on first use (the executed-
+        action form never needs it: 240 MB at 10^6 states)."""
+        return self.probabilities.transpose(1, 2).contiguous()
 
     @property
     def executed_rows(self) -> torch.Tensor:

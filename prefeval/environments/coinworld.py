@@ -354,13 +354,21 @@ def build_coinworld(
     limits.check_transitions(
         len(states) * n_actions * n_actions, where=f"coinworld {spec.name!r}", what="transition entries S·A·5"
     )
-    order = np.argsort(states)
-    sorted_states = states[order]
     next_codes, rewards = _successor_codes(layout, spec, n_coins, codes_, states)
-    where = np.searchsorted(sorted_states, next_codes).clip(max=len(states) - 1)
-    known = sorted_states[where] == next_codes
+    n_codes = int(codes_.encode(np.int64(0), np.int64(1) << len(layout.coin_value), np.int64(0), np.int64(0)))
+    if n_codes <= DENSE_CODES:  # a table from code to state: a look-up each, not a binary search
+        index_of = np.full(n_codes, -1, dtype=np.int64)
+        index_of[states] = np.arange(len(states))
+        found = index_of[next_codes]
+        known = found >= 0
+    else:
+        order = np.argsort(states)
+        sorted_states = states[order]
+        where = np.searchsorted(sorted_states, next_codes).clip(max=len(states) - 1)
+        known = sorted_states[where] == next_codes
+        found = order[where]
     # States first reached at the horizon never act; their unexplored successors point home.
-    next_index = np.where(known, order[where], np.arange(len(states))[:, None])
+    next_index = np.where(known, found, np.arange(len(states))[:, None])
 
     slip_matrix = np.eye(n_actions) * (1.0 - spec.slip)
     slip_matrix[:STAY, :] += (1.0 - np.eye(n_actions))[:STAY, :] * (spec.slip / 4.0)
