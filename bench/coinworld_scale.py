@@ -19,7 +19,10 @@ What it measures
     child does that first, and its time is printed too (a fresh checkout pays it once).
 
     Targets (issue 12): the 1.18M-state world built and solved >= 4x faster than before, in
-    <= 3 GiB.
+    <= 3 GiB. Issue 22: <= 10x a calibration (sorting 4e7 doubles, the child's first sort, just
+    before: it touches fresh memory as the world's arrays do; a second, warm sort takes a third
+    of the time on this VM and is printed too) and <= 2 GiB; the current code runs --full-runs
+    times at full size (default 3) and the median ratio counts.
 
 Rerun
     .venv/bin/python bench/coinworld_scale.py                  # ~8 min on 2 busy cores, 5.5 GiB
@@ -51,8 +54,19 @@ import torch, yaml
 torch.set_num_threads(1)
 from prefeval.environments import build_environment
 from prefeval.evaluation import solve
+import numpy as np
 spec = yaml.safe_load(open(sys.argv[1]))
 spec["n_coins"] = int(sys.argv[2])
+# The calibration (issue 22): sorting 4e7 doubles in this fresh process, just before, as the
+# issue timed it: its first sort touches its 320 MB output for the first time, as the world's
+# arrays are (on this VM a first touch costs more than the sort); a second sort is kept too.
+numbers = np.random.default_rng(0).standard_normal(40_000_000)
+sorts = []
+for _ in range(2):
+    start = time.perf_counter()
+    np.sort(numbers)
+    sorts.append(time.perf_counter() - start)
+del numbers
 begin = time.perf_counter()
 mdp = build_environment(spec)
 built = time.perf_counter()
@@ -60,6 +74,7 @@ solution = solve(mdp=mdp)
 solved = time.perf_counter()
 print(json.dumps({
     "states": mdp.n_states, "build": built - begin, "solve": solved - built, "total": solved - begin,
+    "calibration": sorts[0], "warm_sort": sorts[1],
     "optimal_return": solution.optimal_return, "least_ideal_return": solution.least_ideal_return,
     "ties": len(solution.ties), "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
     "prefeval": __import__("prefeval").__file__,
@@ -73,6 +88,7 @@ def parse_args(argv=None):
     p.add_argument("--quick", action="store_true", help="n_coins 3 for the ratio, no baseline at full size")
     p.add_argument("--no-full-baseline", action="store_true", help="skip the baseline at full size")
     p.add_argument("--baseline", default=BASELINE, help="git revision of the baseline")
+    p.add_argument("--full-runs", type=int, default=3, help="runs of the current code at full size (the median counts)")
     p.add_argument("--out", default=None)
     p.add_argument("--no-save", action="store_true")
     args = p.parse_args(argv)
@@ -124,9 +140,17 @@ def main(args) -> None:
             rows.append([name, f"{r['states']:,}", f"{r['build']:.2f}", f"{r['solve']:.2f}", f"{r['total']:.2f}", gib(r["peak_rss"]), r["load"]])
         speed_small = small["baseline"]["total"] / small["current"]["total"]
 
-        full = {"current": run_child(None, 7)}
-        full["current"]["load"] = load()
-        out(f"  current, n_coins 7: {full['current']['total']:.1f} s, {full['current']['load']}")
+        runs = []
+        for _ in range(args.full_runs):
+            result = run_child(None, 7)
+            result["load"] = load()
+            result["ratio"] = result["total"] / result["calibration"]
+            runs.append(result)
+            out(f"  current, n_coins 7: {result['total']:.1f} s = {result['ratio']:.1f}x its calibration "
+                f"({result['calibration']:.2f} s; warm sort {result['warm_sort']:.2f} s), "
+                f"{gib(result['peak_rss'])} GiB, {result['load']}")
+        runs.sort(key=lambda r: r["ratio"])
+        full = {"current": runs[len(runs) // 2]}  # the median run
         if not args.no_full_baseline:
             full["baseline"] = run_child(baseline, 7)
             full["baseline"]["load"] = load()
@@ -148,6 +172,12 @@ def main(args) -> None:
     else:
         out(f"  >= 4x faster at {c['states']:,} states: not measured at full size (--no-full-baseline); {speed_small:.1f}x on the smaller world")
     out(f"  <= 3 GiB peak RSS at {c['states']:,} states: {gib(c['peak_rss'])} GiB -> {'MET' if c['peak_rss'] <= 3 * 2**30 else 'NOT MET'}")
+    out("Targets (issue 22), the median of the current code's full-size runs:")
+    ratios = ", ".join(f"{r['ratio']:.1f}" for r in runs)
+    out(f"  <= 10x the calibration (sorting 4e7 doubles, {c['calibration']:.2f} s): {c['ratio']:.1f}x "
+        f"(runs {ratios}) -> {'MET' if c['ratio'] <= 10 else 'NOT MET'}")
+    worst = max(r["peak_rss"] for r in runs)
+    out(f"  <= 2 GiB peak RSS: {gib(worst)} GiB (the largest of the runs) -> {'MET' if worst <= 2 * 2**30 else 'NOT MET'}")
     out.save(results_path("coinworld_scale", args.quick, args.out, args.no_save))
 
 
