@@ -324,14 +324,19 @@ SLIPPED_EPISODES = [
 ]
 
 
+def slipped_demonstrations(mdp, participant="p", episodes=slice(None)):
+    """SLIPPED_EPISODES (or a slice of them) as one participant's set on ``mdp``."""
+    return DemonstrationSet(participant, tuple(
+        Trajectory(np.array(states), np.array([mdp.action_names.index(a) for a in actions]))
+        for states, actions in SLIPPED_EPISODES[episodes]
+    ))
+
+
 def test_training_on_slipped_episodes_lowers_the_loss_it_logs(monkeypatch):
     """With slip the step is the likelihood's gradient, so 100 iterations bring the logged loss
     down; the thesis's μ_D − E[μ] (the slips' correction left out) drove it back up."""
     mdp = build_environment(SLIP_MAP)
-    demo = DemonstrationSet("p", tuple(
-        Trajectory(np.array(states), np.array([mdp.action_names.index(a) for a in actions]))
-        for states, actions in SLIPPED_EPISODES
-    ))
+    demo = slipped_demonstrations(mdp)
     assert mdp.probabilities[demo.trajectories[1].states[0], demo.trajectories[1].actions[0]].max() < 1  # it slips
     config = IRLConfig(iterations=100, tolerance=0.0)
     (exact,) = learn_rewards(mdp=mdp, demonstrations=[demo], config=config)
@@ -346,12 +351,8 @@ def test_training_on_slipped_episodes_lowers_the_loss_it_logs(monkeypatch):
 def test_a_slipping_participant_learns_the_same_reward_alone_and_in_a_batch():
     """The slips' correction is built per participant: batching changes no bit of R̂ or its loss."""
     mdp = build_environment(SLIP_MAP)
-    episodes = [
-        Trajectory(np.array(states), np.array([mdp.action_names.index(a) for a in actions]))
-        for states, actions in SLIPPED_EPISODES
-    ]
-    target = DemonstrationSet("p", tuple(episodes))
-    others = [DemonstrationSet("q", tuple(episodes[1:2])), DemonstrationSet("r", tuple(episodes[::-1][:3]))]
+    target = slipped_demonstrations(mdp)
+    others = [slipped_demonstrations(mdp, "q", slice(1, 2)), slipped_demonstrations(mdp, "r", slice(None, 0, -1))]
     config = IRLConfig(iterations=30, tolerance=0.0)
     (alone,) = learn_rewards(mdp=mdp, demonstrations=[target], config=config)
     batched = learn_rewards(mdp=mdp, demonstrations=[others[0], target, others[1]], config=config)[1]

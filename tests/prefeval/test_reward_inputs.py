@@ -73,6 +73,29 @@ def random_reward(mdp, kind, seed, columns=1):
     return torch.as_tensor(np.random.default_rng(seed).normal(size=(*reward_shape(mdp, kind), columns)))
 
 
+def gradient_and_finite_differences(mdp, demos, kind, seed):
+    """(the step IRL takes as ∂NLL/∂r, the NLL's central differences, entry by entry) at a
+    random reward of ``kind``, for one participant's tensors ``demos``."""
+    tolerance = 1e-13
+
+    def nll(reward):
+        state, acting = irl._planning_rewards(mdp, reward, kind)
+        soft = soft_value_iteration(mdp=mdp, state_reward=state, action_reward=acting, tolerance=tolerance)
+        return irl._negative_log_likelihood(mdp, soft, state, demos, 1, acting=acting), soft
+
+    reward = random_reward(mdp, kind, seed=seed)
+    _, soft = nll(reward)
+    gradient = -irl._reward_gradient(mdp, soft, demos, 1, kind)
+    assert gradient.shape == reward.shape
+    numeric = torch.zeros_like(reward)
+    eps = 1e-6
+    for index in itertools.product(*(range(n) for n in reward.shape)):
+        bump = torch.zeros_like(reward)
+        bump[index] = eps
+        numeric[index] = (nll(reward + bump)[0] - nll(reward - bump)[0]) / (2 * eps)
+    return gradient, numeric, soft
+
+
 @pytest.mark.parametrize("kind", REWARD_INPUTS)
 @pytest.mark.parametrize("horizon", [3, None])
 def test_gradient_matches_finite_differences(kind, horizon):
@@ -87,24 +110,8 @@ def test_gradient_matches_finite_differences(kind, horizon):
     else:
         trajectories = every_outcome(mdp, plan, horizon)
     demo = DemonstrationSet("p", tuple(trajectories))
-    tolerance = 1e-13
-    demos = irl._demos_as_tensors(mdp, [demo], torch.float64, propagation_tolerance=tolerance, reward_inputs=kind)
-
-    def nll(reward):
-        state, acting = irl._planning_rewards(mdp, reward, kind)
-        soft = soft_value_iteration(mdp=mdp, state_reward=state, action_reward=acting, tolerance=tolerance)
-        return irl._negative_log_likelihood(mdp, soft, state, demos, 1, acting=acting), soft
-
-    reward = random_reward(mdp, kind, seed=3)
-    _, soft = nll(reward)
-    gradient = -irl._reward_gradient(mdp, soft, demos, 1, kind)
-    assert gradient.shape == reward.shape
-    numeric = torch.zeros_like(reward)
-    eps = 1e-6
-    for index in itertools.product(*(range(n) for n in reward.shape)):
-        bump = torch.zeros_like(reward)
-        bump[index] = eps
-        numeric[index] = (nll(reward + bump)[0] - nll(reward - bump)[0]) / (2 * eps)
+    demos = irl._demos_as_tensors(mdp, [demo], torch.float64, propagation_tolerance=1e-13, reward_inputs=kind)
+    gradient, numeric, _ = gradient_and_finite_differences(mdp, demos, kind, seed=3)
     assert torch.allclose(gradient, numeric, atol=1e-7), (gradient - numeric).abs().max()
     assert numeric.abs().max() > 1e-2  # not vacuous
 
@@ -120,24 +127,9 @@ def test_finite_horizon_gradient_is_exact_for_an_unlucky_set(kind):
         Trajectory(np.array([0, 2, 0, 1]), np.array([1, 1, 1])),
         Trajectory(np.array([0, 1, 3]), np.array([1, 1])),
     ))
-    tolerance = 1e-13
-    demos = irl._demos_as_tensors(mdp, [demo], torch.float64, propagation_tolerance=tolerance, reward_inputs=kind)
+    demos = irl._demos_as_tensors(mdp, [demo], torch.float64, propagation_tolerance=1e-13, reward_inputs=kind)
     assert demos.injections is not None
-
-    def nll(reward):
-        state, acting = irl._planning_rewards(mdp, reward, kind)
-        soft = soft_value_iteration(mdp=mdp, state_reward=state, action_reward=acting, tolerance=tolerance)
-        return irl._negative_log_likelihood(mdp, soft, state, demos, 1, acting=acting), soft
-
-    reward = random_reward(mdp, kind, seed=5)
-    _, soft = nll(reward)
-    gradient = -irl._reward_gradient(mdp, soft, demos, 1, kind)
-    numeric = torch.zeros_like(reward)
-    eps = 1e-6
-    for index in itertools.product(*(range(n) for n in reward.shape)):
-        bump = torch.zeros_like(reward)
-        bump[index] = eps
-        numeric[index] = (nll(reward + bump)[0] - nll(reward - bump)[0]) / (2 * eps)
+    gradient, numeric, soft = gradient_and_finite_differences(mdp, demos, kind, seed=5)
     assert torch.allclose(gradient, numeric, atol=1e-7), (gradient - numeric).abs().max()
     # Without the slips' correction: the thesis's step, off by more than the tolerance.
     thesis = replace(demos, injections=None, expected_arrival_correction=None)
