@@ -190,6 +190,10 @@ class _Codes:
     def encode(self, pos: _Ints, mask: _Ints, hand: _Ints, done: _Ints) -> _Ints:
         return ((mask * self.n_pos + pos) * 2 + hand) * 2 + done
 
+    def count(self, n_coins_on_map: int) -> int:
+        """How many codes a map with that many coins can make (one past the largest)."""
+        return int(self.encode(np.int64(0), np.int64(1) << n_coins_on_map, np.int64(0), np.int64(0)))
+
     def decode(self, code: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         done = code % 2
         hand = (code // 2) % 2
@@ -298,8 +302,8 @@ def _enumerate(
     # Breadth-first search, a whole frontier per step, up to the horizon (or, with no horizon
     # given, until the first finished state: that depth is the default horizon).
     levels = [np.array([start], dtype=np.int64)]
-    n_codes = codes_.encode(np.int64(0), np.int64(1) << n_coins_on_map, np.int64(0), np.int64(0))
-    marked = np.zeros(int(n_codes), dtype=bool) if n_codes <= DENSE_CODES else None
+    n_codes = codes_.count(n_coins_on_map)
+    marked = np.zeros(n_codes, dtype=bool) if n_codes <= DENSE_CODES else None
     if marked is not None:
         marked[start] = True
     seen = levels[0]  # sorted, when there is no table
@@ -355,7 +359,7 @@ def build_coinworld(
         len(states) * n_actions * n_actions, where=f"coinworld {spec.name!r}", what="transition entries S·A·5"
     )
     next_codes, rewards = _successor_codes(layout, spec, n_coins, codes_, states)
-    n_codes = int(codes_.encode(np.int64(0), np.int64(1) << len(layout.coin_value), np.int64(0), np.int64(0)))
+    n_codes = codes_.count(len(layout.coin_value))
     if n_codes <= DENSE_CODES:  # a table from code to state: a look-up each, not a binary search
         index_of = np.full(n_codes, -1, dtype=np.int64)
         index_of[states] = np.arange(len(states))
