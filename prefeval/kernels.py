@@ -354,7 +354,9 @@ def _max_backup_direct(
 ) -> None:
     """``_max_backup`` where action a executes row a alone (mix the identity: no slip), with the
     same result bit for bit (1·g + 0 is g): a state's Q is its successor's value, read directly.
-    3 to 4 times faster than the general loop over the mix's weights."""
+    3 to 4 times faster than the general loop over the mix's weights. Its tail (the best value,
+    actions and ties of a state's Q) is ``_max_backup``'s written out again: as an inlined
+    helper it measured five times slower at 10^6 states."""
     n_actions, n_states = successors.shape
     n_batch = values_next.shape[0]
     zero = values_next.dtype.type(0)
