@@ -182,6 +182,10 @@ class DemonstrationSet:
         arrivals = np.concatenate([t.states[1:] for t in self.trajectories])
         return np.bincount(arrivals, minlength=n_states) / len(self.trajectories)
 
+    def reaching_a_goal(self, goal: np.ndarray) -> int:
+        """How many trajectories reach a goal state (``goal`` [S], bool)."""
+        return sum(bool(goal[t.states].any()) for t in self.trajectories)
+
     def true_returns(self, mdp: TabularMDP) -> np.ndarray:
         """[N] each trajectory's return under the true reward R(s, a, s')."""
         return np.array([true_return(mdp, t) for t in self.trajectories])

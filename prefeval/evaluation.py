@@ -482,6 +482,7 @@ def _evaluate(
             completion_min=float(spread.completion_low[:, p].min()),
             completion_max=float(spread.completion_high[:, p].max()),
             required_completion=required_completion, seeds=n_seeds,
+            demonstrations_completing=(demo.reaching_a_goal(mdp.goal), len(demo.trajectories)),
         )
         policy = learned_actions[:, :, p]
         evaluations.append(

@@ -154,12 +154,16 @@ def verdict_of(
     unknown: bool = False,
     completes: bool = True,
     completion: tuple[float, float] | None = None,
+    demonstrations_completing: tuple[int, int] | None = None,
 ) -> tuple[str, str | None]:
     """(verdict, reason): the reason says why a verdict is ``undefined`` or why π̂ does not
     complete the task, else None.
 
     ``completes``: π̂ reaches a goal with the required probability; ``completion`` = (π̂'s
-    probability, the required one), for the reason. The undefined cases come first.
+    probability, the required one), and ``demonstrations_completing`` = (how many of the
+    participant's demonstrations reach a goal, how many there are), for the reason: a set none
+    of whose demonstrations completes cannot show a preference that completes the task, whatever
+    the participant meant. The undefined cases come first.
     """
     tolerance = options.verdict_tolerance
     if unknown or options.reward_observability == "unknown":
@@ -183,7 +187,13 @@ def verdict_of(
         hint = ""
         if completion is not None and completion[1] < 1.0 and completion[0] > 0.0:  # a world that slips
             hint = "; completion_probability sets what completing means in a world that slips"
-        return "unadaptable", f"π̂ {how} (thesis 6.3: β exists to make π̂ complete the task{hint})"
+        shown = ""
+        if demonstrations_completing is not None and demonstrations_completing[1] > 0:
+            reached, total = demonstrations_completing
+            shown = f"; {reached} of the participant's {total} demonstrations reach a goal" if total > 1 else (
+                f"; the participant's one demonstration {'reaches' if reached else 'does not reach'} a goal"
+            )
+        return "unadaptable", f"π̂ {how} (thesis 6.3: β exists to make π̂ complete the task{hint}){shown}"
     return ("adaptable" if alpha >= beta - tolerance else "unadaptable"), None
 
 
@@ -198,6 +208,7 @@ def verdict_of_set(
     completion_max: float = 1.0,
     required_completion: float = 1.0,
     seeds: int = 1,
+    demonstrations_completing: tuple[int, int] | None = None,
 ) -> tuple[str, str | None]:
     """The verdict over a set of π̂ (every policy optimal under R̂, for every seed): ``adaptable``
     or ``unadaptable`` only where every one of them is, else ``depends`` with the reason.
@@ -213,6 +224,7 @@ def verdict_of_set(
     best, reason = verdict_of(
         alpha=alpha_max, beta=beta, options=options, unknown=unknown,
         completes=completion_max >= required_completion - slack, completion=(completion_max, required_completion),
+        demonstrations_completing=demonstrations_completing,
     )
     if best != "adaptable":  # undefined, or no policy of the set is adaptable: the reason of the best
         return best, reason

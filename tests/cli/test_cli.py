@@ -215,7 +215,7 @@ def test_evaluate_table():
     # A π̂ that never completes the task is unadaptable, and the table says why.
     assert reason == (
         "P02-unadaptable: unadaptable because π̂ completes the task with probability 0 < the required 1 "
-        "(thesis 6.3: β exists to make π̂ complete the task)"
+        "(thesis 6.3: β exists to make π̂ complete the task); the participant's one demonstration does not reach a goal"
     )
     columns = re.split(r"\s{2,}", header.strip())
     assert columns[0] == "participant" and "verdict" in columns and "alpha" in columns

@@ -94,6 +94,7 @@ def test_a_non_completing_learned_policy_is_unadaptable_whatever_alpha_says(monk
     assert verdict_of(alpha=e.alpha, beta=e.beta, options=StudyOptions(score=score))[0] == "adaptable"
     assert e.verdict == "unadaptable"
     assert e.verdict_reason.startswith("π̂ completes the task with probability 0 < the required 1 (thesis 6.3")
+    assert e.verdict_reason.endswith("; the participant's one demonstration does not reach a goal")
     assert e.summary()["learned_completion"] == 0.0 and e.summary()["required_completion"] == 1.0
 
 
@@ -103,6 +104,26 @@ def test_a_completing_learned_policy_keeps_its_verdict(monkeypatch):
     (e,) = evaluate(mdp=mdp, demonstrations=one_set(mdp, [0, 2], ["direct"]))
     assert e.learned_actions == ["direct"] and e.learned_completion == 1.0
     assert (e.alpha, e.verdict, e.verdict_reason) == (1.0, "adaptable", None)
+
+
+def test_the_reason_counts_the_demonstrations_that_reach_a_goal(monkeypatch):
+    """Execution noise that never reaches the goal looks like quitting: the reason says the data
+    never completed the task, so a researcher can tell it from a learner's failure."""
+    mdp = build_environment(DETOUR)
+    forced(monkeypatch, [np.array(STAY)] * 2)
+    raw = parse_demonstration_sets([
+        {"participant": "stays", "trajectories": [{"states": [0, 0, 0, 0], "actions": ["stay"] * 3}] * 2},
+        {"participant": "tried", "trajectories": [
+            {"states": [0, 0, 0, 0], "actions": ["stay"] * 3},
+            {"states": [0, 1, 3], "actions": ["detour", "detour"]},  # ends in the pit
+            {"states": [0, 2], "actions": ["direct"]},
+        ]},
+    ])
+    stays, tried = evaluate(mdp=mdp, demonstrations=resolve_batch(mdp=mdp, raw_sets=raw))
+    assert stays.verdict == tried.verdict == "unadaptable"
+    assert stays.verdict_reason.endswith("; 0 of the participant's 2 demonstrations reach a goal")
+    assert tried.verdict_reason.endswith("; 1 of the participant's 3 demonstrations reach a goal")
+    assert verdict_of(alpha=0.5, beta=0.2, options=StudyOptions(), demonstrations_completing=(0, 2))[1] is None
 
 
 def test_the_undefined_cases_come_before_completion():
