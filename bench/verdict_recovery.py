@@ -13,7 +13,10 @@ What it measures
       accuracy   the share of participants whose verdict (over every seed and every tie of R̂:
                  adaptable, unadaptable or depends) equals expected_verdict; a ``depends`` is a miss;
       |Δα|       the mean |α − expected_alpha| of the point α (the learner's seed);
-      spread     α's seed spread: max − min of ``seed_alphas``, per participant, averaged.
+      spread     α's seed spread: max − min of ``seed_alphas``, per participant, averaged;
+      unshown    participants expected adaptable none of whose demonstrations reaches a goal:
+                 their data look like quitting, so no learner can give them their verdict
+                 (marked "k never complete", with the accuracy over the rest).
 
     Worlds (the coin world rules of DESIGN.md):
       thesis     examples/thesis/environment.yaml: 31 states, horizon 4, β = 0.767;
@@ -208,10 +211,15 @@ def config_of(
     )
 
 
-def cell_of(evaluations: list, entry: dict, beta: float) -> dict:
+def cell_of(evaluations: list, sets: list, goal: np.ndarray, entry: dict, beta: float) -> dict:
     """One (teacher entry, world, learner, input, demonstrations) cell: one evaluation per
     participant, its verdict over every seed of the ensemble and every tie of R̂."""
     matched, total = verdict_agreement(evaluations)
+    unshown = [
+        e.metadata["expected_verdict"] == "adaptable" and s.reaching_a_goal(goal) == 0
+        for e, s in zip(evaluations, sets)
+    ]
+    shown_matched, shown_total = verdict_agreement(e for e, hidden in zip(evaluations, unshown) if not hidden)
     expected = np.array([e.metadata["expected_alpha"] for e in evaluations])
     alphas = np.array([e.alpha for e in evaluations])  # the point α: the learner's seed, ties to the lowest index
     seed_alphas = np.array([e.seed_alphas for e in evaluations])  # [participants, seeds]
@@ -233,6 +241,8 @@ def cell_of(evaluations: list, entry: dict, beta: float) -> dict:
         "matched": matched,
         "evaluations": total,
         "accuracy": matched / total,
+        "never_complete": sum(unshown),
+        "accuracy_where_shown": shown_matched / shown_total if shown_total else None,
         "depends": sum(e.verdict == "depends" for e in evaluations),
         "mean_abs_alpha_error": float(np.abs(alphas - expected).mean()),
         "seed_spread": float((seed_alphas.max(axis=1) - seed_alphas.min(axis=1)).mean()),
@@ -282,7 +292,7 @@ def run_world(world: str, args, out) -> tuple[dict, list[dict]]:
                     f"{args.seed_ensemble} seeds in {seconds(elapsed)} s, {matched_all}/{total_all} verdicts recovered")
                 for k, entry in enumerate(entries):
                     part = slice(k * args.participants, (k + 1) * args.participants)
-                    cell = cell_of(evaluations[part], entry, beta)
+                    cell = cell_of(evaluations[part], sets[part], mdp.goal, entry, beta)
                     if cell["completion_gap_median"] > 0:
                         out(f"    {entry['kind']}: π̂'s completion short of the required by "
                             f"{cell['completion_gap_median']:.2g} (median), α {min(cell['alphas']):.3f}–"
@@ -318,6 +328,8 @@ def markdown(worlds: list[dict], cells: list[dict], args) -> list[str]:
                         f"{row[n]['accuracy']:.0%} / {row[n]['mean_abs_alpha_error']:.3f} / {row[n]['seed_spread']:.3f}"
                         + (f" ({row[n]['at_beta']} at α = β)" if row[n]["at_beta"] else "")
                         + (f" ({row[n]['depends']} depends)" if row[n]["depends"] else "")
+                        + (f" ({row[n]['never_complete']} never complete: {row[n]['accuracy_where_shown']:.0%} of the rest)"
+                           if row[n]["never_complete"] else "")
                         for n in demos
                     )
                     lines.append(
