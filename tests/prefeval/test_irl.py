@@ -235,6 +235,28 @@ def test_batched_participants_learn_what_each_learns_alone(thesis):
     assert not np.allclose(batched[0].learned_reward, batched[1].learned_reward)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("n_states", [31, 1_453, 20_000])  # the last by chunks: beyond CHUNK_STATES
+def test_a_lone_reward_network_rounds_as_it_does_in_a_batch(dtype, n_states):
+    """R̂ and ∂L/∂θ of one network are bitwise what the same network gives as column 0 of a
+    batch of three, whose other columns get other gradients: the forward pass (its output
+    layer as a batch of two views) and the chunked backward alike."""
+    generator = torch.Generator().manual_seed(n_states)
+    features = torch.randn(n_states, 8, generator=generator, dtype=dtype)
+    gradient = torch.randn(n_states, 3, generator=generator, dtype=dtype)
+    lone, batch = (
+        irl.BatchedRewardNetwork(n_participants=p, n_features=8, hidden_sizes=(32, 32), seed=0, dtype=dtype)
+        for p in (1, 3)
+    )
+    assert torch.equal(lone.rewards(features)[:, 0], batch.rewards(features)[:, 0])
+    lone.accumulate_gradient(features, gradient[:, :1].contiguous())
+    batch.accumulate_gradient(features, gradient)
+    for alone, together in zip(lone.parameters(), batch.parameters(), strict=True):
+        assert alone.grad is not None and together.grad is not None
+        assert torch.equal(alone.grad[0], together.grad[0])
+        assert not torch.equal(together.grad[0], together.grad[1])  # the columns are learned apart
+
+
 def test_participants_stop_on_the_tolerance_and_keep_their_reward(thesis):
     mdp, sets = thesis
     config = IRLConfig(iterations=200, tolerance=1e-2, dtype="float64")
