@@ -129,6 +129,7 @@ def _solve_environment(
             required=None if required >= completion - PROBABILITY_TOLERANCE else required,
             incumbent=optimal.actions if optimal_completion >= required - PROBABILITY_TOLERANCE else None,
         )
+        del allowed  # [T, S, A] bool, 0.3 GB at 10^6 states: not held through the rest of the solve
     least_ideal_return = float(evaluate_policy(mdp=mdp, actions=least_ideal.actions)[0])
     least_ideal_completion = float(completion_probabilities(mdp=mdp, actions=least_ideal.actions)[0])
     worst = value_iteration(mdp=mdp, expected_reward=tensors.expected_reward, maximize=False)
