@@ -274,9 +274,9 @@ class Tracker:
     def log_evaluation_runs(self, *, runs: list[tuple[str, RunInput]]) -> None:
         """Log each run's artifacts, dataset input, status (FINISHED), params and metrics.
 
-        Per run: the artifacts, one ``log_inputs``, one ``set_terminated`` and last one
-        ``log_batch`` (params and every metric, ``alpha`` last; MLflow splits it past 1000
-        values), so that a run with ``alpha`` is complete; a run not made by this Tracker is
+        Per run: the artifacts, one ``log_inputs``, one ``log_batch`` (params and every
+        metric, ``alpha`` last; MLflow splits it past 1000 values) and last ``set_terminated``,
+        so that a FINISHED run with ``alpha`` is complete; a run not made by this Tracker is
         read first (``get_run``) and gets ``prefeval.current`` again, and a retry never sends
         a metric value already there. The saved view gains a column per new
         metadata key. Last, a participant's earlier runs, and a run that is not its
