@@ -57,7 +57,7 @@ def test_bradley_terry_loss_and_gradient_by_hand(epsilon):
     sigma = 1 / (1 + np.exp(-delta))
     p = (1 - epsilon) * sigma + epsilon / 2
     assert float(difference.detach()) == pytest.approx(delta)
-    assert float(loss) == pytest.approx(-np.log(p))
+    assert loss.item() == pytest.approx(-np.log(p))
     slope = -(1 - epsilon) * sigma * (1 - sigma) / p  # d(−log P)/dΔ
     assert reward.grad[:, 0].tolist() == pytest.approx([0.0, slope, -slope])
 

@@ -151,11 +151,12 @@ def test_credentials_are_scoped_to_one_study_and_participant(api):
     api.cookies.clear()
     opened(api, "other-study", pid="p2")
     api.cookies.clear()
-    answer = api.get("/participate/other-study/api/state", cookies={"prefeval_session": secret})
+    answer = api.get("/participate/other-study/api/state", headers={"cookie": f"prefeval_session={secret}"})
     assert answer.status_code == 403 and "another study" in answer.json()["detail"]
     # Without a cookie, or with a made-up one: 401, and a second opening of p1 gives no credential.
     assert api.get("/participate/app-study/api/state").status_code == 401
-    assert api.get("/participate/app-study/api/state", cookies={"prefeval_session": "x" * 43}).status_code == 401
+    made_up = {"cookie": "prefeval_session=" + "x" * 43}
+    assert api.get("/participate/app-study/api/state", headers=made_up).status_code == 401
     again = api.get("/participate/app-study", params={"PROLIFIC_PID": "p1"})  # p1's link, another browser
     assert again.status_code == 409 and "set-cookie" not in again.headers
 
