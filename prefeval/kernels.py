@@ -10,7 +10,7 @@ keeps no policy arrays (they would be most of the traffic, and 1 GB at 10^6 stat
 horizon 50): the propagation recomputes π_t from r + γV_{t+1} block by block, as the backup
 computed it, only where there is mass. numba compiles them (on first use, then from its on-disk
 cache); ``soft_value_iteration`` and ``expected_visitation`` call them on the CPU, outside
-autograd, from ``MIN_WORK`` elements up.
+autograd, from ``prefeval.planning.KERNEL_MIN_WORK`` state-action pairs up.
 
 exp and log are polynomials in the loop (Cody–Waite reduction, then Taylor and atanh series
 cut below half a unit in the last place), because a call to libm's scalar exp stops the loop
@@ -28,9 +28,6 @@ import torch
 from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic, overload
-
-MIN_WORK = 1 << 16
-"""S·A·B from which the kernels are used (below it the torch ops are as fast)."""
 
 _BLOCK = 256  # states per block: its [A, block] working set stays in the L1 cache
 _FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract"}  # no reassociation: sums keep their order
@@ -285,16 +282,6 @@ def _block_q(target: Any, successors: Any, mix: Any, s0: int, n: int, g: Any, q:
             if w != zero:
                 for j in range(n):
                     q[a, j] += w * g[j]
-
-
-def usable(tensor: torch.Tensor, work: int) -> bool:
-    """The kernels apply: a CPU float tensor outside autograd, with enough work to pay."""
-    return (
-        work >= MIN_WORK
-        and tensor.device.type == "cpu"
-        and tensor.dtype in (torch.float32, torch.float64)
-        and not (torch.is_grad_enabled() and tensor.requires_grad)
-    )
 
 
 @_jit
