@@ -214,6 +214,11 @@ class IRLResult:
     """The visitation gap fell below the tolerance before the iteration cap."""
 
 
+EACH_NETWORK_STATES = 4_096
+"""States from which the reward networks run one by one on the CPU (``each_network``): the
+first size measured where that is faster at every batch (at 1,024 states the batched
+products still win for 3 networks, 1.15×; below, for every batch of more than one). The
+world's size decides, never the batch: the two paths round differently."""
 CHUNK_STATES = 16_384
 """States per chunk of the reward network's passes on the CPU (``BatchedRewardNetwork.chunked``):
 at one participant its [S, 32] activations are 2 MB, within the L2 cache."""
@@ -243,7 +248,10 @@ class BatchedRewardNetwork(torch.nn.Module):
             self.biases.append(torch.nn.Parameter(torch.cat(b).repeat(n_participants, 1, 1)))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        """features [S, F] -> rewards [S, P · members]."""
+        """features [S, F] -> rewards [S, P · members]: network by network (``each_network``) on
+        the CPU from EACH_NETWORK_STATES states, else as batched matrix products."""
+        if features.device.type == "cpu" and features.shape[0] >= EACH_NETWORK_STATES:
+            return self.each_network(features)
         n_networks = self.weights[0].shape[0]
         # A lone network runs as a batch of two views of itself: torch's matrix products take
         # another path for a batch of one, which rounds differently, and a participant's R̂
@@ -257,10 +265,28 @@ class BatchedRewardNetwork(torch.nn.Module):
                 h = torch.relu_(h)  # in place: baddbmm keeps its inputs, not its output
         return h[:n_networks, :, 0].T.contiguous()  # [S, P] row-major: every later gather reads rows
 
+    def each_network(self, features: torch.Tensor) -> torch.Tensor:
+        """The networks one by one, each a chain of 2-D matrix products of its own (the chunked
+        passes of a large world use it too). A network's numbers then depend on nothing but
+        itself, so a lone network needs no second view of itself; from a few thousand states
+        it is also faster than the batched products, whose broadcast features take a slow path
+        (forward and backward at 16,384 states: 3.4× at one network, 1.7× at 3, 2.0× at 48)."""
+        last = len(self.weights) - 1
+        columns = []
+        for k in range(self.weights[0].shape[0]):
+            h = features
+            for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+                h = torch.addmm(b[k, 0], h, w[k])
+                if i < last:
+                    h = torch.relu_(h)
+            columns.append(h[:, 0])
+        return torch.stack(columns, dim=1)  # [S, P] row-major, as forward's
+
     def chunked(self, features: torch.Tensor) -> bool:
-        """Whether ``rewards`` and ``accumulate_gradient`` go by chunks of states: on the CPU beyond
-        CHUNK_STATES, where the [P, S, width] activations of one pass no longer fit a cache and
-        writing and reading them back costs more than computing them twice."""
+        """Whether ``rewards`` and ``accumulate_gradient`` go by chunks of states, network by
+        network (``each_network``): on the CPU beyond CHUNK_STATES, where the [P, S, width]
+        activations of one pass no longer fit a cache and writing and reading them back costs
+        more than computing them twice. The world's size alone decides, never the batch."""
         return features.device.type == "cpu" and features.shape[0] > CHUNK_STATES
 
     def rewards(self, features: torch.Tensor) -> torch.Tensor:
@@ -268,14 +294,14 @@ class BatchedRewardNetwork(torch.nn.Module):
         with torch.no_grad():
             if not self.chunked(features):
                 return self.forward(features)
-            return torch.cat([self.forward(part) for part in features.split(CHUNK_STATES)])
+            return torch.cat([self.each_network(part) for part in features.split(CHUNK_STATES)])
 
     def accumulate_gradient(self, features: torch.Tensor, reward_gradient: torch.Tensor) -> None:
         """Adds ∂L/∂θ = Σ_s ∂L/∂r(s) ∂r(s)/∂θ to the parameters' gradients for ∂L/∂r
         ``reward_gradient`` [S, P], recomputing the forward pass one chunk of states at a time."""
         with torch.enable_grad():
             for part, gradient in zip(features.split(CHUNK_STATES), reward_gradient.split(CHUNK_STATES), strict=True):
-                self(part).backward(gradient)
+                self.each_network(part).backward(gradient)
 
 
 @dataclass(frozen=True)

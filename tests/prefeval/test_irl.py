@@ -236,11 +236,12 @@ def test_batched_participants_learn_what_each_learns_alone(thesis):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("n_states", [31, 1_453, 20_000])  # the last by chunks: beyond CHUNK_STATES
+# Batched products (a lone network as two views of itself), network by network, and by chunks.
+@pytest.mark.parametrize("n_states", [31, 1_453, irl.EACH_NETWORK_STATES, 20_000])
 def test_a_lone_reward_network_rounds_as_it_does_in_a_batch(dtype, n_states):
     """R̂ and ∂L/∂θ of one network are bitwise what the same network gives as column 0 of a
-    batch of three, whose other columns get other gradients: the forward pass (its output
-    layer as a batch of two views) and the chunked backward alike."""
+    batch of three, whose other columns get other gradients, on each path of the passes."""
+    assert irl.CHUNK_STATES < 20_000
     generator = torch.Generator().manual_seed(n_states)
     features = torch.randn(n_states, 8, generator=generator, dtype=dtype)
     gradient = torch.randn(n_states, 3, generator=generator, dtype=dtype)
