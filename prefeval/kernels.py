@@ -611,12 +611,13 @@ def executed_slots(
 
 def soft_values(
     target: torch.Tensor, successors: torch.Tensor, mix: torch.Tensor, live: torch.Tensor, any_terminal: bool,
-    out: torch.Tensor,
+    out: torch.Tensor, policy: torch.Tensor | None = None,
 ) -> None:
     """Writes V_t into ``out`` [B, S] from target = r + γV_{t+1} [B, S] (both contiguous, one
-    dtype); successors [E, S] int32. No policy is kept: ``soft_propagate`` recomputes it."""
-    no_policy = np.empty((0, 0, 0), dtype=out.numpy().dtype)
-    _soft_backup(target.numpy(), successors.numpy(), mix.numpy(), live.numpy(), any_terminal, out.numpy(), no_policy)
+    dtype); successors [E, S] int32. With ``policy`` ([A, B, S], contiguous) π_t too; without,
+    none is kept, and ``soft_propagate`` computes it again, with the same operations."""
+    kept = np.empty((0, 0, 0), dtype=out.numpy().dtype) if policy is None else policy.numpy()
+    _soft_backup(target.numpy(), successors.numpy(), mix.numpy(), live.numpy(), any_terminal, out.numpy(), kept)
 
 
 def soft_propagate(

@@ -28,6 +28,12 @@ it the torch ops are as fast and no compilation is worth it. The world's size al
 never the batch: the two paths round differently, and a participant's R̂ and α must not depend
 on who else is in its batch (docs/results.md, one answer on every path)."""
 
+KEPT_POLICY_BYTES = 128 << 20
+"""The most a finite horizon's soft policies, [T, A, S, B], may take to be kept from the backups
+(``StoredPolicies``); above it the propagation computes each π_t again (``ValuePolicies``):
+at 10^6 states and horizon 50 they would be 1 GB, written and read back every iteration,
+while at 16,384 states reading them halves the propagation (bench/irl_iteration.py)."""
+
 TIE_TOLERANCE = 1e-9
 """Relative tolerance (times the largest possible |return|) for two values to be equal."""
 VALUE_ITERATION_STEPS = 1_000
@@ -562,10 +568,11 @@ def _kernels(tensor: torch.Tensor, tensors: MDPTensors, mdp: TabularMDP) -> Modu
 
 class ValuePolicies(Sequence[torch.Tensor]):
     """The time-indexed soft policies of a finite horizon, read from the soft values on demand:
-    π_t(a | s) = softmax_a Q_t(s, a), Q_t from r + γV_{t+1}. The compiled kernels keep no
-    [T, A, S, B] policy array (1 GB at 10^6 states and horizon 50, written and read back every
-    IRL iteration); ``expected_visitation`` recomputes each step's policy inside its kernel,
-    and an item asked for here is computed by the same kernel code: the same numbers."""
+    π_t(a | s) = softmax_a Q_t(s, a), Q_t from r + γV_{t+1}. Where the [T, A, S, B] policy
+    array would pass KEPT_POLICY_BYTES (1 GB at 10^6 states and horizon 50, written and read
+    back every IRL iteration) the compiled kernels keep none; ``expected_visitation``
+    recomputes each step's policy inside its kernel, and an item asked for here is computed by
+    the same kernel code: the same numbers (``StoredPolicies`` holds them where they are kept)."""
 
     def __init__(self, mdp: TabularMDP, reward_rows: torch.Tensor, value_rows: torch.Tensor) -> None:
         self.mdp = mdp
@@ -605,6 +612,21 @@ class ValuePolicies(Sequence[torch.Tensor]):
     def target(self, t: int, out: torch.Tensor | None = None) -> torch.Tensor:
         """[B, S] r + γV_{t+1}, what π_t is computed from (into ``out`` when given)."""
         return torch.add(self.reward_rows, self.value_rows[t + 1], alpha=self.mdp.discount, out=out)
+
+
+class StoredPolicies(tuple[torch.Tensor, ...]):
+    """The time-indexed soft policies as the backup kernel wrote them: views [S, A, B] of one
+    [T, A, B, S] array (``storage``), kept where it takes at most KEPT_POLICY_BYTES, so that the
+    propagation reads π_t instead of computing it again (``ValuePolicies``). The same numbers
+    either way: the kernels compute π_t with the same operations in both, so a participant's R̂
+    does not depend on which its batch takes."""
+
+    storage: torch.Tensor
+
+    def __new__(cls, storage: torch.Tensor) -> StoredPolicies:
+        self = super().__new__(cls, (storage[t].permute(2, 0, 1) for t in range(storage.shape[0])))
+        self.storage = storage
+        return self
 
 
 @dataclass(frozen=True)
@@ -693,7 +715,8 @@ def soft_value_iteration(
     if mdp.horizon is not None and compiled is not None:
         # V_t written by the kernel straight into a [T + 1, B, S] array (step_values is its
         # [T + 1, S, B] view), reused from ``reuse``: a fresh 200 MB array at 10^6 states and
-        # horizon 50 costs its page faults every iteration. No policy is kept (ValuePolicies).
+        # horizon 50 costs its page faults every iteration. The policies are kept only where
+        # they are small (StoredPolicies, KEPT_POLICY_BYTES); else computed again (ValuePolicies).
         assert tensors.mix is not None  # _kernels checked
         shape = (mdp.horizon + 1, state_reward.shape[1], state_reward.shape[0])
         storage = reuse.step_values.permute(0, 2, 1) if reuse is not None else None
@@ -704,13 +727,24 @@ def soft_value_iteration(
         successors = tensors.executed_rows
         kept = ValuePolicies(mdp, state_reward.detach().T.contiguous(), storage)
         target = torch.empty_like(kept.reward_rows)
+        n_batch, n_states = kept.reward_rows.shape
+        policy_shape = (mdp.horizon, mdp.n_actions, n_batch, n_states)
+        stored = None
+        if math.prod(policy_shape) * state_reward.element_size() <= KEPT_POLICY_BYTES:
+            old = reuse.policies if reuse is not None else None
+            if isinstance(old, StoredPolicies) and (old.storage.shape, old.storage.dtype) == (
+                policy_shape, state_reward.dtype
+            ):
+                stored = old  # ``reuse``'s: nobody needs it any more
+            else:
+                stored = StoredPolicies(torch.empty(policy_shape, dtype=state_reward.dtype))
         for t in reversed(range(mdp.horizon)):
             # r + γV_{t+1} in one vectorised pass: gathering it is then one load per successor
             compiled.soft_values(
                 kept.target(t, out=target), successors, tensors.mix, tensors.live, tensors.any_terminal,
-                out=storage[t],
+                out=storage[t], policy=None if stored is None else stored.storage[t],
             )
-        return SoftSolution(policies=kept, step_values=storage.permute(0, 2, 1))
+        return SoftSolution(policies=kept if stored is None else stored, step_values=storage.permute(0, 2, 1))
     if mdp.horizon is not None:
         policies: list[torch.Tensor | None] = [None] * mdp.horizon
         step_values = torch.zeros(

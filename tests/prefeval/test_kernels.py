@@ -35,7 +35,12 @@ def torch_ops(monkeypatch):
 
 @pytest.mark.parametrize("spec", [COINS_WITH_SLIP, {"kind": "gridworld", "size": 6, "horizon": 5, "seed": 1}])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_soft_value_iteration_and_visitation_match_the_torch_ops(monkeypatch, spec, dtype):
+@pytest.mark.parametrize("kept", [False, True], ids=["recomputed", "kept"])
+def test_soft_value_iteration_and_visitation_match_the_torch_ops(monkeypatch, spec, dtype, kept):
+    """Both forms of the kernels' policies: computed again by the propagation (ValuePolicies),
+    or kept from the backups where they are small (StoredPolicies)."""
+    if not kept:
+        monkeypatch.setattr(planning, "KEPT_POLICY_BYTES", 0)
     mdp = build_environment(spec)
     assert mdp.executed is not None and (mdp.terminal.any() or spec["kind"] == "gridworld")
     reward = torch.as_tensor(np.random.default_rng(0).normal(scale=20, size=(mdp.n_states, 3)), dtype=dtype)
@@ -52,7 +57,8 @@ def test_soft_value_iteration_and_visitation_match_the_torch_ops(monkeypatch, sp
     reference, reference_visitation = run()
     monkeypatch.setattr(planning, "KERNEL_MIN_WORK", 0)
     soft, visitation = run()
-    assert isinstance(soft.policies, planning.ValuePolicies)  # the kernels ran, and kept no policy arrays
+    # The kernels ran, and kept the policy arrays only where asked to.
+    assert isinstance(soft.policies, planning.StoredPolicies if kept else planning.ValuePolicies)
     tolerance = 1e-13 if dtype == torch.float64 else 2e-5
     assert torch.allclose(soft.step_values, reference.step_values, rtol=tolerance, atol=tolerance)
     for p, q in zip(soft.policies, reference.policies, strict=True):
@@ -61,10 +67,10 @@ def test_soft_value_iteration_and_visitation_match_the_torch_ops(monkeypatch, sp
     # The policies asked for are the very numbers the propagation recomputed in its kernel.
     given = expected_visitation(mdp=mdp, policies=list(soft.policies), start=start, n_steps=mdp.horizon)
     assert torch.equal(given, visitation)
-    # Several rows per column (trajectories of several lengths) read the same policies.
-    rows = soft.policies.columns(torch.tensor([2, 0]))
-    assert torch.allclose(rows[1][..., 0], soft.policies[1][..., 2])
-    assert torch.allclose(rows[-1][..., 1], soft.policies[-1][..., 0])
+    if not kept:  # several rows per column (trajectories of several lengths) read the same policies
+        rows = soft.policies.columns(torch.tensor([2, 0]))
+        assert torch.allclose(rows[1][..., 0], soft.policies[1][..., 2])
+        assert torch.allclose(rows[-1][..., 1], soft.policies[-1][..., 0])
     lost = (start.sum(0) * mdp.horizon - visitation.sum(0)).abs().max()
     assert lost > 0.1 if mdp.terminal.any() else lost < 1e-4  # mass leaves at the goal, and only there
 
@@ -114,6 +120,25 @@ def test_irl_learns_the_same_rewards_with_the_kernels(monkeypatch):
     for a, b in zip(ours, reference):
         np.testing.assert_allclose(a.learned_reward, b.learned_reward, rtol=1e-10, atol=1e-10)
         np.testing.assert_allclose(a.curve.loss, b.curve.loss, rtol=1e-10)
+
+
+def test_kept_and_recomputed_soft_policies_learn_the_same_reward(monkeypatch):
+    """Where the horizon's policies are small the kernels keep them (StoredPolicies), else the
+    propagation computes each again (ValuePolicies): the same R̂ and losses, bit for bit, so
+    which a batch takes (it depends on the batch's size) never changes a participant's answer."""
+    mdp = build_environment({"kind": "gridworld", "size": 64, "horizon": 20, "seed": 0})  # slip 0.3
+    assert mdp.n_states * mdp.n_actions >= planning.KERNEL_MIN_WORK
+    sets = random_walk_sets(mdp, np.random.default_rng(0))
+    reward = torch.zeros(mdp.n_states, 2, dtype=torch.float32)
+    results = {}
+    for budget, kind in ((0, planning.ValuePolicies), (planning.KEPT_POLICY_BYTES, planning.StoredPolicies)):
+        monkeypatch.setattr(planning, "KEPT_POLICY_BYTES", budget)
+        with torch.no_grad():
+            assert isinstance(soft_value_iteration(mdp=mdp, state_reward=reward).policies, kind)
+        results[kind] = learn_rewards(mdp=mdp, demonstrations=sets, config=IRLConfig(iterations=6, tolerance=0.0))
+    for kept, recomputed in zip(results[planning.StoredPolicies], results[planning.ValuePolicies], strict=True):
+        assert np.array_equal(kept.learned_reward, recomputed.learned_reward)
+        assert kept.curve.loss == recomputed.curve.loss
 
 
 def test_a_reused_values_array_gives_the_same_solution(compiled):
