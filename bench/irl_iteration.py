@@ -27,7 +27,8 @@ What it measures
     ``mce_occupancy_measures`` agree for the same time-indexed policy, and with --profile a
     cProfile of prefeval's iterations at the largest size.
 
-    Targets: >= 100x faster than imitation at 4,096 states; <= 1.5 s per iteration at 10^6 (issue 12).
+    Targets: >= 100x faster than imitation at 4,096 states; <= 1.5 s per iteration at 10^6 (issue 12);
+    >= 300x at 4,096 and >= 3,000x at 16,384 in one run, <= 0.9 s of CPU at 10^6 (issue 22).
 
 Rerun
     make bench                                  # every script, in .venv-bench
@@ -348,8 +349,10 @@ def against_the_baseline(size: int, args) -> tuple[dict, dict, list[str]]:
                     f"peak RSS {gib(result['peak_rss'])} GiB, load {result['load']:.1f}"
                 )
     best = {name: min(results, key=lambda r: r["cpu"]) for name, results in runs.items()}
-    # The same computation, not only the same speed: the losses of every iteration agree.
-    np.testing.assert_allclose(best["current"]["loss"], best["baseline"]["loss"], rtol=1e-4)
+    # The same computation, not only the same speed: the first iteration's loss agrees (the same
+    # network on the same demonstrations). The later ones may not: in a world that slips the
+    # step is now the exact gradient of the likelihood (issue 17), the baseline's μ_D − E[μ] not.
+    np.testing.assert_allclose(best["current"]["loss"][0], best["baseline"]["loss"][0], rtol=1e-4)
     return best["baseline"], best["current"], lines
 
 
@@ -565,6 +568,17 @@ def main(args) -> None:
         )
     else:
         out(f"  <= 1.5 s per iteration at 10^6 states: not measured (largest run: {largest['S']:,} states, {largest['prefeval']:.2f} s)")
+    out("Targets (issue 22):")
+    for states, wanted in ((4096, 300), (16384, 3000)):
+        row = by_states.get(states)
+        if row and row["imitation"]:
+            ratio = row["imitation"] / row["prefeval"]
+            out(f"  >= {wanted:,}x imitation at {states:,} states: {ratio:,.0f}x -> {'MET' if ratio >= wanted else 'NOT MET'}")
+        else:
+            out(f"  >= {wanted:,}x imitation at {states:,} states: not measured (needs that size and imitation)")
+    if largest["S"] >= 10**6:
+        ok = largest["prefeval_cpu"] <= 0.9
+        out(f"  <= 0.9 s of CPU per iteration at 10^6 states: {largest['prefeval_cpu']:.2f} s -> {'MET' if ok else 'NOT MET'}")
 
     if not args.no_baseline:
         size = max(args.sizes)
@@ -586,7 +600,8 @@ def main(args) -> None:
             out(
                 f"  current / {args.baseline}: {now['cpu'] / before['cpu']:.2f}x the CPU time per iteration "
                 f"({before['cpu'] / now['cpu']:.1f}x faster), {now['peak_rss'] / before['peak_rss']:.2f}x the peak RSS; "
-                "the faster round of each by CPU time, the losses of every iteration equal to 1e-4"
+                "the faster round of each by CPU time, the first iteration's loss equal to 1e-4 (the later "
+                "ones follow the exact gradient with slip, the baseline's step not)"
             )
 
     if breakdown_rows:
