@@ -579,9 +579,8 @@ def _optimal_set_spread(
     low, high = greedy_set_extremes(mdp=mdp, learned_reward=learned, scored_reward=tensors.expected_reward)
     completion_low = completion_high = every_completion  # 1 for every policy of a world without goals
     if mdp.goal.any():
-        goal = tensors.expected_next(tensors.goal[:, None])[:, :, 0]  # a reward of 1 on reaching a goal
         completion_low, completion_high = greedy_set_extremes(
-            mdp=mdp, learned_reward=learned, scored_reward=goal, scored_discount=1.0
+            mdp=mdp, learned_reward=learned, scored_reward=tensors.goal_reward[:, :, 0], scored_discount=1.0
         )
     return _SetSpread(*(by_seed(x) for x in (every_return, low, high, completion_low, completion_high)))
 

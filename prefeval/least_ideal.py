@@ -345,7 +345,7 @@ def _lagrangian(mdp: TabularMDP, lam: float) -> _Candidate:
     assert mdp.horizon is not None
     tensors = mdp.tensors(torch.float64)
     reward = tensors.expected_reward
-    goal_next = tensors.expected_next(tensors.goal[:, None])[:, :, 0]
+    goal_next = tensors.goal_reward[:, :, 0]
     scale = max(1.0, float(reward.abs().max()) * mdp.horizon)
     tie = TIE_TOLERANCE * (scale + lam)
     value = torch.zeros(mdp.n_states, 1, dtype=torch.float64)
@@ -436,7 +436,7 @@ def _improve(mdp: TabularMDP, start: _Candidate, feasible: float, tolerance: flo
     same with the goal's Q: one backward and one forward pass per round weigh every change."""
     assert mdp.horizon is not None
     tensors = mdp.tensors(torch.float64)
-    goal = tensors.expected_next(tensors.goal[:, None])[:, :, 0]  # a reward of 1 on reaching a goal
+    goal = tensors.goal_reward[:, :, 0]
     current = start.actions[:, :, 0].clone()
     distinct = torch.as_tensor(distinct_actions(mdp))  # [S, A]: identical actions are one change
     rows = torch.arange(mdp.n_states)

@@ -337,6 +337,12 @@ class MDPTensors:
         action form never needs it: 240 MB at 10^6 states)."""
         return self.probabilities.transpose(1, 2).contiguous()
 
+    @cached_property
+    def goal_reward(self) -> torch.Tensor:
+        """[S, A, 1]: the expected reward of 1 on reaching a goal, whose value under a policy is
+        its probability of completing the task; made on first use, once per world and dtype."""
+        return self.expected_next(self.goal[:, None])
+
     @property
     def executed_rows(self) -> torch.Tensor:
         """[E, S] int32: ``executed_index`` one row per executed action, as the compiled kernels read it."""

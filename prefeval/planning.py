@@ -324,9 +324,7 @@ def completion_probabilities(
         n_batch = 1 if policy.dim() == 3 else policy.shape[3]
     if not mdp.goal.any():
         return torch.ones(n_batch, dtype=torch.float64)
-    tensors = mdp.tensors(torch.float64)
-    goal_reward = tensors.expected_next(tensors.goal[:, None])
-    return _evaluate(mdp, actions, policy, goal_reward, 1.0, True)
+    return _evaluate(mdp, actions, policy, mdp.tensors(torch.float64).goal_reward, 1.0, True)
 
 
 def _evaluate(

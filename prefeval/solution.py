@@ -110,11 +110,9 @@ def _solve_environment(
         completion = required = 1.0
         least_ideal = least_ideal_policy(mdp=mdp, allowed=None)
     else:
-        # The probability of completing is the value of a reward of 1 on reaching a goal.
-        goal_reward = tensors.expected_next(tensors.goal[:, None]) if mdp.finite_horizon else None
-        completion, allowed = _highest_completion(mdp, goal_reward)
+        completion, allowed = _highest_completion(mdp)
         # Of the exact optimum's policies: a Q-learning π* that fails the task must not lower the bar.
-        default = _lowest_optimal_completion(mdp, exact_best[..., 0], goal_reward)
+        default = _lowest_optimal_completion(mdp, exact_best[..., 0])
         if default <= PROBABILITY_TOLERANCE:  # R does not reward the task at all: it is still the task
             default = completion
         required = default if completion_probability is None else float(completion_probability)
@@ -149,15 +147,15 @@ def _solve_environment(
     )
 
 
-def _highest_completion(mdp: TabularMDP, goal_reward: torch.Tensor | None) -> tuple[float, torch.Tensor]:
+def _highest_completion(mdp: TabularMDP) -> tuple[float, torch.Tensor]:
     """(p*, [T, S, A] bool: the actions that keep the highest achievable probability of
     completing, within the absolute PROBABILITY_TOLERANCE), exactly: backward induction with a
     horizon, policy iteration on sparse solves without one."""
     tensors = mdp.tensors(torch.float64)
     if mdp.finite_horizon:
-        assert goal_reward is not None  # given with a horizon
-        success = value_iteration(
-            mdp=mdp, expected_reward=goal_reward, keep_best=True, discount=1.0, tie_tolerance=PROBABILITY_TOLERANCE
+        success = value_iteration(  # the probability of completing: the value of tensors.goal_reward
+            mdp=mdp, expected_reward=tensors.goal_reward, keep_best=True, discount=1.0,
+            tie_tolerance=PROBABILITY_TOLERANCE,
         )
         assert success.best is not None  # keep_best
         return float(success.start_values(tensors)[0]), success.best[..., 0]
@@ -167,12 +165,13 @@ def _highest_completion(mdp: TabularMDP, goal_reward: torch.Tensor | None) -> tu
     return float(mdp.start @ values), torch.as_tensor(allowed)[None]
 
 
-def _lowest_optimal_completion(mdp: TabularMDP, best: torch.Tensor, goal_reward: torch.Tensor | None) -> float:
+def _lowest_optimal_completion(mdp: TabularMDP, best: torch.Tensor) -> float:
     """The lowest probability of completing over the policies optimal under R (``best`` [T, S, A])."""
     tensors = mdp.tensors(torch.float64)
     if mdp.finite_horizon:
-        assert goal_reward is not None  # given with a horizon
-        lowest = value_iteration(mdp=mdp, expected_reward=goal_reward, maximize=False, allowed=best, discount=1.0)
+        lowest = value_iteration(
+            mdp=mdp, expected_reward=tensors.goal_reward, maximize=False, allowed=best, discount=1.0
+        )
         return float(lowest.start_values(tensors)[0])
     values, _ = stationary.optimal_reach(mdp=mdp, allowed=best[0].numpy(), maximize=False)
     return float(mdp.start @ values)
