@@ -102,16 +102,22 @@ def _exp_nonpositive(x: Any) -> Any:
     c = _constants(x.bitwidth == 64)
     real, bits, shift, bias, lowest = c["real"], c["bits"], c["shift"], c["bias"], c["lowest"]
     log2e, ln2_hi, ln2_lo, terms = c["log2e"], c["ln2_hi"], c["ln2_lo"], c["exp_terms"]
-    half = real(0.5)
+    # Adding 1.5·2^52 (2^23) rounds x·log2(e) to the nearest integer k and leaves k in the sum's
+    # low bits: 2^k is then integer adds and a shift. A float-to-integer conversion has no
+    # vector instruction before AVX-512, and it made the loop a third slower.
+    magic = real(1.5 * 2.0 ** int(shift))
+    magic_bits = bits(np.array(magic).view(bits).item())
 
     def impl(x: Any) -> Any:
         x = max(x, lowest)
-        k = np.floor(x * log2e + half)  # np.floor keeps the dtype; math.floor gives int64
+        t = x * log2e + magic
+        k = t - magic
         r = (x - k * ln2_hi) - k * ln2_lo
         p = terms[0]
         for term in terms[1:]:
             p = p * r + term
-        return p * bits_to_real(bits((bits(k) + bias) << shift))  # numba widens int32 sums: cast back
+        # numba widens int32 sums: cast back
+        return p * bits_to_real(bits((real_to_bits(t) - magic_bits + bias) << shift))
 
     return impl
 
@@ -268,7 +274,15 @@ def _block_exp(q: Any, live: Any, any_terminal: bool, s0: int, n: int, peak: Any
 
 @_inline_jit
 def _block_q(target: Any, successors: Any, mix: Any, s0: int, n: int, g: Any, q: Any) -> None:
-    """q [A, :n] = Q(s, a) = Σ_e mix[a, e] target(succ_e(s)) for the n states from s0 (g: scratch)."""
+    """q [A, :n] = Q(s, a) = Σ_e mix[a, e] target(succ_e(s)) for the n states from s0 (g: scratch).
+
+    A uniform slip (every action its own row with one weight, every other row with another:
+    mix = (stay − spread) I + spread 11ᵀ) is Q(s, a) = (stay − spread) t_a + spread Σ_e t_e, two
+    operations an action instead of one per executed row (a tenth of a soft backup at 10^6
+    states, 5 actions); the sums round differently from the general form's, within an ulp or two."""
+    if _uniform_mix(mix):
+        _block_q_uniform(target, successors, mix[0, 0], mix[0, 1], s0, n, g, q)
+        return
     zero = q.dtype.type(0)
     for a in range(mix.shape[0]):
         for j in range(n):
@@ -282,6 +296,40 @@ def _block_q(target: Any, successors: Any, mix: Any, s0: int, n: int, g: Any, q:
             if w != zero:
                 for j in range(n):
                     q[a, j] += w * g[j]
+
+
+@_inline_jit
+def _uniform_mix(mix: Any) -> bool:
+    """Square, with one weight on the diagonal and one off it (no slip, or a uniform slip)."""
+    n_actions, n_exec = mix.shape
+    if n_actions != n_exec or n_actions < 2:
+        return False
+    stay, spread = mix[0, 0], mix[0, 1]
+    for a in range(n_actions):
+        for e in range(n_exec):
+            if mix[a, e] != (stay if a == e else spread):
+                return False
+    return True
+
+
+@_inline_jit
+def _block_q_uniform(target: Any, successors: Any, stay: Any, spread: Any, s0: int, n: int, g: Any, q: Any) -> None:
+    """``_block_q`` for mix = (stay − spread) I + spread 11ᵀ: q [a] holds t_a, g their sum."""
+    zero = q.dtype.type(0)
+    own = stay - spread
+    for j in range(n):
+        g[j] = zero
+    for e in range(successors.shape[0]):
+        row = successors[e]
+        qe = q[e]
+        for j in range(n):
+            x = target[row[s0 + j]]
+            qe[j] = x
+            g[j] += x
+    for a in range(q.shape[0]):
+        qa = q[a]
+        for j in range(n):
+            qa[j] = own * qa[j] + spread * g[j]
 
 
 @_jit
