@@ -337,17 +337,19 @@ def _max_backup(
     reward: Any, values_next: Any, discount: float, successors: Any, mix: Any, live: Any, restricted: bool,
     allowed: Any, sign: float, tie_tolerance: float, values: Any, actions: Any, best: Any,
 ) -> None:
-    """One Bellman optimality backup. reward [A, B, S] expected reward; values_next [B, S];
-    allowed [S, A] bool, read when ``restricted``. Writes values [B, S] = the best Q (sign
-    = -1: the least), actions [B, S] int8 = the lowest best action and best [S, A, B] bool
-    (the caller's layout) = every action within ``tie_tolerance`` of it. A terminal state's
-    Q is its reward.
+    """One Bellman optimality backup. reward [S, A, B] expected reward (the MDP's own layout);
+    values_next [B, S]; successors [S, E]; allowed [S, A] bool, read when ``restricted``.
+    Writes values [B, S] = the best Q (sign = -1: the least), actions [B, S] int8 = the lowest
+    best action and best [S, A, B] bool (the caller's layout) = every action within
+    ``tie_tolerance`` of it. A terminal state's Q is its reward.
 
-    State by state, all of a state's actions at once: best and allowed are [S, A], so a state's
-    A entries are adjacent (a loop over a block of states per action strode through them and
-    did not vectorise; it took 3.6 times as long at 10^6 states). The sums keep the torch
-    path's order of operations, for the same ties."""
-    n_exec, n_states = successors.shape
+    State by state, all of a state's actions at once, and everything a state reads is
+    state-major, so that its entries are adjacent: a loop over a block of states per action
+    strode through best and allowed and did not vectorise (3.6 times as long at 10^6 states),
+    and action-major rewards and successors were 2·A streams at once, more than the hardware
+    prefetchers follow (a sixth slower at 1.18·10^6 states). The sums keep the torch path's
+    order of operations, for the same ties."""
+    n_states, n_exec = successors.shape
     n_actions = mix.shape[0]
     n_batch = values_next.shape[0]
     zero = values_next.dtype.type(0)
@@ -359,7 +361,7 @@ def _max_backup(
             alive = live[s]
             if alive:
                 for e in range(n_exec):
-                    g[e] = source[successors[e, s]]
+                    g[e] = source[successors[s, e]]
             for a in range(n_actions):
                 acc = zero
                 if alive:
@@ -367,7 +369,7 @@ def _max_backup(
                         w = mix[a, e]
                         if w != zero:
                             acc += w * g[e]
-                x = sign * (reward[a, b, s] + discount * acc)
+                x = sign * (reward[s, a, b] + discount * acc)
                 q[a] = x if not restricted or allowed[s, a] else -np.inf
             peak = q[0]
             for a in range(1, n_actions):
@@ -392,7 +394,7 @@ def _max_backup_direct(
     3 to 4 times faster than the general loop over the mix's weights. Its tail (the best value,
     actions and ties of a state's Q) is ``_max_backup``'s written out again: as an inlined
     helper it measured five times slower at 10^6 states."""
-    n_actions, n_states = successors.shape
+    n_states, n_actions = successors.shape
     n_batch = values_next.shape[0]
     zero = values_next.dtype.type(0)
     q = np.empty(n_actions, dtype=values_next.dtype)
@@ -401,8 +403,8 @@ def _max_backup_direct(
         for s in range(n_states):
             alive = live[s]
             for a in range(n_actions):
-                later = source[successors[a, s]] if alive else zero
-                x = sign * (reward[a, b, s] + discount * later)
+                later = source[successors[s, a]] if alive else zero
+                x = sign * (reward[s, a, b] + discount * later)
                 q[a] = x if not restricted or allowed[s, a] else -np.inf
             peak = q[0]
             for a in range(1, n_actions):
@@ -458,10 +460,11 @@ def max_backup(
     best: torch.Tensor | None = None, values: torch.Tensor | None = None, actions: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(values [S, B] and actions [S, B] int8, views of batch-major arrays; best [S, A, B]
-    bool, written into ``best`` when given) of one optimality backup; reward [A, B, S],
-    allowed [S, A] or None. ``values`` and ``actions`` ([B, S], not ``values_next``'s memory):
-    written into when given (a caller's buffers, reused over the steps: a fresh 10 MB array
-    each step costs its page faults)."""
+    bool, written into ``best`` when given) of one optimality backup; reward [S, A, B]
+    contiguous, successors [S, E] int32 (``MDPTensors.executed_by_state``), allowed [S, A] or
+    None. ``values`` and ``actions`` ([B, S], not ``values_next``'s memory): written into when
+    given (a caller's buffers, reused over the steps: a fresh 10 MB array each step costs its
+    page faults)."""
     n_states, n_batch = values_next.shape
     if values is None:
         values = torch.empty((n_batch, n_states), dtype=values_next.dtype)

@@ -349,6 +349,12 @@ class MDPTensors:
         assert self.executed_index is not None and self.mix is not None  # the executed-action form
         return self.executed_index.view(self.mix.shape[1], -1)
 
+    @cached_property
+    def executed_by_state(self) -> torch.Tensor:
+        """[S, E] int32: ``executed_rows`` state-major, each state's successors side by side, as
+        the optimality backups read them; made on first use (24 MB at 1.18·10^6 states, 5 actions)."""
+        return self.executed_rows.T.contiguous()
+
     def expected_next(self, values: torch.Tensor) -> torch.Tensor:
         """E_{s' ~ T(s, a)}[values(s')]: [S, B] -> [S, A, B]; zero in terminal states."""
         # tensors() sets executed_index and mix together.

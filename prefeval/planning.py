@@ -123,10 +123,10 @@ def value_iteration(
 
     compiled = None if query is not None else _kernels(expected_reward, tensors, mdp)
     blocked = None if allowed is None or compiled is not None else ~allowed[:, :, :, None]
-    if compiled is not None:  # the kernel's layouts: reward [A, B, S], blocked actions [A, S] per step
+    if compiled is not None:  # the kernel's layouts: reward [S, A, B] and successors [S, E]
         assert tensors.mix is not None  # _kernels checked
-        by_action = expected_reward.permute(1, 2, 0).contiguous()
-        successors = tensors.executed_rows
+        by_state = expected_reward.contiguous()
+        successors = tensors.executed_by_state
     best_out: torch.Tensor | None = None  # where the kernel writes step t's best actions
     if compiled is not None:  # the kernel's outputs, reused step after step: two values in turn
         buffers = [torch.empty((n_batch, n_states), dtype=expected_reward.dtype) for _ in range(2)]
@@ -145,7 +145,7 @@ def value_iteration(
             return cast(
                 tuple[torch.Tensor, torch.Tensor, torch.Tensor],
                 compiled.max_backup(
-                    by_action, values_next, gamma, successors, tensors.mix, tensors.live,
+                    by_state, values_next, gamma, successors, tensors.mix, tensors.live,
                     None if allowed is None else allowed[min(t, allowed.shape[0] - 1)], sign, tie_tol,
                     best_scratch if best_out is None else best_out, values=out,
                     actions=actions_out.view(1, n_states) if direct and actions_out is not None else greedy_out,
