@@ -1154,6 +1154,12 @@ def ui(name: str | None, port: int, host: str, no_browser: bool) -> None:
 
 # --- the HTTP API and its tokens --------------------------------------------------------------
 
+SERVE_LOOP = "asyncio" if sys.platform == "win32" else "uvloop"
+SERVE_HTTP = "httptools"
+"""The event loop and HTTP parser of ``prefeval serve``: libuv's loop and the C parser (both
+dependencies; uvloop has no Windows build). A submit's server CPU with them against asyncio and
+h11: docs/benchmarks.md ("One submit's cost")."""
+
 
 @click.command()
 @click.option("--host", default="127.0.0.1", show_default=True, help="Address to listen on.")
@@ -1172,7 +1178,10 @@ def serve(host: str, port: int, processes: int) -> None:
     _database()  # refuse to start on a database that is not at head
     if not settings.admin_token:
         click.echo("note: PREFEVAL_ADMIN_TOKEN is unset, so no one can create studies or tokens over HTTP", err=True)
-    uvicorn.run("cli.pipeline:api_app", factory=True, host=host, port=port, workers=processes, log_level="info")
+    uvicorn.run(
+        "cli.pipeline:api_app", factory=True, host=host, port=port, workers=processes, log_level="info",
+        loop=SERVE_LOOP, http=SERVE_HTTP,
+    )
 
 
 def api_app():

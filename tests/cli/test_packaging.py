@@ -86,12 +86,38 @@ def test_test_imports_are_declared():
     assert not problems, f"imported by tests/ but not in the dependencies or the 'test' extra: {problems}"
 
 
+SERVED_BY_NAME = {"uvloop": "loop=SERVE_LOOP", "httptools": "http=SERVE_HTTP"}
+"""Runtime dependencies that no module imports, since ``prefeval serve`` names them to uvicorn:
+what must be in cli/pipeline.py's call for the entry to be in use."""
+
+
 def test_every_runtime_dependency_is_imported():
     imports: dict[str, set[str]] = {}
     for package in PACKAGES:
         imports.update(third_party_imports(package))
-    unused = declared() - imported_distributions(imports)
+    serving = (ROOT / "cli" / "pipeline.py").read_text()
+    named = {name for name, argument in SERVED_BY_NAME.items() if argument in serving}
+    unused = declared() - imported_distributions(imports) - named
     assert not unused, f"[project] dependencies that no module of {PACKAGES} imports: {sorted(unused)}"
+
+
+def test_the_api_is_served_on_libuv_and_the_c_parser():
+    """What ``prefeval serve`` names is installed and is what uvicorn then runs on."""
+    import uvicorn.config
+    import uvloop
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    from cli.pipeline import SERVE_HTTP, SERVE_LOOP
+
+    config = uvicorn.config.Config(app="cli.pipeline:api_app", factory=True, loop=SERVE_LOOP, http=SERVE_HTTP)
+    assert uvicorn.config.import_from_string(uvicorn.config.HTTP_PROTOCOLS[config.http]) is HttpToolsProtocol
+    make_loop = config.get_loop_factory()
+    assert make_loop is not None
+    loop = make_loop()
+    try:
+        assert isinstance(loop, uvloop.Loop), type(loop)
+    finally:
+        loop.close()
 
 
 PLUGINS_BY_FLAG = {"pytest-xdist": "-n "}
