@@ -97,11 +97,12 @@ bench: $(BENCH_VENV)/.installed
 	$(BENCH_BIN)/python bench/coinworld_scale.py $(BENCH_ARGS)
 
 # The pipeline's own figures: queue overhead, end to end with two workers, the API under
-# load, MLflow logging, one more participant's cost. They need the PostgreSQL and Redis
-# that .ci/run starts.
+# load, one submit's server CPU against its stack's floor, MLflow logging, one more
+# participant's cost. They need the PostgreSQL and Redis that .ci/run starts.
 bench-pipeline: install
 	$(BIN)/python bench/queue_throughput.py $(BENCH_ARGS)
 	$(BIN)/python bench/api_load.py $(BENCH_ARGS)
+	$(BIN)/python bench/submit_cost.py --pure-python --floor
 	$(BIN)/python bench/mlflow_logging.py --server $(BENCH_ARGS)
 	$(BIN)/python bench/pipeline_marginal.py
 

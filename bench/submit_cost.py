@@ -16,15 +16,28 @@ What it measures
     (default 2) interleaved, so a slow spell of the machine falls on both; the table keeps each
     round's row. The target (issue 22): at most 2 ms CPU and a p50 of at most 10 ms.
 
+    --pure-python: each round also serves this checkout with uvicorn's pure-Python event loop
+    and HTTP parser (``uvicorn cli.pipeline:api_app --factory --loop asyncio --http h11``),
+    what ``prefeval serve`` ran before uvloop and httptools were dependencies; its row says
+    what the two take off.
+
+    --floor: each round also serves a bare FastAPI app (bench/_submit_floor.py) on the same
+    stack, whose route reads the same body and answers in two hops to a thread, as the submit
+    does, and touches nothing else: what the HTTP stack alone costs a post, the floor under
+    the submit's own work; with --pure-python, on asyncio and h11 too. The floor's rows differ
+    by the stack alone, with none of the submit's noise (PostgreSQL, Redis, their caches).
+
 Rerun
     .venv/bin/python bench/submit_cost.py
     git worktree add /tmp/before main && .venv/bin/python bench/submit_cost.py --code /tmp/before
+    .venv/bin/python bench/submit_cost.py --rounds 3 --pure-python --floor
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -35,6 +48,7 @@ import yaml
 from _common import Tee, machine_header, results_path, table
 from _pipeline import cleanup_redis, create_database, drop_database, redis_keys
 
+from cli.pipeline import SERVE_HTTP, SERVE_LOOP
 from service.store.db import upgrade
 from tests.harness import ApiServer, command_environment, quantile
 from tests.samples import ADMIN, THESIS, THESIS_SETS, bearer, make_settings
@@ -46,6 +60,8 @@ def main() -> None:
     parser.add_argument("--warm-up", type=int, default=20, help="posts before the timed ones (default 20)")
     parser.add_argument("--rounds", type=int, default=2, help="rounds, each code once per round (default 2)")
     parser.add_argument("--code", type=Path, action="append", default=[], help="also serve this checkout's code")
+    parser.add_argument("--pure-python", action="store_true", help="also serve with asyncio's loop and h11's parser")
+    parser.add_argument("--floor", action="store_true", help="also time a bare FastAPI route on the same stack")
     parser.add_argument("--pg-url", default="postgresql://postgres@127.0.0.1", help="PostgreSQL server (no database)")
     parser.add_argument("--redis-url", default="redis://127.0.0.1:6379/11")
     parser.add_argument("--out", help="where to save the output (under bench/results/)")
@@ -55,21 +71,35 @@ def main() -> None:
         parser.error("--posts and --rounds must be positive, --warm-up at least 0")
     out = Tee()
     out(machine_header())
-    codes: list[Path | None] = [None, *args.code]
+    serves: list[tuple[str, Path | None, list[str] | None]] = [
+        (f"this checkout, {SERVE_LOOP} + {SERVE_HTTP}", None, None),
+        *((str(code), code, None) for code in args.code),
+        *([("this checkout, asyncio + h11", None, PURE_PYTHON)] if args.pure_python else []),
+    ]
     rows = []
     for round_ in range(args.rounds):
-        for i, code in enumerate(codes):
-            cpu_ms, latencies = run(args, code, f"bench_submit_{os.getpid()}_{i}_{round_}")
-            rows.append([
-                "this checkout" if code is None else str(code), round_ + 1, len(latencies), f"{cpu_ms:.2f}",
-                *(f"{quantile(latencies, q) * 1e3:.1f}" for q in (0.5, 0.9, 0.99)),
-            ])
+        for i, (name, code, command) in enumerate(serves):
+            cpu_ms, latencies = run(args, code, f"bench_submit_{os.getpid()}_{i}_{round_}", command)
+            rows.append([name, round_ + 1, len(latencies), f"{cpu_ms:.2f}", *shown_quantiles(latencies)])
+        for loop, http in ((SERVE_LOOP, SERVE_HTTP), *([("asyncio", "h11")] if args.pure_python else [])) if args.floor else ():
+            cpu_ms, latencies = floor(args, loop, http)
+            rows.append([f"bare FastAPI route, {loop} + {http}", round_ + 1, len(latencies), f"{cpu_ms:.2f}",
+                         *shown_quantiles(latencies)])
     out(f"one client, {args.posts} posts of one participant each, no worker running (load {os.getloadavg()[0]:.1f})")
     out(table(["code", "round", "posts", "server CPU ms/post", "p50 ms", "p90 ms", "p99 ms"], rows))
     out.save(results_path("submit_cost", False, args.out, args.no_save))
 
 
-def run(args, code: Path | None, database: str) -> tuple[float, list[float]]:
+PURE_PYTHON = [sys.executable, "-m", "uvicorn", "cli.pipeline:api_app", "--factory", "--log-level", "info",
+               "--loop", "asyncio", "--http", "h11"]
+"""``prefeval serve``'s app and log level on uvicorn's pure-Python event loop and HTTP parser."""
+
+
+def shown_quantiles(latencies: list[float]) -> list[str]:
+    return [f"{quantile(latencies, q) * 1e3:.1f}" for q in (0.5, 0.9, 0.99)]
+
+
+def run(args, code: Path | None, database: str, command: list[str] | None = None) -> tuple[float, list[float]]:
     """One server on a scratch database: (server CPU ms per timed post, each timed post's seconds)."""
     with tempfile.TemporaryDirectory(prefix="prefeval-submit-") as folder:
         tmp = Path(folder)
@@ -84,7 +114,7 @@ def run(args, code: Path | None, database: str) -> tuple[float, list[float]]:
             env = command_environment(environ)
             if code is not None:
                 env["PYTHONPATH"] = str(code.resolve())
-            server = ApiServer(env=env, cwd=tmp, log=tmp / "api.log").start()
+            server = ApiServer(env=env, cwd=tmp, log=tmp / "api.log", command=command).start()
             return posts(server, args.warm_up, args.posts)
         finally:
             if server is not None:
@@ -100,18 +130,38 @@ def posts(server: ApiServer, warm_up: int, n: int) -> tuple[float, list[float]]:
                            headers=bearer(ADMIN))
         assert made.status_code == 201, made.text[:300]
         token = client.post("/studies/a/tokens", json={"scope": "submit"}, headers=bearer(ADMIN)).json()["token"]
-        latencies = []
-        for i in range(warm_up + n):
-            if i == warm_up:
-                cpu0 = server.cpu_seconds()
-            body = {**THESIS_SETS[i % len(THESIS_SETS)], "participant": f"p{i:05d}"}
-            started = time.perf_counter()
-            answer = client.post("/studies/a/batches", json=body, headers=bearer(token))
-            seconds = time.perf_counter() - started
-            assert answer.status_code == 202 and answer.json()["published"], (answer.status_code, answer.text[:300])
-            if i >= warm_up:
-                latencies.append(seconds)
-        return 1e3 * (server.cpu_seconds() - cpu0) / n, sorted(latencies)
+        return timed_posts(server, client, token, warm_up, n)
+
+
+def floor(args, loop: str, http: str) -> tuple[float, list[float]]:
+    """The bare route of bench/_submit_floor.py, served as ``prefeval serve`` serves the app
+    (its log level and access log) on the given event loop and HTTP parser."""
+    with tempfile.TemporaryDirectory(prefix="prefeval-submit-floor-") as folder:
+        command = [sys.executable, "-m", "uvicorn", "--app-dir", str(Path(__file__).resolve().parent),
+                   "_submit_floor:app", "--log-level", "info", "--loop", loop, "--http", http]
+        server = ApiServer(env=command_environment({}), cwd=Path(folder), log=Path(folder) / "api.log",
+                           command=command).start()
+        try:
+            with httpx.Client(base_url=server.url, timeout=60) as client:
+                return timed_posts(server, client, "unchecked", args.warm_up, args.posts)
+        finally:
+            server.stop()
+
+
+def timed_posts(server: ApiServer, client: httpx.Client, token: str, warm_up: int, n: int) -> tuple[float, list[float]]:
+    """warm_up + n posts of one thesis participant each: (server CPU ms per timed post, their seconds)."""
+    latencies = []
+    for i in range(warm_up + n):
+        if i == warm_up:
+            cpu0 = server.cpu_seconds()
+        body = {**THESIS_SETS[i % len(THESIS_SETS)], "participant": f"p{i:05d}"}
+        started = time.perf_counter()
+        answer = client.post("/studies/a/batches", json=body, headers=bearer(token))
+        seconds = time.perf_counter() - started
+        assert answer.status_code == 202 and answer.json()["published"], (answer.status_code, answer.text[:300])
+        if i >= warm_up:
+            latencies.append(seconds)
+    return 1e3 * (server.cpu_seconds() - cpu0) / n, sorted(latencies)
 
 
 if __name__ == "__main__":

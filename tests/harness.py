@@ -217,16 +217,18 @@ class Worker(Process):
 class ApiServer(Process):
     """One ``prefeval serve`` process on a free port of this machine."""
 
-    def __init__(self, *, env: Mapping[str, str], cwd: Path, log: Path) -> None:
+    def __init__(self, *, env: Mapping[str, str], cwd: Path, log: Path, command: Sequence[str] | None = None) -> None:
+        """``command``: what serves instead of ``prefeval serve`` (its argv; ``--port`` is added)."""
         super().__init__(log=log, env=env, cwd=cwd)
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
+        self.command = list(command) if command else [sys.executable, "-m", "cli.main", "serve"]
 
     def start(self, timeout: float = 60) -> ApiServer:
         import urllib.error
         import urllib.request
 
-        self.spawn([sys.executable, "-m", "cli.main", "serve", "--port", str(self.port)])
+        self.spawn([*self.command, "--port", str(self.port)])
 
         def answers() -> bool:
             assert self.running, f"prefeval serve exited:\n{self.tail()}"
