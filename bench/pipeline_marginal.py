@@ -10,6 +10,13 @@ What it measures
                 broker): what ``prefeval submit --wait`` does past reading its files. Checking
                 and storing the batch, learning in chunks, storing each result, its MLflow run
                 and its figure.
+      MLflow floor  the three MLflow calls every run needs, on a fresh local store of the same
+                kind (the Tracker's, WAL mode), for the runs the pipeline path just logged, read
+                back from its store untimed: ``create_run`` with the run's tags, one
+                ``log_batch`` with its params and every metric value (the curve's steps
+                included), ``set_terminated``. No figure, no artifact, no dataset input, no SQL:
+                what MLflow's own store costs to hold these values, the floor under the
+                pipeline's overhead for as long as every result goes to MLflow.
     The marginal cost of a participant is (t(large) − t(small)) / (large − small) per path, so
     what does not grow with N (a study's set-up, the solution, imports, the first MLflow
     calls) cancels; the pipeline's overhead is its marginal cost minus evaluate's. The paths
@@ -110,6 +117,45 @@ def pipeline_path(scratch: Scratch, sets: list) -> tuple[float, float]:
     return timed(run)
 
 
+def logged_runs(scratch: Scratch) -> list[dict]:
+    """The MLflow runs the pipeline logged into ``scratch``'s store: run name, the tags it was
+    made with (not those MLflow adds), params and every metric value (each curve's steps)."""
+    from mlflow.entities import Param, RunTag
+
+    from service.tracking import Tracker
+
+    client = Tracker(tracking_uri=scratch.context.settings.tracking_uri)._client
+    experiments = [e.experiment_id for e in client.search_experiments()]
+    runs = []
+    for run in client.search_runs(experiments, max_results=50_000):
+        metrics = [m for key in run.data.metrics for m in client.get_metric_history(run.info.run_id, key)]
+        runs.append({
+            "name": run.info.run_name,
+            "tags": [RunTag(k, v) for k, v in run.data.tags.items() if k not in MLFLOW_ADDED_TAGS],
+            "params": [Param(k, v) for k, v in run.data.params.items()],
+            "metrics": metrics,
+        })
+    return runs
+
+
+MLFLOW_ADDED_TAGS = {"mlflow.runName", "mlflow.user", "mlflow.source.name", "mlflow.source.type"}
+
+
+def mlflow_floor_path(scratch: Scratch, runs: list[dict]) -> tuple[float, float]:
+    from service.tracking import Tracker
+
+    client = Tracker(tracking_uri=scratch.context.settings.tracking_uri)._client  # the Tracker's store set-up
+    experiment = client.create_experiment("floor")
+
+    def run() -> None:
+        for logged in runs:
+            made = client.create_run(experiment, run_name=logged["name"], tags={t.key: t.value for t in logged["tags"]})
+            client.log_batch(made.info.run_id, metrics=logged["metrics"], params=logged["params"])
+            client.set_terminated(made.info.run_id, status="FINISHED")
+
+    return timed(run)
+
+
 def stored_once(scratch: Scratch, n: int) -> None:
     """Every set evaluated once and logged to MLflow once: the pipeline did its whole work."""
     from sqlalchemy import text
@@ -162,9 +208,11 @@ def main() -> None:
     warm = Scratch("warm-up")  # imports, numba's cache, MLflow's first calls: not counted
     pipeline_path(warm, sets[args.small][:2])
     warm.close()
-    rows, marginal = [], {"evaluate": [], "pipeline": []}
+    paths = ("evaluate", "pipeline", "MLflow floor")
+    rows, marginal = [], {path: [] for path in paths}
     for round_ in range(args.rounds):
         times: dict[tuple[str, int], tuple[float, float]] = {}
+        logged: dict[int, list[dict]] = {}
         for n in (args.small, args.large):
             for path, run in (("evaluate", evaluate_path), ("pipeline", pipeline_path)):
                 scratch = Scratch(f"r{round_}-{path}-{n}")
@@ -172,9 +220,16 @@ def main() -> None:
                     times[path, n] = run(scratch, sets[n])
                     if path == "pipeline":
                         stored_once(scratch, n)
+                        logged[n] = logged_runs(scratch)
                 finally:
                     scratch.close()
-        for path in ("evaluate", "pipeline"):
+        for n in (args.small, args.large):
+            scratch = Scratch(f"r{round_}-floor-{n}")
+            try:
+                times["MLflow floor", n] = mlflow_floor_path(scratch, logged[n])
+            finally:
+                scratch.close()
+        for path in paths:
             (w_small, c_small), (w_large, c_large) = times[path, args.small], times[path, args.large]
             per = ((w_large - w_small) / (args.large - args.small), (c_large - c_small) / (args.large - args.small))
             marginal[path].append(per)
@@ -192,6 +247,9 @@ def main() -> None:
         f"a participant (CPU {median['evaluate'][1] * 1e3:.1f} and {median['pipeline'][1] * 1e3:.1f} ms)")
     out(f"target (issue 22): the pipeline's overhead at most 30 ms a participant: {overhead * 1e3:.1f} ms -> "
         + ("MET" if overhead <= 0.030 else "NOT MET"))
+    out(f"MLflow's floor (create_run, log_batch, set_terminated of the same runs): {median['MLflow floor'][0] * 1e3:.1f} ms "
+        f"a participant (CPU {median['MLflow floor'][1] * 1e3:.1f} ms), "
+        f"{median['MLflow floor'][0] / overhead:.0%} of the overhead")
     if args.profile:
         scratch = Scratch("profiled")
         profiler = cProfile.Profile()
