@@ -103,8 +103,9 @@ def _exp_nonpositive(x: Any) -> Any:
     real, bits, shift, bias, lowest = c["real"], c["bits"], c["shift"], c["bias"], c["lowest"]
     log2e, ln2_hi, ln2_lo, terms = c["log2e"], c["ln2_hi"], c["ln2_lo"], c["exp_terms"]
     # Adding 1.5·2^52 (2^23) rounds x·log2(e) to the nearest integer k and leaves k in the sum's
-    # low bits: 2^k is then integer adds and a shift. A float-to-integer conversion has no
-    # vector instruction before AVX-512, and it made the loop a third slower.
+    # low bits: 2^k is then integer adds and a shift. float64 to int64 has no vector instruction
+    # before AVX-512, so np.floor and the cast scalarised the loop (1.72 against 1.23 ns an
+    # element on AVX2); float32's conversion has one, and float32 gains nothing.
     magic = real(1.5 * 2.0 ** int(shift))
     magic_bits = bits(np.array(magic).view(bits).item())
 
