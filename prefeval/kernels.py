@@ -164,6 +164,7 @@ def _soft_backup(
     n_states = successors.shape[1]
     n_actions = mix.shape[0]
     keep_policy = policy.shape[0] > 0
+    uniform = _uniform_mix(mix)
     zero, one = target.dtype.type(0), target.dtype.type(1)
     q = np.empty((n_actions, _BLOCK), dtype=target.dtype)
     g = np.empty(_BLOCK, dtype=target.dtype)
@@ -174,7 +175,7 @@ def _soft_backup(
         value = values[b]
         for s0 in range(0, n_states, _BLOCK):
             n = min(_BLOCK, n_states - s0)
-            _block_q(source, successors, mix, s0, n, g, q)
+            _block_q(source, successors, mix, uniform, s0, n, g, q)
             _block_exp(q, live, any_terminal, s0, n, peak, total)
             for j in range(n):  # no branch in this loop: it would stop the log from vectorising
                 value[s0 + j] = peak[j] + log_positive(total[j])
@@ -203,6 +204,7 @@ def _propagate(
     n_exec, n_states = successors.shape
     n_actions = mix.shape[0]
     from_values = policy.shape[0] == 0
+    uniform = _uniform_mix(mix)
     zero, one = mass.dtype.type(0), mass.dtype.type(1)
     flow = np.empty((n_actions, _BLOCK), dtype=mass.dtype)
     g = np.empty(_BLOCK, dtype=mass.dtype)
@@ -221,7 +223,7 @@ def _propagate(
             if largest == zero:
                 continue
             if from_values:
-                _block_q(target[b], successors, mix, s0, n, g, flow)
+                _block_q(target[b], successors, mix, uniform, s0, n, g, flow)
                 _block_exp(flow, live, any_terminal, s0, n, peak, total)
                 for j in range(n):
                     total[j] = one / total[j]
@@ -274,14 +276,15 @@ def _block_exp(q: Any, live: Any, any_terminal: bool, s0: int, n: int, peak: Any
 
 
 @_inline_jit
-def _block_q(target: Any, successors: Any, mix: Any, s0: int, n: int, g: Any, q: Any) -> None:
+def _block_q(target: Any, successors: Any, mix: Any, uniform: bool, s0: int, n: int, g: Any, q: Any) -> None:
     """q [A, :n] = Q(s, a) = Σ_e mix[a, e] target(succ_e(s)) for the n states from s0 (g: scratch).
 
     A uniform slip (every action its own row with one weight, every other row with another:
     mix = (stay − spread) I + spread 11ᵀ) is Q(s, a) = (stay − spread) t_a + spread Σ_e t_e, two
     operations an action instead of one per executed row (a tenth of a soft backup at 10^6
-    states, 5 actions); the sums round differently from the general form's, within an ulp or two."""
-    if _uniform_mix(mix):
+    states, 5 actions); the sums round differently from the general form's, within an ulp or two.
+    ``uniform``: ``_uniform_mix(mix)``, found once per kernel call, not per block."""
+    if uniform:
         _block_q_uniform(target, successors, mix[0, 0], mix[0, 1], s0, n, g, q)
         return
     zero = q.dtype.type(0)
