@@ -71,28 +71,41 @@ def main() -> None:
         parser.error("--posts and --rounds must be positive, --warm-up at least 0")
     out = Tee()
     out(machine_header())
+    stacks = [SERVED, *([PURE_PYTHON] if args.pure_python else [])]
     serves: list[tuple[str, Path | None, list[str] | None]] = [
-        (f"this checkout, {SERVE_LOOP} + {SERVE_HTTP}", None, None),
+        (f"this checkout, {stack_name(SERVED)}", None, None),  # prefeval serve itself
         *((str(code), code, None) for code in args.code),
-        *([("this checkout, asyncio + h11", None, PURE_PYTHON)] if args.pure_python else []),
+        *((f"this checkout, {stack_name(stack)}", None, uvicorn_command("cli.pipeline:api_app", stack, "--factory"))
+          for stack in stacks[1:]),
     ]
     rows = []
     for round_ in range(args.rounds):
         for i, (name, code, command) in enumerate(serves):
             cpu_ms, latencies = run(args, code, f"bench_submit_{os.getpid()}_{i}_{round_}", command)
             rows.append([name, round_ + 1, len(latencies), f"{cpu_ms:.2f}", *shown_quantiles(latencies)])
-        for loop, http in ((SERVE_LOOP, SERVE_HTTP), *([("asyncio", "h11")] if args.pure_python else [])) if args.floor else ():
-            cpu_ms, latencies = floor(args, loop, http)
-            rows.append([f"bare FastAPI route, {loop} + {http}", round_ + 1, len(latencies), f"{cpu_ms:.2f}",
+        for stack in stacks if args.floor else []:
+            cpu_ms, latencies = floor(args, stack)
+            rows.append([f"bare FastAPI route, {stack_name(stack)}", round_ + 1, len(latencies), f"{cpu_ms:.2f}",
                          *shown_quantiles(latencies)])
     out(f"one client, {args.posts} posts of one participant each, no worker running (load {os.getloadavg()[0]:.1f})")
     out(table(["code", "round", "posts", "server CPU ms/post", "p50 ms", "p90 ms", "p99 ms"], rows))
     out.save(results_path("submit_cost", False, args.out, args.no_save))
 
 
-PURE_PYTHON = [sys.executable, "-m", "uvicorn", "cli.pipeline:api_app", "--factory", "--log-level", "info",
-               "--loop", "asyncio", "--http", "h11"]
-"""``prefeval serve``'s app and log level on uvicorn's pure-Python event loop and HTTP parser."""
+SERVED = (SERVE_LOOP, SERVE_HTTP)
+"""(event loop, HTTP parser) of ``prefeval serve``."""
+PURE_PYTHON = ("asyncio", "h11")
+"""uvicorn's pure-Python event loop and HTTP parser."""
+
+
+def stack_name(stack: tuple[str, str]) -> str:
+    return " + ".join(stack)
+
+
+def uvicorn_command(app: str, stack: tuple[str, str], *options: str) -> list[str]:
+    """uvicorn serving ``app`` with ``prefeval serve``'s log level (and so its access log) on ``stack``."""
+    loop, http = stack
+    return [sys.executable, "-m", "uvicorn", *options, app, "--log-level", "info", "--loop", loop, "--http", http]
 
 
 def shown_quantiles(latencies: list[float]) -> list[str]:
@@ -133,12 +146,10 @@ def posts(server: ApiServer, warm_up: int, n: int) -> tuple[float, list[float]]:
         return timed_posts(server, client, token, warm_up, n)
 
 
-def floor(args, loop: str, http: str) -> tuple[float, list[float]]:
-    """The bare route of bench/_submit_floor.py, served as ``prefeval serve`` serves the app
-    (its log level and access log) on the given event loop and HTTP parser."""
+def floor(args, stack: tuple[str, str]) -> tuple[float, list[float]]:
+    """The bare route of bench/_submit_floor.py, served as ``prefeval serve`` serves the app, on ``stack``."""
     with tempfile.TemporaryDirectory(prefix="prefeval-submit-floor-") as folder:
-        command = [sys.executable, "-m", "uvicorn", "--app-dir", str(Path(__file__).resolve().parent),
-                   "_submit_floor:app", "--log-level", "info", "--loop", loop, "--http", http]
+        command = uvicorn_command("_submit_floor:app", stack, "--app-dir", str(Path(__file__).resolve().parent))
         server = ApiServer(env=command_environment({}), cwd=Path(folder), log=Path(folder) / "api.log",
                            command=command).start()
         try:
